@@ -1,0 +1,42 @@
+"""Command line: ``snagstudio <command>``. Each command lives in its own module with a
+``register(subparsers)`` function; add the module name to COMMAND_MODULES."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMAND_MODULES = [
+    "snagstudio.cmd_solve",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="snagstudio", description="Design snagged woven surfaces.")
+    sub = parser.add_subparsers(dest="command")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        # no command: the main job, the app on its default design
+        try:
+            from snagstudio.cmd_app import run_default
+        except ImportError:
+            parser.print_help()
+            return 0
+        return int(run_default() or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"snagstudio {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

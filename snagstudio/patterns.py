@@ -1,0 +1,72 @@
+"""patterns.py
+---------------
+Plain-text snag patterns: ``#`` snag, ``.`` substrate, one row per line; blank lines and ``;``
+comments are allowed. Character c of row r is ``pattern[r, c]`` (cell at x index r, y index c).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+SNAG, SUBSTRATE = "#", "."
+
+
+def parse_pattern_text(text: str, source: str = "<text>") -> np.ndarray:
+    """Parse a text grid into an (M, N) bool pattern.
+
+    Raises ValueError naming the file, line and column of the first bad character.
+    """
+    rows: list[list[bool]] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split(";", 1)[0].strip()
+        if not line:
+            continue
+        row = []
+        for col, ch in enumerate(line.replace(" ", "")):
+            if ch == SNAG:
+                row.append(True)
+            elif ch == SUBSTRATE:
+                row.append(False)
+            else:
+                raise ValueError(f"{source}: line {lineno}, column {col + 1}: {ch!r} is not '#' (snag) or '.' (substrate)")
+        if rows and len(row) != len(rows[0]):
+            raise ValueError(f"{source}: line {lineno} has {len(row)} cells, earlier rows have {len(rows[0])}")
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"{source}: no pattern rows found (empty pattern)")
+    return np.array(rows, dtype=bool)
+
+
+def read_pattern(path: str | os.PathLike) -> np.ndarray:
+    """Read a text pattern file; errors name the file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read pattern file {p}: {exc}") from exc
+    return parse_pattern_text(text, source=str(p))
+
+
+def format_pattern_text(pattern, comment: str | None = None) -> str:
+    """Inverse of :func:`parse_pattern_text`."""
+    arr = np.asarray(pattern, dtype=bool)
+    if arr.ndim != 2:
+        raise ValueError(f"a text pattern must be 2D, got shape {arr.shape}")
+    lines = [f"; {c}" for c in (comment.splitlines() if comment else [])]
+    lines += ["".join(SNAG if v else SUBSTRATE for v in row) for row in arr]
+    return "\n".join(lines) + "\n"
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
+    """Write a file atomically (temp file in the same folder, then rename)."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
+    mode = "wb" if isinstance(data, bytes) else "w"
+    with open(tmp, mode) as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, p)
