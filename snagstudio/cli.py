@@ -8,7 +8,11 @@ import importlib
 import sys
 
 COMMAND_MODULES = [
+    "snagstudio.cmd_export",
     "snagstudio.cmd_solve",
+    "snagstudio.cmd_app",
+    "snagstudio.cmd_design",
+    "snagstudio.cmd_scaling",
 ]
 
 
@@ -16,7 +20,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="snagstudio", description="Design snagged woven surfaces.")
     sub = parser.add_subparsers(dest="command")
     for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:  # a missing dependency inside the module is a real error
+                raise
+            continue
+        module.register(sub)
     return parser
 
 

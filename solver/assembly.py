@@ -1,0 +1,133 @@
+"""assembly.py
+---------------
+Global vectors and sparse matrices from per-element arrays, through one small COO structure whose
+index maps (element DOFs → CSC slots, fixed DOFs dropped) are computed once per mesh topology.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def element_dofs(connectivity: np.ndarray) -> np.ndarray:
+    """(n_elem, n_en) node indices -> (n_elem, 3 n_en) DOF indices (x, y, z per node)."""
+    return (3 * connectivity[:, :, None] + np.arange(3)).reshape(len(connectivity), -1)
+
+
+@dataclass(frozen=True)
+class Assembler:
+    """Sums element vectors/matrices into free-DOF vectors and CSC matrices.
+
+    Attributes
+    ----------
+    n_dof : int
+        All DOFs (3 per node).
+    free : (n_free,) int
+        Unconstrained DOFs, in order.
+    dofs : list of (n_elem, n_edof) int
+        DOFs of each element group (bars, hinges).
+    slot : list of (n_elem * n_edof²,) int
+        CSC data slot of every element-matrix entry; -1 where a row or column is fixed or, with
+        ``upper``, where the entry lies below the diagonal.
+    indptr, indices : CSC structure of the free-DOF matrix (its upper triangle with ``upper``).
+    upper : bool
+        Assemble only the upper triangle (what an LDLᵀ factorization reads).
+    """
+
+    n_dof: int
+    free: np.ndarray
+    free_of: np.ndarray
+    dofs: list
+    slot: list
+    indptr: np.ndarray
+    indices: np.ndarray
+    upper: bool = False
+
+    @classmethod
+    def build(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False) -> "Assembler":
+        n_dof = 3 * n_nodes
+        free_mask = np.ones(n_dof, dtype=bool)
+        free_mask[fixed_dofs] = False
+        free = np.flatnonzero(free_mask)
+        free_of = np.full(n_dof, -1, dtype=np.int64)
+        free_of[free] = np.arange(len(free))
+        n_free = len(free)
+        dofs = [element_dofs(c) for c in groups]
+        keys, masks = [], []
+        for d in dofs:
+            fd = free_of[d]
+            ne = d.shape[1]
+            r = np.repeat(fd, ne, axis=1).reshape(-1)  # row = dof of entry (a, b): a
+            c = np.tile(fd, (1, ne)).reshape(-1)
+            ok = (r >= 0) & (c >= 0)
+            if upper:
+                ok &= r <= c
+            keys.append(np.where(ok, c * n_free + r, -1))  # column-major key for CSC
+            masks.append(ok)
+        allk = np.concatenate([k[m] for k, m in zip(keys, masks)])
+        uniq, inv = np.unique(allk, return_inverse=True)
+        slot, start = [], 0
+        for k, m in zip(keys, masks):
+            s = np.full(len(k), -1, dtype=np.int64)
+            nk = int(m.sum())
+            s[m] = inv[start:start + nk]
+            start += nk
+            slot.append(s)
+        cols, rows = np.divmod(uniq, n_free)
+        indptr = np.zeros(n_free + 1, dtype=np.int64)
+        np.add.at(indptr, cols + 1, 1)
+        indptr = np.cumsum(indptr)
+        return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
+                   indptr=indptr, indices=rows.astype(np.int64), upper=upper)
+
+    @property
+    def diagonal_slots(self) -> np.ndarray:
+        """(n_free,) int: CSC data slot of every diagonal entry."""
+        cols = np.repeat(np.arange(self.n_free), np.diff(self.indptr))
+        return np.flatnonzero(self.indices == cols)
+
+    @property
+    def _valid(self) -> list:
+        # positions of entries with free row and column, and their slots (cached: topology only)
+        cache = self.__dict__.get("_valid_cache")
+        if cache is None:
+            cache = [(np.flatnonzero(s >= 0), s[s >= 0]) for s in self.slot]
+            object.__setattr__(self, "_valid_cache", cache)
+        return cache
+
+    @property
+    def n_free(self) -> int:
+        return len(self.free)
+
+    def vector(self, element_vectors: list[np.ndarray]) -> np.ndarray:
+        """Sum element vectors (n_elem, n_edof) per group into a (n_dof,) vector."""
+        out = np.zeros(self.n_dof)
+        for d, f in zip(self.dofs, element_vectors):
+            out += np.bincount(d.reshape(-1), weights=f.reshape(-1), minlength=self.n_dof)
+        return out
+
+    def matrix(self, element_matrices: list[np.ndarray]) -> sp.csc_matrix:
+        """Sum element matrices (n_elem, n_edof, n_edof) per group into the free-DOF CSC matrix
+        (its upper triangle if ``upper``)."""
+        nnz = len(self.indices)
+        data = np.zeros(nnz)
+        for (take, s), K in zip(self._valid, element_matrices):
+            data += np.bincount(s, weights=K.reshape(-1)[take], minlength=nnz)
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n_free, self.n_free))
+
+
+def assemble_matrix_naive(n_nodes: int, groups, element_matrices, fixed_dofs) -> np.ndarray:
+    """Dense loop-over-elements assembly: the slow, obvious oracle for :meth:`Assembler.matrix`."""
+    n_dof = 3 * n_nodes
+    K = np.zeros((n_dof, n_dof))
+    for conn, Ke in zip(groups, element_matrices):
+        for e in range(len(conn)):
+            d = element_dofs(conn[e:e + 1])[0]
+            for a in range(len(d)):
+                for b in range(len(d)):
+                    K[d[a], d[b]] += Ke[e, a, b]
+    free = np.setdiff1d(np.arange(n_dof), fixed_dofs)
+    return K[np.ix_(free, free)]

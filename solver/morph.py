@@ -1,0 +1,506 @@
+"""morph.py
+-------------
+Self-morphing: the rest shape of a snagged weave (paper section 3, model.md "Self-morphing").
+
+The stress-free angles of all hinges are ramped from their trivial-shape values θ0 to π,
+
+    θ_SF(λ) = θ0 + λ (π − θ0),   λ: 0 → 1,
+
+and Newton–Raphson follows the equilibrium path r(x, λ) = ∂Π/∂x = 0 from the trivial shape. The rest
+shape is the end of that path followed continuously (model.md): a too-large increment can let Newton land
+on another equilibrium, so every increment is checked and cut when
+
+* Newton does not converge in a few iterations, or the line search fails (energy would increase),
+* the corrector moves the shape much further than the predictor did (a jump to another branch),
+* the converged tangent stiffness is not positive definite along the step (a saddle, not a rest shape).
+
+Each increment starts from a tangent predictor (the path's slope dx/dλ = −K⁻¹ ∂r/∂λ); after easy
+increments the step grows. Six rigid-body modes are removed by a 3-2-1 support on one substrate cell
+away from the snags.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .assembly import Assembler
+from .elements import bar_energy, bar_force_stiffness, hinge_energy, hinge_force_stiffness
+from .material import Material
+from .mesh import BarHingeMesh, bar_hinge_mesh
+from .snags import SUBSTRATE, TOP, TrivialShape, trivial_shape
+from .weave import Weave, sheet
+
+
+class SolverError(RuntimeError):
+    """The self-morphing solver could not reach a converged rest shape.
+
+    Attributes
+    ----------
+    diagnostics : dict
+        λ reached, last increment, iterations, residual history, reason.
+    """
+
+    def __init__(self, message: str, diagnostics: dict):
+        super().__init__(message)
+        self.diagnostics = diagnostics
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Accuracy and step-control knobs of the self-morphing solver.
+
+    tol : relative residual ‖r‖ / ‖r(trivial, λ=1)‖ at the rest shape.
+    tol_increment : relative residual at intermediate increments (the path need not be exact there).
+    initial_step, max_step, min_step : load increment Δλ control.
+    max_iter : Newton iterations per increment before the increment is cut.
+    final_iter : Newton iterations allowed for the last increment at ``tol``.
+    jump_ratio : an increment is cut when ‖corrector‖ > jump_ratio · ‖predictor‖ + jump_abs · a.
+    grow : factor on Δλ after an increment that converged in ≤ 3 iterations.
+    snap_step, snap_iter, max_snaps : at a limit point (no equilibrium continues the path, however
+        small the increment) the weave snaps: a damped Newton descent of Π at λ + snap_step from the
+        last equilibrium finds the state it snaps to, as a physical snap-through does.
+    """
+
+    tol: float = 1e-8
+    tol_increment: float = 1e-4
+    initial_step: float = 0.125
+    max_step: float = 0.5
+    min_step: float = 1e-4
+    max_iter: int = 8
+    final_iter: int = 30
+    jump_ratio: float = 1.0
+    jump_abs: float = 0.02
+    grow: float = 2.0
+    snap_step: float = 2e-3
+    snap_iter: int = 400
+    max_snaps: int = 20
+
+
+PRESETS: dict[str, SolverOptions] = {
+    "final": SolverOptions(),
+    "preview": SolverOptions(tol=1e-5, tol_increment=1e-3),
+    "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02),
+}
+
+
+@dataclass
+class RestShape:
+    """A solved rest shape and everything needed to use it.
+
+    Attributes
+    ----------
+    weave : Weave
+    material : Material
+    theta : (P,) bool
+    trivial : TrivialShape
+    mesh : BarHingeMesh
+    nodes : (n, 3) float
+        Rest positions of all mesh nodes, mm.
+    triangles : (T, 3) int
+    triangle_kind : (T,) int8
+    node_kind : (n,) int8
+    energy : float
+        Total potential energy Π at the rest shape, N·mm.
+    energies : dict
+        ``bending``, ``stretching`` parts.
+    stats : dict
+        Increments, iterations, residual history, timings.
+    """
+
+    weave: Weave
+    material: Material
+    theta: np.ndarray
+    trivial: TrivialShape
+    mesh: BarHingeMesh
+    nodes: np.ndarray
+    energy: float
+    energies: dict
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def trivial_nodes(self) -> np.ndarray:
+        """(n, 3) float: the same nodes in the trivial shape."""
+        return self.mesh.X0
+
+    @property
+    def triangles(self) -> np.ndarray:
+        return self.mesh.triangles
+
+    @property
+    def triangle_kind(self) -> np.ndarray:
+        return self.mesh.triangle_kind
+
+    @property
+    def node_kind(self) -> np.ndarray:
+        return self.mesh.node_kind
+
+    @property
+    def point_positions(self) -> np.ndarray:
+        """(V, 3) float: rest position of every weave lattice point's substrate node, NaN where none."""
+        pn = self.trivial.point_node
+        out = np.full((len(pn), 3), np.nan)
+        out[pn >= 0] = self.nodes[pn[pn >= 0]]
+        return out
+
+    @property
+    def grid(self) -> np.ndarray:
+        """(M+1, N+1, 3) float for sheets: substrate corner nodes, NaN where a grid point has none."""
+        if self.weave.grid_shape is None:
+            raise AttributeError("grid is defined for rectangular sheets only; use point_positions")
+        M, N = self.weave.grid_shape
+        return self.point_positions.reshape(M + 1, N + 1, 3)
+
+    @property
+    def pattern(self) -> np.ndarray:
+        return self.weave.theta_to_pattern(self.theta)
+
+
+# ------------------------------------------------------------------------------------------ support
+def support_dofs(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, quad: int | None = None) -> tuple[np.ndarray, int]:
+    """3-2-1 support on the corners of one square, away from snags.
+
+    The square is, unless given, the substrate square whose cell is farthest from every snag cell
+    (ties: nearest the weave's centroid); with no substrate square, a top square.
+    Corner c0 is fixed in x, y, z; c1 in the two directions across edge c0–c1; c3 along the normal.
+
+    Returns
+    -------
+    fixed : (6,) int
+        Fixed DOFs.
+    quad : int
+        The supporting square.
+    """
+    if quad is None:
+        sub = np.flatnonzero(trivial.quad_kind == SUBSTRATE)
+        cand = sub if len(sub) else np.flatnonzero(trivial.quad_kind == TOP)
+        cell_c = weave.points[weave.cells].mean(axis=1)
+        c = cell_c[trivial.quad_cell[cand]]
+        marked = trivial.block >= 0
+        if marked.any() and len(sub):
+            from scipy.spatial import cKDTree
+
+            dist, _ = cKDTree(cell_c[marked]).query(c)
+        else:
+            dist = np.zeros(len(cand))
+        centre = np.linalg.norm(c - cell_c.mean(axis=0), axis=1)
+        # farthest from snags first, then nearest the centroid, then lowest index: deterministic
+        quad = int(cand[np.lexsort((cand, centre, -np.round(dist, 9)))[0]])
+    corners = trivial.quads[quad]
+    X = mesh.X0
+    c0, c1, c3 = corners[0], corners[1], corners[3]
+    along = int(np.argmax(np.abs(X[c1] - X[c0])))
+    normal = np.cross(X[c1] - X[c0], X[c3] - X[c0])
+    up = int(np.argmax(np.abs(normal)))
+    fixed = [3 * c0, 3 * c0 + 1, 3 * c0 + 2]
+    fixed += [3 * c1 + a for a in range(3) if a != along]
+    fixed += [3 * c3 + up]
+    fixed = np.array(sorted(set(fixed)), dtype=np.int64)
+    if len(fixed) != 6:
+        raise ValueError(f"support square {quad} is degenerate")
+    return fixed, quad
+
+
+# -------------------------------------------------------------------------------------------- model
+class SelfMorphing:
+    """The bar & hinge system of one snagged weave with its topology-only work done once."""
+
+    def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray):
+        self.mesh = mesh
+        self.fixed = fixed_dofs
+        self.asm = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True)
+        self.diag = self.asm.diagonal_slots
+        self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
+        self.active = np.flatnonzero(self.dtheta != 0.0)
+        self.factor: Factor | None = None
+
+    def solve(self, K: sp.csc_matrix, r: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
+        """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""
+        if shift:
+            K = K.copy()
+            K.data[self.diag] += shift
+        if self.factor is None:
+            self.factor = Factor(K)
+        else:
+            self.factor.refactor(K)
+        if not self.factor.ok:
+            return None
+        d = -self.factor.solve(r)
+        return d if np.all(np.isfinite(d)) else None
+
+    def theta_sf(self, lam: float) -> np.ndarray:
+        return self.mesh.theta0 + lam * self.dtheta
+
+    def energy(self, x: np.ndarray, lam: float) -> tuple[float, float]:
+        """(bending, stretching) energy, N·mm."""
+        m = self.mesh
+        return (float(hinge_energy(x, m.hinges, self.theta_sf(lam), m.K_B).sum()),
+                float(bar_energy(x, m.bars, m.L0, m.K_A).sum()))
+
+    def residual(self, x: np.ndarray, lam: float, stiffness: bool = True):
+        """Free-DOF residual r = ∂Π/∂x (n_free,) and, optionally, the CSC tangent stiffness."""
+        m = self.mesh
+        fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness)
+        fh, Kh = hinge_force_stiffness(x, m.hinges, self.theta_sf(lam), m.K_B, stiffness)
+        r = self.asm.vector([fb, fh])[self.asm.free]
+        K = self.asm.matrix([Kb, Kh]) if stiffness else None
+        return r, K
+
+    def load_derivative(self, x: np.ndarray) -> np.ndarray:
+        """∂r/∂λ at x (n_free,): −Σ K_B (π − θ0) ∂θ/∂x."""
+        from .elements import dihedral_gradient_hessian
+
+        m = self.mesh
+        h = m.hinges[self.active]
+        _, g, _ = dihedral_gradient_hessian(x, h, hessian=False)
+        f = -(m.K_B[self.active] * self.dtheta[self.active])[:, None] * g
+        full = np.zeros(self.asm.n_dof)
+        full += np.bincount(self.asm.dofs[1][self.active].reshape(-1), weights=f.reshape(-1), minlength=self.asm.n_dof)
+        return full[self.asm.free]
+
+
+class Factor:
+    """LDLᵀ factorization of the symmetric free-DOF tangent stiffness.
+
+    Uses QDLDL (its fill-reducing ordering and symbolic analysis are done once per topology and reused by
+    ``update``); falls back to SuperLU on the full matrix when QDLDL is missing or meets a zero pivot.
+    """
+
+    def __init__(self, upper_csc: sp.csc_matrix):
+        self._qd = None
+        self._lu = None
+        self.refactor(upper_csc)
+
+    def refactor(self, upper_csc: sp.csc_matrix) -> bool:
+        self._lu = None
+        try:
+            import qdldl
+
+            if self._qd is None:
+                self._qd = qdldl.Solver(upper_csc, upper=True)
+            else:
+                self._qd.update(upper_csc, upper=True)
+            self.ok = True
+            return True
+        except ImportError:
+            pass
+        except ValueError:  # zero pivot: singular in QDLDL's ordering
+            self._qd = None
+        full = (upper_csc + sp.triu(upper_csc, k=1, format="csc").T).tocsc()
+        try:
+            self._lu = spla.splu(full)
+            self.ok = True
+        except RuntimeError:
+            self.ok = False
+        return self.ok
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        if self._lu is not None:
+            return self._lu.solve(b)
+        return self._qd.solve(b)
+
+
+def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list):
+    """Newton–Raphson with an energy (Armijo) line search at fixed λ.
+
+    Where the tangent is indefinite the step is shifted (Levenberg–Marquardt) until it descends, so Π
+    never increases across accepted steps.
+
+    Returns (x, converged, iterations, reason); ``model.factor`` then holds the last factorization.
+    """
+    free = model.asm.free
+    E0 = None
+    for it in range(max_iter + 1):
+        r, K = model.residual(x, lam)
+        res = float(np.linalg.norm(r))
+        history.append(res)
+        if not np.isfinite(res):
+            return x, False, it, "non-finite residual"
+        if res <= tol_abs:
+            return x, True, it, "converged"
+        if it == max_iter:
+            return x, False, it, "too many iterations"
+        d = model.solve(K, r)
+        if d is None:
+            return x, False, it, "singular tangent stiffness"
+        slope = float(d @ r)
+        if not (np.isfinite(slope) and slope < 0.0):
+            # the tangent is indefinite here: shift it until the step descends
+            kmax = float(K.data.max())
+            shift = 1e-8 * kmax
+            while not (np.isfinite(slope) and slope < 0.0):
+                shift *= 10.0
+                if shift > 1e2 * kmax:
+                    return x, False, it, "no descent direction (tangent stiffness indefinite)"
+                d = model.solve(K, r, shift=shift)
+                slope = float(d @ r) if d is not None else np.nan
+        if E0 is None:
+            E0 = sum(model.energy(x, lam))
+        alpha = 1.0
+        dx = np.zeros_like(x)
+        for _ in range(12):
+            dx.reshape(-1)[free] = alpha * d
+            E1 = sum(model.energy(x + dx, lam))
+            # Armijo; the small allowance is floating-point roundoff of Π near convergence
+            if E1 <= E0 + 1e-4 * alpha * slope + 1e-13 * abs(E0):
+                break
+            alpha *= 0.5
+        else:
+            return x, False, it, "line search failed"
+        x = x + dx
+        E0 = E1
+    return x, False, max_iter, "too many iterations"
+
+
+def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray, dict]:
+    """Follow the equilibrium path λ: 0 → 1 from the trivial shape; return the rest positions and stats."""
+    t0 = time.perf_counter()
+    mesh = model.mesh
+    x = mesh.X0.copy()
+    stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
+             "reasons": [], "snaps": []}
+    r_ref, _ = model.residual(mesh.X0, 1.0, stiffness=False)
+    f_ref = float(np.linalg.norm(r_ref))
+    stats["reference_force"] = f_ref
+    if f_ref == 0.0:  # nothing to morph: no snag, no fold
+        stats.update(time=time.perf_counter() - t0, relative_residual=0.0)
+        return x, stats
+    a = float(np.max(mesh.L0))  # the pitch: the longest bar is a cell edge
+    free = model.asm.free
+    lam, step = 0.0, options.initial_step
+
+    def attempt(x_from, target, max_iter):
+        tol = (options.tol if target >= 1.0 else options.tol_increment) * f_ref
+        hist: list = []
+        out = newton(model, x_from, target, tol, max_iter, hist)
+        stats["iterations"] += out[2]
+        stats["residual_history"].extend(h / f_ref for h in hist)
+        return out, hist
+
+    while lam < 1.0:
+        target = min(1.0, lam + step)
+        # tangent predictor dx/dλ = −K⁻¹ ∂r/∂λ at the last equilibrium; the tangent must be taken there
+        # (not at Newton's last iterate): soft modes make it change quickly
+        _, K = model.residual(x, lam)
+        model.solve(K, np.zeros(model.asm.n_free))
+        pred = np.zeros_like(x)
+        if model.factor is not None and model.factor.ok:
+            v = -model.factor.solve(model.load_derivative(x))
+            if np.all(np.isfinite(v)):
+                pred.reshape(-1)[free] = (target - lam) * v
+        x_pred = x + pred
+        (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if target >= 1.0 else options.max_iter)
+        if ok:
+            corr = float(np.max(np.abs(x_new - x_pred)))
+            size = float(np.max(np.abs(pred)))
+            if corr > options.jump_ratio * size + options.jump_abs * a:
+                ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
+        if ok:
+            x, lam = x_new, target
+            stats["increments"] += 1
+            stats["lambda"].append(lam)
+            if its <= 3:
+                step = min(options.max_step, step * options.grow)
+            continue
+        stats["rejected"] += 1
+        stats["reasons"].append(f"λ={target:.4g}: {reason}")
+        step *= 0.5
+        if step >= options.min_step:
+            continue
+        if len(stats["snaps"]) < options.max_snaps:
+            # a limit point: no equilibrium continues the path, however small the increment; the weave
+            # snaps, and a damped descent of Π from the last equilibrium finds where it lands
+            target = min(1.0, lam + options.snap_step)
+            (x_new, ok, its, reason), hist = attempt(x, target, options.snap_iter)
+            if ok:
+                stats["snaps"].append(lam)
+                x, lam, step = x_new, target, max(options.snap_step, options.min_step)
+                stats["increments"] += 1
+                stats["lambda"].append(lam)
+                continue
+        stats["time"] = time.perf_counter() - t0
+        raise SolverError(
+            f"self-morphing failed at λ = {lam:.4g}: {reason} (increment cut below {options.min_step:g}); "
+            f"{stats['increments']} increments, {stats['iterations']} Newton iterations, "
+            f"last relative residual {hist[-1] / f_ref if hist else float('nan'):.3g}",
+            {**stats, "lambda_reached": lam, "reason": reason},
+        )
+    r, _ = model.residual(x, 1.0, stiffness=False)
+    rel = float(np.linalg.norm(r)) / f_ref
+    if not (np.all(np.isfinite(x)) and rel <= options.tol):
+        raise SolverError(f"self-morphing ended unconverged (relative residual {rel:.3g})",
+                          {**stats, "reason": "unconverged", "relative_residual": rel})
+    stats["relative_residual"] = rel
+    stats["time"] = time.perf_counter() - t0
+    return x, stats
+
+
+def solve(
+    pattern,
+    weave: Weave | None = None,
+    material: Material | None = None,
+    preset: str | SolverOptions = "final",
+    *,
+    support: int | None = None,
+    **overrides,
+) -> RestShape:
+    """Rest shape of a snagged weave.
+
+    Parameters
+    ----------
+    pattern : (M, N) array-like of 0/1 or bool (sheet), or (P,) for any weave
+    weave : Weave, optional
+        Defaults to a flat sheet of the pattern's shape.
+    material : Material, optional
+        Defaults to the paper's Mylar.
+    preset : "final", "preview", "reference" or a SolverOptions
+    support : int, optional
+        Square (index into the trivial shape's quads) carrying the 3-2-1 support.
+    **overrides
+        Any :class:`SolverOptions` field, e.g. ``tol=1e-10``.
+
+    Raises
+    ------
+    ValueError
+        Bad pattern, weave or material.
+    SolverError
+        The solver could not converge; ``.diagnostics`` tells why.
+    """
+    t0 = time.perf_counter()
+    material = Material() if material is None else material
+    if not isinstance(material, Material):
+        raise ValueError(f"material must be a solver.Material, got {type(material).__name__}")
+    if weave is None:
+        arr = np.asarray(pattern)
+        if arr.ndim != 2:
+            raise ValueError(f"a pattern for a sheet must be 2D (M, N), got shape {arr.shape}; pass weave= for other weaves")
+        if arr.size == 0:
+            raise ValueError("snag pattern is empty")
+        weave = sheet(*arr.shape)
+    if isinstance(preset, SolverOptions):
+        options = preset
+    else:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown solver preset {preset!r}; choose from {sorted(PRESETS)}")
+        options = PRESETS[preset]
+    if overrides:
+        bad = set(overrides) - set(SolverOptions.__dataclass_fields__)
+        if bad:
+            raise ValueError(f"unknown solver option(s): {sorted(bad)}")
+        options = replace(options, **overrides)
+    theta = weave.pattern_to_theta(pattern)
+    trivial = trivial_shape(weave, theta, material.a)
+    mesh = bar_hinge_mesh(trivial, material)
+    fixed, quad = support_dofs(mesh, trivial, weave, support)
+    model = SelfMorphing(mesh, fixed)
+    t_setup = time.perf_counter() - t0
+    x, stats = self_morph(model, options)
+    Eb, Es = model.energy(x, 1.0)
+    stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad,
+                 n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom")
+    return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
+                     energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)

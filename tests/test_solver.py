@@ -1,0 +1,229 @@
+"""Self-morphing solver: physics invariants, path following, reference figures, bad input."""
+
+import numpy as np
+import pytest
+
+import solver
+from solver.align import aligned_distance
+
+
+def pattern(M, cells):
+    p = np.zeros((M, M), dtype=int)
+    for c in cells:
+        p[c] = 1
+    return p
+
+
+def centre_block(M, a, b):
+    p = np.zeros((M, M), dtype=int)
+    i0, j0 = (M - a) // 2, (M - b) // 2
+    p[i0:i0 + a, j0:j0 + b] = 1
+    return p
+
+
+def substrate_height_spread(shape):
+    """model.md's figure: spread of substrate heights after aligning the substrate nodes to the flat sheet."""
+    g = shape.grid.reshape(-1, 3)
+    flat = (np.asarray(shape.weave.points) * shape.material.a)
+    ok = np.isfinite(g[:, 0])
+    from solver.align import rigid_align
+
+    R, t = rigid_align(g[ok], flat[ok])
+    z = (g[ok] @ R.T + t)[:, 2]
+    return z.max() - z.min()
+
+
+@pytest.fixture(scope="module")
+def reference_shapes():
+    return {
+        "centre": solver.solve(centre_block(9, 1, 1), tol=1e-10),
+        "3x3": solver.solve(centre_block(9, 3, 3), tol=1e-10),
+        "strip": solver.solve(centre_block(9, 1, 5), tol=1e-10),
+    }
+
+
+@pytest.mark.parametrize("name, expected", [("centre", 4.5), ("3x3", 9.3), ("strip", 38.0)])
+def test_model_md_reference_figures(reference_shapes, name, expected):
+    spread = substrate_height_spread(reference_shapes[name])
+    assert spread == pytest.approx(expected, rel=0.02)
+
+
+def test_sheet_bows_toward_the_snags(reference_shapes):
+    s = reference_shapes["centre"]
+    g = s.grid
+    # the sheet bows to the side the snag is pulled to: the centre rises above the corners
+    corners = g[[0, 0, -1, -1], [0, -1, 0, -1], 2].mean()
+    assert np.nanmean(g[3:7, 3:7, 2]) > corners
+    top = s.nodes[s.node_kind == solver.TOP]
+    assert top[:, 2].min() > np.nanmax(g[:, :, 2]) - 1e-9 or top[:, 2].mean() > corners
+
+
+def test_result_is_converged_and_reported(reference_shapes):
+    s = reference_shapes["3x3"]
+    st = s.stats
+    assert st["relative_residual"] <= 1e-10
+    assert np.isfinite(s.nodes).all()
+    for key in ("increments", "iterations", "residual_history", "time", "n_dof"):
+        assert key in st
+    assert s.energy == pytest.approx(s.energies["bending"] + s.energies["stretching"])
+    assert s.grid.shape == (10, 10, 3)
+    assert np.isnan(s.grid[4, 4]).all() and np.isfinite(s.grid[3, 3]).all()  # inside vs on the block boundary
+
+
+def test_no_snags_stays_flat_with_zero_energy():
+    s = solver.solve(np.zeros((6, 5)))
+    np.testing.assert_array_equal(s.nodes, s.trivial_nodes)
+    assert s.energy == 0.0
+    assert s.grid.shape == (7, 6, 3)
+
+
+def test_energy_scales_with_E_but_shape_does_not():
+    p = pattern(7, [(3, 3), (1, 4)])
+    a = solver.solve(p, tol=1e-11)
+    b = solver.solve(p, material=solver.Material(E=31000.0), tol=1e-11)
+    assert b.energy == pytest.approx(10 * a.energy, rel=1e-6)
+    assert np.max(np.abs(a.nodes - b.nodes)) < 1e-6
+
+
+def test_thickness_changes_the_shape():
+    p = centre_block(7, 1, 1)
+    a = solver.solve(p)
+    b = solver.solve(p, material=solver.Material(t=0.3))
+    assert np.max(np.abs(a.nodes - b.nodes)) > 0.1
+
+
+@pytest.mark.parametrize("cells", [
+    [(3, 3)],
+    [(1, 3), (5, 3)],            # mirror about x = M/2
+    [(2, 1), (2, 2), (2, 3), (2, 4), (2, 5)],  # a strip, mirror about y = N/2
+])
+def test_mirror_symmetric_patterns_give_mirror_symmetric_shapes(cells):
+    p = pattern(7, cells)
+    s = solver.solve(p, tol=1e-11)
+    g = s.grid
+    for axis in (0, 1):
+        if (np.flip(p, axis) == p).all():
+            mirrored = np.flip(g, axis).reshape(-1, 3)
+            d = aligned_distance(g.reshape(-1, 3), mirrored, allow_reflection=True)
+            assert np.nanmax(d) < 1e-5
+
+
+def test_rest_shape_does_not_depend_on_the_support():
+    p = pattern(7, [(2, 2), (4, 5)])
+    a = solver.solve(p, tol=1e-11)
+    sub = np.flatnonzero(a.trivial.quad_kind == solver.SUBSTRATE)
+    other = int(sub[0]) if int(sub[0]) != a.stats["support_quad"] else int(sub[-1])
+    b = solver.solve(p, tol=1e-11, support=other)
+    assert b.stats["support_quad"] == other
+    assert np.max(aligned_distance(a.nodes, b.nodes)) < 1e-5
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_default_solve_agrees_with_fine_ramp(seed):
+    rng = np.random.default_rng(seed)
+    p = np.zeros(49, dtype=int)
+    p[rng.choice(49, 3, replace=False)] = 1  # model.md: 7 x 7 with three single-cell snags
+    p = p.reshape(7, 7)
+    default = solver.solve(p)
+    fine = solver.solve(p, preset="reference")
+    assert np.max(aligned_distance(default.nodes, fine.nodes)) < 1e-3
+
+
+def test_seeded_random_9x9_with_20_snags_follows_the_path():
+    rng = np.random.default_rng(7)
+    p = np.zeros(81, dtype=int)
+    p[rng.choice(81, 20, replace=False)] = 1
+    p = p.reshape(9, 9)
+    default = solver.solve(p)
+    fine = solver.solve(p, initial_step=0.02, max_step=0.02, tol_increment=1e-6)
+    assert np.max(aligned_distance(default.nodes, fine.nodes)) < 1e-3
+
+
+@pytest.mark.parametrize("name, p", [
+    ("all snag", np.ones((4, 4), int)),
+    ("checkerboard", (np.indices((5, 5)).sum(axis=0) % 2).astype(int)),
+    ("corners", pattern(5, [(0, 0), (0, 4), (4, 0), (4, 4)])),
+    ("border", pattern(5, [(0, 2), (2, 0), (4, 2)])),
+    ("ring with a hole", np.pad(np.pad(np.zeros((1, 1), int), 1, constant_values=1), 2)),
+])
+def test_hard_but_valid_patterns_solve(name, p):
+    s = solver.solve(p)
+    assert np.isfinite(s.nodes).all()
+    assert s.stats["relative_residual"] <= 1e-8
+
+
+def test_pinched_block_gets_separate_top_corners():
+    # one block that touches itself only at lattice point (2, 2): cells (1, 1) and (2, 2)
+    p = np.array([
+        [1, 1, 1, 1],
+        [1, 1, 0, 1],
+        [1, 0, 1, 1],
+        [1, 1, 1, 1],
+    ])
+    w = solver.sheet(4)
+    _, n = solver.snag_blocks(w, p)
+    assert n == 1
+    t = solver.trivial_shape(w, p, 10.5)
+    top = t.nodes[t.node_kind == solver.TOP]
+    at_pinch = np.all(np.isclose(top[:, :2], [21.0, 21.0]), axis=1)
+    assert at_pinch.sum() == 2  # the circumferential ribbon passes between the two corners
+    s = solver.solve(p)
+    assert np.isfinite(s.nodes).all() and s.stats["relative_residual"] <= 1e-8
+
+
+def test_snag_blocks_are_4_connected_and_numbered_by_first_cell():
+    p = np.array([
+        [1, 0, 0, 1],
+        [0, 1, 0, 1],
+        [0, 1, 0, 0],
+        [0, 0, 0, 0],
+    ])
+    block, n = solver.snag_blocks(solver.sheet(4), p)
+    assert n == 3
+    b = block.reshape(4, 4)
+    assert b[0, 0] == 0 and b[0, 3] == 1 and b[1, 3] == 1 and b[1, 1] == 2 and b[2, 1] == 2
+    assert (b[p == 0] == -1).all()
+
+
+def test_trivial_shape_counts():
+    p = centre_block(5, 2, 3)
+    t = solver.trivial_shape(solver.sheet(5), p, 10.5)
+    assert (t.quad_kind == solver.WALL).sum() == 2 * (2 + 3)
+    assert (t.quad_kind == solver.TOP).sum() == 6
+    assert (t.node_kind == solver.TOP).sum() == 3 * 4
+    assert (t.node_kind == solver.SUBSTRATE).sum() == 36 - 2  # two lattice points inside the block
+    top = t.nodes[t.node_kind == solver.TOP]
+    np.testing.assert_allclose(top[:, 2], 10.5)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (np.array([[0, 2], [0, 0]]), "cell (0, 1)"),
+    (np.zeros((0, 3)), "empty"),
+    (np.zeros(5), "2D"),
+    (np.array([["a", "b"]]), "0/1"),
+    (np.array([[0.5, 0]]), "0/1"),
+])
+def test_bad_patterns_are_named(bad, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        solver.solve(bad)
+
+
+@pytest.mark.parametrize("field, value", [("t", 0.0), ("t", -1.0), ("nu", 0.5), ("nu", -1.0), ("E", float("nan")),
+                                          ("w", 0.0), ("d", -0.1), ("C_B", 0.0)])
+def test_non_physical_material_is_refused(field, value):
+    with pytest.raises(ValueError, match=f"Material.{field}"):
+        solver.Material(**{field: value})
+
+
+def test_unknown_preset_and_option_are_refused():
+    with pytest.raises(ValueError, match="preset"):
+        solver.solve(np.zeros((3, 3)), preset="fast")
+    with pytest.raises(ValueError, match="option"):
+        solver.solve(np.zeros((3, 3)), tolerance=1)
+
+
+def test_solver_failure_raises_with_diagnostics_not_nan():
+    with pytest.raises(solver.SolverError) as info:
+        solver.solve(centre_block(7, 3, 3), max_iter=1, final_iter=1, min_step=0.05, max_snaps=0)
+    d = info.value.diagnostics
+    assert d["rejected"] > 0 and "reason" in d and len(d["residual_history"]) > 0
