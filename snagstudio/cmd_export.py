@@ -1,0 +1,145 @@
+"""cmd_export.py
+-----------------
+``snagstudio export DESIGN --out DIR``: everything needed to make a design and to check it elsewhere.
+
+DESIGN is a JSON design file (``docs/design-file.md``) or a bare sheet pattern (``.txt`` grid of
+``#``/``.`` or ``.csv`` of 0/1, Mylar defaults). DIR receives:
+
+* ``fabrication.pdf`` (all pages) and ``fabrication.svg``, ``fabrication-2.svg``, ...;
+* ``cut-list.csv`` (ribbon, N_c, lengths in mm) and ``blocks.csv`` (block, ribbon, take-up);
+* ``design.json``, ``pattern.txt`` and (sheets) ``pattern.csv``;
+* ``rest-shape.<fmt>`` for each requested shape format, unless ``--no-solve``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from snagstudio.export import SHAPE_SUFFIXES
+
+DEFAULT_SHAPE_FORMATS = "vtu,ply,obj,stl,glb,npz"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "export", help="write the fabrication sheet (SVG, PDF), cut list, pattern files and rest shape",
+        description=__doc__.split("\n", 3)[-1], formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("design", help="design file (.json) or sheet pattern (.txt grid or .csv)")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--end-allowance", type=float, default=None, metavar="MM",
+                   help="extra ribbon length at each end, mm (default: the design's, 20 mm)")
+    p.add_argument("--preset", default=None, help="solver preset (default: the design's, 'final')")
+    p.add_argument("--shape-formats", default=DEFAULT_SHAPE_FORMATS,
+                   help=f"comma-separated rest shape formats (default {DEFAULT_SHAPE_FORMATS}); empty for none")
+    p.add_argument("--no-solve", action="store_true", help="skip the solve: no rest shape picture or files")
+    p.set_defaults(func=run)
+
+
+def _parse_formats(text: str) -> list[str]:
+    fmts = [f.strip().lower().lstrip(".") for f in text.split(",") if f.strip()]
+    bad = [f for f in fmts if f".{f}" not in SHAPE_SUFFIXES]
+    if bad:
+        raise ValueError(f"unknown shape format(s) {bad}; choose from {[s[1:] for s in SHAPE_SUFFIXES]}")
+    return fmts
+
+
+def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print) -> list[Path]:
+    """Write all export files of ``design`` to ``out_dir`` (see the module docstring).
+
+    Parameters
+    ----------
+    design : snagstudio.design_file.Design
+    out_dir : path
+        Created if missing.
+    shape : RestShape, optional
+        Use this rest shape instead of solving.
+    shape_formats : sequence of str
+        Suffixes without dot, e.g. ``("vtu", "glb")``.
+    solve : bool
+        Solve the design when ``shape`` is not given.
+    log : callable
+        Progress messages.
+
+    Returns
+    -------
+    list of Path
+        Every file written.
+    """
+    import numpy as np
+
+    from snagstudio.design_file import format_pattern_csv, save_design
+    from snagstudio.export import write_shape
+    from snagstudio.fabrication import block_pulls, cut_list, write_fabrication
+    from snagstudio.patterns import format_pattern_text, write_atomic
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    if shape is None and solve:
+        import solver
+
+        log(f"solving {design.name} (preset {design.preset}) ...")
+        try:
+            shape = solver.solve(design.theta, weave=design.weave, material=design.material, preset=design.preset)
+        except solver.SolverError as exc:
+            # the fabrication sheet is still useful without the picture; say so loudly
+            log(f"warning: no rest shape: {exc}")
+            shape = None
+
+    written += write_fabrication(design, out, shape=shape)
+
+    cuts = cut_list(design.weave, design.theta, design.material, design.end_allowance)
+    rows = ["ribbon,family,index,n_cells,base_mm,take_up_mm,allowance_mm,cut_length_mm,closed"]
+    rows += [f"{cuts.label[r]},{cuts.family[r]},{cuts.index[r]},{cuts.n_cells[r]},{cuts.base[r]:.3f},"
+             f"{cuts.take_up[r]:.3f},{cuts.allowance[r]:.3f},{cuts.length[r]:.3f},{int(cuts.closed[r])}"
+             for r in range(len(cuts.label))]
+    write_atomic(out / "cut-list.csv", "\n".join(rows) + "\n")
+    pulls = block_pulls(design.weave, design.theta, design.material)
+    rows = ["block,cells,circumferential_mm,ribbon,take_up_mm"]
+    for k in range(len(pulls.block)):
+        b = pulls.block[k]
+        rows.append(f"{b + 1},{pulls.n_cells[b]},{pulls.circumferential[b]:.3f},{cuts.label[pulls.ribbon[k]]},"
+                    f"{pulls.take_up[k]:.3f}")
+    write_atomic(out / "blocks.csv", "\n".join(rows) + "\n")
+    written += [out / "cut-list.csv", out / "blocks.csv"]
+
+    written.append(save_design(design, out / "design.json"))
+    pattern = design.pattern
+    if np.ndim(pattern) == 2:
+        write_atomic(out / "pattern.txt", format_pattern_text(pattern, comment=f"{design.name}: # snag, . substrate"))
+        write_atomic(out / "pattern.csv", format_pattern_csv(pattern))
+        written += [out / "pattern.txt", out / "pattern.csv"]
+
+    if shape is not None:
+        for fmt in shape_formats:
+            written.append(write_shape(shape, out / f"rest-shape.{fmt}"))
+    return written
+
+
+def run(args) -> int:
+    from snagstudio.design_file import load_design_or_pattern
+
+    formats = _parse_formats(args.shape_formats)
+    design = load_design_or_pattern(args.design, check_target=False)
+    if args.end_allowance is not None or args.preset is not None:
+        from dataclasses import replace
+
+        from snagstudio.design_file import parse_design, design_to_dict
+
+        data = design_to_dict(design)
+        if args.end_allowance is not None:
+            data["fabrication"]["end_allowance"] = args.end_allowance
+        if args.preset is not None:
+            data["solver"]["preset"] = args.preset
+        # re-validate through the schema so CLI overrides get the same checks as the file
+        design = replace(parse_design(data, source="command line", check_target=False), target=design.target)
+    files = export_design(design, args.out, shape_formats=formats, solve=not args.no_solve,
+                          log=lambda m: print(m, file=sys.stderr))
+    for f in files:
+        print(f)
+    return 0
