@@ -1,0 +1,228 @@
+"""scene.py
+------------
+Arrays the viser scene shows, computed from designs and rest shapes (no viser here).
+
+Layout: the pattern board (one square per cell) lies flat in z = 0 left of the origin, the 3D
+rest shape sits right of it. Both are scaled so the longer side of the sheet is one scene unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SUBSTRATE_RGB = (140, 170, 200)
+TOP_RGB = (235, 120, 60)
+WALL_RGB = (200, 90, 45)
+BOARD_EMPTY_RGB = np.array([190, 196, 205], dtype=np.uint8)
+BLOCK_LABEL_BASE = 1  # blocks are shown 1, 2, ... in snag_blocks order (first cell, row-major)
+
+# snag block colours: distinct warm/cool hues, cycled
+_PALETTE = np.array([
+    [230, 85, 13], [49, 130, 189], [49, 163, 84], [117, 107, 177], [214, 39, 40],
+    [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [255, 127, 14],
+], dtype=np.uint8)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where the board and the surface are drawn.
+
+    Attributes
+    ----------
+    M, N : int
+        Sheet size.
+    h : float
+        Board cell size (scene units).
+    board_origin : (3,) float
+        Scene position of the board's corner of cell (0, 0).
+    scale : float
+        Scene units per mm for the rest shape.
+    surface_centre : (3,) float
+        Scene position the rest shape's substrate centroid is moved to.
+    """
+
+    M: int
+    N: int
+    h: float
+    board_origin: np.ndarray
+    scale: float
+    surface_centre: np.ndarray
+
+    @classmethod
+    def for_sheet(cls, M: int, N: int, pitch: float) -> "Layout":
+        h = 1.0 / max(M, N)
+        origin = np.array([-1.15 - 0.5 * M * h, -0.5 * N * h, 0.0])
+        return cls(M=M, N=N, h=h, board_origin=origin, scale=1.0 / (max(M, N) * pitch),
+                   surface_centre=np.array([0.15, 0.0, 0.0]))
+
+    def cell_centres(self) -> np.ndarray:
+        """(M N, 3) float: board position of every cell centre, cell (i, j) at row i * N + j."""
+        i, j = np.meshgrid(np.arange(self.M), np.arange(self.N), indexing="ij")
+        xy = (np.stack([i.ravel(), j.ravel()], axis=1) + 0.5) * self.h
+        return np.column_stack([xy, np.zeros(len(xy))]) + self.board_origin
+
+    def board_cell_at(self, point) -> tuple[int, int] | None:
+        """Cell (i, j) of the board under a scene point (its z is ignored), None off the board."""
+        p = (np.asarray(point, dtype=np.float64)[:2] - self.board_origin[:2]) / self.h
+        i, j = int(np.floor(p[0])), int(np.floor(p[1]))
+        if 0 <= i < self.M and 0 <= j < self.N:
+            return i, j
+        return None
+
+    def board_cell_from_ray(self, origin, direction) -> tuple[int, int] | None:
+        """Cell hit by a ray on the board plane z = 0 (fallback when viser gives no instance index)."""
+        o = np.asarray(origin, dtype=np.float64)
+        d = np.asarray(direction, dtype=np.float64)
+        if abs(d[2]) < 1e-12:
+            return None
+        s = (self.board_origin[2] - o[2]) / d[2]
+        if s < 0:
+            return None
+        return self.board_cell_at(o + s * d)
+
+    def surface_transform(self, nodes: np.ndarray, node_kind: np.ndarray) -> tuple[float, np.ndarray]:
+        """Scale and offset taking rest-shape nodes (mm) to the scene: x_scene = s * x + offset."""
+        sub = nodes[node_kind == 0] if (node_kind == 0).any() else nodes
+        offset = self.surface_centre - self.scale * sub.mean(axis=0)
+        return self.scale, offset
+
+
+def board_colors(block: np.ndarray) -> np.ndarray:
+    """Colour of every board cell.
+
+    Parameters
+    ----------
+    block : (M, N) int
+        Snag block of each cell, -1 for substrate.
+
+    Returns
+    -------
+    (M N, 3) uint8, row i * N + j.
+    """
+    b = np.asarray(block).reshape(-1)
+    out = np.broadcast_to(BOARD_EMPTY_RGB, (len(b), 3)).copy()
+    marked = b >= 0
+    out[marked] = _PALETTE[b[marked] % len(_PALETTE)]
+    return out
+
+
+def block_outline_segments(block: np.ndarray) -> np.ndarray:
+    """Board-unit segments on every cell edge where the block number changes (block outlines).
+
+    Parameters
+    ----------
+    block : (M, N) int
+        Snag block of each cell, -1 for substrate.
+
+    Returns
+    -------
+    (S, 2, 2) float
+        Segment end points in cell units (cell (i, j) spans [i, i+1] x [j, j+1]), sorted.
+    """
+    b = np.pad(np.asarray(block, dtype=np.int64), 1, constant_values=-1)
+    # edges between cell rows i-1 and i: a line x = i from y = j to j + 1
+    dx = (b[1:, 1:-1] != b[:-1, 1:-1]) & ((b[1:, 1:-1] >= 0) | (b[:-1, 1:-1] >= 0))
+    i, j = np.nonzero(dx)
+    sx = np.stack([np.column_stack([i, j]), np.column_stack([i, j + 1])], axis=1)
+    dy = (b[1:-1, 1:] != b[1:-1, :-1]) & ((b[1:-1, 1:] >= 0) | (b[1:-1, :-1] >= 0))
+    i, j = np.nonzero(dy)
+    sy = np.stack([np.column_stack([i, j]), np.column_stack([i + 1, j])], axis=1)
+    seg = np.concatenate([sx, sy]).astype(np.float64).reshape(-1, 2, 2)
+    return _sort_segments(seg)
+
+
+def block_outline_segments_reference(block: np.ndarray) -> np.ndarray:
+    """Slow obvious version of :func:`block_outline_segments`: visit every cell's four edges."""
+    b = np.asarray(block)
+    M, N = b.shape
+    get = lambda i, j: int(b[i, j]) if 0 <= i < M and 0 <= j < N else -1  # noqa: E731
+    seen = set()
+    for i in range(M):
+        for j in range(N):
+            if b[i, j] < 0:
+                continue
+            for (ni, nj), seg in (((i - 1, j), ((i, j), (i, j + 1))), ((i + 1, j), ((i + 1, j), (i + 1, j + 1))),
+                                  ((i, j - 1), ((i, j), (i + 1, j))), ((i, j + 1), ((i, j + 1), (i + 1, j + 1)))):
+                if get(ni, nj) != b[i, j]:
+                    seen.add(seg)
+    seg = np.array(sorted(seen), dtype=np.float64).reshape(-1, 2, 2)
+    return _sort_segments(seg)
+
+
+def _sort_segments(seg: np.ndarray) -> np.ndarray:
+    if len(seg) == 0:
+        return seg
+    flat = seg.reshape(len(seg), 4)
+    return seg[np.lexsort(flat.T[::-1])]
+
+
+def block_label_positions(block: np.ndarray, n_blocks: int) -> np.ndarray:
+    """Where to write each block's number: the block cell closest to the block's centroid.
+
+    Parameters
+    ----------
+    block : (M, N) int
+    n_blocks : int
+
+    Returns
+    -------
+    (n_blocks, 2) float, cell units (a cell centre, so the label sits on the block even for L shapes).
+    """
+    b = np.asarray(block).reshape(block.shape)
+    i, j = np.nonzero(b >= 0)
+    if n_blocks == 0 or len(i) == 0:
+        return np.zeros((0, 2))
+    k = b[i, j]
+    cnt = np.bincount(k, minlength=n_blocks).astype(np.float64)
+    ci = np.bincount(k, weights=i, minlength=n_blocks) / cnt
+    cj = np.bincount(k, weights=j, minlength=n_blocks) / cnt
+    d2 = (i - ci[k]) ** 2 + (j - cj[k]) ** 2
+    # per block, the cell with the smallest distance (ties: first cell in row-major order)
+    order = np.lexsort((np.arange(len(k)), d2, k))
+    first = order[np.r_[0, np.flatnonzero(np.diff(k[order])) + 1]]
+    return np.column_stack([i[first], j[first]]).astype(np.float64) + 0.5
+
+
+def surface_parts(shape) -> dict[str, np.ndarray]:
+    """Triangles of a rest shape split by kind: {"substrate": (T0, 3), "top": (T1, 3), "wall": (T2, 3)} int32."""
+    tri = np.asarray(shape.triangles)
+    kind = np.asarray(shape.triangle_kind)
+    return {name: tri[kind == k].astype(np.int32) for k, name in enumerate(("substrate", "top", "wall"))}
+
+
+def triangle_cells(shape) -> np.ndarray:
+    """(T,) int: the weave cell of every triangle (a wall's marked cell), via quad q -> triangles 4q..4q+3."""
+    return np.asarray(shape.trivial.quad_cell)[np.arange(len(shape.triangles)) // 4]
+
+
+def pick_surface_cell(shape, scale: float, offset: np.ndarray, origin, direction) -> int | None:
+    """Weave cell under a ray on the scene's rest shape, None if the ray misses.
+
+    Uses trimesh's ray-triangle test (pure numpy, no embree needed).
+    """
+    import trimesh
+
+    verts = scale * np.asarray(shape.nodes) + offset
+    mesh = trimesh.Trimesh(vertices=verts, faces=np.asarray(shape.triangles), process=False)
+    o = np.asarray(origin, dtype=np.float64).reshape(1, 3)
+    d = np.asarray(direction, dtype=np.float64).reshape(1, 3)
+    locs, _, tri = mesh.ray.intersects_location(o, d, multiple_hits=True)
+    if len(tri) == 0:
+        return None
+    nearest = int(np.argmin(np.linalg.norm(locs - o, axis=1)))
+    return int(triangle_cells(shape)[tri[nearest]])
+
+
+def morph_frames(trivial_nodes: np.ndarray, nodes: np.ndarray, n_frames: int) -> np.ndarray:
+    """Straight-line interpolation from the trivial shape to the rest shape, for the morph animation.
+
+    Returns
+    -------
+    (n_frames, n, 3) float32, frame 0 the trivial shape, the last frame the rest shape.
+    """
+    s = np.linspace(0.0, 1.0, max(int(n_frames), 2))[:, None, None]
+    a = np.asarray(trivial_nodes, dtype=np.float64)[None]
+    b = np.asarray(nodes, dtype=np.float64)[None]
+    return ((1.0 - s) * a + s * b).astype(np.float32)

@@ -1,0 +1,153 @@
+"""Browser tests: real headless Chromium (Debian's /usr/bin/chromium) against the real app server.
+
+Outside CI (env CI unset) they skip when chromium or Playwright is missing; in CI they must run.
+Screenshots go to $SNAGSTUDIO_SCREENSHOTS (if set), e.g. for the README.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+
+import numpy as np
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+if not os.environ.get("CI"):
+    if not Path(CHROMIUM).exists() or shutil.which(CHROMIUM) is None:
+        pytest.skip("chromium not installed (apt-get install chromium); browser tests run in CI", allow_module_level=True)
+    pytest.importorskip("playwright.sync_api", reason="playwright not installed; browser tests run in CI")
+
+from playwright.sync_api import sync_playwright  # noqa: E402
+
+
+def wait_until(pred, timeout=15.0, step=0.05):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    profile = tempfile.mkdtemp(prefix="snagstudio-chromium-")
+    with sync_playwright() as pw:
+        # launch() refuses --user-data-dir; a persistent context on a fresh folder is Playwright's way to pass it
+        ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=FLAGS,
+                                                    viewport={"width": 1280, "height": 720}, accept_downloads=True)
+        yield ctx
+        ctx.close()
+    shutil.rmtree(profile, ignore_errors=True)
+
+
+@pytest.fixture
+def app(tmp_path):
+    from snagstudio.app.server import SnagStudioApp
+
+    a = SnagStudioApp(port=0, autosave_path=tmp_path / "autosave.json", shadows=False, idle_seconds=0.2).start()
+    yield a
+    a.stop()
+
+
+@pytest.fixture
+def page(browser, app):
+    pg = browser.new_page()
+    requests = []
+    pg.on("request", lambda r: requests.append(r.url))
+    pg.goto(app.url)
+    pg.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=20000)
+    pg.wait_for_function("() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/surface/substrate']",
+                         timeout=20000, polling=100)
+    pg.requests = requests
+    yield pg
+    pg.close()
+
+
+def surface_positions(page, name):
+    return page.evaluate(
+        """(name) => { const o = window.__viserMutable.nodeRefFromName[name]; if (!o) return null;
+             let out = null; o.traverse(c => { if (c.isMesh && out === null)
+               out = Array.from(c.geometry.attributes.position.array); }); return out; }""", name)
+
+
+def cell_pixel(app, page, i, j):
+    """Project board cell (i, j) into page pixels with the client's camera."""
+    from viser import transforms as tf
+
+    client = next(iter(app.server.get_clients().values()))
+    cam = client.camera
+    p = app.layout.cell_centres()[i * app.layout.N + j]
+    R = tf.SO3(np.asarray(cam.wxyz)).as_matrix()  # camera -> world, OpenCV axes (+z forward, +y down)
+    pc = R.T @ (p - np.asarray(cam.position))
+    box = page.locator("canvas").first.bounding_box()
+    f = 0.5 * box["height"] / np.tan(0.5 * cam.fov)
+    return box["x"] + box["width"] / 2 + f * pc[0] / pc[2], box["y"] + box["height"] / 2 + f * pc[1] / pc[2]
+
+
+def shot(page, name):
+    out = os.environ.get("SNAGSTUDIO_SCREENSHOTS")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(out) / name))
+
+
+def test_page_loads_offline_and_click_changes_shape(app, page):
+    assert app.worker.wait_idle(30)
+    assert wait_until(lambda: surface_positions(page, "/surface/top") is not None)
+    before = surface_positions(page, "/surface/top")
+    shot(page, "app-start.png")
+    for _attempt in range(3):  # a click lost while the page is still settling is retried; a toggle is not repeated
+        x, y = cell_pixel(app, page, 1, 1)
+        page.mouse.move(x, y)
+        page.wait_for_timeout(300)  # hover first: a cold click can come without an instance index
+        page.mouse.click(x, y)
+        if wait_until(lambda: app.state.version > 0, 5):
+            break
+    assert bool(app.state.design.pattern[1, 1]), "board click did not toggle cell (1, 1)"
+    assert app.state.design.pattern.sum() == 2
+    # the browser's own geometry of the snag tops changes (a second snag adds triangles)
+    assert wait_until(lambda: surface_positions(page, "/surface/top") != before, 20)
+    assert app.worker.wait_idle(30)
+    page.wait_for_timeout(500)
+    shot(page, "app-two-snags.png")
+    # data: and blob: URLs are made inside the page; everything with a host must be this machine
+    away = [u for u in page.requests if urlparse(u).scheme not in ("data", "blob")
+            and urlparse(u).hostname != "127.0.0.1"]
+    assert page.requests and not away, f"requests left 127.0.0.1: {away}"
+
+
+def test_saved_design_loads_back_identically(app, page, tmp_path):
+    app.state.rectangle((0, 0), (1, 2))
+    saved = app.state.design.pattern.copy()
+    page.get_by_role("tab", name="File").click()
+    with page.expect_download(timeout=15000) as dl:
+        page.get_by_role("button", name="Download design (JSON)").click()
+    path = tmp_path / "saved.json"
+    dl.value.save_as(path)
+    data = json.loads(path.read_text())
+    assert data["format"] == "snagstudio-design"
+    app.state.clear()
+    assert not app.state.design.pattern.any()
+    page.locator("input[type=file]").first.set_input_files(str(path))
+    assert wait_until(lambda: np.array_equal(app.state.design.pattern, saved), 15)
+    assert app.state.design.material == app.state.design.material.__class__()
+
+
+def test_bad_upload_is_a_notification(app, page, tmp_path):
+    before = app.state.design
+    bad = tmp_path / "broken.json"
+    bad.write_text("{ this is not json")
+    page.get_by_role("tab", name="File").click()
+    page.locator("input[type=file]").first.set_input_files(str(bad))
+    page.wait_for_function("() => document.body.innerText.includes('broken.json')", timeout=15000)
+    assert app.state.design is before
