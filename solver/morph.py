@@ -21,7 +21,9 @@ away from the snags.
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -83,7 +85,7 @@ class SolverOptions:
 
 PRESETS: dict[str, SolverOptions] = {
     "final": SolverOptions(),
-    "preview": SolverOptions(tol=1e-5, tol_increment=1e-3),
+    "preview": SolverOptions(tol=1e-5),
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02),
 }
 
@@ -209,14 +211,16 @@ def support_dofs(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, quad: 
 class SelfMorphing:
     """The bar & hinge system of one snagged weave with its topology-only work done once."""
 
-    def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray):
+    def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray, assembler: Assembler | None = None):
         self.mesh = mesh
         self.fixed = fixed_dofs
-        self.asm = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True)
+        self.asm = assembler if assembler is not None else Assembler.build(
+            mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True)
         self.diag = self.asm.diagonal_slots
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
         self.active = np.flatnonzero(self.dtheta != 0.0)
         self.factor: Factor | None = None
+        self.last_tangent = None  # (x, λ, K) of the last residual evaluation with stiffness
 
     def solve(self, K: sp.csc_matrix, r: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
         """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""
@@ -316,6 +320,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     E0 = None
     for it in range(max_iter + 1):
         r, K = model.residual(x, lam)
+        model.last_tangent = (x, lam, K)
         res = float(np.linalg.norm(r))
         history.append(res)
         if not np.isfinite(res):
@@ -385,7 +390,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         target = min(1.0, lam + step)
         # tangent predictor dx/dλ = −K⁻¹ ∂r/∂λ at the last equilibrium; the tangent must be taken there
         # (not at Newton's last iterate): soft modes make it change quickly
-        _, K = model.residual(x, lam)
+        xt, lt, K = model.last_tangent if model.last_tangent is not None else (None, None, None)
+        if xt is not x or lt != lam:
+            _, K = model.residual(x, lam)
         model.solve(K, np.zeros(model.asm.n_free))
         pred = np.zeros_like(x)
         if model.factor is not None and model.factor.ok:
@@ -437,6 +444,41 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     stats["relative_residual"] = rel
     stats["time"] = time.perf_counter() - t0
     return x, stats
+
+
+_PREPARED: "OrderedDict[tuple, tuple]" = OrderedDict()
+_PREPARED_LOCK = threading.Lock()
+_PREPARED_SIZE = 16
+
+
+def _prepare(weave: Weave, theta: np.ndarray, material: Material, support: int | None):
+    """Trivial shape, mesh, support and assembly maps of one snagged weave, cached.
+
+    They depend only on the weave, the pattern, the material and the support, not on the solver
+    settings, so re-solving the same design (preview, then final; a GA's repeats) skips them. The cached
+    objects are never modified; every solve builds its own SelfMorphing around them (thread-safe).
+    """
+    wkey = ("sheet",) + tuple(weave.grid_shape) if weave.name == "sheet" and weave.grid_shape else ("id", id(weave))
+    key = (wkey, theta.tobytes(), material, support)
+    with _PREPARED_LOCK:
+        hit = _PREPARED.get(key)
+        if hit is not None:
+            _PREPARED.move_to_end(key)
+            return hit[1:]
+    trivial = trivial_shape(weave, theta, material.a)
+    mesh = bar_hinge_mesh(trivial, material)
+    fixed, quad = support_dofs(mesh, trivial, weave, support)
+    asm = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
+    out = (trivial, mesh, fixed, quad, asm)
+    for obj in (trivial, mesh):  # shared between solves: make accidental writes fail loudly
+        for v in vars(obj).values():
+            if isinstance(v, np.ndarray):
+                v.flags.writeable = False
+    with _PREPARED_LOCK:
+        _PREPARED[key] = (weave,) + out  # holding the weave keeps its id from being reused
+        while len(_PREPARED) > _PREPARED_SIZE:
+            _PREPARED.popitem(last=False)
+    return out
 
 
 def solve(
@@ -493,10 +535,8 @@ def solve(
             raise ValueError(f"unknown solver option(s): {sorted(bad)}")
         options = replace(options, **overrides)
     theta = weave.pattern_to_theta(pattern)
-    trivial = trivial_shape(weave, theta, material.a)
-    mesh = bar_hinge_mesh(trivial, material)
-    fixed, quad = support_dofs(mesh, trivial, weave, support)
-    model = SelfMorphing(mesh, fixed)
+    trivial, mesh, fixed, quad, asm = _prepare(weave, theta, material, support)
+    model = SelfMorphing(mesh, fixed, asm)
     t_setup = time.perf_counter() - t0
     x, stats = self_morph(model, options)
     Eb, Es = model.energy(x, 1.0)
