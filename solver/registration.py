@@ -1,0 +1,360 @@
+"""registration.py
+------------------
+Rigid registration (rotation + translation; no scaling, no reflection) of simulated nodes to a
+:class:`~solver.deviation.Target`, minimising the paper's Deviation term (1/Q) sum_q d_q^2.
+
+1. **Initial poses** from centroids and principal axes: the nodes' principal frame is turned onto
+   the target's, in each of the 4 proper sign flips of the axes (upside-down included). When the two
+   largest spreads of either side are nearly equal (a square sheet, a sphere cap) the in-plane axes
+   are arbitrary, so each flip is also tried turned by 45°, 90° and 135° about the normal axis.
+2. **Coarse ICP** of every candidate at once on a fixed subsample of nodes, point-to-plane against
+   the nearest target vertex and its normal (cheap; one k-d query per iteration for all candidates).
+   The candidate with the smallest mean squared nearest-vertex distance wins; ties go to the first.
+3. **Refinement**: Gauss-Newton on the exact point-to-surface distances of all nodes (the gradient of
+   d_q is the unit vector from the closest point), damped, until the step is negligible.
+
+Everything is deterministic: no random sampling, fixed candidate order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .deviation import Target, _as_points, principal_frame
+
+__all__ = ["Registration", "register", "rotation_matrix", "apply_transform", "register_reference"]
+
+_FLIPS = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=np.float64)  # det +1
+_BETA = 0.1  # share of point-to-point in the coarse and middle stages
+_MIDDLE_ITERATIONS = 10
+_EXACT_SURVIVORS = 2  # poses refined on exact distances
+_SURVIVORS = 4  # candidates kept for the second half of the coarse stage
+_DEGENERATE_RATIO = 0.8  # second / first principal variance above this: in-plane axes are arbitrary
+
+
+def rotation_matrix(rotvec) -> np.ndarray:
+    """Rodrigues: (..., 3) rotation vectors → (..., 3, 3) rotation matrices."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        a = np.where(th > 1e-8, np.sin(th) / th, 1.0 - th ** 2 / 6.0)
+        b = np.where(th > 1e-8, (1.0 - np.cos(th)) / th ** 2, 0.5 - th ** 2 / 24.0)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def apply_transform(points, rotation, translation) -> np.ndarray:
+    """(n, 3) float: ``points @ rotation.T + translation``."""
+    return np.asarray(points, dtype=np.float64) @ np.asarray(rotation).T + np.asarray(translation)
+
+
+@dataclass(frozen=True)
+class Registration:
+    """A rigid pose of the simulated nodes on the target.
+
+    Attributes
+    ----------
+    rotation : (3, 3) float
+        Proper rotation (det = +1).
+    translation : (3,) float
+        mm; registered nodes are ``nodes @ rotation.T + translation``.
+    points : (Q, 3) float
+        The registered nodes.
+    distance : (Q,) float
+        Exact distance of each registered node to the target, mm.
+    closest : (Q, 3) float
+    face : (Q,) int
+    rms : float
+        sqrt of the mean squared distance, mm.
+    iterations : int
+        Refinement iterations.
+    candidate : int
+        Index of the initial pose that won (-1 when an initial pose was given).
+    n_candidates : int
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    points: np.ndarray
+    distance: np.ndarray
+    closest: np.ndarray
+    face: np.ndarray
+    rms: float
+    iterations: int
+    candidate: int
+    n_candidates: int
+
+    def apply(self, points) -> np.ndarray:
+        """Move other points (in the simulated frame) by the same rigid motion."""
+        return apply_transform(points, self.rotation, self.translation)
+
+
+def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate poses from centroids and principal axes.
+
+    Parameters
+    ----------
+    points : (Q, 3) float
+    target : Target
+    in_plane : bool, optional
+        Also try turns of 45°, 90°, 135° about the third axis; default: only when the two largest spreads
+        of the nodes or of the target are within 20 % of each other.
+
+    Returns
+    -------
+    rotations : (C, 3, 3) float
+    translations : (C, 3) float
+    """
+    mu_x, A_x, var_x = principal_frame(points)
+    A_t, var_t = target.axes, target.variances
+    if in_plane is None:
+        in_plane = bool(var_x[1] > _DEGENERATE_RATIO * var_x[0] or var_t[1] > _DEGENERATE_RATIO * var_t[0])
+    angles = np.array([0.0, 0.25, 0.5, 0.75]) * math.pi if in_plane else np.zeros(1)
+    turns = rotation_matrix(np.outer(angles, [0.0, 0.0, 1.0]))  # about the third principal axis
+    R = np.einsum("ij,ajk,fk,lk->afil", A_t, turns, _FLIPS, A_x).reshape(-1, 3, 3)
+    t = target.centroid - R @ mu_x
+    return R, t
+
+
+def _subsample(n: int, m: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, min(n, m)).round().astype(np.int64))
+
+
+def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0):
+    """Batched damped Gauss-Newton step for residuals r = (y - c)·n about each batch's centroid, plus
+    ``beta`` times the point-to-point residuals y - c.
+
+    The point-to-point share matters for open patches: point-to-plane alone lets a sheet slide along a
+    cylinder or off the edge of a patch for free when the correspondences are nearest vertices.
+
+    y, c, nrm : (B, m, 3); returns rotation vectors (B, 3), translations (B, 3), centres (B, 3).
+    """
+    centre = y.mean(axis=1)
+    q = y - centre[:, None, :]
+    e = y - c
+    r = np.einsum("bmi,bmi->bm", e, nrm)
+    J = np.concatenate([np.cross(q, nrm), nrm], axis=2)  # (B, m, 6): d r / d(ω, τ)
+    H = np.einsum("bmi,bmj->bij", J, J)
+    g = np.einsum("bmi,bm->bi", J, r)
+    if beta:
+        # d(y)/d(ω, τ) = [-skew(q), I]; sum over nodes of its Gram matrix and of its product with e
+        qq = np.einsum("bmi,bmj->bij", q, q)
+        sq = np.einsum("bmi,bmi->b", q, q)
+        Hrr = sq[:, None, None] * np.eye(3) - qq
+        Hrt = np.zeros_like(Hrr)
+        qs = q.sum(axis=1)
+        Hrt[:, 0, 1], Hrt[:, 0, 2], Hrt[:, 1, 2] = -qs[:, 2], qs[:, 1], -qs[:, 0]
+        Hrt = Hrt - np.swapaxes(Hrt, 1, 2)  # skew(sum q)
+        m = y.shape[1]
+        Hp = np.concatenate([np.concatenate([Hrr, Hrt], axis=2),
+                             np.concatenate([np.swapaxes(Hrt, 1, 2), m * np.broadcast_to(np.eye(3), Hrr.shape)], axis=2)],
+                            axis=1)
+        gp = np.concatenate([np.cross(q, e).sum(axis=1), e.sum(axis=1)], axis=1)
+        H = H + beta * Hp
+        g = g + beta * gp
+    # damping keeps the step finite along directions the target does not fix (a plane's in-plane slide)
+    lam = 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-12
+    step = -np.linalg.solve(H + lam * np.eye(6), g[..., None])[..., 0]
+    return step[:, :3], step[:, 3:], centre
+
+
+def _compose(R, t, w, tau, centre):
+    """New pose after rotating by w about ``centre`` and translating by tau (batched)."""
+    dR = rotation_matrix(w)
+    R_new = dR @ R
+    t_new = np.einsum("bij,bj->bi", dR, t - centre) + centre + tau
+    return R_new, t_new
+
+
+def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
+             coarse_points: int = 32, coarse_iterations: int = 6, max_iterations: int = 20,
+             tol: float = 1e-7, rtol: float = 1e-5) -> Registration:
+    """Rigidly register simulated nodes to a target surface.
+
+    Parameters
+    ----------
+    points : (Q, 3) float
+        Simulated nodes (smoothed surface), mm.
+    target : Target
+    initial : (R (3, 3), t (3,)), optional
+        A starting pose (e.g. the pose found for the parent design in a GA). With ``global_search=False``
+        only this pose is refined; otherwise it joins the candidates.
+    global_search : bool
+        Try the principal-axes candidates.
+    in_plane : bool, optional
+        See :func:`initial_poses`.
+    coarse_points : int
+        Nodes used by the coarse stage.
+    coarse_iterations : int
+    max_iterations : int
+        Exact refinement iterations at most.
+    tol : float
+        Stop when the rotation step (rad) and the translation step divided by the nodes' size fall below it.
+    rtol : float
+        Or when an accepted step lowers the mean squared distance by less than this fraction.
+
+    Returns
+    -------
+    Registration
+    """
+    x = _as_points(points, "simulated nodes")
+    if not isinstance(target, Target):
+        raise ValueError(f"target must be a solver.deviation.Target, got {type(target).__name__}")
+    if len(x) < 3:
+        raise ValueError(f"registration needs at least 3 nodes, got {len(x)}")
+    size = float(np.linalg.norm(np.ptp(x, axis=0))) or 1.0
+    Rs, ts = [], []
+    if initial is not None:
+        R0, t0 = np.asarray(initial[0], dtype=np.float64), np.asarray(initial[1], dtype=np.float64)
+        if R0.shape != (3, 3) or t0.shape != (3,):
+            raise ValueError(f"initial pose must be (R (3, 3), t (3,)), got shapes {R0.shape}, {t0.shape}")
+        if not (np.allclose(R0.T @ R0, np.eye(3), atol=1e-6) and np.linalg.det(R0) > 0):
+            raise ValueError("initial rotation is not a proper rotation matrix (orthonormal, det +1)")
+        Rs.append(R0[None]), ts.append(t0[None])
+    if global_search:
+        R, t = initial_poses(x, target, in_plane=in_plane)
+        Rs.append(R), ts.append(t)
+    if not Rs:
+        raise ValueError("nothing to start from: give an initial pose or allow global_search")
+    R, t = np.concatenate(Rs), np.concatenate(ts)
+    n_cand = len(R)
+
+    if n_cand > 1:
+        # coarse stage: all candidates at once, point-to-plane on nearest (thinned) vertices; after half
+        # the iterations only the best few candidates go on
+        xs = x[_subsample(len(x), coarse_points)]
+        m = len(xs)
+        keep = np.arange(n_cand)
+        for i in range(coarse_iterations):
+            B = len(keep)
+            y = np.einsum("bij,mj->bmi", R, xs) + t[:, None, :]
+            dv, c, nrm = target.nearest_coarse_vertex(y.reshape(-1, 3))
+            if i == coarse_iterations // 2 and B > _SURVIVORS:
+                score = (dv.reshape(B, m) ** 2).mean(axis=1)
+                top = np.sort(np.argsort(score, kind="stable")[:_SURVIVORS])
+                keep, R, t, y = keep[top], R[top], t[top], y[top]
+                c, nrm = c.reshape(B, m, 3)[top], nrm.reshape(B, m, 3)[top]
+                B = len(keep)
+            w, tau, centre = _gauss_newton_step(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), beta=_BETA)
+            R, t = _compose(R, t, w, tau, centre)
+    else:
+        keep = np.zeros(1, dtype=np.int64)
+
+    # middle stage: every surviving pose, all nodes, point-to-plane (+ a little point-to-point) on the
+    # nearest of all target vertices; cheap, and it brings the nodes close enough that the exact
+    # queries below need few candidates
+    B, n = len(keep), len(x)
+    for _ in range(_MIDDLE_ITERATIONS):  # nearest-vertex correspondences can cycle between two poses
+        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
+        _, c, nrm = target.nearest_vertex(y.reshape(-1, 3))
+        w, tau, centre = _gauss_newton_step(y, c.reshape(B, n, 3), nrm.reshape(B, n, 3), beta=_BETA)
+        R, t = _compose(R, t, w, tau, centre)
+        if np.linalg.norm(w, axis=1).max() < 1e-4 and np.linalg.norm(tau, axis=1).max() < 1e-4 * size:
+            break
+    if B > 1:
+        # only poses about as good as the best go on to the (dearer) exact stage
+        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
+        _, c, nrm = target.nearest_vertex(y.reshape(-1, 3))
+        e = y - c.reshape(B, n, 3)
+        score = (np.einsum("bmi,bmi->bm", e, nrm.reshape(B, n, 3)) ** 2 + _BETA * (e * e).sum(axis=2)).mean(axis=1)
+        top = np.argsort(score, kind="stable")[:_EXACT_SURVIVORS]
+        top = np.sort(top[score[top] <= 2.0 * score[top[0]] + 1e-8 * size * size])
+        keep, R, t = keep[top], R[top], t[top]
+        B = len(keep)
+
+    # exact stage: Gauss-Newton on the exact distances (gradient of d_q = unit vector from the closest
+    # point), all survivors in one query; a step that raises the cost is undone and shortened
+    cost = np.full(B, np.inf)
+    scale = np.ones(B)
+    prev = (R.copy(), t.copy())
+    step = None
+    active = np.ones(B, dtype=bool)
+    out_d = np.zeros((B, n))
+    out_c = np.zeros((B, n, 3))
+    out_f = np.zeros((B, n), dtype=np.int64)
+    it = 0
+    for it in range(1, max_iterations + 1):
+        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
+        d, c, f = target.closest(y.reshape(-1, 3))
+        d, c, f = d.reshape(B, n), c.reshape(B, n, 3), f.reshape(B, n)
+        new_cost = (d * d).mean(axis=1)
+        worse = active & (new_cost > cost * (1 + 1e-12))
+        good = active & ~worse
+        stalled = good & np.isfinite(cost) & (cost - new_cost <= rtol * cost)  # accepted, but no longer improving
+        out_d[good], out_c[good], out_f[good], cost[good] = d[good], c[good], f[good], new_cost[good]
+        if worse.any():  # back to the last accepted pose, a shorter step from there
+            R[worse], t[worse] = prev[0][worse], prev[1][worse]
+            scale[worse] *= 0.25
+            active &= ~(worse & (scale < 1e-3))
+        prev = (R.copy(), t.copy())
+        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nrm = np.where((out_d > 1e-12)[..., None], (y - out_c) / out_d[..., None], 0.0)
+        w, tau, centre = _gauss_newton_step(y, out_c, nrm)
+        w, tau = w * scale[:, None], tau * scale[:, None]
+        small = (np.linalg.norm(w, axis=1) < tol) & (np.linalg.norm(tau, axis=1) < tol * size)
+        active &= ~((good & small) | stalled)
+        if not active.any():
+            break
+        w[~active], tau[~active] = 0.0, 0.0
+        R, t = _compose(R, t, w, tau, centre)
+        scale[good] = np.minimum(1.0, scale[good] * 2.0)
+    else:
+        R, t = prev  # the last step was never measured: return the last measured pose
+    j = int(np.argmin(cost))
+    best = int(keep[j])
+    candidate = best - (1 if initial is not None else 0)
+    R, t = R[j:j + 1], t[j:j + 1]
+    y, d, c, f = x @ R[0].T + t[0], out_d[j], out_c[j], out_f[j]
+    # re-orthonormalise against drift from many composed steps
+    u, _, vt = np.linalg.svd(R[0])
+    Rf = u @ vt
+    return Registration(rotation=Rf, translation=t[0], points=y, distance=d, closest=c, face=f,
+                        rms=float(np.sqrt(np.mean(d * d))), iterations=it, candidate=candidate,
+                        n_candidates=n_cand)
+
+
+def register_reference(points, target: Target, n_starts: int = 24, iterations: int = 60) -> tuple[np.ndarray, np.ndarray, float]:
+    """Slow, plain reference: point-to-point ICP with exact closest points and Kabsch/SVD updates, from
+    every principal-axes candidate plus rotations spread over SO(3) about the centroid, keeping the
+    pose of least mean squared distance. For tests.
+
+    Returns
+    -------
+    rotation : (3, 3) float
+    translation : (3,) float
+    mean_squared : float
+    """
+    x = _as_points(points, "simulated nodes")
+    R0, t0 = initial_poses(x, target, in_plane=True)
+    mu = x.mean(axis=0)
+    starts = [(R, t) for R, t in zip(R0, t0)]
+    # a deterministic spread of extra rotations (golden-spiral axes, several angles)
+    for i in range(n_starts):
+        z = 1 - 2 * (i + 0.5) / n_starts
+        phi = i * math.pi * (3 - math.sqrt(5))
+        axis = np.array([math.sqrt(1 - z * z) * math.cos(phi), math.sqrt(1 - z * z) * math.sin(phi), z])
+        R = rotation_matrix(axis * (math.pi * (i % 4 + 1) / 4))
+        starts.append((R, target.centroid - R @ mu))
+    best = (None, None, math.inf)
+    for R, t in starts:
+        for _ in range(iterations):
+            y = x @ R.T + t
+            _, c, _ = target.closest(y)
+            # Kabsch: best rotation of x onto its closest points c
+            mx, mc = x.mean(axis=0), c.mean(axis=0)
+            H = (x - mx).T @ (c - mc)
+            u, _, vt = np.linalg.svd(H)
+            D = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+            R = vt.T @ D @ u.T
+            t = mc - R @ mx
+        d = target.distance(x @ R.T + t)
+        ms = float(np.mean(d * d))
+        if ms < best[2]:
+            best = (R, t, ms)
+    return best

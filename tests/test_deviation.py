@@ -1,0 +1,283 @@
+"""Exact point-to-surface distance, registration and deviation (issue 5)."""
+
+import math
+import pickle
+import types
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import solver
+from solver import targets as st
+from solver.deviation import (Target, closest_point_naive, closest_point_on_triangles, deviation,
+                              normalized_deviation, shape_deviation)
+from solver.registration import register, register_reference, rotation_matrix
+from solver.smooth import smoothed_surface
+
+
+# ----------------------------------------------------------------------------------- helpers
+def bumpy(n=41, size=100.0):
+    """A generic curved patch (no symmetry) as a Target, and the function z(x, y)."""
+    f = lambda x, y: x ** 2 / 120 - y ** 2 / 300 + 3 * np.sin(x / 15) + 0.02 * x * y / 10
+    s = np.linspace(-size / 2, size / 2, n)
+    X, Y = np.meshgrid(s, s, indexing="ij")
+    P = np.stack([X, Y, f(X, Y)], axis=-1).reshape(-1, 3)
+    return Target(P, st.grid_faces(n, n), name="bumpy"), f
+
+
+def stand_in_shape(pattern, radius=60.0, a=10.5):
+    """A rest-shape stand-in with the RestShape contract: trivial shape nodes + one centre node per quad,
+    4 triangles per quad, then bent onto a cylinder of ``radius`` (a smooth, curved 'rest shape')."""
+    pattern = np.asarray(pattern)
+    w = solver.sheet(*pattern.shape)
+    theta = w.pattern_to_theta(pattern)
+    tv = solver.trivial_shape(w, theta, a)
+    corners = tv.nodes
+    centres = corners[tv.quads].mean(axis=1)
+    X = np.vstack([corners, centres])
+    Q = len(tv.quads)
+    c = len(corners) + np.arange(Q)
+    q = tv.quads
+    tri = np.stack([q, np.roll(q, -1, axis=1), np.repeat(c[:, None], 4, axis=1)], axis=2).reshape(-1, 3)
+    kind = np.repeat(tv.quad_kind, 4).astype(np.int8)
+    # bend: x -> arc on a cylinder about the y axis; z is the offset along the normal
+    x0 = X[:, 0] - X[:, 0].mean()
+    phi = x0 / radius
+    r = radius + X[:, 2]
+    nodes = np.stack([r * np.sin(phi), X[:, 1], r * np.cos(phi) - radius], axis=1)
+    pp = np.full((len(w.points), 3), np.nan)
+    pp[tv.point_node >= 0] = nodes[tv.point_node[tv.point_node >= 0]]
+    return types.SimpleNamespace(weave=w, theta=theta, trivial=tv, nodes=nodes, triangles=tri, triangle_kind=kind,
+                                 point_positions=pp, material=solver.Material())
+
+
+def rest_shape(pattern):
+    """The real solver's rest shape when it works, else the stand-in (the solver is another issue)."""
+    try:
+        return solver.solve(np.asarray(pattern), preset="preview")
+    except Exception:  # noqa: BLE001 - the solver being unfinished must not hide these tests
+        return stand_in_shape(pattern)
+
+
+# --------------------------------------------------------------------------- exact distances
+def test_kernel_matches_reference_on_random_triangles():
+    rng = np.random.default_rng(0)
+    V = rng.normal(size=(30, 3))
+    F = rng.integers(0, 30, size=(25, 3))
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+    P = rng.normal(scale=2.0, size=(40, 3))
+    T = Target(V, F)
+    d, c, f = T.closest(P)
+    d0, c0, f0 = closest_point_naive(P, V, T.faces)
+    np.testing.assert_allclose(d, d0, atol=1e-12)
+    np.testing.assert_allclose(c, c0, atol=1e-10)
+    # the kernel itself, every point against every triangle, pairwise
+    tris = V[T.faces]
+    pr = np.repeat(P, len(tris), axis=0)
+    tr = np.tile(tris, (len(P), 1, 1))
+    x = closest_point_on_triangles(pr, tr[:, 0], tr[:, 1] - tr[:, 0], tr[:, 2] - tr[:, 0])
+    np.testing.assert_allclose(np.linalg.norm(pr - x, axis=1).reshape(len(P), -1).min(axis=1), d0, atol=1e-12)
+
+
+def test_fast_equals_naive_with_mixed_face_sizes_and_far_points():
+    # a fine grid with a few huge triangles attached: size classes and retries must keep it exact
+    T0, _ = bumpy(n=25)
+    V = np.vstack([T0.vertices, [[-300, -300, 40], [300, -300, 40], [0, 300, 40]]])
+    n = len(T0.vertices)
+    F = np.vstack([T0.faces, [[n, n + 1, n + 2], [0, n, n + 1]]])
+    T = Target(V, F)
+    assert len(T._classes) > 1
+    rng = np.random.default_rng(3)
+    P = np.vstack([rng.normal(scale=30, size=(60, 3)), rng.normal(scale=400, size=(20, 3))])
+    np.testing.assert_allclose(T.distance(P), closest_point_naive(P, V, T.faces)[0], atol=1e-10)
+
+
+def test_agrees_with_trimesh():
+    trimesh = pytest.importorskip("trimesh")
+    m = trimesh.creation.icosphere(subdivisions=3, radius=40.0)
+    T = Target(m.vertices, m.faces)
+    P = m.sample(100, seed=2) + np.random.default_rng(2).normal(scale=3.0, size=(100, 3))
+    _, dt, _ = trimesh.proximity.closest_point(m, P)
+    np.testing.assert_allclose(T.distance(P), dt, atol=1e-9)
+
+
+def test_known_distances_plane():
+    T = st.plane(size=100.0, resolution=6)
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-40, 40, size=(50, 2))
+    h = rng.uniform(-20, 20, size=50)
+    d = T.distance(np.column_stack([xy, h]))
+    np.testing.assert_allclose(d, np.abs(h), atol=1e-12)
+    # beyond the edge: distance to the edge line
+    d = T.distance([[70.0, 0.0, 0.0], [50.0 + 3.0, 50.0 + 4.0, 0.0]])
+    np.testing.assert_allclose(d, [20.0, 5.0], atol=1e-12)
+
+
+def test_known_distances_sphere_polyhedron_and_analytic():
+    trimesh = pytest.importorskip("trimesh")
+    R = 50.0
+    m = trimesh.creation.icosphere(subdivisions=4, radius=R)
+    T = Target(m.vertices, m.faces)
+    rng = np.random.default_rng(4)
+    f = rng.choice(T.n_faces, 40, replace=False)
+    cen = T.vertices[T.faces[f]].mean(axis=1)
+    delta = rng.uniform(0.1, 10.0, 40)
+    # outside a convex polyhedron, straight out of a face's interior: the distance is exactly delta
+    np.testing.assert_allclose(T.distance(cen + delta[:, None] * T.normals[f]), delta, atol=1e-9)
+    # inside a convex polyhedron the distance is the smallest distance to a face plane
+    P = rng.normal(size=(30, 3)) * 15
+    plane_d = ((T.vertices[T.faces[:, 0]][None] - P[:, None]) * T.normals[None]).sum(-1)
+    np.testing.assert_allclose(T.distance(P), np.abs(plane_d).min(axis=1), atol=1e-9)
+    # against the analytic sphere, within the chord error of the mesh
+    u = rng.normal(size=(30, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = rng.uniform(R - 20, R + 20, 30)
+    sag = R * (1 - math.cos(np.max(np.linalg.norm(T.vertices[T.faces[:, 0]] - T.vertices[T.faces[:, 1]], axis=1)) / R))
+    np.testing.assert_allclose(T.distance(u * r[:, None]), np.abs(r - R), atol=sag + 1e-9)
+
+
+def test_known_distances_cylinder():
+    R = 50.0
+    T = st.cylinder(radius=R, size=120.0, length=100.0, resolution=121)
+    rng = np.random.default_rng(5)
+    phi = rng.uniform(-0.8, 0.8, 40)
+    y = rng.uniform(-40, 40, 40)
+    r = rng.uniform(R - 15, R + 15, 40)
+    P = np.column_stack([r * np.sin(phi), y, r * np.cos(phi) - R])
+    h = 120.0 / 120
+    sag = R * (1 - math.cos(h / R / 2))
+    np.testing.assert_allclose(T.distance(P), np.abs(r - R), atol=sag + 1e-9)
+
+
+def test_target_pickles_with_trees():
+    T, _ = bumpy(n=21)
+    P = np.random.default_rng(6).normal(scale=30, size=(50, 3))
+    T2 = pickle.loads(pickle.dumps(T))
+    assert T2._classes[0][1] is not None
+    for a, b in zip(T.closest(P), T2.closest(P)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_bad_target_input():
+    with pytest.raises(ValueError, match="non-finite"):
+        Target([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], [[0, 1, 2]])
+    with pytest.raises(ValueError, match="empty"):
+        Target(np.zeros((0, 3)), np.zeros((0, 3), int))
+    with pytest.raises(ValueError, match="outside"):
+        Target([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]])
+    with pytest.raises(ValueError, match="zero area"):
+        Target([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]])
+    T = st.plane(resolution=3)
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        T.distance(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="row 1"):
+        T.distance([[0, 0, 0], [0, np.inf, 0]])
+
+
+# ------------------------------------------------------------------------------ registration
+@pytest.mark.parametrize("seed", range(8))
+def test_registration_recovers_rigid_motion(seed):
+    T, f = bumpy(n=61)
+    s = np.linspace(-42, 42, 12)
+    X, Y = np.meshgrid(s, s, indexing="ij")
+    sim = np.stack([X, Y, f(X, Y)], axis=-1).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    # random rotations; even seeds also turned upside down
+    Rm = Rotation.random(random_state=seed).as_matrix()
+    if seed % 2 == 0:
+        Rm = Rm @ rotation_matrix([math.pi, 0.0, 0.0])
+    tm = rng.normal(scale=200.0, size=3)
+    moved = sim @ Rm.T + tm
+    reg = register(moved, T)
+    # the registration must undo the motion: rotation @ Rm = I, and the points land back on sim
+    np.testing.assert_allclose(reg.rotation @ Rm, np.eye(3), atol=2e-3)
+    np.testing.assert_allclose(reg.points, sim, atol=0.1)
+    assert reg.rms < 0.05  # the mesh is piecewise flat; the true surface is not
+    assert np.isclose(np.linalg.det(reg.rotation), 1.0)
+
+
+def test_registration_is_deterministic_and_matches_reference():
+    T, f = bumpy(n=17)
+    s = np.linspace(-40, 40, 6)
+    X, Y = np.meshgrid(s, s, indexing="ij")
+    sim = np.stack([X, Y, f(X, Y) + 0.8 * np.cos(X / 20)], axis=-1).reshape(-1, 3)  # not an exact fit
+    moved = sim @ Rotation.from_euler("xyz", [2.5, 0.4, -1.0]).as_matrix().T + [10, -30, 5]
+    a, b = register(moved, T), register(moved, T)
+    np.testing.assert_array_equal(a.rotation, b.rotation)
+    np.testing.assert_array_equal(a.distance, b.distance)
+    R, t, ms_ref = register_reference(moved, T, n_starts=8, iterations=40)
+    # the fast path reaches at least the plain reference's optimum
+    assert a.rms ** 2 <= ms_ref * (1 + 1e-3) + 1e-9
+
+
+def test_registration_bad_input():
+    T = st.plane(resolution=3)
+    with pytest.raises(ValueError, match="at least 3"):
+        register([[0, 0, 0], [1, 0, 0]], T)
+    with pytest.raises(ValueError, match="Target"):
+        register(np.zeros((5, 3)), "not a target")
+    with pytest.raises(ValueError, match="proper rotation"):
+        register(np.random.default_rng(0).normal(size=(5, 3)), T, initial=(-np.eye(3), np.zeros(3)))
+
+
+# --------------------------------------------------------------------------------- deviation
+def _target_from(surface):
+    return Target(surface.nodes, surface.triangles, name="self")
+
+
+def test_rest_shape_against_itself_has_zero_deviation():
+    pattern = np.zeros((7, 7), int)
+    pattern[3, 2:5] = 1
+    shape = rest_shape(pattern)
+    surf = smoothed_surface(shape)
+    dev = shape_deviation(shape, _target_from(surf))
+    assert dev.hausdorff < 1e-6
+    assert dev.mean_squared < 1e-12
+    assert len(dev.distance) == len(surf.nodes)
+
+
+def test_deviation_invariant_to_rigid_motion_of_the_shape():
+    pattern = np.zeros((9, 9), int)
+    pattern[4, 4] = 1
+    shape = stand_in_shape(pattern, radius=70.0)
+    target = st.cylinder(radius=55.0, size=110.0, resolution=81)
+    d0 = shape_deviation(shape, target)
+    Rm = Rotation.from_euler("zyx", [1.0, 2.8, -0.5]).as_matrix()
+    moved = types.SimpleNamespace(**vars(shape))
+    moved.nodes = shape.nodes @ Rm.T + [100.0, -20.0, 300.0]
+    d1 = shape_deviation(moved, target)
+    assert d0.mean_squared > 0.1  # a real mismatch (R 70 on R 55), so the test can fail
+    np.testing.assert_allclose(d1.distance, d0.distance, atol=1e-4)
+    assert math.isclose(d1.mean_squared, d0.mean_squared, rel_tol=1e-5)
+    assert d0.hausdorff == d0.distance.max()
+
+
+def test_normalized_deviation_uses_mean_ribbon_length():
+    from solver.ribbons import mean_ribbon_length
+
+    M, N = 9, 9
+    w = solver.sheet(M, N)
+    L = mean_ribbon_length(w, np.zeros(M * N, bool), solver.Material())
+    a = solver.Material().a
+    assert math.isclose(L, a * (M * N + N * M) / (M + N))
+    shape = stand_in_shape(np.zeros((M, N), int), radius=60.0)
+    shape.theta = np.zeros(M * N, bool)
+    dev = shape_deviation(shape, st.cylinder(radius=50.0, size=110.0, resolution=61))
+    assert dev.mean_ribbon_length == pytest.approx(L)
+    np.testing.assert_allclose(dev.normalized, dev.distance / L)
+    with pytest.raises(ValueError, match="positive"):
+        normalized_deviation(dev.distance, 0.0)
+
+
+def test_deviation_without_registration_and_options():
+    T = st.plane(size=100.0, resolution=5)
+    P = np.array([[0.0, 0.0, 2.0], [10.0, 5.0, -1.0], [20.0, -3.0, 0.5]])
+    dev = deviation(P, T, register=False)
+    np.testing.assert_allclose(dev.distance, [2.0, 1.0, 0.5])
+    assert math.isclose(dev.mean_squared, (4 + 1 + 0.25) / 3)
+    assert dev.hausdorff == 2.0
+    with pytest.raises(ValueError, match="register=False"):
+        deviation(P, T, register=False, initial=(np.eye(3), np.zeros(3)))
+    reg = deviation(P, T)  # three points can always be laid onto a plane
+    assert reg.hausdorff < 1e-6
