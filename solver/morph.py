@@ -308,13 +308,15 @@ class Factor:
         return self._qd.solve(b)
 
 
-def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list):
+def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
+           energies: list | None = None):
     """Newton–Raphson with an energy (Armijo) line search at fixed λ.
 
     Where the tangent is indefinite the step is shifted (Levenberg–Marquardt) until it descends, so Π
     never increases across accepted steps.
 
     Returns (x, converged, iterations, reason); ``model.factor`` then holds the last factorization.
+    ``history`` gets the residual norm of every iterate, ``energies`` (if given) Π of every iterate.
     """
     free = model.asm.free
     E0 = None
@@ -345,19 +347,32 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
                 slope = float(d @ r) if d is not None else np.nan
         if E0 is None:
             E0 = sum(model.energy(x, lam))
-        alpha = 1.0
+            if energies is not None:
+                energies.append(E0)
         dx = np.zeros_like(x)
-        for _ in range(12):
-            dx.reshape(-1)[free] = alpha * d
-            E1 = sum(model.energy(x + dx, lam))
-            # Armijo; the small allowance is floating-point roundoff of Π near convergence
-            if E1 <= E0 + 1e-4 * alpha * slope + 1e-13 * abs(E0):
-                break
-            alpha *= 0.5
+        for direction in ("newton", "gradient"):
+            if direction == "gradient":
+                # the Newton step does not descend in practice (far from the quadratic regime, e.g. in a
+                # snap): fall back to steepest descent, scaled to the Newton step's length
+                d = -r * (np.linalg.norm(d) / max(res, 1e-300))
+                slope = float(d @ r)
+            alpha = 1.0
+            for _ in range(30):
+                dx.reshape(-1)[free] = alpha * d
+                E1 = sum(model.energy(x + dx, lam))
+                # Armijo; the small allowance is floating-point roundoff of Π near convergence
+                if E1 <= E0 + 1e-4 * alpha * slope + 1e-13 * abs(E0):
+                    break
+                alpha *= 0.5
+            else:
+                continue
+            break
         else:
             return x, False, it, "line search failed"
         x = x + dx
         E0 = E1
+        if energies is not None:
+            energies.append(E1)
     return x, False, max_iter, "too many iterations"
 
 
@@ -367,7 +382,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     mesh = model.mesh
     x = mesh.X0.copy()
     stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
-             "reasons": [], "snaps": []}
+             "reasons": [], "snaps": [], "energy_history": []}
     r_ref, _ = model.residual(mesh.X0, 1.0, stiffness=False)
     f_ref = float(np.linalg.norm(r_ref))
     stats["reference_force"] = f_ref
@@ -381,7 +396,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     def attempt(x_from, target, max_iter):
         tol = (options.tol if target >= 1.0 else options.tol_increment) * f_ref
         hist: list = []
-        out = newton(model, x_from, target, tol, max_iter, hist)
+        energies: list = []
+        out = newton(model, x_from, target, tol, max_iter, hist, energies)
+        stats["energy_history"].append((target, energies))
         stats["iterations"] += out[2]
         stats["residual_history"].extend(h / f_ref for h in hist)
         return out, hist
