@@ -229,5 +229,7 @@ def hinge_force_stiffness(
     f = M[:, None] * g
     if not stiffness:
         return f, None
-    Ke = K[:, None, None] * g[:, :, None] * g[:, None, :] + M[:, None, None] * H
-    return f, Ke
+    # Ke = K g gᵀ + M H, formed in place (these (n, 12, 12) passes dominate the kernel otherwise)
+    H *= M[:, None, None]
+    H += (K[:, None] * g)[:, :, None] * g[:, None, :]
+    return f, H
