@@ -1,0 +1,70 @@
+"""`snagstudio solve` and the text pattern format."""
+
+import json
+
+import numpy as np
+import pytest
+
+from snagstudio.cli import main
+from snagstudio.export import read_mesh
+from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_pattern
+
+
+def test_text_pattern_rows_are_x_and_characters_are_y():
+    p = parse_pattern_text("; comment\n\n..#\n...\n")
+    assert p.shape == (2, 3) and p[0, 2] and p.sum() == 1
+    assert (parse_pattern_text(format_pattern_text(p)) == p).all()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("..x\n...", "line 1, column 3"),
+    ("...\n..\n", "line 2 has 2 cells"),
+    ("; only a comment\n", "empty"),
+])
+def test_bad_text_patterns_are_named(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_pattern_text(text)
+
+
+def test_unreadable_pattern_file_is_named(tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(ValueError, match="bad.txt"):
+        read_pattern(bad)
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".ply", ".obj", ".stl", ".vtu"])
+def test_solve_command_writes_every_format(tmp_path, capsys, suffix):
+    pat = tmp_path / "p.txt"
+    pat.write_text(".....\n.....\n..#..\n.....\n.....\n")
+    out = tmp_path / f"shape{suffix}"
+    assert main(["solve", str(pat), "--out", str(out), "--preset", "preview"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["snag_cells"] == 1 and report["relative_residual"] <= 1e-5
+    if suffix != ".npz":
+        v, f = read_mesh(out)
+        assert len(v) > 0 and len(f) > 0 and np.isfinite(v).all()
+
+
+def test_solve_command_material_options_change_the_shape(tmp_path, capsys):
+    pat = tmp_path / "p.txt"
+    pat.write_text(".....\n.....\n..#..\n.....\n.....\n")
+    heights = []
+    for t in ("0.1905", "0.4"):
+        out = tmp_path / f"s{t}.npz"
+        assert main(["solve", str(pat), "--out", str(out), "--t", t]) == 0
+        capsys.readouterr()
+        nodes = np.load(out)["nodes"]
+        heights.append(np.ptp(nodes[:, 2]))
+    assert abs(heights[0] - heights[1]) > 1e-3
+
+
+def test_solve_command_errors_change_nothing(tmp_path, capsys):
+    pat = tmp_path / "p.txt"
+    pat.write_text("..#\n...\n")
+    assert main(["solve", str(pat), "--out", str(tmp_path / "x.xyz")]) == 2
+    assert "unknown suffix" in capsys.readouterr().err
+    assert main(["solve", str(pat), "--out", str(tmp_path / "x.stl"), "--t", "-1"]) == 2
+    assert "Material.t" in capsys.readouterr().err
+    assert main(["solve", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x.stl")]) == 2
+    assert list(tmp_path.iterdir()) == [pat]
