@@ -1,0 +1,383 @@
+"""cmd_design.py
+----------------
+``snagstudio design``: inverse design of a snag pattern for a target surface (paper section 5).
+
+    snagstudio design --target FILE --size 9x9 --out DIR [--population P --generations G --lam L
+                      --seed S --dask ADDRESS --resume --workers N --preset NAME]
+
+Writes to DIR, updated after every generation so a run can always be resumed:
+
+* ``checkpoint.npz``: the full GA state (population, scores, random-generator state, cache);
+* ``run.json``: what the run is (target file and its SHA-256, size, λ, presets, GA options);
+* ``history.csv``: per generation ``generation,best,mean,evaluations,requests,time``;
+
+and at the end:
+
+* ``best.txt``: the best pattern as a text grid (the format ``snagstudio solve`` reads);
+* ``best_shape.ply``: its rest shape at the ``final`` preset;
+* ``convergence.png``: best and mean fitness per generation (the paper's Fig. S2);
+* ``summary.json``: best fitness and its parts, stop reason, solves, cache hit rate, time, unsolved patterns.
+
+:func:`design` is the same as a Python API (the app calls it), with a callback per generation and a
+way to stop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from snagstudio.patterns import format_pattern_text, write_atomic
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT, RUN, HISTORY = "checkpoint.npz", "run.json", "history.csv"
+HISTORY_COLUMNS = ("generation", "best", "mean", "evaluations", "requests", "time")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"9x9"`` (or ``"9"``) -> (9, 9); ValueError naming the bad text."""
+    parts = str(text).lower().replace("×", "x").split("x")
+    try:
+        dims = tuple(int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--size must look like 9x9, got {text!r}") from None
+    if len(dims) == 1:
+        dims = dims * 2
+    if len(dims) != 2 or min(dims) < 1:
+        raise ValueError(f"--size must be two positive integers like 9x9, got {text!r}")
+    return dims
+
+
+def _load_target(target):
+    """(vertices (m, 3) float mm, faces (f, 3) int, label str) from a path or arrays."""
+    if isinstance(target, (str, Path)):
+        path = Path(target)
+        if not path.is_file():
+            raise FileNotFoundError(f"target file {path} does not exist")
+        from snagstudio import targets as targets_io  # the target loader (units, largest piece, checks)
+
+        loaded = targets_io.load_target(path)
+        V, F = _vertices_faces(loaded)
+        return V, F, str(path)
+    V, F = _vertices_faces(target)
+    return V, F, "<arrays>"
+
+
+def _vertices_faces(obj):
+    if hasattr(obj, "vertices") and hasattr(obj, "faces"):
+        return np.asarray(obj.vertices, dtype=np.float64), np.asarray(obj.faces, dtype=np.int64)
+    if isinstance(obj, (tuple, list)) and len(obj) >= 2:
+        return np.asarray(obj[0], dtype=np.float64), np.asarray(obj[1], dtype=np.int64)
+    raise ValueError(f"target must be a file, a mesh with .vertices/.faces or (vertices, faces), got {type(obj).__name__}")
+
+
+def _sha256(V, F) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(V, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(F, dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _npz_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _history_csv(history: dict) -> str:
+    rows = [",".join(HISTORY_COLUMNS)]
+    for i in range(len(history["generation"])):
+        rows.append(
+            f"{history['generation'][i]},{history['best'][i]:.10g},{history['mean'][i]:.10g},"
+            f"{history['evaluations'][i]},{history['requests'][i]},{history['time'][i]:.4f}"
+        )
+    return "\n".join(rows) + "\n"
+
+
+def plot_convergence(history: dict, path, title: str = "") -> Path:
+    """Best and mean fitness per generation (paper Fig. S2) to a PNG (matplotlib, Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, ax = plt.subplots(figsize=(5.0, 3.6), dpi=120)
+    g = np.asarray(history["generation"])
+    ax.plot(g, history["mean"], ".", color="tab:blue", ms=3, label="mean fitness")
+    ax.plot(g, history["best"], ".", color="k", ms=4, label="best fitness")
+    vals = np.asarray(history["mean"] + history["best"], dtype=float)
+    if vals.min() > 0 and vals.max() / vals.min() > 50:  # penalised patterns inflate the mean
+        ax.set_yscale("log")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
+    ax.set_xlabel("generation")
+    ax.set_ylabel("fitness value")
+    if title:
+        ax.set_title(title, fontsize=9)
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    write_atomic(path, buf.getvalue())
+    return Path(path)
+
+
+@dataclass
+class DesignResult:
+    """What :func:`design` found.
+
+    Attributes
+    ----------
+    pattern : (M, N) bool
+        Best snag pattern (after the final re-solve of the top candidates).
+    fitness : float
+        Its fitness at the final preset.
+    parts : dict
+        ``deviation`` (mm²), ``sparsity`` (Σθ), ``lam``, ``hausdorff`` (mm) of the best pattern.
+    ga : solver.inverse.GAResult
+    out : Path
+    """
+
+    pattern: np.ndarray
+    fitness: float
+    parts: dict
+    ga: object
+    out: Path
+
+
+def design(
+    target,
+    size=(9, 9),
+    out="design-out",
+    *,
+    population: int = 200,
+    generations: int = 100,
+    lam: float = 0.3,
+    seed: int = 0,
+    dask: str | object | None = None,
+    resume: bool = False,
+    workers: int | None = None,
+    preset: str = "final",
+    final_preset: str = "final",
+    top_k: int = 5,
+    material=None,
+    ga_options=None,
+    progress: bool = True,
+    callback=None,
+    should_stop=None,
+) -> DesignResult:
+    """Run the inverse design and write its files (see the module docstring).
+
+    Parameters
+    ----------
+    target : path, mesh with ``.vertices``/``.faces``, or (vertices (m, 3) float mm, faces (f, 3) int)
+    size : (M, N) or "MxN"
+        Sheet size in cells.
+    out : path
+        Output folder (created).
+    population, generations, lam, seed :
+        Population size, maximum generations, sparsity weight λ, random seed (paper: 200, 100, 0.3).
+    dask : str or dask.distributed.Client, optional
+        Scheduler address (or a client) of an existing Dask cluster to evaluate on.
+    resume : bool
+        Continue from ``out/checkpoint.npz``; the run must be the same (target, size, λ, preset).
+    workers : int, optional
+        Local process-pool size (default: all cores). ``1`` evaluates in this process.
+    preset : str
+        Solver preset during the search (default ``final``: on this machine ``preview`` was not faster,
+        see docs/inverse.md); when it differs from ``final_preset`` the ``top_k`` best patterns are
+        re-solved at ``final_preset``, otherwise only the best one (for its mesh).
+    ga_options : solver.inverse.GAOptions, optional
+        Overrides all GA settings except ``population``/``generations``/``seed`` given here.
+    progress : bool
+        Show a tqdm progress bar with the best fitness.
+    callback : callable(GAState) -> bool or None
+        Called after every generation; True stops the run (it can be resumed).
+    should_stop : callable () -> bool
+        Polled after every generation (e.g. ``threading.Event().is_set``).
+    """
+    from solver.fitness import SnagFitness
+    from solver.inverse import GAOptions, GAState, run_ga
+    import solver
+
+    M, N = parse_size(size) if isinstance(size, str) else tuple(int(v) for v in size)
+    out = Path(out)
+    V, F, label = _load_target(target)
+    weave = solver.sheet(M, N)
+    fitness = SnagFitness(V, F, weave, material=material, lam=lam, preset=preset)
+    run_info = {
+        "target": label,
+        "target_sha256": _sha256(V, F),
+        "size": [M, N],
+        "lam": float(lam),
+        "preset": preset,
+        "material": fitness.material.to_dict(),
+    }
+
+    ckpt_path = out / CHECKPOINT
+    resume_state = None
+    if resume:
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint {ckpt_path}")
+        old = json.loads((out / RUN).read_text()) if (out / RUN).is_file() else {}
+        for key in ("target_sha256", "size", "lam", "preset", "material"):
+            if key in old and old[key] != run_info[key]:
+                raise ValueError(f"--resume: checkpoint in {out} is for a different run ({key} {old[key]!r} != {run_info[key]!r})")
+        with np.load(ckpt_path) as z:
+            resume_state = GAState.from_arrays(z)
+        if resume_state.n_genes != weave.n_cells:
+            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, --size {M}x{N} has {weave.n_cells}")
+    out.mkdir(parents=True, exist_ok=True)
+
+    base = ga_options if ga_options is not None else GAOptions()
+    changes = dict(population_size=population, max_generations=generations, seed=seed)
+    if ga_options is None and population != base.population_size:
+        # other population sizes keep the paper's proportions: 5 % elites, half seeded
+        changes.update(elite_count=max(1, int(np.ceil(0.05 * population))), n_seeded=max(1, population // 2))
+    options = base.replace(**changes)
+    run_info["ga"] = (resume_state.options if resume_state else options).to_dict()
+    write_atomic(out / RUN, json.dumps(run_info, indent=2) + "\n")
+
+    client, own_client = None, False
+    if dask is not None:
+        if isinstance(dask, str):
+            from distributed import Client
+
+            client, own_client = Client(dask), True
+        else:
+            client = dask
+    executor = client if client is not None else ("serial" if workers == 1 else "process")
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        total = generations + 1  # run_ga takes max_generations from here, also on resume
+        bar = tqdm(total=total, desc="design", unit="gen", initial=(resume_state.generation + 1 if resume_state else 0))
+
+    def on_generation(state):
+        # checkpoint first, so an interrupt right after never loses this generation
+        write_atomic(ckpt_path, _npz_bytes(state.to_arrays()))
+        write_atomic(out / HISTORY, _history_csv(state.history))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(best=f"{state.history['best'][-1]:.5g}", solves=state.history["evaluations"][-1])
+        return callback(state) if callback is not None else None
+
+    t0 = time.perf_counter()
+    try:
+        res = run_ga(
+            fitness,
+            weave.n_cells,
+            options,
+            executor=executor,
+            n_workers=workers,
+            resume=resume_state,
+            callback=on_generation,
+            should_stop=should_stop,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+        if own_client:
+            client.close()
+    search_time = time.perf_counter() - t0
+
+    # final re-solve of the best few at the final preset (the search may use the faster preset)
+    final = SnagFitness(V, F, weave, material=material, lam=lam, preset=final_preset)
+    final.prepare()
+    thetas, _ = res.top(top_k if preset != final_preset else 1)
+    evals = [final.evaluate(t) for t in thetas]
+    order = int(np.argmin([e.value for e in evals]))
+    best = evals[order]
+    pattern = weave.theta_to_pattern(thetas[order])
+
+    write_atomic(
+        out / "best.txt",
+        format_pattern_text(pattern, comment=f"snagstudio design: fitness {best.value:.6g} ({final_preset}); target {label}"),
+    )
+    if best.shape is not None:
+        from snagstudio.export import write_shape
+
+        write_shape(best.shape, out / "best_shape.ply")
+    plot_convergence(res.state.history, out / "convergence.png", title=f"{M}x{N} sheet, λ = {lam}")
+    parts = {"deviation": best.deviation, "sparsity": best.sparsity, "lam": float(lam), "hausdorff": best.hausdorff}
+    summary = {
+        "best_fitness": best.value,
+        "best_fitness_search": res.best_score,
+        "parts": parts,
+        "final_candidates": [{"fitness": e.value, "failed": e.failed} for e in evals],
+        "reason": res.reason,
+        "generations": res.state.generation,
+        "solves": res.n_evaluations,
+        "requests": res.n_requests,
+        "cache_hit_rate": res.cache_hit_rate,
+        "search_time_s": search_time,
+        "unsolved": [{"pattern": k.hex(), "reason": v} for k, v in res.state.failures.items()],
+    }
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return DesignResult(pattern=pattern, fitness=best.value, parts=parts, ga=res, out=out)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("design", help="inverse design: find the snag pattern whose rest shape fits a target")
+    p.add_argument("--target", required=True, help="target surface mesh (STL/PLY/OBJ, mm)")
+    p.add_argument("--size", default="9x9", help="sheet size in cells, e.g. 9x9 (default 9x9)")
+    p.add_argument("--out", required=True, help="output folder (checkpoint, best.txt, history.csv, ...)")
+    p.add_argument("--population", type=int, default=200, help="population size (paper: 200)")
+    p.add_argument("--generations", type=int, default=100, help="maximum generations (paper: 100)")
+    p.add_argument("--lam", type=float, default=0.3, help="sparsity weight λ (paper: 0.3)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (runs are reproducible)")
+    p.add_argument("--dask", metavar="ADDRESS", default=None, help="evaluate on an existing Dask cluster")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
+    p.add_argument("--preset", default="final", help="solver preset during the search (default final)")
+    p.add_argument("--final-preset", default="final", help="solver preset of the final re-solve (default final)")
+    p.add_argument("--top", type=int, default=5, help="best patterns re-solved at the final preset (default 5)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        res = _run(args)
+    except KeyboardInterrupt:
+        print(f"\nsnagstudio design: interrupted; continue with --resume --out {args.out}", file=sys.stderr)
+        return 130
+    g = res.ga
+    print(
+        f"best fitness {res.fitness:.6g} (deviation {res.parts['deviation']:.4g} mm², {int(res.parts['sparsity'])} snags); "
+        f"{g.reason}; {g.n_evaluations} solves, cache hit rate {g.cache_hit_rate:.1%}; files in {res.out}"
+    )
+    print(format_pattern_text(res.pattern), end="")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> DesignResult:
+    return design(
+        args.target,
+        parse_size(args.size),
+        args.out,
+        population=args.population,
+        generations=args.generations,
+        lam=args.lam,
+        seed=args.seed,
+        dask=args.dask,
+        resume=args.resume,
+        workers=args.workers,
+        preset=args.preset,
+        final_preset=args.final_preset,
+        top_k=args.top,
+        progress=not args.quiet,
+    )

@@ -1,0 +1,182 @@
+"""fitness.py
+-------------
+The inverse-design fitness of the paper (eq. 3):
+
+    L(θ) = (1/Q) Σ_q d_q² + λ Σ_p θ_p
+
+θ is the binary design vector (one entry per cell), the rest shape of θ is solved
+(:func:`solver.solve`), its snag tops and walls are removed (the smoothed surface, paper Fig. S1,
+:func:`solver.smooth.smoothed_surface`), the remaining Q substrate nodes are registered rigidly to the
+target and d_q is the exact distance from node q to the target surface in mm
+(:func:`solver.deviation.shape_deviation`). λ = 0.3 by default.
+
+**Unsolvable patterns.** When the solver cannot reach a rest shape (:class:`solver.SolverError`, a
+singular system, non-finite nodes) or leaves nothing to compare (every cell snagged, so no substrate
+remains), the pattern gets the penalty
+
+    L = D² + λ Σ_p θ_p,     D = diagonal of the target's bounding box (mm),
+
+i.e. it scores as if every node were one target diagonal away, worse than any registered rest shape
+that overlaps the target. The penalty is deterministic (the GA stays reproducible), the reason is
+returned in :attr:`FitnessEvaluation.failed` and logged (INFO here; :func:`solver.inverse.run_ga` logs
+each failed pattern once as a WARNING and keeps it in its checkpoint), and the run goes on.
+
+:class:`SnagFitness` is picklable and light: it carries the target (a :class:`solver.deviation.Target`
+with its search trees, built once in the calling process) and is sent to each worker process once
+(process-pool initializer or Dask scatter), never per evaluation.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .inverse import FitnessRecord, pack
+from .material import Material
+from .weave import Weave
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SnagFitness", "FitnessEvaluation", "DEFAULT_LAMBDA"]
+
+#: the paper's sparsity weight λ
+DEFAULT_LAMBDA = 0.3
+
+
+@dataclass
+class FitnessEvaluation:
+    """One fitness evaluation with its parts.
+
+    Attributes
+    ----------
+    value : float
+        L(θ), mm² (+ λ per snag).
+    deviation : float
+        (1/Q) Σ d_q², mm² (NaN when unsolved).
+    sparsity : int
+        Σ θ_p, the number of snag cells.
+    hausdorff : float
+        max_q d_q, mm (NaN when unsolved).
+    failed : str or None
+        Why no rest shape was found; ``value`` is then the penalty.
+    shape : RestShape or None
+        The solved rest shape (kept only by :meth:`SnagFitness.evaluate`).
+    distance : (Q,) float or None
+        d_q of every smoothed-surface node, mm.
+    """
+
+    value: float
+    deviation: float
+    sparsity: int
+    hausdorff: float
+    failed: str | None = None
+    shape: object = None
+    distance: np.ndarray | None = None
+
+
+class SnagFitness:
+    """Paper eq. 3 as a callable on design vectors, for :func:`solver.inverse.run_ga`.
+
+    Parameters
+    ----------
+    target_vertices : (m, 3) float
+        Target surface vertices, mm, in any pose (registration takes care of it).
+    target_faces : (f, 3) int
+    weave : Weave
+        The weave whose cells θ marks.
+    material : Material, optional
+        Paper's Mylar by default.
+    lam : float
+        Sparsity weight λ (paper: 0.3), mm² per snag cell.
+    preset : str
+        Solver preset (``"final"``; ``"preview"`` ranks the same but was not faster when measured).
+    register_options : dict, optional
+        Passed to the registration (see :func:`solver.deviation.deviation`).
+    penalty : float, optional
+        Deviation term of an unsolvable pattern, mm²; default the squared target diagonal.
+    """
+
+    def __init__(self, target_vertices, target_faces, weave: Weave, material: Material | None = None,
+                 lam: float = DEFAULT_LAMBDA, preset: str = "final", register_options: dict | None = None,
+                 penalty: float | None = None, name: str = "target"):
+        from .deviation import Target
+        from .morph import PRESETS
+
+        if not isinstance(weave, Weave):
+            raise ValueError(f"weave must be a solver.Weave, got {type(weave).__name__}")
+        material = Material() if material is None else material
+        if not isinstance(material, Material):
+            raise ValueError(f"material must be a solver.Material, got {type(material).__name__}")
+        if not (isinstance(lam, (int, float)) and math.isfinite(lam) and lam >= 0):
+            raise ValueError(f"sparsity weight lam must be a finite number >= 0, got {lam!r}")
+        if preset not in PRESETS:
+            raise ValueError(f"unknown solver preset {preset!r}; choose from {sorted(PRESETS)}")
+        self.target = target_vertices if isinstance(target_vertices, Target) else Target(target_vertices, target_faces, name=name)
+        self.weave, self.material, self.lam, self.preset = weave, material, float(lam), preset
+        self.register_options = dict(register_options or {})
+        lo, hi = self.target.bounds
+        diag = float(np.linalg.norm(hi - lo))
+        self.penalty = diag * diag if penalty is None else float(penalty)
+        if not (math.isfinite(self.penalty) and self.penalty > 0):
+            raise ValueError(f"penalty must be a positive finite number of mm², got {penalty!r}")
+
+    @property
+    def n_genes(self) -> int:
+        """Length P of the design vector (cells of the weave)."""
+        return self.weave.n_cells
+
+    def prepare(self) -> None:
+        """Per-worker warm-up (the target arrives with its trees; nothing to rebuild)."""
+
+    def evaluate(self, theta, keep_shape: bool = True) -> FitnessEvaluation:
+        """L(θ) with its parts.
+
+        Parameters
+        ----------
+        theta : (P,) bool, or a pattern accepted by :meth:`Weave.pattern_to_theta`
+        keep_shape : bool
+            Keep the rest shape and per-node distances in the result.
+
+        Returns
+        -------
+        FitnessEvaluation
+        """
+        from .deviation import shape_deviation
+        from .morph import SolverError, solve
+
+        theta = self.weave.pattern_to_theta(theta)
+        n_snags = int(theta.sum())
+        sparsity = self.lam * n_snags
+        try:
+            shape = solve(theta, weave=self.weave, material=self.material, preset=self.preset)
+            if not np.all(np.isfinite(shape.nodes)):
+                raise SolverError("rest shape has non-finite node positions", {"reason": "non-finite"})
+        except (SolverError, np.linalg.LinAlgError, FloatingPointError) as exc:
+            return self._unsolved(theta, sparsity, n_snags, f"{type(exc).__name__}: {exc}")
+        try:
+            dev = shape_deviation(shape, self.target, **self.register_options)
+        except ValueError as exc:  # e.g. every cell snagged: no substrate left to compare
+            return self._unsolved(theta, sparsity, n_snags, f"no deviation: {exc}")
+        value = float(dev.mean_squared) + sparsity
+        return FitnessEvaluation(value=value, deviation=float(dev.mean_squared), sparsity=n_snags,
+                                 hausdorff=float(dev.hausdorff), shape=shape if keep_shape else None,
+                                 distance=np.asarray(dev.distance) if keep_shape else None)
+
+    def _unsolved(self, theta, sparsity, n_snags, reason) -> FitnessEvaluation:
+        """The documented penalty D² + λ Σθ, logged."""
+        # INFO here: run_ga logs every failure once as a WARNING in the main process
+        log.info("pattern %s (%d snags): %s; penalty %g mm² used", pack(theta).hex(), n_snags, reason, self.penalty)
+        return FitnessEvaluation(value=self.penalty + sparsity, deviation=math.nan, sparsity=n_snags,
+                                 hausdorff=math.nan, failed=reason)
+
+    def __call__(self, theta) -> FitnessRecord:
+        """The GA's view: value and failure reason only (small to send back from a worker)."""
+        ev = self.evaluate(theta, keep_shape=False)
+        return FitnessRecord(ev.value, ev.failed)
+
+    def __repr__(self) -> str:
+        return (f"SnagFitness({self.target!r}, {self.weave.n_cells} cells, lam={self.lam}, "
+                f"preset={self.preset!r})")
