@@ -7,8 +7,14 @@ DESIGN is a JSON design file (``docs/design-file.md``) or a bare sheet pattern (
 
 * ``fabrication.pdf`` (all pages) and ``fabrication.svg``, ``fabrication-2.svg``, ...;
 * ``cut-list.csv`` (ribbon, N_c, lengths in mm) and ``blocks.csv`` (block, ribbon, take-up);
-* ``design.json``, ``pattern.txt`` and (sheets) ``pattern.csv``;
-* ``rest-shape.<fmt>`` for each requested shape format, unless ``--no-solve``.
+* ``design.json``, ``pattern.txt`` (sheets: the ``#``/``.`` grid; 3D weaves: the per-face form of
+  ``snagstudio/patterns3d.py``) and (sheets) ``pattern.csv``;
+* unless ``--no-solve``, for each requested shape format: ``rest-shape.<fmt>``, ``smoothed.<fmt>``
+  (substrate only: snag tops and walls removed) and ``smoothed-filled.<fmt>`` (snag holes filled,
+  for display), each with per-node ``node_kind`` and ``displacement``;
+* when the design names a target: a per-node ``deviation`` field (mm, after rigid registration of the
+  smoothed surface onto the target) in all of those files, and ``deviation.csv`` (one row per
+  smoothed-surface node, registered position and deviation).
 """
 
 from __future__ import annotations
@@ -46,7 +52,20 @@ def _parse_formats(text: str) -> list[str]:
     return fmts
 
 
-def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print) -> list[Path]:
+def _load_design_target(design):
+    """The design's target as a :class:`solver.deviation.Target`, or None when it names none."""
+    if design.target is None:
+        return None
+    from snagstudio.targets import load_target
+
+    try:
+        return load_target(design.target.path, scale=design.target.scale)
+    except FileNotFoundError as exc:
+        raise ValueError(f"design {design.name!r}: {exc}") from None
+
+
+def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print,
+                  target=None) -> list[Path]:
     """Write all export files of ``design`` to ``out_dir`` (see the module docstring).
 
     Parameters
@@ -62,6 +81,9 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
         Solve the design when ``shape`` is not given.
     log : callable
         Progress messages.
+    target : solver.deviation.Target, optional
+        Target to measure the deviation to; by default the design's target file (if it names one),
+        loaded before anything is written.
 
     Returns
     -------
@@ -71,13 +93,14 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     import numpy as np
 
     from snagstudio.design_file import format_pattern_csv, save_design
-    from snagstudio.export import write_shape
     from snagstudio.fabrication import block_pulls, cut_list, write_fabrication
     from snagstudio.patterns import format_pattern_text, write_atomic
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a folder")
+    if target is None and shape_formats and (shape is not None or solve):
+        target = _load_design_target(design)  # a missing or broken target file fails before any writing
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if shape is None and solve:
@@ -114,10 +137,49 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
         write_atomic(out / "pattern.txt", format_pattern_text(pattern, comment=f"{design.name}: # snag, . substrate"))
         write_atomic(out / "pattern.csv", format_pattern_csv(pattern))
         written += [out / "pattern.txt", out / "pattern.csv"]
+    else:
+        from snagstudio.patterns3d import format_face_pattern
 
-    if shape is not None:
-        for fmt in shape_formats:
-            written.append(write_shape(shape, out / f"rest-shape.{fmt}"))
+        write_atomic(out / "pattern.txt", format_face_pattern(
+            design.weave, design.theta, comment=f"{design.name} ({design.weave.name}): # snag, . substrate"))
+        written.append(out / "pattern.txt")
+
+    if shape is not None and shape_formats:
+        written += _write_shapes(shape, out, shape_formats, target, log)
+    return written
+
+
+def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
+    """Rest shape, smoothed and hole-filled surfaces in every format, with the deviation fields."""
+    from snagstudio.export import smoothed_export, write_mesh, write_shape
+    from snagstudio.patterns import write_atomic
+
+    dev = None
+    rest_fields = {}
+    if target is not None:
+        from solver.deviation import shape_deviation
+        from solver.registration import apply_transform
+
+        dev = shape_deviation(shape, target)
+        log(f"deviation to {target.name}: rms {dev.rms:.3f} mm, max {dev.hausdorff:.3f} mm "
+            f"over {len(dev.distance)} substrate nodes")
+        # every rest-shape node (tops and walls too) measured in the pose found for the substrate
+        rest_fields["deviation"] = target.distance(apply_transform(shape.nodes, dev.rotation, dev.translation))
+    surfaces = {name: smoothed_export(shape, filled=filled, target=target, deviation=dev)[:3]
+                for name, filled in (("smoothed", False), ("smoothed-filled", True))}
+    written = []
+    for fmt in shape_formats:
+        written.append(write_shape(shape, out / f"rest-shape.{fmt}", fields=rest_fields))
+        for name, (surf, point_data, cell_data) in surfaces.items():
+            written.append(write_mesh(surf.nodes, surf.triangles, out / f"{name}.{fmt}", point_data=point_data,
+                                      cell_data=cell_data))
+    if dev is not None:
+        rows = ["node,rest_node,x_mm,y_mm,z_mm,deviation_mm"]
+        rest_node = surfaces["smoothed"][1]["rest_node"]
+        rows += [f"{q},{rest_node[q]},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{d:.6f}"
+                 for q, (p, d) in enumerate(zip(dev.points, dev.distance))]
+        write_atomic(out / "deviation.csv", "\n".join(rows) + "\n")
+        written.append(out / "deviation.csv")
     return written
 
 

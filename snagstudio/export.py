@@ -4,6 +4,11 @@ Shape export: a rest shape (or any triangle surface with per-node fields) to the
 read. The writing itself is done by trimesh (PLY, OBJ, STL, GLB) and meshio (VTU); this module only
 gathers the arrays, checks them and picks the writer by suffix.
 
+:func:`write_shape` writes the rest shape; :func:`write_smoothed` writes its smoothed surface
+(``solver.smooth.smoothed_surface``: substrate only, snag tops and walls removed) or the hole-filled
+display surface (``solver.smooth.filled_surface``), with per-node node kind, displacement and, when a
+target is given, the deviation to it (``solver.deviation.shape_deviation``).
+
 Every file is written atomically (temp file in the same folder, then rename), so a failed export
 never leaves half a file behind, and bad input raises ValueError before anything is written.
 """
@@ -21,8 +26,12 @@ from snagstudio.patterns import write_atomic
 #: suffixes :func:`write_shape` and :func:`write_mesh` understand
 SHAPE_SUFFIXES = (".npz", ".ply", ".obj", ".stl", ".vtu", ".glb")
 
-#: RGBA vertex colours by node kind (substrate, top, wall) for viewers of GLB/PLY files
-KIND_COLOURS = np.array([[150, 170, 190, 255], [235, 140, 50, 255], [90, 160, 90, 255]], dtype=np.uint8)
+#: RGBA vertex colours by node kind (substrate, top, wall, filled) for viewers of GLB/PLY files
+KIND_COLOURS = np.array([[150, 170, 190, 255], [235, 140, 50, 255], [90, 160, 90, 255], [205, 205, 215, 255]],
+                        dtype=np.uint8)
+
+#: ``node_kind`` of nodes that hole filling made (smoothed-surface export only)
+FILLED = 3
 
 
 def _suffix(path: Path) -> str:
@@ -264,3 +273,144 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     kwargs = {"maintain_order": True} if suffix == ".obj" else {}
     loaded = trimesh.load(path, process=False, force="mesh", **kwargs)
     return np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces, dtype=np.int64)
+
+
+# ------------------------------------------------------------------------------- smoothed surface
+
+
+def _trivial_stand_in(shape):
+    """The shape's trivial configuration with the same topology, so :func:`solver.smooth.filled_surface`
+    of it gives the trivial position of every filled node (the fill is linear in the positions)."""
+    import types
+
+    pn = np.asarray(shape.trivial.point_node, dtype=np.int64)
+    tn = np.asarray(shape.trivial_nodes, dtype=np.float64)
+    pp = np.where((pn >= 0)[:, None], tn[np.maximum(pn, 0)], np.nan)
+    return types.SimpleNamespace(nodes=tn, triangles=shape.triangles, triangle_kind=shape.triangle_kind,
+                                 weave=shape.weave, theta=shape.theta, trivial=shape.trivial, point_positions=pp)
+
+
+def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None, frame: str = "shape"):
+    """Arrays of the smoothed (or hole-filled) surface of a rest shape, with its per-node fields.
+
+    Parameters
+    ----------
+    shape : RestShape
+        ``nodes`` (n, 3), ``triangles`` (T, 3), ``triangle_kind`` (T,), ``node_kind`` (n,) and
+        ``trivial_nodes`` (n, 3); ``filled=True`` also needs ``weave``, ``theta``, ``trivial`` and
+        ``point_positions`` (the full RestShape contract).
+    filled : bool
+        False: :func:`solver.smooth.smoothed_surface` (what the deviation is measured on).
+        True: :func:`solver.smooth.filled_surface` (snag holes filled, for display).
+    target : solver.deviation.Target, optional
+        Measure the deviation to it (rigid registration of the smoothed nodes, then exact distances).
+        Filled nodes are measured in the same pose.
+    deviation : solver.deviation.Deviation, optional
+        A deviation already computed by :func:`solver.deviation.shape_deviation` for this shape (saves
+        registering again when several files are written). Needs ``target`` too when ``filled``.
+    frame : {"shape", "target"}
+        Coordinates of the written nodes: the rest shape's frame, or registered onto the target.
+
+    Returns
+    -------
+    surface : solver.smooth.SmoothedSurface
+        With ``nodes`` (Q, 3) float mm in the chosen frame, ``triangles`` (S, 3) int.
+    point_data : dict
+        ``node_kind`` (Q,) int8 (0 substrate, 3 = :data:`FILLED` for nodes made by hole filling),
+        ``rest_node`` (Q,) int64 (rest-shape node, -1 for made nodes), ``displacement`` (Q, 3) float
+        mm (rest minus trivial position; filled nodes: the fill of the displacements); with a target
+        also ``deviation`` (Q,) float mm and, when the mean ribbon length L̄ is known,
+        ``deviation_normalized`` (Q,) float (δ/L̄).
+    cell_data : dict
+        ``filled`` (S,) int8: 1 for the triangles that fill a snag hole.
+    deviation : solver.deviation.Deviation or None
+        The deviation used (computed here when only ``target`` was given).
+
+    Raises
+    ------
+    ValueError
+        Inconsistent shape arrays, a deviation of another surface, a bad ``frame``.
+    """
+    from solver.smooth import filled_surface, smoothed_surface
+
+    if frame not in ("shape", "target"):
+        raise ValueError(f"frame must be 'shape' or 'target', got {frame!r}")
+    nodes, _, node_kind, _, trivial = _shape_arrays(shape)
+    if trivial is None:
+        raise ValueError("cannot export the smoothed surface: the shape has no trivial_nodes (no displacement)")
+    surf = filled_surface(shape) if filled else smoothed_surface(shape)
+    # filled_surface numbers the substrate part (the nodes of the unfilled triangles) first
+    base_n = int(np.unique(surf.triangles[~surf.filled]).size)
+    Q = len(surf.nodes)
+    made = np.arange(Q) >= base_n
+    if filled and made.any():
+        # exact: the same fill applied to the trivial positions
+        disp = surf.nodes - filled_surface(_trivial_stand_in(shape)).nodes
+    else:
+        disp = surf.nodes - trivial[surf.node_index]
+    kind = np.where(made, FILLED, node_kind[np.maximum(surf.node_index, 0)]).astype(np.int8)
+    point_data = {"node_kind": kind, "rest_node": np.where(made, -1, surf.node_index).astype(np.int64),
+                  "displacement": disp}
+    if deviation is None and target is not None:
+        from solver.deviation import shape_deviation
+
+        deviation = shape_deviation(shape, target)
+    out_nodes = surf.nodes
+    if deviation is not None:
+        d = np.asarray(deviation.distance, dtype=np.float64)
+        if d.shape != (base_n,):
+            raise ValueError(f"the deviation has {d.size} nodes, the smoothed surface of this shape has {base_n}: "
+                             "it was computed for another shape")
+        R, t = np.asarray(deviation.rotation), np.asarray(deviation.translation)
+        if made.any():
+            if target is None:
+                raise ValueError("the filled surface has nodes the deviation does not cover: pass target as well")
+            d = np.concatenate([d, target.distance(surf.nodes[made] @ R.T + t)])
+        point_data["deviation"] = d
+        if deviation.mean_ribbon_length is not None:
+            point_data["deviation_normalized"] = d / float(deviation.mean_ribbon_length)
+        if frame == "target":
+            out_nodes = surf.nodes @ R.T + t
+            point_data["displacement"] = disp @ R.T  # vectors turn with the nodes
+    elif frame == "target":
+        raise ValueError("frame='target' needs a target or a deviation to register onto")
+    from dataclasses import replace
+
+    surf = replace(surf, nodes=out_nodes)
+    return surf, point_data, {"filled": surf.filled.astype(np.int8)}, deviation
+
+
+def write_smoothed(shape, path, *, filled: bool = False, target=None, deviation=None, frame: str = "shape",
+                   fields=None) -> Path:
+    """Write the smoothed surface of a rest shape (or its hole-filled display surface).
+
+    Parameters
+    ----------
+    shape : RestShape
+    path : str or PathLike
+        The suffix picks the format (``.npz``, ``.ply``, ``.obj``, ``.stl``, ``.glb``, ``.vtu``). VTU and
+        NPZ keep every field; PLY keeps scalar fields (vectors split into ``name_0``..); GLB and PLY are
+        coloured by ``node_kind``.
+    filled, target, deviation, frame
+        See :func:`smoothed_export`.
+    fields : dict of str -> (Q,) or (Q, k) numeric, optional
+        Extra per-node fields, in the written surface's node order.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ValueError
+        Bad suffix, inconsistent arrays or fields; nothing is written then.
+    """
+    path = Path(path)
+    _suffix(path)
+    surf, point_data, cell_data, _ = smoothed_export(shape, filled=filled, target=target, deviation=deviation,
+                                                     frame=frame)
+    extra = _check_fields(fields, len(surf.nodes), "per-node")
+    clash = set(extra) & set(point_data)
+    if clash:
+        raise ValueError(f"extra field name(s) {sorted(clash)} clash with the built-in fields")
+    return write_mesh(surf.nodes, surf.triangles, path, point_data={**point_data, **extra}, cell_data=cell_data)

@@ -241,6 +241,49 @@ def _cell_layout(weave, a: float):
     return ll, (width, height)
 
 
+def face_ribbon_labels(weave, labels) -> list[tuple[int, str, int, str]]:
+    """Where to write ribbon labels around the faces of a non-sheet weave.
+
+    A ribbon runs along a face's columns where two cells (f, r, c) and (f, r, c + 1) share it, and
+    along its rows where (f, r, c) and (f, r + 1, c) do. On paper (rows to the right, columns up) the
+    first are vertical lines, labelled below the face at row r; the second horizontal ones, labelled
+    left of the face at column c. A ribbon crossing a fold is labelled on every face it crosses, which
+    tells which rows of two faces join.
+
+    Parameters
+    ----------
+    weave : solver.Weave
+    labels : (R,) str
+        Ribbon labels in :func:`solver.ribbons.ribbons` order.
+
+    Returns
+    -------
+    list of (face, "col" or "row", row or col index, label)
+        "col": vertical ribbon of row ``index``; "row": horizontal ribbon of column ``index``. Sorted,
+        one entry per (face, direction, index).
+    """
+    from solver.ribbons import ribbons
+
+    rb = ribbons(weave)
+    addr = weave.address
+    lo = addr.min(axis=0)
+    dims = addr.max(axis=0) - lo + 2  # one spare row and column so +1 never wraps
+    cell_at = np.full(tuple(dims), -1, dtype=np.int64)
+    f, r, c = (addr - lo).T
+    cell_at[f, r, c] = np.arange(weave.n_cells)
+    out = set()
+    for direction, nb in (("col", cell_at[f, r, c + 1]), ("row", cell_at[f, r + 1, c])):
+        p = np.flatnonzero(nb >= 0)
+        q = nb[p]
+        mine, theirs = rb.cell_ribbon[p], rb.cell_ribbon[q]
+        # the ribbon both cells carry is the one running between them
+        shared = np.where((mine[:, :1] == theirs).any(axis=1), mine[:, 0], mine[:, 1])
+        pos = (r if direction == "col" else c)[p]
+        for ff, ii, rr in zip(f[p].tolist(), pos.tolist(), shared.tolist()):
+            out.add((ff + int(lo[0]), direction, ii + int(lo[1 if direction == "col" else 2]), str(labels[rr])))
+    return sorted(out)
+
+
 def _boundary_segments(weave, theta, ll, a):
     """(B, 2, 2) mm: outline segments of the snag blocks, from neighbours in (face, row, col)."""
     addr = weave.address
@@ -356,15 +399,21 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
 
     # page 1 at 1:1; grow the page past A4 when the weave does not fit
     info_h = 95.0
-    size = (max(A4[0], pw + 2 * _MARGIN + 12), max(A4[1], ph + info_h + 2 * _MARGIN + 25))
+    head = 30.0 if weave.grid_shape is not None else 40.0  # 3D: a longer caption and face titles
+    size = (max(A4[0], pw + 2 * _MARGIN + 12), max(A4[1], ph + info_h + 2 * _MARGIN + head - 5))
     fig = _page(size)
     W, H = size
     fig.text(_MARGIN / W, 1 - 10 / H, f"Snag Studio fabrication sheet: {design.name}", fontsize=13,
              weight="bold", va="top")
-    fig.text(_MARGIN / W, 1 - 17 / H, "Print at 100 % (no fit-to-page): the grid is drawn 1:1 in mm.\n"
-             "x to the right, y up; dark cells are snags, red lines outline the numbered snag blocks.",
+    if weave.grid_shape is not None:
+        how = "x to the right, y up; dark cells are snags, red lines outline the numbered snag blocks."
+    else:
+        how = (f"The {weave.n_cells} cells of the {weave.name}, face by face ([face k] of pattern.txt): rows to the "
+               "right, columns up.\nEdges of faces that carry the same ribbon label are joined at a fold. Dark "
+               "cells are snags, red lines outline the numbered snag blocks.")
+    fig.text(_MARGIN / W, 1 - 17 / H, "Print at 100 % (no fit-to-page): the grid is drawn 1:1 in mm.\n" + how,
              fontsize=8, va="top")
-    px, py = _MARGIN + 10, H - 30 - ph
+    px, py = _MARGIN + 10, H - head - ph
     ax = _mm_axes(fig, size, px, py, pw, ph, gid="pattern")
     from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Rectangle
@@ -397,6 +446,23 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
         for i in range(M):
             ax.text((i + 0.5) * a, -1.5, f"Y{i + 1}", fontsize=6, ha="center", va="top", clip_on=False,
                     rotation=90)
+    else:
+        addr = weave.address
+        faces = np.unique(addr[:, 0])
+        x0 = np.full(int(faces.max()) + 1, np.inf)
+        np.minimum.at(x0, addr[:, 0], ll[:, 0] - addr[:, 1] * a)  # paper x of each face's row 0
+        for fc in faces:
+            on = addr[:, 0] == fc
+            top = float((ll[on, 1].max()) + a)
+            ax.text(x0[fc] + 0.5 * (ll[on, 0].max() + a - x0[fc]), top + 2.0, f"face {fc}", fontsize=7,
+                    weight="bold", ha="center", va="bottom", clip_on=False, gid=f"face-{fc}")
+        col0 = addr[:, 2].min()
+        for fc, direction, idx, lab in face_ribbon_labels(weave, cuts.label):
+            if direction == "col":
+                ax.text(x0[fc] + (idx + 0.5) * a, (col0 * a) - 1.5, lab, fontsize=5, ha="center", va="top",
+                        rotation=90, clip_on=False)
+            else:
+                ax.text(x0[fc] - 1.0, (idx + 0.5) * a, lab, fontsize=5, ha="right", va="center", clip_on=False)
     # scale bar, in the same mm axes
     sb = _mm_axes(fig, size, px, py - 16, SCALE_BAR_MM, 6, gid="scale-bar-axes")
     bar = Rectangle((0, 3), SCALE_BAR_MM, 1.2, color="black")

@@ -7,6 +7,11 @@ Rigid registration (rotation + translation; no scaling, no reflection) of simula
    the target's, in each of the 4 proper sign flips of the axes (upside-down included). When the two
    largest spreads of either side are nearly equal (a square sheet, a sphere cap) the in-plane axes
    are arbitrary, so each flip is also tried turned by 45°, 90° and 135° about the normal axis.
+   Likewise when the two smallest spreads are nearly equal (a column or any tube-like closed weave:
+   its cross-section axes are arbitrary) the flips are turned about the first (long) axis. When
+   all three spreads are (a cube-like closed column) even the order of the axes is arbitrary: the
+   candidates are then the 24 rotations of the cube (signed axis permutations), each also turned by
+   45° about the third axis, and more candidates survive each stage.
 2. **Coarse ICP** of every candidate at once on a fixed subsample of nodes, point-to-plane against
    the nearest target vertex and its normal (cheap; one k-d query per iteration for all candidates).
    The candidate with the smallest mean squared nearest-vertex distance wins; ties go to the first.
@@ -94,7 +99,30 @@ class Registration:
         return apply_transform(points, self.rotation, self.translation)
 
 
-def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _cube_rotations() -> np.ndarray:
+    """(24, 3, 3) float: the proper signed permutation matrices, identity first (fixed order)."""
+    import itertools
+
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[np.arange(3), perm] = signs
+            if np.linalg.det(m) > 0:
+                mats.append(m)
+    return np.array(mats)
+
+
+_CUBE = _cube_rotations()
+
+
+def _degenerate(var_x: np.ndarray, var_t: np.ndarray, i: int) -> bool:
+    """True when principal spreads i and i + 1 of the nodes or of the target are within 20 %."""
+    return bool(var_x[i + 1] > _DEGENERATE_RATIO * var_x[i] or var_t[i + 1] > _DEGENERATE_RATIO * var_t[i])
+
+
+def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = None,
+                  axial: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Candidate poses from centroids and principal axes.
 
     Parameters
@@ -104,19 +132,33 @@ def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = No
     in_plane : bool, optional
         Also try turns of 45°, 90°, 135° about the third axis; default: only when the two largest spreads
         of the nodes or of the target are within 20 % of each other.
+    axial : bool, optional
+        Also try turns of 45°, 90°, 135° about the first axis; default: only when the two smallest
+        spreads of the nodes or of the target are within 20 % of each other (a column's square or
+        round cross-section, whose two axes are then arbitrary).
 
     Returns
     -------
     rotations : (C, 3, 3) float
+        C = 4 flips x 4 turns (in_plane or axial) or 4 flips alone; with both, 24 cube rotations x 2.
     translations : (C, 3) float
     """
     mu_x, A_x, var_x = principal_frame(points)
     A_t, var_t = target.axes, target.variances
     if in_plane is None:
-        in_plane = bool(var_x[1] > _DEGENERATE_RATIO * var_x[0] or var_t[1] > _DEGENERATE_RATIO * var_t[0])
-    angles = np.array([0.0, 0.25, 0.5, 0.75]) * math.pi if in_plane else np.zeros(1)
-    turns = rotation_matrix(np.outer(angles, [0.0, 0.0, 1.0]))  # about the third principal axis
-    R = np.einsum("ij,ajk,fk,lk->afil", A_t, turns, _FLIPS, A_x).reshape(-1, 3, 3)
+        in_plane = _degenerate(var_x, var_t, 0)
+    if axial is None:
+        axial = _degenerate(var_x, var_t, 1)
+    quarter = np.array([0.0, 0.25, 0.5, 0.75]) * math.pi
+    if in_plane and axial:
+        # no principal axis means anything: every signed permutation, halfway turns about one of them
+        eighth = rotation_matrix(np.outer([0.0, 0.25 * math.pi], [0.0, 0.0, 1.0]))
+        G = np.einsum("aij,bjk->abik", _CUBE, eighth).reshape(-1, 3, 3)
+    else:
+        axis = [0.0, 0.0, 1.0] if in_plane else [1.0, 0.0, 0.0]
+        turns = rotation_matrix(np.outer(quarter if (in_plane or axial) else np.zeros(1), axis))
+        G = np.einsum("ajk,fk->afjk", turns, _FLIPS).reshape(-1, 3, 3)  # turn after flip, identity first
+    R = np.einsum("ij,ajk,lk->ail", A_t, G, A_x)
     t = target.centroid - R @ mu_x
     return R, t
 
@@ -172,6 +214,7 @@ def _compose(R, t, w, tau, centre):
 
 
 def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
+             axial: bool | None = None,
              coarse_points: int = 32, coarse_iterations: int = 6, max_iterations: int = 20,
              tol: float = 1e-7, rtol: float = 1e-5) -> Registration:
     """Rigidly register simulated nodes to a target surface.
@@ -186,7 +229,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         only this pose is refined; otherwise it joins the candidates.
     global_search : bool
         Try the principal-axes candidates.
-    in_plane : bool, optional
+    in_plane, axial : bool, optional
         See :func:`initial_poses`.
     coarse_points : int
         Nodes used by the coarse stage.
@@ -217,7 +260,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
             raise ValueError("initial rotation is not a proper rotation matrix (orthonormal, det +1)")
         Rs.append(R0[None]), ts.append(t0[None])
     if global_search:
-        R, t = initial_poses(x, target, in_plane=in_plane)
+        R, t = initial_poses(x, target, in_plane=in_plane, axial=axial)
         Rs.append(R), ts.append(t)
     if not Rs:
         raise ValueError("nothing to start from: give an initial pose or allow global_search")
@@ -227,6 +270,8 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     if n_cand > 1:
         # coarse stage: all candidates at once, point-to-plane on nearest (thinned) vertices; after half
         # the iterations only the best few candidates go on
+        # many candidates (a near-isotropic shape) keep more of them: their coarse scores are close
+        survivors = max(_SURVIVORS, n_cand // 6)
         xs = x[_subsample(len(x), coarse_points)]
         m = len(xs)
         keep = np.arange(n_cand)
@@ -234,9 +279,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
             B = len(keep)
             y = np.einsum("bij,mj->bmi", R, xs) + t[:, None, :]
             dv, c, nrm = target.nearest_coarse_vertex(y.reshape(-1, 3))
-            if i == coarse_iterations // 2 and B > _SURVIVORS:
+            if i == coarse_iterations // 2 and B > survivors:
                 score = (dv.reshape(B, m) ** 2).mean(axis=1)
-                top = np.sort(np.argsort(score, kind="stable")[:_SURVIVORS])
+                top = np.sort(np.argsort(score, kind="stable")[:survivors])
                 keep, R, t, y = keep[top], R[top], t[top], y[top]
                 c, nrm = c.reshape(B, m, 3)[top], nrm.reshape(B, m, 3)[top]
                 B = len(keep)
@@ -262,7 +307,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         _, c, nrm = target.nearest_vertex(y.reshape(-1, 3))
         e = y - c.reshape(B, n, 3)
         score = (np.einsum("bmi,bmi->bm", e, nrm.reshape(B, n, 3)) ** 2 + _BETA * (e * e).sum(axis=2)).mean(axis=1)
-        top = np.argsort(score, kind="stable")[:_EXACT_SURVIVORS]
+        top = np.argsort(score, kind="stable")[:max(_EXACT_SURVIVORS, n_cand // 12)]
         top = np.sort(top[score[top] <= 2.0 * score[top[0]] + 1e-8 * size * size])
         keep, R, t = keep[top], R[top], t[top]
         B = len(keep)
