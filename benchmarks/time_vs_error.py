@@ -48,7 +48,7 @@ def scenes(full: bool) -> dict[str, tuple]:
 
     w = cone(5)
     theta = np.zeros(w.n_cells, bool)
-    theta[[12, 12 + 25 + 6, 12 + 50 + 18]] = True  # three sparse snags, one per sector
+    theta[[12, 25 + 6, 50 + 18]] = True  # three sparse snags, one per 5 x 5 sector
     out["cone n=5, three snags"] = (theta, w)
     if full:
         out["41x41 several blocks"] = (several_blocks(41), None)
