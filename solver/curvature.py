@@ -58,6 +58,9 @@ MEASURES = ("circle", "parabola", "local", "local-all")
 # --------------------------------------------------------------------------- input and pose
 def _as_grid(grid) -> np.ndarray:
     """Accept a RestShape-like object (``.grid``) or an array; return (M+1, N+1, 3) float."""
+    weave = getattr(grid, "weave", None)
+    if weave is not None and getattr(weave, "grid_shape", None) is None:
+        raise ValueError(f"curvature κ_x, κ_y is defined on flat sheets; this shape's weave is a {weave.name!r}")
     if hasattr(grid, "grid"):
         grid = grid.grid
     if grid is None:

@@ -204,3 +204,14 @@ def test_bad_input_is_refused():
     before = g.copy()
     sheet_curvature(g, "circle")
     assert np.array_equal(g, before)
+
+
+def test_curvature_of_a_3d_weave_is_a_clear_error():
+    import solver
+    from solver.curvature import sheet_curvature
+    from solver.weaves3d import cone
+
+    w = cone(3)
+    shape = solver.solve(np.zeros(w.n_cells), weave=w, preset="preview")
+    with pytest.raises(ValueError, match="flat sheets"):
+        sheet_curvature(shape, "circle")
