@@ -156,15 +156,12 @@ def trivial_shape(weave: Weave, theta, pitch: float) -> TrivialShape:
     V = len(weave.points)
     uses = np.zeros(V, dtype=bool)
     uses[cells[~theta].ravel()] = True
-    # boundary edge slots of marked cells: neighbour unmarked or none
-    nbr = np.full((P, 4), -1, dtype=np.int64)
-    nbr[pa, ka] = pb
-    nbr[pb, kb] = pa
-    # redo for all (not only inner) pairs to know the neighbour of every edge
+    # the neighbour across every cell edge (-1 on the weave border)
     nbr_all = np.full((P, 4), -1, dtype=np.int64)
     qa, qb = cs[pair], cs[pair + 1]
     nbr_all[qa, ks[pair]] = qb
     nbr_all[qb, ks[pair + 1]] = qa
+    # walls: edges of marked cells whose neighbour is unmarked or missing
     wall_p, wall_k = np.nonzero(theta[:, None] & ((nbr_all < 0) | ~theta[np.maximum(nbr_all, 0)]))
     uses[cells[wall_p, wall_k]] = True
     uses[cells[wall_p, (wall_k + 1) % 4]] = True

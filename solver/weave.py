@@ -114,7 +114,7 @@ class Weave:
         if bad.any():
             p = int(np.flatnonzero(bad)[0])
             where = f"cell {tuple(int(v) for v in np.unravel_index(p, arr.shape))}" if arr.ndim > 1 else f"cell {p}"
-            raise ValueError(f"snag pattern must be 0/1; {where} holds {flat[p]!r}")
+            raise ValueError(f"snag pattern must be 0/1; {where} holds {flat[p].item()!r}")
         return flat.astype(bool)
 
     def theta_to_pattern(self, theta) -> np.ndarray:
