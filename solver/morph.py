@@ -82,6 +82,20 @@ class SolverOptions:
     snap_iter: int = 400
     max_snaps: int = 20
 
+    def __post_init__(self) -> None:
+        for name in ("tol", "tol_increment", "initial_step", "max_step", "min_step", "jump_ratio", "jump_abs",
+                     "grow", "snap_step"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
+                raise ValueError(f"solver option {name} must be a positive number, got {v!r}")
+        for name in ("initial_step", "max_step", "min_step", "snap_step"):
+            if getattr(self, name) > 1.0:
+                raise ValueError(f"solver option {name} is a load increment and must be <= 1, got {getattr(self, name)!r}")
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < (0 if name == "max_snaps" else 1):
+                raise ValueError(f"solver option {name} must be a whole number >= 1, got {v!r}")
+
 
 PRESETS: dict[str, SolverOptions] = {
     "final": SolverOptions(),

@@ -227,3 +227,10 @@ def test_solver_failure_raises_with_diagnostics_not_nan():
         solver.solve(centre_block(7, 3, 3), max_iter=1, final_iter=1, min_step=0.05, max_snaps=0)
     d = info.value.diagnostics
     assert d["rejected"] > 0 and "reason" in d and len(d["residual_history"]) > 0
+
+
+@pytest.mark.parametrize("option", [dict(tol=0.0), dict(tol=-1e-8), dict(initial_step=2.0), dict(max_iter=0),
+                                    dict(min_step=float("nan"))])
+def test_bad_solver_options_are_refused(option):
+    with pytest.raises(ValueError, match="solver option"):
+        solver.solve(np.zeros((3, 3)), **option)
