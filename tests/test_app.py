@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -411,3 +412,286 @@ def test_server_exports(app):
     assert len(stl) == 84 + 50 * len(app.shape.triangles)  # binary STL size
     with pytest.raises(ValueError, match="format"):
         app.export_rest_shape("dwg")
+
+
+# ------------------------------------------------------------------ target overlay (no viser)
+from snagstudio.app import overlay as ov  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.0, 3.0, allow_nan=False), min_size=1, max_size=50), st.floats(0.01, 2.5))
+def test_colormap_matches_reference(values, vmax):
+    np.testing.assert_array_equal(ov.colormap_rgba(values, vmax), ov.colormap_rgba_reference(values, vmax))
+
+
+def test_colormap_ends_and_srgb():
+    c = ov.colormap_rgba([0.0, 5.0, 10.0, 20.0], 10.0)
+    assert c.shape == (4, 4) and c.dtype == np.uint8
+    assert np.array_equal(c[2], c[3])  # clipped above vmax
+    assert not np.array_equal(c[0], c[2])
+    lin = ov.srgb_to_linear(np.array([[0, 255, 188, 77]], np.uint8))
+    assert lin[0, 0] == 0 and lin[0, 1] == 255 and abs(int(lin[0, 2]) - 128) <= 1 and lin[0, 3] == 77
+    with pytest.raises(ValueError, match="maximum"):
+        ov.colormap_rgba([1.0], 0.0)
+
+
+def test_registered_pose_puts_the_target_under_the_shape():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    R = Rotation.random(random_state=4).as_matrix()
+    t = rng.normal(size=3) * 40
+    x = rng.normal(size=(20, 3)) * 30  # rest-shape frame, mm
+    y = x @ R.T + t  # registered target frame
+    s, off = 0.0123, np.array([0.15, -0.2, 0.05])
+    wxyz, pos = ov.registered_pose(R, t, s, off)
+    # three.js: world = position + rotate(scale * local)
+    np.testing.assert_allclose(pos + ov.quaternion_apply(wxyz, s * y), s * x + off, atol=1e-12)
+
+
+def test_target_upload_checks_name_the_file():
+    with pytest.raises(ValueError, match="scan.dwg"):
+        ov.check_target_upload("scan.dwg", b"x")
+    with pytest.raises(ValueError, match="empty.stl.*empty"):
+        ov.check_target_upload("empty.stl", b"")
+    with pytest.raises(ValueError, match="big.ply.*limit"):
+        ov.check_target_upload("big.ply", b"x" * 11, limit=10)
+    assert ov.check_target_upload("Calf.STL", b"x") == ".stl"
+    name = ov.safe_file_name("../../etc/pass wd.obj", b"abc")
+    assert "/" not in name and name.endswith(".obj") and name.startswith("pass_wd-")
+
+
+def test_shipped_targets_and_default():
+    t = ov.shipped_targets()
+    if not t:
+        pytest.skip("assets/targets not present")
+    assert t[ov.DEFAULT_TARGET].kind == "patch"
+    assert {x.kind for x in t.values()} >= {"patch", "scan", "analytic"}
+    d = default_design()
+    assert d.target == ov.target_ref(t[ov.DEFAULT_TARGET].path)
+    assert default_design(target=False).target is None
+
+
+def test_pick_mesh_point():
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    np.testing.assert_allclose(ov.pick_mesh_point(V, F, (0.3, 0.6, 2.0), (0, 0, -1)), [0.3, 0.6, 0.0], atol=1e-12)
+    assert ov.pick_mesh_point(V, F, (3.0, 3.0, 2.0), (0, 0, -1)) is None
+
+
+@pytest.fixture(scope="module")
+def small_target():
+    from solver.targets import sphere_cap
+
+    return sphere_cap(60.0, size=31.5, resolution=9)  # a 3 x 3 sheet's size
+
+
+def test_overlay_matches_the_core_fitness(small_target):
+    import solver
+    from solver.fitness import SnagFitness
+    from solver.ribbons import mean_ribbon_length
+    from solver.smooth import smoothed_surface
+
+    p = np.zeros((3, 3), bool)
+    p[1, 1] = True
+    shape = solver.solve(p, preset="final")
+    o = ov.compute_overlay(shape, small_target, lam=0.3)
+    sub = smoothed_surface(shape)
+    assert o.nodes.shape == sub.nodes.shape and len(o.distance) == len(sub.nodes)
+    L = mean_ribbon_length(shape.weave, shape.theta, shape.material)
+    np.testing.assert_allclose(o.normalized, o.distance / L)
+    assert o.hausdorff == pytest.approx(o.distance.max()) and o.rms == pytest.approx(np.sqrt(np.mean(o.distance ** 2)))
+    # the app's number is the GA's number (paper eq. 3) for the same pattern
+    ev = SnagFitness(small_target, None, shape.weave, lam=0.3).evaluate(shape.theta)
+    assert o.fitness == pytest.approx(ev.value, rel=1e-9)
+    assert o.n_snags == 1
+    md = ov.overlay_markdown(o, "cap")
+    assert "RMS" in md and f"{o.fitness:.4g}" in md
+
+
+# ------------------------------------------------------------------ target tab, GA tab (in-process server)
+def _wait_all(app, timeout=30):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if app.worker.wait_idle(timeout) and app.overlay_worker.wait_idle(timeout) and app.worker.idle():
+            return True
+    return False
+
+
+def test_server_opens_with_the_calf_target_and_shows_the_overlay(app):
+    if not ov.shipped_targets():
+        pytest.skip("assets/targets not present")
+    assert _wait_all(app)
+    assert app.target_dd.value == ov.DEFAULT_TARGET and app.target.name == ov.DEFAULT_TARGET
+    o = app.overlay
+    assert o is not None and app._overlay_for[0] is app.shape
+    kinds = np.asarray(app.shape.triangle_kind)
+    n_sub = len(np.unique(np.asarray(app.shape.triangles)[kinds == 0]))
+    assert len(o.nodes) == len(o.normalized) == n_sub
+    assert app._overlay_handle is not None and app.legend_html.visible
+    assert "RMS" in app.target_md.content and "fitness" in app.target_md.content
+    assert not app._surface["substrate"].visible  # the colormap is drawn in its place
+    through = app._target_handle["through the shape"]
+    assert through.visible and not app._target_handle["beside the shape"].visible
+    app.target_view.value = "beside the shape"
+    app.overlay_worker.request()
+    assert _wait_all(app)
+    assert app._target_handle["beside the shape"].visible and not through.visible
+    np.testing.assert_allclose(np.asarray(app._target_handle["beside the shape"].position) - through.position,
+                               ov.BESIDE_OFFSET, atol=1e-9)
+
+
+def test_server_does_no_deviation_work_without_a_target(app, monkeypatch):
+    calls = []
+    real = ov.compute_overlay
+    monkeypatch.setattr(ov, "compute_overlay", lambda *a, **k: calls.append(1) or real(*a, **k))
+    app.select_target("(none)")
+    assert _wait_all(app)
+    assert app.target is None and app.overlay is None and not app.legend_html.visible
+    assert app._surface["substrate"].visible
+    calls.clear()
+    app.click_cell(0, 0)
+    assert _wait_all(app)
+    time.sleep(0.1)
+    assert _wait_all(app)
+    assert calls == [] and app.overlay is None
+
+
+def _ply_bytes(target) -> bytes:
+    import trimesh
+
+    return trimesh.Trimesh(target.vertices, target.faces, process=False).export(file_type="ply")
+
+
+def test_server_target_upload(app, small_target, monkeypatch):
+    import snagstudio.app.server as srv
+
+    assert _wait_all(app)
+    before = app.state.design
+    for name, data, msg in (("junk.stl", b"solid nothing here\nendsolid\n", "junk.stl"),
+                            ("notes.txt", b"hello", "notes.txt"),
+                            ("broken.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n", "broken.ply")):
+        with pytest.raises(ValueError, match=msg):
+            app.load_target_bytes(name, data)
+    monkeypatch.setattr(srv, "TARGET_UPLOAD_LIMIT", 100)
+    with pytest.raises(ValueError, match="limit"):
+        app.load_target_bytes("cap.ply", _ply_bytes(small_target))
+    monkeypatch.undo()
+    assert app.state.design is before
+    assert not list((app.work_dir / "targets").glob("*"))  # nothing kept of the rejected files
+    ref = app.load_target_bytes("cap.ply", _ply_bytes(small_target))
+    assert app.state.design.target == ref and Path(ref["path"]).is_file()
+    assert _wait_all(app)
+    assert app.target_dd.value == "(uploaded or cut)"
+    assert app.target is not None and app.target.n_faces == small_target.n_faces
+    assert app.overlay is not None and app._overlay_for[1] == ov.ref_key(ref)
+    assert app.state.undo()  # the target change is one undo step
+    assert app.state.design.target == before.target
+
+
+def test_server_cut_patch_by_clicking_the_scan(app):
+    if "openlimb_skin" not in ov.shipped_targets():
+        pytest.skip("assets/targets not present")
+    app.select_target("openlimb_skin")
+    assert _wait_all(app)
+    assert app.cut_mode and app._scan_handle is not None
+    assert not any(h.visible for h in app._surface.values())
+    s, pos = app._scan_xf
+    v = app.target.vertices[np.argmax(app.target.vertices[:, 2])]  # the top rim: a ray from above hits it
+    hit_scene = s * v + pos
+    p = app.scan_point_from_ray(hit_scene + [0, 0, 0.5], (0, 0, -1))
+    assert p is not None and np.linalg.norm(p - v) < 5.0
+    ref = app.cut_patch_at(app.target.closest(app.target.centroid[None])[1][0])
+    assert not app.cut_mode and app.state.design.target == ref and Path(ref["path"]).is_file()
+    assert _wait_all(app)
+    assert app.target.area == pytest.approx(app.patch_size() ** 2, rel=0.3)
+    assert app.overlay is not None
+
+
+def test_ga_params_defaults_and_errors():
+    from snagstudio.app.ga import GAParams
+    from solver.inverse import GAOptions
+
+    p = GAParams.paper()
+    o = p.ga_options()
+    assert o == GAOptions().replace(seed=o.seed)  # the paper's settings, unchanged
+    with pytest.raises(ValueError, match="elite_count"):
+        GAParams(population=4, elites=4).check()
+    with pytest.raises(ValueError, match="λ"):
+        GAParams(lam=-1.0).check()
+    assert GAParams(population=10, elites=1).ga_options().n_seeded == 5
+
+
+def _small_ga_app(app, small_target, tmp_path):
+    from snagstudio.targets import save_mesh
+
+    path = tmp_path / "cap.ply"
+    save_mesh(path, small_target.vertices, small_target.faces)
+    app.state.set_size(3, 3)
+    app.state.set_target(ov.target_ref(path))
+    for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=2).items():
+        app.ga_inputs[k].value = v
+    assert _wait_all(app)
+
+
+def test_server_ga_run_and_apply(app, small_target, tmp_path):
+    _small_ga_app(app, small_target, tmp_path)
+    with pytest.raises(ValueError, match="elite"):
+        app.start_ga(app.ga_params().__class__(population=4, elites=5, workers=1))
+    out = app.start_ga()
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.reason.startswith("maximum number of generations")
+    assert st.generation == 1 and st.progress == 100.0 and app.ga_progress.value == 100.0
+    assert (out / "checkpoint.npz").is_file() and (out / "best.txt").is_file()
+    x, best, mean = app.ga_plot.data
+    assert list(x) == [0, 1] and np.all(np.diff(best) <= 0) and np.all(mean >= best)
+    assert st.pattern.shape == (3, 3) and st.fitness == pytest.approx(min(app.ga.last_result.ga.state.cache.values()),
+                                                                      rel=1e-6)
+    assert app.ga_best_worker.wait_idle(30) and app.ga_best_shape is not None
+    assert app._ga_best_handle is not None
+    app.state.set_pattern(~st.pattern)
+    app.apply_ga_best()
+    assert np.array_equal(app.state.design.pattern, st.pattern)
+    app.state.set_size(4, 4)
+    with pytest.raises(ValueError, match="sheet size"):
+        app.apply_ga_best()
+
+
+def test_server_ga_stop_and_resume(app, small_target, tmp_path):
+    from snagstudio.app.ga import GARun
+
+    _small_ga_app(app, small_target, tmp_path)
+    app.ga_inputs["generations"].value = 3
+    first = app.ga.on_generation
+
+    def stop_after_first(status):
+        first(status)
+        app.stop_ga()
+
+    app.ga.on_generation = stop_after_first
+    with pytest.raises(ValueError, match="target"):
+        s = app.state.design.target
+        app.state.set_target(None)
+        try:
+            app.start_ga()
+        finally:
+            app.state.set_target(s)
+    out = app.start_ga()
+    with pytest.raises(ValueError, match="already"):
+        app.start_ga()
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.reason == "stopped" and st.generation == 0
+    assert not app.ga_resume_btn.disabled
+    # a new server (or a closed tab) finds the run and its history on disk
+    again = GARun(app.work_dir / "ga")
+    assert again.status().out == out and again.status().generation == 0
+    app.ga.on_generation = first
+    app.state.set_target(None)  # the run resumes against its own target, not the editor's
+    assert app.resume_ga() == out
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.reason.startswith("maximum number of generations")
+    assert st.generation == 3 and st.history["generation"] == [0, 1, 2, 3]
+    assert st.pattern is not None and st.pattern.shape == (3, 3)

@@ -13,7 +13,6 @@ so every tab shows the same design and edits are serialised under its lock.
 from __future__ import annotations
 
 import functools
-import importlib.util
 import inspect
 import logging
 import os
@@ -25,8 +24,10 @@ import numpy as np
 
 from snagstudio.patterns import format_pattern_text
 
+from . import overlay as ov
 from . import scene as sc
-from .solving import SolveResult, SolveWorker, solve_design
+from .ga import GAParams, GARun, default_workers
+from .solving import LatestWorker, SolveResult, SolveWorker, solve_design
 from .state import (
     MATERIAL_PRESETS,
     MAX_SHEET,
@@ -45,20 +46,21 @@ TOOLS = ("Toggle", "Paint snags", "Erase snags", "Rectangle", "Line")
 MATERIAL_FIELDS = (("E", "E (MPa)"), ("nu", "ν"), ("t", "thickness t (mm)"), ("w", "ribbon width w (mm)"),
                    ("d", "gap d (mm)"), ("C_B", "C_B"), ("C_A", "C_A"))
 DESIGN_UPLOAD_LIMIT = 1 << 20  # 1 MB: a 60 x 60 design is ~10 KB
-TARGET_UPLOAD_LIMIT = 50 << 20  # viser's websocket message limit
+TARGET_UPLOAD_LIMIT = ov.TARGET_UPLOAD_LIMIT
 EXPORT_FORMATS = ("stl", "obj", "ply", "vtu", "glb")
+TARGET_VIEWS = ("through the shape", "beside the shape", "hidden")
+NO_TARGET = "(none)"
+UPLOADED = "(uploaded or cut)"
+GA_FIELDS = (("population", "Population", 1), ("generations", "Generations", 1), ("elites", "Elites", 1),
+             ("crossover_fraction", "Crossover fraction", 0.05), ("mutation_rate", "Mutation rate", 0.05),
+             ("lam", "λ (per snag, mm²)", 0.05), ("seed", "Seed", 1), ("workers", "Workers (0 = all cores)", 1))
+GA_BEST_OFFSET = np.array([-1.3, 1.2, 0.0])  # the GA's best shape sits behind the board (target: behind the shape)
+TARGET_CACHE = 4  # loaded targets kept (switching back and forth is instant)
 
 
 def default_autosave_path() -> Path:
     base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
     return Path(base) / "snagstudio" / "autosave.json"
-
-
-def _has_module(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(name) is not None
-    except (ImportError, ValueError):
-        return False
 
 
 class SnagStudioApp:
@@ -77,12 +79,21 @@ class SnagStudioApp:
         Pause after an edit before the ``final`` solve.
     solve : callable or None
         Replace :func:`~snagstudio.app.solving.solve_design` (tests).
+    work_dir : path or None
+        Where uploaded targets, cut patches and GA runs are kept (default: the autosave file's folder,
+        or a fresh temporary folder without autosave).
     """
 
     def __init__(self, design: Design | None = None, host: str = "127.0.0.1", port: int = 8080,
                  autosave_path: str | Path | None = None, shadows: bool = True, idle_seconds: float = 0.6,
-                 solve=None) -> None:
+                 solve=None, work_dir: str | Path | None = None) -> None:
         self.state = DesignState(design)
+        if work_dir is None:
+            import tempfile
+
+            work_dir = Path(autosave_path).parent if autosave_path is not None else \
+                Path(tempfile.mkdtemp(prefix="snagstudio-"))
+        self.work_dir = Path(work_dir)
         self.host, self.port = host, int(port)
         self.shadows = bool(shadows)
         self.autosaver = Autosaver(self.state, autosave_path) if autosave_path is not None else None
@@ -101,6 +112,29 @@ class SnagStudioApp:
         self._surface: dict[str, object] = {}
         self._labels: list = []
         self._morph_stop = threading.Event()
+        # target comparison: loaded targets by reference, the overlay of the shape shown, the cut mode
+        self.target = None  # solver.deviation.Target of the design's target reference, once loaded
+        self.target_error: str | None = None
+        self._target_key = None  # ref_key of self.target (or of the reference that failed to load)
+        self._targets: dict = {}  # ref_key -> Target, newest last
+        self.overlay = None  # ov.Overlay of self.shape against self.target
+        self._overlay_for = (None, None)  # (shape, target key) the overlay belongs to
+        self._target_handle = None
+        self._overlay_handle = None
+        self._scan_handle = None
+        self._scan_xf = (1.0, np.zeros(3))
+        self.cut_mode = False
+        self._cut_after_load = False
+        self.overlay_worker = LatestWorker(self._overlay_job, name="snagstudio-overlay")
+        # inverse design: one GA run living in the server, its best shape solved on its own worker
+        self.ga = GARun(self.work_dir / "ga", on_generation=self._on_ga_generation, on_finish=self._on_ga_finish)
+        self.ga_best_worker = SolveWorker(self._on_ga_best_shape, solve=solve or solve_design, idle_seconds=0.0,
+                                          preview="final", final="final")
+        self._ga_best_key = None
+        self._ga_best_version = 0
+        self._ga_best_handle = None
+        self._ga_best_label = None
+        self.ga_best_shape = None
         self.state.listeners.append(self._on_design_change)
         if self.autosaver is not None:
             self.state.listeners.append(self.autosaver.mark)
@@ -113,21 +147,30 @@ class SnagStudioApp:
         self.port = self.server.get_port()
         self.server.scene.set_up_direction("+z")
         self.server.scene.configure_default_lights(cast_shadow=self.shadows)
-        self.server.initial_camera.position = (-0.5, -1.05, 1.3)
-        self.server.initial_camera.look_at = (-0.5, 0.0, 0.0)
+        # board left, shape right; the target ("beside") and the GA's best shape sit behind them
+        self.server.initial_camera.position = (-0.3, -1.2, 1.6)
+        self.server.initial_camera.look_at = (-0.3, 0.35, 0.0)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self._build_gui()
         self._rebuild_board()
         self.worker.start()
+        self.overlay_worker.start()
+        self.ga_best_worker.start()
         if self.autosaver is not None:
             self.autosaver.start()
         self.worker.submit(self.state.design, self.state.version)
+        self.overlay_worker.request()  # loads the design's target (if any) off the main thread
+        self._show_ga_status(self.ga.status())
         log.info("Snag Studio at http://%s:%d", self.host, self.port)
         return self
 
     def stop(self) -> None:
         self._morph_stop.set()
+        self.ga.stop()  # the run keeps its checkpoint and can be resumed next time
+        self.ga.wait(5.0)
         self.worker.stop()
+        self.overlay_worker.stop()
+        self.ga_best_worker.stop()
         if self.autosaver is not None:
             self.autosaver.stop()
         if self.server is not None:
@@ -202,15 +245,43 @@ class SnagStudioApp:
                 self.mat_inputs[name] = gui.add_number(label, float(getattr(d.material, name)), step=1e-4)
             gui.add_markdown("3D weaves (cone, saddle, column) appear here once the solver provides them.")
         with tabs.add_tab("Target"):
-            if _has_module("solver.deviation") and _has_module("snagstudio.targets"):
-                gui.add_markdown("Target comparison is available in the solver; this panel is not wired yet.")
-            else:
-                gui.add_markdown("Target overlay arrives with `solver/deviation.py` and `snagstudio/targets.py`.")
+            self.shipped = ov.shipped_targets()
+            self.target_dd = gui.add_dropdown("Target", options=(NO_TARGET, UPLOADED) + tuple(self.shipped),
+                                              initial_value=self._target_choice(self.state.design.target),
+                                              hint="shipped targets (assets/targets); scans are cut by clicking")
+            self.target_up = gui.add_upload_button("Upload target (STL/PLY/OBJ)", mime_type="*/*",
+                                                   hint=f"at most {TARGET_UPLOAD_LIMIT >> 20} MB, in mm")
+            self.target_view = gui.add_dropdown("Show target", options=TARGET_VIEWS, initial_value=TARGET_VIEWS[0])
+            self.colour_cb = gui.add_checkbox("Colour the substrate by δ/L̄", True)
+            self.vmax_in = gui.add_number("Colour scale max δ/L̄ (0 = auto)", 0.0, min=0.0, step=0.01)
+            self.cut_btn = gui.add_button("Cut a patch from the target…",
+                                          hint="shows the whole target; click a point to cut a sheet-sized patch")
+            self.cut_cancel_btn = gui.add_button("Cancel cutting", visible=False)
+            self.legend_html = gui.add_html(ov.legend_html(1.0), visible=False)
+            self.target_md = gui.add_markdown("no target")
         with tabs.add_tab("Inverse"):
-            if _has_module("solver.inverse"):
-                gui.add_markdown("The GA is available in the solver; this panel is not wired yet.")
-            else:
-                gui.add_markdown("GA runs arrive with `solver/inverse.py`.")
+            gui.add_markdown("Genetic algorithm of the paper (section 5) on the current sheet, material and target.")
+            p = GAParams.paper()
+            self.ga_inputs = {}
+            with gui.add_folder("GA settings (paper defaults)", expand_by_default=False):
+                for name, label, step in GA_FIELDS:
+                    value = getattr(p, name) if name != "workers" else 0
+                    self.ga_inputs[name] = gui.add_number(label, value, step=step, min=0)
+            self.ga_start_btn = gui.add_button("Start GA")
+            self.ga_stop_btn = gui.add_button("Stop", disabled=True)
+            self.ga_resume_btn = gui.add_button("Resume last run", disabled=True)
+            self.ga_apply_btn = gui.add_button("Apply best pattern to the editor", disabled=True)
+            self.ga_best_cb = gui.add_checkbox("Show the best shape (behind the board)", True)
+            self.ga_progress = gui.add_progress_bar(0.0, animated=False)
+            self.ga_md = gui.add_markdown("no run yet")
+            import viser.uplot as uplot
+
+            self.ga_plot = gui.add_uplot(
+                data=(np.zeros(1), np.ones(1), np.ones(1)),
+                series=(uplot.Series(label="generation"), uplot.Series(label="best", stroke="black", width=2),
+                        uplot.Series(label="mean", stroke="#3b75af", width=1)),
+                scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, log=10)},
+                title="fitness per generation", aspect=1.4, visible=False)
         with tabs.add_tab("File"):
             self.save_btn = gui.add_button("Download design (JSON)")
             self.load_up = gui.add_upload_button("Load design (JSON)", mime_type="application/json")
@@ -301,6 +372,72 @@ class SnagStudioApp:
             self.load_design_bytes(f.name, f.content)
             self.notify("Design loaded", f.name, client=ev.client, color="green")
 
+        # -- target tab
+        @self.target_dd.on_update
+        @g
+        def _(ev) -> None:
+            if self._syncing or self.target_dd.value == UPLOADED:
+                return
+            self.select_target(self.target_dd.value)
+
+        @self.target_up.on_upload
+        @g
+        def _(ev) -> None:
+            f = self.target_up.value
+            client = ev.client
+
+            def load() -> None:  # parsing a scan and building its search trees is heavy: not on a callback thread
+                try:
+                    self.load_target_bytes(f.name, f.content)
+                    self.notify("Target loaded", f.name, client=client, color="green")
+                except Exception as exc:
+                    self._report(exc, ev)
+
+            threading.Thread(target=load, name="snagstudio-target-upload", daemon=True).start()
+
+        for handle in (self.target_view, self.colour_cb, self.vmax_in):
+            handle.on_update(g(lambda _ev: self.overlay_worker.request()))
+
+        @self.cut_btn.on_click
+        @g
+        def _(_) -> None:
+            self.enter_cut_mode()
+
+        @self.cut_cancel_btn.on_click
+        @g
+        def _(_) -> None:
+            self.exit_cut_mode()
+
+        # -- inverse tab
+        @self.ga_start_btn.on_click
+        @g
+        def _(ev) -> None:
+            self.start_ga()
+            self.notify("GA started", f"run folder {self.ga.status().out}", client=ev.client, seconds=3.0)
+
+        @self.ga_stop_btn.on_click
+        @g
+        def _(_) -> None:
+            self.stop_ga()
+
+        @self.ga_resume_btn.on_click
+        @g
+        def _(ev) -> None:
+            self.resume_ga()
+            self.notify("GA resumed", f"from {self.ga.status().out}", client=ev.client, seconds=3.0)
+
+        @self.ga_apply_btn.on_click
+        @g
+        def _(_) -> None:
+            self.apply_ga_best()
+
+        @self.ga_best_cb.on_update
+        @g
+        def _(_) -> None:
+            if self._ga_best_handle is not None:
+                self._ga_best_handle.visible = bool(self.ga_best_cb.value)
+                self._ga_best_label.visible = bool(self.ga_best_cb.value)
+
     @staticmethod
     def _preset_name(material) -> str:
         for name, m in MATERIAL_PRESETS.items():
@@ -339,8 +476,21 @@ class SnagStudioApp:
                 handle.value = float(getattr(design.material, name))
             self.undo_btn.disabled = not self.state.can_undo()
             self.redo_btn.disabled = not self.state.can_redo()
+            choice = self._target_choice(design.target)
+            if self.target_dd.value != choice:
+                self.target_dd.value = choice
         finally:
             self._syncing = False
+
+    def _target_choice(self, ref: dict | None) -> str:
+        """Target dropdown entry of a target reference."""
+        if ref is None:
+            return NO_TARGET
+        key = ov.ref_key(ref)
+        for name, t in self.shipped.items():
+            if ov.ref_key(ov.target_ref(t.path)) == key:
+                return name
+        return UPLOADED
 
     # ------------------------------------------------------------------ edits from the scene
     def click_cell(self, i: int, j: int) -> bool:
@@ -443,10 +593,401 @@ class SnagStudioApp:
             paths = write_fabrication(_to_file_design(design), tmp, shape=shape)
             return Path(paths[0]).read_bytes()
 
+    # ------------------------------------------------------------------ target comparison
+    def select_target(self, name: str) -> bool:
+        """Make a shipped target (or none) the design's target; a scan opens the patch cutter once loaded."""
+        if name == NO_TARGET:
+            return self.state.set_target(None)
+        t = self.shipped.get(name) if hasattr(self, "shipped") else ov.shipped_targets().get(name)
+        if t is None:
+            raise ValueError(f"no shipped target called {name!r}")
+        self._cut_after_load = t.kind == "scan"
+        changed = self.state.set_target(ov.target_ref(t.path))
+        if not changed and self._cut_after_load:
+            self.overlay_worker.request()
+        return changed
+
+    def load_target_bytes(self, name: str, content: bytes) -> dict:
+        """Check, store and load an uploaded target, then make it the design's target.
+
+        Raises ValueError naming the file (too large, wrong type, unreadable, no triangles, absurd size);
+        then nothing changes and no file is kept.
+        """
+        ov.check_target_upload(name, content, TARGET_UPLOAD_LIMIT)
+        folder = self.work_dir / "targets"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / ov.safe_file_name(name, content)
+        existed = path.exists()
+        path.write_bytes(content)
+        ref = ov.target_ref(path)
+        try:
+            target = ov.load_target_ref(ref)
+        except Exception as exc:
+            if not existed:
+                path.unlink(missing_ok=True)
+            raise ValueError(f"{name}: {exc}") from exc
+        self._remember_target(ov.ref_key(ref), target)
+        self.state.set_target(ref)
+        return ref
+
+    def _remember_target(self, key, target) -> None:
+        self._targets.pop(key, None)
+        self._targets[key] = target
+        while len(self._targets) > TARGET_CACHE:
+            self._targets.pop(next(iter(self._targets)))
+
+    def _get_target(self, ref: dict):
+        key = ov.ref_key(ref)
+        t = self._targets.get(key)
+        if t is None:
+            t = ov.load_target_ref(ref)
+            self._remember_target(key, t)
+        return t
+
+    def _overlay_job(self) -> None:
+        """Overlay worker: load the design's target when it changed, then measure the shape shown.
+
+        Nothing is computed without a target; a result whose shape was replaced meanwhile is dropped
+        (the worker runs again for the new one).
+        """
+        ref = self.state.design.target
+        key = ov.ref_key(ref)
+        if key != self._target_key:
+            self._target_key, self.target, self.target_error = key, None, None
+            self.overlay, self._overlay_for = None, (None, None)
+            if ref is not None:
+                try:
+                    self.target = self._get_target(ref)
+                except Exception as exc:  # a missing or broken file: say so, keep the design
+                    self.target_error = str(exc)
+                    self.notify("Target not loaded", str(exc), color="red")
+            self._publish_target_mesh()
+            if self._cut_after_load and self.target is not None:
+                self._cut_after_load = False
+                self.enter_cut_mode()
+        shape, target = self.shape, self.target
+        if target is not None and shape is not None and not (self._overlay_for[0] is shape
+                                                              and self._overlay_for[1] == key):
+            try:
+                overlay = ov.compute_overlay(shape, target, lam=self._lam())
+                error = None
+            except ValueError as exc:  # e.g. every cell snagged: no substrate left to compare
+                overlay, error = None, str(exc)
+            if self.shape is not shape or ov.ref_key(self.state.design.target) != key:
+                return  # superseded while measuring; the worker runs again for the newer state
+            self.overlay, self._overlay_for = overlay, (shape, key)
+            self._overlay_error = error
+            self.timings["deviation_s"] = overlay.seconds if overlay is not None else float("nan")
+        self._publish_overlay()
+
+    def _lam(self) -> float:
+        from solver.fitness import DEFAULT_LAMBDA
+
+        h = getattr(self, "ga_inputs", {}).get("lam")
+        try:
+            v = float(h.value) if h is not None else DEFAULT_LAMBDA
+        except (TypeError, ValueError):
+            v = DEFAULT_LAMBDA
+        return v if np.isfinite(v) and v >= 0 else DEFAULT_LAMBDA
+
+    def _publish_target_mesh(self) -> None:
+        """Re-add the target mesh (only when the target changed); its pose follows each registration."""
+        if self.server is None:
+            return
+        with self._scene_lock, self.server.atomic():
+            if self._target_handle is not None:
+                for h in self._target_handle.values():
+                    h.remove()
+                self._target_handle = None
+            if self._scan_handle is not None and not self.cut_mode:
+                self._scan_handle.remove()
+                self._scan_handle = None
+            if self.target is not None:
+                # one handle per view: "through" is a wireframe (the colormap stays readable), "beside" solid
+                self._target_handle = {
+                    view: self.server.scene.add_mesh_simple(
+                        f"/target/{key}", vertices=self.target.vertices.astype(np.float32),
+                        faces=self.target.faces.astype(np.int32), color=ov.TARGET_RGB, wireframe=wire,
+                        opacity=0.5 if wire else None, side="double", cast_shadow=False, receive_shadow=False,
+                        visible=False)
+                    for view, key, wire in ((TARGET_VIEWS[0], "through", True), (TARGET_VIEWS[1], "beside", False))}
+
+    def _publish_overlay(self) -> None:
+        """Colormap mesh, target pose, legend and numbers from :attr:`overlay` and the Target tab's settings."""
+        if self.server is None:
+            return
+        t0 = time.perf_counter()
+        ovl, target = self.overlay, self.target
+        show_colour = bool(self.colour_cb.value) and ovl is not None and not self.cut_mode
+        with self._scene_lock, self.server.atomic():
+            if ovl is not None and hasattr(self, "_surface_xf"):
+                s, off = self._surface_xf
+                vmax = ov.colour_scale_max(ovl.normalized, float(self.vmax_in.value or 0.0))
+                if show_colour:
+                    import trimesh
+
+                    tm = trimesh.Trimesh((s * ovl.nodes + off).astype(np.float32), ovl.triangles, process=False)
+                    tm.visual = trimesh.visual.ColorVisuals(tm, vertex_colors=ov.srgb_to_linear(
+                        ov.colormap_rgba(ovl.normalized, vmax)))
+                    # re-adding under the same name replaces the node; keep only the newest handle
+                    self._overlay_handle = self.server.scene.add_mesh_trimesh(
+                        "/target/deviation", tm, cast_shadow=False, receive_shadow=False)
+                elif self._overlay_handle is not None:
+                    self._overlay_handle.visible = False
+                if self._target_handle is not None:
+                    wxyz, pos = ov.registered_pose(ovl.rotation, ovl.translation, s, off)
+                    for view, h in self._target_handle.items():
+                        h.wxyz = tuple(wxyz)
+                        h.position = tuple(pos + (ov.BESIDE_OFFSET if view == TARGET_VIEWS[1] else 0.0))
+                        h.scale = s
+                        h.visible = view == self.target_view.value and not self.cut_mode
+                self.legend_html.content = ov.legend_html(vmax)
+                self.legend_html.visible = show_colour
+                self.target_md.content = ov.overlay_markdown(ovl, target.name if target is not None else "target")
+            else:
+                if self._overlay_handle is not None:
+                    self._overlay_handle.visible = False
+                for h in (self._target_handle or {}).values():
+                    h.visible = False
+                self.legend_html.visible = False
+                if self.target_error:
+                    self.target_md.content = f"**Target not loaded**: {self.target_error}"
+                elif self.state.design.target is None:
+                    self.target_md.content = "no target: choose one above or upload a scan"
+                elif target is not None and getattr(self, "_overlay_error", None):
+                    self.target_md.content = f"{target!r}\n\nno deviation: {self._overlay_error}"
+                elif target is not None:
+                    self.target_md.content = f"{target!r}\n\nmeasuring…"
+                else:
+                    self.target_md.content = "loading the target…"
+            sub = self._surface.get("substrate")
+            if sub is not None:
+                sub.visible = not show_colour and not self.cut_mode and len(self._surface_faces.get("substrate", ())) > 0
+        self.timings["overlay_scene_s"] = time.perf_counter() - t0
+
+    # -- patch cutting
+    def enter_cut_mode(self) -> None:
+        """Show the whole target in place of the shape; a click on it cuts a sheet-sized patch."""
+        if self.target is None:
+            raise ValueError("load a target first: there is nothing to cut a patch from")
+        target = self.target
+        s, pos = ov.scan_placement(target.vertices, sc.Layout.for_sheet(*self.state.design.shape, 1.0).surface_centre)
+        self._scan_xf = (s, pos)
+        self.cut_mode = True
+        with self._scene_lock, self.server.atomic():
+            self._scan_handle = self.server.scene.add_mesh_simple(
+                "/target/scan", vertices=target.vertices.astype(np.float32), faces=target.faces.astype(np.int32),
+                color=ov.TARGET_RGB, side="double", scale=s, position=tuple(pos), cast_shadow=False,
+                receive_shadow=False)
+            self._scan_handle.on_click(self._guard(self._on_scan_click))
+            for h in self._surface.values():
+                h.visible = False
+            self.cut_btn.visible = False
+            self.cut_cancel_btn.visible = True
+        self._publish_overlay()
+        self.notify("Cut a patch", f"click a point on {target.name}: the patch is "
+                    f"{self.patch_size():.1f} mm square (the sheet)", seconds=5.0)
+
+    def exit_cut_mode(self) -> None:
+        self.cut_mode = False
+        with self._scene_lock, self.server.atomic():
+            if self._scan_handle is not None:
+                self._scan_handle.remove()
+                self._scan_handle = None
+            for name, h in self._surface.items():
+                h.visible = len(self._surface_faces.get(name, ())) > 0
+            self.cut_btn.visible = True
+            self.cut_cancel_btn.visible = False
+        self._publish_overlay()
+
+    def patch_size(self) -> float:
+        """Side of a patch for the current sheet, mm: the longer side of the sheet."""
+        d = self.state.design
+        return float(max(d.shape) * d.material.a)
+
+    def scan_point_from_ray(self, origin, direction) -> np.ndarray | None:
+        """Point of the target (mm, its own frame) under a scene ray in cut mode, None on a miss."""
+        if self.target is None:
+            return None
+        s, pos = self._scan_xf
+        o = (np.asarray(origin, dtype=np.float64) - pos) / s  # uniform scale, no rotation: directions keep
+        return ov.pick_mesh_point(self.target.vertices, self.target.faces, o, direction)
+
+    def cut_patch_at(self, point) -> dict:
+        """Cut a patch of the target around a point (mm), store it and make it the design's target."""
+        from snagstudio.targets import cut_patch, save_mesh
+
+        if self.target is None:
+            raise ValueError("there is no target to cut a patch from")
+        source = self.target
+        patch = cut_patch(source, point, size=self.patch_size())
+        folder = self.work_dir / "patches"
+        folder.mkdir(parents=True, exist_ok=True)
+        c = np.round(patch.center, 1)
+        path = folder / f"{source.name}_patch_{c[0]:g}_{c[1]:g}_{c[2]:g}_{patch.size:g}mm.ply"
+        save_mesh(path, patch.vertices, patch.faces)
+        ref = ov.target_ref(path)
+        self._remember_target(ov.ref_key(ref), ov.load_target_ref(ref))
+        if self.cut_mode:
+            self.exit_cut_mode()
+        self.state.set_target(ref)
+        return ref
+
+    def _on_scan_click(self, ev) -> None:
+        p = self.scan_point_from_ray(ev.ray_origin, ev.ray_direction)
+        if p is None:
+            return
+        client = ev.client
+
+        def cut() -> None:
+            try:
+                ref = self.cut_patch_at(p)
+                self.notify("Patch cut", Path(ref["path"]).name, client=client, color="green")
+            except Exception as exc:
+                self._report(exc, ev)
+
+        threading.Thread(target=cut, name="snagstudio-cut", daemon=True).start()
+
+    # ------------------------------------------------------------------ inverse design
+    def ga_params(self) -> GAParams:
+        """GA settings from the Inverse tab (ValueError naming a bad one)."""
+        vals = {}
+        for name, label, _step in GA_FIELDS:
+            v = self.ga_inputs[name].value
+            if name in ("population", "generations", "elites", "seed", "workers"):
+                if v is None or float(v) != int(v):
+                    raise ValueError(f"GA setting {label} must be a whole number, got {v!r}")
+                v = int(v)
+            else:
+                v = float(v)
+            vals[name] = v
+        p = GAParams(**vals)
+        p.check()
+        return p
+
+    def start_ga(self, params: GAParams | None = None):
+        """Start a GA run for the current sheet, material and target (ValueError: nothing started)."""
+        params = params or self.ga_params()
+        design = self.state.design
+        if design.target is None:
+            raise ValueError("choose or upload a target first: the GA fits the pattern to it")
+        target = self._get_target(design.target)
+        self._ga_best_key = None
+        out = self.ga.start(params, design.target, (target.vertices, target.faces), design.material, design.shape)
+        self._show_ga_status(self.ga.status())
+        return out
+
+    def stop_ga(self) -> None:
+        self.ga.stop()
+        if self.server is not None:
+            self.ga_md.content = self.ga_md.content.split("\n\n**stopping**")[0] + "\n\n**stopping** after this generation…"
+
+    def resume_ga(self):
+        gens = None
+        if hasattr(self, "ga_inputs"):
+            gens = int(self.ga_inputs["generations"].value)
+        out = self.ga.resume(self._get_target, generations=gens)
+        self._ga_best_key = None
+        self._show_ga_status(self.ga.status())
+        return out
+
+    def apply_ga_best(self) -> bool:
+        """Put the run's best pattern into the editor (one undo step); ValueError if it does not fit."""
+        st = self.ga.status()
+        pattern = st.best_pattern
+        if pattern is None:
+            raise ValueError("the GA has no best pattern yet")
+        if tuple(pattern.shape) != self.state.design.shape:
+            raise ValueError(f"the GA's pattern is {pattern.shape[0]} x {pattern.shape[1]}, the sheet is "
+                             f"{self.state.design.shape[0]} x {self.state.design.shape[1]}; set the sheet size first")
+        return self.state.set_pattern(pattern, reason="ga")
+
+    def _on_ga_generation(self, status) -> None:
+        """GA thread, after every generation: progress, plot, and a solve of the best pattern if it changed."""
+        self._show_ga_status(status)
+        pattern = status.best_pattern
+        if pattern is not None:
+            key = pattern.tobytes()
+            if key != self._ga_best_key:
+                self._ga_best_key = key
+                self._ga_best_version += 1
+                d = self.state.design
+                self.ga_best_worker.submit(Design(pattern=pattern, material=d.material), self._ga_best_version)
+
+    def _on_ga_finish(self, status) -> None:
+        self._show_ga_status(status)
+        if status.error:
+            self.notify("GA failed", status.error, color="red", seconds=8.0)
+        else:
+            self.notify("GA finished", f"{status.reason}; best fitness {status.fitness or status.best_score:.4g}",
+                        color="green")
+        self._on_ga_generation(status)
+
+    def _show_ga_status(self, st) -> None:
+        if self.server is None:
+            return
+        h = st.history
+        running = st.running
+        self.ga_start_btn.disabled = running
+        self.ga_stop_btn.disabled = not running
+        self.ga_resume_btn.disabled = running or self.ga.latest_run() is None
+        self.ga_apply_btn.disabled = st.best_pattern is None
+        self.ga_progress.value = st.progress
+        if h.get("generation"):
+            self.ga_plot.data = (np.asarray(h["generation"], dtype=np.float64), np.asarray(h["best"], dtype=np.float64),
+                                 np.asarray(h["mean"], dtype=np.float64))
+            self.ga_plot.visible = True
+        lines = []
+        if st.out is not None:
+            state = "running" if running else (st.reason or "not finished")
+            lines.append(f"**{state}**, generation {max(st.generation, 0)} of {st.max_generations}")
+            if h.get("best"):
+                solves, req = h["evaluations"][-1], h["requests"][-1]
+                hit = 1.0 - solves / req if req else 0.0
+                lines.append(f"best fitness {h['best'][-1]:.4g}, {solves} solves, cache hits {hit:.0%}, "
+                             f"{h['time'][-1]:.0f} s")
+            if st.fitness is not None:
+                lines.append(f"final pattern: fitness {st.fitness:.4g} (re-solved, final preset)")
+            if st.error:
+                lines.append(f"**failed**: {st.error}")
+            lines.append(f"`{st.out}`")
+        else:
+            lines.append(f"no run yet ({default_workers()} cores for workers)")
+        self.ga_md.content = "\n\n".join(lines)
+
+    def _on_ga_best_shape(self, res: SolveResult) -> None:
+        """Best-shape worker: draw the GA's best pattern so far behind the board."""
+        if res.error is not None or res.shape is None or self.server is None:
+            return
+        self.ga_best_shape = res.shape
+        shape = res.shape
+        layout = sc.Layout.for_sheet(*res.design.shape, res.design.material.a)
+        nodes = np.asarray(shape.nodes)
+        s, off = layout.surface_transform(nodes, np.asarray(shape.node_kind))
+        verts = (s * nodes + off + GA_BEST_OFFSET).astype(np.float32)
+        faces = np.asarray(shape.triangles, dtype=np.int32)
+        visible = bool(self.ga_best_cb.value)
+        with self._scene_lock, self.server.atomic():
+            if self._ga_best_handle is None:
+                self._ga_best_handle = self.server.scene.add_mesh_simple(
+                    "/ga/best", vertices=verts, faces=faces, color=(150, 120, 200), side="double",
+                    cast_shadow=self.shadows, receive_shadow=self.shadows, visible=visible)
+                self._ga_best_label = self.server.scene.add_label(
+                    "/ga/label", "GA best", anchor="center-center", font_screen_scale=0.8, visible=visible)
+            else:
+                self._ga_best_handle.vertices = verts
+                self._ga_best_handle.faces = faces
+            top = verts.max(axis=0)
+            self._ga_best_label.position = (float(verts[:, 0].mean()), float(verts[:, 1].mean()), float(top[2]) + 0.08)
+            st = self.ga.status()
+            self._ga_best_label.text = f"GA best ({int(res.design.pattern.sum())} snags, L = {st.best_score:.3g})"
+
     # ------------------------------------------------------------------ reactions
     def _on_design_change(self, design: Design, reason: str) -> None:
         """Listener of every committed edit: redraw the board now, solve in the background."""
         self.worker.submit(design, self.state.version)
+        if ov.ref_key(design.target) != self._target_key:
+            self.overlay_worker.request()  # load the new target (or drop the old one) off this thread
         if self.server is None:
             return
         self._rebuild_board()
@@ -550,6 +1091,8 @@ class SnagStudioApp:
         self.timings = {"solve_s": res.seconds, "scene_s": time.perf_counter() - t0}
         self.results_published += 1
         self._set_stats(res, failed=False)
+        if self.state.design.target is not None:
+            self.overlay_worker.request()  # deviation only when there is a target to show it against
 
     def _update_surface(self, shape, design: Design) -> None:
         layout = sc.Layout.for_sheet(*design.shape, design.material.a)
@@ -577,8 +1120,15 @@ class SnagStudioApp:
                     h.vertices = verts
                     if not np.array_equal(self._surface_faces.get(name), faces):
                         h.faces = faces
-                    h.visible = True
+                    h.visible = not self.cut_mode and not (name == "substrate" and self._substrate_covered())
                 self._surface_faces[name] = faces
+                if self.cut_mode:
+                    h.visible = False
+
+    def _substrate_covered(self) -> bool:
+        """True while the deviation colormap is drawn in place of the plain substrate (until it is replaced)."""
+        return (self.server is not None and self.overlay is not None and self.target is not None
+                and bool(self.colour_cb.value))
 
     def _set_stats(self, res: SolveResult, failed: bool) -> None:
         if self.server is None:
@@ -625,7 +1175,8 @@ class SnagStudioApp:
 
 
 def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, autosave: str | None = None,
-         no_autosave: bool = False, resume: bool = False, shadows: bool = True) -> int:
+         no_autosave: bool = False, resume: bool = False, shadows: bool = True, target: str | None = None,
+         no_target: bool = False) -> int:
     """Start Snag Studio and serve until interrupted.
 
     Args:
@@ -636,10 +1187,18 @@ def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, a
         no_autosave: Turn autosave off.
         resume: Open the autosaved design instead of the default one.
         shadows: Render shadows (turn off for tests and software GL).
+        target: Target surface file to open with (checked before the server starts).
+        no_target: Open without a target.
     """
-    from .state import load_design
+    from .state import default_design, load_design
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    import multiprocessing
+
+    try:  # GA worker processes must not be forked from a server full of threads
+        multiprocessing.set_start_method("forkserver")
+    except (RuntimeError, ValueError):
+        pass
     autosave_path = None if no_autosave else Path(autosave) if autosave else default_autosave_path()
     start = None
     if design is not None:
@@ -651,6 +1210,13 @@ def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, a
         backup = autosave_path.with_name(autosave_path.stem + ".previous.json")
         os.replace(autosave_path, backup)
         log.info("previous autosave kept as %s (open it with --design)", backup)
+    if target is not None or no_target:
+        base = start if start is not None else default_design(target=False)
+        ref = None
+        if target is not None:
+            ref = ov.target_ref(target)
+            ov.load_target_ref(ref)  # a bad file stops here with its message, before any server starts
+        start = Design(pattern=base.pattern, material=base.material, target=ref, meta=base.meta)
     app = SnagStudioApp(design=start, host=host, port=port, autosave_path=autosave_path, shadows=shadows).start()
     print(f"Snag Studio: {app.url}", flush=True)
     try:

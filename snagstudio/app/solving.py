@@ -228,3 +228,71 @@ class SolveWorker:
             with self._cv:
                 self._busy = False
                 self._cv.notify_all()
+
+
+class LatestWorker:
+    """One background thread running ``job()`` for the newest request only.
+
+    :meth:`request` is cheap and never blocks: requests that arrive while a job runs collapse into one
+    more run after it (the job reads the newest state itself), so bursts never queue up. Used for the
+    deviation overlay, which follows the shapes the solver publishes.
+    """
+
+    def __init__(self, job: Callable[[], None], name: str = "snagstudio-worker") -> None:
+        self.job = job
+        self.name = name
+        self._cv = threading.Condition()
+        self._wanted = False
+        self._busy = False
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self.runs = 0
+
+    def request(self) -> None:
+        with self._cv:
+            self._wanted = True
+            self._cv.notify_all()
+
+    def idle(self) -> bool:
+        with self._cv:
+            return not self._wanted and not self._busy
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.idle():
+                return True
+            time.sleep(0.01)
+        return self.idle()
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._wanted and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                self._wanted = False
+                self._busy = True
+            try:
+                self.job()
+            except Exception:  # a failed job is logged; the next request runs again
+                log.exception("%s job failed", self.name)
+            finally:
+                self.runs += 1
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()

@@ -49,7 +49,7 @@ class Design:
         Snag pattern of the sheet; ``pattern[i, j]`` is cell (i, j), i along x. Read-only.
     material : Material
     target : dict or None
-        Reference to a target scan, e.g. ``{"name": "calf", "path": "assets/targets/calf.stl"}``.
+        Reference to a target surface file, ``{"path": "/abs/assets/targets/calf_9x9.ply", "scale": 1.0}``.
     weave_kind : str
         Only ``"sheet"`` so far; 3D weaves join when the solver ships them.
     """
@@ -98,11 +98,14 @@ class Design:
         )
 
 
-def default_design() -> Design:
-    """The design the app opens with: a 9 x 9 Mylar sheet with one centre snag."""
+def default_design(target: bool = True) -> Design:
+    """The design the app opens with: a 9 x 9 Mylar sheet with one centre snag and, when the shipped
+    assets are there and ``target`` is True, the shipped 9 x 9 calf patch as its target."""
+    from .overlay import default_target_ref
+
     pattern = np.zeros((9, 9), dtype=bool)
     pattern[4, 4] = True
-    return Design(pattern=pattern, material=Material())
+    return Design(pattern=pattern, material=Material(), target=default_target_ref() if target else None)
 
 
 # ----------------------------------------------------------------------------- painting kernels

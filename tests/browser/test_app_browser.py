@@ -151,3 +151,47 @@ def test_bad_upload_is_a_notification(app, page, tmp_path):
     page.locator("input[type=file]").first.set_input_files(str(bad))
     page.wait_for_function("() => document.body.innerText.includes('broken.json')", timeout=15000)
     assert app.state.design is before
+
+
+def test_default_target_shows_the_deviation_colormap(app, page):
+    assert app.worker.wait_idle(30) and app.overlay_worker.wait_idle(30)
+    assert app.target is not None, app.target_error
+    page.get_by_role("tab", name="Target").click()
+    # the legend and the numbers (RMS, max, fitness) reach the page
+    page.wait_for_function("() => document.body.innerText.includes('deviation δ/L̄')", timeout=20000, polling=100)
+    page.wait_for_function("() => /RMS δ\\s*[0-9.]+ mm/.test(document.body.innerText)", timeout=20000, polling=100)
+    text = page.evaluate("() => document.body.innerText")
+    assert "fitness L" in text and f"{app.overlay.fitness:.4g}" in text
+    # the colormap mesh in the browser carries per-vertex colours
+    has_colours = page.wait_for_function(
+        """() => { const o = window.__viserMutable.nodeRefFromName['/target/deviation']; if (!o) return false;
+             let ok = false; o.traverse(c => { if (c.isMesh && c.geometry.attributes.color) ok = true; }); return ok; }""",
+        timeout=20000, polling=100)
+    assert has_colours
+    page.wait_for_timeout(300)
+    shot(page, "app-target.png")
+
+
+def test_short_ga_run_and_apply(app, page):
+    from solver.targets import sphere_cap
+    from snagstudio.targets import save_mesh
+
+    cap = sphere_cap(60.0, size=31.5, resolution=9)
+    path = Path(app.work_dir) / "cap.ply"
+    save_mesh(path, cap.vertices, cap.faces)
+    app.state.set_size(3, 3)
+    app.state.set_target({"path": str(path), "scale": 1.0})
+    for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=1).items():
+        app.ga_inputs[k].value = v
+    page.get_by_role("tab", name="Inverse").click()
+    page.get_by_role("button", name="Start GA").click()
+    assert wait_until(lambda: app.ga.status().out is not None, 15)
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.pattern is not None
+    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=20000,
+                           polling=100)
+    app.state.set_pattern(~st.pattern)
+    page.get_by_role("button", name="Apply best pattern to the editor").click()
+    assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 15)
+    shot(page, "app-inverse.png")
