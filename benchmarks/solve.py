@@ -53,7 +53,7 @@ def main() -> None:
     rows = []
     for name, pattern in scenes.items():
         for preset in ("preview", "final"):
-            n_rep = args.repeat if pattern.size <= 441 else max(3, args.repeat // 2)
+            n_rep = args.repeat if pattern.size <= 500 else 1  # the big sheets take tens of seconds each
             t_cold, shape = time_solve(pattern, preset, n_rep, cold=True)
             t_warm, _ = time_solve(pattern, preset, n_rep, cold=False)
             st = shape.stats
@@ -73,7 +73,7 @@ def main() -> None:
         w.writerows(rows)
     cols = list(rows[0])
     lines = [f"Measured {time.strftime('%Y-%m-%d')} on {machine()}; medians of {args.repeat} runs "
-             "(cold: setup included; warm: same design re-solved).", "",
+             "(1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved).", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
     (out / "solve.md").write_text("\n".join(lines) + "\n")
