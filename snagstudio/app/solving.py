@@ -111,7 +111,46 @@ class SolveResult:
     seconds: float
 
 
-class SolveWorker:
+class _BackgroundThread:
+    """One daemon thread with a condition variable; subclasses define ``idle()`` and ``_run()``."""
+
+    name = "snagstudio-worker"
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._stop = False
+        self._busy = False
+        self._thread: threading.Thread | None = None
+
+    def idle(self) -> bool:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _run(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.idle():
+                return True
+            time.sleep(0.01)
+        return self.idle()
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+
+
+class SolveWorker(_BackgroundThread):
     """One background solver thread; the newest submitted edit wins.
 
     Parameters
@@ -126,17 +165,15 @@ class SolveWorker:
 
     def __init__(self, on_result: Callable[[SolveResult], None], solve: Callable | None = None,
                  idle_seconds: float = 0.6, preview: str = "preview", final: str = "final") -> None:
+        super().__init__()
+        self.name = "snagstudio-solver"
         self.on_result = on_result
         self.solve = solve or solve_design
         self.idle_seconds = float(idle_seconds)
         self.preview, self.final = preview, final
-        self._cv = threading.Condition()
         self._pending: tuple[Design, int] | None = None
         self._latest = -1
         self._final_due: tuple[Design, int, float] | None = None
-        self._stop = False
-        self._busy = False
-        self._thread: threading.Thread | None = None
         self.abandoned = 0  # solves whose result was dropped because a newer edit came in
         self.completed = 0
 
@@ -156,27 +193,6 @@ class SolveWorker:
         """True when nothing is running, pending or waiting for its final solve."""
         with self._cv:
             return not self._busy and self._pending is None and self._final_due is None
-
-    def wait_idle(self, timeout: float = 10.0) -> bool:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.idle():
-                return True
-            time.sleep(0.01)
-        return self.idle()
-
-    def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="snagstudio-solver", daemon=True)
-            self._thread.start()
-
-    def stop(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._cv.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
-            self._thread = None
 
     # -- thread
     def _next_job(self) -> tuple[Design, int, str] | None:
@@ -230,7 +246,7 @@ class SolveWorker:
                 self._cv.notify_all()
 
 
-class LatestWorker:
+class LatestWorker(_BackgroundThread):
     """One background thread running ``job()`` for the newest request only.
 
     :meth:`request` is cheap and never blocks: requests that arrive while a job runs collapse into one
@@ -239,13 +255,10 @@ class LatestWorker:
     """
 
     def __init__(self, job: Callable[[], None], name: str = "snagstudio-worker") -> None:
+        super().__init__()
         self.job = job
         self.name = name
-        self._cv = threading.Condition()
         self._wanted = False
-        self._busy = False
-        self._stop = False
-        self._thread: threading.Thread | None = None
         self.runs = 0
 
     def request(self) -> None:
@@ -256,27 +269,6 @@ class LatestWorker:
     def idle(self) -> bool:
         with self._cv:
             return not self._wanted and not self._busy
-
-    def wait_idle(self, timeout: float = 10.0) -> bool:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.idle():
-                return True
-            time.sleep(0.01)
-        return self.idle()
-
-    def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
-            self._thread.start()
-
-    def stop(self) -> None:
-        with self._cv:
-            self._stop = True
-            self._cv.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
-            self._thread = None
 
     def _run(self) -> None:
         while True:
