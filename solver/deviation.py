@@ -8,13 +8,17 @@ to the target triangle mesh (not to points sampled on it) after a rigid registra
 the code calls it that, and the Hausdorff distance proper is ``max_q d_q``.
 
 * :class:`Target` holds a triangle mesh and everything worth computing once per target: triangle
-  edge vectors, k-d trees over triangle centroids (one per size class of triangle), a k-d tree over the
-  vertices with vertex normals, and the area-weighted centroid and principal axes. It pickles with its
-  trees, so worker processes get it ready to use.
-* :meth:`Target.closest` is exact. It looks at the k nearest triangle centroids of every point and
-  proves that no other triangle can be closer (the k-th centroid distance minus the largest triangle
-  radius of the class bounds every triangle left out); points without that proof are retried with more
-  candidates, so the answer is exact for any point, near or far.
+  edge vectors, the smallest enclosing sphere of every triangle, k-d trees over those spheres' centres
+  (one per size class of triangle), a k-d tree over the vertices with vertex normals, and the
+  area-weighted centroid and principal axes. It pickles with its trees, so worker processes get it
+  ready to use.
+* :meth:`Target.closest` is exact. An upper bound u comes from one face per point (a hint, or the face
+  of the nearest sphere centre); every face whose enclosing disk comes within u is then found by a
+  ball query and a point-to-disk bound, and only those reach the exact point-to-triangle kernel.
+  Points so far from the surface that the ball would hold thousands of faces use a k-nearest-centre
+  search with a proof of completeness instead. Either way the answer is exact for any point.
+* :class:`ClosestTracker` answers the same queries for a point set that moves a little between calls
+  (ICP iterations), reusing each point's candidate faces while a 1-Lipschitz bound proves them complete.
 * :func:`closest_point_naive` is the slow, obvious oracle: every point against every triangle.
 * :func:`deviation` registers and measures; :func:`shape_deviation` does it for a rest shape's smoothed
   surface. Registration itself is in :mod:`solver.registration`.
@@ -22,6 +26,7 @@ the code calls it that, and the Hausdorff distance proper is ``max_q d_q``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -29,12 +34,16 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = [
-    "Target", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
+    "Target", "ClosestTracker", "bounding_spheres", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
     "deviation", "shape_deviation", "normalized_deviation", "mean_squared_deviation",
 ]
 
 # a triangle whose area is below this fraction of (bounding-box diagonal)^2 carries no surface of its own
 _DEGENERATE_AREA = 1e-14
+# points whose search ball could hold more faces than this use the k-nearest-centroid search
+_FAR_FACES = 4000
+# (point, face) pairs evaluated at once by the ball search
+_PAIR_BUDGET = 1_000_000
 
 
 def _as_points(points, what: str = "points") -> np.ndarray:
@@ -176,6 +185,39 @@ def _surface_moments(tris: np.ndarray, areas: np.ndarray) -> tuple[np.ndarray, n
     return mean, second - np.outer(mean, mean)
 
 
+def bounding_spheres(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest enclosing sphere of every triangle: the midpoint of the longest edge when the triangle is
+    right or obtuse, else the circumcentre. (Tighter than centroid spheres for long, thin scan faces;
+    the search bounds in :meth:`Target.closest` grow with the radius.)
+
+    Parameters
+    ----------
+    tris : (F, 3, 3) float
+        Non-degenerate triangles.
+
+    Returns
+    -------
+    centre : (F, 3) float
+        In the triangle's plane.
+    radius : (F,) float
+        Largest distance from ``centre`` to a vertex (so every vertex is inside, rounding included).
+    """
+    e = np.stack([tris[:, 2] - tris[:, 1], tris[:, 0] - tris[:, 2], tris[:, 1] - tris[:, 0]], axis=1)  # edge i opposite vertex i
+    ll = np.einsum("fij,fij->fi", e, e)
+    longest = np.argmax(ll, axis=1)
+    f = np.arange(len(tris))
+    # the angle opposite the longest edge is >= 90 degrees when its square exceeds the other two's sum
+    obtuse = ll[f, longest] >= ll.sum(axis=1) - ll[f, longest]
+    mid = 0.5 * (tris[f, (longest + 1) % 3] + tris[f, (longest + 2) % 3])
+    a, b = tris[:, 0] - tris[:, 2], tris[:, 1] - tris[:, 2]
+    axb = np.cross(a, b)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cc = tris[:, 2] + np.cross(_rowdot(a, a)[:, None] * b - _rowdot(b, b)[:, None] * a, axb) / (2.0 * _rowdot(axb, axb))[:, None]
+    centre = np.ascontiguousarray(np.where(obtuse[:, None], mid, cc))
+    radius = np.linalg.norm(tris - centre[:, None, :], axis=2).max(axis=1)
+    return centre, radius
+
+
 def principal_frame(points: np.ndarray, weights: np.ndarray | None = None, cov: np.ndarray | None = None):
     """Centroid, principal axes and variances of a point set (or of a given covariance).
 
@@ -217,7 +259,8 @@ class Target:
     name : str
         Shown in messages and tables.
     k : int
-        Triangle candidates per point and size class in the first pass of :meth:`closest`.
+        Triangle candidates per point and size class in the first pass of the k-nearest-centre search
+        (used for points far from the surface).
 
     Attributes
     ----------
@@ -277,12 +320,15 @@ class Target:
         self._a = np.ascontiguousarray(tris[:, 0])
         self._ab = np.ascontiguousarray(tris[:, 1] - tris[:, 0])
         self._ac = np.ascontiguousarray(tris[:, 2] - tris[:, 0])
-        centroids = tris.mean(axis=1)
-        radius = np.linalg.norm(tris - centroids[:, None, :], axis=2).max(axis=1)
+        centroids, radius = bounding_spheres(tris)
         # size classes by powers of two of the median radius: a few huge faces (flat caps, fans) must not
         # loosen the bound for all the small ones
         r_med = float(np.median(radius))
         cls = np.maximum(0, np.ceil(np.log2(np.maximum(radius, 1e-300) / r_med) - 1.0)).astype(np.int64)
+        self._centroids = centroids
+        self._radius = radius
+        self._tiny = 1e-12 * diag + 1e-300
+        self._mean_area = float(areas.mean())
         self._classes = []
         for c in np.unique(cls):
             ids = np.flatnonzero(cls == c)
@@ -334,12 +380,15 @@ class Target:
                 f"extent {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm)")
 
     # -------------------------------------------------------------------------------------- queries
-    def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def closest(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact closest point on the target surface of every point.
 
         Parameters
         ----------
         points : (n, 3) float
+        hint : (n,) int, optional
+            A face per point believed to be near its closest one (e.g. the closest faces of the previous
+            ICP iteration). It only tightens the search; the answer is exact whatever the hint.
 
         Returns
         -------
@@ -350,13 +399,104 @@ class Target:
         """
         points = _as_points(points)
         n = len(points)
-        dist = np.full(n, np.inf)
-        closest = np.zeros((n, 3))
-        face = np.full(n, -1, dtype=np.int64)
-        # Pass 1 looks at the k nearest centroids of every size class. A face left out is at least
-        # (k-th centroid distance - largest radius of its class) away; points whose best distance beats
-        # that bound are done. The rest look again with 8x, then 32x... as many neighbours, evaluating
-        # only faces not seen before that are close enough to matter.
+        # 1. an upper bound u on every point's distance: its distance to some face (the hint, or else the
+        #    face of the nearest centroid of each size class)
+        if hint is not None:
+            hint = np.asarray(hint)
+            if hint.shape != (n,) or hint.dtype.kind not in "iu" or (n and (hint.min() < 0 or hint.max() >= self.n_faces)):
+                raise ValueError(f"hint must be ({n},) face indices in 0..{self.n_faces - 1}")
+        u, xu, fu = self._upper_bound(points, hint)
+        dist, closest, face = u.copy(), xu.copy(), fu.copy()
+        # at most this many faces have bounding spheres meeting the ball of radius u (surface flat in the
+        # ball's equator); points far from the surface compared with its faces would make huge ball
+        # queries: they take the k-nearest-centroid search instead
+        r_top = self._classes[-1][2]
+        est = math.pi * (u + r_top) ** 2 / self._mean_area + 1.0
+        far = est > _FAR_FACES
+        if far.any():
+            i = np.flatnonzero(far)
+            dist[i], closest[i], face[i] = self._closest_knn(points[i], u[i], xu[i], fu[i])
+        near = np.flatnonzero(~far)
+        if len(near):
+            # chunks of points keep the (point, face) pair arrays to a bounded size
+            chunk_id = (np.cumsum(est[near]) // _PAIR_BUDGET).astype(np.int64)
+            for chunk in np.split(near, np.flatnonzero(np.diff(chunk_id)) + 1):
+                dist[chunk], closest[chunk], face[chunk] = self._closest_ball(points[chunk], u[chunk], xu[chunk], fu[chunk])
+        return dist, closest, face
+
+    def _upper_bound(self, p, hint=None):
+        """Distance u (m,), point xu (m, 3) and face fu (m,) of one face per point: the hint, or else the
+        best of the nearest-centroid faces of the size classes."""
+        if hint is not None:
+            cand = [np.asarray(hint, dtype=np.int64)]
+        else:  # a hint is usually within a face or two of the answer: no need for a tighter start
+            cand = [ids[tree.query(p, k=1)[1]] for ids, tree, _ in self._classes]
+        m = len(p)
+        row0 = np.tile(np.arange(m), len(cand))
+        f0 = np.concatenate(cand)
+        x0 = closest_point_on_triangles(p[row0], self._a[f0], self._ab[f0], self._ac[f0])
+        d0 = np.linalg.norm(p[row0] - x0, axis=1)
+        first = np.argmin(d0.reshape(len(cand), m), axis=0) * m + np.arange(m)
+        return d0[first], x0[first], f0[first]
+
+    def _ball_pairs(self, p, reach):
+        """(row, face) pairs of every face whose enclosing disk (centre, radius r_f, in the face's plane)
+        comes within ``reach`` (m,) of point ``p[row]``: a ball query per size class with the class's
+        largest radius, then the exact point-to-disk distance |p - disk|^2 = h^2 + max(0, s - r_f)^2
+        (h off the plane, s in it) prunes before the triangle kernel. Point-to-disk distance is a lower
+        bound of the point-to-face distance and 1-Lipschitz in p."""
+        m = len(p)
+        rows, faces = [], []
+        slack = reach * 1e-12 + self._tiny  # rounding in the bound must never drop the true closest face
+        for ids, tree, r_max in self._classes:
+            lists = tree.query_ball_point(p, reach + r_max + slack, return_sorted=False)
+            cnt = np.fromiter(map(len, lists), np.int64, m)
+            if not cnt.any():
+                continue
+            f = ids[np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))]
+            r = np.repeat(np.arange(m), cnt)
+            v = p[r] - self._centroids[f]
+            h = _rowdot(v, self.normals[f])
+            s = np.sqrt(np.maximum(_rowdot(v, v) - h * h, 0.0))
+            gap = np.maximum(s - self._radius[f], 0.0)
+            ok = h * h + gap * gap <= (reach[r] + slack[r]) ** 2
+            rows.append(r[ok]), faces.append(f[ok])
+        if not rows:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.concatenate(rows), np.concatenate(faces)
+
+    def _best(self, p, row, face, u, xu, fu):
+        """Per point the nearest of its known face fu (distance u, point xu) and the faces ``face`` of
+        pairs ``row``; equal distances go to the lowest face index (the naive oracle's first-found), so
+        the answer does not depend on search order."""
+        x = closest_point_on_triangles(p[row], self._a[face], self._ab[face], self._ac[face])
+        dd = np.concatenate([u, np.linalg.norm(p[row] - x, axis=1)])
+        row = np.concatenate([np.arange(len(p)), row])
+        face, x = np.concatenate([fu, face]), np.concatenate([xu, x])
+        order = np.lexsort((face, dd, row))
+        rs = row[order]
+        pick = order[np.flatnonzero(np.r_[True, rs[1:] != rs[:-1]])]
+        return dd[pick], x[pick], face[pick]
+
+    def _closest_ball(self, p, u, xu, fu):
+        """Exact search for points near the surface, given a face fu per point at distance u."""
+        row, face = self._ball_pairs(p, u)
+        return self._best(p, row, face, u, xu, fu)
+
+    def tracker(self, margin: float | None = None) -> "ClosestTracker":
+        """A :class:`ClosestTracker`: exact closest points of a point set that moves a little between
+        queries (ICP), reusing its candidate faces."""
+        return ClosestTracker(self, margin)
+
+    def _closest_knn(self, p, d_best, x_best, f_best):
+        """Exact search for points far from the surface (and the former general path): the k nearest
+        centroids of every size class; a face left out is at least (k-th centroid distance - largest
+        radius of its class) away, and points whose best distance beats that bound are done. The rest
+        look again with 8x, then 32x... as many neighbours, evaluating only faces not seen before that
+        are close enough to matter. Starts from a known face per point (distance d_best)."""
+        n = len(p)
+        points = p
+        dist, closest, face = d_best.copy(), x_best.copy(), f_best.copy()
         todo = np.arange(n)
         k_prev, k = 0, self.k
         while len(todo):
@@ -369,7 +509,7 @@ class Target:
                 kk = min(k, len(ids))
                 if kk <= k_prev:
                     continue  # this class was searched completely already
-                upper = float(reach.max()) + r_max if k_prev else np.inf
+                upper = float(reach.max()) + r_max
                 cd, ci = tree.query(p, k=kk, distance_upper_bound=upper)
                 if kk == 1:
                     cd, ci = cd[:, None], ci[:, None]
@@ -380,11 +520,11 @@ class Target:
                     f = ids[ci[row, col]]
                     x = closest_point_on_triangles(p[row], self._a[f], self._ab[f], self._ac[f])
                     dd = np.linalg.norm(p[row] - x, axis=1)
-                    order = np.lexsort((dd, row))  # by row, then distance: the first of each row wins
+                    order = np.lexsort((f, dd, row))  # by row, then distance, then face
                     rs = row[order]
                     pick = order[np.flatnonzero(np.r_[True, rs[1:] != rs[:-1]])]
                     r_ = row[pick]
-                    better = dd[pick] < d_best[r_]
+                    better = (dd[pick] < d_best[r_]) | ((dd[pick] == d_best[r_]) & (f[pick] < f_best[r_]))
                     r_, pick = r_[better], pick[better]
                     d_best[r_], x_best[r_], f_best[r_] = dd[pick], x[pick], f[pick]
                 if kk < len(ids):
@@ -428,6 +568,79 @@ class Target:
         import trimesh
 
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+
+class ClosestTracker:
+    """Exact closest points of a point set that moves a little between queries (ICP iterations).
+
+    The first query finds, per point, every face whose enclosing disk comes within ``u0 + margin`` of it
+    (u0 the distance found). A later query at a point moved by δ, whose distance to its previous closest
+    face is u, can only have its closest face among those when u + δ <= u0 + margin (the point-to-disk
+    bound is 1-Lipschitz); those points only evaluate their kept faces, the others are searched again.
+    The answers are exactly those of :meth:`Target.closest`.
+
+    Parameters
+    ----------
+    target : Target
+    margin : float, optional
+        mm; default a fifth of the median face radius.
+    """
+
+    def __init__(self, target: Target, margin: float | None = None):
+        self.target = target
+        self.margin = 0.2 * float(np.median(target._radius)) if margin is None else float(margin)
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"margin must be a non-negative number of mm, got {margin!r}")
+        self._p0 = None
+        self.n_searched = 0  # points searched afresh, for tests and tuning
+
+    def closest(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Same as :meth:`Target.closest`; ``points`` must keep their number and order between calls.
+        ``hint`` (n,) int is used by the first call only (later calls start from the faces found last).
+
+        Returns
+        -------
+        distance : (n,) float
+        closest : (n, 3) float
+        face : (n,) int
+        """
+        T = self.target
+        p = _as_points(points)
+        n = len(p)
+        if self._p0 is None or len(self._p0) != n:
+            if hint is not None:
+                hint = np.asarray(hint)
+                if hint.shape != (n,) or hint.dtype.kind not in "iu" or (n and (hint.min() < 0 or hint.max() >= T.n_faces)):
+                    raise ValueError(f"hint must be ({n},) face indices in 0..{T.n_faces - 1}")
+            u, xu, f_prev = T._upper_bound(p, hint)
+            self._p0 = p.copy()
+            self._reach = np.full(n, -np.inf)  # nothing cached yet: every point is searched below
+            self._row, self._fc = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        else:
+            f_prev = self._face
+            xu = closest_point_on_triangles(p, T._a[f_prev], T._ab[f_prev], T._ac[f_prev])
+            u = np.linalg.norm(p - xu, axis=1)
+        delta = np.linalg.norm(p - self._p0, axis=1)
+        stale = np.flatnonzero(u + delta > self._reach)
+        est = math.pi * (u[stale] + T._classes[-1][2] + self.margin) ** 2 / T._mean_area + 1.0
+        far = stale[est > _FAR_FACES]
+        stale = stale[est <= _FAR_FACES]
+        if len(stale):
+            self.n_searched += len(stale)
+            row, face = T._ball_pairs(p[stale], u[stale] + self.margin)
+            keep = self._reach[self._row] > -np.inf
+            keep[keep] = ~np.isin(self._row[keep], stale)
+            self._row = np.concatenate([self._row[keep], stale[row]])
+            self._fc = np.concatenate([self._fc[keep], face])
+            self._p0[stale] = p[stale]
+            self._reach[stale] = u[stale] + self.margin
+        d, x, f = T._best(p, self._row, self._fc, u, xu, f_prev)
+        if len(far):  # far from the surface: the k-nearest-centroid search, nothing cached
+            self.n_searched += len(far)
+            d[far], x[far], f[far] = T._closest_knn(p[far], u[far], xu[far], f_prev[far])
+            self._reach[far] = -np.inf
+        self._face = f
+        return d, x, f
 
 
 def point_to_surface_distance(points, target: Target) -> np.ndarray:

@@ -14,9 +14,15 @@ Rigid registration (rotation + translation; no scaling, no reflection) of simula
    45° about the third axis, and more candidates survive each stage.
 2. **Coarse ICP** of every candidate at once on a fixed subsample of nodes, point-to-plane against
    the nearest target vertex and its normal (cheap; one k-d query per iteration for all candidates).
-   The candidate with the smallest mean squared nearest-vertex distance wins; ties go to the first.
-3. **Refinement**: Gauss-Newton on the exact point-to-surface distances of all nodes (the gradient of
-   d_q is the unit vector from the closest point), damped, until the step is negligible.
+   After half the iterations only the best few candidates go on.
+3. **Selection**: one point-to-plane step of the survivors on all nodes and nearest vertices, a score,
+   and one exact query of the best two poses (more for near-isotropic shapes); the one of least exact mean squared distance
+   goes on (ties to the first).
+4. **Refinement** of that pose: Levenberg-Marquardt on the exact point-to-surface distances of all nodes
+   (the gradient of d_q is the unit vector from the closest point) with an adaptive share of
+   point-to-point standing in for the target's curvature; the exact queries reuse candidate faces
+   (:class:`~solver.deviation.ClosestTracker`). It stops when the model predicts less than ``rtol`` of
+   the cost to gain, so the last exact query is the measurement returned.
 
 Everything is deterministic: no random sampling, fixed candidate order.
 """
@@ -34,9 +40,10 @@ __all__ = ["Registration", "register", "rotation_matrix", "apply_transform", "re
 
 _FLIPS = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=np.float64)  # det +1
 _BETA = 0.1  # share of point-to-point in the coarse and middle stages
-_MIDDLE_ITERATIONS = 10
-_EXACT_SURVIVORS = 2  # poses refined on exact distances
+_MIDDLE_ITERATIONS = 1
+_EXACT_SURVIVORS = 2  # poses measured exactly once; the best of them is refined
 _SURVIVORS = 4  # candidates kept for the second half of the coarse stage
+_EXACT_DAMPING = 1e-3  # Levenberg-Marquardt weight of the exact stage (fraction of the mean eigenvalue)
 _DEGENERATE_RATIO = 0.8  # second / first principal variance above this: in-plane axes are arbitrary
 
 
@@ -167,14 +174,16 @@ def _subsample(n: int, m: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, m)).round().astype(np.int64))
 
 
-def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0):
+def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9):
     """Batched damped Gauss-Newton step for residuals r = (y - c)·n about each batch's centroid, plus
-    ``beta`` times the point-to-point residuals y - c.
+    ``beta`` times the point-to-point residuals y - c; ``damping`` is the Levenberg-Marquardt weight, a
+    fraction of the mean eigenvalue of the (scaled) normal matrix.
 
     The point-to-point share matters for open patches: point-to-plane alone lets a sheet slide along a
     cylinder or off the edge of a patch for free when the correspondences are nearest vertices.
 
-    y, c, nrm : (B, m, 3); returns rotation vectors (B, 3), translations (B, 3), centres (B, 3).
+    y, c, nrm : (B, m, 3); returns rotation vectors (B, 3), translations (B, 3), centres (B, 3) and the
+    predicted decrease (B,) of the mean squared residual if the step is taken.
     """
     centre = y.mean(axis=1)
     q = y - centre[:, None, :]
@@ -199,10 +208,18 @@ def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: floa
         gp = np.concatenate([np.cross(q, e).sum(axis=1), e.sum(axis=1)], axis=1)
         H = H + beta * Hp
         g = g + beta * gp
-    # damping keeps the step finite along directions the target does not fix (a plane's in-plane slide)
-    lam = 1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-12
-    step = -np.linalg.solve(H + lam * np.eye(6), g[..., None])[..., 0]
-    return step[:, :3], step[:, 3:], centre
+    # solve in (ω L, τ), L the nodes' rms radius, so rotation and translation weigh alike; the damping
+    # keeps the step finite along directions the target does not fix (a plane's slide, a sphere's turn)
+    L = np.sqrt(np.einsum("bmi,bmi->b", q, q) / q.shape[1]) + 1e-300
+    D = np.concatenate([np.repeat(L[:, None], 3, axis=1), np.ones((len(L), 3))], axis=1)  # (B, 6)
+    Hs = H / (D[:, :, None] * D[:, None, :])
+    gs = g / D
+    lam = damping / 6.0 * np.trace(Hs, axis1=1, axis2=2)[:, None, None] + 1e-12
+    step = -np.linalg.solve(Hs + lam * np.eye(6), gs[..., None])[..., 0]
+    # predicted decrease of (1/m) sum r^2 (the Gauss-Newton model), used to stop without another query
+    gain = -(2.0 * np.einsum("bi,bi->b", gs, step) + np.einsum("bi,bij,bj->b", step, Hs, step)) / y.shape[1]
+    step = step / D
+    return step[:, :3], step[:, 3:], centre, gain
 
 
 def _compose(R, t, w, tau, centre):
@@ -216,7 +233,7 @@ def _compose(R, t, w, tau, centre):
 def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
              axial: bool | None = None,
              coarse_points: int = 32, coarse_iterations: int = 6, max_iterations: int = 20,
-             tol: float = 1e-7, rtol: float = 1e-5) -> Registration:
+             tol: float = 1e-7, rtol: float = 1e-6) -> Registration:
     """Rigidly register simulated nodes to a target surface.
 
     Parameters
@@ -237,9 +254,10 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     max_iterations : int
         Exact refinement iterations at most.
     tol : float
-        Stop when the rotation step (rad) and the translation step divided by the nodes' size fall below it.
+        Stop when the rotation step (rad) and the translation step divided by the nodes' size (twice their
+        rms distance from their centroid, a rigid invariant) fall below it.
     rtol : float
-        Or when an accepted step lowers the mean squared distance by less than this fraction.
+        Or when the next step is predicted to lower the mean squared distance by less than this fraction.
 
     Returns
     -------
@@ -250,7 +268,8 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         raise ValueError(f"target must be a solver.deviation.Target, got {type(target).__name__}")
     if len(x) < 3:
         raise ValueError(f"registration needs at least 3 nodes, got {len(x)}")
-    size = float(np.linalg.norm(np.ptp(x, axis=0))) or 1.0
+    # the nodes' size, rigid-invariant (a bounding box's diagonal is not) so the stopping rules are too
+    size = 2.0 * math.sqrt(float(np.mean(np.sum((x - x.mean(axis=0)) ** 2, axis=1)))) or 1.0
     Rs, ts = [], []
     if initial is not None:
         R0, t0 = np.asarray(initial[0], dtype=np.float64), np.asarray(initial[1], dtype=np.float64)
@@ -285,7 +304,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
                 keep, R, t, y = keep[top], R[top], t[top], y[top]
                 c, nrm = c.reshape(B, m, 3)[top], nrm.reshape(B, m, 3)[top]
                 B = len(keep)
-            w, tau, centre = _gauss_newton_step(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), beta=_BETA)
+            w, tau, centre, _ = _gauss_newton_step(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), beta=_BETA)
             R, t = _compose(R, t, w, tau, centre)
     else:
         keep = np.zeros(1, dtype=np.int64)
@@ -294,10 +313,12 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     # nearest of all target vertices; cheap, and it brings the nodes close enough that the exact
     # queries below need few candidates
     B, n = len(keep), len(x)
-    for _ in range(_MIDDLE_ITERATIONS):  # nearest-vertex correspondences can cycle between two poses
+    # (skipped for a single given pose: on a coarse scan the nearest-vertex model would only move a good
+    # pose away from the exact optimum)
+    for _ in range(_MIDDLE_ITERATIONS if n_cand > 1 else 0):
         y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
         _, c, nrm = target.nearest_vertex(y.reshape(-1, 3))
-        w, tau, centre = _gauss_newton_step(y, c.reshape(B, n, 3), nrm.reshape(B, n, 3), beta=_BETA)
+        w, tau, centre, _ = _gauss_newton_step(y, c.reshape(B, n, 3), nrm.reshape(B, n, 3), beta=_BETA)
         R, t = _compose(R, t, w, tau, centre)
         if np.linalg.norm(w, axis=1).max() < 1e-4 and np.linalg.norm(tau, axis=1).max() < 1e-4 * size:
             break
@@ -312,55 +333,59 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         keep, R, t = keep[top], R[top], t[top]
         B = len(keep)
 
-    # exact stage: Gauss-Newton on the exact distances (gradient of d_q = unit vector from the closest
-    # point), all survivors in one query; a step that raises the cost is undone and shortened
-    cost = np.full(B, np.inf)
-    scale = np.ones(B)
-    prev = (R.copy(), t.copy())
-    step = None
-    active = np.ones(B, dtype=bool)
-    out_d = np.zeros((B, n))
-    out_c = np.zeros((B, n, 3))
-    out_f = np.zeros((B, n), dtype=np.int64)
-    it = 0
-    for it in range(1, max_iterations + 1):
-        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
-        d, c, f = target.closest(y.reshape(-1, 3))
-        d, c, f = d.reshape(B, n), c.reshape(B, n, 3), f.reshape(B, n)
-        new_cost = (d * d).mean(axis=1)
-        worse = active & (new_cost > cost * (1 + 1e-12))
-        good = active & ~worse
-        stalled = good & np.isfinite(cost) & (cost - new_cost <= rtol * cost)  # accepted, but no longer improving
-        out_d[good], out_c[good], out_f[good], cost[good] = d[good], c[good], f[good], new_cost[good]
-        if worse.any():  # back to the last accepted pose, a shorter step from there
-            R[worse], t[worse] = prev[0][worse], prev[1][worse]
-            scale[worse] *= 0.25
-            active &= ~(worse & (scale < 1e-3))
-        prev = (R.copy(), t.copy())
-        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            nrm = np.where((out_d > 1e-12)[..., None], (y - out_c) / out_d[..., None], 0.0)
-        w, tau, centre = _gauss_newton_step(y, out_c, nrm)
-        w, tau = w * scale[:, None], tau * scale[:, None]
-        small = (np.linalg.norm(w, axis=1) < tol) & (np.linalg.norm(tau, axis=1) < tol * size)
-        active &= ~((good & small) | stalled)
-        if not active.any():
-            break
-        w[~active], tau[~active] = 0.0, 0.0
-        R, t = _compose(R, t, w, tau, centre)
-        scale[good] = np.minimum(1.0, scale[good] * 2.0)
-    else:
-        R, t = prev  # the last step was never measured: return the last measured pose
-    j = int(np.argmin(cost))
+    # exact stage: one exact query for every surviving pose picks the best (ties to the first); only that
+    # pose is refined: Gauss-Newton on the exact distances (gradient of d_q = unit vector from the
+    # closest point), each query seeded with the previous closest faces; a step that raises the cost is
+    # undone and shortened. It stops as soon as the model predicts less than rtol of the cost to gain,
+    # so the last query is the measurement returned.
+    y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
+    d, c, f = target.closest(y.reshape(-1, 3))
+    cost_all = (d.reshape(B, n) ** 2).mean(axis=1)
+    j = int(np.argmin(cost_all))
     best = int(keep[j])
-    candidate = best - (1 if initial is not None else 0)
     R, t = R[j:j + 1], t[j:j + 1]
-    y, d, c, f = x @ R[0].T + t[0], out_d[j], out_c[j], out_f[j]
-    # re-orthonormalise against drift from many composed steps
-    u, _, vt = np.linalg.svd(R[0])
+    d, c, f = d.reshape(B, n)[j], c.reshape(B, n, 3)[j], f.reshape(B, n)[j]
+    cost = float(cost_all[j])
+    Rk, tk, dk, ck, fk = R, t, d, c, f  # last accepted (measured) pose
+    tracker = target.tracker()  # the nodes move little from here on: reuse their candidate faces
+    # with exact closest points y - c = d n, so the model sum (r.n)^2 + beta |y - c|^2 has the true cost's
+    # minimiser; beta stands in for the curvature point-to-plane ignores (without it a sphere lets the
+    # model turn the nodes freely and every such step is refused): the true tangential stiffness of d^2 is
+    # d / (d + radius of curvature), first guessed as rms / (rms + size / 2) (so an exact fit, d = 0, keeps
+    # point-to-plane's fast convergence), then halved while the model predicts the decrease well and
+    # doubled when it does not. Levenberg-Marquardt damping on top.
+    mu = _EXACT_DAMPING
+    rms = math.sqrt(cost)
+    beta = rms / (rms + 0.5 * size)
+    it = 1
+    while True:
+        yk = x @ Rk[0].T + tk[0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nrm = np.where((dk > 1e-12)[:, None], (yk - ck) / dk[:, None], 0.0)
+        w, tau, centre, gain = _gauss_newton_step(yk[None], ck[None], nrm[None], beta=beta, damping=mu)
+        small = float(np.linalg.norm(w)) < tol and float(np.linalg.norm(tau)) < tol * size
+        if small or float(gain[0]) <= rtol * cost or it >= max_iterations or mu > 1e6:
+            break
+        R, t = _compose(Rk, tk, w, tau, centre)
+        y = x @ R[0].T + t[0]
+        d, c, f = tracker.closest(y, hint=fk)
+        it += 1
+        new_cost = float(np.mean(d * d))
+        if new_cost <= cost * (1 + 1e-12):
+            # trust-region ratio: a model that predicts the decrease well was too stiff along the surface
+            ratio = (1.0 + beta) * (cost - new_cost) / max(float(gain[0]), 1e-300)
+            beta = beta * 0.5 if ratio > 0.75 else (beta * 2.0 if ratio < 0.25 else beta)
+            Rk, tk, dk, ck, fk, cost = R, t, d, c, f, new_cost
+            mu = max(_EXACT_DAMPING, mu / 4.0)
+        else:  # stay at the last accepted pose; a stiffer, more damped (shorter) step from there
+            beta = max(2.0 * beta, 1e-3)
+            mu *= 16.0
+    candidate = best - (1 if initial is not None else 0)
+    # re-orthonormalise against drift from many composed steps; the measured points are kept as measured
+    u, _, vt = np.linalg.svd(Rk[0])
     Rf = u @ vt
-    return Registration(rotation=Rf, translation=t[0], points=y, distance=d, closest=c, face=f,
-                        rms=float(np.sqrt(np.mean(d * d))), iterations=it, candidate=candidate,
+    return Registration(rotation=Rf, translation=tk[0], points=x @ Rk[0].T + tk[0], distance=dk, closest=ck,
+                        face=fk, rms=float(np.sqrt(cost)), iterations=it, candidate=candidate,
                         n_candidates=n_cand)
 
 

@@ -281,3 +281,71 @@ def test_deviation_without_registration_and_options():
         deviation(P, T, register=False, initial=(np.eye(3), np.zeros(3)))
     reg = deviation(P, T)  # three points can always be laid onto a plane
     assert reg.hausdorff < 1e-6
+
+
+# ------------------------------------------------------------------- fast search internals (issue 5 speed)
+def test_bounding_spheres_contain_and_are_smallest():
+    from solver.deviation import bounding_spheres
+
+    rng = np.random.default_rng(11)
+    tris = rng.normal(size=(300, 3, 3))
+    c, r = bounding_spheres(tris)
+    assert (np.linalg.norm(tris - c[:, None], axis=2) <= r[:, None] * (1 + 1e-9)).all()
+    # never larger than the centroid sphere, and the centre lies in the triangle's plane
+    cen = tris.mean(axis=1)
+    assert (r <= np.linalg.norm(tris - cen[:, None], axis=2).max(axis=1) * (1 + 1e-12)).all()
+    nrm = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    np.testing.assert_allclose(np.einsum("ij,ij->i", c - tris[:, 0], nrm), 0.0, atol=1e-9)
+    # known answers: a right triangle (midpoint of the hypotenuse) and an equilateral one (its centre)
+    c, r = bounding_spheres(np.array([[[0, 0, 0], [4, 0, 0], [0, 3, 0]],
+                                      [[0, 0, 0], [2, 0, 0], [1, math.sqrt(3), 0]]], float))
+    np.testing.assert_allclose(c, [[2, 1.5, 0], [1, 1 / math.sqrt(3), 0]], atol=1e-12)
+    np.testing.assert_allclose(r, [2.5, 2 / math.sqrt(3)], atol=1e-12)
+
+
+@pytest.mark.parametrize("far_faces, budget", [(4000, 1_000_000), (5, 1_000_000), (10 ** 9, 50)])
+def test_closest_paths_agree_with_naive(monkeypatch, far_faces, budget):
+    # near points (ball search), far points (k-nearest-centroid search) and tiny chunks must all be exact
+    import solver.deviation as dv
+
+    monkeypatch.setattr(dv, "_FAR_FACES", far_faces)
+    monkeypatch.setattr(dv, "_PAIR_BUDGET", budget)
+    T, f = bumpy(n=15)
+    rng = np.random.default_rng(12)
+    xy = rng.uniform(-60, 60, size=(40, 2))
+    P = np.column_stack([xy, f(xy[:, 0], xy[:, 1]) + rng.normal(scale=6.0, size=40)])
+    P = np.vstack([P, rng.normal(scale=300.0, size=(6, 3))])
+    d0, c0, f0 = closest_point_naive(P, T.vertices, T.faces)
+    d, c, face = T.closest(P)
+    np.testing.assert_allclose(d, d0, atol=1e-10)
+    np.testing.assert_allclose(c, c0, atol=1e-8)
+    # any hint, even a poor one, gives the same answer
+    d2, c2, f2 = T.closest(P, hint=rng.integers(0, T.n_faces, size=len(P)))
+    np.testing.assert_array_equal(d2, d)
+    np.testing.assert_array_equal(f2, face)
+    with pytest.raises(ValueError, match="hint"):
+        T.closest(P, hint=np.full(len(P), T.n_faces))
+
+
+def test_tracker_equals_fresh_queries_along_a_path():
+    T, f = bumpy(n=21)
+    rng = np.random.default_rng(13)
+    xy = rng.uniform(-45, 45, size=(60, 2))
+    P = np.column_stack([xy, f(xy[:, 0], xy[:, 1]) + rng.normal(scale=3.0, size=60)])
+    tr = T.tracker()
+    searched = []
+    for step in range(8):
+        # small moves (the ICP case: mostly answered from the cache), then one big jump (all searched)
+        Rm = rotation_matrix([0.0, 0.0, 0.002 * step]) if step != 5 else rotation_matrix([0.3, 0.0, 0.0])
+        Q = P @ Rm.T + (0.01 * step if step != 5 else 20.0)
+        before = tr.n_searched
+        d, c, face = tr.closest(Q)
+        searched.append(tr.n_searched - before)
+        d0, c0, f0 = T.closest(Q)
+        np.testing.assert_array_equal(d, d0)
+        np.testing.assert_array_equal(face, f0)
+        if step in (1, 6):  # the oracle is slow: two of the steps
+            np.testing.assert_allclose(d[::4], closest_point_naive(Q[::4], T.vertices, T.faces)[0], atol=1e-10)
+        P = Q if step == 5 else P
+    assert searched[0] == len(P) and searched[5] == len(P)
+    assert min(searched[1:5]) < len(P)  # the cache did answer some points
