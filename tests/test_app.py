@@ -695,3 +695,25 @@ def test_server_ga_stop_and_resume(app, small_target, tmp_path):
     assert st.error is None and st.reason.startswith("maximum number of generations")
     assert st.generation == 3 and st.history["generation"] == [0, 1, 2, 3]
     assert st.pattern is not None and st.pattern.shape == (3, 3)
+
+
+def test_listeners_run_outside_the_state_lock():
+    # a worker that reads the design while a listener waits for it must not deadlock (seen in a GA
+    # test: the overlay thread held the scene lock and read the design while an edit held the state lock)
+    import threading
+
+    s = DesignState()
+    free = []
+
+    def listener(new, reason):
+        t = threading.Thread(target=lambda: s.design)
+        t.start()
+        t.join(2.0)
+        free.append(not t.is_alive())
+
+    s.listeners.append(listener)
+    s.toggle(0, 0)
+    with s.lock:  # the server groups a click like this
+        s.toggle(1, 1)
+    s.set_target(None if s.design.target is not None else {"path": "x"})
+    assert free and all(free)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+from contextlib import contextmanager
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -306,6 +307,8 @@ class DesignState:
 
     def __init__(self, design: Design | None = None, history_limit: int = HISTORY_LIMIT) -> None:
         self._lock = threading.RLock()
+        self._depth = 0  # nesting of _editing() blocks (owned by the thread holding the lock)
+        self._pending_notes: list = []
         self._design = design if design is not None else default_design()
         self._undo: list[Design] = []
         self._redo: list[Design] = []
@@ -322,8 +325,9 @@ class DesignState:
             return self._design
 
     @property
-    def lock(self) -> threading.RLock:
-        return self._lock
+    def lock(self):
+        """``with state.lock:`` groups reads and edits; listeners run after the outermost block ends."""
+        return self._editing()
 
     def can_undo(self) -> bool:
         return bool(self._undo)
@@ -337,6 +341,26 @@ class DesignState:
         block, n = snag_blocks(d.weave(), d.pattern)
         return block.reshape(d.shape), n
 
+    @contextmanager
+    def _editing(self):
+        """Hold the state lock for an edit; listeners run after it is released.
+
+        Listeners take other locks (the scene's); calling them with the state lock held let a worker
+        that holds the scene lock and reads the design deadlock against an edit.
+        """
+        with self._lock:
+            self._depth += 1
+            try:
+                yield
+            finally:
+                self._depth -= 1
+                notes = []
+                if self._depth == 0:
+                    notes, self._pending_notes = self._pending_notes, []
+        for new, reason in notes:
+            for fn in list(self.listeners):
+                fn(new, reason)
+
     # -- the single commit path
     def _commit(self, new: Design, reason: str, record: bool = True) -> bool:
         with self._lock:
@@ -349,13 +373,16 @@ class DesignState:
                 self._redo.clear()
             self._design = new
             self.version += 1
+            if self._depth > 0:  # inside an edit: notify when it releases the lock
+                self._pending_notes.append((new, reason))
+                return True
         for fn in list(self.listeners):
             fn(new, reason)
         return True
 
     # -- painting
     def toggle(self, i: int, j: int, mirror: str = "none") -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             cells = mirror_cells([(i, j)], d.shape, mirror)
             # mirrored partners take the clicked cell's new value, so a symmetric design stays symmetric
@@ -363,7 +390,7 @@ class DesignState:
             return self._commit(d.with_pattern(apply_paint(d.pattern, cells, value)), "toggle")
 
     def paint(self, cells, value: bool, mirror: str = "none") -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             c = mirror_cells(cells, d.shape, mirror)
             return self._commit(d.with_pattern(apply_paint(d.pattern, c, value)), "paint")
@@ -375,17 +402,17 @@ class DesignState:
         return self.paint(line_cells(a, b), value, mirror)
 
     def clear(self) -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             return self._commit(d.with_pattern(np.zeros(d.shape, dtype=bool)), "clear")
 
     def invert(self) -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             return self._commit(d.with_pattern(~d.pattern), "invert")
 
     def set_pattern(self, pattern, reason: str = "pattern") -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             p = np.asarray(pattern)
             if p.shape != d.shape:
@@ -408,18 +435,18 @@ class DesignState:
 
     # -- weave, material, whole designs
     def set_size(self, M: int, N: int) -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             new = d.with_pattern(resize_pattern(d.pattern, M, N))
             return self._commit(new, "size")
 
     def set_material(self, material: Material) -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             return self._commit(Design(pattern=d.pattern, material=material, target=d.target, meta=d.meta), "material")
 
     def set_target(self, target: dict | None) -> bool:
-        with self._lock:
+        with self._editing():
             d = self._design
             return self._commit(Design(pattern=d.pattern, material=d.material, target=target, meta=d.meta), "target")
 
