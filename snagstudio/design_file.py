@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_pattern, write_atomic
+from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_pattern, read_text_file, write_atomic
 
 FORMAT_NAME = "snagstudio-design"
 SCHEMA_VERSION = 1
@@ -437,11 +437,7 @@ def format_pattern_csv(pattern) -> str:
 
 def read_pattern_csv(path) -> np.ndarray:
     """Read a CSV pattern file; errors name the file."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read pattern file {p}: {exc}") from exc
+    text, p = read_text_file(path)
     return parse_pattern_csv(text, source=str(p))
 
 

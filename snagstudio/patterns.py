@@ -40,13 +40,18 @@ def parse_pattern_text(text: str, source: str = "<text>") -> np.ndarray:
     return np.array(rows, dtype=bool)
 
 
-def read_pattern(path: str | os.PathLike) -> np.ndarray:
-    """Read a text pattern file; errors name the file."""
+def read_text_file(path: str | os.PathLike, what: str = "pattern file") -> tuple[str, Path]:
+    """UTF-8 text of a file and its Path; a ValueError naming the file when it cannot be read."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        return p.read_text(encoding="utf-8"), p
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read pattern file {p}: {exc}") from exc
+        raise ValueError(f"cannot read {what} {p}: {exc}") from exc
+
+
+def read_pattern(path: str | os.PathLike) -> np.ndarray:
+    """Read a text pattern file; errors name the file."""
+    text, p = read_text_file(path)
     return parse_pattern_text(text, source=str(p))
 
 

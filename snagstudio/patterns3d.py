@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import os
 import re
-from pathlib import Path
 
 import numpy as np
 
-from .patterns import SNAG, SUBSTRATE, write_atomic
+from .patterns import SNAG, SUBSTRATE, read_text_file, write_atomic
 
 NO_CELL = "-"
 _HEADER = re.compile(r"^\[\s*(face|sector)\s+(-?\d+)\s*\]$", re.IGNORECASE)
@@ -125,11 +124,7 @@ def parse_face_pattern(text: str, weave, source: str = "<text>") -> np.ndarray:
 
 def read_face_pattern(path: str | os.PathLike, weave) -> np.ndarray:
     """Read a per-face pattern file for ``weave``; errors name the file. Returns θ (P,) bool."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read pattern file {p}: {exc}") from exc
+    text, p = read_text_file(path)
     return parse_face_pattern(text, weave, source=str(p))
 
 
