@@ -28,9 +28,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from .assembly import Assembler
+from .linsolve import Factor
 from .elements import bar_energy, bar_force_stiffness, hinge_energy, hinge_force_stiffness
 from .material import Material
 from .mesh import BarHingeMesh, bar_hinge_mesh
@@ -279,47 +279,6 @@ class SelfMorphing:
         full = np.zeros(self.asm.n_dof)
         full += np.bincount(self.asm.dofs[1][self.active].reshape(-1), weights=f.reshape(-1), minlength=self.asm.n_dof)
         return full[self.asm.free]
-
-
-class Factor:
-    """LDLᵀ factorization of the symmetric free-DOF tangent stiffness.
-
-    Uses QDLDL (its fill-reducing ordering and symbolic analysis are done once per topology and reused by
-    ``update``); falls back to SuperLU on the full matrix when QDLDL is missing or meets a zero pivot.
-    """
-
-    def __init__(self, upper_csc: sp.csc_matrix):
-        self._qd = None
-        self._lu = None
-        self.refactor(upper_csc)
-
-    def refactor(self, upper_csc: sp.csc_matrix) -> bool:
-        self._lu = None
-        try:
-            import qdldl
-
-            if self._qd is None:
-                self._qd = qdldl.Solver(upper_csc, upper=True)
-            else:
-                self._qd.update(upper_csc, upper=True)
-            self.ok = True
-            return True
-        except ImportError:
-            pass
-        except ValueError:  # zero pivot: singular in QDLDL's ordering
-            self._qd = None
-        full = (upper_csc + sp.triu(upper_csc, k=1, format="csc").T).tocsc()
-        try:
-            self._lu = spla.splu(full)
-            self.ok = True
-        except RuntimeError:
-            self.ok = False
-        return self.ok
-
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        if self._lu is not None:
-            return self._lu.solve(b)
-        return self._qd.solve(b)
 
 
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
