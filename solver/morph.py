@@ -29,6 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
+from . import kernels as _kernels
 from .assembly import Assembler
 from .linsolve import Factor
 from .elements import bar_energy, bar_force_stiffness, hinge_energy, hinge_force_stiffness
@@ -225,7 +226,8 @@ def support_dofs(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, quad: 
 class SelfMorphing:
     """The bar & hinge system of one snagged weave with its topology-only work done once."""
 
-    def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray, assembler: Assembler | None = None):
+    def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray, assembler: Assembler | None = None,
+                 kernels: str = "auto"):
         self.mesh = mesh
         self.fixed = fixed_dofs
         self.asm = assembler if assembler is not None else Assembler.build(
@@ -235,6 +237,11 @@ class SelfMorphing:
         self.active = np.flatnonzero(self.dtheta != 0.0)
         self.factor: Factor | None = None
         self.last_tangent = None  # (x, λ, K) of the last residual evaluation with stiffness
+        self.fused = None
+        if kernels in ("auto", "numba") and _kernels.available():
+            self.fused = _kernels.FusedSystem(mesh, self.asm)
+        elif kernels == "numba":
+            raise RuntimeError("kernels='numba' asked for, but numba is not importable")
 
     def solve(self, K: sp.csc_matrix, r: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
         """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""
@@ -256,12 +263,19 @@ class SelfMorphing:
     def energy(self, x: np.ndarray, lam: float) -> tuple[float, float]:
         """(bending, stretching) energy, N·mm."""
         m = self.mesh
+        if self.fused is not None:
+            Eb, Es = self.fused.energy(x, self.theta_sf(lam))
+            return float(Eb), float(Es)
         return (float(hinge_energy(x, m.hinges, self.theta_sf(lam), m.K_B).sum()),
                 float(bar_energy(x, m.bars, m.L0, m.K_A).sum()))
 
     def residual(self, x: np.ndarray, lam: float, stiffness: bool = True):
         """Free-DOF residual r = ∂Π/∂x (n_free,) and, optionally, the CSC tangent stiffness."""
         m = self.mesh
+        if self.fused is not None:
+            r, data = self.fused.assemble(x, self.theta_sf(lam), stiffness)
+            K = sp.csc_matrix((data, self.asm.indices, self.asm.indptr), shape=(len(r), len(r))) if stiffness else None
+            return r, K
         fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness)
         fh, Kh = hinge_force_stiffness(x, m.hinges, self.theta_sf(lam), m.K_B, stiffness)
         r = self.asm.vector([fb, fh])[self.asm.free]
@@ -478,6 +492,7 @@ def solve(
     preset: str | SolverOptions = "final",
     *,
     support: int | None = None,
+    kernels: str = "auto",
     **overrides,
 ) -> RestShape:
     """Rest shape of a snagged weave.
@@ -492,6 +507,9 @@ def solve(
     preset : "final", "preview", "reference" or a SolverOptions
     support : int, optional
         Square (index into the trivial shape's quads) carrying the 3-2-1 support.
+    kernels : "auto", "numba" or "numpy"
+        Element kernels: compiled and fused with assembly (numba, the default when importable) or the
+        batched numpy reference of :mod:`solver.elements` (same results to rounding).
     **overrides
         Any :class:`SolverOptions` field, e.g. ``tol=1e-10``.
 
@@ -526,7 +544,9 @@ def solve(
         options = replace(options, **overrides)
     theta = weave.pattern_to_theta(pattern)
     trivial, mesh, fixed, quad, asm = _prepare(weave, theta, material, support)
-    model = SelfMorphing(mesh, fixed, asm)
+    if kernels not in ("auto", "numba", "numpy"):
+        raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {kernels!r}")
+    model = SelfMorphing(mesh, fixed, asm, kernels=kernels)
     t_setup = time.perf_counter() - t0
     x, stats = self_morph(model, options)
     Eb, Es = model.energy(x, 1.0)

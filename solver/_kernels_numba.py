@@ -1,0 +1,211 @@
+"""Compiled bodies of :mod:`solver.kernels` (imported only when numba is there; see that module)."""
+
+import math
+
+import numpy as np
+from numba import njit
+
+TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, nogil=True)
+def _hinge_frame(x, i, j, k, l, e_, a_, b_, m_, n_):
+    for p in range(3):
+        a_[p] = x[i, p] - x[j, p]
+        e_[p] = x[k, p] - x[j, p]
+        b_[p] = x[k, p] - x[l, p]
+    m_[0] = a_[1] * e_[2] - a_[2] * e_[1]
+    m_[1] = a_[2] * e_[0] - a_[0] * e_[2]
+    m_[2] = a_[0] * e_[1] - a_[1] * e_[0]
+    n_[0] = e_[1] * b_[2] - e_[2] * b_[1]
+    n_[1] = e_[2] * b_[0] - e_[0] * b_[2]
+    n_[2] = e_[0] * b_[1] - e_[1] * b_[0]
+    mm = m_[0] * m_[0] + m_[1] * m_[1] + m_[2] * m_[2]
+    nn = n_[0] * n_[0] + n_[1] * n_[1] + n_[2] * n_[2]
+    kj2 = e_[0] * e_[0] + e_[1] * e_[1] + e_[2] * e_[2]
+    kj = math.sqrt(kj2)
+    mb = m_[0] * b_[0] + m_[1] * b_[1] + m_[2] * b_[2]
+    mn = m_[0] * n_[0] + m_[1] * n_[1] + m_[2] * n_[2]
+    theta = math.atan2(kj * mb, mn) % TWO_PI
+    return theta, mm, nn, kj2, kj
+
+
+@njit(cache=True, nogil=True)
+def _skew(S, v):
+    S[0, 0] = 0.0
+    S[0, 1] = -v[2]
+    S[0, 2] = v[1]
+    S[1, 0] = v[2]
+    S[1, 1] = 0.0
+    S[1, 2] = -v[0]
+    S[2, 0] = -v[1]
+    S[2, 1] = v[0]
+    S[2, 2] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def energy(x, bars, L0, K_A, hinges, theta_sf, K_B):
+    """(bending, stretching) energy."""
+    e_ = np.empty(3)
+    a_ = np.empty(3)
+    b_ = np.empty(3)
+    m_ = np.empty(3)
+    n_ = np.empty(3)
+    Eb = 0.0
+    for h in range(hinges.shape[0]):
+        theta, mm, nn, kj2, kj = _hinge_frame(x, hinges[h, 0], hinges[h, 1], hinges[h, 2], hinges[h, 3],
+                                              e_, a_, b_, m_, n_)
+        dth = theta - theta_sf[h]
+        Eb += 0.5 * K_B[h] * dth * dth
+    Es = 0.0
+    for s in range(bars.shape[0]):
+        d0 = x[bars[s, 1], 0] - x[bars[s, 0], 0]
+        d1 = x[bars[s, 1], 1] - x[bars[s, 0], 1]
+        d2 = x[bars[s, 1], 2] - x[bars[s, 0], 2]
+        dl = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - L0[s]
+        Es += 0.5 * K_A[s] * dl * dl
+    return Eb, Es
+
+
+@njit(cache=True, nogil=True)
+def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free_of, n_free, nnz, stiffness):
+    """Residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness.
+
+    ``bar_slot`` (n_bars, 36) and ``hinge_slot`` (n_hinges, 144) give the CSC data slot of every
+    element-matrix entry (row-major), -1 where the entry is not stored (fixed DOF, lower triangle).
+    """
+    r = np.zeros(n_free)
+    data = np.zeros(nnz if stiffness else 0)
+    e_ = np.empty(3)
+    a_ = np.empty(3)
+    b_ = np.empty(3)
+    m_ = np.empty(3)
+    n_ = np.empty(3)
+    g = np.empty(12)
+    dofs = np.empty(12, dtype=np.int64)
+    # D[row, var, p, q] = d g_row[p] / d var[q]; rows (i, j, k, l), vars (a, e, b)
+    D = np.zeros((4, 3, 3, 3))
+    H = np.empty((12, 12))
+    mxe = np.empty(3)
+    mxa = np.empty(3)
+    nxe = np.empty(3)
+    nxb = np.empty(3)
+    dA_de = np.empty(3)
+    dB_de = np.empty(3)
+    Se = np.empty((3, 3))
+    Sa = np.empty((3, 3))
+    Sb = np.empty((3, 3))
+    for h in range(hinges.shape[0]):
+        i, j, k, l = hinges[h, 0], hinges[h, 1], hinges[h, 2], hinges[h, 3]
+        theta, mm, nn, kj2, kj = _hinge_frame(x, i, j, k, l, e_, a_, b_, m_, n_)
+        M = K_B[h] * (theta - theta_sf[h])  # hinge moment
+        A = (a_[0] * e_[0] + a_[1] * e_[1] + a_[2] * e_[2]) / kj2
+        B = (b_[0] * e_[0] + b_[1] * e_[1] + b_[2] * e_[2]) / kj2
+        c_m = kj / mm
+        c_n = kj / nn
+        for p in range(3):  # Liu & Paulino (2017) eq. (A.9)-(A.12)
+            gi = c_m * m_[p]
+            gl = -c_n * n_[p]
+            g[p] = gi
+            g[9 + p] = gl
+            g[3 + p] = (A - 1.0) * gi - B * gl
+            g[6 + p] = (B - 1.0) * gl - A * gi
+        for c in range(4):
+            node = hinges[h, c]
+            for p in range(3):
+                dofs[3 * c + p] = free_of[3 * node + p]
+        for t in range(12):
+            if dofs[t] >= 0:
+                r[dofs[t]] += M * g[t]
+        if not stiffness:
+            continue
+        # the exact Hessian of θ, as in elements.dihedral_gradient_hessian
+        w_m = 2.0 * kj / (mm * mm)
+        w_n = 2.0 * kj / (nn * nn)
+        mxe[0] = m_[1] * e_[2] - m_[2] * e_[1]
+        mxe[1] = m_[2] * e_[0] - m_[0] * e_[2]
+        mxe[2] = m_[0] * e_[1] - m_[1] * e_[0]
+        mxa[0] = m_[1] * a_[2] - m_[2] * a_[1]
+        mxa[1] = m_[2] * a_[0] - m_[0] * a_[2]
+        mxa[2] = m_[0] * a_[1] - m_[1] * a_[0]
+        nxe[0] = n_[1] * e_[2] - n_[2] * e_[1]
+        nxe[1] = n_[2] * e_[0] - n_[0] * e_[2]
+        nxe[2] = n_[0] * e_[1] - n_[1] * e_[0]
+        nxb[0] = n_[1] * b_[2] - n_[2] * b_[1]
+        nxb[1] = n_[2] * b_[0] - n_[0] * b_[2]
+        nxb[2] = n_[0] * b_[1] - n_[1] * b_[0]
+        _skew(Se, e_)
+        _skew(Sa, a_)
+        _skew(Sb, b_)
+        for q in range(3):
+            dA_de[q] = a_[q] / kj2 - 2.0 * A / kj2 * e_[q]
+            dB_de[q] = b_[q] / kj2 - 2.0 * B / kj2 * e_[q]
+        for p in range(3):
+            gi = g[p]
+            gl = g[9 + p]
+            for q in range(3):
+                dgi_da = -c_m * Se[p, q] + w_m * m_[p] * mxe[q]
+                dgi_de = c_m * Sa[p, q] - w_m * m_[p] * mxa[q] + m_[p] * e_[q] / (mm * kj)
+                dgl_db = -c_n * Se[p, q] + w_n * n_[p] * nxe[q]
+                dgl_de = c_n * Sb[p, q] - w_n * n_[p] * nxb[q] - n_[p] * e_[q] / (nn * kj)
+                dA_da = e_[q] / kj2
+                D[0, 0, p, q] = dgi_da
+                D[0, 1, p, q] = dgi_de
+                D[0, 2, p, q] = 0.0
+                D[1, 0, p, q] = (A - 1.0) * dgi_da + gi * dA_da
+                D[1, 1, p, q] = (A - 1.0) * dgi_de + gi * dA_de[q] - B * dgl_de - gl * dB_de[q]
+                D[1, 2, p, q] = -B * dgl_db - gl * dA_da
+                D[2, 0, p, q] = -A * dgi_da - gi * dA_da
+                D[2, 1, p, q] = (B - 1.0) * dgl_de + gl * dB_de[q] - A * dgi_de - gi * dA_de[q]
+                D[2, 2, p, q] = (B - 1.0) * dgl_db + gl * dA_da
+                D[3, 0, p, q] = 0.0
+                D[3, 1, p, q] = dgl_de
+                D[3, 2, p, q] = dgl_db
+        # chain rule to node DOFs: d/dx_i = d/da, d/dx_j = -d/da - d/de, d/dx_k = d/de + d/db, d/dx_l = -d/db
+        for rw in range(4):
+            for p in range(3):
+                for q in range(3):
+                    da = D[rw, 0, p, q]
+                    de = D[rw, 1, p, q]
+                    db = D[rw, 2, p, q]
+                    H[3 * rw + p, q] = da
+                    H[3 * rw + p, 3 + q] = -da - de
+                    H[3 * rw + p, 6 + q] = de + db
+                    H[3 * rw + p, 9 + q] = -db
+        kb = K_B[h]
+        for s in range(12):
+            for t in range(12):
+                slot = hinge_slot[h, 12 * s + t]
+                if slot >= 0:
+                    data[slot] += kb * g[s] * g[t] + M * H[s, t]
+    for s in range(bars.shape[0]):
+        n0, n1 = bars[s, 0], bars[s, 1]
+        d0 = x[n1, 0] - x[n0, 0]
+        d1 = x[n1, 1] - x[n0, 1]
+        d2 = x[n1, 2] - x[n0, 2]
+        L = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        u0, u1, u2 = d0 / L, d1 / L, d2 / L
+        N = K_A[s] * (L - L0[s])  # bar force
+        for p in range(3):
+            up = u0 if p == 0 else (u1 if p == 1 else u2)
+            f0 = free_of[3 * n0 + p]
+            f1 = free_of[3 * n1 + p]
+            if f0 >= 0:
+                r[f0] -= N * up
+            if f1 >= 0:
+                r[f1] += N * up
+        if not stiffness:
+            continue
+        ka = K_A[s]
+        NL = N / L
+        for p in range(3):
+            up = u0 if p == 0 else (u1 if p == 1 else u2)
+            for q in range(3):
+                uq = u0 if q == 0 else (u1 if q == 1 else u2)
+                Hpq = ka * up * uq + NL * ((1.0 if p == q else 0.0) - up * uq)
+                for sa in range(2):
+                    for sb in range(2):
+                        slot = bar_slot[s, 6 * (3 * sa + p) + 3 * sb + q]
+                        if slot >= 0:
+                            data[slot] += Hpq if sa == sb else -Hpq
+    return r, data

@@ -1,0 +1,88 @@
+"""kernels.py
+--------------
+Compiled (numba) bar & hinge kernels fused with assembly: one pass over all elements computes the
+energy, the free-DOF residual and the CSC data of the tangent stiffness.
+
+The formulas are those of :mod:`solver.elements` (Liu & Paulino 2017, same symbols: hinge nodes
+(i, j, k, l), a = r_ij, e = r_kj, b = r_kl, m = a × e, n = e × b); the batched numpy kernels there plus
+:class:`solver.assembly.Assembler` stay as the oracle these are tested against (tests/test_kernels.py).
+Fusing matters: in numpy the (n, 12, 12) temporaries and the scatter through ``np.bincount`` cost more
+than the arithmetic. numba is imported lazily; without it :func:`available` is False and the solver uses
+the numpy path.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+_KERNELS = None
+_FAILED: str | None = None
+
+
+def available() -> bool:
+    """True when numba is importable (and not disabled with ``SNAGSTUDIO_KERNELS=numpy``)."""
+    return _load() is not None
+
+
+def _load():
+    global _KERNELS, _FAILED
+    if _KERNELS is not None or _FAILED is not None:
+        return _KERNELS
+    if os.environ.get("SNAGSTUDIO_KERNELS", "").lower() == "numpy":
+        _FAILED = "disabled by SNAGSTUDIO_KERNELS=numpy"
+        return None
+    try:
+        import numba  # noqa: F401
+    except ImportError as exc:
+        _FAILED = str(exc)
+        return None
+    _KERNELS = _compile()
+    return _KERNELS
+
+
+def _compile():
+    from . import _kernels_numba as k
+
+    return {"energy": k.energy, "assemble": k.assemble}
+
+
+class FusedSystem:
+    """Energy, residual and tangent of one bar & hinge mesh with the compiled kernels.
+
+    Parameters
+    ----------
+    mesh : solver.mesh.BarHingeMesh
+    asm : solver.assembly.Assembler
+        Its ``slot`` maps (bars first, then hinges) and ``free_of`` are reused as they are.
+    """
+
+    def __init__(self, mesh, asm):
+        k = _load()
+        if k is None:
+            raise RuntimeError(f"compiled kernels unavailable: {_FAILED}")
+        self._k = k
+        self.mesh = mesh
+        self.asm = asm
+        self.bars = np.ascontiguousarray(mesh.bars, dtype=np.int64)
+        self.hinges = np.ascontiguousarray(mesh.hinges, dtype=np.int64)
+        self.L0 = np.ascontiguousarray(mesh.L0, dtype=float)
+        self.K_A = np.ascontiguousarray(mesh.K_A, dtype=float)
+        self.K_B = np.ascontiguousarray(mesh.K_B, dtype=float)
+        self.bar_slot = asm.slot[0].reshape(len(self.bars), 36)
+        self.hinge_slot = asm.slot[1].reshape(len(self.hinges), 144)
+        self.free_of = asm.free_of
+        self.nnz = len(asm.indices)
+
+    def energy(self, x: np.ndarray, theta_sf: np.ndarray) -> tuple[float, float]:
+        """(bending, stretching) energy of positions ``x`` (n_nodes, 3) at stress-free angles (n_hinges,)."""
+        return self._k["energy"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.hinges,
+                                 theta_sf, self.K_B)
+
+    def assemble(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True):
+        """Free-DOF residual (n_free,) and, with ``stiffness``, the CSC data (nnz,) of the tangent."""
+        r, data = self._k["assemble"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot,
+                                      self.hinges, theta_sf, self.K_B, self.hinge_slot, self.free_of,
+                                      self.asm.n_free, self.nnz, stiffness)
+        return r, (data if stiffness else None)

@@ -1,0 +1,75 @@
+"""The compiled, fused bar & hinge kernels (solver/kernels.py) against the numpy reference kernels
+(solver/elements.py) assembled by solver/assembly.py."""
+
+import numpy as np
+import pytest
+
+import solver
+from solver import kernels
+from solver.material import Material
+from solver.morph import SelfMorphing, _prepare
+from solver.weaves3d import cone
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not importable")
+
+
+def _models(weave, theta, material=None):
+    _, mesh, fixed, _, asm = _prepare(weave, theta, material or Material(), None)
+    return mesh, SelfMorphing(mesh, fixed, asm, kernels="numpy"), SelfMorphing(mesh, fixed, asm, kernels="numba")
+
+
+CASES = {
+    "sheet 7x7 two blocks": (solver.sheet(7, 7), np.r_[np.zeros(16, bool), [1, 1], np.zeros(13, bool), [1],
+                                                       np.zeros(17, bool)]),
+    "cone n=3 one snag": (cone(3), np.eye(27, dtype=bool)[13]),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("lam", [0.0, 0.37, 1.0])
+def test_fused_kernels_match_numpy_reference(name, lam):
+    weave, theta = CASES[name]
+    mesh, ref, fast = _models(weave, theta)
+    rng = np.random.default_rng(abs(hash((name, lam))) % 2**32)
+    # a distorted, non-flat configuration exercises every term of the hinge Hessian and the bar geometric stiffness
+    x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
+    r0, K0 = ref.residual(x, lam)
+    r1, K1 = fast.residual(x, lam)
+    scale_r, scale_K = np.abs(r0).max(), np.abs(K0.data).max()
+    assert np.abs(r1 - r0).max() <= 1e-12 * scale_r
+    assert np.array_equal(K1.indices, K0.indices) and np.array_equal(K1.indptr, K0.indptr)
+    assert np.abs(K1.data - K0.data).max() <= 1e-12 * scale_K
+    r2, K2 = fast.residual(x, lam, stiffness=False)
+    assert K2 is None and np.array_equal(r2, r1)
+    Eb0, Es0 = ref.energy(x, lam)
+    Eb1, Es1 = fast.energy(x, lam)
+    assert Eb1 == pytest.approx(Eb0, rel=1e-12) and Es1 == pytest.approx(Es0, rel=1e-12)
+
+
+def test_fused_residual_is_gradient_of_fused_energy():
+    weave, theta = CASES["sheet 7x7 two blocks"]
+    mesh, _, fast = _models(weave, theta)
+    x = mesh.X0 + np.random.default_rng(3).normal(scale=0.1, size=mesh.X0.shape)
+    r, _ = fast.residual(x, 0.5, stiffness=False)
+    free = fast.asm.free
+    h = 1e-6
+    for dof in free[np.random.default_rng(4).choice(len(free), 12, replace=False)]:
+        xp, xm = x.copy(), x.copy()
+        xp.reshape(-1)[dof] += h
+        xm.reshape(-1)[dof] -= h
+        fd = (sum(fast.energy(xp, 0.5)) - sum(fast.energy(xm, 0.5))) / (2 * h)
+        assert fd == pytest.approx(r[fast.asm.free_of[dof]], rel=1e-5, abs=1e-6 * np.abs(r).max())
+
+
+def test_solve_with_either_kernel_gives_the_same_rest_shape():
+    p = np.zeros((7, 7), bool)
+    p[3, 2:5] = True
+    a = solver.solve(p, kernels="numpy")
+    b = solver.solve(p, kernels="numba")
+    assert a.stats["iterations"] == b.stats["iterations"]
+    assert np.abs(a.nodes - b.nodes).max() < 1e-9
+
+
+def test_unknown_kernel_name_is_an_error():
+    with pytest.raises(ValueError, match="kernels"):
+        solver.solve(np.eye(3, dtype=bool), kernels="fortran")
