@@ -9,7 +9,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("app", help="start the web app (viser) on http://127.0.0.1:8080")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1, this machine only)")
     p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 picks a free one)")
-    p.add_argument("--design", default=None, help="design JSON file to open")
+    p.add_argument("--design", default=None, help="design JSON file to open (any weave: sheet, cone, saddle, column)")
     p.add_argument("--autosave", default=None, help="autosave file (default $XDG_STATE_HOME/snagstudio/autosave.json)")
     p.add_argument("--no-autosave", action="store_true", help="do not autosave")
     p.add_argument("--resume", action="store_true", help="open the autosaved design")

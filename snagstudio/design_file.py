@@ -104,8 +104,9 @@ def build_weave(spec: dict):
     Parameters
     ----------
     spec : dict
-        ``{"kind": "sheet", "M": int, "N": int (optional)}``; the 3D kinds ``cone``, ``saddle``,
-        ``column`` take ``{"n": int}`` and are built by the function of that name in ``solver``.
+        ``{"kind": "sheet", "M": int, "N": int (optional)}``; ``cone`` and ``saddle`` take ``{"n": int}``,
+        ``column`` ``{"a", "b", "h": int, "cover": bool}`` (all optional); 3D kinds are built by the
+        function of that name in ``solver.weaves3d``.
 
     Returns
     -------

@@ -275,7 +275,7 @@ def test_board_ray_pick():
     for (i, j) in [(0, 0), (4, 4), (8, 2)]:
         c = lay.cell_centres()[i * 9 + j]
         origin = c + np.array([0.3, -1.0, 2.0])
-        assert lay.board_cell_from_ray(origin, c - origin) == (i, j)
+        assert lay.board_cell_from_ray(origin, c - origin) == i * 9 + j  # the cell id
     assert lay.board_cell_from_ray((5.0, 5.0, 1.0), (0, 0, -1)) is None
 
 
@@ -717,3 +717,366 @@ def test_listeners_run_outside_the_state_lock():
         s.toggle(1, 1)
     s.set_target(None if s.design.target is not None else {"path": "x"})
     assert free and all(free)
+
+
+# ------------------------------------------------------------------ 3D weaves (cone, saddle, column)
+from types import SimpleNamespace  # noqa: E402
+
+from snagstudio.app.state import (  # noqa: E402
+    empty_design_for,
+    line_ids,
+    mirror_ids,
+    mirror_ids_reference,
+    rectangle_ids,
+    weave_params,
+)
+
+KINDS = [("sheet", {"M": 4, "N": 6}), ("cone", {"n": 3}), ("saddle", {"n": 2}),
+         ("column", {"a": 2, "b": 3, "h": 2, "cover": True}), ("column", {"a": 2, "b": 2, "h": 3, "cover": False})]
+
+
+def _design(kind, params, seed=0, **kw):
+    d = empty_design_for(Design(pattern=np.zeros((3, 3), bool), **kw), kind, params)
+    rng = np.random.default_rng(seed)
+    return d.with_pattern(rng.random(d.shape) < 0.2)
+
+
+@pytest.mark.parametrize("kind, params, msg", [
+    ("cone", {"n": 0}, "n must be an integer"),
+    ("cone", {"n": "7"}, "n must be an integer"),
+    ("saddle", {"n": 2.5}, "n must be an integer"),
+    ("column", {"a": 3, "cover": "yes"}, "cover must be true or false"),
+    ("column", {"a": 3, "c": 1}, r"no parameter\(s\) \['c'\]"),
+    ("cone", {"n": 40}, "4800 cells, more than"),
+    ("dome", {}, "weave kind must be one of"),
+])
+def test_bad_weave_parameters_name_the_problem(kind, params, msg):
+    with pytest.raises(ValueError, match=msg):
+        weave_params(kind, params)
+    s = DesignState()
+    before = s.design
+    with pytest.raises(ValueError, match=msg):
+        s.set_weave(kind, params)
+    assert s.design is before and s.version == 0 and not s.can_undo()
+
+
+def test_weave_params_fill_defaults_and_cell_counts():
+    assert weave_params("column", {"a": 4}) == {"a": 4, "b": 4, "h": 5, "cover": True}
+    assert weave_params("sheet", {"M": 5}) == {"M": 5, "N": 5}
+    assert weave_params("cone", {"n": 7.0}) == {"n": 7}  # GUI numbers arrive as floats
+    for kind, params in KINDS:
+        d = _design(kind, params)
+        assert d.n_cells == d.weave().n_cells  # counted without building the weave = the real weave
+
+
+def test_design_on_a_cone_validates_its_pattern():
+    d = Design(pattern=np.zeros(27, bool), weave_kind="cone", weave_params={"n": 3})
+    assert d.shape == (27,) and d.weave().name == "cone" and d.weave() is d.weave()  # built once
+    assert d.weave_spec == {"kind": "cone", "n": 3} and d.describe() == "cone n=3"
+    with pytest.raises(ValueError, match=r"cone n=3 has 27 cells; its pattern must be \(27,\)"):
+        Design(pattern=np.zeros((3, 9), bool), weave_kind="cone", weave_params={"n": 3})
+    with pytest.raises(ValueError, match="do not match"):
+        Design(pattern=np.zeros((3, 3), bool), weave_params={"M": 4, "N": 3})
+    # changing the target or material keeps the weave (these rebuilt a sheet before)
+    s = DesignState(d)
+    s.set_target(None)
+    s.set_material(Material(t=0.254))
+    assert s.design.weave_key == d.weave_key and s.design.material.t == 0.254
+
+
+@pytest.mark.parametrize("kind, params", KINDS)
+def test_cell_index_and_mirror_match_references(kind, params):
+    d = _design(kind, params)
+    w, index = d.weave(), d.cell_index()
+    a = w.address
+    np.testing.assert_array_equal(index.lookup(a[:, 0], a[:, 1], a[:, 2]), np.arange(w.n_cells))
+    assert index.lookup([a[0, 0]], [-1], [0])[0] == -1 and index.lookup([99], [0], [0])[0] == -1
+    rng = np.random.default_rng(1)
+    for mirror in ("none", "x", "y", "xy"):
+        for _ in range(10):
+            ids = rng.choice(w.n_cells, size=rng.integers(1, 5))
+            np.testing.assert_array_equal(mirror_ids(ids, index, mirror), mirror_ids_reference(ids, w, mirror))
+    if kind == "sheet":  # on a sheet the per-face mirror is the sheet mirror
+        N = params["N"]
+        ij = np.array([[0, 1], [2, 5]])
+        sheet_ids = mirror_cells(ij, d.shape, "xy") @ np.array([N, 1])
+        np.testing.assert_array_equal(mirror_ids(ij @ np.array([N, 1]), index, "xy"), np.sort(sheet_ids))
+
+
+def test_rectangle_and_line_work_within_one_face():
+    d = _design("cone", {"n": 4})
+    index = d.cell_index()
+    p, q = (int(index.lookup([1], [r], [c])[0]) for r, c in ((0, 1), (2, 3)))
+    rect = rectangle_ids(p, q, index)
+    assert sorted(map(tuple, index.address[rect])) == [(1, r, c) for r in range(3) for c in range(1, 4)]
+    line = line_ids(p, q, index)
+    assert [tuple(x) for x in index.address[line]] == [(1, 0, 1), (1, 1, 2), (1, 2, 3)]
+    other = int(index.lookup([2], [0], [0])[0])
+    with pytest.raises(ValueError, match="within one face: cell .* on face 1, cell .* on face 2"):
+        rectangle_ids(p, other, index)
+    s = DesignState(d.with_pattern(np.zeros(d.shape, bool)))
+    with pytest.raises(ValueError, match="within one face"):
+        s.line(p, other)
+    assert s.version == 0
+    assert s.rectangle((1, 0, 1), (1, 2, 3))  # (face, row, col) corners
+    assert np.array_equal(np.flatnonzero(s.design.pattern), np.sort(rect))
+    with pytest.raises(ValueError, match="names a sheet cell"):
+        s.toggle(0, 0)  # (i, j) has no meaning on a cone
+    with pytest.raises(ValueError, match=r"face 3, row 0, col 0\) is not a cell"):
+        s.paint([(3, 0, 0)], True)
+
+
+def test_weave_change_is_one_undo_step_and_resets_the_pattern():
+    s = DesignState()
+    before = s.design
+    assert s.set_weave("cone", {"n": 3})
+    assert s.design.weave_kind == "cone" and s.design.shape == (27,) and not s.design.pattern.any()
+    assert s.design.material == before.material and s.design.target == before.target
+    assert not s.set_weave("cone", {"n": 3})  # the same weave: no edit
+    s.toggle_cell(5, mirror="y")
+    assert s.undo() and s.undo()
+    assert s.design.same_as(before)
+    assert s.redo() and s.design.weave_kind == "cone"
+    assert s.set_size(5, 5) and s.design.shape == (5, 5) and not s.design.pattern.any()  # a sheet again
+
+
+@pytest.mark.parametrize("kind, params", KINDS)
+def test_save_load_round_trip_every_weave(tmp_path, kind, params):
+    from snagstudio import design_file as df
+
+    d = _design(kind, params, seed=3, material=Material(t=0.254))
+    path = tmp_path / f"{kind}.json"
+    save_design(path, d)
+    back = load_design(path)
+    assert back.replace(meta=None).same_as(d) and back.weave_spec == d.weave_spec  # meta: the file's defaults
+    assert design_to_json(back) == path.read_text()  # byte for byte on the second trip
+    data = json.loads(path.read_text())
+    assert data["weave"] == d.weave_spec and data["version"] == 1
+    fd = df.load_design(path, check_target=False)  # the CLI reads what the app writes
+    np.testing.assert_array_equal(fd.theta, d.theta)
+    if kind != "sheet":
+        assert data["pattern"] == {"cells": [int(c) for c in np.flatnonzero(d.theta)]}
+
+
+def test_load_rejects_a_weave_too_large_for_the_app_naming_the_file():
+    good = json.loads(design_to_json(_design("cone", {"n": 3})))
+    good["weave"] = {"kind": "cone", "n": 40}
+    good["pattern"] = {"cells": []}
+    with pytest.raises(ValueError, match=r"big-cone.json: .*4800 cells"):
+        design_from_json(json.dumps(good), source="big-cone.json")
+
+
+def test_autosave_of_a_column(tmp_path):
+    s = DesignState()
+    a = Autosaver(s, tmp_path / "auto.json")
+    s.listeners.append(a.mark)
+    s.set_weave("column", {"a": 2, "b": 2, "h": 2, "cover": False})
+    s.toggle_cell(3)
+    assert a.flush()
+    back = load_design(tmp_path / "auto.json")
+    assert back.weave_spec == {"kind": "column", "a": 2, "b": 2, "h": 2, "cover": False} and back.pattern[3]
+
+
+@pytest.mark.parametrize("kind, params", KINDS[1:])
+def test_board_lays_faces_out_like_the_fabrication_sheet(kind, params):
+    from snagstudio.fabrication import _cell_layout
+
+    d = _design(kind, params)
+    lay = sc.Layout.for_weave(d.weave(), d.material.a)
+    np.testing.assert_allclose(lay.cell_xy * d.material.a, _cell_layout(d.weave(), d.material.a)[0])
+    faces = np.unique(d.weave().address[:, 0])
+    assert [f for f, _, _ in lay.face_titles] == list(faces)
+    c = lay.cell_centres()
+    for p in (0, d.n_cells // 2, d.n_cells - 1):
+        assert lay.board_cell_from_ray(c[p] + [0.01, 0.02, 1.0], (0, 0, -1)) == p
+    gap_x = (lay.cell_xy[d.weave().address[:, 0] == faces[0], 0].max() + 1.5) * lay.h + lay.board_origin[0]
+    assert lay.board_cell_at((gap_x, lay.board_origin[1] + 0.5 * lay.h, 0)) is None  # between two faces
+
+
+def test_board_and_outline_of_a_block_spanning_a_fold():
+    from solver.ribbons import edge_neighbours
+
+    d = _design("cone", {"n": 3}).with_pattern(np.zeros(27, bool))
+    index = d.cell_index()
+    # two edge neighbours on different sectors: they share an edge across the fold
+    nbr, _ = edge_neighbours(d.weave())
+    p, k = np.argwhere((nbr >= 0) & (index.address[np.maximum(nbr, 0), 0] != index.address[:, :1]))[0]
+    pair = (int(p), int(nbr[p, k]))
+    s = DesignState(d)
+    s.paint(list(pair), True)
+    block, n = s.blocks()
+    assert n == 1 and (block[list(pair)] == 0).all()
+    lay = sc.Layout.for_weave(d.weave(), d.material.a)
+    seg = sc.block_outline_segments(lay.on_board(block))
+    assert len(seg) == 8  # two separate unit squares on the board: one block drawn on two faces
+
+
+def _cone_app(tmp_path, solve=None, n=3):
+    pytest.importorskip("viser")
+    from snagstudio.app.server import SnagStudioApp
+
+    d = empty_design_for(default_design(target=False), "cone", {"n": n})
+    kw = {} if solve is None else {"solve": solve}
+    return SnagStudioApp(design=d, port=0, autosave_path=tmp_path / "auto.json", shadows=False, idle_seconds=0.05,
+                         **kw).start()
+
+
+def test_server_weave_selector_switches_and_bad_values_change_nothing(app):
+    assert app.worker.wait_idle(10)
+    app.weave_dd.value = "cone"  # on_update runs the commit (viser calls it for server-side writes too)
+    assert wait_for(lambda: app.state.design.weave_kind == "cone")
+    d = app.state.design
+    assert d.weave_params == {"n": 7} and not d.pattern.any()
+    assert app.weave_inputs["n"].visible and not app.weave_inputs["M"].visible
+    assert len(np.asarray(app.board.batched_positions)) == 147 and len(app._face_labels) == 3
+    assert app.mirror.hint.startswith("on a 3D weave")
+    assert app.worker.wait_idle(20)
+    time.sleep(0.1)
+    assert app.worker.wait_idle(20)
+    assert app._shape_design.weave_kind == "cone" and "cone n=7" in app.stats_md.content
+    app.weave_inputs["n"].value = 0  # a bad value: notification, old weave kept, input put back
+    assert app.state.design is d and app.weave_inputs["n"].value == 7
+    app.click_cell(0, 3, 3)
+    assert app.state.design.pattern[app.state.cell_id(0, 3, 3)]
+    app.state.undo()
+    app.state.undo()
+    assert app.state.design.weave_kind == "sheet" and app.weave_dd.value == "sheet"
+    assert len(np.asarray(app.board.batched_positions)) == 81 and app._face_labels == []  # face titles removed
+
+
+def wait_for(pred, timeout=10.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def test_server_cone_solve_round_trip_and_surface_pick(tmp_path):
+    app = _cone_app(tmp_path)  # the real solver
+    try:
+        assert app.worker.wait_idle(30)
+        index = app.state.design.cell_index()
+        p = int(index.lookup([1], [1], [1])[0])
+        app.click_cell(p)
+        assert wait_for(lambda: app.worker.idle() and app._shape_design is not None
+                        and app._shape_design.theta[p], 30)
+        assert app.worker.wait_idle(30)
+        shape = app.shape
+        assert np.array_equal(np.asarray(shape.theta), app.state.design.theta)
+        assert len(app._surface["top"].faces) == 4 and "cone n=3" in app.stats_md.content
+        # a ray onto a substrate cell of the rest shape toggles exactly that cell
+        q = int(index.lookup([2], [0], [2])[0])
+        s, off = app._surface_xf
+        tri = np.asarray(shape.triangles)[sc.triangle_cells(shape) == q]
+        v = s * np.asarray(shape.nodes)[tri] + off
+        centre = v.mean(axis=(0, 1))
+        nrm = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]).sum(axis=0)
+        nrm /= np.linalg.norm(nrm)
+        ev = SimpleNamespace(ray_origin=tuple(centre + 0.2 * nrm), ray_direction=tuple(-nrm), client=None)
+        app._on_surface_click(ev)
+        assert app.state.design.theta[q] and app.state.design.theta.sum() == 2
+        # exports use the weave: per-face text, a cone mesh, a fabrication sheet
+        from snagstudio.patterns3d import parse_face_pattern
+
+        assert app.worker.wait_idle(30)
+        time.sleep(0.1)
+        assert app.worker.wait_idle(30)
+        text = app.export_pattern_text()
+        assert "[face 2]" in text and "[weave cone:3]" in text
+        np.testing.assert_array_equal(parse_face_pattern(text, app.state.design.weave()), app.state.design.theta)
+        assert len(app.export_rest_shape("stl")) == 84 + 50 * len(app.shape.triangles)
+        assert app.export_fabrication()[:4] == b"%PDF"
+    finally:
+        app.stop()
+
+
+def test_server_rectangle_and_mirror_on_cone_faces(tmp_path):
+    app = _cone_app(tmp_path, solve=lambda d, preset, stop: trivial_rest_shape(d), n=4)
+    try:
+        st = app.state
+        app.tool.value = "Rectangle"
+        assert not app.click_cell(1, 0, 0)
+        assert app.click_cell(1, 1, 1)
+        assert sorted(map(tuple, st.design.cell_index().address[st.design.theta])) == \
+            [(1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)]
+        assert not app.click_cell(0, 0, 0)
+        before = st.design
+        with pytest.raises(ValueError, match="within one face"):
+            app.click_cell(2, 1, 1)
+        assert st.design is before
+        st.clear()
+        app.tool.value = "Toggle"
+        app.mirror.value = "xy"
+        app.click_cell(2, 0, 1)
+        assert sorted(map(tuple, st.design.cell_index().address[st.design.theta])) == \
+            [(2, 0, 1), (2, 0, 2), (2, 3, 1), (2, 3, 2)]
+        app.mirror.value = "none"
+        # a drag across a fold paints the cells it visits, one stroke
+        st.clear()
+        n_undo = len(st._undo)
+        app.drag_cell(3, "start", (0, 3, 3))
+        app.drag_cell(3, "update", (0, 3, 1))
+        app.drag_cell(3, "update", (1, 0, 0))
+        app.drag_cell(3, "end", None)
+        assert st.design.theta.sum() == 4 and len(st._undo) == n_undo + 1
+    finally:
+        app.stop()
+
+
+def test_overlay_registers_a_cone_against_its_own_rest_shape():
+    import solver
+    from solver.deviation import Target
+    from solver.smooth import smoothed_surface
+
+    d = _design("cone", {"n": 3}).with_pattern(np.zeros(27, bool))
+    theta = np.zeros(27, bool)
+    theta[13] = True
+    shape = solver.solve(theta, weave=d.weave(), preset="final")
+    sub = smoothed_surface(shape)
+    # the target is the same surface moved and turned: registration must find it back
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    target = Target(sub.nodes @ R.T + [30.0, -5.0, 12.0], sub.triangles, name="cone itself")
+    o = ov.compute_overlay(shape, target, lam=0.3)
+    assert o.rms < 1e-3 * d.material.a and o.n_snags == 1
+
+
+def test_server_ga_run_on_a_cone_and_apply(tmp_path):
+    import solver
+    from snagstudio.targets import save_mesh
+    from solver.smooth import smoothed_surface
+
+    app = _cone_app(tmp_path, n=2)
+    try:
+        w = app.state.design.weave()
+        theta = np.zeros(w.n_cells, bool)
+        theta[[1, 7]] = True
+        sub = smoothed_surface(solver.solve(theta, weave=w, preset="final"))
+        path = tmp_path / "cone-target.ply"
+        save_mesh(path, sub.nodes, sub.triangles)
+        app.state.set_target(ov.target_ref(path))
+        for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=2).items():
+            app.ga_inputs[k].value = v
+        assert _wait_all(app)
+        out = app.start_ga()
+        assert app.ga.wait(120)
+        st = app.ga.status()
+        assert st.error is None, st.error
+        assert st.weave_spec == {"kind": "cone", "n": 2} and st.pattern.shape == (w.n_cells,)
+        assert (out / "checkpoint.npz").is_file()
+        assert app.ga_best_worker.wait_idle(30) and app.ga_best_shape is not None
+        assert np.asarray(app.ga_best_shape.theta).shape == (w.n_cells,)
+        app.state.set_pattern(~st.pattern)
+        app.apply_ga_best()
+        np.testing.assert_array_equal(app.state.design.theta, st.pattern)
+        # a new server reads the cone run back from disk
+        from snagstudio.app.ga import GARun
+
+        again = GARun(app.work_dir / "ga").status()
+        assert again.weave_spec == st.weave_spec and np.array_equal(again.pattern, st.pattern)
+        app.state.set_size(3, 3)
+        with pytest.raises(ValueError, match="for the cone n=2, the editor has the 3 x 3 sheet; set the weave"):
+            app.apply_ga_best()
+    finally:
+        app.stop()

@@ -92,7 +92,8 @@ class GAStatus:
         Best design vector so far.
     best_score : float
     size : (M, N) or None
-    pattern : (M, N) bool or None
+        A sheet's size (None for a 3D weave).
+    pattern : (M, N) bool, (P,) bool for a 3D weave, or None
         Best pattern after the final re-solve (when the run ended normally).
     fitness : float or None
         Its fitness at the final preset.
@@ -102,6 +103,8 @@ class GAStatus:
         What went wrong, if the run failed.
     out : Path or None
         The run's folder.
+    weave_spec : dict or None
+        The run's weave, e.g. ``{"kind": "cone", "n": 4}`` (a design file's weave object).
     """
 
     running: bool = False
@@ -116,15 +119,19 @@ class GAStatus:
     reason: str | None = None
     error: str | None = None
     out: Path | None = None
+    weave_spec: dict | None = None
 
     @property
     def best_pattern(self) -> np.ndarray | None:
-        """(M, N) bool: the final pattern if there is one, else the best so far."""
+        """(M, N) bool (a sheet) or (P,) bool (a 3D weave): the final pattern if there is one, else the best so far."""
         if self.pattern is not None:
             return self.pattern
-        if self.best_theta is None or self.size is None:
+        if self.best_theta is None:
             return None
-        return np.asarray(self.best_theta, dtype=bool).reshape(self.size)  # sheet cells are row-major (i, j)
+        theta = np.asarray(self.best_theta, dtype=bool)
+        if self.size is None:
+            return theta
+        return theta.reshape(self.size)  # sheet cells are row-major (i, j)
 
     @property
     def progress(self) -> float:
@@ -200,22 +207,31 @@ class GARun:
         with np.load(out / "checkpoint.npz") as z:
             st = GAState.from_arrays(z)
         info = json.loads((out / "run.json").read_text(encoding="utf-8"))
-        size = tuple(int(v) for v in info["size"])
+        spec = _run_weave(out, info)
+        size = tuple(int(v) for v in info["size"]) if info.get("size") is not None else None
         status = GAStatus(running=False, generation=st.generation, max_generations=st.options.max_generations,
                           history={k: list(v) for k, v in st.history.items()}, best_theta=st.best_theta.copy(),
-                          best_score=st.best_score, size=size, reason=st.done, out=out)
+                          best_score=st.best_score, size=size, reason=st.done, out=out, weave_spec=spec)
         best = out / "best.txt"
         if (out / "summary.json").is_file() and best.is_file():
-            from snagstudio.patterns import parse_pattern_text
-
             summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
-            status.pattern = np.asarray(parse_pattern_text(best.read_text(encoding="utf-8")), dtype=bool)
+            text = best.read_text(encoding="utf-8")
+            if size is not None:
+                from snagstudio.patterns import parse_pattern_text
+
+                status.pattern = np.asarray(parse_pattern_text(text), dtype=bool)
+            else:
+                from snagstudio.design_file import build_weave
+                from snagstudio.patterns3d import parse_face_pattern
+
+                status.pattern = np.asarray(parse_face_pattern(text, build_weave(spec), source=str(best)), dtype=bool)
             status.fitness = float(summary["best_fitness"])
             status.reason = summary.get("reason", status.reason)
         return status
 
     # -- control
-    def start(self, params: GAParams, target_ref: dict | None, target_arrays, material, size) -> Path:
+    def start(self, params: GAParams, target_ref: dict | None, target_arrays, material, size=None,
+              weave: dict | None = None) -> Path:
         """Start a new run in a new folder; ValueError (nothing started) on bad settings or a running run.
 
         Parameters
@@ -225,12 +241,15 @@ class GARun:
             The design's target reference, kept in ``app-run.json`` so the run can be resumed later.
         target_arrays : (vertices (m, 3) float mm, faces (f, 3) int)
         material : solver.Material
-        size : (M, N)
+        size : (M, N), optional
+            A sheet's size (when ``weave`` is not given).
+        weave : dict, optional
+            Any weave as a design file's weave object (``{"kind": "cone", "n": 4}``); a sheet's gives ``size``.
         """
         if self.running:
             raise ValueError("a GA run is already going; stop it first")
         params.check()
-        M, N = (int(v) for v in size)
+        spec = _weave_spec(size, weave)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = self.root / f"run-{stamp}"
         k = 1
@@ -240,12 +259,15 @@ class GARun:
         out.mkdir(parents=True)
         from snagstudio.patterns import write_atomic
 
-        write_atomic(out / APP_RUN, json.dumps({"target": target_ref, "params": params.__dict__}, indent=2) + "\n")
+        write_atomic(out / APP_RUN, json.dumps({"target": target_ref, "params": params.__dict__, "weave": spec},
+                                               indent=2) + "\n")
         kwargs = dict(population=params.population, generations=params.generations, lam=params.lam,
                       seed=params.seed, workers=params.workers or None, preset=params.preset, material=material,
                       ga_options=params.ga_options(), resume=False)
-        self._launch(target_arrays, (M, N), out, kwargs, GAStatus(running=True, max_generations=params.generations,
-                                                                   history=_empty_history(), size=(M, N), out=out))
+        size = (spec["M"], spec["N"]) if spec["kind"] == "sheet" else None
+        self._launch(target_arrays, spec, out, kwargs, GAStatus(running=True, max_generations=params.generations,
+                                                                 history=_empty_history(), size=size, out=out,
+                                                                 weave_spec=spec))
         return out
 
     def resume(self, load_target: Callable[[dict], object], generations: int | None = None) -> Path:
@@ -278,7 +300,7 @@ class GARun:
                       seed=int(info["ga"]["seed"]), workers=int(params.get("workers", 0)) or None,
                       preset=info["preset"], material=Material.from_dict(info["material"]), resume=True)
         status = replace(old, running=True, max_generations=gens, pattern=None, fitness=None, reason=None, error=None)
-        self._launch((target.vertices, target.faces), tuple(info["size"]), out, kwargs, status)
+        self._launch((target.vertices, target.faces), old.weave_spec, out, kwargs, status)
         return out
 
     def stop(self) -> None:
@@ -290,16 +312,24 @@ class GARun:
         return self._done.wait(timeout)
 
     # -- thread
-    def _launch(self, target_arrays, size, out: Path, kwargs: dict, status: GAStatus) -> None:
+    def _launch(self, target_arrays, spec: dict, out: Path, kwargs: dict, status: GAStatus) -> None:
+        design = self._design
+        if design is None:
+            from snagstudio.cmd_design import design
+        if spec["kind"] == "sheet":
+            size = (spec["M"], spec["N"])
+        else:
+            import inspect
+
+            if "weave" not in inspect.signature(design).parameters:
+                raise ValueError("this snagstudio's inverse design works on sheets only (no 'weave' argument)")
+            size, kwargs = None, dict(kwargs, weave=dict(spec))  # cmd_design.design takes a weave object
         with self._lock:
             if not self._done.is_set():
                 raise ValueError("a GA run is already going; stop it first")
             self._done.clear()
             self._stop.clear()
             self._status = status
-        design = self._design
-        if design is None:
-            from snagstudio.cmd_design import design
 
         def on_state(state) -> None:
             with self._lock:
@@ -341,6 +371,34 @@ class GARun:
 
         self._thread = threading.Thread(target=run, name="snagstudio-ga", daemon=True)
         self._thread.start()
+
+
+def _weave_spec(size, weave) -> dict:
+    """A run's weave object from a sheet size or a weave object (checked by the app's weave rules)."""
+    from .state import weave_params
+
+    if weave is None:
+        if size is None:
+            raise ValueError("a GA run needs a sheet size or a weave")
+        M, N = (int(v) for v in size)
+        weave = {"kind": "sheet", "M": M, "N": N}
+    kind = weave.get("kind")
+    return {"kind": kind, **weave_params(kind, {k: v for k, v in weave.items() if k != "kind"})}
+
+
+def _run_weave(out: Path, info: dict) -> dict:
+    """The weave of a run folder: app-run.json's object, else run.json's spec text or its sheet size."""
+    app_file = out / APP_RUN
+    if app_file.is_file():
+        spec = json.loads(app_file.read_text(encoding="utf-8")).get("weave")
+        if isinstance(spec, dict):
+            return spec
+    if info.get("size") is not None:
+        M, N = (int(v) for v in info["size"])
+        return {"kind": "sheet", "M": M, "N": N}
+    from snagstudio.patterns3d import parse_weave_spec  # runs started by `snagstudio design --weave`
+
+    return parse_weave_spec(info["weave"])
 
 
 def default_workers() -> int:

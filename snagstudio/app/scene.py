@@ -2,8 +2,10 @@
 ------------
 Arrays the viser scene shows, computed from designs and rest shapes (no viser here).
 
-Layout: the pattern board (one square per cell) lies flat in z = 0 left of the origin, the 3D
-rest shape sits right of it. Both are scaled so the longer side of the sheet is one scene unit.
+Layout: the pattern board (one square per cell; a 3D weave's faces side by side, as on the
+fabrication sheet) lies flat in z = 0 left of the origin, the 3D rest shape sits right of it. The
+board is one scene unit wide or high; the rest shape is scaled so a sheet's longer side (a 3D weave's
+bounding-box diagonal) is one unit.
 """
 
 from __future__ import annotations
@@ -25,22 +27,52 @@ _PALETTE = np.array([
 ], dtype=np.uint8)
 
 
-@dataclass(frozen=True)
+def board_positions(weave) -> tuple[np.ndarray, tuple[int, int]]:
+    """Where every cell sits on the pattern board, in cell units: the fabrication sheet's layout.
+
+    A sheet's cell (i, j) is at (i, j). A 3D weave's faces lie side by side along x, one empty column
+    between faces; cell (face f, row r, col c) is at (start_f + r, c).
+
+    Returns
+    -------
+    xy : (P, 2) int64
+        Lower-left corner of every cell (cell-id order).
+    size : (W, H)
+        The board grid's extent in cells.
+    """
+    addr = np.asarray(weave.address, dtype=np.int64)
+    face, row, col = addr[:, 0], addr[:, 1], addr[:, 2]
+    n_faces = int(face.max()) + 1
+    rows = np.zeros(n_faces, dtype=np.int64)
+    np.maximum.at(rows, face, row + 1)
+    gap = 0 if len(np.unique(face)) == 1 else 1
+    start = np.concatenate([[0], np.cumsum(rows + gap)[:-1]])
+    xy = np.stack([start[face] + row, col], axis=1)
+    return xy, (int(xy[:, 0].max()) + 1, int(xy[:, 1].max()) + 1)
+
+
+@dataclass(frozen=True, eq=False)
 class Layout:
     """Where the board and the surface are drawn.
 
     Attributes
     ----------
     M, N : int
-        Sheet size.
+        Board grid size in cells (a sheet's M x N; for a 3D weave the faces side by side).
     h : float
         Board cell size (scene units).
     board_origin : (3,) float
-        Scene position of the board's corner of cell (0, 0).
+        Scene position of the board grid's corner (0, 0).
     scale : float
         Scene units per mm for the rest shape.
     surface_centre : (3,) float
         Scene position the rest shape's substrate centroid is moved to.
+    cell_xy : (P, 2) int64
+        Board grid position of every cell, cell-id order (:func:`board_positions`).
+    grid : (M, N) int64
+        Cell id at every board grid position, -1 between faces.
+    face_titles : tuple of (face, x, y)
+        Where each face's title goes (board cell units, above the face); empty for a sheet.
     """
 
     M: int
@@ -49,30 +81,55 @@ class Layout:
     board_origin: np.ndarray
     scale: float
     surface_centre: np.ndarray
+    cell_xy: np.ndarray | None = None
+    grid: np.ndarray | None = None
+    face_titles: tuple = ()
 
     @classmethod
     def for_sheet(cls, M: int, N: int, pitch: float) -> "Layout":
+        from solver.weave import sheet
+
+        return cls.for_weave(sheet(M, N), pitch)
+
+    @classmethod
+    def for_weave(cls, weave, pitch: float) -> "Layout":
+        xy, (M, N) = board_positions(weave)
         h = 1.0 / max(M, N)
         origin = np.array([-1.15 - 0.5 * M * h, -0.5 * N * h, 0.0])
-        return cls(M=M, N=N, h=h, board_origin=origin, scale=1.0 / (max(M, N) * pitch),
-                   surface_centre=np.array([0.15, 0.0, 0.0]))
+        grid = np.full((M, N), -1, dtype=np.int64)
+        grid[xy[:, 0], xy[:, 1]] = np.arange(len(xy))
+        pts = np.asarray(weave.points)
+        box = pts.max(axis=0) - pts.min(axis=0)
+        # a sheet keeps its longer side as one unit; a 3D weave its box diagonal, so it fits whichever way it turns
+        extent = float(box.max()) if weave.grid_shape is not None else float(np.linalg.norm(box))
+        titles = ()
+        faces = np.asarray(weave.address)[:, 0]
+        if len(np.unique(faces)) > 1:
+            titles = tuple((int(f), float(xy[faces == f, 0].min() + 0.5 * (np.ptp(xy[faces == f, 0]) + 1)),
+                            float(N + 0.6)) for f in np.unique(faces))  # a handful of faces
+        return cls(M=M, N=N, h=h, board_origin=origin, scale=1.0 / (extent * pitch),
+                   surface_centre=np.array([0.15, 0.0, 0.0]), cell_xy=xy, grid=grid, face_titles=titles)
 
     def cell_centres(self) -> np.ndarray:
-        """(M N, 3) float: board position of every cell centre, cell (i, j) at row i * N + j."""
-        i, j = np.meshgrid(np.arange(self.M), np.arange(self.N), indexing="ij")
-        xy = (np.stack([i.ravel(), j.ravel()], axis=1) + 0.5) * self.h
+        """(P, 3) float: board position of every cell centre, in cell-id order (a sheet's i * N + j)."""
+        xy = (self.cell_xy + 0.5) * self.h
         return np.column_stack([xy, np.zeros(len(xy))]) + self.board_origin
 
-    def board_cell_at(self, point) -> tuple[int, int] | None:
-        """Cell (i, j) of the board under a scene point (its z is ignored), None off the board."""
+    def on_board(self, values, fill=-1) -> np.ndarray:
+        """Per-cell values (P,) laid out on the (M, N) board grid, ``fill`` between faces."""
+        v = np.asarray(values).reshape(-1)
+        return np.where(self.grid >= 0, v[np.maximum(self.grid, 0)], fill)
+
+    def board_cell_at(self, point) -> int | None:
+        """Cell id of the board under a scene point (its z is ignored), None off the board or between faces."""
         p = (np.asarray(point, dtype=np.float64)[:2] - self.board_origin[:2]) / self.h
         i, j = int(np.floor(p[0])), int(np.floor(p[1]))
-        if 0 <= i < self.M and 0 <= j < self.N:
-            return i, j
+        if 0 <= i < self.M and 0 <= j < self.N and self.grid[i, j] >= 0:
+            return int(self.grid[i, j])
         return None
 
-    def board_cell_from_ray(self, origin, direction) -> tuple[int, int] | None:
-        """Cell hit by a ray on the board plane z = 0 (fallback when viser gives no instance index)."""
+    def board_cell_from_ray(self, origin, direction) -> int | None:
+        """Cell id hit by a ray on the board plane z = 0 (fallback when viser gives no instance index)."""
         o = np.asarray(origin, dtype=np.float64)
         d = np.asarray(direction, dtype=np.float64)
         if abs(d[2]) < 1e-12:
@@ -94,12 +151,12 @@ def board_colors(block: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    block : (M, N) int
-        Snag block of each cell, -1 for substrate.
+    block : (P,) or (M, N) int
+        Snag block of each cell (cell-id order), -1 for substrate.
 
     Returns
     -------
-    (M N, 3) uint8, row i * N + j.
+    (P, 3) uint8, one row per cell.
     """
     b = np.asarray(block).reshape(-1)
     out = np.broadcast_to(BOARD_EMPTY_RGB, (len(b), 3)).copy()

@@ -29,15 +29,19 @@ from . import scene as sc
 from .ga import GAParams, GARun, default_workers
 from .solving import LatestWorker, SolveResult, SolveWorker, solve_design
 from .state import (
+    DEFAULT_WEAVE_PARAMS,
     MATERIAL_PRESETS,
     MAX_SHEET,
     MIRRORS,
+    WEAVE_KINDS,
+    WEAVE_PARAMS,
     Autosaver,
     Design,
     DesignState,
+    _weave_for,
     design_from_json,
     design_to_json,
-    line_cells,
+    line_ids,
 )
 
 log = logging.getLogger("snagstudio.app")
@@ -56,6 +60,24 @@ GA_FIELDS = (("population", "Population", 1), ("generations", "Generations", 1),
              ("lam", "λ (per snag, mm²)", 0.05), ("seed", "Seed", 1), ("workers", "Workers (0 = all cores)", 1))
 GA_BEST_OFFSET = np.array([-1.3, 1.2, 0.0])  # the GA's best shape sits behind the board (target: behind the shape)
 TARGET_CACHE = 4  # loaded targets kept (switching back and forth is instant)
+WEAVE_LABELS = {"M": "Cells M (x)", "N": "Cells N (y)", "n": "Cells per sector side n", "a": "Base a (cells)",
+                "b": "Base b (cells)", "h": "Height h (cells)"}
+WEAVE_HINTS = {"sheet": "flat M x N sheet", "cone": "three n x n sectors around a cube corner (n = 7: the paper's "
+               "21 ribbons)", "saddle": "six n x n sectors around a valence-6 vertex (n = 7: 42 ribbons)",
+               "column": "surface of an a x b x h box, closed by its cover or open at the top"}
+MIRROR_HINT = "x: flip across the mid-line along x (i), y: along y (j)"
+MIRROR_HINT_3D = "on a 3D weave: flips within the clicked face (x: its rows, y: its columns)"
+TOOL_HINT_3D = "Rectangle and Line work within one face of a 3D weave (a fold has no straight line on the board)"
+
+
+@functools.lru_cache(maxsize=8)
+def _layout_for(weave_key: tuple, pitch: float) -> sc.Layout:
+    """Board and surface layout of a weave (built once per weave and pitch)."""
+    return sc.Layout.for_weave(_weave_for(weave_key), pitch)
+
+
+def layout_of(design: Design) -> sc.Layout:
+    return _layout_for(design.weave_key, float(design.material.a))
 
 
 def default_autosave_path() -> Path:
@@ -107,7 +129,9 @@ class SnagStudioApp:
         self._scene_lock = threading.RLock()
         self._syncing = False  # True while the app writes GUI values (their on_update must not edit)
         self._drag: dict[int, dict] = {}
-        self._board_shape: tuple[int, int] | None = None
+        self._board_key: tuple | None = None  # weave the board squares were built for
+        self._face_labels: list = []
+        self._shape_design: Design | None = None  # design of the shape shown
         self._surface_faces: dict[str, np.ndarray] = {}
         self._surface: dict[str, object] = {}
         self._labels: list = []
@@ -225,8 +249,7 @@ class SnagStudioApp:
         with tabs.add_tab("Design"):
             gui.add_markdown("**Snag Studio** — click or drag on the board (left) or on the surface (right).")
             self.tool = gui.add_dropdown("Tool", options=TOOLS, initial_value="Toggle")
-            self.mirror = gui.add_dropdown("Mirror", options=MIRRORS, initial_value="none",
-                                           hint="x: flip across the mid-line along x (i), y: along y (j)")
+            self.mirror = gui.add_dropdown("Mirror", options=MIRRORS, initial_value="none", hint=MIRROR_HINT)
             self.undo_btn = gui.add_button("Undo", disabled=True)
             self.redo_btn = gui.add_button("Redo", disabled=True)
             self.clear_btn = gui.add_button("Clear")
@@ -236,14 +259,22 @@ class SnagStudioApp:
                 self.stats_md = gui.add_markdown("solving…")
         with tabs.add_tab("Weave"):
             d = self.state.design
-            self.size_m = gui.add_number("Cells M (x)", d.shape[0], min=1, max=MAX_SHEET, step=1)
-            self.size_n = gui.add_number("Cells N (y)", d.shape[1], min=1, max=MAX_SHEET, step=1)
+            self.weave_dd = gui.add_dropdown("Weave", options=WEAVE_KINDS, initial_value=d.weave_kind,
+                                             hint="changing the weave starts an empty pattern (undo brings it back)")
+            self.weave_md = gui.add_markdown(self._weave_text(d))
+            self.weave_inputs = {}
+            for key, label in WEAVE_LABELS.items():
+                value = d.weave_params.get(key, DEFAULT_WEAVE_PARAMS["column" if key in "abh" else
+                                                                   "cone" if key == "n" else "sheet"][key])
+                self.weave_inputs[key] = gui.add_number(label, int(value), min=1, max=MAX_SHEET, step=1)
+            self.weave_inputs["cover"] = gui.add_checkbox("Cover (closed column)", bool(d.weave_params.get("cover", True)))
+            self.size_m, self.size_n = self.weave_inputs["M"], self.weave_inputs["N"]
+            self._show_weave_inputs(d.weave_kind)
             self.preset = gui.add_dropdown("Material preset", options=("custom",) + tuple(MATERIAL_PRESETS),
                                            initial_value=self._preset_name(d.material))
             self.mat_inputs = {}
             for name, label in MATERIAL_FIELDS:
                 self.mat_inputs[name] = gui.add_number(label, float(getattr(d.material, name)), step=1e-4)
-            gui.add_markdown("3D weaves (cone, saddle, column) appear here once the solver provides them.")
         with tabs.add_tab("Target"):
             self.shipped = ov.shipped_targets()
             self.target_dd = gui.add_dropdown("Target", options=(NO_TARGET, UPLOADED) + tuple(self.shipped),
@@ -260,7 +291,7 @@ class SnagStudioApp:
             self.legend_html = gui.add_html(ov.legend_html(1.0), visible=False)
             self.target_md = gui.add_markdown("no target")
         with tabs.add_tab("Inverse"):
-            gui.add_markdown("Genetic algorithm of the paper (section 5) on the current sheet, material and target.")
+            gui.add_markdown("Genetic algorithm of the paper (section 5) on the current weave, material and target.")
             p = GAParams.paper()
             self.ga_inputs = {}
             with gui.add_folder("GA settings (paper defaults)", expand_by_default=False):
@@ -322,15 +353,13 @@ class SnagStudioApp:
         def _(_) -> None:
             self.state.pending_anchor = None
 
-        @self.size_m.on_update
+        @self.weave_dd.on_update
         @g
         def _(ev) -> None:
-            self._apply_size(ev)
+            self._apply_weave(ev)
 
-        @self.size_n.on_update
-        @g
-        def _(ev) -> None:
-            self._apply_size(ev)
+        for handle in self.weave_inputs.values():
+            handle.on_update(g(self._apply_weave))
 
         @self.preset.on_update
         @g
@@ -351,8 +380,7 @@ class SnagStudioApp:
         @self.pattern_btn.on_click
         @g
         def _(ev) -> None:
-            text = format_pattern_text(self.state.design.pattern, comment="Snag Studio pattern ('#' snag)")
-            ev.client.send_file_download("snag-pattern.txt", text.encode(), save_immediately=True)
+            ev.client.send_file_download("snag-pattern.txt", self.export_pattern_text().encode(), save_immediately=True)
 
         @self.export_btn.on_click
         @g
@@ -445,14 +473,41 @@ class SnagStudioApp:
                 return name
         return "custom"
 
-    def _apply_size(self, ev) -> None:
+    def _show_weave_inputs(self, kind: str) -> None:
+        for key, handle in self.weave_inputs.items():
+            handle.visible = key in WEAVE_PARAMS[kind]
+        self.weave_dd.hint = WEAVE_HINTS[kind]
+
+    @staticmethod
+    def _weave_text(d: Design) -> str:
+        return f"**{d.describe()}**: {d.n_cells} cells"
+
+    def weave_inputs_params(self, kind: str) -> dict:
+        """The Weave tab's values for a kind's parameters (ValueError naming a value that is not whole)."""
+        out = {}
+        for key in WEAVE_PARAMS[kind]:
+            v = self.weave_inputs[key].value
+            if key == "cover":
+                out[key] = bool(v)
+                continue
+            if v is None or float(v) != int(v):
+                raise ValueError(f"{kind} weave: {WEAVE_LABELS[key]} must be a whole number, got {v!r}")
+            out[key] = int(v)
+        return out
+
+    def _apply_weave(self, ev=None) -> None:
+        """Weave tab edit: the weave kind or one of its parameters changed."""
         if self._syncing:
             return
+        kind = self.weave_dd.value
         try:
-            M, N = int(self.size_m.value), int(self.size_n.value)
-            self.state.set_size(M, N)
+            params = self.weave_inputs_params(kind)
+            if kind != self.state.design.weave_kind:
+                # a new kind opens with its defaults; the inputs of the kinds share keys only for sheets
+                params = dict(DEFAULT_WEAVE_PARAMS[kind]) if kind != "sheet" else params
+            self.state.set_weave(kind, params)
         except ValueError:
-            self._sync_gui(self.state.design)  # put the old size back, then tell the user
+            self._sync_gui(self.state.design)  # put the old weave back, then tell the user
             raise
 
     def _apply_material_field(self, name: str, ev) -> None:
@@ -469,8 +524,15 @@ class SnagStudioApp:
         """Write the design's values into the GUI (after undo, load, ...) without re-triggering edits."""
         self._syncing = True
         try:
-            self.size_m.value = design.shape[0]
-            self.size_n.value = design.shape[1]
+            if self.weave_dd.value != design.weave_kind:
+                self.weave_dd.value = design.weave_kind
+            for key, v in design.weave_params.items():
+                if self.weave_inputs[key].value != v:
+                    self.weave_inputs[key].value = v
+            self._show_weave_inputs(design.weave_kind)
+            self.weave_md.content = self._weave_text(design)
+            self.mirror.hint = MIRROR_HINT if design.is_sheet else MIRROR_HINT_3D
+            self.tool.hint = None if design.is_sheet else TOOL_HINT_3D
             self.preset.value = self._preset_name(design.material)
             for name, handle in self.mat_inputs.items():
                 handle.value = float(getattr(design.material, name))
@@ -493,42 +555,55 @@ class SnagStudioApp:
         return UPLOADED
 
     # ------------------------------------------------------------------ edits from the scene
-    def click_cell(self, i: int, j: int) -> bool:
-        """Apply the current tool to board cell (i, j) as a single click; returns True if the design changed."""
+    def click_cell(self, *cell) -> bool:
+        """Apply the current tool to one cell as a single click; returns True if the design changed.
+
+        ``cell`` is a cell id ``(p,)``, a sheet's ``(i, j)`` or ``(face, row, col)``.
+        """
         tool, mirror = self.tool.value if self.server else "Toggle", self.mirror.value if self.server else "none"
         st = self.state
-        if tool == "Toggle":
-            return st.toggle(i, j, mirror)
-        if tool == "Paint snags":
-            return st.paint([(i, j)], True, mirror)
-        if tool == "Erase snags":
-            return st.paint([(i, j)], False, mirror)
-        # rectangle / line: first click sets the anchor, second applies
-        if st.pending_anchor is None:
-            st.pending_anchor = (i, j)
-            self.notify(tool, f"first corner at cell ({i}, {j}); click the other end", seconds=2.0)
-            return False
-        a, st.pending_anchor = st.pending_anchor, None
-        value = not bool(st.design.pattern[a])
-        if tool == "Rectangle":
-            return st.rectangle(a, (i, j), value, mirror)
-        return st.line(a, (i, j), value, mirror)
+        with st.lock:
+            p = st.cell_id(*cell)
+            if tool == "Toggle":
+                return st.toggle_cell(p, mirror)
+            if tool == "Paint snags":
+                return st.paint([p], True, mirror)
+            if tool == "Erase snags":
+                return st.paint([p], False, mirror)
+            # rectangle / line: first click sets the anchor, second applies
+            if st.pending_anchor is None or st.pending_anchor >= st.design.n_cells:
+                st.pending_anchor = p
+                self.notify(tool, f"first corner at {self._cell_name(p)}; click the other end", seconds=2.0)
+                return False
+            a, st.pending_anchor = st.pending_anchor, None
+            value = not bool(st.design.theta[a])
+            if tool == "Rectangle":
+                return st.rectangle(a, p, value, mirror)
+            return st.line(a, p, value, mirror)
 
-    def drag_cell(self, client_id: int, phase: str, cell: tuple[int, int] | None) -> None:
+    def _cell_name(self, p: int) -> str:
+        d = self.state.design
+        f, r, c = (int(v) for v in d.cell_index().address[p])
+        return f"cell ({r}, {c})" if d.is_sheet else f"cell {p} (face {f}, row {r}, col {c})"
+
+    def drag_cell(self, client_id: int, phase: str, cell) -> None:
         """Paint along a drag on the board: the stroke is one undo step.
 
-        Toggle and paint tools paint every cell the pointer crosses (joined by lines so fast drags
-        leave no gaps) with the value chosen at the start; rectangle and line tools apply from the
-        start cell to the end cell at release.
+        ``cell`` is a cell id, a sheet's (i, j), a (face, row, col) or None (pointer off the board).
+        Toggle and paint tools paint every cell the pointer crosses (joined by lines within a face, so
+        fast drags leave no gaps) with the value chosen at the start; rectangle and line tools apply
+        from the start cell to the end cell at release.
         """
         st = self.state
         tool, mirror = self.tool.value, self.mirror.value
         drag = self._drag.get(client_id)
+        if cell is not None:
+            cell = st.cell_id(*np.atleast_1d(cell))
         if phase == "start" or drag is None:
             if cell is None:
                 return
             if tool == "Toggle":
-                value = not bool(st.design.pattern[cell])
+                value = not bool(st.design.theta[cell])
             else:
                 value = tool != "Erase snags"
             drag = {"start": cell, "last": cell, "value": value, "tool": tool}
@@ -541,7 +616,10 @@ class SnagStudioApp:
                 return
         if phase == "update" and cell is not None:
             if drag["tool"] in ("Toggle", "Paint snags", "Erase snags") and cell != drag["last"]:
-                st.paint(line_cells(drag["last"], cell), drag["value"], mirror)
+                index = st.design.cell_index()
+                same_face = index.address[cell, 0] == index.address[drag["last"], 0]
+                # across a fold there is no straight board line: paint the new cell alone
+                st.paint(line_ids(drag["last"], cell, index) if same_face else [cell], drag["value"], mirror)
             drag["last"] = cell
         if phase == "end":
             self._drag.pop(client_id, None)
@@ -578,6 +656,21 @@ class SnagStudioApp:
             path = write_shape(self.shape, Path(tmp) / f"rest-shape.{fmt}")
             return path.read_bytes()
 
+    def export_pattern_text(self) -> str:
+        """The pattern as text: a sheet's ``#``/``.`` grid, a 3D weave's per-face form (``[face k]`` blocks)."""
+        d = self.state.design
+        comment = f"Snag Studio pattern ('#' snag), {d.describe()}"
+        if d.is_sheet:
+            return format_pattern_text(d.pattern, comment=comment)
+        import inspect
+
+        from snagstudio.patterns3d import format_face_pattern
+
+        kw = {}
+        if "spec" in inspect.signature(format_face_pattern).parameters:
+            kw["spec"] = d.weave_spec  # a "[weave cone:7]" line: `snagstudio solve` reads the file without --weave
+        return format_face_pattern(d.weave(), d.theta, comment=comment, **kw)
+
     def export_fabrication(self) -> bytes:
         """The fabrication sheet PDF of the current design (:mod:`snagstudio.fabrication`)."""
         import tempfile
@@ -587,11 +680,16 @@ class SnagStudioApp:
         from .state import _to_file_design
 
         design = self.state.design
-        shape = self.shape if self.shape is not None and np.asarray(self.shape.theta).size == design.pattern.size \
-            and np.array_equal(np.asarray(self.shape.theta), design.pattern.ravel()) else None
+        shape = self.shape if self._shape_matches(design) else None
         with tempfile.TemporaryDirectory(prefix="snagstudio-fab-") as tmp:
             paths = write_fabrication(_to_file_design(design), tmp, shape=shape)
             return Path(paths[0]).read_bytes()
+
+    def _shape_matches(self, design: Design) -> bool:
+        """True when the shape shown is the rest shape of exactly this design's weave and pattern."""
+        sd = self._shape_design
+        return (self.shape is not None and sd is not None and sd.weave_key == design.weave_key
+                and np.array_equal(sd.theta, design.theta))
 
     # ------------------------------------------------------------------ target comparison
     def select_target(self, name: str) -> bool:
@@ -771,7 +869,7 @@ class SnagStudioApp:
         if self.target is None:
             raise ValueError("load a target first: there is nothing to cut a patch from")
         target = self.target
-        s, pos = ov.scan_placement(target.vertices, sc.Layout.for_sheet(*self.state.design.shape, 1.0).surface_centre)
+        s, pos = ov.scan_placement(target.vertices, layout_of(self.state.design).surface_centre)
         self._scan_xf = (s, pos)
         self.cut_mode = True
         with self._scene_lock, self.server.atomic():
@@ -801,9 +899,10 @@ class SnagStudioApp:
         self._publish_overlay()
 
     def patch_size(self) -> float:
-        """Side of a patch for the current sheet, mm: the longer side of the sheet."""
+        """Side of a patch for the current weave, mm: a sheet's longer side, a 3D weave's longest extent."""
         d = self.state.design
-        return float(max(d.shape) * d.material.a)
+        pts = np.asarray(d.weave().points)
+        return float((pts.max(axis=0) - pts.min(axis=0)).max() * d.material.a)
 
     def scan_point_from_ray(self, origin, direction) -> np.ndarray | None:
         """Point of the target (mm, its own frame) under a scene ray in cut mode, None on a miss."""
@@ -866,14 +965,15 @@ class SnagStudioApp:
         return p
 
     def start_ga(self, params: GAParams | None = None):
-        """Start a GA run for the current sheet, material and target (ValueError: nothing started)."""
+        """Start a GA run for the current weave, material and target (ValueError: nothing started)."""
         params = params or self.ga_params()
         design = self.state.design
         if design.target is None:
             raise ValueError("choose or upload a target first: the GA fits the pattern to it")
         target = self._get_target(design.target)
         self._ga_best_key = None
-        out = self.ga.start(params, design.target, (target.vertices, target.faces), design.material, design.shape)
+        out = self.ga.start(params, design.target, (target.vertices, target.faces), design.material,
+                            weave=design.weave_spec)
         self._show_ga_status(self.ga.status())
         return out
 
@@ -897,10 +997,21 @@ class SnagStudioApp:
         pattern = st.best_pattern
         if pattern is None:
             raise ValueError("the GA has no best pattern yet")
-        if tuple(pattern.shape) != self.state.design.shape:
-            raise ValueError(f"the GA's pattern is {pattern.shape[0]} x {pattern.shape[1]}, the sheet is "
-                             f"{self.state.design.shape[0]} x {self.state.design.shape[1]}; set the sheet size first")
-        return self.state.set_pattern(pattern, reason="ga")
+        with self.state.lock:
+            d = self.state.design
+            run = self._ga_design(st, pattern)
+            if run.weave_key != d.weave_key:
+                what = "sheet size" if run.is_sheet and d.is_sheet else "weave"
+                raise ValueError(f"the GA's pattern is for the {run.describe()}, the editor has the {d.describe()}; "
+                                 f"set the {what} first")
+            return self.state.set_pattern(pattern, reason="ga")
+
+    def _ga_design(self, st, pattern) -> Design:
+        """The run's pattern as a design on the run's weave (the editor's material)."""
+        spec = dict(st.weave_spec or {"kind": "sheet", "M": pattern.shape[0], "N": pattern.shape[1]})
+        kind = spec.pop("kind")
+        return Design(pattern=pattern, material=self.state.design.material, weave_kind=kind,
+                      weave_params=None if kind == "sheet" else spec)
 
     def _on_ga_generation(self, status) -> None:
         """GA thread, after every generation: progress, plot, and a solve of the best pattern if it changed."""
@@ -911,8 +1022,7 @@ class SnagStudioApp:
             if key != self._ga_best_key:
                 self._ga_best_key = key
                 self._ga_best_version += 1
-                d = self.state.design
-                self.ga_best_worker.submit(Design(pattern=pattern, material=d.material), self._ga_best_version)
+                self.ga_best_worker.submit(self._ga_design(status, pattern), self._ga_best_version)
 
     def _on_ga_finish(self, status) -> None:
         self._show_ga_status(status)
@@ -961,7 +1071,7 @@ class SnagStudioApp:
             return
         self.ga_best_shape = res.shape
         shape = res.shape
-        layout = sc.Layout.for_sheet(*res.design.shape, res.design.material.a)
+        layout = layout_of(res.design)
         nodes = np.asarray(shape.nodes)
         s, off = layout.surface_transform(nodes, np.asarray(shape.node_kind))
         verts = (s * nodes + off + GA_BEST_OFFSET).astype(np.float32)
@@ -995,40 +1105,52 @@ class SnagStudioApp:
             self._sync_gui(design)
 
     def _rebuild_board(self) -> None:
-        """Board squares (re-added only when the sheet size changes), colours, outlines and numbers."""
+        """Board squares (re-added only when the weave changes), colours, outlines, block numbers and
+        face titles. A 3D weave's faces lie side by side, each its own small grid, as on the fabrication sheet."""
         srv = self.server
         design = self.state.design
-        M, N = design.shape
         block, n_blocks = self.state.blocks()
-        layout = sc.Layout.for_sheet(M, N, design.material.a)
+        block = block.reshape(-1)
+        layout = layout_of(design)
+        P = design.n_cells
         with self._scene_lock, srv.atomic():
-            if self._board_shape != (M, N):
+            if self._board_key != (design.weave_key, layout.h):
                 h = layout.h
                 sq = np.array([[-0.46, -0.46, 0], [0.46, -0.46, 0], [0.46, 0.46, 0], [-0.46, 0.46, 0]]) * [h, h, 1]
+                # instance k is cell k of the weave, so a click's instance_index is the cell id
                 self.board = srv.scene.add_batched_meshes_simple(
                     "/board/cells", vertices=sq.astype(np.float32), faces=np.array([[0, 1, 2], [0, 2, 3]], np.int32),
-                    batched_wxyzs=np.tile([1.0, 0, 0, 0], (M * N, 1)),
+                    batched_wxyzs=np.tile([1.0, 0, 0, 0], (P, 1)),
                     batched_positions=layout.cell_centres().astype(np.float32),
                     batched_colors=sc.board_colors(block), side="double", cast_shadow=False, receive_shadow=False,
                     lod="off",
                 )
                 self.board.on_click(self._guard(self._on_board_click))
                 self.board.on_drag("left")(self._guard(self._on_board_drag))
-                self._board_shape = (M, N)
+                self._board_key = (design.weave_key, layout.h)
                 self.layout = layout
+                for lab in self._face_labels:
+                    lab.remove()
+                self._face_labels = []
+                for f, x, y in layout.face_titles:
+                    xy = np.array([x, y]) * layout.h + layout.board_origin[:2]
+                    self._face_labels.append(srv.scene.add_label(
+                        f"/board/faces/{f}", f"face {f}", position=(float(xy[0]), float(xy[1]), 0.01),
+                        anchor="center-center", font_screen_scale=0.8))
             else:
                 self.layout = layout
                 self.board.batched_colors = sc.board_colors(block)
-            seg = sc.block_outline_segments(block)
+            grid_block = layout.on_board(block)
+            seg = sc.block_outline_segments(grid_block)
             if len(seg):
                 pts = np.concatenate([seg * layout.h, np.full(seg.shape[:2] + (1,), 0.002)], axis=2)
                 pts[..., :2] += layout.board_origin[:2]
                 srv.scene.add_line_segments("/board/outline", points=pts.astype(np.float32), colors=(20, 20, 20),
-                                            thickness=0.006 * layout.h * max(M, N) / 9)
+                                            thickness=0.006 * layout.h * max(layout.M, layout.N) / 9)
             else:
                 srv.scene.add_line_segments("/board/outline", points=np.zeros((1, 2, 3), np.float32),
                                             colors=(20, 20, 20), visible=False)
-            pos = sc.block_label_positions(block, n_blocks)
+            pos = sc.block_label_positions(grid_block, n_blocks)
             for k in range(len(self._labels), n_blocks):
                 self._labels.append(srv.scene.add_label(f"/board/labels/{k}", str(k + sc.BLOCK_LABEL_BASE),
                                                         anchor="center-center", font_screen_scale=0.8))
@@ -1042,39 +1164,37 @@ class SnagStudioApp:
 
     def _on_board_click(self, ev) -> None:
         k = ev.instance_index
-        M, N = self._board_shape
         if k is None:  # first click without hover comes without an index (viser-notes): use the ray
             cell = self.layout.board_cell_from_ray(ev.ray_origin, ev.ray_direction)
         else:
-            cell = (int(k) // N, int(k) % N)
-        if cell is not None:
-            with self.state.lock:
-                self.click_cell(*cell)
+            cell = int(k)
+        if cell is not None and cell < self.state.design.n_cells:
+            self.click_cell(cell)
 
     def _on_board_drag(self, ev) -> None:
-        cell = None
         cam = np.asarray(ev.client.camera.position, dtype=np.float64)
         # end_position lies on a camera-aligned plane; the ray from the camera through it finds the board cell
         cell = self.layout.board_cell_from_ray(cam, np.asarray(ev.end_position) - cam)
         if cell is None and ev.phase == "start" and ev.instance_index is not None:
-            k = int(ev.instance_index)
-            cell = (k // self._board_shape[1], k % self._board_shape[1])
+            cell = int(ev.instance_index)
         with self.state.lock:
+            if cell is not None and cell >= self.state.design.n_cells:
+                cell = None  # the board was rebuilt for another weave under the pointer
             self.drag_cell(ev.client_id, ev.phase, cell)
 
     def _on_surface_click(self, ev) -> None:
-        shape = self.shape
+        """Ray-pick on the rest shape: the hit triangle's cell (a wall's marked cell), for any weave."""
+        shape, shape_design = self.shape, self._shape_design
         if shape is None:
             return
         s, off = self._surface_xf
         cell = sc.pick_surface_cell(shape, s, off, ev.ray_origin, ev.ray_direction)
         if cell is None:
             return
-        N = self.state.design.shape[1]
         with self.state.lock:
-            if np.asarray(shape.theta).shape[0] != self.state.design.pattern.size:
-                return  # the shape shown belongs to an older sheet size
-            self.click_cell(cell // N, cell % N)
+            if shape_design is None or shape_design.weave_key != self.state.design.weave_key:
+                return  # the shape shown belongs to an older weave
+            self.click_cell(cell)
 
     # ------------------------------------------------------------------ solve results
     def _on_solve_result(self, res: SolveResult) -> None:
@@ -1085,7 +1205,7 @@ class SnagStudioApp:
             self.notify("Solve failed", f"{res.preset}: {res.error} (showing the last good shape)", color="red")
             return
         t0 = time.perf_counter()
-        self.shape, self.shape_version = res.shape, res.version
+        self.shape, self.shape_version, self._shape_design = res.shape, res.version, res.design
         if self.server is not None:
             self._update_surface(res.shape, res.design)
         self.timings = {"solve_s": res.seconds, "scene_s": time.perf_counter() - t0}
@@ -1095,7 +1215,7 @@ class SnagStudioApp:
             self.overlay_worker.request()  # deviation only when there is a target to show it against
 
     def _update_surface(self, shape, design: Design) -> None:
-        layout = sc.Layout.for_sheet(*design.shape, design.material.a)
+        layout = layout_of(design)
         nodes = np.asarray(shape.nodes)
         s, off = layout.surface_transform(nodes, np.asarray(shape.node_kind))
         self._surface_xf = (s, off)
@@ -1137,7 +1257,8 @@ class SnagStudioApp:
             text = f"**Solve failed** ({res.preset}): {res.error}\n\nShowing the last good shape."
         else:
             stats = getattr(res.shape, "stats", {}) or {}
-            lines = [f"**{res.preset}** in {res.seconds * 1e3:.0f} ms, energy {float(res.shape.energy):.4g} N·mm"]
+            lines = [f"**{res.design.describe()}**, {res.preset} in {res.seconds * 1e3:.0f} ms, "
+                     f"energy {float(res.shape.energy):.4g} N·mm"]
             if stats.get("stand_in"):
                 lines.append("(stand-in: trivial shape, solver.solve not available)")
             for key in ("iterations", "increments"):
@@ -1146,8 +1267,10 @@ class SnagStudioApp:
             hist = stats.get("residual_history") or stats.get("residuals")
             if hist is not None and len(hist):
                 lines.append(f"final residual: {float(np.asarray(hist).ravel()[-1]):.2e}")
-            block, n = self.state.blocks()
-            lines.append(f"{int(self.state.design.pattern.sum())} snag cells in {n} blocks")
+            from solver.snags import snag_blocks
+
+            n = snag_blocks(res.design.weave(), res.design.theta)[1]
+            lines.append(f"{int(res.design.pattern.sum())} snag cells in {n} blocks")
             text = "\n\n".join(lines)
         self.stats_md.content = text
 
@@ -1216,7 +1339,7 @@ def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, a
         if target is not None:
             ref = ov.target_ref(target)
             ov.load_target_ref(ref)  # a bad file stops here with its message, before any server starts
-        start = Design(pattern=base.pattern, material=base.material, target=ref, meta=base.meta)
+        start = base.replace(target=ref)
     app = SnagStudioApp(design=start, host=host, port=port, autosave_path=autosave_path, shadows=shadows).start()
     print(f"Snag Studio: {app.url}", flush=True)
     try:

@@ -195,3 +195,29 @@ def test_short_ga_run_and_apply(app, page):
     page.get_by_role("button", name="Apply best pattern to the editor").click()
     assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 15)
     shot(page, "app-inverse.png")
+
+
+def test_switch_to_a_cone_changes_the_shape(app, page):
+    assert app.worker.wait_idle(30)
+    before = surface_positions(page, "/surface/substrate")
+    page.get_by_role("tab", name="Weave").click()
+    # viser's dropdown: the input in the row labelled "Weave", then the option
+    row = page.locator("xpath=//*[normalize-space(text())='Weave']/ancestor::div[contains(@class,'Flex-root')][1]")
+    row.locator("input").first.click()
+    page.locator("div[role='option']", has_text="cone").first.click()
+    assert wait_until(lambda: app.state.design.weave_kind == "cone", 15), "the weave dropdown did not reach the app"
+    assert app.state.design.n_cells == 147
+    # the browser's surface becomes the cone: 147 cells instead of 81, a 3D shape instead of a flat sheet
+    assert wait_until(lambda: (surface_positions(page, "/surface/substrate") or before) != before, 30)
+    assert app.worker.wait_idle(60)
+    pos = np.asarray(surface_positions(page, "/surface/substrate")).reshape(-1, 3)
+    assert len(pos) == len(app.shape.nodes) != len(np.asarray(before).reshape(-1, 3))
+    if os.environ.get("SNAGSTUDIO_SCREENSHOTS"):  # the README picture: the paper's three sparse snags, no target
+        index = app.state.design.cell_index()
+        app.state.set_target(None)
+        app.state.paint(index.lookup([0, 1, 2], [2, 4, 1], [4, 2, 1]), True)
+        assert app.worker.wait_idle(60) and app.overlay_worker.wait_idle(30)
+        page.mouse.click(288, 81)  # close viser's "software WebGL" notice
+        page.get_by_role("tab", name="Design").click()
+        page.wait_for_timeout(1500)
+        shot(page, "app-cone.png")
