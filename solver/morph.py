@@ -236,6 +236,7 @@ class SelfMorphing:
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
         self.active = np.flatnonzero(self.dtheta != 0.0)
         self.factor: Factor | None = None
+        self.n_factorizations = 0
         self.last_tangent = None  # (x, λ, K) of the last residual evaluation with stiffness
         self.fused = None
         if kernels in ("auto", "numba") and _kernels.available():
@@ -248,6 +249,7 @@ class SelfMorphing:
         if shift:
             K = K.copy()
             K.data[self.diag] += shift
+        self.n_factorizations += 1
         if self.factor is None:
             self.factor = Factor(K)
         else:
@@ -434,6 +436,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 stats["lambda"].append(lam)
                 continue
         stats["time"] = time.perf_counter() - t0
+        stats["factorizations"] = model.n_factorizations
         raise SolverError(
             f"self-morphing failed at λ = {lam:.4g}: {reason} (increment cut below {options.min_step:g}); "
             f"{stats['increments']} increments, {stats['iterations']} Newton iterations, "
@@ -446,6 +449,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         raise SolverError(f"self-morphing ended unconverged (relative residual {rel:.3g})",
                           {**stats, "reason": "unconverged", "relative_residual": rel})
     stats["relative_residual"] = rel
+    stats["factorizations"] = model.n_factorizations
     stats["time"] = time.perf_counter() - t0
     return x, stats
 
