@@ -4,6 +4,11 @@
 
     snagstudio design --target FILE --size 9x9 --out DIR [--population P --generations G --lam L
                       --seed S --dask ADDRESS --resume --workers N --preset NAME]
+    snagstudio design --target FILE --weave cone:5 --out DIR [...]
+
+``--size MxN`` designs a flat sheet; ``--weave SPEC`` any weave: ``cone:N``, ``saddle:N``,
+``column:AxBxH`` (closed), ``column:AxBxH,open``, ``sheet:MxN``, or a design ``.json`` file whose weave
+is used (:func:`snagstudio.patterns3d.parse_weave_spec`). The paper's elbow example is a cone.
 
 Writes to DIR, updated after every generation so a run can always be resumed:
 
@@ -13,7 +18,8 @@ Writes to DIR, updated after every generation so a run can always be resumed:
 
 and at the end:
 
-* ``best.txt``: the best pattern as a text grid (the format ``snagstudio solve`` reads);
+* ``best.txt``: the best pattern, in the format ``snagstudio solve`` reads: the ``#``/``.`` grid
+  for a sheet, the per-face form with its ``[weave SPEC]`` line for other weaves;
 * ``best_shape.ply``: its rest shape at the ``final`` preset;
 * ``convergence.png``: best and mean fitness per generation (the paper's Fig. S2);
 * ``summary.json``: best fitness and its parts, stop reason, solves, cache hit rate, time, unsolved patterns.
@@ -139,7 +145,7 @@ class DesignResult:
 
     Attributes
     ----------
-    pattern : (M, N) bool
+    pattern : (M, N) bool for a sheet, (P,) bool for other weaves
         Best snag pattern (after the final re-solve of the top candidates).
     fitness : float
         Its fitness at the final preset.
@@ -154,6 +160,35 @@ class DesignResult:
     parts: dict
     ga: object
     out: Path
+    weave: object = None
+    shape: object = None
+
+
+def resolve_options(ga_options=None, population: int | None = None, generations: int | None = None,
+                    seed: int | None = None):
+    """The GA options of a run: ``ga_options`` (paper defaults when None) with the given overrides.
+
+    One rule for every path: ``population``, ``generations`` and ``seed`` replace the fields of
+    ``ga_options`` when given (not None). The elite count and the seeded rows follow the population
+    size by the paper's proportions (:func:`solver.inverse.paper_proportions`: 5 % elites, half the
+    population seeded) unless they were set explicitly in ``ga_options``; an explicit value that
+    does not fit the population is a ValueError naming both.
+
+    Returns
+    -------
+    solver.inverse.GAOptions
+    """
+    from solver.inverse import GAOptions
+
+    base = ga_options if ga_options is not None else GAOptions()
+    if not isinstance(base, GAOptions):
+        raise ValueError(f"ga_options must be a solver.inverse.GAOptions, got {type(base).__name__}")
+    changes = {k: v for k, v in (("population_size", population), ("max_generations", generations), ("seed", seed))
+               if v is not None}
+    try:
+        return base.replace(**changes) if changes else base
+    except ValueError as exc:
+        raise ValueError(f"{exc} (population {population} given to design, ga_options {base!r})") from None
 
 
 def design(
@@ -161,10 +196,11 @@ def design(
     size=(9, 9),
     out="design-out",
     *,
-    population: int = 200,
-    generations: int = 100,
+    weave=None,
+    population: int | None = None,
+    generations: int | None = None,
     lam: float = 0.3,
-    seed: int = 0,
+    seed: int | None = None,
     dask: str | object | None = None,
     resume: bool = False,
     workers: int | None = None,
@@ -183,15 +219,26 @@ def design(
     ----------
     target : path, mesh with ``.vertices``/``.faces``, or (vertices (m, 3) float mm, faces (f, 3) int)
     size : (M, N) or "MxN"
-        Sheet size in cells.
+        Sheet size in cells (ignored when ``weave`` is given).
     out : path
         Output folder (created).
-    population, generations, lam, seed :
-        Population size, maximum generations, sparsity weight λ, random seed (paper: 200, 100, 0.3).
+    weave : str, dict or Weave, optional
+        The weave to design instead of an M x N sheet: a spec such as ``"cone:5"``, ``"saddle:7"``,
+        ``"column:3x3x5"`` (:func:`snagstudio.patterns3d.parse_weave_spec`), its dict, or a
+        :class:`solver.weave.Weave` (then ``best.txt`` has no ``[weave]`` line and ``snagstudio
+        solve`` needs ``--weave``).
+    population, generations, seed : int, optional
+        Population size, maximum generations, random seed. Each one given replaces that field of
+        ``ga_options``; left out, it comes from ``ga_options`` (or the paper's 200, 100, 0).
+        See :func:`resolve_options` for how elites and seeded rows follow the population.
+    lam : float
+        Sparsity weight λ (paper: 0.3).
     dask : str or dask.distributed.Client, optional
         Scheduler address (or a client) of an existing Dask cluster to evaluate on.
     resume : bool
-        Continue from ``out/checkpoint.npz``; the run must be the same (target, size, λ, preset).
+        Continue from ``out/checkpoint.npz``; the run must be the same (target, weave, λ, preset).
+        Without ``generations`` (and ``ga_options``) it runs to the checkpoint's own maximum;
+        a larger ``generations`` extends it.
     workers : int, optional
         Local process-pool size (default: all cores). ``1`` evaluates in this process.
     preset : str
@@ -199,7 +246,8 @@ def design(
         see docs/inverse.md); when it differs from ``final_preset`` the ``top_k`` best patterns are
         re-solved at ``final_preset``, otherwise only the best one (for its mesh).
     ga_options : solver.inverse.GAOptions, optional
-        Overrides all GA settings except ``population``/``generations``/``seed`` given here.
+        All GA settings (paper defaults when omitted); ``population``/``generations``/``seed``
+        given here override their fields.
     progress : bool
         Show a tqdm progress bar with the best fitness.
     callback : callable(GAState) -> bool or None
@@ -208,18 +256,20 @@ def design(
         Polled after every generation (e.g. ``threading.Event().is_set``).
     """
     from solver.fitness import SnagFitness
-    from solver.inverse import GAOptions, GAState, run_ga
-    import solver
+    from solver.inverse import GAState, run_ga
 
-    M, N = parse_size(size) if isinstance(size, str) else tuple(int(v) for v in size)
+    options = resolve_options(ga_options, population, generations, seed)  # bad settings fail first
+    weave, spec = _resolve_weave(weave, size)
     out = Path(out)
     V, F, label = _load_target(target)
-    weave = solver.sheet(M, N)
     fitness = SnagFitness(V, F, weave, material=material, lam=lam, preset=preset)
     run_info = {
         "target": label,
         "target_sha256": _sha256(V, F),
-        "size": [M, N],
+        # sheets keep their size (the app reads it); other weaves are named by their spec
+        "size": list(weave.grid_shape) if weave.grid_shape is not None else None,
+        "weave": spec if spec is not None else f"<{weave.name} of {weave.n_cells} cells>",
+        "n_cells": int(weave.n_cells),
         "lam": float(lam),
         "preset": preset,
         "material": fitness.material.to_dict(),
@@ -231,21 +281,19 @@ def design(
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint {ckpt_path}")
         old = json.loads((out / RUN).read_text()) if (out / RUN).is_file() else {}
-        for key in ("target_sha256", "size", "lam", "preset", "material"):
+        for key in ("target_sha256", "size", "weave", "lam", "preset", "material"):
             if key in old and old[key] != run_info[key]:
                 raise ValueError(f"--resume: checkpoint in {out} is for a different run ({key} {old[key]!r} != {run_info[key]!r})")
         with np.load(ckpt_path) as z:
             resume_state = GAState.from_arrays(z)
         if resume_state.n_genes != weave.n_cells:
-            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, --size {M}x{N} has {weave.n_cells}")
+            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
+                             f"has {weave.n_cells}")
+        if generations is None and ga_options is None:
+            # nothing asked for: continue to the checkpoint's own end, not the paper's 100
+            options = options.replace(max_generations=resume_state.options.max_generations)
     out.mkdir(parents=True, exist_ok=True)
 
-    base = ga_options if ga_options is not None else GAOptions()
-    changes = dict(population_size=population, max_generations=generations, seed=seed)
-    if ga_options is None and population != base.population_size:
-        # other population sizes keep the paper's proportions: 5 % elites, half seeded
-        changes.update(elite_count=max(1, int(np.ceil(0.05 * population))), n_seeded=max(1, population // 2))
-    options = base.replace(**changes)
     run_info["ga"] = (resume_state.options if resume_state else options).to_dict()
     write_atomic(out / RUN, json.dumps(run_info, indent=2) + "\n")
 
@@ -263,7 +311,7 @@ def design(
     if progress:
         from tqdm import tqdm
 
-        total = generations + 1  # run_ga takes max_generations from here, also on resume
+        total = options.max_generations + 1  # run_ga takes max_generations from here, also on resume
         bar = tqdm(total=total, desc="design", unit="gen", initial=(resume_state.generation + 1 if resume_state else 0))
 
     def on_generation(state):
@@ -303,17 +351,17 @@ def design(
     best = evals[order]
     pattern = weave.theta_to_pattern(thetas[order])
 
-    write_atomic(
-        out / "best.txt",
-        format_pattern_text(pattern, comment=f"snagstudio design: fitness {best.value:.6g} ({final_preset}); target {label}"),
-    )
+    comment = f"snagstudio design: fitness {best.value:.6g} ({final_preset}); target {label}"
+    write_atomic(out / "best.txt", format_best(weave, thetas[order], spec, comment))
     if best.shape is not None:
         from snagstudio.export import write_shape
 
         write_shape(best.shape, out / "best_shape.ply")
-    plot_convergence(res.state.history, out / "convergence.png", title=f"{M}x{N} sheet, λ = {lam}")
+    what = f"{weave.grid_shape[0]}x{weave.grid_shape[1]} sheet" if weave.grid_shape is not None else (spec or weave.name)
+    plot_convergence(res.state.history, out / "convergence.png", title=f"{what}, λ = {lam}")
     parts = {"deviation": best.deviation, "sparsity": best.sparsity, "lam": float(lam), "hausdorff": best.hausdorff}
     summary = {
+        "weave": run_info["weave"],
         "best_fitness": best.value,
         "best_fitness_search": res.best_score,
         "parts": parts,
@@ -327,18 +375,59 @@ def design(
         "unsolved": [{"pattern": k.hex(), "reason": v} for k, v in res.state.failures.items()],
     }
     write_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    return DesignResult(pattern=pattern, fitness=best.value, parts=parts, ga=res, out=out)
+    return DesignResult(pattern=pattern, fitness=best.value, parts=parts, ga=res, out=out, weave=weave, shape=best.shape)
+
+
+def _resolve_weave(weave, size):
+    """(Weave, spec text or None) of a run: the ``weave`` spec / Weave, or an M x N sheet from ``size``."""
+    from solver.weave import Weave
+    from snagstudio.patterns3d import build_weave_spec, weave_spec_text
+
+    if weave is None:
+        M, N = parse_size(size) if isinstance(size, str) else tuple(int(v) for v in size)
+        weave = f"sheet:{M}x{N}"
+    if isinstance(weave, Weave):
+        return weave, None
+    built, parsed = build_weave_spec(weave)
+    return built, weave_spec_text(parsed)
+
+
+def format_best(weave, theta, spec, comment: str) -> str:
+    """Text of ``best.txt``: the ``#``/``.`` grid for a sheet, else the per-face form naming its weave.
+
+    Parameters
+    ----------
+    weave : Weave
+    theta : (P,) bool
+    spec : str or None
+        Weave spec for the ``[weave SPEC]`` line (3D weaves).
+    comment : str
+    """
+    from snagstudio.patterns3d import format_face_pattern
+
+    if weave.grid_shape is not None:
+        return format_pattern_text(weave.theta_to_pattern(theta), comment=comment)
+    return format_face_pattern(weave, theta, comment=comment, spec=spec)
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("design", help="inverse design: find the snag pattern whose rest shape fits a target")
+    from snagstudio.patterns3d import WEAVE_SPEC_HELP
+
+    p = subparsers.add_parser(
+        "design", help="inverse design: find the snag pattern whose rest shape fits a target",
+        description="Inverse design (paper section 5): a genetic algorithm finds the snag pattern whose rest "
+                    "shape best fits a target surface. Sheets: --size 9x9. 3D weaves: --weave cone:5 (the "
+                    "paper's elbow example starts from a cone), saddle:7, column:3x3x5. best.txt is written "
+                    "in the format 'snagstudio solve' reads.")
     p.add_argument("--target", required=True, help="target surface mesh (STL/PLY/OBJ, mm)")
-    p.add_argument("--size", default="9x9", help="sheet size in cells, e.g. 9x9 (default 9x9)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--size", default=None, help="sheet size in cells, e.g. 9x9 (default 9x9)")
+    g.add_argument("--weave", default=None, metavar="SPEC", help=f"the weave to design instead of a sheet: {WEAVE_SPEC_HELP}")
     p.add_argument("--out", required=True, help="output folder (checkpoint, best.txt, history.csv, ...)")
-    p.add_argument("--population", type=int, default=200, help="population size (paper: 200)")
-    p.add_argument("--generations", type=int, default=100, help="maximum generations (paper: 100)")
+    p.add_argument("--population", type=int, default=None, help="population size (paper: 200)")
+    p.add_argument("--generations", type=int, default=None, help="maximum generations (paper: 100)")
     p.add_argument("--lam", type=float, default=0.3, help="sparsity weight λ (paper: 0.3)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (runs are reproducible)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 0; runs are reproducible)")
     p.add_argument("--dask", metavar="ADDRESS", default=None, help="evaluate on an existing Dask cluster")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
@@ -360,15 +449,16 @@ def run(args: argparse.Namespace) -> int:
         f"best fitness {res.fitness:.6g} (deviation {res.parts['deviation']:.4g} mm², {int(res.parts['sparsity'])} snags); "
         f"{g.reason}; {g.n_evaluations} solves, cache hit rate {g.cache_hit_rate:.1%}; files in {res.out}"
     )
-    print(format_pattern_text(res.pattern), end="")
+    print((res.out / "best.txt").read_text(encoding="utf-8"), end="")
     return 0
 
 
 def _run(args: argparse.Namespace) -> DesignResult:
     return design(
         args.target,
-        parse_size(args.size),
+        parse_size(args.size or "9x9"),
         args.out,
+        weave=args.weave,
         population=args.population,
         generations=args.generations,
         lam=args.lam,

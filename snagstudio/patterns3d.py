@@ -2,6 +2,10 @@
 -----------------
 Per-face text form of snag patterns for any weave (cones, saddles, columns, polycube surfaces).
 
+An optional first header ``[weave SPEC]`` names the weave (SPEC as in :func:`parse_weave_spec`,
+e.g. ``[weave cone:7]``), so that a file can be read without being told its weave
+(``snagstudio solve`` and ``snagstudio design`` write and read it).
+
 Each face (sector) of the weave is a block headed ``[face k]`` (``[sector k]`` is accepted too),
 followed by one line per row of that face: character c of row r is the cell with address
 (k, r, c), ``#`` a snag, ``.`` substrate, ``-`` a position of the face's bounding grid that has no cell
@@ -9,6 +13,7 @@ followed by one line per row of that face: character c of row r is the cell with
 a row are ignored. Every face of the weave must appear exactly once, with exactly its rows and columns.
 
     ; cone n=3
+    [weave cone:3]
     [face 0]
     ...
     .#.
@@ -28,6 +33,111 @@ from .patterns import SNAG, SUBSTRATE, read_text_file, write_atomic
 
 NO_CELL = "-"
 _HEADER = re.compile(r"^\[\s*(face|sector)\s+(-?\d+)\s*\]$", re.IGNORECASE)
+_WEAVE_HEADER = re.compile(r"^\[\s*weave\s+([^\]]*?)\s*\]$", re.IGNORECASE)
+
+#: the --weave syntax, for help texts and error messages
+WEAVE_SPEC_HELP = ("sheet:MxN, cone:N, saddle:N, column:AxBxH (closed by its cover), column:AxBxH,open "
+                   "(a basket, no cover), or a design .json file (its weave)")
+_DIMS = {"sheet": 2, "cone": 1, "saddle": 1, "column": 3}
+
+
+def parse_weave_spec(text) -> dict:
+    """Parse a weave specification such as ``"cone:7"`` into a design-file weave object.
+
+    Parameters
+    ----------
+    text : str or dict or path
+        ``sheet:MxN`` (or ``sheet:M``), ``cone:N``, ``saddle:N``, ``column:AxBxH`` (the closed column:
+        box sides, base and cover; ``,cover`` may be added), ``column:AxBxH,open`` (no cover),
+        ``column:A`` (A x A x A) / ``column:AxH`` (A x A x H); or a path to a design ``.json``
+        file, whose weave is used; or an already parsed dict (returned checked).
+
+    Returns
+    -------
+    dict
+        As in a design file (``docs/design-file.md``): ``{"kind": "cone", "n": 7}``,
+        ``{"kind": "sheet", "M": 9, "N": 9}``, ``{"kind": "column", "a": 3, "b": 3, "h": 5, "cover": True}``.
+
+    Raises
+    ------
+    ValueError
+        Naming the text and what is wrong with it.
+    """
+    if isinstance(text, dict):
+        text = weave_spec_text(text)
+    if isinstance(text, os.PathLike) or (isinstance(text, str) and text.lower().endswith(".json")):
+        from snagstudio.design_file import load_design
+
+        return dict(load_design(text, check_target=False).weave_spec)
+    if not isinstance(text, str):
+        raise ValueError(f"weave must be a text like 'cone:7' ({WEAVE_SPEC_HELP}), got {text!r}")
+    raw = text
+    kind, _, rest = text.strip().lower().partition(":")
+    kind = kind.strip()
+    if kind not in _DIMS:
+        raise ValueError(f"weave {raw!r}: unknown kind {kind!r}; use {WEAVE_SPEC_HELP}")
+    dims_text, _, flag = rest.partition(",")
+    flag = flag.strip()
+    try:
+        dims = [int(v) for v in dims_text.replace("×", "x").split("x")] if dims_text.strip() else []
+    except ValueError:
+        raise ValueError(f"weave {raw!r}: sizes must be positive integers separated by 'x'") from None
+    if not dims or min(dims) < 1:
+        raise ValueError(f"weave {raw!r}: give the size in cells, e.g. {kind}:" +
+                         {"sheet": "9x9", "cone": "7", "saddle": "7", "column": "3x3x5"}[kind])
+    if flag and kind != "column":
+        raise ValueError(f"weave {raw!r}: only a column takes ',{flag}' (cover or open)")
+    if kind == "column":
+        if flag not in ("", "cover", "open"):
+            raise ValueError(f"weave {raw!r}: a column takes ',cover' or ',open', got ',{flag}'")
+        if len(dims) > 3:
+            raise ValueError(f"weave {raw!r}: a column is AxBxH cells (at most three sizes), got {len(dims)}")
+        a, b, h = (dims * 3)[:3] if len(dims) == 1 else (dims[0], dims[0], dims[1]) if len(dims) == 2 else dims
+        return {"kind": "column", "a": a, "b": b, "h": h, "cover": flag != "open"}
+    if len(dims) > _DIMS[kind]:
+        raise ValueError(f"weave {raw!r}: a {kind} takes {_DIMS[kind]} size(s), got {len(dims)}")
+    if kind == "sheet":
+        return {"kind": "sheet", "M": dims[0], "N": dims[-1]}
+    return {"kind": kind, "n": dims[0]}
+
+
+def weave_spec_text(spec: dict) -> str:
+    """Inverse of :func:`parse_weave_spec` for a weave object: ``{"kind": "cone", "n": 7}`` -> ``"cone:7"``."""
+    if not isinstance(spec, dict) or spec.get("kind") not in _DIMS:
+        raise ValueError(f"weave spec must be a dict with kind in {sorted(_DIMS)}, got {spec!r}")
+    kind = spec["kind"]
+    try:
+        if kind == "sheet":
+            return f"sheet:{int(spec['M'])}x{int(spec.get('N', spec['M']))}"
+        if kind == "column":
+            a = int(spec.get("a", 3))
+            b, h = int(spec.get("b") or a), int(spec.get("h", 5))  # solver.column's defaults
+            return f"column:{a}x{b}x{h}" + ("" if spec.get("cover", True) else ",open")
+        return f"{kind}:{int(spec['n'])}"
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"weave spec {spec!r} is incomplete: {exc}") from None
+
+
+def build_weave_spec(spec):
+    """The :class:`solver.weave.Weave` of a spec (text as in :func:`parse_weave_spec`, or its dict).
+
+    Returns
+    -------
+    (Weave, dict)
+        The weave and its parsed spec.
+    """
+    from snagstudio.design_file import build_weave
+
+    parsed = parse_weave_spec(spec)
+    try:
+        return build_weave(parsed), parsed
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"weave {weave_spec_text(parsed)!r}: {exc}") from exc
+
+
+def _same_weave(a, b) -> bool:
+    return a.n_cells == b.n_cells and np.array_equal(a.cells, b.cells) and np.allclose(a.points, b.points) \
+        and np.array_equal(a.address, b.address)
 
 
 def face_grids(weave) -> dict[int, tuple[tuple[int, int], np.ndarray]]:
@@ -52,10 +162,20 @@ def face_grids(weave) -> dict[int, tuple[tuple[int, int], np.ndarray]]:
     return out
 
 
-def format_face_pattern(weave, theta, comment: str | None = None) -> str:
-    """Write θ (P,) of ``weave`` in the per-face text form (inverse of :func:`parse_face_pattern`)."""
+def format_face_pattern(weave, theta, comment: str | None = None, spec=None) -> str:
+    """Write θ (P,) of ``weave`` in the per-face text form (inverse of :func:`parse_face_pattern`).
+
+    ``spec`` (text or dict, see :func:`parse_weave_spec`) adds the ``[weave SPEC]`` header so the
+    file names its weave; it must describe ``weave``.
+    """
     theta = weave.pattern_to_theta(theta)
     lines = [f"; {c}" for c in (comment.splitlines() if comment else [])]
+    if spec is not None:
+        built, parsed = build_weave_spec(spec)
+        if not _same_weave(built, weave):
+            raise ValueError(f"weave spec {weave_spec_text(parsed)!r} does not describe this {weave.name} "
+                             f"weave of {weave.n_cells} cells")
+        lines.append(f"[weave {weave_spec_text(parsed)}]")
     for f, (_, cell_at) in face_grids(weave).items():
         lines.append(f"[face {f}]")
         chars = np.where(cell_at < 0, NO_CELL, np.where(theta[np.maximum(cell_at, 0)], SNAG, SUBSTRATE))
@@ -63,22 +183,81 @@ def format_face_pattern(weave, theta, comment: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def parse_face_pattern(text: str, weave, source: str = "<text>") -> np.ndarray:
+def weave_header(text: str, source: str = "<text>") -> tuple[dict | None, int]:
+    """The ``[weave SPEC]`` header of a per-face pattern text, if it has one.
+
+    Returns
+    -------
+    (dict or None, int)
+        The parsed spec (:func:`parse_weave_spec`) and its line number (0 when there is none).
+        Only the first non-comment line can be the header.
+    """
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split(";", 1)[0].strip()
+        if not line:
+            continue
+        m = _WEAVE_HEADER.match(line)
+        if not m:
+            return None, 0
+        try:
+            return parse_weave_spec(m.group(1)), lineno
+        except ValueError as exc:
+            raise ValueError(f"{source}: line {lineno}: {exc}") from None
+    return None, 0
+
+
+def is_face_pattern_text(text: str) -> bool:
+    """True when the first non-comment line is a ``[weave ...]`` or ``[face k]`` header (not a sheet grid)."""
+    for raw in text.splitlines():
+        line = raw.split(";", 1)[0].strip()
+        if line:
+            return line.startswith("[")
+    return False
+
+
+def parse_face_pattern(text: str, weave=None, source: str = "<text>") -> np.ndarray:
     """Parse the per-face text form into θ, (P,) bool, for ``weave``.
+
+    Parameters
+    ----------
+    text : str
+    weave : Weave, optional
+        The weave the pattern is for. When omitted the text must name it in a ``[weave SPEC]``
+        header (use :func:`parse_weave_pattern` to get that weave back too); when both are given
+        they must agree.
 
     Raises
     ------
     ValueError
         Naming the source, line and column (or face) of the first problem: an unknown or repeated
         face, rows before any header, a bad character, a snag where the face has no cell, a cell
-        written as ``-``, or a face with the wrong number of rows or columns, or a face left out.
+        written as ``-``, or a face with the wrong number of rows or columns, or a face left out;
+        no weave given or named; a ``[weave]`` header that disagrees with ``weave``.
     """
+    return parse_weave_pattern(text, weave, source)[1]
+
+
+def parse_weave_pattern(text: str, weave=None, source: str = "<text>"):
+    """Like :func:`parse_face_pattern`, returning ``(weave, theta (P,) bool, spec dict or None)``."""
+    spec, spec_line = weave_header(text, source)
+    if spec is not None:
+        built, _ = build_weave_spec(spec)
+        if weave is None:
+            weave = built
+        elif not _same_weave(built, weave):
+            raise ValueError(f"{source}: line {spec_line}: the file is for weave {weave_spec_text(spec)!r} "
+                             f"({built.n_cells} cells), not this {weave.name} weave of {weave.n_cells} cells")
+    elif weave is None:
+        raise ValueError(f"{source}: the pattern does not name its weave; add a first line like "
+                         f"'[weave cone:7]' or give the weave ({WEAVE_SPEC_HELP})")
     grids = face_grids(weave)
     rows: dict[int, list[tuple[int, str]]] = {}
     current = None
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.split(";", 1)[0].strip()
         if not line:
+            continue
+        if lineno == spec_line:
             continue
         m = _HEADER.match(line)
         if m:
@@ -119,15 +298,24 @@ def parse_face_pattern(text: str, weave, source: str = "<text>") -> np.ndarray:
                                      f"exists; write '#' or '.'")
                 if ch == SNAG:
                     theta[p] = True
-    return theta
+    return weave, theta, spec
 
 
-def read_face_pattern(path: str | os.PathLike, weave) -> np.ndarray:
-    """Read a per-face pattern file for ``weave``; errors name the file. Returns θ (P,) bool."""
+def read_face_pattern(path: str | os.PathLike, weave=None) -> np.ndarray:
+    """Read a per-face pattern file for ``weave`` (or the weave its header names); errors name the file.
+
+    Returns θ (P,) bool.
+    """
     text, p = read_text_file(path)
     return parse_face_pattern(text, weave, source=str(p))
 
 
-def write_face_pattern(path: str | os.PathLike, weave, theta, comment: str | None = None) -> None:
-    """Write θ of ``weave`` as a per-face pattern file (atomically)."""
-    write_atomic(path, format_face_pattern(weave, theta, comment))
+def read_weave_pattern(path: str | os.PathLike, weave=None):
+    """Read a per-face pattern file: ``(weave, theta (P,) bool, spec dict or None)``; errors name the file."""
+    text, p = read_text_file(path)
+    return parse_weave_pattern(text, weave, source=str(p))
+
+
+def write_face_pattern(path: str | os.PathLike, weave, theta, comment: str | None = None, spec=None) -> None:
+    """Write θ of ``weave`` as a per-face pattern file (atomically); ``spec`` adds the ``[weave]`` header."""
+    write_atomic(path, format_face_pattern(weave, theta, comment, spec=spec))

@@ -50,7 +50,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -59,10 +59,12 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "GAOptions",
+    "paper_proportions",
     "GAState",
     "GAResult",
     "FitnessRecord",
     "run_ga",
+    "pool_context",
     "brute_force",
     "initial_population",
     "rank_expectation",
@@ -91,8 +93,10 @@ class GAOptions:
         Individuals per generation (paper: 200).
     max_generations : int
         Generations after the initial one (paper: 100; MATLAB ``MaxGenerations``).
-    elite_count : int
-        Best individuals copied unchanged into the next generation (paper: 10 = 5 %).
+    elite_count : int or None
+        Best individuals copied unchanged into the next generation (paper: 10 = 5 %). ``None``
+        (the default) derives it from the population size: ``max(1, ceil(0.05 · S))``, the paper's
+        5 % (10 for S = 200). See :func:`paper_proportions`.
     crossover_fraction : float
         Share of the non-elite children made by crossover (paper: 0.8 → 152 of 190).
     mutation_rate : float
@@ -101,9 +105,20 @@ class GAOptions:
         Relative-change stop tolerance (paper: 1e-6; MATLAB ``FunctionTolerance``).
     stall_generations : int
         Window W of the stall test (MATLAB default ``MaxStallGenerations = 50``; not in the paper).
-    n_seeded : int
+    n_seeded : int or None
         Rows of the paper's seeded initial population (all-zero + ``n_seeded - 1`` variants); the
-        rest of the first population is uniform random bits.
+        rest of the first population is uniform random bits. ``None`` (the default) derives it
+        from the population size: ``max(1, S // 2)``, the paper's share (100 of 200).
+
+    Notes
+    -----
+    **Derived fields.** ``elite_count`` and ``n_seeded`` left at ``None`` are resolved in
+    ``__post_init__`` from ``population_size`` by the rule above, and stay *derived*:
+    :meth:`replace` with a new ``population_size`` derives them again (``GAOptions().replace(
+    population_size=20)`` has 1 elite and 10 seeded rows, the same as ``GAOptions(population_size=20)``).
+    A value given explicitly is kept as given; if it does not fit the population (``n_seeded >
+    population_size``, ``elite_count >= population_size``) a ValueError names both values. The
+    paper's options, ``GAOptions()``, resolve to exactly 10 elites and 100 seeded rows.
     seed : int or None
         Seed of the random generator; ``None`` draws one from the OS (then recorded in the state).
     local_search : int
@@ -114,14 +129,16 @@ class GAOptions:
 
     population_size: int = 200
     max_generations: int = 100
-    elite_count: int = 10
+    elite_count: int | None = None
     crossover_fraction: float = 0.8
     mutation_rate: float = 0.3
     function_tolerance: float = 1e-6
     stall_generations: int = 50
-    n_seeded: int = 100
+    n_seeded: int | None = None
     seed: int | None = 0
     local_search: int = 0
+    # names of the fields derived from population_size (not compared: only the values matter)
+    _derived: frozenset = field(default=frozenset(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         def _int(name, lo):
@@ -130,6 +147,11 @@ class GAOptions:
                 raise ValueError(f"GA option {name} must be an integer >= {lo}, got {v!r}")
 
         _int("population_size", 2)
+        derived = paper_proportions(int(self.population_size))
+        auto = frozenset(k for k in derived if getattr(self, k) is None)
+        for k in auto:
+            object.__setattr__(self, k, derived[k])
+        object.__setattr__(self, "_derived", auto)
         _int("max_generations", 0)
         _int("elite_count", 0)
         _int("stall_generations", 1)
@@ -137,10 +159,14 @@ class GAOptions:
         _int("local_search", 0)
         if self.elite_count >= self.population_size:
             raise ValueError(
-                f"GA option elite_count ({self.elite_count}) must be smaller than population_size ({self.population_size})"
+                f"GA option elite_count ({self.elite_count}) must be smaller than population_size ({self.population_size}); "
+                f"leave elite_count unset to get the paper's 5 % ({paper_proportions(self.population_size)['elite_count']})"
             )
         if self.n_seeded > self.population_size:
-            raise ValueError(f"GA option n_seeded ({self.n_seeded}) exceeds population_size ({self.population_size})")
+            raise ValueError(
+                f"GA option n_seeded ({self.n_seeded}) exceeds population_size ({self.population_size}); "
+                f"leave n_seeded unset to get the paper's half ({paper_proportions(self.population_size)['n_seeded']})"
+            )
         for name in ("crossover_fraction", "mutation_rate"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
@@ -166,10 +192,34 @@ class GAOptions:
         return 2 * self.n_crossover + self.n_mutation
 
     def replace(self, **changes) -> "GAOptions":
+        """A copy with ``changes``; fields derived from the population size are derived again."""
+        for k in self._derived:
+            changes.setdefault(k, None)
         return replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Plain values of every option (derived ones resolved), JSON-ready."""
+        d = asdict(self)
+        d.pop("_derived", None)
+        return d
+
+
+def paper_proportions(population_size: int) -> dict[str, int]:
+    """The paper's elite and seeded-row counts scaled to another population size.
+
+    The paper has 10 elites ("5 % of the population size") and 100 seeded rows (the all-zero
+    vector and its 99 variants) in a population of 200. For a population S this gives
+    ``elite_count = max(1, ceil(0.05 · S))`` and ``n_seeded = max(1, S // 2)``; for S = 200
+    exactly the paper's 10 and 100.
+
+    Returns
+    -------
+    dict
+        ``{"elite_count": int, "n_seeded": int}``.
+    """
+    S = int(population_size)
+    # ceil(S / 20) in integers: float 0.05 * S is not exact for every S
+    return {"elite_count": max(1, -(-S // 20)), "n_seeded": max(1, S // 2)}
 
 
 @dataclass(frozen=True)
@@ -572,6 +622,41 @@ def _prepare(fitness) -> None:
 
 _WORKER_FITNESS = None  # the fitness of this pool worker, set once by the initializer
 
+#: Start method of the local process pool. Not "fork": forking a parent that runs threads (the app's
+#: server, a Dask client, BLAS pools) can copy a lock held by another thread into the child and hang it.
+#: "forkserver" forks workers from a small clean server process; with the solver preloaded there, a
+#: worker starts in milliseconds instead of re-importing numpy/scipy as "spawn" does.
+DEFAULT_START_METHOD = "forkserver"
+#: modules the fork server imports once, so that every worker forked from it has them ready
+FORKSERVER_PRELOAD = ("numpy", "scipy.sparse", "scipy.spatial", "solver.fitness", "solver.morph")
+
+
+def pool_context(method: str | None = None):
+    """The ``multiprocessing`` context of the GA's process pool.
+
+    Parameters
+    ----------
+    method : str, optional
+        "forkserver" (default, :data:`DEFAULT_START_METHOD`), "spawn" or "fork". Where the platform
+        has no fork server (Windows) the default falls back to "spawn".
+
+    Returns
+    -------
+    multiprocessing.context.BaseContext
+    """
+    import multiprocessing
+
+    available = multiprocessing.get_all_start_methods()
+    if method is None:
+        method = DEFAULT_START_METHOD if DEFAULT_START_METHOD in available else "spawn"
+    if method not in available:
+        raise ValueError(f"process start method {method!r} is not available here (choose from {available})")
+    ctx = multiprocessing.get_context(method)
+    if method == "forkserver":
+        # only takes effect before the fork server first starts; later calls are harmless
+        ctx.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return ctx
+
 
 def _pool_init(fitness) -> None:
     global _WORKER_FITNESS
@@ -605,10 +690,9 @@ class _Evaluator:
             _prepare(self.fitness)
         elif ex == "process":
             from concurrent.futures import ProcessPoolExecutor
-            import multiprocessing
 
             n = self.n_workers or os.cpu_count() or 1
-            ctx = multiprocessing.get_context(self.mp_context) if self.mp_context else None
+            ctx = pool_context(self.mp_context)
             # the fitness (with its target) goes to each worker once, via the initializer
             self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pool_init, initargs=(self.fitness,))
             self.n_workers = n
@@ -725,7 +809,8 @@ def run_ga(
     n_workers : int, optional
         Process-pool size (default ``os.cpu_count()``).
     mp_context : str, optional
-        ``multiprocessing`` start method for the pool ("fork", "spawn", "forkserver").
+        ``multiprocessing`` start method for the pool; default "forkserver" (see :func:`pool_context`:
+        forking a process that runs threads is unsafe).
     resume : GAState, optional
         A checkpoint from ``callback``; the run continues bit for bit as the uninterrupted one.
     initial : (k, P) bool, optional

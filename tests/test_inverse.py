@@ -397,16 +397,37 @@ def test_real_fitness_solver_failure_is_penalised(fitness3, monkeypatch):
 
 
 def test_ga_matches_known_pattern_target(fitness3):
+    """Issue #6's validation: the pattern found is no worse than the known pattern the target came from.
+
+    Not tied to one seed's luck. A 3x3 sheet is a rugged landscape (e.g. the diagonal of three snags
+    is a local minimum under every single flip), so no small GA budget finds the known pattern for
+    *every* seed. The test therefore runs ten seeds of the GA with the bit-flip refinement of its best
+    individual (``local_search=9``, one generation) and asserts the issue's criterion for most of
+    them: when measured (solver of session 2), 8 of 10 seeds reached it; requiring 5 leaves room for a
+    solver change to move a few seeds either way (with a success rate of 0.8, P(fewer than 5 of 10) is
+    0.6 %), while a broken GA, cache or fitness reaches it for none (the paper's initial population
+    alone contains it for at most 1 of these seeds). Every seed must at least beat the flat sheet.
+    """
     known = fitness3.evaluate(KNOWN3).value
-    # paper GA (small): seed 0 holds the answer among its random seeded variants already
-    opts = GAOptions(population_size=16, max_generations=0, elite_count=1, n_seeded=8, stall_generations=10, seed=0)
-    res0 = run_ga(fitness3, 9, opts, executor="process", n_workers=2)
-    assert res0.best_score <= known + 1e-9
-    # seed 2 does not hold it at the start: the search (here with bit-flip refinement) has to find it
-    res = run_ga(fitness3, 9, opts.replace(seed=2, max_generations=2, local_search=9), executor="process", n_workers=2)
-    assert not any((row == KNOWN3.ravel()).all() for row in inv.initial_population(9, opts.replace(seed=2), np.random.default_rng(2)))
-    assert res.best_score <= known + 1e-9
-    assert math.isclose(fitness3(res.best_theta).value, res.best_score)
+    flat = fitness3.evaluate(np.zeros((3, 3), bool)).value
+    # Tolerance: the only legitimate gap is floating-point noise between evaluating the same pattern
+    # twice (threaded BLAS sums may round differently), ~1e-12 relative; a real miss is far larger:
+    # another snag count changes L by a multiple of λ = 0.3, and the nearest other 1-snag patterns
+    # are worse by more than 0.01 mm² (checked first).
+    tol = 1e-9 * max(1.0, abs(known))
+    neighbours = [fitness3.evaluate(np.roll(KNOWN3.ravel(), k)).value for k in (1, 3)]
+    assert min(neighbours) > known + 0.01 and flat > known + 0.3
+    opts = GAOptions(population_size=12, max_generations=1, stall_generations=10, local_search=9)
+    found, initial_hits = 0, 0
+    for seed in range(10):
+        res = run_ga(fitness3, 9, opts.replace(seed=seed), executor="serial")
+        assert res.best_score < flat, (seed, res.best_score, flat)
+        assert math.isclose(fitness3(res.best_theta).value, res.best_score, rel_tol=1e-9)
+        found += res.best_score <= known + tol
+        pop0 = inv.initial_population(9, opts.replace(seed=seed), np.random.default_rng(seed))
+        initial_hits += any((row == KNOWN3.ravel()).all() for row in pop0)
+    assert found >= 5, f"only {found} of 10 seeds found a pattern as good as the known one ({known:.4f})"
+    assert found > initial_hits  # the search found it, not just the initial population
 
 
 def test_design_api_writes_outputs_and_resumes(tmp_path, fitness3):
