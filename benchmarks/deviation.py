@@ -1,22 +1,31 @@
 """Benchmark: registration + deviation of a rest shape against prepared targets (issue 5).
 
-    python benchmarks/deviation.py [--repeat 15] [--sizes 9,41] [--out benchmarks/results/deviation.md]
+    python benchmarks/deviation.py [--repeat 15] [--sizes 9,41] [--baseline REV] [--out benchmarks/results/deviation.md]
 
 Times one full evaluation (global registration from the principal-axes candidates, exact refinement,
 per-node distances) of a 9 x 9 and a 41 x 41 rest shape's smoothed surface against every shipped patch
 (9 x 9 and 13 x 13 sheets only: that is what they are cut for) and against analytic sphere caps sized to
 each sheet with about 20,000 and 100,000 faces, once each target is prepared. Also times a
 warm-started evaluation (``initial=`` the pose found before, ``global_search=False``), the GA case of a
-child whose parent's pose is known. Writes a markdown table of medians.
+child whose parent's pose is known. Writes a markdown table of medians of wall-clock time and of
+the thread's CPU time (the latter much less disturbed by other jobs on a shared machine).
+
+``--baseline REV`` also times the full evaluation with ``solver/deviation.py`` and
+``solver/registration.py`` as of git revision REV (a temporary copy of the package), interleaved
+with the current code in the same run, so the ratio is not a comparison across machine states.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import platform
+import shutil
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,14 +52,44 @@ def rest_shape(M: int):
         return stand_in_shape(pattern, radius=60.0), "stand-in (trivial shape bent onto R 60 mm)"
 
 
-def median_ms(fn, repeat: int) -> float:
-    fn()  # warm-up
-    ts = []
+def median_ms(fns, repeat: int) -> list[tuple[float, float]]:
+    """Median (wall ms, CPU ms) of each function, the functions run in turn ``repeat`` times after a
+    warm-up (interleaved, so a change of machine load hits them alike)."""
+    for fn in fns:
+        fn()  # warm-up
+    wall = [[] for _ in fns]
+    cpu = [[] for _ in fns]
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(ts)
+        for i, fn in enumerate(fns):
+            c0, t0 = time.thread_time(), time.perf_counter()
+            fn()
+            wall[i].append(time.perf_counter() - t0)
+            cpu[i].append(time.thread_time() - c0)
+    return [(1e3 * statistics.median(w), 1e3 * statistics.median(c)) for w, c in zip(wall, cpu)]
+
+
+def numba_version() -> str:
+    try:
+        import numba
+    except ImportError:
+        return "absent (numpy paths)"
+    return numba.__version__
+
+
+def baseline_package(rev: str):
+    """A copy of ``solver/`` under the name ``baseline_solver`` with deviation.py and registration.py as of
+    git revision ``rev``; returns its deviation module."""
+    import atexit
+
+    tmp = Path(tempfile.mkdtemp(prefix="devbench_"))
+    atexit.register(shutil.rmtree, tmp, True)
+    shutil.copytree(ROOT / "solver", tmp / "baseline_solver", ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("deviation.py", "registration.py"):
+        text = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:solver/{name}"], check=True,
+                              capture_output=True, text=True).stdout
+        (tmp / "baseline_solver" / name).write_text(text)
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module("baseline_solver.deviation")
 
 
 def main(argv=None) -> int:
@@ -58,7 +97,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "deviation.md"))
     ap.add_argument("--sizes", default="9,41", help="sheet sizes M (M x M rest shapes), comma-separated")
+    ap.add_argument("--baseline", default=None, help="git revision whose deviation/registration to time alongside")
     args = ap.parse_args(argv)
+    base = baseline_package(args.baseline) if args.baseline else None
     shapes = {M: rest_shape(M) for M in (int(s) for s in args.sizes.split(","))}
     pitch = solver.Material().a
     jobs = []  # (target, sheet sizes it is measured with)
@@ -75,29 +116,42 @@ def main(argv=None) -> int:
             t.name = f"sphere cap R{radius:.0f}, {size:.1f} mm"
             jobs.append((t, [M]))
     rows = []
+    load0 = os.getloadavg()
     for t, sizes in jobs:
         t0 = time.perf_counter()
         type(t)(t.vertices, t.faces)
         prep = 1e3 * (time.perf_counter() - t0)
+        tb = base.Target(t.vertices, t.faces, name=t.name) if base is not None else None
         for M in sizes:
             shape = shapes[M][0]
             dev = shape_deviation(shape, t)
-            full = median_ms(lambda: shape_deviation(shape, t), args.repeat)
             reg = dev.registration
-            warm = median_ms(lambda: shape_deviation(shape, t, initial=(reg.rotation, reg.translation),
-                                                     global_search=False), args.repeat)
+            fns = [lambda: shape_deviation(shape, t),
+                   lambda: shape_deviation(shape, t, initial=(reg.rotation, reg.translation), global_search=False)]
+            if base is not None:
+                dev_b = base.shape_deviation(shape, tb)
+                fns.append(lambda: base.shape_deviation(shape, tb))
+            times = median_ms(fns, args.repeat)
+            (full, full_cpu), (warm, warm_cpu) = times[:2]
             row = [t.name, str(t.n_faces), f"{prep:.0f}", f"{M}x{M}", str(len(dev.distance)), f"{full:.1f}",
-                   f"{warm:.1f}", f"{dev.rms:.3f}", str(reg.iterations)]
+                   f"{full_cpu:.1f}", f"{warm:.1f}", f"{warm_cpu:.1f}", f"{dev.rms:.3f}", str(reg.iterations)]
+            if base is not None:
+                row += [f"{times[2][0]:.1f}", f"{times[2][1]:.1f}", f"{times[2][1] / full_cpu:.1f}", f"{dev_b.rms:.3f}"]
             rows.append(row)
             print(" | ".join(row), flush=True)
-    head = ["target", "faces", "prepare ms", "sheet", "nodes", "full ms", "warm ms", "rms mm", "exact iterations"]
+    head = ["target", "faces", "prepare ms", "sheet", "nodes", "full ms", "full CPU ms", "warm ms", "warm CPU ms",
+            "rms mm", "exact iterations"]
+    if base is not None:
+        head += [f"{args.baseline} full ms", f"{args.baseline} full CPU ms", "CPU ratio", f"{args.baseline} rms mm"]
     lines = [
         "# Deviation benchmark",
         "",
-        f"`python benchmarks/deviation.py --repeat {args.repeat} --sizes {args.sizes}`; median of {args.repeat} runs after a warm-up. "
+        f"`python benchmarks/deviation.py --repeat {args.repeat} --sizes {args.sizes}"
+        + (f" --baseline {args.baseline}" if args.baseline else "")
+        + f"`; median of {args.repeat} runs after a warm-up (wall clock, and CPU time of the thread). "
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
-        f"Python {platform.python_version()}, numpy {np.__version__}; load average at the end "
-        f"{os.getloadavg()[0]:.1f} (1 min).",
+        f"Python {platform.python_version()}, numpy {np.__version__}, numba {numba_version()}; load average at the start "
+        f"{load0[0]:.1f} (1 min), at the end {os.getloadavg()[0]:.1f} (1 min), {os.getloadavg()[1]:.1f} (5 min).",
         "",
         "Rest shapes: " + "; ".join(f"{M}x{M}: {src}" for M, (_, src) in shapes.items()) + ". "
         "'full' = global registration (principal-axes candidates with flips) + exact refinement + per-node "

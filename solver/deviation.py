@@ -19,6 +19,10 @@ the code calls it that, and the Hausdorff distance proper is ``max_q d_q``.
   search with a proof of completeness instead. Either way the answer is exact for any point.
 * :class:`ClosestTracker` answers the same queries for a point set that moves a little between calls
   (ICP iterations), reusing each point's candidate faces while a 1-Lipschitz bound proves them complete.
+* :meth:`Target.closest_fast` and :class:`BVHTracker` (from :meth:`Target.fast_tracker`) give the same
+  exact answers from a compiled (numba) walk of a box tree over the faces (:func:`build_bvh`, built once
+  per target); registration uses them. Without numba they fall back to the numpy search above, which
+  stays the oracle of the compiled one.
 * :func:`closest_point_naive` is the slow, obvious oracle: every point against every triangle.
 * :func:`deviation` registers and measures; :func:`shape_deviation` does it for a rest shape's smoothed
   surface. Registration itself is in :mod:`solver.registration`.
@@ -34,7 +38,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = [
-    "Target", "ClosestTracker", "bounding_spheres", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
+    "Target", "ClosestTracker", "BVHTracker", "build_bvh", "bounding_spheres", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
     "deviation", "shape_deviation", "normalized_deviation", "mean_squared_deviation",
 ]
 
@@ -218,6 +222,260 @@ def bounding_spheres(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centre, radius
 
 
+# ------------------------------------------------------------------------ bounding volume hierarchy
+# Exact closest points for the registration loop: a tree of axis-aligned boxes over the faces, searched
+# per point by a compiled (numba) depth-first walk that prunes every box farther than the best face so
+# far. Built once per target with numpy; the walk is plain Python that numba compiles on first use
+# (lazily: numba is optional, and without it Target.closest_fast falls back to Target.closest).
+_BVH_LEAF = 4  # faces per leaf: few enough that a leaf costs about what a box test saves
+_BVH_STACK = 256  # depth-first stack per point; the tree is balanced, depth ~ log2(F / leaf) + 1
+
+
+def build_bvh(tris: np.ndarray, centres: np.ndarray, leaf: int = _BVH_LEAF) -> dict:
+    """A balanced binary tree of axis-aligned boxes over triangles (the target's alone: built once).
+
+    Top-down: at every level each node's faces are sorted along the longest side of their centres'
+    bounding box and halved (one batched sort per level for all nodes of the level), until a node holds
+    at most ``leaf`` faces. The tree is complete, node k's children are 2k + 1 and 2k + 2, and boxes are
+    merged bottom-up.
+
+    Parameters
+    ----------
+    tris : (F, 3, 3) float
+    centres : (F, 3) float
+        A point of each face (its bounding-sphere centre).
+    leaf : int
+
+    Returns
+    -------
+    dict of arrays
+        ``lo``, ``hi`` (N, 3) float: node boxes, root first (an empty leaf, possible only with
+        ``leaf=1``, has an empty box: lo = +inf, hi = -inf); ``child`` (N, 2) int64: children, -1 for
+        none; ``start``, ``count`` (N,) int64: a leaf's range in ``order`` (count 0 for inner nodes);
+        ``order`` (F,) int64: faces in leaf order.
+    """
+    F = len(tris)
+    leaf = max(int(leaf), 1)
+    depth = 0
+    while -(-F // (1 << depth)) > leaf:
+        depth += 1
+    perm = np.arange(F, dtype=np.int64)
+    for level in range(depth):
+        nseg = 1 << level
+        bnd = (F * np.arange(nseg + 1, dtype=np.int64)) // nseg
+        seg = np.repeat(np.arange(nseg), np.diff(bnd))
+        c = centres[perm]
+        lo = np.minimum.reduceat(c, bnd[:-1], axis=0)
+        hi = np.maximum.reduceat(c, bnd[:-1], axis=0)
+        ax = np.argmax(hi - lo, axis=1)[seg]
+        # one sort for all nodes of the level: node index first, then the position along its longest side
+        key = (c[np.arange(F), ax] - lo[seg, ax]) / np.maximum((hi - lo)[seg, ax], 1e-300)
+        perm = perm[np.argsort(seg + 0.5 * np.clip(key, 0.0, 1.0), kind="stable")]
+    nleaf = 1 << depth
+    bnd = (F * np.arange(nleaf + 1, dtype=np.int64)) // nleaf
+    cnt = np.diff(bnd)
+    t = tris[perm]
+    flo, fhi = t.min(axis=1), t.max(axis=1)
+    full = cnt > 0
+    lo = np.full((nleaf, 3), np.inf)
+    hi = np.full((nleaf, 3), -np.inf)
+    lo[full] = np.minimum.reduceat(flo, bnd[:-1][full], axis=0)
+    hi[full] = np.maximum.reduceat(fhi, bnd[:-1][full], axis=0)
+    levels = [(lo, hi)]
+    for _ in range(depth):  # children 2j, 2j + 1 of a level merge into node j of the level above
+        lo, hi = levels[-1]
+        levels.append((np.minimum(lo[0::2], lo[1::2]), np.maximum(hi[0::2], hi[1::2])))
+    N = 2 * nleaf - 1
+    k = np.arange(N, dtype=np.int64)
+    child = np.stack([2 * k + 1, 2 * k + 2], axis=1)
+    child[nleaf - 1:] = -1
+    start = np.zeros(N, dtype=np.int64)
+    count = np.zeros(N, dtype=np.int64)
+    start[nleaf - 1:], count[nleaf - 1:] = bnd[:-1], cnt
+    return {"lo": np.ascontiguousarray(np.concatenate([lo for lo, _ in levels[::-1]])),
+            "hi": np.ascontiguousarray(np.concatenate([hi for _, hi in levels[::-1]])),
+            "child": child, "start": start, "count": count, "order": perm}
+
+
+def _triangle_point(px, py, pz, f, A, AB, AC):
+    """Distance and closest point of face f to point (px, py, pz): :func:`closest_point_on_triangles`
+    (Ericson) for one pair, regions in the book's priority. Plain Python that numba compiles."""
+    ax, ay, az = A[f, 0], A[f, 1], A[f, 2]
+    bx, by, bz = AB[f, 0], AB[f, 1], AB[f, 2]
+    cx, cy, cz = AC[f, 0], AC[f, 1], AC[f, 2]
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = bx * apx + by * apy + bz * apz
+    d2 = cx * apx + cy * apy + cz * apz
+    bpx, bpy, bpz = apx - bx, apy - by, apz - bz
+    d3 = bx * bpx + by * bpy + bz * bpz
+    d4 = cx * bpx + cy * bpy + cz * bpz
+    cpx, cpy, cpz = apx - cx, apy - cy, apz - cz
+    d5 = bx * cpx + by * cpy + bz * cpz
+    d6 = cx * cpx + cy * cpy + cz * cpz
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    # vertex a, vertex b, edge ab, vertex c, edge ac, edge bc, face
+    if d1 <= 0 and d2 <= 0:
+        s, t = 0.0, 0.0
+    elif d3 >= 0 and d4 <= d3:
+        s, t = 1.0, 0.0
+    elif vc <= 0 and d1 >= 0 and d3 <= 0:
+        s, t = d1 / (d1 - d3), 0.0
+    elif d6 >= 0 and d5 <= d6:
+        s, t = 0.0, 1.0
+    elif vb <= 0 and d2 >= 0 and d6 <= 0:
+        s, t = 0.0, d2 / (d2 - d6)
+    elif va <= 0 and d4 - d3 >= 0 and d5 - d6 >= 0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        s, t = 1.0 - w, w
+    else:
+        denom = va + vb + vc
+        s, t = vb / denom, vc / denom
+    qx = ax + s * bx + t * cx
+    qy = ay + s * by + t * cy
+    qz = az + s * bz + t * cz
+    return math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2), qx, qy, qz
+
+
+def _box_d2(lo, hi, nd, px, py, pz):
+    """Squared distance from a point to box nd (0 inside)."""
+    ex = max(lo[nd, 0] - px, 0.0, px - hi[nd, 0])
+    ey = max(lo[nd, 1] - py, 0.0, py - hi[nd, 1])
+    ez = max(lo[nd, 2] - pz, 0.0, pz - hi[nd, 2])
+    return ex * ex + ey * ey + ez * ez
+
+
+def _walk_point(px, py, pz, bd, bf, bx, by, bz, reach, cand, lo, hi, child, start, count, order, A, AB, AC,
+                tiny, stack, sd2):
+    """Depth-first walk of the box tree for one point, nearer child first, from a known face bf at
+    distance bd (inf and -1 for none).
+
+    With ``reach < 0`` it finds the closest face (boxes farther than the best distance + ``tiny`` are
+    skipped). With ``reach >= 0`` it also lists in ``cand`` every face within ``reach`` (boxes farther
+    than reach + tiny skipped), up to ``len(cand)`` of them. Equal distances go to the lowest face index.
+
+    Returns bd, bf, bx, by, bz and the number of faces listed (-1 if ``cand`` overflowed).
+    """
+    nc = 0
+    stack[0] = 0
+    sd2[0] = _box_d2(lo, hi, 0, px, py, pz)
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        nd = stack[sp]
+        lim = (reach if reach >= 0 else bd) + tiny
+        if sd2[sp] > lim * lim:
+            continue
+        if child[nd, 0] >= 0:  # inner node
+            c0, c1 = child[nd, 0], child[nd, 1]
+            e0 = _box_d2(lo, hi, c0, px, py, pz)
+            if c1 < 0:
+                stack[sp], sd2[sp] = c0, e0
+                sp += 1
+                continue
+            e1 = _box_d2(lo, hi, c1, px, py, pz)
+            if e0 <= e1:  # the nearer child on top: it tightens the bound first
+                stack[sp], sd2[sp], stack[sp + 1], sd2[sp + 1] = c1, e1, c0, e0
+            else:
+                stack[sp], sd2[sp], stack[sp + 1], sd2[sp + 1] = c0, e0, c1, e1
+            sp += 2
+            continue
+        for k in range(start[nd], start[nd] + count[nd]):
+            f = order[k]
+            dd, qx, qy, qz = _triangle_point(px, py, pz, f, A, AB, AC)
+            if dd < bd or (dd == bd and f < bf):
+                bd, bf, bx, by, bz = dd, f, qx, qy, qz
+            if reach >= 0 and nc >= 0 and dd <= reach + tiny:
+                if nc < len(cand):
+                    cand[nc] = f
+                    nc += 1
+                else:
+                    nc = -1
+    return bd, bf, bx, by, bz, nc
+
+
+def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, tiny, out_d, out_x, out_f):
+    """Exact closest face of every point (the hint face, if >= 0, as first bound)."""
+    stack = np.empty(_BVH_STACK, np.int64)
+    sd2 = np.empty(_BVH_STACK)
+    cand = np.empty(0, np.int64)
+    for i in range(P.shape[0]):
+        px, py, pz = P[i, 0], P[i, 1], P[i, 2]
+        bd, bf, bx, by, bz = np.inf, -1, 0.0, 0.0, 0.0
+        if hint[i] >= 0:
+            bf = hint[i]
+            bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
+        bd, bf, bx, by, bz, _ = _walk_point(px, py, pz, bd, bf, bx, by, bz, -1.0, cand, lo, hi, child, start,
+                                            count, order, A, AB, AC, tiny, stack, sd2)
+        out_d[i], out_f[i] = bd, bf
+        out_x[i, 0], out_x[i, 1], out_x[i, 2] = bx, by, bz
+
+
+def _tracked_kernel(P, prev, P0, reach, cand, ncand, margin, lo, hi, child, start, count, order, A, AB, AC, tiny,
+                    out_d, out_x, out_f):
+    """Exact closest faces of points that moved since the last call (see :class:`BVHTracker`).
+
+    Point i was last searched at P0[i], where every face within reach[i] of it is listed in
+    cand[i, :ncand[i]] (ncand -1: not cached). If its distance u to its previous face ``prev[i]`` plus
+    its move |P - P0| is within reach[i], no other face can be nearer (distance to a face is
+    1-Lipschitz), so only the listed faces are evaluated; otherwise it is searched again and listed
+    anew with reach = distance + ``margin``. Returns the number of points searched again.
+    """
+    stack = np.empty(_BVH_STACK, np.int64)
+    sd2 = np.empty(_BVH_STACK)
+    searched = 0
+    for i in range(P.shape[0]):
+        px, py, pz = P[i, 0], P[i, 1], P[i, 2]
+        bd, bf, bx, by, bz = np.inf, -1, 0.0, 0.0, 0.0
+        if prev[i] >= 0:
+            bf = prev[i]
+            bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
+        moved = math.sqrt((px - P0[i, 0]) ** 2 + (py - P0[i, 1]) ** 2 + (pz - P0[i, 2]) ** 2)
+        if ncand[i] >= 0 and bd + moved <= reach[i]:
+            for k in range(ncand[i]):
+                f = cand[i, k]
+                dd, qx, qy, qz = _triangle_point(px, py, pz, f, A, AB, AC)
+                if dd < bd or (dd == bd and f < bf):
+                    bd, bf, bx, by, bz = dd, f, qx, qy, qz
+        else:
+            searched += 1
+            if bf < 0:  # no face to start from: find the distance first, then list around it
+                bd, bf, bx, by, bz, _ = _walk_point(px, py, pz, bd, bf, bx, by, bz, -1.0, cand[i], lo, hi, child,
+                                                    start, count, order, A, AB, AC, tiny, stack, sd2)
+            r = bd + margin  # bd is an upper bound of the true distance: the listing holds the closest face
+            bd, bf, bx, by, bz, nc = _walk_point(px, py, pz, bd, bf, bx, by, bz, r, cand[i], lo, hi, child,
+                                                 start, count, order, A, AB, AC, tiny, stack, sd2)
+            ncand[i] = nc
+            reach[i] = r
+            P0[i, 0], P0[i, 1], P0[i, 2] = px, py, pz
+        out_d[i], out_f[i] = bd, bf
+        out_x[i, 0], out_x[i, 1], out_x[i, 2] = bx, by, bz
+    return searched
+
+
+_BVH_KERNELS = None
+
+
+def _bvh_kernels():
+    """(closest, tracked) compiled walks, or None when numba is not installed. Compiled on first use and
+    cached on disk by numba; the helpers are compiled first and bound as module globals so the callers
+    compile against them (uncompiled, the same names are the plain Python functions)."""
+    global _BVH_KERNELS, _triangle_point, _box_d2, _walk_point
+    if _BVH_KERNELS is None:
+        try:
+            import numba
+        except ImportError:  # optional: Target.closest_fast then uses the numpy search
+            _BVH_KERNELS = False
+        else:
+            jit = numba.njit(cache=True, nogil=True)
+            _triangle_point = jit(_triangle_point)
+            _box_d2 = jit(_box_d2)
+            _walk_point = jit(_walk_point)
+            _BVH_KERNELS = (jit(_closest_kernel), jit(_tracked_kernel))
+    return _BVH_KERNELS or None
+
+
 def principal_frame(points: np.ndarray, weights: np.ndarray | None = None, cov: np.ndarray | None = None):
     """Centroid, principal axes and variances of a point set (or of a given covariance).
 
@@ -355,8 +613,24 @@ class Target:
             coarse = used
         self._coarse = coarse
         self._coarse_tree = cKDTree(vertices[coarse])
+        self._bvh = build_bvh(tris, centroids)  # for closest_fast; plain arrays, so it pickles
+        # a face of every vertex (the lowest index): nearest-vertex correspondences become face hints
+        vf = np.full(len(vertices), len(self.faces), dtype=np.int64)
+        np.minimum.at(vf, self.faces.ravel(), np.repeat(np.arange(len(self.faces)), 3))
+        self._vertex_face = vf
         mean, cov = _surface_moments(tris, areas)
         self.centroid, self.axes, self.variances = principal_frame(mean, cov=cov)
+
+    def __setstate__(self, state):
+        # a Target pickled before the box tree and the vertex faces existed gets them here
+        self.__dict__.update(state)
+        if "_vertex_face" not in state:
+            vf = np.full(len(self.vertices), len(self.faces), dtype=np.int64)
+            np.minimum.at(vf, self.faces.ravel(), np.repeat(np.arange(len(self.faces)), 3))
+            self._vertex_face = vf
+        if "_bvh" not in state:
+            tris = self._a[:, None, :] + np.stack([np.zeros_like(self._a), self._ab, self._ac], axis=1)
+            self._bvh = build_bvh(tris, self._centroids)
 
     # ----------------------------------------------------------------------------------------- info
     @property
@@ -534,6 +808,57 @@ class Target:
             k_prev, k = k, k * (8 if k_prev == 0 else 4)
         return dist, closest, face
 
+    def closest_fast(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Same answers as :meth:`closest` (exact closest points, ties to the lowest face index), from a
+        compiled walk of a box tree over the faces: a few microseconds per point near the surface, so the
+        registration loop can afford an exact query per iteration. Without numba it is :meth:`closest`.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+        hint : (n,) int, optional
+            A face per point believed near its closest one; it only tightens the first bound.
+
+        Returns
+        -------
+        distance : (n,) float
+        closest : (n, 3) float
+        face : (n,) int
+        """
+        kernels = _bvh_kernels()
+        if kernels is None:
+            return self.closest(points, hint=hint)
+        return self._walk(kernels[0], points, hint)
+
+    def _bvh_arrays(self) -> tuple:
+        """The box tree's arrays in kernel order."""
+        b = self._bvh
+        return b["lo"], b["hi"], b["child"], b["start"], b["count"], b["order"]
+
+    def _walk(self, kernel, points, hint=None):
+        """:meth:`closest_fast` with a given walk (the compiled one, or the plain Python one in tests)."""
+        p = _as_points(points)
+        n = len(p)
+        if hint is None:
+            hint = np.full(n, -1, dtype=np.int64)
+        else:
+            hint = np.asarray(hint)
+            if hint.shape != (n,) or hint.dtype.kind not in "iu" or (n and (hint.min() < 0 or hint.max() >= self.n_faces)):
+                raise ValueError(f"hint must be ({n},) face indices in 0..{self.n_faces - 1}")
+            hint = hint.astype(np.int64)
+        d = np.empty(n)
+        x = np.empty((n, 3))
+        f = np.empty(n, dtype=np.int64)
+        kernel(p, hint, *self._bvh_arrays(), self._a, self._ab, self._ac, self._tiny, d, x, f)
+        return d, x, f
+
+    def fast_tracker(self, margin: float | None = None):
+        """A tracker for ICP-like loops: a :class:`BVHTracker` when numba is there, else a
+        :class:`ClosestTracker` (same answers, same ``closest(points, hint=None)``)."""
+        if _bvh_kernels() is None:
+            return ClosestTracker(self, margin)
+        return BVHTracker(self, margin)
+
     def distance(self, points) -> np.ndarray:
         """(n,) float: exact distance of every point to the target surface, mm."""
         return self.closest(points)[0]
@@ -550,6 +875,12 @@ class Target:
         d, i = self._vertex_tree.query(points)
         v = self._used[i]
         return d, self.vertices[v], self.vertex_normals[v]
+
+    def nearest_vertex_face(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`nearest_vertex` plus a face of that vertex, (n,) int (a hint for :meth:`closest_fast`)."""
+        d, i = self._vertex_tree.query(points)
+        v = self._used[i]
+        return d, self.vertices[v], self.vertex_normals[v], self._vertex_face[v]
 
     def nearest_coarse_vertex(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Like :meth:`nearest_vertex` on a thinned set of about 2000 vertices (coarse registration)."""
@@ -639,6 +970,74 @@ class ClosestTracker:
             self.n_searched += len(far)
             d[far], x[far], f[far] = T._closest_knn(p[far], u[far], xu[far], f_prev[far])
             self._reach[far] = -np.inf
+        self._face = f
+        return d, x, f
+
+
+class BVHTracker:
+    """Exact closest points of a point set that moves a little between queries, compiled.
+
+    Like :class:`ClosestTracker` (same answers as :meth:`Target.closest`), but each point keeps a list
+    of the faces within ``distance + margin`` of where it was last searched, found by a walk of the
+    target's box tree; while its move plus its distance to its previous closest face stays within that
+    reach, only the listed faces are evaluated (distance to a face is 1-Lipschitz). Needs numba (see
+    :meth:`Target.fast_tracker`).
+
+    Parameters
+    ----------
+    target : Target
+    margin : float, optional
+        mm; default half the median face radius (listing is cheap here; a search is not).
+    capacity : int
+        Faces listed per point at most; a point with more is searched afresh every time.
+    """
+
+    def __init__(self, target: Target, margin: float | None = None, capacity: int = 256):
+        kernels = _bvh_kernels()
+        if kernels is None:
+            raise ValueError("BVHTracker needs numba; use Target.fast_tracker() to fall back to ClosestTracker")
+        self._kernel = kernels[1]
+        self.target = target
+        self.margin = 0.5 * float(np.median(target._radius)) if margin is None else float(margin)
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"margin must be a non-negative number of mm, got {margin!r}")
+        if int(capacity) < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        self.capacity = int(capacity)
+        self._n = None
+        self.n_searched = 0  # points searched afresh, for tests and tuning
+
+    def closest(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Same as :meth:`Target.closest`; ``points`` must keep their number and order between calls.
+        ``hint`` (n,) int is used by the first call only (later calls start from the faces found last).
+
+        Returns
+        -------
+        distance : (n,) float
+        closest : (n, 3) float
+        face : (n,) int
+        """
+        T = self.target
+        p = _as_points(points)
+        n = len(p)
+        if self._n != n:
+            if hint is None:
+                prev = np.full(n, -1, dtype=np.int64)
+            else:
+                prev = np.asarray(hint)
+                if prev.shape != (n,) or prev.dtype.kind not in "iu" or (n and (prev.min() < 0 or prev.max() >= T.n_faces)):
+                    raise ValueError(f"hint must be ({n},) face indices in 0..{T.n_faces - 1}")
+                prev = prev.astype(np.int64)
+            self._n, self._face = n, prev
+            self._p0 = np.zeros((n, 3))
+            self._reach = np.full(n, -1.0)
+            self._cand = np.zeros((n, self.capacity), dtype=np.int64)
+            self._ncand = np.full(n, -1, dtype=np.int64)  # nothing cached: every point is searched
+        d = np.empty(n)
+        x = np.empty((n, 3))
+        f = np.empty(n, dtype=np.int64)
+        self.n_searched += int(self._kernel(p, self._face, self._p0, self._reach, self._cand, self._ncand, self.margin,
+                                            *T._bvh_arrays(), T._a, T._ab, T._ac, T._tiny, d, x, f))
         self._face = f
         return d, x, f
 

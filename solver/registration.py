@@ -15,14 +15,18 @@ Rigid registration (rotation + translation; no scaling, no reflection) of simula
 2. **Coarse ICP** of every candidate at once on a fixed subsample of nodes, point-to-plane against
    the nearest target vertex and its normal (cheap; one k-d query per iteration for all candidates).
    After half the iterations only the best few candidates go on.
-3. **Selection**: one point-to-plane step of the survivors on all nodes and nearest vertices, a score,
-   and one exact query of the best two poses (more for near-isotropic shapes); the one of least exact mean squared distance
-   goes on (ties to the first).
+3. **Selection**: one point-to-plane step of the survivors on all nodes and nearest vertices; the
+   model's cost after the step scores them, and one exact query (:meth:`~solver.deviation.Target.closest_fast`,
+   seeded with the nearest vertices' faces) of the best two poses (more for near-isotropic shapes)
+   picks the one of least exact mean squared distance (ties to the first).
 4. **Refinement** of that pose: Levenberg-Marquardt on the exact point-to-surface distances of all nodes
    (the gradient of d_q is the unit vector from the closest point) with an adaptive share of
    point-to-point standing in for the target's curvature; the exact queries reuse candidate faces
-   (:class:`~solver.deviation.ClosestTracker`). It stops when the model predicts less than ``rtol`` of
+   (:meth:`~solver.deviation.Target.fast_tracker`). It stops when the model predicts less than ``rtol`` of
    the cost to gain, so the last exact query is the measurement returned.
+
+The normal equations of every step are built in one compiled pass (numba, :func:`_normal_equations_loop`;
+numpy :func:`_normal_equations_reference` without numba and as its test oracle).
 
 Everything is deterministic: no random sampling, fixed candidate order.
 """
@@ -174,16 +178,11 @@ def _subsample(n: int, m: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, m)).round().astype(np.int64))
 
 
-def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9):
-    """Batched damped Gauss-Newton step for residuals r = (y - c)·n about each batch's centroid, plus
-    ``beta`` times the point-to-point residuals y - c; ``damping`` is the Levenberg-Marquardt weight, a
-    fraction of the mean eigenvalue of the (scaled) normal matrix.
+def _normal_equations_reference(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float):
+    """The Gauss-Newton normal equations of :func:`_gauss_newton_step`, batched numpy (the reference
+    of the compiled :func:`_normal_equations_loop`).
 
-    The point-to-point share matters for open patches: point-to-plane alone lets a sheet slide along a
-    cylinder or off the edge of a patch for free when the correspondences are nearest vertices.
-
-    y, c, nrm : (B, m, 3); returns rotation vectors (B, 3), translations (B, 3), centres (B, 3) and the
-    predicted decrease (B,) of the mean squared residual if the step is taken.
+    Returns centre (B, 3), H (B, 6, 6), g (B, 6) and the nodes' rms radius about the centre (B,).
     """
     centre = y.mean(axis=1)
     q = y - centre[:, None, :]
@@ -208,18 +207,133 @@ def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: floa
         gp = np.concatenate([np.cross(q, e).sum(axis=1), e.sum(axis=1)], axis=1)
         H = H + beta * Hp
         g = g + beta * gp
+    L = np.sqrt(np.einsum("bmi,bmi->b", q, q) / q.shape[1])
+    return centre, H, g, L
+
+
+def _normal_equations_loop(y, c, nrm, beta, centre, H, g, L):
+    """Same as :func:`_normal_equations_reference`, one pass over the nodes per pose, into the given
+    arrays. Plain Python that numba compiles (:func:`_normal_kernel`)."""
+    B, m = y.shape[0], y.shape[1]
+    J = np.empty(6)
+    for b in range(B):
+        cx = cy = cz = 0.0
+        for k in range(m):
+            cx += y[b, k, 0]
+            cy += y[b, k, 1]
+            cz += y[b, k, 2]
+        cx, cy, cz = cx / m, cy / m, cz / m
+        centre[b, 0], centre[b, 1], centre[b, 2] = cx, cy, cz
+        for i in range(6):
+            g[b, i] = 0.0
+            for j in range(6):
+                H[b, i, j] = 0.0
+        sq = 0.0
+        qq = np.zeros((3, 3))
+        qs = np.zeros(3)
+        gq = np.zeros(3)  # sum q x e
+        es = np.zeros(3)
+        for k in range(m):
+            qx, qy, qz = y[b, k, 0] - cx, y[b, k, 1] - cy, y[b, k, 2] - cz
+            ex, ey, ez = y[b, k, 0] - c[b, k, 0], y[b, k, 1] - c[b, k, 1], y[b, k, 2] - c[b, k, 2]
+            nx, ny, nz = nrm[b, k, 0], nrm[b, k, 1], nrm[b, k, 2]
+            r = ex * nx + ey * ny + ez * nz
+            J[0], J[1], J[2] = qy * nz - qz * ny, qz * nx - qx * nz, qx * ny - qy * nx
+            J[3], J[4], J[5] = nx, ny, nz
+            for i in range(6):
+                g[b, i] += J[i] * r
+                for j in range(6):
+                    H[b, i, j] += J[i] * J[j]
+            sq += qx * qx + qy * qy + qz * qz
+            qv = (qx, qy, qz)
+            for i in range(3):
+                for j in range(3):
+                    qq[i, j] += qv[i] * qv[j]
+            qs[0] += qx
+            qs[1] += qy
+            qs[2] += qz
+            gq[0] += qy * ez - qz * ey
+            gq[1] += qz * ex - qx * ez
+            gq[2] += qx * ey - qy * ex
+            es[0] += ex
+            es[1] += ey
+            es[2] += ez
+        L[b] = math.sqrt(sq / m)
+        if beta != 0.0:
+            # [-skew(q), I]^T [-skew(q), I] summed: [[|q|^2 I - q q^T, skew(sum q)], [skew(sum q)^T, m I]]
+            for i in range(3):
+                for j in range(3):
+                    H[b, i, j] += beta * ((sq if i == j else 0.0) - qq[i, j])
+                H[b, 3 + i, 3 + i] += beta * m
+                g[b, i] += beta * gq[i]
+                g[b, 3 + i] += beta * es[i]
+            H[b, 0, 4] -= beta * qs[2]
+            H[b, 0, 5] += beta * qs[1]
+            H[b, 1, 3] += beta * qs[2]
+            H[b, 1, 5] -= beta * qs[0]
+            H[b, 2, 3] -= beta * qs[1]
+            H[b, 2, 4] += beta * qs[0]
+            for i in range(3):
+                for j in range(3):
+                    H[b, 3 + j, i] = H[b, i, 3 + j]
+
+
+_NORMAL_KERNEL = None
+
+
+def _normal_kernel():
+    """The compiled :func:`_normal_equations_loop`, or None without numba (numpy reference used)."""
+    global _NORMAL_KERNEL
+    if _NORMAL_KERNEL is None:
+        try:
+            import numba
+        except ImportError:
+            _NORMAL_KERNEL = False
+        else:
+            _NORMAL_KERNEL = numba.njit(cache=True, nogil=True)(_normal_equations_loop)
+    return _NORMAL_KERNEL or None
+
+
+def _normal_equations(y, c, nrm, beta):
+    kernel = _normal_kernel()
+    if kernel is None:
+        return _normal_equations_reference(y, c, nrm, beta)
+    B = y.shape[0]
+    centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
+    kernel(np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), centre, H, g, L)
+    return centre, H, g, L
+
+
+def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9):
+    """Batched damped Gauss-Newton step for residuals r = (y - c)·n about each batch's centroid, plus
+    ``beta`` times the point-to-point residuals y - c; ``damping`` is the Levenberg-Marquardt weight, a
+    fraction of the mean eigenvalue of the (scaled) normal matrix.
+
+    The point-to-point share matters for open patches: point-to-plane alone lets a sheet slide along a
+    cylinder or off the edge of a patch for free when the correspondences are nearest vertices.
+
+    y, c, nrm : (B, m, 3); returns rotation vectors (B, 3), translations (B, 3), centres (B, 3) and the
+    predicted decrease (B,) of the mean squared residual if the step is taken.
+    """
+    centre, H, g, L = _normal_equations(y, c, nrm, beta)
     # solve in (ω L, τ), L the nodes' rms radius, so rotation and translation weigh alike; the damping
     # keeps the step finite along directions the target does not fix (a plane's slide, a sphere's turn)
-    L = np.sqrt(np.einsum("bmi,bmi->b", q, q) / q.shape[1]) + 1e-300
-    D = np.concatenate([np.repeat(L[:, None], 3, axis=1), np.ones((len(L), 3))], axis=1)  # (B, 6)
+    L = L + 1e-300
+    D = np.empty((len(L), 6))
+    D[:, :3] = L[:, None]
+    D[:, 3:] = 1.0
     Hs = H / (D[:, :, None] * D[:, None, :])
     gs = g / D
-    lam = damping / 6.0 * np.trace(Hs, axis1=1, axis2=2)[:, None, None] + 1e-12
-    step = -np.linalg.solve(Hs + lam * np.eye(6), gs[..., None])[..., 0]
+    lam = damping / 6.0 * np.trace(Hs, axis1=1, axis2=2) + 1e-12
+    Hs_d = Hs + lam[:, None, None] * _EYE6
+    step = -np.linalg.solve(Hs_d, gs[..., None])[..., 0]
     # predicted decrease of (1/m) sum r^2 (the Gauss-Newton model), used to stop without another query
     gain = -(2.0 * np.einsum("bi,bi->b", gs, step) + np.einsum("bi,bij,bj->b", step, Hs, step)) / y.shape[1]
     step = step / D
     return step[:, :3], step[:, 3:], centre, gain
+
+
+_EYE6 = np.eye(6)
 
 
 def _compose(R, t, w, tau, centre):
@@ -232,7 +346,7 @@ def _compose(R, t, w, tau, centre):
 
 def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
              axial: bool | None = None,
-             coarse_points: int = 32, coarse_iterations: int = 6, max_iterations: int = 20,
+             coarse_points: int = 32, coarse_iterations: int = 6, select_points: int | None = None, max_iterations: int = 20,
              tol: float = 1e-7, rtol: float = 1e-6) -> Registration:
     """Rigidly register simulated nodes to a target surface.
 
@@ -251,6 +365,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     coarse_points : int
         Nodes used by the coarse stage.
     coarse_iterations : int
+    select_points : int, optional
+        Nodes whose exact distances choose among the poses that survive the coarse stages (default all;
+        64 was not measurably faster and picked a worse pose on the calf patch for a 90-node shape).
     max_iterations : int
         Exact refinement iterations at most.
     tol : float
@@ -315,39 +432,49 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     B, n = len(keep), len(x)
     # (skipped for a single given pose: on a coarse scan the nearest-vertex model would only move a good
     # pose away from the exact optimum)
+    hint = None
     for _ in range(_MIDDLE_ITERATIONS if n_cand > 1 else 0):
         y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
-        _, c, nrm = target.nearest_vertex(y.reshape(-1, 3))
-        w, tau, centre, _ = _gauss_newton_step(y, c.reshape(B, n, 3), nrm.reshape(B, n, 3), beta=_BETA)
+        _, c, nrm, hint = target.nearest_vertex_face(y.reshape(-1, 3))
+        c, nrm = c.reshape(B, n, 3), nrm.reshape(B, n, 3)
+        w, tau, centre, gain = _gauss_newton_step(y, c, nrm, beta=_BETA)
         R, t = _compose(R, t, w, tau, centre)
+        # the model's cost after the step (its cost now less the predicted decrease) scores the poses
+        # below without another nearest-vertex query
+        e = y - c
+        score = (np.einsum("bmi,bmi->bm", e, nrm) ** 2 + _BETA * (e * e).sum(axis=2)).mean(axis=1) - gain
         if np.linalg.norm(w, axis=1).max() < 1e-4 and np.linalg.norm(tau, axis=1).max() < 1e-4 * size:
             break
     if B > 1:
-        # only poses about as good as the best go on to the (dearer) exact stage
-        y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
-        _, c, nrm = target.nearest_vertex(y.reshape(-1, 3))
-        e = y - c.reshape(B, n, 3)
-        score = (np.einsum("bmi,bmi->bm", e, nrm.reshape(B, n, 3)) ** 2 + _BETA * (e * e).sum(axis=2)).mean(axis=1)
+        # only poses about as good as the best go on to the (dearer) exact stage; their nearest vertices'
+        # faces (from just before the step) seed the exact search
         top = np.argsort(score, kind="stable")[:max(_EXACT_SURVIVORS, n_cand // 12)]
         top = np.sort(top[score[top] <= 2.0 * score[top[0]] + 1e-8 * size * size])
-        keep, R, t = keep[top], R[top], t[top]
+        keep, R, t, hint = keep[top], R[top], t[top], hint.reshape(B, n)[top].ravel()
         B = len(keep)
 
-    # exact stage: one exact query for every surviving pose picks the best (ties to the first); only that
-    # pose is refined: Gauss-Newton on the exact distances (gradient of d_q = unit vector from the
-    # closest point), each query seeded with the previous closest faces; a step that raises the cost is
-    # undone and shortened. It stops as soon as the model predicts less than rtol of the cost to gain,
-    # so the last query is the measurement returned.
+    # exact stage: the exact mean squared distance of the nodes (or of ``select_points`` of them, a fixed
+    # subsample) picks the best surviving pose (ties to the first); only that pose is refined: Gauss-Newton
+    # on the exact distances (gradient of d_q = unit vector from the closest point), each query seeded
+    # with the previous closest faces; a step that raises the cost is undone and shortened. It stops as
+    # soon as the model predicts less than rtol of the cost to gain, so the last query is the measurement
+    # returned.
     y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
-    d, c, f = target.closest(y.reshape(-1, 3))
-    cost_all = (d.reshape(B, n) ** 2).mean(axis=1)
-    j = int(np.argmin(cost_all))
+    hint = None if hint is None else hint.reshape(B, n)
+    j = 0
+    if B > 1:
+        sub = _subsample(n, n if select_points is None else int(select_points))
+        ds, _, fs = target.closest_fast(y[:, sub].reshape(-1, 3), hint=None if hint is None else hint[:, sub].ravel())
+        j = int(np.argmin((ds.reshape(B, len(sub)) ** 2).mean(axis=1)))
+        if len(sub) == n:  # the exact closest faces: the tightest start for the tracker's listing
+            hint[j] = fs.reshape(B, n)[j]
     best = int(keep[j])
     R, t = R[j:j + 1], t[j:j + 1]
-    d, c, f = d.reshape(B, n)[j], c.reshape(B, n, 3)[j], f.reshape(B, n)[j]
-    cost = float(cost_all[j])
+    # the nodes move little from here on: the tracker lists each node's candidate faces once, here
+    tracker = target.fast_tracker()
+    d, c, f = tracker.closest(y[j], hint=None if hint is None else hint[j])
+    cost = float(np.mean(d * d))
     Rk, tk, dk, ck, fk = R, t, d, c, f  # last accepted (measured) pose
-    tracker = target.tracker()  # the nodes move little from here on: reuse their candidate faces
     # with exact closest points y - c = d n, so the model sum (r.n)^2 + beta |y - c|^2 has the true cost's
     # minimiser; beta stands in for the curvature point-to-plane ignores (without it a sphere lets the
     # model turn the nodes freely and every such step is refused): the true tangential stiffness of d^2 is

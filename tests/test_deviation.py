@@ -349,3 +349,198 @@ def test_tracker_equals_fresh_queries_along_a_path():
         P = Q if step == 5 else P
     assert searched[0] == len(P) and searched[5] == len(P)
     assert min(searched[1:5]) < len(P)  # the cache did answer some points
+
+
+# ------------------------------------------------ compiled box-tree search and tracker (issue 5 speed bar)
+def _assert_same_closest(a, b, atol=1e-10):
+    """Exact answers agree: distances and points; faces too, except where two faces tie (a shared edge
+    or vertex, where rounding may pick either)."""
+    np.testing.assert_allclose(a[0], b[0], atol=atol)
+    np.testing.assert_allclose(a[1], b[1], atol=1e2 * atol)
+    differ = a[2] != b[2]
+    assert np.all(np.abs(a[0][differ] - b[0][differ]) <= atol)
+
+
+def _mixed_points(T, f, seed, n=50):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-60, 60, size=(n, 2))
+    P = np.column_stack([xy, f(xy[:, 0], xy[:, 1]) + rng.normal(scale=6.0, size=n)])
+    return np.vstack([P, rng.normal(scale=300.0, size=(6, 3)), T.vertices[::37]])  # near, far, on vertices
+
+
+def test_box_tree_covers_every_face_once_and_nests():
+    from solver.deviation import build_bvh
+
+    T, _ = bumpy(n=23)
+    b = T._bvh
+    leaves = np.flatnonzero(b["child"][:, 0] < 0)
+    assert (b["count"][leaves] > 0).all()
+    listed = np.concatenate([b["order"][s:s + c] for s, c in zip(b["start"][leaves], b["count"][leaves])])
+    np.testing.assert_array_equal(np.sort(listed), np.arange(T.n_faces))
+    tris = T.vertices[T.faces]
+    for node in leaves:  # a leaf's box holds its faces
+        fs = b["order"][b["start"][node]:b["start"][node] + b["count"][node]]
+        assert (tris[fs].min(axis=(0, 1)) >= b["lo"][node]).all() and (tris[fs].max(axis=(0, 1)) <= b["hi"][node]).all()
+    inner = np.flatnonzero(b["child"][:, 0] >= 0)
+    assert (b["count"][inner] == 0).all()
+    for k in (0, 1):  # an inner node's box holds its children's
+        ch = b["child"][inner, k]
+        ok = ch >= 0
+        assert (b["lo"][ch[ok]] >= b["lo"][inner[ok]]).all() and (b["hi"][ch[ok]] <= b["hi"][inner[ok]]).all()
+    # leaf size 1 and an odd face count: one empty leaf, with an empty box; searches stay exact
+    small = Target(T.vertices, T.faces[:7])
+    small._bvh = build_bvh(T.vertices[small.faces], small._centroids, leaf=1)
+    assert (small._bvh["count"] > 0).sum() == 7 and np.isinf(small._bvh["lo"]).any()
+    P = np.random.default_rng(2).normal(scale=40.0, size=(30, 3))
+    _assert_same_closest(small.closest_fast(P), closest_point_naive(P, small.vertices, small.faces))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_closest_fast_equals_naive_and_numpy(seed):
+    T, f = bumpy(n=15)
+    P = _mixed_points(T, f, seed)
+    naive = closest_point_naive(P, T.vertices, T.faces)
+    fast = T.closest_fast(P)
+    _assert_same_closest(fast, naive)
+    _assert_same_closest(fast, T.closest(P))
+    # any hint gives the same answer
+    hinted = T.closest_fast(P, hint=np.random.default_rng(seed).integers(0, T.n_faces, size=len(P)))
+    np.testing.assert_array_equal(hinted[0], fast[0])
+    with pytest.raises(ValueError, match="hint"):
+        T.closest_fast(P, hint=np.full(len(P), T.n_faces))
+    with pytest.raises(ValueError, match="row 2"):
+        T.closest_fast(np.vstack([P[:2], [np.nan, 0, 0]]))
+
+
+def test_plain_python_walk_equals_compiled():
+    # the walk is plain Python that numba compiles; run uncompiled it must give the same answers
+    import solver.deviation as dv
+
+    if dv._bvh_kernels() is None:
+        pytest.skip("numba not installed: closest_fast is Target.closest")
+    T, f = bumpy(n=9)
+    P = _mixed_points(T, f, 3, n=20)
+    plain = T._walk(dv._closest_kernel, P)
+    compiled = T.closest_fast(P)
+    np.testing.assert_array_equal(plain[0], compiled[0])
+    np.testing.assert_array_equal(plain[2], compiled[2])
+
+
+def test_bvh_tracker_equals_fresh_queries_along_a_path():
+    from solver.deviation import BVHTracker
+
+    T, f = bumpy(n=21)
+    if type(T.fast_tracker()) is not BVHTracker:
+        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
+    rng = np.random.default_rng(14)
+    xy = rng.uniform(-45, 45, size=(60, 2))
+    P = np.column_stack([xy, f(xy[:, 0], xy[:, 1]) + rng.normal(scale=3.0, size=60)])
+    for capacity in (256, 2):  # 2: most points overflow their list and are searched every time
+        tr = BVHTracker(T, capacity=capacity)
+        searched = []
+        for step in range(8):
+            Rm = rotation_matrix([0.0, 0.0, 0.002 * step]) if step != 5 else rotation_matrix([0.3, 0.0, 0.0])
+            Q = P @ Rm.T + (0.01 * step if step != 5 else 20.0)
+            before = tr.n_searched
+            got = tr.closest(Q, hint=rng.integers(0, T.n_faces, size=len(Q)) if step == 0 else None)
+            searched.append(tr.n_searched - before)
+            _assert_same_closest(got, T.closest(Q))
+            if step in (1, 6) and capacity == 256:  # the oracle is slow: two steps, a quarter of the points
+                _assert_same_closest(tuple(a[::4] for a in got), closest_point_naive(Q[::4], T.vertices, T.faces))
+        assert searched[0] == len(P) and searched[5] == len(P)
+        if capacity == 256:
+            assert min(searched[1:5]) < len(P) // 2  # the lists did answer most points
+    with pytest.raises(ValueError, match="capacity"):
+        BVHTracker(T, capacity=0)
+    with pytest.raises(ValueError, match="margin"):
+        BVHTracker(T, margin=-1.0)
+    with pytest.raises(ValueError, match="hint"):
+        BVHTracker(T).closest(P, hint=np.full(len(P), -1))
+
+
+def test_target_pickles_with_box_tree_and_old_pickles_rebuild_it():
+    T, f = bumpy(n=13)
+    P = _mixed_points(T, f, 5, n=10)
+    ref = T.closest_fast(P)
+    T2 = pickle.loads(pickle.dumps(T))
+    np.testing.assert_array_equal(T2.closest_fast(P)[0], ref[0])
+    # a Target pickled before the box tree existed (session 1) gets it on loading
+    T3 = pickle.loads(pickle.dumps(T))
+    state = dict(vars(T3))
+    del state["_bvh"], state["_vertex_face"]
+    T4 = Target.__new__(Target)
+    T4.__setstate__(state)
+    np.testing.assert_array_equal(T4.closest_fast(P)[0], ref[0])
+    np.testing.assert_array_equal(T4._vertex_face, T._vertex_face)
+
+
+def test_vertex_faces_hold_their_vertex():
+    T, _ = bumpy(n=11)
+    for v in np.unique(T.faces)[::7]:  # the lowest-index face holding the vertex, found the slow way
+        assert T._vertex_face[v] == np.flatnonzero((T.faces == v).any(axis=1))[0]
+    P = T.vertices[::5] + 0.01
+    d, c, nrm, face = T.nearest_vertex_face(P)
+    d0, c0, _ = T.nearest_vertex(P)
+    np.testing.assert_array_equal(c, c0)
+    tri = T.vertices[T.faces[face]]  # (n, 3, 3): the hint face has the nearest vertex as a corner
+    assert (np.abs(tri - c[:, None, :]).max(axis=2) == 0).any(axis=1).all()
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.1])
+def test_compiled_normal_equations_match_numpy(beta):
+    from solver.registration import _normal_equations, _normal_equations_reference
+
+    rng = np.random.default_rng(int(beta * 10))
+    y = rng.normal(scale=30.0, size=(5, 40, 3))
+    c = y + rng.normal(size=y.shape)
+    n = rng.normal(size=y.shape)
+    n /= np.linalg.norm(n, axis=2, keepdims=True)
+    for a, b in zip(_normal_equations(y, c, n, beta), _normal_equations_reference(y, c, n, beta)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+
+
+def test_registration_without_numba_matches(monkeypatch):
+    # the numpy paths (closest, ClosestTracker, numpy normal equations) are kept as the fallback and oracle
+    import solver.deviation as dv
+    import solver.registration as rg
+
+    T, f = bumpy(n=41)
+    s = np.linspace(-40, 40, 10)
+    X, Y = np.meshgrid(s, s, indexing="ij")
+    sim = np.stack([X, Y, f(X, Y) + 2.0 * np.cos(X / 17) * np.sin(Y / 23)], axis=-1).reshape(-1, 3)
+    moved = sim @ Rotation.from_euler("xyz", [2.0, -0.7, 0.4]).as_matrix().T + [40, 10, -25]
+    fast = register(moved, T)
+    monkeypatch.setattr(dv, "_BVH_KERNELS", False)
+    monkeypatch.setattr(rg, "_NORMAL_KERNEL", False)
+    assert type(T.fast_tracker()) is dv.ClosestTracker
+    slow = register(moved, T)
+    np.testing.assert_allclose(fast.rotation, slow.rotation, atol=1e-6)
+    np.testing.assert_allclose(fast.distance, slow.distance, atol=1e-6)
+    assert fast.rms > 0.3  # not an exact fit, so the optimum is a real compromise
+
+
+@pytest.mark.parametrize("patch", ["calf_9x9", "knee_9x9"])
+def test_registration_on_scans_finds_the_same_optimum_from_any_pose(patch):
+    # real scan patches and a real rest shape: random rigid motions (some upside down) all end at the
+    # pose found from the unmoved shape, and no worse than the plain reference
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "assets" / "targets" / f"{patch}.ply"
+    if not path.is_file():
+        pytest.skip(f"{path} not shipped")
+    from snagstudio.targets import load_target
+
+    T = load_target(path)
+    pattern = np.zeros((9, 9), int)
+    pattern[4, 4] = 1
+    x = smoothed_surface(rest_shape(pattern)).nodes
+    base = register(x, T)
+    for seed in range(4):
+        Rm = Rotation.random(random_state=100 + seed).as_matrix()
+        if seed % 2:
+            Rm = Rm @ rotation_matrix([0.0, math.pi, 0.0])
+        moved = x @ Rm.T + np.random.default_rng(seed).normal(scale=150.0, size=3)
+        reg = register(moved, T)
+        assert reg.rms ** 2 <= base.rms ** 2 * (1 + 2e-3), (seed, reg.rms, base.rms)
+    _, _, ms_ref = register_reference(x, T, n_starts=4, iterations=15)
+    assert base.rms ** 2 <= ms_ref * (1 + 1e-3) + 1e-9
