@@ -1,0 +1,277 @@
+"""Sparse factorization backends of the tangent stiffness (solver/linsolve.py)."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from solver import linsolve
+from solver.linsolve import (Factor, dense_solve_reference, have_cholmod, symmetric_full, upper_to_lower_map,
+                             upper_to_lower_reference)
+
+BACKENDS = ["qdldl", "superlu", "auto"] + (["cholmod"] if have_cholmod() else [])
+needs_cholmod = pytest.mark.skipif(not have_cholmod(), reason="scikit-sparse (CHOLMOD) not installed")
+
+
+def sheet_like(m: int, seed: int, shift: float = 0.0) -> sp.csc_matrix:
+    """Upper triangle of an SPD (shift=0) stiffness-like matrix: 3 DOF per node of an m x m grid,
+    coupled to the 8 neighbours (like bars and hinges), minus ``shift`` I.
+
+    Returns (3 m², 3 m²) CSC float64 with explicit zeros kept in the pattern.
+    """
+    rng = np.random.default_rng(seed)
+    ij = np.arange(m * m).reshape(m, m)
+    pairs = [(ij[:-1, :], ij[1:, :]), (ij[:, :-1], ij[:, 1:]), (ij[:-1, :-1], ij[1:, 1:]), (ij[1:, :-1], ij[:-1, 1:])]
+    a = np.concatenate([p[0].ravel() for p in pairs])
+    b = np.concatenate([p[1].ravel() for p in pairs])
+    n = 3 * m * m
+    # element stiffness B Bᵀ per edge (6 x 6 PSD) summed: SPD after a small diagonal
+    B = rng.normal(size=(len(a), 6, 3))
+    Ke = B @ B.transpose(0, 2, 1)
+    dofs = np.concatenate([3 * a[:, None] + np.arange(3), 3 * b[:, None] + np.arange(3)], axis=1)
+    r = np.repeat(dofs, 6, axis=1).ravel()
+    c = np.tile(dofs, (1, 6)).ravel()
+    K = sp.coo_matrix((Ke.ravel(), (r, c)), shape=(n, n)).tocsc()
+    K = K + sp.identity(n, format="csc") * (0.1 - shift)
+    U = sp.triu(K, format="csc")
+    U.sort_indices()
+    return U
+
+
+def indefinite(m: int, seed: int) -> sp.csc_matrix:
+    """A sheet-like matrix shifted so that it is clearly indefinite but well away from singular."""
+    U = sheet_like(m, seed)
+    ev = np.linalg.eigvalsh(symmetric_full(U).toarray())
+    # shift to the middle of the widest gap among the 10 lowest eigenvalues: a few negative pivots
+    k = int(np.argmax(np.diff(ev[:10])))
+    sigma = 0.5 * (ev[k] + ev[k + 1])
+    return sheet_like(m, seed, shift=sigma)
+
+
+def rel_err(x, y):
+    return float(np.linalg.norm(x - y) / np.linalg.norm(y))
+
+
+def test_upper_to_lower_map_matches_scipy_transpose():
+    U = sheet_like(5, 0)
+    U.data[::7] = 0.0  # explicit zeros must stay in the pattern
+    ip, ix, take = upper_to_lower_map(U)
+    ref = upper_to_lower_reference(U)
+    assert np.array_equal(ip, ref.indptr) and np.array_equal(ix, ref.indices)
+    assert np.array_equal(U.data[take], ref.data)
+    assert len(take) == U.nnz
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("kind", ["spd", "indefinite"])
+def test_backend_matches_spsolve(backend, kind):
+    U = sheet_like(7, 1) if kind == "spd" else indefinite(7, 1)
+    b = np.random.default_rng(2).normal(size=U.shape[0])
+    full = symmetric_full(U)
+    x_ref = spla.spsolve(full, b)
+    f = Factor(U, backend=backend)
+    assert f.ok
+    x = f.solve(b)
+    assert rel_err(x, x_ref) < 1e-9
+    assert rel_err(x, dense_solve_reference(U, b)) < 1e-9
+    if f.backend == "cholmod":
+        assert f.positive_definite is (kind == "spd")
+        assert f.used == ("cholmod-llt" if kind == "spd" else "cholmod-ldlt")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_refactor_reuses_analysis_and_follows_values(backend):
+    """New values on the same pattern, switching SPD → indefinite → SPD, as Newton iterations do."""
+    rng = np.random.default_rng(3)
+    mats = [sheet_like(6, 4), indefinite(6, 5), sheet_like(6, 6)]
+    f = Factor(mats[0], backend=backend)
+    for U in mats:
+        # same pattern, new arrays (like K.copy() for a shifted step)
+        assert np.array_equal(U.indptr, mats[0].indptr) and np.array_equal(U.indices, mats[0].indices)
+        assert f.refactor(U)
+        b = rng.normal(size=U.shape[0])
+        assert rel_err(f.solve(b), spla.spsolve(symmetric_full(U), b)) < 1e-9
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_new_pattern_is_reanalysed(backend):
+    f = Factor(sheet_like(4, 0), backend=backend)
+    U = sheet_like(6, 1)  # bigger, different pattern
+    assert f.refactor(U)
+    b = np.ones(U.shape[0])
+    assert rel_err(f.solve(b), spla.spsolve(symmetric_full(U), b)) < 1e-9
+
+
+def path_laplacian(n: int) -> sp.csc_matrix:
+    """Upper triangle of the path-graph Laplacian: PSD, singular (constant null vector); integer
+    entries, so every elimination order meets an exactly zero last pivot."""
+    d = np.full(n, 2.0)
+    d[[0, -1]] = 1.0
+    A = sp.diags([d, -np.ones(n - 1)], [0, 1], format="csc")
+    A.sort_indices()
+    return A
+
+
+def grid_laplacian(m: int, seed: int) -> sp.csc_matrix:
+    """Upper triangle of a randomly weighted m x m grid-graph Laplacian: singular, and elimination
+    leaves a last pivot at roundoff level (of either sign) instead of an exact zero."""
+    rng = np.random.default_rng(seed)
+    ij = np.arange(m * m).reshape(m, m)
+    a = np.concatenate([ij[:-1, :].ravel(), ij[:, :-1].ravel()])
+    b = np.concatenate([ij[1:, :].ravel(), ij[:, 1:].ravel()])
+    w = rng.uniform(0.5, 2.0, len(a))
+    n = m * m
+    W = sp.coo_matrix((w, (a, b)), shape=(n, n))
+    W = W + W.T
+    A = (sp.diags(np.asarray(W.sum(axis=1)).ravel()) - W).tocsc()
+    U = sp.triu(A, format="csc")
+    U.sort_indices()
+    return U
+
+
+def zero_dof(m: int) -> sp.csc_matrix:
+    """A sheet-like indefinite matrix with one DOF that nothing holds (its row and column all zero,
+    kept as explicit entries): singular."""
+    U = indefinite(m, 7).tolil()
+    k = 5
+    U[k, :] = 0.0
+    U[:, k] = 0.0
+    U = U.tocsc()
+    U = U + sp.csc_matrix(([1e-300], ([k], [k])), shape=U.shape)  # keep the diagonal slot in the pattern
+    U.data[U.data == 1e-300] = 0.0
+    return U
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("make", [lambda: path_laplacian(40), lambda: zero_dof(5)]
+                         + [lambda s=s: grid_laplacian(12, s) for s in range(4)],
+                         ids=["path-laplacian", "zero-dof"] + [f"grid-laplacian-{s}" for s in range(4)])
+def test_singular_gives_ok_false_never_nan(backend, make, request):
+    U = make()
+    f = Factor(U, backend=backend)
+    if f.backend == "qdldl" and f.ok:
+        # QDLDL exposes its pivots only through an O(nnz L) copy (60 ms at 10k DOF), so it flags exact
+        # zero pivots only; a roundoff-level one passes, and must then still give finite numbers
+        assert "grid" in request.node.callspec.id
+        assert np.all(np.isfinite(f.solve(np.ones(U.shape[0]))))
+        return
+    assert f.ok is False and f.used == ""
+    if f.backend == "cholmod":
+        assert f.positive_definite is False
+    with pytest.raises(ValueError, match="singular"):
+        f.solve(np.ones(U.shape[0]))
+    # and it recovers on a good matrix of the same pattern
+    good = U.copy()
+    good.data = good.data + np.where(U.indices == np.repeat(np.arange(U.shape[0]), np.diff(U.indptr)), 1.0, 0.0)
+    assert f.refactor(good)
+    x = f.solve(np.ones(U.shape[0]))
+    assert np.all(np.isfinite(x))
+    assert rel_err(x, spla.spsolve(symmetric_full(good), np.ones(U.shape[0]))) < 1e-8
+
+
+def test_bad_input_is_rejected_clearly():
+    U = sheet_like(3, 0)
+    with pytest.raises(ValueError, match="unknown linear-solver backend 'mumps'"):
+        Factor(U, backend="mumps")
+    with pytest.raises(ValueError, match="CSC"):
+        Factor(U.tocsr())
+    with pytest.raises(ValueError, match="square"):
+        Factor(sp.csc_matrix(np.ones((3, 4))))
+    f = Factor(U)
+    bad = U.copy()
+    bad.data[10] = np.nan
+    col = int(np.searchsorted(U.indptr, 10, side="right") - 1)
+    with pytest.raises(ValueError, match=f"row {U.indices[10]}, column {col}"):
+        f.refactor(bad)
+    assert f.ok  # the previous factorization is still there
+    b = np.ones(U.shape[0])
+    assert rel_err(f.solve(b), spla.spsolve(symmetric_full(U), b)) < 1e-9
+    with pytest.raises(ValueError, match="shape"):
+        f.solve(np.ones(U.shape[0] + 1))
+
+
+def test_auto_picks_by_size_and_falls_back_when_cholmod_missing(monkeypatch):
+    small, big = sheet_like(3, 0), sheet_like(6, 0)
+    monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 100)
+    assert Factor(small).backend == "qdldl"  # 27 DOF
+    assert Factor(big).backend == ("cholmod" if have_cholmod() else "qdldl")  # 108 DOF
+    monkeypatch.setitem(sys.modules, "sksparse", None)  # as if scikit-sparse were not installed
+    monkeypatch.setitem(sys.modules, "sksparse.cholmod", None)
+    f = Factor(big, backend="cholmod")
+    assert f.backend == "qdldl" and f.ok
+    monkeypatch.setitem(sys.modules, "qdldl", None)
+    f = Factor(big, backend="cholmod")
+    assert f.backend == "superlu" and f.ok
+    b = np.ones(big.shape[0])
+    assert rel_err(f.solve(b), spla.spsolve(symmetric_full(big), b)) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def sheet_stiffness():
+    """Free-DOF tangent stiffness of a real 13x13 several-blocks sheet (~1.5k DOF) at λ = 0.3."""
+    from solver.material import Material
+    from solver.morph import SelfMorphing, _prepare
+    from solver.weave import sheet
+
+    M = 13
+    p = np.zeros((M, M), dtype=bool)
+    p[5:8, 5:8] = True
+    p[2, 3:6] = True
+    w = sheet(M, M)
+    _, mesh, fixed, _, asm = _prepare(w, w.pattern_to_theta(p), Material(), None)
+    m = SelfMorphing(mesh, fixed, asm)
+    r, K = m.residual(mesh.X0.copy(), 0.3)
+    return K, r
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_real_sheet_newton_step(backend, sheet_stiffness):
+    """On a real sheet every backend gives the Newton step SuperLU gives, and it descends."""
+    K, r = sheet_stiffness
+    f = Factor(K, backend=backend)
+    assert f.ok
+    d = -f.solve(r)
+    d_ref = -spla.spsolve(symmetric_full(K), r)
+    assert rel_err(d, d_ref) < 1e-7
+    # and K shifted into indefiniteness (as past a limit point) still solves, via LDLᵀ with CHOLMOD
+    Ks = K.copy()
+    diag = np.flatnonzero(Ks.indices == np.repeat(np.arange(K.shape[0]), np.diff(K.indptr)))
+    Ks.data[diag] -= 0.3 * np.median(Ks.data[diag])
+    assert f.refactor(Ks)
+    x = f.solve(r)
+    full = symmetric_full(Ks)
+    assert np.linalg.norm(full @ x - r) < 1e-8 * np.linalg.norm(r) * np.linalg.cond(full.toarray(), 1) ** 0.5 + 1e-12
+    if f.backend == "cholmod":
+        assert f.positive_definite is False
+
+
+@needs_cholmod
+def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
+    """solver.solve on a 9x9 sheet with CHOLMOD forced (threshold 0) lands where it lands with QDLDL."""
+    import solver
+
+    p = np.zeros((9, 9), dtype=bool)
+    p[3:6, 3:6] = True
+    p[1, 2:5] = True
+    used = []
+    orig = linsolve.Factor.refactor
+
+    def spy(self, K):
+        ok = orig(self, K)
+        used.append(self.used)
+        return ok
+
+    monkeypatch.setattr(linsolve.Factor, "refactor", spy)
+    monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
+    ref = solver.solve(p, preset="preview")
+    assert set(used) == {"qdldl"}
+    used.clear()
+    monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 0)
+    rs = solver.solve(p, preset="preview")
+    assert used and set(used) <= {"cholmod-llt", "cholmod-ldlt"}
+    assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-6 * np.ptp(ref.nodes)
+    assert abs(rs.energy - ref.energy) <= 1e-8 * abs(ref.energy)
