@@ -64,9 +64,13 @@ class SolverOptions:
     final_iter : Newton iterations allowed for the last increment at ``tol``.
     jump_ratio : an increment is cut when ‖corrector‖ > jump_ratio · ‖predictor‖ + jump_abs · a.
     grow : factor on Δλ after an increment that converged in ≤ 3 iterations.
+    grow_delay : after a cut, this many increments must be accepted before Δλ grows again (else the
+        step control oscillates: grow, fail, halve, grow ...).
     snap_step, snap_iter, max_snaps : at a limit point (no equilibrium continues the path, however
         small the increment) the weave snaps: a damped Newton descent of Π at λ + snap_step from the
         last equilibrium finds the state it snaps to, as a physical snap-through does.
+    snap_after : try that snap increment as soon as this many increments in a row have failed at one λ
+        (0: only once the increment is cut below min_step).
     """
 
     tol: float = 1e-8
@@ -82,6 +86,8 @@ class SolverOptions:
     snap_step: float = 2e-3
     snap_iter: int = 400
     max_snaps: int = 20
+    snap_after: int = 0
+    grow_delay: int = 0
 
     def __post_init__(self) -> None:
         for name in ("tol", "tol_increment", "initial_step", "max_step", "min_step", "jump_ratio", "jump_abs",
@@ -92,10 +98,11 @@ class SolverOptions:
         for name in ("initial_step", "max_step", "min_step", "snap_step"):
             if getattr(self, name) > 1.0:
                 raise ValueError(f"solver option {name} is a load increment and must be <= 1, got {getattr(self, name)!r}")
-        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps"):
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "grow_delay"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < (0 if name == "max_snaps" else 1):
-                raise ValueError(f"solver option {name} must be a whole number >= 1, got {v!r}")
+            lo = 0 if name in ("max_snaps", "snap_after", "grow_delay") else 1
+            if not isinstance(v, int) or v < lo:
+                raise ValueError(f"solver option {name} must be a whole number >= {lo}, got {v!r}")
 
 
 PRESETS: dict[str, SolverOptions] = {
@@ -246,6 +253,11 @@ class SelfMorphing:
 
     def solve(self, K: sp.csc_matrix, r: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
         """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""
+        y = self.apply_inverse(K, r, shift)
+        return None if y is None else -y
+
+    def apply_inverse(self, K: sp.csc_matrix, b: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
+        """(K + shift I)⁻¹ b for the upper-triangle CSC tangent ``K``, by a fresh factorization of it."""
         if shift:
             K = K.copy()
             K.data[self.diag] += shift
@@ -256,7 +268,7 @@ class SelfMorphing:
             self.factor.refactor(K)
         if not self.factor.ok:
             return None
-        d = -self.factor.solve(r)
+        d = self.factor.solve(b)
         return d if np.all(np.isfinite(d)) else None
 
     def theta_sf(self, lam: float) -> np.ndarray:
@@ -381,6 +393,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     a = float(np.max(mesh.L0))  # the pitch: the longest bar is a cell edge
     free = model.asm.free
     lam, step = 0.0, options.initial_step
+    fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
+    since_cut = options.grow_delay + 1  # accepted increments since the last cut
 
     def attempt(x_from, target, max_iter):
         tol = (options.tol if target >= 1.0 else options.tol_increment) * f_ref
@@ -399,12 +413,10 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         xt, lt, K = model.last_tangent if model.last_tangent is not None else (None, None, None)
         if xt is not x or lt != lam:
             _, K = model.residual(x, lam)
-        model.solve(K, np.zeros(model.asm.n_free))
+        v = model.apply_inverse(K, model.load_derivative(x))
         pred = np.zeros_like(x)
-        if model.factor is not None and model.factor.ok:
-            v = -model.factor.solve(model.load_derivative(x))
-            if np.all(np.isfinite(v)):
-                pred.reshape(-1)[free] = (target - lam) * v
+        if v is not None and np.all(np.isfinite(v)):
+            pred.reshape(-1)[free] = -(target - lam) * v
         x_pred = x + pred
         (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if target >= 1.0 else options.max_iter)
         if ok:
@@ -414,27 +426,43 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
         if ok:
             x, lam = x_new, target
+            fails, tried_early = 0, False
             stats["increments"] += 1
             stats["lambda"].append(lam)
-            if its <= 3:
+            since_cut += 1
+            # grow after an easy increment, but not straight back to a size that was just cut
+            if its <= 3 and since_cut > options.grow_delay:
                 step = min(options.max_step, step * options.grow)
             continue
         stats["rejected"] += 1
         stats["reasons"].append(f"λ={target:.4g}: {reason}")
         step *= 0.5
-        if step >= options.min_step:
+        fails += 1
+        since_cut = 0
+        # after a few failed cuts at one λ, try the small snap increment at once instead of halving on
+        # down to min_step: near a limit point every cut fails the same way (the same far landing)
+        early = options.snap_after > 0 and fails >= options.snap_after and not tried_early
+        if step >= options.min_step and not early:
             continue
         if len(stats["snaps"]) < options.max_snaps:
             # a limit point: no equilibrium continues the path, however small the increment; the weave
-            # snaps, and a damped descent of Π from the last equilibrium finds where it lands
+            # snaps, and a damped descent of Π from the last equilibrium finds where it lands (where the path
+            # does go on, the same small descent simply lands on it)
             target = min(1.0, lam + options.snap_step)
             (x_new, ok, its, reason), hist = attempt(x, target, options.snap_iter)
             if ok:
-                stats["snaps"].append(lam)
+                moved = float(np.max(np.abs(x_new - x)))
+                if moved > options.jump_abs * a:
+                    stats["snaps"].append(lam)
                 x, lam, step = x_new, target, max(options.snap_step, options.min_step)
+                fails, tried_early = 0, False
                 stats["increments"] += 1
                 stats["lambda"].append(lam)
                 continue
+            if early:
+                tried_early = True
+                if step >= options.min_step:
+                    continue
         stats["time"] = time.perf_counter() - t0
         stats["factorizations"] = model.n_factorizations
         raise SolverError(
