@@ -71,6 +71,9 @@ class SolverOptions:
         last equilibrium finds the state it snaps to, as a physical snap-through does.
     snap_after : try that snap increment as soon as this many increments in a row have failed at one λ
         (0: only once the increment is cut below min_step).
+    increment_dof : intermediate increments converge to tol_increment · min(1, √(increment_dof / n_free)):
+        bigger weaves are floppier, the same residual leaves a bigger error on the path, and a sloppy path
+        meets spurious limit points (measured on 41 x 41 and 60 x 60 sheets, docs/solver.md).
     """
 
     tol: float = 1e-8
@@ -86,8 +89,9 @@ class SolverOptions:
     snap_step: float = 2e-3
     snap_iter: int = 400
     max_snaps: int = 20
-    snap_after: int = 0
+    snap_after: int = 3
     grow_delay: int = 0
+    increment_dof: int = 600
 
     def __post_init__(self) -> None:
         for name in ("tol", "tol_increment", "initial_step", "max_step", "min_step", "jump_ratio", "jump_abs",
@@ -98,7 +102,7 @@ class SolverOptions:
         for name in ("initial_step", "max_step", "min_step", "snap_step"):
             if getattr(self, name) > 1.0:
                 raise ValueError(f"solver option {name} is a load increment and must be <= 1, got {getattr(self, name)!r}")
-        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "grow_delay"):
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "grow_delay", "increment_dof"):
             v = getattr(self, name)
             lo = 0 if name in ("max_snaps", "snap_after", "grow_delay") else 1
             if not isinstance(v, int) or v < lo:
@@ -108,7 +112,9 @@ class SolverOptions:
 PRESETS: dict[str, SolverOptions] = {
     "final": SolverOptions(),
     "preview": SolverOptions(tol=1e-5),
-    "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02),
+    # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step
+    "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
+                               increment_dof=10**9),
 }
 
 
@@ -396,8 +402,12 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
     since_cut = options.grow_delay + 1  # accepted increments since the last cut
 
+    # bigger weaves are floppier (softer bending modes), so the same residual leaves a bigger shape error
+    # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
+    tol_inc = options.tol_increment * min(1.0, float(np.sqrt(options.increment_dof / model.asm.n_free)))
+
     def attempt(x_from, target, max_iter):
-        tol = (options.tol if target >= 1.0 else options.tol_increment) * f_ref
+        tol = (options.tol if target >= 1.0 else tol_inc) * f_ref
         hist: list = []
         energies: list = []
         out = newton(model, x_from, target, tol, max_iter, hist, energies)

@@ -230,7 +230,33 @@ def test_solver_failure_raises_with_diagnostics_not_nan():
 
 
 @pytest.mark.parametrize("option", [dict(tol=0.0), dict(tol=-1e-8), dict(initial_step=2.0), dict(max_iter=0),
-                                    dict(min_step=float("nan"))])
+                                    dict(min_step=float("nan")), dict(snap_after=-1), dict(increment_dof=0),
+                                    dict(grow_delay=1.5)])
 def test_bad_solver_options_are_refused(option):
     with pytest.raises(ValueError, match="solver option"):
         solver.solve(np.zeros((3, 3)), **option)
+
+
+def test_early_snap_lands_where_cutting_to_min_step_lands():
+    # the 1 x 5 strip meets a limit point near λ = 0.855 when its path is followed with small steps; trying the
+    # snap increment after 3 failed cuts must land on the same rest shape as halving down to min_step
+    from solver.align import aligned_distance
+
+    p = np.zeros((9, 9), dtype=bool)
+    p[4, 2:7] = True
+    kw = dict(initial_step=0.05, max_step=0.05)
+    late = solver.solve(p, snap_after=0, **kw)
+    early = solver.solve(p, snap_after=3, **kw)
+    assert late.stats["snaps"] and early.stats["snaps"]
+    assert early.stats["factorizations"] <= late.stats["factorizations"]
+    assert np.max(aligned_distance(early.nodes, late.nodes)) < 1e-4
+
+
+def test_big_weaves_tighten_intermediate_increments():
+    # increment_dof scales tol_increment by sqrt(increment_dof / n_free) below 1; a huge increment_dof turns it off
+    p = np.zeros((9, 9), dtype=bool)
+    p[4, 4] = True
+    a = solver.solve(p, increment_dof=10**9)
+    b = solver.solve(p, increment_dof=5)  # tighter on this small sheet: at least as many iterations, same shape
+    assert b.stats["iterations"] >= a.stats["iterations"]
+    assert np.abs(a.nodes - b.nodes).max() < 1e-4
