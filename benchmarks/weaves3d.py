@@ -1,16 +1,19 @@
 """Benchmark: rest shape of the paper's 21-ribbon cone (n = 7) with three sparse snags.
 
-Run: ``python benchmarks/weaves3d.py [--repeats 5]``. Prints a markdown row with the median time of
-``solver.solve`` (preset "final"), the residual, and, as a check of the path, the distance to a
-fine-ramp ("reference" preset) solution.
+Run: ``python benchmarks/weaves3d.py [--repeats 5]``. Writes ``results/weaves3d.md``: per 3D weave (cone, saddle,
+column, three snags each) the median time of ``solver.solve`` (preset "final"), iterations, the residual, and, as a
+check of the path, the distance to a fine-ramp ("reference" preset) solution.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -26,24 +29,52 @@ def three_snags(weave) -> np.ndarray:
     return theta
 
 
+def cases() -> dict:
+    """The 3D weaves of the paper's Fig. 2 with three sparse snags each (the cone is the benchmark case)."""
+    out = {}
+    w = weaves3d.cone(7)
+    out["cone n=7 (21 ribbons), 3 snags"] = (w, three_snags(w))
+    w = weaves3d.saddle(4)
+    th = np.zeros(w.n_cells, dtype=bool)
+    for f, r, c in ((0, 1, 1), (2, 2, 1), (4, 1, 2)):
+        th[np.flatnonzero((w.address == (f, r, c)).all(axis=1))] = True
+    out["saddle n=4, 3 snags"] = (w, th)
+    w = weaves3d.column(3, 3, 5)
+    th = np.zeros(w.n_cells, dtype=bool)
+    th[[5, w.n_cells // 2, w.n_cells - 7]] = True
+    out["column 3x3x5 with cover, 3 snags"] = (w, th)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args()
-    w = weaves3d.cone(7)
-    theta = three_snags(w)
-    times = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        shape = solver.solve(theta, weave=w)
-        times.append(time.perf_counter() - t0)
-    ref = solver.solve(theta, weave=w, preset="reference")
-    dev = float(np.abs(shape.nodes - ref.nodes).max())
-    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
-    print("| case | cells | DOF | median time (s) | repeats | relative residual | max distance to fine ramp (mm) |")
-    print("|---|---|---|---|---|---|---|")
-    print(f"| cone n=7 (21 ribbons), 3 snags | {w.n_cells} | {shape.stats['n_dof']} | {statistics.median(times):.3f} "
-          f"| {args.repeats} | {shape.stats['relative_residual']:.1e} | {dev:.2e} |")
+    load0 = os.getloadavg()[0]
+    solver.solve(np.eye(3, dtype=bool))  # kernels loaded outside the timings
+    lines = [f"Measured {time.strftime('%Y-%m-%d')} on {platform.processor() or platform.machine()}, "
+             f"{os.cpu_count()} cores, Python {platform.python_version()}, load average {load0:.1f}; "
+             f"`python benchmarks/weaves3d.py {' '.join(sys.argv[1:])}`: median of {args.repeats} solves "
+             "(preset final, setup cached after the first), distance to the fine-ramp reference solve.", "",
+             "| case | cells | DOF | median time (s) | Newton iterations | factorizations | relative residual "
+             "| max distance to fine ramp (mm) |", "|---|---|---|---|---|---|---|---|"]
+    for name, (w, theta) in cases().items():
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            shape = solver.solve(theta, weave=w)
+            times.append(time.perf_counter() - t0)
+        ref = solver.solve(theta, weave=w, preset="reference")
+        dev = float(np.abs(shape.nodes - ref.nodes).max())
+        st = shape.stats
+        lines.append(f"| {name} | {w.n_cells} | {st['n_dof']} | {statistics.median(times):.3f} | {st['iterations']} "
+                     f"| {st['factorizations']} | {st['relative_residual']:.1e} | {dev:.2e} |")
+        print(lines[-1], flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "weaves3d.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":
