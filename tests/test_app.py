@@ -1080,3 +1080,174 @@ def test_server_ga_run_on_a_cone_and_apply(tmp_path):
             app.apply_ga_best()
     finally:
         app.stop()
+
+
+# ------------------------------------------------------------------ latency work: lean updates, warm pose, warm-up
+def _gui_snapshot(app) -> dict:
+    """Every value and prop the GUI sync writes, read back from the handles."""
+    out = {"weave": app.weave_dd.value, "weave_hint": app.weave_dd.hint, "weave_md": app.weave_md.content,
+           "mirror_hint": app.mirror.hint, "tool_hint": app.tool.hint, "preset": app.preset.value,
+           "undo": app.undo_btn.disabled, "redo": app.redo_btn.disabled, "target": app.target_dd.value}
+    for k, h in app.weave_inputs.items():
+        out[f"w_{k}"] = (h.value, h.visible)
+    for k, h in app.mat_inputs.items():
+        out[f"m_{k}"] = h.value
+    return out
+
+
+def _board_snapshot(app) -> dict:
+    return {"colours": np.array(app.board.batched_colors).tolist(),
+            "labels": [(tuple(np.round(lab.position, 9)), lab.visible) for lab in app._labels],
+            "outline": None if app._outline is None else app._outline.tolist()}
+
+
+def test_assign_changed_writes_only_differences():
+    from snagstudio.app.server import _assign_changed
+
+    class Handle:
+        def __init__(self):
+            self.__dict__["writes"] = []
+            self.__dict__["value"] = 1.0
+            self.__dict__["arr"] = np.zeros(3)
+
+        def __setattr__(self, name, value):
+            self.writes.append(name)
+            self.__dict__[name] = value
+
+    h = Handle()
+    assert not _assign_changed(h, "value", 1.0) and h.writes == []
+    assert _assign_changed(h, "value", 2.0) and h.writes == ["value"] and h.value == 2.0
+    assert _assign_changed(h, "value", 2)  # another type is written (viser casts it)
+    assert not _assign_changed(h, "arr", np.zeros(3)) and _assign_changed(h, "arr", np.ones(3))
+    assert h.writes == ["value", "value", "arr"]
+
+
+def test_lean_gui_sync_and_board_equal_the_full_redraw(app):
+    """After each kind of edit the incremental GUI sync and board update leave the same state as writing
+    and redrawing everything (the reference)."""
+    assert app.worker.wait_idle(10)
+    edits = [lambda: app.click_cell(0, 0), lambda: app.state.rectangle((2, 2), (3, 4)),
+             lambda: app.state.set_material(app.state.design.material.replace(E=3000.0)),
+             lambda: app.state.undo(), lambda: app.state.undo(), lambda: app.state.redo(),
+             lambda: app.state.set_size(7, 8), lambda: app.click_cell(6, 7), lambda: app.state.clear()]
+    for edit in edits:
+        edit()
+        lean_gui, lean_board = _gui_snapshot(app), _board_snapshot(app)
+        app._sync_gui(app.state.design, full=True)
+        app._rebuild_board(full=True)
+        assert _gui_snapshot(app) == lean_gui
+        assert _board_snapshot(app) == lean_board
+    assert app.worker.wait_idle(10)
+
+
+def test_edits_that_keep_the_pattern_do_not_redraw_the_board(app, monkeypatch):
+    assert app.worker.wait_idle(10)
+    added = []
+    real = app.server.scene.add_line_segments
+    monkeypatch.setattr(app.server.scene, "add_line_segments", lambda *a, **k: added.append(a[0]) or real(*a, **k))
+    drawn = app._board_drawn
+    app.state.set_material(app.state.design.material.replace(E=3000.0))
+    assert app._board_drawn == drawn and added == []
+    app.click_cell(0, 0)  # a new block: new outline
+    assert app._board_drawn != drawn and added == ["/board/outline"]
+    assert app.worker.wait_idle(10)
+
+
+def test_board_is_drawn_before_the_solver_is_woken(tmp_path):
+    pytest.importorskip("viser")
+    from snagstudio.app.server import SnagStudioApp
+
+    seen = []
+
+    def solve(design, preset, stop):
+        a = holder[0]
+        if a is not None and a.server is not None:  # what the board showed when this solve began
+            seen.append(a._board_drawn[2] == design.theta.tobytes())
+        return trivial_rest_shape(design)
+
+    holder = [None]
+    a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05, solve=solve)
+    holder[0] = a
+    a.start()
+    try:
+        assert a.worker.wait_idle(10)
+        seen.clear()
+        a.click_cell(1, 1)
+        a.click_cell(2, 2)
+        assert a.worker.wait_idle(10)
+        assert seen and all(seen)
+    finally:
+        a.stop()
+
+
+def test_warm_overlay_matches_the_global_search(small_target):
+    import solver
+
+    p = np.zeros((3, 3), bool)
+    p[1, 1] = True
+    before = ov.compute_overlay(solver.solve(p, preset="preview"), small_target)
+    p[0, 0] = True
+    shape = solver.solve(p, preset="preview")
+    cold = ov.compute_overlay(shape, small_target)
+    warm = ov.compute_overlay(shape, small_target, initial=(before.rotation, before.translation))
+    # a preview's numbers: within 1 % of the global search (measured 0.07 % on this cap, 2e-5 % on the calf)
+    assert warm.rms == pytest.approx(cold.rms, rel=1e-2)
+    assert len(warm.distance) == len(cold.distance) and warm.n_snags == cold.n_snags
+    # a warm start from a pose far away is refined only: it need not find the global pose, so it differs
+    far = ov.compute_overlay(shape, small_target, initial=(np.diag([1.0, -1.0, -1.0]), np.zeros(3)))
+    assert far.rms > cold.rms * 1.5
+
+
+def test_previews_start_from_the_last_pose_and_settled_shapes_search_globally(app):
+    if not ov.shipped_targets():
+        pytest.skip("assets/targets not present")
+    assert _wait_all(app)
+    events = []
+    app.trace = lambda event, info: events.append((event, dict(info)))
+    app.click_cell(1, 1)
+    assert _wait_all(app)
+    time.sleep(0.1)
+    assert _wait_all(app)
+    v = app.state.version
+    shapes = [i for e, i in events if e == "shape" and i["version"] == v]
+    overlays = [i for e, i in events if e == "overlay" and i["version"] == v]
+    assert [i["preset"] for i in shapes] == ["preview", "final"]
+    assert all(i["t"] > 0 and i["solve_s"] >= 0 and i["scene_s"] >= 0 for i in shapes)
+    by_preset = {i["preset"]: i for i in overlays}
+    assert by_preset["final"]["warm"] is False  # the shown numbers do not depend on the edit path
+    if "preview" in by_preset:
+        assert by_preset["preview"]["warm"] is True
+    # the settled overlay is the core's global measurement of the shape shown
+    ref = ov.compute_overlay(app.shape, app.target, lam=app._lam())
+    assert app.overlay.rms == pytest.approx(ref.rms, rel=1e-9)
+    app.warm_registration = False
+    assert app._warm_pose(app._shape_design, app._target_key, "preview") is None
+    app.trace = None
+    app.click_cell(1, 1)  # no listener: the hook costs one test and changes nothing
+    assert _wait_all(app)
+
+
+def test_wait_ready_warms_the_kernels_and_preloads_the_default_target(tmp_path):
+    pytest.importorskip("viser")
+    if not ov.shipped_targets():
+        pytest.skip("assets/targets not present")
+    from snagstudio.app.server import SnagStudioApp
+
+    a = SnagStudioApp(design=default_design(target=False), port=0, autosave_path=None, shadows=False,
+                      idle_seconds=0.05, solve=lambda d, preset, stop: trivial_rest_shape(d))
+    assert not a.kernels_warm
+    a.start()
+    try:
+        assert a.wait_ready(60)
+        assert a.kernels_warm and a.last_result is not None and a.overlay is None  # nothing shown without a target
+        assert ov.ref_key(ov.default_target_ref()) in a._targets  # choosing it later needs no file read
+    finally:
+        a.stop()
+
+
+def test_warm_up_kernels_runs_a_throw_away_registration():
+    shape = trivial_rest_shape(default_design(target=False))
+    seconds = ov.warm_up_kernels(shape)
+    assert seconds > 0
+    with pytest.raises(ValueError):  # the core's checks still apply: no substrate, nothing to register
+        ov.warm_up_kernels(trivial_rest_shape(default_design(target=False).with_pattern(np.ones((9, 9), bool))))

@@ -185,7 +185,7 @@ class Overlay:
     seconds: float
 
 
-def compute_overlay(shape, target, lam: float | None = None) -> Overlay:
+def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Overlay:
     """Register a rest shape's smoothed surface to a target and measure δ/L̄ and the fitness.
 
     Parameters
@@ -195,6 +195,11 @@ def compute_overlay(shape, target, lam: float | None = None) -> Overlay:
     target : solver.deviation.Target
     lam : float, optional
         Sparsity weight λ (default the paper's, ``solver.fitness.DEFAULT_LAMBDA``).
+    initial : (rotation (3, 3) float, translation (3,) float), optional
+        Warm start: refine only this pose (e.g. the previous edit's registration) instead of the global
+        search from the principal-axes candidates (``solver.registration.register(initial=...,
+        global_search=False)``): about half the time on a 9 x 9 sheet, and the same pose when the
+        shape moved little. Without it the search is global.
 
     Raises
     ------
@@ -212,7 +217,8 @@ def compute_overlay(shape, target, lam: float | None = None) -> Overlay:
         raise ValueError(f"sparsity weight λ must be a finite number >= 0, got {lam!r}")
     surface = smoothed_surface(shape)
     L = float(mean_ribbon_length(shape.weave, shape.theta, shape.material))
-    dev = shape_deviation(shape, target, mean_ribbon_length=L)
+    options = {} if initial is None else {"initial": (initial[0], initial[1]), "global_search": False}
+    dev = shape_deviation(shape, target, mean_ribbon_length=L, **options)
     n_snags = int(np.asarray(shape.theta, dtype=bool).sum())
     return Overlay(
         nodes=surface.nodes, triangles=surface.triangles, distance=np.asarray(dev.distance),
@@ -221,6 +227,19 @@ def compute_overlay(shape, target, lam: float | None = None) -> Overlay:
         fitness=float(dev.mean_squared) + lam * n_snags, rotation=np.asarray(dev.rotation),
         translation=np.asarray(dev.translation), seconds=time.perf_counter() - t0,
     )
+
+
+def warm_up_kernels(shape) -> float:
+    """Compile (or load from the disk cache) the core's deviation kernels with a throw-away registration
+    of ``shape`` on a small sphere cap, so the first real target is not slow. Returns the seconds it took."""
+    from solver.deviation import shape_deviation
+    from solver.targets import sphere_cap
+
+    t0 = time.perf_counter()
+    pts = np.asarray(shape.nodes, dtype=np.float64)
+    size = float(np.ptp(pts[:, :2], axis=0).max()) or 10.0
+    shape_deviation(shape, sphere_cap(3.0 * size, size=size, resolution=9), mean_ribbon_length=1.0)
+    return time.perf_counter() - t0
 
 
 def colour_scale_max(values, fixed: float | None = None) -> float:

@@ -70,6 +70,27 @@ MIRROR_HINT_3D = "on a 3D weave: flips within the clicked face (x: its rows, y: 
 TOOL_HINT_3D = "Rectangle and Line work within one face of a 3D weave (a fold has no straight line on the board)"
 
 
+def _assign(handle, attr: str, value) -> None:
+    """``setattr`` on a viser handle (viser drops unchanged values, after casting them by type hint)."""
+    setattr(handle, attr, value)
+
+
+def _assign_changed(handle, attr: str, value) -> bool:
+    """Assign only when the handle holds something else; returns True if it did.
+
+    viser itself sends nothing for an unchanged value, but only after casting it through the prop's
+    type hints (~0.1 ms each); comparing first keeps a click's GUI sync to a few microseconds.
+    """
+    old = getattr(handle, attr)
+    if isinstance(old, np.ndarray) or isinstance(value, np.ndarray):
+        same = np.array_equal(np.asarray(old), np.asarray(value))
+    else:
+        same = type(old) is type(value) and old == value
+    if not same:
+        setattr(handle, attr, value)
+    return not same
+
+
 @functools.lru_cache(maxsize=8)
 def _layout_for(weave_key: tuple, pitch: float) -> sc.Layout:
     """Board and surface layout of a weave (built once per weave and pitch)."""
@@ -123,13 +144,19 @@ class SnagStudioApp:
         self.server = None
         self.shape = None  # last good rest shape
         self.shape_version = -1
+        self._shape_preset = None
         self.last_result: SolveResult | None = None
         self.timings: dict[str, float] = {}
+        self.trace = None  # optional callable(event, info): latency hooks for benchmarks (see _emit)
         self.results_published = 0
         self._scene_lock = threading.RLock()
         self._syncing = False  # True while the app writes GUI values (their on_update must not edit)
         self._drag: dict[int, dict] = {}
         self._board_key: tuple | None = None  # weave the board squares were built for
+        self._board_drawn: tuple | None = None  # (weave, pitch, pattern) the board shows
+        self._outline = None  # (S, 2, 2) block outline segments drawn
+        self._blocks_cache: dict = {}
+        self._shipped_keys = None  # shipped targets by ref_key, built on first use
         self._face_labels: list = []
         self._shape_design: Design | None = None  # design of the shape shown
         self._surface_faces: dict[str, np.ndarray] = {}
@@ -143,8 +170,12 @@ class SnagStudioApp:
         self._targets: dict = {}  # ref_key -> Target, newest last
         self.overlay = None  # ov.Overlay of self.shape against self.target
         self._overlay_for = (None, None)  # (shape, target key) the overlay belongs to
+        self._pose = None  # (weave key, material, target key, R, t) of the last registration
+        self.warm_registration = True  # previews start from the last pose (False: always a global search)
+        self.kernels_warm = False  # the compiled deviation kernels have run once in this process
         self._target_handle = None
         self._overlay_handle = None
+        self._legend_vmax = None  # colour scale the legend shows
         self._scan_handle = None
         self._scan_xf = (1.0, np.zeros(3))
         self.cut_mode = False
@@ -188,6 +219,22 @@ class SnagStudioApp:
         log.info("Snag Studio at http://%s:%d", self.host, self.port)
         return self
 
+    def wait_ready(self, timeout: float = 300.0) -> bool:
+        """Block until the opening design's first rest shape is in the scene (or its solve failed) and the
+        overlay worker has loaded the target and run the deviation kernels once.
+
+        The solver's and the deviation's compiled kernels compile on their first call in a fresh checkout
+        (seconds; then cached on disk): :meth:`start` already sets both going off the callback threads,
+        and :func:`main` waits here before it reports the address, so the first click is not the slow one.
+        """
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            res = self.last_result
+            if res is not None and (res.error is not None or self.kernels_warm) and self.overlay_worker.idle():
+                return True
+            time.sleep(0.05)
+        return False
+
     def stop(self) -> None:
         self._morph_stop.set()
         self.ga.stop()  # the run keeps its checkpoint and can be resumed next time
@@ -203,6 +250,19 @@ class SnagStudioApp:
     @property
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
+
+    def _emit(self, event: str, **info) -> None:
+        """Report a timing event to :attr:`trace` (one attribute test when nobody listens).
+
+        Events: ``"shape"`` (a rest shape is in the scene: version, preset, solve_s, scene_s),
+        ``"overlay"`` (colormap and numbers updated: version and preset of the shape measured,
+        compute_s, scene_s, warm), ``"board"`` (board redrawn after an edit: version, seconds).
+        ``info["t"]`` is the ``time.perf_counter()`` when the event happened.
+        """
+        fn = self.trace
+        if fn is not None:
+            info["t"] = time.perf_counter()
+            fn(event, info)
 
     # ------------------------------------------------------------------ error handling
     def notify(self, title: str, body: str, client=None, color: str | None = None, seconds: float = 4.0) -> None:
@@ -507,7 +567,7 @@ class SnagStudioApp:
                 params = dict(DEFAULT_WEAVE_PARAMS[kind]) if kind != "sheet" else params
             self.state.set_weave(kind, params)
         except ValueError:
-            self._sync_gui(self.state.design)  # put the old weave back, then tell the user
+            self._sync_gui(self.state.design)  # put the old weave back (the GUI differs now), then tell the user
             raise
 
     def _apply_material_field(self, name: str, ev) -> None:
@@ -520,27 +580,31 @@ class SnagStudioApp:
             raise
         self.state.set_material(mat)
 
-    def _sync_gui(self, design: Design) -> None:
-        """Write the design's values into the GUI (after undo, load, ...) without re-triggering edits."""
+    def _sync_gui(self, design: Design, full: bool = False) -> None:
+        """Write the design's values into the GUI (after undo, load, ...) without re-triggering edits.
+
+        Only values that differ from what the GUI shows are written (a cell toggle changes at most the
+        undo/redo buttons, so it sends nothing else); ``full=True`` writes every value, the plain
+        reference the tests compare with.
+        """
+        put = _assign if full else _assign_changed
         self._syncing = True
         try:
-            if self.weave_dd.value != design.weave_kind:
-                self.weave_dd.value = design.weave_kind
+            put(self.weave_dd, "value", design.weave_kind)
             for key, v in design.weave_params.items():
-                if self.weave_inputs[key].value != v:
-                    self.weave_inputs[key].value = v
-            self._show_weave_inputs(design.weave_kind)
-            self.weave_md.content = self._weave_text(design)
-            self.mirror.hint = MIRROR_HINT if design.is_sheet else MIRROR_HINT_3D
-            self.tool.hint = None if design.is_sheet else TOOL_HINT_3D
-            self.preset.value = self._preset_name(design.material)
+                put(self.weave_inputs[key], "value", v)
+            for key, handle in self.weave_inputs.items():
+                put(handle, "visible", key in WEAVE_PARAMS[design.weave_kind])
+            put(self.weave_dd, "hint", WEAVE_HINTS[design.weave_kind])
+            put(self.weave_md, "content", self._weave_text(design))
+            put(self.mirror, "hint", MIRROR_HINT if design.is_sheet else MIRROR_HINT_3D)
+            put(self.tool, "hint", None if design.is_sheet else TOOL_HINT_3D)
+            put(self.preset, "value", self._preset_name(design.material))
             for name, handle in self.mat_inputs.items():
-                handle.value = float(getattr(design.material, name))
-            self.undo_btn.disabled = not self.state.can_undo()
-            self.redo_btn.disabled = not self.state.can_redo()
-            choice = self._target_choice(design.target)
-            if self.target_dd.value != choice:
-                self.target_dd.value = choice
+                put(handle, "value", float(getattr(design.material, name)))
+            put(self.undo_btn, "disabled", not self.state.can_undo())
+            put(self.redo_btn, "disabled", not self.state.can_redo())
+            put(self.target_dd, "value", self._target_choice(design.target))
         finally:
             self._syncing = False
 
@@ -548,11 +612,9 @@ class SnagStudioApp:
         """Target dropdown entry of a target reference."""
         if ref is None:
             return NO_TARGET
-        key = ov.ref_key(ref)
-        for name, t in self.shipped.items():
-            if ov.ref_key(ov.target_ref(t.path)) == key:
-                return name
-        return UPLOADED
+        if self._shipped_keys is None:  # resolving the shipped paths costs file-system calls: once
+            self._shipped_keys = {ov.ref_key(ov.target_ref(t.path)): name for name, t in self.shipped.items()}
+        return self._shipped_keys.get(ov.ref_key(ref), UPLOADED)
 
     # ------------------------------------------------------------------ edits from the scene
     def click_cell(self, *cell) -> bool:
@@ -764,19 +826,65 @@ class SnagStudioApp:
                 self._cut_after_load = False
                 self.enter_cut_mode()
         shape, target = self.shape, self.target
+        version, preset, shape_design = self.shape_version, self._shape_preset, self._shape_design
+        if target is None and shape is not None and not self.kernels_warm:
+            self._warm_up(shape)
+        measured, warm = None, None
         if target is not None and shape is not None and not (self._overlay_for[0] is shape
                                                               and self._overlay_for[1] == key):
+            t0 = time.perf_counter()
+            warm = self._warm_pose(shape_design, key, preset)
             try:
-                overlay = ov.compute_overlay(shape, target, lam=self._lam())
+                overlay = ov.compute_overlay(shape, target, lam=self._lam(), initial=warm)
                 error = None
             except ValueError as exc:  # e.g. every cell snagged: no substrate left to compare
                 overlay, error = None, str(exc)
+            self.kernels_warm = True
             if self.shape is not shape or ov.ref_key(self.state.design.target) != key:
                 return  # superseded while measuring; the worker runs again for the newer state
             self.overlay, self._overlay_for = overlay, (shape, key)
             self._overlay_error = error
+            if overlay is not None and shape_design is not None:
+                self._pose = (shape_design.weave_key, shape_design.material, key, overlay.rotation,
+                              overlay.translation)
             self.timings["deviation_s"] = overlay.seconds if overlay is not None else float("nan")
+            measured = time.perf_counter() - t0
+        t1 = time.perf_counter()
         self._publish_overlay()
+        if measured is not None:
+            self._emit("overlay", version=version, preset=preset, compute_s=measured,
+                       scene_s=time.perf_counter() - t1, warm=warm is not None)
+
+    def _warm_pose(self, design: Design | None, key, preset: str | None):
+        """The previous registration pose as a warm start for a ``preview`` shape of the same weave,
+        material and target, else None (global search).
+
+        A settled (``final``) shape is always searched globally, so the numbers it shows do not depend
+        on the path of edits that led to it; previews, which a newer shape soon replaces, take the
+        cheaper refinement.
+        """
+        pose = self._pose
+        if (not self.warm_registration or pose is None or design is None or preset == self.worker.final
+                or pose[0] != design.weave_key or pose[1] != design.material or pose[2] != key):
+            return None
+        return pose[3], pose[4]
+
+    def _warm_up(self, shape) -> None:
+        """Overlay worker, once, when the design opens without a target: load (or compile) the deviation
+        kernels on the first shape, and load the shipped default target into the cache, so choosing a
+        target later is not slow."""
+        t0 = time.perf_counter()
+        try:
+            default = ov.default_target_ref()
+            if default is not None:
+                target = self._get_target(default)  # kept in the cache: choosing it later is instant
+                ov.compute_overlay(shape, target, lam=self._lam())
+            else:
+                ov.warm_up_kernels(shape)
+            log.info("deviation kernels ready in %.2f s", time.perf_counter() - t0)
+        except Exception:  # warming is an optimisation; a failure here must not hide the design
+            log.debug("warming up the deviation kernels failed", exc_info=True)
+        self.kernels_warm = True
 
     def _lam(self) -> float:
         from solver.fitness import DEFAULT_LAMBDA
@@ -839,8 +947,10 @@ class SnagStudioApp:
                         h.position = tuple(pos + (ov.BESIDE_OFFSET if view == TARGET_VIEWS[1] else 0.0))
                         h.scale = s
                         h.visible = view == self.target_view.value and not self.cut_mode
-                self.legend_html.content = ov.legend_html(vmax)
-                self.legend_html.visible = show_colour
+                if vmax != self._legend_vmax:  # the auto scale follows the largest δ/L̄: often unchanged
+                    self.legend_html.content = ov.legend_html(vmax)
+                    self._legend_vmax = vmax
+                _assign_changed(self.legend_html, "visible", show_colour)
                 self.target_md.content = ov.overlay_markdown(ovl, target.name if target is not None else "target")
             else:
                 if self._overlay_handle is not None:
@@ -1094,27 +1204,52 @@ class SnagStudioApp:
 
     # ------------------------------------------------------------------ reactions
     def _on_design_change(self, design: Design, reason: str) -> None:
-        """Listener of every committed edit: redraw the board now, solve in the background."""
+        """Listener of every committed edit: redraw the board now, solve in the background.
+
+        The board and the GUI are updated before the solver is woken: once the solver thread runs it
+        competes for the GIL, and the click's own few milliseconds would stretch several-fold.
+        """
+        if self.server is not None:
+            self._rebuild_board()
+            if self.state._stroke_start is None:  # mid-stroke the buttons are updated at the stroke's end
+                self._sync_gui(design)
         self.worker.submit(design, self.state.version)
         if ov.ref_key(design.target) != self._target_key:
             self.overlay_worker.request()  # load the new target (or drop the old one) off this thread
-        if self.server is None:
-            return
-        self._rebuild_board()
-        if self.state._stroke_start is None:  # mid-stroke the buttons are updated at the stroke's end
-            self._sync_gui(design)
 
-    def _rebuild_board(self) -> None:
+    def _blocks_of(self, design: Design) -> tuple[np.ndarray, int]:
+        """Snag blocks of a design's pattern ((P,) int, -1 for substrate; count), cached for the last few
+        patterns: the board and the solve statistics both need them."""
+        key = (design.weave_key, design.theta.tobytes())
+        hit = self._blocks_cache.get(key)
+        if hit is None:
+            from solver.snags import snag_blocks
+
+            block, n = snag_blocks(design.weave(), design.theta)
+            hit = (np.asarray(block).reshape(-1), int(n))
+            self._blocks_cache[key] = hit
+            while len(self._blocks_cache) > 8:
+                self._blocks_cache.pop(next(iter(self._blocks_cache)))
+        return hit
+
+    def _rebuild_board(self, full: bool = False) -> None:
         """Board squares (re-added only when the weave changes), colours, outlines, block numbers and
-        face titles. A 3D weave's faces lie side by side, each its own small grid, as on the fabrication sheet."""
+        face titles. A 3D weave's faces lie side by side, each its own small grid, as on the fabrication sheet.
+
+        Nothing is done when the weave and pattern are those already drawn (a material or target edit),
+        and only changed outlines and labels are sent; ``full=True`` redraws everything (the reference).
+        """
         srv = self.server
         design = self.state.design
-        block, n_blocks = self.state.blocks()
-        block = block.reshape(-1)
         layout = layout_of(design)
+        drawn = (design.weave_key, layout.h, design.theta.tobytes())
+        if not full and drawn == self._board_drawn:
+            return
+        block, n_blocks = self._blocks_of(design)
         P = design.n_cells
+        put = _assign if full else _assign_changed
         with self._scene_lock, srv.atomic():
-            if self._board_key != (design.weave_key, layout.h):
+            if full or self._board_key != (design.weave_key, layout.h):
                 h = layout.h
                 sq = np.array([[-0.46, -0.46, 0], [0.46, -0.46, 0], [0.46, 0.46, 0], [-0.46, 0.46, 0]]) * [h, h, 1]
                 # instance k is cell k of the weave, so a click's instance_index is the cell id
@@ -1129,6 +1264,7 @@ class SnagStudioApp:
                 self.board.on_drag("left")(self._guard(self._on_board_drag))
                 self._board_key = (design.weave_key, layout.h)
                 self.layout = layout
+                self._outline = None
                 for lab in self._face_labels:
                     lab.remove()
                 self._face_labels = []
@@ -1142,14 +1278,16 @@ class SnagStudioApp:
                 self.board.batched_colors = sc.board_colors(block)
             grid_block = layout.on_board(block)
             seg = sc.block_outline_segments(grid_block)
-            if len(seg):
-                pts = np.concatenate([seg * layout.h, np.full(seg.shape[:2] + (1,), 0.002)], axis=2)
-                pts[..., :2] += layout.board_origin[:2]
-                srv.scene.add_line_segments("/board/outline", points=pts.astype(np.float32), colors=(20, 20, 20),
-                                            thickness=0.006 * layout.h * max(layout.M, layout.N) / 9)
-            else:
-                srv.scene.add_line_segments("/board/outline", points=np.zeros((1, 2, 3), np.float32),
-                                            colors=(20, 20, 20), visible=False)
+            if full or self._outline is None or not np.array_equal(seg, self._outline):
+                if len(seg):
+                    pts = np.concatenate([seg * layout.h, np.full(seg.shape[:2] + (1,), 0.002)], axis=2)
+                    pts[..., :2] += layout.board_origin[:2]
+                    srv.scene.add_line_segments("/board/outline", points=pts.astype(np.float32), colors=(20, 20, 20),
+                                                thickness=0.006 * layout.h * max(layout.M, layout.N) / 9)
+                else:
+                    srv.scene.add_line_segments("/board/outline", points=np.zeros((1, 2, 3), np.float32),
+                                                colors=(20, 20, 20), visible=False)
+                self._outline = seg
             pos = sc.block_label_positions(grid_block, n_blocks)
             for k in range(len(self._labels), n_blocks):
                 self._labels.append(srv.scene.add_label(f"/board/labels/{k}", str(k + sc.BLOCK_LABEL_BASE),
@@ -1157,10 +1295,11 @@ class SnagStudioApp:
             for k, lab in enumerate(self._labels):
                 if k < n_blocks:
                     xy = pos[k] * layout.h + layout.board_origin[:2]
-                    lab.position = (float(xy[0]), float(xy[1]), 0.01)
-                    lab.visible = True
+                    put(lab, "position", (float(xy[0]), float(xy[1]), 0.01))
+                    put(lab, "visible", True)
                 else:
-                    lab.visible = False
+                    put(lab, "visible", False)
+        self._board_drawn = drawn
 
     def _on_board_click(self, ev) -> None:
         k = ev.instance_index
@@ -1206,13 +1345,17 @@ class SnagStudioApp:
             return
         t0 = time.perf_counter()
         self.shape, self.shape_version, self._shape_design = res.shape, res.version, res.design
+        self._shape_preset = res.preset
         if self.server is not None:
             self._update_surface(res.shape, res.design)
         self.timings = {"solve_s": res.seconds, "scene_s": time.perf_counter() - t0}
         self.results_published += 1
         self._set_stats(res, failed=False)
-        if self.state.design.target is not None:
-            self.overlay_worker.request()  # deviation only when there is a target to show it against
+        if self.state.design.target is not None or not self.kernels_warm:
+            # deviation only when there is a target to show it against (or, once, to warm its kernels)
+            self.overlay_worker.request()
+        self._emit("shape", version=res.version, preset=res.preset, solve_s=res.seconds,
+                   scene_s=time.perf_counter() - t0)
 
     def _update_surface(self, shape, design: Design) -> None:
         layout = layout_of(design)
@@ -1227,7 +1370,7 @@ class SnagStudioApp:
                 h = self._surface.get(name)
                 if len(faces) == 0:
                     if h is not None:
-                        h.visible = False
+                        _assign_changed(h, "visible", False)
                     continue
                 if h is None:
                     h = self.server.scene.add_mesh_simple(
@@ -1240,10 +1383,11 @@ class SnagStudioApp:
                     h.vertices = verts
                     if not np.array_equal(self._surface_faces.get(name), faces):
                         h.faces = faces
-                    h.visible = not self.cut_mode and not (name == "substrate" and self._substrate_covered())
+                    _assign_changed(h, "visible", not self.cut_mode
+                                    and not (name == "substrate" and self._substrate_covered()))
                 self._surface_faces[name] = faces
                 if self.cut_mode:
-                    h.visible = False
+                    _assign_changed(h, "visible", False)
 
     def _substrate_covered(self) -> bool:
         """True while the deviation colormap is drawn in place of the plain substrate (until it is replaced)."""
@@ -1267,9 +1411,7 @@ class SnagStudioApp:
             hist = stats.get("residual_history") or stats.get("residuals")
             if hist is not None and len(hist):
                 lines.append(f"final residual: {float(np.asarray(hist).ravel()[-1]):.2e}")
-            from solver.snags import snag_blocks
-
-            n = snag_blocks(res.design.weave(), res.design.theta)[1]
+            n = self._blocks_of(res.design)[1]
             lines.append(f"{int(res.design.pattern.sum())} snag cells in {n} blocks")
             text = "\n\n".join(lines)
         self.stats_md.content = text
@@ -1341,6 +1483,11 @@ def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, a
             ov.load_target_ref(ref)  # a bad file stops here with its message, before any server starts
         start = base.replace(target=ref)
     app = SnagStudioApp(design=start, host=host, port=port, autosave_path=autosave_path, shadows=shadows).start()
+    t0 = time.perf_counter()
+    log.info("warming up: first solve and deviation (compiles the kernels in a fresh checkout)")
+    if not app.wait_ready():
+        log.warning("warm-up did not finish; serving anyway")
+    log.info("ready after %.1f s", time.perf_counter() - t0)
     print(f"Snag Studio: {app.url}", flush=True)
     try:
         while True:

@@ -101,6 +101,16 @@ def shot(page, name):
         page.screenshot(path=str(Path(out) / name))
 
 
+def close_notifications(page):
+    """Close every notification (viser's "software WebGL" notice, GA started/finished) before a picture."""
+    for _ in range(10):  # in the page: a notification that closes by itself meanwhile is no error
+        n = page.evaluate("""() => { const b = document.querySelectorAll('button.mantine-Notification-closeButton');
+                                     b.forEach(x => x.click()); return b.length; }""")
+        page.wait_for_timeout(300)  # the close animation
+        if n == 0:
+            break
+
+
 def test_page_loads_offline_and_click_changes_shape(app, page):
     assert app.worker.wait_idle(30)
     assert wait_until(lambda: surface_positions(page, "/surface/top") is not None)
@@ -168,8 +178,10 @@ def test_default_target_shows_the_deviation_colormap(app, page):
              let ok = false; o.traverse(c => { if (c.isMesh && c.geometry.attributes.color) ok = true; }); return ok; }""",
         timeout=20000, polling=100)
     assert has_colours
-    page.wait_for_timeout(300)
-    shot(page, "app-target.png")
+    if os.environ.get("SNAGSTUDIO_SCREENSHOTS"):  # the README picture: default sheet, calf target, δ/L̄ colormap
+        close_notifications(page)
+        page.wait_for_timeout(500)
+        shot(page, "app-calf-deviation.png")
 
 
 def test_short_ga_run_and_apply(app, page):
@@ -194,6 +206,29 @@ def test_short_ga_run_and_apply(app, page):
     app.state.set_pattern(~st.pattern)
     page.get_by_role("button", name="Apply best pattern to the editor").click()
     assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 15)
+
+
+@pytest.mark.skipif(not os.environ.get("SNAGSTUDIO_SCREENSHOTS"), reason="README screenshot only (SNAGSTUDIO_SCREENSHOTS)")
+def test_readme_screenshot_of_a_ga_run(app, page):
+    """The Inverse tab after a short GA run on the default 9 x 9 sheet and calf target: progress, the
+    convergence plot and the best shape so far (behind the board)."""
+    assert app.worker.wait_idle(30) and app.overlay_worker.wait_idle(30)
+    assert app.target is not None, app.target_error
+    page.set_viewport_size({"width": 1280, "height": 860})  # room for the convergence plot
+    for k, v in dict(population=12, generations=6, elites=2, workers=2, seed=3).items():
+        app.ga_inputs[k].value = v
+    page.get_by_role("tab", name="Inverse").click()
+    page.get_by_role("button", name="Start GA").click()
+    assert wait_until(lambda: app.ga.status().out is not None, 15)
+    assert app.ga.wait(600)
+    st = app.ga.status()
+    assert st.error is None and st.best_pattern is not None
+    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=20000,
+                           polling=100)
+    assert app.ga_best_worker.wait_idle(60)
+    page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=20000, polling=100)
+    close_notifications(page)
+    page.wait_for_timeout(800)
     shot(page, "app-inverse.png")
 
 
