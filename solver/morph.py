@@ -53,6 +53,10 @@ class SolverError(RuntimeError):
         self.diagnostics = diagnostics
 
 
+class SolveCancelled(SolverError):
+    """``should_stop()`` asked the solver to stop (e.g. a newer edit superseded this solve)."""
+
+
 @dataclass(frozen=True)
 class SolverOptions:
     """Accuracy and step-control knobs of the self-morphing solver.
@@ -251,6 +255,7 @@ class SelfMorphing:
         self.factor: Factor | None = None
         self.n_factorizations = 0
         self.last_tangent = None  # (x, λ, K) of the last residual evaluation with stiffness
+        self.should_stop = None  # optional callable, polled once per Newton iteration
         self.fused = None
         if kernels in ("auto", "numba") and _kernels.available():
             self.fused = _kernels.FusedSystem(mesh, self.asm)
@@ -328,6 +333,8 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     free = model.asm.free
     E0 = None
     for it in range(max_iter + 1):
+        if model.should_stop is not None and model.should_stop():
+            raise SolveCancelled(f"solve cancelled at λ = {lam:.4g}", {"lambda": lam, "reason": "cancelled"})
         r, K = model.residual(x, lam)
         model.last_tangent = (x, lam, K)
         res = float(np.linalg.norm(r))
@@ -535,6 +542,7 @@ def solve(
     *,
     support: int | None = None,
     kernels: str = "auto",
+    should_stop=None,
     **overrides,
 ) -> RestShape:
     """Rest shape of a snagged weave.
@@ -552,6 +560,9 @@ def solve(
     kernels : "auto", "numba" or "numpy"
         Element kernels: compiled and fused with assembly (numba, the default when importable) or the
         batched numpy reference of :mod:`solver.elements` (same results to rounding).
+    should_stop : callable () -> bool, optional
+        Polled once per Newton iteration; when it returns True the solve ends with :class:`SolveCancelled`
+        (a live editor abandons a superseded solve this way instead of waiting for it).
     **overrides
         Any :class:`SolverOptions` field, e.g. ``tol=1e-10``.
 
@@ -561,6 +572,8 @@ def solve(
         Bad pattern, weave or material.
     SolverError
         The solver could not converge; ``.diagnostics`` tells why.
+    SolveCancelled
+        ``should_stop()`` returned True.
     """
     t0 = time.perf_counter()
     material = Material() if material is None else material
@@ -589,6 +602,7 @@ def solve(
     if kernels not in ("auto", "numba", "numpy"):
         raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {kernels!r}")
     model = SelfMorphing(mesh, fixed, asm, kernels=kernels)
+    model.should_stop = should_stop
     t_setup = time.perf_counter() - t0
     x, stats = self_morph(model, options)
     Eb, Es = model.energy(x, 1.0)

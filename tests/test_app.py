@@ -1251,3 +1251,15 @@ def test_warm_up_kernels_runs_a_throw_away_registration():
     assert seconds > 0
     with pytest.raises(ValueError):  # the core's checks still apply: no substrate, nothing to register
         ov.warm_up_kernels(trivial_rest_shape(default_design(target=False).with_pattern(np.ones((9, 9), bool))))
+
+
+def test_solve_design_hands_should_stop_to_the_real_solver():
+    # a superseded solve ends early (the worker then drops it) instead of running to the end
+    import solver
+    from snagstudio.app.solving import solve_design
+    from snagstudio.app.state import default_design
+
+    with pytest.raises(solver.SolveCancelled):
+        solve_design(default_design(target=False), "preview", should_stop=lambda: True)
+    shape = solve_design(default_design(target=False), "preview", should_stop=lambda: False)
+    assert shape.stats["relative_residual"] <= 1e-5

@@ -260,3 +260,22 @@ def test_big_weaves_tighten_intermediate_increments():
     b = solver.solve(p, increment_dof=5)  # tighter on this small sheet: at least as many iterations, same shape
     assert b.stats["iterations"] >= a.stats["iterations"]
     assert np.abs(a.nodes - b.nodes).max() < 1e-4
+
+
+def test_should_stop_cancels_a_solve_and_changes_nothing():
+    p = np.zeros((9, 9), dtype=bool)
+    p[4, 2:7] = True
+    calls = []
+
+    def stop():
+        calls.append(1)
+        return len(calls) > 5
+
+    with pytest.raises(solver.SolveCancelled) as info:
+        solver.solve(p, should_stop=stop)
+    assert isinstance(info.value, solver.SolverError) and info.value.diagnostics["reason"] == "cancelled"
+    assert len(calls) == 6
+    # never asked to stop: the same answer as without the callback
+    a = solver.solve(p, should_stop=lambda: False)
+    b = solver.solve(p)
+    assert np.array_equal(a.nodes, b.nodes)

@@ -227,7 +227,10 @@ class SolveWorker(_BackgroundThread):
                 shape = self.solve(design, preset, lambda v=version: self.is_stale(v))
             except Exception as exc:  # the solver's failure is a message for the user, never a dead thread
                 error = f"{type(exc).__name__}: {exc}"
-                log.warning("solve (%s) failed: %s", preset, error)
+                if type(exc).__name__ == "SolveCancelled":  # superseded by a newer edit: dropped below
+                    log.debug("solve (%s) abandoned: %s", preset, error)
+                else:
+                    log.warning("solve (%s) failed: %s", preset, error)
             seconds = time.perf_counter() - t0
             with self._cv:
                 stale = self.is_stale(version) or self._pending is not None
