@@ -34,9 +34,11 @@ import scipy.sparse.linalg as spla
 BACKENDS = ("auto", "cholmod", "qdldl", "superlu")
 
 #: Below this many free DOFs ``"auto"`` keeps QDLDL: at 741 DOF (9x9 sheet) it takes 0.8 ms where
-#: CHOLMOD's supernodal overhead costs 1.3-3 ms; at 3k DOF (21x21) the two draw, at 10k (41x41) CHOLMOD
-#: is 4x faster, at 22k (60x60) 5-7x (benchmarks/results/linsolve.md).
-CHOLMOD_MIN_DOF = 1500
+#: CHOLMOD's supernodal overhead costs 1.3-3 ms (benchmarks/results/linsolve.md). Whole solves, which meet
+#: indefinite tangents (LLᵀ fails, then LDLᵀ), put the crossover higher: with CHOLMOD the 21x21 sheet (3k DOF)
+#: took 1.56 s against 0.99 s with QDLDL, 31x31 (6.6k DOF) 3.8 s against 2.6 s, 41x41 (10.6k DOF) 5.6 s
+#: against 11.6 s (quiet machine, several-blocks sheets).
+CHOLMOD_MIN_DOF = 8000
 
 #: CHOLMOD's fill-reducing ordering: its nested dissection (METIS bisections + constrained AMD). On
 #: these 2D sheets it needs the fewest flops (41x41: 238 Mflop vs METIS 240, AMD 265; 60x60: 761 vs
