@@ -93,7 +93,7 @@ class SolverOptions:
     snap_step: float = 2e-3
     snap_iter: int = 400
     max_snaps: int = 20
-    snap_after: int = 3
+    snap_after: int = 0
     grow_delay: int = 0
     increment_dof: int = 600
 
