@@ -447,11 +447,11 @@ def main(argv=None) -> int:
     lines += ["", f"Server side outside the solver (per edit \"to preview\" minus its \"preview solve\": handler, "
               f"waking the worker, scene update; medians): work {min(over):.1f} to {max(over):.1f} ms"
               + (f", baseline {min(base_over):.1f} to {max(base_over):.1f} ms" if base_over else "")
-              + ". In a drag this also holds the wait for the previous cell's solve. Edits under the 100 ms bar (to preview): "
+              + ". In a drag this also holds the wait for the previous cell's solve (until it notices, at its next Newton "
+              "iteration, that it was superseded). Edits under the 100 ms bar (to preview): "
               f"{sum(r['click_to_preview_ms'] < 100 for r in work_rows)} of {len(work_rows)}; the preview solve "
               f"itself takes {min(r['preview_solve_ms'] for r in work_rows):.0f} to "
-              f"{max(r['preview_solve_ms'] for r in work_rows):.0f} ms. In a drag the last cell's solve can only "
-              "start when the previous cell's has finished (solver.solve takes no cancel callback)."]
+              f"{max(r['preview_solve_ms'] for r in work_rows):.0f} ms."]
     if len(variants) > 1:
         lines += ["", "Ratios base / work (medians):", "",
                   "| edit | target | handler | outside solver | preview scene | to preview | to final colormap "

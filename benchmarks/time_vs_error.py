@@ -37,6 +37,8 @@ SETTINGS = {
     "direct (one increment)": dict(initial_step=1.0, max_step=1.0, jump_ratio=1e9, jump_abs=1e9),
     "small steps 0.05": dict(initial_step=0.05, max_step=0.05),
     "no jump check": dict(jump_ratio=1e9, jump_abs=1e9),
+    "early snap after 3 cuts": dict(snap_after=3),
+    "no big-weave tightening": dict(increment_dof=10**9),
 }
 
 

@@ -504,6 +504,20 @@ def principal_frame(points: np.ndarray, weights: np.ndarray | None = None, cov: 
     return mean, vec, np.maximum(val, 0.0)
 
 
+
+def _check_hint(hint, n: int, n_faces: int) -> np.ndarray:
+    """A closest-face hint as (n,) int64, or a ValueError naming the expected shape and range."""
+    h = np.asarray(hint)
+    if h.shape != (n,) or h.dtype.kind not in "iu" or (n and (h.min() < 0 or h.max() >= n_faces)):
+        raise ValueError(f"hint must be ({n},) face indices in 0..{n_faces - 1}")
+    return h.astype(np.int64)
+
+
+def _check_margin(margin: float, given) -> float:
+    if not (math.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a non-negative number of mm, got {given!r}")
+    return margin
+
 class Target:
     """A target triangle mesh prepared for exact, repeated point-to-surface queries.
 
@@ -676,9 +690,7 @@ class Target:
         # 1. an upper bound u on every point's distance: its distance to some face (the hint, or else the
         #    face of the nearest centroid of each size class)
         if hint is not None:
-            hint = np.asarray(hint)
-            if hint.shape != (n,) or hint.dtype.kind not in "iu" or (n and (hint.min() < 0 or hint.max() >= self.n_faces)):
-                raise ValueError(f"hint must be ({n},) face indices in 0..{self.n_faces - 1}")
+            hint = _check_hint(hint, n, self.n_faces)
         u, xu, fu = self._upper_bound(points, hint)
         dist, closest, face = u.copy(), xu.copy(), fu.copy()
         # at most this many faces have bounding spheres meeting the ball of radius u (surface flat in the
@@ -842,10 +854,7 @@ class Target:
         if hint is None:
             hint = np.full(n, -1, dtype=np.int64)
         else:
-            hint = np.asarray(hint)
-            if hint.shape != (n,) or hint.dtype.kind not in "iu" or (n and (hint.min() < 0 or hint.max() >= self.n_faces)):
-                raise ValueError(f"hint must be ({n},) face indices in 0..{self.n_faces - 1}")
-            hint = hint.astype(np.int64)
+            hint = _check_hint(hint, n, self.n_faces)
         d = np.empty(n)
         x = np.empty((n, 3))
         f = np.empty(n, dtype=np.int64)
@@ -919,9 +928,7 @@ class ClosestTracker:
 
     def __init__(self, target: Target, margin: float | None = None):
         self.target = target
-        self.margin = 0.2 * float(np.median(target._radius)) if margin is None else float(margin)
-        if not (math.isfinite(self.margin) and self.margin >= 0):
-            raise ValueError(f"margin must be a non-negative number of mm, got {margin!r}")
+        self.margin = _check_margin(0.2 * float(np.median(target._radius)) if margin is None else float(margin), margin)
         self._p0 = None
         self.n_searched = 0  # points searched afresh, for tests and tuning
 
@@ -940,9 +947,7 @@ class ClosestTracker:
         n = len(p)
         if self._p0 is None or len(self._p0) != n:
             if hint is not None:
-                hint = np.asarray(hint)
-                if hint.shape != (n,) or hint.dtype.kind not in "iu" or (n and (hint.min() < 0 or hint.max() >= T.n_faces)):
-                    raise ValueError(f"hint must be ({n},) face indices in 0..{T.n_faces - 1}")
+                hint = _check_hint(hint, n, T.n_faces)
             u, xu, f_prev = T._upper_bound(p, hint)
             self._p0 = p.copy()
             self._reach = np.full(n, -np.inf)  # nothing cached yet: every point is searched below
@@ -998,9 +1003,7 @@ class BVHTracker:
             raise ValueError("BVHTracker needs numba; use Target.fast_tracker() to fall back to ClosestTracker")
         self._kernel = kernels[1]
         self.target = target
-        self.margin = 0.5 * float(np.median(target._radius)) if margin is None else float(margin)
-        if not (math.isfinite(self.margin) and self.margin >= 0):
-            raise ValueError(f"margin must be a non-negative number of mm, got {margin!r}")
+        self.margin = _check_margin(0.5 * float(np.median(target._radius)) if margin is None else float(margin), margin)
         if int(capacity) < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity!r}")
         self.capacity = int(capacity)
@@ -1024,10 +1027,7 @@ class BVHTracker:
             if hint is None:
                 prev = np.full(n, -1, dtype=np.int64)
             else:
-                prev = np.asarray(hint)
-                if prev.shape != (n,) or prev.dtype.kind not in "iu" or (n and (prev.min() < 0 or prev.max() >= T.n_faces)):
-                    raise ValueError(f"hint must be ({n},) face indices in 0..{T.n_faces - 1}")
-                prev = prev.astype(np.int64)
+                prev = _check_hint(hint, n, T.n_faces)
             self._n, self._face = n, prev
             self._p0 = np.zeros((n, 3))
             self._reach = np.full(n, -1.0)
