@@ -140,8 +140,10 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     else:
         from snagstudio.patterns3d import format_face_pattern
 
+        # the [weave ...] header lets `snagstudio solve pattern.txt` rebuild the weave without --weave
         write_atomic(out / "pattern.txt", format_face_pattern(
-            design.weave, design.theta, comment=f"{design.name} ({design.weave.name}): # snag, . substrate"))
+            design.weave, design.theta, comment=f"{design.name} ({design.weave.name}): # snag, . substrate",
+            spec=design.weave_spec))
         written.append(out / "pattern.txt")
 
     if shape is not None and shape_formats:

@@ -139,6 +139,12 @@ def test_cone_export_files_reload(tmp_path, cone, cone_design):
     from snagstudio.patterns3d import read_face_pattern
 
     assert np.array_equal(read_face_pattern(tmp_path / "pattern.txt", cone.weave), cone.theta)
+    # the exported pattern names its weave, so it reads back without being told the weave
+    from snagstudio.patterns3d import read_weave_pattern
+
+    weave, theta, spec = read_weave_pattern(tmp_path / "pattern.txt")
+    assert spec == {"kind": "cone", "n": 4} and weave.n_cells == cone.weave.n_cells
+    assert np.array_equal(theta, cone.theta)
 
 
 def test_cone_fabrication_sheet(tmp_path, cone, cone_design):
