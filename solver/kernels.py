@@ -26,6 +26,12 @@ def available() -> bool:
     return _load() is not None
 
 
+def reason() -> str:
+    """Why the compiled kernels are unavailable ("" when they are available)."""
+    _load()
+    return _FAILED or ""
+
+
 def _load():
     global _KERNELS, _FAILED
     if _KERNELS is not None or _FAILED is not None:

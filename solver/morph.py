@@ -260,7 +260,7 @@ class SelfMorphing:
         if kernels in ("auto", "numba") and _kernels.available():
             self.fused = _kernels.FusedSystem(mesh, self.asm)
         elif kernels == "numba":
-            raise RuntimeError("kernels='numba' asked for, but numba is not importable")
+            raise RuntimeError(f"kernels='numba' asked for, but the compiled kernels are unavailable: {_kernels.reason()}")
 
     def solve(self, K: sp.csc_matrix, r: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
         """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""

@@ -73,3 +73,21 @@ def test_solve_with_either_kernel_gives_the_same_rest_shape():
 def test_unknown_kernel_name_is_an_error():
     with pytest.raises(ValueError, match="kernels"):
         solver.solve(np.eye(3, dtype=bool), kernels="fortran")
+
+
+def test_environment_switch_falls_back_to_numpy_kernels():
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "SNAGSTUDIO_KERNELS": "numpy"}
+    code = ("import numpy as np, solver; from solver import kernels; "
+            "s = solver.solve(np.eye(3, dtype=bool)); "
+            "print(kernels.available(), s.stats['relative_residual'] <= 1e-8)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "True"]
+    # asking for the compiled kernels when they are switched off is an error, not a silent fallback
+    code = "import numpy as np, solver; solver.solve(np.eye(3, dtype=bool), kernels='numba')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode != 0 and "kernels='numba'" in out.stderr and "SNAGSTUDIO_KERNELS" in out.stderr
