@@ -8,18 +8,22 @@ from numba import njit
 TWO_PI = 2.0 * math.pi
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cross(u, v, out):
+    """out = u × v for 3-vectors (written out: numba's np.cross allocates)."""
+    out[0] = u[1] * v[2] - u[2] * v[1]
+    out[1] = u[2] * v[0] - u[0] * v[2]
+    out[2] = u[0] * v[1] - u[1] * v[0]
+
+
 @njit(cache=True, nogil=True)
 def _hinge_frame(x, i, j, k, l, e_, a_, b_, m_, n_):
     for p in range(3):
         a_[p] = x[i, p] - x[j, p]
         e_[p] = x[k, p] - x[j, p]
         b_[p] = x[k, p] - x[l, p]
-    m_[0] = a_[1] * e_[2] - a_[2] * e_[1]
-    m_[1] = a_[2] * e_[0] - a_[0] * e_[2]
-    m_[2] = a_[0] * e_[1] - a_[1] * e_[0]
-    n_[0] = e_[1] * b_[2] - e_[2] * b_[1]
-    n_[1] = e_[2] * b_[0] - e_[0] * b_[2]
-    n_[2] = e_[0] * b_[1] - e_[1] * b_[0]
+    _cross(a_, e_, m_)
+    _cross(e_, b_, n_)
     mm = m_[0] * m_[0] + m_[1] * m_[1] + m_[2] * m_[2]
     nn = n_[0] * n_[0] + n_[1] * n_[1] + n_[2] * n_[2]
     kj2 = e_[0] * e_[0] + e_[1] * e_[1] + e_[2] * e_[2]
@@ -122,18 +126,10 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
         # the exact Hessian of θ, as in elements.dihedral_gradient_hessian
         w_m = 2.0 * kj / (mm * mm)
         w_n = 2.0 * kj / (nn * nn)
-        mxe[0] = m_[1] * e_[2] - m_[2] * e_[1]
-        mxe[1] = m_[2] * e_[0] - m_[0] * e_[2]
-        mxe[2] = m_[0] * e_[1] - m_[1] * e_[0]
-        mxa[0] = m_[1] * a_[2] - m_[2] * a_[1]
-        mxa[1] = m_[2] * a_[0] - m_[0] * a_[2]
-        mxa[2] = m_[0] * a_[1] - m_[1] * a_[0]
-        nxe[0] = n_[1] * e_[2] - n_[2] * e_[1]
-        nxe[1] = n_[2] * e_[0] - n_[0] * e_[2]
-        nxe[2] = n_[0] * e_[1] - n_[1] * e_[0]
-        nxb[0] = n_[1] * b_[2] - n_[2] * b_[1]
-        nxb[1] = n_[2] * b_[0] - n_[0] * b_[2]
-        nxb[2] = n_[0] * b_[1] - n_[1] * b_[0]
+        _cross(m_, e_, mxe)
+        _cross(m_, a_, mxa)
+        _cross(n_, e_, nxe)
+        _cross(n_, b_, nxb)
         _skew(Se, e_)
         _skew(Sa, a_)
         _skew(Sb, b_)
