@@ -33,7 +33,7 @@ APP_RUN = "app-run.json"  # what the app needs to resume: the target reference (
 class GAParams:
     """The GA settings the app offers; defaults are the paper's (``solver.inverse.GAOptions``, λ = 0.3).
 
-    ``n_seeded`` keeps the paper's share of seeded rows (100 of 200) for other population sizes.
+    The seeded rows keep the paper's share (100 of 200) for other population sizes: ``GAOptions`` derives them.
     """
 
     population: int = 200
@@ -61,11 +61,10 @@ class GAParams:
         """As ``solver.inverse.GAOptions`` (which checks every value and names the bad one)."""
         from solver.inverse import GAOptions
 
-        base = GAOptions()
-        seeded = max(1, min(self.population, round(self.population * base.n_seeded / base.population_size)))
-        return base.replace(population_size=int(self.population), max_generations=int(self.generations),
-                            elite_count=int(self.elites), crossover_fraction=float(self.crossover_fraction),
-                            mutation_rate=float(self.mutation_rate), n_seeded=int(seeded), seed=int(self.seed))
+        # the seeded rows stay derived from the population by the core's rule (solver.inverse.paper_proportions)
+        return GAOptions().replace(population_size=int(self.population), max_generations=int(self.generations),
+                                   elite_count=int(self.elites), crossover_fraction=float(self.crossover_fraction),
+                                   mutation_rate=float(self.mutation_rate), seed=int(self.seed))
 
     def check(self) -> None:
         """ValueError naming the first bad setting."""
