@@ -68,8 +68,6 @@ class SolverOptions:
     final_iter : Newton iterations allowed for the last increment at ``tol``.
     jump_ratio : an increment is cut when ‖corrector‖ > jump_ratio · ‖predictor‖ + jump_abs · a.
     grow : factor on Δλ after an increment that converged in ≤ 3 iterations.
-    grow_delay : after a cut, this many increments must be accepted before Δλ grows again (else the
-        step control oscillates: grow, fail, halve, grow ...).
     snap_step, snap_iter, max_snaps : at a limit point (no equilibrium continues the path, however
         small the increment) the weave snaps: a damped Newton descent of Π at λ + snap_step from the
         last equilibrium finds the state it snaps to, as a physical snap-through does.
@@ -94,7 +92,6 @@ class SolverOptions:
     snap_iter: int = 400
     max_snaps: int = 20
     snap_after: int = 0
-    grow_delay: int = 0
     increment_dof: int = 600
 
     def __post_init__(self) -> None:
@@ -106,9 +103,9 @@ class SolverOptions:
         for name in ("initial_step", "max_step", "min_step", "snap_step"):
             if getattr(self, name) > 1.0:
                 raise ValueError(f"solver option {name} is a load increment and must be <= 1, got {getattr(self, name)!r}")
-        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "grow_delay", "increment_dof"):
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof"):
             v = getattr(self, name)
-            lo = 0 if name in ("max_snaps", "snap_after", "grow_delay") else 1
+            lo = 0 if name in ("max_snaps", "snap_after") else 1
             if not isinstance(v, int) or v < lo:
                 raise ValueError(f"solver option {name} must be a whole number >= {lo}, got {v!r}")
 
@@ -407,7 +404,6 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     free = model.asm.free
     lam, step = 0.0, options.initial_step
     fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
-    since_cut = options.grow_delay + 1  # accepted increments since the last cut
 
     # bigger weaves are floppier (softer bending modes), so the same residual leaves a bigger shape error
     # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
@@ -446,16 +442,13 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             fails, tried_early = 0, False
             stats["increments"] += 1
             stats["lambda"].append(lam)
-            since_cut += 1
-            # grow after an easy increment, but not straight back to a size that was just cut
-            if its <= 3 and since_cut > options.grow_delay:
+            if its <= 3:
                 step = min(options.max_step, step * options.grow)
             continue
         stats["rejected"] += 1
         stats["reasons"].append(f"λ={target:.4g}: {reason}")
         step *= 0.5
         fails += 1
-        since_cut = 0
         # after a few failed cuts at one λ, try the small snap increment at once instead of halving on
         # down to min_step: near a limit point every cut fails the same way (the same far landing)
         early = options.snap_after > 0 and fails >= options.snap_after and not tried_early
