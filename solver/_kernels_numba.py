@@ -72,11 +72,14 @@ def energy(x, bars, L0, K_A, hinges, theta_sf, K_B):
 
 
 @njit(cache=True, nogil=True)
-def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free_of, n_free, nnz, stiffness):
+def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free_of, n_free, nnz, stiffness,
+             bar_force):
     """Residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness.
 
     ``bar_slot`` (n_bars, 36) and ``hinge_slot`` (n_hinges, 144) give the CSC data slot of every
     element-matrix entry (row-major), -1 where the entry is not stored (fixed DOF, lower triangle).
+    ``bar_force`` (n_bars,) replaces the bar force N in the geometric stiffness N/L (I − u uᵀ) (the mixed
+    Newton tangent of solver.morph); empty: N at x. The residual always uses N at x.
     """
     r = np.zeros(n_free)
     data = np.zeros(nnz if stiffness else 0)
@@ -193,7 +196,7 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
         if not stiffness:
             continue
         ka = K_A[s]
-        NL = N / L
+        NL = (bar_force[s] if bar_force.shape[0] else N) / L
         for p in range(3):
             up = u0 if p == 0 else (u1 if p == 1 else u2)
             for q in range(3):

@@ -78,9 +78,22 @@ def bar_energy(x: np.ndarray, bars: np.ndarray, L0: np.ndarray, K: np.ndarray) -
 
 
 def bar_force_stiffness(
-    x: np.ndarray, bars: np.ndarray, L0: np.ndarray, K: np.ndarray, stiffness: bool = True
+    x: np.ndarray, bars: np.ndarray, L0: np.ndarray, K: np.ndarray, stiffness: bool = True,
+    N_geometric: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Internal force and tangent stiffness of every bar.
+
+    Parameters
+    ----------
+    x : (n_nodes, 3) float
+    bars : (n_bars, 2) int
+    L0 : (n_bars,) float
+        Rest lengths.
+    K : (n_bars,) float
+        Axial stiffness K_A, so the bar force is N = K (L − L0).
+    N_geometric : (n_bars,) float, optional
+        Bar forces to use in the geometric part N/L (I − u uᵀ) of the stiffness instead of N at ``x``
+        (the mixed Newton tangent of :mod:`solver.morph`); the force ``f`` is always the one at ``x``.
 
     Returns
     -------
@@ -98,7 +111,8 @@ def bar_force_stiffness(
         return f, None
     uu = u[:, :, None] * u[:, None, :]
     eye = np.eye(3)[None]
-    H = K[:, None, None] * uu + (N / L)[:, None, None] * (eye - uu)
+    Ng = N if N_geometric is None else N_geometric
+    H = K[:, None, None] * uu + (Ng / L)[:, None, None] * (eye - uu)
     Ke = np.zeros((len(bars), 6, 6))
     Ke[:, :3, :3] = H
     Ke[:, 3:, 3:] = H

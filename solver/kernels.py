@@ -18,6 +18,7 @@ import os
 import numpy as np
 
 _KERNELS = None
+_NO_FORCE = np.zeros(0)  # 'use the bar forces at x'
 _FAILED: str | None = None
 
 
@@ -86,9 +87,15 @@ class FusedSystem:
         return self._k["energy"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.hinges,
                                  theta_sf, self.K_B)
 
-    def assemble(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True):
-        """Free-DOF residual (n_free,) and, with ``stiffness``, the CSC data (nnz,) of the tangent."""
+    def assemble(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True,
+                 bar_force: np.ndarray | None = None):
+        """Free-DOF residual (n_free,) and, with ``stiffness``, the CSC data (nnz,) of the tangent.
+
+        ``bar_force`` (n_bars,) float, optional: bar forces for the geometric stiffness instead of those at
+        ``x`` (see :func:`solver.elements.bar_force_stiffness`, ``N_geometric``).
+        """
         r, data = self._k["assemble"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot,
                                       self.hinges, theta_sf, self.K_B, self.hinge_slot, self.free_of,
-                                      self.asm.n_free, self.nnz, stiffness)
+                                      self.asm.n_free, self.nnz, stiffness,
+                                      _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
         return r, (data if stiffness else None)

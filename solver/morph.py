@@ -17,6 +17,19 @@ on another equilibrium, so every increment is checked and cut when
 Each increment starts from a tangent predictor (the path's slope dx/dλ = −K⁻¹ ∂r/∂λ); after easy
 increments the step grows. Six rigid-body modes are removed by a 3-2-1 support on one substrate cell
 away from the snags.
+
+Newton's tangent is, by default, the *mixed* one: its geometric bar stiffness N/L (I − u uᵀ) takes the bar
+forces the last step predicted by linearisation, N + K_A u·Δ, instead of those at the new iterate. This is
+Newton's method on the two-field (Hellinger–Reissner) form of the bar energy, Π(x, N) with
+½ K_A (L − L0)² replaced by N (L − L0) − N² / (2 K_A), the bar forces condensed out bar by bar. The bars
+are stiff (K_A L0² ≈ 85 K_B for Mylar), and a Newton step that rotates a bar by φ stretches it by about
+L0 φ² / 2: the displacement form then sees large spurious bar forces and the next step overshoots back
+(residuals that fall by only 2–10 × per iteration, measured); the mixed form keeps quadratic convergence
+from much further away. (That the bar stiffness is the cause was measured: with C_A ten times smaller the
+plain tangent needed 2–5 × fewer factorizations on the paper's strip and random patterns.) Residual, energy and line search are the displacement form's, so the rest shape is the same
+equilibrium (converged to the same tolerance) and Π still never increases across accepted steps. Near a
+limit point (an increment cut below ``mixed_until``) the plain tangent takes over for the rest of the
+solve: there it lands snaps where the fine-ramp reference does.
 """
 
 from __future__ import annotations
@@ -76,12 +89,18 @@ class SolverOptions:
     increment_dof : intermediate increments converge to tol_increment · min(1, √(increment_dof / n_free)):
         bigger weaves are floppier, the same residual leaves a bigger error on the path, and a sloppy path
         meets spurious limit points (measured on 41 x 41 and 60 x 60 sheets, docs/solver.md).
+    mixed : use the mixed Newton tangent (module docstring); False: the plain displacement tangent.
+    mixed_until : once an increment is cut below this Δλ (a limit point is near), the plain tangent is used
+        for the rest of the solve.
+    hold : after a failed increment, the path does not step past the λ that failed before it has reached
+        it (step growth alone would jump over a hard stretch: two of twenty 7 x 7 sheets with three snags
+        then ended on another branch with the mixed tangent).
     """
 
     tol: float = 1e-8
     tol_increment: float = 1e-4
     initial_step: float = 0.125
-    max_step: float = 0.5
+    max_step: float = 0.375
     min_step: float = 1e-4
     max_iter: int = 8
     final_iter: int = 30
@@ -93,8 +112,16 @@ class SolverOptions:
     max_snaps: int = 20
     snap_after: int = 0
     increment_dof: int = 600
+    mixed: bool = True
+    mixed_until: float = 4e-3
+    hold: bool = True
 
     def __post_init__(self) -> None:
+        for name in ("mixed", "hold"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
+        if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
+            raise ValueError(f"solver option mixed_until must be a load increment in [0, 1], got {self.mixed_until!r}")
         for name in ("tol", "tol_increment", "initial_step", "max_step", "min_step", "jump_ratio", "jump_abs",
                      "grow", "snap_step"):
             v = getattr(self, name)
@@ -113,9 +140,10 @@ class SolverOptions:
 PRESETS: dict[str, SolverOptions] = {
     "final": SolverOptions(),
     "preview": SolverOptions(tol=1e-5),
-    # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step
+    # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
+    # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
-                               increment_dof=10**9),
+                               increment_dof=10**9, mixed=False),
 }
 
 
@@ -253,6 +281,8 @@ class SelfMorphing:
         self.n_factorizations = 0
         self.last_tangent = None  # (x, λ, K) of the last residual evaluation with stiffness
         self.should_stop = None  # optional callable, polled once per Newton iteration
+        self.mixed = False  # use the mixed tangent (set by self_morph from the options)
+        self.bar_force = None  # (n_bars,) bar forces predicted by the last step, for the mixed tangent
         self.fused = None
         if kernels in ("auto", "numba") and _kernels.available():
             self.fused = _kernels.FusedSystem(mesh, self.asm)
@@ -292,17 +322,37 @@ class SelfMorphing:
                 float(bar_energy(x, m.bars, m.L0, m.K_A).sum()))
 
     def residual(self, x: np.ndarray, lam: float, stiffness: bool = True):
-        """Free-DOF residual r = ∂Π/∂x (n_free,) and, optionally, the CSC tangent stiffness."""
+        """Free-DOF residual r = ∂Π/∂x (n_free,) and, optionally, the CSC tangent stiffness.
+
+        The tangent is the mixed one (geometric bar stiffness from ``bar_force``) when ``mixed`` is set
+        and a step has predicted bar forces; the residual is always the exact ∂Π/∂x at ``x``.
+        """
         m = self.mesh
+        N_geo = self.bar_force if (self.mixed and stiffness) else None
         if self.fused is not None:
-            r, data = self.fused.assemble(x, self.theta_sf(lam), stiffness)
+            r, data = self.fused.assemble(x, self.theta_sf(lam), stiffness, bar_force=N_geo)
             K = sp.csc_matrix((data, self.asm.indices, self.asm.indptr), shape=(len(r), len(r))) if stiffness else None
             return r, K
-        fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness)
+        fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness, N_geometric=N_geo)
         fh, Kh = hinge_force_stiffness(x, m.hinges, self.theta_sf(lam), m.K_B, stiffness)
         r = self.asm.vector([fb, fh])[self.asm.free]
         K = self.asm.matrix([Kb, Kh]) if stiffness else None
         return r, K
+
+    def step_taken(self, x: np.ndarray, dx: np.ndarray | None) -> None:
+        """Record the bar forces the step x → x + dx predicts, N + K_A u·Δ (the mixed tangent's).
+
+        ``dx`` (n_nodes, 3) float, or None: the next tangent is taken at an equilibrium (or the mixed
+        tangent is off), so the bar forces there are used.
+        """
+        if not self.mixed or dx is None:
+            self.bar_force = None
+            return
+        m = self.mesh
+        b0, b1 = m.bars[:, 0], m.bars[:, 1]
+        d = x[b1] - x[b0]
+        L = np.sqrt(np.einsum("ij,ij->i", d, d))
+        self.bar_force = m.K_A * (L - m.L0 + np.einsum("ij,ij->i", d, dx[b1] - dx[b0]) / L)
 
     def load_derivative(self, x: np.ndarray) -> np.ndarray:
         """∂r/∂λ at x (n_free,): −Σ K_B (π − θ0) ∂θ/∂x."""
@@ -380,6 +430,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             break
         else:
             return x, False, it, "line search failed"
+        model.step_taken(x, dx)
         x = x + dx
         E0 = E1
         if energies is not None:
@@ -393,7 +444,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     mesh = model.mesh
     x = mesh.X0.copy()
     stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
-             "reasons": [], "snaps": [], "energy_history": []}
+             "reasons": [], "snaps": [], "energy_history": [], "attempts": []}
     r_ref, _ = model.residual(mesh.X0, 1.0, stiffness=False)
     f_ref = float(np.linalg.norm(r_ref))
     stats["reference_force"] = f_ref
@@ -402,8 +453,11 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         return x, stats
     a = float(np.max(mesh.L0))  # the pitch: the longest bar is a cell edge
     free = model.asm.free
+    model.mixed = options.mixed
+    stats["mixed_dropped_at"] = None
     lam, step = 0.0, options.initial_step
     fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
+    hard = 0.0  # the highest λ an increment has failed to reach
 
     # bigger weaves are floppier (softer bending modes), so the same residual leaves a bigger shape error
     # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
@@ -421,22 +475,27 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
 
     while lam < 1.0:
         target = min(1.0, lam + step)
+        if options.hold and lam < hard < target:
+            target = hard
         # tangent predictor dx/dλ = −K⁻¹ ∂r/∂λ at the last equilibrium; the tangent must be taken there
         # (not at Newton's last iterate): soft modes make it change quickly
         xt, lt, K = model.last_tangent if model.last_tangent is not None else (None, None, None)
         if xt is not x or lt != lam:
+            model.step_taken(x, None)  # the tangent at the equilibrium itself
             _, K = model.residual(x, lam)
         v = model.apply_inverse(K, model.load_derivative(x))
         pred = np.zeros_like(x)
         if v is not None and np.all(np.isfinite(v)):
             pred.reshape(-1)[free] = -(target - lam) * v
         x_pred = x + pred
+        model.step_taken(x, pred)
         (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if target >= 1.0 else options.max_iter)
         if ok:
             corr = float(np.max(np.abs(x_new - x_pred)))
             size = float(np.max(np.abs(pred)))
             if corr > options.jump_ratio * size + options.jump_abs * a:
                 ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
+        stats["attempts"].append((lam, target, ok))  # (from λ, to λ, accepted) of every increment tried
         if ok:
             x, lam = x_new, target
             fails, tried_early = 0, False
@@ -447,7 +506,13 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             continue
         stats["rejected"] += 1
         stats["reasons"].append(f"λ={target:.4g}: {reason}")
-        step *= 0.5
+        hard = max(hard, target)
+        step = 0.5 * (target - lam)  # (not step *= 0.5: a step beyond λ = 1 would retry the same target)
+        if model.mixed and step < options.mixed_until:
+            # a limit point is near: the plain tangent lands snaps where the fine-ramp reference does
+            # (with the mixed one a 4 x 4-sector saddle with three snags lands its snap on another equilibrium)
+            model.mixed = False
+            stats["mixed_dropped_at"] = lam
         fails += 1
         # after a few failed cuts at one λ, try the small snap increment at once instead of halving on
         # down to min_step: near a limit point every cut fails the same way (the same far landing)
@@ -459,6 +524,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             # snaps, and a damped descent of Π from the last equilibrium finds where it lands (where the path
             # does go on, the same small descent simply lands on it)
             target = min(1.0, lam + options.snap_step)
+            model.step_taken(x, None)
             (x_new, ok, its, reason), hist = attempt(x, target, options.snap_iter)
             if ok:
                 moved = float(np.max(np.abs(x_new - x)))

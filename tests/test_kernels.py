@@ -46,6 +46,33 @@ def test_fused_kernels_match_numpy_reference(name, lam):
     assert Eb1 == pytest.approx(Eb0, rel=1e-12) and Es1 == pytest.approx(Es0, rel=1e-12)
 
 
+@pytest.mark.parametrize("name", list(CASES))
+def test_mixed_tangent_matches_numpy_reference(name):
+    """The mixed tangent (geometric bar stiffness from given bar forces) is the same in both kernels, and
+    giving the bar forces at x reproduces the plain tangent."""
+    weave, theta = CASES[name]
+    mesh, ref, fast = _models(weave, theta)
+    rng = np.random.default_rng(11)
+    x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
+    dx = rng.normal(scale=0.05, size=x.shape)
+    r_plain, K_plain = fast.residual(x, 0.6)
+    for model in (ref, fast):
+        model.mixed = True
+        model.step_taken(x - dx, dx)
+    assert ref.bar_force is not None and np.array_equal(ref.bar_force, fast.bar_force)
+    r0, K0 = ref.residual(x, 0.6)
+    r1, K1 = fast.residual(x, 0.6)
+    scale_K = np.abs(K0.data).max()
+    assert np.abs(K1.data - K0.data).max() <= 1e-12 * scale_K
+    # the residual is the exact gradient whatever the tangent
+    assert np.abs(r1 - r_plain).max() <= 1e-12 * np.abs(r_plain).max()
+    assert np.abs(K1.data - K_plain.data).max() > 1e-6 * scale_K  # the forces predicted from x - dx differ
+    d = x[mesh.bars[:, 1]] - x[mesh.bars[:, 0]]
+    fast.bar_force = mesh.K_A * (np.linalg.norm(d, axis=1) - mesh.L0)  # the forces at x itself
+    _, K2 = fast.residual(x, 0.6)
+    assert np.abs(K2.data - K_plain.data).max() <= 1e-12 * scale_K
+
+
 def test_fused_residual_is_gradient_of_fused_energy():
     weave, theta = CASES["sheet 7x7 two blocks"]
     mesh, _, fast = _models(weave, theta)

@@ -231,7 +231,7 @@ def test_solver_failure_raises_with_diagnostics_not_nan():
 
 @pytest.mark.parametrize("option", [dict(tol=0.0), dict(tol=-1e-8), dict(initial_step=2.0), dict(max_iter=0),
                                     dict(min_step=float("nan")), dict(snap_after=-1), dict(increment_dof=0),
-                                    dict(grow_delay=1.5)])
+                                    dict(grow_delay=1.5), dict(mixed=1), dict(hold="yes"), dict(mixed_until=2.0)])
 def test_bad_solver_options_are_refused(option):
     with pytest.raises(ValueError, match="solver option"):
         solver.solve(np.zeros((3, 3)), **option)
@@ -279,3 +279,71 @@ def test_should_stop_cancels_a_solve_and_changes_nothing():
     a = solver.solve(p, should_stop=lambda: False)
     b = solver.solve(p)
     assert np.array_equal(a.nodes, b.nodes)
+
+
+def test_mixed_bar_forces_are_the_linearised_step():
+    # step_taken(x, dx) predicts N(x + dx) to first order: the error of N + K_A u·Δ shrinks as |Δ|²
+    from solver.morph import SelfMorphing, _prepare
+
+    p = np.zeros((5, 5), dtype=bool)
+    p[2, 2] = True
+    _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
+    model = SelfMorphing(mesh, fixed, asm)
+    model.mixed = True
+    rng = np.random.default_rng(2)
+    x = mesh.X0 + rng.normal(scale=0.3, size=mesh.X0.shape)
+    dx = rng.normal(size=x.shape)
+
+    def N(y):
+        return mesh.K_A * (np.linalg.norm(y[mesh.bars[:, 1]] - y[mesh.bars[:, 0]], axis=1) - mesh.L0)
+
+    errs = []
+    for eps in (1e-2, 1e-3):
+        model.step_taken(x, eps * dx)
+        errs.append(np.abs(model.bar_force - N(x + eps * dx)).max())
+    assert errs[1] < errs[0] / 50
+    model.step_taken(x, None)
+    assert model.bar_force is None
+
+
+@pytest.mark.parametrize("case", ["strip", "random 9x9", "cone"])
+def test_mixed_and_plain_tangents_reach_the_same_rest_shape(case):
+    weave = None
+    if case == "strip":
+        p = np.zeros((9, 9), dtype=bool)
+        p[4, 2:7] = True
+    elif case == "random 9x9":
+        p = np.random.default_rng(3).random((9, 9)) < 0.25
+    else:
+        from solver.weaves3d import cone
+
+        weave = cone(5)
+        p = np.zeros(weave.n_cells, bool)
+        p[[12, 31, 68]] = True
+    mixed = solver.solve(p, weave=weave)
+    plain = solver.solve(p, weave=weave, mixed=False)
+    assert np.max(aligned_distance(mixed.nodes, plain.nodes)) < 1e-4
+    assert mixed.energy == pytest.approx(plain.energy, rel=1e-9)
+
+
+def test_mixed_tangent_needs_fewer_factorizations():
+    # the point of it (docs/solver.md): counts, not times, so the test does not depend on machine load
+    p = np.zeros((9, 9), dtype=bool)
+    p[4, 3:6] = p[3:6, 4] = True
+    p[1, 1] = p[7, 2] = p[2, 6:8] = True
+    a = solver.solve(p)
+    b = solver.solve(p, mixed=False)
+    assert a.stats["factorizations"] < 0.8 * b.stats["factorizations"]
+
+
+def test_a_failed_increment_is_never_retried_at_the_same_target():
+    # the step is cut from the failed increment, not from a step that reached beyond λ = 1 or beyond the λ
+    # that failed before (both made the same increment be tried again, measured on these two with step *= 0.5)
+    strip, two_strips = np.zeros((9, 9), bool), np.zeros((9, 9), bool)
+    strip[4, 2:7] = True
+    two_strips[2, 2:7] = two_strips[6, 2:7] = True  # the paper patterns strip_1x5 and two_strips
+    for p in [strip, two_strips]:
+        s = solver.solve(p, max_step=0.5)
+        failed = [a[:2] for a in s.stats["attempts"] if not a[2]]
+        assert s.stats["rejected"] == len(failed) > 0
+        assert len(set(failed)) == len(failed), failed
