@@ -458,6 +458,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     lam, step = 0.0, options.initial_step
     fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
     hard = 0.0  # the highest λ an increment has failed to reach
+    slope = None  # (x, dx/dλ on the free DOFs) at the last equilibrium
 
     # bigger weaves are floppier (softer bending modes), so the same residual leaves a bigger shape error
     # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
@@ -478,12 +479,15 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         if options.hold and lam < hard < target:
             target = hard
         # tangent predictor dx/dλ = −K⁻¹ ∂r/∂λ at the last equilibrium; the tangent must be taken there
-        # (not at Newton's last iterate): soft modes make it change quickly
-        xt, lt, K = model.last_tangent if model.last_tangent is not None else (None, None, None)
-        if xt is not x or lt != lam:
-            model.step_taken(x, None)  # the tangent at the equilibrium itself
-            _, K = model.residual(x, lam)
-        v = model.apply_inverse(K, model.load_derivative(x))
+        # (not at Newton's last iterate): soft modes make it change quickly. A retry from the same
+        # equilibrium reuses it.
+        if slope is None or slope[0] is not x:
+            xt, lt, K = model.last_tangent if model.last_tangent is not None else (None, None, None)
+            if xt is not x or lt != lam:
+                model.step_taken(x, None)  # the tangent at the equilibrium itself
+                _, K = model.residual(x, lam)
+            slope = (x, model.apply_inverse(K, model.load_derivative(x)))
+        v = slope[1]
         pred = np.zeros_like(x)
         if v is not None and np.all(np.isfinite(v)):
             pred.reshape(-1)[free] = -(target - lam) * v
