@@ -105,7 +105,7 @@ class SolverOptions:
     max_step: float = 0.375
     min_step: float = 1e-4
     max_iter: int = 8
-    final_iter: int = 30
+    final_iter: int = 60
     jump_ratio: float = 1.0
     jump_abs: float = 0.02
     grow: float = 2.0
