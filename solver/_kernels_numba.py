@@ -208,3 +208,18 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
                         if slot >= 0:
                             data[slot] += Hpq if sa == sb else -Hpq
     return r, data
+
+
+@njit(cache=True, nogil=True)
+def predicted_bar_force(x, dx, bars, L0, K_A):
+    """(n_bars,) bar forces after the step x -> x + dx, linearised: K_A (L − L0 + u·(dx_1 − dx_0))."""
+    out = np.empty(bars.shape[0])
+    for s in range(bars.shape[0]):
+        n0, n1 = bars[s, 0], bars[s, 1]
+        d0 = x[n1, 0] - x[n0, 0]
+        d1 = x[n1, 1] - x[n0, 1]
+        d2 = x[n1, 2] - x[n0, 2]
+        L = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        du = d0 * (dx[n1, 0] - dx[n0, 0]) + d1 * (dx[n1, 1] - dx[n0, 1]) + d2 * (dx[n1, 2] - dx[n0, 2])
+        out[s] = K_A[s] * (L - L0[s] + du / L)
+    return out

@@ -48,6 +48,75 @@ class Assembler:
 
     @classmethod
     def build(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False) -> "Assembler":
+        """Index maps of a mesh from its node pairs (fast path of :meth:`build_reference`, same result).
+
+        Every element couples all its nodes, so the sparsity is that of the node graph with each node
+        pair expanded to a 3 x 3 DOF block. Only the node pairs are sorted (one unique over
+        n_elem · n_en² keys instead of n_elem · (3 n_en)²); CSC positions inside a block follow by
+        counting: free DOFs keep the order of (node, component).
+
+        Parameters
+        ----------
+        n_nodes : int
+        groups : list of (n_elem, n_en) int
+            Element connectivities (bars, hinges).
+        fixed_dofs : (k,) int
+        upper : bool
+            Keep only the upper triangle (row <= column).
+        """
+        n_dof = 3 * n_nodes
+        free_mask = np.ones(n_dof, dtype=bool)
+        free_mask[fixed_dofs] = False
+        free = np.flatnonzero(free_mask)
+        free_of = np.full(n_dof, -1, dtype=np.int64)
+        free_of[free] = np.arange(len(free))
+        n_free = len(free)
+        # node pairs (i row node, j column node) of every element, unique in column-major order
+        pair_keys = [(c[:, None, :] * n_nodes + c[:, :, None]).reshape(-1) for c in groups]  # key j*n + i
+        uniq, inv = np.unique(np.concatenate(pair_keys), return_inverse=True)
+        pj, pi = np.divmod(uniq, n_nodes)
+        # the 3 x 3 DOF block of every pair: rows (i, p), columns (j, q)
+        r = free_of[3 * pi[:, None, None] + np.arange(3)[None, :, None]]  # (n_pairs, 3(p), 1)
+        c = free_of[3 * pj[:, None, None] + np.arange(3)[None, None, :]]  # (n_pairs, 1, 3(q))
+        valid = (r >= 0) & (c >= 0)
+        if upper:
+            valid &= r <= c
+        valid = np.broadcast_to(valid, (len(uniq), 3, 3))
+        # entries per (pair, q), and their position within column (j, q): pairs are sorted by (j, i), so
+        # the entries of column (j, q) come pair by pair, p by p
+        cnt = valid.sum(axis=1)  # (n_pairs, 3)
+        col = np.broadcast_to(c[:, 0, :], cnt.shape)  # free column of (pair, q), -1 if fixed
+        indptr = np.zeros(n_free + 1, dtype=np.int64)
+        ok = col >= 0
+        np.add.at(indptr, col[ok] + 1, cnt[ok])
+        indptr = np.cumsum(indptr)
+        # exclusive running count over the pairs of one column node j, per q
+        run = np.cumsum(cnt, axis=0) - cnt
+        first = np.searchsorted(pj, pj)  # first pair of each column node
+        before = run - run[first]
+        within = np.cumsum(valid, axis=1) - valid  # valid rows p' < p in the same pair and column
+        pslot = np.where(valid, indptr[np.maximum(col, 0)][:, None, :] + before[:, None, :] + within, -1)
+        indices = np.zeros(indptr[-1], dtype=np.int64)
+        rows = np.broadcast_to(r, valid.shape)
+        indices[pslot[valid]] = rows[valid]
+        # element entry (a, b) of the (3 n_en)² matrix: node pair (a // 3, b // 3), components (a % 3, b % 3)
+        slot, dofs, start = [], [], 0
+        for g in groups:
+            ne = g.shape[1]
+            n_pairs = len(g) * ne * ne
+            pe = inv[start:start + n_pairs].reshape(len(g), ne, ne)  # [elem, row node ia, column node ib]
+            start += n_pairs
+            # entry (a, b) with a = 3 ia + p (row), b = 3 ib + q (column): pslot[pair, p, q]
+            s = pslot[pe][:, :, :, :, :].transpose(0, 1, 3, 2, 4)  # (elem, ia, p, ib, q)
+            slot.append(s.reshape(-1))
+            dofs.append(element_dofs(g))
+        return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
+                   indptr=indptr, indices=indices, upper=upper)
+
+    @classmethod
+    def build_reference(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray,
+                        upper: bool = False) -> "Assembler":
+        """The plain construction (one unique over all element-matrix entries): the oracle of :meth:`build`."""
         n_dof = 3 * n_nodes
         free_mask = np.ones(n_dof, dtype=bool)
         free_mask[fixed_dofs] = False

@@ -52,7 +52,7 @@ def _load():
 def _compile():
     from . import _kernels_numba as k
 
-    return {"energy": k.energy, "assemble": k.assemble}
+    return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force}
 
 
 class FusedSystem:
@@ -99,3 +99,8 @@ class FusedSystem:
                                       self.asm.n_free, self.nnz, stiffness,
                                       _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
         return r, (data if stiffness else None)
+
+    def predicted_bar_force(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """(n_bars,) bar forces the step x → x + dx predicts to first order (both (n_nodes, 3))."""
+        return self._k["predicted_bar_force"](np.ascontiguousarray(x), np.ascontiguousarray(dx), self.bars,
+                                              self.L0, self.K_A)

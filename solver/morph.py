@@ -350,6 +350,9 @@ class SelfMorphing:
         if not self.mixed or dx is None:
             self.bar_force = None
             return
+        if self.fused is not None:
+            self.bar_force = self.fused.predicted_bar_force(x, dx)
+            return
         m = self.mesh
         b0, b1 = m.bars[:, 0], m.bars[:, 1]
         d = x[b1] - x[b0]

@@ -126,6 +126,28 @@ def test_fast_assembly_matches_naive_loop():
     np.testing.assert_allclose(up, np.triu(naive), atol=1e-9)
 
 
+@pytest.mark.parametrize("upper", [True, False])
+@pytest.mark.parametrize("case", ["sheet 6x5, blocks", "cone n=3, one snag"])
+def test_node_pair_index_maps_match_the_plain_construction(case, upper):
+    # Assembler.build (node pairs expanded to 3 x 3 blocks) against build_reference (one unique over all
+    # element-matrix entries): the same CSC structure and the same slot of every element entry
+    from solver.morph import _prepare
+    from solver.weaves3d import cone
+
+    if case.startswith("sheet"):
+        weave, theta = solver.sheet(6, 5), np.zeros(30, bool)
+        theta[[0, 1, 12, 13, 29]] = True  # a corner block, a 1 x 2 block, the opposite corner
+    else:
+        weave, theta = cone(3), np.eye(27, dtype=bool)[13]
+    _, mesh, fixed, _, _ = _prepare(weave, theta, solver.Material(), None)
+    a = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
+    b = Assembler.build_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
+    assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+    for sa, sb in zip(a.slot, b.slot):
+        assert np.array_equal(sa, sb)
+    assert np.array_equal(a.free, b.free) and np.array_equal(a.free_of, b.free_of)
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_rigid_motions_cost_no_energy(seed):
     mesh, model = _snagged_model(4, ((1, 1), (2, 2)))

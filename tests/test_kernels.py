@@ -59,7 +59,8 @@ def test_mixed_tangent_matches_numpy_reference(name):
     for model in (ref, fast):
         model.mixed = True
         model.step_taken(x - dx, dx)
-    assert ref.bar_force is not None and np.array_equal(ref.bar_force, fast.bar_force)
+    assert ref.bar_force is not None  # numpy and compiled predicted bar forces, to rounding
+    assert np.abs(ref.bar_force - fast.bar_force).max() <= 1e-12 * np.abs(ref.bar_force).max()
     r0, K0 = ref.residual(x, 0.6)
     r1, K1 = fast.residual(x, 0.6)
     scale_K = np.abs(K0.data).max()
