@@ -39,6 +39,9 @@ SETTINGS = {
     "no jump check": dict(jump_ratio=1e9, jump_abs=1e9),
     "early snap after 3 cuts": dict(snap_after=3),
     "no big-weave tightening": dict(increment_dof=10**9),
+    "plain Newton tangent": dict(mixed=False),
+    "plain tangent, max step 0.5 (session 2 default)": dict(mixed=False, max_step=0.5, final_iter=30, hold=False),
+    "no hold": dict(hold=False),
 }
 
 
@@ -52,6 +55,17 @@ def scenes(full: bool) -> dict[str, tuple]:
     theta = np.zeros(w.n_cells, bool)
     theta[[12, 25 + 6, 50 + 18]] = True  # three sparse snags, one per 5 x 5 sector
     out["cone n=5, three snags"] = (theta, w)
+    from solver.weaves3d import saddle
+
+    w = saddle(4)
+    theta = np.zeros(w.n_cells, bool)
+    theta[[5, 25, 38]] = True  # one snag in three of the four sectors: a limit point and a snap near λ = 0.66
+    out["saddle n=4, three snags"] = (theta, w)
+    for seed in (0, 1):  # model.md's bistable case: 7 x 7, three single-cell snags (tests/test_solver.py seeds)
+        rng = np.random.default_rng(seed)
+        p = np.zeros(49, dtype=bool)
+        p[rng.choice(49, 3, replace=False)] = True
+        out[f"7x7 three snags, seed {seed}"] = (p.reshape(7, 7), None)
     if full:
         out["41x41 several blocks"] = (several_blocks(41), None)
     return out
