@@ -16,6 +16,15 @@ def _cross(u, v, out):
     out[2] = u[0] * v[1] - u[1] * v[0]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _bar_vector(x, n0, n1):
+    """Components and length of the bar n0 -> n1."""
+    d0 = x[n1, 0] - x[n0, 0]
+    d1 = x[n1, 1] - x[n0, 1]
+    d2 = x[n1, 2] - x[n0, 2]
+    return d0, d1, d2, math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
 @njit(cache=True, nogil=True)
 def _hinge_frame(x, i, j, k, l, e_, a_, b_, m_, n_):
     for p in range(3):
@@ -63,10 +72,7 @@ def energy(x, bars, L0, K_A, hinges, theta_sf, K_B):
         Eb += 0.5 * K_B[h] * dth * dth
     Es = 0.0
     for s in range(bars.shape[0]):
-        d0 = x[bars[s, 1], 0] - x[bars[s, 0], 0]
-        d1 = x[bars[s, 1], 1] - x[bars[s, 0], 1]
-        d2 = x[bars[s, 1], 2] - x[bars[s, 0], 2]
-        dl = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - L0[s]
+        dl = _bar_vector(x, bars[s, 0], bars[s, 1])[3] - L0[s]
         Es += 0.5 * K_A[s] * dl * dl
     return Eb, Es
 
@@ -179,10 +185,7 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
                     data[slot] += kb * g[s] * g[t] + M * H[s, t]
     for s in range(bars.shape[0]):
         n0, n1 = bars[s, 0], bars[s, 1]
-        d0 = x[n1, 0] - x[n0, 0]
-        d1 = x[n1, 1] - x[n0, 1]
-        d2 = x[n1, 2] - x[n0, 2]
-        L = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0, d1, d2, L = _bar_vector(x, n0, n1)
         u0, u1, u2 = d0 / L, d1 / L, d2 / L
         N = K_A[s] * (L - L0[s])  # bar force
         for p in range(3):
@@ -216,10 +219,7 @@ def predicted_bar_force(x, dx, bars, L0, K_A):
     out = np.empty(bars.shape[0])
     for s in range(bars.shape[0]):
         n0, n1 = bars[s, 0], bars[s, 1]
-        d0 = x[n1, 0] - x[n0, 0]
-        d1 = x[n1, 1] - x[n0, 1]
-        d2 = x[n1, 2] - x[n0, 2]
-        L = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0, d1, d2, L = _bar_vector(x, n0, n1)
         du = d0 * (dx[n1, 0] - dx[n0, 0]) + d1 * (dx[n1, 1] - dx[n0, 1]) + d2 * (dx[n1, 2] - dx[n0, 2])
         out[s] = K_A[s] * (L - L0[s] + du / L)
     return out

@@ -17,6 +17,16 @@ def element_dofs(connectivity: np.ndarray) -> np.ndarray:
     return (3 * connectivity[:, :, None] + np.arange(3)).reshape(len(connectivity), -1)
 
 
+def free_numbering(n_dof: int, fixed_dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Free DOFs (n_free,) int in order, and the free index of every DOF (n_dof,) int, -1 where fixed."""
+    free_mask = np.ones(n_dof, dtype=bool)
+    free_mask[fixed_dofs] = False
+    free = np.flatnonzero(free_mask)
+    free_of = np.full(n_dof, -1, dtype=np.int64)
+    free_of[free] = np.arange(len(free))
+    return free, free_of
+
+
 @dataclass(frozen=True)
 class Assembler:
     """Sums element vectors/matrices into free-DOF vectors and CSC matrices.
@@ -65,11 +75,7 @@ class Assembler:
             Keep only the upper triangle (row <= column).
         """
         n_dof = 3 * n_nodes
-        free_mask = np.ones(n_dof, dtype=bool)
-        free_mask[fixed_dofs] = False
-        free = np.flatnonzero(free_mask)
-        free_of = np.full(n_dof, -1, dtype=np.int64)
-        free_of[free] = np.arange(len(free))
+        free, free_of = free_numbering(n_dof, fixed_dofs)
         n_free = len(free)
         # node pairs (i row node, j column node) of every element, unique in column-major order
         pair_keys = [(c[:, None, :] * n_nodes + c[:, :, None]).reshape(-1) for c in groups]  # key j*n + i
@@ -118,11 +124,7 @@ class Assembler:
                         upper: bool = False) -> "Assembler":
         """The plain construction (one unique over all element-matrix entries): the oracle of :meth:`build`."""
         n_dof = 3 * n_nodes
-        free_mask = np.ones(n_dof, dtype=bool)
-        free_mask[fixed_dofs] = False
-        free = np.flatnonzero(free_mask)
-        free_of = np.full(n_dof, -1, dtype=np.int64)
-        free_of[free] = np.arange(len(free))
+        free, free_of = free_numbering(n_dof, fixed_dofs)
         n_free = len(free)
         dofs = [element_dofs(c) for c in groups]
         keys, masks = [], []

@@ -347,3 +347,19 @@ def test_a_failed_increment_is_never_retried_at_the_same_target():
         failed = [a[:2] for a in s.stats["attempts"] if not a[2]]
         assert s.stats["rejected"] == len(failed) > 0
         assert len(set(failed)) == len(failed), failed
+
+
+def test_near_a_limit_point_the_plain_tangent_lands_the_snap_where_the_reference_does():
+    # a saddle with one snag in three of its four sectors meets a limit point near λ = 0.66 and snaps; with
+    # the mixed tangent kept to the end (mixed_until=0) it landed 16 mm away, on another equilibrium
+    from solver.weaves3d import saddle
+
+    w = saddle(4)
+    theta = np.zeros(w.n_cells, bool)
+    theta[[5, 25, 38]] = True
+    s = solver.solve(theta, weave=w)
+    ref = solver.solve(theta, weave=w, preset="reference")
+    assert s.stats["snaps"] and s.stats["mixed_dropped_at"] is not None
+    assert s.stats["mixed_dropped_at"] <= s.stats["snaps"][0]
+    assert np.max(aligned_distance(s.nodes, ref.nodes)) < 1e-3
+    assert s.energy == pytest.approx(ref.energy, rel=1e-8)
