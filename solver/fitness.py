@@ -92,7 +92,8 @@ class SnagFitness:
     lam : float
         Sparsity weight λ (paper: 0.3), mm² per snag cell.
     preset : str
-        Solver preset (``"final"``; ``"preview"`` ranks the same but was not faster when measured).
+        Solver preset (``"final"``; ``"preview"`` ranks the same and was 4-9 % faster on the 9 x 9 calf
+        run in session 3, docs/inverse.md).
     register_options : dict, optional
         Passed to the registration (see :func:`solver.deviation.deviation`).
     penalty : float, optional
@@ -144,8 +145,9 @@ class SnagFitness:
         -------
         FitnessEvaluation
         """
-        from .deviation import shape_deviation
+        from .deviation import deviation
         from .morph import SolverError, solve
+        from .smooth import smoothed_surface
 
         theta = self.weave.pattern_to_theta(theta)
         n_snags = int(theta.sum())
@@ -157,7 +159,10 @@ class SnagFitness:
         except (SolverError, np.linalg.LinAlgError, FloatingPointError) as exc:
             return self._unsolved(theta, sparsity, n_snags, f"{type(exc).__name__}: {exc}")
         try:
-            dev = shape_deviation(shape, self.target, **self.register_options)
+            # the smoothed surface and its registration only: shape_deviation (the reference, same values)
+            # would also compute the mean ribbon length L̄ for δ/L̄ colormaps, which L(θ) does not use
+            # (0.6 ms of a ~100 ms evaluation on a 9 x 9 sheet, measured in docs/inverse.md)
+            dev = deviation(smoothed_surface(shape).nodes, self.target, **self.register_options)
         except ValueError as exc:  # e.g. every cell snagged: no substrate left to compare
             return self._unsolved(theta, sparsity, n_snags, f"no deviation: {exc}")
         value = float(dev.mean_squared) + sparsity

@@ -469,3 +469,45 @@ def test_cli_design_with_target_file(tmp_path, fitness3, capsys):
     assert main(["design", "--target", str(tmp_path / "missing.ply"), "--out", str(out)]) == 2
     assert "missing.ply" in capsys.readouterr().err
     assert main(args[:4] + ["3by3"] + args[5:]) == 2
+
+
+def test_real_fitness_matches_shape_deviation_reference(fitness3):
+    """The fitness skips the mean ribbon length (unused by eq. 3) but must give exactly the value of the
+    plain path through :func:`solver.deviation.shape_deviation`, also with registration options."""
+    import solver
+    from solver.deviation import shape_deviation
+    from solver.fitness import SnagFitness
+
+    rng = np.random.default_rng(3)
+    patterns = [KNOWN3, np.zeros((3, 3), bool)] + [rng.random((3, 3)) < 0.3 for _ in range(3)]
+    reg = {"coarse_iterations": 4, "max_iterations": 5}
+    loose = SnagFitness(fitness3.target, None, solver.sheet(3), lam=0.3, preset="preview", register_options=reg)
+    for fit in (fitness3, loose):
+        for p in patterns:
+            ev = fit.evaluate(p)
+            if ev.failed:
+                continue
+            ref = shape_deviation(ev.shape, fit.target, **fit.register_options)
+            assert ev.value == float(ref.mean_squared) + 0.3 * int(np.sum(p))
+            np.testing.assert_array_equal(ev.distance, ref.distance)
+    # the options reach the registration: capped iterations change the measurement of some pattern
+    assert any(loose(p).value != fitness3(p).value for p in patterns)
+
+
+def test_ga_speed_benchmark_split_matches_fitness(fitness3):
+    """benchmarks/ga_speed.py times the steps of SnagFitness.evaluate one by one; its values must be the
+    fitness's own (same steps, same order), including the penalty of a pattern without substrate."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "ga_speed.py"
+    spec = importlib.util.spec_from_file_location("ga_speed", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(5)
+    pats = np.concatenate([KNOWN3.reshape(1, 9), np.ones((1, 9), bool), rng.random((3, 9)) < 0.4])
+    s = mod.time_split(fitness3, pats)
+    np.testing.assert_array_equal(s["value"], [fitness3(p).value for p in pats])
+    np.testing.assert_array_equal(s["snags"], pats.sum(axis=1))
+    parts = s["solve"] + s["smooth"] + s["register"] + s["fitness"]
+    np.testing.assert_allclose(parts, s["total"], rtol=1e-9, atol=1e-12)
+    assert (s["solve"] > 0).all() and (s["register"][:1] > 0).all()
