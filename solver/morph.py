@@ -102,10 +102,10 @@ class SolverOptions:
     tol: float = 1e-8
     tol_increment: float = 1e-4
     initial_step: float = 0.125
-    max_step: float = 0.375
+    max_step: float = 0.5
     min_step: float = 1e-4
     max_iter: int = 8
-    final_iter: int = 60
+    final_iter: int = 30
     jump_ratio: float = 1.0
     jump_abs: float = 0.02
     grow: float = 2.0
@@ -114,9 +114,9 @@ class SolverOptions:
     max_snaps: int = 20
     snap_after: int = 0
     increment_dof: int = 600
-    mixed: bool = True
+    mixed: bool = False
     mixed_until: float = 4e-3
-    hold: bool = True
+    hold: bool = False
 
     def __post_init__(self) -> None:
         for name in ("mixed", "hold"):
@@ -140,8 +140,13 @@ class SolverOptions:
 
 
 PRESETS: dict[str, SolverOptions] = {
+    # the plain tangent: its failures to converge where the path turns sharply are what cut the step there;
+    # the mixed one converges across such turns and ended on another equilibrium for 4 of 100 random 9 x 9 and
+    # 11 x 11 patterns, at any step up to 0.0625 (docs/solver.md)
     "final": SolverOptions(),
-    "preview": SolverOptions(tol=1e-5),
+    # 2-3 x fewer factorizations; the rest shape differs from final's where the weave is multistable and the
+    # path turns sharply (4 of 100 random patterns, 0 of the 61-scene suite)
+    "preview": SolverOptions(tol=1e-5, mixed=True, hold=True, max_step=0.375, final_iter=60),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,

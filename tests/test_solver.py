@@ -118,13 +118,14 @@ def test_rest_shape_does_not_depend_on_the_support():
     assert np.max(aligned_distance(a.nodes, b.nodes)) < 1e-5
 
 
+@pytest.mark.parametrize("preset", ["final", "preview"])
 @pytest.mark.parametrize("seed", range(3))
-def test_default_solve_agrees_with_fine_ramp(seed):
+def test_default_solve_agrees_with_fine_ramp(seed, preset):
     rng = np.random.default_rng(seed)
     p = np.zeros(49, dtype=int)
     p[rng.choice(49, 3, replace=False)] = 1  # model.md: 7 x 7 with three single-cell snags
     p = p.reshape(7, 7)
-    default = solver.solve(p)
+    default = solver.solve(p, preset=preset)
     fine = solver.solve(p, preset="reference")
     assert np.max(aligned_distance(default.nodes, fine.nodes)) < 1e-3
 
@@ -320,7 +321,7 @@ def test_mixed_and_plain_tangents_reach_the_same_rest_shape(case):
         weave = cone(5)
         p = np.zeros(weave.n_cells, bool)
         p[[12, 31, 68]] = True
-    mixed = solver.solve(p, weave=weave)
+    mixed = solver.solve(p, weave=weave, mixed=True)
     plain = solver.solve(p, weave=weave, mixed=False)
     assert np.max(aligned_distance(mixed.nodes, plain.nodes)) < 1e-4
     assert mixed.energy == pytest.approx(plain.energy, rel=1e-9)
@@ -331,8 +332,8 @@ def test_mixed_tangent_needs_fewer_factorizations():
     p = np.zeros((9, 9), dtype=bool)
     p[4, 3:6] = p[3:6, 4] = True
     p[1, 1] = p[7, 2] = p[2, 6:8] = True
-    a = solver.solve(p)
-    b = solver.solve(p, mixed=False)
+    a = solver.solve(p, preset="preview")
+    b = solver.solve(p, preset="preview", mixed=False)
     assert a.stats["factorizations"] < 0.8 * b.stats["factorizations"]
 
 
@@ -343,7 +344,7 @@ def test_a_failed_increment_is_never_retried_at_the_same_target():
     strip[4, 2:7] = True
     two_strips[2, 2:7] = two_strips[6, 2:7] = True  # the paper patterns strip_1x5 and two_strips
     for p in [strip, two_strips]:
-        s = solver.solve(p, max_step=0.5)
+        s = solver.solve(p, max_step=0.5, mixed=True, hold=True)
         failed = [a[:2] for a in s.stats["attempts"] if not a[2]]
         assert s.stats["rejected"] == len(failed) > 0
         assert len(set(failed)) == len(failed), failed
@@ -357,9 +358,20 @@ def test_near_a_limit_point_the_plain_tangent_lands_the_snap_where_the_reference
     w = saddle(4)
     theta = np.zeros(w.n_cells, bool)
     theta[[5, 25, 38]] = True
-    s = solver.solve(theta, weave=w)
+    s = solver.solve(theta, weave=w, preset="preview")  # the preset with the mixed tangent
     ref = solver.solve(theta, weave=w, preset="reference")
     assert s.stats["snaps"] and s.stats["mixed_dropped_at"] is not None
     assert s.stats["mixed_dropped_at"] <= s.stats["snaps"][0]
-    assert np.max(aligned_distance(s.nodes, ref.nodes)) < 1e-3
-    assert s.energy == pytest.approx(ref.energy, rel=1e-8)
+    assert np.max(aligned_distance(s.nodes, ref.nodes)) < 0.1  # preview's tolerance: 0.03 mm here
+    assert s.energy == pytest.approx(ref.energy, rel=1e-6)
+
+
+def test_final_follows_the_path_where_the_mixed_tangent_jumps():
+    # a random 9 x 9 pattern (one of 100 measured, docs/solver.md) whose path turns sharply near λ = 0.6: the
+    # mixed tangent converged across the turn (ending 16 mm away, at any step up to 0.0625); final's plain
+    # tangent fails to converge there, cuts its step and stays on the path
+    rng = np.random.default_rng(2024)
+    p = [rng.random((9, 9)) < d for d in np.linspace(0.15, 0.55, 40)][3]
+    final = solver.solve(p)
+    ref = solver.solve(p, preset="reference")
+    assert np.max(aligned_distance(final.nodes, ref.nodes)) < 1e-3
