@@ -18,8 +18,9 @@ Each increment starts from a tangent predictor (the path's slope dx/dλ = −K�
 increments the step grows. Six rigid-body modes are removed by a 3-2-1 support on one substrate cell
 away from the snags.
 
-Newton's tangent is, by default, the *mixed* one: its geometric bar stiffness N/L (I − u uᵀ) takes the bar
-forces the last step predicted by linearisation, N + K_A u·Δ, instead of those at the new iterate. This is
+With ``mixed`` (the ``preview`` preset), Newton's tangent is the *mixed* one: its geometric bar stiffness
+N/L (I − u uᵀ) takes the bar forces the last step predicted by linearisation, N + K_A u·Δ, instead of those at
+the new iterate. This is
 Newton's method on the two-field (Hellinger–Reissner) form of the bar energy, Π(x, N) with
 ½ K_A (L − L0)² replaced by N (L − L0) − N² / (2 K_A), the bar forces condensed out bar by bar. The bars
 are stiff (K_A L0² ≈ 85 K_B for Mylar), and a Newton step that rotates a bar by φ stretches it by about
@@ -29,7 +30,9 @@ from much further away. (That the bar stiffness is the cause was measured: with 
 plain tangent needed 2–5 × fewer factorizations on the paper's strip and random patterns.) Residual, energy and line search are the displacement form's, so the rest shape is the same
 equilibrium (converged to the same tolerance) and Π still never increases across accepted steps. Near a
 limit point (an increment cut below ``mixed_until``) the plain tangent takes over for the rest of the
-solve: there it lands snaps where the fine-ramp reference does.
+solve: there it lands snaps where the fine-ramp reference does. ``final`` keeps the plain tangent: converging
+from further away, the mixed one also crosses sharp turns of the path, where the plain one fails and cuts
+its step, and so ended on another equilibrium for 4 of 100 random patterns (docs/solver.md).
 """
 
 from __future__ import annotations
