@@ -39,9 +39,9 @@ SETTINGS = {
     "no jump check": dict(jump_ratio=1e9, jump_abs=1e9),
     "early snap after 3 cuts": dict(snap_after=3),
     "no big-weave tightening": dict(increment_dof=10**9),
-    "plain Newton tangent": dict(mixed=False),
-    "plain tangent, max step 0.5 (session 2 default)": dict(mixed=False, max_step=0.5, final_iter=30, hold=False),
-    "no hold": dict(hold=False),
+    "mixed tangent with final's steps": dict(mixed=True),
+    "preview without hold": dict(preset="preview", hold=False),
+    "preview with the plain tangent": dict(preset="preview", mixed=False),
 }
 
 
