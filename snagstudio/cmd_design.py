@@ -242,8 +242,8 @@ def design(
     workers : int, optional
         Local process-pool size (default: all cores). ``1`` evaluates in this process.
     preset : str
-        Solver preset during the search (default ``final``; ``preview`` ranks the same and was only 4-9 %
-        faster on the 9 x 9 calf run, see docs/inverse.md); when it differs from ``final_preset`` the ``top_k`` best patterns are
+        Solver preset during the search (default ``final``; ``preview`` is about 1.5 x faster but ranks
+        differently, see docs/inverse.md); when it differs from ``final_preset`` the ``top_k`` best patterns are
         re-solved at ``final_preset``, otherwise only the best one (for its mesh).
     ga_options : solver.inverse.GAOptions, optional
         All GA settings (paper defaults when omitted); ``population``/``generations``/``seed``
