@@ -10,29 +10,27 @@ and Newton–Raphson follows the equilibrium path r(x, λ) = ∂Π/∂x = 0 from
 shape is the end of that path followed continuously (model.md): a too-large increment can let Newton land
 on another equilibrium, so every increment is checked and cut when
 
-* Newton does not converge in a few iterations, or the line search fails (energy would increase),
-* the corrector moves the shape much further than the predictor did (a jump to another branch),
-* the converged tangent stiffness is not positive definite along the step (a saddle, not a rest shape).
+* Newton does not converge in a few iterations, or the line search fails (energy would increase;
+  where the tangent is indefinite it is shifted until the step descends),
+* the corrector moves the shape much further than the predictor did (a jump to another branch).
 
 Each increment starts from a tangent predictor (the path's slope dx/dλ = −K⁻¹ ∂r/∂λ); after easy
 increments the step grows. Six rigid-body modes are removed by a 3-2-1 support on one substrate cell
 away from the snags.
 
 With ``mixed`` (the ``preview`` preset), Newton's tangent is the *mixed* one: its geometric bar stiffness
-N/L (I − u uᵀ) takes the bar forces the last step predicted by linearisation, N + K_A u·Δ, instead of those at
-the new iterate. This is
-Newton's method on the two-field (Hellinger–Reissner) form of the bar energy, Π(x, N) with
+N/L (I − u uᵀ) takes the bar forces the last step predicted by linearisation, N + K_A u·Δ, instead of those
+at the new iterate. This is Newton's method on the two-field (Hellinger–Reissner) form of the bar energy,
 ½ K_A (L − L0)² replaced by N (L − L0) − N² / (2 K_A), the bar forces condensed out bar by bar. The bars
-are stiff (K_A L0² ≈ 85 K_B for Mylar), and a Newton step that rotates a bar by φ stretches it by about
-L0 φ² / 2: the displacement form then sees large spurious bar forces and the next step overshoots back
-(residuals that fall by only 2–10 × per iteration, measured); the mixed form keeps quadratic convergence
-from much further away. (That the bar stiffness is the cause was measured: with C_A ten times smaller the
-plain tangent needed 2–5 × fewer factorizations on the paper's strip and random patterns.) Residual, energy and line search are the displacement form's, so the rest shape is the same
-equilibrium (converged to the same tolerance) and Π still never increases across accepted steps. Near a
-limit point (an increment cut below ``mixed_until``) the plain tangent takes over for the rest of the
-solve: there it lands snaps where the fine-ramp reference does. ``final`` keeps the plain tangent: converging
-from further away, the mixed one also crosses sharp turns of the path, where the plain one fails and cuts
-its step, and so ended on another equilibrium for 4 of 100 random patterns (docs/solver.md).
+are stiff (K_A L0² ≈ 85 K_B for Mylar), and a Newton step that turns a bar by φ stretches it by about
+L0 φ² / 2: the plain tangent then sees large spurious bar forces and the next step overshoots back
+(residuals falling by only 2–10 × per iteration, measured); the mixed one stays quadratic from much
+further away. Residual, energy and line search are unchanged, so every converged state is an equilibrium
+of the same model and Π never increases across accepted steps. Near a limit point (an increment cut below
+``mixed_until``) the plain tangent takes over for the rest of the solve: there it lands snaps where the
+fine-ramp reference does. ``final`` keeps the plain tangent: converging from further away, the mixed one
+also crosses sharp turns of the path, where the plain one fails and cuts its step, and so ended on another
+equilibrium for 4 of 100 random patterns (docs/solver.md).
 """
 
 from __future__ import annotations
