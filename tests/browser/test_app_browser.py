@@ -111,6 +111,21 @@ def close_notifications(page):
             break
 
 
+def run_ga(app, page, timeout, **settings):
+    """Set the GA inputs, press Start in the Inverse tab, wait until the run ends and the page says so."""
+    for k, v in settings.items():
+        app.ga_inputs[k].value = v
+    page.get_by_role("tab", name="Inverse").click()
+    page.get_by_role("button", name="Start GA").click()
+    assert wait_until(lambda: app.ga.status().out is not None, 15)
+    assert app.ga.wait(timeout)
+    st = app.ga.status()
+    assert st.error is None
+    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=20000,
+                           polling=100)
+    return st
+
+
 def test_page_loads_offline_and_click_changes_shape(app, page):
     assert app.worker.wait_idle(30)
     assert wait_until(lambda: surface_positions(page, "/surface/top") is not None)
@@ -193,16 +208,8 @@ def test_short_ga_run_and_apply(app, page):
     save_mesh(path, cap.vertices, cap.faces)
     app.state.set_size(3, 3)
     app.state.set_target({"path": str(path), "scale": 1.0})
-    for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=1).items():
-        app.ga_inputs[k].value = v
-    page.get_by_role("tab", name="Inverse").click()
-    page.get_by_role("button", name="Start GA").click()
-    assert wait_until(lambda: app.ga.status().out is not None, 15)
-    assert app.ga.wait(120)
-    st = app.ga.status()
-    assert st.error is None and st.pattern is not None
-    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=20000,
-                           polling=100)
+    st = run_ga(app, page, 120, population=4, generations=1, elites=1, workers=1, seed=1)
+    assert st.pattern is not None
     app.state.set_pattern(~st.pattern)
     page.get_by_role("button", name="Apply best pattern to the editor").click()
     assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 15)
@@ -215,16 +222,8 @@ def test_readme_screenshot_of_a_ga_run(app, page):
     assert app.worker.wait_idle(30) and app.overlay_worker.wait_idle(30)
     assert app.target is not None, app.target_error
     page.set_viewport_size({"width": 1280, "height": 860})  # room for the convergence plot
-    for k, v in dict(population=12, generations=6, elites=2, workers=2, seed=3).items():
-        app.ga_inputs[k].value = v
-    page.get_by_role("tab", name="Inverse").click()
-    page.get_by_role("button", name="Start GA").click()
-    assert wait_until(lambda: app.ga.status().out is not None, 15)
-    assert app.ga.wait(600)
-    st = app.ga.status()
-    assert st.error is None and st.best_pattern is not None
-    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=20000,
-                           polling=100)
+    st = run_ga(app, page, 600, population=12, generations=6, elites=2, workers=2, seed=3)
+    assert st.best_pattern is not None
     assert app.ga_best_worker.wait_idle(60)
     page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=20000, polling=100)
     close_notifications(page)
