@@ -7,6 +7,12 @@ done once and every ``refactor`` redoes only the numeric factorization.
 
 Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the choice):
 
+``"block"``
+    LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba): QDLDL's up-looking
+    algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph), symbolic analysis once
+    per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
+    solver passes that. Like QDLDL it does not pivot, except inside the 3 × 3 pivot blocks, which it
+    inverts whole; unlike QDLDL it reads its pivots for free and flags roundoff-level ones.
 ``"cholmod"``
     CHOLMOD (SuiteSparse, through scikit-sparse; optional extra ``snagstudio[fast]``): supernodal LLᵀ
     with BLAS-3 kernels, one symbolic analysis per topology. The tangent stiffness is often slightly
@@ -21,8 +27,8 @@ Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the
     SciPy's SuperLU on the full matrix, from scratch every time: the last resort, and the fallback of
     the others on a zero pivot.
 
-``backend="auto"`` takes CHOLMOD from ``CHOLMOD_MIN_DOF`` free DOFs up when scikit-sparse imports,
-QDLDL otherwise.
+``backend="auto"`` takes the block backend when the node structure is given and numba imports,
+otherwise CHOLMOD from ``CHOLMOD_MIN_DOF`` free DOFs up when scikit-sparse imports, QDLDL below.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-BACKENDS = ("auto", "cholmod", "qdldl", "superlu")
+BACKENDS = ("auto", "block", "cholmod", "qdldl", "superlu")
 
 #: Below this many free DOFs ``"auto"`` keeps QDLDL: at 741 DOF (9x9 sheet) it takes 0.8 ms where
 #: CHOLMOD's supernodal overhead costs 1.3-3 ms (benchmarks/results/linsolve.md). Whole solves, which meet
@@ -135,6 +141,113 @@ def _singular_pivots(d: np.ndarray) -> bool:
     return bool(a.min() <= len(a) * np.finfo(float).eps * a.max())
 
 
+def _have_block() -> bool:
+    """True when the compiled node-block LDLᵀ is usable (numba imports, not disabled)."""
+    from . import kernels
+
+    return kernels.available()
+
+
+class BlockPattern:
+    """Topology-only part of the node-block LDLᵀ: ordering, block pattern, elimination tree, value maps.
+
+    Built once per mesh topology and support (cached beside the assembler), shared read-only by every
+    :class:`Factor` of that topology.
+
+    Parameters
+    ----------
+    free_of : (3 n_nodes,) int
+        Free index of every node DOF (x, y, z of node i at 3 i .. 3 i + 2), -1 where fixed
+        (``Assembler.free_of``). Free DOFs of one node must be numbered in component order.
+    indptr, indices : (n_free + 1,) int, (nnz,) int
+        Upper-triangle CSC pattern of the free-DOF matrix.
+
+    Attributes
+    ----------
+    n : int
+        Nodes (block rows).
+    perm : (n,) int64
+        Elimination order of the nodes (AMD on the node graph).
+    Ap, Ai : block CSC pattern of P K Pᵀ's upper triangle, every diagonal block present.
+    etree, Lp : elimination tree and column pointers of L.
+    dst, dst_sym : (nnz,) int64
+        Flat position in the (nA, 3, 3) block values of every CSC entry, and of its mirror inside a
+        diagonal block (-1 elsewhere).
+    ones : (k,) int64
+        Flat positions of the diagonal entries of fixed DOFs (held at 1: the fixed DOF decouples).
+    take : (3 n,) int64
+        Free DOF at permuted node k, component c (index 3 k + c), -1 where fixed.
+    """
+
+    def __init__(self, free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
+        from . import _ldl_numba
+
+        free_of = np.asarray(free_of, dtype=np.int64)
+        if free_of.ndim != 1 or len(free_of) % 3:
+            raise ValueError(f"free_of must list 3 DOFs per node, got shape {free_of.shape}")
+        n = len(free_of) // 3
+        nf = len(indptr) - 1
+        ok = free_of >= 0
+        if int(ok.sum()) != nf or not np.array_equal(np.sort(free_of[ok]), np.arange(nf)):
+            raise ValueError(f"free_of must number the {nf} free DOFs 0..{nf - 1} once each")
+        dof = np.flatnonzero(ok)
+        node_of = np.empty(nf, dtype=np.int64)
+        comp_of = np.empty(nf, dtype=np.int64)
+        node_of[free_of[ok]], comp_of[free_of[ok]] = np.divmod(dof, 3)
+        self.indptr, self.indices = indptr, indices
+        rows = np.asarray(indices, dtype=np.int64)
+        cols = np.repeat(np.arange(nf, dtype=np.int64), np.diff(indptr))
+        na, nb = node_of[rows], node_of[cols]
+        self.n = n
+        self.perm = self._order(n, na, nb)
+        pinv = np.empty(n, dtype=np.int64)
+        pinv[self.perm] = np.arange(n)
+        a, b = pinv[na], pinv[nb]
+        self.Ap, self.Ai, blk, diag_blk = _ldl_numba.block_pattern(n, a, b)
+        self.nA = len(self.Ai)
+        # K[r, c] = K[c, r]: the entry lands at (p, q) of block (min, max), transposed when a > b
+        pr, pc = comp_of[rows], comp_of[cols]
+        swap = a > b
+        p_, q_ = np.where(swap, pc, pr), np.where(swap, pr, pc)
+        self.dst = blk * 9 + p_ * 3 + q_
+        self.dst_sym = np.where((a == b) & (p_ != q_), blk * 9 + q_ * 3 + p_, -1)
+        self.take = free_of.reshape(n, 3)[self.perm].reshape(-1)
+        fixed_k, fixed_c = np.nonzero(self.take.reshape(n, 3) < 0)
+        self.ones = diag_blk[fixed_k] * 9 + fixed_c * 4
+        self.etree, Lnz = _ldl_numba.etree_counts(n, self.Ap, self.Ai)
+        self.Lp = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(Lnz, out=self.Lp[1:])
+        self.has = self.take >= 0
+        self.take_free = self.take[self.has]
+
+    @staticmethod
+    def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
+        """AMD order of the node graph (QDLDL's AMD on a node Laplacian + I); RCM without qdldl."""
+        from . import _ldl_numba
+
+        Gp, Gi, _, _ = _ldl_numba.block_pattern(n, na, nb)
+        vals = np.full(len(Gi), -1.0)
+        off = np.ones(len(Gi), dtype=bool)
+        off[Gp[:-1]] = False  # the diagonal leads every column
+        deg = np.diff(Gp) - 1 + np.bincount(Gi[off], minlength=n)
+        vals[Gp[:-1]] = deg + 1.0  # diagonally dominant: QDLDL's numeric pass meets no zero pivot
+        G = sp.csc_matrix((vals, Gi, Gp), shape=(n, n))
+        G.sort_indices()
+        if _have_qdldl():
+            import qdldl
+
+            return np.asarray(qdldl.Solver(G, upper=True).factors()[2], dtype=np.int64)
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        return np.asarray(reverse_cuthill_mckee((G + G.T).tocsr(), symmetric_mode=True), dtype=np.int64)
+
+    def matches(self, A: sp.csc_matrix) -> bool:
+        """True when ``A`` has the pattern this was built for."""
+        if A.indptr is self.indptr and A.indices is self.indices:
+            return True
+        return np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices)
+
+
 class Factor:
     """Factorization of the symmetric free-DOF tangent stiffness K, reused across refactors.
 
@@ -143,9 +256,14 @@ class Factor:
     upper_csc : (n, n) scipy.sparse.csc_matrix, float64
         Upper triangle of K incl. the diagonal. Every later ``refactor`` must pass the same pattern
         (indptr, indices); a different one is detected and re-analysed.
-    backend : {"auto", "cholmod", "qdldl", "superlu"}
-        ``"auto"``: CHOLMOD from ``CHOLMOD_MIN_DOF`` DOFs when installed, else QDLDL. Asking for a
-        missing backend falls back the same way (QDLDL, then SuperLU).
+    backend : {"auto", "block", "cholmod", "qdldl", "superlu"}
+        ``"auto"``: the node-block LDLᵀ when ``nodes`` is given and numba imports; else CHOLMOD from
+        ``CHOLMOD_MIN_DOF`` DOFs when installed, else QDLDL. Asking for a missing backend falls back the
+        same way (QDLDL, then SuperLU); ``"block"`` without ``nodes`` too.
+    nodes : BlockPattern, optional
+        Which DOFs form a node, with the block backend's symbolic analysis of this pattern (built once
+        per topology and shared). A later ``refactor`` with another pattern leaves the block backend
+        for the size-based choice.
 
     Attributes
     ----------
@@ -153,31 +271,45 @@ class Factor:
         The last refactor produced a usable factorization (False: singular; ``solve`` must not be used).
     positive_definite : bool or None
         True when the last refactor's Cholesky (LLᵀ) succeeded, False when it met a non-positive pivot
-        (the step then comes from LDLᵀ), None when the backend does not tell (QDLDL, SuperLU).
+        (the step then comes from LDLᵀ); for the block backend, whether all pivot blocks are positive
+        definite (Sylvester: the inertia of K is that of D). None when the backend does not tell
+        (QDLDL, SuperLU).
     backend : str
         The backend chosen for this topology.
     used : str
-        What produced the current factorization: ``"cholmod-llt"``, ``"cholmod-ldlt"``, ``"qdldl"``,
-        ``"superlu"``, or ``""`` when not ok.
+        What produced the current factorization: ``"block"``, ``"cholmod-llt"``, ``"cholmod-ldlt"``,
+        ``"qdldl"``, ``"superlu"``, or ``""`` when not ok.
     """
 
-    def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto"):
+    def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto", nodes: BlockPattern | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown linear-solver backend {backend!r}; choose from {list(BACKENDS)}")
+        if nodes is not None and not isinstance(nodes, BlockPattern):
+            raise ValueError(f"nodes must be a BlockPattern, got {type(nodes).__name__}")
         self._check(upper_csc)
-        n = upper_csc.shape[0]
-        if backend == "auto":
-            backend = "cholmod" if n >= CHOLMOD_MIN_DOF else "qdldl"
-        if backend == "cholmod" and not have_cholmod():
-            backend = "qdldl"
-        if backend == "qdldl" and not _have_qdldl():
-            backend = "superlu"
-        self.backend = backend
+        self._nodes = nodes
+        if backend in ("auto", "block") and nodes is not None and _have_block() and nodes.matches(upper_csc):
+            backend = "block"
+        elif backend == "block":
+            backend = "auto"
+        self.backend = self._by_size(upper_csc.shape[0]) if backend == "auto" else self._available(backend)
         self._pattern = None
         self.ok = False
         self.positive_definite: bool | None = None
         self.used = ""
         self.refactor(upper_csc)
+
+    @classmethod
+    def _by_size(cls, n: int) -> str:
+        return cls._available("cholmod" if n >= CHOLMOD_MIN_DOF else "qdldl")
+
+    @staticmethod
+    def _available(backend: str) -> str:
+        if backend == "cholmod" and not have_cholmod():
+            backend = "qdldl"
+        if backend == "qdldl" and not _have_qdldl():
+            backend = "superlu"
+        return backend
 
     # ------------------------------------------------------------------ topology-only work
     @staticmethod
@@ -206,6 +338,20 @@ class Factor:
         self._pattern = (A.indptr, A.indices, A.shape)
         self._qd = None
         self._llt = self._ldlt = None
+        self._blk = None
+        if self.backend == "block":
+            if not self._nodes.matches(A):  # another topology: the node structure given is not its
+                self.backend = self._by_size(A.shape[0])
+            else:
+                bp = self._nodes
+                self._blk = {
+                    "Ab": np.zeros((bp.nA, 3, 3)), "Li": np.zeros(bp.Lp[-1], dtype=np.int64),
+                    "Lx": np.zeros((bp.Lp[-1], 3, 3)), "D": np.zeros((bp.n, 3, 3)), "Dinv": np.zeros((bp.n, 3, 3)),
+                    "Y": np.zeros((bp.n, 3, 3)), "mark": np.zeros(bp.n, dtype=np.int64),
+                    "yidx": np.zeros(bp.n, dtype=np.int64), "ebuf": np.zeros(bp.n, dtype=np.int64),
+                    "nxt": np.zeros(bp.n, dtype=np.int64),
+                }
+                self._blk["Ab"].reshape(-1)[bp.ones] = 1.0
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
 
@@ -232,6 +378,8 @@ class Factor:
         self._lu = None
         self.positive_definite = None
         self.used = ""
+        if self.backend == "block" and self._block(upper_csc):
+            return self._done()
         if self.backend == "cholmod" and self._cholmod(upper_csc):
             return self._done()
         if self.backend == "qdldl" and self._qdldl(upper_csc):
@@ -273,6 +421,25 @@ class Factor:
         if _singular_pivots(self._ldlt.D()):
             return False
         self.used = "cholmod-ldlt"
+        return True
+
+    def _block(self, A: sp.csc_matrix) -> bool:
+        from . import _ldl_numba as k
+
+        bp, w = self._nodes, self._blk
+        k.scatter(A.data, bp.dst, bp.dst_sym, w["Ab"])
+        bad, sigma, dmax, pd = k.factor(bp.n, bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["D"],
+                                        w["Dinv"], w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
+        if bad >= 0:  # an exactly singular pivot block: clean the work arrays for the next refactor
+            w["Y"][:] = 0.0
+            w["mark"][:] = 0
+            return False
+        # roundoff leaves a singular K a pivot of ~ n eps max|D| (see _singular_pivots); sigma
+        # underestimates the smallest singular value of a pivot block, so this errs on the safe side
+        if not sigma > A.shape[0] * np.finfo(float).eps * dmax:
+            return False
+        self.positive_definite = bool(pd)
+        self.used = "block"
         return True
 
     def _qdldl(self, A: sp.csc_matrix) -> bool:
@@ -320,6 +487,17 @@ class Factor:
             return self._llt(b)
         if self.used == "cholmod-ldlt":
             return self._ldlt(b)
+        if self.used == "block":
+            from . import _ldl_numba as k
+
+            bp, w = self._nodes, self._blk
+            z = np.zeros(3 * bp.n)
+            z[bp.has] = b[bp.take_free]
+            z = z.reshape(bp.n, 3)
+            k.solve(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], z)
+            x = np.empty(n)
+            x[bp.take_free] = z.reshape(-1)[bp.has]
+            return x
         if self.used == "qdldl":
             return self._qd.solve(b)
         return self._lu.solve(b)

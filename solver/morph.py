@@ -45,7 +45,7 @@ import scipy.sparse as sp
 
 from . import kernels as _kernels
 from .assembly import Assembler
-from .linsolve import Factor
+from .linsolve import BlockPattern, Factor, _have_block
 from .elements import bar_energy, bar_force_stiffness, hinge_energy, hinge_force_stiffness
 from .material import Material
 from .mesh import BarHingeMesh, bar_hinge_mesh
@@ -277,11 +277,14 @@ class SelfMorphing:
     """The bar & hinge system of one snagged weave with its topology-only work done once."""
 
     def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray, assembler: Assembler | None = None,
-                 kernels: str = "auto"):
+                 kernels: str = "auto", nodes: BlockPattern | None | str = "auto"):
         self.mesh = mesh
         self.fixed = fixed_dofs
         self.asm = assembler if assembler is not None else Assembler.build(
             mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True)
+        if isinstance(nodes, str):  # "auto": the node-block factorization whenever it is compiled
+            nodes = _block_pattern(self.asm) if kernels != "numpy" and _have_block() else None
+        self.nodes = nodes  # node blocks of the tangent for linsolve's block LDLᵀ (None: by size)
         self.diag = self.asm.diagonal_slots
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
         self.active = np.flatnonzero(self.dtheta != 0.0)
@@ -309,7 +312,7 @@ class SelfMorphing:
             K.data[self.diag] += shift
         self.n_factorizations += 1
         if self.factor is None:
-            self.factor = Factor(K)
+            self.factor = Factor(K, nodes=self.nodes)
         else:
             self.factor.refactor(K)
         if not self.factor.ok:
@@ -578,12 +581,23 @@ _PREPARED_LOCK = threading.Lock()
 _PREPARED_SIZE = 16
 
 
+def _block_pattern(asm: Assembler) -> BlockPattern:
+    """Node-block symbolic factorization of the tangent assembled by ``asm``."""
+    return BlockPattern(asm.free_of, asm.indptr, asm.indices)
+
+
 def _prepare(weave: Weave, theta: np.ndarray, material: Material, support: int | None):
-    """Trivial shape, mesh, support and assembly maps of one snagged weave, cached.
+    """Trivial shape, mesh, support and assembly maps of one snagged weave, cached (see :func:`_prepare_all`)."""
+    return _prepare_all(weave, theta, material, support)[:5]
+
+
+def _prepare_all(weave: Weave, theta: np.ndarray, material: Material, support: int | None):
+    """Trivial shape, mesh, support, assembly maps and node-block factorization pattern, cached.
 
     They depend only on the weave, the pattern, the material and the support, not on the solver
     settings, so re-solving the same design (preview, then final; a GA's repeats) skips them. The cached
-    objects are never modified; every solve builds its own SelfMorphing around them (thread-safe).
+    objects are never modified; every solve builds its own SelfMorphing around them (thread-safe). The
+    block pattern is None where the compiled block factorization is unavailable.
     """
     wkey = ("sheet",) + tuple(weave.grid_shape) if weave.name == "sheet" and weave.grid_shape else ("id", id(weave))
     key = (wkey, theta.tobytes(), material, support)
@@ -596,7 +610,7 @@ def _prepare(weave: Weave, theta: np.ndarray, material: Material, support: int |
     mesh = bar_hinge_mesh(trivial, material)
     fixed, quad = support_dofs(mesh, trivial, weave, support)
     asm = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
-    out = (trivial, mesh, fixed, quad, asm)
+    out = (trivial, mesh, fixed, quad, asm, _block_pattern(asm) if _have_block() else None)
     for obj in (trivial, mesh):  # shared between solves: make accidental writes fail loudly
         for v in vars(obj).values():
             if isinstance(v, np.ndarray):
@@ -672,10 +686,10 @@ def solve(
             raise ValueError(f"unknown solver option(s): {sorted(bad)}")
         options = replace(options, **overrides)
     theta = weave.pattern_to_theta(pattern)
-    trivial, mesh, fixed, quad, asm = _prepare(weave, theta, material, support)
     if kernels not in ("auto", "numba", "numpy"):
         raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {kernels!r}")
-    model = SelfMorphing(mesh, fixed, asm, kernels=kernels)
+    trivial, mesh, fixed, quad, asm, blocks = _prepare_all(weave, theta, material, support)
+    model = SelfMorphing(mesh, fixed, asm, kernels=kernels, nodes=blocks if kernels != "numpy" else None)
     model.should_stop = should_stop
     t_setup = time.perf_counter() - t0
     x, stats = self_morph(model, options)

@@ -10,10 +10,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from solver import linsolve
-from solver.linsolve import (Factor, dense_solve_reference, have_cholmod, symmetric_full, upper_to_lower_map,
-                             upper_to_lower_reference)
+from solver.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full,
+                             upper_to_lower_map, upper_to_lower_reference)
 
-BACKENDS = ["qdldl", "superlu", "auto"] + (["cholmod"] if have_cholmod() else [])
+BACKENDS = ["block", "qdldl", "superlu", "auto"] + (["cholmod"] if have_cholmod() else [])
 needs_cholmod = pytest.mark.skipif(not have_cholmod(), reason="scikit-sparse (CHOLMOD) not installed")
 
 
@@ -56,6 +56,37 @@ def rel_err(x, y):
     return float(np.linalg.norm(x - y) / np.linalg.norm(y))
 
 
+def consecutive_nodes(U: sp.csc_matrix) -> BlockPattern:
+    """Node blocks of DOFs 0-2, 3-5, ... (the last node padded with fixed DOFs)."""
+    n = U.shape[0]
+    free_of = np.full(3 * (-(-n // 3)), -1)
+    free_of[:n] = np.arange(n)
+    return BlockPattern(free_of, U.indptr, U.indices)
+
+
+def make_factor(U: sp.csc_matrix, backend: str) -> Factor:
+    """Factor(U, backend); the block backend gets node blocks of consecutive DOFs and must take them."""
+    if backend != "block":
+        return Factor(U, backend=backend)
+    f = Factor(U, backend="block", nodes=consecutive_nodes(U))
+    assert f.backend == "block"
+    return f
+
+
+def with_fixed(U: sp.csc_matrix, fixed: np.ndarray, node_order: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """The free-DOF upper triangle of U with ``fixed`` DOFs dropped and the free DOFs numbered node by
+    node in ``node_order`` (components in order), and its ``free_of`` map."""
+    n_nodes = U.shape[0] // 3
+    free_of = np.full(3 * n_nodes, -1)
+    dofs = (3 * np.asarray(node_order)[:, None] + np.arange(3)).reshape(-1)
+    dofs = dofs[~np.isin(dofs, fixed)]
+    free_of[dofs] = np.arange(len(dofs))
+    full = symmetric_full(U)[dofs][:, dofs]
+    Uf = sp.triu(full, format="csc")
+    Uf.sort_indices()
+    return Uf, free_of
+
+
 def test_upper_to_lower_map_matches_scipy_transpose():
     U = sheet_like(5, 0)
     U.data[::7] = 0.0  # explicit zeros must stay in the pattern
@@ -73,7 +104,7 @@ def test_backend_matches_spsolve(backend, kind):
     b = np.random.default_rng(2).normal(size=U.shape[0])
     full = symmetric_full(U)
     x_ref = spla.spsolve(full, b)
-    f = Factor(U, backend=backend)
+    f = make_factor(U, backend)
     assert f.ok
     x = f.solve(b)
     assert rel_err(x, x_ref) < 1e-9
@@ -81,6 +112,8 @@ def test_backend_matches_spsolve(backend, kind):
     if f.backend == "cholmod":
         assert f.positive_definite is (kind == "spd")
         assert f.used == ("cholmod-llt" if kind == "spd" else "cholmod-ldlt")
+    if f.backend == "block":
+        assert f.used == "block" and f.positive_definite is (kind == "spd")
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -88,7 +121,7 @@ def test_refactor_reuses_analysis_and_follows_values(backend):
     """New values on the same pattern, switching SPD → indefinite → SPD, as Newton iterations do."""
     rng = np.random.default_rng(3)
     mats = [sheet_like(6, 4), indefinite(6, 5), sheet_like(6, 6)]
-    f = Factor(mats[0], backend=backend)
+    f = make_factor(mats[0], backend)
     for U in mats:
         # same pattern, new arrays (like K.copy() for a shifted step)
         assert np.array_equal(U.indptr, mats[0].indptr) and np.array_equal(U.indices, mats[0].indices)
@@ -99,9 +132,11 @@ def test_refactor_reuses_analysis_and_follows_values(backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_new_pattern_is_reanalysed(backend):
-    f = Factor(sheet_like(4, 0), backend=backend)
+    f = make_factor(sheet_like(4, 0), backend)
     U = sheet_like(6, 1)  # bigger, different pattern
     assert f.refactor(U)
+    if backend == "block":  # the node blocks given were those of the old pattern
+        assert f.backend in ("qdldl", "superlu") and f.used != "block"
     b = np.ones(U.shape[0])
     assert rel_err(f.solve(b), spla.spsolve(symmetric_full(U), b)) < 1e-9
 
@@ -152,7 +187,7 @@ def zero_dof(m: int) -> sp.csc_matrix:
                          ids=["path-laplacian", "zero-dof"] + [f"grid-laplacian-{s}" for s in range(4)])
 def test_singular_gives_ok_false_never_nan(backend, make, request):
     U = make()
-    f = Factor(U, backend=backend)
+    f = make_factor(U, backend)
     if f.backend == "qdldl" and f.ok:
         # QDLDL exposes its pivots only through an O(nnz L) copy (60 ms at 10k DOF), so it flags exact
         # zero pivots only; a roundoff-level one passes, and must then still give finite numbers
@@ -225,15 +260,15 @@ def sheet_stiffness():
     _, mesh, fixed, _, asm = _prepare(w, w.pattern_to_theta(p), Material(), None)
     m = SelfMorphing(mesh, fixed, asm)
     r, K = m.residual(mesh.X0.copy(), 0.3)
-    return K, r
+    return K, r, BlockPattern(asm.free_of, asm.indptr, asm.indices)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_real_sheet_newton_step(backend, sheet_stiffness):
     """On a real sheet every backend gives the Newton step SuperLU gives, and it descends."""
-    K, r = sheet_stiffness
-    f = Factor(K, backend=backend)
-    assert f.ok
+    K, r, nodes = sheet_stiffness
+    f = Factor(K, backend=backend, nodes=nodes if backend == "block" else None)
+    assert f.ok and (f.backend == "block") == (backend == "block")
     d = -f.solve(r)
     d_ref = -spla.spsolve(symmetric_full(K), r)
     assert rel_err(d, d_ref) < 1e-7
@@ -245,7 +280,7 @@ def test_real_sheet_newton_step(backend, sheet_stiffness):
     x = f.solve(r)
     full = symmetric_full(Ks)
     assert np.linalg.norm(full @ x - r) < 1e-8 * np.linalg.norm(r) * np.linalg.cond(full.toarray(), 1) ** 0.5 + 1e-12
-    if f.backend == "cholmod":
+    if f.backend in ("cholmod", "block"):
         assert f.positive_definite is False
 
 
@@ -266,6 +301,7 @@ def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
         return ok
 
     monkeypatch.setattr(linsolve.Factor, "refactor", spy)
+    monkeypatch.setattr(linsolve, "_have_block", lambda: False)  # the size-based choice
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     ref = solver.solve(p, preset="preview")
     assert set(used) == {"qdldl"}
@@ -275,3 +311,94 @@ def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
     assert used and set(used) <= {"cholmod-llt", "cholmod-ldlt"}
     assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-6 * np.ptp(ref.nodes)
     assert abs(rs.energy - ref.energy) <= 1e-8 * abs(ref.energy)
+
+
+# ---------------------------------------------------------------------------- node-block LDLᵀ
+@pytest.mark.parametrize("kind", ["spd", "indefinite"])
+def test_block_with_fixed_dofs_and_any_node_order(kind):
+    """Free DOFs numbered node by node in a random order, one node fully fixed and two partly (as the
+    3-2-1 support leaves them): the block factorization solves like a dense solve and like QDLDL."""
+    U = sheet_like(6, 8) if kind == "spd" else indefinite(6, 8)
+    order = np.random.default_rng(9).permutation(36)
+    Uf, free_of = with_fixed(U, np.array([0, 1, 2, 4, 5, 20]), order)
+    nodes = BlockPattern(free_of, Uf.indptr, Uf.indices)
+    f = Factor(Uf, nodes=nodes)
+    assert f.backend == "block" and f.used == "block"
+    assert f.positive_definite is (kind == "spd")
+    b = np.random.default_rng(10).normal(size=Uf.shape[0])
+    assert rel_err(f.solve(b), dense_solve_reference(Uf, b)) < 1e-10
+    assert rel_err(f.solve(b), Factor(Uf, backend="qdldl").solve(b)) < 1e-10
+
+
+def test_block_inertia_flag_follows_the_eigenvalues():
+    for seed in range(4):
+        U = indefinite(5, seed) if seed % 2 else sheet_like(5, seed)
+        f = make_factor(U, "block")
+        assert f.positive_definite is bool(np.linalg.eigvalsh(symmetric_full(U).toarray()).min() > 0)
+
+
+def test_block_zero_pivot_block_falls_back_to_superlu():
+    """K = [[0, I], [I, 0]] (two nodes) is nonsingular, but every block elimination order meets a zero
+    pivot block: the refactor goes on with SuperLU, which pivots."""
+    A = np.zeros((6, 6))
+    A[:3, 3:] = A[3:, :3] = np.eye(3)
+    U = sp.triu(sp.csc_matrix(A), format="csc")
+    U = U + sp.csc_matrix((np.full(6, 1e-300), (np.arange(6), np.arange(6))), shape=(6, 6))  # diagonal slots
+    U.data[U.data == 1e-300] = 0.0
+    f = make_factor(U, "block")
+    assert f.ok and f.used == "superlu"
+    b = np.arange(1.0, 7.0)
+    assert rel_err(f.solve(b), np.linalg.solve(A, b)) < 1e-12
+
+
+def test_block_pattern_rejects_bad_node_maps():
+    U = sheet_like(3, 0)
+    with pytest.raises(ValueError, match="3 DOFs per node"):
+        BlockPattern(np.arange(26), U.indptr, U.indices)
+    dup = np.arange(27)
+    dup[5] = 4
+    with pytest.raises(ValueError, match="27 free DOFs"):
+        BlockPattern(dup, U.indptr, U.indices)
+    with pytest.raises(ValueError, match="BlockPattern"):
+        Factor(U, nodes=np.arange(27))
+
+
+def test_block_unavailable_falls_back_by_size(monkeypatch):
+    U = sheet_like(3, 0)
+    nodes = consecutive_nodes(U)
+    assert Factor(U, nodes=nodes).backend == "block"
+    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    f = Factor(U, nodes=nodes)
+    assert f.backend == "qdldl" and f.ok
+    assert Factor(U, backend="block").backend == "qdldl"  # no node structure given
+
+
+def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
+    """solver.solve uses the block factorization by default and lands where QDLDL lands, with the same
+    number of factorizations (the two differ by rounding only)."""
+    import solver
+    from solver import morph
+
+    p = np.zeros((9, 9), dtype=bool)
+    p[3:6, 3:6] = True
+    p[1, 2:5] = True
+    used = []
+    orig = linsolve.Factor.refactor
+
+    def spy(self, K):
+        ok = orig(self, K)
+        used.append(self.used)
+        return ok
+
+    monkeypatch.setattr(linsolve.Factor, "refactor", spy)
+    rs = solver.solve(p)
+    assert set(used) == {"block"}
+    used.clear()
+    morph._PREPARED.clear()
+    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    monkeypatch.setattr(morph, "_have_block", lambda: False)
+    ref = solver.solve(p)
+    assert set(used) == {"qdldl"}
+    assert rs.stats["factorizations"] == ref.stats["factorizations"]
+    assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-9 * np.ptp(ref.nodes)
+    morph._PREPARED.clear()
