@@ -22,19 +22,40 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
-from solver import morph  # noqa: E402
+from solver import linsolve, morph  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 
-def time_solve(pattern, preset: str, repeat: int, cold: bool, kernels: str = "auto"):
-    times, shape = [], None
-    for _ in range(repeat):
+def solve_once(pattern, preset: str, cold: bool, kernels: str = "auto", block: bool = True):
+    """One timed solve; ``block=False`` switches the node-block factorization off (the size-based
+    QDLDL / CHOLMOD choice that came before it)."""
+    saved = linsolve._have_block, morph._have_block
+    if not block:
+        linsolve._have_block = morph._have_block = lambda: False
+    try:
         if cold:
             morph._PREPARED.clear()
         t0 = time.perf_counter()
         shape = solver.solve(pattern, preset=preset, kernels=kernels)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), shape
+        return time.perf_counter() - t0, shape
+    finally:
+        linsolve._have_block, morph._have_block = saved
+        if not block:
+            morph._PREPARED.clear()  # no cached design without its block pattern for the next solve
+
+
+def interleaved(pattern, preset: str, repeat: int, variants: dict) -> tuple[dict, object]:
+    """Median time of every variant (name -> solve_once kwargs), run round-robin so that the machine's
+    load drifts over all of them alike."""
+    times = {k: [] for k in variants}
+    shape = None
+    for _ in range(repeat):
+        for name, kw in variants.items():
+            t, sh = solve_once(pattern, preset, **kw)
+            times[name].append(t)
+            if name == "cold":
+                shape = sh
+    return {k: statistics.median(v) for k, v in times.items()}, shape
 
 
 def machine() -> str:
@@ -49,6 +70,9 @@ def main() -> None:
     ap.add_argument("--skip", default="", help="comma-separated scene-name prefixes to leave out")
     ap.add_argument("--numpy-too", action="store_true",
                     help="also time the numpy reference kernels on sheets up to 500 cells (before/after ratio)")
+    ap.add_argument("--size-based-too", action="store_true",
+                    help="also time cold solves without the node-block factorization (QDLDL below "
+                         f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above: the linear solver before it)")
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
     scenes = {**{f"paper: {k}": v for k, v in shipped_patterns().items()}, **size_scenes()}
@@ -62,8 +86,13 @@ def main() -> None:
     for name, pattern in scenes.items():
         for preset in ("preview", "final"):
             n_rep = args.repeat if pattern.size <= 500 else 1  # the big sheets take seconds each
-            t_cold, shape = time_solve(pattern, preset, n_rep, cold=True)
-            t_warm, _ = time_solve(pattern, preset, n_rep, cold=False)
+            variants = {"cold": {"cold": True}, "warm": {"cold": False}}
+            if args.size_based_too:
+                variants["size_based_cold"] = {"cold": True, "block": False}
+            if args.numpy_too and pattern.size <= 500:
+                variants["numpy_warm"] = {"cold": False, "kernels": "numpy"}
+            t, shape = interleaved(pattern, preset, n_rep, variants)
+            t_cold, t_warm = t["cold"], t["warm"]
             st = shape.stats
             row = {
                 "scene": name, "preset": preset, "cells": pattern.size, "dof": st["n_dof"],
@@ -73,11 +102,9 @@ def main() -> None:
                 "factorizations": st["factorizations"],
                 "ms_per_factorization": round(1e3 * t_warm / st["factorizations"], 2),
                 "relative_residual": f"{st['relative_residual']:.1e}",
-                "numpy_kernels_ms_warm": "",
+                "size_based_ms_cold": round(1e3 * t["size_based_cold"], 1) if "size_based_cold" in t else "",
+                "numpy_kernels_ms_warm": round(1e3 * t["numpy_warm"], 1) if "numpy_warm" in t else "",
             }
-            if args.numpy_too and pattern.size <= 500:
-                t_np, _ = time_solve(pattern, preset, n_rep, cold=False, kernels="numpy")
-                row["numpy_kernels_ms_warm"] = round(1e3 * t_np, 1)
             rows.append(row)
             print(rows[-1], flush=True)
     out = Path(args.out)
@@ -92,7 +119,10 @@ def main() -> None:
              f"{load1:.1f} at the end; `python benchmarks/solve.py {' '.join(sys.argv[1:])}`: medians of {args.repeat} "
              "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
              "ms_per_factorization: warm time over factorizations, i.e. one Newton iteration's full cost; "
-             "numpy_kernels_ms_warm: the same solve with the numpy reference kernels).", "",
+             "size_based_ms_cold: cold, without the node-block factorization (QDLDL below "
+             f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above); "
+             "numpy_kernels_ms_warm: the same solve with the numpy reference kernels; all variants of a row "
+             "run round-robin).", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
     (out / "solve.md").write_text("\n".join(lines) + "\n")

@@ -223,3 +223,47 @@ def predicted_bar_force(x, dx, bars, L0, K_A):
         du = d0 * (dx[n1, 0] - dx[n0, 0]) + d1 * (dx[n1, 1] - dx[n0, 1]) + d2 * (dx[n1, 2] - dx[n0, 2])
         out[s] = K_A[s] * (L - L0[s] + du / L)
     return out
+
+
+@njit(cache=True, nogil=True)
+def unique_pair_keys(keys, n):
+    """np.unique(keys, return_inverse=True) for keys = column * n + row < n², by two counting sorts.
+
+    O(len(keys) + n) instead of a comparison sort: the assembler's node-pair keys (tens of thousands
+    per 9 x 9 sheet) are its main setup cost.
+    """
+    N = len(keys)
+    cnt = np.zeros(n + 1, np.int64)
+    for e in range(N):
+        cnt[keys[e] % n + 1] += 1
+    for i in range(n):
+        cnt[i + 1] += cnt[i]
+    by_row = np.empty(N, np.int64)
+    for e in range(N):
+        r = keys[e] % n
+        by_row[cnt[r]] = e
+        cnt[r] += 1
+    cnt[:] = 0
+    for e in range(N):
+        cnt[keys[e] // n + 1] += 1
+    for i in range(n):
+        cnt[i + 1] += cnt[i]
+    order = np.empty(N, np.int64)
+    for t in range(N):  # stable by column: within a column the rows stay sorted
+        e = by_row[t]
+        c = keys[e] // n
+        order[cnt[c]] = e
+        cnt[c] += 1
+    uniq = np.empty(N, np.int64)
+    inv = np.empty(N, np.int64)
+    m = -1
+    last = -1
+    for t in range(N):
+        e = order[t]
+        k = keys[e]
+        if k != last:
+            m += 1
+            uniq[m] = k
+            last = k
+        inv[e] = m
+    return uniq[:m + 1].copy(), inv

@@ -79,7 +79,9 @@ class Assembler:
         n_free = len(free)
         # node pairs (i row node, j column node) of every element, unique in column-major order
         pair_keys = [(c[:, None, :] * n_nodes + c[:, :, None]).reshape(-1) for c in groups]  # key j*n + i
-        uniq, inv = np.unique(np.concatenate(pair_keys), return_inverse=True)
+        from .kernels import unique_pair_keys  # compiled when numba is there (lazy: no import cycle)
+
+        uniq, inv = unique_pair_keys(np.concatenate(pair_keys).astype(np.int64), n_nodes)
         pj, pi = np.divmod(uniq, n_nodes)
         # the 3 x 3 DOF block of every pair: rows (i, p), columns (j, q)
         r = free_of[3 * pi[:, None, None] + np.arange(3)[None, :, None]]  # (n_pairs, 3(p), 1)
@@ -92,10 +94,9 @@ class Assembler:
         # the entries of column (j, q) come pair by pair, p by p
         cnt = valid.sum(axis=1)  # (n_pairs, 3)
         col = np.broadcast_to(c[:, 0, :], cnt.shape)  # free column of (pair, q), -1 if fixed
-        indptr = np.zeros(n_free + 1, dtype=np.int64)
         ok = col >= 0
-        np.add.at(indptr, col[ok] + 1, cnt[ok])
-        indptr = np.cumsum(indptr)
+        indptr = np.zeros(n_free + 1, dtype=np.int64)
+        np.cumsum(np.bincount(col[ok], weights=cnt[ok], minlength=n_free).astype(np.int64), out=indptr[1:])
         # exclusive running count over the pairs of one column node j, per q
         run = np.cumsum(cnt, axis=0) - cnt
         first = np.searchsorted(pj, pj)  # first pair of each column node

@@ -52,7 +52,18 @@ def _load():
 def _compile():
     from . import _kernels_numba as k
 
-    return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force}
+    return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
+            "unique_pair_keys": k.unique_pair_keys}
+
+
+def unique_pair_keys(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(keys, return_inverse=True)`` for int64 keys in [0, n²): compiled counting sorts when
+    numba is there, NumPy's sort otherwise (same result)."""
+    k = _load()
+    if k is None:
+        uniq, inv = np.unique(keys, return_inverse=True)
+        return uniq, inv.reshape(-1)
+    return k["unique_pair_keys"](np.ascontiguousarray(keys, dtype=np.int64), int(n))
 
 
 class FusedSystem:

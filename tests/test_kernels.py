@@ -119,3 +119,14 @@ def test_environment_switch_falls_back_to_numpy_kernels():
     code = "import numpy as np, solver; solver.solve(np.eye(3, dtype=bool), kernels='numba')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode != 0 and "kernels='numba'" in out.stderr and "SNAGSTUDIO_KERNELS" in out.stderr
+
+
+@pytest.mark.parametrize("n", [1, 7, 189, 4000])
+def test_unique_pair_keys_is_numpy_unique(n):
+    """The assembler's compiled node-pair unique (two counting sorts) against np.unique."""
+    from solver.kernels import unique_pair_keys
+
+    keys = np.random.default_rng(n).integers(0, n * n, 30_000)
+    uniq, inv = unique_pair_keys(keys, n)
+    ref, ref_inv = np.unique(keys, return_inverse=True)
+    assert np.array_equal(uniq, ref) and np.array_equal(inv, ref_inv.reshape(-1))
