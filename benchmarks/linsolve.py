@@ -10,9 +10,9 @@ symbolic), the numeric refactor and one solve, medians (and minima) of ``--repea
 process, interleaved so that load changes hit all backends alike. ``--replay M`` also replays every
 factorization of a "final" solve of the M x M sheet through ``solver.linsolve.Factor`` backends
 (what the Newton loop really asks for: how many are positive definite, total factorization time);
-``--e2e M`` times whole solves with QDLDL forced and with the automatic choice.
+``--e2e M`` times whole solves with the node-block factorization and with the size-based choice before it.
 
-Backends: QDLDL (AMD), CHOLMOD supernodal LLᵀ (AMD / METIS / NESDIS orderings) and simplicial LDLᵀ
+Backends: the solver's node-block LDLᵀ (``solver/_ldl_numba.py``, AMD on the node graph), QDLDL (AMD), CHOLMOD supernodal LLᵀ (AMD / METIS / NESDIS orderings) and simplicial LDLᵀ
 (scikit-sparse), SciPy SuperLU (from scratch), MKL PARDISO through pypardiso (mtype 2 = SPD,
 -2 = symmetric indefinite), and ``Factor`` as the solver uses it. Missing packages are skipped.
 Writes ``linsolve.md``.
@@ -42,7 +42,8 @@ from solver.linsolve import Factor, symmetric_full, upper_to_lower_map  # noqa: 
 
 
 def stiffness(M: int, rest: bool) -> tuple[sp.csc_matrix, np.ndarray]:
-    """Upper-triangle K (n, n) CSC and residual r (n,) of the M x M several-blocks sheet."""
+    """Upper-triangle K (n, n) CSC and residual r (n,) of the M x M several-blocks sheet (its node
+    blocks in ``NODES[id(K)]`` for the block backend)."""
     import solver
     from solver.material import Material
     from solver.morph import SelfMorphing, _prepare
@@ -52,11 +53,13 @@ def stiffness(M: int, rest: bool) -> tuple[sp.csc_matrix, np.ndarray]:
     w = sheet(M, M)
     _, mesh, fixed, _, asm = _prepare(w, w.pattern_to_theta(p), Material(), None)
     model = SelfMorphing(mesh, fixed, asm)
-    if rest:
-        x = solver.solve(p, preset="preview").nodes
-        return model.residual(x, 1.0)[::-1]
-    r, K = model.residual(mesh.X0.copy(), 0.3)
+    x = solver.solve(p, preset="preview").nodes if rest else mesh.X0.copy()
+    r, K = model.residual(x, 1.0 if rest else 0.3)
+    NODES[id(K)] = linsolve.BlockPattern(asm.free_of, asm.indptr, asm.indices)
     return K, r
+
+
+NODES: dict = {}
 
 
 def _l_stats(f) -> str:
@@ -69,6 +72,11 @@ def candidates(K: sp.csc_matrix):
     """name -> (analyse(), refactor(state), solve(state, b), nnz_L(state) or None)."""
     out = {}
     n = K.shape[0]
+    nodes = NODES.get(id(K))
+    if nodes is not None and linsolve._have_block():
+        out["block LDLt (AMD on the node graph)"] = (
+            lambda: Factor(K, backend="block", nodes=nodes), lambda f: f.refactor(K), lambda f, b: f.solve(b),
+            lambda f: f"{9 * int(f._nodes.Lp[-1])} / {9 * 3 * float(np.dot(np.diff(f._nodes.Lp), np.diff(f._nodes.Lp))) / 1e6:.0f}")
     try:
         import qdldl
 
@@ -126,6 +134,7 @@ def candidates(K: sp.csc_matrix):
     for backend in ("auto", "qdldl", "cholmod"):
         if backend == "cholmod" and not linsolve.have_cholmod():
             continue
+        # without node blocks: "auto" is the size-based choice
         out[f"Factor(backend={backend!r})"] = (lambda backend=backend: Factor(K, backend=backend),
                                               lambda f: f.refactor(K), lambda f, b: f.solve(b), None)
     return out
@@ -166,7 +175,7 @@ def bench_matrix(K, r, repeat):
     return rows
 
 
-def replay(M: int, backends=("qdldl", "cholmod")):
+def replay(M: int, backends=("block", "qdldl", "cholmod")):
     """Record every factorization of a "final" solve of the M x M sheet, then replay them per backend.
 
     Returns (n_dof, n_factorizations, {backend: (total ms, Counter of ``Factor.used``)}).
@@ -176,11 +185,12 @@ def replay(M: int, backends=("qdldl", "cholmod")):
     import solver
     import solver.morph as sm
 
-    seen = []
+    seen, nodes = [], []
 
     class Recording(Factor):
         def refactor(self, upper_csc):
             seen.append(upper_csc.copy())
+            nodes[:] = [self._nodes]
             return super().refactor(upper_csc)
 
     orig = sm.Factor
@@ -198,7 +208,7 @@ def replay(M: int, backends=("qdldl", "cholmod")):
         f = None
         for K in seen:
             if f is None:
-                f = Factor(K, backend=backend)
+                f = Factor(K, backend=backend, nodes=nodes[0] if backend == "block" else None)
             else:
                 f.refactor(K)
             used[f.used or "failed"] += 1
@@ -207,23 +217,27 @@ def replay(M: int, backends=("qdldl", "cholmod")):
 
 
 def end_to_end(M: int, repeat: int = 2):
-    """Wall time of ``solver.solve(several_blocks(M), preset="final")`` with QDLDL forced and with the
-    ``auto`` choice, alternating. Returns {label: (times s, iterations, energy, nodes)}."""
+    """Wall time of ``solver.solve(several_blocks(M), preset="final")`` with the block factorization and
+    with the size-based choice (QDLDL / CHOLMOD), alternating. Returns {label: (times s, iterations, energy,
+    nodes)}."""
     import solver
+    from solver import morph
 
     out = {}
-    saved = linsolve.CHOLMOD_MIN_DOF
+    saved = linsolve._have_block, morph._have_block
     try:
         for _ in range(repeat):
-            for label, thr in (("qdldl", 10**12), ("auto", saved)):
-                linsolve.CHOLMOD_MIN_DOF = thr
+            for label, on in (("block", True), ("size-based", False)):
+                linsolve._have_block = morph._have_block = saved[0] if on else (lambda: False)
+                morph._PREPARED.clear()
                 t0 = time.perf_counter()
                 rs = solver.solve(several_blocks(M), preset="final")
                 dt = time.perf_counter() - t0
                 prev = out.get(label, ([], None, None, None))[0]
                 out[label] = (prev + [dt], rs.stats["iterations"], rs.energy, rs.nodes)
     finally:
-        linsolve.CHOLMOD_MIN_DOF = saved
+        linsolve._have_block, morph._have_block = saved
+        morph._PREPARED.clear()
     return out
 
 
@@ -258,7 +272,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--replay", type=int, nargs="*", default=[21])
     ap.add_argument("--e2e", type=int, nargs="*", default=[],
-                    help="sheet sizes to time a whole 'final' solve for, QDLDL vs auto (slow: 41x41 ~ 30 s)")
+                    help="sheet sizes to time a whole 'final' solve for, block vs size-based (slow: 41x41 ~ 10 s)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     a = ap.parse_args(argv)
     lines = ["# Sparse factorization of the tangent stiffness", "",
@@ -297,7 +311,7 @@ def main(argv=None):
         for label, (ts, its, E, _) in res.items():
             lines.append(f"| {label} | {', '.join(f'{t:.2f}' for t in ts)} | {its} | {E:.12g} |")
             print(f"e2e {M}: {label} {ts} s, {its} iterations, energy {E}", flush=True)
-        dx = float(np.max(np.abs(res["qdldl"][3] - res["auto"][3])))
+        dx = float(np.max(np.abs(res["block"][3] - res["size-based"][3])))
         lines += ["", f"Largest node difference between the two rest shapes: {dx:.2g} mm.", ""]
     lines += ["## Install size of the optional backends", ""]
     lines += [f"- {k}: {v}" for k, v in install_sizes().items()]
