@@ -459,7 +459,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     x = mesh.X0.copy()
     stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
              "reasons": [], "snaps": [], "energy_history": [], "attempts": []}
-    r_ref, _ = model.residual(mesh.X0, 1.0, stiffness=False)
+    # (x, not the read-only cached X0: numba would compile a second, read-only variant of the kernels)
+    r_ref, _ = model.residual(x, 1.0, stiffness=False)
     f_ref = float(np.linalg.norm(r_ref))
     stats["reference_force"] = f_ref
     if f_ref == 0.0:  # nothing to morph: no snag, no fold
