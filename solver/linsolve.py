@@ -9,7 +9,8 @@ Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the
 
 ``"block"``
     LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba): QDLDL's up-looking
-    algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph), symbolic analysis once
+    algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
+    dissection on big sheets when scikit-sparse is installed), symbolic analysis once
     per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
     solver passes that. Like QDLDL it does not pivot, except inside the 3 × 3 pivot blocks, which it
     inverts whole; unlike QDLDL it reads its pivots for free and flags roundoff-level ones.
@@ -50,6 +51,12 @@ CHOLMOD_MIN_DOF = 8000
 #: these 2D sheets it needs the fewest flops (41x41: 238 Mflop vs METIS 240, AMD 265; 60x60: 761 vs
 #: 769, 1043) and analyses faster than plain METIS; the analysis is paid once per topology.
 CHOLMOD_ORDERING = "nesdis"
+
+
+#: From this many nodes the block factorization orders the node graph by CHOLMOD's nested dissection (when
+#: scikit-sparse is installed) instead of AMD: on several-blocks sheets 10 % fewer flops at 41x41 (3.5k nodes;
+#: refactor 33.8 against 37.7 ms) and 28 % at 60x60 (118 against 159 ms); no gain at 21x21 (1k nodes).
+BLOCK_ND_MIN_NODES = 2000
 
 
 def have_cholmod() -> bool:
@@ -222,7 +229,8 @@ class BlockPattern:
 
     @staticmethod
     def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
-        """AMD order of the node graph (QDLDL's AMD on a node Laplacian + I); RCM without qdldl."""
+        """Elimination order of the node graph: CHOLMOD's nested dissection from ``BLOCK_ND_MIN_NODES`` nodes
+        when scikit-sparse is installed, else AMD (QDLDL's, on a node Laplacian + I); RCM without qdldl."""
         from . import _ldl_numba
 
         Gp, Gi, _, _ = _ldl_numba.block_pattern(n, na, nb)
@@ -233,6 +241,10 @@ class BlockPattern:
         vals[Gp[:-1]] = deg + 1.0  # diagonally dominant: QDLDL's numeric pass meets no zero pivot
         G = sp.csc_matrix((vals, Gi, Gp), shape=(n, n))
         G.sort_indices()
+        if n >= BLOCK_ND_MIN_NODES and have_cholmod():
+            from sksparse.cholmod import analyze
+
+            return np.asarray(analyze(G.T.tocsc(), ordering_method="nesdis").P(), dtype=np.int64)
         if _have_qdldl():
             import qdldl
 

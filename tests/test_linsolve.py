@@ -402,3 +402,19 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
     assert rs.stats["factorizations"] == ref.stats["factorizations"]
     assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-9 * np.ptp(ref.nodes)
     morph._PREPARED.clear()
+
+
+@needs_cholmod
+@pytest.mark.parametrize("kind", ["spd", "indefinite"])
+def test_block_with_nested_dissection_order(monkeypatch, kind):
+    """Big sheets order the node graph by CHOLMOD's nested dissection: still a permutation, still the solve."""
+    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
+    U = sheet_like(8, 11) if kind == "spd" else indefinite(8, 11)
+    nodes = consecutive_nodes(U)
+    assert np.array_equal(np.sort(nodes.perm), np.arange(64))
+    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 10**9)
+    assert not np.array_equal(nodes.perm, consecutive_nodes(U).perm)  # another order than AMD's
+    f = Factor(U, nodes=nodes)
+    assert f.used == "block"
+    b = np.random.default_rng(12).normal(size=U.shape[0])
+    assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
