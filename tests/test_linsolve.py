@@ -284,14 +284,16 @@ def test_real_sheet_newton_step(backend, sheet_stiffness):
         assert f.positive_definite is False
 
 
-@needs_cholmod
-def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
-    """solver.solve on a 9x9 sheet with CHOLMOD forced (threshold 0) lands where it lands with QDLDL."""
-    import solver
-
+def square_and_strip() -> np.ndarray:
+    """A 9 x 9 pattern with a 3 x 3 block and a 1 x 3 strip."""
     p = np.zeros((9, 9), dtype=bool)
     p[3:6, 3:6] = True
     p[1, 2:5] = True
+    return p
+
+
+def spy_on_refactor(monkeypatch) -> list:
+    """A list that gets ``Factor.used`` after every refactor from now on."""
     used = []
     orig = linsolve.Factor.refactor
 
@@ -301,6 +303,16 @@ def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
         return ok
 
     monkeypatch.setattr(linsolve.Factor, "refactor", spy)
+    return used
+
+
+@needs_cholmod
+def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
+    """solver.solve on a 9x9 sheet with CHOLMOD forced (threshold 0) lands where it lands with QDLDL."""
+    import solver
+
+    p = square_and_strip()
+    used = spy_on_refactor(monkeypatch)
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)  # the size-based choice
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     ref = solver.solve(p, preset="preview")
@@ -379,18 +391,8 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
     import solver
     from solver import morph
 
-    p = np.zeros((9, 9), dtype=bool)
-    p[3:6, 3:6] = True
-    p[1, 2:5] = True
-    used = []
-    orig = linsolve.Factor.refactor
-
-    def spy(self, K):
-        ok = orig(self, K)
-        used.append(self.used)
-        return ok
-
-    monkeypatch.setattr(linsolve.Factor, "refactor", spy)
+    p = square_and_strip()
+    used = spy_on_refactor(monkeypatch)
     rs = solver.solve(p)
     assert set(used) == {"block"}
     used.clear()
