@@ -148,6 +148,7 @@ class SnagFitness:
         from .deviation import deviation
         from .morph import SolverError, solve
         from .smooth import smoothed_surface
+        from .snags import NoTrivialShape
 
         theta = self.weave.pattern_to_theta(theta)
         n_snags = int(theta.sum())
@@ -156,7 +157,7 @@ class SnagFitness:
             shape = solve(theta, weave=self.weave, material=self.material, preset=self.preset)
             if not np.all(np.isfinite(shape.nodes)):
                 raise SolverError("rest shape has non-finite node positions", {"reason": "non-finite"})
-        except (SolverError, np.linalg.LinAlgError, FloatingPointError) as exc:
+        except (SolverError, NoTrivialShape, np.linalg.LinAlgError, FloatingPointError) as exc:
             return self._unsolved(theta, sparsity, n_snags, f"{type(exc).__name__}: {exc}")
         try:
             # the smoothed surface and its registration only: shape_deviation (the reference, same values)

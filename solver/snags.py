@@ -28,6 +28,23 @@ SUBSTRATE, TOP, WALL = 0, 1, 2
 KIND_NAMES = ("substrate", "top", "wall")
 
 
+class NoTrivialShape(ValueError):
+    """The snag pattern has no trivial shape on this weave (a snag block across a concave fold).
+
+    Attributes
+    ----------
+    block : int
+        The snag block.
+    cells : list of int
+        Its cells.
+    """
+
+    def __init__(self, message: str, block: int, cells: list):
+        super().__init__(message)
+        self.block = block
+        self.cells = cells
+
+
 def snag_blocks(weave: Weave, theta) -> tuple[np.ndarray, int]:
     """Label the 4-connected snag blocks.
 
@@ -205,6 +222,17 @@ def trivial_shape(weave: Weave, theta, pitch: float) -> TrivialShape:
     quad_block = np.concatenate([np.full(len(q_sub), -1), block[marked], block[wall_p]]).astype(np.int64)
     nodes = np.concatenate([sub_xyz, top_xyz])
     node_kind = np.concatenate([np.full(n_sub, SUBSTRATE), np.full(n_top, TOP)]).astype(np.int8)
+    # where a block turns across a concave fold (the saddle's), its cells' normals point at each other and
+    # the tops lifted along them land on one another: squares of zero size, no trivial shape to start from
+    edge = np.linalg.norm(nodes[np.roll(quads, -1, axis=1)] - nodes[quads], axis=2)
+    flat = np.flatnonzero(edge.min(axis=1) < 1e-6 * a)
+    if len(flat):
+        b = int(quad_block[flat[0]])
+        cells_b = np.flatnonzero(block == b).tolist()
+        raise NoTrivialShape(
+            f"snag block {b} (cells {cells_b}) turns across a concave fold of the weave: its tops, lifted one "
+            "pitch along each cell's outward normal, collapse onto each other (squares of zero size), so it has "
+            "no trivial shape; leave one of the cells on either side of the fold unmarked", b, cells_b)
     return TrivialShape(
         nodes=nodes, quads=quads, quad_kind=quad_kind, quad_cell=quad_cell, quad_block=quad_block,
         node_kind=node_kind, point_node=point_node, block=block, n_blocks=n_blocks, pitch=a,

@@ -351,3 +351,39 @@ def test_member_matches_naive():
     a, b = rng.integers(0, 3, (40, 3)), rng.integers(0, 3, (15, 3))
     naive = np.array([any((row == other).all() for other in b) for row in a])
     assert np.array_equal(W3._member(a, b), naive)
+
+
+def test_block_across_a_concave_fold_has_no_trivial_shape_and_says_so():
+    """On the saddle, two marked cells on either side of a concave fold lift their tops onto each other: a
+    clear error naming the block and its cells (it used to end in a division by zero in the kernels), which
+    the GA scores with its penalty instead of stopping."""
+    import solver
+    from solver.fitness import SnagFitness
+    from solver.weaves3d import saddle
+
+    w = saddle(4)
+    th = np.zeros(w.n_cells, dtype=bool)
+    th[[35, 60]] = True  # cell 35 (normal -y) and cell 60 (normal +z) meet at a concave fold
+    with pytest.raises(solver.NoTrivialShape, match=r"snag block 0 \(cells \[35, 60\]\) turns across a concave fold"):
+        solver.solve(th, weave=w)
+    th[60] = False
+    solver.solve(th, weave=w, preset="preview")  # either cell alone is fine
+    # across a convex fold (the cone's cube corner) a block is fine: its top wraps round the corner
+    from solver.weaves3d import cone
+
+    c = cone(3)
+    cen = c.points[c.cells].mean(axis=1)
+    _, ce = c.edges
+    pair = next((i, j) for i in range(c.n_cells) for j in range(c.n_cells)
+                if i < j and set(ce[i]) & set(ce[j]) and abs(c.normals[i] @ c.normals[j]) < 0.5)
+    assert (cen[pair[1]] - cen[pair[0]]) @ c.normals[pair[0]] < 0  # convex
+    tc = np.zeros(c.n_cells, dtype=bool)
+    tc[list(pair)] = True
+    solver.solve(tc, weave=c, preset="preview")
+    # the GA's fitness gives the documented penalty
+    flat = solver.solve(np.zeros(w.n_cells, dtype=bool), weave=w)
+    fit = SnagFitness(flat.nodes, flat.triangles, w, lam=0.3, preset="preview")
+    th[60] = True
+    ev = fit.evaluate(th)
+    assert ev.failed and "concave fold" in ev.failed
+    assert ev.value == pytest.approx(fit.penalty + 0.3 * 2)
