@@ -6,7 +6,8 @@ Rigid registration (rotation + translation; no scaling, no reflection) of simula
 1. **Initial poses** from centroids and principal axes: the nodes' principal frame is turned onto
    the target's, in each of the 4 proper sign flips of the axes (upside-down included). When the two
    largest spreads of either side are nearly equal (a square sheet, a sphere cap) the in-plane axes
-   are arbitrary, so each flip is also tried turned by 45°, 90° and 135° about the normal axis.
+   are arbitrary, so each flip is also tried turned every 22.5° (up to 157.5°) about the normal axis
+   (45° steps left a 4-fold symmetric 3 x 3 shape 22.5° from every candidate, and it settled 7 mm² off).
    Likewise when the two smallest spreads are nearly equal (a column or any tube-like closed weave:
    its cross-section axes are arbitrary) the flips are turned about the first (long) axis. When
    all three spreads are (a cube-like closed column) even the order of the axes is arbitrary: the
@@ -141,17 +142,17 @@ def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = No
     points : (Q, 3) float
     target : Target
     in_plane : bool, optional
-        Also try turns of 45°, 90°, 135° about the third axis; default: only when the two largest spreads
+        Also try turns every 22.5° (up to 157.5°) about the third axis; default: only when the two largest spreads
         of the nodes or of the target are within 20 % of each other.
     axial : bool, optional
-        Also try turns of 45°, 90°, 135° about the first axis; default: only when the two smallest
+        Also try turns every 22.5° (up to 157.5°) about the first axis; default: only when the two smallest
         spreads of the nodes or of the target are within 20 % of each other (a column's square or
         round cross-section, whose two axes are then arbitrary).
 
     Returns
     -------
     rotations : (C, 3, 3) float
-        C = 4 flips x 4 turns (in_plane or axial) or 4 flips alone; with both, 24 cube rotations x 2.
+        C = 4 flips x 8 turns (in_plane or axial) or 4 flips alone; with both, 24 cube rotations x 2.
     translations : (C, 3) float
     """
     mu_x, A_x, var_x = principal_frame(points)
@@ -160,14 +161,17 @@ def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = No
         in_plane = _degenerate(var_x, var_t, 0)
     if axial is None:
         axial = _degenerate(var_x, var_t, 1)
-    quarter = np.array([0.0, 0.25, 0.5, 0.75]) * math.pi
+    # (with the 4 flips, turns over half a circle cover the whole circle; every 22.5°: measured on 40
+    # random 9 x 9 rest shapes against the calf patch, the sum of L fell from 2407.6 to 2394.3 mm² with 45°
+    # steps replaced, 17 better and 5 worse, registration 12 against 13 ms median)
+    turns_in = np.arange(8) / 8.0 * math.pi
     if in_plane and axial:
         # no principal axis means anything: every signed permutation, halfway turns about one of them
         eighth = rotation_matrix(np.outer([0.0, 0.25 * math.pi], [0.0, 0.0, 1.0]))
         G = np.einsum("aij,bjk->abik", _CUBE, eighth).reshape(-1, 3, 3)
     else:
         axis = [0.0, 0.0, 1.0] if in_plane else [1.0, 0.0, 0.0]
-        turns = rotation_matrix(np.outer(quarter if (in_plane or axial) else np.zeros(1), axis))
+        turns = rotation_matrix(np.outer(turns_in if (in_plane or axial) else np.zeros(1), axis))
         G = np.einsum("ajk,fk->afjk", turns, _FLIPS).reshape(-1, 3, 3)  # turn after flip, identity first
     R = np.einsum("ij,ajk,lk->ail", A_t, G, A_x)
     t = target.centroid - R @ mu_x
