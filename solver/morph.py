@@ -93,6 +93,10 @@ class SolverOptions:
     mixed : use the mixed Newton tangent (module docstring); False: the plain displacement tangent.
     mixed_until : once an increment is cut below this Δλ (a limit point is near), the plain tangent is used
         for the rest of the solve.
+    plain_if_indefinite : with the mixed tangent, a Newton iterate whose tangent is not positive definite
+        switches to the plain tangent for the rest of its increment (module docstring). Needs a linear solver
+        that reports definiteness (the block LDLᵀ, CHOLMOD); with one that does not (QDLDL, SuperLU) the
+        whole solve uses the plain tangent.
     hold : after a failed increment, the path does not step past the λ that failed before it has reached
         it (step growth alone would jump over a hard stretch: two of twenty 7 x 7 sheets with three snags
         then ended on another branch with the mixed tangent). The final increment is exempt: it gets
@@ -118,9 +122,10 @@ class SolverOptions:
     mixed: bool = False
     mixed_until: float = 4e-3
     hold: bool = False
+    plain_if_indefinite: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("mixed", "hold"):
+        for name in ("mixed", "hold", "plain_if_indefinite"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
@@ -140,14 +145,17 @@ class SolverOptions:
                 raise ValueError(f"solver option {name} must be a whole number >= {lo}, got {v!r}")
 
 
+#: Step control of the plain tangent where the mixed one cannot be used safely (session 3's `final`).
+PLAIN_STEPS = {"hold": False, "max_step": 0.5}
+
 PRESETS: dict[str, SolverOptions] = {
-    # the plain tangent: its failures to converge where the path turns sharply are what cut the step there;
-    # the mixed one converges across such turns and ended on another equilibrium for 4 of 100 random 9 x 9 and
-    # 11 x 11 patterns, at any step up to 0.0625 (docs/solver.md)
-    "final": SolverOptions(),
-    # 2-3 x fewer factorizations; the rest shape differs from final's where the weave is multistable and the
-    # path turns sharply (4 of 100 random patterns, 0 of the 61-scene suite)
-    "preview": SolverOptions(tol=1e-5, mixed=True, hold=True, max_step=0.375, final_iter=60),
+    # the mixed tangent, handing over to the plain one wherever a Newton iterate's tangent is not positive
+    # definite: on 262 test scenes (random 9 x 9 to 15 x 15, 7 x 7 bistable sheets, 3D weaves, the paper's
+    # patterns) it ended where the fine-ramp reference ends, with about 37 % fewer factorizations than the plain
+    # tangent alone (the mixed one alone ended on another equilibrium for 8 of them; docs/solver.md)
+    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30),
+    # the same path to a looser residual
+    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
@@ -283,7 +291,7 @@ class SelfMorphing:
         self.asm = assembler if assembler is not None else Assembler.build(
             mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True)
         if isinstance(nodes, str):  # "auto": the node-block factorization whenever it is compiled
-            nodes = _block_pattern(self.asm) if kernels != "numpy" and _have_block() else None
+            nodes = _block_pattern(self.asm) if _have_block() else None
         self.nodes = nodes  # node blocks of the tangent for linsolve's block LDLᵀ (None: by size)
         self.diag = self.asm.diagonal_slots
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
@@ -293,6 +301,8 @@ class SelfMorphing:
         self.last_tangent = None  # (x, λ, K) of the last residual evaluation with stiffness
         self.should_stop = None  # optional callable, polled once per Newton iteration
         self.mixed = False  # use the mixed tangent (set by self_morph from the options)
+        self.plain_if_indefinite = False  # the plain tangent where the mixed one is not positive definite
+        self.plain_increments = 0  # Newton calls in which that happened
         self.bar_force = None  # (n_bars,) bar forces predicted by the last step, for the mixed tangent
         self.fused = None
         if kernels in ("auto", "numba") and _kernels.available():
@@ -409,6 +419,17 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
         d = model.solve(K, r)
         if d is None:
             return x, False, it, "singular tangent stiffness"
+        if model.mixed and model.plain_if_indefinite and model.factor.positive_definite is False:
+            # the mixed tangent converges from far away, also across a sharp turn of the path to another
+            # branch, and its iterates then cross a region where Π is not convex: there the plain tangent
+            # takes over for the rest of this increment (its failure to converge is what cuts the step)
+            model.mixed = False
+            model.plain_increments += 1
+            r, K = model.residual(x, lam)
+            model.last_tangent = (x, lam, K)
+            d = model.solve(K, r)
+            if d is None:
+                return x, False, it, "singular tangent stiffness"
         slope = float(d @ r)
         if not (np.isfinite(slope) and slope < 0.0):
             # the tangent is indefinite here: shift it until the step descends
@@ -469,7 +490,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     a = float(np.max(mesh.L0))  # the pitch: the longest bar is a cell edge
     free = model.asm.free
     model.mixed = options.mixed
+    model.plain_if_indefinite = options.plain_if_indefinite
     stats["mixed_dropped_at"] = None
+    stats["mixed_off"] = None  # why the mixed tangent was not used at all, if it was asked for
     lam, step = 0.0, options.initial_step
     fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
     hard = 0.0  # the highest λ an increment has failed to reach
@@ -483,7 +506,11 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         tol = (options.tol if target >= 1.0 else tol_inc) * f_ref
         hist: list = []
         energies: list = []
-        out = newton(model, x_from, target, tol, max_iter, hist, energies)
+        mixed = model.mixed
+        try:
+            out = newton(model, x_from, target, tol, max_iter, hist, energies)
+        finally:
+            model.mixed = mixed  # (newton may have switched to the plain tangent for this increment only)
         stats["energy_history"].append((target, energies))
         stats["iterations"] += out[2]
         stats["residual_history"].extend(h / f_ref for h in hist)
@@ -502,6 +529,16 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 model.step_taken(x, None)  # the tangent at the equilibrium itself
                 _, K = model.residual(x, lam)
             slope = (x, model.apply_inverse(K, model.load_derivative(x)))
+            if model.mixed and options.plain_if_indefinite and model.factor is not None \
+                    and model.factor.ok and model.factor.positive_definite is None:
+                # this linear solver (QDLDL, SuperLU) does not say where K is indefinite, so the mixed
+                # tangent could not hand over to the plain one there: the plain tangent throughout
+                # with the step control validated for the plain tangent (session 3's `final`: `hold` did
+                # harm with it on one random pattern, docs/solver.md)
+                model.mixed = False
+                options = replace(options, mixed=False, **PLAIN_STEPS)
+                stats["mixed_dropped_at"] = lam
+                stats["mixed_off"] = f"the {model.factor.used} factorization does not report definiteness"
         v = slope[1]
         pred = np.zeros_like(x)
         if v is not None and np.all(np.isfinite(v)):
@@ -573,6 +610,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                           {**stats, "reason": "unconverged", "relative_residual": rel})
     stats["relative_residual"] = rel
     stats["factorizations"] = model.n_factorizations
+    stats["plain_increments"] = model.plain_increments
     stats["time"] = time.perf_counter() - t0
     return x, stats
 
@@ -690,7 +728,8 @@ def solve(
     if kernels not in ("auto", "numba", "numpy"):
         raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {kernels!r}")
     trivial, mesh, fixed, quad, asm, blocks = _prepare_all(weave, theta, material, support)
-    model = SelfMorphing(mesh, fixed, asm, kernels=kernels, nodes=blocks if kernels != "numpy" else None)
+    # (kernels= picks the element kernels only: the factorization is the block one whenever numba is there)
+    model = SelfMorphing(mesh, fixed, asm, kernels=kernels, nodes=blocks)
     model.should_stop = should_stop
     t_setup = time.perf_counter() - t0
     x, stats = self_morph(model, options)

@@ -315,11 +315,13 @@ def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
     used = spy_on_refactor(monkeypatch)
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)  # the size-based choice
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
-    ref = solver.solve(p, preset="preview")
-    assert set(used) == {"qdldl"}
+    # (final: QDLDL does not report definiteness, so it takes the plain tangent throughout and CHOLMOD the
+    # mixed one; to final's tolerance they meet)
+    ref = solver.solve(p, preset="final")
+    assert set(used) == {"qdldl"} and ref.stats["mixed_off"]
     used.clear()
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 0)
-    rs = solver.solve(p, preset="preview")
+    rs = solver.solve(p, preset="final")
     assert used and set(used) <= {"cholmod-llt", "cholmod-ldlt"}
     assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-6 * np.ptp(ref.nodes)
     assert abs(rs.energy - ref.energy) <= 1e-8 * abs(ref.energy)
@@ -386,23 +388,30 @@ def test_block_unavailable_falls_back_by_size(monkeypatch):
 
 
 def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
-    """solver.solve uses the block factorization by default and lands where QDLDL lands, with the same
-    number of factorizations (the two differ by rounding only)."""
+    """solver.solve uses the block factorization by default and lands where QDLDL lands. With the plain
+    tangent on both sides the two take the same factorizations and differ by rounding only; by default
+    QDLDL, which does not report definiteness, falls back to the plain tangent and still lands there."""
     import solver
     from solver import morph
 
     p = square_and_strip()
     used = spy_on_refactor(monkeypatch)
+    plain = dict(mixed=False, **morph.PLAIN_STEPS)
+    rs_plain = solver.solve(p, **plain)
     rs = solver.solve(p)
-    assert set(used) == {"block"}
+    assert set(used) == {"block"} and rs.stats["mixed_off"] is None and rs_plain.stats["mixed_off"] is None
     used.clear()
     morph._PREPARED.clear()
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)
     monkeypatch.setattr(morph, "_have_block", lambda: False)
+    ref_plain = solver.solve(p, **plain)
     ref = solver.solve(p)
-    assert set(used) == {"qdldl"}
-    assert rs.stats["factorizations"] == ref.stats["factorizations"]
-    assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-9 * np.ptp(ref.nodes)
+    assert set(used) == {"qdldl"} and "does not report definiteness" in ref.stats["mixed_off"]
+    assert rs_plain.stats["factorizations"] == ref_plain.stats["factorizations"]
+    assert np.max(np.abs(rs_plain.nodes - ref_plain.nodes)) < 1e-9 * np.ptp(ref.nodes)
+    assert ref.stats["factorizations"] == ref_plain.stats["factorizations"]  # the plain path, taken whole
+    assert rs.stats["factorizations"] < ref.stats["factorizations"]
+    assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-6 * np.ptp(ref.nodes)
     morph._PREPARED.clear()
 
 

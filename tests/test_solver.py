@@ -245,7 +245,7 @@ def test_early_snap_lands_where_cutting_to_min_step_lands():
 
     p = np.zeros((9, 9), dtype=bool)
     p[4, 2:7] = True
-    kw = dict(initial_step=0.05, max_step=0.05)
+    kw = dict(initial_step=0.05, max_step=0.05, mixed=False)  # the plain tangent meets the limit point
     late = solver.solve(p, snap_after=0, **kw)
     early = solver.solve(p, snap_after=3, **kw)
     assert late.stats["snaps"] and early.stats["snaps"]
@@ -366,12 +366,35 @@ def test_near_a_limit_point_the_plain_tangent_lands_the_snap_where_the_reference
     assert s.energy == pytest.approx(ref.energy, rel=1e-6)
 
 
-def test_final_follows_the_path_where_the_mixed_tangent_jumps():
+@pytest.mark.parametrize("preset", ["final", "preview"])
+def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset):
     # a random 9 x 9 pattern (one of 100 measured, docs/solver.md) whose path turns sharply near λ = 0.6: the
-    # mixed tangent converged across the turn (ending 16 mm away, at any step up to 0.0625); final's plain
-    # tangent fails to converge there, cuts its step and stays on the path
+    # mixed tangent alone converges across the turn and ends 16 mm away (at any step up to 0.0625); its
+    # iterates meet tangents that are not positive definite there, where the presets hand over to the plain
+    # tangent, which fails to converge, cuts the step and stays on the path
     rng = np.random.default_rng(2024)
     p = [rng.random((9, 9)) < d for d in np.linspace(0.15, 0.55, 40)][3]
-    final = solver.solve(p)
     ref = solver.solve(p, preset="reference")
-    assert np.max(aligned_distance(final.nodes, ref.nodes)) < 1e-3
+    alone = solver.solve(p, preset=preset, plain_if_indefinite=False)
+    assert np.max(aligned_distance(alone.nodes, ref.nodes)) > 10.0
+    safe = solver.solve(p, preset=preset)
+    assert safe.stats["plain_increments"] > 0
+    assert np.max(aligned_distance(safe.nodes, ref.nodes)) < (1e-3 if preset == "final" else 1e-2)
+
+
+def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatch):
+    """Without the block LDLᵀ or CHOLMOD (QDLDL does not tell where K is indefinite) the mixed tangent could
+    not hand over, so the solve takes the plain tangent with its own step control, as the stats say."""
+    from solver import linsolve, morph
+
+    p = np.zeros((7, 7), dtype=bool)
+    p[3, 2:5] = True
+    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
+    morph._PREPARED.clear()
+    s = solver.solve(p)
+    assert "qdldl factorization does not report definiteness" in s.stats["mixed_off"]
+    plain = solver.solve(p, mixed=False, **morph.PLAIN_STEPS)
+    assert s.stats["factorizations"] == plain.stats["factorizations"]
+    assert np.abs(s.nodes - plain.nodes).max() == 0.0
+    morph._PREPARED.clear()
