@@ -39,7 +39,10 @@ SETTINGS = {
     "no jump check": dict(jump_ratio=1e9, jump_abs=1e9),
     "early snap after 3 cuts": dict(snap_after=3),
     "no big-weave tightening": dict(increment_dof=10**9),
-    "mixed tangent with final's steps": dict(mixed=True),
+    "plain tangent (session 3's final)": dict(mixed=False, **morph.PLAIN_STEPS),
+    "final without the hand-over": dict(plain_if_indefinite=False),
+    "final with session 3's steps": dict(**morph.PLAIN_STEPS),
+    "preview without the hand-over": dict(preset="preview", plain_if_indefinite=False),
     "preview without hold": dict(preset="preview", hold=False),
     "preview with the plain tangent": dict(preset="preview", mixed=False),
 }
