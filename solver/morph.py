@@ -18,7 +18,7 @@ Each increment starts from a tangent predictor (the path's slope dx/dλ = −K�
 increments the step grows. Six rigid-body modes are removed by a 3-2-1 support on one substrate cell
 away from the snags.
 
-With ``mixed`` (the ``preview`` preset), Newton's tangent is the *mixed* one: its geometric bar stiffness
+With ``mixed`` (both presets), Newton's tangent is the *mixed* one: its geometric bar stiffness
 N/L (I − u uᵀ) takes the bar forces the last step predicted by linearisation, N + K_A u·Δ, instead of those
 at the new iterate. This is Newton's method on the two-field (Hellinger–Reissner) form of the bar energy,
 ½ K_A (L − L0)² replaced by N (L − L0) − N² / (2 K_A), the bar forces condensed out bar by bar. The bars
@@ -26,11 +26,16 @@ are stiff (K_A L0² ≈ 85 K_B for Mylar), and a Newton step that turns a bar by
 L0 φ² / 2: the plain tangent then sees large spurious bar forces and the next step overshoots back
 (residuals falling by only 2–10 × per iteration, measured); the mixed one stays quadratic from much
 further away. Residual, energy and line search are unchanged, so every converged state is an equilibrium
-of the same model and Π never increases across accepted steps. Near a limit point (an increment cut below
-``mixed_until``) the plain tangent takes over for the rest of the solve: there it lands snaps where the
-fine-ramp reference does. ``final`` keeps the plain tangent: converging from further away, the mixed one
-also crosses sharp turns of the path, where the plain one fails and cuts its step, and so ended on another
-equilibrium for 4 of 100 random patterns (docs/solver.md).
+of the same model and Π never increases across accepted steps.
+
+Converging from further away, the mixed tangent alone also crosses sharp turns of the path, where the plain
+one fails and cuts its step, and so ended on another equilibrium for 8 of 262 test scenes. Its iterates
+then pass where Π is not convex. With ``plain_if_indefinite`` (both presets) a Newton iterate whose tangent is
+not positive definite (the block LDLᵀ reads it off its pivot blocks) switches to the plain tangent for the
+rest of its increment; on the 262 scenes that ended where the fine-ramp reference ends every time, with
+about 37 % fewer factorizations than the plain tangent throughout (docs/solver.md). Near a limit point (an
+increment cut below ``mixed_until``) the plain tangent takes over for the rest of the solve: there it lands
+snaps where the fine-ramp reference does.
 """
 
 from __future__ import annotations
