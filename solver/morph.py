@@ -537,9 +537,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             if model.mixed and options.plain_if_indefinite and model.factor is not None \
                     and model.factor.ok and model.factor.positive_definite is None:
                 # this linear solver (QDLDL, SuperLU) does not say where K is indefinite, so the mixed
-                # tangent could not hand over to the plain one there: the plain tangent throughout
-                # with the step control validated for the plain tangent (session 3's `final`: `hold` did
-                # harm with it on one random pattern, docs/solver.md)
+                # tangent could not hand over to the plain one there: the plain tangent throughout, with the
+                # step control validated for it (session 3's `final`; `hold` did harm with it on one random
+                # pattern, docs/solver.md)
                 model.mixed = False
                 options = replace(options, mixed=False, **PLAIN_STEPS)
                 stats["mixed_dropped_at"] = lam
