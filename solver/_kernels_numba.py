@@ -267,3 +267,21 @@ def unique_pair_keys(keys, n):
             last = k
         inv[e] = m
     return uniq[:m + 1].copy(), inv
+
+
+@njit(cache=True, nogil=True)
+def element_slots(pe, pslot, n_elem, ne):
+    """CSC slot of every element-matrix entry: out[e, 3 ia + p, 3 ib + q] = pslot[pe[e, ia, ib], p, q].
+
+    ``pe`` (n_elem · ne²,) int64 node-pair index of every (element, row node, column node); ``pslot``
+    (n_pairs, 3, 3) int64. Returns (n_elem · (3 ne)²,) int64, row-major per element.
+    """
+    out = np.empty((n_elem, 3 * ne, 3 * ne), np.int64)
+    for e in range(n_elem):
+        for ia in range(ne):
+            for ib in range(ne):
+                pair = pe[(e * ne + ia) * ne + ib]
+                for p in range(3):
+                    for q in range(3):
+                        out[e, 3 * ia + p, 3 * ib + q] = pslot[pair, p, q]
+    return out.reshape(-1)

@@ -79,7 +79,7 @@ class Assembler:
         n_free = len(free)
         # node pairs (i row node, j column node) of every element, unique in column-major order
         pair_keys = [(c[:, None, :] * n_nodes + c[:, :, None]).reshape(-1) for c in groups]  # key j*n + i
-        from .kernels import unique_pair_keys  # compiled when numba is there (lazy: no import cycle)
+        from .kernels import element_slots, unique_pair_keys  # compiled when numba is there (lazy: no cycle)
 
         uniq, inv = unique_pair_keys(np.concatenate(pair_keys).astype(np.int64), n_nodes)
         pj, pi = np.divmod(uniq, n_nodes)
@@ -111,11 +111,10 @@ class Assembler:
         for g in groups:
             ne = g.shape[1]
             n_pairs = len(g) * ne * ne
-            pe = inv[start:start + n_pairs].reshape(len(g), ne, ne)  # [elem, row node ia, column node ib]
+            pe = inv[start:start + n_pairs]  # [elem, row node ia, column node ib], flattened
             start += n_pairs
             # entry (a, b) with a = 3 ia + p (row), b = 3 ib + q (column): pslot[pair, p, q]
-            s = pslot[pe][:, :, :, :, :].transpose(0, 1, 3, 2, 4)  # (elem, ia, p, ib, q)
-            slot.append(s.reshape(-1))
+            slot.append(element_slots(pe, pslot, len(g), ne))
             dofs.append(element_dofs(g))
         return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
                    indptr=indptr, indices=indices, upper=upper)

@@ -53,7 +53,18 @@ def _compile():
     from . import _kernels_numba as k
 
     return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
-            "unique_pair_keys": k.unique_pair_keys}
+            "unique_pair_keys": k.unique_pair_keys, "element_slots": k.element_slots}
+
+
+def element_slots(pe: np.ndarray, pslot: np.ndarray, n_elem: int, ne: int) -> np.ndarray:
+    """CSC slot of every element-matrix entry (n_elem · (3 ne)²,) int64 from the node-pair index of every
+    (element, row node, column node) ``pe`` (n_elem · ne²,) and the slots of each pair's 3 x 3 block
+    ``pslot`` (n_pairs, 3, 3): compiled when numba is there, a NumPy gather otherwise (same result)."""
+    k = _load()
+    if k is None:
+        return pslot[pe.reshape(n_elem, ne, ne)].transpose(0, 1, 3, 2, 4).reshape(-1)
+    return k["element_slots"](np.ascontiguousarray(pe, dtype=np.int64), np.ascontiguousarray(pslot, dtype=np.int64),
+                              int(n_elem), int(ne))
 
 
 def unique_pair_keys(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -130,3 +130,15 @@ def test_unique_pair_keys_is_numpy_unique(n):
     uniq, inv = unique_pair_keys(keys, n)
     ref, ref_inv = np.unique(keys, return_inverse=True)
     assert np.array_equal(uniq, ref) and np.array_equal(inv, ref_inv.reshape(-1))
+
+
+def test_element_slots_is_the_numpy_gather():
+    """The assembler's compiled slot map against the NumPy gather it replaces."""
+    from solver.kernels import element_slots
+
+    rng = np.random.default_rng(5)
+    for ne in (2, 4):
+        pe = rng.integers(0, 50, 30 * ne * ne)
+        pslot = rng.integers(-1, 900, (50, 3, 3))
+        ref = pslot[pe.reshape(30, ne, ne)].transpose(0, 1, 3, 2, 4).reshape(-1)
+        assert np.array_equal(element_slots(pe, pslot, 30, ne), ref)
