@@ -39,7 +39,7 @@ def warm_solve(pattern, prev: solver.RestShape):
     R, t = rigid_align(x[corners], mesh.X0[corners])
     x = x @ R.T + t
     x.reshape(-1)[fixed] = mesh.X0.reshape(-1)[fixed]
-    r_ref, _ = model.residual(mesh.X0, 1.0, stiffness=False)
+    r_ref, _ = model.residual(mesh.X0.copy(), 1.0, stiffness=False)  # (a writable copy: no read-only kernel variant)
     x, ok, _, _ = morph.newton(model, x, 1.0, 1e-8 * float(np.linalg.norm(r_ref)), 60, [])
     return x, ok, model.n_factorizations
 
