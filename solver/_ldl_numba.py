@@ -99,8 +99,9 @@ def scatter(data, dst, dst_sym, Ab):
 
 
 @njit(cache=True, nogil=True)
-def factor(n, Ap, Ai, Ab, Lp, etree, Li, Lx, D, Dinv, Y, mark, yidx, ebuf, nxt):
-    """Numeric block LDLᵀ into ``Li``, ``Lx``, ``D``, ``Dinv``.
+def factor(n, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf, nxt):
+    """Numeric block LDLᵀ into ``Li``, ``Lx`` and the inverse pivot blocks ``Dinv`` (D itself is not kept:
+    the solves need only its inverse, and its checks are reduced here).
 
     Returns (bad, sigma, dmax, pd): ``bad`` -1, or the block whose pivot block is exactly singular or not
     finite (the work arrays ``Y``, ``mark`` are then left dirty); ``sigma`` min over the pivot blocks of
@@ -205,9 +206,6 @@ def factor(n, Ap, Ai, Ab, Lp, etree, Li, Lx, D, Dinv, Y, mark, yidx, ebuf, nxt):
         if not (a > 0.0 and a * e - b_ * d > 0.0 and det > 0.0):
             pd = False
         inv = 1.0 / det
-        for r in range(3):
-            for s in range(3):
-                D[k, r, s] = Dk[r, s]
         Dinv[k, 0, 0] = C00 * inv
         Dinv[k, 0, 1] = (c_ * h - b_ * i_) * inv
         Dinv[k, 0, 2] = (b_ * f - c_ * e) * inv

@@ -92,8 +92,8 @@ class SnagFitness:
     lam : float
         Sparsity weight λ (paper: 0.3), mm² per snag cell.
     preset : str
-        Solver preset (``"final"``; ``"preview"``, with the mixed Newton tangent, is about 1.5 x faster but
-        ranks differently: Spearman 0.95-0.999 and |ΔL| up to 91 mm² on the 9 x 9 calf run, docs/inverse.md).
+        Solver preset (``"final"``; ``"preview"`` follows the same path to a looser residual and, on the
+        9 x 9 calf run, ranked the same at about the same cost, docs/inverse.md).
     register_options : dict, optional
         Passed to the registration (see :func:`solver.deviation.deviation`).
     penalty : float, optional

@@ -182,8 +182,9 @@ class BlockPattern:
         diagonal block (-1 elsewhere).
     ones : (k,) int64
         Flat positions of the diagonal entries of fixed DOFs (held at 1: the fixed DOF decouples).
-    take : (3 n,) int64
-        Free DOF at permuted node k, component c (index 3 k + c), -1 where fixed.
+    has, take_free : (3 n,) bool, (n_free,) int64
+        Which (permuted node k, component c) slots, index 3 k + c, hold a free DOF, and which free DOF each
+        holds: the solve scatters ``b[take_free]`` into them.
     """
 
     def __init__(self, free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
@@ -218,14 +219,14 @@ class BlockPattern:
         p_, q_ = np.where(swap, pc, pr), np.where(swap, pr, pc)
         self.dst = blk * 9 + p_ * 3 + q_
         self.dst_sym = np.where((a == b) & (p_ != q_), blk * 9 + q_ * 3 + p_, -1)
-        self.take = free_of.reshape(n, 3)[self.perm].reshape(-1)
-        fixed_k, fixed_c = np.nonzero(self.take.reshape(n, 3) < 0)
+        take = free_of.reshape(n, 3)[self.perm].reshape(-1)  # free DOF at (permuted node, component), -1 fixed
+        fixed_k, fixed_c = np.nonzero(take.reshape(n, 3) < 0)
         self.ones = diag_blk[fixed_k] * 9 + fixed_c * 4
         self.etree, Lnz = _ldl_numba.etree_counts(n, self.Ap, self.Ai)
         self.Lp = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(Lnz, out=self.Lp[1:])
-        self.has = self.take >= 0
-        self.take_free = self.take[self.has]
+        self.has = take >= 0
+        self.take_free = take[self.has]
 
     @staticmethod
     def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
@@ -300,8 +301,8 @@ class Factor:
             raise ValueError(f"nodes must be a BlockPattern, got {type(nodes).__name__}")
         self._check(upper_csc)
         self._nodes = nodes
-        if backend in ("auto", "block") and nodes is not None and _have_block() and nodes.matches(upper_csc):
-            backend = "block"
+        if backend in ("auto", "block") and nodes is not None and _have_block():
+            backend = "block"  # (_analyse leaves it for the size-based choice if nodes is for another pattern)
         elif backend == "block":
             backend = "auto"
         self.backend = self._by_size(upper_csc.shape[0]) if backend == "auto" else self._available(backend)
@@ -358,7 +359,7 @@ class Factor:
                 bp = self._nodes
                 self._blk = {
                     "Ab": np.zeros((bp.nA, 3, 3)), "Li": np.zeros(bp.Lp[-1], dtype=np.int64),
-                    "Lx": np.zeros((bp.Lp[-1], 3, 3)), "D": np.zeros((bp.n, 3, 3)), "Dinv": np.zeros((bp.n, 3, 3)),
+                    "Lx": np.zeros((bp.Lp[-1], 3, 3)), "Dinv": np.zeros((bp.n, 3, 3)),
                     "Y": np.zeros((bp.n, 3, 3)), "mark": np.zeros(bp.n, dtype=np.int64),
                     "yidx": np.zeros(bp.n, dtype=np.int64), "ebuf": np.zeros(bp.n, dtype=np.int64),
                     "nxt": np.zeros(bp.n, dtype=np.int64),
@@ -440,8 +441,8 @@ class Factor:
 
         bp, w = self._nodes, self._blk
         k.scatter(A.data, bp.dst, bp.dst_sym, w["Ab"])
-        bad, sigma, dmax, pd = k.factor(bp.n, bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["D"],
-                                        w["Dinv"], w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
+        bad, sigma, dmax, pd = k.factor(bp.n, bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"],
+                                        w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
         if bad >= 0:  # an exactly singular pivot block: clean the work arrays for the next refactor
             w["Y"][:] = 0.0
             w["mark"][:] = 0

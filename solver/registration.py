@@ -163,7 +163,7 @@ def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = No
         axial = _degenerate(var_x, var_t, 1)
     # (with the 4 flips, turns over half a circle cover the whole circle; every 22.5°: measured on 40
     # random 9 x 9 rest shapes against the calf patch, the sum of L fell from 2407.6 to 2394.3 mm² with 45°
-    # steps replaced, 17 better and 5 worse, registration 12 against 13 ms median)
+    # steps replaced, 17 better and 5 worse; registration costs 10-25 % more, docs/deviation.md)
     turns_in = np.arange(8) / 8.0 * math.pi
     if in_plane and axial:
         # no principal axis means anything: every signed permutation, halfway turns about one of them
