@@ -40,6 +40,7 @@ snaps where the fine-ramp reference does.
 
 from __future__ import annotations
 
+import copy
 import threading
 import time
 from collections import OrderedDict
@@ -312,6 +313,11 @@ class SelfMorphing:
         self.fused = None
         if kernels in ("auto", "numba") and _kernels.available():
             self.fused = _kernels.FusedSystem(mesh, self.asm)
+            n = self.asm.n_free
+            # every tangent shares this pattern: a shallow copy with new data skips SciPy's constructor checks
+            # (16 of the 250 µs of a 9 x 9 residual with stiffness)
+            self._K_pattern = sp.csc_matrix((np.zeros(len(self.asm.indices)), self.asm.indices, self.asm.indptr),
+                                            shape=(n, n))
         elif kernels == "numba":
             raise RuntimeError(f"kernels='numba' asked for, but the compiled kernels are unavailable: {_kernels.reason()}")
 
@@ -357,7 +363,10 @@ class SelfMorphing:
         N_geo = self.bar_force if (self.mixed and stiffness) else None
         if self.fused is not None:
             r, data = self.fused.assemble(x, self.theta_sf(lam), stiffness, bar_force=N_geo)
-            K = sp.csc_matrix((data, self.asm.indices, self.asm.indptr), shape=(len(r), len(r))) if stiffness else None
+            K = None
+            if stiffness:
+                K = copy.copy(self._K_pattern)
+                K.data = data
             return r, K
         fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness, N_geometric=N_geo)
         fh, Kh = hinge_force_stiffness(x, m.hinges, self.theta_sf(lam), m.K_B, stiffness)
