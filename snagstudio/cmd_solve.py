@@ -103,6 +103,6 @@ def run(args) -> int:
         "out": str(out), "cells": int(shape.weave.n_cells), "snag_cells": int(shape.theta.sum()),
         "snag_blocks": int(shape.trivial.n_blocks), "dof": st["n_dof"], "increments": st["increments"],
         "newton_iterations": st["iterations"], "relative_residual": st["relative_residual"],
-        "energy_Nmm": shape.energy, "time_s": round(st["total_time"], 4),
+        "energy_Nmm": shape.energy, "max_bar_strain": st.get("max_bar_strain"), "time_s": round(st["total_time"], 4),
     }))
     return 0

@@ -55,7 +55,7 @@ from .linsolve import BlockPattern, Factor, _have_block
 from .elements import bar_energy, bar_force_stiffness, hinge_energy, hinge_force_stiffness
 from .material import Material
 from .mesh import BarHingeMesh, bar_hinge_mesh
-from .snags import SUBSTRATE, TOP, TrivialShape, trivial_shape
+from .snags import KIND_NAMES, SUBSTRATE, TOP, TrivialShape, trivial_shape
 from .weave import Weave, sheet
 
 
@@ -615,13 +615,14 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             f"self-morphing failed at λ = {lam:.4g}: {reason} (increment cut below {options.min_step:g}); "
             f"{stats['increments']} increments, {stats['iterations']} Newton iterations, "
             f"last relative residual {hist[-1] / f_ref if hist else float('nan'):.3g}",
-            {**stats, "lambda_reached": lam, "reason": reason},
+            {**stats, "lambda_reached": lam, "reason": reason, "last_equilibrium": x.copy(),
+             "last_iterate": x_new.copy()},
         )
     r, _ = model.residual(x, 1.0, stiffness=False)
     rel = float(np.linalg.norm(r)) / f_ref
     if not (np.all(np.isfinite(x)) and rel <= options.tol):
         raise SolverError(f"self-morphing ended unconverged (relative residual {rel:.3g})",
-                          {**stats, "reason": "unconverged", "relative_residual": rel})
+                          {**stats, "reason": "unconverged", "relative_residual": rel, "last_iterate": x.copy()})
     stats["relative_residual"] = rel
     stats["factorizations"] = model.n_factorizations
     stats["plain_increments"] = model.plain_increments
@@ -673,6 +674,72 @@ def _prepare_all(weave: Weave, theta: np.ndarray, material: Material, support: i
         while len(_PREPARED) > _PREPARED_SIZE:
             _PREPARED.popitem(last=False)
     return out
+
+
+#: A triangle whose area falls below this fraction of its trivial-shape area counts as crushed.
+CRUSHED_AREA = 1e-3
+
+#: Bar strains above this leave the small strains the bar & hinge model is calibrated for (the paper's
+#: Mylar weaves stay below 4 %; ribbons of thickness t ≳ 0.05 a reach 6-25 %): ``stats["max_bar_strain"]``.
+LARGE_STRAIN = 0.10
+
+
+def bar_strains(mesh: BarHingeMesh, x: np.ndarray) -> np.ndarray:
+    """(n_bars,) float: engineering strain L / L0 − 1 of every bar at positions ``x`` (n_nodes, 3)."""
+    d = x[mesh.bars[:, 1]] - x[mesh.bars[:, 0]]
+    return np.sqrt(np.einsum("ij,ij->i", d, d)) / mesh.L0 - 1.0
+
+
+def triangle_area_ratios(mesh: BarHingeMesh, x: np.ndarray) -> np.ndarray:
+    """(T,) float: area of every mesh triangle at ``x`` (n_nodes, 3) over its trivial-shape area."""
+    def area(X):
+        t = mesh.triangles
+        return 0.5 * np.linalg.norm(np.cross(X[t[:, 1]] - X[t[:, 0]], X[t[:, 2]] - X[t[:, 0]]), axis=1)
+    return area(x) / area(mesh.X0)
+
+
+def crushed_square(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, x: np.ndarray) -> dict | None:
+    """The most crushed square of the shape ``x`` (n_nodes, 3), or None when no triangle is crushed.
+
+    Returns a dict: ``triangle``, ``square`` (index into ``trivial.quads``), ``kind`` ("substrate", "top",
+    "wall"), ``cell`` (the weave cell; for a wall the snag cell it stands on), ``label`` (the cell as a
+    user addresses it), ``block`` (-1 for substrate) and ``area_ratio``.
+    """
+    if not np.all(np.isfinite(x)):
+        return None
+    ratio = triangle_area_ratios(mesh, x)
+    tri = int(np.argmin(ratio))
+    if not ratio[tri] < CRUSHED_AREA:
+        return None
+    q = tri // 4  # square q gives triangles 4q .. 4q + 3 (mesh.bar_hinge_mesh)
+    cell = int(trivial.quad_cell[q])
+    if weave.grid_shape is not None:
+        r, c = divmod(cell, weave.grid_shape[1])
+        label = f"cell {cell} (row {r}, column {c})"
+    else:
+        label = f"cell {cell}"
+    return {"triangle": tri, "square": q, "kind": KIND_NAMES[int(trivial.quad_kind[q])], "cell": cell,
+            "label": label, "block": int(trivial.quad_block[q]), "area_ratio": float(ratio[tri])}
+
+
+def _crush_message(exc: SolverError, mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave,
+                   material: Material) -> SolverError:
+    """``exc`` with the diagnosis added when the failed Newton iterate crushed a square (thick ribbons)."""
+    d = exc.diagnostics
+    crushed = crushed_square(mesh, trivial, weave, d["last_iterate"]) if "last_iterate" in d else None
+    if crushed is None:
+        return exc
+    strain = np.abs(bar_strains(mesh, d["last_equilibrium"])).max() if "last_equilibrium" in d else np.nan
+    where = (f"a {crushed['kind']} square of snag block {crushed['block']} on {crushed['label']}"
+             if crushed["block"] >= 0 else f"the substrate square of {crushed['label']}")
+    msg = (f"{exc} -- the weave crushes: the last Newton iterate squeezes a triangle of {where} to "
+           f"{crushed['area_ratio']:.1e} of its area, and at the last equilibrium bars were already stretched "
+           f"or compressed by up to {100 * strain:.0f} % (the paper's Mylar weaves stay below 4 %). The ribbons "
+           f"are too thick for their pitch (t / a = {material.t / material.a:.3g}): their bending stiffness "
+           f"outweighs their stretching, and the bar & hinge model, made for thin ribbons at small strains, "
+           f"finds no equilibrium past this point. Thinner ribbons or a larger pitch (w + d) bring the weave "
+           f"back into its range (docs/solver.md, 'Ribbons too thick for their pitch').")
+    return type(exc)(msg, {**d, "crushed": crushed, "max_bar_strain": float(strain)})
 
 
 def solve(
@@ -746,9 +813,18 @@ def solve(
     model = SelfMorphing(mesh, fixed, asm, kernels=kernels, nodes=blocks)
     model.should_stop = should_stop
     t_setup = time.perf_counter() - t0
-    x, stats = self_morph(model, options)
+    try:
+        x, stats = self_morph(model, options)
+    except SolveCancelled:
+        raise
+    except SolverError as exc:
+        diagnosed = _crush_message(exc, mesh, trivial, weave, material)
+        if diagnosed is exc:
+            raise
+        raise diagnosed from exc
     Eb, Es = model.energy(x, 1.0)
     stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad,
-                 n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom")
+                 n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
+                 max_bar_strain=float(np.abs(bar_strains(mesh, x)).max()) if len(mesh.bars) else 0.0)
     return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
                      energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)

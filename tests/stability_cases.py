@@ -1,4 +1,4 @@
-"""Stress cases for the self-morphing solver, shared by tests/test_stability.py and benchmarks/stability.py."""
+"""Stress cases for the self-morphing solver, used by tests/test_stability.py."""
 
 from __future__ import annotations
 

@@ -1263,3 +1263,18 @@ def test_solve_design_hands_should_stop_to_the_real_solver():
         solve_design(default_design(target=False), "preview", should_stop=lambda: True)
     shape = solve_design(default_design(target=False), "preview", should_stop=lambda: False)
     assert shape.stats["relative_residual"] <= 1e-5
+
+
+def test_stats_panel_reports_the_largest_bar_strain_and_flags_thick_ribbons(app):
+    from types import SimpleNamespace
+
+    from snagstudio.app.solving import SolveResult
+    from solver.morph import LARGE_STRAIN
+
+    assert app.worker.wait_idle(10)
+    d = app.state.design
+    for strain, flagged in ((0.021, False), (LARGE_STRAIN + 0.05, True)):
+        shape = SimpleNamespace(energy=1.0, stats={"iterations": 3, "max_bar_strain": strain})
+        app._set_stats(SolveResult(design=d, version=1, preset="final", shape=shape, error=None, seconds=0.01), False)
+        assert f"largest bar strain: {100 * strain:.1f} %" in app.stats_md.content
+        assert ("qualitative" in app.stats_md.content) == flagged

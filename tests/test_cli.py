@@ -41,6 +41,7 @@ def test_solve_command_writes_every_format(tmp_path, capsys, suffix):
     assert main(["solve", str(pat), "--out", str(out), "--preset", "preview"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["snag_cells"] == 1 and report["relative_residual"] <= 1e-5
+    assert 0.0 < report["max_bar_strain"] < 0.04  # the paper's Mylar: small strains
     if suffix != ".npz":
         v, f = read_mesh(out)
         assert len(v) > 0 and len(f) > 0 and np.isfinite(v).all()

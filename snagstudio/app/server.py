@@ -1411,6 +1411,16 @@ class SnagStudioApp:
             hist = stats.get("residual_history") or stats.get("residuals")
             if hist is not None and len(hist):
                 lines.append(f"final residual: {float(np.asarray(hist).ravel()[-1]):.2e}")
+            strain = stats.get("max_bar_strain")
+            if strain is not None:
+                from solver.morph import LARGE_STRAIN
+
+                line = f"largest bar strain: {100 * float(strain):.1f} %"
+                if strain > LARGE_STRAIN:
+                    # the bar & hinge model is calibrated for thin ribbons at small strains
+                    line += (f" (**above {100 * LARGE_STRAIN:.0f} %**: ribbons thick for their pitch; the model "
+                             "assumes small strains, so read this shape as qualitative)")
+                lines.append(line)
             n = self._blocks_of(res.design)[1]
             lines.append(f"{int(res.design.pattern.sum())} snag cells in {n} blocks")
             text = "\n\n".join(lines)
