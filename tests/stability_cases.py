@@ -1,4 +1,4 @@
-"""Stress cases for the self-morphing solver, used by tests/test_stability.py."""
+"""Stress cases for the self-morphing solver, shared by tests/test_stability.py and benchmarks/stability.py."""
 
 from __future__ import annotations
 
@@ -54,6 +54,25 @@ def extreme_materials() -> dict[str, solver.Material]:
         "pitch 1 mm": m.replace(w=0.95, d=0.05, t=0.0181),
         "pitch 100 mm": m.replace(w=95.0, d=5.0),
     }
+
+
+def random_weave(rng: np.random.Generator, thin_max: float | None = None) -> tuple[np.ndarray, solver.Material]:
+    """A random sheet and material over issue #3's ranges.
+
+    Sheet 3 to 13 cells a side with 5-60 % snags; t 0.02-2 mm, E 10⁻³-10³ × Mylar, ν 0-0.49, ribbon width
+    0.95-95 mm and gap 0.05-5 mm (log-uniform; pitch a = w + d about 1-100 mm). With ``thin_max`` the material is
+    redrawn until t / a <= thin_max.
+    """
+    M, N = rng.integers(3, 14, 2)
+    pattern = rng.random((M, N)) < rng.uniform(0.05, 0.6)
+    while True:
+        t = float(rng.uniform(0.02, 2.0))
+        E = float(3100 * 10 ** rng.uniform(-3, 3))
+        nu = float(rng.uniform(0, 0.49))
+        w = float(10 ** rng.uniform(0, 2)) * 0.95
+        d = float(10 ** rng.uniform(0, 2)) * 0.05
+        if thin_max is None or t / (w + d) <= thin_max:
+            return pattern, solver.Material(t=t, E=E, nu=nu, w=w, d=d)
 
 
 def check(pattern, material=None, **options) -> tuple[str, str]:

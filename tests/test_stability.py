@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import solver
-from stability_cases import check, extreme_materials, random_pattern, special_patterns
+from stability_cases import check, extreme_materials, random_pattern, random_weave, special_patterns
 
 
 @pytest.mark.parametrize("M, density, seed", [
@@ -136,3 +136,30 @@ def test_max_bar_strain_is_reported_and_large_for_thick_ribbons():
     p[3:6, 3:6] = True
     thick = solver.solve(p, material=solver.Material(t=1.0))
     assert thick.stats["max_bar_strain"] > solver.morph.LARGE_STRAIN
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_random_materials_with_thin_ribbons_converge(seed):
+    # issue #3's ranges of t, E, ν and pitch, with t / a <= 0.05: 400 of 400 such weaves converged in
+    # benchmarks/results/stability.md; these 12 per seed take under a second
+    rng = np.random.default_rng(seed)
+    for _ in range(12):
+        pattern, m = random_weave(rng, thin_max=0.05)
+        outcome, message = check(pattern, m)
+        assert outcome == "converged", f"{pattern.shape} {m}: {message}"
+
+
+def test_random_materials_with_thick_ribbons_end_converged_or_crushed():
+    # t / a >= 0.2: all 26 failures of the all-range set in benchmarks/results/stability.md were diagnosed as
+    # crushing; every outcome here must be a rest shape or that diagnosis, never an unexplained error
+    rng = np.random.default_rng(2)
+    for _ in range(2):
+        pattern, m = random_weave(rng)
+        while m.t / m.a < 0.2:
+            pattern, m = random_weave(rng)
+        try:
+            shape = solver.solve(pattern, material=m)
+        except solver.SolverError as exc:
+            assert "crushed" in exc.diagnostics and "the weave crushes" in str(exc), str(exc)
+            continue
+        assert np.isfinite(shape.nodes).all() and shape.stats["relative_residual"] <= solver.PRESETS["final"].tol
