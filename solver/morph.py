@@ -680,7 +680,7 @@ def _prepare_all(weave: Weave, theta: np.ndarray, material: Material, support: i
 CRUSHED_AREA = 1e-3
 
 #: Bar strains above this leave the small strains the bar & hinge model is calibrated for (the paper's
-#: Mylar weaves stay below 4 %; ribbons of thickness t ≳ 0.05 a reach 6-25 %): ``stats["max_bar_strain"]``.
+#: Mylar weaves: 1.6-4 %; ribbons of thickness t ≳ 0.05 a: 6-37 %): ``stats["max_bar_strain"]``.
 LARGE_STRAIN = 0.10
 
 
@@ -734,7 +734,7 @@ def _crush_message(exc: SolverError, mesh: BarHingeMesh, trivial: TrivialShape, 
              if crushed["block"] >= 0 else f"the substrate square of {crushed['label']}")
     msg = (f"{exc} -- the weave crushes: the last Newton iterate squeezes a triangle of {where} to "
            f"{crushed['area_ratio']:.1e} of its area, and at the last equilibrium bars were already stretched "
-           f"or compressed by up to {100 * strain:.0f} % (the paper's Mylar weaves stay below 4 %). The ribbons "
+           f"or compressed by up to {100 * strain:.0f} % (about 2-4 % in the paper's Mylar weaves). The ribbons "
            f"are too thick for their pitch (t / a = {material.t / material.a:.3g}): their bending stiffness "
            f"outweighs their stretching, and the bar & hinge model, made for thin ribbons at small strains, "
            f"finds no equilibrium past this point. Thinner ribbons or a larger pitch (w + d) bring the weave "
