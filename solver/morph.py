@@ -571,6 +571,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             fails, tried_early = 0, False
             stats["increments"] += 1
             stats["lambda"].append(lam)
+            if lam >= 1.0:  # what refine() needs to continue this increment to a tighter tolerance
+                stats["last_increment"] = {"iterations": its, "budget": options.final_iter, "snap": False,
+                                           "jump_margin": options.jump_ratio * size + options.jump_abs * a - corr}
             if its <= 3:
                 step = min(options.max_step, step * options.grow)
             continue
@@ -601,6 +604,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 if moved > options.jump_abs * a:
                     stats["snaps"].append(lam)
                 x, lam, step = x_new, target, max(options.snap_step, options.min_step)
+                if lam >= 1.0:
+                    stats["last_increment"] = {"iterations": its, "budget": options.snap_iter, "snap": True,
+                                               "jump_margin": np.inf}
                 fails, tried_early = 0, False
                 stats["increments"] += 1
                 stats["lambda"].append(lam)
@@ -626,6 +632,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     stats["relative_residual"] = rel
     stats["factorizations"] = model.n_factorizations
     stats["plain_increments"] = model.plain_increments
+    stats["options"] = options  # as used (a solve that fell back to the plain tangent has PLAIN_STEPS in it)
     stats["time"] = time.perf_counter() - t0
     return x, stats
 
@@ -742,6 +749,22 @@ def _crush_message(exc: SolverError, mesh: BarHingeMesh, trivial: TrivialShape, 
     return type(exc)(msg, {**d, "crushed": crushed, "max_bar_strain": float(strain)})
 
 
+def _resolve_options(preset: str | SolverOptions, overrides: dict) -> SolverOptions:
+    """The SolverOptions of a preset name or object with keyword overrides (validated)."""
+    if isinstance(preset, SolverOptions):
+        options = preset
+    else:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown solver preset {preset!r}; choose from {sorted(PRESETS)}")
+        options = PRESETS[preset]
+    if overrides:
+        bad = set(overrides) - set(SolverOptions.__dataclass_fields__)
+        if bad:
+            raise ValueError(f"unknown solver option(s): {sorted(bad)}")
+        options = replace(options, **overrides)
+    return options
+
+
 def solve(
     pattern,
     weave: Weave | None = None,
@@ -794,17 +817,7 @@ def solve(
         if arr.size == 0:
             raise ValueError("snag pattern is empty")
         weave = sheet(*arr.shape)
-    if isinstance(preset, SolverOptions):
-        options = preset
-    else:
-        if preset not in PRESETS:
-            raise ValueError(f"unknown solver preset {preset!r}; choose from {sorted(PRESETS)}")
-        options = PRESETS[preset]
-    if overrides:
-        bad = set(overrides) - set(SolverOptions.__dataclass_fields__)
-        if bad:
-            raise ValueError(f"unknown solver option(s): {sorted(bad)}")
-        options = replace(options, **overrides)
+    options = _resolve_options(preset, overrides)
     theta = weave.pattern_to_theta(pattern)
     if kernels not in ("auto", "numba", "numpy"):
         raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {kernels!r}")
@@ -823,8 +836,87 @@ def solve(
             raise
         raise diagnosed from exc
     Eb, Es = model.energy(x, 1.0)
-    stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad,
-                 n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
+    stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad, support=support,
+                 kernels=kernels, n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
                  max_bar_strain=float(np.abs(bar_strains(mesh, x)).max()) if len(mesh.bars) else 0.0)
     return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
                      energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)
+
+
+def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_stop=None, **overrides) -> RestShape:
+    """The rest shape of ``shape``'s design at a stricter preset, continuing ``shape``'s last Newton iteration.
+
+    ``preview`` and ``final`` follow the same path and differ only in the residual they stop at and in the
+    iterations the last increment may take, so a ``final`` solve of a design already solved at ``preview``
+    repeats the preview's computation up to its last iterate and then iterates on at λ = 1. This carries
+    that last iterate on instead: a few Newton iterations rather than the whole path (the app's settled
+    solve after a preview). It does so only where it is that computation: ``shape``'s options equal the
+    target's except for ``tol`` (no looser) and ``final_iter``; the last increment stays within the target's
+    iteration budget; the extra iterations move no node by as much as the margin the last increment had to
+    the jump check. Otherwise, or if the continuation does not converge, it solves the design afresh with
+    the target options (``solve``). The result matches a fresh ``final`` solve to its tolerance, not bit for
+    bit: the continuation starts from the tangent at the preview's shape (tests/test_solver.py).
+
+    Parameters
+    ----------
+    shape : RestShape
+        A rest shape from :func:`solve` (any preset).
+    preset, should_stop, **overrides
+        As for :func:`solve`.
+
+    Returns
+    -------
+    RestShape
+        Its ``stats`` are those of ``shape`` carried on (iterations, factorizations, residual and energy
+        histories extended) with ``refined_from`` (``shape``'s preset) and ``refine_time`` added, or a fresh
+        solve's.
+    """
+    t0 = time.perf_counter()
+    options = _resolve_options(preset, overrides)
+    st = shape.stats
+    name = preset if isinstance(preset, str) else "custom"
+
+    def fresh() -> RestShape:
+        return solve(shape.theta, weave=shape.weave, material=shape.material, preset=options,
+                     support=st.get("support"), kernels=st.get("kernels", "auto"), should_stop=should_stop)
+
+    src, last = st.get("options"), st.get("last_increment")
+    if not isinstance(src, SolverOptions) or last is None or "reference_force" not in st:
+        return fresh()
+    target = options
+    if st.get("mixed_off") is not None:  # the same linear solver would drop the mixed tangent again
+        target = replace(options, mixed=False, **PLAIN_STEPS)
+    if replace(src, tol=target.tol, final_iter=target.final_iter) != target or target.tol > src.tol:
+        return fresh()
+    budget = (target.snap_iter if last["snap"] else target.final_iter) - last["iterations"]
+    if budget < 0:
+        return fresh()
+    trivial, mesh, fixed, quad, asm, blocks = _prepare_all(shape.weave, shape.theta, shape.material,
+                                                           st.get("support"))
+    model = SelfMorphing(mesh, fixed, asm, kernels=st.get("kernels", "auto"), nodes=blocks)
+    model.should_stop = should_stop
+    model.mixed = src.mixed and st.get("mixed_dropped_at") is None
+    model.plain_if_indefinite = src.plain_if_indefinite
+    f_ref = float(st["reference_force"])
+    x0 = np.array(shape.nodes, dtype=np.float64)
+    hist: list = []
+    energies: list = []
+    x, converged, its, _ = newton(model, x0, 1.0, target.tol * f_ref, budget, hist, energies)
+    moved = float(np.max(np.abs(x - x0))) if len(x0) else 0.0
+    if not (converged and np.all(np.isfinite(x)) and moved < last["jump_margin"]):
+        return fresh()
+    stats = dict(st)
+    stats.update(
+        iterations=st["iterations"] + its,
+        factorizations=st.get("factorizations", 0) + model.n_factorizations,
+        residual_history=list(st["residual_history"]) + [h / f_ref for h in hist],
+        energy_history=list(st["energy_history"]) + [(1.0, energies)],
+        relative_residual=hist[-1] / f_ref,
+        last_increment={**last, "iterations": last["iterations"] + its, "jump_margin": last["jump_margin"] - moved},
+        options=target, preset=name, refined_from=st.get("preset"),
+        max_bar_strain=float(np.abs(bar_strains(mesh, x)).max()) if len(mesh.bars) else 0.0,
+        refine_time=time.perf_counter() - t0, total_time=time.perf_counter() - t0, setup_time=0.0,
+    )
+    Eb, Es = model.energy(x, 1.0)
+    return RestShape(weave=shape.weave, material=shape.material, theta=shape.theta, trivial=shape.trivial,
+                     mesh=shape.mesh, nodes=x, energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)

@@ -1278,3 +1278,28 @@ def test_stats_panel_reports_the_largest_bar_strain_and_flags_thick_ribbons(app)
         app._set_stats(SolveResult(design=d, version=1, preset="final", shape=shape, error=None, seconds=0.01), False)
         assert f"largest bar strain: {100 * strain:.1f} %" in app.stats_md.content
         assert ("qualitative" in app.stats_md.content) == flagged
+
+
+def test_worker_final_solve_carries_the_preview_on():
+    # the real solver: the settled final solve continues the preview's last iterate (solver.refine)
+    import solver
+    from snagstudio.app.solving import solve_design
+
+    results = []
+    w = SolveWorker(results.append, idle_seconds=0.01)
+    assert w._takes_previous and w.solve is solve_design
+    w.start()
+    try:
+        s = DesignState()
+        s.clear()
+        s.toggle(4, 4)
+        w.submit(s.design, 0)
+        assert w.wait_idle(30)
+    finally:
+        w.stop()
+    assert [r.preset for r in results] == ["preview", "final"] and all(r.error is None for r in results)
+    preview, final = results[0].shape, results[1].shape
+    assert final.stats["refined_from"] == "preview"
+    assert final.stats["relative_residual"] <= solver.PRESETS["final"].tol
+    fresh = solver.solve(s.design.pattern, weave=s.design.weave(), material=s.design.material, preset="final")
+    assert np.abs(final.nodes - fresh.nodes).max() < 1e-5

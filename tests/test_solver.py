@@ -1,5 +1,7 @@
 """Self-morphing solver: physics invariants, path following, reference figures, bad input."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -398,3 +400,72 @@ def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatc
     assert s.stats["factorizations"] == plain.stats["factorizations"]
     assert np.abs(s.nodes - plain.nodes).max() == 0.0
     morph._PREPARED.clear()
+
+
+# ------------------------------------------------------------------ refine: preview carried on to final
+def _refine_patterns():
+    from snagstudio.patterns import read_pattern
+
+    root = Path(__file__).resolve().parent.parent / "assets" / "patterns"
+    out = {f.stem: read_pattern(f) for f in sorted(root.glob("*.txt"))}
+    rng = np.random.default_rng(3)
+    for i in range(4):
+        out[f"random {i}"] = rng.random((9, 9)) < 0.3
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(_refine_patterns()))
+def test_refine_from_preview_matches_a_fresh_final_solve(name):
+    from solver.align import aligned_distance
+
+    p = _refine_patterns()[name]
+    preview = solver.solve(p, preset="preview")
+    refined = solver.refine(preview, "final")
+    fresh = solver.solve(p, preset="final")
+    assert refined.stats["relative_residual"] <= solver.PRESETS["final"].tol
+    # (final's own distance to the fine-ramp reference is up to 2.9e-5 mm on the validation scenes)
+    assert float(aligned_distance(refined.nodes, fresh.nodes).max()) < 1e-5
+    assert np.abs(refined.nodes - fresh.nodes).max() < 1e-5  # same support: no rigid motion between them
+    if refined.stats.get("refined_from") == "preview":
+        assert refined.stats["factorizations"] - preview.stats["factorizations"] <= 5
+        assert refined.stats["iterations"] >= preview.stats["iterations"]
+        assert refined.energy == pytest.approx(fresh.energy, rel=1e-9)
+    else:  # solved afresh: exactly the fresh solve
+        np.testing.assert_array_equal(refined.nodes, fresh.nodes)
+
+
+def test_refine_carries_on_only_where_it_is_the_same_computation():
+    rng = np.random.default_rng(3)
+    patterns = [rng.random((9, 9)) < 0.3 for _ in range(3)]
+    p = patterns[2]  # its preview's last increment takes 44 iterations: final (30 at most) cuts it instead
+    preview = solver.solve(p, preset="preview")
+    assert preview.stats["last_increment"]["iterations"] > solver.PRESETS["final"].final_iter
+    refined = solver.refine(preview)
+    assert "refined_from" not in refined.stats
+    np.testing.assert_array_equal(refined.nodes, solver.solve(p, preset="final").nodes)
+    q = np.zeros((7, 7), bool)
+    q[3, 3] = True
+    # a preview on other step control is another path: solved afresh
+    other = solver.solve(q, preset="preview", max_step=0.25)
+    assert "refined_from" not in solver.refine(other).stats
+    # too small an iteration budget for the last increment, or no margin to the jump check: afresh
+    preview = solver.solve(q, preset="preview")
+    assert solver.refine(preview).stats["refined_from"] == "preview"
+    its = preview.stats["last_increment"]["iterations"]
+    assert "refined_from" not in solver.refine(preview, final_iter=max(its - 1, 1)).stats
+    squeezed = solver.morph.RestShape(**{**preview.__dict__, "stats": {
+        **preview.stats, "last_increment": {**preview.stats["last_increment"], "jump_margin": 0.0}}})
+    assert "refined_from" not in solver.refine(squeezed).stats
+    # a final shape refined to final: already there, nothing iterated
+    final = solver.solve(q)
+    again = solver.refine(final)
+    np.testing.assert_array_equal(again.nodes, final.nodes)
+    assert again.stats["factorizations"] == final.stats["factorizations"]
+
+
+def test_refine_can_be_cancelled():
+    p = np.zeros((7, 7), bool)
+    p[2:5, 3] = True
+    preview = solver.solve(p, preset="preview", tol=1e-3)
+    with pytest.raises(solver.SolveCancelled):
+        solver.refine(preview, "final", should_stop=lambda: True)

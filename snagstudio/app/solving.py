@@ -71,17 +71,24 @@ def trivial_rest_shape(design: Design):
     )
 
 
-def solve_design(design: Design, preset: str, should_stop: Callable[[], bool] | None = None):
+def solve_design(design: Design, preset: str, should_stop: Callable[[], bool] | None = None, previous=None):
     """Rest shape of a design with the given solver preset ("preview" or "final").
 
     ``should_stop`` is passed on when the solver accepts a cancellation callback, so a superseded
-    solve can end early instead of only having its result dropped.
+    solve can end early instead of only having its result dropped. ``previous``, the same design's rest
+    shape at a looser preset (the preview), lets ``solver.refine`` carry that solve on to ``preset`` in a
+    few Newton iterations instead of following the whole path again (it solves afresh where that would
+    not be the same computation).
 
     Raises whatever the solver raises (``solver.SolverError``, ValueError); the caller reports it.
     """
     solve = _solver_solve()
     if solve is None:
         return trivial_rest_shape(design)
+    if previous is not None and isinstance(getattr(previous, "stats", None), dict) and "options" in previous.stats:
+        import solver
+
+        return solver.refine(previous, preset, should_stop=should_stop)
     kwargs = {"weave": design.weave(), "material": design.material, "preset": preset}
     if should_stop is not None:
         try:
@@ -158,7 +165,8 @@ class SolveWorker(_BackgroundThread):
     on_result : callable(SolveResult)
         Called on the worker thread for every solve whose edit is still the newest (failures too).
     solve : callable(design, preset, should_stop) -> shape
-        Defaults to :func:`solve_design`; tests pass slow or failing stand-ins.
+        Defaults to :func:`solve_design`; tests pass slow or failing stand-ins. When it also takes
+        ``previous``, the ``final`` solve gets the preview's shape there (see :func:`solve_design`).
     idle_seconds : float
         Pause after the last edit before the ``final`` solve starts.
     """
@@ -169,11 +177,15 @@ class SolveWorker(_BackgroundThread):
         self.name = "snagstudio-solver"
         self.on_result = on_result
         self.solve = solve or solve_design
+        try:
+            self._takes_previous = "previous" in inspect.signature(self.solve).parameters
+        except (TypeError, ValueError):
+            self._takes_previous = False
         self.idle_seconds = float(idle_seconds)
         self.preview, self.final = preview, final
         self._pending: tuple[Design, int] | None = None
         self._latest = -1
-        self._final_due: tuple[Design, int, float] | None = None
+        self._final_due: tuple[Design, int, float, object] | None = None  # (design, version, since, preview shape)
         self.abandoned = 0  # solves whose result was dropped because a newer edit came in
         self.completed = 0
 
@@ -195,21 +207,21 @@ class SolveWorker(_BackgroundThread):
             return not self._busy and self._pending is None and self._final_due is None
 
     # -- thread
-    def _next_job(self) -> tuple[Design, int, str] | None:
+    def _next_job(self) -> tuple[Design, int, str, object] | None:
         with self._cv:
             while not self._stop:
                 if self._pending is not None:
                     design, version = self._pending
                     self._pending = None
                     self._busy = True
-                    return design, version, self.preview
+                    return design, version, self.preview, None
                 if self._final_due is not None:
-                    design, version, t0 = self._final_due
+                    design, version, t0, previous = self._final_due
                     wait = t0 + self.idle_seconds - time.monotonic()
                     if wait <= 0:
                         self._final_due = None
                         self._busy = True
-                        return design, version, self.final
+                        return design, version, self.final, previous
                     self._cv.wait(timeout=wait)
                 else:
                     self._cv.wait()
@@ -220,11 +232,15 @@ class SolveWorker(_BackgroundThread):
             job = self._next_job()
             if job is None:
                 return
-            design, version, preset = job
+            design, version, preset, previous = job
             t0 = time.perf_counter()
             shape, error = None, None
             try:
-                shape = self.solve(design, preset, lambda v=version: self.is_stale(v))
+                stop = lambda v=version: self.is_stale(v)  # noqa: E731
+                if previous is not None and self._takes_previous:
+                    shape = self.solve(design, preset, stop, previous=previous)
+                else:
+                    shape = self.solve(design, preset, stop)
             except Exception as exc:  # the solver's failure is a message for the user, never a dead thread
                 error = f"{type(exc).__name__}: {exc}"
                 if type(exc).__name__ == "SolveCancelled":  # superseded by a newer edit: dropped below
@@ -235,7 +251,7 @@ class SolveWorker(_BackgroundThread):
             with self._cv:
                 stale = self.is_stale(version) or self._pending is not None
                 if not stale and preset == self.preview and error is None and self.final != self.preview:
-                    self._final_due = (design, version, time.monotonic())
+                    self._final_due = (design, version, time.monotonic(), shape)
             if stale:
                 self.abandoned += 1
             else:
