@@ -1303,3 +1303,18 @@ def test_worker_final_solve_carries_the_preview_on():
     assert final.stats["relative_residual"] <= solver.PRESETS["final"].tol
     fresh = solver.solve(s.design.pattern, weave=s.design.weave(), material=s.design.material, preset="final")
     assert np.abs(final.nodes - fresh.nodes).max() < 1e-5
+
+
+def test_solve_design_ignores_a_previous_shape_of_another_design():
+    from snagstudio.app.solving import solve_design
+
+    s = DesignState()
+    s.clear()
+    s.toggle(2, 2)
+    other = solve_design(s.design, "preview")
+    s.toggle(6, 6)
+    final = solve_design(s.design, "final", previous=other)  # another pattern: a fresh solve
+    assert "refined_from" not in final.stats and final.pattern[6, 6] and final.pattern[2, 2]
+    again = solve_design(s.design, "final", previous=solve_design(s.design, "preview"))
+    assert again.stats["refined_from"] == "preview"
+    np.testing.assert_allclose(again.nodes, final.nodes, atol=1e-5)

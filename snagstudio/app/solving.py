@@ -85,11 +85,14 @@ def solve_design(design: Design, preset: str, should_stop: Callable[[], bool] | 
     solve = _solver_solve()
     if solve is None:
         return trivial_rest_shape(design)
-    if previous is not None and isinstance(getattr(previous, "stats", None), dict) and "options" in previous.stats:
+    weave = design.weave()
+    if (previous is not None and isinstance(getattr(previous, "stats", None), dict) and "options" in previous.stats
+            and previous.material == design.material and previous.weave.n_cells == weave.n_cells
+            and np.array_equal(previous.theta, weave.pattern_to_theta(design.pattern))):
         import solver
 
         return solver.refine(previous, preset, should_stop=should_stop)
-    kwargs = {"weave": design.weave(), "material": design.material, "preset": preset}
+    kwargs = {"weave": weave, "material": design.material, "preset": preset}
     if should_stop is not None:
         try:
             params = inspect.signature(solve).parameters
