@@ -161,7 +161,8 @@ def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progres
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # one BLAS thread per worker: the cores are shared by the runs, not by one run's BLAS
-        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                                "SNAGSTUDIO_LDL_THREADS")}
         os.environ.update({k: "1" for k in saved})
         try:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:

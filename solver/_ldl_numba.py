@@ -110,11 +110,23 @@ def factor(n, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf, nxt):
     """
     for k in range(n):
         nxt[k] = Lp[k]
+    return factor_rows(0, n, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf, nxt)
+
+
+@njit(cache=True, nogil=True)
+def factor_rows(k0, k1, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf, nxt):
+    """Rows k0 .. k1 - 1 of :func:`factor` (``nxt`` initialised to ``Lp[:-1]`` before the first call).
+
+    Row k reads only the rows of its reach, all in its elimination subtree, and appends to their columns:
+    rows of disjoint subtrees can run at the same time (two threads, each with its own ``Y``, ``mark``,
+    ``yidx``, ``ebuf``; the GIL is released), the same arithmetic in the same order as one pass.
+    Returns (bad, sigma, dmax, pd) over these rows.
+    """
     Dk = np.zeros((3, 3))
     sigma = np.inf
     dmax = 0.0
     pd = True
-    for k in range(n):
+    for k in range(k0, k1):
         nnzY = 0
         for p in range(Ap[k], Ap[k + 1]):
             b = Ai[p]

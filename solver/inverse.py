@@ -658,9 +658,17 @@ def pool_context(method: str | None = None):
     return ctx
 
 
+def _one_thread_per_worker() -> None:
+    # the workers already fill the cores: a second factorization thread in each would only contend
+    from . import linsolve
+
+    linsolve.BLOCK_THREADS = 1
+
+
 def _pool_init(fitness) -> None:
     global _WORKER_FITNESS
     _WORKER_FITNESS = fitness
+    _one_thread_per_worker()
     _prepare(fitness)
 
 
@@ -670,6 +678,7 @@ def _pool_eval(key: bytes, n_genes: int) -> FitnessRecord:
 
 def _dask_eval(key: bytes, n_genes: int, fitness) -> FitnessRecord:
     # ``fitness`` is the scattered object kept in the worker's memory: prepared once per worker
+    _one_thread_per_worker()
     _prepare(fitness)
     return _as_record(fitness(unpack(key, n_genes)))
 

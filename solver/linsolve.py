@@ -34,6 +34,8 @@ otherwise CHOLMOD from ``CHOLMOD_MIN_DOF`` free DOFs up when scikit-sparse impor
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -57,6 +59,68 @@ CHOLMOD_ORDERING = "nesdis"
 #: scikit-sparse is installed) instead of AMD: on several-blocks sheets 10 % fewer flops at 41x41 (3.5k nodes;
 #: refactor 33.8 against 37.7 ms) and 28 % at 60x60 (118 against 159 ms); no gain at 21x21 (1k nodes).
 BLOCK_ND_MIN_NODES = 2000
+
+
+#: From this many nodes the block factorization runs the two halves of the elimination tree below its top
+#: separator (the nested dissection's first cut) on two threads, then the separator's rows: the same
+#: arithmetic in the same order, so the factor is bit for bit the sequential one. The separator's rows carry
+#: about 40 % of the work at 41 x 41 and 60 x 60 (benchmarks/results/linsolve.md).
+BLOCK_THREADS_MIN_NODES = 2000
+
+def _default_threads() -> int:
+    env = os.environ.get("SNAGSTUDIO_LDL_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"SNAGSTUDIO_LDL_THREADS must be a whole number, got {env!r}") from None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 2 if cores >= 2 else 1
+
+
+#: Threads of the block factorization (1 or 2): 2 where the process may use two cores, unless
+#: ``SNAGSTUDIO_LDL_THREADS`` says otherwise; the GA's workers set it to 1 (together they already fill the cores).
+BLOCK_THREADS = _default_threads()
+
+_HELPER = None  # the one helper thread of the block factorization, started on first use
+
+
+def _helper():
+    global _HELPER
+    if _HELPER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _HELPER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="snagstudio-ldl")
+    return _HELPER
+
+
+def subtree_split(etree: np.ndarray, min_share: float = 0.1) -> tuple[int, int] | None:
+    """Rows (0, s) and (s, e) that can be factored at the same time, the rows from e on after both; or None.
+
+    ``etree`` (n,) int64, an elimination tree (every parent after its child, -1 at roots). Row k of the
+    up-looking factorization reads only rows of its own subtree, so the two runs are independent when no node
+    of (0, s) has its parent in (s, e): for each s the largest such e is the smallest parent at or beyond s of
+    the nodes before s. The s that maximises the smaller run is taken (after a nested dissection: the two
+    halves below the top separator, which is the tail). None when that run would hold less than
+    ``min_share`` of the rows.
+    """
+    import heapq
+
+    n = len(etree)
+    best, best_s, best_e = 0, 0, 0
+    heap: list = []
+    for s in range(1, n):
+        p = int(etree[s - 1])
+        heapq.heappush(heap, p if p >= 0 else n)
+        while heap[0] < s:
+            heapq.heappop(heap)
+        e = heap[0]
+        run = min(s, e - s)
+        if run > best:
+            best, best_s, best_e = run, s, e
+    if best < max(1, min_share * n):
+        return None
+    return best_s, best_e
 
 
 def have_cholmod() -> bool:
@@ -177,6 +241,8 @@ class BlockPattern:
         Elimination order of the nodes (AMD on the node graph).
     Ap, Ai : block CSC pattern of P K Pᵀ's upper triangle, every diagonal block present.
     etree, Lp : elimination tree and column pointers of L.
+    split : (s, e) or None
+        Rows of two independent sets of subtrees (0, s) and (s, e), factored on two threads (:func:`subtree_split`).
     dst, dst_sym : (nnz,) int64
         Flat position in the (nA, 3, 3) block values of every CSC entry, and of its mirror inside a
         diagonal block (-1 elsewhere).
@@ -227,6 +293,7 @@ class BlockPattern:
         np.cumsum(Lnz, out=self.Lp[1:])
         self.has = take >= 0
         self.take_free = take[self.has]
+        self.split = subtree_split(self.etree) if n >= BLOCK_THREADS_MIN_NODES else None
 
     @staticmethod
     def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
@@ -365,6 +432,9 @@ class Factor:
                     "nxt": np.zeros(bp.n, dtype=np.int64),
                 }
                 self._blk["Ab"].reshape(-1)[bp.ones] = 1.0
+                if bp.split is not None:  # the second thread's own work arrays
+                    self._blk.update(Y2=np.zeros((bp.n, 3, 3)), mark2=np.zeros(bp.n, dtype=np.int64),
+                                     yidx2=np.zeros(bp.n, dtype=np.int64), ebuf2=np.zeros(bp.n, dtype=np.int64))
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
 
@@ -441,11 +511,27 @@ class Factor:
 
         bp, w = self._nodes, self._blk
         k.scatter(A.data, bp.dst, bp.dst_sym, w["Ab"])
-        bad, sigma, dmax, pd = k.factor(bp.n, bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"],
-                                        w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
+        common = (bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"])
+        if bp.split is not None and BLOCK_THREADS >= 2:
+            s, e = bp.split
+            w["nxt"][:] = bp.Lp[:-1]
+            other = _helper().submit(k.factor_rows, s, e, *common, w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"])
+            parts = [k.factor_rows(0, s, *common, w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"]), other.result()]
+            if parts[0][0] < 0 and parts[1][0] < 0:  # the separator's rows, on the clean first work arrays
+                parts.append(k.factor_rows(e, bp.n, *common, w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"]))
+            bad = next((p[0] for p in parts if p[0] >= 0), -1)
+            sigma = min(p[1] for p in parts)
+            dmax = max(p[2] for p in parts)
+            pd = all(p[3] for p in parts)
+        else:
+            bad, sigma, dmax, pd = k.factor(bp.n, *common, w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
         if bad >= 0:  # an exactly singular pivot block: clean the work arrays for the next refactor
-            w["Y"][:] = 0.0
-            w["mark"][:] = 0
+            for key in ("Y", "Y2"):
+                if key in w:
+                    w[key][:] = 0.0
+            for key in ("mark", "mark2"):
+                if key in w:
+                    w[key][:] = 0
             return False
         # roundoff leaves a singular K a pivot of ~ n eps max|D| (see _singular_pivots); sigma
         # underestimates the smallest singular value of a pivot block, so this errs on the safe side

@@ -405,6 +405,19 @@ class SelfMorphing:
         return full[self.asm.free]
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """a · b of two (n,) float arrays without BLAS: OpenBLAS runs a dot product of more than 10,000 entries
+    (a 41 x 41 sheet's residual) on all cores, and its threads then spin on the core the factorization's
+    second thread needs. Session 5, 41 x 41 `final`: 1.69 s with BLAS dots against 1.31 s with OpenBLAS held
+    to one thread; with these dots the default is as fast as that (1.23-1.40 s against 1.22-1.43 s)."""
+    return float(np.einsum("i,i->", a, b))
+
+
+def _norm(a: np.ndarray) -> float:
+    """‖a‖₂ of an (n,) float array, without BLAS (see :func:`_dot`)."""
+    return float(np.sqrt(np.einsum("i,i->", a, a)))
+
+
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
            energies: list | None = None):
     """Newton–Raphson with an energy (Armijo) line search at fixed λ.
@@ -422,7 +435,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             raise SolveCancelled(f"solve cancelled at λ = {lam:.4g}", {"lambda": lam, "reason": "cancelled"})
         r, K = model.residual(x, lam)
         model.last_tangent = (x, lam, K)
-        res = float(np.linalg.norm(r))
+        res = _norm(r)
         history.append(res)
         if not np.isfinite(res):
             return x, False, it, "non-finite residual"
@@ -444,7 +457,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             d = model.solve(K, r)
             if d is None:
                 return x, False, it, "singular tangent stiffness"
-        slope = float(d @ r)
+        slope = _dot(d, r)
         if not (np.isfinite(slope) and slope < 0.0):
             # the tangent is indefinite here: shift it until the step descends
             kmax = float(K.data.max())
@@ -454,7 +467,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
                 if shift > 1e2 * kmax:
                     return x, False, it, "no descent direction (tangent stiffness indefinite)"
                 d = model.solve(K, r, shift=shift)
-                slope = float(d @ r) if d is not None else np.nan
+                slope = _dot(d, r) if d is not None else np.nan
         if E0 is None:
             E0 = sum(model.energy(x, lam))
             if energies is not None:
@@ -464,8 +477,8 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             if direction == "gradient":
                 # the Newton step does not descend in practice (far from the quadratic regime, e.g. in a
                 # snap): fall back to steepest descent, scaled to the Newton step's length
-                d = -r * (np.linalg.norm(d) / max(res, 1e-300))
-                slope = float(d @ r)
+                d = -r * (_norm(d) / max(res, 1e-300))
+                slope = _dot(d, r)
             alpha = 1.0
             for _ in range(30):
                 dx.reshape(-1)[free] = alpha * d
@@ -496,7 +509,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
              "reasons": [], "snaps": [], "energy_history": [], "attempts": []}
     # (x, not the read-only cached X0: numba would compile a second, read-only variant of the kernels)
     r_ref, _ = model.residual(x, 1.0, stiffness=False)
-    f_ref = float(np.linalg.norm(r_ref))
+    f_ref = _norm(r_ref)
     stats["reference_force"] = f_ref
     if f_ref == 0.0:  # nothing to morph: no snag, no fold
         stats.update(time=time.perf_counter() - t0, relative_residual=0.0)
@@ -625,7 +638,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
              "last_iterate": x_new.copy()},
         )
     r, _ = model.residual(x, 1.0, stiffness=False)
-    rel = float(np.linalg.norm(r)) / f_ref
+    rel = _norm(r) / f_ref
     if not (np.all(np.isfinite(x)) and rel <= options.tol):
         raise SolverError(f"self-morphing ended unconverged (relative residual {rel:.3g})",
                           {**stats, "reason": "unconverged", "relative_residual": rel, "last_iterate": x.copy()})

@@ -429,3 +429,87 @@ def test_block_with_nested_dissection_order(monkeypatch, kind):
     assert f.used == "block"
     b = np.random.default_rng(12).normal(size=U.shape[0])
     assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
+
+
+# ---------------------------------------------------------------------------- two-thread block factorization
+def test_subtree_split_of_small_trees():
+    from solver.linsolve import subtree_split
+
+    # 0, 1 -> 2; 3, 4 -> 5; 2, 5 -> 6 (the lowest node of the top separator); 6 -> 7 (root)
+    assert subtree_split(np.array([2, 2, 6, 5, 5, 6, 7, -1])) == (3, 6)
+    # three subtrees below the separator: the first cut of the best balance
+    assert subtree_split(np.array([1, 6, 3, 6, 5, 6, 7, -1])) == (2, 6)
+    assert subtree_split(np.array([1, 2, 3, -1])) is None  # a path: nothing to split
+    assert subtree_split(np.array([2, 2, -1, 4, -1])) == (3, 5)  # two trees, no tail
+
+
+def _split_oracle(etree):
+    """Every (s, e) checked by its definition: no node before s has its parent in [s, e)."""
+    n = len(etree)
+    best = (0, None)
+    for s in range(1, n):
+        e = s
+        while e < n and not np.any((etree[:s] >= s) & (etree[:s] <= e)):
+            e += 1
+        if min(s, e - s) > best[0]:
+            best = (min(s, e - s), (s, e))
+    return best
+
+
+def test_subtree_split_matches_its_definition_on_random_trees():
+    from solver.linsolve import subtree_split
+
+    rng = np.random.default_rng(17)
+    for _ in range(200):
+        n = int(rng.integers(2, 30))
+        etree = np.array([int(rng.integers(k + 1, n + 1)) if k < n - 1 else n for k in range(n)])
+        etree[etree == n] = -1  # (a parent after its child, or a root)
+        run, split = _split_oracle(etree)
+        got = subtree_split(etree, min_share=0.0)
+        assert got == split if split is not None else got is None, (etree, got, split)
+
+
+@needs_cholmod
+@pytest.mark.parametrize("kind", ["spd", "indefinite"])
+def test_block_factor_on_two_threads_is_bit_for_bit_the_sequential_one(monkeypatch, kind):
+    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
+    monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
+    U = sheet_like(12, 13) if kind == "spd" else indefinite(12, 13)
+    nodes = consecutive_nodes(U)
+    assert nodes.split is not None
+    s, e = nodes.split
+    assert 0.3 < s / e < 0.7  # nested dissection: two halves of about the same size
+    b = np.random.default_rng(14).normal(size=U.shape[0])
+    out = {}
+    for threads in (1, 2):
+        monkeypatch.setattr(linsolve, "BLOCK_THREADS", threads)
+        f = Factor(U, nodes=nodes)
+        f.refactor(U)  # twice: the work arrays are clean after each
+        out[threads] = (f._blk["Lx"].copy(), f._blk["Dinv"].copy(), f.solve(b), f.positive_definite)
+    np.testing.assert_array_equal(out[1][0], out[2][0])
+    np.testing.assert_array_equal(out[1][1], out[2][1])
+    np.testing.assert_array_equal(out[1][2], out[2][2])
+    assert out[1][3] is out[2][3] is (kind == "spd")
+    assert rel_err(out[2][2], dense_solve_reference(U, b)) < 1e-10
+
+
+@needs_cholmod
+def test_block_factor_on_two_threads_recovers_from_a_zero_pivot_in_one_half(monkeypatch):
+    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
+    monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
+    monkeypatch.setattr(linsolve, "BLOCK_THREADS", 2)
+    U = sheet_like(12, 15)
+    nodes = consecutive_nodes(U)
+    s, e = nodes.split
+    # zero one node of the second half entirely (its rows and columns): an exactly singular pivot block there
+    node = int(nodes.perm[s + 2])
+    bad = U.copy()
+    cols = np.repeat(np.arange(U.shape[0]), np.diff(U.indptr))
+    hit = (U.indices // 3 == node) | (cols // 3 == node)
+    bad.data[hit] = 0.0
+    f = Factor(U, nodes=nodes)
+    f.refactor(bad)
+    assert not (f.ok and f.used == "block")  # the block factorization gave up (SuperLU's verdict follows)
+    assert f.refactor(U) and f.used == "block"  # and the next refactor is clean
+    b = np.random.default_rng(16).normal(size=U.shape[0])
+    assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
