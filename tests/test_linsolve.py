@@ -513,3 +513,21 @@ def test_block_factor_on_two_threads_recovers_from_a_zero_pivot_in_one_half(monk
     assert f.refactor(U) and f.used == "block"  # and the next refactor is clean
     b = np.random.default_rng(16).normal(size=U.shape[0])
     assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
+
+
+def test_ldl_threads_setting_is_read_from_the_environment(monkeypatch):
+    monkeypatch.setenv("SNAGSTUDIO_LDL_THREADS", "1")
+    assert linsolve._default_threads() == 1
+    monkeypatch.setenv("SNAGSTUDIO_LDL_THREADS", "two")
+    with pytest.raises(ValueError, match="SNAGSTUDIO_LDL_THREADS"):
+        linsolve._default_threads()
+    monkeypatch.delenv("SNAGSTUDIO_LDL_THREADS")
+    assert linsolve._default_threads() in (1, 2)
+
+
+def test_ga_workers_factor_on_one_thread(monkeypatch):
+    from solver import inverse
+
+    monkeypatch.setattr(linsolve, "BLOCK_THREADS", 2)
+    inverse._one_thread_per_worker()
+    assert linsolve.BLOCK_THREADS == 1
