@@ -64,8 +64,10 @@ BLOCK_ND_MIN_NODES = 2000
 #: From this many nodes the block factorization runs the two halves of the elimination tree below its top
 #: separator (the nested dissection's first cut) on two threads, then the separator's rows: the same
 #: arithmetic in the same order, so the factor is bit for bit the sequential one. The separator's rows carry
-#: about 40 % of the work at 41 x 41 and 60 x 60 (benchmarks/results/linsolve.md).
+#: about 40 % of the block updates at 41 x 41 and 60 x 60, so the gain is bounded near 1.4 x (docs/solver.md;
+#: measured inside solves in benchmarks/results/ldl_threads.md).
 BLOCK_THREADS_MIN_NODES = 2000
+
 
 def _default_threads() -> int:
     env = os.environ.get("SNAGSTUDIO_LDL_THREADS")
