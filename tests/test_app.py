@@ -1299,8 +1299,8 @@ def test_worker_final_solve_carries_the_preview_on():
         w.stop()
     assert [r.preset for r in results] == ["preview", "final"] and all(r.error is None for r in results)
     preview, final = results[0].shape, results[1].shape
-    assert final.stats["refined_from"] == "preview"
-    assert final.stats["relative_residual"] <= solver.PRESETS["final"].tol
+    assert final.stats["refined_from"] == "preview" and final.stats["iterations"] >= preview.stats["iterations"]
+    assert final.stats["relative_residual"] <= solver.PRESETS["final"].tol < preview.stats["options"].tol
     fresh = solver.solve(s.design.pattern, weave=s.design.weave(), material=s.design.material, preset="final")
     assert np.abs(final.nodes - fresh.nodes).max() < 1e-5
 
