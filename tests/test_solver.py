@@ -469,3 +469,32 @@ def test_refine_can_be_cancelled():
     preview = solver.solve(p, preset="preview", tol=1e-3)
     with pytest.raises(solver.SolveCancelled):
         solver.refine(preview, "final", should_stop=lambda: True)
+
+
+def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
+    from solver import linsolve, morph
+    from solver.weaves3d import cone
+
+    w = cone(5)
+    theta = np.zeros(w.n_cells, dtype=bool)
+    theta[[3, 11]] = True
+    preview = solver.solve(theta, weave=w, preset="preview")
+    refined = solver.refine(preview)
+    fresh = solver.solve(theta, weave=w)
+    assert refined.stats["refined_from"] == "preview" and np.abs(refined.nodes - fresh.nodes).max() < 1e-5
+    # QDLDL cannot report definiteness, so both presets fall back to the plain tangent with its steps: the
+    # preview is still carried on, to the same shape as that fallback's fresh final solve
+    p = np.zeros((7, 7), dtype=bool)
+    p[3, 2:5] = True
+    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
+    morph._PREPARED.clear()
+    try:
+        preview = solver.solve(p, preset="preview")
+        assert preview.stats["mixed_off"] is not None
+        refined = solver.refine(preview)
+        fresh = solver.solve(p)
+        assert refined.stats["refined_from"] == "preview"
+        assert np.abs(refined.nodes - fresh.nodes).max() < 1e-5
+    finally:
+        morph._PREPARED.clear()
