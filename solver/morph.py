@@ -52,7 +52,7 @@ import scipy.sparse as sp
 from . import kernels as _kernels
 from .assembly import Assembler
 from .linsolve import BlockPattern, Factor, _have_block
-from .elements import bar_energy, bar_force_stiffness, hinge_energy, hinge_force_stiffness
+from .elements import bar_energy, bar_force_stiffness, bar_lengths, hinge_energy, hinge_force_stiffness
 from .material import Material
 from .mesh import BarHingeMesh, bar_hinge_mesh
 from .snags import KIND_NAMES, SUBSTRATE, TOP, TrivialShape, trivial_shape
@@ -585,7 +585,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             stats["increments"] += 1
             stats["lambda"].append(lam)
             if lam >= 1.0:  # what refine() needs to continue this increment to a tighter tolerance
-                stats["last_increment"] = {"iterations": its, "budget": options.final_iter, "snap": False,
+                stats["last_increment"] = {"iterations": its, "snap": False,
                                            "jump_margin": options.jump_ratio * size + options.jump_abs * a - corr}
             if its <= 3:
                 step = min(options.max_step, step * options.grow)
@@ -618,8 +618,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                     stats["snaps"].append(lam)
                 x, lam, step = x_new, target, max(options.snap_step, options.min_step)
                 if lam >= 1.0:
-                    stats["last_increment"] = {"iterations": its, "budget": options.snap_iter, "snap": True,
-                                               "jump_margin": np.inf}
+                    stats["last_increment"] = {"iterations": its, "snap": True, "jump_margin": np.inf}
                 fails, tried_early = 0, False
                 stats["increments"] += 1
                 stats["lambda"].append(lam)
@@ -706,8 +705,12 @@ LARGE_STRAIN = 0.10
 
 def bar_strains(mesh: BarHingeMesh, x: np.ndarray) -> np.ndarray:
     """(n_bars,) float: engineering strain L / L0 − 1 of every bar at positions ``x`` (n_nodes, 3)."""
-    d = x[mesh.bars[:, 1]] - x[mesh.bars[:, 0]]
-    return np.sqrt(np.einsum("ij,ij->i", d, d)) / mesh.L0 - 1.0
+    return bar_lengths(x, mesh.bars) / mesh.L0 - 1.0
+
+
+def _max_bar_strain(mesh: BarHingeMesh, x: np.ndarray) -> float:
+    """Largest |bar strain| at ``x`` (``stats["max_bar_strain"]``)."""
+    return float(np.abs(bar_strains(mesh, x)).max()) if len(mesh.bars) else 0.0
 
 
 def triangle_area_ratios(mesh: BarHingeMesh, x: np.ndarray) -> np.ndarray:
@@ -749,7 +752,7 @@ def _crush_message(exc: SolverError, mesh: BarHingeMesh, trivial: TrivialShape, 
     crushed = crushed_square(mesh, trivial, weave, d["last_iterate"]) if "last_iterate" in d else None
     if crushed is None:
         return exc
-    strain = np.abs(bar_strains(mesh, d["last_equilibrium"])).max() if "last_equilibrium" in d else np.nan
+    strain = _max_bar_strain(mesh, d["last_equilibrium"]) if "last_equilibrium" in d else np.nan
     where = (f"a {crushed['kind']} square of snag block {crushed['block']} on {crushed['label']}"
              if crushed["block"] >= 0 else f"the substrate square of {crushed['label']}")
     msg = (f"{exc} -- the weave crushes: the last Newton iterate squeezes a triangle of {where} to "
@@ -851,7 +854,7 @@ def solve(
     Eb, Es = model.energy(x, 1.0)
     stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad, support=support,
                  kernels=kernels, n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
-                 max_bar_strain=float(np.abs(bar_strains(mesh, x)).max()) if len(mesh.bars) else 0.0)
+                 max_bar_strain=_max_bar_strain(mesh, x))
     return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
                      energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)
 
@@ -927,7 +930,7 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
         relative_residual=hist[-1] / f_ref,
         last_increment={**last, "iterations": last["iterations"] + its, "jump_margin": last["jump_margin"] - moved},
         options=target, preset=name, refined_from=st.get("preset"),
-        max_bar_strain=float(np.abs(bar_strains(mesh, x)).max()) if len(mesh.bars) else 0.0,
+        max_bar_strain=_max_bar_strain(mesh, x),
         refine_time=time.perf_counter() - t0, total_time=time.perf_counter() - t0, setup_time=0.0,
     )
     Eb, Es = model.energy(x, 1.0)
