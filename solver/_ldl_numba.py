@@ -93,14 +93,19 @@ def scatter(data, dst, dst_sym, Ab):
     """Ab.flat[dst] = data and, inside diagonal blocks, the mirrored entries Ab.flat[dst_sym] = data.
 
     ``dst``, ``dst_sym`` (nnz,) int64: flat positions in ``Ab`` of every entry of the upper CSC data
-    (``dst_sym`` -1 where the entry is not an off-diagonal entry of a diagonal block).
+    (``dst_sym`` -1 where the entry is not an off-diagonal entry of a diagonal block). Returns the index of
+    the first entry that is NaN or infinite, -1 if none (the check rides on the pass that reads them all).
     """
     flat = Ab.reshape(-1)
     for e in range(len(data)):
-        flat[dst[e]] = data[e]
+        v = data[e]
+        if not np.isfinite(v):
+            return e
+        flat[dst[e]] = v
         s = dst_sym[e]
         if s >= 0:
-            flat[s] = data[e]
+            flat[s] = v
+    return -1
 
 
 @njit(cache=True, nogil=True)
@@ -233,6 +238,21 @@ def factor_rows(k0, k1, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf
         Dinv[k, 2, 1] = (b_ * g - a * h) * inv
         Dinv[k, 2, 2] = (a * e - b_ * d) * inv
     return -1, sigma, dmax, pd
+
+
+@njit(cache=True, nogil=True)
+def solve_free(n, Lp, Li, Lx, Dinv, b, pos):
+    """K⁻¹ b over the free DOFs: ``b`` (n_free,) float, ``pos`` (n_free,) int64 the slot 3 k + c of each free
+    DOF in the permuted node blocks (slots of fixed DOFs stay 0). Returns x (n_free,)."""
+    z = np.zeros((n, 3))
+    flat = z.reshape(-1)
+    for i in range(len(b)):
+        flat[pos[i]] = b[i]
+    solve(n, Lp, Li, Lx, Dinv, z)
+    x = np.empty(len(b))
+    for i in range(len(b)):
+        x[i] = flat[pos[i]]
+    return x
 
 
 @njit(cache=True, nogil=True, fastmath=_CONTRACT)

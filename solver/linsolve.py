@@ -214,6 +214,13 @@ def _singular_pivots(d: np.ndarray) -> bool:
     return bool(a.min() <= len(a) * np.finfo(float).eps * a.max())
 
 
+def _ldl():
+    """The compiled block LDLᵀ module (imported on first use: it needs numba)."""
+    from . import _ldl_numba
+
+    return _ldl_numba
+
+
 def _have_block() -> bool:
     """True when the compiled node-block LDLᵀ is usable (numba imports, not disabled)."""
     from . import kernels
@@ -250,9 +257,9 @@ class BlockPattern:
         diagonal block (-1 elsewhere).
     ones : (k,) int64
         Flat positions of the diagonal entries of fixed DOFs (held at 1: the fixed DOF decouples).
-    has, take_free : (3 n,) bool, (n_free,) int64
-        Which (permuted node k, component c) slots, index 3 k + c, hold a free DOF, and which free DOF each
-        holds: the solve scatters ``b[take_free]`` into them.
+    pos : (n_free,) int64
+        The (permuted node k, component c) slot, index 3 k + c, of every free DOF: the solve scatters
+        ``b`` into those slots and gathers the solution from them.
     """
 
     def __init__(self, free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
@@ -293,8 +300,8 @@ class BlockPattern:
         self.etree, Lnz = _ldl_numba.etree_counts(n, self.Ap, self.Ai)
         self.Lp = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(Lnz, out=self.Lp[1:])
-        self.has = take >= 0
-        self.take_free = take[self.has]
+        self.pos = np.empty(nf, dtype=np.int64)
+        self.pos[take[take >= 0]] = np.flatnonzero(take >= 0)
         self.split = subtree_split(self.etree) if n >= BLOCK_THREADS_MIN_NODES else None
 
     @staticmethod
@@ -454,12 +461,20 @@ class Factor:
             Not a square float64 CSC matrix, or it holds NaN/inf (the factorization is left unchanged).
         """
         self._check(upper_csc)
-        if not np.all(np.isfinite(upper_csc.data)):
-            bad = int(np.flatnonzero(~np.isfinite(upper_csc.data))[0])
-            col = int(np.searchsorted(upper_csc.indptr, bad, side="right") - 1)
-            raise ValueError(f"tangent stiffness holds a non-finite entry at row {upper_csc.indices[bad]}, column {col}")
-        if not self._same_pattern(upper_csc):
-            self._analyse(upper_csc)
+        same = self._same_pattern(upper_csc)
+        if same and self.backend == "block":
+            # the block values are copied in first: that pass finds a non-finite entry (the factor itself
+            # is untouched until the pass has succeeded)
+            bp, w = self._nodes, self._blk
+            self._raise_non_finite(upper_csc, _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"]))
+        else:
+            bad = np.flatnonzero(~np.isfinite(upper_csc.data))
+            self._raise_non_finite(upper_csc, int(bad[0]) if len(bad) else -1)
+            if not same:
+                self._analyse(upper_csc)
+                if self.backend == "block":
+                    bp, w = self._nodes, self._blk
+                    _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"])
         self._lu = None
         self.positive_definite = None
         self.used = ""
@@ -470,6 +485,13 @@ class Factor:
         if self.backend == "qdldl" and self._qdldl(upper_csc):
             return self._done()
         return self._done(self._superlu(upper_csc))
+
+    @staticmethod
+    def _raise_non_finite(A: sp.csc_matrix, bad: int) -> None:
+        """ValueError naming the first non-finite entry ``bad`` of ``A.data`` (nothing when ``bad`` is -1)."""
+        if bad >= 0:
+            col = int(np.searchsorted(A.indptr, bad, side="right") - 1)
+            raise ValueError(f"tangent stiffness holds a non-finite entry at row {A.indices[bad]}, column {col}")
 
     def _done(self, ok: bool = True) -> bool:
         self.ok = bool(ok)
@@ -509,10 +531,9 @@ class Factor:
         return True
 
     def _block(self, A: sp.csc_matrix) -> bool:
-        from . import _ldl_numba as k
-
+        """Numeric block LDLᵀ of ``A``, whose values ``refactor`` has already copied into the blocks."""
+        k = _ldl()
         bp, w = self._nodes, self._blk
-        k.scatter(A.data, bp.dst, bp.dst_sym, w["Ab"])
         common = (bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"])
         if bp.split is not None and BLOCK_THREADS >= 2:
             s, e = bp.split
@@ -589,16 +610,8 @@ class Factor:
         if self.used == "cholmod-ldlt":
             return self._ldlt(b)
         if self.used == "block":
-            from . import _ldl_numba as k
-
             bp, w = self._nodes, self._blk
-            z = np.zeros(3 * bp.n)
-            z[bp.has] = b[bp.take_free]
-            z = z.reshape(bp.n, 3)
-            k.solve(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], z)
-            x = np.empty(n)
-            x[bp.take_free] = z.reshape(-1)[bp.has]
-            return x
+            return _ldl().solve_free(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos)
         if self.used == "qdldl":
             return self._qd.solve(b)
         return self._lu.solve(b)

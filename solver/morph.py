@@ -40,7 +40,6 @@ snaps where the fine-ramp reference does.
 
 from __future__ import annotations
 
-import copy
 import threading
 import time
 from collections import OrderedDict
@@ -302,6 +301,7 @@ class SelfMorphing:
         self.diag = self.asm.diagonal_slots
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
         self.active = np.flatnonzero(self.dtheta != 0.0)
+        self._theta_sf = (None, None)  # (λ, θ_SF(λ)) last asked for
         self.load_coef = -(mesh.K_B * self.dtheta)  # ∂r/∂λ = Σ_h load_coef_h ∂θ_h/∂x (load_derivative)
         self.factor: Factor | None = None
         self.n_factorizations = 0
@@ -343,7 +343,11 @@ class SelfMorphing:
         return d if np.all(np.isfinite(d)) else None
 
     def theta_sf(self, lam: float) -> np.ndarray:
-        return self.mesh.theta0 + lam * self.dtheta
+        """Stress-free hinge angles θ0 + λ (π − θ0) (n_hinges,); the last λ's are kept (a Newton call asks
+        for the same λ at every residual and energy). The array returned must not be modified."""
+        if self._theta_sf[0] != lam:
+            self._theta_sf = (lam, self.mesh.theta0 + lam * self.dtheta)
+        return self._theta_sf[1]
 
     def energy(self, x: np.ndarray, lam: float) -> tuple[float, float]:
         """(bending, stretching) energy, N·mm."""
@@ -366,7 +370,9 @@ class SelfMorphing:
             r, data = self.fused.assemble(x, self.theta_sf(lam), stiffness, bar_force=N_geo)
             K = None
             if stiffness:
-                K = copy.copy(self._K_pattern)
+                # a bare instance sharing the pattern's attributes: copy.copy's protocol costs 4 x as much
+                K = sp.csc_matrix.__new__(sp.csc_matrix)
+                K.__dict__.update(self._K_pattern.__dict__)
                 K.data = data
             return r, K
         fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness, N_geometric=N_geo)
@@ -436,15 +442,20 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     for it in range(max_iter + 1):
         if model.should_stop is not None and model.should_stop():
             raise SolveCancelled(f"solve cancelled at λ = {lam:.4g}", {"lambda": lam, "reason": "cancelled"})
-        r, K = model.residual(x, lam)
-        model.last_tangent = (x, lam, K)
+        last = it == max_iter  # no step follows: its tangent is needed only if this iterate has converged
+        r, K = model.residual(x, lam, stiffness=not last)
+        if not last:
+            model.last_tangent = (x, lam, K)
         res = _norm(r)
         history.append(res)
         if not np.isfinite(res):
             return x, False, it, "non-finite residual"
         if res <= tol_abs:
+            if last:  # the predictor takes the tangent at this equilibrium
+                _, K = model.residual(x, lam)
+                model.last_tangent = (x, lam, K)
             return x, True, it, "converged"
-        if it == max_iter:
+        if last:
             return x, False, it, "too many iterations"
         d = model.solve(K, r)
         if d is None:

@@ -216,17 +216,26 @@ def test_bad_input_is_rejected_clearly():
         Factor(U.tocsr())
     with pytest.raises(ValueError, match="square"):
         Factor(sp.csc_matrix(np.ones((3, 4))))
-    f = Factor(U)
-    bad = U.copy()
-    bad.data[10] = np.nan
-    col = int(np.searchsorted(U.indptr, 10, side="right") - 1)
-    with pytest.raises(ValueError, match=f"row {U.indices[10]}, column {col}"):
-        f.refactor(bad)
-    assert f.ok  # the previous factorization is still there
-    b = np.ones(U.shape[0])
-    assert rel_err(f.solve(b), spla.spsolve(symmetric_full(U), b)) < 1e-9
     with pytest.raises(ValueError, match="shape"):
-        f.solve(np.ones(U.shape[0] + 1))
+        Factor(U).solve(np.ones(U.shape[0] + 1))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_entry_is_named_and_keeps_the_factorization(backend, value):
+    U = sheet_like(3, 0)
+    f = make_factor(U, backend)
+    b = np.ones(U.shape[0])
+    x0 = f.solve(b)
+    for entry in (10, len(U.data) - 1):  # (the block backend finds it while copying the values in)
+        bad = U.copy()
+        bad.data[entry] = value
+        col = int(np.searchsorted(U.indptr, entry, side="right") - 1)
+        with pytest.raises(ValueError, match=f"row {U.indices[entry]}, column {col}"):
+            f.refactor(bad)
+        assert f.ok  # the previous factorization is still there
+        assert np.array_equal(f.solve(b), x0)
+    assert rel_err(x0, spla.spsolve(symmetric_full(U), b)) < 1e-9
 
 
 def test_auto_picks_by_size_and_falls_back_when_cholmod_missing(monkeypatch):
