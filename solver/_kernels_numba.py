@@ -100,12 +100,14 @@ def energy(x, bars, L0, K_A, hinges, theta_sf, K_B):
 
 
 @njit(cache=True, nogil=True)
-def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free_of, n_free, nnz, stiffness,
-             bar_force):
+def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk, free_of, n_free, nnz,
+             stiffness, bar_force):
     """Residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness.
 
     ``bar_slot`` (n_bars, 36) and ``hinge_slot`` (n_hinges, 144) give the CSC data slot of every
     element-matrix entry (row-major), -1 where the entry is not stored (fixed DOF, lower triangle).
+    ``hinge_blk`` (n_hinges, 16) tells for each 3 x 3 node block (row node, column node) of a hinge whether
+    none (0), all (1) or some (2) of its entries are stored (:func:`block_kinds`).
     ``bar_force`` (n_bars,) replaces the bar force N in the geometric stiffness N/L (I − u uᵀ) (the mixed
     Newton tangent of solver.morph); empty: N at x. The residual always uses N at x.
     """
@@ -116,7 +118,7 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
     dofs = np.empty(12, dtype=np.int64)
     # D[row, var, p, q] = d g_row[p] / d var[q]; rows (i, j, k, l), vars (a, e, b)
     D = np.zeros((4, 3, 3, 3))
-    H = np.empty((12, 12))
+    Hb = np.empty((4, 3, 3))  # the four node blocks of one block row of the Hessian of θ
     mxe = np.empty(3)
     mxa = np.empty(3)
     nxe = np.empty(3)
@@ -174,23 +176,31 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
                 D[3, 0, p, q] = 0.0
                 D[3, 1, p, q] = dgl_de
                 D[3, 2, p, q] = dgl_db
-        # chain rule to node DOFs: d/dx_i = d/da, d/dx_j = -d/da - d/de, d/dx_k = d/de + d/db, d/dx_l = -d/db
+        # chain rule to node DOFs: d/dx_i = d/da, d/dx_j = -d/da - d/de, d/dx_k = d/de + d/db, d/dx_l = -d/db;
+        # node block by node block, only the blocks that are stored (hinge_blk): one test per block, not
+        # one unpredictable test per entry
+        kb = K_B[h]
         for rw in range(4):
             for p in range(3):
                 for q in range(3):
                     da = D[rw, 0, p, q]
                     de = D[rw, 1, p, q]
                     db = D[rw, 2, p, q]
-                    H[3 * rw + p, q] = da
-                    H[3 * rw + p, 3 + q] = -da - de
-                    H[3 * rw + p, 6 + q] = de + db
-                    H[3 * rw + p, 9 + q] = -db
-        kb = K_B[h]
-        for s in range(12):
-            for t in range(12):
-                slot = hinge_slot[h, 12 * s + t]
-                if slot >= 0:
-                    data[slot] += kb * g[s] * g[t] + M * H[s, t]
+                    Hb[0, p, q] = da
+                    Hb[1, p, q] = -da - de
+                    Hb[2, p, q] = de + db
+                    Hb[3, p, q] = -db
+            for cl in range(4):
+                kind = hinge_blk[h, 4 * rw + cl]
+                if kind == 0:
+                    continue
+                base = 12 * 3 * rw + 3 * cl
+                for p in range(3):
+                    gs = kb * g[3 * rw + p]
+                    for q in range(3):
+                        slot = hinge_slot[h, base + 12 * p + q]
+                        if kind == 1 or slot >= 0:
+                            data[slot] += gs * g[3 * cl + q] + M * Hb[cl, p, q]
     for s in range(bars.shape[0]):
         n0, n1 = bars[s, 0], bars[s, 1]
         d0, d1, d2, L = _bar_vector(x, n0, n1)
@@ -219,6 +229,25 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, free
                         if slot >= 0:
                             data[slot] += Hpq if sa == sb else -Hpq
     return r, data
+
+
+@njit(cache=True, nogil=True)
+def block_kinds(slot, ne):
+    """(n_elem, ne²) int64 kind of every node block of every element from its slots (n_elem, (3 ne)²): 0 no
+    entry stored, 1 all 9, 2 some."""
+    n_elem = slot.shape[0]
+    m = 3 * ne
+    out = np.empty((n_elem, ne * ne), np.int64)
+    for e in range(n_elem):
+        for a in range(ne):
+            for b in range(ne):
+                stored = 0
+                for p in range(3):
+                    for q in range(3):
+                        if slot[e, m * (3 * a + p) + 3 * b + q] >= 0:
+                            stored += 1
+                out[e, ne * a + b] = 0 if stored == 0 else (1 if stored == 9 else 2)
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -53,7 +53,7 @@ def _compile():
     from . import _kernels_numba as k
 
     return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
-            "hinge_load": k.hinge_load,
+            "hinge_load": k.hinge_load, "block_kinds": k.block_kinds,
             "unique_pair_keys": k.unique_pair_keys, "element_slots": k.element_slots, "pair_slots": k.pair_slots}
 
 
@@ -115,6 +115,7 @@ class FusedSystem:
         self.K_B = np.ascontiguousarray(mesh.K_B, dtype=float)
         self.bar_slot = asm.slot[0].reshape(len(self.bars), 36)
         self.hinge_slot = asm.slot[1].reshape(len(self.hinges), 144)
+        self.hinge_blk = k["block_kinds"](np.ascontiguousarray(self.hinge_slot), 4)
         self.free_of = asm.free_of
         self.nnz = len(asm.indices)
 
@@ -131,7 +132,7 @@ class FusedSystem:
         ``x`` (see :func:`solver.elements.bar_force_stiffness`, ``N_geometric``).
         """
         r, data = self._k["assemble"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot,
-                                      self.hinges, theta_sf, self.K_B, self.hinge_slot, self.free_of,
+                                      self.hinges, theta_sf, self.K_B, self.hinge_slot, self.hinge_blk, self.free_of,
                                       self.asm.n_free, self.nnz, stiffness,
                                       _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
         return r, (data if stiffness else None)

@@ -180,3 +180,16 @@ def test_pair_slots_is_the_numpy_construction(upper):
     for a, b in zip(got, ref):
         assert a.dtype == np.int64 and np.array_equal(a, b)
     assert (got[1] >= 0).sum() == len(got[2]) > 0
+
+
+def test_block_kinds_of_hinge_slots():
+    """Which node blocks of each hinge are stored (none, all, some): the compiled count against numpy, on a
+    sheet whose support fixes DOFs (so blocks with some entries stored occur) and whose upper-triangle
+    storage leaves half the off-diagonal blocks out."""
+    weave, theta = CASES["sheet 7x7 two blocks"]
+    _, _, fast = _models(weave, theta)
+    slot = fast.fused.hinge_slot
+    stored = (slot.reshape(-1, 4, 3, 4, 3) >= 0).sum(axis=(2, 4)).reshape(-1, 16)
+    ref = np.where(stored == 0, 0, np.where(stored == 9, 1, 2))
+    assert np.array_equal(fast.fused.hinge_blk, ref)
+    assert set(np.unique(ref)) == {0, 1, 2}
