@@ -85,6 +85,55 @@ def time_split(fitness, patterns: np.ndarray, preset: str | None = None) -> dict
     return out
 
 
+#: the compiled kernels a solve spends its time in, as (module, class or None, attribute, group)
+KERNELS = (
+    ("solver.kernels", "FusedSystem", "assemble", "residual and tangent (fused kernel)"),
+    ("solver.kernels", "FusedSystem", "energy", "energy (line search)"),
+    ("solver.kernels", "FusedSystem", "hinge_load", "other compiled kernels"),
+    ("solver.kernels", "FusedSystem", "predicted_bar_force", "other compiled kernels"),
+    ("solver._ldl_numba", None, "scatter", "block LDLᵀ factorization"),
+    ("solver.linsolve", "Factor", "_block", "block LDLᵀ factorization"),
+    ("solver.linsolve", "Factor", "solve", "triangular solves"),
+    ("solver.morph", None, "_prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
+)
+
+
+def kernel_split(fitness, patterns: np.ndarray) -> dict[str, float]:
+    """Mean seconds per evaluation spent in each group of :data:`KERNELS`, in the registration, and in the
+    rest, over ``patterns`` (K, P) bool, serially in this process (each function wrapped by a timer for the
+    measurement only; the wrappers' own ~1 µs per call is counted in the group)."""
+    import importlib
+
+    acc: dict[str, float] = {}
+    saved = []
+
+    def timed(f, group):
+        def g(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                acc[group] = acc.get(group, 0.0) + time.perf_counter() - t0
+        return g
+
+    for mod, cls, attr, group in KERNELS:
+        owner = importlib.import_module(mod)
+        owner = getattr(owner, cls) if cls else owner
+        saved.append((owner, attr, owner.__dict__[attr]))
+        setattr(owner, attr, timed(getattr(owner, attr), group))
+    try:
+        s = time_split(fitness, patterns)
+    finally:
+        for owner, attr, f in saved:
+            setattr(owner, attr, f)
+    n = len(patterns)
+    out = {k: v / n for k, v in acc.items()}
+    out["registration (exact distances)"] = float(s["register"].mean())
+    out["total"] = float(s["total"].mean())
+    out["rest (Python step control, smoothing, glue)"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+    return out
+
+
 def _trivial_fitness(theta):
     """A fitness that costs nothing: what is left of a task's time is the pool's hand-off."""
     return float(np.count_nonzero(theta))
@@ -233,6 +282,26 @@ def main() -> None:
             lines.append(f"| {label} | {len(P)} | {ms('solve')} | {ms('smooth')} | {ms('register')} | {ms('fitness')} "
                          f"| {ms('total')} | {1e3 * per_solve:.1f} | {1e3 * left:.1f} |")
             split_rows.append((label, P, s))
+        # what the solves of the whole run cost, and what the compiled kernels alone would take
+        keys = list(res.ga.state.cache)
+        rng = np.random.default_rng(args.seed)
+        from solver.inverse import unpack
+
+        sample = np.array([unpack(keys[i], res.weave.n_cells) for i in rng.choice(len(keys), min(200, len(keys)), replace=False)])
+        ks = kernel_split(fit, sample)
+        compiled = sum(v for k, v in ks.items() if k in {g for *_, g in KERNELS} and not k.startswith("setup"))
+        lines += ["", f"## Where an evaluation's time goes ({len(sample)} patterns drawn from all {solves} solved, serial)", "",
+                  f"Load average at the start: {os.getloadavg()[0]:.2f}. Each part's mean per evaluation; the compiled "
+                  "kernels are timed around their calls.", "",
+                  "| part | ms per evaluation | share |", "|---|---:|---:|"]
+        for k, v in sorted(ks.items(), key=lambda kv: -kv[1]):
+            if k != "total":
+                lines.append(f"| {k} | {1e3 * v:.2f} | {100 * v / ks['total']:.0f} % |")
+        lines += [f"| **total** | **{1e3 * ks['total']:.2f}** | |", "",
+                  f"The compiled kernels of the solve alone (fused kernel, energy, factorization, triangular solves, "
+                  f"other) take {1e3 * compiled:.1f} ms per evaluation: the run's {solves} solves on {n_workers} "
+                  f"workers would need {solves * compiled / n_workers:.0f} s for them alone, "
+                  f"{solves * ks['total'] / n_workers:.0f} s with everything else (issue #6 asks for 180 s for the full 200 x 100 run)."]
         if not args.no_preview:
             lines += ["", "## Search preset: preview against final (same patterns, serial)", "",
                       "| patterns | final median / sum (ms / s) | preview median / sum | Spearman of L | max abs ΔL (mm²) "

@@ -335,6 +335,9 @@ def test_mixed_tangent_needs_fewer_factorizations():
     p[4, 3:6] = p[3:6, 4] = True
     p[1, 1] = p[7, 2] = p[2, 6:8] = True
     a = solver.solve(p, preset="preview")
+    if a.stats["mixed_off"]:  # e.g. SNAGSTUDIO_KERNELS=numpy: QDLDL, which does not report definiteness
+        assert a.stats["mixed_dropped_at"] == 0.0 and a.stats["options"].mixed is False
+        pytest.skip(f"the mixed tangent is not used here: {a.stats['mixed_off']}")
     b = solver.solve(p, preset="preview", mixed=False)
     assert a.stats["factorizations"] < 0.8 * b.stats["factorizations"]
 
