@@ -309,6 +309,37 @@ def test_mixed_bar_forces_are_the_linearised_step():
     assert model.bar_force is None
 
 
+@pytest.mark.parametrize("mixed", [True, False])
+def test_newton_converging_at_its_last_iterate_leaves_that_tangent(mixed):
+    # the last allowed iterate gets its residual without the tangent; when it has converged the tangent is taken
+    # there after all, as the predictor of the next increment needs it: the same as with iterations to spare
+    from solver.morph import SelfMorphing, _norm, _prepare, newton
+
+    p = np.zeros((5, 5), dtype=bool)
+    p[2, 2] = True
+    _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
+
+    def run(max_iter):
+        model = SelfMorphing(mesh, fixed, asm)
+        model.mixed = mixed
+        x0 = mesh.X0.copy()
+        tol = 1e-8 * _norm(model.residual(x0, 1.0, stiffness=False)[0])
+        return model, newton(model, x0, 0.3, tol, max_iter, [])
+
+    free, (x, ok, its, _) = run(30)
+    assert ok and its >= 2
+    tight, (x1, ok1, its1, reason1) = run(its)
+    assert ok1 and its1 == its and np.array_equal(x1, x)
+    for model in (free, tight):
+        xt, lt, K = model.last_tangent
+        assert xt is x1 or np.array_equal(xt, x1)
+        assert lt == 0.3 and K is not None
+    assert np.array_equal(tight.last_tangent[2].data, free.last_tangent[2].data)
+    short, (_, ok2, its2, reason2) = run(its - 1)
+    assert not ok2 and its2 == its - 1 and reason2 == "too many iterations"
+    assert short.last_tangent[0] is not None and not np.array_equal(short.last_tangent[0], x)  # an earlier iterate's
+
+
 @pytest.mark.parametrize("case", ["strip", "random 9x9", "cone"])
 def test_mixed_and_plain_tangents_reach_the_same_rest_shape(case):
     weave = None
