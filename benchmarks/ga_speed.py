@@ -96,6 +96,8 @@ KERNELS = (
     ("solver.linsolve", "Factor", "solve", "triangular solves"),
     ("solver.morph", None, "_prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
 )
+#: the groups of :data:`KERNELS` that are the solve's compiled arithmetic (all but the setup)
+COMPILED = {g for *_, g in KERNELS[:-1]}
 
 
 def kernel_split(fitness, patterns: np.ndarray) -> dict[str, float]:
@@ -289,7 +291,7 @@ def main() -> None:
 
         sample = np.array([unpack(keys[i], res.weave.n_cells) for i in rng.choice(len(keys), min(200, len(keys)), replace=False)])
         ks = kernel_split(fit, sample)
-        compiled = sum(v for k, v in ks.items() if k in {g for *_, g in KERNELS} and not k.startswith("setup"))
+        compiled = sum(v for k, v in ks.items() if k in COMPILED)
         lines += ["", f"## Where an evaluation's time goes ({len(sample)} patterns drawn from all {solves} solved, serial)", "",
                   f"Load average at the start: {os.getloadavg()[0]:.2f}. Each part's mean per evaluation; the compiled "
                   "kernels are timed around their calls.", "",

@@ -263,8 +263,7 @@ class BlockPattern:
     """
 
     def __init__(self, free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
-        from . import _ldl_numba
-
+        _ldl_numba = _ldl()
         free_of = np.asarray(free_of, dtype=np.int64)
         if free_of.ndim != 1 or len(free_of) % 3:
             raise ValueError(f"free_of must list 3 DOFs per node, got shape {free_of.shape}")
@@ -308,9 +307,7 @@ class BlockPattern:
     def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
         """Elimination order of the node graph: CHOLMOD's nested dissection from ``BLOCK_ND_MIN_NODES`` nodes
         when scikit-sparse is installed, else AMD (QDLDL's, on a node Laplacian + I); RCM without qdldl."""
-        from . import _ldl_numba
-
-        Gp, Gi, _, _ = _ldl_numba.block_pattern(n, na, nb)
+        Gp, Gi, _, _ = _ldl().block_pattern(n, na, nb)
         vals = np.full(len(Gi), -1.0)
         off = np.ones(len(Gi), dtype=bool)
         off[Gp[:-1]] = False  # the diagonal leads every column
@@ -462,19 +459,16 @@ class Factor:
         """
         self._check(upper_csc)
         same = self._same_pattern(upper_csc)
-        if same and self.backend == "block":
-            # the block values are copied in first: that pass finds a non-finite entry (the factor itself
-            # is untouched until the pass has succeeded)
-            bp, w = self._nodes, self._blk
-            self._raise_non_finite(upper_csc, _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"]))
-        else:
+        if not (same and self.backend == "block"):  # (the block backend's copy below checks on its way)
             bad = np.flatnonzero(~np.isfinite(upper_csc.data))
             self._raise_non_finite(upper_csc, int(bad[0]) if len(bad) else -1)
-            if not same:
-                self._analyse(upper_csc)
-                if self.backend == "block":
-                    bp, w = self._nodes, self._blk
-                    _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"])
+        if not same:
+            self._analyse(upper_csc)
+        if self.backend == "block":
+            # the values are copied into the blocks first; that pass finds a non-finite entry before the
+            # factor itself is touched
+            bp, w = self._nodes, self._blk
+            self._raise_non_finite(upper_csc, _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"]))
         self._lu = None
         self.positive_definite = None
         self.used = ""
