@@ -151,16 +151,19 @@ class SolverOptions:
 
 
 #: Step control of the plain tangent where the mixed one cannot be used safely (session 3's `final`).
-PLAIN_STEPS = {"hold": False, "max_step": 0.5}
+PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0}
 
 PRESETS: dict[str, SolverOptions] = {
     # the mixed tangent, handing over to the plain one wherever a Newton iterate's tangent is not positive
     # definite: on 262 test scenes (random 9 x 9 to 15 x 15, 7 x 7 bistable sheets, 3D weaves, the paper's
     # patterns) it ended where the fine-ramp reference ends, with about 37 % fewer factorizations than the plain
     # tangent alone (the mixed one alone ended on another equilibrium for 8 of them; docs/solver.md)
-    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30),
+    # A step grows by 1.4 (not 2) after an increment that converged in at most 3 iterations: doubled steps failed
+    # often enough to cost more than they saved (session 8: 5 % fewer factorizations on those scenes, still all on
+    # their references; 12 % fewer on 500 patterns of a GA run, 4 of them off their reference instead of 6)
+    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4),
     # the same path to a looser residual
-    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60),
+    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,

@@ -380,7 +380,8 @@ def test_a_failed_increment_is_never_retried_at_the_same_target():
     strip[4, 2:7] = True
     two_strips[2, 2:7] = two_strips[6, 2:7] = True  # the paper patterns strip_1x5 and two_strips
     for p in [strip, two_strips]:
-        s = solver.solve(p, max_step=0.5, mixed=True, hold=True)
+        # (doubling steps, as when this was measured: with the presets' growth of 1.4 the strip fails no increment)
+        s = solver.solve(p, max_step=0.5, mixed=True, hold=True, grow=2.0)
         failed = [a[:2] for a in s.stats["attempts"] if not a[2]]
         assert s.stats["rejected"] == len(failed) > 0
         assert len(set(failed)) == len(failed), failed
@@ -471,12 +472,16 @@ def test_refine_from_preview_matches_a_fresh_final_solve(name):
 def test_refine_carries_on_only_where_it_is_the_same_computation():
     rng = np.random.default_rng(3)
     patterns = [rng.random((9, 9)) < 0.3 for _ in range(3)]
-    p = patterns[2]  # its preview's last increment takes 44 iterations: final (30 at most) cuts it instead
-    preview = solver.solve(p, preset="preview")
+    # with steps doubling after easy increments its preview's last increment takes 44 iterations (no snap):
+    # final (30 at most) cuts it instead (with the presets' growth of 1.4, none of the 351 patterns drawn so with
+    # seeds 3-119 had one over 30 iterations without a snap)
+    p = patterns[2]
+    preview = solver.solve(p, preset="preview", grow=2.0)
+    assert not preview.stats["last_increment"]["snap"]
     assert preview.stats["last_increment"]["iterations"] > solver.PRESETS["final"].final_iter
-    refined = solver.refine(preview)
+    refined = solver.refine(preview, grow=2.0)
     assert "refined_from" not in refined.stats
-    np.testing.assert_array_equal(refined.nodes, solver.solve(p, preset="final").nodes)
+    np.testing.assert_array_equal(refined.nodes, solver.solve(p, preset="final", grow=2.0).nodes)
     q = np.zeros((7, 7), bool)
     q[3, 3] = True
     # a preview on other step control is another path: solved afresh
