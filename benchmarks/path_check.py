@@ -22,8 +22,8 @@ Scene sets (all drawn with fixed seeds):
 * ``GA run``: 500 patterns that a paper-settings GA run on the calf patch solved
   (``benchmarks/data/ga_calf9x9_patterns.txt``), the inverse design's real workload.
 
-Default settings: ``final`` and ``preview`` as shipped, and each with steps doubling after an easy increment
-(``grow=2.0``, the presets of sessions 3-7). Writes ``path_check.md`` and ``path_check.csv``.
+Default settings: ``final`` and ``preview`` as shipped, and each with the step control of sessions 3-7 (steps
+doubling after an easy increment, intermediate increments to 1e-4). Writes ``path_check.md`` and ``path_check.csv``.
 """
 
 from __future__ import annotations
@@ -46,11 +46,14 @@ from scenes import ROOT, shipped_patterns  # noqa: E402
 OFF_MM = 0.1  # a node this far from the reference (after rigid alignment): another equilibrium
 GA_PATTERNS = ROOT / "benchmarks" / "data" / "ga_calf9x9_patterns.txt"
 
+#: the presets as shipped, and with sessions 3-7's step control (steps doubling after an easy increment,
+#: intermediate increments to 1e-4)
+SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4}
 SETTINGS = {
     "final": {},
-    "final, steps doubling": {"grow": 2.0},
+    "final, session 7": SESSION_7,
     "preview": {"preset": "preview"},
-    "preview, steps doubling": {"preset": "preview", "grow": 2.0},
+    "preview, session 7": {"preset": "preview", **SESSION_7},
 }
 
 

@@ -151,7 +151,7 @@ class SolverOptions:
 
 
 #: Step control of the plain tangent where the mixed one cannot be used safely (session 3's `final`).
-PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0}
+PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0, "tol_increment": 1e-4}
 
 PRESETS: dict[str, SolverOptions] = {
     # the mixed tangent, handing over to the plain one wherever a Newton iterate's tangent is not positive
@@ -161,9 +161,11 @@ PRESETS: dict[str, SolverOptions] = {
     # A step grows by 1.4 (not 2) after an increment that converged in at most 3 iterations: doubled steps failed
     # often enough to cost more than they saved (session 8: 5 % fewer factorizations on those scenes, still all on
     # their references; 12 % fewer on 500 patterns of a GA run, 4 of them off their reference instead of 6)
-    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4),
+    # and intermediate increments converge to 1e-5, not 1e-4: 1 of those 500 then ends off its reference, not 4,
+    # for 3.4 % more factorizations there and 5.2 % more on the validation scenes (benchmarks/path_check.py)
+    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5),
     # the same path to a looser residual
-    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4),
+    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4, tol_increment=1e-5),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
@@ -517,6 +519,11 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     return x, False, max_iter, "too many iterations"
 
 
+def _increment_tol(options: SolverOptions, n_free: int) -> float:
+    """Relative residual of intermediate increments: ``tol_increment``, tightened above ``increment_dof``."""
+    return options.tol_increment * min(1.0, float(np.sqrt(options.increment_dof / n_free)))
+
+
 def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray, dict]:
     """Follow the equilibrium path λ: 0 → 1 from the trivial shape; return the rest positions and stats."""
     t0 = time.perf_counter()
@@ -544,7 +551,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
 
     # bigger weaves are floppier (softer bending modes), so the same residual leaves a bigger shape error
     # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
-    tol_inc = options.tol_increment * min(1.0, float(np.sqrt(options.increment_dof / model.asm.n_free)))
+    tol_inc = _increment_tol(options, model.asm.n_free)
 
     def attempt(x_from, target, max_iter):
         tol = (options.tol if target >= 1.0 else tol_inc) * f_ref
@@ -581,6 +588,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 # pattern, docs/solver.md)
                 model.mixed = False
                 options = replace(options, mixed=False, **PLAIN_STEPS)
+                tol_inc = _increment_tol(options, model.asm.n_free)  # (PLAIN_STEPS has its own)
                 stats["mixed_dropped_at"] = lam
                 stats["mixed_off"] = f"the {model.factor.used} factorization does not report definiteness"
         v = slope[1]

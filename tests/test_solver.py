@@ -405,12 +405,13 @@ def test_near_a_limit_point_the_plain_tangent_lands_the_snap_where_the_reference
 
 @pytest.mark.parametrize("preset", ["final", "preview"])
 def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset):
-    # a random 9 x 9 pattern (one of 100 measured, docs/solver.md) whose path turns sharply near λ = 0.6: the
-    # mixed tangent alone converges across the turn and ends 16 mm away (at any step up to 0.0625); its
-    # iterates meet tangents that are not positive definite there, where the presets hand over to the plain
-    # tangent, which fails to converge, cuts the step and stays on the path
-    rng = np.random.default_rng(2024)
-    p = [rng.random((9, 9)) < d for d in np.linspace(0.15, 0.55, 40)][3]
+    # a random 9 x 9 pattern whose path the mixed tangent alone leaves: it converges across a sharp turn and
+    # ends 29 mm away; its iterates meet tangents that are not positive definite there, where the presets hand
+    # over to the plain tangent, which fails to converge, cuts the step and stays on the path. (Found among 80
+    # random 9 x 9 in session 8, when the intermediate increments' tolerance became 1e-5: the pattern used
+    # before, which the mixed tangent alone took 16 mm away at 1e-4, then stayed on its path with it.)
+    rng = np.random.default_rng(77)
+    p = [rng.random((9, 9)) < d for d in np.linspace(0.1, 0.6, 40)][6]
     ref = solver.solve(p, preset="reference")
     alone = solver.solve(p, preset=preset, plain_if_indefinite=False)
     assert np.max(aligned_distance(alone.nodes, ref.nodes)) > 10.0
@@ -472,16 +473,17 @@ def test_refine_from_preview_matches_a_fresh_final_solve(name):
 def test_refine_carries_on_only_where_it_is_the_same_computation():
     rng = np.random.default_rng(3)
     patterns = [rng.random((9, 9)) < 0.3 for _ in range(3)]
-    # with steps doubling after easy increments its preview's last increment takes 44 iterations (no snap):
-    # final (30 at most) cuts it instead (with the presets' growth of 1.4, none of the 351 patterns drawn so with
-    # seeds 3-119 had one over 30 iterations without a snap)
+    # with steps doubling after easy increments (and intermediate increments to 1e-4) its preview's last
+    # increment takes 44 iterations (no snap): final (30 at most) cuts it instead (with growth 1.4 and increments
+    # to 1e-4, none of the 351 patterns drawn so with seeds 3-119 had one over 30 iterations without a snap)
     p = patterns[2]
-    preview = solver.solve(p, preset="preview", grow=2.0)
+    old = dict(grow=2.0, tol_increment=1e-4)  # sessions 3-7's steps and intermediate tolerance
+    preview = solver.solve(p, preset="preview", **old)
     assert not preview.stats["last_increment"]["snap"]
     assert preview.stats["last_increment"]["iterations"] > solver.PRESETS["final"].final_iter
-    refined = solver.refine(preview, grow=2.0)
+    refined = solver.refine(preview, **old)
     assert "refined_from" not in refined.stats
-    np.testing.assert_array_equal(refined.nodes, solver.solve(p, preset="final", grow=2.0).nodes)
+    np.testing.assert_array_equal(refined.nodes, solver.solve(p, preset="final", **old).nodes)
     q = np.zeros((7, 7), bool)
     q[3, 3] = True
     # a preview on other step control is another path: solved afresh
