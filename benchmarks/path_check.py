@@ -23,7 +23,7 @@ Scene sets (all drawn with fixed seeds):
   (``benchmarks/data/ga_calf9x9_patterns.txt``), the inverse design's real workload.
 
 Default settings: ``final`` and ``preview`` as shipped, and each with the step control of sessions 3-7 (steps
-doubling after an easy increment, intermediate increments to 1e-4). Writes ``path_check.md`` and ``path_check.csv``.
+doubling after an easy increment, intermediate increments to 1e-4, no cut where the mixed tangent is indefinite). Writes ``path_check.md`` and ``path_check.csv``.
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ OFF_MM = 0.1  # a node this far from the reference (after rigid alignment): anot
 GA_PATTERNS = ROOT / "benchmarks" / "data" / "ga_calf9x9_patterns.txt"
 
 #: the presets as shipped, and with sessions 3-7's step control (steps doubling after an easy increment,
-#: intermediate increments to 1e-4)
-SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4}
+#: intermediate increments to 1e-4, the plain tangent taking over an increment where the mixed one is indefinite)
+SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4, "cut_if_indefinite": False}
 SETTINGS = {
     "final": {},
     "final, session 7": SESSION_7,

@@ -35,7 +35,9 @@ not positive definite (the block LDLᵀ reads it off its pivot blocks) switches 
 rest of its increment; on the 262 scenes that ended where the fine-ramp reference ends every time, with
 about 37 % fewer factorizations than the plain tangent throughout (docs/solver.md). Near a limit point (an
 increment cut below ``mixed_until``) the plain tangent takes over for the rest of the solve: there it lands
-snaps where the fine-ramp reference does.
+snaps where the fine-ramp reference does. With ``cut_if_indefinite`` (both presets, since session 8) an
+intermediate increment is cut at once where the hand-over would happen: the plain tangent nearly always
+failed to converge there after ``max_iter`` iterations and cut it anyway.
 """
 
 from __future__ import annotations
@@ -102,6 +104,10 @@ class SolverOptions:
         switches to the plain tangent for the rest of its increment (module docstring). Needs a linear solver
         that reports definiteness (the block LDLᵀ, CHOLMOD); with one that does not (QDLDL, SuperLU) the
         whole solve uses the plain tangent.
+    cut_if_indefinite : with ``plain_if_indefinite``, an intermediate increment (λ < 1, not a snap) whose
+        Newton iterate meets such a tangent is cut at once instead: the plain tangent's failure to converge
+        would cut it after ``max_iter`` iterations anyway in almost every case (131 of 148 such Newton calls on
+        150 GA patterns, session 8). The last increment still hands over to the plain tangent.
     hold : after a failed increment, the path does not step past the λ that failed before it has reached
         it (step growth alone would jump over a hard stretch: two of twenty 7 x 7 sheets with three snags
         then ended on another branch with the mixed tangent). The final increment is exempt: it gets
@@ -128,9 +134,10 @@ class SolverOptions:
     mixed_until: float = 4e-3
     hold: bool = False
     plain_if_indefinite: bool = False
+    cut_if_indefinite: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("mixed", "hold", "plain_if_indefinite"):
+        for name in ("mixed", "hold", "plain_if_indefinite", "cut_if_indefinite"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
@@ -163,9 +170,14 @@ PRESETS: dict[str, SolverOptions] = {
     # their references; 12 % fewer on 500 patterns of a GA run, 4 of them off their reference instead of 6)
     # and intermediate increments converge to 1e-5, not 1e-4: 1 of those 500 then ends off its reference, not 4,
     # for 3.4 % more factorizations there and 5.2 % more on the validation scenes (benchmarks/path_check.py)
-    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5),
+    # An intermediate increment whose mixed tangent turns indefinite is cut at once (the plain tangent took over
+    # there before and almost always failed after 8 iterations): 0.915 x the factorizations on those 500, none of
+    # them off its reference now; 0.909 x on the validation scenes, all on their references
+    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
+                           cut_if_indefinite=True),
     # the same path to a looser residual
-    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4, tol_increment=1e-5),
+    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4, tol_increment=1e-5,
+                           cut_if_indefinite=True),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
@@ -433,11 +445,13 @@ def _norm(a: np.ndarray) -> float:
 
 
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
-           energies: list | None = None):
+           energies: list | None = None, cut_if_indefinite: bool = False):
     """Newton–Raphson with an energy (Armijo) line search at fixed λ.
 
     Where the tangent is indefinite the step is shifted (Levenberg–Marquardt) until it descends, so Π
-    never increases across accepted steps.
+    never increases across accepted steps. Where the mixed tangent is not positive definite (and
+    ``model.plain_if_indefinite``), the plain tangent takes over for the rest of the call, or, with
+    ``cut_if_indefinite``, the call gives up at once (reason "tangent not positive definite").
 
     Returns (x, converged, iterations, reason); ``model.factor`` then holds the last factorization.
     ``history`` gets the residual norm of every iterate, ``energies`` (if given) Π of every iterate.
@@ -466,6 +480,8 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
         if d is None:
             return x, False, it, "singular tangent stiffness"
         if model.mixed and model.plain_if_indefinite and model.factor.positive_definite is False:
+            if cut_if_indefinite:
+                return x, False, it, "tangent not positive definite"
             # the mixed tangent converges from far away, also across a sharp turn of the path to another
             # branch, and its iterates then cross a region where Π is not convex: there the plain tangent
             # takes over for the rest of this increment (its failure to converge is what cuts the step)
@@ -553,13 +569,13 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
     tol_inc = _increment_tol(options, model.asm.n_free)
 
-    def attempt(x_from, target, max_iter):
+    def attempt(x_from, target, max_iter, cut=False):
         tol = (options.tol if target >= 1.0 else tol_inc) * f_ref
         hist: list = []
         energies: list = []
         mixed = model.mixed
         try:
-            out = newton(model, x_from, target, tol, max_iter, hist, energies)
+            out = newton(model, x_from, target, tol, max_iter, hist, energies, cut_if_indefinite=cut)
         finally:
             model.mixed = mixed  # (newton may have switched to the plain tangent for this increment only)
         stats["energy_history"].append((target, energies))
@@ -597,7 +613,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             pred.reshape(-1)[free] = -(target - lam) * v
         x_pred = x + pred
         model.step_taken(x, pred)
-        (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if target >= 1.0 else options.max_iter)
+        final = target >= 1.0
+        (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if final else options.max_iter,
+                                                 cut=options.cut_if_indefinite and not final)
         if ok:
             corr = float(np.max(np.abs(x_new - x_pred)))
             size = float(np.max(np.abs(pred)))

@@ -415,9 +415,17 @@ def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset)
     ref = solver.solve(p, preset="reference")
     alone = solver.solve(p, preset=preset, plain_if_indefinite=False)
     assert np.max(aligned_distance(alone.nodes, ref.nodes)) > 10.0
+    tol = 1e-3 if preset == "final" else 1e-2
+    # the presets cut such an intermediate increment at once (cut_if_indefinite)
     safe = solver.solve(p, preset=preset)
-    assert safe.stats["plain_increments"] > 0
-    assert np.max(aligned_distance(safe.nodes, ref.nodes)) < (1e-3 if preset == "final" else 1e-2)
+    assert any("not positive definite" in r for r in safe.stats["reasons"])
+    assert np.max(aligned_distance(safe.nodes, ref.nodes)) < tol
+    # without the cut the plain tangent takes over, fails to converge and cuts the step: the same end, dearer
+    handed = solver.solve(p, preset=preset, cut_if_indefinite=False)
+    assert handed.stats["plain_increments"] > 0
+    assert not any("not positive definite" in r for r in handed.stats["reasons"])
+    assert np.max(aligned_distance(handed.nodes, ref.nodes)) < tol
+    assert safe.stats["factorizations"] < handed.stats["factorizations"]
 
 
 def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatch):
@@ -477,7 +485,7 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     # increment takes 44 iterations (no snap): final (30 at most) cuts it instead (with growth 1.4 and increments
     # to 1e-4, none of the 351 patterns drawn so with seeds 3-119 had one over 30 iterations without a snap)
     p = patterns[2]
-    old = dict(grow=2.0, tol_increment=1e-4)  # sessions 3-7's steps and intermediate tolerance
+    old = dict(grow=2.0, tol_increment=1e-4, cut_if_indefinite=False)  # sessions 3-7's step control
     preview = solver.solve(p, preset="preview", **old)
     assert not preview.stats["last_increment"]["snap"]
     assert preview.stats["last_increment"]["iterations"] > solver.PRESETS["final"].final_iter
@@ -485,7 +493,7 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     assert "refined_from" not in refined.stats
     np.testing.assert_array_equal(refined.nodes, solver.solve(p, preset="final", **old).nodes)
     q = np.zeros((7, 7), bool)
-    q[3, 3] = True
+    q[3, 2:5] = True  # its preview's last increment takes 3 iterations and stops above final's tolerance
     # a preview on other step control is another path: solved afresh
     other = solver.solve(q, preset="preview", max_step=0.25)
     assert "refined_from" not in solver.refine(other).stats
@@ -493,7 +501,8 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     preview = solver.solve(q, preset="preview")
     assert solver.refine(preview).stats["refined_from"] == "preview"
     its = preview.stats["last_increment"]["iterations"]
-    assert "refined_from" not in solver.refine(preview, final_iter=max(its - 1, 1)).stats
+    assert its >= 2 and preview.stats["relative_residual"] > solver.PRESETS["final"].tol
+    assert "refined_from" not in solver.refine(preview, final_iter=its - 1).stats
     squeezed = solver.morph.RestShape(**{**preview.__dict__, "stats": {
         **preview.stats, "last_increment": {**preview.stats["last_increment"], "jump_margin": 0.0}}})
     assert "refined_from" not in solver.refine(squeezed).stats
