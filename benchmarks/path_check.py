@@ -48,7 +48,7 @@ GA_PATTERNS = ROOT / "benchmarks" / "data" / "ga_calf9x9_patterns.txt"
 
 #: the presets as shipped, and with sessions 3-7's step control (steps doubling after an easy increment,
 #: intermediate increments to 1e-4, the plain tangent taking over an increment where the mixed one is indefinite)
-SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4, "cut_if_indefinite": False}
+SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4, "indefinite_cuts": 0}
 SETTINGS = {
     "final": {},
     "final, session 7": SESSION_7,

@@ -35,9 +35,9 @@ not positive definite (the block LDLᵀ reads it off its pivot blocks) switches 
 rest of its increment; on the 262 scenes that ended where the fine-ramp reference ends every time, with
 about 37 % fewer factorizations than the plain tangent throughout (docs/solver.md). Near a limit point (an
 increment cut below ``mixed_until``) the plain tangent takes over for the rest of the solve: there it lands
-snaps where the fine-ramp reference does. With ``cut_if_indefinite`` (both presets, since session 8) an
-intermediate increment is cut at once where the hand-over would happen: the plain tangent nearly always
-failed to converge there after ``max_iter`` iterations and cut it anyway.
+snaps where the fine-ramp reference does. With ``indefinite_cuts`` (2 in both presets, since session 8) the
+first intermediate increments where the hand-over would happen are cut at once instead: the plain tangent
+nearly always failed to converge there after ``max_iter`` iterations and cut them anyway.
 """
 
 from __future__ import annotations
@@ -104,10 +104,12 @@ class SolverOptions:
         switches to the plain tangent for the rest of its increment (module docstring). Needs a linear solver
         that reports definiteness (the block LDLᵀ, CHOLMOD); with one that does not (QDLDL, SuperLU) the
         whole solve uses the plain tangent.
-    cut_if_indefinite : with ``plain_if_indefinite``, an intermediate increment (λ < 1, not a snap) whose
-        Newton iterate meets such a tangent is cut at once instead: the plain tangent's failure to converge
-        would cut it after ``max_iter`` iterations anyway in almost every case (131 of 148 such Newton calls on
-        150 GA patterns, session 8). The last increment still hands over to the plain tangent.
+    indefinite_cuts : with ``plain_if_indefinite``, the first this many intermediate increments (λ < 1, not
+        snaps) whose Newton iterate meets such a tangent are cut at once instead: the plain tangent's failure
+        to converge would have cut them after ``max_iter`` iterations anyway in almost every case (131 of 148
+        such Newton calls on 150 GA patterns, session 8). Later ones, and the last increment, hand over: where
+        the mixed tangent stays indefinite along the path (the 9 x 9 centre cell above λ ≈ 0.79) the plain one
+        converges, and cutting every time crawled (48 factorizations instead of 21).
     hold : after a failed increment, the path does not step past the λ that failed before it has reached
         it (step growth alone would jump over a hard stretch: two of twenty 7 x 7 sheets with three snags
         then ended on another branch with the mixed tangent). The final increment is exempt: it gets
@@ -134,10 +136,10 @@ class SolverOptions:
     mixed_until: float = 4e-3
     hold: bool = False
     plain_if_indefinite: bool = False
-    cut_if_indefinite: bool = False
+    indefinite_cuts: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("mixed", "hold", "plain_if_indefinite", "cut_if_indefinite"):
+        for name in ("mixed", "hold", "plain_if_indefinite"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
@@ -150,9 +152,9 @@ class SolverOptions:
         for name in ("initial_step", "max_step", "min_step", "snap_step"):
             if getattr(self, name) > 1.0:
                 raise ValueError(f"solver option {name} is a load increment and must be <= 1, got {getattr(self, name)!r}")
-        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof"):
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof", "indefinite_cuts"):
             v = getattr(self, name)
-            lo = 0 if name in ("max_snaps", "snap_after") else 1
+            lo = 0 if name in ("max_snaps", "snap_after", "indefinite_cuts") else 1
             if not isinstance(v, int) or v < lo:
                 raise ValueError(f"solver option {name} must be a whole number >= {lo}, got {v!r}")
 
@@ -170,14 +172,14 @@ PRESETS: dict[str, SolverOptions] = {
     # their references; 12 % fewer on 500 patterns of a GA run, 4 of them off their reference instead of 6)
     # and intermediate increments converge to 1e-5, not 1e-4: 1 of those 500 then ends off its reference, not 4,
     # for 3.4 % more factorizations there and 5.2 % more on the validation scenes (benchmarks/path_check.py)
-    # An intermediate increment whose mixed tangent turns indefinite is cut at once (the plain tangent took over
-    # there before and almost always failed after 8 iterations): 0.915 x the factorizations on those 500, none of
-    # them off its reference now; 0.909 x on the validation scenes, all on their references
+    # The first two intermediate increments whose mixed tangent turns indefinite are cut at once (the plain
+    # tangent took over there before and almost always failed after 8 iterations): 0.924 x the factorizations
+    # of handing over on those 500 (1 still off its reference), 0.913 x on the validation scenes (all on them)
     "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
-                           cut_if_indefinite=True),
+                           indefinite_cuts=2),
     # the same path to a looser residual
     "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4, tol_increment=1e-5,
-                           cut_if_indefinite=True),
+                           indefinite_cuts=2),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
@@ -546,7 +548,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     mesh = model.mesh
     x = mesh.X0.copy()
     stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
-             "reasons": [], "snaps": [], "energy_history": [], "attempts": []}
+             "reasons": [], "snaps": [], "energy_history": [], "attempts": [], "indefinite_cuts": 0}
     # (x, not the read-only cached X0: numba would compile a second, read-only variant of the kernels)
     r_ref, _ = model.residual(x, 1.0, stiffness=False)
     f_ref = _norm(r_ref)
@@ -615,7 +617,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         model.step_taken(x, pred)
         final = target >= 1.0
         (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if final else options.max_iter,
-                                                 cut=options.cut_if_indefinite and not final)
+                                                 cut=not final and stats["indefinite_cuts"] < options.indefinite_cuts)
         if ok:
             corr = float(np.max(np.abs(x_new - x_pred)))
             size = float(np.max(np.abs(pred)))
@@ -634,6 +636,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 step = min(options.max_step, step * options.grow)
             continue
         stats["rejected"] += 1
+        if reason == "tangent not positive definite":
+            stats["indefinite_cuts"] += 1
         stats["reasons"].append(f"λ={target:.4g}: {reason}")
         hard = max(hard, target)
         step = 0.5 * (target - lam)  # (not step *= 0.5: a step beyond λ = 1 would retry the same target)

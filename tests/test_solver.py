@@ -416,17 +416,33 @@ def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset)
     alone = solver.solve(p, preset=preset, plain_if_indefinite=False)
     assert np.max(aligned_distance(alone.nodes, ref.nodes)) > 10.0
     tol = 1e-3 if preset == "final" else 1e-2
-    # the presets cut such an intermediate increment at once (cut_if_indefinite)
+    # the presets cut such an intermediate increment at once (indefinite_cuts)
     safe = solver.solve(p, preset=preset)
     assert any("not positive definite" in r for r in safe.stats["reasons"])
     assert np.max(aligned_distance(safe.nodes, ref.nodes)) < tol
     # without the cut the plain tangent takes over, fails to converge and cuts the step: the same end, dearer
-    handed = solver.solve(p, preset=preset, cut_if_indefinite=False)
+    handed = solver.solve(p, preset=preset, indefinite_cuts=0)
     assert handed.stats["plain_increments"] > 0
     assert not any("not positive definite" in r for r in handed.stats["reasons"])
     assert np.max(aligned_distance(handed.nodes, ref.nodes)) < tol
     assert safe.stats["factorizations"] < handed.stats["factorizations"]
 
+
+
+def test_indefinite_cuts_are_limited_where_the_mixed_tangent_stays_indefinite():
+    # the app's default design: above λ ≈ 0.79 the mixed tangent is indefinite at every predictor, the plain one
+    # converges there; cutting every such increment crawls up the path, so only the first two are cut
+    p = np.zeros((9, 9), bool)
+    p[4, 4] = True
+    s = solver.solve(p)
+    assert s.stats["indefinite_cuts"] == solver.PRESETS["final"].indefinite_cuts == 2
+    assert s.stats["plain_increments"] > 0
+    crawl = solver.solve(p, indefinite_cuts=100)
+    assert crawl.stats["indefinite_cuts"] > 2
+    assert crawl.stats["factorizations"] > s.stats["factorizations"]
+    assert np.max(aligned_distance(s.nodes, crawl.nodes)) < 1e-6
+    with pytest.raises(ValueError, match="indefinite_cuts"):
+        solver.SolverOptions(indefinite_cuts=-1)
 
 def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatch):
     """Without the block LDLᵀ or CHOLMOD (QDLDL does not tell where K is indefinite) the mixed tangent could
@@ -485,7 +501,7 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     # increment takes 44 iterations (no snap): final (30 at most) cuts it instead (with growth 1.4 and increments
     # to 1e-4, none of the 351 patterns drawn so with seeds 3-119 had one over 30 iterations without a snap)
     p = patterns[2]
-    old = dict(grow=2.0, tol_increment=1e-4, cut_if_indefinite=False)  # sessions 3-7's step control
+    old = dict(grow=2.0, tol_increment=1e-4, indefinite_cuts=0)  # sessions 3-7's step control
     preview = solver.solve(p, preset="preview", **old)
     assert not preview.stats["last_increment"]["snap"]
     assert preview.stats["last_increment"]["iterations"] > solver.PRESETS["final"].final_iter
