@@ -167,14 +167,11 @@ PRESETS: dict[str, SolverOptions] = {
     # definite: on 262 test scenes (random 9 x 9 to 15 x 15, 7 x 7 bistable sheets, 3D weaves, the paper's
     # patterns) it ended where the fine-ramp reference ends, with about 37 % fewer factorizations than the plain
     # tangent alone (the mixed one alone ended on another equilibrium for 8 of them; docs/solver.md)
-    # A step grows by 1.4 (not 2) after an increment that converged in at most 3 iterations: doubled steps failed
-    # often enough to cost more than they saved (session 8: 5 % fewer factorizations on those scenes, still all on
-    # their references; 12 % fewer on 500 patterns of a GA run, 4 of them off their reference instead of 6)
-    # and intermediate increments converge to 1e-5, not 1e-4: 1 of those 500 then ends off its reference, not 4,
-    # for 3.4 % more factorizations there and 5.2 % more on the validation scenes (benchmarks/path_check.py)
-    # The first two intermediate increments whose mixed tangent turns indefinite are cut at once (the plain
-    # tangent took over there before and almost always failed after 8 iterations): 0.924 x the factorizations
-    # of handing over on those 500 (1 still off its reference), 0.913 x on the validation scenes (all on them)
+    # Session 8 (benchmarks/path_check.py, docs/solver.md): steps grow by 1.4, not 2 (doubled steps failed more
+    # often than they saved), intermediate increments converge to 1e-5, not 1e-4, and the first two intermediate
+    # increments whose mixed tangent turns indefinite are cut at once (the plain tangent almost always failed
+    # there after 8 iterations). Against sessions 3-7: 0.819 x the factorizations on 500 patterns of a GA run,
+    # 1 of them off its fine-ramp reference instead of 6; 0.897 x on 208 validation scenes, all on theirs
     "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
                            indefinite_cuts=2),
     # the same path to a looser residual
@@ -446,6 +443,10 @@ def _norm(a: np.ndarray) -> float:
     return float(np.sqrt(np.einsum("i,i->", a, a)))
 
 
+#: Newton's reason for giving up where the mixed tangent is indefinite and the increment is to be cut at once
+INDEFINITE = "tangent not positive definite"
+
+
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
            energies: list | None = None, cut_if_indefinite: bool = False):
     """Newton–Raphson with an energy (Armijo) line search at fixed λ.
@@ -453,7 +454,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     Where the tangent is indefinite the step is shifted (Levenberg–Marquardt) until it descends, so Π
     never increases across accepted steps. Where the mixed tangent is not positive definite (and
     ``model.plain_if_indefinite``), the plain tangent takes over for the rest of the call, or, with
-    ``cut_if_indefinite``, the call gives up at once (reason "tangent not positive definite").
+    ``cut_if_indefinite``, the call gives up at once (reason :data:`INDEFINITE`).
 
     Returns (x, converged, iterations, reason); ``model.factor`` then holds the last factorization.
     ``history`` gets the residual norm of every iterate, ``energies`` (if given) Π of every iterate.
@@ -483,7 +484,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             return x, False, it, "singular tangent stiffness"
         if model.mixed and model.plain_if_indefinite and model.factor.positive_definite is False:
             if cut_if_indefinite:
-                return x, False, it, "tangent not positive definite"
+                return x, False, it, INDEFINITE
             # the mixed tangent converges from far away, also across a sharp turn of the path to another
             # branch, and its iterates then cross a region where Π is not convex: there the plain tangent
             # takes over for the rest of this increment (its failure to converge is what cuts the step)
@@ -636,7 +637,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 step = min(options.max_step, step * options.grow)
             continue
         stats["rejected"] += 1
-        if reason == "tangent not positive definite":
+        if reason == INDEFINITE:
             stats["indefinite_cuts"] += 1
         stats["reasons"].append(f"λ={target:.4g}: {reason}")
         hard = max(hard, target)

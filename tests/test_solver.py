@@ -418,12 +418,12 @@ def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset)
     tol = 1e-3 if preset == "final" else 1e-2
     # the presets cut such an intermediate increment at once (indefinite_cuts)
     safe = solver.solve(p, preset=preset)
-    assert any("not positive definite" in r for r in safe.stats["reasons"])
+    assert any(solver.morph.INDEFINITE in r for r in safe.stats["reasons"])
     assert np.max(aligned_distance(safe.nodes, ref.nodes)) < tol
     # without the cut the plain tangent takes over, fails to converge and cuts the step: the same end, dearer
     handed = solver.solve(p, preset=preset, indefinite_cuts=0)
     assert handed.stats["plain_increments"] > 0
-    assert not any("not positive definite" in r for r in handed.stats["reasons"])
+    assert not any(solver.morph.INDEFINITE in r for r in handed.stats["reasons"])
     assert np.max(aligned_distance(handed.nodes, ref.nodes)) < tol
     assert safe.stats["factorizations"] < handed.stats["factorizations"]
 
