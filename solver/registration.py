@@ -282,29 +282,157 @@ def _normal_equations_loop(y, c, nrm, beta, centre, H, g, L):
                     H[b, 3 + j, i] = H[b, i, 3 + j]
 
 
+def _solve_compose_pose(H, g, L, centre, m, damping, R, t, R_out, t_out):
+    """One pose of :func:`_gauss_newton_step` followed by :func:`_compose`, written out for numba.
+
+    H (6, 6), g (6,), centre (3,), R (3, 3), t (3,) float in; the new pose into R_out (3, 3) and t_out (3,).
+    Returns (predicted decrease of the mean squared residual, |ω|, |τ|). The 6 x 6 system is solved by
+    Gaussian elimination with partial pivoting (the algorithm of LAPACK's gesv, which numpy calls).
+    """
+    Ls = L + 1e-300
+    D = np.ones(6)
+    D[0] = Ls
+    D[1] = Ls
+    D[2] = Ls
+    A = np.empty((6, 7))
+    Hs = np.empty((6, 6))
+    gs = np.empty(6)
+    tr = 0.0
+    for i in range(6):
+        gs[i] = g[i] / D[i]
+        for j in range(6):
+            Hs[i, j] = H[i, j] / (D[i] * D[j])
+        tr += Hs[i, i]
+    lam = damping / 6.0 * tr + 1e-12
+    for i in range(6):
+        for j in range(6):
+            A[i, j] = Hs[i, j]
+        A[i, i] += lam
+        A[i, 6] = -gs[i]
+    for k in range(6):
+        p = k
+        for i in range(k + 1, 6):
+            if abs(A[i, k]) > abs(A[p, k]):
+                p = i
+        if p != k:
+            for j in range(7):
+                A[k, j], A[p, j] = A[p, j], A[k, j]
+        for i in range(k + 1, 6):
+            f = A[i, k] / A[k, k]
+            for j in range(k, 7):
+                A[i, j] -= f * A[k, j]
+    s = np.empty(6)
+    for i in range(5, -1, -1):
+        v = A[i, 6]
+        for j in range(i + 1, 6):
+            v -= A[i, j] * s[j]
+        s[i] = v / A[i, i]
+    gsum = 0.0
+    quad = 0.0
+    for i in range(6):
+        gsum += gs[i] * s[i]
+        hs = 0.0
+        for j in range(6):
+            hs += Hs[i, j] * s[j]
+        quad += s[i] * hs
+    gain = -(2.0 * gsum + quad) / m
+    w0, w1, w2 = s[0] / D[0], s[1] / D[1], s[2] / D[2]
+    # Rodrigues, as rotation_matrix
+    th = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if th > 1e-8:
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / (th * th)
+    else:
+        a = 1.0 - th * th / 6.0
+        b = 0.5 - th * th / 24.0
+    K = np.zeros((3, 3))
+    K[0, 1], K[0, 2], K[1, 2] = -w2, w1, -w0
+    K[1, 0], K[2, 0], K[2, 1] = w2, -w1, w0
+    dR = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            kk = 0.0
+            for l in range(3):
+                kk += K[i, l] * K[l, j]
+            dR[i, j] = (1.0 if i == j else 0.0) + a * K[i, j] + b * kk
+    for i in range(3):
+        for j in range(3):
+            v = 0.0
+            for l in range(3):
+                v += dR[i, l] * R[l, j]
+            R_out[i, j] = v
+        v = 0.0
+        for l in range(3):
+            v += dR[i, l] * (t[l] - centre[l])
+        t_out[i] = v + centre[i] + s[3 + i]
+    return gain, th, math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5])
+
+
+def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, tn):
+    """:func:`_gauss_newton_step` then :func:`_compose` for every pose, in one compiled call.
+
+    y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float in; new poses into R_out (B, 3, 3), t_out (B, 3);
+    predicted decreases, |ω| and |τ| into gain, wn, tn (B,).
+    """
+    B, m = y.shape[0], y.shape[1]
+    centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
+    _normal_equations_loop(y, c, nrm, beta, centre, H, g, L)
+    for b in range(B):
+        gain[b], wn[b], tn[b] = _solve_compose_pose(H[b], g[b], L[b], centre[b], m, damping, R[b], t[b],
+                                                    R_out[b], t_out[b])
+
+
+def _exact_step_loop(x, R, t, d, c, beta, damping, R_out, t_out, y_out):
+    """One refinement step of :func:`register`'s exact stage, compiled: the nodes x (Q, 3) at the pose
+    R (3, 3), t (3,) with exact distances d (Q,) and closest points c (Q, 3); point-to-plane normals
+    (y − c) / d (zero where d ≈ 0), the damped step, the new pose into R_out, t_out and the nodes moved
+    there into y_out (Q, 3). Returns (predicted decrease, |ω|, |τ|)."""
+    m = x.shape[0]
+    y = np.empty((1, m, 3))
+    n = np.empty((1, m, 3))
+    cc = np.empty((1, m, 3))
+    for k in range(m):
+        for i in range(3):
+            y[0, k, i] = x[k, 0] * R[i, 0] + x[k, 1] * R[i, 1] + x[k, 2] * R[i, 2] + t[i]
+            cc[0, k, i] = c[k, i]
+        for i in range(3):
+            n[0, k, i] = (y[0, k, i] - c[k, i]) / d[k] if d[k] > 1e-12 else 0.0
+    centre, H, g, L = np.empty((1, 3)), np.empty((1, 6, 6)), np.empty((1, 6)), np.empty(1)
+    _normal_equations_loop(y, cc, n, beta, centre, H, g, L)
+    gain, wn, tn = _solve_compose_pose(H[0], g[0], L[0], centre[0], m, damping, R, t, R_out, t_out)
+    for k in range(m):
+        for i in range(3):
+            y_out[k, i] = x[k, 0] * R_out[i, 0] + x[k, 1] * R_out[i, 1] + x[k, 2] * R_out[i, 2] + t_out[i]
+    return gain, wn, tn
+
+
 _NORMAL_KERNEL = None
 
 
 def _normal_kernel():
-    """The compiled :func:`_normal_equations_loop`, or None without numba (numpy reference used)."""
-    global _NORMAL_KERNEL
+    """(normal equations, step-and-compose, exact step) compiled, or None without numba (numpy used).
+    The helpers are compiled first and bound as module globals so the callers compile against them."""
+    global _NORMAL_KERNEL, _normal_equations_loop, _solve_compose_pose
     if _NORMAL_KERNEL is None:
         try:
             import numba
         except ImportError:
             _NORMAL_KERNEL = False
         else:
-            _NORMAL_KERNEL = numba.njit(cache=True, nogil=True)(_normal_equations_loop)
+            jit = numba.njit(cache=True, nogil=True)
+            _normal_equations_loop = jit(_normal_equations_loop)
+            _solve_compose_pose = jit(_solve_compose_pose)
+            _NORMAL_KERNEL = (_normal_equations_loop, jit(_step_compose_loop), jit(_exact_step_loop))
     return _NORMAL_KERNEL or None
 
 
 def _normal_equations(y, c, nrm, beta):
-    kernel = _normal_kernel()
-    if kernel is None:
+    kernels = _normal_kernel()
+    if kernels is None:
         return _normal_equations_reference(y, c, nrm, beta)
     B = y.shape[0]
     centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
-    kernel(np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), centre, H, g, L)
+    kernels[0](np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), centre, H, g, L)
     return centre, H, g, L
 
 
@@ -346,6 +474,43 @@ def _compose(R, t, w, tau, centre):
     R_new = dR @ R
     t_new = np.einsum("bij,bj->bi", dR, t - centre) + centre + tau
     return R_new, t_new
+
+
+def _step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9):
+    """:func:`_gauss_newton_step` then :func:`_compose` (compiled when numba is there).
+
+    y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float. Returns the new R (B, 3, 3) and t (B, 3), the
+    predicted decrease (B,) and the norms (B,) of the rotation vector and of the translation.
+    """
+    kernels = _normal_kernel()
+    if kernels is None:
+        w, tau, centre, gain = _gauss_newton_step(y, c, nrm, beta=beta, damping=damping)
+        R_new, t_new = _compose(R, t, w, tau, centre)
+        return R_new, t_new, gain, np.linalg.norm(w, axis=1), np.linalg.norm(tau, axis=1)
+    B = y.shape[0]
+    R_new, t_new, gain, wn, tn = np.empty((B, 3, 3)), np.empty((B, 3)), np.empty(B), np.empty(B), np.empty(B)
+    kernels[1](np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), float(damping),
+               np.ascontiguousarray(R), np.ascontiguousarray(t), R_new, t_new, gain, wn, tn)
+    return R_new, t_new, gain, wn, tn
+
+
+def _exact_step(x, R, t, d, c, beta: float, damping: float):
+    """One step of the exact stage from the pose R (3, 3), t (3,) where the nodes x (Q, 3) have exact
+    distances d (Q,) and closest points c (Q, 3). Returns the new R, t, the nodes y (Q, 3) moved there,
+    the predicted decrease and the norms of the rotation vector and of the translation."""
+    kernels = _normal_kernel()
+    if kernels is None:
+        yk = x @ R.T + t
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nrm = np.where((d > 1e-12)[:, None], (yk - c) / d[:, None], 0.0)
+        w, tau, centre, gain = _gauss_newton_step(yk[None], c[None], nrm[None], beta=beta, damping=damping)
+        R_new, t_new = _compose(R[None], t[None], w, tau, centre)
+        return (R_new[0], t_new[0], x @ R_new[0].T + t_new[0], float(gain[0]), float(np.linalg.norm(w)),
+                float(np.linalg.norm(tau)))
+    R_new, t_new, y = np.empty((3, 3)), np.empty(3), np.empty_like(x)
+    gain, wn, tn = kernels[2](x, np.ascontiguousarray(R), np.ascontiguousarray(t), d, np.ascontiguousarray(c),
+                              float(beta), float(damping), R_new, t_new, y)
+    return R_new, t_new, y, gain, wn, tn
 
 
 def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
@@ -425,8 +590,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
                 keep, R, t, y = keep[top], R[top], t[top], y[top]
                 c, nrm = c.reshape(B, m, 3)[top], nrm.reshape(B, m, 3)[top]
                 B = len(keep)
-            w, tau, centre, _ = _gauss_newton_step(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), beta=_BETA)
-            R, t = _compose(R, t, w, tau, centre)
+            R, t, _, _, _ = _step_and_compose(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), R, t, beta=_BETA)
     else:
         keep = np.zeros(1, dtype=np.int64)
 
@@ -441,13 +605,12 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
         _, c, nrm, hint = target.nearest_vertex_face(y.reshape(-1, 3))
         c, nrm = c.reshape(B, n, 3), nrm.reshape(B, n, 3)
-        w, tau, centre, gain = _gauss_newton_step(y, c, nrm, beta=_BETA)
-        R, t = _compose(R, t, w, tau, centre)
+        R, t, gain, wn, tn = _step_and_compose(y, c, nrm, R, t, beta=_BETA)
         # the model's cost after the step (its cost now less the predicted decrease) scores the poses
         # below without another nearest-vertex query
         e = y - c
         score = (np.einsum("bmi,bmi->bm", e, nrm) ** 2 + _BETA * (e * e).sum(axis=2)).mean(axis=1) - gain
-        if np.linalg.norm(w, axis=1).max() < 1e-4 and np.linalg.norm(tau, axis=1).max() < 1e-4 * size:
+        if wn.max() < 1e-4 and tn.max() < 1e-4 * size:
             break
     if B > 1:
         # only poses about as good as the best go on to the (dearer) exact stage; their nearest vertices'
@@ -473,7 +636,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         if len(sub) == n:  # the exact closest faces: the tightest start for the tracker's listing
             hint[j] = fs.reshape(B, n)[j]
     best = int(keep[j])
-    R, t = R[j:j + 1], t[j:j + 1]
+    R, t = R[j], t[j]
     # the nodes move little from here on: the tracker lists each node's candidate faces once, here
     tracker = target.fast_tracker()
     d, c, f = tracker.closest(y[j], hint=None if hint is None else hint[j])
@@ -490,21 +653,17 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     beta = rms / (rms + 0.5 * size)
     it = 1
     while True:
-        yk = x @ Rk[0].T + tk[0]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            nrm = np.where((dk > 1e-12)[:, None], (yk - ck) / dk[:, None], 0.0)
-        w, tau, centre, gain = _gauss_newton_step(yk[None], ck[None], nrm[None], beta=beta, damping=mu)
-        small = float(np.linalg.norm(w)) < tol and float(np.linalg.norm(tau)) < tol * size
-        if small or float(gain[0]) <= rtol * cost or it >= max_iterations or mu > 1e6:
+        # (one compiled call: the normals (y - c) / d, the damped step, the new pose and the nodes there)
+        R, t, y, gain, wn, tn = _exact_step(x, Rk, tk, dk, ck, beta, mu)
+        small = wn < tol and tn < tol * size
+        if small or gain <= rtol * cost or it >= max_iterations or mu > 1e6:
             break
-        R, t = _compose(Rk, tk, w, tau, centre)
-        y = x @ R[0].T + t[0]
         d, c, f = tracker.closest(y, hint=fk)
         it += 1
         new_cost = float(np.mean(d * d))
         if new_cost <= cost * (1 + 1e-12):
             # trust-region ratio: a model that predicts the decrease well was too stiff along the surface
-            ratio = (1.0 + beta) * (cost - new_cost) / max(float(gain[0]), 1e-300)
+            ratio = (1.0 + beta) * (cost - new_cost) / max(gain, 1e-300)
             beta = beta * 0.5 if ratio > 0.75 else (beta * 2.0 if ratio < 0.25 else beta)
             Rk, tk, dk, ck, fk, cost = R, t, d, c, f, new_cost
             mu = max(_EXACT_DAMPING, mu / 4.0)
@@ -513,9 +672,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
             mu *= 16.0
     candidate = best - (1 if initial is not None else 0)
     # re-orthonormalise against drift from many composed steps; the measured points are kept as measured
-    u, _, vt = np.linalg.svd(Rk[0])
+    u, _, vt = np.linalg.svd(Rk)
     Rf = u @ vt
-    return Registration(rotation=Rf, translation=tk[0], points=x @ Rk[0].T + tk[0], distance=dk, closest=ck,
+    return Registration(rotation=Rf, translation=tk, points=x @ Rk.T + tk, distance=dk, closest=ck,
                         face=fk, rms=float(np.sqrt(cost)), iterations=it, candidate=candidate,
                         n_candidates=n_cand)
 

@@ -499,6 +499,37 @@ def test_compiled_normal_equations_match_numpy(beta):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.parametrize("beta, damping", [(0.0, 1e-9), (0.1, 1e-9), (0.03, 1e-3), (0.5, 16.0)])
+def test_compiled_steps_match_numpy(beta, damping, monkeypatch):
+    # the compiled Gauss-Newton step with its pose update (coarse and middle stages) and the exact stage's
+    # step (normals from the closest points) against the numpy functions they replace
+    import solver.registration as rg
+
+    rng = np.random.default_rng(int(beta * 100) + 7)
+    B, m = 5, 40
+    y = rng.normal(scale=30.0, size=(B, m, 3))
+    c = y + rng.normal(size=y.shape)
+    n = rng.normal(size=y.shape)
+    n /= np.linalg.norm(n, axis=2, keepdims=True)
+    R = rotation_matrix(rng.normal(size=(B, 3)))
+    t = rng.normal(scale=10.0, size=(B, 3))
+    x = rng.normal(scale=25.0, size=(m, 3))
+    d = np.abs(rng.normal(size=m)) + 0.1
+    d[3] = 0.0  # a node on the surface: no normal
+    cx = x @ R[0].T + t[0] + rng.normal(size=(m, 3))
+    assert rg._normal_kernel() is not None
+    fast = rg._step_and_compose(y, c, n, R, t, beta, damping)
+    fast_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping)
+    monkeypatch.setattr(rg, "_NORMAL_KERNEL", False)
+    slow = rg._step_and_compose(y, c, n, R, t, beta, damping)
+    slow_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping)
+    for a, b in zip(fast, slow):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
+    for a, b in zip(fast_exact, slow_exact):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
+    assert np.all(np.abs(fast[0][0] - R[0]) > 0) and fast_exact[3] > 0  # the steps are not trivial
+
+
 def test_registration_without_numba_matches(monkeypatch):
     # the numpy paths (closest, ClosestTracker, numpy normal equations) are kept as the fallback and oracle
     import solver.deviation as dv
