@@ -368,11 +368,12 @@ def _solve_compose_pose(H, g, L, centre, m, damping, R, t, R_out, t_out):
     return gain, th, math.sqrt(s[3] * s[3] + s[4] * s[4] + s[5] * s[5])
 
 
-def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, tn):
+def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, tn, xs, y_out):
     """:func:`_gauss_newton_step` then :func:`_compose` for every pose, in one compiled call.
 
     y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float in; new poses into R_out (B, 3, 3), t_out (B, 3);
-    predicted decreases, |ω| and |τ| into gain, wn, tn (B,).
+    predicted decreases, |ω| and |τ| into gain, wn, tn (B,); the points xs (k, 3) moved to every new pose
+    into y_out (B, k, 3) (k may be 0).
     """
     B, m = y.shape[0], y.shape[1]
     centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
@@ -380,6 +381,10 @@ def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, t
     for b in range(B):
         gain[b], wn[b], tn[b] = _solve_compose_pose(H[b], g[b], L[b], centre[b], m, damping, R[b], t[b],
                                                     R_out[b], t_out[b])
+        for k in range(xs.shape[0]):
+            for i in range(3):
+                y_out[b, k, i] = (xs[k, 0] * R_out[b, i, 0] + xs[k, 1] * R_out[b, i, 1] + xs[k, 2] * R_out[b, i, 2]
+                                  + t_out[b, i])
 
 
 def _exact_step_loop(x, R, t, d, c, beta, damping, R_out, t_out, y_out):
@@ -476,22 +481,26 @@ def _compose(R, t, w, tau, centre):
     return R_new, t_new
 
 
-def _step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9):
+def _step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9, points=None):
     """:func:`_gauss_newton_step` then :func:`_compose` (compiled when numba is there).
 
-    y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float. Returns the new R (B, 3, 3) and t (B, 3), the
-    predicted decrease (B,) and the norms (B,) of the rotation vector and of the translation.
+    y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float; points (k, 3) float, optional. Returns the new
+    R (B, 3, 3) and t (B, 3), the predicted decrease (B,), the norms (B,) of the rotation vector and of
+    the translation, and ``points`` moved to every new pose (B, k, 3) (None without ``points``).
     """
     kernels = _normal_kernel()
     if kernels is None:
         w, tau, centre, gain = _gauss_newton_step(y, c, nrm, beta=beta, damping=damping)
         R_new, t_new = _compose(R, t, w, tau, centre)
-        return R_new, t_new, gain, np.linalg.norm(w, axis=1), np.linalg.norm(tau, axis=1)
+        moved = None if points is None else np.einsum("bij,mj->bmi", R_new, points) + t_new[:, None, :]
+        return R_new, t_new, gain, np.linalg.norm(w, axis=1), np.linalg.norm(tau, axis=1), moved
     B = y.shape[0]
     R_new, t_new, gain, wn, tn = np.empty((B, 3, 3)), np.empty((B, 3)), np.empty(B), np.empty(B), np.empty(B)
+    xs = np.zeros((0, 3)) if points is None else np.ascontiguousarray(points, dtype=np.float64)
+    moved = np.empty((B, len(xs), 3))
     kernels[1](np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), float(damping),
-               np.ascontiguousarray(R), np.ascontiguousarray(t), R_new, t_new, gain, wn, tn)
-    return R_new, t_new, gain, wn, tn
+               np.ascontiguousarray(R), np.ascontiguousarray(t), R_new, t_new, gain, wn, tn, xs, moved)
+    return R_new, t_new, gain, wn, tn, None if points is None else moved
 
 
 def _exact_step(x, R, t, d, c, beta: float, damping: float):
@@ -580,9 +589,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         xs = x[_subsample(len(x), coarse_points)]
         m = len(xs)
         keep = np.arange(n_cand)
+        y = np.einsum("bij,mj->bmi", R, xs) + t[:, None, :]
         for i in range(coarse_iterations):
             B = len(keep)
-            y = np.einsum("bij,mj->bmi", R, xs) + t[:, None, :]
             dv, c, nrm = target.nearest_coarse_vertex(y.reshape(-1, 3))
             if i == coarse_iterations // 2 and B > survivors:
                 score = (dv.reshape(B, m) ** 2).mean(axis=1)
@@ -590,7 +599,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
                 keep, R, t, y = keep[top], R[top], t[top], y[top]
                 c, nrm = c.reshape(B, m, 3)[top], nrm.reshape(B, m, 3)[top]
                 B = len(keep)
-            R, t, _, _, _ = _step_and_compose(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), R, t, beta=_BETA)
+            # (the kernel also moves the subsample to the new poses: the next iteration's y)
+            R, t, _, _, _, y = _step_and_compose(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), R, t, beta=_BETA,
+                                                 points=xs)
     else:
         keep = np.zeros(1, dtype=np.int64)
 
@@ -605,7 +616,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
         _, c, nrm, hint = target.nearest_vertex_face(y.reshape(-1, 3))
         c, nrm = c.reshape(B, n, 3), nrm.reshape(B, n, 3)
-        R, t, gain, wn, tn = _step_and_compose(y, c, nrm, R, t, beta=_BETA)
+        R, t, gain, wn, tn, _ = _step_and_compose(y, c, nrm, R, t, beta=_BETA)
         # the model's cost after the step (its cost now less the predicted decrease) scores the poses
         # below without another nearest-vertex query
         e = y - c

@@ -518,10 +518,10 @@ def test_compiled_steps_match_numpy(beta, damping, monkeypatch):
     d[3] = 0.0  # a node on the surface: no normal
     cx = x @ R[0].T + t[0] + rng.normal(size=(m, 3))
     assert rg._normal_kernel() is not None
-    fast = rg._step_and_compose(y, c, n, R, t, beta, damping)
+    fast = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x)
     fast_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping)
     monkeypatch.setattr(rg, "_NORMAL_KERNEL", False)
-    slow = rg._step_and_compose(y, c, n, R, t, beta, damping)
+    slow = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x)
     slow_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping)
     for a, b in zip(fast, slow):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
