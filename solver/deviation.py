@@ -23,6 +23,10 @@ the code calls it that, and the Hausdorff distance proper is ``max_q d_q``.
   exact answers from a compiled (numba) walk of a box tree over the faces (:func:`build_bvh`, built once
   per target); registration uses them. Without numba they fall back to the numpy search above, which
   stays the oracle of the compiled one.
+* :meth:`Target.nearest_vertex` (and its face and coarse variants, the correspondences of the coarse
+  registration stages) answers from grids over the vertices (:func:`build_point_grid`, built once per
+  target) searched by compiled loops (:func:`nearest_point`): exactly the k-d tree's answers, several
+  times faster. Without numba the k-d trees answer.
 * :func:`closest_point_naive` is the slow, obvious oracle: every point against every triangle.
 * :func:`deviation` registers and measures; :func:`shape_deviation` does it for a rest shape's smoothed
   surface. Registration itself is in :mod:`solver.registration`.
@@ -40,6 +44,7 @@ from scipy.spatial import cKDTree
 __all__ = [
     "Target", "ClosestTracker", "BVHTracker", "build_bvh", "bounding_spheres", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
     "deviation", "shape_deviation", "normalized_deviation", "mean_squared_deviation",
+    "build_point_grid", "nearest_point",
 ]
 
 # a triangle whose area is below this fraction of (bounding-box diagonal)^2 carries no surface of its own
@@ -476,6 +481,497 @@ def _bvh_kernels():
     return _BVH_KERNELS or None
 
 
+# ------------------------------------------------------------------------- nearest-point grids
+# Exact nearest vertices for the registration loop: its coarse and middle stages ask for the nearest
+# target vertex of ~1000 points per call, most of them within a few cm of the target. Two uniform grids
+# over a fixed point set, plain numpy arrays (so a Target pickles with them), searched by compiled
+# (numba) loops:
+# * a point grid: the points counting-sorted into cubic cells of about 12 points, searched per query by
+#   Chebyshev rings of cells around it; exact for any query point;
+# * a list grid over the points' box grown by a margin: for every cell, the points that can be the
+#   nearest of some point of the cell (a superset of the Voronoi regions meeting the cell, proved by
+#   bisector tests). A query inside it scans its cell's short list: no rings, no bounds, few branches
+#   (several times faster than the rings, which pay for their branches more than for their points).
+# The loops are plain Python that numba compiles on first use; without numba Target falls back to its
+# k-d trees (and the lists, built by a compiled loop, are left empty).
+# points per non-empty cell of the point grid: bigger cells mean fewer rings for queries a few cells
+# away (measured on 5k-30k vertex scans, queries 2-15 mm off: 12 is 1-3x faster than 3, and than cKDTree)
+_GRID_OCCUPANCY = 12.0
+_GRID_CELLS = 8  # point grid: at most this many cells per point (+ 64), for volume-filling sets
+_GRID_SLACK = 1e-12  # relative slack of every pruning bound (rounding must never prune the true nearest)
+_LIST_MARGIN = 0.15  # the list grid covers the points' box grown by this fraction of its largest side
+_LIST_SPACING = 1.0  # list cell side / point spacing (surface-like estimate): lists of ~5-10 points
+_LIST_CELLS = 8  # list grid: at most this many cells per point (+ 4096), bounding memory and build time
+_LIST_EPS = 1e-9  # relative margin by which a bisector test must drop a point (>> rounding)
+_LIST_RIVALS = 8  # a list candidate is tested against the candidates this near the cell's centre
+_LIST_SORT = 32  # lists up to this long are insertion-sorted, longer ones by argsort
+_LIST_POINTS = 4096  # by default only point sets up to this size get a list grid (~10 us per point to build)
+_LIST_BUDGET = 256  # list entries per point (+ 2^20) above which a level gives up: bounds memory and time
+
+
+def _grid_keys(pts: np.ndarray, lo: np.ndarray, inv_h: float, dims: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """(M,) int64 cell of every point: (i0 * n1 + i1) * n2 + i2 over the grid axes ``axes`` (outer first)."""
+    i = np.minimum(np.floor((pts[:, axes] - lo) * inv_h).astype(np.int64), dims - 1)
+    return (i[:, 0] * dims[1] + i[:, 1]) * dims[2] + i[:, 2]
+
+
+def _grid_cell_size(pts: np.ndarray, lo: np.ndarray, ext: np.ndarray, axes: np.ndarray, occupancy: float,
+                    cap: int) -> float:
+    """A cell side for the point grid: about ``occupancy`` points per non-empty cell, at most ``cap``
+    cells (grid axes ``axes``; ``lo``, ``ext`` in grid order)."""
+    M = len(pts)
+    big = float(ext.max())
+    if not big > 0.0:
+        return 1.0  # all points equal: one cell of any size
+    # first guess for a surface-like set: the points spread over the rectangle of the two largest
+    # extents (a line-like set: over the largest)
+    h = max(math.sqrt(float(ext[2] * ext[1]) * occupancy / M), big * occupancy / M)
+    for _ in range(8):  # occupancy ~ h^2 on a surface: a few corrections of the guess
+        dims = np.floor(ext * (1.0 / h)).astype(np.int64) + 1
+        n_cells = float(np.prod(dims.astype(np.float64)))
+        if n_cells > cap:
+            h *= 1.05 * (n_cells / cap) ** (1.0 / 3.0)
+            continue
+        occ = M / len(np.unique(_grid_keys(pts, lo, 1.0 / h, dims, axes)))
+        if 0.8 < occupancy / occ < 1.25:
+            break
+        h *= min(max(math.sqrt(occupancy / occ), 0.5), 2.0)
+    while float(np.prod(np.floor(ext * (1.0 / h)) + 1.0)) > cap:
+        h *= 1.05
+    return h
+
+
+def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists: bool | None = None) -> dict:
+    """Grids over a fixed point set for exact nearest-point queries (:func:`nearest_point`).
+
+    The point grid's cell side is chosen so that a non-empty cell holds about ``occupancy`` points (a
+    surface-like set: occupancy grows as the side squared), with at most 8 cells per point (+ 64). Its
+    axes are the coordinate axes sorted by extent, shortest first: the cells of a row along the
+    innermost (longest) axis are consecutive in memory, so a query scans a row's points as one range.
+    The list grid (cells of about the point spacing, at most 8 per point + 4096) covers the points' box
+    grown by 15 % of its largest side: queries inside it (most of the registration's) scan a short
+    list, the others take the rings.
+
+    Parameters
+    ----------
+    points : (M, 3) float
+        Finite, M >= 1 (duplicates allowed).
+    ids : (M,) int, optional
+        The label reported for every point; equidistant points go to the smallest label. Default: the
+        point's row.
+    occupancy : float
+    lists : bool, optional
+        Build the list grid (quick only with the compiled loops: about 10 us per point). Default: when
+        numba is installed and M <= 4096 (larger sets are searched by the rings alone).
+
+    Returns
+    -------
+    dict of arrays
+        Point grid: ``geo`` (3, 3) float: per grid axis (columns) the points' lowest and highest
+        coordinate and, in the last row, the cell side h, 1 / h and the rounding slack of cell
+        boundaries (a length); ``shape`` (2, 3) int64: cells along every grid axis, and the coordinate
+        axis of every grid axis (outer first); ``start`` (C + 1,) int64: cell c holds sorted points
+        start[c]:start[c + 1] (C cells, row-major over the grid axes); ``points`` (M, 3) float: the
+        points in cell order (original axes; within a cell by label); ``ids`` (M,) int64: their
+        labels.
+        List grid (coordinate axes): ``list_geo`` (2, 3) float: the lowest corner, then (side, 1 / side,
+        rounding slack); ``list_shape`` (3,) int64: cells per axis (all 0: no list grid, every query
+        takes the rings); ``list_start`` (D + 1,) int32: cell d (row-major) lists ``list``[
+        list_start[d]:list_start[d + 1]]; ``list`` (L,) int32: indices into ``points``, nearest the
+        cell's centre first.
+    """
+    pts = _as_points(points)
+    M = len(pts)
+    ids = np.arange(M, dtype=np.int64) if ids is None else np.asarray(ids)
+    if ids.shape != (M,) or ids.dtype.kind not in "iu":
+        raise ValueError(f"ids must be ({M},) integers, got shape {ids.shape}, dtype {ids.dtype}")
+    if not (math.isfinite(occupancy) and occupancy > 0):
+        raise ValueError(f"occupancy must be a positive number, got {occupancy!r}")
+    ids = ids.astype(np.int64)
+    lo_x, hi_x = pts.min(axis=0), pts.max(axis=0)
+    axes = np.argsort(hi_x - lo_x, kind="stable").astype(np.int64)
+    lo, hi = lo_x[axes], hi_x[axes]
+    ext = hi - lo
+    h = _grid_cell_size(pts, lo, ext, axes, float(occupancy), _GRID_CELLS * M + 64)
+    inv_h = 1.0 / h
+    dims = np.floor(ext * inv_h).astype(np.int64) + 1
+    key = _grid_keys(pts, lo, inv_h, dims, axes)
+    order = np.lexsort((ids, key))  # by cell, then label: the first of equidistant points in a cell wins
+    start = np.zeros(int(np.prod(dims)) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key, minlength=len(start) - 1), out=start[1:])
+    # cell boundaries lo + i h and the cells of the points are rounded: bounds that move every boundary
+    # outwards by many ulps of the coordinates never exclude a point of the cell
+    tiny = 1e-12 * (float(np.abs(lo).max()) + float(np.abs(hi).max()) + float(ext.max()) + h) + 1e-300
+    grid = {"geo": np.stack([lo, hi, np.array([h, inv_h, tiny])]),
+            "shape": np.stack([dims, axes]),
+            "start": start,
+            "points": np.ascontiguousarray(pts[order]),
+            "ids": ids[order]}
+    kernels = _grid_kernels()
+    if lists is None:
+        lists = kernels is not None and M <= _LIST_POINTS
+    if lists:
+        grid.update(_list_grid(grid, kernels[1] if kernels else _grid_list_kernel))
+    else:
+        grid.update(_no_list_grid())
+    return grid
+
+
+def _no_list_grid() -> dict:
+    return {"list_geo": np.zeros((2, 3)), "list_shape": np.zeros(3, dtype=np.int64),
+            "list_start": np.zeros(1, dtype=np.int32), "list": np.zeros(0, dtype=np.int32)}
+
+
+def _list_grid(grid: dict, list_kernel) -> dict:
+    """The list-grid arrays of :func:`build_point_grid` for a point grid, with the given list loop
+    (compiled, or the plain Python reference)."""
+    geo, (_, axes) = grid["geo"], grid["shape"]
+    lo, hi = np.empty(3), np.empty(3)
+    lo[axes], hi[axes] = geo[0], geo[1]
+    ext = hi - lo
+    big = float(ext.max())
+    if not big > 0.0:  # one point (or copies): the rings are one cell
+        return _no_list_grid()
+    lo = lo - _LIST_MARGIN * big
+    ext = ext + 2.0 * _LIST_MARGIN * big
+    M = len(grid["points"])
+    cap = _LIST_CELLS * M + 4096
+    # the point spacing of a surface-like set: a point cell of side h_p holds M / (non-empty cells) ~
+    # (h_p / spacing)^2 points
+    spacing = float(geo[2, 0]) / math.sqrt(M / np.count_nonzero(np.diff(grid["start"])))
+    h = max(_LIST_SPACING * spacing, (float(np.prod(ext)) / cap) ** (1.0 / 3.0))
+    while float(np.prod(np.floor(ext * (1.0 / h)) + 1.0)) > cap:
+        h *= 1.05
+    inv_h = 1.0 / h
+    dims = np.floor(ext * inv_h).astype(np.int64) + 1
+    # cells of the last level cover up to 2^levels h; the rounding slack covers their coordinates too
+    levels = int(np.ceil(np.log2(dims.max()))) if dims.max() > 1 else 0
+    tiny = 1e-12 * (float(np.abs(lo).max()) + float(np.abs(lo + ext).max()) + (1 << levels) * h) + 1e-300
+    lgeo = np.stack([lo, np.array([h, inv_h, tiny])])
+    lstart = np.empty(int(np.prod(dims)) + 1, dtype=np.int32)
+    budget = _LIST_BUDGET * M + (1 << 20)
+    lst = list_kernel(lgeo, dims, levels, budget, grid["points"], lstart)
+    if lstart[0] < 0:  # over budget: the rings answer every query
+        return _no_list_grid()
+    return {"list_geo": lgeo, "list_shape": dims, "list_start": lstart, "list": lst}
+
+
+def _grid_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
+    """The candidate lists of the list grid: returns ``list`` (L,) int32 and fills ``out_start``
+    (D + 1,) int32 (see :func:`build_point_grid`); or, if a level's lists would hold more than
+    ``budget`` entries, an empty list and out_start[0] = -1.
+
+    A cell (centre c, half side hw grown by the rounding slack, so that it holds every query assigned
+    to it) lists every point v that no bisector test drops: v is dropped if some point w is nearer
+    than v to every point x of the cell, which holds when
+    min_x (|x - v|^2 - |x - w|^2) = |v'|^2 - |w'|^2 - 2 hw |w' - v'|_1 > 0 (v' = v - c, w' = w - c),
+    here with a relative margin of 1e-9 that the rounding of the tests and of the queries' distances
+    cannot bridge. So a list holds the nearest point of any point of its cell and every point tied
+    with it; and a cell's candidates are among those of any cell holding it. Built coarse to fine:
+    level ``levels`` is one cell of side 2^levels h listing all points; every cell of level l (side 2^l
+    h, its index halved per axis gives its parent) filters its parent's list: first against the
+    parent-list point nearest c, then the survivors against the 8 survivors nearest c. Level 0 is the
+    list grid; its lists are sorted nearest c first (the query's running minimum then rarely changes).
+    Plain Python that numba compiles.
+    """
+    llo0, llo1, llo2 = lgeo[0, 0], lgeo[0, 1], lgeo[0, 2]
+    h, tiny = lgeo[1, 0], lgeo[1, 2]
+    M = pts.shape[0]
+    cur_start = np.zeros(2, np.int64)
+    cur_start[1] = M
+    cur = np.arange(M).astype(np.int32)
+    p1, p2 = 1, 1  # cells of the parent level along axes 1 and 2
+    # a cell's parent list relative to its centre (b*), then the survivors of the first test (t*), in
+    # separate coordinate arrays so that every test is a plain loop over them; bm, tm: the largest test
+    # value so far (> 0 drops the point; a difference keeps the sign of the comparison exactly)
+    bx, by, bz, b2, bm = np.empty(M), np.empty(M), np.empty(M), np.empty(M), np.empty(M)
+    tx, ty, tz, t2, tm = np.empty(M), np.empty(M), np.empty(M), np.empty(M), np.empty(M)
+    ts = np.empty(M, np.int32)
+    rx, ry, rz, r2 = np.empty(_LIST_RIVALS), np.empty(_LIST_RIVALS), np.empty(_LIST_RIVALS), np.empty(_LIST_RIVALS)
+    for lev in range(levels - 1, -1, -1):
+        size = h * (1 << lev)
+        hw = 0.5 * size + tiny
+        hw2, e4 = 2.0 * hw, 4.0 * hw * hw
+        m0 = (ldims[0] + (1 << lev) - 1) >> lev
+        m1 = (ldims[1] + (1 << lev) - 1) >> lev
+        m2 = (ldims[2] + (1 << lev) - 1) >> lev
+        nxt_start = np.empty(m0 * m1 * m2 + 1, np.int64)
+        nxt = np.empty(max(1024, 2 * len(cur)), np.int32)
+        n_out = 0
+        d = 0
+        nxt_start[0] = 0
+        for i0 in range(m0):
+            cx = llo0 + (i0 + 0.5) * size
+            for i1 in range(m1):
+                cy = llo1 + (i1 + 0.5) * size
+                for i2 in range(m2):
+                    cz = llo2 + (i2 + 0.5) * size
+                    par = ((i0 >> 1) * p1 + (i1 >> 1)) * p2 + (i2 >> 1)
+                    a = cur_start[par]
+                    nb = cur_start[par + 1] - a
+                    w2, jw = np.inf, 0
+                    for j in range(nb):  # the parent list, and its point nearest the centre
+                        s = cur[a + j]
+                        vx, vy, vz = pts[s, 0] - cx, pts[s, 1] - cy, pts[s, 2] - cz
+                        v2 = vx * vx + vy * vy + vz * vz
+                        bx[j], by[j], bz[j], b2[j] = vx, vy, vz, v2
+                        if v2 < w2:
+                            w2, jw = v2, j
+                    wx, wy, wz = bx[jw], by[jw], bz[jw]
+                    for j in range(nb):  # the test against the nearest point
+                        bm[j] = (b2[j] - w2 - hw2 * (abs(wx - bx[j]) + abs(wy - by[j]) + abs(wz - bz[j]))
+                                 - _LIST_EPS * (b2[j] + w2 + e4))
+                    n, nr = 0, 0
+                    for j in range(nb):  # its survivors; the rivals are those nearest the centre
+                        if bm[j] > 0.0:
+                            continue
+                        v2 = b2[j]
+                        ts[n], tx[n], ty[n], tz[n], t2[n], tm[n] = cur[a + j], bx[j], by[j], bz[j], v2, -np.inf
+                        n += 1
+                        if nr < _LIST_RIVALS or v2 < r2[nr - 1]:
+                            k = min(nr, _LIST_RIVALS - 1)
+                            while k > 0 and r2[k - 1] > v2:
+                                rx[k], ry[k], rz[k], r2[k] = rx[k - 1], ry[k - 1], rz[k - 1], r2[k - 1]
+                                k -= 1
+                            rx[k], ry[k], rz[k], r2[k] = bx[j], by[j], bz[j], v2
+                            nr = min(nr + 1, _LIST_RIVALS)
+                    for r in range(nr):  # the survivors against every rival (against itself: 0, kept)
+                        ux, uy, uz, u2 = rx[r], ry[r], rz[r], r2[r]
+                        for p in range(n):
+                            f = t2[p] - u2 - hw2 * (abs(ux - tx[p]) + abs(uy - ty[p]) + abs(uz - tz[p]))
+                            tm[p] = max(tm[p], f - _LIST_EPS * (t2[p] + u2 + e4))
+                    if n_out + n > budget:  # pathological (e.g. most points equidistant from many cells)
+                        out_start[0] = -1
+                        return np.zeros(0, np.int32)
+                    if n_out + n > len(nxt):
+                        grown = np.empty(min(2 * len(nxt) + n, budget), np.int32)
+                        grown[:n_out] = nxt[:n_out]
+                        nxt = grown
+                    first = n_out
+                    for p in range(n):
+                        if tm[p] <= 0.0:
+                            nxt[n_out], bm[n_out - first] = ts[p], t2[p]
+                            n_out += 1
+                    nk = n_out - first
+                    if lev == 0 and nk > _LIST_SORT:  # long lists (rare: equidistant points)
+                        order = np.argsort(bm[:nk])
+                        nxt[first:n_out] = nxt[first:n_out][order]
+                    elif lev == 0:  # insertion sort by distance to the centre
+                        for p in range(1, nk):
+                            s, v2 = nxt[first + p], bm[p]
+                            k = p
+                            while k > 0 and bm[k - 1] > v2:
+                                nxt[first + k], bm[k] = nxt[first + k - 1], bm[k - 1]
+                                k -= 1
+                            nxt[first + k], bm[k] = s, v2
+                    d += 1
+                    nxt_start[d] = n_out
+        cur, cur_start = nxt[:n_out], nxt_start
+        p1, p2 = m1, m2
+    out_start[:] = cur_start
+    return cur.copy()
+
+
+def _grid_kernel(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N, out_d, out_i, out_x, out_n):
+    """Nearest grid point of every query row of P (n, 3) float: out_d (n,) float its Euclidean distance
+    (the square root of ((dx^2 + dy^2) + dz^2), summed in cKDTree's order, so both give the same bits),
+    out_i (n,) int64 its label. If V (K, 3) float is not empty, out_x and out_n (n, 3) float get rows
+    V[label] and N[label] (K, 3) too (Target's vertices and normals; else all four are (0, 3)). The
+    other arrays are the grid's (:func:`build_point_grid`). Equal distances go to the smallest label.
+    Rows that are not finite are skipped (out_i -1); returns their number.
+
+    A query inside the list grid scans its cell's list. Any other is projected onto the points' box
+    (q'), and rings k = 0, 1, ... of cells of the point grid at Chebyshev distance k from q''s cell are
+    scanned, a row of cells along the inner axis at a time (one range of sorted points), skipping a row
+    (or a slab of rows) whose box is farther than the best point so far. The points not yet scanned
+    lie in the part of the box outside the scanned cube of cells, a union of at most six boxes
+    ("slabs"): the search stops once the best squared distance is below q's squared distance to every
+    slab, or when the cube covers the grid. (Squared distance to a slab >= |q - q'|^2 + |q' - slab|^2
+    >= |q - q'|^2 + (k h)^2, the projection bound; the slab distance is tighter for queries far
+    outside the box.) Rounding: cell boundaries are moved outwards by the grid's slack and every bound is
+    shrunk by 1e-12 relative, far more than the rounding of bounds and distances, so a point is pruned
+    only when its computed distance is certainly above the best one (never a tie). Plain Python that
+    numba compiles.
+    """
+    lo0, lo1, lo2 = geo[0, 0], geo[0, 1], geo[0, 2]
+    hi0, hi1, hi2 = geo[1, 0], geo[1, 1], geo[1, 2]
+    h, inv_h, tiny = geo[2, 0], geo[2, 1], geo[2, 2]
+    n0, n1, n2 = shape[0, 0], shape[0, 1], shape[0, 2]
+    a0, a1, a2 = shape[1, 0], shape[1, 1], shape[1, 2]
+    llx, lly, llz, linv = lgeo[0, 0], lgeo[0, 1], lgeo[0, 2], lgeo[1, 1]
+    m0, m1, m2 = lshape[0], lshape[1], lshape[2]
+    shrink = 1.0 - _GRID_SLACK  # every lower bound is shrunk by this: rounding never prunes a nearer point
+    gather = V.shape[0] > 0
+    bad = 0
+    for i in range(P.shape[0]):
+        px, py, pz = P[i, 0], P[i, 1], P[i, 2]
+        if not (abs(px) + abs(py) + abs(pz) < np.inf):  # nan or inf
+            bad += 1
+            out_d[i], out_i[i] = np.nan, -1
+            continue
+        best, bid = np.inf, -1
+        fx, fy, fz = (px - llx) * linv, (py - lly) * linv, (pz - llz) * linv
+        if 0.0 <= fx < m0 and 0.0 <= fy < m1 and 0.0 <= fz < m2:  # ---- in the list grid
+            cell = (int(fx) * m1 + int(fy)) * m2 + int(fz)
+            for t in range(lstart[cell], lstart[cell + 1]):
+                s = lst[t]
+                dx = px - pts[s, 0]
+                dy = py - pts[s, 1]
+                dz = pz - pts[s, 2]
+                dd = dx * dx + dy * dy + dz * dz
+                if dd < best or (dd == best and ids[s] < bid):
+                    best, bid = dd, ids[s]
+        else:  # ---- rings of the point grid
+            q0, q1, q2 = P[i, a0], P[i, a1], P[i, a2]  # in grid axes
+            c0, c1, c2 = min(max(q0, lo0), hi0), min(max(q1, lo1), hi1), min(max(q2, lo2), hi2)
+            e0, e1, e2 = (q0 - c0) ** 2, (q1 - c1) ** 2, (q2 - c2) ** 2  # off-box parts, per axis
+            j0 = min(int((c0 - lo0) * inv_h), n0 - 1)
+            j1 = min(int((c1 - lo1) * inv_h), n1 - 1)
+            j2 = min(int((c2 - lo2) * inv_h), n2 - 1)
+            k = 0
+            while True:
+                # scan ring k: cells with max(|i0 - j0|, |i1 - j1|, |i2 - j2|) == k, clipped to the grid
+                x_a, x_b = max(j0 - k, 0), min(j0 + k, n0 - 1)
+                y_a, y_b = max(j1 - k, 0), min(j1 + k, n1 - 1)
+                z_a, z_b = max(j2 - k, 0), min(j2 + k, n2 - 1)
+                for i0 in range(x_a, x_b + 1):
+                    g = max(lo0 + i0 * h - tiny - q0, 0.0, q0 - (lo0 + (i0 + 1) * h + tiny))
+                    g0 = g * g
+                    if (g0 + e1 + e2) * shrink > best:
+                        continue
+                    side0 = i0 == j0 - k or i0 == j0 + k
+                    for i1 in range(y_a, y_b + 1):
+                        g = max(lo1 + i1 * h - tiny - q1, 0.0, q1 - (lo1 + (i1 + 1) * h + tiny))
+                        g01 = g0 + g * g
+                        if (g01 + e2) * shrink > best:
+                            continue
+                        base = (i0 * n1 + i1) * n2
+                        full = side0 or i1 == j1 - k or i1 == j1 + k
+                        for run in range(2):  # the whole row on the ring's sides, else its two end cells
+                            if full:
+                                if run == 1:
+                                    break
+                                r_a, r_b = z_a, z_b
+                            elif run == 0:
+                                if j2 - k < 0:
+                                    continue
+                                r_a = r_b = j2 - k
+                            else:
+                                if j2 + k > n2 - 1:
+                                    continue
+                                r_a = r_b = j2 + k
+                            g = max(lo2 + r_a * h - tiny - q2, 0.0, q2 - (lo2 + (r_b + 1) * h + tiny))
+                            if (g01 + g * g) * shrink > best:
+                                continue
+                            for s in range(start[base + r_a], start[base + r_b + 1]):
+                                dx = px - pts[s, 0]
+                                dy = py - pts[s, 1]
+                                dz = pz - pts[s, 2]
+                                dd = dx * dx + dy * dy + dz * dz
+                                if dd < best or (dd == best and ids[s] < bid):
+                                    best, bid = dd, ids[s]
+                # stop: the unscanned points lie in slabs of the box beyond the scanned cube
+                lb = np.inf
+                if j0 - k > 0:  # cells i0 < j0 - k: coordinate <= lo0 + (j0 - k) h
+                    g = max(q0 - (lo0 + (j0 - k) * h + tiny), lo0 - q0, 0.0)
+                    lb = min(lb, g * g + e1 + e2)
+                if j0 + k < n0 - 1:  # cells i0 > j0 + k: coordinate >= lo0 + (j0 + k + 1) h
+                    g = max(lo0 + (j0 + k + 1) * h - tiny - q0, q0 - hi0, 0.0)
+                    lb = min(lb, g * g + e1 + e2)
+                if j1 - k > 0:
+                    g = max(q1 - (lo1 + (j1 - k) * h + tiny), lo1 - q1, 0.0)
+                    lb = min(lb, g * g + e0 + e2)
+                if j1 + k < n1 - 1:
+                    g = max(lo1 + (j1 + k + 1) * h - tiny - q1, q1 - hi1, 0.0)
+                    lb = min(lb, g * g + e0 + e2)
+                if j2 - k > 0:
+                    g = max(q2 - (lo2 + (j2 - k) * h + tiny), lo2 - q2, 0.0)
+                    lb = min(lb, g * g + e0 + e1)
+                if j2 + k < n2 - 1:
+                    g = max(lo2 + (j2 + k + 1) * h - tiny - q2, q2 - hi2, 0.0)
+                    lb = min(lb, g * g + e0 + e1)
+                if lb == np.inf or best < lb * shrink:  # the cube covers the grid, or nothing left is nearer
+                    break
+                k += 1
+        out_d[i], out_i[i] = math.sqrt(best), bid
+        if gather:
+            for c in range(3):
+                out_x[i, c] = V[bid, c]
+                out_n[i, c] = N[bid, c]
+    return bad
+
+
+_GRID_KERNELS = None
+
+
+def _grid_kernels():
+    """(query, list) compiled loops (:func:`_grid_kernel`, :func:`_grid_list_kernel`), or None when
+    numba is not installed. Compiled on first use and cached on disk by numba; the module's functions
+    stay the plain Python references."""
+    global _GRID_KERNELS
+    if _GRID_KERNELS is None:
+        try:
+            import numba
+        except ImportError:  # optional: Target then uses its k-d trees
+            _GRID_KERNELS = False
+        else:
+            jit = numba.njit(cache=True, nogil=True)
+            _GRID_KERNELS = (jit(_grid_kernel), jit(_grid_list_kernel))
+    return _GRID_KERNELS or None
+
+
+def _grid_query(grid: dict, points, V=None, N=None, kernel=None):
+    """Run a query loop (the compiled one by default) on (n, 3) points: (distance (n,) float, label
+    (n,) int64, V[label] (n, 3), N[label] (n, 3)), the last two only with V and N given. None when
+    there is no compiled loop, ``points`` is not (n, 3) or a row is not finite (callers then use a k-d
+    tree, which keeps its own behaviour for such input)."""
+    if kernel is None:
+        kernels = _grid_kernels()
+        if kernels is None:
+            return None
+        kernel = kernels[0]
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        return None
+    p = np.ascontiguousarray(p)
+    n = len(p)
+    d = np.empty(n)
+    i = np.empty(n, dtype=np.int64)
+    if V is None:
+        V = N = x = nrm = np.empty((0, 3))
+    else:
+        x, nrm = np.empty((n, 3)), np.empty((n, 3))
+    g = grid
+    if kernel(p, g["geo"], g["shape"], g["start"], g["points"], g["ids"], g["list_geo"], g["list_shape"],
+              g["list_start"], g["list"], V, N, d, i, x, nrm):
+        return None
+    return d, i, x, nrm
+
+
+def nearest_point(grid: dict, points) -> tuple[np.ndarray, np.ndarray]:
+    """Exact nearest point of every query point among the points of a :func:`build_point_grid`: the
+    same answers as a ``cKDTree`` over them (the same distance bits; equal distances go to the smallest
+    label, where cKDTree's choice is unspecified). Compiled when numba is installed, else plain Python
+    (slow: the reference).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        Finite.
+
+    Returns
+    -------
+    distance : (n,) float
+    label : (n,) int64
+        The nearest point's label (its row in the points the grid was built from, by default).
+    """
+    p = _as_points(points)
+    got = _grid_query(grid, p)
+    if got is None:
+        got = _grid_query(grid, p, kernel=_grid_kernel)
+    return got[0], got[1]
+
+
 def principal_frame(points: np.ndarray, weights: np.ndarray | None = None, cov: np.ndarray | None = None):
     """Centroid, principal axes and variances of a point set (or of a given covariance).
 
@@ -627,6 +1123,7 @@ class Target:
             coarse = used
         self._coarse = coarse
         self._coarse_tree = cKDTree(vertices[coarse])
+        self._nearest_grids()
         self._bvh = build_bvh(tris, centroids)  # for closest_fast; plain arrays, so it pickles
         # a face of every vertex (the lowest index): nearest-vertex correspondences become face hints
         vf = np.full(len(vertices), len(self.faces), dtype=np.int64)
@@ -636,7 +1133,7 @@ class Target:
         self.centroid, self.axes, self.variances = principal_frame(mean, cov=cov)
 
     def __setstate__(self, state):
-        # a Target pickled before the box tree and the vertex faces existed gets them here
+        # a Target pickled before the box tree, the vertex faces or the vertex grids existed gets them here
         self.__dict__.update(state)
         if "_vertex_face" not in state:
             vf = np.full(len(self.vertices), len(self.faces), dtype=np.int64)
@@ -645,6 +1142,18 @@ class Target:
         if "_bvh" not in state:
             tris = self._a[:, None, :] + np.stack([np.zeros_like(self._a), self._ab, self._ac], axis=1)
             self._bvh = build_bvh(tris, self._centroids)
+        if "_vertex_grid" not in state:  # pickled before the nearest-vertex grids
+            self._nearest_grids()
+
+    def _nearest_grids(self) -> None:
+        """The grids of :meth:`nearest_vertex` (``_vertex_grid``, over the used vertices) and
+        :meth:`nearest_coarse_vertex` (``_coarse_grid``, the same dict when the thinned set is all of
+        them), labelled by vertex index: see :func:`build_point_grid`. Plain arrays, so they pickle."""
+        self._vertex_grid = build_point_grid(self.vertices[self._used], ids=self._used)
+        if len(self._coarse) == len(self._used):
+            self._coarse_grid = self._vertex_grid
+        else:
+            self._coarse_grid = build_point_grid(self.vertices[self._coarse], ids=self._coarse)
 
     # ----------------------------------------------------------------------------------------- info
     @property
@@ -875,24 +1384,37 @@ class Target:
     def nearest_vertex(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest target vertex and its normal: the cheap correspondence of coarse registration.
 
+        Exact, from the compiled grid search (:func:`nearest_point`; equidistant vertices: the lowest
+        index) when numba is installed, else (and for points that are not a finite (n, 3) array) from
+        the k-d tree; the distances are the same bits either way.
+
         Returns
         -------
         distance : (n,) float
         position : (n, 3) float
         normal : (n, 3) float
         """
+        got = _grid_query(self._vertex_grid, points, self.vertices, self.vertex_normals)
+        if got is not None:
+            return got[0], got[2], got[3]
         d, i = self._vertex_tree.query(points)
         v = self._used[i]
         return d, self.vertices[v], self.vertex_normals[v]
 
     def nearest_vertex_face(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`nearest_vertex` plus a face of that vertex, (n,) int (a hint for :meth:`closest_fast`)."""
+        got = _grid_query(self._vertex_grid, points, self.vertices, self.vertex_normals)
+        if got is not None:
+            return got[0], got[2], got[3], self._vertex_face[got[1]]
         d, i = self._vertex_tree.query(points)
         v = self._used[i]
         return d, self.vertices[v], self.vertex_normals[v], self._vertex_face[v]
 
     def nearest_coarse_vertex(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Like :meth:`nearest_vertex` on a thinned set of about 2000 vertices (coarse registration)."""
+        got = _grid_query(self._coarse_grid, points, self.vertices, self.vertex_normals)
+        if got is not None:
+            return got[0], got[2], got[3]
         d, i = self._coarse_tree.query(points)
         v = self._coarse[i]
         return d, self.vertices[v], self.vertex_normals[v]

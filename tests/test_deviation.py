@@ -542,6 +542,7 @@ def test_registration_without_numba_matches(monkeypatch):
     moved = sim @ Rotation.from_euler("xyz", [2.0, -0.7, 0.4]).as_matrix().T + [40, 10, -25]
     fast = register(moved, T)
     monkeypatch.setattr(dv, "_BVH_KERNELS", False)
+    monkeypatch.setattr(dv, "_GRID_KERNELS", False)  # nearest vertices from the k-d trees
     monkeypatch.setattr(rg, "_NORMAL_KERNEL", False)
     assert type(T.fast_tracker()) is dv.ClosestTracker
     slow = register(moved, T)
