@@ -22,8 +22,10 @@ Scene sets (all drawn with fixed seeds):
 * ``GA run``: 500 patterns that a paper-settings GA run on the calf patch solved
   (``benchmarks/data/ga_calf9x9_patterns.txt``), the inverse design's real workload.
 
-Default settings: ``final`` and ``preview`` as shipped, and each with the step control of sessions 3-7 (steps
-doubling after an easy increment, intermediate increments to 1e-4, no cut where the mixed tangent is indefinite). Writes ``path_check.md`` and ``path_check.csv``.
+Default settings: ``final`` and ``preview`` as shipped, each with session 8's step control near folds (no snap
+window, the step after a snap 0.002, the last increment retried after every easy increment even after it jumped), and
+each with the step control of sessions 3-7 (that, and steps doubling after an easy increment, intermediate increments to
+1e-4, no cut where the mixed tangent is indefinite). Writes ``path_check.md`` and ``path_check.csv``.
 """
 
 from __future__ import annotations
@@ -46,13 +48,17 @@ from scenes import ROOT, shipped_patterns  # noqa: E402
 OFF_MM = 0.1  # a node this far from the reference (after rigid alignment): another equilibrium
 GA_PATTERNS = ROOT / "benchmarks" / "data" / "ga_calf9x9_patterns.txt"
 
-#: the presets as shipped, and with sessions 3-7's step control (steps doubling after an easy increment,
-#: intermediate increments to 1e-4, the plain tangent taking over an increment where the mixed one is indefinite)
-SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4, "indefinite_cuts": 0}
+#: the presets as shipped, with session 8's step control near folds (halving down to min_step before a snap,
+#: 0.002 after it, the last increment retried after a jump), and with sessions 3-7's (that, and steps doubling after
+#: an easy increment, intermediate increments to 1e-4, the plain tangent taking over where the mixed one is indefinite)
+SESSION_8 = {"snap_window": 0.0, "post_snap_step": 0.0, "final_hold": False}
+SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4, "indefinite_cuts": 0, **SESSION_8}
 SETTINGS = {
     "final": {},
+    "final, session 8": SESSION_8,
     "final, session 7": SESSION_7,
     "preview": {"preset": "preview"},
+    "preview, session 8": {"preset": "preview", **SESSION_8},
     "preview, session 7": {"preset": "preview", **SESSION_7},
 }
 

@@ -110,6 +110,14 @@ class SolverOptions:
         such Newton calls on 150 GA patterns, session 8). Later ones, and the last increment, hand over: where
         the mixed tangent stays indefinite along the path (the 9 x 9 centre cell above λ ≈ 0.79) the plain one
         converges, and cutting every time crawled (48 factorizations instead of 21).
+    snap_window : once the lowest λ above the current one that an increment has failed to reach (the bracket
+        of a fold) is within this of λ, the next failed increment snaps at once (at λ + snap_step, the plain
+        tangent) instead of halving on down to min_step: each halving costs a failed increment and the
+        snap that follows is the same (0: only below min_step or per snap_after).
+    post_snap_step : Δλ after a snap that moved the shape (0: snap_step).
+    final_hold : after the last increment (to λ = 1) fails by a jump, approach λ = 1 in halves, trying λ = 1
+        again only within max(snap_window, snap_step) of it or after a snap, instead of retrying it with
+        ``final_iter`` iterations after every easy increment.
     hold : after a failed increment, the path does not step past the λ that failed before it has reached
         it (step growth alone would jump over a hard stretch: two of twenty 7 x 7 sheets with three snags
         then ended on another branch with the mixed tangent). The final increment is exempt: it gets
@@ -137,9 +145,12 @@ class SolverOptions:
     hold: bool = False
     plain_if_indefinite: bool = False
     indefinite_cuts: int = 0
+    snap_window: float = 0.0
+    post_snap_step: float = 0.0
+    final_hold: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("mixed", "hold", "plain_if_indefinite"):
+        for name in ("mixed", "hold", "plain_if_indefinite", "final_hold"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
@@ -152,6 +163,10 @@ class SolverOptions:
         for name in ("initial_step", "max_step", "min_step", "snap_step"):
             if getattr(self, name) > 1.0:
                 raise ValueError(f"solver option {name} is a load increment and must be <= 1, got {getattr(self, name)!r}")
+        for name in ("snap_window", "post_snap_step"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"solver option {name} must be a load increment in [0, 1], got {v!r}")
         for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof", "indefinite_cuts"):
             v = getattr(self, name)
             lo = 0 if name in ("max_snaps", "snap_after", "indefinite_cuts") else 1
@@ -160,7 +175,8 @@ class SolverOptions:
 
 
 #: Step control of the plain tangent where the mixed one cannot be used safely (session 3's `final`).
-PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0, "tol_increment": 1e-4}
+PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0, "tol_increment": 1e-4, "snap_window": 0.0, "post_snap_step": 0.0,
+               "final_hold": False}
 
 PRESETS: dict[str, SolverOptions] = {
     # the mixed tangent, handing over to the plain one wherever a Newton iterate's tangent is not positive
@@ -172,11 +188,15 @@ PRESETS: dict[str, SolverOptions] = {
     # increments whose mixed tangent turns indefinite are cut at once (the plain tangent almost always failed
     # there after 8 iterations). Against sessions 3-7: 0.819 x the factorizations on 500 patterns of a GA run,
     # 1 of them off its fine-ramp reference instead of 6; 0.897 x on 208 validation scenes, all on theirs
+    # Session 9, near folds: a fold bracketed within 0.004 snaps at once instead of halving down to min_step, the
+    # step after a snap is 0.02, and a last increment that jumped is not retried after every easy increment:
+    # 0.931 x the factorizations on the GA patterns (0.692 x on the 20 that meet a fold), 0.956 x on the validation
+    # scenes, the same scenes on their reference (a window of 0.01 sent one GA pattern 18 mm off)
     "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
-                           indefinite_cuts=2),
+                           indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
     # the same path to a looser residual
     "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4, tol_increment=1e-5,
-                           indefinite_cuts=2),
+                           indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
@@ -566,6 +586,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     lam, step = 0.0, options.initial_step
     fails, tried_early = 0, False  # failed increments at the current λ; early snap tried there
     hard = 0.0  # the highest λ an increment has failed to reach
+    bracket = np.inf  # the lowest λ above the current one that an increment has failed to reach
+    final_jumped = False  # the last increment (to λ = 1) has failed by a jump since the last snap
     slope = None  # (x, dx/dλ on the free DOFs) at the last equilibrium
 
     # bigger weaves are floppier (softer bending modes), so the same residual leaves a bigger shape error
@@ -590,6 +612,10 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         target = min(1.0, lam + step)
         if options.hold and lam < hard < target < 1.0:
             target = hard
+        if options.final_hold and final_jumped and target >= 1.0 and 1.0 - lam > max(options.snap_window, options.snap_step):
+            # the last increment jumped: a fold lies between λ and 1; approach λ = 1 in halves rather than
+            # retrying it after every easy increment
+            target = lam + 0.5 * (1.0 - lam)
         # tangent predictor dx/dλ = −K⁻¹ ∂r/∂λ at the last equilibrium; the tangent must be taken there
         # (not at Newton's last iterate): soft modes make it change quickly. A retry from the same
         # equilibrium reuses it.
@@ -628,6 +654,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         if ok:
             x, lam = x_new, target
             fails, tried_early = 0, False
+            if lam >= bracket:
+                bracket = np.inf
             stats["increments"] += 1
             stats["lambda"].append(lam)
             if lam >= 1.0:  # what refine() needs to continue this increment to a tighter tolerance
@@ -641,6 +669,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             stats["indefinite_cuts"] += 1
         stats["reasons"].append(f"λ={target:.4g}: {reason}")
         hard = max(hard, target)
+        bracket = min(bracket, target)
+        if final and reason.startswith("jump"):
+            final_jumped = True
         step = 0.5 * (target - lam)  # (not step *= 0.5: a step beyond λ = 1 would retry the same target)
         if model.mixed and step < options.mixed_until:
             # a limit point is near: the plain tangent lands snaps where the fine-ramp reference does
@@ -651,6 +682,13 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         # after a few failed cuts at one λ, try the small snap increment at once instead of halving on
         # down to min_step: near a limit point every cut fails the same way (the same far landing)
         early = options.snap_after > 0 and fails >= options.snap_after and not tried_early
+        if options.snap_window > 0 and bracket - lam <= options.snap_window and not tried_early:
+            # a fold is bracketed within snap_window: halving on towards it only costs failed increments
+            # before the same snap
+            early = True
+            if model.mixed:  # (snaps below min_step always have the plain tangent: it lands them where the reference does)
+                model.mixed = False
+                stats["mixed_dropped_at"] = lam
         if step >= options.min_step and not early:
             continue
         if len(stats["snaps"]) < options.max_snaps:
@@ -662,9 +700,15 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             (x_new, ok, its, reason), hist = attempt(x, target, options.snap_iter)
             if ok:
                 moved = float(np.max(np.abs(x_new - x)))
-                if moved > options.jump_abs * a:
+                snapped = moved > options.jump_abs * a
+                if snapped:
                     stats["snaps"].append(lam)
                 x, lam, step = x_new, target, max(options.snap_step, options.min_step)
+                if snapped:
+                    step = max(step, options.post_snap_step)
+                    final_jumped = False
+                if lam >= bracket:
+                    bracket = np.inf
                 if lam >= 1.0:
                     stats["last_increment"] = {"iterations": its, "snap": True, "jump_margin": np.inf}
                 fails, tried_early = 0, False

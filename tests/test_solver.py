@@ -234,7 +234,8 @@ def test_solver_failure_raises_with_diagnostics_not_nan():
 
 @pytest.mark.parametrize("option", [dict(tol=0.0), dict(tol=-1e-8), dict(initial_step=2.0), dict(max_iter=0),
                                     dict(min_step=float("nan")), dict(snap_after=-1), dict(increment_dof=0),
-                                    dict(grow_delay=1.5), dict(mixed=1), dict(hold="yes"), dict(mixed_until=2.0)])
+                                    dict(grow_delay=1.5), dict(mixed=1), dict(hold="yes"), dict(mixed_until=2.0),
+                                    dict(snap_window=-0.1), dict(post_snap_step=2.0), dict(final_hold=1)])
 def test_bad_solver_options_are_refused(option):
     with pytest.raises(ValueError, match="solver option"):
         solver.solve(np.zeros((3, 3)), **option)
@@ -247,12 +248,57 @@ def test_early_snap_lands_where_cutting_to_min_step_lands():
 
     p = np.zeros((9, 9), dtype=bool)
     p[4, 2:7] = True
-    kw = dict(initial_step=0.05, max_step=0.05, mixed=False)  # the plain tangent meets the limit point
+    # the plain tangent meets the limit point; no snap window (it would snap early in both solves)
+    kw = dict(initial_step=0.05, max_step=0.05, mixed=False, snap_window=0.0)
     late = solver.solve(p, snap_after=0, **kw)
     early = solver.solve(p, snap_after=3, **kw)
     assert late.stats["snaps"] and early.stats["snaps"]
     assert early.stats["factorizations"] <= late.stats["factorizations"]
     assert np.max(aligned_distance(early.nodes, late.nodes)) < 1e-4
+
+
+def _ga_pattern(hexkey):
+    from solver.inverse import unpack
+
+    return unpack(bytes.fromhex(hexkey), 81).reshape(9, 9)
+
+
+# the session-8 presets' step control near folds, for comparison with the presets'
+_NO_FOLD_RULES = dict(snap_window=0.0, post_snap_step=0.0, final_hold=False)
+
+
+@pytest.mark.parametrize("preset", ["final", "preview"])
+def test_snap_window_lands_where_halving_to_min_step_lands(preset):
+    # a 4-snag pattern of a GA run whose path meets a fold at λ ≈ 0.730: halving towards it down to min_step
+    # failed 13 increments before the snap; the snap window snaps as soon as the fold is bracketed within
+    # 0.004, and the shape after the snap and the rest of the path is the same
+    from solver.align import aligned_distance
+
+    p = _ga_pattern("0000040000108004000000")
+    late = solver.solve(p, preset=preset, **_NO_FOLD_RULES)
+    early = solver.solve(p, preset=preset)
+    assert late.stats["snaps"] and early.stats["snaps"]
+    assert early.stats["rejected"] < late.stats["rejected"]
+    assert early.stats["factorizations"] < late.stats["factorizations"]
+    assert np.max(aligned_distance(early.nodes, late.nodes)) < (1e-4 if preset == "final" else 0.05)
+
+
+def test_final_hold_stops_retrying_a_jumping_last_increment():
+    # this GA pattern's last increment (to λ = 1) jumps to another branch from λ = 0.81 up to 0.99 (a fold at
+    # λ ≈ 0.997 lies before it): without final_hold it is retried, 20-odd iterations each time, after every
+    # easy increment; with it the path approaches λ = 1 in halves and ends on the same shape
+    from solver.align import aligned_distance
+
+    p = _ga_pattern("a0941500151097f6374e00")
+    retry = solver.solve(p, final_hold=False)
+    hold = solver.solve(p)
+
+    def jumps(shape):
+        return sum(1 for r in shape.stats["reasons"] if r.startswith("λ=1:") and "jump" in r)
+
+    assert jumps(retry) >= 3 and jumps(hold) < jumps(retry)
+    assert hold.stats["factorizations"] < retry.stats["factorizations"]
+    assert np.max(aligned_distance(hold.nodes, retry.nodes)) < 1e-4
 
 
 def test_big_weaves_tighten_intermediate_increments():
