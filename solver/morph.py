@@ -190,7 +190,7 @@ PRESETS: dict[str, SolverOptions] = {
     # 1 of them off its fine-ramp reference instead of 6; 0.897 x on 208 validation scenes, all on theirs
     # Session 9, near folds: a fold bracketed within 0.004 snaps at once instead of halving down to min_step, the
     # step after a snap is 0.02, and a last increment that jumped is not retried after every easy increment:
-    # 0.931 x the factorizations on the GA patterns (0.692 x on the 20 that meet a fold), 0.956 x on the validation
+    # 0.931 x the factorizations on the GA patterns (0.690 x on the 20 that meet a fold), 0.956 x on the validation
     # scenes, the same scenes on their reference (a window of 0.01 sent one GA pattern 18 mm off)
     "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
                            indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
