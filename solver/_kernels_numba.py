@@ -296,25 +296,31 @@ def unique_pair_keys(keys, n):
     per 9 x 9 sheet) are its main setup cost.
     """
     N = len(keys)
+    col = np.empty(N, np.int64)  # one integer division per key (not four: they were most of the time)
+    row = np.empty(N, np.int64)
+    for e in range(N):
+        c = keys[e] // n
+        col[e] = c
+        row[e] = keys[e] - c * n
     cnt = np.zeros(n + 1, np.int64)
     for e in range(N):
-        cnt[keys[e] % n + 1] += 1
+        cnt[row[e] + 1] += 1
     for i in range(n):
         cnt[i + 1] += cnt[i]
     by_row = np.empty(N, np.int64)
     for e in range(N):
-        r = keys[e] % n
+        r = row[e]
         by_row[cnt[r]] = e
         cnt[r] += 1
     cnt[:] = 0
     for e in range(N):
-        cnt[keys[e] // n + 1] += 1
+        cnt[col[e] + 1] += 1
     for i in range(n):
         cnt[i + 1] += cnt[i]
     order = np.empty(N, np.int64)
     for t in range(N):  # stable by column: within a column the rows stay sorted
         e = by_row[t]
-        c = keys[e] // n
+        c = col[e]
         order[cnt[c]] = e
         cnt[c] += 1
     uniq = np.empty(N, np.int64)
@@ -388,3 +394,40 @@ def element_slots(pe, pslot, n_elem, ne):
                     for q in range(3):
                         out[e, 3 * ia + p, 3 * ib + q] = pslot[pair, p, q]
     return out.reshape(-1)
+
+
+@njit(cache=True, nogil=True)
+def components(n, s0, s1):
+    """Connected components of the undirected graph on n vertices with edges (s0[e], s1[e]).
+
+    Returns (n_components, labels (n,) int64), labels numbered in the order of each component's smallest
+    vertex: exactly what ``scipy.sparse.csgraph.connected_components(directed=False)`` gives (it labels by
+    a search from vertex 0, 1, ... in turn). Union-find with path halving, then one relabelling pass.
+    """
+    parent = np.arange(n)
+    for e in range(len(s0)):
+        a = s0[e]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        b = s1[e]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            if a < b:
+                parent[b] = a
+            else:
+                parent[a] = b
+    labels = np.empty(n, np.int64)
+    m = 0
+    for v in range(n):  # roots are their component's smallest vertex: a root's label comes before its members'
+        r = v
+        while parent[r] != r:
+            r = parent[r]
+        if r == v:
+            labels[v] = m
+            m += 1
+        else:
+            labels[v] = labels[r]
+    return m, labels

@@ -284,3 +284,67 @@ def solve(n, Lp, Li, Lx, Dinv, z):
         z[k, 0] -= s0
         z[k, 1] -= s1
         z[k, 2] -= s2
+
+
+@njit(cache=True, nogil=True)
+def entry_nodes(free_of, indptr, indices):
+    """Node and component of the row and the column of every entry of a free-DOF CSC pattern.
+
+    ``free_of`` (3 n,) int64 (-1 fixed), ``indptr`` (nf + 1,), ``indices`` (nnz,). Returns na, nb, pr, pc (nnz,)
+    int64: row node, column node, row component, column component (what :class:`solver.linsolve.BlockPattern`
+    computed with numpy gathers; :func:`solver.linsolve.entry_nodes_numpy` is the reference).
+    """
+    nf = len(indptr) - 1
+    node_of = np.empty(nf, np.int64)
+    comp_of = np.empty(nf, np.int64)
+    for d in range(len(free_of)):
+        f = free_of[d]
+        if f >= 0:
+            node_of[f] = d // 3
+            comp_of[f] = d % 3
+    nnz = len(indices)
+    na = np.empty(nnz, np.int64)
+    nb = np.empty(nnz, np.int64)
+    pr = np.empty(nnz, np.int64)
+    pc = np.empty(nnz, np.int64)
+    for c in range(nf):
+        bn = node_of[c]
+        bc = comp_of[c]
+        for e in range(indptr[c], indptr[c + 1]):
+            r = indices[e]
+            na[e] = node_of[r]
+            pr[e] = comp_of[r]
+            nb[e] = bn
+            pc[e] = bc
+    return na, nb, pr, pc
+
+
+@njit(cache=True, nogil=True)
+def node_graph(n, na, nb):
+    """Upper pattern of the node graph, each node's diagonal included, rows sorted within every column:
+    Gp (n + 1,), Gi int64 (the pattern of :func:`block_pattern` with sorted columns, as SciPy's
+    ``sort_indices`` leaves it)."""
+    Gp, Gi, _, _ = block_pattern(n, na, nb)
+    for j in range(n):
+        Gi[Gp[j]:Gp[j + 1]].sort()
+    return Gp, Gi
+
+
+@njit(cache=True, nogil=True)
+def entry_slots(pinv, na, nb, pr, pc, blk):
+    """``dst`` and ``dst_sym`` of :class:`solver.linsolve.BlockPattern` (nnz,) int64, from the entries' nodes and
+    components, the inverse node permutation and the block of every entry (see the numpy lines it replaces)."""
+    nnz = len(na)
+    dst = np.empty(nnz, np.int64)
+    dst_sym = np.empty(nnz, np.int64)
+    for e in range(nnz):
+        a = pinv[na[e]]
+        b = pinv[nb[e]]
+        if a > b:
+            p, q = pc[e], pr[e]
+        else:
+            p, q = pr[e], pc[e]
+        base = blk[e] * 9
+        dst[e] = base + p * 3 + q
+        dst_sym[e] = base + q * 3 + p if (a == b and p != q) else -1
+    return dst, dst_sym

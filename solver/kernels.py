@@ -54,7 +54,7 @@ def _compile():
 
     return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
             "hinge_load": k.hinge_load, "block_kinds": k.block_kinds,
-            "unique_pair_keys": k.unique_pair_keys, "element_slots": k.element_slots, "pair_slots": k.pair_slots}
+            "unique_pair_keys": k.unique_pair_keys, "components": k.components, "element_slots": k.element_slots, "pair_slots": k.pair_slots}
 
 
 def element_slots(pe: np.ndarray, pslot: np.ndarray, n_elem: int, ne: int) -> np.ndarray:
@@ -89,6 +89,28 @@ def unique_pair_keys(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         uniq, inv = np.unique(keys, return_inverse=True)
         return uniq, inv.reshape(-1)
     return k["unique_pair_keys"](np.ascontiguousarray(keys, dtype=np.int64), int(n))
+
+
+def components_scipy(n: int, s0: np.ndarray, s1: np.ndarray) -> tuple[int, np.ndarray]:
+    """SciPy version of :func:`components` (the fallback without numba, and its test oracle)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(len(s0)), (s0, s1)), shape=(n, n))
+    m, labels = connected_components(g, directed=False)
+    return int(m), labels
+
+
+def components(n: int, s0: np.ndarray, s1: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the undirected graph on ``n`` vertices with edges (s0[e], s1[e]) (int arrays):
+    their number and the label (n,) of every vertex, numbered by smallest vertex as
+    ``scipy.sparse.csgraph.connected_components`` numbers them (compiled when numba is there, SciPy otherwise;
+    same result)."""
+    k = _load()
+    if k is None:
+        return components_scipy(n, s0, s1)
+    m, labels = k["components"](int(n), np.ascontiguousarray(s0, dtype=np.int64), np.ascontiguousarray(s1, dtype=np.int64))
+    return int(m), labels
 
 
 class FusedSystem:

@@ -228,6 +228,57 @@ def _have_block() -> bool:
     return kernels.available()
 
 
+_AMD = []  # [amd_l_order of QDLDL's extension module, or None], looked up on first use
+
+
+def _qdldl_amd():
+    """SuiteSparse's ``amd_l_order`` as compiled into QDLDL's extension module (ctypes), or None.
+
+    ``qdldl.Solver`` calls exactly this function (``amd_l_order(n, Ap, Ai, P, NULL, NULL)``: default
+    controls) on the upper-triangular pattern it is given, then factors numerically; calling it directly
+    gives the same permutation for a fraction of the time.
+    """
+    if not _AMD:
+        fn = None
+        try:
+            import ctypes
+
+            import qdldl
+
+            fn = ctypes.CDLL(qdldl.__file__).amd_l_order
+            fn.restype = ctypes.c_int64
+            fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 5
+        except (ImportError, OSError, AttributeError):
+            fn = None
+        _AMD.append(fn)
+    return _AMD[0]
+
+
+def entry_nodes_numpy(free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
+    """NumPy version of ``_ldl_numba.entry_nodes`` (its test oracle): row node, column node, row component,
+    column component (nnz,) int64 of every entry of the free-DOF CSC pattern."""
+    free_of = np.asarray(free_of, dtype=np.int64)
+    nf = len(indptr) - 1
+    ok = free_of >= 0
+    dof = np.flatnonzero(ok)
+    node_of = np.empty(nf, dtype=np.int64)
+    comp_of = np.empty(nf, dtype=np.int64)
+    node_of[free_of[ok]], comp_of[free_of[ok]] = np.divmod(dof, 3)
+    rows = np.asarray(indices, dtype=np.int64)
+    cols = np.repeat(np.arange(nf, dtype=np.int64), np.diff(indptr))
+    return node_of[rows], node_of[cols], comp_of[rows], comp_of[cols]
+
+
+def entry_slots_numpy(pinv, na, nb, pr, pc, blk):
+    """NumPy version of ``_ldl_numba.entry_slots`` (its test oracle): ``dst``, ``dst_sym`` (nnz,) int64."""
+    a, b = pinv[na], pinv[nb]
+    swap = a > b
+    p_, q_ = np.where(swap, pc, pr), np.where(swap, pr, pc)
+    dst = blk * 9 + p_ * 3 + q_
+    dst_sym = np.where((a == b) & (p_ != q_), blk * 9 + q_ * 3 + p_, -1)
+    return dst, dst_sym
+
+
 class BlockPattern:
     """Topology-only part of the node-block LDLᵀ: ordering, block pattern, elimination tree, value maps.
 
@@ -270,29 +321,21 @@ class BlockPattern:
         n = len(free_of) // 3
         nf = len(indptr) - 1
         ok = free_of >= 0
-        if int(ok.sum()) != nf or not np.array_equal(np.sort(free_of[ok]), np.arange(nf)):
+        v = free_of[ok]
+        if len(v) != nf or (nf and int(v.max()) >= nf) or not np.all(np.bincount(v, minlength=nf) == 1):
             raise ValueError(f"free_of must number the {nf} free DOFs 0..{nf - 1} once each")
-        dof = np.flatnonzero(ok)
-        node_of = np.empty(nf, dtype=np.int64)
-        comp_of = np.empty(nf, dtype=np.int64)
-        node_of[free_of[ok]], comp_of[free_of[ok]] = np.divmod(dof, 3)
         self.indptr, self.indices = indptr, indices
-        rows = np.asarray(indices, dtype=np.int64)
-        cols = np.repeat(np.arange(nf, dtype=np.int64), np.diff(indptr))
-        na, nb = node_of[rows], node_of[cols]
         self.n = n
+        # (entry_nodes_numpy and entry_slots_numpy are the numpy versions of the two compiled passes)
+        na, nb, pr, pc = _ldl_numba.entry_nodes(free_of, np.asarray(indptr, dtype=np.int64),
+                                                np.asarray(indices, dtype=np.int64))
         self.perm = self._order(n, na, nb)
         pinv = np.empty(n, dtype=np.int64)
         pinv[self.perm] = np.arange(n)
-        a, b = pinv[na], pinv[nb]
-        self.Ap, self.Ai, blk, diag_blk = _ldl_numba.block_pattern(n, a, b)
+        self.Ap, self.Ai, blk, diag_blk = _ldl_numba.block_pattern(n, pinv[na], pinv[nb])
         self.nA = len(self.Ai)
         # K[r, c] = K[c, r]: the entry lands at (p, q) of block (min, max), transposed when a > b
-        pr, pc = comp_of[rows], comp_of[cols]
-        swap = a > b
-        p_, q_ = np.where(swap, pc, pr), np.where(swap, pr, pc)
-        self.dst = blk * 9 + p_ * 3 + q_
-        self.dst_sym = np.where((a == b) & (p_ != q_), blk * 9 + q_ * 3 + p_, -1)
+        self.dst, self.dst_sym = _ldl_numba.entry_slots(pinv, na, nb, pr, pc, blk)
         take = free_of.reshape(n, 3)[self.perm].reshape(-1)  # free DOF at (permuted node, component), -1 fixed
         fixed_k, fixed_c = np.nonzero(take.reshape(n, 3) < 0)
         self.ones = diag_blk[fixed_k] * 9 + fixed_c * 4
@@ -300,13 +343,28 @@ class BlockPattern:
         self.Lp = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(Lnz, out=self.Lp[1:])
         self.pos = np.empty(nf, dtype=np.int64)
-        self.pos[take[take >= 0]] = np.flatnonzero(take >= 0)
+        free_at = np.flatnonzero(take >= 0)
+        self.pos[take[free_at]] = free_at
         self.split = subtree_split(self.etree) if n >= BLOCK_THREADS_MIN_NODES else None
 
     @staticmethod
     def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
         """Elimination order of the node graph: CHOLMOD's nested dissection from ``BLOCK_ND_MIN_NODES`` nodes
-        when scikit-sparse is installed, else AMD (QDLDL's, on a node Laplacian + I); RCM without qdldl."""
+        when scikit-sparse is installed, else AMD (QDLDL's own ``amd_l_order``, called directly on the sorted
+        upper node pattern: the permutation ``qdldl.Solver(G).factors()[2]`` hands back, without QDLDL's
+        numeric factorization of G); :meth:`_order_reference` otherwise (and as the oracle)."""
+        if not (n >= BLOCK_ND_MIN_NODES and have_cholmod()):
+            amd = _qdldl_amd()
+            if amd is not None:
+                Gp, Gi = _ldl().node_graph(n, na, nb)
+                P = np.empty(n, dtype=np.int64)
+                if amd(n, Gp.ctypes.data, Gi.ctypes.data, P.ctypes.data, None, None) >= 0:  # AMD_OK(_BUT_JUMBLED)
+                    return P
+        return BlockPattern._order_reference(n, na, nb)
+
+    @staticmethod
+    def _order_reference(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
+        """:meth:`_order` through SciPy and ``qdldl.Solver`` (AMD on a node Laplacian + I); RCM without qdldl."""
         Gp, Gi, _, _ = _ldl().block_pattern(n, na, nb)
         vals = np.full(len(Gi), -1.0)
         off = np.ones(len(Gi), dtype=bool)

@@ -19,9 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-
+from .kernels import components  # (scipy's connected_components numbering; compiled when numba is there)
 from .weave import Weave
 
 SUBSTRATE, TOP, WALL = 0, 1, 2
@@ -75,8 +73,7 @@ def snag_blocks(weave: Weave, theta) -> tuple[np.ndarray, int]:
     same = e[1:] == e[:-1]
     a, b = c[:-1][same], c[1:][same]
     both = theta[a] & theta[b]
-    g = coo_matrix((np.ones(both.sum()), (a[both], b[both])), shape=(P, P))
-    _, lab = connected_components(g, directed=False)
+    _, lab = components(P, a[both], b[both])
     lab_m = lab[marked]
     # renumber by first cell so numbering is stable and readable
     uniq, first = np.unique(lab_m, return_index=True)
@@ -164,8 +161,7 @@ def trivial_shape(weave: Weave, theta, pitch: float) -> TrivialShape:
     s1 = np.concatenate([slot[pb, (kb + 1) % 4], slot[pb, kb]])
     n_slots = 4 * len(marked)
     if n_slots:
-        g = coo_matrix((np.ones(len(s0)), (s0, s1)), shape=(n_slots, n_slots))
-        n_top, slot_group = connected_components(g, directed=False)
+        n_top, slot_group = components(n_slots, s0, s1)
     else:
         n_top, slot_group = 0, np.zeros(0, dtype=np.int64)
 

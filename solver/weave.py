@@ -110,8 +110,8 @@ class Weave:
                 want = self.grid_shape if self.grid_shape is not None else (self.n_cells,)
                 raise ValueError(f"snag pattern has shape {arr.shape}, the weave needs {tuple(want)}")
             flat = arr.reshape(-1)
-        bad = ~np.isin(flat, (0, 1))
-        if bad.any():
+        bad = None if arr.dtype == bool else ~np.isin(flat, (0, 1))  # (a bool array holds only 0/1)
+        if bad is not None and bad.any():
             p = int(np.flatnonzero(bad)[0])
             where = f"cell {tuple(int(v) for v in np.unravel_index(p, arr.shape))}" if arr.ndim > 1 else f"cell {p}"
             raise ValueError(f"snag pattern must be 0/1; {where} holds {flat[p].item()!r}")
