@@ -277,6 +277,50 @@ def hinge_load(x, hinges, coef, free_of, n_free):
 
 
 @njit(cache=True, nogil=True)
+def trial_energy(x, d, alpha, free_of, bars, L0, K_A, hinges, theta_sf, K_B):
+    """Line-search trial: dx (n_nodes, 3) with the free DOFs' step ``alpha * d`` (0 at fixed DOFs), x + dx, and
+    (bending, stretching) :func:`energy` there. Returns (Eb, Es, x + dx, dx).
+
+    The same operations, in the same order, as numpy's ``dx.flat[free] = alpha * d; x + dx`` (no fastmath: a
+    contracted x + alpha d would round differently), in one call instead of five array operations.
+    """
+    x1, dx = free_step(x, d, alpha, free_of)
+    Eb, Es = energy(x1, bars, L0, K_A, hinges, theta_sf, K_B)
+    return Eb, Es, x1, dx
+
+
+@njit(cache=True, nogil=True)
+def free_step(x, d, alpha, free_of):
+    """(x + dx, dx), dx (n_nodes, 3) the free DOFs' step ``alpha * d`` and 0 at fixed DOFs: numpy's
+    ``dx.flat[free] = alpha * d; x + dx`` operation for operation (no fastmath)."""
+    n = x.shape[0]
+    dx = np.zeros((n, 3))
+    x1 = np.empty((n, 3))
+    for i in range(n):
+        for c in range(3):
+            f = free_of[3 * i + c]
+            if f >= 0:
+                dx[i, c] = alpha * d[f]
+            x1[i, c] = x[i, c] + dx[i, c]
+    return x1, dx
+
+
+@njit(cache=True, nogil=True)
+def max_abs_diff(a, b):
+    """max |a − b| over two (n, 3) arrays, NaN when any difference is NaN (np.max(np.abs(a - b)); the max is exact,
+    so the order does not matter)."""
+    m = 0.0
+    for i in range(a.shape[0]):
+        for c in range(3):
+            v = abs(a[i, c] - b[i, c])
+            if v != v:
+                return np.nan
+            if v > m:
+                m = v
+    return m
+
+
+@njit(cache=True, nogil=True)
 def predicted_bar_force(x, dx, bars, L0, K_A):
     """(n_bars,) bar forces after the step x -> x + dx, linearised: K_A (L − L0 + u·(dx_1 − dx_0))."""
     out = np.empty(bars.shape[0])

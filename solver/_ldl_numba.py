@@ -255,6 +255,25 @@ def solve_free(n, Lp, Li, Lx, Dinv, b, pos):
     return x
 
 
+@njit(cache=True, nogil=True)
+def solve_free_finite(n, Lp, Li, Lx, Dinv, b, pos, negate):
+    """:func:`solve_free` (negated with ``negate``: the Newton step −K⁻¹ r) and whether the solution is all
+    finite, checked on the pass that gathers it. Returns (x (n_free,), finite)."""
+    z = np.zeros((n, 3))
+    flat = z.reshape(-1)
+    for i in range(len(b)):
+        flat[pos[i]] = b[i]
+    solve(n, Lp, Li, Lx, Dinv, z)
+    x = np.empty(len(b))
+    finite = True
+    for i in range(len(b)):
+        v = flat[pos[i]]
+        x[i] = -v if negate else v
+        if not np.isfinite(v):
+            finite = False
+    return x, finite
+
+
 @njit(cache=True, nogil=True, fastmath=_CONTRACT)
 def solve(n, Lp, Li, Lx, Dinv, z):
     """z (n, 3): the permuted right-hand side in, P K Pᵀ \\ z out."""

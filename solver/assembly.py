@@ -183,6 +183,19 @@ class Assembler:
     def n_free(self) -> int:
         return len(self.free)
 
+    def derived(self, key: str, build):
+        """``build()``, computed once per assembler: topology-only data that every solve of this mesh
+        derives from the maps the same way (e.g. the compiled kernels' block kinds, the tangent's CSC
+        pattern). The result is shared and must not be modified."""
+        cache = self.__dict__.get("_derived_cache")
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, "_derived_cache", cache)
+        out = cache.get(key)
+        if out is None:
+            out = cache[key] = build()
+        return out
+
     def vector(self, element_vectors: list[np.ndarray]) -> np.ndarray:
         """Sum element vectors (n_elem, n_edof) per group into a (n_dof,) vector."""
         out = np.zeros(self.n_dof)

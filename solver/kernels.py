@@ -45,8 +45,15 @@ def _load():
     except ImportError as exc:
         _FAILED = str(exc)
         return None
-    _KERNELS = _compile()
+    _KERNELS = {**_compile(), **_compile_loop()}
     return _KERNELS
+
+
+def _compile_loop():
+    """The Newton loop's small compiled steps (each replaces a few numpy calls per iteration)."""
+    from . import _kernels_numba as k
+
+    return {"trial_energy": k.trial_energy, "free_step": k.free_step, "max_abs_diff": k.max_abs_diff}
 
 
 def _compile():
@@ -55,6 +62,14 @@ def _compile():
     return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
             "hinge_load": k.hinge_load, "block_kinds": k.block_kinds,
             "unique_pair_keys": k.unique_pair_keys, "components": k.components, "element_slots": k.element_slots, "pair_slots": k.pair_slots}
+
+
+def max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """``float(np.max(np.abs(a - b)))`` of two (n, 3) float64 arrays (n ≥ 1): one compiled pass, no temporaries."""
+    k = _load()
+    if k is None:
+        return float(np.max(np.abs(a - b)))
+    return k["max_abs_diff"](np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float))
 
 
 def element_slots(pe: np.ndarray, pslot: np.ndarray, n_elem: int, ne: int) -> np.ndarray:
@@ -137,14 +152,27 @@ class FusedSystem:
         self.K_B = np.ascontiguousarray(mesh.K_B, dtype=float)
         self.bar_slot = asm.slot[0].reshape(len(self.bars), 36)
         self.hinge_slot = asm.slot[1].reshape(len(self.hinges), 144)
-        self.hinge_blk = k["block_kinds"](np.ascontiguousarray(self.hinge_slot), 4)
+        # (once per assembler, not per solve: 90 µs of a 9 x 9 solve's setup)
+        self.hinge_blk = asm.derived("hinge_blk", lambda: k["block_kinds"](np.ascontiguousarray(self.hinge_slot), 4))
         self.free_of = asm.free_of
+        self.n_free = asm.n_free  # (a property of the assembler: read once, not per call)
         self.nnz = len(asm.indices)
 
     def energy(self, x: np.ndarray, theta_sf: np.ndarray) -> tuple[float, float]:
         """(bending, stretching) energy of positions ``x`` (n_nodes, 3) at stress-free angles (n_hinges,)."""
         return self._k["energy"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.hinges,
                                  theta_sf, self.K_B)
+
+    def trial_energy(self, x: np.ndarray, d: np.ndarray, alpha: float, theta_sf: np.ndarray):
+        """Line-search trial (Eb, Es, x + dx, dx): dx (n_nodes, 3) holds the free-DOF step ``alpha * d`` ((n_free,)
+        float) and 0 at fixed DOFs; the energies are :meth:`energy`'s at x + dx (bit for bit the numpy sequence)."""
+        return self._k["trial_energy"](np.ascontiguousarray(x), np.ascontiguousarray(d, dtype=float), float(alpha),
+                                       self.free_of, self.bars, self.L0, self.K_A, self.hinges, theta_sf, self.K_B)
+
+    def free_step(self, x: np.ndarray, d: np.ndarray, alpha: float):
+        """(x + dx, dx): dx (n_nodes, 3) the free-DOF step ``alpha * d`` ((n_free,)), 0 at fixed DOFs."""
+        return self._k["free_step"](np.ascontiguousarray(x), np.ascontiguousarray(d, dtype=float), float(alpha),
+                                    self.free_of)
 
     def assemble(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True,
                  bar_force: np.ndarray | None = None):
@@ -155,7 +183,7 @@ class FusedSystem:
         """
         r, data = self._k["assemble"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot,
                                       self.hinges, theta_sf, self.K_B, self.hinge_slot, self.hinge_blk, self.free_of,
-                                      self.asm.n_free, self.nnz, stiffness,
+                                      self.n_free, self.nnz, stiffness,
                                       _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
         return r, (data if stiffness else None)
 
@@ -163,7 +191,7 @@ class FusedSystem:
         """Free-DOF vector Σ_h coef_h ∂θ_h/∂x (n_free,) at positions ``x`` (n_nodes, 3); ``coef`` (n_hinges,)
         float, hinges with coef 0 skipped (the self-morphing load derivative, see solver.morph)."""
         return self._k["hinge_load"](np.ascontiguousarray(x), self.hinges, np.ascontiguousarray(coef, dtype=float),
-                                       self.free_of, self.asm.n_free)
+                                       self.free_of, self.n_free)
 
     def predicted_bar_force(self, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """(n_bars,) bar forces the step x → x + dx predicts to first order (both (n_nodes, 3))."""

@@ -211,14 +211,21 @@ def _singular_pivots(d: np.ndarray) -> bool:
     a = np.abs(d)
     if not np.all(np.isfinite(a)):
         return True
-    return bool(a.min() <= len(a) * np.finfo(float).eps * a.max())
+    return bool(a.min() <= len(a) * _EPS * a.max())
+
+
+_EPS = float(np.finfo(float).eps)  # (np.finfo costs a call per use; refactor needs it every time)
+_LDL = None
 
 
 def _ldl():
     """The compiled block LDLᵀ module (imported on first use: it needs numba)."""
-    from . import _ldl_numba
+    global _LDL
+    if _LDL is None:
+        from . import _ldl_numba
 
-    return _ldl_numba
+        _LDL = _ldl_numba
+    return _LDL
 
 
 def _have_block() -> bool:
@@ -458,7 +465,8 @@ class Factor:
     # ------------------------------------------------------------------ topology-only work
     @staticmethod
     def _check(upper_csc) -> None:
-        if not sp.issparse(upper_csc) or upper_csc.format != "csc":
+        # (the solver's own tangents are csc_matrix: the exact type test skips issparse's ABC check)
+        if type(upper_csc) is not sp.csc_matrix and (not sp.issparse(upper_csc) or upper_csc.format != "csc"):
             raise ValueError(f"tangent stiffness must be a scipy.sparse CSC matrix, got {type(upper_csc).__name__}"
                              + (f" ({upper_csc.format})" if sp.issparse(upper_csc) else ""))
         n, m = upper_csc.shape
@@ -483,6 +491,7 @@ class Factor:
         self._qd = None
         self._llt = self._ldlt = None
         self._blk = None
+        self._factor_args = None
         if self.backend == "block":
             if not self._nodes.matches(A):  # another topology: the node structure given is not its
                 self.backend = self._by_size(A.shape[0])
@@ -526,7 +535,9 @@ class Factor:
             # the values are copied into the blocks first; that pass finds a non-finite entry before the
             # factor itself is touched
             bp, w = self._nodes, self._blk
-            self._raise_non_finite(upper_csc, _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"]))
+            bad = _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"])
+            if bad >= 0:
+                self._raise_non_finite(upper_csc, bad)
         self._lu = None
         self.positive_definite = None
         self.used = ""
@@ -586,8 +597,11 @@ class Factor:
         """Numeric block LDLᵀ of ``A``, whose values ``refactor`` has already copied into the blocks."""
         k = _ldl()
         bp, w = self._nodes, self._blk
-        common = (bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"])
+        if self._factor_args is None:  # the same arrays at every refactor of this pattern: gathered once
+            self._factor_args = (bp.n, bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"],
+                                 w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
         if bp.split is not None and BLOCK_THREADS >= 2:
+            common = self._factor_args[1:9]
             s, e = bp.split
             w["nxt"][:] = bp.Lp[:-1]
             other = _helper().submit(k.factor_rows, s, e, *common, w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"])
@@ -599,7 +613,7 @@ class Factor:
             dmax = max(p[2] for p in parts)
             pd = all(p[3] for p in parts)
         else:
-            bad, sigma, dmax, pd = k.factor(bp.n, *common, w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
+            bad, sigma, dmax, pd = k.factor(*self._factor_args)
         if bad >= 0:  # an exactly singular pivot block: clean the work arrays for the next refactor
             for key in ("Y", "Y2"):
                 if key in w:
@@ -610,7 +624,7 @@ class Factor:
             return False
         # roundoff leaves a singular K a pivot of ~ n eps max|D| (see _singular_pivots); sigma
         # underestimates the smallest singular value of a pivot block, so this errs on the safe side
-        if not sigma > A.shape[0] * np.finfo(float).eps * dmax:
+        if not sigma > self._pattern[2][0] * _EPS * dmax:
             return False
         self.positive_definite = bool(pd)
         self.used = "block"
@@ -651,19 +665,41 @@ class Factor:
         ValueError
             The last refactor failed (``ok`` is False) or ``b`` has the wrong length.
         """
+        b = self._rhs(b)
+        if self.used == "block":
+            bp, w = self._nodes, self._blk
+            return _ldl().solve_free(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos)
+        return self._solve_other(b)
+
+    def solve_finite(self, b: np.ndarray, negate: bool = False) -> np.ndarray | None:
+        """:meth:`solve` (−K⁻¹ b with ``negate``), or None when the solution holds NaN or inf. The block
+        backend checks and negates on the compiled pass that gathers the solution, saving the Newton loop
+        two array operations per step."""
+        b = self._rhs(b)
+        if self.used == "block":
+            bp, w = self._nodes, self._blk
+            x, finite = _ldl().solve_free_finite(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos, bool(negate))
+            return x if finite else None
+        x = self._solve_other(b)
+        if not np.all(np.isfinite(x)):
+            return None
+        return -x if negate else x
+
+    def _rhs(self, b: np.ndarray) -> np.ndarray:
+        """``b`` as (n,) float64, checked (ValueError when ``ok`` is False or the shape is wrong)."""
         if not self.ok:
             raise ValueError("no factorization: the last refactor failed (singular tangent stiffness)")
         b = np.asarray(b, dtype=np.float64)
         n = self._pattern[2][0]
         if b.shape != (n,):
             raise ValueError(f"right-hand side must have shape ({n},), got {b.shape}")
+        return b
+
+    def _solve_other(self, b: np.ndarray) -> np.ndarray:
         if self.used == "cholmod-llt":
             return self._llt(b)
         if self.used == "cholmod-ldlt":
             return self._ldlt(b)
-        if self.used == "block":
-            bp, w = self._nodes, self._blk
-            return _ldl().solve_free(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos)
         if self.used == "qdldl":
             return self._qd.solve(b)
         return self._lu.solve(b)

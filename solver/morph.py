@@ -42,6 +42,7 @@ nearly always failed to converge there after ``max_iter`` iterations and cut the
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -334,7 +335,7 @@ class SelfMorphing:
         if isinstance(nodes, str):  # "auto": the node-block factorization whenever it is compiled
             nodes = _block_pattern(self.asm) if _have_block() else None
         self.nodes = nodes  # node blocks of the tangent for linsolve's block LDLᵀ (None: by size)
-        self.diag = self.asm.diagonal_slots
+        self._diag = None  # CSC slots of the diagonal, for shifted tangents (rare: found on first use)
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
         self.active = np.flatnonzero(self.dtheta != 0.0)
         self._theta_sf = (None, None)  # (λ, θ_SF(λ)) last asked for
@@ -353,18 +354,27 @@ class SelfMorphing:
             n = self.asm.n_free
             # every tangent shares this pattern: a shallow copy with new data skips SciPy's constructor checks
             # (16 of the 250 µs of a 9 x 9 residual with stiffness)
-            self._K_pattern = sp.csc_matrix((np.zeros(len(self.asm.indices)), self.asm.indices, self.asm.indptr),
-                                            shape=(n, n))
+            # (built once per assembler: SciPy's constructor checks cost 135 µs of every 9 x 9 solve's setup)
+            self._K_pattern = self.asm.derived("csc_pattern", lambda: sp.csc_matrix(
+                (np.zeros(len(self.asm.indices)), self.asm.indices, self.asm.indptr), shape=(n, n)))
         elif kernels == "numba":
             raise RuntimeError(f"kernels='numba' asked for, but the compiled kernels are unavailable: {_kernels.reason()}")
 
+    @property
+    def diag(self) -> np.ndarray:
+        """(n_free,) int: CSC data slot of every diagonal entry of the tangent."""
+        if self._diag is None:
+            self._diag = self.asm.diagonal_slots
+        return self._diag
+
     def solve(self, K: sp.csc_matrix, r: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
         """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""
-        y = self.apply_inverse(K, r, shift)
-        return None if y is None else -y
+        return self.apply_inverse(K, r, shift, negate=True)
 
-    def apply_inverse(self, K: sp.csc_matrix, b: np.ndarray, shift: float = 0.0) -> np.ndarray | None:
-        """(K + shift I)⁻¹ b for the upper-triangle CSC tangent ``K``, by a fresh factorization of it."""
+    def apply_inverse(self, K: sp.csc_matrix, b: np.ndarray, shift: float = 0.0,
+                      negate: bool = False) -> np.ndarray | None:
+        """(K + shift I)⁻¹ b (its negative with ``negate``) for the upper-triangle CSC tangent ``K``, by a fresh
+        factorization of it; None where singular or not finite."""
         if shift:
             K = K.copy()
             K.data[self.diag] += shift
@@ -375,8 +385,7 @@ class SelfMorphing:
             self.factor.refactor(K)
         if not self.factor.ok:
             return None
-        d = self.factor.solve(b)
-        return d if np.all(np.isfinite(d)) else None
+        return self.factor.solve_finite(b, negate)
 
     def theta_sf(self, lam: float) -> np.ndarray:
         """Stress-free hinge angles θ0 + λ (π − θ0) (n_hinges,); the last λ's are kept (a Newton call asks
@@ -393,6 +402,32 @@ class SelfMorphing:
             return float(Eb), float(Es)
         return (float(hinge_energy(x, m.hinges, self.theta_sf(lam), m.K_B).sum()),
                 float(bar_energy(x, m.bars, m.L0, m.K_A).sum()))
+
+    def trial_energy(self, x: np.ndarray, d: np.ndarray, alpha: float, lam: float):
+        """Line-search trial (Π(x + dx), x + dx, dx), dx (n_nodes, 3) the free-DOF step ``alpha * d`` (0 at fixed
+        DOFs). Compiled in one call where the kernels are (the same arithmetic as the numpy lines below)."""
+        if self.fused is not None:
+            Eb, Es, x1, dx = self.fused.trial_energy(x, d, alpha, self.theta_sf(lam))
+            return Eb + Es, x1, dx
+        x1, dx = self.free_step(x, d, alpha)
+        return self.total_energy(x1, lam), x1, dx
+
+    def free_step(self, x: np.ndarray, d: np.ndarray, alpha: float):
+        """(x + dx, dx), dx (n_nodes, 3) the free-DOF step ``alpha * d`` ((n_free,)), 0 at fixed DOFs (compiled
+        where the kernels are: the same arithmetic)."""
+        if self.fused is not None:
+            return self.fused.free_step(x, d, alpha)
+        dx = np.zeros(x.shape)
+        dx.reshape(-1)[self.asm.free] = alpha * d
+        return x + dx, dx
+
+    def total_energy(self, x: np.ndarray, lam: float) -> float:
+        """Π = bending + stretching energy, N·mm (the line search's; one call less than ``sum(energy())``)."""
+        if self.fused is not None:
+            Eb, Es = self.fused.energy(x, self.theta_sf(lam))
+            return float(Eb) + float(Es)
+        Eb, Es = self.energy(x, lam)
+        return Eb + Es
 
     def residual(self, x: np.ndarray, lam: float, stiffness: bool = True):
         """Free-DOF residual r = ∂Π/∂x (n_free,) and, optionally, the CSC tangent stiffness.
@@ -437,11 +472,11 @@ class SelfMorphing:
 
     def load_derivative(self, x: np.ndarray) -> np.ndarray:
         """∂r/∂λ at x (n_free,): −Σ K_B (π − θ0) ∂θ/∂x."""
+        if self.fused is not None:
+            return self.fused.hinge_load(x, self.load_coef)
         from .elements import dihedral_gradient_hessian
 
         m = self.mesh
-        if self.fused is not None:
-            return self.fused.hinge_load(x, self.load_coef)
         h = m.hinges[self.active]
         _, g, _ = dihedral_gradient_hessian(x, h, hessian=False)
         f = self.load_coef[self.active][:, None] * g
@@ -460,7 +495,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
 
 def _norm(a: np.ndarray) -> float:
     """‖a‖₂ of an (n,) float array, without BLAS (see :func:`_dot`)."""
-    return float(np.sqrt(np.einsum("i,i->", a, a)))
+    return math.sqrt(np.einsum("i,i->", a, a))  # (math's correctly rounded root of a scalar: np.sqrt's bits)
 
 
 #: Newton's reason for giving up where the mixed tangent is indefinite and the increment is to be cut at once
@@ -479,7 +514,6 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     Returns (x, converged, iterations, reason); ``model.factor`` then holds the last factorization.
     ``history`` gets the residual norm of every iterate, ``energies`` (if given) Π of every iterate.
     """
-    free = model.asm.free
     E0 = None
     for it in range(max_iter + 1):
         if model.should_stop is not None and model.should_stop():
@@ -490,7 +524,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             model.last_tangent = (x, lam, K)
         res = _norm(r)
         history.append(res)
-        if not np.isfinite(res):
+        if not math.isfinite(res):  # (a Python float: math's test is a tenth of numpy's)
             return x, False, it, "non-finite residual"
         if res <= tol_abs:
             if last:  # the predictor takes the tangent at this equilibrium
@@ -516,7 +550,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             if d is None:
                 return x, False, it, "singular tangent stiffness"
         slope = _dot(d, r)
-        if not (np.isfinite(slope) and slope < 0.0):
+        if not (math.isfinite(slope) and slope < 0.0):
             # the tangent is indefinite here: shift it until the step descends
             kmax = float(K.data.max())
             shift = 1e-8 * kmax
@@ -527,10 +561,9 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
                 d = model.solve(K, r, shift=shift)
                 slope = _dot(d, r) if d is not None else np.nan
         if E0 is None:
-            E0 = sum(model.energy(x, lam))
+            E0 = model.total_energy(x, lam)
             if energies is not None:
                 energies.append(E0)
-        dx = np.zeros_like(x)
         for direction in ("newton", "gradient"):
             if direction == "gradient":
                 # the Newton step does not descend in practice (far from the quadratic regime, e.g. in a
@@ -539,8 +572,8 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
                 slope = _dot(d, r)
             alpha = 1.0
             for _ in range(30):
-                dx.reshape(-1)[free] = alpha * d
-                E1 = sum(model.energy(x + dx, lam))
+                # (one compiled call: building x + dx in numpy cost five array operations per trial)
+                E1, x1, dx = model.trial_energy(x, d, alpha, lam)
                 # Armijo; the small allowance is floating-point roundoff of Π near convergence
                 if E1 <= E0 + 1e-4 * alpha * slope + 1e-13 * abs(E0):
                     break
@@ -551,7 +584,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
         else:
             return x, False, it, "line search failed"
         model.step_taken(x, dx)
-        x = x + dx
+        x = x1
         E0 = E1
         if energies is not None:
             energies.append(E1)
@@ -578,7 +611,6 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         stats.update(time=time.perf_counter() - t0, relative_residual=0.0)
         return x, stats
     a = float(np.max(mesh.L0))  # the pitch: the longest bar is a cell edge
-    free = model.asm.free
     model.mixed = options.mixed
     model.plain_if_indefinite = options.plain_if_indefinite
     stats["mixed_dropped_at"] = None
@@ -637,17 +669,18 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 stats["mixed_dropped_at"] = lam
                 stats["mixed_off"] = f"the {model.factor.used} factorization does not report definiteness"
         v = slope[1]
-        pred = np.zeros_like(x)
-        if v is not None and np.all(np.isfinite(v)):
-            pred.reshape(-1)[free] = -(target - lam) * v
-        x_pred = x + pred
+        if v is not None:  # (apply_inverse returns None for a non-finite solution)
+            x_pred, pred = model.free_step(x, v, -(target - lam))
+        else:
+            pred = np.zeros_like(x)
+            x_pred = x + pred
         model.step_taken(x, pred)
         final = target >= 1.0
         (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if final else options.max_iter,
                                                  cut=not final and stats["indefinite_cuts"] < options.indefinite_cuts)
         if ok:
-            corr = float(np.max(np.abs(x_new - x_pred)))
-            size = float(np.max(np.abs(pred)))
+            corr = _kernels.max_abs_diff(x_new, x_pred)  # (one compiled pass instead of three array operations)
+            size = _kernels.max_abs_diff(pred, np.zeros(pred.shape))
             if corr > options.jump_ratio * size + options.jump_abs * a:
                 ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
         stats["attempts"].append((lam, target, ok))  # (from λ, to λ, accepted) of every increment tried
@@ -699,7 +732,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             model.step_taken(x, None)
             (x_new, ok, its, reason), hist = attempt(x, target, options.snap_iter)
             if ok:
-                moved = float(np.max(np.abs(x_new - x)))
+                moved = _kernels.max_abs_diff(x_new, x)
                 snapped = moved > options.jump_abs * a
                 if snapped:
                     stats["snaps"].append(lam)

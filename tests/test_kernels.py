@@ -75,6 +75,27 @@ def test_mixed_tangent_matches_numpy_reference(name):
 
 
 @pytest.mark.parametrize("name", list(CASES))
+def test_compiled_line_search_trial_is_the_numpy_one_bit_for_bit(name):
+    """The compiled line-search trial builds dx and x + dx exactly as numpy does, and its energy is the compiled
+    energy kernel's at x + dx, bit for bit (the solver's results must not change with it); the numpy model's
+    trial is the numpy reference energy there."""
+    weave, theta = CASES[name]
+    mesh, ref, fast = _models(weave, theta)
+    rng = np.random.default_rng(3)
+    x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
+    d = rng.normal(scale=0.05, size=fast.asm.n_free)
+    for alpha in (1.0, 0.5 ** 7, 0.3):
+        dx = np.zeros_like(x)
+        dx.reshape(-1)[fast.asm.free] = alpha * d
+        E1, x1, dx1 = fast.trial_energy(x, d, alpha, 0.6)
+        assert np.array_equal(dx1, dx) and np.array_equal(x1, x + dx)
+        assert E1 == sum(fast.energy(x + dx, 0.6))
+        E0, x0, dx0 = ref.trial_energy(x, d, alpha, 0.6)
+        assert np.array_equal(dx0, dx) and np.array_equal(x0, x + dx)
+        assert E0 == sum(ref.energy(x + dx, 0.6)) and E1 == pytest.approx(E0, rel=1e-12)
+
+
+@pytest.mark.parametrize("name", list(CASES))
 def test_compiled_load_derivative_matches_numpy_reference(name):
     """∂r/∂λ from the compiled hinge kernel equals the numpy one, and equals r(x, 1) − r(x, 0): the residual
     is linear in λ (only the hinges' stress-free angles move)."""
@@ -193,3 +214,22 @@ def test_block_kinds_of_hinge_slots():
     ref = np.where(stored == 0, 0, np.where(stored == 9, 1, 2))
     assert np.array_equal(fast.fused.hinge_blk, ref)
     assert set(np.unique(ref)) == {0, 1, 2}
+
+
+def test_compiled_free_step_and_max_abs_diff_are_numpy_bit_for_bit():
+    """The predictor's step and the jump check's max |a − b| give numpy's bits (NaN propagates like np.max)."""
+    weave, theta = CASES["sheet 7x7 two blocks"]
+    mesh, ref, fast = _models(weave, theta)
+    rng = np.random.default_rng(8)
+    x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
+    v = rng.normal(size=fast.asm.n_free)
+    pred = np.zeros_like(x)
+    pred.reshape(-1)[fast.asm.free] = -0.37 * v
+    for model in (fast, ref):
+        x1, dx = model.free_step(x, v, -0.37)
+        assert np.array_equal(dx, pred) and np.array_equal(x1, x + pred)
+    y = x + rng.normal(scale=1e-3, size=x.shape)
+    assert kernels.max_abs_diff(x, y) == float(np.max(np.abs(x - y)))
+    assert kernels.max_abs_diff(pred, np.zeros(pred.shape)) == float(np.max(np.abs(pred)))
+    y[3, 1] = np.nan
+    assert np.isnan(kernels.max_abs_diff(x, y)) and np.isnan(kernels.max_abs_diff(y, x))

@@ -353,6 +353,25 @@ def test_block_with_fixed_dofs_and_any_node_order(kind):
     assert rel_err(f.solve(b), Factor(Uf, backend="qdldl").solve(b)) < 1e-10
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_solve_finite_is_solve_or_none(backend):
+    """solve_finite (the Newton loop's: the block backend checks finiteness in its compiled gather pass)
+    gives solve's solution bit for bit, and None where that solution holds inf or NaN."""
+    U = sheet_like(5, 3)
+    f = make_factor(U, backend)
+    b = np.random.default_rng(4).normal(size=U.shape[0])
+    x = f.solve_finite(b)
+    assert x is not None and np.array_equal(x, f.solve(b))
+    assert np.array_equal(f.solve_finite(b, negate=True), -f.solve(b))
+    for bad in (np.inf, np.nan):
+        b2 = b.copy()
+        b2[7] = bad
+        assert not np.all(np.isfinite(f.solve(b2)))
+        assert f.solve_finite(b2) is None and f.solve_finite(b2, negate=True) is None
+    with pytest.raises(ValueError, match="shape"):
+        f.solve_finite(b[:-1])
+
+
 def test_block_inertia_flag_follows_the_eigenvalues():
     for seed in range(4):
         U = indefinite(5, seed) if seed % 2 else sheet_like(5, seed)
