@@ -94,6 +94,10 @@ KERNELS = (
     ("solver._ldl_numba", None, "scatter", "block LDLᵀ factorization"),
     ("solver.linsolve", "Factor", "_block", "block LDLᵀ factorization"),
     ("solver.linsolve", "Factor", "solve", "triangular solves"),
+    ("solver.linsolve", "Factor", "solve_finite", "triangular solves"),
+    ("solver.kernels", "FusedSystem", "trial_energy", "energy (line search)"),
+    ("solver.kernels", "FusedSystem", "free_step", "other compiled kernels"),
+    ("solver.kernels", None, "max_abs_diff", "other compiled kernels"),
     ("solver.morph", None, "_prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
 )
 #: the groups of :data:`KERNELS` that are the solve's compiled arithmetic (all but the setup)
