@@ -244,15 +244,7 @@ def factor_rows(k0, k1, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf
 def solve_free(n, Lp, Li, Lx, Dinv, b, pos):
     """K⁻¹ b over the free DOFs: ``b`` (n_free,) float, ``pos`` (n_free,) int64 the slot 3 k + c of each free
     DOF in the permuted node blocks (slots of fixed DOFs stay 0). Returns x (n_free,)."""
-    z = np.zeros((n, 3))
-    flat = z.reshape(-1)
-    for i in range(len(b)):
-        flat[pos[i]] = b[i]
-    solve(n, Lp, Li, Lx, Dinv, z)
-    x = np.empty(len(b))
-    for i in range(len(b)):
-        x[i] = flat[pos[i]]
-    return x
+    return solve_free_finite(n, Lp, Li, Lx, Dinv, b, pos, False)[0]
 
 
 @njit(cache=True, nogil=True)

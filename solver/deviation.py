@@ -772,6 +772,32 @@ def _grid_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
     return cur.copy()
 
 
+def _nearer(px, py, pz, pts, ids, s, best, bid):
+    """(squared distance, label) of the nearer of point s of ``pts`` and the best so far (``best``, ``bid``);
+    equal distances go to the smaller label. The squared distance sums ((dx^2 + dy^2) + dz^2), as cKDTree does."""
+    dx = px - pts[s, 0]
+    dy = py - pts[s, 1]
+    dz = pz - pts[s, 2]
+    dd = dx * dx + dy * dy + dz * dz
+    if dd < best or (dd == best and ids[s] < bid):
+        return dd, ids[s]
+    return best, bid
+
+
+def _slab_bound(q, lo, hi, j, k, n, h, tiny, rest, lb):
+    """min(lb, squared distance of a query to the two slabs of the point grid beyond ring k along one grid
+    axis): q its coordinate, lo/hi the points' range, j its cell, n the cells along the axis; ``rest`` the
+    other axes' squared off-box parts. Cells i < j - k have coordinates <= lo + (j - k) h, cells i > j + k
+    coordinates >= lo + (j + k + 1) h (boundaries moved outwards by ``tiny``)."""
+    if j - k > 0:
+        g = max(q - (lo + (j - k) * h + tiny), lo - q, 0.0)
+        lb = min(lb, g * g + rest)
+    if j + k < n - 1:
+        g = max(lo + (j + k + 1) * h - tiny - q, q - hi, 0.0)
+        lb = min(lb, g * g + rest)
+    return lb
+
+
 def _grid_kernel(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N, out_d, out_i, out_x, out_n):
     """Nearest grid point of every query row of P (n, 3) float: out_d (n,) float its Euclidean distance
     (the square root of ((dx^2 + dy^2) + dz^2), summed in cKDTree's order, so both give the same bits),
@@ -814,13 +840,7 @@ def _grid_kernel(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N
         if 0.0 <= fx < m0 and 0.0 <= fy < m1 and 0.0 <= fz < m2:  # ---- in the list grid
             cell = (int(fx) * m1 + int(fy)) * m2 + int(fz)
             for t in range(lstart[cell], lstart[cell + 1]):
-                s = lst[t]
-                dx = px - pts[s, 0]
-                dy = py - pts[s, 1]
-                dz = pz - pts[s, 2]
-                dd = dx * dx + dy * dy + dz * dz
-                if dd < best or (dd == best and ids[s] < bid):
-                    best, bid = dd, ids[s]
+                best, bid = _nearer(px, py, pz, pts, ids, lst[t], best, bid)
         else:  # ---- rings of the point grid
             q0, q1, q2 = P[i, a0], P[i, a1], P[i, a2]  # in grid axes
             c0, c1, c2 = min(max(q0, lo0), hi0), min(max(q1, lo1), hi1), min(max(q2, lo2), hi2)
@@ -864,32 +884,11 @@ def _grid_kernel(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N
                             if (g01 + g * g) * shrink > best:
                                 continue
                             for s in range(start[base + r_a], start[base + r_b + 1]):
-                                dx = px - pts[s, 0]
-                                dy = py - pts[s, 1]
-                                dz = pz - pts[s, 2]
-                                dd = dx * dx + dy * dy + dz * dz
-                                if dd < best or (dd == best and ids[s] < bid):
-                                    best, bid = dd, ids[s]
+                                best, bid = _nearer(px, py, pz, pts, ids, s, best, bid)
                 # stop: the unscanned points lie in slabs of the box beyond the scanned cube
-                lb = np.inf
-                if j0 - k > 0:  # cells i0 < j0 - k: coordinate <= lo0 + (j0 - k) h
-                    g = max(q0 - (lo0 + (j0 - k) * h + tiny), lo0 - q0, 0.0)
-                    lb = min(lb, g * g + e1 + e2)
-                if j0 + k < n0 - 1:  # cells i0 > j0 + k: coordinate >= lo0 + (j0 + k + 1) h
-                    g = max(lo0 + (j0 + k + 1) * h - tiny - q0, q0 - hi0, 0.0)
-                    lb = min(lb, g * g + e1 + e2)
-                if j1 - k > 0:
-                    g = max(q1 - (lo1 + (j1 - k) * h + tiny), lo1 - q1, 0.0)
-                    lb = min(lb, g * g + e0 + e2)
-                if j1 + k < n1 - 1:
-                    g = max(lo1 + (j1 + k + 1) * h - tiny - q1, q1 - hi1, 0.0)
-                    lb = min(lb, g * g + e0 + e2)
-                if j2 - k > 0:
-                    g = max(q2 - (lo2 + (j2 - k) * h + tiny), lo2 - q2, 0.0)
-                    lb = min(lb, g * g + e0 + e1)
-                if j2 + k < n2 - 1:
-                    g = max(lo2 + (j2 + k + 1) * h - tiny - q2, q2 - hi2, 0.0)
-                    lb = min(lb, g * g + e0 + e1)
+                lb = _slab_bound(q0, lo0, hi0, j0, k, n0, h, tiny, e1 + e2, np.inf)
+                lb = _slab_bound(q1, lo1, hi1, j1, k, n1, h, tiny, e0 + e2, lb)
+                lb = _slab_bound(q2, lo2, hi2, j2, k, n2, h, tiny, e0 + e1, lb)
                 if lb == np.inf or best < lb * shrink:  # the cube covers the grid, or nothing left is nearer
                     break
                 k += 1
@@ -906,9 +905,9 @@ _GRID_KERNELS = None
 
 def _grid_kernels():
     """(query, list) compiled loops (:func:`_grid_kernel`, :func:`_grid_list_kernel`), or None when
-    numba is not installed. Compiled on first use and cached on disk by numba; the module's functions
-    stay the plain Python references."""
-    global _GRID_KERNELS
+    numba is not installed. Compiled on first use and cached on disk by numba; the module's loops stay
+    the plain Python references (their helpers :func:`_nearer` and :func:`_slab_bound` are bound compiled, as in :func:`_bvh_kernels`)."""
+    global _GRID_KERNELS, _slab_bound, _nearer
     if _GRID_KERNELS is None:
         try:
             import numba
@@ -916,6 +915,8 @@ def _grid_kernels():
             _GRID_KERNELS = False
         else:
             jit = numba.njit(cache=True, nogil=True)
+            _slab_bound = jit(_slab_bound)  # (bound first: the query loop compiles against them)
+            _nearer = jit(_nearer)
             _GRID_KERNELS = (jit(_grid_kernel), jit(_grid_list_kernel))
     return _GRID_KERNELS or None
 
