@@ -29,6 +29,12 @@ if not os.environ.get("CI"):
 from playwright.sync_api import sync_playwright  # noqa: E402
 
 
+#: waits that may include numba compiling kernels on first use: in a fresh checkout (empty cache) the first shape
+#: needs about 12 s of compilation and the first target and registration about 14 s more on this 2-core machine
+#: (session 9, measured with an empty NUMBA_CACHE_DIR); later runs load the kernels from disk
+FIRST_USE_MS = 90000
+
+
 def wait_until(pred, timeout=15.0, step=0.05):
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
@@ -65,9 +71,9 @@ def page(browser, app):
     requests = []
     pg.on("request", lambda r: requests.append(r.url))
     pg.goto(app.url)
-    pg.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=20000)
+    pg.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=FIRST_USE_MS)
     pg.wait_for_function("() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/surface/substrate']",
-                         timeout=20000, polling=100)
+                         timeout=FIRST_USE_MS, polling=100)
     pg.requests = requests
     yield pg
     pg.close()
@@ -121,7 +127,7 @@ def run_ga(app, page, timeout, **settings):
     assert app.ga.wait(timeout)
     st = app.ga.status()
     assert st.error is None
-    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=20000,
+    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=FIRST_USE_MS,
                            polling=100)
     return st
 
@@ -183,15 +189,15 @@ def test_default_target_shows_the_deviation_colormap(app, page):
     assert app.target is not None, app.target_error
     page.get_by_role("tab", name="Target").click()
     # the legend and the numbers (RMS, max, fitness) reach the page
-    page.wait_for_function("() => document.body.innerText.includes('deviation δ/L̄')", timeout=20000, polling=100)
-    page.wait_for_function("() => /RMS δ\\s*[0-9.]+ mm/.test(document.body.innerText)", timeout=20000, polling=100)
+    page.wait_for_function("() => document.body.innerText.includes('deviation δ/L̄')", timeout=FIRST_USE_MS, polling=100)
+    page.wait_for_function("() => /RMS δ\\s*[0-9.]+ mm/.test(document.body.innerText)", timeout=FIRST_USE_MS, polling=100)
     text = page.evaluate("() => document.body.innerText")
     assert "fitness L" in text and f"{app.overlay.fitness:.4g}" in text
     # the colormap mesh in the browser carries per-vertex colours
     has_colours = page.wait_for_function(
         """() => { const o = window.__viserMutable.nodeRefFromName['/target/deviation']; if (!o) return false;
              let ok = false; o.traverse(c => { if (c.isMesh && c.geometry.attributes.color) ok = true; }); return ok; }""",
-        timeout=20000, polling=100)
+        timeout=FIRST_USE_MS, polling=100)
     assert has_colours
     if os.environ.get("SNAGSTUDIO_SCREENSHOTS"):  # the README picture: default sheet, calf target, δ/L̄ colormap
         close_notifications(page)
@@ -225,7 +231,7 @@ def test_readme_screenshot_of_a_ga_run(app, page):
     st = run_ga(app, page, 600, population=12, generations=6, elites=2, workers=2, seed=3)
     assert st.best_pattern is not None
     assert app.ga_best_worker.wait_idle(60)
-    page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=20000, polling=100)
+    page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=FIRST_USE_MS, polling=100)
     close_notifications(page)
     page.wait_for_timeout(800)
     shot(page, "app-inverse.png")
