@@ -45,15 +45,8 @@ def _load():
     except ImportError as exc:
         _FAILED = str(exc)
         return None
-    _KERNELS = {**_compile(), **_compile_loop()}
+    _KERNELS = _compile()
     return _KERNELS
-
-
-def _compile_loop():
-    """The Newton loop's small compiled steps (each replaces a few numpy calls per iteration)."""
-    from . import _kernels_numba as k
-
-    return {"trial_energy": k.trial_energy, "free_step": k.free_step, "max_abs_diff": k.max_abs_diff}
 
 
 def _compile():
@@ -61,7 +54,10 @@ def _compile():
 
     return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
             "hinge_load": k.hinge_load, "block_kinds": k.block_kinds,
-            "unique_pair_keys": k.unique_pair_keys, "components": k.components, "element_slots": k.element_slots, "pair_slots": k.pair_slots}
+            "unique_pair_keys": k.unique_pair_keys, "components": k.components, "element_slots": k.element_slots,
+            "pair_slots": k.pair_slots,
+            # the Newton loop's small steps (each replaces a few numpy calls per iteration)
+            "trial_energy": k.trial_energy, "free_step": k.free_step, "max_abs_diff": k.max_abs_diff}
 
 
 def max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:

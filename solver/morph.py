@@ -680,7 +680,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                                                  cut=not final and stats["indefinite_cuts"] < options.indefinite_cuts)
         if ok:
             corr = _kernels.max_abs_diff(x_new, x_pred)  # (one compiled pass instead of three array operations)
-            size = _kernels.max_abs_diff(pred, np.zeros(pred.shape))
+            size = float(np.max(np.abs(pred)))  # (once per increment)
             if corr > options.jump_ratio * size + options.jump_abs * a:
                 ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
         stats["attempts"].append((lam, target, ok))  # (from λ, to λ, accepted) of every increment tried
