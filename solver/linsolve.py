@@ -8,7 +8,8 @@ done once and every ``refactor`` redoes only the numeric factorization.
 Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the choice):
 
 ``"block"``
-    LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba): QDLDL's up-looking
+    LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba; the numeric factorization
+    from ``solver/_ldl_c.c`` with short vectors where that extension was built, :func:`block_kernel`): QDLDL's up-looking
     algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
     dissection on big sheets when scikit-sparse is installed), symbolic analysis once
     per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
@@ -228,6 +229,38 @@ def _ldl():
     return _LDL
 
 
+#: Numeric kernel of the block factorization: "c" (``solver/_ldl_c.c``, where the extension was built) or
+#: "numba" (``solver/_ldl_numba.py``); ``SNAGSTUDIO_BLOCK_KERNEL=numba`` chooses numba. Read when a Factor
+#: analyses a pattern, so tests can switch it.
+BLOCK_KERNEL = "numba" if os.environ.get("SNAGSTUDIO_BLOCK_KERNEL", "").strip().lower() == "numba" else "c"
+_C_FACTOR = []  # [ctypes function of solver._ldl_c, or None], looked up on first use
+
+
+def _c_factor_rows():
+    """``snag_ldl_factor_rows`` of the compiled extension ``solver._ldl_c`` through ctypes (the call releases the
+    GIL), or None when it was not built (``pip install -e .`` compiles it; it is optional)."""
+    if not _C_FACTOR:
+        fn = None
+        try:
+            import ctypes
+            import importlib.util
+
+            spec = importlib.util.find_spec(f"{__package__}._ldl_c")
+            if spec is not None and spec.origin:
+                fn = ctypes.CDLL(spec.origin).snag_ldl_factor_rows
+                fn.restype = ctypes.c_int64
+                fn.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 15
+        except (ImportError, OSError, AttributeError):
+            fn = None
+        _C_FACTOR.append(fn)
+    return _C_FACTOR[0]
+
+
+def block_kernel() -> str:
+    """"c" or "numba": the numeric kernel a block factorization analysed now would use."""
+    return "c" if BLOCK_KERNEL == "c" and _c_factor_rows() is not None else "numba"
+
+
 def _have_block() -> bool:
     """True when the compiled node-block LDLᵀ is usable (numba imports, not disabled)."""
     from . import kernels
@@ -430,6 +463,9 @@ class Factor:
     used : str
         What produced the current factorization: ``"block"``, ``"cholmod-llt"``, ``"cholmod-ldlt"``,
         ``"qdldl"``, ``"superlu"``, or ``""`` when not ok.
+    kernel : str or None
+        The block backend's numeric kernel for this pattern, ``"c"`` or ``"numba"`` (:func:`block_kernel`);
+        None for the other backends.
     """
 
     def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto", nodes: BlockPattern | None = None):
@@ -445,6 +481,7 @@ class Factor:
             backend = "auto"
         self.backend = self._by_size(upper_csc.shape[0]) if backend == "auto" else self._available(backend)
         self._pattern = None
+        self.kernel: str | None = None
         self.ok = False
         self.positive_definite: bool | None = None
         self.used = ""
@@ -497,17 +534,21 @@ class Factor:
                 self.backend = self._by_size(A.shape[0])
             else:
                 bp = self._nodes
+                self.kernel = block_kernel()
+                ycols = 4 if self.kernel == "c" else 3  # the C kernel's work rows are 4-wide vectors
                 self._blk = {
                     "Ab": np.zeros((bp.nA, 3, 3)), "Li": np.zeros(bp.Lp[-1], dtype=np.int64),
                     "Lx": np.zeros((bp.Lp[-1], 3, 3)), "Dinv": np.zeros((bp.n, 3, 3)),
-                    "Y": np.zeros((bp.n, 3, 3)), "mark": np.zeros(bp.n, dtype=np.int64),
+                    "Y": np.zeros((bp.n, 3, ycols)), "mark": np.zeros(bp.n, dtype=np.int64),
                     "yidx": np.zeros(bp.n, dtype=np.int64), "ebuf": np.zeros(bp.n, dtype=np.int64),
                     "nxt": np.zeros(bp.n, dtype=np.int64),
                 }
                 self._blk["Ab"].reshape(-1)[bp.ones] = 1.0
                 if bp.split is not None:  # the second thread's own work arrays
-                    self._blk.update(Y2=np.zeros((bp.n, 3, 3)), mark2=np.zeros(bp.n, dtype=np.int64),
+                    self._blk.update(Y2=np.zeros((bp.n, 3, ycols)), mark2=np.zeros(bp.n, dtype=np.int64),
                                      yidx2=np.zeros(bp.n, dtype=np.int64), ebuf2=np.zeros(bp.n, dtype=np.int64))
+                if self.kernel == "c":  # D⁻¹ again as 4-wide rows, and where each call leaves sigma, dmax, pd
+                    self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3))
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
 
@@ -593,27 +634,47 @@ class Factor:
         self.used = "cholmod-ldlt"
         return True
 
+    def _rows_fn(self):
+        """rows(k0, k1, second, out) -> (bad, sigma, dmax, pd): rows k0..k1-1 of the numeric factorization
+        (``nxt`` set beforehand) on the first or the second thread's work arrays, by the chosen kernel."""
+        bp, w = self._nodes, self._blk
+        common = (bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"])
+        work = [(w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])]
+        if "Y2" in w:
+            work.append((w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"]))
+        if self.kernel != "c":
+            k = _ldl()
+            return lambda k0, k1, second, out: k.factor_rows(k0, k1, *common, *work[second])
+        fn = _c_factor_rows()
+        # the arrays live as long as this pattern's work arrays: their addresses are taken once
+        ptrs = [tuple(a.ctypes.data for a in common + work[i] + (w["D4"],)) for i in range(len(work))]
+
+        def rows(k0, k1, second, out):
+            bad = fn(k0, k1, *ptrs[second], out.ctypes.data)
+            return bad, float(out[0]), float(out[1]), bool(out[2])
+
+        return rows
+
     def _block(self, A: sp.csc_matrix) -> bool:
         """Numeric block LDLᵀ of ``A``, whose values ``refactor`` has already copied into the blocks."""
-        k = _ldl()
         bp, w = self._nodes, self._blk
         if self._factor_args is None:  # the same arrays at every refactor of this pattern: gathered once
-            self._factor_args = (bp.n, bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"],
-                                 w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])
+            self._factor_args = self._rows_fn()
+        rows = self._factor_args
+        w["nxt"][:] = bp.Lp[:-1]
+        out = w.get("out")
         if bp.split is not None and BLOCK_THREADS >= 2:
-            common = self._factor_args[1:9]
             s, e = bp.split
-            w["nxt"][:] = bp.Lp[:-1]
-            other = _helper().submit(k.factor_rows, s, e, *common, w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"])
-            parts = [k.factor_rows(0, s, *common, w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"]), other.result()]
+            other = _helper().submit(rows, s, e, 1, w.get("out2"))
+            parts = [rows(0, s, 0, out), other.result()]
             if parts[0][0] < 0 and parts[1][0] < 0:  # the separator's rows, on the clean first work arrays
-                parts.append(k.factor_rows(e, bp.n, *common, w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"]))
+                parts.append(rows(e, bp.n, 0, w.get("out3")))
             bad = next((p[0] for p in parts if p[0] >= 0), -1)
             sigma = min(p[1] for p in parts)
             dmax = max(p[2] for p in parts)
             pd = all(p[3] for p in parts)
         else:
-            bad, sigma, dmax, pd = k.factor(*self._factor_args)
+            bad, sigma, dmax, pd = rows(0, bp.n, 0, out)
         if bad >= 0:  # an exactly singular pivot block: clean the work arrays for the next refactor
             for key in ("Y", "Y2"):
                 if key in w:

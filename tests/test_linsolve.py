@@ -559,3 +559,83 @@ def test_ga_workers_factor_on_one_thread(monkeypatch):
     monkeypatch.setattr(linsolve, "BLOCK_THREADS", 2)
     inverse._one_thread_per_worker()
     assert linsolve.BLOCK_THREADS == 1
+
+
+# ---------------------------------------------------------------------------------------------- C kernel
+needs_c = pytest.mark.skipif(linsolve._c_factor_rows() is None, reason="solver._ldl_c not built")
+
+
+def test_block_kernel_in_c_is_built_where_there_is_a_compiler():
+    """`pip install -e .` compiles solver/_ldl_c.c (optional: without a compiler numba's kernel runs); a
+    silently failed build would only cost speed, so it is caught here."""
+    import shutil
+    import sysconfig
+
+    if not (shutil.which(sysconfig.get_config_var("CC").split()[0]) if sysconfig.get_config_var("CC") else None):
+        pytest.skip("no C compiler")
+    assert linsolve._c_factor_rows() is not None, "solver._ldl_c is not built: run `pip install -e .`"
+    assert linsolve.block_kernel() == "c"
+
+
+def factor_with(monkeypatch, kernel, U, nodes):
+    monkeypatch.setattr(linsolve, "BLOCK_KERNEL", kernel)
+    f = Factor(U, nodes=nodes)
+    assert f.kernel == kernel and f.used in ("block", "superlu")
+    return f
+
+
+@needs_c
+@pytest.mark.parametrize("kind", ["spd", "indefinite", "fixed"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_c_kernel_gives_the_numba_kernels_factor(monkeypatch, kind, threads):
+    """The same pattern of L, the same inertia, the same factor to roundoff (the two compilers contract
+    other multiply-adds into FMAs), on one thread and on two (nested dissection's split)."""
+    monkeypatch.setattr(linsolve, "BLOCK_THREADS", threads)
+    if threads == 2:
+        monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0 if have_cholmod() else 10**9)
+        monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
+    U = indefinite(10, 21) if kind == "indefinite" else sheet_like(10, 21)
+    if kind == "fixed":
+        U, free_of = with_fixed(U, np.array([0, 1, 2, 4, 5, 20]), np.random.default_rng(22).permutation(100))
+        nodes = BlockPattern(free_of, U.indptr, U.indices)
+    else:
+        nodes = consecutive_nodes(U)
+    b = np.random.default_rng(23).normal(size=U.shape[0])
+    out = {}
+    for kernel in ("numba", "c"):
+        f = factor_with(monkeypatch, kernel, U, nodes)
+        f.refactor(U)  # twice: the work arrays are clean after each
+        assert f.used == "block"
+        out[kernel] = (f._blk["Li"].copy(), f._blk["Lx"].copy(), f._blk["Dinv"].copy(), f.solve(b), f.positive_definite)
+    (Li0, Lx0, D0, x0, pd0), (Li1, Lx1, D1, x1, pd1) = out["numba"], out["c"]
+    np.testing.assert_array_equal(Li0, Li1)
+    assert np.abs(Lx1 - Lx0).max() <= 1e-10 * np.abs(Lx0).max()
+    assert np.abs(D1 - D0).max() <= 1e-10 * np.abs(D0).max()
+    assert pd0 is pd1 is (kind != "indefinite")
+    assert rel_err(x1, dense_solve_reference(U, b)) < 1e-10
+
+
+@needs_c
+def test_c_kernel_meets_an_exactly_singular_pivot_block_and_recovers(monkeypatch):
+    """A node whose rows and columns are zero: the C kernel gives up on the block factorization there as
+    numba's does (SuperLU's verdict follows), and the next refactor starts on clean work arrays."""
+    U = sheet_like(6, 30)
+    nodes = consecutive_nodes(U)
+    bad = U.copy()
+    cols = np.repeat(np.arange(U.shape[0]), np.diff(U.indptr))
+    bad.data[(U.indices // 3 == 7) | (cols // 3 == 7)] = 0.0
+    b = np.random.default_rng(31).normal(size=U.shape[0])
+    for kernel in ("numba", "c"):
+        f = factor_with(monkeypatch, kernel, U, nodes)
+        f.refactor(bad)
+        assert not (f.ok and f.used == "block")
+        assert f.refactor(U) and f.used == "block"
+        assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
+
+
+def test_block_kernel_can_be_numba(monkeypatch):
+    U = sheet_like(4, 1)
+    f = factor_with(monkeypatch, "numba", U, consecutive_nodes(U))
+    assert "Y" in f._blk and f._blk["Y"].shape[2] == 3 and "D4" not in f._blk
+    monkeypatch.setattr(linsolve, "BLOCK_KERNEL", "c")
+    assert linsolve.block_kernel() == ("c" if linsolve._c_factor_rows() is not None else "numba")
