@@ -1,4 +1,4 @@
-"""Build of the one compiled extension, solver._ldl_c (the block LDLᵀ kernel; metadata is in pyproject.toml).
+"""Build of the one compiled extension, solver._ckernels (C kernels of the solver; metadata is in pyproject.toml).
 
 The extension is optional: where it does not build (no C compiler), the solver uses the numba kernel,
 and :func:`solver.linsolve.block_kernel` says which one runs.
@@ -9,4 +9,4 @@ import sys
 from setuptools import Extension, setup
 
 args = ["/O2"] if sys.platform == "win32" else ["-O3"]
-setup(ext_modules=[Extension("solver._ldl_c", ["solver/_ldl_c.c"], extra_compile_args=args, optional=True)])
+setup(ext_modules=[Extension("solver._ckernels", ["solver/_ckernels.c"], extra_compile_args=args, optional=True)])

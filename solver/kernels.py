@@ -21,10 +21,22 @@ _KERNELS = None
 _NO_FORCE = np.zeros(0)  # 'use the bar forces at x'
 _FAILED: str | None = None
 
+#: The residual and tangent's kernel: "c" (``solver/_ckernels.c``, 4-wide vectors, where the extension was
+#: built; :mod:`solver.ckernels`) or "numba" (``_kernels_numba.assemble``, the oracle). Read when a
+#: :class:`FusedSystem` is made, so tests can switch it.
+ASSEMBLE_KERNEL = "c"
+
 
 def available() -> bool:
     """True when numba is importable (and not disabled with ``SNAGSTUDIO_KERNELS=numpy``)."""
     return _load() is not None
+
+
+def _c_assemble_available() -> bool:
+    """True when the C residual and tangent kernel is built and not turned off (:mod:`solver.ckernels`)."""
+    from .ckernels import function
+
+    return function("snag_assemble") is not None
 
 
 def reason() -> str:
@@ -153,6 +165,23 @@ class FusedSystem:
         self.free_of = asm.free_of
         self.n_free = asm.n_free  # (a property of the assembler: read once, not per call)
         self.nnz = len(asm.indices)
+        self.kernel = "numba"
+        self._c = None
+        if ASSEMBLE_KERNEL == "c":
+            from .ckernels import function
+
+            fn = function("snag_assemble")
+            if fn is not None:
+                self.kernel = "c"
+                self._c_arrays = (self.bars, self.L0, self.K_A, np.ascontiguousarray(self.bar_slot, dtype=np.int64),
+                                  self.hinges, self.K_B, np.ascontiguousarray(self.hinge_slot, dtype=np.int64),
+                                  np.ascontiguousarray(self.hinge_blk, dtype=np.int64),
+                                  np.ascontiguousarray(self.free_of, dtype=np.int64))
+                b, L0, KA, bs, hg, KB, hs, hb, fo = (a.ctypes.data for a in self._c_arrays)
+                nb, nh = len(self.bars), len(self.hinges)
+                # (the arrays above live with this object: their addresses are taken once)
+                self._c = lambda x, th, stiff, force, r, data, en: fn(x, nb, b, L0, KA, bs, nh, hg, th, KB, hs, hb, fo,
+                                                                     stiff, force, r, data, en)
 
     def energy(self, x: np.ndarray, theta_sf: np.ndarray) -> tuple[float, float]:
         """(bending, stretching) energy of positions ``x`` (n_nodes, 3) at stress-free angles (n_hinges,)."""
@@ -177,11 +206,24 @@ class FusedSystem:
         ``bar_force`` (n_bars,) float, optional: bar forces for the geometric stiffness instead of those at
         ``x`` (see :func:`solver.elements.bar_force_stiffness`, ``N_geometric``).
         """
+        if self._c is not None:
+            return self._assemble_c(x, theta_sf, stiffness, bar_force)[:2]
         r, data = self._k["assemble"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot,
                                       self.hinges, theta_sf, self.K_B, self.hinge_slot, self.hinge_blk, self.free_of,
                                       self.n_free, self.nnz, stiffness,
                                       _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
         return r, (data if stiffness else None)
+
+    def _assemble_c(self, x, theta_sf, stiffness, bar_force, energy=None):
+        """:meth:`assemble` by the C kernel; ``energy`` (2,) float, optional, receives (bending, stretching)."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        th = np.ascontiguousarray(theta_sf, dtype=np.float64)
+        r = np.zeros(self.n_free)
+        data = np.zeros(self.nnz) if stiffness else None
+        force = None if bar_force is None else np.ascontiguousarray(bar_force, dtype=np.float64)
+        self._c(x.ctypes.data, th.ctypes.data, int(bool(stiffness)), None if force is None else force.ctypes.data,
+                r.ctypes.data, None if data is None else data.ctypes.data, None if energy is None else energy.ctypes.data)
+        return r, data, energy
 
     def hinge_load(self, x: np.ndarray, coef: np.ndarray) -> np.ndarray:
         """Free-DOF vector Σ_h coef_h ∂θ_h/∂x (n_free,) at positions ``x`` (n_nodes, 3); ``coef`` (n_hinges,)

@@ -9,7 +9,7 @@ Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the
 
 ``"block"``
     LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba; the numeric factorization
-    from ``solver/_ldl_c.c`` with short vectors where that extension was built, :func:`block_kernel`): QDLDL's up-looking
+    from ``solver/_ckernels.c`` with short vectors where that extension was built, :func:`block_kernel`): QDLDL's up-looking
     algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
     dissection on big sheets when scikit-sparse is installed), symbolic analysis once
     per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
@@ -229,31 +229,17 @@ def _ldl():
     return _LDL
 
 
-#: Numeric kernel of the block factorization: "c" (``solver/_ldl_c.c``, where the extension was built) or
-#: "numba" (``solver/_ldl_numba.py``); ``SNAGSTUDIO_BLOCK_KERNEL=numba`` chooses numba. Read when a Factor
-#: analyses a pattern, so tests can switch it.
-BLOCK_KERNEL = "numba" if os.environ.get("SNAGSTUDIO_BLOCK_KERNEL", "").strip().lower() == "numba" else "c"
-_C_FACTOR = []  # [ctypes function of solver._ldl_c, or None], looked up on first use
+#: Numeric kernel of the block factorization: "c" (``solver/_ckernels.c``, where the extension was built) or
+#: "numba" (``solver/_ldl_numba.py``); ``SNAGSTUDIO_C_KERNELS=0`` makes it numba. Read when a Factor analyses a
+#: pattern, so tests can switch it.
+BLOCK_KERNEL = "c"
 
 
 def _c_factor_rows():
-    """``snag_ldl_factor_rows`` of the compiled extension ``solver._ldl_c`` through ctypes (the call releases the
-    GIL), or None when it was not built (``pip install -e .`` compiles it; it is optional)."""
-    if not _C_FACTOR:
-        fn = None
-        try:
-            import ctypes
-            import importlib.util
+    """``snag_ldl_factor_rows`` of the C kernels (:mod:`solver.ckernels`), or None where they are not built."""
+    from .ckernels import function
 
-            spec = importlib.util.find_spec(f"{__package__}._ldl_c")
-            if spec is not None and spec.origin:
-                fn = ctypes.CDLL(spec.origin).snag_ldl_factor_rows
-                fn.restype = ctypes.c_int64
-                fn.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 15
-        except (ImportError, OSError, AttributeError):
-            fn = None
-        _C_FACTOR.append(fn)
-    return _C_FACTOR[0]
+    return function("snag_ldl_factor_rows")
 
 
 def block_kernel() -> str:

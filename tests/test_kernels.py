@@ -25,11 +25,17 @@ CASES = {
 }
 
 
+ASSEMBLE_KERNELS = ["numba"] + (["c"] if kernels._c_assemble_available() else [])
+
+
+@pytest.mark.parametrize("assemble_kernel", ASSEMBLE_KERNELS)
 @pytest.mark.parametrize("name", list(CASES))
 @pytest.mark.parametrize("lam", [0.0, 0.37, 1.0])
-def test_fused_kernels_match_numpy_reference(name, lam):
+def test_fused_kernels_match_numpy_reference(name, lam, assemble_kernel, monkeypatch):
+    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", assemble_kernel)
     weave, theta = CASES[name]
     mesh, ref, fast = _models(weave, theta)
+    assert fast.fused.kernel == assemble_kernel
     rng = np.random.default_rng(abs(hash((name, lam))) % 2**32)
     # a distorted, non-flat configuration exercises every term of the hinge Hessian and the bar geometric stiffness
     x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
@@ -46,10 +52,12 @@ def test_fused_kernels_match_numpy_reference(name, lam):
     assert Eb1 == pytest.approx(Eb0, rel=1e-12) and Es1 == pytest.approx(Es0, rel=1e-12)
 
 
+@pytest.mark.parametrize("assemble_kernel", ASSEMBLE_KERNELS)
 @pytest.mark.parametrize("name", list(CASES))
-def test_mixed_tangent_matches_numpy_reference(name):
+def test_mixed_tangent_matches_numpy_reference(name, assemble_kernel, monkeypatch):
     """The mixed tangent (geometric bar stiffness from given bar forces) is the same in both kernels, and
     giving the bar forces at x reproduces the plain tangent."""
+    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", assemble_kernel)
     weave, theta = CASES[name]
     mesh, ref, fast = _models(weave, theta)
     rng = np.random.default_rng(11)
@@ -233,3 +241,49 @@ def test_compiled_free_step_and_max_abs_diff_are_numpy_bit_for_bit():
     assert kernels.max_abs_diff(pred, np.zeros(pred.shape)) == float(np.max(np.abs(pred)))
     y[3, 1] = np.nan
     assert np.isnan(kernels.max_abs_diff(x, y)) and np.isnan(kernels.max_abs_diff(y, x))
+
+
+@pytest.mark.skipif(not kernels._c_assemble_available(), reason="solver._ckernels not built or SNAGSTUDIO_C_KERNELS=0")
+@pytest.mark.parametrize("name", list(CASES))
+def test_c_assembly_is_the_numba_one_to_roundoff(name, monkeypatch):
+    """solver/_ckernels.c's residual, tangent and energies against the numba kernel's, with and without the tangent,
+    with the bar forces at x and with given (mixed-tangent) ones, at λ where hinges are stressed."""
+    weave, theta = CASES[name]
+    _, mesh, fixed, _, asm = _prepare(weave, theta, Material(), None)
+    fs = {}
+    for k in ("numba", "c"):
+        monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", k)
+        fs[k] = kernels.FusedSystem(mesh, asm)
+        assert fs[k].kernel == k
+    rng = np.random.default_rng(5)
+    x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
+    th = mesh.theta0 + 0.8 * (np.pi - mesh.theta0)
+    force = fs["numba"].predicted_bar_force(x, rng.normal(scale=0.05, size=x.shape))
+    for stiffness in (True, False):
+        for bar_force in (None, force):
+            r0, d0 = fs["numba"].assemble(x, th, stiffness, bar_force)
+            r1, d1 = fs["c"].assemble(x, th, stiffness, bar_force)
+            assert np.abs(r1 - r0).max() <= 1e-13 * np.abs(r0).max()
+            if stiffness:
+                assert np.abs(d1 - d0).max() <= 1e-13 * np.abs(d0).max()
+            else:
+                assert d0 is None and d1 is None
+    en = np.zeros(2)
+    fs["c"]._assemble_c(x, th, True, None, en)
+    Eb, Es = fs["numba"].energy(x, th)
+    assert en[0] == pytest.approx(Eb, rel=1e-13) and en[1] == pytest.approx(Es, rel=1e-13)
+
+
+def test_c_kernels_are_built_where_there_is_a_compiler():
+    """`pip install -e .` compiles solver/_ckernels.c (optional: without a compiler the numba kernels run); a
+    silently failed build would only cost speed, so it is caught here."""
+    import shutil
+    import sysconfig
+
+    from solver import ckernels
+
+    cc = (sysconfig.get_config_var("CC") or "").split()
+    if not ckernels.ENABLED or not cc or shutil.which(cc[0]) is None:
+        pytest.skip("C kernels turned off, or no C compiler")
+    assert ckernels.library() is not None, "solver._ckernels is not built: run `pip install -e .`"
+    assert kernels._c_assemble_available()

@@ -562,19 +562,7 @@ def test_ga_workers_factor_on_one_thread(monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------- C kernel
-needs_c = pytest.mark.skipif(linsolve._c_factor_rows() is None, reason="solver._ldl_c not built")
-
-
-def test_block_kernel_in_c_is_built_where_there_is_a_compiler():
-    """`pip install -e .` compiles solver/_ldl_c.c (optional: without a compiler numba's kernel runs); a
-    silently failed build would only cost speed, so it is caught here."""
-    import shutil
-    import sysconfig
-
-    if not (shutil.which(sysconfig.get_config_var("CC").split()[0]) if sysconfig.get_config_var("CC") else None):
-        pytest.skip("no C compiler")
-    assert linsolve._c_factor_rows() is not None, "solver._ldl_c is not built: run `pip install -e .`"
-    assert linsolve.block_kernel() == "c"
+needs_c = pytest.mark.skipif(linsolve._c_factor_rows() is None, reason="solver._ckernels not built or SNAGSTUDIO_C_KERNELS=0")
 
 
 def factor_with(monkeypatch, kernel, U, nodes):

@@ -1,17 +1,18 @@
-"""The block LDLᵀ's numeric kernel in C (solver/_ldl_c.c) against the numba one, on the solver's own tangents.
+"""The C kernels (solver/_ckernels.c) against their numba twins, on the solver's own tangents.
 
-    python benchmarks/ldl_kernel.py [--patterns 150] [--rounds 3] [--sizes 21 41] [--repeat 9]
+    python benchmarks/c_kernels.py [--patterns 150] [--rounds 3] [--sizes 21 41] [--repeat 9]
 
 1. Refactor: the tangent at the rest shape of GA patterns (9 x 9, from ``data/ga_calf9x9_patterns.txt``) and of
    the several-blocks sheets of ``--sizes``, factored by ``linsolve.Factor`` with either kernel; per matrix the
    median of ``--repeat`` refactors, the kernels interleaved. Also the largest relative difference of the two
    solutions of K x = r.
-2. Whole solves (``solver.solve``, preset ``final``, setup included) of ``--patterns`` GA patterns with either
-   kernel, interleaved per pattern (order alternating) over ``--rounds`` rounds, CPU time of this thread (the
-   machine is shared); the per-pattern median over rounds, its mean, the ratio of sums and the median of the
-   per-pattern ratios; how far the rest shapes and the factorization counts of the two differ.
+2. Assembly: the residual with the tangent (``FusedSystem.assemble``) at the same rest shapes, either kernel.
+3. Whole solves (``solver.solve``, preset ``final``, setup included) of ``--patterns`` GA patterns with both C
+   kernels and with both numba kernels, interleaved per pattern (order alternating) over ``--rounds`` rounds, CPU
+   time of this thread (the machine is shared); the per-pattern median over rounds, its mean, the ratio of sums
+   and the median of the per-pattern ratios; how far the rest shapes and the factorization counts differ.
 
-Writes ``results/ldl_kernel.md``.
+Writes ``results/c_kernels.md``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
-from solver import linsolve, morph  # noqa: E402
+from solver import kernels, linsolve, morph  # noqa: E402
 from solver.inverse import unpack  # noqa: E402
 from solver.weave import sheet  # noqa: E402
 
@@ -39,14 +40,28 @@ def ga_patterns(n: int) -> list[np.ndarray]:
 
 
 def rest_tangent(weave, theta):
-    """(K upper CSC, r, BlockPattern) at the rest shape of a ``final`` solve."""
+    """(K upper CSC, r, BlockPattern, assembly times (numba µs, C µs)) at the rest shape of a ``final`` solve."""
     from solver.material import Material
     from solver.morph import SelfMorphing, _prepare
 
     _, mesh, fixed, _, asm = _prepare(weave, np.asarray(theta, dtype=bool), Material(), None)
     x = morph.solve(theta, weave=weave).nodes
-    r, K = SelfMorphing(mesh, fixed, asm).residual(x, 1.0)
-    return K, r, linsolve.BlockPattern(asm.free_of, asm.indptr, asm.indices)
+    model = SelfMorphing(mesh, fixed, asm)
+    r, K = model.residual(x, 1.0)
+    th = model.theta_sf(1.0)
+    fs = {}
+    for k in ("numba", "c"):
+        kernels.ASSEMBLE_KERNEL = k
+        fs[k] = kernels.FusedSystem(mesh, asm)
+    kernels.ASSEMBLE_KERNEL = "c"
+    t = {"numba": [], "c": []}
+    for i in range(9):
+        for k in (("numba", "c") if i % 2 == 0 else ("c", "numba")):
+            t0 = time.thread_time()
+            for _ in range(20):
+                fs[k].assemble(x, th, True)
+            t[k].append((time.thread_time() - t0) / 20)
+    return K, r, linsolve.BlockPattern(asm.free_of, asm.indptr, asm.indices), (1e6 * np.median(t["numba"]), 1e6 * np.median(t["c"]))
 
 
 def refactor_times(K, r, nodes, repeat: int) -> tuple[float, float, float]:
@@ -69,7 +84,7 @@ def whole_solves(pats, rounds: int):
     w = sheet(9, 9)
 
     def one(kernel, theta):
-        linsolve.BLOCK_KERNEL = kernel
+        linsolve.BLOCK_KERNEL = kernels.ASSEMBLE_KERNEL = kernel
         morph._PREPARED.clear()  # the Factor (and its kernel) is chosen with the setup
         t0 = time.thread_time()
         try:
@@ -104,39 +119,43 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
     if linsolve._c_factor_rows() is None:
-        sys.exit("solver._ldl_c is not built: run `pip install -e .` first")
+        sys.exit("solver._ckernels is not built (or SNAGSTUDIO_C_KERNELS=0): run `pip install -e .` first")
     linsolve.BLOCK_THREADS = 1  # the kernels, not the threads
-    saved = linsolve.BLOCK_KERNEL
+    saved = linsolve.BLOCK_KERNEL, kernels.ASSEMBLE_KERNEL
     load0 = os.getloadavg()
-    lines = ["# Block LDLᵀ kernel: C (short vectors) against numba", "",
-             f"`python benchmarks/ldl_kernel.py --patterns {args.patterns} --rounds {args.rounds} --sizes "
+    lines = ["# C kernels (short vectors) against numba", "",
+             f"`python benchmarks/c_kernels.py --patterns {args.patterns} --rounds {args.rounds} --sizes "
              f"{' '.join(map(str, args.sizes))} --repeat {args.repeat}`; 2 cores, load average at the start "
              f"{load0[0]:.2f}. CPU time of this thread; the kernels interleaved.", "",
              "## Refactor of rest-shape tangents", "",
-             "| matrix | free DOF | numba ms | C ms | C / numba | max rel. diff of K⁻¹ r |", "|---|---:|---:|---:|---:|---:|"]
+             "| matrix | free DOF | refactor numba ms | C ms | C / numba | max rel. diff of K⁻¹ r | assemble numba µs | C µs | C / numba |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     try:
         pats = ga_patterns(args.patterns)
         w = sheet(9, 9)
-        rat = []
+        rat, arat = [], []
         for i, theta in enumerate(pats[:12]):
-            K, r, nodes = rest_tangent(w, theta)
+            K, r, nodes, (ta, tb) = rest_tangent(w, theta)
             a, b, d = refactor_times(K, r, nodes, args.repeat)
             rat.append(b / a)
+            arat.append(tb / ta)
             lines.append(f"| GA pattern {i} (9 x 9, {int(theta.sum())} snags) | {K.shape[0]} | {a:.3f} | {b:.3f} | "
-                         f"{b / a:.3f} | {d:.1e} |")
+                         f"{b / a:.3f} | {d:.1e} | {ta:.0f} | {tb:.0f} | {tb / ta:.3f} |")
         from scenes import several_blocks
 
         for M in args.sizes:
             p = several_blocks(M)
             wm = sheet(M, M)
-            K, r, nodes = rest_tangent(wm, wm.pattern_to_theta(p))
+            K, r, nodes, (ta, tb) = rest_tangent(wm, wm.pattern_to_theta(p))
             a, b, d = refactor_times(K, r, nodes, args.repeat)
-            lines.append(f"| {M} x {M} several blocks | {K.shape[0]} | {a:.2f} | {b:.2f} | {b / a:.3f} | {d:.1e} |")
-        lines += ["", f"Median C / numba over the {len(rat)} GA tangents: {np.median(rat):.3f}.", ""]
+            lines.append(f"| {M} x {M} several blocks | {K.shape[0]} | {a:.2f} | {b:.2f} | {b / a:.3f} | {d:.1e} | "
+                         f"{ta:.0f} | {tb:.0f} | {tb / ta:.3f} |")
+        lines += ["", f"Median C / numba over the {len(rat)} GA tangents: refactor {np.median(rat):.3f}, assembly "
+                  f"{np.median(arat):.3f}.", ""]
 
         T, dist, fdiff = whole_solves(pats, args.rounds)
         m = np.median(T, axis=1)
-        lines += ["## Whole `final` solves of GA patterns (setup included)", "",
+        lines += ["## Whole `final` solves of GA patterns (setup included), both C kernels against both numba ones", "",
                   "| round | numba mean ms | C mean ms | ratio of sums |", "|---|---:|---:|---:|"]
         lines += [f"| {r} | {1e3 * T[0, r].mean():.2f} | {1e3 * T[1, r].mean():.2f} | {T[1, r].sum() / T[0, r].sum():.3f} |"
                   for r in range(args.rounds)]
@@ -146,10 +165,10 @@ def main(argv=None) -> None:
                   f"({int((dist > 1e-3).sum())} above 1e-3 mm, {int((dist > 0.1).sum())} above 0.1 mm); factorization counts "
                   f"differ for {fdiff} of {len(pats)} patterns. Load average at the end {os.getloadavg()[0]:.2f}.", ""]
     finally:
-        linsolve.BLOCK_KERNEL = saved
+        linsolve.BLOCK_KERNEL, kernels.ASSEMBLE_KERNEL = saved
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "ldl_kernel.md").write_text("\n".join(lines))
+    (out / "c_kernels.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
 
