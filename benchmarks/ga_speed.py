@@ -98,6 +98,8 @@ KERNELS = (
     ("solver.kernels", "FusedSystem", "trial_energy", "energy (line search)"),
     ("solver.kernels", "FusedSystem", "free_step", "other compiled kernels"),
     ("solver.kernels", None, "max_abs_diff", "other compiled kernels"),
+    # the line search's full-step trial fused with the next assembly: mostly assembly (its energy is a by-product)
+    ("solver.kernels", "FusedSystem", "trial_assemble", "residual and tangent (fused kernel)"),
     ("solver.morph", None, "_prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
 )
 #: the groups of :data:`KERNELS` that are the solve's compiled arithmetic (all but the setup)

@@ -102,7 +102,20 @@ def energy(x, bars, L0, K_A, hinges, theta_sf, K_B):
 @njit(cache=True, nogil=True)
 def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk, free_of, n_free, nnz,
              stiffness, bar_force):
-    """Residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness.
+    """Residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness (:func:`assemble_energy`
+    without the energies)."""
+    _, _, r, data = assemble_energy(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk,
+                                    free_of, n_free, nnz, stiffness, bar_force)
+    return r, data
+
+
+@njit(cache=True, nogil=True)
+def assemble_energy(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk, free_of, n_free, nnz,
+                    stiffness, bar_force):
+    """(bending, stretching) energy, residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness.
+
+    The energies are :func:`energy`'s bit for bit (the same terms summed in the same order; they touch nothing
+    the residual and tangent use).
 
     ``bar_slot`` (n_bars, 36) and ``hinge_slot`` (n_hinges, 144) give the CSC data slot of every
     element-matrix entry (row-major), -1 where the entry is not stored (fixed DOF, lower triangle).
@@ -128,10 +141,13 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hing
     Se = np.empty((3, 3))
     Sa = np.empty((3, 3))
     Sb = np.empty((3, 3))
+    Eb = 0.0
     for h in range(hinges.shape[0]):
         i, j, k, l = hinges[h, 0], hinges[h, 1], hinges[h, 2], hinges[h, 3]
         theta, mm, nn, kj2, kj = _hinge_frame(x, i, j, k, l, e_, a_, b_, m_, n_)
-        M = K_B[h] * (theta - theta_sf[h])  # hinge moment
+        dth = theta - theta_sf[h]
+        Eb += 0.5 * K_B[h] * dth * dth
+        M = K_B[h] * dth  # hinge moment
         A, B, c_m, c_n = _hinge_gradient(e_, a_, b_, m_, n_, kj2, kj, mm, nn, g)
         for c in range(4):
             node = hinges[h, c]
@@ -201,11 +217,14 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hing
                         slot = hinge_slot[h, base + 12 * p + q]
                         if kind == 1 or slot >= 0:
                             data[slot] += gs * g[3 * cl + q] + M * Hb[cl, p, q]
+    Es = 0.0
     for s in range(bars.shape[0]):
         n0, n1 = bars[s, 0], bars[s, 1]
         d0, d1, d2, L = _bar_vector(x, n0, n1)
+        dl = L - L0[s]
+        Es += 0.5 * K_A[s] * dl * dl
         u0, u1, u2 = d0 / L, d1 / L, d2 / L
-        N = K_A[s] * (L - L0[s])  # bar force
+        N = K_A[s] * dl  # bar force
         for p in range(3):
             up = u0 if p == 0 else (u1 if p == 1 else u2)
             f0 = free_of[3 * n0 + p]
@@ -228,7 +247,7 @@ def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hing
                         slot = bar_slot[s, 6 * (3 * sa + p) + 3 * sb + q]
                         if slot >= 0:
                             data[slot] += Hpq if sa == sb else -Hpq
-    return r, data
+    return Eb, Es, r, data
 
 
 @njit(cache=True, nogil=True)
@@ -287,6 +306,23 @@ def trial_energy(x, d, alpha, free_of, bars, L0, K_A, hinges, theta_sf, K_B):
     x1, dx = free_step(x, d, alpha, free_of)
     Eb, Es = energy(x1, bars, L0, K_A, hinges, theta_sf, K_B)
     return Eb, Es, x1, dx
+
+
+@njit(cache=True, nogil=True)
+def trial_assemble(x, d, alpha, free_of, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk,
+                   n_free, nnz, stiffness, mixed):
+    """:func:`trial_energy` fused with the next Newton iterate's assembly at x + dx (the line search's full step
+    is accepted in most iterations, and then the energy there is a by-product of the assembly).
+
+    With ``mixed`` the tangent's bar forces are :func:`predicted_bar_force` (x, dx), else those at x + dx. Returns
+    (Eb, Es, x + dx, dx, r, data, bar_force), each bit for bit what the separate kernels give (bar_force empty
+    without ``mixed``).
+    """
+    x1, dx = free_step(x, d, alpha, free_of)
+    bar_force = predicted_bar_force(x, dx, bars, L0, K_A) if mixed else np.zeros(0)
+    Eb, Es, r, data = assemble_energy(x1, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk,
+                                      free_of, n_free, nnz, stiffness, bar_force)
+    return Eb, Es, x1, dx, r, data, bar_force
 
 
 @njit(cache=True, nogil=True)

@@ -69,7 +69,8 @@ def _compile():
             "unique_pair_keys": k.unique_pair_keys, "components": k.components, "element_slots": k.element_slots,
             "pair_slots": k.pair_slots,
             # the Newton loop's small steps (each replaces a few numpy calls per iteration)
-            "trial_energy": k.trial_energy, "free_step": k.free_step, "max_abs_diff": k.max_abs_diff}
+            "trial_energy": k.trial_energy, "free_step": k.free_step, "max_abs_diff": k.max_abs_diff,
+            "trial_assemble": k.trial_assemble}
 
 
 def max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
@@ -193,6 +194,24 @@ class FusedSystem:
         float) and 0 at fixed DOFs; the energies are :meth:`energy`'s at x + dx (bit for bit the numpy sequence)."""
         return self._k["trial_energy"](np.ascontiguousarray(x), np.ascontiguousarray(d, dtype=float), float(alpha),
                                        self.free_of, self.bars, self.L0, self.K_A, self.hinges, theta_sf, self.K_B)
+
+    def trial_assemble(self, x: np.ndarray, d: np.ndarray, alpha: float, theta_sf: np.ndarray, stiffness: bool,
+                       mixed: bool):
+        """:meth:`trial_energy` and :meth:`assemble` at its x + dx in one pass: (Eb, Es, x + dx, dx, r, data,
+        bar_force). With ``mixed`` the tangent takes the bar forces :meth:`predicted_bar_force` (x, dx) (returned
+        as bar_force; None without ``mixed``); data is None without ``stiffness``. Bit for bit the separate calls
+        (with the C assembly: its residual, tangent and energies, i.e. the energies to roundoff)."""
+        if self._c is not None:
+            x1, dx = self.free_step(x, d, alpha)
+            bar_force = self.predicted_bar_force(x, dx) if mixed else None
+            en = np.empty(2)
+            r, data, _ = self._assemble_c(x1, theta_sf, stiffness, bar_force, en)
+            return float(en[0]), float(en[1]), x1, dx, r, data, bar_force
+        Eb, Es, x1, dx, r, data, bar_force = self._k["trial_assemble"](
+            np.ascontiguousarray(x), np.ascontiguousarray(d, dtype=float), float(alpha), self.free_of, self.bars,
+            self.L0, self.K_A, self.bar_slot, self.hinges, theta_sf, self.K_B, self.hinge_slot, self.hinge_blk,
+            self.n_free, self.nnz, bool(stiffness), bool(mixed))
+        return Eb, Es, x1, dx, r, (data if stiffness else None), (bar_force if mixed else None)
 
     def free_step(self, x: np.ndarray, d: np.ndarray, alpha: float):
         """(x + dx, dx): dx (n_nodes, 3) the free-DOF step ``alpha * d`` ((n_free,)), 0 at fixed DOFs."""

@@ -439,18 +439,29 @@ class SelfMorphing:
         N_geo = self.bar_force if (self.mixed and stiffness) else None
         if self.fused is not None:
             r, data = self.fused.assemble(x, self.theta_sf(lam), stiffness, bar_force=N_geo)
-            K = None
-            if stiffness:
-                # a bare instance sharing the pattern's attributes: copy.copy's protocol costs 4 x as much
-                K = sp.csc_matrix.__new__(sp.csc_matrix)
-                K.__dict__.update(self._K_pattern.__dict__)
-                K.data = data
-            return r, K
+            return r, (self._tangent(data) if stiffness else None)
         fb, Kb = bar_force_stiffness(x, m.bars, m.L0, m.K_A, stiffness, N_geometric=N_geo)
         fh, Kh = hinge_force_stiffness(x, m.hinges, self.theta_sf(lam), m.K_B, stiffness)
         r = self.asm.vector([fb, fh])[self.asm.free]
         K = self.asm.matrix([Kb, Kh]) if stiffness else None
         return r, K
+
+    def _tangent(self, data: np.ndarray) -> sp.csc_matrix:
+        """The CSC tangent with the compiled kernels' ``data`` (nnz,) on the assembler's pattern."""
+        # a bare instance sharing the pattern's attributes: copy.copy's protocol costs 4 x as much
+        K = sp.csc_matrix.__new__(sp.csc_matrix)
+        K.__dict__.update(self._K_pattern.__dict__)
+        K.data = data
+        return K
+
+    def trial_residual(self, x: np.ndarray, d: np.ndarray, alpha: float, lam: float, stiffness: bool):
+        """:meth:`trial_energy` fused with the next iterate's :meth:`residual` at x + dx as it would be after
+        :meth:`step_taken` (x, dx): (Π(x + dx), x + dx, dx, (r, K, bar_force)), bar_force what step_taken would
+        record (None unless ``mixed``), K None without ``stiffness``. Compiled kernels only; bit for bit the
+        separate calls."""
+        Eb, Es, x1, dx, r, data, bar_force = self.fused.trial_assemble(x, d, alpha, self.theta_sf(lam), stiffness,
+                                                                       self.mixed)
+        return Eb + Es, x1, dx, (r, self._tangent(data) if stiffness else None, bar_force)
 
     def step_taken(self, x: np.ndarray, dx: np.ndarray | None) -> None:
         """Record the bar forces the step x → x + dx predicts, N + K_A u·Δ (the mixed tangent's).
@@ -501,6 +512,12 @@ def _norm(a: np.ndarray) -> float:
 #: Newton's reason for giving up where the mixed tangent is indefinite and the increment is to be cut at once
 INDEFINITE = "tangent not positive definite"
 
+#: With the compiled kernels, the line search's full-step trial also assembles the next iterate's residual and
+#: tangent (:meth:`SelfMorphing.trial_residual`): the full step is accepted in ~93 % of Newton iterations (GA
+#: patterns), and then the energy there comes with the assembly instead of costing a pass of its own. Same
+#: results bit for bit; False: separate energy and assembly passes (the oracle of tests/test_solver.py).
+FUSED_TRIAL = True
+
 
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
            energies: list | None = None, cut_if_indefinite: bool = False):
@@ -515,11 +532,16 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     ``history`` gets the residual norm of every iterate, ``energies`` (if given) Π of every iterate.
     """
     E0 = None
+    fuse = FUSED_TRIAL and model.fused is not None
+    ahead = None  # (r, K) of x, assembled by the full-step trial that led to it
     for it in range(max_iter + 1):
         if model.should_stop is not None and model.should_stop():
             raise SolveCancelled(f"solve cancelled at λ = {lam:.4g}", {"lambda": lam, "reason": "cancelled"})
         last = it == max_iter  # no step follows: its tangent is needed only if this iterate has converged
-        r, K = model.residual(x, lam, stiffness=not last)
+        if ahead is not None:
+            (r, K), ahead = ahead, None
+        else:
+            r, K = model.residual(x, lam, stiffness=not last)
         if not last:
             model.last_tangent = (x, lam, K)
         res = _norm(r)
@@ -572,8 +594,13 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
                 slope = _dot(d, r)
             alpha = 1.0
             for _ in range(30):
-                # (one compiled call: building x + dx in numpy cost five array operations per trial)
-                E1, x1, dx = model.trial_energy(x, d, alpha, lam)
+                if fuse and direction == "newton" and alpha == 1.0:
+                    # (the next iterate's residual, and its tangent unless it is the last allowed one, come with it)
+                    E1, x1, dx, nxt = model.trial_residual(x, d, alpha, lam, stiffness=it + 1 < max_iter)
+                else:
+                    # (one compiled call: building x + dx in numpy cost five array operations per trial)
+                    E1, x1, dx = model.trial_energy(x, d, alpha, lam)
+                    nxt = None
                 # Armijo; the small allowance is floating-point roundoff of Π near convergence
                 if E1 <= E0 + 1e-4 * alpha * slope + 1e-13 * abs(E0):
                     break
@@ -583,7 +610,11 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             break
         else:
             return x, False, it, "line search failed"
-        model.step_taken(x, dx)
+        if nxt is None:
+            model.step_taken(x, dx)
+        else:  # the full step: step_taken's bar forces and the next residual were computed with its energy
+            model.bar_force = nxt[2]
+            ahead = nxt[:2]
         x = x1
         E0 = E1
         if energies is not None:

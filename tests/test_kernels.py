@@ -104,6 +104,48 @@ def test_compiled_line_search_trial_is_the_numpy_one_bit_for_bit(name):
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("mixed", [True, False])
+def test_fused_trial_is_the_trial_then_the_assembly_bit_for_bit(name, mixed, monkeypatch):
+    """The line search's trial fused with the next assembly (trial_assemble) gives exactly what trial_energy,
+    predicted_bar_force (mixed tangent) and assemble give called one after the other, and the energies that
+    assemble now accumulates are the energy kernel's."""
+    from solver import _kernels_numba
+
+    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", "numba")  # (bit for bit: the numba twins of each other)
+    weave, theta = CASES[name]
+    mesh, _, fast = _models(weave, theta)
+    f = fast.fused
+    rng = np.random.default_rng(9)
+    x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
+    d = rng.normal(scale=0.05, size=fast.asm.n_free)
+    th = fast.theta_sf(0.6)
+    for alpha in (1.0, 0.3):
+        for stiffness in (True, False):
+            Eb, Es, x1, dx, r, data, bf = f.trial_assemble(x, d, alpha, th, stiffness, mixed)
+            Eb0, Es0, x0, dx0 = f.trial_energy(x, d, alpha, th)
+            assert (Eb, Es) == (Eb0, Es0) and np.array_equal(x1, x0) and np.array_equal(dx, dx0)
+            bf0 = f.predicted_bar_force(x, dx0) if mixed else None
+            assert (bf is None) == (not mixed) and (bf0 is None or np.array_equal(bf, bf0))
+            r0, data0 = f.assemble(x0, th, stiffness, bar_force=bf0)
+            assert np.array_equal(r, r0)
+            assert (data is None and data0 is None) if not stiffness else np.array_equal(data, data0)
+            Eb2, Es2, r2, data2 = _kernels_numba.assemble_energy(
+                x0, f.bars, f.L0, f.K_A, f.bar_slot, f.hinges, th, f.K_B, f.hinge_slot, f.hinge_blk, f.free_of,
+                f.n_free, f.nnz, stiffness, kernels._NO_FORCE if bf0 is None else bf0)
+            assert (Eb2, Es2) == f.energy(x0, th) and np.array_equal(r2, r0)
+            assert np.array_equal(data2, data0 if stiffness else np.zeros(0))
+    # the model's wrapper: Π as trial_energy sums it, the tangent as residual builds it after step_taken
+    fast.mixed = mixed
+    E1, x1, dx, (r, K, bf) = fast.trial_residual(x, d, 1.0, 0.6, stiffness=True)
+    E0, x0, dx0 = fast.trial_energy(x, d, 1.0, 0.6)
+    fast.step_taken(x, dx0)
+    r0, K0 = fast.residual(x0, 0.6)
+    assert E1 == E0 and np.array_equal(r, r0) and np.array_equal(K.data, K0.data)
+    assert np.array_equal(K.indices, K0.indices) and np.array_equal(K.indptr, K0.indptr) and K.shape == K0.shape
+    assert (bf is None and fast.bar_force is None) if not mixed else np.array_equal(bf, fast.bar_force)
+
+
+@pytest.mark.parametrize("name", list(CASES))
 def test_compiled_load_derivative_matches_numpy_reference(name):
     """∂r/∂λ from the compiled hinge kernel equals the numpy one, and equals r(x, 1) − r(x, 0): the residual
     is linear in λ (only the hinges' stress-free angles move)."""

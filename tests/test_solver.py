@@ -283,6 +283,64 @@ def test_snap_window_lands_where_halving_to_min_step_lands(preset):
     assert np.max(aligned_distance(early.nodes, late.nodes)) < (1e-4 if preset == "final" else 0.05)
 
 
+@pytest.mark.parametrize("assemble_kernel", ["numba", "c"])
+@pytest.mark.parametrize("preset", ["final", "preview"])
+def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset, assemble_kernel):
+    # morph.FUSED_TRIAL (the full-step trial also assembles the next iterate, its energy a by-product) only saves
+    # a pass over the elements per accepted full step: the same iterates, counts and histories as separate energy
+    # and assembly passes, here through a fold's snap (GA pattern), a last increment that jumps and a hand-over
+    # to the plain tangent (the centre cell)
+    from collections import Counter
+
+    from solver import kernels, morph
+
+    if not kernels.available():
+        pytest.skip("numba not importable")
+    if assemble_kernel == "c" and not kernels._c_assemble_available():
+        pytest.skip("C kernels not built")
+    # (with the C assembly the energies are its own, the backtracking trials' numba's: the same to roundoff,
+    # which moves no Armijo decision on these patterns)
+    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", assemble_kernel)
+    centre = np.zeros((9, 9), bool)
+    centre[4, 4] = True
+    calls = Counter()
+
+    def counted(name, f):
+        def g(*args, **kw):
+            calls[name] += 1
+            return f(*args, **kw)
+        return g
+
+    for name in ("energy", "trial_energy", "assemble", "trial_assemble"):
+        monkeypatch.setattr(kernels.FusedSystem, name, counted(name, getattr(kernels.FusedSystem, name)))
+    seen = set()
+    for p in (_ga_pattern("0000040000108004000000"), _ga_pattern("a0941500151097f6374e00"), centre):
+        runs = {}
+        for fused in (True, False):
+            monkeypatch.setattr(morph, "FUSED_TRIAL", fused)
+            calls.clear()
+            runs[fused] = (solver.solve(p, preset=preset), Counter(calls))
+        (a, ca), (b, cb) = runs[True], runs[False]
+        assert np.array_equal(a.nodes, b.nodes) and a.energy == b.energy
+        for key in ("factorizations", "iterations", "attempts", "reasons", "snaps", "residual_history",
+                    "energy_history", "relative_residual", "plain_increments", "mixed_dropped_at"):
+            if key == "energy_history" and assemble_kernel == "c":  # (Π from the C pass or numba's: roundoff apart)
+                ea, eb = a.stats[key], b.stats[key]
+                assert [(lam, len(e)) for lam, e in ea] == [(lam, len(e)) for lam, e in eb]
+                assert np.allclose(np.concatenate([e for _, e in ea]), np.concatenate([e for _, e in eb]), rtol=1e-13, atol=0)
+                continue
+            assert a.stats[key] == b.stats[key], key
+        assert ca["trial_assemble"] > 0 and cb["trial_assemble"] == 0
+        assert ca["trial_energy"] + ca["trial_assemble"] == cb["trial_energy"]  # every trial, one way or the other
+        assert ca["assemble"] + ca["energy"] + ca["trial_energy"] + ca["trial_assemble"] < \
+            cb["assemble"] + cb["energy"] + cb["trial_energy"]
+        seen |= {"snap"} if a.stats["snaps"] else set()
+        seen |= {"plain"} if a.stats["plain_increments"] else set()
+        seen |= {"final jump"} if any(r.startswith("λ=1:") and "jump" in r for r in a.stats["reasons"]) else set()
+        seen |= {"too many iterations"} if any("too many iterations" in r for r in a.stats["reasons"]) else set()
+    assert seen == {"snap", "plain", "final jump", "too many iterations"}
+
+
 def test_final_hold_stops_retrying_a_jumping_last_increment():
     # this GA pattern's last increment (to λ = 1) jumps to another branch from λ = 0.81 up to 0.99 (a fold at
     # λ ≈ 0.997 lies before it): without final_hold it is retried, 20-odd iterations each time, after every
@@ -384,6 +442,49 @@ def test_newton_converging_at_its_last_iterate_leaves_that_tangent(mixed):
     short, (_, ok2, its2, reason2) = run(its - 1)
     assert not ok2 and its2 == its - 1 and reason2 == "too many iterations"
     assert short.last_tangent[0] is not None and not np.array_equal(short.last_tangent[0], x)  # an earlier iterate's
+
+
+@pytest.mark.parametrize("mixed", [True, False])
+def test_newton_with_and_without_the_fused_trial_is_the_same_bit_for_bit(monkeypatch, mixed):
+    # the fused full-step trial (morph.FUSED_TRIAL) against separate energy and assembly passes, newton by newton:
+    # converging with iterations to spare, at the last allowed iterate (assembled without the tangent, then with
+    # it), not converging; and steps that no trial accepts (inflated: the backtracking, the gradient fallback)
+    from solver import kernels, morph
+    from solver.morph import SelfMorphing, _norm, _prepare, newton
+
+    if not kernels.available():
+        pytest.skip("numba not importable")
+    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", "numba")  # (bit for bit: the numba twins of each other)
+    p = np.zeros((5, 5), dtype=bool)
+    p[2, 2] = True
+    _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
+
+    def run(fused, max_iter, inflate=1.0):
+        monkeypatch.setattr(morph, "FUSED_TRIAL", fused)
+        model = SelfMorphing(mesh, fixed, asm)
+        model.mixed = mixed
+        if inflate != 1.0:
+            solve = model.solve
+            model.solve = lambda K, r, shift=0.0: inflate * solve(K, r, shift)
+        x0 = mesh.X0.copy()
+        tol = 1e-8 * _norm(model.residual(x0, 1.0, stiffness=False)[0])
+        hist, energies = [], []
+        out = newton(model, x0, 0.3, tol, max_iter, hist, energies)
+        return out, hist, energies, model
+
+    its = run(False, 30)[0][2]
+    for max_iter, inflate in ((30, 1.0), (its, 1.0), (its - 1, 1.0), (8, 1e12)):
+        (xa, *ra), ha, ea, ma = run(True, max_iter, inflate)
+        (xb, *rb), hb, eb, mb = run(False, max_iter, inflate)
+        assert np.array_equal(xa, xb) and ra == rb and ha == hb and ea == eb
+        assert ma.n_factorizations == mb.n_factorizations
+        assert np.array_equal(ma.last_tangent[0], mb.last_tangent[0]) and ma.last_tangent[1] == mb.last_tangent[1]
+        assert np.array_equal(ma.last_tangent[2].data, mb.last_tangent[2].data)
+        if inflate == 1.0:  # (with the bar forces the steps predicted for the mixed tangent)
+            assert (ma.bar_force is None) == (mb.bar_force is None) == (not mixed)
+            assert ma.bar_force is None or np.array_equal(ma.bar_force, mb.bar_force)
+        else:  # no step taken
+            assert ra[2] == "line search failed" and ma.bar_force is None and mb.bar_force is None
 
 
 @pytest.mark.parametrize("case", ["strip", "random 9x9", "cone"])
