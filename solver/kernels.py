@@ -70,7 +70,7 @@ def _compile():
             "pair_slots": k.pair_slots,
             # the Newton loop's small steps (each replaces a few numpy calls per iteration)
             "trial_energy": k.trial_energy, "free_step": k.free_step, "max_abs_diff": k.max_abs_diff,
-            "trial_assemble": k.trial_assemble}
+            "trial_assemble": k.trial_assemble, "assemble_energy": k.assemble_energy}
 
 
 def max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
@@ -232,6 +232,20 @@ class FusedSystem:
                                       self.n_free, self.nnz, stiffness,
                                       _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
         return r, (data if stiffness else None)
+
+    def assemble_energy(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True,
+                        bar_force: np.ndarray | None = None):
+        """:meth:`assemble` and the (bending, stretching) energies at ``x`` from the same pass: (r, data, Eb, Es)
+        (the energies bit for bit :meth:`energy`'s with the numba kernel, to roundoff with the C one)."""
+        if self._c is not None:
+            en = np.empty(2)
+            r, data, _ = self._assemble_c(x, theta_sf, stiffness, bar_force, en)
+            return r, data, float(en[0]), float(en[1])
+        Eb, Es, r, data = self._k["assemble_energy"](
+            np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot, self.hinges, theta_sf, self.K_B,
+            self.hinge_slot, self.hinge_blk, self.free_of, self.n_free, self.nnz, stiffness,
+            _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
+        return r, (data if stiffness else None), Eb, Es
 
     def _assemble_c(self, x, theta_sf, stiffness, bar_force, energy=None):
         """:meth:`assemble` by the C kernel; ``energy`` (2,) float, optional, receives (bending, stretching)."""

@@ -446,6 +446,15 @@ class SelfMorphing:
         K = self.asm.matrix([Kb, Kh]) if stiffness else None
         return r, K
 
+    def residual_energy(self, x: np.ndarray, lam: float, stiffness: bool = True):
+        """(r, K, Π): :meth:`residual` and :meth:`total_energy` at ``x``, from one pass with the compiled kernels."""
+        if self.fused is None:
+            r, K = self.residual(x, lam, stiffness)
+            return r, K, self.total_energy(x, lam)
+        N_geo = self.bar_force if (self.mixed and stiffness) else None
+        r, data, Eb, Es = self.fused.assemble_energy(x, self.theta_sf(lam), stiffness, bar_force=N_geo)
+        return r, (self._tangent(data) if stiffness else None), Eb + Es
+
     def _tangent(self, data: np.ndarray) -> sp.csc_matrix:
         """The CSC tangent with the compiled kernels' ``data`` (nnz,) on the assembler's pattern."""
         # a bare instance sharing the pattern's attributes: copy.copy's protocol costs 4 x as much
@@ -514,8 +523,9 @@ INDEFINITE = "tangent not positive definite"
 
 #: With the compiled kernels, the line search's full-step trial also assembles the next iterate's residual and
 #: tangent (:meth:`SelfMorphing.trial_residual`): the full step is accepted in ~93 % of Newton iterations (GA
-#: patterns), and then the energy there comes with the assembly instead of costing a pass of its own. Same
-#: results bit for bit; False: separate energy and assembly passes (the oracle of tests/test_solver.py).
+#: patterns), and then the energy there comes with the assembly instead of costing a pass of its own; so does
+#: the energy of a call's first iterate. Same results bit for bit with the numba kernels (to roundoff with the C
+#: assembly's energies); False: separate energy and assembly passes (the oracle of tests/test_solver.py).
 FUSED_TRIAL = True
 
 
@@ -538,8 +548,12 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
         if model.should_stop is not None and model.should_stop():
             raise SolveCancelled(f"solve cancelled at λ = {lam:.4g}", {"lambda": lam, "reason": "cancelled"})
         last = it == max_iter  # no step follows: its tangent is needed only if this iterate has converged
+        E_here = None
         if ahead is not None:
             (r, K), ahead = ahead, None
+        elif fuse and E0 is None:
+            # (the first iterate: Π there, which the line search needs, comes with the assembly)
+            r, K, E_here = model.residual_energy(x, lam, stiffness=not last)
         else:
             r, K = model.residual(x, lam, stiffness=not last)
         if not last:
@@ -583,7 +597,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
                 d = model.solve(K, r, shift=shift)
                 slope = _dot(d, r) if d is not None else np.nan
         if E0 is None:
-            E0 = model.total_energy(x, lam)
+            E0 = model.total_energy(x, lam) if E_here is None else E_here
             if energies is not None:
                 energies.append(E0)
         for direction in ("newton", "gradient"):

@@ -310,10 +310,12 @@ def test_c_assembly_is_the_numba_one_to_roundoff(name, monkeypatch):
                 assert np.abs(d1 - d0).max() <= 1e-13 * np.abs(d0).max()
             else:
                 assert d0 is None and d1 is None
-    en = np.zeros(2)
-    fs["c"]._assemble_c(x, th, True, None, en)
     Eb, Es = fs["numba"].energy(x, th)
-    assert en[0] == pytest.approx(Eb, rel=1e-13) and en[1] == pytest.approx(Es, rel=1e-13)
+    r0, d0, Eb0, Es0 = fs["numba"].assemble_energy(x, th, True)
+    assert (Eb0, Es0) == (Eb, Es)  # (numba: the energy kernel's bits)
+    r1, d1, Eb1, Es1 = fs["c"].assemble_energy(x, th, True)
+    assert Eb1 == pytest.approx(Eb, rel=1e-13) and Es1 == pytest.approx(Es, rel=1e-13)
+    assert np.abs(r1 - r0).max() <= 1e-13 * np.abs(r0).max() and np.abs(d1 - d0).max() <= 1e-13 * np.abs(d0).max()
 
 
 def test_c_kernels_are_built_where_there_is_a_compiler():
