@@ -1,6 +1,7 @@
 /* C kernels of the solver with short vectors, called through ctypes (solver/ckernels.py):
  * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.linsolve (the alternative to
  *   solver/_ldl_numba.py::factor_rows; the same algorithm, the same arguments but two padded work arrays);
+ * - snag_ldl_solve_free: its triangular solves (scalar: what C saves here is numba's dispatch of eight arrays);
  * - snag_assemble: residual, tangent and energy of the bar & hinge model (solver/_kernels_numba.py::assemble).
  *
  * Why C: the factorization spends its time in one update, Y[m] -= L[q] (D_c L[k, c]ᵀ), a 3 x 3 block
@@ -137,6 +138,56 @@ int64_t snag_ldl_factor_rows(int64_t k0, int64_t k1, const int64_t *Ap, const in
     }
     out[0] = sigma, out[1] = dmax, out[2] = pd;
     return -1;
+}
+
+/* K⁻¹ b over the free DOFs with the factor of snag_ldl_factor_rows (solver/_ldl_numba.py::solve_free_finite):
+ * b (nfree,), pos (nfree,) the slot 3 k + c of each free DOF in the permuted node blocks; z (n, 3) work; x (nfree,)
+ * receives the solution (negated with negate). Returns 1 when it is all finite, else 0. */
+CLONES
+int64_t snag_ldl_solve_free(int64_t n, const int64_t *Lp, const int64_t *Li, const double *Lx, const double *Dinv,
+                            int64_t nfree, const double *b, const int64_t *pos, int64_t negate, double *z, double *x)
+{
+    memset(z, 0, sizeof(double) * 3 * (size_t)n);
+    for (int64_t i = 0; i < nfree; i++)
+        z[pos[i]] = b[i];
+    for (int64_t k = 0; k < n; k++) { /* (I + L) w = z */
+        double z0 = z[3 * k], z1 = z[3 * k + 1], z2 = z[3 * k + 2];
+        for (int64_t q = Lp[k]; q < Lp[k + 1]; q++) {
+            double *zm = z + 3 * Li[q];
+            const double *l = Lx + 9 * q;
+            zm[0] -= l[0] * z0 + l[1] * z1 + l[2] * z2;
+            zm[1] -= l[3] * z0 + l[4] * z1 + l[5] * z2;
+            zm[2] -= l[6] * z0 + l[7] * z1 + l[8] * z2;
+        }
+    }
+    for (int64_t k = 0; k < n; k++) { /* D v = w */
+        const double *d = Dinv + 9 * k;
+        double z0 = z[3 * k], z1 = z[3 * k + 1], z2 = z[3 * k + 2];
+        z[3 * k] = d[0] * z0 + d[1] * z1 + d[2] * z2;
+        z[3 * k + 1] = d[3] * z0 + d[4] * z1 + d[5] * z2;
+        z[3 * k + 2] = d[6] * z0 + d[7] * z1 + d[8] * z2;
+    }
+    for (int64_t k = n - 1; k >= 0; k--) { /* (I + L)ᵀ x = v */
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0;
+        for (int64_t q = Lp[k]; q < Lp[k + 1]; q++) {
+            const double *zm = z + 3 * Li[q];
+            const double *l = Lx + 9 * q;
+            s0 += l[0] * zm[0] + l[3] * zm[1] + l[6] * zm[2];
+            s1 += l[1] * zm[0] + l[4] * zm[1] + l[7] * zm[2];
+            s2 += l[2] * zm[0] + l[5] * zm[1] + l[8] * zm[2];
+        }
+        z[3 * k] -= s0;
+        z[3 * k + 1] -= s1;
+        z[3 * k + 2] -= s2;
+    }
+    int64_t finite = 1;
+    for (int64_t i = 0; i < nfree; i++) {
+        double v = z[pos[i]];
+        x[i] = negate ? -v : v;
+        if (!isfinite(v))
+            finite = 0;
+    }
+    return finite;
 }
 
 /* ------------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ _P, _I = ctypes.c_void_p, ctypes.c_int64
 #: argument types of the exported functions
 SIGNATURES = {
     "snag_ldl_factor_rows": (_I, [_I, _I] + [_P] * 15),
+    "snag_ldl_solve_free": (_I, [_I, _P, _P, _P, _P, _I, _P, _P, _I, _P, _P]),
     "snag_assemble": (None, [_P, _I, _P, _P, _P, _P, _I, _P, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P]),
 }
 

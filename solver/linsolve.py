@@ -242,6 +242,13 @@ def _c_factor_rows():
     return function("snag_ldl_factor_rows")
 
 
+def _c_solve_free():
+    """``snag_ldl_solve_free`` of the C kernels, or None."""
+    from .ckernels import function
+
+    return function("snag_ldl_solve_free")
+
+
 def block_kernel() -> str:
     """"c" or "numba": the numeric kernel a block factorization analysed now would use."""
     return "c" if BLOCK_KERNEL == "c" and _c_factor_rows() is not None else "numba"
@@ -515,6 +522,7 @@ class Factor:
         self._llt = self._ldlt = None
         self._blk = None
         self._factor_args = None
+        self._solve_args = None
         if self.backend == "block":
             if not self._nodes.matches(A):  # another topology: the node structure given is not its
                 self.backend = self._by_size(A.shape[0])
@@ -533,8 +541,9 @@ class Factor:
                 if bp.split is not None:  # the second thread's own work arrays
                     self._blk.update(Y2=np.zeros((bp.n, 3, ycols)), mark2=np.zeros(bp.n, dtype=np.int64),
                                      yidx2=np.zeros(bp.n, dtype=np.int64), ebuf2=np.zeros(bp.n, dtype=np.int64))
-                if self.kernel == "c":  # D⁻¹ again as 4-wide rows, and where each call leaves sigma, dmax, pd
-                    self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3))
+                if self.kernel == "c":  # D⁻¹ again as 4-wide rows, where each call leaves sigma, dmax, pd; solve's work
+                    self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3),
+                                     z=np.zeros((bp.n, 3)))
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
 
@@ -714,6 +723,8 @@ class Factor:
         """
         b = self._rhs(b)
         if self.used == "block":
+            if self.kernel == "c":
+                return self._solve_c(b, False)[0]
             bp, w = self._nodes, self._blk
             return _ldl().solve_free(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos)
         return self._solve_other(b)
@@ -724,13 +735,28 @@ class Factor:
         two array operations per step."""
         b = self._rhs(b)
         if self.used == "block":
-            bp, w = self._nodes, self._blk
-            x, finite = _ldl().solve_free_finite(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos, bool(negate))
+            if self.kernel == "c":
+                x, finite = self._solve_c(b, negate)
+            else:
+                bp, w = self._nodes, self._blk
+                x, finite = _ldl().solve_free_finite(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos, bool(negate))
             return x if finite else None
         x = self._solve_other(b)
         if not np.all(np.isfinite(x)):
             return None
         return -x if negate else x
+
+    def _solve_c(self, b: np.ndarray, negate: bool) -> tuple[np.ndarray, bool]:
+        """(x, all finite) of the block factor's solve by the C kernel (``b`` checked by :meth:`_rhs`)."""
+        if self._solve_args is None:  # the pattern's arrays, as addresses, once
+            bp, w = self._nodes, self._blk
+            self._solve_args = (_c_solve_free(), bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
+                                w["Dinv"].ctypes.data, len(bp.pos), bp.pos.ctypes.data, w["z"].ctypes.data)
+        fn, n, Lp, Li, Lx, Dinv, nf, pos, z = self._solve_args
+        b = np.ascontiguousarray(b)
+        x = np.empty(nf)
+        finite = fn(n, Lp, Li, Lx, Dinv, nf, b.ctypes.data, pos, int(bool(negate)), z, x.ctypes.data)
+        return x, bool(finite)
 
     def _rhs(self, b: np.ndarray) -> np.ndarray:
         """``b`` as (n,) float64, checked (ValueError when ``ok`` is False or the shape is wrong)."""

@@ -627,3 +627,23 @@ def test_block_kernel_can_be_numba(monkeypatch):
     assert "Y" in f._blk and f._blk["Y"].shape[2] == 3 and "D4" not in f._blk
     monkeypatch.setattr(linsolve, "BLOCK_KERNEL", "c")
     assert linsolve.block_kernel() == ("c" if linsolve._c_factor_rows() is not None else "numba")
+
+
+@needs_c
+@pytest.mark.parametrize("negate", [False, True])
+def test_c_solve_is_the_numba_solve_and_finds_non_finite_solutions(monkeypatch, negate):
+    """The C kernel's triangular solves (snag_ldl_solve_free) against numba's on the same factor: the same
+    solution to roundoff, −x with negate, and None from solve_finite where the solution holds NaN or inf."""
+    U, free_of = with_fixed(sheet_like(7, 40), np.array([0, 1, 2, 4, 5, 20]), np.random.default_rng(41).permutation(49))
+    nodes = BlockPattern(free_of, U.indptr, U.indices)
+    b = np.random.default_rng(42).normal(size=U.shape[0])
+    fc = factor_with(monkeypatch, "c", U, nodes)
+    fn = factor_with(monkeypatch, "numba", U, nodes)
+    xc, xn = fc.solve_finite(b, negate=negate), fn.solve_finite(b, negate=negate)
+    assert rel_err(xc, xn) < 1e-12 and rel_err(fc.solve(b), fn.solve(b)) < 1e-12
+    assert rel_err(xc, (-1 if negate else 1) * dense_solve_reference(U, b)) < 1e-10
+    assert np.array_equal(fc.solve(b[::-1].copy()[::-1]), fc.solve(b))  # (a non-contiguous right-hand side too)
+    for bad in (np.inf, np.nan):
+        b2 = b.copy()
+        b2[5] = bad
+        assert fc.solve_finite(b2, negate=negate) is None and fn.solve_finite(b2, negate=negate) is None
