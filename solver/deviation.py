@@ -21,8 +21,9 @@ the code calls it that, and the Hausdorff distance proper is ``max_q d_q``.
   (ICP iterations), reusing each point's candidate faces while a 1-Lipschitz bound proves them complete.
 * :meth:`Target.closest_fast` and :class:`BVHTracker` (from :meth:`Target.fast_tracker`) give the same
   exact answers from a compiled (numba) walk of a box tree over the faces (:func:`build_bvh`, built once
-  per target); registration uses them. Without numba they fall back to the numpy search above, which
-  stays the oracle of the compiled one.
+  per target); registration uses them. The tracker keeps each point's frontier of the tree and, while
+  the point moves, examines only the nodes that bounds do not rule out. Without numba they fall back to
+  the numpy search above, which stays the oracle of the compiled one.
 * :meth:`Target.nearest_vertex` (and its face and coarse variants, the correspondences of the coarse
   registration stages) answers from grids over the vertices (:func:`build_point_grid`, built once per
   target) searched by compiled loops (:func:`nearest_point`): exactly the k-d tree's answers, several
@@ -230,7 +231,8 @@ def bounding_spheres(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------------ bounding volume hierarchy
 # Exact closest points for the registration loop: a tree of axis-aligned boxes over the faces, searched
 # per point by a compiled (numba) depth-first walk that prunes every box farther than the best face so
-# far. Built once per target with numpy; the walk is plain Python that numba compiles on first use
+# far, and every face whose enclosing disk is. Built once per target with numpy; the walk is plain Python
+# that numba compiles on first use
 # (lazily: numba is optional, and without it Target.closest_fast falls back to Target.closest).
 _BVH_LEAF = 4  # faces per leaf: few enough that a leaf costs about what a box test saves
 _BVH_STACK = 256  # depth-first stack per point; the tree is balanced, depth ~ log2(F / leaf) + 1
@@ -351,28 +353,70 @@ def _box_d2(lo, hi, nd, px, py, pz):
     return ex * ex + ey * ey + ez * ez
 
 
-def _walk_point(px, py, pz, bd, bf, bx, by, bz, reach, cand, lo, hi, child, start, count, order, A, AB, AC,
-                tiny, stack, sd2):
+def _disk_thickness(A: np.ndarray, AB: np.ndarray, AC: np.ndarray, centre: np.ndarray,
+                    normal: np.ndarray) -> np.ndarray:
+    """(F,) float: largest distance of a triangle's corners (A, A + AB, A + AC; each (F, 3)) from the
+    plane through its enclosing sphere's ``centre`` (F, 3) with its unit ``normal`` (F, 3). Rounding only
+    (~1e-15 of the size) for well-shaped faces; for slivers, whose normal is ill-determined, it keeps
+    :func:`_disk_d2` a bound."""
+    corners = np.stack([A, A + AB, A + AC], axis=1) - centre[:, None, :]
+    return np.ascontiguousarray(np.abs(np.einsum("fkj,fj->fk", corners, normal)).max(axis=1))
+
+
+def _disk_d2(px, py, pz, f, C, N, R, H):
+    """Squared distance from a point to the flat cylinder enclosing face f (centre C[f], unit normal
+    N[f], radius R[f], half-thickness H[f]; a disk in the face's plane but for rounding): a lower bound
+    of the squared distance to the face, at a few flops."""
+    vx, vy, vz = px - C[f, 0], py - C[f, 1], pz - C[f, 2]
+    h = vx * N[f, 0] + vy * N[f, 1] + vz * N[f, 2]
+    g = math.sqrt(max(vx * vx + vy * vy + vz * vz - h * h, 0.0)) - R[f]
+    h = abs(h) - H[f]
+    return (h * h if h > 0.0 else 0.0) + (g * g if g > 0.0 else 0.0)
+
+
+def _bound_slack(px, py, pz, tiny):
+    """Slack of the pruning bounds, mm: rounding in the distances (``tiny``, as in the walk, and 1e-12
+    |P| for points far from the origin) must never let a bound skip a face that could win or tie."""
+    return 4.0 * tiny + 1e-12 * (abs(px) + abs(py) + abs(pz))
+
+
+def _walk_point(px, py, pz, bd, bf, bx, by, bz, boxes, bkey, lo, hi, child, start, count, order, A, AB, AC, C, N, R,
+                H, prune, tiny, stack, sd2):
     """Depth-first walk of the box tree for one point, nearer child first, from a known face bf at
-    distance bd (inf and -1 for none).
+    distance bd (inf and -1 for none), to the closest face (equal distances: the lowest face index).
+    Boxes farther than the best distance so far + ``tiny`` are skipped; with ``prune`` so are faces
+    whose enclosing disk (:func:`_disk_d2`) is beyond it by a slack for rounding (:func:`_bound_slack`):
+    their exact distance is beyond it too, so the answer is the same.
 
-    With ``reach < 0`` it finds the closest face (boxes farther than the best distance + ``tiny`` are
-    skipped). With ``reach >= 0`` it also lists in ``cand`` every face within ``reach`` (boxes farther
-    than reach + tiny skipped), up to ``len(cand)`` of them. Equal distances go to the lowest face index.
+    If ``boxes`` (int64) is not empty, the walk lists in it the nodes that together hold every face,
+    each box it skips and each leaf it reaches, up to ``len(boxes)`` of them, with their squared
+    distances from the point in ``bkey`` (float64, as long): the frontier :func:`_tracked_kernel` keeps.
 
-    Returns bd, bf, bx, by, bz and the number of faces listed (-1 if ``cand`` overflowed).
+    Returns bd, bf, bx, by, bz and the number of nodes listed (-1 if ``boxes`` overflowed).
     """
-    nc = 0
+    nb = 0
+    listing = len(boxes) > 0
     stack[0] = 0
     sd2[0] = _box_d2(lo, hi, 0, px, py, pz)
     sp = 1
+    slack = _bound_slack(px, py, pz, tiny)
+    lim = bd + tiny
+    dlim = lim * (1.0 + 1e-12) + slack if prune else np.inf
+    dlim2 = dlim * dlim
     while sp > 0:
         sp -= 1
         nd = stack[sp]
-        lim = (reach if reach >= 0 else bd) + tiny
-        if sd2[sp] > lim * lim:
+        leaf = child[nd, 0] < 0
+        skip = sd2[sp] > lim * lim
+        if listing and nb >= 0 and (leaf or skip):
+            if nb < len(boxes):
+                boxes[nb], bkey[nb] = nd, sd2[sp]
+                nb += 1
+            else:
+                nb = -1
+        if skip:
             continue
-        if child[nd, 0] >= 0:  # inner node
+        if not leaf:
             c0, c1 = child[nd, 0], child[nd, 1]
             e0 = _box_d2(lo, hi, c0, px, py, pz)
             if c1 < 0:
@@ -388,47 +432,58 @@ def _walk_point(px, py, pz, bd, bf, bx, by, bz, reach, cand, lo, hi, child, star
             continue
         for k in range(start[nd], start[nd] + count[nd]):
             f = order[k]
+            if _disk_d2(px, py, pz, f, C, N, R, H) > dlim2:
+                continue
             dd, qx, qy, qz = _triangle_point(px, py, pz, f, A, AB, AC)
             if dd < bd or (dd == bd and f < bf):
                 bd, bf, bx, by, bz = dd, f, qx, qy, qz
-            if reach >= 0 and nc >= 0 and dd <= reach + tiny:
-                if nc < len(cand):
-                    cand[nc] = f
-                    nc += 1
-                else:
-                    nc = -1
-    return bd, bf, bx, by, bz, nc
+                lim = bd + tiny
+                if prune:
+                    dlim = lim * (1.0 + 1e-12) + slack
+                    dlim2 = dlim * dlim
+    return bd, bf, bx, by, bz, nb
 
 
-def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, tiny, out_d, out_x, out_f):
-    """Exact closest face of every point (the hint face, if >= 0, as first bound)."""
+def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, out_d,
+                    out_x, out_f):
+    """Exact closest face of every point (the hint face, if >= 0, as first bound); ``prune``: see
+    :func:`_walk_point`."""
     stack = np.empty(_BVH_STACK, np.int64)
     sd2 = np.empty(_BVH_STACK)
-    cand = np.empty(0, np.int64)
+    ids = np.empty(0, np.int64)
+    keys = np.empty(0)
     for i in range(P.shape[0]):
         px, py, pz = P[i, 0], P[i, 1], P[i, 2]
         bd, bf, bx, by, bz = np.inf, -1, 0.0, 0.0, 0.0
         if hint[i] >= 0:
             bf = hint[i]
             bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
-        bd, bf, bx, by, bz, _ = _walk_point(px, py, pz, bd, bf, bx, by, bz, -1.0, cand, lo, hi, child, start,
-                                            count, order, A, AB, AC, tiny, stack, sd2)
+        bd, bf, bx, by, bz, _ = _walk_point(px, py, pz, bd, bf, bx, by, bz, ids, keys, lo, hi, child, start, count,
+                                            order, A, AB, AC, C, N, R, H, prune, tiny, stack, sd2)
         out_d[i], out_f[i] = bd, bf
         out_x[i, 0], out_x[i, 1], out_x[i, 2] = bx, by, bz
 
 
-def _tracked_kernel(P, prev, P0, reach, cand, ncand, margin, lo, hi, child, start, count, order, A, AB, AC, tiny,
-                    out_d, out_x, out_f):
+def _tracked_kernel(P, prev, P0, boxes, bkey, nbox, margin, lo, hi, child, start, count, order, A, AB, AC, C, N, R,
+                    H, prune, tiny, out_d, out_x, out_f):
     """Exact closest faces of points that moved since the last call (see :class:`BVHTracker`).
 
-    Point i was last searched at P0[i], where every face within reach[i] of it is listed in
-    cand[i, :ncand[i]] (ncand -1: not cached). If its distance u to its previous face ``prev[i]`` plus
-    its move |P - P0| is within reach[i], no other face can be nearer (distance to a face is
-    1-Lipschitz), so only the listed faces are evaluated; otherwise it is searched again and listed
-    anew with reach = distance + ``margin``. Returns the number of points searched again.
+    Point i keeps boxes[i, :nbox[i]] (nbox -1: nothing kept), nodes of the tree that together hold every
+    face, with lower bounds of their squared distances from P0[i] in bkey[i, :nbox[i]]. The walk that
+    last searched the point listed them (:func:`_walk_point`). At P, moved by δ = |P - P0[i]| and
+    starting from its previous face ``prev[i]``, a node cannot hold a nearer face if its bound less δ
+    is beyond the best distance so far (distance is 1-Lipschitz) or if its box is. Of a leaf within the
+    best, the faces whose enclosing disk is within it are evaluated. An inner box within the best is
+    opened: its children, bounded from P0[i] too, take its place and are examined in turn. Every bound
+    carries a slack for rounding, so no face that could win or tie is skipped, and the answers are
+    exactly those of :func:`_closest_kernel`. A point that moved more than ``margin`` has its bounds
+    taken afresh (P0 moves to it). A point without a previous face, or whose nodes outgrow ``boxes``, is
+    walked afresh. ``prune`` False evaluates every face of every leaf within the best (the reference).
+    Returns the number of points walked afresh.
     """
     stack = np.empty(_BVH_STACK, np.int64)
     sd2 = np.empty(_BVH_STACK)
+    cap = boxes.shape[1]
     searched = 0
     for i in range(P.shape[0]):
         px, py, pz = P[i, 0], P[i, 1], P[i, 2]
@@ -436,23 +491,62 @@ def _tracked_kernel(P, prev, P0, reach, cand, ncand, margin, lo, hi, child, star
         if prev[i] >= 0:
             bf = prev[i]
             bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
-        moved = math.sqrt((px - P0[i, 0]) ** 2 + (py - P0[i, 1]) ** 2 + (pz - P0[i, 2]) ** 2)
-        if ncand[i] >= 0 and bd + moved <= reach[i]:
-            for k in range(ncand[i]):
-                f = cand[i, k]
-                dd, qx, qy, qz = _triangle_point(px, py, pz, f, A, AB, AC)
-                if dd < bd or (dd == bd and f < bf):
-                    bd, bf, bx, by, bz = dd, f, qx, qy, qz
-        else:
+        nb = nbox[i]
+        ok = nb >= 0 and bf >= 0
+        if ok:
+            ox, oy, oz = P0[i, 0], P0[i, 1], P0[i, 2]
+            moved = math.sqrt((px - ox) ** 2 + (py - oy) ** 2 + (pz - oz) ** 2)
+            fresh = moved > margin  # bounds from far away prune little: take them from here
+            if fresh:
+                ox, oy, oz = px, py, pz
+                P0[i, 0], P0[i, 1], P0[i, 2] = px, py, pz
+                moved = 0.0
+            slack = _bound_slack(px, py, pz, tiny) + 1e-12 * (bd + moved)
+            # limits of the bounds from P0 (lim2), the boxes from P (e2: as the walk skips them), the disks
+            lim, e, dlim = bd + moved + slack, bd + tiny, bd * (1.0 + 1e-12) + slack
+            lim2, e2, dlim2 = (lim * lim, e * e, dlim * dlim) if prune else (np.inf, e * e, np.inf)
+            k = 0
+            while k < nb:
+                nd = boxes[i, k]
+                if fresh:
+                    b2 = _box_d2(lo, hi, nd, px, py, pz)
+                    bkey[i, k] = b2
+                elif bkey[i, k] > lim2:
+                    k += 1
+                    continue
+                else:
+                    b2 = _box_d2(lo, hi, nd, px, py, pz)
+                if b2 > e2:
+                    k += 1
+                    continue
+                c0 = child[nd, 0]
+                if c0 >= 0:  # open the box: its children here and at the end; node k is examined again
+                    c1 = child[nd, 1]
+                    if c1 >= 0:
+                        if nb == cap:
+                            ok = False
+                            break
+                        boxes[i, nb], bkey[i, nb] = c1, _box_d2(lo, hi, c1, ox, oy, oz)
+                        nb += 1
+                    boxes[i, k], bkey[i, k] = c0, _box_d2(lo, hi, c0, ox, oy, oz)
+                    continue
+                for j in range(start[nd], start[nd] + count[nd]):
+                    f = order[j]
+                    if f == bf or _disk_d2(px, py, pz, f, C, N, R, H) > dlim2:
+                        continue
+                    dd, qx, qy, qz = _triangle_point(px, py, pz, f, A, AB, AC)
+                    if dd < bd or (dd == bd and f < bf):
+                        bd, bf, bx, by, bz = dd, f, qx, qy, qz
+                        lim, e, dlim = bd + moved + slack, bd + tiny, bd * (1.0 + 1e-12) + slack
+                        lim2, e2, dlim2 = (lim * lim, e * e, dlim * dlim) if prune else (np.inf, e * e, np.inf)
+                k += 1
+            if ok:
+                nbox[i] = nb
+        if not ok:  # bd, if finite, is an upper bound of the distance: the walk starts from it
             searched += 1
-            if bf < 0:  # no face to start from: find the distance first, then list around it
-                bd, bf, bx, by, bz, _ = _walk_point(px, py, pz, bd, bf, bx, by, bz, -1.0, cand[i], lo, hi, child,
-                                                    start, count, order, A, AB, AC, tiny, stack, sd2)
-            r = bd + margin  # bd is an upper bound of the true distance: the listing holds the closest face
-            bd, bf, bx, by, bz, nc = _walk_point(px, py, pz, bd, bf, bx, by, bz, r, cand[i], lo, hi, child,
-                                                 start, count, order, A, AB, AC, tiny, stack, sd2)
-            ncand[i] = nc
-            reach[i] = r
+            bd, bf, bx, by, bz, nbox[i] = _walk_point(px, py, pz, bd, bf, bx, by, bz, boxes[i], bkey[i], lo, hi, child,
+                                                      start, count, order, A, AB, AC, C, N, R, H, prune, tiny, stack,
+                                                      sd2)
             P0[i, 0], P0[i, 1], P0[i, 2] = px, py, pz
         out_d[i], out_f[i] = bd, bf
         out_x[i, 0], out_x[i, 1], out_x[i, 2] = bx, by, bz
@@ -466,7 +560,7 @@ def _bvh_kernels():
     """(closest, tracked) compiled walks, or None when numba is not installed. Compiled on first use and
     cached on disk by numba; the helpers are compiled first and bound as module globals so the callers
     compile against them (uncompiled, the same names are the plain Python functions)."""
-    global _BVH_KERNELS, _triangle_point, _box_d2, _walk_point
+    global _BVH_KERNELS, _triangle_point, _box_d2, _disk_d2, _bound_slack, _walk_point
     if _BVH_KERNELS is None:
         try:
             import numba
@@ -476,6 +570,8 @@ def _bvh_kernels():
             jit = numba.njit(cache=True, nogil=True)
             _triangle_point = jit(_triangle_point)
             _box_d2 = jit(_box_d2)
+            _disk_d2 = jit(_disk_d2)
+            _bound_slack = jit(_bound_slack)
             _walk_point = jit(_walk_point)
             _BVH_KERNELS = (jit(_closest_kernel), jit(_tracked_kernel))
     return _BVH_KERNELS or None
@@ -1096,6 +1192,7 @@ class Target:
         cls = np.maximum(0, np.ceil(np.log2(np.maximum(radius, 1e-300) / r_med) - 1.0)).astype(np.int64)
         self._centroids = centroids
         self._radius = radius
+        self._thick = _disk_thickness(self._a, self._ab, self._ac, centroids, self.normals)
         self._tiny = 1e-12 * diag + 1e-300
         self._mean_area = float(areas.mean())
         self._classes = []
@@ -1143,6 +1240,8 @@ class Target:
         if "_bvh" not in state:
             tris = self._a[:, None, :] + np.stack([np.zeros_like(self._a), self._ab, self._ac], axis=1)
             self._bvh = build_bvh(tris, self._centroids)
+        if "_thick" not in state:  # pickled before the compiled walk's disk bounds
+            self._thick = _disk_thickness(self._a, self._ab, self._ac, self._centroids, self.normals)
         if "_vertex_grid" not in state:  # pickled before the nearest-vertex grids
             self._nearest_grids()
 
@@ -1238,8 +1337,8 @@ class Target:
     def _ball_pairs(self, p, reach):
         """(row, face) pairs of every face whose enclosing disk (centre, radius r_f, in the face's plane)
         comes within ``reach`` (m,) of point ``p[row]``: a ball query per size class with the class's
-        largest radius, then the exact point-to-disk distance |p - disk|^2 = h^2 + max(0, s - r_f)^2
-        (h off the plane, s in it) prunes before the triangle kernel. Point-to-disk distance is a lower
+        largest radius, then the point-to-disk distance |p - disk|^2 = max(0, |h| - t_f)^2 + max(0, s - r_f)^2
+        (h off the plane, s in it, t_f the face's corners' largest distance off it) prunes before the triangle kernel. Point-to-disk distance is a lower
         bound of the point-to-face distance and 1-Lipschitz in p."""
         m = len(p)
         rows, faces = [], []
@@ -1255,6 +1354,8 @@ class Target:
             h = _rowdot(v, self.normals[f])
             s = np.sqrt(np.maximum(_rowdot(v, v) - h * h, 0.0))
             gap = np.maximum(s - self._radius[f], 0.0)
+            # a sliver's corners sit up to _thick off its disk's plane (its normal is ill-determined)
+            h = np.maximum(np.abs(h) - self._thick[f], 0.0)
             ok = h * h + gap * gap <= (reach[r] + slack[r]) ** 2
             rows.append(r[ok]), faces.append(f[ok])
         if not rows:
@@ -1353,12 +1454,14 @@ class Target:
         return self._walk(kernels[0], points, hint)
 
     def _bvh_arrays(self) -> tuple:
-        """The box tree's arrays in kernel order."""
+        """The box tree's and the faces' arrays in kernel order (lo ... order, A, AB, AC, C, N, R, H)."""
         b = self._bvh
-        return b["lo"], b["hi"], b["child"], b["start"], b["count"], b["order"]
+        return (b["lo"], b["hi"], b["child"], b["start"], b["count"], b["order"], self._a, self._ab, self._ac,
+                self._centroids, self.normals, self._radius, self._thick)
 
-    def _walk(self, kernel, points, hint=None):
-        """:meth:`closest_fast` with a given walk (the compiled one, or the plain Python one in tests)."""
+    def _walk(self, kernel, points, hint=None, prune=True):
+        """:meth:`closest_fast` with a given walk (the compiled one, or the plain Python one in tests);
+        ``prune`` False evaluates every face of every box reached (the reference)."""
         p = _as_points(points)
         n = len(p)
         if hint is None:
@@ -1368,7 +1471,7 @@ class Target:
         d = np.empty(n)
         x = np.empty((n, 3))
         f = np.empty(n, dtype=np.int64)
-        kernel(p, hint, *self._bvh_arrays(), self._a, self._ab, self._ac, self._tiny, d, x, f)
+        kernel(p, hint, *self._bvh_arrays(), bool(prune), self._tiny, d, x, f)
         return d, x, f
 
     def fast_tracker(self, margin: float | None = None):
@@ -1505,22 +1608,25 @@ class ClosestTracker:
 class BVHTracker:
     """Exact closest points of a point set that moves a little between queries, compiled.
 
-    Like :class:`ClosestTracker` (same answers as :meth:`Target.closest`), but each point keeps a list
-    of the faces within ``distance + margin`` of where it was last searched, found by a walk of the
-    target's box tree; while its move plus its distance to its previous closest face stays within that
-    reach, only the listed faces are evaluated (distance to a face is 1-Lipschitz). Needs numba (see
-    :meth:`Target.fast_tracker`).
+    Like :class:`ClosestTracker` (same answers as :meth:`Target.closest_fast`, bit for bit), but each
+    point keeps a frontier of the target's box tree, found by its first walk: nodes (boxes skipped,
+    leaves reached) that together hold every face, with their distances from where the point was. Later
+    queries examine only the nodes that a 1-Lipschitz bound from there, or their box, puts within the
+    point's distance to its previous closest face; they evaluate the faces of those leaves that pass a
+    point-to-disk bound and open those boxes into their children (see :func:`_tracked_kernel`). Needs
+    numba (see :meth:`Target.fast_tracker`).
 
     Parameters
     ----------
     target : Target
     margin : float, optional
-        mm; default half the median face radius (listing is cheap here; a search is not).
+        mm; a point that moved more than this since its bounds were taken has them taken afresh.
+        Default half the median face radius.
     capacity : int
-        Faces listed per point at most; a point with more is searched afresh every time.
+        Nodes kept per point at most; a point whose frontier outgrows it is walked afresh.
     """
 
-    def __init__(self, target: Target, margin: float | None = None, capacity: int = 256):
+    def __init__(self, target: Target, margin: float | None = None, capacity: int = 128):
         kernels = _bvh_kernels()
         if kernels is None:
             raise ValueError("BVHTracker needs numba; use Target.fast_tracker() to fall back to ClosestTracker")
@@ -1531,11 +1637,13 @@ class BVHTracker:
             raise ValueError(f"capacity must be >= 1, got {capacity!r}")
         self.capacity = int(capacity)
         self._n = None
-        self.n_searched = 0  # points searched afresh, for tests and tuning
+        self._prune = True  # False: evaluate every face of every leaf within the best (the reference, for tests)
+        self.n_searched = 0  # points walked afresh, for tests and tuning
 
     def closest(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Same as :meth:`Target.closest`; ``points`` must keep their number and order between calls.
-        ``hint`` (n,) int is used by the first call only (later calls start from the faces found last).
+        """Same as :meth:`Target.closest_fast`, bit for bit; ``points`` must keep their number and order
+        between calls. ``hint`` (n,) int is used by the first call only (later calls start from the faces
+        found last).
 
         Returns
         -------
@@ -1553,14 +1661,14 @@ class BVHTracker:
                 prev = _check_hint(hint, n, T.n_faces)
             self._n, self._face = n, prev
             self._p0 = np.zeros((n, 3))
-            self._reach = np.full(n, -1.0)
-            self._cand = np.zeros((n, self.capacity), dtype=np.int64)
-            self._ncand = np.full(n, -1, dtype=np.int64)  # nothing cached: every point is searched
+            self._boxes = np.zeros((n, self.capacity), dtype=np.int64)  # tree nodes: the frontier
+            self._bkey = np.zeros((n, self.capacity))  # their squared distance bounds from _p0
+            self._nbox = np.full(n, -1, dtype=np.int64)  # nothing kept: every point is walked
         d = np.empty(n)
         x = np.empty((n, 3))
         f = np.empty(n, dtype=np.int64)
-        self.n_searched += int(self._kernel(p, self._face, self._p0, self._reach, self._cand, self._ncand, self.margin,
-                                            *T._bvh_arrays(), T._a, T._ab, T._ac, T._tiny, d, x, f))
+        self.n_searched += int(self._kernel(p, self._face, self._p0, self._boxes, self._bkey, self._nbox, self.margin,
+                                            *T._bvh_arrays(), self._prune, T._tiny, d, x, f))
         self._face = f
         return d, x, f
 

@@ -648,7 +648,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
             hint[j] = fs.reshape(B, n)[j]
     best = int(keep[j])
     R, t = R[j], t[j]
-    # the nodes move little from here on: the tracker lists each node's candidate faces once, here
+    # the nodes move little from here on: the tracker walks each node's box tree once, here, and keeps its frontier
     tracker = target.fast_tracker()
     d, c, f = tracker.closest(y[j], hint=None if hint is None else hint[j])
     cost = float(np.mean(d * d))

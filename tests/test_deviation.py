@@ -435,7 +435,7 @@ def test_bvh_tracker_equals_fresh_queries_along_a_path():
     rng = np.random.default_rng(14)
     xy = rng.uniform(-45, 45, size=(60, 2))
     P = np.column_stack([xy, f(xy[:, 0], xy[:, 1]) + rng.normal(scale=3.0, size=60)])
-    for capacity in (256, 2):  # 2: most points overflow their list and are searched every time
+    for capacity in (128, 2):  # 2: most points overflow their frontier and are walked every time
         tr = BVHTracker(T, capacity=capacity)
         searched = []
         for step in range(8):
@@ -445,17 +445,161 @@ def test_bvh_tracker_equals_fresh_queries_along_a_path():
             got = tr.closest(Q, hint=rng.integers(0, T.n_faces, size=len(Q)) if step == 0 else None)
             searched.append(tr.n_searched - before)
             _assert_same_closest(got, T.closest(Q))
-            if step in (1, 6) and capacity == 256:  # the oracle is slow: two steps, a quarter of the points
+            if step in (1, 6) and capacity == 128:  # the oracle is slow: two steps, a quarter of the points
                 _assert_same_closest(tuple(a[::4] for a in got), closest_point_naive(Q[::4], T.vertices, T.faces))
-        assert searched[0] == len(P) and searched[5] == len(P)
-        if capacity == 256:
-            assert min(searched[1:5]) < len(P) // 2  # the lists did answer most points
+        assert searched[0] == len(P)
+        if capacity == 128:  # the frontiers answered every later query, the big move (step 5) too
+            assert max(searched[1:]) < len(P) // 10
+        else:
+            assert min(searched[1:]) > len(P) // 2
     with pytest.raises(ValueError, match="capacity"):
         BVHTracker(T, capacity=0)
     with pytest.raises(ValueError, match="margin"):
         BVHTracker(T, margin=-1.0)
     with pytest.raises(ValueError, match="hint"):
         BVHTracker(T).closest(P, hint=np.full(len(P), -1))
+
+
+def _same_bits(a, b):
+    for u, v in zip(a, b):
+        np.testing.assert_array_equal(u, v)
+
+
+def _tracker_path(T, P, rng, steps):
+    """Point sets along a path: small random moves, a few large jumps (rotation about the patch and
+    translation), then small moves again."""
+    out = [P]
+    for step in range(1, steps):
+        if step % 7 == 3:  # a jump: far beyond any kept bound
+            R = Rotation.from_rotvec(rng.normal(scale=0.2, size=3)).as_matrix()
+            out.append((out[-1] - out[-1].mean(axis=0)) @ R.T + out[-1].mean(axis=0) + rng.normal(scale=8.0, size=3))
+        else:
+            out.append(out[-1] + rng.normal(scale=rng.choice([0.01, 0.3, 1.5]), size=P.shape))
+    return out
+
+
+@pytest.mark.parametrize("capacity, margin", [(128, None), (8, None), (2, None), (128, 0.0), (128, 50.0)])
+def test_bvh_tracker_equals_closest_fast_bit_for_bit(capacity, margin):
+    # the tracker's answers (distance, closest point, face) are exactly those of one walk per query, with
+    # or without its pruning bounds, along paths of small and large moves; every bound of the tracker is
+    # checked by the unpruned reference (every face of every leaf within the best evaluated)
+    import solver.deviation as dv
+
+    T, f = bumpy(n=17)
+    if type(T.fast_tracker()) is not dv.BVHTracker:
+        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
+    kernel = dv._bvh_kernels()[0]
+    rng = np.random.default_rng(capacity + (7 if margin is None else int(margin)))
+    P = _mixed_points(T, f, 11, n=40)
+    path = _tracker_path(T, P, rng, 16)
+    for hinted in (False, True):
+        tr, ref = dv.BVHTracker(T, margin=margin, capacity=capacity), dv.BVHTracker(T, margin=margin, capacity=capacity)
+        ref._prune = False
+        for k, Q in enumerate(path):
+            hint = rng.integers(0, T.n_faces, size=len(Q)) if hinted and k == 0 else None
+            got = tr.closest(Q, hint=hint)
+            _same_bits(got, ref.closest(Q, hint=hint))
+            _same_bits(got, T.closest_fast(Q))
+            _same_bits(got, T._walk(kernel, Q, prune=False))  # the session-9 walk: no disk bounds
+            _assert_same_closest(got, T.closest(Q))
+            if k in (4, 11):  # after a jump and after small moves: the slow oracle, a third of the points
+                _assert_same_closest(tuple(a[::3] for a in got), closest_point_naive(Q[::3], T.vertices, T.faces))
+        assert tr.n_searched == ref.n_searched >= len(P)
+        if capacity == 2:  # every frontier overflows: every point is walked every time
+            assert tr.n_searched == len(P) * len(path)
+
+
+def test_bvh_tracker_ties_go_to_the_lowest_face():
+    # points right above grid vertices and edge midpoints of a flat, exactly representable grid are
+    # equidistant (bit for bit, above a vertex) from several faces: every query must pick what one walk
+    # picks, the lowest index among the nearest, also after moves that keep the ties exact
+    import solver.deviation as dv
+
+    n = 9
+    s = np.arange(n, dtype=float) * 4.0
+    X, Y = np.meshgrid(s, s, indexing="ij")
+    T = Target(np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(-1, 3), st.grid_faces(n, n))
+    if type(T.fast_tracker()) is not dv.BVHTracker:
+        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
+    ij = np.array([(i, j) for i in range(2, n - 2) for j in range(2, n - 2)])
+    above_vertex = np.column_stack([4.0 * ij, np.full(len(ij), 3.0)])
+    above_edge = above_vertex + [2.0, 0.0, 0.0]
+    P = np.vstack([above_vertex, above_edge, above_vertex[:5] * [1, 1, -1]])
+    naive = closest_point_naive(above_vertex, T.vertices, T.faces)
+    for margin in (None, 0.0):
+        tr = dv.BVHTracker(T, margin=margin)
+        for shift in ([0, 0, 0], [4, 0, 0], [4, 4, 1], [-8, 4, 0.5], [0, 0, 0], [4, -4, 0]):
+            Q = P + shift
+            got = tr.closest(Q)
+            _same_bits(got, T.closest_fast(Q))
+            if shift == [0, 0, 0]:  # above a vertex: 6 faces at exactly 3 mm, the lowest index wins
+                np.testing.assert_array_equal(got[0][:len(ij)], 3.0)
+                np.testing.assert_array_equal(got[2][:len(ij)], naive[2])
+                for v, face in zip(ij, got[2][:len(ij)]):
+                    vid = v[0] * n + v[1]
+                    assert face == np.flatnonzero((T.faces == vid).any(axis=1)).min()
+
+
+def test_plain_python_tracked_kernel_equals_compiled():
+    # the tracked kernel is plain Python that numba compiles; run uncompiled it must give the same bits
+    import solver.deviation as dv
+
+    T, f = bumpy(n=9)
+    if type(T.fast_tracker()) is not dv.BVHTracker:
+        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
+    P = _mixed_points(T, f, 4, n=12)
+    path = _tracker_path(T, P, np.random.default_rng(5), 5)
+    compiled, plain = dv.BVHTracker(T, capacity=16), dv.BVHTracker(T, capacity=16)
+    plain._kernel = dv._tracked_kernel
+    for Q in path:
+        _same_bits(plain.closest(Q), compiled.closest(Q))
+    assert plain.n_searched == compiled.n_searched
+
+
+def test_disk_bounds_hold_for_slivers():
+    # a sliver's normal is ill-determined: its vertices lie up to ~1e5 tiny off the plane of its
+    # enclosing disk. Points 1 mm from a sliver's vertex along that normal, with a second face 1 + half
+    # that offset away: the disk bound must not drop the sliver (the half-thickness keeps it a bound)
+    import solver.deviation as dv
+
+    if dv._bvh_kernels() is None:
+        pytest.skip("numba not installed: closest_fast is Target.closest")
+    kernel = dv._bvh_kernels()[0]
+    rng = np.random.default_rng(1)
+    tested = dropped = 0
+    while tested < 20:
+        a = rng.normal(size=3)
+        a /= np.linalg.norm(a)
+        b = np.cross(a, rng.normal(size=3))
+        b /= np.linalg.norm(b)
+        o = rng.normal(size=3) * 10
+        sl = np.array([o, o + 100.0 * a, o + 50.0 * a + 10 ** rng.uniform(-9.6, -8.5) * b])
+        try:
+            alone = Target(np.vstack([sl, sl + 300 * b]), np.array([[0, 1, 2], [3, 4, 5]]))
+        except ValueError:  # the sliver and its partner both dropped as degenerate
+            continue
+        if alone.n_faces < 2:
+            continue
+        N, C = alone.normals[0], alone._centroids[0]
+        off = (sl - C) @ N
+        k = int(np.argmax(np.abs(off)))
+        sgn = np.sign(off[k])
+        P = sl[k] + sgn * N
+        u = np.cross(N, a)
+        u /= np.linalg.norm(u)
+        q = P - sgn * N * (1.0 + 0.5 * abs(off[k]))
+        T = Target(np.vstack([sl, q - 500 * a - 500 * u, q + 500 * a - 500 * u, q + 500 * u]),
+                   np.array([[3, 4, 5], [0, 1, 2]]))  # the sliver last: the other face sets the bound first
+        if T.n_faces < 2:
+            continue
+        tested += 1
+        got = T.closest_fast(P[None])
+        _same_bits(got, T._walk(kernel, P[None], prune=False))
+        assert got[2][0] == 1 and got[2][0] == closest_point_naive(P[None], T.vertices, T.faces)[2][0]
+        assert T.closest(P[None])[2][0] == 1  # (the numpy search, whose ball pairs take the half-thickness too)
+        T._thick = np.zeros_like(T._thick)  # without it the bound would drop the sliver
+        dropped += T.closest_fast(P[None])[2][0] != 1
+    assert dropped > 0
 
 
 def test_target_pickles_with_box_tree_and_old_pickles_rebuild_it():
@@ -467,11 +611,12 @@ def test_target_pickles_with_box_tree_and_old_pickles_rebuild_it():
     # a Target pickled before the box tree existed (session 1) gets it on loading
     T3 = pickle.loads(pickle.dumps(T))
     state = dict(vars(T3))
-    del state["_bvh"], state["_vertex_face"]
+    del state["_bvh"], state["_vertex_face"], state["_thick"]
     T4 = Target.__new__(Target)
     T4.__setstate__(state)
     np.testing.assert_array_equal(T4.closest_fast(P)[0], ref[0])
     np.testing.assert_array_equal(T4._vertex_face, T._vertex_face)
+    np.testing.assert_array_equal(T4._thick, T._thick)
 
 
 def test_vertex_faces_hold_their_vertex():
