@@ -1,4 +1,4 @@
-/* C kernels of the solver with short vectors, called through ctypes (solver/ckernels.py):
+/* C kernels of the solver with short vectors, a Python extension module (solver/ckernels.py):
  * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.linsolve (the alternative to
  *   solver/_ldl_numba.py::factor_rows; the same algorithm, the same arguments but two padded work arrays);
  * - snag_ldl_solve_free: its triangular solves (scalar: what C saves here is numba's dispatch of eight arrays);
@@ -13,7 +13,7 @@
  *
  * Storage as in _ldl_numba.py (row-major 3 x 3 blocks): Ab (nA, 3, 3), Lx (nL, 3, 3), Dinv (n, 3, 3);
  * the work rows Y and a copy of the inverse pivots D4 are (n, 3, 4), the fourth column zero.
- * PyInit__ckernels only makes the shared library importable as a module.
+ * The module's Python entry points (bottom) wrap them.
  */
 #include <Python.h>
 #include <math.h>
@@ -355,7 +355,151 @@ void snag_assemble(const double *x, int64_t n_bars, const int64_t *bars, const d
     }
 }
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernels",
-                                    "Block LDL^T kernel (called through ctypes by solver.linsolve).", -1, NULL};
+/* ------------------------------------------------------------------------------------------------
+ * Python entry points (METH_FASTCALL; solver/ckernels.py). Arrays fixed for a pattern come as their addresses
+ * (Python ints, taken once by the caller, which keeps the arrays alive); the arrays of one call come as
+ * C-contiguous buffers. ctypes cost about 1 µs per address argument of a call; these take tens of ns.
+ * Each kernel runs with the GIL released (the factorization's second thread relies on it).
+ * ------------------------------------------------------------------------------------------------ */
+static int take_int(PyObject *o, int64_t *v)
+{
+    *v = (int64_t)PyLong_AsLongLong(o);
+    return (*v == -1 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int take_addr(PyObject *o, void **p)
+{
+    if (o == Py_None) {
+        *p = NULL;
+        return 0;
+    }
+    *p = PyLong_AsVoidPtr(o);
+    return (*p == NULL && PyErr_Occurred()) ? -1 : 0;
+}
+
+/* a C-contiguous buffer of an array (None: NULL); release with PyBuffer_Release when view->obj */
+static int take_buffer(PyObject *o, Py_buffer *view, int writable)
+{
+    view->obj = NULL;
+    view->buf = NULL;
+    view->len = 0;
+    if (o == Py_None)
+        return 0;
+    return PyObject_GetBuffer(o, view, PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0));
+}
+
+static void release(Py_buffer *views, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (views[i].obj)
+            PyBuffer_Release(&views[i]);
+}
+
+static int nargs_are(Py_ssize_t nargs, Py_ssize_t want, const char *name)
+{
+    if (nargs == want)
+        return 1;
+    PyErr_Format(PyExc_TypeError, "%s takes %zd arguments, got %zd", name, want, nargs);
+    return 0;
+}
+
+/* factor_rows(k0, k1, Ap, Ai, Ab, Lp, etree, Li, Lx, Dinv, Y, mark, yidx, ebuf, nxt, D4, out): addresses; -> bad */
+static PyObject *py_factor_rows(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (!nargs_are(nargs, 17, "factor_rows"))
+        return NULL;
+    int64_t k0, k1;
+    void *p[15];
+    if (take_int(args[0], &k0) || take_int(args[1], &k1))
+        return NULL;
+    for (int i = 0; i < 15; i++)
+        if (take_addr(args[2 + i], &p[i]))
+            return NULL;
+    int64_t bad;
+    Py_BEGIN_ALLOW_THREADS
+    bad = snag_ldl_factor_rows(k0, k1, p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
+                               p[12], p[13], p[14]);
+    Py_END_ALLOW_THREADS
+    return PyLong_FromLongLong(bad);
+}
+
+/* solve_free(n, Lp, Li, Lx, Dinv, pos, z, negate, b, x): n, the addresses, negate; b, x (nfree,) arrays -> finite */
+static PyObject *py_solve_free(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (!nargs_are(nargs, 10, "solve_free"))
+        return NULL;
+    int64_t n, negate;
+    void *p[6];
+    if (take_int(args[0], &n) || take_int(args[7], &negate))
+        return NULL;
+    for (int i = 0; i < 6; i++)
+        if (take_addr(args[1 + i], &p[i]))
+            return NULL;
+    Py_buffer v[2];
+    if (take_buffer(args[8], &v[0], 0))
+        return NULL;
+    if (take_buffer(args[9], &v[1], 1)) {
+        release(v, 1);
+        return NULL;
+    }
+    int64_t nfree = (int64_t)(v[0].len / (Py_ssize_t)sizeof(double)), finite;
+    if (v[1].len != v[0].len) {
+        release(v, 2);
+        PyErr_SetString(PyExc_ValueError, "solve_free: b and x differ in length");
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    finite = snag_ldl_solve_free(n, p[0], p[1], p[2], p[3], nfree, v[0].buf, p[4], negate, p[5], v[1].buf);
+    Py_END_ALLOW_THREADS
+    release(v, 2);
+    return PyBool_FromLong((long)finite);
+}
+
+/* assemble(n_bars, bars, L0, K_A, bar_slot, n_hinges, hinges, K_B, hinge_slot, hinge_blk, free_of,   (ints)
+ *          x, theta_sf, stiffness, bar_force | None, r, data | None, energy | None)                 (arrays)
+ * r and data are zeroed here (np.empty will do); energy (2,) receives (bending, stretching). */
+static PyObject *py_assemble(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (!nargs_are(nargs, 18, "assemble"))
+        return NULL;
+    int64_t nb, nh, stiffness;
+    void *p[9];
+    if (take_int(args[0], &nb) || take_int(args[5], &nh) || take_int(args[13], &stiffness))
+        return NULL;
+    const int idx[9] = {1, 2, 3, 4, 6, 7, 8, 9, 10};
+    for (int i = 0; i < 9; i++)
+        if (take_addr(args[idx[i]], &p[i]))
+            return NULL;
+    Py_buffer v[6]; /* x, theta_sf, bar_force, r, data, energy */
+    const int at[6] = {11, 12, 14, 15, 16, 17}, wr[6] = {0, 0, 0, 1, 1, 1};
+    for (int i = 0; i < 6; i++)
+        if (take_buffer(args[at[i]], &v[i], wr[i])) {
+            release(v, i);
+            return NULL;
+        }
+    if (!v[0].buf || !v[1].buf || !v[3].buf || (stiffness && !v[4].buf) || (v[5].buf && v[5].len < 2 * (Py_ssize_t)sizeof(double))) {
+        release(v, 6);
+        PyErr_SetString(PyExc_ValueError, "assemble: x, theta_sf, r (and data with stiffness) are required, energy holds 2");
+        return NULL;
+    }
+    memset(v[3].buf, 0, (size_t)v[3].len);
+    if (stiffness)
+        memset(v[4].buf, 0, (size_t)v[4].len);
+    Py_BEGIN_ALLOW_THREADS
+    snag_assemble(v[0].buf, nb, p[0], p[1], p[2], p[3], nh, p[4], v[1].buf, p[5], p[6], p[7], p[8], stiffness,
+                  v[2].buf, v[3].buf, v[4].buf, v[5].buf);
+    Py_END_ALLOW_THREADS
+    release(v, 6);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"factor_rows", (PyCFunction)(void (*)(void))py_factor_rows, METH_FASTCALL, "Rows k0..k1-1 of the block LDLᵀ."},
+    {"solve_free", (PyCFunction)(void (*)(void))py_solve_free, METH_FASTCALL, "Triangular solves over the free DOFs."},
+    {"assemble", (PyCFunction)(void (*)(void))py_assemble, METH_FASTCALL, "Residual, tangent and energies."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernels", "C kernels of the solver (solver/ckernels.py).",
+                                    -1, methods};
 
 PyMODINIT_FUNC PyInit__ckernels(void) { return PyModule_Create(&module); }

@@ -1,54 +1,39 @@
 """ckernels.py
 -------------
-The C kernels of ``solver/_ckernels.c`` through ctypes: the block LDLᵀ's numeric factorization
-(:mod:`solver.linsolve`) and the fused residual and tangent (:mod:`solver.kernels`). Both have a numba twin
-that stays the fallback and the tests' oracle.
+The C kernels of ``solver/_ckernels.c``: the block LDLᵀ's numeric factorization and triangular solves
+(:mod:`solver.linsolve`) and the fused residual and tangent (:mod:`solver.kernels`). Each has a numba twin that
+stays the fallback and the tests' oracle.
 
 The extension is built by ``pip install -e .`` (``setup.py``; optional: where it does not build, the numba
-kernels run). ``SNAGSTUDIO_C_KERNELS=0`` turns the C kernels off. ctypes releases the GIL during the call,
-which the factorization's second thread relies on.
+kernels run). ``SNAGSTUDIO_C_KERNELS=0`` turns the C kernels off. Its functions take the arrays that are fixed
+for a pattern as addresses (``ndarray.ctypes.data``, taken once by the caller, which keeps the arrays alive) and
+the arrays of one call as buffers; each runs with the GIL released.
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 
-_LIB: list = []  # [ctypes.CDLL or None], looked up on first use
+_MODULE: list = []  # [the extension module, or None], imported on first use
 
 #: False when ``SNAGSTUDIO_C_KERNELS=0`` (read at import)
 ENABLED = os.environ.get("SNAGSTUDIO_C_KERNELS", "1").strip() != "0"
 
-_P, _I = ctypes.c_void_p, ctypes.c_int64
-#: argument types of the exported functions
-SIGNATURES = {
-    "snag_ldl_factor_rows": (_I, [_I, _I] + [_P] * 15),
-    "snag_ldl_solve_free": (_I, [_I, _P, _P, _P, _P, _I, _P, _P, _I, _P, _P]),
-    "snag_assemble": (None, [_P, _I, _P, _P, _P, _P, _I, _P, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P]),
-}
 
-
-def library():
-    """The loaded shared library of ``solver._ckernels``, or None (not built, cannot be loaded, or turned off)."""
-    if not _LIB:
-        lib = None
+def module():
+    """The extension module ``solver._ckernels``, or None (not built, or turned off)."""
+    if not _MODULE:
+        mod = None
         if ENABLED:
             try:
-                import importlib.util
-
-                spec = importlib.util.find_spec(f"{__package__}._ckernels")
-                if spec is not None and spec.origin:
-                    lib = ctypes.CDLL(spec.origin)
-                    for name, (res, args) in SIGNATURES.items():
-                        fn = getattr(lib, name)
-                        fn.restype, fn.argtypes = res, args
-            except (ImportError, OSError, AttributeError):
-                lib = None
-        _LIB.append(lib)
-    return _LIB[0]
+                from . import _ckernels as mod
+            except ImportError:
+                mod = None
+        _MODULE.append(mod)
+    return _MODULE[0]
 
 
 def function(name: str):
-    """The ctypes function ``name`` of :func:`library`, or None."""
-    lib = library()
-    return None if lib is None else getattr(lib, name)
+    """The C kernel ``name`` (``"factor_rows"``, ``"solve_free"``, ``"assemble"``) of :func:`module`, or None."""
+    mod = module()
+    return None if mod is None else getattr(mod, name, None)

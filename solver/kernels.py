@@ -36,7 +36,7 @@ def _c_assemble_available() -> bool:
     """True when the C residual and tangent kernel is built and not turned off (:mod:`solver.ckernels`)."""
     from .ckernels import function
 
-    return function("snag_assemble") is not None
+    return function("assemble") is not None
 
 
 def reason() -> str:
@@ -171,18 +171,18 @@ class FusedSystem:
         if ASSEMBLE_KERNEL == "c":
             from .ckernels import function
 
-            fn = function("snag_assemble")
+            fn = function("assemble")
             if fn is not None:
+                import functools
+
                 self.kernel = "c"
                 self._c_arrays = (self.bars, self.L0, self.K_A, np.ascontiguousarray(self.bar_slot, dtype=np.int64),
                                   self.hinges, self.K_B, np.ascontiguousarray(self.hinge_slot, dtype=np.int64),
                                   np.ascontiguousarray(self.hinge_blk, dtype=np.int64),
                                   np.ascontiguousarray(self.free_of, dtype=np.int64))
                 b, L0, KA, bs, hg, KB, hs, hb, fo = (a.ctypes.data for a in self._c_arrays)
-                nb, nh = len(self.bars), len(self.hinges)
                 # (the arrays above live with this object: their addresses are taken once)
-                self._c = lambda x, th, stiff, force, r, data, en: fn(x, nb, b, L0, KA, bs, nh, hg, th, KB, hs, hb, fo,
-                                                                     stiff, force, r, data, en)
+                self._c = functools.partial(fn, len(self.bars), b, L0, KA, bs, len(self.hinges), hg, KB, hs, hb, fo)
 
     def energy(self, x: np.ndarray, theta_sf: np.ndarray) -> tuple[float, float]:
         """(bending, stretching) energy of positions ``x`` (n_nodes, 3) at stress-free angles (n_hinges,)."""
@@ -249,13 +249,11 @@ class FusedSystem:
 
     def _assemble_c(self, x, theta_sf, stiffness, bar_force, energy=None):
         """:meth:`assemble` by the C kernel; ``energy`` (2,) float, optional, receives (bending, stretching)."""
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        th = np.ascontiguousarray(theta_sf, dtype=np.float64)
-        r = np.zeros(self.n_free)
-        data = np.zeros(self.nnz) if stiffness else None
-        force = None if bar_force is None else np.ascontiguousarray(bar_force, dtype=np.float64)
-        self._c(x.ctypes.data, th.ctypes.data, int(bool(stiffness)), None if force is None else force.ctypes.data,
-                r.ctypes.data, None if data is None else data.ctypes.data, None if energy is None else energy.ctypes.data)
+        r = np.empty(self.n_free)  # (zeroed by the kernel)
+        data = np.empty(self.nnz) if stiffness else None
+        self._c(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(theta_sf, dtype=np.float64),
+                1 if stiffness else 0, None if bar_force is None else np.ascontiguousarray(bar_force, dtype=np.float64),
+                r, data, energy)
         return r, data, energy
 
     def hinge_load(self, x: np.ndarray, coef: np.ndarray) -> np.ndarray:

@@ -236,17 +236,17 @@ BLOCK_KERNEL = "c"
 
 
 def _c_factor_rows():
-    """``snag_ldl_factor_rows`` of the C kernels (:mod:`solver.ckernels`), or None where they are not built."""
+    """``factor_rows`` of the C kernels (:mod:`solver.ckernels`), or None where they are not built."""
     from .ckernels import function
 
-    return function("snag_ldl_factor_rows")
+    return function("factor_rows")
 
 
 def _c_solve_free():
-    """``snag_ldl_solve_free`` of the C kernels, or None."""
+    """``solve_free`` of the C kernels, or None."""
     from .ckernels import function
 
-    return function("snag_ldl_solve_free")
+    return function("solve_free")
 
 
 def block_kernel() -> str:
@@ -642,10 +642,12 @@ class Factor:
             return lambda k0, k1, second, out: k.factor_rows(k0, k1, *common, *work[second])
         fn = _c_factor_rows()
         # the arrays live as long as this pattern's work arrays: their addresses are taken once
+        outs = [w["out"], w["out2"], w["out3"]]
         ptrs = [tuple(a.ctypes.data for a in common + work[i] + (w["D4"],)) for i in range(len(work))]
+        optr = {id(o): o.ctypes.data for o in outs}
 
         def rows(k0, k1, second, out):
-            bad = fn(k0, k1, *ptrs[second], out.ctypes.data)
+            bad = fn(k0, k1, *ptrs[second], optr[id(out)])
             return bad, float(out[0]), float(out[1]), bool(out[2])
 
         return rows
@@ -750,13 +752,11 @@ class Factor:
         """(x, all finite) of the block factor's solve by the C kernel (``b`` checked by :meth:`_rhs`)."""
         if self._solve_args is None:  # the pattern's arrays, as addresses, once
             bp, w = self._nodes, self._blk
-            self._solve_args = (_c_solve_free(), bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
-                                w["Dinv"].ctypes.data, len(bp.pos), bp.pos.ctypes.data, w["z"].ctypes.data)
-        fn, n, Lp, Li, Lx, Dinv, nf, pos, z = self._solve_args
-        b = np.ascontiguousarray(b)
-        x = np.empty(nf)
-        finite = fn(n, Lp, Li, Lx, Dinv, nf, b.ctypes.data, pos, int(bool(negate)), z, x.ctypes.data)
-        return x, bool(finite)
+            self._solve_args = (_c_solve_free(), (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
+                                                  w["Dinv"].ctypes.data, bp.pos.ctypes.data, w["z"].ctypes.data))
+        fn, fixed = self._solve_args
+        x = np.empty(len(b))
+        return x, fn(*fixed, 1 if negate else 0, np.ascontiguousarray(b), x)
 
     def _rhs(self, b: np.ndarray) -> np.ndarray:
         """``b`` as (n,) float64, checked (ValueError when ``ok`` is False or the shape is wrong)."""

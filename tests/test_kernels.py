@@ -329,5 +329,23 @@ def test_c_kernels_are_built_where_there_is_a_compiler():
     cc = (sysconfig.get_config_var("CC") or "").split()
     if not ckernels.ENABLED or not cc or shutil.which(cc[0]) is None:
         pytest.skip("C kernels turned off, or no C compiler")
-    assert ckernels.library() is not None, "solver._ckernels is not built: run `pip install -e .`"
+    assert ckernels.module() is not None, "solver._ckernels is not built: run `pip install -e .`"
     assert kernels._c_assemble_available()
+
+
+@pytest.mark.skipif(not kernels._c_assemble_available(), reason="solver._ckernels not built or SNAGSTUDIO_C_KERNELS=0")
+def test_c_entry_points_reject_bad_calls_clearly():
+    """The extension's Python entry points check their argument count, buffers and lengths before any kernel runs."""
+    from solver import ckernels
+
+    m = ckernels.module()
+    with pytest.raises(TypeError, match="assemble takes 18 arguments"):
+        m.assemble(1, 2, 3)
+    with pytest.raises(TypeError, match="solve_free takes 10 arguments"):
+        m.solve_free()
+    with pytest.raises(ValueError, match="b and x differ in length"):
+        m.solve_free(1, 0, 0, 0, 0, 0, 0, 0, np.zeros(3), np.zeros(2))
+    with pytest.raises(ValueError, match="are required"):
+        m.assemble(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, np.zeros((1, 3)), None, 1, None, np.zeros(1), None, None)
+    with pytest.raises((TypeError, BufferError, ValueError)):
+        m.assemble(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, np.zeros((2, 3))[:, 0], np.zeros(1), 0, None, np.zeros(1), None, None)
