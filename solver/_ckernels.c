@@ -377,6 +377,15 @@ static int take_addr(PyObject *o, void **p)
     return (*p == NULL && PyErr_Occurred()) ? -1 : 0;
 }
 
+/* args[first .. first + n - 1] as addresses into p */
+static int take_addrs(PyObject *const *args, int first, int n, void **p)
+{
+    for (int i = 0; i < n; i++)
+        if (take_addr(args[first + i], &p[i]))
+            return -1;
+    return 0;
+}
+
 /* a C-contiguous buffer of an array (None: NULL); release with PyBuffer_Release when view->obj */
 static int take_buffer(PyObject *o, Py_buffer *view, int writable)
 {
@@ -410,11 +419,8 @@ static PyObject *py_factor_rows(PyObject *self, PyObject *const *args, Py_ssize_
         return NULL;
     int64_t k0, k1;
     void *p[15];
-    if (take_int(args[0], &k0) || take_int(args[1], &k1))
+    if (take_int(args[0], &k0) || take_int(args[1], &k1) || take_addrs(args, 2, 15, p))
         return NULL;
-    for (int i = 0; i < 15; i++)
-        if (take_addr(args[2 + i], &p[i]))
-            return NULL;
     int64_t bad;
     Py_BEGIN_ALLOW_THREADS
     bad = snag_ldl_factor_rows(k0, k1, p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
@@ -430,11 +436,8 @@ static PyObject *py_solve_free(PyObject *self, PyObject *const *args, Py_ssize_t
         return NULL;
     int64_t n, negate;
     void *p[6];
-    if (take_int(args[0], &n) || take_int(args[7], &negate))
+    if (take_int(args[0], &n) || take_int(args[7], &negate) || take_addrs(args, 1, 6, p))
         return NULL;
-    for (int i = 0; i < 6; i++)
-        if (take_addr(args[1 + i], &p[i]))
-            return NULL;
     Py_buffer v[2];
     if (take_buffer(args[8], &v[0], 0))
         return NULL;
