@@ -183,6 +183,7 @@ class FusedSystem:
                 b, L0, KA, bs, hg, KB, hs, hb, fo = (a.ctypes.data for a in self._c_arrays)
                 # (the arrays above live with this object: their addresses are taken once)
                 self._c = functools.partial(fn, len(self.bars), b, L0, KA, bs, len(self.hinges), hg, KB, hs, hb, fo)
+                self._x_shape, self._th_shape, self._f_shape = (len(self.free_of) // 3, 3), self.K_B.shape, self.L0.shape
 
     def energy(self, x: np.ndarray, theta_sf: np.ndarray) -> tuple[float, float]:
         """(bending, stretching) energy of positions ``x`` (n_nodes, 3) at stress-free angles (n_hinges,)."""
@@ -249,11 +250,17 @@ class FusedSystem:
 
     def _assemble_c(self, x, theta_sf, stiffness, bar_force, energy=None):
         """:meth:`assemble` by the C kernel; ``energy`` (2,) float, optional, receives (bending, stretching)."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        th = np.ascontiguousarray(theta_sf, dtype=np.float64)
+        force = None if bar_force is None else np.ascontiguousarray(bar_force, dtype=np.float64)
+        # (the C kernel trusts its indices: arrays of the wrong size would be read out of bounds)
+        if x.shape != self._x_shape or th.shape != self._th_shape or (force is not None and force.shape != self._f_shape):
+            raise ValueError(f"positions {x.shape}, stress-free angles {th.shape} and bar forces "
+                             f"{None if force is None else force.shape} must be {self._x_shape}, {self._th_shape}, "
+                             f"{self._f_shape}")
         r = np.empty(self.n_free)  # (zeroed by the kernel)
         data = np.empty(self.nnz) if stiffness else None
-        self._c(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(theta_sf, dtype=np.float64),
-                1 if stiffness else 0, None if bar_force is None else np.ascontiguousarray(bar_force, dtype=np.float64),
-                r, data, energy)
+        self._c(x, th, 1 if stiffness else 0, force, r, data, energy)
         return r, data, energy
 
     def hinge_load(self, x: np.ndarray, coef: np.ndarray) -> np.ndarray:

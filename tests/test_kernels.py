@@ -347,5 +347,15 @@ def test_c_entry_points_reject_bad_calls_clearly():
         m.solve_free(1, 0, 0, 0, 0, 0, 0, 0, np.zeros(3), np.zeros(2))
     with pytest.raises(ValueError, match="are required"):
         m.assemble(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, np.zeros((1, 3)), None, 1, None, np.zeros(1), None, None)
+    weave, theta = CASES["sheet 7x7 two blocks"]
+    _, mesh, fixed, _, asm = _prepare(weave, theta, Material(), None)
+    f = kernels.FusedSystem(mesh, asm)
+    assert f.kernel == "c"
+    with pytest.raises(ValueError, match="positions"):  # (the C kernel would read out of bounds)
+        f.assemble(mesh.X0[:-1], mesh.theta0)
+    with pytest.raises(ValueError, match="stress-free angles"):
+        f.assemble(mesh.X0, mesh.theta0[:-1])
+    with pytest.raises(ValueError, match="bar forces"):
+        f.assemble(mesh.X0, mesh.theta0, bar_force=np.zeros(3))
     with pytest.raises((TypeError, BufferError, ValueError)):
         m.assemble(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, np.zeros((2, 3))[:, 0], np.zeros(1), 0, None, np.zeros(1), None, None)
