@@ -8,7 +8,7 @@ done once and every ``refactor`` redoes only the numeric factorization.
 Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the choice):
 
 ``"block"``
-    LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba; the numeric factorization
+    LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba; the numeric factorization and solves
     from ``solver/_ckernels.c`` with short vectors where that extension was built, :func:`block_kernel`): QDLDL's up-looking
     algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
     dissection on big sheets when scikit-sparse is installed), symbolic analysis once
@@ -521,7 +521,7 @@ class Factor:
         self._qd = None
         self._llt = self._ldlt = None
         self._blk = None
-        self._factor_args = None
+        self._rows = None
         self._solve_args = None
         if self.backend == "block":
             if not self._nodes.matches(A):  # another topology: the node structure given is not its
@@ -655,9 +655,9 @@ class Factor:
     def _block(self, A: sp.csc_matrix) -> bool:
         """Numeric block LDLᵀ of ``A``, whose values ``refactor`` has already copied into the blocks."""
         bp, w = self._nodes, self._blk
-        if self._factor_args is None:  # the same arrays at every refactor of this pattern: gathered once
-            self._factor_args = self._rows_fn()
-        rows = self._factor_args
+        if self._rows is None:  # the same arrays at every refactor of this pattern: gathered once
+            self._rows = self._rows_fn()
+        rows = self._rows
         w["nxt"][:] = bp.Lp[:-1]
         out = w.get("out")
         if bp.split is not None and BLOCK_THREADS >= 2:
