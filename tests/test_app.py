@@ -1318,3 +1318,25 @@ def test_solve_design_ignores_a_previous_shape_of_another_design():
     again = solve_design(s.design, "final", previous=solve_design(s.design, "preview"))
     assert again.stats["refined_from"] == "preview"
     np.testing.assert_allclose(again.nodes, final.nodes, atol=1e-5)
+
+
+def test_own_temporary_work_folder_is_removed_at_stop_only_while_empty():
+    pytest.importorskip("viser")
+    from snagstudio.app.server import SnagStudioApp
+
+    kept = None
+    for put_something in (False, True):
+        a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05,
+                          solve=lambda d, preset, stop: trivial_rest_shape(d))
+        wd = a.work_dir
+        assert wd.is_dir()
+        if put_something:  # e.g. an uploaded target: the user's file is never deleted
+            (wd / "targets").mkdir()
+            (wd / "targets" / "scan.ply").write_bytes(b"ply")
+        a.stop()
+        assert wd.exists() is put_something
+        if put_something:
+            kept = wd
+    import shutil
+
+    shutil.rmtree(kept)

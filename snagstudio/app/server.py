@@ -124,13 +124,15 @@ class SnagStudioApp:
         Replace :func:`~snagstudio.app.solving.solve_design` (tests).
     work_dir : path or None
         Where uploaded targets, cut patches and GA runs are kept (default: the autosave file's folder,
-        or a fresh temporary folder without autosave).
+        or a fresh temporary folder without autosave, removed at :meth:`stop` if it is still empty).
     """
 
     def __init__(self, design: Design | None = None, host: str = "127.0.0.1", port: int = 8080,
                  autosave_path: str | Path | None = None, shadows: bool = True, idle_seconds: float = 0.6,
                  solve=None, work_dir: str | Path | None = None) -> None:
         self.state = DesignState(design)
+        # a temporary folder made here is removed at stop() if nothing was put in it (uploads and GA runs stay)
+        self._own_work_dir = work_dir is None and autosave_path is None
         if work_dir is None:
             import tempfile
 
@@ -246,6 +248,11 @@ class SnagStudioApp:
             self.autosaver.stop()
         if self.server is not None:
             self.server.stop()
+        if self._own_work_dir:
+            try:
+                self.work_dir.rmdir()  # only while empty: never deletes what the user made
+            except OSError:
+                pass
 
     @property
     def url(self) -> str:
