@@ -326,9 +326,13 @@ def test_c_kernels_are_built_where_there_is_a_compiler():
 
     from solver import ckernels
 
+    from pathlib import Path
+
     cc = (sysconfig.get_config_var("CC") or "").split()
     if not ckernels.ENABLED or not cc or shutil.which(cc[0]) is None:
         pytest.skip("C kernels turned off, or no C compiler")
+    if not (Path(sysconfig.get_paths()["include"]) / "Python.h").exists():
+        pytest.skip("no Python headers to build the extension against")
     assert ckernels.module() is not None, "solver._ckernels is not built: run `pip install -e .`"
     assert kernels._c_assemble_available()
 
