@@ -2,7 +2,7 @@
  * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.linsolve (the alternative to
  *   solver/_ldl_numba.py::factor_rows; the same algorithm, the same arguments but two padded work arrays);
  * - snag_ldl_solve_free: its triangular solves (scalar: what C saves here is numba's dispatch of eight arrays);
- * - snag_assemble: residual, tangent and energy of the bar & hinge model (solver/_kernels_numba.py::assemble).
+ * - snag_assemble: residual, tangent and energy of the bar & hinge model (solver/_kernels_numba.py::assemble_energy).
  *
  * Why C: the factorization spends its time in one update, Y[m] -= L[q] (D_c L[k, c]ᵀ), a 3 x 3 block
  * times a 3 x 3 block, 31,000 times per 9 x 9 GA tangent. numba compiles it to 27 scalar multiply-adds
@@ -191,7 +191,7 @@ int64_t snag_ldl_solve_free(int64_t n, const int64_t *Lp, const int64_t *Li, con
 }
 
 /* ------------------------------------------------------------------------------------------------
- * Residual and tangent of the bar & hinge model in one pass (the C twin of _kernels_numba.assemble: the
+ * Residual and tangent of the bar & hinge model in one pass (the C twin of _kernels_numba.assemble_energy: the
  * same formulas, Liu & Paulino 2017 for the hinges, the same slot maps). Each 3-vector and each row of a
  * 3 x 3 node block is one 4-wide vector (fourth lane 0), so the hinge Hessian, 16 node blocks of
  * chain-rule sums, is built a row at a time.

@@ -100,16 +100,6 @@ def energy(x, bars, L0, K_A, hinges, theta_sf, K_B):
 
 
 @njit(cache=True, nogil=True)
-def assemble(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk, free_of, n_free, nnz,
-             stiffness, bar_force):
-    """Residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness (:func:`assemble_energy`
-    without the energies)."""
-    _, _, r, data = assemble_energy(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk,
-                                    free_of, n_free, nnz, stiffness, bar_force)
-    return r, data
-
-
-@njit(cache=True, nogil=True)
 def assemble_energy(x, bars, L0, K_A, bar_slot, hinges, theta_sf, K_B, hinge_slot, hinge_blk, free_of, n_free, nnz,
                     stiffness, bar_force):
     """(bending, stretching) energy, residual over free DOFs (n_free,) and CSC data (nnz,) of the tangent stiffness.

@@ -22,7 +22,7 @@ _NO_FORCE = np.zeros(0)  # 'use the bar forces at x'
 _FAILED: str | None = None
 
 #: The residual and tangent's kernel: "c" (``solver/_ckernels.c``, 4-wide vectors, where the extension was
-#: built; :mod:`solver.ckernels`) or "numba" (``_kernels_numba.assemble``, the oracle). Read when a
+#: built; :mod:`solver.ckernels`) or "numba" (``_kernels_numba.assemble_energy``, the oracle). Read when a
 #: :class:`FusedSystem` is made, so tests can switch it.
 ASSEMBLE_KERNEL = "c"
 
@@ -64,7 +64,7 @@ def _load():
 def _compile():
     from . import _kernels_numba as k
 
-    return {"energy": k.energy, "assemble": k.assemble, "predicted_bar_force": k.predicted_bar_force,
+    return {"energy": k.energy, "predicted_bar_force": k.predicted_bar_force,
             "hinge_load": k.hinge_load, "block_kinds": k.block_kinds,
             "unique_pair_keys": k.unique_pair_keys, "components": k.components, "element_slots": k.element_slots,
             "pair_slots": k.pair_slots,
@@ -226,13 +226,7 @@ class FusedSystem:
         ``bar_force`` (n_bars,) float, optional: bar forces for the geometric stiffness instead of those at
         ``x`` (see :func:`solver.elements.bar_force_stiffness`, ``N_geometric``).
         """
-        if self._c is not None:
-            return self._assemble_c(x, theta_sf, stiffness, bar_force)[:2]
-        r, data = self._k["assemble"](np.ascontiguousarray(x), self.bars, self.L0, self.K_A, self.bar_slot,
-                                      self.hinges, theta_sf, self.K_B, self.hinge_slot, self.hinge_blk, self.free_of,
-                                      self.n_free, self.nnz, stiffness,
-                                      _NO_FORCE if bar_force is None else np.ascontiguousarray(bar_force, dtype=float))
-        return r, (data if stiffness else None)
+        return self.assemble_energy(x, theta_sf, stiffness, bar_force)[:2]  # (the energies cost next to nothing)
 
     def assemble_energy(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True,
                         bar_force: np.ndarray | None = None):
