@@ -630,8 +630,9 @@ class Factor:
         return True
 
     def _rows_fn(self):
-        """rows(k0, k1, second, out) -> (bad, sigma, dmax, pd): rows k0..k1-1 of the numeric factorization
-        (``nxt`` set beforehand) on the first or the second thread's work arrays, by the chosen kernel."""
+        """rows(k0, k1, part) -> (bad, sigma, dmax, pd): rows k0..k1-1 of the numeric factorization (``nxt`` set
+        beforehand) by the chosen kernel; part 1 is the second thread's (its own work arrays), parts 0 and 2
+        the first's (the C kernel leaves each part's sigma, dmax, pd in its own ``out`` array)."""
         bp, w = self._nodes, self._blk
         common = (bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"])
         work = [(w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])]
@@ -639,15 +640,16 @@ class Factor:
             work.append((w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"]))
         if self.kernel != "c":
             k = _ldl()
-            return lambda k0, k1, second, out: k.factor_rows(k0, k1, *common, *work[second])
+            return lambda k0, k1, part: k.factor_rows(k0, k1, *common, *work[part == 1])
         fn = _c_factor_rows()
         # the arrays live as long as this pattern's work arrays: their addresses are taken once
         outs = [w["out"], w["out2"], w["out3"]]
-        ptrs = [tuple(a.ctypes.data for a in common + work[i] + (w["D4"],)) for i in range(len(work))]
-        optr = {id(o): o.ctypes.data for o in outs}
+        ptrs = [tuple(a.ctypes.data for a in common + (work[-1] if part == 1 else work[0]) + (w["D4"], outs[part]))
+                for part in range(3)]
 
-        def rows(k0, k1, second, out):
-            bad = fn(k0, k1, *ptrs[second], optr[id(out)])
+        def rows(k0, k1, part):
+            bad = fn(k0, k1, *ptrs[part])
+            out = outs[part]
             return bad, float(out[0]), float(out[1]), bool(out[2])
 
         return rows
@@ -659,19 +661,18 @@ class Factor:
             self._rows = self._rows_fn()
         rows = self._rows
         w["nxt"][:] = bp.Lp[:-1]
-        out = w.get("out")
         if bp.split is not None and BLOCK_THREADS >= 2:
             s, e = bp.split
-            other = _helper().submit(rows, s, e, 1, w.get("out2"))
-            parts = [rows(0, s, 0, out), other.result()]
+            other = _helper().submit(rows, s, e, 1)
+            parts = [rows(0, s, 0), other.result()]
             if parts[0][0] < 0 and parts[1][0] < 0:  # the separator's rows, on the clean first work arrays
-                parts.append(rows(e, bp.n, 0, w.get("out3")))
+                parts.append(rows(e, bp.n, 2))
             bad = next((p[0] for p in parts if p[0] >= 0), -1)
             sigma = min(p[1] for p in parts)
             dmax = max(p[2] for p in parts)
             pd = all(p[3] for p in parts)
         else:
-            bad, sigma, dmax, pd = rows(0, bp.n, 0, out)
+            bad, sigma, dmax, pd = rows(0, bp.n, 0)
         if bad >= 0:  # an exactly singular pivot block: clean the work arrays for the next refactor
             for key in ("Y", "Y2"):
                 if key in w:
@@ -725,10 +726,7 @@ class Factor:
         """
         b = self._rhs(b)
         if self.used == "block":
-            if self.kernel == "c":
-                return self._solve_c(b, False)[0]
-            bp, w = self._nodes, self._blk
-            return _ldl().solve_free(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos)
+            return self._solve_block(b, False)[0]
         return self._solve_other(b)
 
     def solve_finite(self, b: np.ndarray, negate: bool = False) -> np.ndarray | None:
@@ -737,19 +735,19 @@ class Factor:
         two array operations per step."""
         b = self._rhs(b)
         if self.used == "block":
-            if self.kernel == "c":
-                x, finite = self._solve_c(b, negate)
-            else:
-                bp, w = self._nodes, self._blk
-                x, finite = _ldl().solve_free_finite(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos, bool(negate))
+            x, finite = self._solve_block(b, negate)
             return x if finite else None
         x = self._solve_other(b)
         if not np.all(np.isfinite(x)):
             return None
         return -x if negate else x
 
-    def _solve_c(self, b: np.ndarray, negate: bool) -> tuple[np.ndarray, bool]:
-        """(x, all finite) of the block factor's solve by the C kernel (``b`` checked by :meth:`_rhs`)."""
+    def _solve_block(self, b: np.ndarray, negate: bool) -> tuple[np.ndarray, bool]:
+        """(x, all finite) of the block factor's solve (−x with ``negate``) by the chosen kernel (``b`` checked by
+        :meth:`_rhs`)."""
+        if self.kernel != "c":
+            bp, w = self._nodes, self._blk
+            return _ldl().solve_free_finite(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos, bool(negate))
         if self._solve_args is None:  # the pattern's arrays, as addresses, once
             bp, w = self._nodes, self._blk
             self._solve_args = (_c_solve_free(), (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
