@@ -87,7 +87,7 @@ def time_split(fitness, patterns: np.ndarray, preset: str | None = None) -> dict
 
 #: the compiled kernels a solve spends its time in, as (module, class or None, attribute, group)
 KERNELS = (
-    ("solver.kernels", "FusedSystem", "assemble", "residual and tangent (fused kernel)"),
+    ("solver.kernels", "FusedSystem", "assemble_energy", "residual and tangent (fused kernel)"),
     ("solver.kernels", "FusedSystem", "energy", "energy (line search)"),
     ("solver.kernels", "FusedSystem", "hinge_load", "other compiled kernels"),
     ("solver.kernels", "FusedSystem", "predicted_bar_force", "other compiled kernels"),
@@ -114,14 +114,19 @@ def kernel_split(fitness, patterns: np.ndarray) -> dict[str, float]:
 
     acc: dict[str, float] = {}
     saved = []
+    depth = [0]  # a timed call inside another (assemble in assemble_energy, free_step in trial_assemble) counts once
 
     def timed(f, group):
         def g(*a, **k):
+            if depth[0]:
+                return f(*a, **k)
+            depth[0] += 1
             t0 = time.perf_counter()
             try:
                 return f(*a, **k)
             finally:
                 acc[group] = acc.get(group, 0.0) + time.perf_counter() - t0
+                depth[0] -= 1
         return g
 
     for mod, cls, attr, group in KERNELS:
