@@ -52,6 +52,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import kernels as _kernels
+from . import stability as _stability
 from .assembly import Assembler
 from .linsolve import BlockPattern, Factor, _have_block
 from .elements import bar_energy, bar_force_stiffness, bar_lengths, hinge_energy, hinge_force_stiffness
@@ -119,6 +120,14 @@ class SolverOptions:
     final_hold : after the last increment (to λ = 1) fails by a jump, approach λ = 1 in halves, trying λ = 1
         again only within max(snap_window, snap_step) of it or after a snap, instead of retrying it with
         ``final_iter`` iterations after every easy increment.
+    stable : the rest shape is a *stable* equilibrium (docs/model.md): every equilibrium the path reaches is
+        checked (the inertia of its plain tangent); where one is not stable, the loss is located by bisection on λ
+        to ``bisect_tol``, the state is pushed along the eigenvector of its lowest eigenvalue and Π is minimised
+        at that λ (both signs; the lower energy wins, ties go to the sign convention of
+        :func:`solver.stability.lowest_eigenpair`), and the ramp goes on from there. False: follow the path only
+        (it may end on an unstable equilibrium, e.g. the symmetric state of a mirror-symmetric pattern).
+    bisect_tol : width in λ to which a loss of stability is located before the switch.
+    max_switches : branch switches allowed in one solve.
     hold : after a failed increment, the path does not step past the λ that failed before it has reached
         it (step growth alone would jump over a hard stretch: two of twenty 7 x 7 sheets with three snags
         then ended on another branch with the mixed tangent). The final increment is exempt: it gets
@@ -149,15 +158,18 @@ class SolverOptions:
     snap_window: float = 0.0
     post_snap_step: float = 0.0
     final_hold: bool = False
+    stable: bool = True
+    bisect_tol: float = 0.05
+    max_switches: int = 8
 
     def __post_init__(self) -> None:
-        for name in ("mixed", "hold", "plain_if_indefinite", "final_hold"):
+        for name in ("mixed", "hold", "plain_if_indefinite", "final_hold", "stable"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
             raise ValueError(f"solver option mixed_until must be a load increment in [0, 1], got {self.mixed_until!r}")
         for name in ("tol", "tol_increment", "initial_step", "max_step", "min_step", "jump_ratio", "jump_abs",
-                     "grow", "snap_step"):
+                     "grow", "snap_step", "bisect_tol"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"solver option {name} must be a positive number, got {v!r}")
@@ -168,9 +180,10 @@ class SolverOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"solver option {name} must be a load increment in [0, 1], got {v!r}")
-        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof", "indefinite_cuts"):
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof", "indefinite_cuts",
+                     "max_switches"):
             v = getattr(self, name)
-            lo = 0 if name in ("max_snaps", "snap_after", "indefinite_cuts") else 1
+            lo = 0 if name in ("max_snaps", "snap_after", "indefinite_cuts", "max_switches") else 1
             if not isinstance(v, int) or v < lo:
                 raise ValueError(f"solver option {name} must be a whole number >= {lo}, got {v!r}")
 
@@ -238,6 +251,21 @@ class RestShape:
     energy: float
     energies: dict
     stats: dict = field(default_factory=dict)
+    branch_states: list = field(default_factory=list, repr=False)
+    _alternatives: list | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def stable(self) -> bool:
+        """True: the tangent stiffness at the rest shape is positive definite (``stats["stable"]``)."""
+        return bool(self.stats.get("stable", False))
+
+    @property
+    def alternatives(self) -> list["Alternative"]:
+        """The shapes a maker of this design could meet besides the rest shape (:func:`alternatives`), computed on
+        first use; empty when the path never lost stability."""
+        if self._alternatives is None:
+            self._alternatives = alternatives(self)
+        return self._alternatives
 
     @property
     def trivial_nodes(self) -> np.ndarray:
@@ -348,6 +376,8 @@ class SelfMorphing:
         self.plain_if_indefinite = False  # the plain tangent where the mixed one is not positive definite
         self.plain_increments = 0  # Newton calls in which that happened
         self.bar_force = None  # (n_bars,) bar forces predicted by the last step, for the mixed tangent
+        self.branch_states: list = []  # the equilibria left at branch switches (self_morph), for alternatives
+        self.factor_shift = 0.0
         self.fused = None
         if kernels in ("auto", "numba") and _kernels.available():
             self.fused = _kernels.FusedSystem(mesh, self.asm)
@@ -378,6 +408,7 @@ class SelfMorphing:
         if shift:
             K = K.copy()
             K.data[self.diag] += shift
+        self.factor_shift = shift  # (what self.factor holds: K + factor_shift I)
         self.n_factorizations += 1
         if self.factor is None:
             self.factor = Factor(K, nodes=self.nodes)
@@ -386,6 +417,53 @@ class SelfMorphing:
         if not self.factor.ok:
             return None
         return self.factor.solve_finite(b, negate)
+
+    def instability(self, K: sp.csc_matrix) -> bool:
+        """True where the plain tangent ``K`` (whose factorization ``self.factor`` holds) has an eigenvalue below
+        :func:`solver.stability.negative_threshold`: the equilibrium is not stable. Free where the factorization is
+        positive definite; otherwise one more factorization, of K − threshold · I, whose inertia decides (a dense or
+        Lanczos eigenvalue solve where the factorization does not report inertia)."""
+        f = self.factor
+        if f is not None and f.ok and f.positive_definite:
+            return False
+        limit = _stability.negative_threshold(K)
+        if f is None or not f.ok or f.positive_definite is None:
+            return self.lowest_mode(K)[0] < limit
+        self.apply_inverse(K, np.zeros(K.shape[0]), shift=-limit)
+        return not (self.factor.ok and self.factor.positive_definite)
+
+    def lowest_mode(self, K: sp.csc_matrix) -> tuple[float, np.ndarray]:
+        """(μ, φ): the lowest eigenvalue of the plain tangent ``K`` and its unit eigenvector (n_free,), signed by
+        :func:`solver.stability.lowest_eigenpair`'s convention. Shifts s = 4^k s0 are tried until K + s I is positive
+        definite (then once halved where that stays so), and inverse iteration on K + s I, reusing that
+        factorization, converges to the lowest eigenpair at a rate of at most 1/2 per step."""
+        f = self.factor
+        if f is None or f.positive_definite is None:  # (no inertia from this linear solver)
+            return (_stability.dense_lowest(K) if K.shape[0] <= _stability.DENSE_MAX_DOF
+                    else _stability.sparse_lowest(K))
+        zero = np.zeros(K.shape[0])
+        s = -4.0 * _stability.negative_threshold(K)
+        if f.ok:  # a first guess from a few steps of inverse iteration on the factorization at hand (of K + shift I)
+            near = _stability.lowest_eigenpair(K, f, shift=self.factor_shift, max_iter=8)[0]
+            if near < 0.0:
+                s = max(s, -1.5 * near)
+        first = True
+        for _ in range(60):
+            self.apply_inverse(K, zero, shift=s)
+            if self.factor.ok and self.factor.positive_definite:
+                break
+            s *= 4.0
+            first = False
+        else:
+            return _stability.dense_lowest(K) if K.shape[0] <= _stability.DENSE_MAX_DOF else _stability.sparse_lowest(K)
+        if not first:
+            self.apply_inverse(K, zero, shift=0.5 * s)
+            if self.factor.ok and self.factor.positive_definite:
+                s *= 0.5
+            else:
+                self.apply_inverse(K, zero, shift=s)
+        mu, phi, _ = _stability.lowest_eigenpair(K, self.factor, shift=s)
+        return mu, phi
 
     def theta_sf(self, lam: float) -> np.ndarray:
         """Stress-free hinge angles θ0 + λ (π − θ0) (n_hinges,); the last λ's are kept (a Newton call asks
@@ -530,7 +608,7 @@ FUSED_TRIAL = True
 
 
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
-           energies: list | None = None, cut_if_indefinite: bool = False):
+           energies: list | None = None, cut_if_indefinite: bool = False, descend: float = 0.0):
     """Newton–Raphson with an energy (Armijo) line search at fixed λ.
 
     Where the tangent is indefinite the step is shifted (Levenberg–Marquardt) until it descends, so Π
@@ -572,7 +650,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
         d = model.solve(K, r)
         if d is None:
             return x, False, it, "singular tangent stiffness"
-        if model.mixed and model.plain_if_indefinite and model.factor.positive_definite is False:
+        if model.mixed and model.plain_if_indefinite and model.factor.positive_definite is False and not descend:
             if cut_if_indefinite:
                 return x, False, it, INDEFINITE
             # the mixed tangent converges from far away, also across a sharp turn of the path to another
@@ -583,6 +661,15 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
             r, K = model.residual(x, lam)
             model.last_tangent = (x, lam, K)
             d = model.solve(K, r)
+            if d is None:
+                return x, False, it, "singular tangent stiffness"
+        if descend and model.factor.positive_definite is False:
+            # a descent to a minimum (a branch switch): where the tangent is not positive definite, shift it until it
+            # is (Levenberg-Marquardt), so that the step also moves away along directions of negative curvature
+            shift = descend
+            while d is not None and model.factor.positive_definite is False and shift < 1e2 * float(K.data.max()):
+                d = model.solve(K, r, shift=shift)
+                shift *= 4.0
             if d is None:
                 return x, False, it, "singular tangent stiffness"
         slope = _dot(d, r)
@@ -641,8 +728,25 @@ def _increment_tol(options: SolverOptions, n_free: int) -> float:
     return options.tol_increment * min(1.0, float(np.sqrt(options.increment_dof / n_free)))
 
 
-def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray, dict]:
-    """Follow the equilibrium path λ: 0 → 1 from the trivial shape; return the rest positions and stats."""
+def _push(model: SelfMorphing, x: np.ndarray, d: np.ndarray, lam: float, E0: float, a: float) -> np.ndarray:
+    """``x`` moved along the free-DOF direction ``d`` (n_free,) to the lowest energy found on that line: steps of
+    0.01 a doubled while Π falls (at most 2 a); 0.01 a where Π does not fall at once."""
+    t, t_best, E_best = 0.01 * a, 0.01 * a, E0
+    while t <= 2.0 * a:
+        E_t = model.trial_energy(x, d, t, lam)[0]
+        if not E_t < E_best:
+            break
+        t_best, E_best = t, E_t
+        t *= 2.0
+    return model.free_step(x, d, t_best)[0]
+
+
+def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None = None) -> tuple[np.ndarray, dict]:
+    """Follow the equilibrium path λ: 0 → 1 from the trivial shape; return the rest positions and stats.
+
+    ``start`` = (x (n_nodes, 3), λ) starts the path there instead: Π is first minimised from ``x`` at that λ (a
+    state pushed off an unstable equilibrium, or an equilibrium itself), then the ramp goes on to λ = 1
+    (:func:`alternatives` follows the branches a switch left this way)."""
     t0 = time.perf_counter()
     mesh = model.mesh
     x = mesh.X0.copy()
@@ -652,8 +756,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     r_ref, _ = model.residual(x, 1.0, stiffness=False)
     f_ref = _norm(r_ref)
     stats["reference_force"] = f_ref
-    if f_ref == 0.0:  # nothing to morph: no snag, no fold
-        stats.update(time=time.perf_counter() - t0, relative_residual=0.0)
+    if f_ref == 0.0:  # nothing to morph: no snag, no fold (the trivial shape is unstressed: stable)
+        stats.update(time=time.perf_counter() - t0, relative_residual=0.0, stable=True, switches=[], bisections=0)
         return x, stats
     a = float(np.max(mesh.L0))  # the pitch: the longest bar is a cell edge
     model.mixed = options.mixed
@@ -671,19 +775,155 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     # on the path, and a sloppy path ends in spurious limit points; tighten intermediate increments there
     tol_inc = _increment_tol(options, model.asm.n_free)
 
-    def attempt(x_from, target, max_iter, cut=False):
-        tol = (options.tol if target >= 1.0 else tol_inc) * f_ref
+    def attempt(x_from, target, max_iter, cut=False, tol=None, descend=0.0):
+        tol = (tol if tol is not None else options.tol if target >= 1.0 else tol_inc) * f_ref
         hist: list = []
         energies: list = []
         mixed = model.mixed
         try:
-            out = newton(model, x_from, target, tol, max_iter, hist, energies, cut_if_indefinite=cut)
+            out = newton(model, x_from, target, tol, max_iter, hist, energies, cut_if_indefinite=cut, descend=descend)
         finally:
             model.mixed = mixed  # (newton may have switched to the plain tangent for this increment only)
         stats["energy_history"].append((target, energies))
         stats["iterations"] += out[2]
         stats["residual_history"].extend(h / f_ref for h in hist)
         return out, hist
+
+    def equilibrium_tangent(x_eq, lam_eq):
+        """Factor the plain tangent at the equilibrium ``x_eq`` and return (dx/dλ there or None, K): the next
+        predictor's slope, and the factorization whose inertia tells whether ``x_eq`` is stable."""
+        nonlocal options, tol_inc
+        model.step_taken(x_eq, None)  # (no predicted bar forces: the plain tangent)
+        _, K = model.residual(x_eq, lam_eq)
+        model.last_tangent = (x_eq, lam_eq, K)
+        v = model.apply_inverse(K, model.load_derivative(x_eq))
+        if model.mixed and options.plain_if_indefinite and model.factor is not None \
+                and model.factor.ok and model.factor.positive_definite is None:
+            # this linear solver (QDLDL, SuperLU) does not say where K is indefinite, so the mixed
+            # tangent could not hand over to the plain one there: the plain tangent throughout, with the
+            # step control validated for it (PLAIN_STEPS)
+            model.mixed = False
+            options = replace(options, mixed=False, **PLAIN_STEPS)
+            tol_inc = _increment_tol(options, model.asm.n_free)  # (PLAIN_STEPS has its own)
+            stats["mixed_dropped_at"] = lam_eq
+            stats["mixed_off"] = f"the {model.factor.used} factorization does not report definiteness"
+        return v, K
+
+    def settle(x_eq, lam_eq, came_from):
+        """A newly reached equilibrium ``x_eq`` at ``lam_eq``: factor its tangent (the next predictor's) and, where
+        it is not stable, locate the loss of stability between ``came_from`` (the stable equilibrium the increment
+        started from, (x, λ, slope); None after a snap) and it, and switch to a stable branch there.
+        Returns (x, λ) to go on from; sets ``slope``."""
+        nonlocal slope
+        v, K = equilibrium_tangent(x_eq, lam_eq)
+        slope = (x_eq, v)
+        bad = model.instability(K)
+        checked[:] = [x_eq, bad]
+        if not bad or not options.stable:
+            return x_eq, lam_eq
+        if came_from is not None:
+            x_lo, lam_lo, v_lo = came_from
+            while lam_eq - lam_lo > options.bisect_tol:
+                lam_m = 0.5 * (lam_lo + lam_eq)
+                if v_lo is not None:
+                    x_p, pred = model.free_step(x_lo, v_lo, -(lam_m - lam_lo))
+                else:
+                    x_p, pred = x_lo.copy(), np.zeros_like(x_lo)
+                model.step_taken(x_lo, pred)
+                (x_m, ok_m, _, _), _ = attempt(x_p, lam_m, options.max_iter)
+                if ok_m:
+                    size = float(np.max(np.abs(pred)))
+                    ok_m = _kernels.max_abs_diff(x_m, x_p) <= options.jump_ratio * size + options.jump_abs * a
+                if not ok_m:
+                    break
+                v_m, K_m = equilibrium_tangent(x_m, lam_m)
+                bad_m = model.instability(K_m)
+                if not bad_m:
+                    x_lo, lam_lo, v_lo = x_m, lam_m, v_m
+                else:
+                    x_eq, lam_eq, v, K, bad = x_m, lam_m, v_m, K_m, bad_m
+            stats["bisections"] += 1
+        for _ in range(options.max_switches - len(stats["switches"]) + 1):
+            if len(stats["switches"]) >= options.max_switches:
+                break
+            x_eq, v, K, bad = switch_branch(x_eq, lam_eq, K)
+            slope = (x_eq, v)
+            if not bad:
+                return x_eq, lam_eq
+        raise SolverError(
+            f"self-morphing found no stable equilibrium at λ = {lam_eq:.4g}: {len(stats['switches'])} branch "
+            f"switches, the lowest tangent eigenvalue is still {model.lowest_mode(K)[0]:.3g} (negative)",
+            {**stats, "lambda_reached": lam_eq, "reason": "unstable", "last_equilibrium": x_eq.copy(),
+             "last_iterate": x_eq.copy()})
+
+    def switch_branch(x_eq, lam_eq, K):
+        """Leave the unstable equilibrium ``x_eq`` (plain tangent ``K``): push it along the eigenvector of its lowest
+        eigenvalue, each way, to the energy's minimum along that line, minimise Π from there at the same λ and keep
+        the lower stable state. Returns (x, slope there, K there, whether it is still unstable)."""
+        mu, phi = model.lowest_mode(K)
+        E_sym = model.total_energy(x_eq, lam_eq)
+        d = phi / float(np.abs(phi).max())  # (the largest DOF of the push moves by 1 mm per unit)
+        load = model.load_derivative(x_eq)
+        nl = _norm(load)
+        landed = []
+        failed = x_eq  # (the last iterate of a descent that did not converge, for the diagnosis)
+        for sign in (1.0, -1.0):
+            if landed and landed[0] is not None and not landed[0][1] and landed[0][0] < E_sym:
+                break  # (the + sign's landing is stable and lower: the - sign's is computed on demand, alternatives())
+            x_s = _push(model, x_eq, sign * d, lam_eq, E_sym, a)
+            model.step_taken(x_s, None)
+            # (converged to the final tolerance: near a saddle the residual is small before the state has left it)
+            (x_d, ok_d, _, _), _ = attempt(x_s, lam_eq, options.snap_iter, tol=options.tol, descend=-2.0 * mu)
+            if not ok_d:
+                landed.append(None)
+                failed = x_d
+                continue
+            E_d = model.total_energy(x_d, lam_eq)
+            v_d, K_d = equilibrium_tangent(x_d, lam_eq)
+            landed.append((E_d, model.instability(K_d), x_d, v_d, K_d))
+        tie = 1e-11 * abs(E_sym)  # (mirror images agree to roundoff)
+        ok = [(i, r) for i, r in enumerate(landed) if r is not None and r[0] < E_sym - tie]
+        if ok:  # stable states first, then the lower energy; mirror images (equal energies) go to the + sign
+            ok = [ir for ir in ok if not ir[1][1]] or ok
+            E_min = min(r[0] for _, r in ok)
+            i, best = next(ir for ir in ok if ir[1][0] <= E_min + tie)
+        else:
+            raise SolverError(
+                f"self-morphing could not leave the unstable equilibrium at λ = {lam_eq:.4g} (lowest tangent "
+                f"eigenvalue {mu:.3g}): minimising Π from it along ± its eigenvector found no lower state",
+                {**stats, "lambda_reached": lam_eq, "reason": "unstable", "last_equilibrium": x_eq.copy(),
+                 "last_iterate": failed.copy(), "lowest_eigenvalue": mu})
+        other = landed[1 - i] if len(landed) > 1 else None
+        stats["switches"].append({
+            "lambda": lam_eq, "eigenvalue": mu, "energy_before": E_sym, "energy_after": best[0],
+            "sign": 1 if i == 0 else -1,
+            "kind": "bifurcation" if nl == 0.0 or abs(_dot(phi, load)) <= 1e-3 * nl else "limit point",
+            "other_energy": None if other is None else other[0],
+            "other_stable": None if other is None else not other[1]})
+        model.branch_states.append({"lambda": lam_eq, "unstable": x_eq.copy(), "energy_unstable": E_sym,
+                                    "direction": (1.0 if i == 0 else -1.0) * d, "eigenvalue": mu,
+                                    "other": None if other is None else other[2].copy(),
+                                    "energy_other": None if other is None else other[0],
+                                    "other_stable": None if other is None else not other[1]})
+        checked[:] = [best[2], best[1]]
+        return best[2], best[3], best[4], best[1]
+
+    stats["switches"] = []
+    stats["bisections"] = 0
+    checked = [None, None]  # [the last equilibrium whose stability was checked, None or its (μ, φ)]
+    model.branch_states = []
+    came_from = None  # (x, λ, slope) of the current equilibrium when it is stable and reached by an increment
+    if start is not None:
+        x_start, lam = np.array(start[0], dtype=np.float64), float(start[1])
+        model.step_taken(x_start, None)
+        shift = -_stability.negative_threshold(model.residual(x_start, lam)[1])
+        (x, ok, _, reason), _ = attempt(x_start, lam, options.snap_iter, tol=options.tol, descend=shift)
+        if not ok:
+            raise SolverError(f"self-morphing from the given state at λ = {lam:.4g} did not converge: {reason}",
+                              {**stats, "lambda_reached": lam, "reason": reason, "last_iterate": x.copy()})
+        x, lam = settle(x, lam, None)
+        came_from = (x, lam, slope[1])
+        stats["lambda"] = [lam]
 
     while lam < 1.0:
         target = min(1.0, lam + step)
@@ -696,23 +936,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
         # tangent predictor dx/dλ = −K⁻¹ ∂r/∂λ at the last equilibrium; the tangent must be taken there
         # (not at Newton's last iterate): soft modes make it change quickly. A retry from the same
         # equilibrium reuses it.
-        if slope is None or slope[0] is not x:
-            xt, lt, K = model.last_tangent if model.last_tangent is not None else (None, None, None)
-            if xt is not x or lt != lam:
-                model.step_taken(x, None)  # the tangent at the equilibrium itself
-                _, K = model.residual(x, lam)
-            slope = (x, model.apply_inverse(K, model.load_derivative(x)))
-            if model.mixed and options.plain_if_indefinite and model.factor is not None \
-                    and model.factor.ok and model.factor.positive_definite is None:
-                # this linear solver (QDLDL, SuperLU) does not say where K is indefinite, so the mixed
-                # tangent could not hand over to the plain one there: the plain tangent throughout, with the
-                # step control validated for it (session 3's `final`; `hold` did harm with it on one random
-                # pattern, docs/solver.md)
-                model.mixed = False
-                options = replace(options, mixed=False, **PLAIN_STEPS)
-                tol_inc = _increment_tol(options, model.asm.n_free)  # (PLAIN_STEPS has its own)
-                stats["mixed_dropped_at"] = lam
-                stats["mixed_off"] = f"the {model.factor.used} factorization does not report definiteness"
+        if slope is None or slope[0] is not x:  # (the trivial shape; settle() factors every later equilibrium)
+            slope = (x, equilibrium_tangent(x, lam)[0])
+            came_from = (x, lam, slope[1])
         v = slope[1]
         if v is not None:  # (apply_inverse returns None for a non-finite solution)
             x_pred, pred = model.free_step(x, v, -(target - lam))
@@ -730,7 +956,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
         stats["attempts"].append((lam, target, ok))  # (from λ, to λ, accepted) of every increment tried
         if ok:
-            x, lam = x_new, target
+            n_switches = len(stats["switches"])
+            x, lam = settle(x_new, target, came_from)
+            came_from = (x, lam, slope[1])
             fails, tried_early = 0, False
             if lam >= bracket:
                 bracket = np.inf
@@ -739,6 +967,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
             if lam >= 1.0:  # what refine() needs to continue this increment to a tighter tolerance
                 stats["last_increment"] = {"iterations": its, "snap": False,
                                            "jump_margin": options.jump_ratio * size + options.jump_abs * a - corr}
+                if len(stats["switches"]) > n_switches:  # (it ended in a branch switch: a descent, like a snap)
+                    stats["last_increment"] = {"iterations": 0, "snap": True, "jump_margin": np.inf}
             if its <= 3:
                 step = min(options.max_step, step * options.grow)
             continue
@@ -781,7 +1011,9 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
                 snapped = moved > options.jump_abs * a
                 if snapped:
                     stats["snaps"].append(lam)
-                x, lam, step = x_new, target, max(options.snap_step, options.min_step)
+                x, lam = settle(x_new, target, None)
+                came_from = (x, lam, slope[1])
+                step = max(options.snap_step, options.min_step)
                 if snapped:
                     step = max(step, options.post_snap_step)
                     final_jumped = False
@@ -811,7 +1043,10 @@ def self_morph(model: SelfMorphing, options: SolverOptions) -> tuple[np.ndarray,
     if not (np.all(np.isfinite(x)) and rel <= options.tol):
         raise SolverError(f"self-morphing ended unconverged (relative residual {rel:.3g})",
                           {**stats, "reason": "unconverged", "relative_residual": rel, "last_iterate": x.copy()})
+    if checked[0] is not x:  # (a weave with nothing to morph ends where it started, unchecked)
+        checked[:] = [x, model.instability(equilibrium_tangent(x, 1.0)[1])]
     stats["relative_residual"] = rel
+    stats["stable"] = not checked[1]
     stats["factorizations"] = model.n_factorizations
     stats["plain_increments"] = model.plain_increments
     stats["options"] = options  # as used (a solve that fell back to the plain tangent has PLAIN_STEPS in it)
@@ -1026,7 +1261,8 @@ def solve(
                  kernels=kernels, n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
                  max_bar_strain=_max_bar_strain(mesh, x))
     return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
-                     energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)
+                     energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats,
+                     branch_states=model.branch_states)
 
 
 def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_stop=None, **overrides) -> RestShape:
@@ -1091,6 +1327,13 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
     moved = float(np.max(np.abs(x - x0))) if len(x0) else 0.0
     if not (converged and np.all(np.isfinite(x)) and moved < last["jump_margin"]):
         return fresh()
+    # the same rule as solve(): a rest shape is stable (its plain tangent positive definite)
+    model.step_taken(x, None)
+    _, K = model.residual(x, 1.0)
+    model.apply_inverse(K, np.zeros(K.shape[0]))
+    unstable = model.instability(K)
+    if unstable and target.stable:
+        return fresh()
     stats = dict(st)
     stats.update(
         iterations=st["iterations"] + its,
@@ -1102,7 +1345,100 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
         options=target, preset=name, refined_from=st.get("preset"),
         max_bar_strain=_max_bar_strain(mesh, x),
         refine_time=time.perf_counter() - t0, total_time=time.perf_counter() - t0, setup_time=0.0,
+        stable=not unstable,
     )
     Eb, Es = model.energy(x, 1.0)
     return RestShape(weave=shape.weave, material=shape.material, theta=shape.theta, trivial=shape.trivial,
-                     mesh=shape.mesh, nodes=x, energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats)
+                     mesh=shape.mesh, nodes=x, energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats,
+                     branch_states=shape.branch_states)
+
+
+@dataclass
+class Alternative:
+    """One shape a maker of a design could meet (:func:`alternatives`).
+
+    Attributes
+    ----------
+    name : str
+        ``"rest shape"``, ``"left equilibrium"`` (the unstable state the path left at a branch switch, followed on
+        to λ = 1: what a solver without the stability check reports) or ``"other stable state"``.
+    nodes : (n, 3) float
+        Positions of all mesh nodes, mm (the same mesh as the rest shape).
+    energy : float
+        Π, N·mm.
+    stable : bool
+        Its tangent stiffness is positive definite.
+    margin : float
+        ``energy`` minus the rest shape's energy, N·mm.
+    mirror_images : int
+        How many stable states of the same energy and shape up to an isometry it stands for (the rest shape of a
+        mirror-symmetric pattern and its mirror image: 2).
+    lam : float
+        λ where the path left this branch (1.0 for the rest shape).
+    """
+
+    name: str
+    nodes: np.ndarray
+    energy: float
+    stable: bool
+    margin: float
+    mirror_images: int = 1
+    lam: float = 1.0
+
+
+def _same_up_to_isometry(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
+    """True when the node sets ``a`` and ``b`` (n, 3) have the same sorted distances to their centroids (to ``tol``
+    mm): mirror images and rigid motions of one shape pass, different shapes of one mesh do not."""
+    da = np.sort(np.linalg.norm(a - a.mean(axis=0), axis=1))
+    db = np.sort(np.linalg.norm(b - b.mean(axis=0), axis=1))
+    return bool(np.max(np.abs(da - db)) <= tol)
+
+
+def alternatives(shape: RestShape, preset: str | SolverOptions | None = None) -> list[Alternative]:
+    """Every shape of ``shape``'s design that its solve met, distinct up to mirror images, rest shape first.
+
+    Where the path lost stability, the solve switched to the stable branch the lowest eigenvector's + sign leads to
+    (``shape.stats["switches"]``). This follows the branches it left, each from its λ to λ = 1: the unstable
+    equilibrium (the symmetric state of a mirror-symmetric pattern, with ``margin`` = ΔΠ by which it lies above the
+    rest shape; friction between ribbons may hold a real sheet near it when that is small) and the − sign's
+    stable branch (on a mirror-symmetric pattern the rest shape's mirror image, counted in ``mirror_images``;
+    otherwise another stable state, listed). ``preset``: the solver options (default: those of the solve).
+
+    Returns
+    -------
+    list of Alternative
+        Empty when no branch switch happened (the rest shape is the only state the path met).
+    """
+    if not shape.branch_states:
+        return []
+    options = _resolve_options(preset, {}) if preset is not None else shape.stats.get("options")
+    if not isinstance(options, SolverOptions):
+        options = PRESETS["final"]
+    rest = Alternative("rest shape", shape.nodes, shape.energy, shape.stable, 0.0)
+    out = [rest]
+    trivial, mesh, fixed, quad, asm, blocks = _prepare_all(shape.weave, shape.theta, shape.material,
+                                                           shape.stats.get("support"))
+    scale = float(np.max(np.abs(shape.nodes - shape.nodes.mean(axis=0))))
+    for bs in shape.branch_states:
+        for name, start, opts in (
+                ("left equilibrium", bs["unstable"], replace(options, stable=False)),
+                ("other stable state", None, options)):
+            model = SelfMorphing(mesh, fixed, asm, kernels=shape.stats.get("kernels", "auto"), nodes=blocks)
+            if start is None:
+                x0 = bs["unstable"].copy()
+                free = x0.reshape(-1)
+                free[asm.free] -= 0.01 * float(np.max(mesh.L0)) * bs["direction"]  # (the - sign's side)
+                start = x0
+            try:
+                x, st = self_morph(model, opts, start=(start, bs["lambda"]))
+            except SolverError:
+                continue
+            Eb, Es = model.energy(x, 1.0)
+            alt = Alternative(name, x, Eb + Es, bool(st.get("stable")), Eb + Es - shape.energy, lam=bs["lambda"])
+            same = next((o for o in out if o.stable == alt.stable and abs(o.energy - alt.energy) <= 1e-9 * abs(o.energy)
+                         and _same_up_to_isometry(o.nodes, alt.nodes, 1e-6 * max(scale, 1.0))), None)
+            if same is None:
+                out.append(alt)
+            elif same is not alt and np.max(np.abs(same.nodes - alt.nodes)) > 1e-6 * max(scale, 1.0):
+                same.mirror_images += 1
+    return out

@@ -44,10 +44,35 @@ def reference_shapes():
     }
 
 
-@pytest.mark.parametrize("name, expected", [("centre", 4.5), ("3x3", 9.3), ("strip", 38.0)])
-def test_model_md_reference_figures(reference_shapes, name, expected):
-    spread = substrate_height_spread(reference_shapes[name])
-    assert spread == pytest.approx(expected, rel=0.02)
+@pytest.fixture(scope="module")
+def path_end_shapes():
+    """The same designs with the path only followed (``stable=False``): where the symmetric branch ends."""
+    return {
+        "centre": solver.solve(centre_block(9, 1, 1), tol=1e-10, stable=False),
+        "3x3": solver.solve(centre_block(9, 3, 3), tol=1e-10, stable=False),
+        "strip": solver.solve(centre_block(9, 1, 5), tol=1e-10, stable=False),
+    }
+
+
+# docs/model.md's reference figures: substrate height spread (mm) and Π (N·mm) of the stable state and of the
+# symmetric path end (None: the same state, the path end is stable)
+REFERENCE = {"centre": (5.7, 933.652, 4.5, 933.837), "3x3": (15.6, 1870.141, 9.3, 1873.912), "strip": (38.0, None, 38.0, None)}
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE))
+def test_model_reference_figures(reference_shapes, path_end_shapes, name):
+    spread, energy, path_spread, path_energy = REFERENCE[name]
+    stable, path_end = reference_shapes[name], path_end_shapes[name]
+    assert substrate_height_spread(stable) == pytest.approx(spread, rel=0.02)
+    assert substrate_height_spread(path_end) == pytest.approx(path_spread, rel=0.02)
+    assert stable.stats["stable"]
+    if energy is not None:
+        assert stable.energy == pytest.approx(energy, abs=1.5e-3)
+        assert path_end.energy == pytest.approx(path_energy, abs=1.5e-3)
+        assert not path_end.stats["stable"] and len(stable.stats["switches"]) >= 1
+    else:
+        assert path_end.stats["stable"] and stable.stats["switches"] == []
+        assert np.array_equal(stable.nodes, path_end.nodes)
 
 
 def test_sheet_bows_toward_the_snags(reference_shapes):
@@ -277,7 +302,9 @@ def test_snap_window_lands_where_halving_to_min_step_lands(preset):
     p = _ga_pattern("0000040000108004000000")
     late = solver.solve(p, preset=preset, **_NO_FOLD_RULES)
     early = solver.solve(p, preset=preset)
-    assert late.stats["snaps"] and early.stats["snaps"]
+    # (halving on, the path creeps past the fold onto an unstable equilibrium, and the branch switch that leaves it
+    # lands where the snap does)
+    assert early.stats["snaps"] and (late.stats["snaps"] or late.stats["switches"])
     assert early.stats["rejected"] < late.stats["rejected"]
     assert early.stats["factorizations"] < late.stats["factorizations"]
     assert np.max(aligned_distance(early.nodes, late.nodes)) < (1e-4 if preset == "final" else 0.05)
@@ -587,7 +614,9 @@ def test_indefinite_cuts_are_limited_where_the_mixed_tangent_stays_indefinite():
     crawl = solver.solve(p, indefinite_cuts=100)
     assert crawl.stats["indefinite_cuts"] > 2
     assert crawl.stats["factorizations"] > s.stats["factorizations"]
-    assert np.max(aligned_distance(s.nodes, crawl.nodes)) < 1e-6
+    # (both leave the symmetric branch near λ ≈ 0.8 at slightly different states; the stable state they reach is
+    # the same to the solver's tolerance, soft as the sheet is there)
+    assert np.max(aligned_distance(s.nodes, crawl.nodes)) < 1e-5
     with pytest.raises(ValueError, match="indefinite_cuts"):
         solver.SolverOptions(indefinite_cuts=-1)
 
@@ -673,7 +702,8 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     final = solver.solve(q)
     again = solver.refine(final)
     np.testing.assert_array_equal(again.nodes, final.nodes)
-    assert again.stats["factorizations"] == final.stats["factorizations"]
+    assert again.stats["factorizations"] == final.stats["factorizations"] + 1  # (the stability check's)
+    assert again.stats["stable"]
 
 
 def test_refine_can_be_cancelled():
