@@ -109,25 +109,26 @@ def build_jobs(panels, N_values, M_values, M_fixed, t_factors, E_factors) -> lis
             for k, v in sorted(jobs.items())]
 
 
-def run_job(job: dict, preset: str = "final") -> dict:
-    """Solve one run and measure it (top level so a process pool can pickle it)."""
+def run_job(job: dict, preset: str = "final", stable: bool = True) -> dict:
+    """Solve one run and measure it (top level so a process pool can pickle it). ``stable=False``: the path's end
+    point instead of the stable rest shape (``solver.SolverOptions.stable``), for comparison."""
     import solver
     from solver.curvature import all_curvatures, snag_corner_mask
 
     mat0 = solver.Material()
     mat = mat0.replace(t=mat0.t * job["t_factor"], E=mat0.E * job["E_factor"])
     pattern = snag_pattern(job["snag"], job["M"], job["N"])
-    row = dict(job, M_over_N=job["M"] / job["N"], t=mat.t, E=mat.E, preset=preset)
+    row = dict(job, M_over_N=job["M"] / job["N"], t=mat.t, E=mat.E, preset=preset, rule="stable" if stable else "path-end")
     t0 = time.perf_counter()
     try:
-        shape = solver.solve(pattern, material=mat, preset=preset)
+        shape = solver.solve(pattern, material=mat, preset=preset, stable=stable)
     except solver.SolverError as exc:
         row.update(status="failed", error=str(exc).replace("\n", " "), seconds=time.perf_counter() - t0)
         return row
     st = shape.stats
     row.update(status="ok", error="", seconds=time.perf_counter() - t0, increments=st.get("increments"),
                iterations=st.get("iterations"), relative_residual=st.get("relative_residual"),
-               energy=shape.energy)
+               energy=shape.energy, stable_state=int(shape.stable), switches=len(st.get("switches", [])))
     grid = shape.grid
     for nodes, exclude in (("substrate", None), ("offsnag", snag_corner_mask(pattern))):
         for measure, (kx, ky) in all_curvatures(grid, exclude).items():
@@ -141,7 +142,8 @@ def column(component: str, measure: str, nodes: str) -> str:
     return f"{component}_{measure}" + ("" if nodes == "substrate" else f"_{nodes}")
 
 
-def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progress: bool = True) -> list[dict]:
+def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progress: bool = True,
+              stable: bool = True) -> list[dict]:
     """Run every job (in a pool of ``workers`` processes when > 1), with a tqdm progress bar.
 
     Returns
@@ -154,7 +156,7 @@ def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progres
     bar = tqdm(total=len(jobs), desc="scaling runs", unit="run", disable=not progress)
     if workers <= 1:
         for k, job in enumerate(jobs):
-            rows[k] = run_job(job, preset)
+            rows[k] = run_job(job, preset, stable)
             bar.update()
     else:
         import multiprocessing as mp
@@ -166,7 +168,7 @@ def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progres
         os.environ.update({k: "1" for k in saved})
         try:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = {pool.submit(run_job, job, preset): k for k, job in enumerate(jobs)}
+                futures = {pool.submit(run_job, job, preset, stable): k for k, job in enumerate(jobs)}
                 for fut in as_completed(futures):
                     rows[futures[fut]] = fut.result()
                     bar.update()
@@ -196,8 +198,8 @@ def read_csv(path: Path) -> list[dict]:
     """Rows written by :func:`write_csv`, numbers converted back (empty cells -> NaN)."""
     if not path.is_file():
         raise FileNotFoundError(f"no runs file {path}")
-    text_cols = {"snag", "panels", "preset", "status", "error"}
-    int_cols = {"M", "N", "increments", "iterations"}
+    text_cols = {"snag", "panels", "preset", "rule", "status", "error"}
+    int_cols = {"M", "N", "increments", "iterations", "stable_state", "switches"}
     rows = []
     with open(path, newline="") as fh:
         for k, r in enumerate(csv.DictReader(fh)):
@@ -415,6 +417,9 @@ def register(subparsers) -> None:
                    help="curvature measures for plots and table (CSV always has all)")
     p.add_argument("--fit-min-ratio", type=float, default=3.0, help="fit slopes of panels a, b over M/N >= this")
     p.add_argument("--preset", default="final", help="solver preset (final, preview, reference)")
+    p.add_argument("--path-end", action="store_true",
+                   help="measure the path's end point instead of the stable rest shape (what a solver without the "
+                        "stability check reports; on symmetric snags it can be an unstable equilibrium)")
     p.add_argument("--workers", type=int, default=2, help="processes (default 2: both cores)")
     p.add_argument("--out", default="docs/scaling", help="output folder (default docs/scaling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -447,7 +452,8 @@ def run(args) -> int:
     else:
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        rows = run_study(jobs, workers=args.workers, preset=args.preset, progress=not args.no_progress)
+        rows = run_study(jobs, workers=args.workers, preset=args.preset, progress=not args.no_progress,
+                         stable=not args.path_end)
         wall = time.perf_counter() - t0
         write_csv(rows, out / "runs.csv")
     md = slopes_markdown(rows, panels, measures, args.fit_min_ratio)
@@ -456,7 +462,7 @@ def run(args) -> int:
         md += f"\nRebuilt from {args.from_csv}: {len(rows)} runs, solver time summed over runs {solver_time:.1f} s.\n"
     else:
         md += (f"\n{len(rows)} runs in {wall:.1f} s wall time with {args.workers} worker(s), preset "
-               f"'{args.preset}'; solver time summed over runs {solver_time:.1f} s.\n")
+               f"'{args.preset}'{', path end' if args.path_end else ''}; solver time summed over runs {solver_time:.1f} s.\n")
     (out / "slopes.md").write_text(md)
     for nodes in NODE_SETS:
         for m in measures:

@@ -42,8 +42,10 @@ def test_kappa_is_independent_of_E(square9):
                 assert np.isnan(row[col]), col
 
 
-def test_symmetric_snag_gives_equal_kx_ky(square9):
-    row = square9[1.0]
+def test_path_end_of_a_symmetric_snag_has_equal_kx_ky():
+    # the square's symmetric equilibrium (stable=False) bends alike about x and y
+    row = run_job(dict(snag="square", M=9, N=3, t_factor=1.0, E_factor=1.0, panels="e"), stable=False)
+    assert row["rule"] == "path-end" and row["stable_state"] == 0 and row["switches"] == 0
     n_finite = 0
     for m in MEASURES:
         for n in NODE_SETS:
@@ -53,6 +55,17 @@ def test_symmetric_snag_gives_equal_kx_ky(square9):
                 assert kx != 0
                 assert kx == pytest.approx(ky, rel=1e-6), (m, n)
     assert n_finite >= 6
+
+
+def test_rest_shape_of_a_square_snag_breaks_the_diagonal_symmetry(square9):
+    # that equilibrium is unstable: the rest shape leaves it for one of two mirror images (x <-> y), lower in
+    # energy, that bends more about one axis than the other
+    row = square9[1.0]
+    path_end = run_job(dict(snag="square", M=9, N=3, t_factor=1.0, E_factor=1.0, panels="e"), stable=False)
+    assert row["rule"] == "stable" and row["stable_state"] == 1 and row["switches"] >= 1
+    assert row["energy"] < path_end["energy"] - 1.0
+    kx, ky = row[column("kx", "circle", "substrate")], row[column("ky", "circle", "substrate")]
+    assert abs(kx - ky) > 0.5 * max(abs(kx), abs(ky))
 
 
 def test_snag_patterns():
