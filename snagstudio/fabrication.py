@@ -334,7 +334,24 @@ def _shape_numbers(shape) -> list[str]:
     energy = getattr(shape, "energy", None)
     if energy is not None:
         lines.append(f"stored energy {float(energy):.4g} N mm")
+    lines.extend(_multistable_lines(shape))
     return lines
+
+
+def _multistable_lines(shape) -> list[str]:
+    """A line for a design whose solve switched branch: the woven piece can rest in more than one shape
+    (``shape.alternatives``), and the symmetric state the path left is what a solver without the stability check
+    reports; friction may hold the piece near it when its margin is small."""
+    stats = getattr(shape, "stats", None) or {}
+    if not stats.get("switches"):
+        return []
+    alts = shape.alternatives
+    n_stable = sum(a.mirror_images for a in alts if a.stable)
+    left = [a.margin for a in alts if a.name == "left equilibrium"]
+    text = f"multistable: {n_stable} stable shapes (mirror images counted), the one drawn is the solver's choice"
+    if left:
+        text += f"; the symmetric state is unstable by {min(left):.3g} N mm"
+    return [text]
 
 
 def _draw_shape(fig, rect, shape):

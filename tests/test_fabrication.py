@@ -270,3 +270,18 @@ def test_cli_export(tmp_path):
     assert load_design(out / "design.json").end_allowance == 5.0
     with pytest.raises(ValueError, match="unknown shape format"):
         cmd_export._parse_formats("vtu,xyz")
+
+
+def test_sheet_says_when_a_design_has_more_than_one_stable_shape():
+    from snagstudio.fabrication import _shape_numbers
+
+    p = np.zeros((9, 9), dtype=bool)
+    p[4, 4] = True  # symmetric: the path's symmetric state loses stability; two mirror-image rest shapes
+    shape = solver.solve(p)
+    line = [t for t in _shape_numbers(shape) if t.startswith("multistable")]
+    assert len(line) == 1 and "2 stable shapes" in line[0]
+    margin = float(re.search(r"unstable by ([\d.e-]+) N mm", line[0]).group(1))
+    assert margin == pytest.approx(solver.solve(p, stable=False).energy - shape.energy, rel=1e-2)
+    q = p.copy()
+    q[1, 6] = True  # no symmetry left: one rest shape, no line
+    assert not [t for t in _shape_numbers(solver.solve(q)) if t.startswith("multistable")]
