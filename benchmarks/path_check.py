@@ -3,8 +3,8 @@
     python benchmarks/path_check.py [--sets NAME ...] [--setting 'LABEL=key=value,...' ...] [--workers 2]
                                     [--out benchmarks/results]
 
-A multistable weave settles where its path takes it, and the rest shape is the end of the path from the
-trivial shape (docs/solver.md). The truth for every scene is the ``reference`` preset (fixed fine ramp
+A multistable weave settles where its path takes it: the rest shape is the stable equilibrium reached along
+the path from the trivial shape (docs/solver.md). The truth for every scene is the ``reference`` preset (fixed fine ramp
 Δλ = 0.02, residual 1e-10, plain tangent); a setting is off its reference on a scene when some node ends more
 than 0.1 mm from the reference after a rigid alignment (a jump to another equilibrium moves nodes by
 millimetres; the ``preview`` tolerance leaves a few hundredths). Step-control changes are judged here:
@@ -22,10 +22,9 @@ Scene sets (all drawn with fixed seeds):
 * ``GA run``: 500 patterns that a paper-settings GA run on the calf patch solved
   (``benchmarks/data/ga_calf9x9_patterns.txt``), the inverse design's real workload.
 
-Default settings: ``final`` and ``preview`` as shipped, each with session 8's step control near folds (no snap
-window, the step after a snap 0.002, the last increment retried after every easy increment even after it jumped), and
-each with the step control of sessions 3-7 (that, and steps doubling after an easy increment, intermediate increments to
-1e-4, no cut where the mixed tangent is indefinite). Writes ``path_check.md`` and ``path_check.csv``.
+Default settings: ``final`` and ``preview`` as shipped, and ``final`` with ``stable=False`` (the path's end point,
+what a solver without the stability check reports). The reference has the stability rule too: its rest shape
+is a stable equilibrium. Writes ``path_check.md`` and ``path_check.csv``.
 """
 
 from __future__ import annotations
@@ -48,18 +47,11 @@ from scenes import ROOT, shipped_patterns  # noqa: E402
 OFF_MM = 0.1  # a node this far from the reference (after rigid alignment): another equilibrium
 GA_PATTERNS = ROOT / "benchmarks" / "data" / "ga_calf9x9_patterns.txt"
 
-#: the presets as shipped, with session 8's step control near folds (halving down to min_step before a snap,
-#: 0.002 after it, the last increment retried after a jump), and with sessions 3-7's (that, and steps doubling after
-#: an easy increment, intermediate increments to 1e-4, the plain tangent taking over where the mixed one is indefinite)
-SESSION_8 = {"snap_window": 0.0, "post_snap_step": 0.0, "final_hold": False}
-SESSION_7 = {"grow": 2.0, "tol_increment": 1e-4, "indefinite_cuts": 0, **SESSION_8}
+#: the presets as shipped (stable rest shapes), and the path's end point without the stability check
 SETTINGS = {
     "final": {},
-    "final, session 8": SESSION_8,
-    "final, session 7": SESSION_7,
     "preview": {"preset": "preview"},
-    "preview, session 8": {"preset": "preview", **SESSION_8},
-    "preview, session 7": {"preset": "preview", **SESSION_7},
+    "final, path end": {"stable": False},
 }
 
 
