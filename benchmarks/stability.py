@@ -6,7 +6,7 @@ Sets of random weaves from ``tests/stability_cases.random_weave``, each a random
 snag density 5-60 %) with a random material over the issue's ranges: t 0.02-2 mm, E 10⁻³-10³ × Mylar, ν 0-0.49,
 ribbon width 0.95-95 mm and gap 0.05-5 mm (pitch a = w + d about 1-100 mm), all drawn log-uniform except t and ν:
 
-* ``all``: every draw (seed 4242 is the set of session 4's stress run);
+* ``all``: every draw (seed 4242 gives the 60-weave set of ``results/stability.md``);
 * ``thin``: draws redrawn until t / a <= each ``--thin-max`` in turn (seeds ``--thin-seed``, +1, ...).
 
 Every solve must end converged (residual below the preset's tolerance, finite nodes) or in a

@@ -18,7 +18,7 @@ from numba import njit
 
 #: Fused multiply-adds only (LLVM's ``contract``; no reassociation or other fast-math): the block updates are
 #: chains of a·b + c, and contracting them took the 9 x 9 GA pattern's factorization from 281 to 223 µs
-#: (session 6, same matrix, medians of 7 interleaved runs), with the same accuracy (‖K x − b‖ / ‖b‖ 5e-14).
+#: (same matrix, medians of 7 interleaved runs), with the same accuracy (‖K x − b‖ / ‖b‖ 5e-14).
 _CONTRACT = {"contract"}
 
 

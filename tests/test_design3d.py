@@ -1,5 +1,5 @@
-"""Inverse design on 3D weaves (the paper's elbow example starts from a cone) and the GA fixes of
-session 2: weave specs, the per-face ``best.txt`` read back by ``snagstudio solve``, the elbow target,
+"""Inverse design on 3D weaves (the paper's elbow example starts from a cone) and the GA's handling of
+weave specs, the per-face ``best.txt`` read back by ``snagstudio solve``, the elbow target,
 GA options that follow the population size, and the process pool's start method."""
 
 from __future__ import annotations
@@ -204,7 +204,8 @@ def test_ga_options_derive_elites_and_seeded_rows_consistently():
 
 
 def test_design_with_ga_options_of_a_small_population(tmp_path):
-    """The session-1 bug: design(ga_options=GAOptions(population_size=...)) failed on n_seeded = 100."""
+    """design(ga_options=GAOptions(population_size=6)): n_seeded and elite_count follow the small population
+    (the paper's 100 seeded rows would not fit)."""
     from snagstudio.cmd_design import design
     from solver.targets import plane
 

@@ -288,7 +288,7 @@ def _ga_pattern(hexkey):
     return unpack(bytes.fromhex(hexkey), 81).reshape(9, 9)
 
 
-# the session-8 presets' step control near folds, for comparison with the presets'
+# the presets' step control without their fold rules, for comparison with the presets'
 _NO_FOLD_RULES = dict(snap_window=0.0, post_snap_step=0.0, final_hold=False)
 
 
@@ -582,8 +582,8 @@ def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset)
     # a random 9 x 9 pattern whose path the mixed tangent alone leaves: it converges across a sharp turn and
     # ends 29 mm away; its iterates meet tangents that are not positive definite there, where the presets hand
     # over to the plain tangent, which fails to converge, cuts the step and stays on the path. (Found among 80
-    # random 9 x 9 in session 8, when the intermediate increments' tolerance became 1e-5: the pattern used
-    # before, which the mixed tangent alone took 16 mm away at 1e-4, then stayed on its path with it.)
+    # random 9 x 9 at the presets' intermediate tolerance of 1e-5; patterns that the mixed tangent alone takes
+    # off the path at 1e-4 may stay on it at 1e-5.)
     rng = np.random.default_rng(77)
     p = [rng.random((9, 9)) < d for d in np.linspace(0.1, 0.6, 40)][6]
     ref = solver.solve(p, preset="reference")
