@@ -677,7 +677,7 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     # increment takes 44 iterations (no snap): final (30 at most) cuts it instead (with growth 1.4 and increments
     # to 1e-4, none of the 351 patterns drawn so with seeds 3-119 had one over 30 iterations without a snap)
     p = patterns[2]
-    old = dict(grow=2.0, tol_increment=1e-4, indefinite_cuts=0)  # sessions 3-7's step control
+    old = dict(grow=2.0, tol_increment=1e-4, indefinite_cuts=0)  # doubling steps, coarser increments, no cuts
     preview = solver.solve(p, preset="preview", **old)
     assert not preview.stats["last_increment"]["snap"]
     assert preview.stats["last_increment"]["iterations"] > solver.PRESETS["final"].final_iter
