@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import statistics
 import sys
 import time
@@ -94,6 +95,7 @@ def main() -> None:
     ap.add_argument("--full", action="store_true", help="add the 41 x 41 sheet")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args()
+    load_start = os.getloadavg()[0]
     rows = []
     for scene, (pattern, weave) in scenes(args.full).items():
         _, ref, err = run(pattern, weave, 1, preset="reference")
@@ -151,8 +153,16 @@ def main() -> None:
     detail = ["| scene | setting | median ms | error mm | error / L̄ | Newton its | outcome |", "|---|---|---|---|---|---|---|"]
     detail += [f"| {r['scene']} | {r['setting']} | {r['median_ms']} | {r['error_mm']:.2e} | {r['error_rel']:.2e} | "
                f"{r['iterations']} | {r['outcome']} |" for r in rows]
-    text = (f"Measured {time.strftime('%Y-%m-%d')}, medians of {args.repeat} cold solves; error = max node distance "
-            "to the `reference` solve after rigid alignment.\n\n" + "\n".join(lines) + "\n\n" + "\n".join(detail) + "\n")
+    import platform
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).resolve().parent).stdout.strip() or "?"
+    load = os.getloadavg()[0]
+    text = (f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit} on {platform.machine()} "
+            f"({os.cpu_count()} cores, load average {load_start:.1f} at the start and {load:.1f} at the end), "
+            f"medians of {args.repeat} cold solves; error = max node distance "
+            "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n" + "\n".join(detail) + "\n")
     (out / "time_vs_error.md").write_text(text)
     print(text)
 
