@@ -1,10 +1,15 @@
 """Command line: ``snagstudio <command>``. Each command lives in its own module with a
-``register(subparsers)`` function; add the module name to COMMAND_MODULES."""
+``register(subparsers)`` function; add the module name to COMMAND_MODULES.
+
+Errors are one line on stderr with the exit codes of :mod:`snagstudio.errors` (``docs/cli.md``).
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 COMMAND_MODULES = [
@@ -15,9 +20,31 @@ COMMAND_MODULES = [
     "snagstudio.cmd_scaling",
 ]
 
+EXIT_CODES_EPILOG = ("exit codes: 0 ok, 1 solver failure, 2 usage (bad option), 3 bad input file, "
+                     "4 output not writable, 130 interrupted, 143 terminated (docs/cli.md)")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that cleanup (worker shutdown, temp files) runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser with a one-line error (the full usage is one ``--help`` away)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="snagstudio", description="Design snagged woven surfaces.")
+    from snagstudio import __version__
+
+    parser = _Parser(prog="snagstudio", description="Design snagged woven surfaces.",
+                                     epilog=EXIT_CODES_EPILOG)
+    parser.add_argument("--version", action="version", version=f"snagstudio {__version__}")
     sub = parser.add_subparsers(dest="command")
     for name in COMMAND_MODULES:
         try:
@@ -27,10 +54,19 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.register(sub)
+    for p in sub.choices.values():
+        p.epilog = p.epilog or EXIT_CODES_EPILOG
     return parser
 
 
+def _error(command: str | None, message: str) -> None:
+    prefix = f"snagstudio {command}" if command else "snagstudio"
+    print(f"{prefix}: error: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from snagstudio import errors
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -41,11 +77,50 @@ def main(argv: list[str] | None = None) -> int:
             parser.print_help()
             return 0
         return int(run_default() or 0)
+    previous = None
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (main() called from a thread): keep the default
+        pass
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"snagstudio {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except Terminated:
+        _error(args.command, "terminated")
+        return errors.EXIT_TERMINATED
+    except KeyboardInterrupt:
+        _error(args.command, "interrupted")
+        return errors.EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader went away (``| head``): stop quietly, like other command-line tools
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
+    except ValueError as exc:  # UsageError, InputError, OutputError, SolverError, a bad value
+        _error(args.command, str(exc))
+        return errors.exit_code(exc)
+    except MemoryError:
+        _error(args.command, "out of memory: the input is too large for this machine")
+        return errors.EXIT_INPUT
+    except RuntimeError as exc:
+        from solver import SolverError
+
+        if not isinstance(exc, SolverError):
+            raise
+        _error(args.command, f"the solver failed: {exc}")
+        return errors.EXIT_SOLVER
+    except FileNotFoundError as exc:  # an input named on the command line (outputs are checked first)
+        _error(args.command, f"{exc.filename}: {exc.strerror}" if exc.filename else str(exc))
+        return errors.EXIT_INPUT
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        _error(args.command, f"{where}{exc.strerror or exc}")
+        return errors.EXIT_OUTPUT
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -68,8 +68,10 @@ def _load_target(target):
     """(vertices (m, 3) float mm, faces (f, 3) int, label str) from a path or arrays."""
     if isinstance(target, (str, Path)):
         path = Path(target)
-        if not path.is_file():
-            raise FileNotFoundError(f"target file {path} does not exist")
+        if not path.exists():
+            from snagstudio.errors import InputError
+
+            raise InputError(f"target file {path} does not exist")
         from snagstudio import targets as targets_io  # the target loader (units, largest piece, checks)
 
         loaded = targets_io.load_target(path)
@@ -212,6 +214,7 @@ def design(
     progress: bool = True,
     callback=None,
     should_stop=None,
+    check_fit: bool = False,
 ) -> DesignResult:
     """Run the inverse design and write its files (see the module docstring).
 
@@ -254,14 +257,20 @@ def design(
         Called after every generation; True stops the run (it can be resumed).
     should_stop : callable () -> bool
         Polled after every generation (e.g. ``threading.Event().is_set``).
+    check_fit : bool
+        Refuse (ValueError) a sheet whose flat size is less than half or more than twice the target's
+        (:func:`check_weave_fits_target`): its fitness would not say how well it makes the target.
     """
     from solver.fitness import SnagFitness
     from solver.inverse import GAState, run_ga
+    from snagstudio.errors import UsageError
 
     options = resolve_options(ga_options, population, generations, seed)  # bad settings fail first
     weave, spec = _resolve_weave(weave, size)
     out = Path(out)
     V, F, label = _load_target(target)
+    if check_fit and weave.grid_shape is not None:
+        check_weave_fits_target(weave, material, V, what=spec or weave.name, target=label)
     fitness = SnagFitness(V, F, weave, material=material, lam=lam, preset=preset)
     run_info = {
         "target": label,
@@ -279,47 +288,58 @@ def design(
     resume_state = None
     if resume:
         if not ckpt_path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint {ckpt_path}")
+            from snagstudio.errors import InputError
+
+            raise InputError(f"--resume: no checkpoint {ckpt_path}")
         old = json.loads((out / RUN).read_text()) if (out / RUN).is_file() else {}
-        for key in ("target_sha256", "size", "weave", "lam", "preset", "material"):
+        options_of = {"target_sha256": "--target", "size": "--size", "weave": "--weave", "lam": "--lam",
+                      "preset": "--preset", "material": "the material options"}
+        for key, option in options_of.items():
             if key in old and old[key] != run_info[key]:
-                raise ValueError(f"--resume: checkpoint in {out} is for a different run ({key} {old[key]!r} != {run_info[key]!r})")
+                what = (f"target {old.get('target')!r}, not this target's content ({label})" if key == "target_sha256"
+                        else f"{key} {old[key]!r}, this one {run_info[key]!r}")
+                raise UsageError(f"--resume: checkpoint in {out} is for a different run ({what}); leave {option} "
+                                 "out to continue that run")
         with np.load(ckpt_path) as z:
             resume_state = GAState.from_arrays(z)
         if resume_state.n_genes != weave.n_cells:
             raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
                              f"has {weave.n_cells}")
+        # the checkpoint fixes the population and the random stream: a different value cannot be honoured
+        for name, given, kept in (("population", population, resume_state.options.population_size),
+                                  ("seed", seed, resume_state.options.seed)):
+            if given is not None and given != kept:
+                raise UsageError(f"--resume: the checkpoint in {out} has {name} {kept}; --{name} {given} cannot "
+                                 f"change it (leave --{name} out, or start a new run in another --out folder)")
         if generations is None and ga_options is None:
             # nothing asked for: continue to the checkpoint's own end, not the paper's 100
             options = options.replace(max_generations=resume_state.options.max_generations)
+    client, own_client = _dask_client(dask)
     out.mkdir(parents=True, exist_ok=True)
 
-    run_info["ga"] = (resume_state.options if resume_state else options).to_dict()
+    # what this run uses: on resume the checkpoint's options with the maximum generations asked for
+    used = resume_state.options.replace(max_generations=options.max_generations) if resume_state else options
+    run_info["ga"] = used.to_dict()
     write_atomic(out / RUN, json.dumps(run_info, indent=2) + "\n")
 
-    client, own_client = None, False
-    if dask is not None:
-        if isinstance(dask, str):
-            from distributed import Client
-
-            client, own_client = Client(dask), True
-        else:
-            client = dask
     executor = client if client is not None else ("serial" if workers == 1 else "process")
 
     bar = None
     if progress:
         from tqdm import tqdm
 
-        total = options.max_generations + 1  # run_ga takes max_generations from here, also on resume
-        bar = tqdm(total=total, desc="design", unit="gen", initial=(resume_state.generation + 1 if resume_state else 0))
+        # generation 0 (the initial population) then generations 1..max: the bar counts the latter, as
+        # --generations does; it shows 0/G once generation 0 is scored
+        bar = tqdm(total=options.max_generations, desc="design", unit="gen",
+                   initial=min(resume_state.generation, options.max_generations) if resume_state else 0)
 
     def on_generation(state):
         # checkpoint first, so an interrupt right after never loses this generation
         write_atomic(ckpt_path, _npz_bytes(state.to_arrays()))
         write_atomic(out / HISTORY, _history_csv(state.history))
         if bar is not None:
-            bar.update(1)
+            if state.generation > bar.n:
+                bar.update(state.generation - bar.n)
             bar.set_postfix(best=f"{state.history['best'][-1]:.5g}", solves=state.history["evaluations"][-1])
         return callback(state) if callback is not None else None
 
@@ -378,6 +398,53 @@ def design(
     return DesignResult(pattern=pattern, fitness=best.value, parts=parts, ga=res, out=out, weave=weave, shape=best.shape)
 
 
+def _dask_client(dask):
+    """(client or None, whether this run owns it) of a ``dask`` argument; a missing ``dist`` extra or
+    an unreachable scheduler is a ValueError naming the fix."""
+    if dask is None:
+        return None, False
+    if not isinstance(dask, str):
+        return dask, False
+    from snagstudio.errors import UsageError
+
+    try:
+        from distributed import Client
+    except ImportError:
+        raise UsageError("--dask needs the Dask extra: pip install 'snagstudio[dist]'") from None
+    try:
+        return Client(dask, timeout="10s"), True
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise UsageError(f"--dask {dask}: cannot reach a Dask scheduler there ({exc})") from None
+
+
+def check_weave_fits_target(weave, material, V, what: str = "the weave", target: str = "the target") -> None:
+    """ValueError when the flat weave is less than half or more than twice the target's size.
+
+    Sizes are bounding-box diagonals: the weave's lattice points (cell units) times the cell pitch
+    ``a = w + d`` (mm), and the target's vertices ``V`` (m, 3) mm. The fitness measures the sheet
+    against the target surface, so a sheet much smaller than the target "fits" anywhere on it and one
+    much larger cannot fit at all: either way its value says nothing about making the target.
+    """
+    from solver.material import Material
+
+    a = (material if material is not None else Material()).a
+    pts = np.asarray(weave.points, dtype=np.float64)
+    weave_mm = float(np.linalg.norm(np.ptp(pts, axis=0))) * a
+    target_mm = float(np.linalg.norm(np.ptp(np.asarray(V, dtype=np.float64), axis=0)))
+    ratio = weave_mm / target_mm if target_mm > 0 else float("inf")
+    if 0.5 <= ratio <= 2.0:
+        return
+    hint = ""
+    if weave.grid_shape is not None:
+        M, N = weave.grid_shape
+        k = target_mm / float(np.hypot(M, N) * a)  # scale the sheet, keep its aspect
+        hint = f"; a sheet of about --size {max(1, round(M * k))}x{max(1, round(N * k))} matches it"
+    from snagstudio.errors import UsageError
+
+    raise UsageError(f"{what} is {weave_mm:.1f} mm across flat, {target} {target_mm:.1f} mm: its fitness would not "
+                     f"say how well it makes the target{hint}")
+
+
 def _resolve_weave(weave, size):
     """(Weave, spec text or None) of a run: the ``weave`` spec / Weave, or an M x N sheet from ``size``."""
     from solver.weave import Weave
@@ -411,6 +478,8 @@ def format_best(weave, theta, spec, comment: str) -> str:
 
 
 def register(subparsers) -> None:
+    from snagstudio.cmd_solve import add_material_arguments, add_max_cells_argument, add_preset_argument
+    from snagstudio.errors import finite_float, int_at_least
     from snagstudio.patterns3d import WEAVE_SPEC_HELP
 
     p = subparsers.add_parser(
@@ -419,31 +488,65 @@ def register(subparsers) -> None:
                     "shape best fits a target surface. Sheets: --size 9x9. 3D weaves: --weave cone:5 (the "
                     "paper's elbow example starts from a cone), saddle:7, column:3x3x5. best.txt is written "
                     "in the format 'snagstudio solve' reads.")
-    p.add_argument("--target", required=True, help="target surface mesh (STL/PLY/OBJ, mm)")
+    p.add_argument("--target", default=None,
+                   help="target surface mesh (STL/PLY/OBJ, mm); required unless --resume (the run's own target)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--size", default=None, help="sheet size in cells, e.g. 9x9 (default 9x9)")
     g.add_argument("--weave", default=None, metavar="SPEC", help=f"the weave to design instead of a sheet: {WEAVE_SPEC_HELP}")
     p.add_argument("--out", required=True, help="output folder (checkpoint, best.txt, history.csv, ...)")
-    p.add_argument("--population", type=int, default=None, help="population size (paper: 200)")
-    p.add_argument("--generations", type=int, default=None, help="maximum generations (paper: 100)")
-    p.add_argument("--lam", type=float, default=0.3, help="sparsity weight λ (paper: 0.3)")
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0; runs are reproducible)")
+    p.add_argument("--population", type=int_at_least(2), default=None, help="population size (paper: 200)")
+    p.add_argument("--generations", type=int_at_least(0), default=None,
+                   help="maximum generations after the initial one (paper: 100)")
+    p.add_argument("--lam", type=finite_float(0.0), default=None, help="sparsity weight λ, mm² per snag (paper: 0.3)")
+    p.add_argument("--seed", type=int_at_least(0), default=None, help="random seed (default 0; runs are reproducible)")
     p.add_argument("--dask", metavar="ADDRESS", default=None, help="evaluate on an existing Dask cluster")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.npz")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
-    p.add_argument("--preset", default="final", help="solver preset during the search (default final)")
-    p.add_argument("--final-preset", default="final", help="solver preset of the final re-solve (default final)")
-    p.add_argument("--top", type=int, default=5, help="best patterns re-solved at the final preset (default 5)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/checkpoint.npz (target, weave, λ, presets and material from OUT/run.json)")
+    p.add_argument("--overwrite", action="store_true", help="start a new run in an OUT that holds a checkpoint")
+    p.add_argument("--workers", type=int_at_least(1), default=None, help="local worker processes (default: all cores)")
+    add_preset_argument(p, help_text="solver preset during the search")
+    add_preset_argument(p, help_text="solver preset of the final re-solve", flag="--final-preset")
+    p.add_argument("--top", type=int_at_least(1), default=5, help="best patterns re-solved at the final preset (default 5)")
+    p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
+    add_max_cells_argument(p)
+    add_material_arguments(p, base="the --weave design file's material, else Mylar")
     p.set_defaults(func=run)
 
 
+def _stop_once(signum, frame):
+    # a second Ctrl-C while the workers are being ended must not cut that short (and leave them running)
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from snagstudio.cli import Terminated
+
+    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+
 def run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from snagstudio.cli import Terminated
+    from snagstudio.errors import EXIT_INTERRUPTED, EXIT_TERMINATED
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, _stop_once) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         res = _run(args)
-    except KeyboardInterrupt:
-        print(f"\nsnagstudio design: interrupted; continue with --resume --out {args.out}", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        if (Path(args.out) / CHECKPOINT).is_file():
+            print(f"\nsnagstudio design: {what}; continue with: snagstudio design --resume --out {args.out}",
+                  file=sys.stderr)
+        else:
+            print(f"\nsnagstudio design: {what} before the first generation was saved", file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     g = res.ga
     print(
         f"best fitness {res.fitness:.6g} (deviation {res.parts['deviation']:.4g} mm², {int(res.parts['sparsity'])} snags); "
@@ -454,20 +557,77 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> DesignResult:
+    from snagstudio.cmd_solve import check_cells, material_from_args
+    from snagstudio.errors import InputError, OutputError, UsageError
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out} exists and is not a folder")
+    run_file = out / RUN
+    old = {}
+    if args.resume:
+        if not (out / CHECKPOINT).is_file():
+            raise InputError(f"--resume: no checkpoint {out / CHECKPOINT}")
+        try:
+            old = json.loads(run_file.read_text(encoding="utf-8")) if run_file.is_file() else {}
+        except (OSError, ValueError) as exc:
+            raise InputError(f"--resume: cannot read {run_file}: {exc}") from None
+    elif (out / CHECKPOINT).exists() and not args.overwrite:
+        raise UsageError(f"--out {out} holds the checkpoint of another run: continue it with --resume, "
+                         "start again with --overwrite, or choose another --out folder")
+    target = args.target if args.target is not None else old.get("target")
+    if target is None:
+        raise UsageError("--target is required (unless --resume continues a run that names its target)")
+    weave, size = args.weave, args.size
+    if weave is None and size is None and old:
+        # the run's own weave: a sheet by its size, any other weave by its spec
+        if old.get("size") is not None and str(old.get("weave", "")).startswith("sheet"):
+            size = "x".join(str(v) for v in old["size"])
+        elif old.get("weave") and not str(old["weave"]).startswith("<"):
+            weave = old["weave"]
+    base = None
+    if weave is not None and str(weave).lower().endswith(".json"):
+        from snagstudio.design_file import load_design
+
+        base = load_design(weave, check_target=False).material  # the design's ribbons, not Mylar's
+    elif old.get("material"):
+        from solver.material import Material
+
+        base = Material.from_dict(old["material"])
+    material = material_from_args(args, base=base)
+    lam = args.lam if args.lam is not None else float(old.get("lam", 0.3))
+    preset = args.preset or old.get("preset", "final")
+    try:
+        if weave is None:
+            M, N = parse_size(size or "9x9")
+            spec = {"kind": "sheet", "M": M, "N": N}
+        else:
+            from snagstudio.patterns3d import parse_weave_spec
+
+            spec = parse_weave_spec(weave)
+    except (InputError, OutputError):
+        raise
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    from snagstudio.design_file import weave_cell_count
+
+    check_cells(weave_cell_count(spec), args.max_cells)  # before anything of that size is built
     return design(
-        args.target,
-        parse_size(args.size or "9x9"),
-        args.out,
-        weave=args.weave,
+        target,
+        parse_size(size or "9x9"),
+        out,
+        weave=weave,
         population=args.population,
         generations=args.generations,
-        lam=args.lam,
+        lam=lam,
         seed=args.seed,
         dask=args.dask,
         resume=args.resume,
         workers=args.workers,
-        preset=args.preset,
-        final_preset=args.final_preset,
+        preset=preset,
+        final_preset=args.final_preset or "final",
         top_k=args.top,
+        material=material,
         progress=not args.quiet,
+        check_fit=True,
     )

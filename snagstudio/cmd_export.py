@@ -20,6 +20,7 @@ DESIGN is a JSON design file (``docs/design-file.md``) or a bare sheet pattern (
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -29,15 +30,19 @@ DEFAULT_SHAPE_FORMATS = "vtu,ply,obj,stl,glb,npz"
 
 
 def register(subparsers) -> None:
+    from snagstudio.cmd_solve import add_max_cells_argument, add_preset_argument
+    from snagstudio.errors import finite_float
+
     p = subparsers.add_parser(
         "export", help="write the fabrication sheet (SVG, PDF), cut list, pattern files and rest shape",
         description=__doc__.split("\n", 3)[-1], formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("design", help="design file (.json) or sheet pattern (.txt grid or .csv)")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
-    p.add_argument("--end-allowance", type=float, default=None, metavar="MM",
+    p.add_argument("--end-allowance", type=finite_float(0.0), default=None, metavar="MM",
                    help="extra ribbon length at each end, mm (default: the design's, 20 mm)")
-    p.add_argument("--preset", default=None, help="solver preset (default: the design's, 'final')")
+    add_preset_argument(p, default_text="the design's, else final")
+    add_max_cells_argument(p)
     p.add_argument("--shape-formats", default=DEFAULT_SHAPE_FORMATS,
                    help=f"comma-separated rest shape formats (default {DEFAULT_SHAPE_FORMATS}); empty for none")
     p.add_argument("--no-solve", action="store_true", help="skip the solve: no rest shape picture or files")
@@ -90,19 +95,13 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     list of Path
         Every file written.
     """
-    import numpy as np
-
-    from snagstudio.design_file import format_pattern_csv, save_design
-    from snagstudio.fabrication import block_pulls, cut_list, write_fabrication
-    from snagstudio.patterns import format_pattern_text, write_atomic
-
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
+        from snagstudio.errors import OutputError
+
+        raise OutputError(f"--out {out} exists and is not a folder")
     if target is None and shape_formats and (shape is not None or solve):
         target = _load_design_target(design)  # a missing or broken target file fails before any writing
-    out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
     if shape is None and solve:
         import solver
 
@@ -110,10 +109,65 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
         try:
             shape = solver.solve(design.theta, weave=design.weave, material=design.material, preset=design.preset)
         except solver.SolverError as exc:
-            # the fabrication sheet is still useful without the picture; say so loudly
-            log(f"warning: no rest shape: {exc}")
-            shape = None
+            raise solver.SolverError(f"{design.name}: no rest shape ({exc}); nothing written (--no-solve writes "
+                                     "the fabrication files without it)", getattr(exc, "diagnostics", {})) from None
+    return _publish(out, lambda stage: _write_all(design, stage, shape, shape_formats, target, log), log)
 
+
+STALE = re.compile(r"(fabrication(-\d+)?\.(svg|pdf)|cut-list\.csv|blocks\.csv|design\.json|pattern\.(txt|csv)|"
+                   r"(rest-shape|smoothed|smoothed-filled)\.[a-z0-9]+|deviation\.csv)")
+"""Names of the files an export writes: one of these left in the folder by an earlier export that this
+one does not write (another design's deviation.csv, rest-shape.glb, fabrication-3.svg) is removed, so
+the folder never mixes two designs."""
+
+
+def _publish(out: Path, write, log) -> list[Path]:
+    """Run ``write(stage)`` in a hidden folder inside ``out``, then move its files into ``out`` and
+    remove the earlier export's files it did not replace. On any failure nothing in ``out`` changes
+    (a folder this call made is removed again). Returns the files in ``out``."""
+    import os
+    import shutil
+    import tempfile
+
+    from snagstudio.errors import OutputError
+
+    made = None  # the outermost folder this call creates
+    for p in [out, *out.parents]:
+        if p.exists():
+            break
+        made = p
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
+    except OSError as exc:
+        raise OutputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    try:
+        staged = write(stage)
+        names = {p.name for p in staged}
+        for p in staged:
+            os.replace(p, out / p.name)
+        for old in sorted(out.iterdir()):
+            if old.is_file() and old.name not in names and STALE.fullmatch(old.name):
+                old.unlink()
+                log(f"removed {old} (an earlier export's file that this design does not have)")
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
+        raise
+    shutil.rmtree(stage, ignore_errors=True)
+    return [out / p.name for p in staged]
+
+
+def _write_all(design, out: Path, shape, shape_formats, target, log) -> list[Path]:
+    """Every export file of ``design`` in ``out`` (an empty folder)."""
+    import numpy as np
+
+    from snagstudio.design_file import format_pattern_csv, save_design
+    from snagstudio.fabrication import block_pulls, cut_list, write_fabrication
+    from snagstudio.patterns import format_pattern_text, write_atomic
+
+    written: list[Path] = []
     written += write_fabrication(design, out, shape=shape)
 
     cuts = cut_list(design.weave, design.theta, design.material, design.end_allowance)
@@ -151,6 +205,8 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     return written
 
 
+
+
 def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
     """Rest shape, smoothed and hole-filled surfaces in every format, with the deviation fields."""
     from snagstudio.export import smoothed_export, write_mesh, write_shape
@@ -186,10 +242,19 @@ def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
 
 
 def run(args) -> int:
+    from snagstudio.cmd_solve import check_cells
     from snagstudio.design_file import load_design_or_pattern
+    from snagstudio.errors import InputError, UsageError
 
-    formats = _parse_formats(args.shape_formats)
-    design = load_design_or_pattern(args.design, check_target=False)
+    try:
+        formats = _parse_formats(args.shape_formats)
+    except ValueError as exc:
+        raise UsageError(f"--shape-formats: {exc}") from None
+    try:
+        design = load_design_or_pattern(args.design, check_target=False)
+    except FileNotFoundError as exc:
+        raise InputError(str(exc)) from None
+    check_cells(design.weave.n_cells, args.max_cells, what=f"{args.design}")
     if args.end_allowance is not None or args.preset is not None:
         from dataclasses import replace
 

@@ -403,6 +403,8 @@ def _ints(text: str) -> list[int]:
 
 
 def register(subparsers) -> None:
+    from snagstudio.errors import int_at_least
+
     p = subparsers.add_parser("scaling", help="run the paper's scaling study (Fig. 5) and write CSV, plots, slopes",
                               description=__doc__.split("\n\n")[0])
     p.add_argument("--panels", default="abcdef", help="which panels of Fig. 5 (letters a-f; default abcdef)")
@@ -420,7 +422,7 @@ def register(subparsers) -> None:
     p.add_argument("--path-end", action="store_true",
                    help="measure the path's end point instead of the stable rest shape (what a solver without the "
                         "stability check reports; on symmetric snags it can be an unstable equilibrium)")
-    p.add_argument("--workers", type=int, default=2, help="processes (default 2: both cores)")
+    p.add_argument("--workers", type=int_at_least(1), default=2, help="processes (default 2: both cores)")
     p.add_argument("--out", default="docs/scaling", help="output folder (default docs/scaling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--from-csv", default=None,
@@ -431,20 +433,30 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from solver.curvature import MEASURES
     from solver.morph import PRESETS
+    from snagstudio.errors import UsageError
 
-    panels = [c for c in args.panels.replace(",", "") if c.strip()]
-    measures = [m.strip() for m in args.measure.split(",") if m.strip()]
-    bad = [m for m in measures if m not in MEASURES]
-    if bad or not measures:
-        raise ValueError(f"unknown curvature measure(s) {bad}; choose from {', '.join(MEASURES)}")
-    if args.preset not in PRESETS:
-        raise ValueError(f"unknown solver preset {args.preset!r}; choose from {sorted(PRESETS)}")
-    if args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    N_values = _ints(args.N)
-    M_values = _ints(args.m_values) if args.m_values else list(range(3, args.m_max + 1))
-    jobs = build_jobs(panels, N_values, M_values, args.m_fixed, _floats(args.t_factors), _floats(args.E_factors))
+    try:  # every option's value is checked before anything runs or is written
+        panels = [c for c in args.panels.replace(",", "") if c.strip()]
+        measures = [m.strip() for m in args.measure.split(",") if m.strip()]
+        bad = [m for m in measures if m not in MEASURES]
+        if bad or not measures:
+            raise ValueError(f"unknown curvature measure(s) {bad}; choose from {', '.join(MEASURES)}")
+        if args.preset not in PRESETS:
+            raise ValueError(f"unknown solver preset {args.preset!r}; choose from {sorted(PRESETS)}")
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        N_values = _ints(args.N)
+        M_values = _ints(args.m_values) if args.m_values else list(range(3, args.m_max + 1))
+        jobs = build_jobs(panels, N_values, M_values, args.m_fixed, _floats(args.t_factors), _floats(args.E_factors))
+    except UsageError:
+        raise
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        from snagstudio.errors import OutputError
+
+        raise OutputError(f"--out {out} exists and is not a folder")
     if args.from_csv:
         rows = read_csv(Path(args.from_csv))
         out.mkdir(parents=True, exist_ok=True)

@@ -29,6 +29,10 @@ WEAVE_KINDS = ("sheet", "cone", "saddle", "column")
 DEFAULT_PRESET = "final"
 DEFAULT_END_ALLOWANCE = 20.0  # mm added to each ribbon end for the split pins
 
+#: more cells than this in a design file is refused before anything is built (a 1000 x 1000 sheet;
+#: a solve of even the commands' default limit of 3600 cells takes minutes)
+MAX_DESIGN_CELLS = 1_000_000
+
 _TOP_KEYS = {"format", "version", "name", "weave", "material", "pattern", "target", "solver", "fabrication", "notes"}
 
 
@@ -155,7 +159,24 @@ def _check_weave(raw, where: str) -> dict:
             spec[key] = _int_param(raw, key, where)
     if kind == "sheet":
         spec.setdefault("N", spec["M"])
+    n = weave_cell_count(spec)
+    if n > MAX_DESIGN_CELLS:
+        raise ValueError(f"{where}: the weave {spec} has {n} cells; at most {MAX_DESIGN_CELLS} are supported")
     return spec
+
+
+def weave_cell_count(spec: dict) -> int:
+    """Number of cells of a checked weave spec, without building the weave (sheet M N, cone 3 n²,
+    saddle 6 n², column 2 (a + b) h + a b (+ a b for the cover))."""
+    kind = spec["kind"]
+    if kind == "sheet":
+        return int(spec["M"]) * int(spec.get("N", spec["M"]))
+    if kind == "cone":
+        return 3 * int(spec["n"]) ** 2
+    if kind == "saddle":
+        return 6 * int(spec["n"]) ** 2
+    a, b, h = int(spec.get("a", 3)), int(spec.get("b", spec.get("a", 3))), int(spec.get("h", 5))
+    return 2 * (a + b) * h + a * b * (2 if spec.get("cover", True) else 1)
 
 
 def _check_pattern(raw, weave, where: str) -> np.ndarray:
@@ -320,18 +341,22 @@ def load_design(path, check_target: bool = True) -> Design:
     -------
     Design
     """
+    from snagstudio.errors import InputError
+
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ValueError(f"design file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read design file {p}: {exc}") from exc
+    if not p.exists():
+        raise InputError(f"design file {p} does not exist")
+    text, _ = read_text_file(p, what="design file")
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{p}: not valid JSON: line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
-    return parse_design(data, source=str(p), base_dir=p.parent, check_target=check_target)
+        raise InputError(f"{p}: not valid JSON: line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
+    try:
+        return parse_design(data, source=str(p), base_dir=p.parent, check_target=check_target)
+    except InputError:
+        raise
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
 
 
 def design_to_dict(design: Design, base_dir=None) -> dict:

@@ -41,12 +41,21 @@ def parse_pattern_text(text: str, source: str = "<text>") -> np.ndarray:
 
 
 def read_text_file(path: str | os.PathLike, what: str = "pattern file") -> tuple[str, Path]:
-    """UTF-8 text of a file and its Path; a ValueError naming the file when it cannot be read."""
+    """UTF-8 text of a file (a leading byte-order mark, as Windows editors write, is dropped) and its
+    Path; an :class:`~snagstudio.errors.InputError` naming the file when it cannot be read."""
+    from snagstudio.errors import InputError
+
     p = Path(path)
+    if p.is_dir():
+        raise InputError(f"cannot read {what} {p}: it is a folder, not a file")
+    if not p.exists():
+        raise InputError(f"cannot read {what} {p}: no such file")
     try:
-        return p.read_text(encoding="utf-8"), p
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read {what} {p}: {exc}") from exc
+        return p.read_text(encoding="utf-8-sig"), p
+    except UnicodeDecodeError as exc:
+        raise InputError(f"cannot read {what} {p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+    except OSError as exc:
+        raise InputError(f"cannot read {what} {p}: {exc.strerror or exc}") from exc
 
 
 def read_pattern(path: str | os.PathLike) -> np.ndarray:
@@ -66,12 +75,31 @@ def format_pattern_text(pattern, comment: str | None = None) -> str:
 
 
 def write_atomic(path: str | os.PathLike, data: str | bytes) -> None:
-    """Write a file atomically (temp file in the same folder, then rename)."""
+    """Write a file atomically (temp file in the same folder, then rename).
+
+    Text is written as UTF-8. On any failure the temp file is removed and the old file (if any) is
+    left as it was; the :class:`~snagstudio.errors.OutputError` names ``path``, not the temp file.
+    """
+    from snagstudio.errors import OutputError
+
     p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"cannot write {p}: it is a folder")
     tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
     mode = "wb" if isinstance(data, bytes) else "w"
-    with open(tmp, mode) as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, p)
+    kwargs = {} if isinstance(data, bytes) else {"encoding": "utf-8"}
+    try:
+        with open(tmp, mode, **kwargs) as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except OSError as exc:
+        raise OutputError(f"cannot write {p}: {exc.strerror or exc}") from exc
+    finally:
+        try:
+            tmp.unlink()
+        except FileNotFoundError:  # renamed into place (the usual case) or never made
+            pass
+        except OSError:
+            pass

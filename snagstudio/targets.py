@@ -62,7 +62,11 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
     """
     import trimesh
 
+    from snagstudio.errors import InputError
+
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"target file {str(path)!r} is a folder, not a mesh file")
     if not path.is_file():
         raise FileNotFoundError(f"target file {str(path)!r} does not exist")
     s = _scale(units, scale)
@@ -77,6 +81,8 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
             err = f"trimesh read a {type(loaded).__name__}, not a triangle mesh"
     except Exception as exc:  # a broken or unknown file; meshio gets a chance next
         err = f"{type(exc).__name__}: {exc}"
+        if "unexpected length" in str(exc) or isinstance(exc, (EOFError, IndexError)):
+            err = f"the file is cut short or damaged ({exc})"
     if mesh is None or len(mesh.faces) == 0:
         try:
             import meshio
@@ -92,8 +98,15 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
             err = (err + "; " if err else "") + f"meshio: {type(exc).__name__}: {exc}"
     if mesh is None or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         why = f" ({err})" if err else ""
-        raise ValueError(f"target file {str(path)!r} holds no triangles: not a surface mesh{why}")
+        if err and "cut short" in err:
+            raise InputError(f"target file {str(path)!r} cannot be read: {err}")
+        raise InputError(f"target file {str(path)!r} holds no triangles: not a surface mesh{why}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.faces)
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        k = int(np.flatnonzero((f < 0).any(axis=1) | (f >= len(v)).any(axis=1))[0])
+        raise InputError(f"target file {str(path)!r}: face {k} uses vertex {int(f[k].max())} (counted from 0), "
+                         f"but the file has only {len(v)} vertices")
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
         raise ValueError(f"target file {str(path)!r}: vertex {int(np.flatnonzero(bad)[0])} has non-finite coordinates")

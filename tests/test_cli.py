@@ -67,5 +67,5 @@ def test_solve_command_errors_change_nothing(tmp_path, capsys):
     assert "unknown suffix" in capsys.readouterr().err
     assert main(["solve", str(pat), "--out", str(tmp_path / "x.stl"), "--t", "-1"]) == 2
     assert "Material.t" in capsys.readouterr().err
-    assert main(["solve", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x.stl")]) == 2
+    assert main(["solve", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x.stl")]) == 3
     assert list(tmp_path.iterdir()) == [pat]

@@ -113,9 +113,9 @@ def test_solve_reads_3d_patterns(tmp_path, capsys):
         report = json.loads(capsys.readouterr().out)
         assert report["cells"] == 27 and report["snag_cells"] == 2
         np.testing.assert_allclose(np.load(out)["nodes"], ref.nodes, atol=1e-9)
-    assert main(["solve", str(tmp_path / "bare.txt"), "--out", str(tmp_path / "x.npz")]) == 2
+    assert main(["solve", str(tmp_path / "bare.txt"), "--out", str(tmp_path / "x.npz")]) == 3  # a bad input file
     assert "does not name its weave" in capsys.readouterr().err
-    assert main(["solve", str(tmp_path / "named.txt"), "--out", str(tmp_path / "x.npz"), "--weave", "cone:4"]) == 2
+    assert main(["solve", str(tmp_path / "named.txt"), "--out", str(tmp_path / "x.npz"), "--weave", "cone:4"]) == 3
     assert "the file is for weave 'cone:3'" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
 

@@ -466,7 +466,7 @@ def test_cli_design_with_target_file(tmp_path, fitness3, capsys):
     assert main(args) == 0
     assert "best fitness" in capsys.readouterr().out
     assert (out / "best.txt").is_file() and (out / "checkpoint.npz").is_file()
-    assert main(["design", "--target", str(tmp_path / "missing.ply"), "--out", str(out)]) == 2
+    assert main(["design", "--target", str(tmp_path / "missing.ply"), "--out", str(out), "--overwrite"]) == 3
     assert "missing.ply" in capsys.readouterr().err
     assert main(args[:4] + ["3by3"] + args[5:]) == 2
 
