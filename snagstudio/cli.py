@@ -39,6 +39,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def _stay_stopped() -> None:
+    """Ignore further SIGINT/SIGTERM: the command is already stopping (main thread only)."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    except ValueError:  # not the main thread
+        pass
+
+
 def build_parser() -> argparse.ArgumentParser:
     from snagstudio import __version__
 
@@ -85,9 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except Terminated:
+        _stay_stopped()
         _error(args.command, "terminated")
         return errors.EXIT_TERMINATED
     except KeyboardInterrupt:
+        _stay_stopped()
         _error(args.command, "interrupted")
         return errors.EXIT_INTERRUPTED
     except BrokenPipeError:
@@ -119,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         _error(args.command, f"{where}{exc.strerror or exc}")
         return errors.EXIT_OUTPUT
     finally:
-        if previous is not None:
+        # after an interrupt the handlers stay as _stay_stopped left them: a second Ctrl-C must not
+        # turn the clean exit into a traceback or a death by signal
+        if previous is not None and signal.getsignal(signal.SIGTERM) is _on_sigterm:
             signal.signal(signal.SIGTERM, previous)
 
 

@@ -47,6 +47,7 @@ from snagstudio.patterns import format_pattern_text, write_atomic
 log = logging.getLogger(__name__)
 
 CHECKPOINT, RUN, HISTORY = "checkpoint.npz", "run.json", "history.csv"
+END_FILES = ("best.txt", "best_shape.ply", "convergence.png", "summary.json")  # written when a run ends
 HISTORY_COLUMNS = ("generation", "best", "mean", "evaluations", "requests", "time")
 
 
@@ -320,6 +321,11 @@ def design(
     # what this run uses: on resume the checkpoint's options with the maximum generations asked for
     used = resume_state.options.replace(max_generations=options.max_generations) if resume_state else options
     run_info["ga"] = used.to_dict()
+    run_info["final_preset"], run_info["top"] = final_preset, int(top_k)
+    # files of the run's end describe a state this run is about to change; a new run also drops the old
+    # checkpoint and history, so that an interrupt before its first generation leaves no mix of two runs
+    for name in END_FILES + (() if resume_state is not None else (CHECKPOINT, HISTORY)):
+        (out / name).unlink(missing_ok=True)
     write_atomic(out / RUN, json.dumps(run_info, indent=2) + "\n")
 
     executor = client if client is not None else ("serial" if workers == 1 else "process")
@@ -333,9 +339,12 @@ def design(
         bar = tqdm(total=options.max_generations, desc="design", unit="gen",
                    initial=min(resume_state.generation, options.max_generations) if resume_state else 0)
 
+    last = [resume_state]
+
     def on_generation(state):
         # checkpoint first, so an interrupt right after never loses this generation
         write_atomic(ckpt_path, _npz_bytes(state.to_arrays()))
+        last[0] = state
         write_atomic(out / HISTORY, _history_csv(state.history))
         if bar is not None:
             if state.generation > bar.n:
@@ -355,6 +364,14 @@ def design(
             callback=on_generation,
             should_stop=should_stop,
         )
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM (the workers are already ended): keep the best found so far beside the checkpoint
+        state = last[0]
+        if state is not None and state.best_theta is not None:
+            comment = (f"snagstudio design: interrupted after generation {state.generation}; search fitness "
+                       f"{state.best_score:.6g} ({preset}, not re-solved at {final_preset}); target {label}")
+            write_atomic(out / "best.txt", format_best(weave, np.asarray(state.best_theta, bool), spec, comment))
+        raise
     finally:
         if bar is not None:
             bar.close()
@@ -506,7 +523,7 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int_at_least(1), default=None, help="local worker processes (default: all cores)")
     add_preset_argument(p, help_text="solver preset during the search")
     add_preset_argument(p, help_text="solver preset of the final re-solve", flag="--final-preset")
-    p.add_argument("--top", type=int_at_least(1), default=5, help="best patterns re-solved at the final preset (default 5)")
+    p.add_argument("--top", type=int_at_least(1), default=None, help="best patterns re-solved at the final preset (default 5)")
     p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     add_max_cells_argument(p)
     add_material_arguments(p, base="the --weave design file's material, else Mylar")
@@ -539,14 +556,19 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt as exc:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         if (Path(args.out) / CHECKPOINT).is_file():
-            print(f"\nsnagstudio design: {what}; continue with: snagstudio design --resume --out {args.out}",
+            best = " best so far in " + str(Path(args.out) / "best.txt") + ";" if (Path(args.out) / "best.txt").is_file() else ""
+            print(f"\nsnagstudio design: {what};{best} continue with: snagstudio design --resume --out {args.out}",
                   file=sys.stderr)
         else:
             print(f"\nsnagstudio design: {what} before the first generation was saved", file=sys.stderr)
+        # the handlers stay ignoring (set by _stop_once): the command is ending, a second Ctrl-C changes nothing
         return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
-    finally:
+    except BaseException:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        raise
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
     g = res.ga
     print(
         f"best fitness {res.fitness:.6g} (deviation {res.parts['deviation']:.4g} mm², {int(res.parts['sparsity'])} snags); "
@@ -625,8 +647,8 @@ def _run(args: argparse.Namespace) -> DesignResult:
         resume=args.resume,
         workers=args.workers,
         preset=preset,
-        final_preset=args.final_preset or "final",
-        top_k=args.top,
+        final_preset=args.final_preset or old.get("final_preset", "final"),
+        top_k=args.top if args.top is not None else int(old.get("top", 5)),
         material=material,
         progress=not args.quiet,
         check_fit=True,

@@ -665,8 +665,43 @@ def _one_thread_per_worker() -> None:
     linsolve.BLOCK_THREADS = 1
 
 
-def _pool_init(fitness) -> None:
+def _exit_with_parent(parent_pid: int) -> None:
+    """End this worker when the process that owns the pool is gone (also after ``kill -9`` of it,
+    when no shutdown runs): a daemon thread waits on the parent's pidfd (Linux) or polls its pid."""
+    import threading
+
+    def wait_pidfd(fd):
+        import select
+
+        select.select([fd], [], [])
+        os._exit(1)
+
+    def poll():
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:  # alive, owned by someone else (cannot be our parent): keep going
+                pass
+
+    try:
+        fd = os.pidfd_open(parent_pid)
+        target, args = wait_pidfd, (fd,)
+    except (AttributeError, OSError):  # no pidfd (not Linux >= 5.3)
+        target, args = poll, ()
+    threading.Thread(target=target, args=args, daemon=True, name="exit-with-parent").start()
+
+
+def _pool_init(fitness, parent_pid: int | None = None) -> None:
     global _WORKER_FITNESS
+    import signal
+
+    # Ctrl-C reaches the whole process group: the pool's owner decides, a worker must not die mid-task
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
     _WORKER_FITNESS = fitness
     _one_thread_per_worker()
     _prepare(fitness)
@@ -681,6 +716,29 @@ def _dask_eval(key: bytes, n_genes: int, fitness) -> FitnessRecord:
     _one_thread_per_worker()
     _prepare(fitness)
     return _as_record(fitness(unpack(key, n_genes)))
+
+
+def _terminate_pool(pool) -> None:
+    """Terminate the worker processes of a ``ProcessPoolExecutor`` and wait for them (2 s each at most).
+
+    ``shutdown(cancel_futures=True)`` cancels only the tasks not yet started; a worker in the middle
+    of a solve would run on (and keep the fork server and resource tracker alive) after its owner
+    has stopped.
+    """
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    for p in procs:
+        try:
+            p.terminate()
+        except (OSError, ValueError, AttributeError):  # already gone or closed
+            pass
+    for p in procs:
+        try:
+            p.join(2.0)
+            if p.is_alive():
+                p.kill()
+                p.join(2.0)
+        except (OSError, ValueError, AttributeError, AssertionError):
+            pass
 
 
 class _Evaluator:
@@ -703,7 +761,8 @@ class _Evaluator:
             n = self.n_workers or os.cpu_count() or 1
             ctx = pool_context(self.mp_context)
             # the fitness (with its target) goes to each worker once, via the initializer
-            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pool_init, initargs=(self.fitness,))
+            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pool_init,
+                                             initargs=(self.fitness, os.getpid()))
             self.n_workers = n
         elif hasattr(ex, "scatter") and hasattr(ex, "map") and hasattr(ex, "gather"):
             self._client = ex
@@ -715,8 +774,11 @@ class _Evaluator:
 
     def __exit__(self, exc_type, exc, tb):
         if self._pool is not None:
-            # on Ctrl-C or an error do not wait for the workers' current solves
-            self._pool.shutdown(wait=exc_type is None, cancel_futures=True)
+            if exc_type is not None:
+                # on Ctrl-C, SIGTERM or an error do not wait for the workers' current solves: end them
+                # (the pool then fails the waiting futures with BrokenProcessPool; nobody waits on them)
+                _terminate_pool(self._pool)
+            self._pool.shutdown(wait=True)
         if self._client is not None and self._remote is not None:
             try:
                 self._client.cancel(self._remote)
@@ -731,7 +793,10 @@ class _Evaluator:
         if self._pool is not None:
             # one task per pattern: a solve costs far more than the hand-off, and an interrupt
             # then waits for at most one solve per worker
-            return list(self._pool.map(_pool_eval, keys, [n] * len(keys)))
+            # submit, not map: map cancels its futures when interrupted, and the pool's manager thread
+            # then fails on them (InvalidStateError) while the workers are ended in __exit__
+            futures = [self._pool.submit(_pool_eval, k, n) for k in keys]
+            return [f.result() for f in futures]
         if self._client is not None:
             futs = self._client.map(_dask_eval, keys, [n] * len(keys), fitness=self._remote, pure=False)
             return self._client.gather(futs)
