@@ -21,7 +21,7 @@ COMMAND_MODULES = [
 ]
 
 EXIT_CODES_EPILOG = ("exit codes: 0 ok, 1 solver failure, 2 usage (bad option), 3 bad input file, "
-                     "4 output not writable, 130 interrupted, 143 terminated (docs/cli.md)")
+                     "4 output not writable, 130 interrupted, 141 output pipe closed, 143 terminated (docs/cli.md)")
 
 
 class Terminated(KeyboardInterrupt):
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             os.dup2(devnull, sys.stdout.fileno())
         except (OSError, ValueError):
             pass
-        return 141
+        return errors.EXIT_BROKEN_PIPE
     except ValueError as exc:  # UsageError, InputError, OutputError, SolverError, a bad value
         _error(args.command, str(exc))
         return errors.exit_code(exc)

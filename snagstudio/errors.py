@@ -10,6 +10,7 @@ file, option, value or cell, and one of these exit codes:
 3     an input file is missing, unreadable or invalid (pattern, design, target, checkpoint)
 4     an output cannot be written (the path is a folder or a file, no permission, disk full)
 130   interrupted (Ctrl-C, SIGINT); 143 terminated (SIGTERM)
+141   the reader of the output went away (``| head``)
 ====  =========================================================================================
 """
 
@@ -18,7 +19,7 @@ from __future__ import annotations
 import argparse
 
 EXIT_OK, EXIT_SOLVER, EXIT_USAGE, EXIT_INPUT, EXIT_OUTPUT = 0, 1, 2, 3, 4
-EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143
+EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_BROKEN_PIPE = 130, 143, 141
 
 
 class UsageError(ValueError):

@@ -280,3 +280,11 @@ def test_export_into_a_used_folder_leaves_no_stale_files(files, tmp_path):
     res = cli("export", "all.txt", "--out", "ex", cwd=d)
     assert res.returncode != 0 and "Traceback" not in res.stderr and "snag" in res.stderr
     assert snapshot(d) == before
+
+
+def test_docs_list_every_exit_code():
+    from snagstudio import errors
+
+    codes = {v for k, v in vars(errors).items() if k.startswith("EXIT_")}
+    text = (REPO / "docs" / "cli.md").read_text()
+    assert codes and all(f"| {c} |" in text for c in codes), codes
