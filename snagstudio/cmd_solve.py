@@ -171,7 +171,10 @@ def read_solve_input(path, weave_spec=None):
             return weave, theta, None
     grid = read_any_pattern(p)
     if given is not None:
-        return given, given.pattern_to_theta(grid), None  # names the shape mismatch
+        try:
+            return given, given.pattern_to_theta(grid), None
+        except ValueError as exc:  # names the shape mismatch, not the file
+            raise ValueError(f"{p}: {exc} (--weave {weave_spec})") from None
     return None, grid, None
 
 

@@ -494,13 +494,15 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
                  else spec.get("kind", "weave") + " " + ", ".join(f"{k} = {v}" for k, v in spec.items() if k != "kind"))
     params = [
         f"weave: {weave_txt} ({weave.n_cells} cells, {len(cuts.label)} ribbons)",
-        f"snags: {n_snag} cells in {n_blocks} block(s)",
+        f"snags: {_count(n_snag, 'cell')} in {_count(n_blocks, 'block')}",
         f"ribbon width w = {mat.w:g} mm, gap d = {mat.d:g} mm",
         f"cell pitch a = w + d = {a:g} mm",
         f"ribbon thickness t = {mat.t:g} mm, E = {mat.E:g} MPa, nu = {mat.nu:g}",
         f"end allowance {design.end_allowance:g} mm per ribbon end",
-        f"total ribbon to cut {cuts.length.sum() + pulls.circumferential.sum():.0f} mm "
-        f"(+ circumferential end allowances)",
+        f"total ribbon to cut {cuts.length.sum() + pulls.circumferential.sum():.0f} mm: "
+        f"{cuts.length.sum():.0f} mm of {_count(len(cuts.label), 'ribbon')} (cut list)",
+        f"    + {pulls.circumferential.sum():.0f} mm of {_count(pulls.n_blocks, 'circumferential ribbon')} "
+        f"(+ {2 * design.end_allowance:g} mm ends each)",
         f"solver preset: {design.preset}",
     ]
     fig.text(_MARGIN / W, (py - 24) / H, "Material and sheet", fontsize=10, weight="bold", va="top")
@@ -519,13 +521,15 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
     for r in range(len(cuts.label)):
         lines.append(f"{cuts.label[r]:>7} {cuts.n_cells[r]:>4d} {cuts.base[r]:>8.1f} {cuts.take_up[r]:>8.1f} "
                      f"{cuts.allowance[r]:>6.1f} {cuts.length[r]:>9.1f} mm" + ("  (closed loop)" if cuts.closed[r] else ""))
-    lines += ["", f"total {cuts.length.sum():.1f} mm over {len(cuts.label)} ribbons", ""]
+    lines += ["", f"total {cuts.length.sum():.1f} mm over {_count(len(cuts.label), 'ribbon')}"
+              + (f"; with the {pulls.circumferential.sum():.1f} mm of the circumferential ribbons below, "
+                 f"{cuts.length.sum() + pulls.circumferential.sum():.1f} mm (page 1)" if pulls.n_blocks else ""), ""]
     lines += ["Snag blocks: pull each listed ribbon out of the sheet by the amount shown, then weave",
               "the circumferential ribbon around the pulled-out part.", ""]
     for b in range(n_blocks):
         sel = pulls.block == b
         items = ", ".join(f"{cuts.label[r]} by {t:.1f} mm" for r, t in zip(pulls.ribbon[sel], pulls.take_up[sel]))
-        lines.append(f"block {b + 1} ({pulls.n_cells[b]} cells): circumferential ribbon "
+        lines.append(f"block {b + 1} ({_count(int(pulls.n_cells[b]), 'cell')}): circumferential ribbon "
                      f"{pulls.circumferential[b]:.1f} mm (+ {2 * design.end_allowance:g} mm ends)")
         lines += _wrap(f"    pull: {items}", 88)
     if n_blocks == 0:
@@ -536,6 +540,11 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
     steps = _weaving_steps(design, cuts, pulls)
     pages += _text_pages("Weaving order", steps, A4)
     return pages
+
+
+def _count(n: int, word: str) -> str:
+    """``"1 cell"``, ``"2 cells"``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 def _wrap(text: str, width: int) -> list[str]:
@@ -565,7 +574,9 @@ def _weaving_steps(design, cuts: CutList, pulls: BlockPulls) -> list[str]:
              "the bottom, ends overhanging equally.")
         step(f"Weave Y1..Y{M} across them along y, over-under, alternating the start for each ribbon, so that "
              "every crossing is one cell of the printed grid.")
-        step("Pin every ribbon at the sheet border with split pins.")
+        n_open = int((~np.asarray(cuts.closed, bool)).sum())
+        step(f"Pin every ribbon at the sheet border with split pins: one through each ribbon end where it leaves "
+             f"the sheet, {2 * n_open} pins for {_count(n_open, 'ribbon')}.")
     else:
         step("Weave the plain weave face by face as printed, every crossing one cell of the grid.")
     for b in range(pulls.n_blocks):

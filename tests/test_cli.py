@@ -69,3 +69,23 @@ def test_solve_command_errors_change_nothing(tmp_path, capsys):
     assert "Material.t" in capsys.readouterr().err
     assert main(["solve", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "x.stl")]) == 3
     assert list(tmp_path.iterdir()) == [pat]
+
+
+def test_fabrication_texts_count_and_explain_the_totals():
+    """Page 1's total is page 2's straight ribbons plus the circumferential ones, both say so; counts
+    of one are singular; the weaving steps say how many pins."""
+    from snagstudio.design_file import sheet_design
+    from snagstudio.fabrication import _weaving_steps, block_pulls, cut_list, sheet_figures
+
+    d = sheet_design(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), name="one")
+    figs = sheet_figures(d)
+    texts = "\n".join(t.get_text() for f in figs for t in f.texts)
+    cuts, pulls = cut_list(d.weave, d.theta, d.material, d.end_allowance), block_pulls(d.weave, d.theta, d.material)
+    straight, circ = cuts.length.sum(), pulls.circumferential.sum()
+    assert circ > 0
+    assert f"total ribbon to cut {straight + circ:.0f} mm: {straight:.0f} mm of 10 ribbons" in texts
+    assert f"{circ:.0f} mm of 1 circumferential ribbon " in texts
+    assert f"{straight + circ:.1f} mm (page 1)" in texts
+    assert "snags: 1 cell in 1 block" in texts and "1 cells" not in texts
+    steps = " ".join(_weaving_steps(d, cuts, pulls))
+    assert "20 pins for 10 ribbons" in steps

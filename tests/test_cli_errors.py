@@ -110,6 +110,8 @@ SOLVE_ERRORS = [
     (["solve", "p.txt", "--out", "x.ply", "--E", "nan"], USAGE, ["--E", "nan"]),
     (["solve", "p.txt", "--out", "x.ply", "--preset", "bogus"], USAGE, ["--preset", "bogus"]),
     (["solve", "p.txt", "--out", "x.ply", "--max-cells", "0"], USAGE, ["--max-cells"]),
+    (["solve", "p.txt", "--out", "x.ply", "--weave", "cone:3"], INPUT, ["p.txt", "(27,)", "cone:3"]),
+    (["solve", "t3.ply", "--out", "x.ply"], INPUT, ["t3.ply"]),
 ]
 
 
