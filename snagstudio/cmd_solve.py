@@ -92,9 +92,11 @@ class SolveProgress:
     def _show(self):
         import time
 
-        while not self._stop.wait(1.0):
+        while True:  # at once, then every second
             print(f"\r{self.label}: {time.perf_counter() - self.t0:.0f} s, {self.iterations} Newton iterations",
                   end="", file=sys.stderr, flush=True)
+            if self._stop.wait(1.0):
+                break
 
     def __enter__(self):
         import threading

@@ -290,3 +290,56 @@ def test_docs_list_every_exit_code():
     codes = {v for k, v in vars(errors).items() if k.startswith("EXIT_")}
     text = (REPO / "docs" / "cli.md").read_text()
     assert codes and all(f"| {c} |" in text for c in codes), codes
+
+
+def test_solve_shows_progress_on_a_terminal(tmp_path):
+    """On a terminal, solve shows the elapsed time and Newton iterations while it runs; --quiet and a
+    pipe show nothing."""
+    import pty
+    import select
+
+    p = np.zeros((30, 30), bool)
+    p[5, 5] = p[10, 12] = p[20, 20] = p[15, 25] = True
+    (tmp_path / "p30.txt").write_text("\n".join("".join("#" if v else "." for v in r) for r in p) + "\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+
+    def run(*extra):
+        master, slave = pty.openpty()
+        proc = subprocess.Popen([sys.executable, "-m", "snagstudio", "solve", "p30.txt", "--out", "x.npz", *extra],
+                                cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=slave)
+        os.close(slave)
+        seen = b""
+        while True:
+            r, _, _ = select.select([master], [], [], 1.0)
+            if r:
+                try:
+                    chunk = os.read(master, 4096)
+                except OSError:  # the terminal closed with the process
+                    break
+                if not chunk:
+                    break
+                seen += chunk
+            elif proc.poll() is not None:
+                break
+        proc.wait(timeout=300)
+        os.close(master)
+        assert proc.returncode == 0
+        return seen.decode(errors="replace")
+
+    shown = run()
+    assert "solving 900 cells (final)" in shown and "Newton iterations" in shown
+    assert "Newton" not in run("--quiet")
+
+
+def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
+    """--weave Soft.JSON: the file is found as spelled and its material (E = 1550 MPa) is the run's."""
+    (tmp_path / "Soft.JSON").write_bytes((files / "soft.json").read_bytes())
+    res = cli("design", "--target", files / "t3.ply", "--weave", "Soft.JSON", "--out", "run", "--population", "4",
+              "--generations", "0", "--workers", "1", "--top", "1", "--preset", "preview", "--final-preset", "preview",
+              "--quiet", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["material"]["E"] == 1550.0 and run["n_cells"] == 25
+    assert run["ga"]["max_generations"] == 0 and run["final_preset"] == "preview"
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["generations"] == 0
