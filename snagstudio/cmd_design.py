@@ -301,8 +301,17 @@ def design(
                         else f"{key} {old[key]!r}, this one {run_info[key]!r}")
                 raise UsageError(f"--resume: checkpoint in {out} is for a different run ({what}); leave {option} "
                                  "out to continue that run")
-        with np.load(ckpt_path) as z:
-            resume_state = GAState.from_arrays(z)
+        try:
+            import zipfile
+
+            if not zipfile.is_zipfile(ckpt_path):  # numpy would call any other file "pickled data"
+                raise ValueError("not an .npz file (damaged or written by another program)")
+            with np.load(ckpt_path) as z:
+                resume_state = GAState.from_arrays(z)
+        except (OSError, ValueError, KeyError, EOFError) as exc:  # not an npz, damaged, or another program's
+            from snagstudio.errors import InputError
+
+            raise InputError(f"--resume: {ckpt_path} is not a usable checkpoint: {exc}") from None
         if resume_state.n_genes != weave.n_cells:
             raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
                              f"has {weave.n_cells}")
@@ -316,7 +325,14 @@ def design(
             # nothing asked for: continue to the checkpoint's own end, not the paper's 100
             options = options.replace(max_generations=resume_state.options.max_generations)
     client, own_client = _dask_client(dask)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        from snagstudio.errors import OutputError
+
+        if own_client:
+            client.close()
+        raise OutputError(f"--out {out}: cannot make the folder ({exc.strerror or exc})") from None
 
     # what this run uses: on resume the checkpoint's options with the maximum generations asked for
     used = resume_state.options.replace(max_generations=options.max_generations) if resume_state else options

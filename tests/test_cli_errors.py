@@ -343,3 +343,34 @@ def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
     assert run["ga"]["max_generations"] == 0 and run["final_preset"] == "preview"
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["generations"] == 0
+
+
+def test_design_resume_with_a_broken_checkpoint_or_run_file(files, tmp_path):
+    """A checkpoint that is not an npz, one of another weave, and a run.json that is not JSON: one line
+    naming the file (exit 3), nothing changed; an --out that cannot be made is exit 4."""
+    from solver.inverse import GAOptions, GAState
+
+    d = work_dir(files, tmp_path)
+    run = d / "run"
+    run.mkdir()
+    (run / "checkpoint.npz").write_text("garbage")
+    (run / "run.json").write_text(json.dumps({"target": "t3.ply", "size": [3, 3], "weave": "sheet:3x3"}))
+    before = snapshot(d)
+    check_error(cli("design", "--resume", "--out", "run", cwd=d), INPUT, "checkpoint.npz", "not an .npz")
+    assert snapshot(d) == before
+    opts = GAOptions(population_size=4, max_generations=2, elite_count=1, n_seeded=2)
+    state = GAState(options=opts, n_genes=5, generation=0, population=np.zeros((4, 5), bool), scores=np.zeros(4),
+                    rng_state=np.random.default_rng(0).bit_generator.state, history={k: [0] for k in
+                    ("generation", "best", "mean", "evaluations", "requests", "time")}, cache={}, failures={},
+                    best_theta=np.zeros(5, bool), best_score=0.0)
+    np.savez(run / "checkpoint.npz", **state.to_arrays())
+    before = snapshot(d)
+    check_error(cli("design", "--resume", "--out", "run", cwd=d), INPUT, "checkpoint", "5 cells")
+    assert snapshot(d) == before
+    (run / "run.json").write_text("{")
+    before = snapshot(d)
+    check_error(cli("design", "--resume", "--out", "run", cwd=d), INPUT, "run.json")
+    assert snapshot(d) == before
+    check_error(cli("design", "--target", "t3.ply", "--size", "3x3", "--out", "/proc/self/run", cwd=d),
+                OUTPUT, "/proc/self/run")
+    assert snapshot(d) == before
