@@ -389,49 +389,12 @@ def _text_pages(title: str, lines: list[str], size_mm) -> list:
     return figs
 
 
-def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockPulls | None = None) -> list:
-    """Build the pages of the fabrication sheet.
-
-    Parameters
-    ----------
-    design : snagstudio.design_file.Design
-    shape : RestShape, optional
-        Solved rest shape for the picture and its numbers.
-    cuts, pulls : optional
-        Precomputed :func:`cut_list` / :func:`block_pulls` (computed here if omitted).
-
-    Returns
-    -------
-    list of matplotlib.figure.Figure
-        Page 1 (pattern to scale), cut list and block pages, weaving order page.
-    """
-    from solver.snags import snag_blocks
-
+def _draw_grid(ax, design, ll, size, block, n_blocks, cuts) -> None:
+    """The pattern, 1:1 in the mm axes ``ax``: cells (dark snags), sheet outline, snag-block outlines
+    and numbers, ribbon labels (sheets) or face titles and ribbon labels (3D weaves)."""
     weave, theta, mat = design.weave, design.theta, design.material
     a = float(mat.a)
-    cuts = cuts if cuts is not None else cut_list(weave, theta, mat, design.end_allowance)
-    pulls = pulls if pulls is not None else block_pulls(weave, theta, mat)
-    block, n_blocks = snag_blocks(weave, theta)
-    ll, (pw, ph) = _cell_layout(weave, a)
-
-    # page 1 at 1:1; grow the page past A4 when the weave does not fit
-    info_h = 95.0
-    head = 30.0 if weave.grid_shape is not None else 40.0  # 3D: a longer caption and face titles
-    size = (max(A4[0], pw + 2 * _MARGIN + 12), max(A4[1], ph + info_h + 2 * _MARGIN + head - 5))
-    fig = _page(size)
-    W, H = size
-    fig.text(_MARGIN / W, 1 - 10 / H, f"Snag Studio fabrication sheet: {design.name}", fontsize=13,
-             weight="bold", va="top")
-    if weave.grid_shape is not None:
-        how = "x to the right, y up; dark cells are snags, red lines outline the numbered snag blocks."
-    else:
-        how = (f"The {weave.n_cells} cells of the {weave.name}, face by face ([face k] of pattern.txt): rows to the "
-               "right, columns up.\nEdges of faces that carry the same ribbon label are joined at a fold. Dark "
-               "cells are snags, red lines outline the numbered snag blocks.")
-    fig.text(_MARGIN / W, 1 - 17 / H, "Print at 100 % (no fit-to-page): the grid is drawn 1:1 in mm.\n" + how,
-             fontsize=8, va="top")
-    px, py = _MARGIN + 10, H - head - ph
-    ax = _mm_axes(fig, size, px, py, pw, ph, gid="pattern")
+    pw, ph = size
     from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Rectangle
 
@@ -480,6 +443,122 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
                         rotation=90, clip_on=False)
             else:
                 ax.text(x0[fc] - 1.0, (idx + 0.5) * a, lab, fontsize=5, ha="right", va="center", clip_on=False)
+
+
+TILE_MM = (A4[0] - 2 * _MARGIN - 10.0, A4[1] - 2 * _MARGIN - 40.0)  # grid area of one A4 tile page
+
+
+def _tile_windows(pw: float, ph: float) -> list[tuple[int, int, float, float, float, float]]:
+    """(column, row, x0, y0, width, height) mm of the A4 tiles that cover a pw x ph mm grid, row by
+    row from the lower left; one window when the grid fits one A4 page."""
+    import math
+
+    nx, ny = max(1, math.ceil(pw / TILE_MM[0] - 1e-9)), max(1, math.ceil(ph / TILE_MM[1] - 1e-9))
+    return [(i, j, i * TILE_MM[0], j * TILE_MM[1], min(TILE_MM[0], pw - i * TILE_MM[0]),
+             min(TILE_MM[1], ph - j * TILE_MM[1])) for j in range(ny) for i in range(nx)]
+
+
+def _tile_pages(design, ll, size, block, n_blocks, cuts, tiles) -> list:
+    """One A4 page per tile: its part of the grid 1:1, crop marks at its corners, a scale check."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Rectangle
+
+    W, H = A4
+    nx, ny = tiles[-1][0] + 1, tiles[-1][1] + 1
+    pages = []
+    for k, (i, j, x0, y0, w, h) in enumerate(tiles, start=2):
+        fig = _page(A4)
+        fig.text(_MARGIN / W, 1 - 10 / H, f"{design.name}: tile column {i + 1}, row {j + 1} of {nx} x {ny} "
+                 f"(page {k})", fontsize=11, weight="bold", va="top")
+        fig.text(_MARGIN / W, 1 - 16 / H, f"grid x {x0:.0f} to {x0 + w:.0f} mm, y {y0:.0f} to {y0 + h:.0f} mm; "
+                 "the tile to the right continues at the right crop marks, the one above at the top ones.",
+                 fontsize=7, va="top")
+        px, py = _MARGIN + 10.0, H - _MARGIN - 10.0 - h
+        ax = _mm_axes(fig, A4, px, py, w, h, gid=f"tile-{i + 1}-{j + 1}")
+        _draw_grid(ax, design, ll, size, block, n_blocks, cuts)
+        ax.set_xlim(x0, x0 + w)
+        ax.set_ylim(y0, y0 + h)
+        for artist in ax.get_children():
+            if hasattr(artist, "get_position") and hasattr(artist, "get_text"):
+                # a ribbon label just left of or below the tile stays; any other beyond it is the neighbour's
+                x, y = artist.get_position()
+                artist.set_visible(bool(x0 - 3 <= x <= x0 + w and y0 - 3 <= y <= y0 + h))
+            elif hasattr(artist, "set_clip_on") and artist is not ax.patch:
+                artist.set_clip_on(True)
+        page = _mm_axes(fig, A4, 0, 0, W, H, gid="crop-marks")
+        marks = []
+        for cx, cy in ((px, py), (px + w, py), (px, py + h), (px + w, py + h)):
+            sx = -1 if cx == px else 1
+            sy = -1 if cy == py else 1
+            marks += [[(cx + sx * 2, cy), (cx + sx * 8, cy)], [(cx, cy + sy * 2), (cx, cy + sy * 8)]]
+        page.add_collection(LineCollection(marks, colors="black", linewidths=0.4))
+        bar = Rectangle((_MARGIN, _MARGIN), SCALE_BAR_MM, 1.2, color="black")
+        bar.set_gid("scale-bar")
+        page.add_patch(bar)
+        page.text(_MARGIN + SCALE_BAR_MM + 2, _MARGIN + 0.6, f"scale check: this bar must measure "
+                  f"{SCALE_BAR_MM:.0f} mm", fontsize=7, va="center")
+        pages.append(fig)
+    return pages
+
+
+def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockPulls | None = None) -> list:
+    """Build the pages of the fabrication sheet.
+
+    Parameters
+    ----------
+    design : snagstudio.design_file.Design
+    shape : RestShape, optional
+        Solved rest shape for the picture and its numbers.
+    cuts, pulls : optional
+        Precomputed :func:`cut_list` / :func:`block_pulls` (computed here if omitted).
+
+    Returns
+    -------
+    list of matplotlib.figure.Figure
+        Page 1 (pattern to scale), cut list and block pages, weaving order page.
+    """
+    from solver.snags import snag_blocks
+
+    weave, theta, mat = design.weave, design.theta, design.material
+    a = float(mat.a)
+    cuts = cuts if cuts is not None else cut_list(weave, theta, mat, design.end_allowance)
+    pulls = pulls if pulls is not None else block_pulls(weave, theta, mat)
+    block, n_blocks = snag_blocks(weave, theta)
+    ll, (pw, ph) = _cell_layout(weave, a)
+
+    # page 1 at 1:1; grow the page past A4 when the weave does not fit
+    info_h = 95.0
+    head = 30.0 if weave.grid_shape is not None else 40.0  # 3D: a longer caption and face titles
+    tiles = _tile_windows(pw, ph)
+    # a grid larger than one A4 page is printed 1:1 on A4 tiles (pages 2..); page 1 is then an A4 overview
+    f = 1.0 if len(tiles) == 1 else min((A4[0] - 2 * _MARGIN - 12) / pw, (A4[1] - info_h - 2 * _MARGIN - head + 5) / ph)
+    gw, gh = pw * f, ph * f  # the grid on page 1, mm of paper
+    size = (max(A4[0], gw + 2 * _MARGIN + 12), max(A4[1], gh + info_h + 2 * _MARGIN + head - 5))
+    fig = _page(size)
+    W, H = size
+    fig.text(_MARGIN / W, 1 - 10 / H, f"Snag Studio fabrication sheet: {design.name}", fontsize=13,
+             weight="bold", va="top")
+    if weave.grid_shape is not None:
+        how = "x to the right, y up; dark cells are snags, red lines outline the numbered snag blocks."
+    else:
+        how = (f"The {weave.n_cells} cells of the {weave.name}, face by face ([face k] of pattern.txt): rows to the "
+               "right, columns up.\nEdges of faces that carry the same ribbon label are joined at a fold. Dark "
+               "cells are snags, red lines outline the numbered snag blocks.")
+    if len(tiles) > 1:
+        nx, ny = tiles[-1][0] + 1, tiles[-1][1] + 1
+        printing = (f"Overview at 1:{1 / f:.3g}, not to scale: the {pw:.0f} x {ph:.0f} mm grid is printed 1:1 on pages 2 "
+                    f"to {len(tiles) + 1} ({nx} x {ny} A4 tiles):\nprint them at 100 % (no fit-to-page) and join them "
+                    "at the crop marks.\n")
+    else:
+        printing = "Print at 100 % (no fit-to-page): the grid is drawn 1:1 in mm.\n"
+    fig.text(_MARGIN / W, 1 - 17 / H, printing + how, fontsize=8, va="top")
+    px, py = _MARGIN + 10, H - head - gh
+    ax = _mm_axes(fig, size, px, py, gw, gh, gid="pattern")
+    ax.set_xlim(0, pw)
+    ax.set_ylim(0, ph)
+    _draw_grid(ax, design, ll, (pw, ph), block, n_blocks, cuts)
+    from matplotlib.patches import Rectangle
+
     # scale bar, in the same mm axes
     sb = _mm_axes(fig, size, px, py - 16, SCALE_BAR_MM, 6, gid="scale-bar-axes")
     bar = Rectangle((0, 3), SCALE_BAR_MM, 1.2, color="black")
@@ -514,6 +593,8 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
         box = 70.0
         _draw_shape(fig, (sx / W, max(py - 50 - box, 5) / H, box / W, box / H), shape)
     pages = [fig]
+    if len(tiles) > 1:
+        pages += _tile_pages(design, ll, (pw, ph), block, n_blocks, cuts, tiles)
 
     # cut list and blocks
     lines = [f"{'ribbon':>7} {'N_c':>4} {'a*N_c':>8} {'take-up':>8} {'ends':>6} {'cut length':>11}",

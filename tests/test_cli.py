@@ -89,3 +89,35 @@ def test_fabrication_texts_count_and_explain_the_totals():
     assert "snags: 1 cell in 1 block" in texts and "1 cells" not in texts
     steps = " ".join(_weaving_steps(d, cuts, pulls))
     assert "20 pins for 10 ribbons" in steps
+
+
+def test_large_sheet_tiles_onto_a4_pages_with_crop_marks():
+    """A 40 x 30 sheet (420 x 315 mm) does not fit A4: page 1 is an A4 overview and the grid is drawn
+    1:1 on 3 x 2 A4 tiles that cover it exactly, each with crop marks and a 50 mm scale check."""
+    from snagstudio.design_file import sheet_design
+    from snagstudio.fabrication import A4, MM_PER_INCH, SCALE_BAR_MM, TILE_MM, sheet_figures
+
+    p = np.zeros((40, 30), bool)
+    p[5, 5] = p[20, 20] = True
+    figs = sheet_figures(sheet_design(p, name="big"))
+    for f in figs:
+        np.testing.assert_allclose(f.get_size_inches() * MM_PER_INCH, A4)
+    assert "pages 2 to 7 (3 x 2 A4 tiles)" in figs[0].texts[1].get_text()
+    tiles = figs[1:7]
+    covered = 0.0
+    for k, f in enumerate(tiles):
+        grid = next(ax for ax in f.axes if (ax.get_gid() or "").startswith("tile-"))
+        (x0, x1), (y0, y1) = grid.get_xlim(), grid.get_ylim()
+        # drawn 1:1: the axes' paper size in mm equals its data range in mm
+        box = grid.get_position()
+        np.testing.assert_allclose([box.width * A4[0], box.height * A4[1]], [x1 - x0, y1 - y0], atol=1e-6)
+        assert x1 - x0 <= TILE_MM[0] + 1e-9 and y1 - y0 <= TILE_MM[1] + 1e-9
+        covered += (x1 - x0) * (y1 - y0)
+        page = next(ax for ax in f.axes if ax.get_gid() == "crop-marks")
+        assert len(page.collections[0].get_segments()) == 8
+        assert f"{SCALE_BAR_MM:.0f} mm" in " ".join(t.get_text() for t in page.texts)
+    np.testing.assert_allclose(covered, 40 * 10.5 * 30 * 10.5)
+    assert "Ribbon cut list" in figs[7].texts[0].get_text()
+    # a sheet that fits one page has no tiles and says print at 100 %
+    small = sheet_figures(sheet_design(p[:10, :10], name="small"))
+    assert "Print at 100 %" in small[0].texts[1].get_text() and "tile" not in small[1].texts[0].get_text()

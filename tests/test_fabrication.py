@@ -172,16 +172,17 @@ def test_pdf_opens(written):
     assert float(box.group(1)) == pytest.approx(210 / 25.4 * 72, abs=0.5)
 
 
-def test_big_sheet_grows_page(tmp_path):
+def test_big_sheet_tiles_at_one_to_one(tmp_path):
     p = np.zeros((22, 3), dtype=bool)
     p[5, 1] = True
     files = write_fabrication(sheet_design(p), tmp_path)
-    root = ET.parse(files[1]).getroot()
+    root = ET.parse(files[2]).getroot()  # page 2: the first A4 tile of the grid
     width_mm = float(root.get("width").rstrip("pt")) * 25.4 / 72
-    assert width_mm > 22 * A  # still 1:1, on a larger page
+    assert width_mm == pytest.approx(210.0) and 22 * A > width_mm  # an A4 page, the grid 1:1 across tiles
     by_id = {e.get("id"): e for e in root.iter() if e.get("id")}
     lo, hi = _svg_path_bbox(by_id["sheet-outline"])
-    assert (hi - lo)[0] * 25.4 / 72 == pytest.approx(22 * A, abs=0.05)
+    # 1:1 on the tile: the sheet's 3 cells across y (the x extent is cut at the page edge)
+    assert (hi - lo)[1] * 25.4 / 72 == pytest.approx(3 * A, abs=0.05)
 
 
 def test_write_fabrication_bad_folder(tmp_path):
