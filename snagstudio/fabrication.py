@@ -654,17 +654,30 @@ def _weaving_steps(design, cuts: CutList, pulls: BlockPulls) -> list[str]:
         step(f"Lay ribbons X1..X{N} side by side along x, {design.material.d:g} mm apart (pitch {a:g} mm), X1 at "
              "the bottom, ends overhanging equally.")
         step(f"Weave Y1..Y{M} across them along y, over-under, alternating the start for each ribbon, so that "
-             "every crossing is one cell of the printed grid.")
+             "every crossing is one cell of the printed grid. Reference cell: at X1 x Y1 (lower left) Y1 goes over "
+             "X1; the rest follows from the alternation (the model's shape is the same for the other choice, "
+             "only keep it consistent).")
         n_open = int((~np.asarray(cuts.closed, bool)).sum())
         step(f"Pin every ribbon at the sheet border with split pins: one through each ribbon end where it leaves "
              f"the sheet, {2 * n_open} pins for {_count(n_open, 'ribbon')}.")
     else:
-        step("Weave the plain weave face by face as printed, every crossing one cell of the grid.")
+        n_open = int((~np.asarray(cuts.closed, bool)).sum())
+        n_closed = len(cuts.label) - n_open
+        step("Weave the plain weave face by face as printed, over-under, every crossing one cell of the grid. "
+             "Faces join at folds: edges of faces that carry the same ribbon label on page 1 are one ribbon, "
+             "which runs on from one face into the next across the fold.")
+        step("Pin the weave: " + (f"{2 * n_open} split pins, one through each end of the {_count(n_open, 'open ribbon')} "
+                                  "where it leaves the weave" if n_open else "no open ribbon ends")
+             + (f"; the {_count(n_closed, 'closed loop')} (cut list) need no pins: overlap each loop's ends by one "
+                "cell and fasten them" if n_closed else "") + ".")
     for b in range(pulls.n_blocks):
         sel = pulls.block == b
         names = ", ".join(cuts.label[r] for r in pulls.ribbon[sel])
-        step(f"Block {b + 1}: unpin {names}; pull them out of the sheet, perpendicular to it, at the block "
-             f"until each has given up the length listed (one pitch {a:g} mm per wall), then re-pin their ends.")
+        k = int(sel.sum())
+        step(f"Block {b + 1}: unpin {names}; pull them out of the sheet, perpendicular to it toward +z (the face "
+             "looking at you when the sheet lies on the printed grid, x to the right, y up), at the block "
+             f"until each has given up the length listed (one pitch {a:g} mm per wall), then re-pin their ends at "
+             f"their new places on the border ({2 * k} pins).")
         step(f"Block {b + 1}: weave its circumferential ribbon ({pulls.circumferential[b]:.1f} mm) around the "
              "pulled-out part, one crossing per wall square, and fasten its ends.")
     step("Release the sheet: it takes its rest shape by itself.")

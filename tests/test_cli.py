@@ -121,3 +121,28 @@ def test_large_sheet_tiles_onto_a4_pages_with_crop_marks():
     # a sheet that fits one page has no tiles and says print at 100 %
     small = sheet_figures(sheet_design(p[:10, :10], name="small"))
     assert "Print at 100 %" in small[0].texts[1].get_text() and "tile" not in small[1].texts[0].get_text()
+
+
+def test_weaving_steps_say_reference_cell_pull_direction_joins_and_pins():
+    import solver
+
+    from snagstudio.design_file import Design, sheet_design
+    from snagstudio.fabrication import _weaving_steps, block_pulls, cut_list
+
+    def steps(d):
+        cuts, pulls = cut_list(d.weave, d.theta, d.material, d.end_allowance), block_pulls(d.weave, d.theta, d.material)
+        return " ".join(" ".join(_weaving_steps(d, cuts, pulls)).split()), cuts, pulls  # unwrapped
+
+    text, _, pulls = steps(sheet_design(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), name="one"))
+    assert "at X1 x Y1 (lower left) Y1 goes over X1" in text
+    assert "toward +z" in text and f"({2 * len(pulls.ribbon)} pins)" in text
+    # the rest shape's snag tops are on +z, as the step says
+    shape = solver.solve(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), preset="preview")
+    kind = np.asarray(shape.node_kind)
+    assert shape.nodes[kind == 1, 2].mean() > shape.nodes[kind == 0, 2].max()
+    th = np.zeros(27, bool)
+    th[4] = True
+    text, cuts, _ = steps(Design(weave_spec={"kind": "cone", "n": 3}, theta=th, material=solver.Material()))
+    n_open = int((~np.asarray(cuts.closed, bool)).sum())
+    assert "Faces join at folds" in text and "Pin the weave" in text
+    assert (f"{2 * n_open} split pins" in text) if n_open else ("no open ribbon ends" in text)
