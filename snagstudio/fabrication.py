@@ -679,7 +679,10 @@ def _weaving_steps(design, cuts: CutList, pulls: BlockPulls) -> list[str]:
              f"until each has given up the length listed (one pitch {a:g} mm per wall), then re-pin their ends at "
              f"their new places on the border ({2 * k} pins).")
         step(f"Block {b + 1}: weave its circumferential ribbon ({pulls.circumferential[b]:.1f} mm) around the "
-             "pulled-out part, one crossing per wall square, and fasten its ends.")
+             f"pulled-out part, on edge, in the band from the sheet up to the block's top: the walls are one pitch "
+             f"{a:g} mm high and the ribbon, {design.material.w:g} mm wide, fills that band. It passes alternately "
+             "outside and inside the pulled ribbons, one crossing per wall square (a wall square is where a "
+             "pulled ribbon rises from the sheet at the block's border); fasten its ends with their end allowance.")
     step("Release the sheet: it takes its rest shape by itself.")
     return steps
 

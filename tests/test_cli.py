@@ -136,6 +136,7 @@ def test_weaving_steps_say_reference_cell_pull_direction_joins_and_pins():
     text, _, pulls = steps(sheet_design(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), name="one"))
     assert "at X1 x Y1 (lower left) Y1 goes over X1" in text
     assert "toward +z" in text and f"({2 * len(pulls.ribbon)} pins)" in text
+    assert "walls are one pitch 10.5 mm high" in text and "alternately outside and inside" in text
     # the rest shape's snag tops are on +z, as the step says
     shape = solver.solve(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), preset="preview")
     kind = np.asarray(shape.node_kind)
