@@ -335,14 +335,16 @@ def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
     """--weave Soft.JSON: the file is found as spelled and its material (E = 1550 MPa) is the run's."""
     (tmp_path / "Soft.JSON").write_bytes((files / "soft.json").read_bytes())
     res = cli("design", "--target", files / "t3.ply", "--weave", "Soft.JSON", "--out", "run", "--population", "4",
-              "--generations", "0", "--workers", "1", "--top", "1", "--preset", "preview", "--final-preset", "preview",
-              "--quiet", cwd=tmp_path)
+              "--generations", "1", "--workers", "1", "--top", "1", "--preset", "preview", "--final-preset", "preview",
+              cwd=tmp_path)
     assert res.returncode == 0, res.stderr
+    # the progress bar counts the generations asked for (after the initial one), not one more
+    assert "1/1 [" in res.stderr and "/2 [" not in res.stderr and "2/1" not in res.stderr, res.stderr
     run = json.loads((tmp_path / "run" / "run.json").read_text())
     assert run["material"]["E"] == 1550.0 and run["n_cells"] == 25
-    assert run["ga"]["max_generations"] == 0 and run["final_preset"] == "preview"
+    assert run["ga"]["max_generations"] == 1 and run["final_preset"] == "preview"
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["generations"] == 0
+    assert summary["generations"] == 1
 
 
 def test_design_resume_with_a_broken_checkpoint_or_run_file(files, tmp_path):
