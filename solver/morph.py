@@ -35,7 +35,7 @@ not positive definite (the block LDLᵀ reads it off its pivot blocks) switches 
 rest of its increment; on the 262 scenes that ended where the fine-ramp reference ends every time, with
 about 37 % fewer factorizations than the plain tangent throughout (docs/solver.md). Near a limit point (an
 increment cut below ``mixed_until``) the plain tangent takes over for the rest of the solve: there it lands
-snaps where the fine-ramp reference does. With ``indefinite_cuts`` (2 in both presets, since session 8) the
+snaps where the fine-ramp reference does. With ``indefinite_cuts`` (2 in both presets) the
 first intermediate increments where the hand-over would happen are cut at once instead: the plain tangent
 nearly always failed to converge there after ``max_iter`` iterations and cut them anyway.
 """
@@ -109,7 +109,7 @@ class SolverOptions:
     indefinite_cuts : with ``plain_if_indefinite``, the first this many intermediate increments (λ < 1, not
         snaps) whose Newton iterate meets such a tangent are cut at once instead: the plain tangent's failure
         to converge would have cut them after ``max_iter`` iterations anyway in almost every case (131 of 148
-        such Newton calls on 150 GA patterns, session 8). Later ones, and the last increment, hand over: where
+        such Newton calls on 150 GA patterns). Later ones, and the last increment, hand over: where
         the mixed tangent stays indefinite along the path (the 9 x 9 centre cell above λ ≈ 0.79) the plain one
         converges, and cutting every time crawled (48 factorizations instead of 21).
     snap_window : once the lowest λ above the current one that an increment has failed to reach (the bracket
@@ -188,7 +188,7 @@ class SolverOptions:
                 raise ValueError(f"solver option {name} must be a whole number >= {lo}, got {v!r}")
 
 
-#: Step control of the plain tangent where the mixed one cannot be used safely (session 3's `final`).
+#: Step control of the plain tangent, validated for it, where the mixed one cannot be used safely.
 PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0, "tol_increment": 1e-4, "snap_window": 0.0, "post_snap_step": 0.0,
                "final_hold": False}
 
@@ -197,15 +197,11 @@ PRESETS: dict[str, SolverOptions] = {
     # definite: on 262 test scenes (random 9 x 9 to 15 x 15, 7 x 7 bistable sheets, 3D weaves, the paper's
     # patterns) it ended where the fine-ramp reference ends, with about 37 % fewer factorizations than the plain
     # tangent alone (the mixed one alone ended on another equilibrium for 8 of them; docs/solver.md)
-    # Session 8 (benchmarks/path_check.py, docs/solver.md): steps grow by 1.4, not 2 (doubled steps failed more
-    # often than they saved), intermediate increments converge to 1e-5, not 1e-4, and the first two intermediate
-    # increments whose mixed tangent turns indefinite are cut at once (the plain tangent almost always failed
-    # there after 8 iterations). Against sessions 3-7: 0.819 x the factorizations on 500 patterns of a GA run,
-    # 1 of them off its fine-ramp reference instead of 6; 0.897 x on 208 validation scenes, all on theirs
-    # Session 9, near folds: a fold bracketed within 0.004 snaps at once instead of halving down to min_step, the
-    # step after a snap is 0.02, and a last increment that jumped is not retried after every easy increment:
-    # 0.931 x the factorizations on the GA patterns (0.690 x on the 20 that meet a fold), 0.956 x on the validation
-    # scenes, the same scenes on their reference (a window of 0.01 sent one GA pattern 18 mm off)
+    # steps grow by 1.4, not 2 (doubled steps failed more often than they saved), intermediate increments
+    # converge to 1e-5, and the first two intermediate increments whose mixed tangent turns indefinite are cut at
+    # once (the plain tangent almost always failed there after 8 iterations); near folds, a fold bracketed within
+    # 0.004 snaps at once, the step after a snap is 0.02, and a last increment that jumped is approached in halves
+    # (a window of 0.01 sent one GA pattern 18 mm off). benchmarks/path_check.py judges these against the reference
     "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
                            indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
     # the same path to a looser residual
@@ -586,8 +582,8 @@ class SelfMorphing:
 def _dot(a: np.ndarray, b: np.ndarray) -> float:
     """a · b of two (n,) float arrays without BLAS: OpenBLAS runs a dot product of more than 10,000 entries
     (a 41 x 41 sheet's residual) on all cores, and its threads then spin on the core the factorization's
-    second thread needs. Session 5, 41 x 41 `final`: 1.69 s with BLAS dots against 1.31 s with OpenBLAS held
-    to one thread; with these dots the default is as fast as that (1.23-1.40 s against 1.22-1.43 s)."""
+    second thread needs (a 41 x 41 `final` solve took 1.69 s with BLAS dots, 1.31 s with OpenBLAS held to one
+    thread; with these dots the default is as fast as the latter)."""
     return float(np.einsum("i,i->", a, b))
 
 

@@ -1,4 +1,4 @@
-"""Rest shapes are stable equilibria: inertia, branch switching, alternatives (docs/solver.md, "Stability").
+"""Rest shapes are stable equilibria: inertia, branch switching, alternatives (docs/solver.md, "Stable rest shapes").
 
 The oracles are of another kind than the solver's own checks (tests/branch_oracle.py): dense eigenvalues instead of
 the block LDLᵀ's inertia and inverse iteration, and SciPy's trust-region minimiser instead of the path's Newton.
