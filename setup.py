@@ -1,7 +1,7 @@
 """Build of the one compiled extension, solver._ckernels (C kernels of the solver; metadata is in pyproject.toml).
 
-The extension is optional: where it does not build (no C compiler), the solver uses the numba kernel,
-and :func:`solver.linsolve.block_kernel` says which one runs.
+The extension is optional: where it does not build (no C compiler), the solver runs its numpy kernels and
+factors with QDLDL (:mod:`solver.backend` says which backend runs).
 """
 
 import sys

@@ -91,7 +91,7 @@ KERNELS = (
     ("solver.kernels", "FusedSystem", "energy", "energy (line search)"),
     ("solver.kernels", "FusedSystem", "hinge_load", "other compiled kernels"),
     ("solver.kernels", "FusedSystem", "predicted_bar_force", "other compiled kernels"),
-    ("solver._ldl_numba", None, "scatter", "block LDLᵀ factorization"),
+    ("solver.linsolve", "Factor", "refactor", "block LDLᵀ factorization"),
     ("solver.linsolve", "Factor", "_block", "block LDLᵀ factorization"),
     ("solver.linsolve", "Factor", "solve", "triangular solves"),
     ("solver.linsolve", "Factor", "solve_finite", "triangular solves"),

@@ -1,4 +1,4 @@
-"""The block factorization on one thread against two (``solver.linsolve.BLOCK_THREADS``), inside whole solves.
+"""The block factorization on one thread against two (``solver.backend.set_default_threads``), inside whole solves.
 
     python benchmarks/ldl_threads.py [--pairs 6] [--scenes "41x41 several blocks" "60x60 several blocks"]
 
@@ -50,7 +50,8 @@ def main() -> None:
     lines = ["| scene | nodes | split (rows in parallel) | factorizations | factorization, 1 thread (ms, median) | "
              "2 threads | ratio, pair by pair (median; range) | whole solve, 1 thread (s) | 2 threads | ratio | same shape |",
              "|---|---:|---|---:|---:|---:|---|---:|---:|---:|---|"]
-    saved = linsolve.BLOCK_THREADS
+    from solver import backend
+
     try:
         for name in args.scenes:
             p = size_scenes()[name]
@@ -62,7 +63,7 @@ def main() -> None:
             ref = None
             for _ in range(args.pairs):
                 for threads in (1, 2):
-                    linsolve.BLOCK_THREADS = threads
+                    backend.set_default_threads(threads)
                     spent[0] = 0.0
                     t0 = time.perf_counter()
                     shape = solver.solve(p)
@@ -81,7 +82,7 @@ def main() -> None:
                          f"{statistics.median([a / b for a, b in zip(s1, s2)]):.2f} | {'yes' if same else 'NO'} |")
             print(lines[-1], flush=True)
     finally:
-        linsolve.BLOCK_THREADS = saved
+        backend.set_default_threads(None)
         linsolve.Factor._block = block
     text = ("# Block factorization: one thread against two, inside `final` solves\n\n"
             f"`python benchmarks/ldl_threads.py --pairs {args.pairs}` on {time.strftime('%Y-%m-%d')}, 2 cores, load "

@@ -12,7 +12,7 @@ factorization of a "final" solve of the M x M sheet through ``solver.linsolve.Fa
 (what the Newton loop really asks for: how many are positive definite, total factorization time);
 ``--e2e M`` times whole solves with the node-block factorization and with the size-based choice before it.
 
-Backends: the solver's node-block LDLᵀ (``solver/_ldl_numba.py``, AMD on the node graph), QDLDL (AMD), CHOLMOD supernodal LLᵀ (AMD / METIS / NESDIS orderings) and simplicial LDLᵀ
+Backends: the solver's node-block LDLᵀ (``solver/_ckernels.c``, AMD on the node graph), QDLDL (AMD), CHOLMOD supernodal LLᵀ (AMD / METIS / NESDIS orderings) and simplicial LDLᵀ
 (scikit-sparse), SciPy SuperLU (from scratch), MKL PARDISO through pypardiso (mtype 2 = SPD,
 -2 = symmetric indefinite), and ``Factor`` as the solver uses it. Missing packages are skipped.
 Writes ``linsolve.md``.
@@ -224,11 +224,11 @@ def end_to_end(M: int, repeat: int = 2):
     from solver import morph
 
     out = {}
-    saved = linsolve._have_block, morph._have_block
+    saved = linsolve._have_block
     try:
         for _ in range(repeat):
             for label, on in (("block", True), ("size-based", False)):
-                linsolve._have_block = morph._have_block = saved[0] if on else (lambda: False)
+                linsolve._have_block = saved if on else (lambda: False)
                 morph._PREPARED.clear()
                 t0 = time.perf_counter()
                 rs = solver.solve(several_blocks(M), preset="final")
@@ -236,7 +236,7 @@ def end_to_end(M: int, repeat: int = 2):
                 prev = out.get(label, ([], None, None, None))[0]
                 out[label] = (prev + [dt], rs.stats["iterations"], rs.energy, rs.nodes)
     finally:
-        linsolve._have_block, morph._have_block = saved
+        linsolve._have_block = saved
         morph._PREPARED.clear()
     return out
 

@@ -26,20 +26,20 @@ from solver import linsolve, morph  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 
-def solve_once(pattern, preset: str, cold: bool, kernels: str = "auto", block: bool = True):
+def solve_once(pattern, preset: str, cold: bool, backend: str = "auto", block: bool = True):
     """One timed solve; ``block=False`` switches the node-block factorization off (the size-based
     QDLDL / CHOLMOD choice that came before it)."""
-    saved = linsolve._have_block, morph._have_block
+    saved = linsolve._have_block
     if not block:
-        linsolve._have_block = morph._have_block = lambda: False
+        linsolve._have_block = lambda: False
     try:
         if cold:
             morph._PREPARED.clear()
         t0 = time.perf_counter()
-        shape = solver.solve(pattern, preset=preset, kernels=kernels)
+        shape = solver.solve(pattern, preset=preset, backend=backend)
         return time.perf_counter() - t0, shape
     finally:
-        linsolve._have_block, morph._have_block = saved
+        linsolve._have_block = saved
         if not block:
             morph._PREPARED.clear()  # no cached design without its block pattern for the next solve
 
@@ -90,7 +90,7 @@ def main() -> None:
             if args.size_based_too:
                 variants["size_based_cold"] = {"cold": True, "block": False}
             if args.numpy_too and pattern.size <= 500:
-                variants["numpy_warm"] = {"cold": False, "kernels": "numpy"}
+                variants["numpy_warm"] = {"cold": False, "backend": "numpy"}
             t, shape = interleaved(pattern, preset, n_rep, variants)
             t_cold, t_warm = t["cold"], t["warm"]
             st = shape.stats

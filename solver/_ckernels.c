@@ -1,23 +1,28 @@
-/* C kernels of the solver with short vectors, a Python extension module (solver/ckernels.py):
- * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.linsolve (the alternative to
- *   solver/_ldl_numba.py::factor_rows; the same algorithm, the same arguments but two padded work arrays);
- * - snag_ldl_solve_free: its triangular solves (scalar: what C saves here is numba's dispatch of eight arrays);
- * - snag_assemble: residual, tangent and energy of the bar & hinge model (solver/_kernels_numba.py::assemble_energy).
+/* The solver's C kernels, a Python extension module (called from solver/kernels.py and solver/linsolve.py; the
+ * numpy versions there are the fallback without a C compiler and the tests' oracle):
+ * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.linsolve (QDLDL's up-looking algorithm on 3 x 3
+ *   blocks), snag_ldl_solve_free its triangular solves, and its setup passes (block pattern, elimination tree,
+ *   entry maps, the values' scatter);
+ * - snag_assemble: residual, tangent and energy of the bar & hinge model in one pass, and the Newton loop's small
+ *   kernels (energy, load derivative, predicted bar forces, free step, max |a - b|);
+ * - the assembler's and the trivial shape's setup kernels (node-pair unique, CSC slots, union-find components).
  *
- * Why C: the factorization spends its time in one update, Y[m] -= L[q] (D_c L[k, c]ᵀ), a 3 x 3 block
- * times a 3 x 3 block, 31,000 times per 9 x 9 GA tangent. numba compiles it to 27 scalar multiply-adds
- * (its SLP vectorizer is off by default, numba#8852); here each row of Y[m] is one 4-wide vector
- * (padded with a zero), so the update is 9 vector multiply-adds. GCC's vector extensions keep the
- * source portable; on x86-64 the function is compiled for AVX-512, AVX2 and the baseline and the
- * loader picks the best at run time (target_clones), so a build runs on any x86-64 machine.
+ * Why C with vectors for the factorization: it spends its time in one update, Y[m] -= L[q] (D_c L[k, c]ᵀ), a
+ * 3 x 3 block times a 3 x 3 block, 31,000 times per 9 x 9 GA tangent; here each row of Y[m] is one 4-wide vector
+ * (padded with a zero), so the update is 9 vector multiply-adds. GCC's vector extensions keep the source
+ * portable; on x86-64 those functions are compiled for AVX-512, AVX2 and the baseline and the loader picks the
+ * best at run time (target_clones), so a build runs on any x86-64 machine.
  *
- * Storage as in _ldl_numba.py (row-major 3 x 3 blocks): Ab (nA, 3, 3), Lx (nL, 3, 3), Dinv (n, 3, 3);
- * the work rows Y and a copy of the inverse pivots D4 are (n, 3, 4), the fourth column zero.
- * The module's Python entry points (bottom) wrap them.
+ * Block storage (row-major 3 x 3 blocks): Ab (nA, 3, 3) the blocks K[Ai[p], k] of the permuted upper block pattern
+ * (Ap, Ai: CSC by block column k, rows Ai[p] <= k, the diagonal block stored full); Lx (nL, 3, 3) the blocks
+ * L[Li[q], c] of block column c in Lp[c]:Lp[c+1]; Dinv (n, 3, 3) the inverse pivot blocks; the work rows Y and a
+ * copy of the inverse pivots D4 are (n, 3, 4), the fourth column zero. The module's Python entry points (bottom)
+ * wrap them.
  */
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 typedef double v4 __attribute__((vector_size(32)));
@@ -32,10 +37,11 @@ typedef double v4u __attribute__((vector_size(32), aligned(8), may_alias));
 #define CLONES
 #endif
 
-/* Rows k0 .. k1 - 1 of the factorization (nxt initialised to Lp[:-1] before the first call; see
- * _ldl_numba.factor_rows: rows of disjoint elimination subtrees may run at once on their own Y, mark,
- * yidx, ebuf). out (3,) receives sigma, dmax, pd. Returns -1, or the row whose pivot block is exactly
- * singular or not finite (Y and mark are then left dirty). */
+/* Rows k0 .. k1 - 1 of the factorization (nxt initialised to Lp[:-1] before the first call). Row k reads only the
+ * rows of its reach, all in its elimination subtree, so rows of disjoint subtrees may run at once on their own Y,
+ * mark, yidx, ebuf. out (3,) receives sigma (min |det D_k| / ‖D_k‖_F²), dmax (max |D| entry) and pd (all pivot
+ * blocks positive definite). Returns -1, or the row whose pivot block is exactly singular or not finite (Y and
+ * mark are then left dirty). */
 CLONES
 int64_t snag_ldl_factor_rows(int64_t k0, int64_t k1, const int64_t *Ap, const int64_t *Ai, const double *Ab,
                              const int64_t *Lp, const int64_t *etree, int64_t *Li, double *Lx, double *Dinv,
@@ -140,7 +146,7 @@ int64_t snag_ldl_factor_rows(int64_t k0, int64_t k1, const int64_t *Ap, const in
     return -1;
 }
 
-/* K⁻¹ b over the free DOFs with the factor of snag_ldl_factor_rows (solver/_ldl_numba.py::solve_free_finite):
+/* K⁻¹ b over the free DOFs with the factor of snag_ldl_factor_rows:
  * b (nfree,), pos (nfree,) the slot 3 k + c of each free DOF in the permuted node blocks; z (n, 3) work; x (nfree,)
  * receives the solution (negated with negate). Returns 1 when it is all finite, else 0. */
 CLONES
@@ -191,8 +197,8 @@ int64_t snag_ldl_solve_free(int64_t n, const int64_t *Lp, const int64_t *Li, con
 }
 
 /* ------------------------------------------------------------------------------------------------
- * Residual and tangent of the bar & hinge model in one pass (the C twin of _kernels_numba.assemble_energy: the
- * same formulas, Liu & Paulino 2017 for the hinges, the same slot maps). Each 3-vector and each row of a
+ * Residual and tangent of the bar & hinge model in one pass (the formulas of solver/elements.py, Liu & Paulino
+ * 2017 for the hinges, with the assembler's slot maps). Each 3-vector and each row of a
  * 3 x 3 node block is one 4-wide vector (fourth lane 0), so the hinge Hessian, 16 node blocks of
  * chain-rule sums, is built a row at a time.
  *
@@ -215,7 +221,7 @@ static inline double dot4(v4 u, v4 v) { return u[0] * v[0] + u[1] * v[1] + u[2] 
 
 #define TWO_PI 6.283185307179586
 
-/* Python's float modulo (what numba's % is): the result takes the sign of the divisor */
+/* Python's float modulo (numpy's % and Python's, as solver/elements.py takes θ mod 2π): the sign of the divisor */
 static inline double pymod(double a, double b)
 {
     double m = fmod(a, b);
@@ -356,7 +362,411 @@ void snag_assemble(const double *x, int64_t n_bars, const int64_t *bars, const d
 }
 
 /* ------------------------------------------------------------------------------------------------
- * Python entry points (METH_FASTCALL; solver/ckernels.py). Arrays fixed for a pattern come as their addresses
+ * The Newton loop's small kernels and the per-design setup kernels (their numpy versions in solver/kernels.py,
+ * solver/assembly.py and solver/linsolve.py are the fallback and the tests' oracle). No contraction into fused
+ * multiply-adds here: free_step must give numpy's x + alpha d bit for bit, and the energies, the load vector and
+ * the predicted bar forces keep the rounding of their numpy formulas' order of operations.
+ * ------------------------------------------------------------------------------------------------ */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+#elif defined(__clang__)
+#pragma STDC FP_CONTRACT OFF
+#endif
+
+/* hinge (i, j, k, l) at x: a = x_i - x_j, e = x_k - x_j, b = x_k - x_l, m = a × e, n = e × b; returns θ in [0, 2π) */
+static double hinge_frame(const double *x, const int64_t *nd, double *a, double *e, double *b, double *m, double *n,
+                          double *mm, double *nn, double *kj2, double *kj)
+{
+    const double *xi = x + 3 * nd[0], *xj = x + 3 * nd[1], *xk = x + 3 * nd[2], *xl = x + 3 * nd[3];
+    for (int p = 0; p < 3; p++) {
+        a[p] = xi[p] - xj[p];
+        e[p] = xk[p] - xj[p];
+        b[p] = xk[p] - xl[p];
+    }
+    m[0] = a[1] * e[2] - a[2] * e[1], m[1] = a[2] * e[0] - a[0] * e[2], m[2] = a[0] * e[1] - a[1] * e[0];
+    n[0] = e[1] * b[2] - e[2] * b[1], n[1] = e[2] * b[0] - e[0] * b[2], n[2] = e[0] * b[1] - e[1] * b[0];
+    *mm = m[0] * m[0] + m[1] * m[1] + m[2] * m[2];
+    *nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2];
+    *kj2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+    *kj = sqrt(*kj2);
+    double mb = m[0] * b[0] + m[1] * b[1] + m[2] * b[2], mn = m[0] * n[0] + m[1] * n[1] + m[2] * n[2];
+    return pymod(atan2(*kj * mb, mn), TWO_PI);
+}
+
+/* (bending, stretching) energy: Σ ½ K_B (θ − θ_SF)², Σ ½ K_A (L − L0)² */
+void snag_energy(const double *x, int64_t n_bars, const int64_t *bars, const double *L0, const double *K_A,
+                 int64_t n_hinges, const int64_t *hinges, const double *theta_sf, const double *K_B, double *out)
+{
+    double a[3], e[3], b[3], m[3], n[3], mm, nn, kj2, kj, Eb = 0.0, Es = 0.0;
+    for (int64_t h = 0; h < n_hinges; h++) {
+        double dth = hinge_frame(x, hinges + 4 * h, a, e, b, m, n, &mm, &nn, &kj2, &kj) - theta_sf[h];
+        Eb += 0.5 * K_B[h] * dth * dth;
+    }
+    for (int64_t s = 0; s < n_bars; s++) {
+        const double *x0 = x + 3 * bars[2 * s], *x1 = x + 3 * bars[2 * s + 1];
+        double d0 = x1[0] - x0[0], d1 = x1[1] - x0[1], d2 = x1[2] - x0[2];
+        double dl = sqrt(d0 * d0 + d1 * d1 + d2 * d2) - L0[s];
+        Es += 0.5 * K_A[s] * dl * dl;
+    }
+    out[0] = Eb, out[1] = Es;
+}
+
+/* r (n_free,) = Σ_h coef_h ∂θ_h/∂x over free DOFs, hinges with coef 0 skipped (Liu & Paulino 2017, (A.9)-(A.12)) */
+void snag_hinge_load(const double *x, int64_t n_hinges, const int64_t *hinges, const double *coef,
+                     const int64_t *free_of, int64_t n_free, double *r)
+{
+    double a[3], e[3], b[3], m[3], n[3], mm, nn, kj2, kj, g[12];
+    memset(r, 0, sizeof(double) * (size_t)n_free);
+    for (int64_t h = 0; h < n_hinges; h++) {
+        double ch = coef[h];
+        if (ch == 0.0)
+            continue;
+        const int64_t *nd = hinges + 4 * h;
+        hinge_frame(x, nd, a, e, b, m, n, &mm, &nn, &kj2, &kj);
+        double A = (a[0] * e[0] + a[1] * e[1] + a[2] * e[2]) / kj2, B = (b[0] * e[0] + b[1] * e[1] + b[2] * e[2]) / kj2;
+        double c_m = kj / mm, c_n = kj / nn;
+        for (int p = 0; p < 3; p++) {
+            double gi = c_m * m[p], gl = -c_n * n[p];
+            g[p] = gi;
+            g[9 + p] = gl;
+            g[3 + p] = (A - 1.0) * gi - B * gl;
+            g[6 + p] = (B - 1.0) * gl - A * gi;
+        }
+        for (int c = 0; c < 4; c++)
+            for (int p = 0; p < 3; p++) {
+                int64_t f = free_of[3 * nd[c] + p];
+                if (f >= 0)
+                    r[f] += ch * g[3 * c + p];
+            }
+    }
+}
+
+/* out (n_bars,) = K_A (L − L0 + u·(dx_1 − dx_0)): the bar forces after x → x + dx, linearised */
+void snag_predicted_bar_force(const double *x, const double *dx, int64_t n_bars, const int64_t *bars,
+                              const double *L0, const double *K_A, double *out)
+{
+    for (int64_t s = 0; s < n_bars; s++) {
+        int64_t n0 = 3 * bars[2 * s], n1 = 3 * bars[2 * s + 1];
+        double d0 = x[n1] - x[n0], d1 = x[n1 + 1] - x[n0 + 1], d2 = x[n1 + 2] - x[n0 + 2];
+        double L = sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+        double du = d0 * (dx[n1] - dx[n0]) + d1 * (dx[n1 + 1] - dx[n0 + 1]) + d2 * (dx[n1 + 2] - dx[n0 + 2]);
+        out[s] = K_A[s] * (L - L0[s] + du / L);
+    }
+}
+
+/* dx (3 n,) the free DOFs' step alpha d (0 at fixed DOFs) and x1 = x + dx: numpy's dx.flat[free] = alpha * d; x + dx */
+void snag_free_step(int64_t n3, const double *x, const double *d, double alpha, const int64_t *free_of, double *x1,
+                    double *dx)
+{
+    for (int64_t t = 0; t < n3; t++) {
+        int64_t f = free_of[t];
+        double v = f >= 0 ? alpha * d[f] : 0.0;
+        dx[t] = v;
+        x1[t] = x[t] + v;
+    }
+}
+
+/* max |a − b| over n values, NaN when a difference is NaN (np.max(np.abs(a - b))) */
+double snag_max_abs_diff(int64_t n, const double *a, const double *b)
+{
+    double m = 0.0;
+    for (int64_t t = 0; t < n; t++) {
+        double v = fabs(a[t] - b[t]);
+        if (v != v)
+            return NAN;
+        if (v > m)
+            m = v;
+    }
+    return m;
+}
+
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC pop_options
+#endif
+
+/* kind (n_elem, ne²) of every node block of every element from its slots (n_elem, (3 ne)²): 0 none stored, 1 all
+ * 9, 2 some */
+void snag_block_kinds(int64_t n_elem, int64_t ne, const int64_t *slot, int64_t *out)
+{
+    int64_t m = 3 * ne;
+    for (int64_t el = 0; el < n_elem; el++) {
+        const int64_t *s = slot + el * m * m;
+        for (int64_t a = 0; a < ne; a++)
+            for (int64_t b = 0; b < ne; b++) {
+                int stored = 0;
+                for (int p = 0; p < 3; p++)
+                    for (int q = 0; q < 3; q++)
+                        stored += s[m * (3 * a + p) + 3 * b + q] >= 0;
+                out[el * ne * ne + ne * a + b] = stored == 0 ? 0 : (stored == 9 ? 1 : 2);
+            }
+    }
+}
+
+/* np.unique(keys, return_inverse=True) for N keys = column * n + row < n², by two counting sorts (O(N + n)):
+ * uniq (N,) receives the sorted distinct keys (the first m of it), inv (N,) their index. Returns m, -1 if out of
+ * memory. */
+int64_t snag_unique_pair_keys(int64_t N, const int64_t *keys, int64_t n, int64_t *uniq, int64_t *inv)
+{
+    int64_t *col = malloc(sizeof(int64_t) * (size_t)(N + 1)), *row = malloc(sizeof(int64_t) * (size_t)(N + 1));
+    int64_t *by_row = malloc(sizeof(int64_t) * (size_t)(N + 1)), *cnt = malloc(sizeof(int64_t) * (size_t)(n + 2));
+    int64_t m = -1, last = -1;
+    if (!col || !row || !by_row || !cnt)
+        goto done;
+    for (int64_t t = 0; t < N; t++) {
+        int64_t c = keys[t] / n;
+        col[t] = c;
+        row[t] = keys[t] - c * n;
+    }
+    memset(cnt, 0, sizeof(int64_t) * (size_t)(n + 1));
+    for (int64_t t = 0; t < N; t++)
+        cnt[row[t] + 1]++;
+    for (int64_t i = 0; i < n; i++)
+        cnt[i + 1] += cnt[i];
+    for (int64_t t = 0; t < N; t++)
+        by_row[cnt[row[t]]++] = t;
+    memset(cnt, 0, sizeof(int64_t) * (size_t)(n + 1));
+    for (int64_t t = 0; t < N; t++)
+        cnt[col[t] + 1]++;
+    for (int64_t i = 0; i < n; i++)
+        cnt[i + 1] += cnt[i];
+    int64_t *order = row; /* (row is no longer needed) */
+    for (int64_t t = 0; t < N; t++) { /* stable by column: within a column the rows stay sorted */
+        int64_t e = by_row[t];
+        order[cnt[col[e]]++] = e;
+    }
+    for (int64_t t = 0; t < N; t++) {
+        int64_t e = order[t], k = keys[e];
+        if (k != last) {
+            uniq[++m] = k;
+            last = k;
+        }
+        inv[e] = m;
+    }
+    m += 1;
+done:
+    free(col), free(row), free(by_row), free(cnt);
+    return m;
+}
+
+/* Connected components of the undirected graph on n vertices with edges (s0[e], s1[e]): labels (n,) numbered in
+ * the order of each component's smallest vertex (scipy.sparse.csgraph.connected_components' numbering). Union-find
+ * with path halving, every root its component's smallest vertex. Returns their number, -1 if out of memory. */
+int64_t snag_components(int64_t n, int64_t n_edges, const int64_t *s0, const int64_t *s1, int64_t *labels)
+{
+    int64_t *parent = malloc(sizeof(int64_t) * (size_t)(n + 1)), m = 0;
+    if (!parent)
+        return -1;
+    for (int64_t v = 0; v < n; v++)
+        parent[v] = v;
+    for (int64_t e = 0; e < n_edges; e++) {
+        int64_t a = s0[e], b = s1[e];
+        while (parent[a] != a)
+            a = parent[a] = parent[parent[a]];
+        while (parent[b] != b)
+            b = parent[b] = parent[parent[b]];
+        if (a < b)
+            parent[b] = a;
+        else if (b < a)
+            parent[a] = b;
+    }
+    for (int64_t v = 0; v < n; v++) { /* a root comes before its members: its label is set first */
+        int64_t r = v;
+        while (parent[r] != r)
+            r = parent[r];
+        labels[v] = r == v ? m++ : labels[r];
+    }
+    free(parent);
+    return m;
+}
+
+/* CSC structure of the free-DOF matrix from node pairs pi, pj (n_pairs,) sorted by (pj, pi), and every pair's 3 x 3
+ * block of slots: indptr (n_free + 1,), pslot (n_pairs, 3, 3) (-1 where a row or column is fixed or, with upper,
+ * below the diagonal), indices (room for 9 n_pairs). The pairs of one column node come together and in row order
+ * and free DOFs keep the order of (node, component), so each column's entries arrive in row order. Returns nnz,
+ * -1 if out of memory. */
+int64_t snag_pair_slots(int64_t n_pairs, const int64_t *pi, const int64_t *pj, const int64_t *free_of,
+                        int64_t n_free, int64_t upper, int64_t *indptr, int64_t *pslot, int64_t *indices)
+{
+    memset(indptr, 0, sizeof(int64_t) * (size_t)(n_free + 1));
+    for (int64_t t = 0; t < n_pairs; t++) /* count the stored entries per column; keep each one's row for the fill */
+        for (int q = 0; q < 3; q++) {
+            int64_t c = free_of[3 * pj[t] + q];
+            for (int p = 0; p < 3; p++) {
+                int64_t r = free_of[3 * pi[t] + p];
+                int ok = c >= 0 && r >= 0 && (!upper || r <= c);
+                pslot[9 * t + 3 * p + q] = ok ? r : -1;
+                if (ok)
+                    indptr[c + 1]++;
+            }
+        }
+    for (int64_t c = 0; c < n_free; c++)
+        indptr[c + 1] += indptr[c];
+    int64_t *nxt = malloc(sizeof(int64_t) * (size_t)(n_free + 1));
+    if (!nxt)
+        return -1;
+    memcpy(nxt, indptr, sizeof(int64_t) * (size_t)n_free);
+    for (int64_t t = 0; t < n_pairs; t++) /* fill: rows held in pslot become slots */
+        for (int q = 0; q < 3; q++) {
+            int64_t c = free_of[3 * pj[t] + q];
+            for (int p = 0; p < 3; p++) {
+                int64_t *s = pslot + 9 * t + 3 * p + q;
+                if (*s >= 0) {
+                    indices[nxt[c]] = *s;
+                    *s = nxt[c]++;
+                }
+            }
+        }
+    free(nxt);
+    return indptr[n_free];
+}
+
+/* out[e, 3 ia + p, 3 ib + q] = pslot[pe[e, ia, ib], p, q]: the CSC slot of every element-matrix entry */
+void snag_element_slots(int64_t n_elem, int64_t ne, const int64_t *pe, const int64_t *pslot, int64_t *out)
+{
+    int64_t m = 3 * ne;
+    for (int64_t e = 0; e < n_elem; e++)
+        for (int64_t ia = 0; ia < ne; ia++)
+            for (int64_t ib = 0; ib < ne; ib++) {
+                const int64_t *s = pslot + 9 * pe[(e * ne + ia) * ne + ib];
+                int64_t *o = out + e * m * m + 3 * ia * m + 3 * ib;
+                for (int p = 0; p < 3; p++)
+                    for (int q = 0; q < 3; q++)
+                        o[p * m + q] = s[3 * p + q];
+            }
+}
+
+/* row node na, column node nb, row component pr, column component pc (nnz,) of every entry of the free-DOF CSC
+ * pattern (indptr (nf + 1,), indices) with the free index free_of (n3,) of every DOF (-1 fixed). -1 if out of memory */
+int64_t snag_entry_nodes(int64_t n3, const int64_t *free_of, int64_t nf, const int64_t *indptr, const int64_t *indices,
+                         int64_t *na, int64_t *nb, int64_t *pr, int64_t *pc)
+{
+    int64_t *node_of = malloc(sizeof(int64_t) * (size_t)(2 * nf + 1));
+    if (!node_of)
+        return -1;
+    int64_t *comp_of = node_of + nf;
+    for (int64_t d = 0; d < n3; d++)
+        if (free_of[d] >= 0) {
+            node_of[free_of[d]] = d / 3;
+            comp_of[free_of[d]] = d % 3;
+        }
+    for (int64_t c = 0; c < nf; c++)
+        for (int64_t e = indptr[c]; e < indptr[c + 1]; e++) {
+            int64_t r = indices[e];
+            na[e] = node_of[r], pr[e] = comp_of[r], nb[e] = node_of[c], pc[e] = comp_of[c];
+        }
+    free(node_of);
+    return 0;
+}
+
+/* Upper block pattern of the node pairs (a[e], b[e]) of nnz matrix entries, each node's diagonal added: Ap (n + 1,),
+ * Ai (room for nnz + n; block column hi = max(a, b), diagonal first, then rows lo = min(a, b) in first-seen order,
+ * or sorted with sorted_rows), blk (nnz,) the block of every entry (may be NULL), diag (n,) the block of every
+ * node's diagonal (may be NULL). O(nnz + n) without sorting. Returns nA, -1 if out of memory. */
+int64_t snag_block_pattern(int64_t n, int64_t nnz, const int64_t *a, const int64_t *b, int64_t sorted_rows,
+                           int64_t *Ap, int64_t *Ai, int64_t *blk, int64_t *diag)
+{
+    int64_t *count = malloc(sizeof(int64_t) * (size_t)(n + 1)), *by_col = malloc(sizeof(int64_t) * (size_t)(nnz + 1));
+    int64_t *where = malloc(sizeof(int64_t) * (size_t)(n + 1)), *seen = malloc(sizeof(int64_t) * (size_t)(n + 1));
+    int64_t nA = -1;
+    if (!count || !by_col || !where || !seen)
+        goto done;
+    memset(count, 0, sizeof(int64_t) * (size_t)(n + 1));
+    for (int64_t e = 0; e < nnz; e++)
+        count[(a[e] > b[e] ? a[e] : b[e]) + 1]++;
+    for (int64_t j = 0; j < n; j++)
+        count[j + 1] += count[j];
+    memcpy(where, count, sizeof(int64_t) * (size_t)n);
+    for (int64_t e = 0; e < nnz; e++) /* entries bucketed by block column (where[] as the fill pointer) */
+        by_col[where[a[e] > b[e] ? a[e] : b[e]]++] = e;
+    for (int64_t j = 0; j < n; j++)
+        seen[j] = -1;
+    nA = 0;
+    for (int64_t j = 0; j < n; j++) {
+        Ap[j] = nA;
+        Ai[nA] = j;
+        if (diag)
+            diag[j] = nA;
+        seen[j] = j;
+        where[j] = nA++;
+        for (int64_t t = count[j]; t < count[j + 1]; t++) {
+            int64_t e = by_col[t], i = a[e] < b[e] ? a[e] : b[e];
+            if (seen[i] != j) {
+                seen[i] = j;
+                where[i] = nA;
+                Ai[nA++] = i;
+            }
+            if (blk)
+                blk[e] = where[i];
+        }
+        if (sorted_rows) /* insertion sort: a column holds a few dozen rows */
+            for (int64_t p = Ap[j] + 1; p < nA; p++) {
+                int64_t v = Ai[p], q = p - 1;
+                while (q >= Ap[j] && Ai[q] > v) {
+                    Ai[q + 1] = Ai[q];
+                    q--;
+                }
+                Ai[q + 1] = v;
+            }
+    }
+    Ap[n] = nA;
+done:
+    free(count), free(by_col), free(where), free(seen);
+    return nA;
+}
+
+/* Elimination tree etree (n,) (-1 at roots) and the block counts Lnz (n,) of the columns of L from the upper block
+ * pattern Ap, Ai (QDLDL's etree). Returns 0, -1 if out of memory. */
+int64_t snag_etree_counts(int64_t n, const int64_t *Ap, const int64_t *Ai, int64_t *etree, int64_t *Lnz)
+{
+    int64_t *work = malloc(sizeof(int64_t) * (size_t)(n + 1));
+    if (!work)
+        return -1;
+    for (int64_t j = 0; j < n; j++)
+        Lnz[j] = 0, etree[j] = -1;
+    for (int64_t j = 0; j < n; j++) {
+        work[j] = j;
+        for (int64_t p = Ap[j]; p < Ap[j + 1]; p++)
+            for (int64_t i = Ai[p]; work[i] != j; i = etree[i]) {
+                if (etree[i] == -1)
+                    etree[i] = j;
+                Lnz[i]++;
+                work[i] = j;
+            }
+    }
+    free(work);
+    return 0;
+}
+
+/* dst, dst_sym (nnz,): flat position in the (nA, 3, 3) blocks of every entry, and of its mirror inside a diagonal
+ * block (-1 elsewhere), from the entries' nodes, components, the inverse node permutation and their blocks */
+void snag_entry_slots(int64_t nnz, const int64_t *pinv, const int64_t *na, const int64_t *nb, const int64_t *pr,
+                      const int64_t *pc, const int64_t *blk, int64_t *dst, int64_t *dst_sym)
+{
+    for (int64_t e = 0; e < nnz; e++) {
+        int64_t a = pinv[na[e]], b = pinv[nb[e]], p = a > b ? pc[e] : pr[e], q = a > b ? pr[e] : pc[e];
+        dst[e] = 9 * blk[e] + 3 * p + q;
+        dst_sym[e] = (a == b && p != q) ? 9 * blk[e] + 3 * q + p : -1;
+    }
+}
+
+/* Ab.flat[dst] = data and the mirrors Ab.flat[dst_sym] = data (dst_sym >= 0). Returns the first entry that is NaN
+ * or infinite (Ab is then partly written), -1 if none. */
+int64_t snag_scatter(int64_t nnz, const double *data, const int64_t *dst, const int64_t *dst_sym, double *Ab)
+{
+    for (int64_t e = 0; e < nnz; e++) {
+        double v = data[e];
+        if (!isfinite(v))
+            return e;
+        Ab[dst[e]] = v;
+        if (dst_sym[e] >= 0)
+            Ab[dst_sym[e]] = v;
+    }
+    return -1;
+}
+
+/* ------------------------------------------------------------------------------------------------
+ * Python entry points (METH_FASTCALL). Arrays fixed for a pattern come as their addresses
  * (Python ints, taken once by the caller, which keeps the arrays alive); the arrays of one call come as
  * C-contiguous buffers. ctypes cost about 1 µs per address argument of a call; these take tens of ns.
  * Each kernel runs with the GIL released (the factorization's second thread relies on it).
@@ -496,13 +906,306 @@ static PyObject *py_assemble(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_RETURN_NONE;
 }
 
+/* ------------------------------------------------------------------------------------------------
+ * Entry points of the kernels above, through one argument parser: spec letters 'i' int, 'f' float, 'a' address
+ * (an int, or None for NULL), 'r' a C-contiguous buffer read, 'w' one written, 'o' a buffer read or None. The
+ * Python side (solver/kernels.py, solver/linsolve.py) passes arrays of the right dtype and size.
+ * ------------------------------------------------------------------------------------------------ */
+#define MAXARGS 16
+typedef struct {
+    int64_t i[MAXARGS];
+    double f[MAXARGS];
+    void *p[MAXARGS];
+    Py_ssize_t len[MAXARGS]; /* bytes of each buffer */
+    Py_buffer v[MAXARGS];
+    int nv;
+} args_t;
+
+static void args_release(args_t *A)
+{
+    for (int k = 0; k < A->nv; k++)
+        if (A->v[k].obj)
+            PyBuffer_Release(&A->v[k]);
+    A->nv = 0;
+}
+
+static int parse(PyObject *const *args, Py_ssize_t nargs, const char *name, const char *spec, args_t *A)
+{
+    Py_ssize_t want = (Py_ssize_t)strlen(spec);
+    A->nv = 0;
+    if (!nargs_are(nargs, want, name))
+        return -1;
+    for (Py_ssize_t k = 0; k < want; k++) {
+        PyObject *o = args[k];
+        A->p[k] = NULL;
+        A->len[k] = 0;
+        switch (spec[k]) {
+        case 'i':
+            if (take_int(o, &A->i[k]))
+                goto fail;
+            break;
+        case 'f':
+            A->f[k] = PyFloat_AsDouble(o);
+            if (A->f[k] == -1.0 && PyErr_Occurred())
+                goto fail;
+            break;
+        case 'a':
+            if (take_addr(o, &A->p[k]))
+                goto fail;
+            break;
+        default: { /* r, w, o */
+            Py_buffer *view = &A->v[A->nv];
+            if (o == Py_None && spec[k] != 'o') {
+                PyErr_Format(PyExc_TypeError, "%s: argument %zd must be an array, got None", name, k + 1);
+                goto fail;
+            }
+            if (take_buffer(o, view, spec[k] == 'w'))
+                goto fail;
+            A->nv++;
+            A->p[k] = view->buf;
+            A->len[k] = view->len;
+        }
+        }
+    }
+    return 0;
+fail:
+    args_release(A);
+    return -1;
+}
+
+#define N8(k) ((int64_t)(A.len[k] / 8)) /* items of a buffer of 8-byte values */
+#define I64(k) ((int64_t *)A.p[k])
+#define F64(k) ((double *)A.p[k])
+
+static PyObject *no_memory(args_t *A)
+{
+    args_release(A);
+    return PyErr_NoMemory();
+}
+
+/* energy(x, n_bars, bars, L0, K_A, n_hinges, hinges, theta_sf, K_B) -> (bending, stretching): x, theta_sf buffers,
+ * the rest ints and addresses */
+static PyObject *py_energy(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "energy", "riaaaiara", &A))
+        return NULL;
+    double out[2];
+    Py_BEGIN_ALLOW_THREADS
+    snag_energy(F64(0), A.i[1], A.p[2], A.p[3], A.p[4], A.i[5], A.p[6], F64(7), A.p[8], out);
+    Py_END_ALLOW_THREADS
+    args_release(&A);
+    return Py_BuildValue("(dd)", out[0], out[1]);
+}
+
+/* hinge_load(x, n_hinges, hinges, coef, free_of, r): r (n_free,) receives Σ coef_h ∂θ_h/∂x */
+static PyObject *py_hinge_load(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "hinge_load", "riarrw", &A))
+        return NULL;
+    Py_BEGIN_ALLOW_THREADS
+    snag_hinge_load(F64(0), A.i[1], A.p[2], F64(3), I64(4), N8(5), F64(5));
+    Py_END_ALLOW_THREADS
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* predicted_bar_force(x, dx, n_bars, bars, L0, K_A, out) */
+static PyObject *py_predicted_bar_force(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "predicted_bar_force", "rriaaaw", &A))
+        return NULL;
+    Py_BEGIN_ALLOW_THREADS
+    snag_predicted_bar_force(F64(0), F64(1), A.i[2], A.p[3], A.p[4], A.p[5], F64(6));
+    Py_END_ALLOW_THREADS
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* free_step(x, d, alpha, free_of, x1, dx): x, free_of, x1, dx (3 n,) */
+static PyObject *py_free_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "free_step", "rrfrww", &A))
+        return NULL;
+    if (A.len[0] != A.len[3] || A.len[4] != A.len[0] || A.len[5] != A.len[0]) {
+        args_release(&A);
+        PyErr_SetString(PyExc_ValueError, "free_step: x, free_of, x1 and dx differ in size");
+        return NULL;
+    }
+    snag_free_step(N8(0), F64(0), F64(1), A.f[2], I64(3), F64(4), F64(5));
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* max_abs_diff(a, b) -> max |a − b| (NaN if any difference is NaN) */
+static PyObject *py_max_abs_diff(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "max_abs_diff", "rr", &A))
+        return NULL;
+    if (A.len[0] != A.len[1]) {
+        args_release(&A);
+        PyErr_SetString(PyExc_ValueError, "max_abs_diff: a and b differ in size");
+        return NULL;
+    }
+    double m = snag_max_abs_diff(N8(0), F64(0), F64(1));
+    args_release(&A);
+    return PyFloat_FromDouble(m);
+}
+
+/* block_kinds(slot, ne, out): slot (n_elem, (3 ne)²), out (n_elem, ne²) */
+static PyObject *py_block_kinds(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "block_kinds", "riw", &A))
+        return NULL;
+    int64_t ne = A.i[1];
+    snag_block_kinds(ne > 0 ? N8(0) / (9 * ne * ne) : 0, ne, I64(0), I64(2));
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* unique_pair_keys(keys, n, uniq, inv) -> m */
+static PyObject *py_unique_pair_keys(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "unique_pair_keys", "riww", &A))
+        return NULL;
+    int64_t m = snag_unique_pair_keys(N8(0), I64(0), A.i[1], I64(2), I64(3));
+    if (m < 0)
+        return no_memory(&A);
+    args_release(&A);
+    return PyLong_FromLongLong(m);
+}
+
+/* components(n, s0, s1, labels) -> number of components */
+static PyObject *py_components(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "components", "irrw", &A))
+        return NULL;
+    int64_t m = snag_components(A.i[0], N8(1), I64(1), I64(2), I64(3));
+    if (m < 0)
+        return no_memory(&A);
+    args_release(&A);
+    return PyLong_FromLongLong(m);
+}
+
+/* pair_slots(pi, pj, free_of, n_free, upper, indptr, pslot, indices) -> nnz */
+static PyObject *py_pair_slots(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "pair_slots", "rrriiwww", &A))
+        return NULL;
+    int64_t nnz = snag_pair_slots(N8(0), I64(0), I64(1), I64(2), A.i[3], A.i[4], I64(5), I64(6), I64(7));
+    if (nnz < 0)
+        return no_memory(&A);
+    args_release(&A);
+    return PyLong_FromLongLong(nnz);
+}
+
+/* element_slots(pe, pslot, n_elem, ne, out) */
+static PyObject *py_element_slots(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "element_slots", "rriiw", &A))
+        return NULL;
+    snag_element_slots(A.i[2], A.i[3], I64(0), I64(1), I64(4));
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* entry_nodes(free_of, indptr, indices, na, nb, pr, pc) */
+static PyObject *py_entry_nodes(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "entry_nodes", "rrrwwww", &A))
+        return NULL;
+    if (snag_entry_nodes(N8(0), I64(0), N8(1) - 1, I64(1), I64(2), I64(3), I64(4), I64(5), I64(6)) < 0)
+        return no_memory(&A);
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* block_pattern(n, a, b, sorted_rows, Ap, Ai, blk | None, diag | None) -> nA; Ai has room for len(a) + n */
+static PyObject *py_block_pattern(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "block_pattern", "irriwwoo", &A))
+        return NULL;
+    int64_t nA = snag_block_pattern(A.i[0], N8(1), I64(1), I64(2), A.i[3], I64(4), I64(5), I64(6), I64(7));
+    if (nA < 0)
+        return no_memory(&A);
+    args_release(&A);
+    return PyLong_FromLongLong(nA);
+}
+
+/* etree_counts(Ap, Ai, etree, Lnz) */
+static PyObject *py_etree_counts(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "etree_counts", "rrww", &A))
+        return NULL;
+    if (snag_etree_counts(N8(0) - 1, I64(0), I64(1), I64(2), I64(3)) < 0)
+        return no_memory(&A);
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* entry_slots(pinv, na, nb, pr, pc, blk, dst, dst_sym) */
+static PyObject *py_entry_slots(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "entry_slots", "rrrrrrww", &A))
+        return NULL;
+    snag_entry_slots(N8(1), I64(0), I64(1), I64(2), I64(3), I64(4), I64(5), I64(6), I64(7));
+    args_release(&A);
+    Py_RETURN_NONE;
+}
+
+/* scatter(nnz, dst, dst_sym, Ab, data) -> first non-finite entry or -1: addresses of the pattern's arrays, data a
+ * buffer */
+static PyObject *py_scatter(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    args_t A;
+    if (parse(args, nargs, "scatter", "iaaar", &A))
+        return NULL;
+    if (N8(4) != A.i[0]) {
+        args_release(&A);
+        PyErr_SetString(PyExc_ValueError, "scatter: data has the wrong length");
+        return NULL;
+    }
+    int64_t bad = snag_scatter(A.i[0], F64(4), A.p[1], A.p[2], A.p[3]);
+    args_release(&A);
+    return PyLong_FromLongLong(bad);
+}
+
 static PyMethodDef methods[] = {
     {"factor_rows", (PyCFunction)(void (*)(void))py_factor_rows, METH_FASTCALL, "Rows k0..k1-1 of the block LDLᵀ."},
     {"solve_free", (PyCFunction)(void (*)(void))py_solve_free, METH_FASTCALL, "Triangular solves over the free DOFs."},
     {"assemble", (PyCFunction)(void (*)(void))py_assemble, METH_FASTCALL, "Residual, tangent and energies."},
+#define FC(name, doc) {#name, (PyCFunction)(void (*)(void))py_##name, METH_FASTCALL, doc}
+    FC(energy, "Bending and stretching energies."),
+    FC(hinge_load, "Sum of coef_h dtheta_h/dx over free DOFs."),
+    FC(predicted_bar_force, "Bar forces after a step, linearised."),
+    FC(free_step, "x + dx with dx the free DOFs' step."),
+    FC(max_abs_diff, "max |a - b|."),
+    FC(block_kinds, "Which node blocks of each element are stored."),
+    FC(unique_pair_keys, "np.unique with inverse of node-pair keys."),
+    FC(components, "Connected components (union-find)."),
+    FC(pair_slots, "CSC structure and 3 x 3 block slots of node pairs."),
+    FC(element_slots, "CSC slot of every element-matrix entry."),
+    FC(entry_nodes, "Nodes and components of CSC entries."),
+    FC(block_pattern, "Upper node-block pattern."),
+    FC(etree_counts, "Elimination tree and column counts."),
+    FC(entry_slots, "Block positions of CSC entries."),
+    FC(scatter, "CSC values into the node blocks."),
     {NULL, NULL, 0, NULL}};
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernels", "C kernels of the solver (solver/ckernels.py).",
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernels", "C kernels of the solver (solver/kernels.py, solver/linsolve.py).",
                                     -1, methods};
 
 PyMODINIT_FUNC PyInit__ckernels(void) { return PyModule_Create(&module); }

@@ -28,7 +28,7 @@ def free_numbering(n_dof: int, fixed_dofs: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def pair_slots_numpy(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free: int, upper: bool):
-    """NumPy version of :func:`solver.kernels.pair_slots` (the fallback without numba, and its test oracle).
+    """NumPy version of :func:`solver.kernels.pair_slots` (the fallback without the C extension, and its test oracle).
 
     Returns ``indptr`` (n_free + 1,), ``pslot`` (n_pairs, 3, 3) and ``indices`` (nnz,), all int64.
     """
@@ -89,7 +89,8 @@ class Assembler:
     upper: bool = False
 
     @classmethod
-    def build(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False) -> "Assembler":
+    def build(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False,
+              backend: str = "auto") -> "Assembler":
         """Index maps of a mesh from its node pairs (fast path of :meth:`build_reference`, same result).
 
         Every element couples all its nodes, so the sparsity is that of the node graph with each node
@@ -105,17 +106,19 @@ class Assembler:
         fixed_dofs : (k,) int
         upper : bool
             Keep only the upper triangle (row <= column).
+        backend : "auto", "c" or "numpy"
+            Who runs the setup kernels (:mod:`solver.backend`; the same result).
         """
         n_dof = 3 * n_nodes
         free, free_of = free_numbering(n_dof, fixed_dofs)
         n_free = len(free)
         # node pairs (i row node, j column node) of every element, unique in column-major order
         pair_keys = [(c[:, None, :] * n_nodes + c[:, :, None]).reshape(-1) for c in groups]  # key j*n + i
-        from .kernels import element_slots, pair_slots, unique_pair_keys  # compiled when numba is there (lazy: no cycle)
+        from .kernels import element_slots, pair_slots, unique_pair_keys  # (lazy: no import cycle)
 
-        uniq, inv = unique_pair_keys(np.concatenate(pair_keys).astype(np.int64), n_nodes)
+        uniq, inv = unique_pair_keys(np.concatenate(pair_keys).astype(np.int64), n_nodes, backend=backend)
         pj, pi = np.divmod(uniq, n_nodes)
-        indptr, pslot, indices = pair_slots(pi, pj, free_of, n_free, upper)
+        indptr, pslot, indices = pair_slots(pi, pj, free_of, n_free, upper, backend=backend)
         # element entry (a, b) of the (3 n_en)² matrix: node pair (a // 3, b // 3), components (a % 3, b % 3)
         slot, dofs, start = [], [], 0
         for g in groups:
@@ -124,7 +127,7 @@ class Assembler:
             pe = inv[start:start + n_pairs]  # [elem, row node ia, column node ib], flattened
             start += n_pairs
             # entry (a, b) with a = 3 ia + p (row), b = 3 ib + q (column): pslot[pair, p, q]
-            slot.append(element_slots(pe, pslot, len(g), ne))
+            slot.append(element_slots(pe, pslot, len(g), ne, backend=backend))
             dofs.append(element_dofs(g))
         return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
                    indptr=indptr, indices=indices, upper=upper)

@@ -7,6 +7,10 @@ The choice is made in one place. Code that runs kernels takes a ``backend=`` arg
 ``"numpy"``) and resolves it here; ``"auto"`` is the C backend where its extension was built, else numpy.
 The environment variable ``SNAGSTUDIO_BACKEND`` (``c`` or ``numpy``), read once, changes what ``"auto"``
 means, e.g. to run a whole program on the numpy fallback.
+
+The thread count of the block factorization is chosen here too (:func:`threads`): a ``threads=`` argument of
+:class:`solver.linsolve.Factor`, else the process default, which is ``SNAGSTUDIO_LDL_THREADS`` (read once) or 2
+where the process may use two cores; a process of many workers sets it to 1 with :func:`set_default_threads`.
 """
 
 from __future__ import annotations
@@ -15,10 +19,12 @@ import importlib
 import os
 
 ENV = "SNAGSTUDIO_BACKEND"
+THREADS_ENV = "SNAGSTUDIO_LDL_THREADS"
 CHOICES = ("auto", "c", "numpy")
 
 _EXTENSIONS: dict[str, object] = {}
 _DEFAULT: list[str] = []
+_THREADS: list[int] = []
 
 
 def extension(name: str):
@@ -48,9 +54,43 @@ def resolve(backend: str | None = "auto") -> str:
     was not built."""
     if backend is None or backend == "auto":
         backend = default()
+    if backend == "numba":
+        raise ValueError("backend 'numba' is gone: the compiled kernels are the C extension's, backend='c' "
+                         f"(or 'auto'); choose from {CHOICES}")
     if backend not in ("c", "numpy"):
         raise ValueError(f"backend must be one of {CHOICES}, got {backend!r}")
     if backend == "c" and extension("_ckernels") is None:
         raise ValueError("backend='c' asked for, but the C extension solver._ckernels was not built "
                          "(pip install -e . builds it; it needs a C compiler)")
     return backend
+
+
+def _threads_from_environment() -> int:
+    env = os.environ.get(THREADS_ENV, "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"{THREADS_ENV} must be a whole number, got {env!r}") from None
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 2 if cores >= 2 else 1
+
+
+def threads(n: int | None = None) -> int:
+    """Threads of the block factorization (1 or 2) for a ``threads=`` argument ``n``; None: the process default
+    (:func:`set_default_threads`, else ``SNAGSTUDIO_LDL_THREADS``, else 2 where two cores are usable)."""
+    if n is not None:
+        if isinstance(n, bool) or not isinstance(n, (int,)) or n < 1:
+            raise ValueError(f"threads must be a whole number >= 1, got {n!r}")
+        return min(int(n), 2)
+    if not _THREADS:
+        _THREADS.append(min(_threads_from_environment(), 2))
+    return _THREADS[0]
+
+
+def set_default_threads(n: int | None) -> None:
+    """Set the process default of :func:`threads` (e.g. 1 in a pool's workers, which already fill the cores);
+    None: back to ``SNAGSTUDIO_LDL_THREADS`` or the cores."""
+    _THREADS.clear()
+    if n is not None:
+        _THREADS.append(threads(n))

@@ -660,9 +660,9 @@ def pool_context(method: str | None = None):
 
 def _one_thread_per_worker() -> None:
     # the workers already fill the cores: a second factorization thread in each would only contend
-    from . import linsolve
+    from . import backend
 
-    linsolve.BLOCK_THREADS = 1
+    backend.set_default_threads(1)
 
 
 def _exit_with_parent(parent_pid: int) -> None:

@@ -8,9 +8,8 @@ done once and every ``refactor`` redoes only the numeric factorization.
 Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the choice):
 
 ``"block"``
-    LDLᵀ with 3 × 3 node blocks (``solver/_ldl_numba.py``, compiled with numba; the numeric factorization and solves
-    from ``solver/_ckernels.c`` with short vectors where that extension was built, :func:`block_kernel`): QDLDL's up-looking
-    algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
+    LDLᵀ with 3 × 3 node blocks (``solver/_ckernels.c``: its symbolic passes, numeric factorization with short
+    vectors and solves; only where that extension was built): QDLDL's up-looking algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
     dissection on big sheets when scikit-sparse is installed), symbolic analysis once
     per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
     solver passes that. Like QDLDL it does not pivot, except inside the 3 × 3 pivot blocks, which it
@@ -29,17 +28,18 @@ Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the
     SciPy's SuperLU on the full matrix, from scratch every time: the last resort, and the fallback of
     the others on a zero pivot.
 
-``backend="auto"`` takes the block backend when the node structure is given and numba imports,
-otherwise CHOLMOD from ``CHOLMOD_MIN_DOF`` free DOFs up when scikit-sparse imports, QDLDL below.
+``backend="auto"`` takes the block backend when the node structure is given and the C extension is built
+(:mod:`solver.backend`), otherwise CHOLMOD from ``CHOLMOD_MIN_DOF`` free DOFs up when scikit-sparse imports,
+QDLDL below: without a C compiler the tangent is factored by QDLDL (SuperLU where QDLDL meets a zero pivot).
 """
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+
+from . import backend as backend_choice
 
 BACKENDS = ("auto", "block", "cholmod", "qdldl", "superlu")
 
@@ -69,21 +69,6 @@ BLOCK_ND_MIN_NODES = 2000
 #: measured inside solves in benchmarks/results/ldl_threads.md).
 BLOCK_THREADS_MIN_NODES = 2000
 
-
-def _default_threads() -> int:
-    env = os.environ.get("SNAGSTUDIO_LDL_THREADS")
-    if env:
-        try:
-            return max(1, int(env))
-        except ValueError:
-            raise ValueError(f"SNAGSTUDIO_LDL_THREADS must be a whole number, got {env!r}") from None
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return 2 if cores >= 2 else 1
-
-
-#: Threads of the block factorization (1 or 2): 2 where the process may use two cores, unless
-#: ``SNAGSTUDIO_LDL_THREADS`` says otherwise; the GA's workers set it to 1 (together they already fill the cores).
-BLOCK_THREADS = _default_threads()
 
 _HELPER = None  # the one helper thread of the block factorization, started on first use
 
@@ -216,49 +201,20 @@ def _singular_pivots(d: np.ndarray) -> bool:
 
 
 _EPS = float(np.finfo(float).eps)  # (np.finfo costs a call per use; refactor needs it every time)
-_LDL = None
 
 
-def _ldl():
-    """The compiled block LDLᵀ module (imported on first use: it needs numba)."""
-    global _LDL
-    if _LDL is None:
-        from . import _ldl_numba
-
-        _LDL = _ldl_numba
-    return _LDL
-
-
-#: Numeric kernel of the block factorization: "c" (``solver/_ckernels.c``, where the extension was built) or
-#: "numba" (``solver/_ldl_numba.py``); ``SNAGSTUDIO_C_KERNELS=0`` makes it numba. Read when a Factor analyses a
-#: pattern, so tests can switch it.
-BLOCK_KERNEL = "c"
-
-
-def _c_factor_rows():
-    """``factor_rows`` of the C kernels (:mod:`solver.ckernels`), or None where they are not built."""
-    from .ckernels import function
-
-    return function("factor_rows")
-
-
-def _c_solve_free():
-    """``solve_free`` of the C kernels, or None."""
-    from .ckernels import function
-
-    return function("solve_free")
-
-
-def block_kernel() -> str:
-    """"c" or "numba": the numeric kernel a block factorization analysed now would use."""
-    return "c" if BLOCK_KERNEL == "c" and _c_factor_rows() is not None else "numba"
+def _ck():
+    """The C extension (solver._ckernels), which the block factorization needs; RuntimeError where not built."""
+    c = backend_choice.extension("_ckernels")
+    if c is None:
+        raise RuntimeError("the block factorization needs the C extension solver._ckernels (pip install -e . builds it)")
+    return c
 
 
 def _have_block() -> bool:
-    """True when the compiled node-block LDLᵀ is usable (numba imports, not disabled)."""
-    from . import kernels
-
-    return kernels.available()
+    """True when the node-block LDLᵀ can run: the C extension is built and the default backend is C
+    (:func:`solver.backend.resolve`; ``SNAGSTUDIO_BACKEND=numpy`` turns it off)."""
+    return backend_choice.default() == "c"
 
 
 _AMD = []  # [amd_l_order of QDLDL's extension module, or None], looked up on first use
@@ -288,7 +244,7 @@ def _qdldl_amd():
 
 
 def entry_nodes_numpy(free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
-    """NumPy version of ``_ldl_numba.entry_nodes`` (its test oracle): row node, column node, row component,
+    """NumPy version of :func:`entry_nodes` (its test oracle): row node, column node, row component,
     column component (nnz,) int64 of every entry of the free-DOF CSC pattern."""
     free_of = np.asarray(free_of, dtype=np.int64)
     nf = len(indptr) - 1
@@ -303,13 +259,82 @@ def entry_nodes_numpy(free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarr
 
 
 def entry_slots_numpy(pinv, na, nb, pr, pc, blk):
-    """NumPy version of ``_ldl_numba.entry_slots`` (its test oracle): ``dst``, ``dst_sym`` (nnz,) int64."""
+    """NumPy version of :func:`entry_slots` (its test oracle): ``dst``, ``dst_sym`` (nnz,) int64."""
     a, b = pinv[na], pinv[nb]
     swap = a > b
     p_, q_ = np.where(swap, pc, pr), np.where(swap, pr, pc)
     dst = blk * 9 + p_ * 3 + q_
     dst_sym = np.where((a == b) & (p_ != q_), blk * 9 + q_ * 3 + p_, -1)
     return dst, dst_sym
+
+
+def _i64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def entry_nodes(free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
+    """Row node, column node, row component, column component (nnz,) int64 of every entry of a free-DOF CSC
+    pattern (``indptr`` (nf + 1,), ``indices`` (nnz,)) from the free index ``free_of`` (3 n,) of every DOF (-1
+    fixed): one C pass (:func:`entry_nodes_numpy` is the same with numpy gathers)."""
+    free_of, indptr, indices = _i64(free_of), _i64(indptr), _i64(indices)
+    out = [np.empty(len(indices), dtype=np.int64) for _ in range(4)]
+    _ck().entry_nodes(free_of, indptr, indices, *out)
+    return tuple(out)
+
+
+def entry_slots(pinv, na, nb, pr, pc, blk):
+    """``dst`` and ``dst_sym`` of :class:`BlockPattern` (nnz,) int64 from the entries' nodes and components, the
+    inverse node permutation and the block of every entry (one C pass; :func:`entry_slots_numpy`)."""
+    dst, dst_sym = np.empty(len(na), dtype=np.int64), np.empty(len(na), dtype=np.int64)
+    _ck().entry_slots(*(_i64(a) for a in (pinv, na, nb, pr, pc, blk)), dst, dst_sym)
+    return dst, dst_sym
+
+
+def block_pattern(n: int, a: np.ndarray, b: np.ndarray, sorted_rows: bool = False):
+    """Upper block pattern of the node pairs (a[e], b[e]) of every matrix entry (nnz,), each node's diagonal added.
+
+    Returns Ap (n + 1,), Ai (nA,) (block column hi = max(a, b); the diagonal first, then the rows lo = min(a, b) in
+    first-seen order, or sorted with ``sorted_rows``), blk (nnz,) the block of every entry, diag (n,) the block of
+    every node's diagonal, all int64. O(nnz + n) in C, no sort; :func:`block_pattern_numpy` is its oracle.
+    """
+    a, b = _i64(a), _i64(b)
+    if len(a) != len(b) or (len(a) and (min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= n)):
+        raise ValueError(f"block_pattern: node pairs must lie in [0, {n})")
+    Ap = np.empty(n + 1, dtype=np.int64)
+    Ai = np.empty(len(a) + n, dtype=np.int64)
+    blk, diag = np.empty(len(a), dtype=np.int64), np.empty(n, dtype=np.int64)
+    nA = _ck().block_pattern(int(n), a, b, 1 if sorted_rows else 0, Ap, Ai, blk, diag)
+    return Ap, Ai[:nA].copy(), blk, diag
+
+
+def block_pattern_numpy(n: int, a: np.ndarray, b: np.ndarray):
+    """NumPy version of :func:`block_pattern` (rows in first-seen order; its test oracle)."""
+    a, b = _i64(a), _i64(b)
+    hi, lo = np.maximum(a, b), np.minimum(a, b)
+    order = np.argsort(hi, kind="stable")  # the entries column by column, in their order within a column
+    diag_keys = np.arange(n, dtype=np.int64) * (n + 1)
+    keys = np.concatenate([diag_keys, hi[order] * n + lo[order]])  # diagonals first: seen before any entry
+    uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    col = uniq // n
+    rank = np.lexsort((first, col))  # blocks by column, then by first sighting
+    block_of = np.empty(len(uniq), dtype=np.int64)
+    block_of[rank] = np.arange(len(uniq))
+    Ap = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(col, minlength=n), out=Ap[1:])
+    Ai = (uniq % n)[rank]
+    blk = np.empty(len(a), dtype=np.int64)
+    blk[order] = block_of[inv.reshape(-1)[n:]]
+    return Ap, Ai, blk, block_of[inv.reshape(-1)[:n]]
+
+
+def etree_counts(Ap: np.ndarray, Ai: np.ndarray):
+    """Elimination tree (n,) int64 (-1 at roots) and the block counts (n,) int64 of the columns of L, from the upper
+    block pattern ``Ap`` (n + 1,), ``Ai`` (QDLDL's etree, in C)."""
+    Ap, Ai = _i64(Ap), _i64(Ai)
+    n = len(Ap) - 1
+    etree, Lnz = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    _ck().etree_counts(Ap, Ai, etree, Lnz)
+    return etree, Lnz
 
 
 class BlockPattern:
@@ -347,7 +372,6 @@ class BlockPattern:
     """
 
     def __init__(self, free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
-        _ldl_numba = _ldl()
         free_of = np.asarray(free_of, dtype=np.int64)
         if free_of.ndim != 1 or len(free_of) % 3:
             raise ValueError(f"free_of must list 3 DOFs per node, got shape {free_of.shape}")
@@ -359,20 +383,18 @@ class BlockPattern:
             raise ValueError(f"free_of must number the {nf} free DOFs 0..{nf - 1} once each")
         self.indptr, self.indices = indptr, indices
         self.n = n
-        # (entry_nodes_numpy and entry_slots_numpy are the numpy versions of the two compiled passes)
-        na, nb, pr, pc = _ldl_numba.entry_nodes(free_of, np.asarray(indptr, dtype=np.int64),
-                                                np.asarray(indices, dtype=np.int64))
+        na, nb, pr, pc = entry_nodes(free_of, indptr, indices)
         self.perm = self._order(n, na, nb)
         pinv = np.empty(n, dtype=np.int64)
         pinv[self.perm] = np.arange(n)
-        self.Ap, self.Ai, blk, diag_blk = _ldl_numba.block_pattern(n, pinv[na], pinv[nb])
+        self.Ap, self.Ai, blk, diag_blk = block_pattern(n, pinv[na], pinv[nb])
         self.nA = len(self.Ai)
         # K[r, c] = K[c, r]: the entry lands at (p, q) of block (min, max), transposed when a > b
-        self.dst, self.dst_sym = _ldl_numba.entry_slots(pinv, na, nb, pr, pc, blk)
+        self.dst, self.dst_sym = entry_slots(pinv, na, nb, pr, pc, blk)
         take = free_of.reshape(n, 3)[self.perm].reshape(-1)  # free DOF at (permuted node, component), -1 fixed
         fixed_k, fixed_c = np.nonzero(take.reshape(n, 3) < 0)
         self.ones = diag_blk[fixed_k] * 9 + fixed_c * 4
-        self.etree, Lnz = _ldl_numba.etree_counts(n, self.Ap, self.Ai)
+        self.etree, Lnz = etree_counts(self.Ap, self.Ai)
         self.Lp = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(Lnz, out=self.Lp[1:])
         self.pos = np.empty(nf, dtype=np.int64)
@@ -389,7 +411,7 @@ class BlockPattern:
         if not (n >= BLOCK_ND_MIN_NODES and have_cholmod()):
             amd = _qdldl_amd()
             if amd is not None:
-                Gp, Gi = _ldl().node_graph(n, na, nb)
+                Gp, Gi, _, _ = block_pattern(n, na, nb, sorted_rows=True)
                 P = np.empty(n, dtype=np.int64)
                 if amd(n, Gp.ctypes.data, Gi.ctypes.data, P.ctypes.data, None, None) >= 0:  # AMD_OK(_BUT_JUMBLED)
                     return P
@@ -398,7 +420,7 @@ class BlockPattern:
     @staticmethod
     def _order_reference(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
         """:meth:`_order` through SciPy and ``qdldl.Solver`` (AMD on a node Laplacian + I); RCM without qdldl."""
-        Gp, Gi, _, _ = _ldl().block_pattern(n, na, nb)
+        Gp, Gi, _, _ = block_pattern_numpy(n, na, nb)
         vals = np.full(len(Gi), -1.0)
         off = np.ones(len(Gi), dtype=bool)
         off[Gp[:-1]] = False  # the diagonal leads every column
@@ -434,13 +456,16 @@ class Factor:
         Upper triangle of K incl. the diagonal. Every later ``refactor`` must pass the same pattern
         (indptr, indices); a different one is detected and re-analysed.
     backend : {"auto", "block", "cholmod", "qdldl", "superlu"}
-        ``"auto"``: the node-block LDLᵀ when ``nodes`` is given and numba imports; else CHOLMOD from
+        ``"auto"``: the node-block LDLᵀ when ``nodes`` is given and the C extension is built; else CHOLMOD from
         ``CHOLMOD_MIN_DOF`` DOFs when installed, else QDLDL. Asking for a missing backend falls back the
         same way (QDLDL, then SuperLU); ``"block"`` without ``nodes`` too.
     nodes : BlockPattern, optional
         Which DOFs form a node, with the block backend's symbolic analysis of this pattern (built once
         per topology and shared). A later ``refactor`` with another pattern leaves the block backend
         for the size-based choice.
+    threads : int, optional
+        Threads of the block factorization (1 or 2; :func:`solver.backend.threads`, whose default is
+        ``SNAGSTUDIO_LDL_THREADS`` or the cores). Two are used from ``BLOCK_THREADS_MIN_NODES`` nodes.
 
     Attributes
     ----------
@@ -457,17 +482,18 @@ class Factor:
         What produced the current factorization: ``"block"``, ``"cholmod-llt"``, ``"cholmod-ldlt"``,
         ``"qdldl"``, ``"superlu"``, or ``""`` when not ok.
     kernel : str or None
-        The block backend's numeric kernel for this pattern, ``"c"`` or ``"numba"`` (:func:`block_kernel`);
-        None for the other backends.
+        ``"c"`` for the block backend (its kernels are the C extension's), None for the other backends.
     """
 
-    def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto", nodes: BlockPattern | None = None):
+    def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto", nodes: BlockPattern | None = None,
+                 threads: int | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown linear-solver backend {backend!r}; choose from {list(BACKENDS)}")
         if nodes is not None and not isinstance(nodes, BlockPattern):
             raise ValueError(f"nodes must be a BlockPattern, got {type(nodes).__name__}")
         self._check(upper_csc)
         self._nodes = nodes
+        self.threads = backend_choice.threads(threads)
         if backend in ("auto", "block") and nodes is not None and _have_block():
             backend = "block"  # (_analyse leaves it for the size-based choice if nodes is for another pattern)
         elif backend == "block":
@@ -528,8 +554,8 @@ class Factor:
                 self.backend = self._by_size(A.shape[0])
             else:
                 bp = self._nodes
-                self.kernel = block_kernel()
-                ycols = 4 if self.kernel == "c" else 3  # the C kernel's work rows are 4-wide vectors
+                self.kernel = "c"
+                ycols = 4  # the C kernel's work rows are 4-wide vectors
                 self._blk = {
                     "Ab": np.zeros((bp.nA, 3, 3)), "Li": np.zeros(bp.Lp[-1], dtype=np.int64),
                     "Lx": np.zeros((bp.Lp[-1], 3, 3)), "Dinv": np.zeros((bp.n, 3, 3)),
@@ -541,9 +567,13 @@ class Factor:
                 if bp.split is not None:  # the second thread's own work arrays
                     self._blk.update(Y2=np.zeros((bp.n, 3, ycols)), mark2=np.zeros(bp.n, dtype=np.int64),
                                      yidx2=np.zeros(bp.n, dtype=np.int64), ebuf2=np.zeros(bp.n, dtype=np.int64))
-                if self.kernel == "c":  # D⁻¹ again as 4-wide rows, where each call leaves sigma, dmax, pd; solve's work
-                    self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3),
-                                     z=np.zeros((bp.n, 3)))
+                # D⁻¹ again as 4-wide rows, where each call leaves sigma, dmax, pd; solve's work
+                self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3),
+                                 z=np.zeros((bp.n, 3)))
+                w = self._blk
+                # (the values' scatter: the pattern's arrays as addresses, once)
+                self._scatter = (_ck().scatter, (len(bp.dst), bp.dst.ctypes.data, bp.dst_sym.ctypes.data,
+                                                 w["Ab"].ctypes.data))
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
 
@@ -571,7 +601,8 @@ class Factor:
             # the values are copied into the blocks first; that pass finds a non-finite entry before the
             # factor itself is touched
             bp, w = self._nodes, self._blk
-            bad = _ldl().scatter(upper_csc.data, bp.dst, bp.dst_sym, w["Ab"])
+            fn, fixed = self._scatter
+            bad = fn(*fixed, np.ascontiguousarray(upper_csc.data))
             if bad >= 0:
                 self._raise_non_finite(upper_csc, bad)
         self._lu = None
@@ -632,16 +663,13 @@ class Factor:
     def _rows_fn(self):
         """rows(k0, k1, part) -> (bad, sigma, dmax, pd): rows k0..k1-1 of the numeric factorization (``nxt`` set
         beforehand) by the chosen kernel; part 1 is the second thread's (its own work arrays), parts 0 and 2
-        the first's (the C kernel leaves each part's sigma, dmax, pd in its own ``out`` array)."""
+        the first's (the kernel leaves each part's sigma, dmax, pd in its own ``out`` array)."""
         bp, w = self._nodes, self._blk
         common = (bp.Ap, bp.Ai, w["Ab"], bp.Lp, bp.etree, w["Li"], w["Lx"], w["Dinv"])
         work = [(w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])]
         if "Y2" in w:
             work.append((w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"]))
-        if self.kernel != "c":
-            k = _ldl()
-            return lambda k0, k1, part: k.factor_rows(k0, k1, *common, *work[part == 1])
-        fn = _c_factor_rows()
+        fn = _ck().factor_rows
         # the arrays live as long as this pattern's work arrays: their addresses are taken once
         outs = [w["out"], w["out2"], w["out3"]]
         ptrs = [tuple(a.ctypes.data for a in common + (work[-1] if part == 1 else work[0]) + (w["D4"], outs[part]))
@@ -661,7 +689,7 @@ class Factor:
             self._rows = self._rows_fn()
         rows = self._rows
         w["nxt"][:] = bp.Lp[:-1]
-        if bp.split is not None and BLOCK_THREADS >= 2:
+        if bp.split is not None and self.threads >= 2:
             s, e = bp.split
             other = _helper().submit(rows, s, e, 1)
             parts = [rows(0, s, 0), other.result()]
@@ -743,14 +771,10 @@ class Factor:
         return -x if negate else x
 
     def _solve_block(self, b: np.ndarray, negate: bool) -> tuple[np.ndarray, bool]:
-        """(x, all finite) of the block factor's solve (−x with ``negate``) by the chosen kernel (``b`` checked by
-        :meth:`_rhs`)."""
-        if self.kernel != "c":
-            bp, w = self._nodes, self._blk
-            return _ldl().solve_free_finite(bp.n, bp.Lp, w["Li"], w["Lx"], w["Dinv"], b, bp.pos, bool(negate))
+        """(x, all finite) of the block factor's solve (−x with ``negate``) (``b`` checked by :meth:`_rhs`)."""
         if self._solve_args is None:  # the pattern's arrays, as addresses, once
             bp, w = self._nodes, self._blk
-            self._solve_args = (_c_solve_free(), (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
+            self._solve_args = (_ck().solve_free, (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
                                                   w["Dinv"].ctypes.data, bp.pos.ctypes.data, w["z"].ctypes.data))
         fn, fixed = self._solve_args
         x = np.empty(len(b))

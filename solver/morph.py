@@ -51,10 +51,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
+from . import backend as _backend
 from . import kernels as _kernels
 from . import stability as _stability
 from .assembly import Assembler
-from .linsolve import BlockPattern, Factor, _have_block
+from .linsolve import BlockPattern, Factor
 from .elements import bar_energy, bar_force_stiffness, bar_lengths, hinge_energy, hinge_force_stiffness
 from .material import Material
 from .mesh import BarHingeMesh, bar_hinge_mesh
@@ -350,14 +351,20 @@ def support_dofs(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, quad: 
 class SelfMorphing:
     """The bar & hinge system of one snagged weave with its topology-only work done once."""
 
+    #: With the C backend, newton's full-step line-search trial also assembles the next iterate (False: separate
+    #: energy and assembly passes, the oracle of tests/test_solver.py)
+    fused_trial = True
+
     def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray, assembler: Assembler | None = None,
-                 kernels: str = "auto", nodes: BlockPattern | None | str = "auto"):
+                 backend: str = "auto", nodes: BlockPattern | None | str = "auto", *, kernels: str | None = None):
+        # backend: "auto", "c" or "numpy" (solver.backend; kernels= is its old name, see _backend_arg)
+        self.backend = _backend.resolve(_backend_arg(backend, kernels))
         self.mesh = mesh
         self.fixed = fixed_dofs
         self.asm = assembler if assembler is not None else Assembler.build(
-            mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True)
-        if isinstance(nodes, str):  # "auto": the node-block factorization whenever it is compiled
-            nodes = _block_pattern(self.asm) if _have_block() else None
+            mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True, backend=self.backend)
+        if isinstance(nodes, str):  # "auto": the node-block factorization with the C backend
+            nodes = _block_pattern(self.asm) if self.backend == "c" else None
         self.nodes = nodes  # node blocks of the tangent for linsolve's block LDLᵀ (None: by size)
         self._diag = None  # CSC slots of the diagonal, for shifted tangents (rare: found on first use)
         self.dtheta = np.pi - mesh.theta0  # dθ_SF/dλ
@@ -375,7 +382,7 @@ class SelfMorphing:
         self.branch_states: list = []  # the equilibria left at branch switches (self_morph), for alternatives
         self.factor_shift = 0.0
         self.fused = None
-        if kernels in ("auto", "numba") and _kernels.available():
+        if self.backend == "c":
             self.fused = _kernels.FusedSystem(mesh, self.asm)
             n = self.asm.n_free
             # every tangent shares this pattern: a shallow copy with new data skips SciPy's constructor checks
@@ -383,8 +390,6 @@ class SelfMorphing:
             # (built once per assembler: SciPy's constructor checks cost 135 µs of every 9 x 9 solve's setup)
             self._K_pattern = self.asm.derived("csc_pattern", lambda: sp.csc_matrix(
                 (np.zeros(len(self.asm.indices)), self.asm.indices, self.asm.indptr), shape=(n, n)))
-        elif kernels == "numba":
-            raise RuntimeError(f"kernels='numba' asked for, but the compiled kernels are unavailable: {_kernels.reason()}")
 
     @property
     def diag(self) -> np.ndarray:
@@ -595,12 +600,11 @@ def _norm(a: np.ndarray) -> float:
 #: Newton's reason for giving up where the mixed tangent is indefinite and the increment is to be cut at once
 INDEFINITE = "tangent not positive definite"
 
-#: With the compiled kernels, the line search's full-step trial also assembles the next iterate's residual and
-#: tangent (:meth:`SelfMorphing.trial_residual`): the full step is accepted in ~93 % of Newton iterations (GA
-#: patterns), and then the energy there comes with the assembly instead of costing a pass of its own; so does
-#: the energy of a call's first iterate. Same results bit for bit with the numba kernels (to roundoff with the C
-#: assembly's energies); False: separate energy and assembly passes (the oracle of tests/test_solver.py).
-FUSED_TRIAL = True
+# With the C kernels (and ``SelfMorphing.fused_trial``), the line search's full-step trial also assembles the next
+# iterate's residual and tangent (:meth:`SelfMorphing.trial_residual`): the full step is accepted in ~93 % of Newton
+# iterations (GA patterns), and then the energy there comes with the assembly instead of costing a pass of its own;
+# so does the energy of a call's first iterate. The assembly's energies are the energy kernel's to roundoff;
+# ``fused_trial = False`` gives separate energy and assembly passes (the oracle of tests/test_solver.py).
 
 
 def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
@@ -616,7 +620,7 @@ def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max
     ``history`` gets the residual norm of every iterate, ``energies`` (if given) Π of every iterate.
     """
     E0 = None
-    fuse = FUSED_TRIAL and model.fused is not None
+    fuse = model.fused_trial and model.fused is not None
     ahead = None  # (r, K) of x, assembled by the full-step trial that led to it
     for it in range(max_iter + 1):
         if model.should_stop is not None and model.should_stop():
@@ -748,7 +752,6 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
     x = mesh.X0.copy()
     stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
              "reasons": [], "snaps": [], "energy_history": [], "attempts": [], "indefinite_cuts": 0}
-    # (x, not the read-only cached X0: numba would compile a second, read-only variant of the kernels)
     r_ref, _ = model.residual(x, 1.0, stiffness=False)
     f_ref = _norm(r_ref)
     stats["reference_force"] = f_ref
@@ -946,7 +949,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
         (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if final else options.max_iter,
                                                  cut=not final and stats["indefinite_cuts"] < options.indefinite_cuts)
         if ok:
-            corr = _kernels.max_abs_diff(x_new, x_pred)  # (one compiled pass instead of three array operations)
+            corr = _kernels.max_abs_diff(x_new, x_pred, model.backend)  # (one C pass instead of three array operations)
             size = float(np.max(np.abs(pred)))  # (once per increment)
             if corr > options.jump_ratio * size + options.jump_abs * a:
                 ok, reason = False, f"jump: corrector {corr:.3g} mm vs predictor {size:.3g} mm"
@@ -1003,7 +1006,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
             model.step_taken(x, None)
             (x_new, ok, its, reason), hist = attempt(x, target, options.snap_iter)
             if ok:
-                moved = _kernels.max_abs_diff(x_new, x)
+                moved = _kernels.max_abs_diff(x_new, x, model.backend)
                 snapped = moved > options.jump_abs * a
                 if snapped:
                     stats["snaps"].append(lam)
@@ -1060,21 +1063,41 @@ def _block_pattern(asm: Assembler) -> BlockPattern:
     return BlockPattern(asm.free_of, asm.indptr, asm.indices)
 
 
-def _prepare(weave: Weave, theta: np.ndarray, material: Material, support: int | None):
+def _backend_arg(backend: str, kernels: str | None) -> str:
+    """The ``backend=`` argument, or its old name ``kernels=`` where given: "numba" is taken as "c" (the compiled
+    kernels are the C extension's now) with a DeprecationWarning."""
+    if kernels is None:
+        return backend
+    if backend != "auto" and backend != kernels:
+        raise ValueError(f"backend={backend!r} and its old name kernels={kernels!r} disagree; give backend= only")
+    if kernels == "numba":
+        import warnings
+
+        warnings.warn("kernels='numba' is backend='c' now (the compiled kernels are solver/_ckernels.c's)",
+                      DeprecationWarning, stacklevel=3)
+        return "c"
+    if kernels not in _backend.CHOICES:
+        raise ValueError(f"kernels (now backend=) must be one of {_backend.CHOICES}, got {kernels!r}")
+    return kernels
+
+
+def _prepare(weave: Weave, theta: np.ndarray, material: Material, support: int | None, backend: str = "auto"):
     """Trivial shape, mesh, support and assembly maps of one snagged weave, cached (see :func:`_prepare_all`)."""
-    return _prepare_all(weave, theta, material, support)[:5]
+    return _prepare_all(weave, theta, material, support, backend)[:5]
 
 
-def _prepare_all(weave: Weave, theta: np.ndarray, material: Material, support: int | None):
+def _prepare_all(weave: Weave, theta: np.ndarray, material: Material, support: int | None, backend: str = "auto"):
     """Trivial shape, mesh, support, assembly maps and node-block factorization pattern, cached.
 
     They depend only on the weave, the pattern, the material and the support, not on the solver
     settings, so re-solving the same design (preview, then final; a GA's repeats) skips them. The cached
     objects are never modified; every solve builds its own SelfMorphing around them (thread-safe). The
-    block pattern is None where the compiled block factorization is unavailable.
+    block pattern is None with the numpy backend (``backend``, :mod:`solver.backend`: the block factorization is
+    the C extension's).
     """
+    backend = _backend.resolve(backend)
     wkey = ("sheet",) + tuple(weave.grid_shape) if weave.name == "sheet" and weave.grid_shape else ("id", id(weave))
-    key = (wkey, theta.tobytes(), material, support)
+    key = (wkey, theta.tobytes(), material, support, backend)
     with _PREPARED_LOCK:
         hit = _PREPARED.get(key)
         if hit is not None:
@@ -1083,8 +1106,8 @@ def _prepare_all(weave: Weave, theta: np.ndarray, material: Material, support: i
     trivial = trivial_shape(weave, theta, material.a)
     mesh = bar_hinge_mesh(trivial, material)
     fixed, quad = support_dofs(mesh, trivial, weave, support)
-    asm = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
-    out = (trivial, mesh, fixed, quad, asm, _block_pattern(asm) if _have_block() else None)
+    asm = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True, backend=backend)
+    out = (trivial, mesh, fixed, quad, asm, _block_pattern(asm) if backend == "c" else None)
     for obj in (trivial, mesh):  # shared between solves: make accidental writes fail loudly
         for v in vars(obj).values():
             if isinstance(v, np.ndarray):
@@ -1189,7 +1212,8 @@ def solve(
     preset: str | SolverOptions = "final",
     *,
     support: int | None = None,
-    kernels: str = "auto",
+    backend: str = "auto",
+    kernels: str | None = None,
     should_stop=None,
     **overrides,
 ) -> RestShape:
@@ -1205,9 +1229,12 @@ def solve(
     preset : "final", "preview", "reference" or a SolverOptions
     support : int, optional
         Square (index into the trivial shape's quads) carrying the 3-2-1 support.
-    kernels : "auto", "numba" or "numpy"
-        Element kernels: compiled and fused with assembly (numba, the default when importable) or the
-        batched numpy reference of :mod:`solver.elements` (same results to rounding).
+    backend : "auto", "c" or "numpy"
+        Who computes (:mod:`solver.backend`): ``"c"``, the C extension (bar & hinge kernels fused with assembly,
+        node-block LDLᵀ; the default where it was built), or ``"numpy"``, the batched numpy kernels of
+        :mod:`solver.elements` with QDLDL (same rest shape to roundoff).
+    kernels : str, optional
+        The old name of ``backend``; ``"numba"`` means ``"c"`` (with a DeprecationWarning).
     should_stop : callable () -> bool, optional
         Polled once per Newton iteration; when it returns True the solve ends with :class:`SolveCancelled`
         (a live editor abandons a superseded solve this way instead of waiting for it).
@@ -1236,11 +1263,9 @@ def solve(
         weave = sheet(*arr.shape)
     options = _resolve_options(preset, overrides)
     theta = weave.pattern_to_theta(pattern)
-    if kernels not in ("auto", "numba", "numpy"):
-        raise ValueError(f"kernels must be 'auto', 'numba' or 'numpy', got {kernels!r}")
-    trivial, mesh, fixed, quad, asm, blocks = _prepare_all(weave, theta, material, support)
-    # (kernels= picks the element kernels only: the factorization is the block one whenever numba is there)
-    model = SelfMorphing(mesh, fixed, asm, kernels=kernels, nodes=blocks)
+    backend = _backend.resolve(_backend_arg(backend, kernels))
+    trivial, mesh, fixed, quad, asm, blocks = _prepare_all(weave, theta, material, support, backend)
+    model = SelfMorphing(mesh, fixed, asm, backend=backend, nodes=blocks)
     model.should_stop = should_stop
     t_setup = time.perf_counter() - t0
     try:
@@ -1254,7 +1279,7 @@ def solve(
         raise diagnosed from exc
     Eb, Es = model.energy(x, 1.0)
     stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad, support=support,
-                 kernels=kernels, n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
+                 backend=backend, n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
                  max_bar_strain=_max_bar_strain(mesh, x))
     return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
                      energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats,
@@ -1296,7 +1321,7 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
 
     def fresh() -> RestShape:
         return solve(shape.theta, weave=shape.weave, material=shape.material, preset=options,
-                     support=st.get("support"), kernels=st.get("kernels", "auto"), should_stop=should_stop)
+                     support=st.get("support"), backend=st.get("backend", "auto"), should_stop=should_stop)
 
     src, last = st.get("options"), st.get("last_increment")
     if not isinstance(src, SolverOptions) or last is None or "reference_force" not in st:
@@ -1310,8 +1335,8 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
     if budget < 0:
         return fresh()
     trivial, mesh, fixed, quad, asm, blocks = _prepare_all(shape.weave, shape.theta, shape.material,
-                                                           st.get("support"))
-    model = SelfMorphing(mesh, fixed, asm, kernels=st.get("kernels", "auto"), nodes=blocks)
+                                                           st.get("support"), st.get("backend", "auto"))
+    model = SelfMorphing(mesh, fixed, asm, backend=st.get("backend", "auto"), nodes=blocks)
     model.should_stop = should_stop
     model.mixed = src.mixed and st.get("mixed_dropped_at") is None
     model.plain_if_indefinite = src.plain_if_indefinite

@@ -9,7 +9,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from solver import linsolve
+from solver import backend, linsolve
 from solver.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full,
                              upper_to_lower_map, upper_to_lower_reference)
 
@@ -430,10 +430,8 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
     assert set(used) == {"block"} and rs.stats["mixed_off"] is None and rs_plain.stats["mixed_off"] is None
     used.clear()
     morph._PREPARED.clear()
-    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
-    monkeypatch.setattr(morph, "_have_block", lambda: False)
-    ref_plain = solver.solve(p, **plain)
-    ref = solver.solve(p)
+    ref_plain = solver.solve(p, backend="numpy", **plain)  # (numpy: QDLDL factors)
+    ref = solver.solve(p, backend="numpy")
     assert set(used) == {"qdldl"} and "does not report definiteness" in ref.stats["mixed_off"]
     assert rs_plain.stats["factorizations"] == ref_plain.stats["factorizations"]
     assert np.max(np.abs(rs_plain.nodes - ref_plain.nodes)) < 1e-9 * np.ptp(ref.nodes)
@@ -510,8 +508,7 @@ def test_block_factor_on_two_threads_is_bit_for_bit_the_sequential_one(monkeypat
     b = np.random.default_rng(14).normal(size=U.shape[0])
     out = {}
     for threads in (1, 2):
-        monkeypatch.setattr(linsolve, "BLOCK_THREADS", threads)
-        f = Factor(U, nodes=nodes)
+        f = Factor(U, nodes=nodes, threads=threads)
         f.refactor(U)  # twice: the work arrays are clean after each
         out[threads] = (f._blk["Lx"].copy(), f._blk["Dinv"].copy(), f.solve(b), f.positive_definite)
     np.testing.assert_array_equal(out[1][0], out[2][0])
@@ -525,7 +522,6 @@ def test_block_factor_on_two_threads_is_bit_for_bit_the_sequential_one(monkeypat
 def test_block_factor_on_two_threads_recovers_from_a_zero_pivot_in_one_half(monkeypatch):
     monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
     monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
-    monkeypatch.setattr(linsolve, "BLOCK_THREADS", 2)
     U = sheet_like(12, 15)
     nodes = consecutive_nodes(U)
     s, e = nodes.split
@@ -535,7 +531,7 @@ def test_block_factor_on_two_threads_recovers_from_a_zero_pivot_in_one_half(monk
     cols = np.repeat(np.arange(U.shape[0]), np.diff(U.indptr))
     hit = (U.indices // 3 == node) | (cols // 3 == node)
     bad.data[hit] = 0.0
-    f = Factor(U, nodes=nodes)
+    f = Factor(U, nodes=nodes, threads=2)
     f.refactor(bad)
     assert not (f.ok and f.used == "block")  # the block factorization gave up (SuperLU's verdict follows)
     assert f.refactor(U) and f.used == "block"  # and the next refactor is clean
@@ -544,41 +540,64 @@ def test_block_factor_on_two_threads_recovers_from_a_zero_pivot_in_one_half(monk
 
 
 def test_ldl_threads_setting_is_read_from_the_environment(monkeypatch):
+    from solver import backend
+
     monkeypatch.setenv("SNAGSTUDIO_LDL_THREADS", "1")
-    assert linsolve._default_threads() == 1
+    assert backend._threads_from_environment() == 1
     monkeypatch.setenv("SNAGSTUDIO_LDL_THREADS", "two")
     with pytest.raises(ValueError, match="SNAGSTUDIO_LDL_THREADS"):
-        linsolve._default_threads()
+        backend._threads_from_environment()
     monkeypatch.delenv("SNAGSTUDIO_LDL_THREADS")
-    assert linsolve._default_threads() in (1, 2)
+    assert backend._threads_from_environment() in (1, 2)
+    with pytest.raises(ValueError, match="threads"):
+        Factor(sheet_like(3, 0), threads=0)
+    assert Factor(sheet_like(3, 0), threads=1).threads == 1
 
 
-def test_ga_workers_factor_on_one_thread(monkeypatch):
-    from solver import inverse
+def test_ga_workers_factor_on_one_thread():
+    from solver import backend, inverse
 
-    monkeypatch.setattr(linsolve, "BLOCK_THREADS", 2)
-    inverse._one_thread_per_worker()
-    assert linsolve.BLOCK_THREADS == 1
+    try:
+        backend.set_default_threads(2)
+        assert Factor(sheet_like(3, 0)).threads == 2
+        inverse._one_thread_per_worker()
+        assert backend.threads() == 1 and Factor(sheet_like(3, 0)).threads == 1
+        assert Factor(sheet_like(3, 0), threads=2).threads == 2  # (an argument overrides the default)
+    finally:
+        backend.set_default_threads(None)
 
 
-# ---------------------------------------------------------------------------------------------- C kernel
-needs_c = pytest.mark.skipif(linsolve._c_factor_rows() is None, reason="solver._ckernels not built or SNAGSTUDIO_C_KERNELS=0")
+# ---------------------------------------------------------------------------------------------- C kernels
+needs_c = pytest.mark.skipif(backend.extension("_ckernels") is None, reason="solver._ckernels not built")
 
 
-def factor_with(monkeypatch, kernel, U, nodes):
-    monkeypatch.setattr(linsolve, "BLOCK_KERNEL", kernel)
-    f = Factor(U, nodes=nodes)
-    assert f.kernel == kernel and f.used in ("block", "superlu")
-    return f
+def block_ldl_dense_reference(U: sp.csc_matrix, nodes: BlockPattern):
+    """Dense numpy block LDLᵀ of the node-permuted matrix that the block factorization works on (fixed DOFs: 1 on
+    the diagonal): (L (n, n, 3, 3) strictly block-lower, D (n, 3, 3)), right-looking, no pivoting across blocks."""
+    n = nodes.n
+    A = np.zeros((3 * n, 3 * n))
+    full = symmetric_full(U).toarray()
+    A[np.ix_(nodes.pos, nodes.pos)] = full
+    fixed = np.setdiff1d(np.arange(3 * n), nodes.pos)
+    A[fixed, fixed] = 1.0
+    S = A.reshape(n, 3, n, 3).transpose(0, 2, 1, 3).copy()  # S[i, j] = block (i, j)
+    L = np.zeros((n, n, 3, 3))
+    D = np.zeros((n, 3, 3))
+    for k in range(n):
+        D[k] = S[k, k]
+        Lk = S[k + 1:, k] @ np.linalg.inv(D[k])  # (n - k - 1, 3, 3)
+        L[k + 1:, k] = Lk
+        S[k + 1:, k + 1:] -= np.einsum("iab,bc,jdc->ijad", Lk, D[k], Lk)
+    return L, D
 
 
 @needs_c
 @pytest.mark.parametrize("kind", ["spd", "indefinite", "fixed"])
 @pytest.mark.parametrize("threads", [1, 2])
-def test_c_kernel_gives_the_numba_kernels_factor(monkeypatch, kind, threads):
-    """The same pattern of L, the same inertia, the same factor to roundoff (the two compilers contract
-    other multiply-adds into FMAs), on one thread and on two (nested dissection's split)."""
-    monkeypatch.setattr(linsolve, "BLOCK_THREADS", threads)
+def test_c_block_factor_is_the_dense_numpy_block_ldlt(monkeypatch, kind, threads):
+    """The C factorization's L, D⁻¹ and inertia against a dense numpy block LDLᵀ of the same permuted matrix, on
+    one thread and on two (a split of the elimination tree): L's blocks outside the symbolic pattern (Lp, Li)
+    are zero, those inside match to roundoff, ``_blk["Dinv"]`` holds the inverse pivot blocks."""
     if threads == 2:
         monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0 if have_cholmod() else 10**9)
         monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
@@ -588,62 +607,75 @@ def test_c_kernel_gives_the_numba_kernels_factor(monkeypatch, kind, threads):
         nodes = BlockPattern(free_of, U.indptr, U.indices)
     else:
         nodes = consecutive_nodes(U)
+    f = Factor(U, nodes=nodes, threads=threads)
+    f.refactor(U)  # twice: the work arrays are clean after each
+    assert f.used == "block" and f.kernel == "c" and f.threads == threads
+    L, D = block_ldl_dense_reference(U, nodes)
+    Dinv = f._blk["Dinv"]
+    assert Dinv.shape == (nodes.n, 3, 3) and Dinv.dtype == np.float64
+    assert np.abs(Dinv - np.linalg.inv(D)).max() <= 1e-10 * np.abs(np.linalg.inv(D)).max()
+    got = np.zeros_like(L)
+    for c in range(nodes.n):
+        q = slice(nodes.Lp[c], nodes.Lp[c + 1])
+        got[f._blk["Li"][q], c] = f._blk["Lx"][q]
+    assert np.abs(got - L).max() <= 1e-10 * np.abs(L).max()
+    pd = all(np.all(np.linalg.eigvalsh(0.5 * (Dk + Dk.T)) > 0) for Dk in D)
+    assert f.positive_definite is pd is (kind != "indefinite")
     b = np.random.default_rng(23).normal(size=U.shape[0])
-    out = {}
-    for kernel in ("numba", "c"):
-        f = factor_with(monkeypatch, kernel, U, nodes)
-        f.refactor(U)  # twice: the work arrays are clean after each
-        assert f.used == "block"
-        out[kernel] = (f._blk["Li"].copy(), f._blk["Lx"].copy(), f._blk["Dinv"].copy(), f.solve(b), f.positive_definite)
-    (Li0, Lx0, D0, x0, pd0), (Li1, Lx1, D1, x1, pd1) = out["numba"], out["c"]
-    np.testing.assert_array_equal(Li0, Li1)
-    assert np.abs(Lx1 - Lx0).max() <= 1e-10 * np.abs(Lx0).max()
-    assert np.abs(D1 - D0).max() <= 1e-10 * np.abs(D0).max()
-    assert pd0 is pd1 is (kind != "indefinite")
-    assert rel_err(x1, dense_solve_reference(U, b)) < 1e-10
+    assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
 
 
 @needs_c
-def test_c_kernel_meets_an_exactly_singular_pivot_block_and_recovers(monkeypatch):
-    """A node whose rows and columns are zero: the C kernel gives up on the block factorization there as
-    numba's does (SuperLU's verdict follows), and the next refactor starts on clean work arrays."""
+def test_c_kernel_meets_an_exactly_singular_pivot_block_and_recovers():
+    """A node whose rows and columns are zero: the block factorization gives up there (SuperLU's verdict
+    follows), and the next refactor starts on clean work arrays."""
     U = sheet_like(6, 30)
     nodes = consecutive_nodes(U)
     bad = U.copy()
     cols = np.repeat(np.arange(U.shape[0]), np.diff(U.indptr))
     bad.data[(U.indices // 3 == 7) | (cols // 3 == 7)] = 0.0
     b = np.random.default_rng(31).normal(size=U.shape[0])
-    for kernel in ("numba", "c"):
-        f = factor_with(monkeypatch, kernel, U, nodes)
-        f.refactor(bad)
-        assert not (f.ok and f.used == "block")
-        assert f.refactor(U) and f.used == "block"
-        assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
-
-
-def test_block_kernel_can_be_numba(monkeypatch):
-    U = sheet_like(4, 1)
-    f = factor_with(monkeypatch, "numba", U, consecutive_nodes(U))
-    assert "Y" in f._blk and f._blk["Y"].shape[2] == 3 and "D4" not in f._blk
-    monkeypatch.setattr(linsolve, "BLOCK_KERNEL", "c")
-    assert linsolve.block_kernel() == ("c" if linsolve._c_factor_rows() is not None else "numba")
+    f = Factor(U, nodes=nodes)
+    f.refactor(bad)
+    assert not (f.ok and f.used == "block")
+    assert f.refactor(U) and f.used == "block"
+    assert rel_err(f.solve(b), dense_solve_reference(U, b)) < 1e-10
 
 
 @needs_c
 @pytest.mark.parametrize("negate", [False, True])
-def test_c_solve_is_the_numba_solve_and_finds_non_finite_solutions(monkeypatch, negate):
-    """The C kernel's triangular solves (snag_ldl_solve_free) against numba's on the same factor: the same
-    solution to roundoff, −x with negate, and None from solve_finite where the solution holds NaN or inf."""
+def test_c_solve_finds_non_finite_solutions(negate):
+    """The C triangular solves (snag_ldl_solve_free) against a dense solve: −x with negate, a non-contiguous
+    right-hand side, and None from solve_finite where the solution holds NaN or inf."""
     U, free_of = with_fixed(sheet_like(7, 40), np.array([0, 1, 2, 4, 5, 20]), np.random.default_rng(41).permutation(49))
     nodes = BlockPattern(free_of, U.indptr, U.indices)
     b = np.random.default_rng(42).normal(size=U.shape[0])
-    fc = factor_with(monkeypatch, "c", U, nodes)
-    fn = factor_with(monkeypatch, "numba", U, nodes)
-    xc, xn = fc.solve_finite(b, negate=negate), fn.solve_finite(b, negate=negate)
-    assert rel_err(xc, xn) < 1e-12 and rel_err(fc.solve(b), fn.solve(b)) < 1e-12
+    fc = Factor(U, nodes=nodes)
+    assert fc.used == "block"
+    xc = fc.solve_finite(b, negate=negate)
     assert rel_err(xc, (-1 if negate else 1) * dense_solve_reference(U, b)) < 1e-10
-    assert np.array_equal(fc.solve(b[::-1].copy()[::-1]), fc.solve(b))  # (a non-contiguous right-hand side too)
+    assert np.array_equal(fc.solve(b[::-1].copy()[::-1]), fc.solve(b))
     for bad in (np.inf, np.nan):
         b2 = b.copy()
         b2[5] = bad
-        assert fc.solve_finite(b2, negate=negate) is None and fn.solve_finite(b2, negate=negate) is None
+        assert fc.solve_finite(b2, negate=negate) is None
+
+
+@needs_c
+def test_scatter_is_the_numpy_assignment_and_finds_non_finite_values():
+    """The values' copy into the node blocks (C scatter) against numpy's Ab.flat[dst] = data, mirrors included."""
+    U, free_of = with_fixed(sheet_like(5, 3), np.array([0, 1, 2, 7]), np.random.default_rng(4).permutation(25))
+    nodes = BlockPattern(free_of, U.indptr, U.indices)
+    f = Factor(U, nodes=nodes)
+    ref = np.zeros((nodes.nA, 3, 3))
+    ref.reshape(-1)[nodes.ones] = 1.0
+    ref.reshape(-1)[nodes.dst] = U.data
+    sym = nodes.dst_sym >= 0
+    ref.reshape(-1)[nodes.dst_sym[sym]] = U.data[sym]
+    np.testing.assert_array_equal(f._blk["Ab"], ref)
+    fn, fixed = f._scatter
+    bad = U.data.copy()
+    bad[17] = np.nan
+    assert fn(*fixed, bad) == 17 and fn(*fixed, U.data) == -1
+    with pytest.raises(ValueError, match="wrong length"):
+        fn(*fixed, U.data[:-1])

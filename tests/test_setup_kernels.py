@@ -1,25 +1,14 @@
-"""Compiled setup paths (per-design topology work) against their numpy/SciPy references."""
+"""The block factorization's setup passes in C (solver/linsolve.py) against numpy versions and definitions."""
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
-from solver import kernels, linsolve, morph
+from solver import backend, linsolve, morph
 from solver.material import Material
 from solver.weave import sheet
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba not available")
-
-
-@pytest.mark.parametrize("seed", range(20))
-def test_components_match_scipy(seed):
-    rng = np.random.default_rng(seed)
-    n = int(rng.integers(1, 300))
-    m = int(rng.integers(0, 2 * n))
-    s0, s1 = rng.integers(0, n, m), rng.integers(0, n, m)
-    got_m, got = kernels.components(n, s0, s1)
-    want_m, want = kernels.components_scipy(n, s0, s1)
-    assert got_m == want_m
-    np.testing.assert_array_equal(got, want)
+pytestmark = pytest.mark.skipif(backend.extension("_ckernels") is None, reason="solver._ckernels not built")
 
 
 def _assemblers(count=12, seed=0):
@@ -32,10 +21,9 @@ def _assemblers(count=12, seed=0):
 
 
 def test_block_pattern_passes_match_numpy():
-    k = linsolve._ldl()
     for asm in _assemblers():
         free_of = asm.free_of.astype(np.int64)
-        got = k.entry_nodes(free_of, asm.indptr.astype(np.int64), asm.indices.astype(np.int64))
+        got = linsolve.entry_nodes(free_of, asm.indptr, asm.indices)
         want = linsolve.entry_nodes_numpy(free_of, asm.indptr, asm.indices)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype
@@ -46,33 +34,70 @@ def test_block_pattern_passes_match_numpy():
         np.testing.assert_array_equal(linsolve.BlockPattern._order(n, na, nb), perm)  # AMD called directly
         pinv = np.empty(n, dtype=np.int64)
         pinv[perm] = np.arange(n)
-        _, _, blk, _ = k.block_pattern(n, pinv[na], pinv[nb])
-        for g, w in zip(k.entry_slots(pinv, na, nb, pr, pc, blk), linsolve.entry_slots_numpy(pinv, na, nb, pr, pc, blk)):
+        got = linsolve.block_pattern(n, pinv[na], pinv[nb])
+        for g, w in zip(got, linsolve.block_pattern_numpy(n, pinv[na], pinv[nb])):
+            assert g.dtype == w.dtype
+            np.testing.assert_array_equal(g, w)
+        blk = got[2]
+        for g, w in zip(linsolve.entry_slots(pinv, na, nb, pr, pc, blk), linsolve.entry_slots_numpy(pinv, na, nb, pr, pc, blk)):
             assert g.dtype == w.dtype
             np.testing.assert_array_equal(g, w)
 
 
-def test_node_graph_is_sorted_block_pattern():
-    import scipy.sparse as sp
+def test_block_pattern_of_random_pairs_matches_numpy_and_its_definition():
+    rng = np.random.default_rng(7)
+    for n in (1, 5, 60):
+        a, b = rng.integers(0, n, 4 * n), rng.integers(0, n, 4 * n)
+        Ap, Ai, blk, diag = linsolve.block_pattern(n, a, b)
+        for g, w in zip((Ap, Ai, blk, diag), linsolve.block_pattern_numpy(n, a, b)):
+            np.testing.assert_array_equal(g, w)
+        col = np.repeat(np.arange(n), np.diff(Ap))
+        assert np.array_equal(Ai[diag], np.arange(n)) and np.array_equal(col[diag], np.arange(n))
+        assert np.array_equal(Ai[blk], np.minimum(a, b)) and np.array_equal(col[blk], np.maximum(a, b))
+        assert len(set(zip(col, Ai))) == len(Ai)  # every block once
+    with pytest.raises(ValueError, match="node pairs"):
+        linsolve.block_pattern(3, np.array([0, 3]), np.array([1, 1]))
 
-    k = linsolve._ldl()
+
+def test_node_graph_is_sorted_block_pattern():
     for asm in _assemblers(4, seed=1):
         free_of = asm.free_of.astype(np.int64)
         na, nb, _, _ = linsolve.entry_nodes_numpy(free_of, asm.indptr, asm.indices)
         n = len(free_of) // 3
-        Gp, Gi = k.node_graph(n, na, nb)
-        Hp, Hi, _, _ = k.block_pattern(n, na, nb)
+        Gp, Gi, _, _ = linsolve.block_pattern(n, na, nb, sorted_rows=True)
+        Hp, Hi, _, _ = linsolve.block_pattern_numpy(n, na, nb)
         H = sp.csc_matrix((np.ones(len(Hi)), Hi, Hp), shape=(n, n))
         H.sort_indices()
         np.testing.assert_array_equal(Gp, H.indptr)
         np.testing.assert_array_equal(Gi, H.indices)
 
 
-def test_unique_pair_keys_match_numpy():
+def _etree_reference(n: int, Ap: np.ndarray, Ai: np.ndarray):
+    """Elimination tree and column counts of L by their definition: a dense symbolic elimination of the
+    pattern (parent of j = the first row below j in column j of L)."""
+    S = np.zeros((n, n), dtype=bool)
+    col = np.repeat(np.arange(n), np.diff(Ap))
+    S[Ai, col] = S[col, Ai] = True
+    for k in range(n):
+        rows = np.flatnonzero(S[k + 1:, k]) + k + 1
+        S[np.ix_(rows, rows)] = True
+    L = np.tril(S, -1)
+    counts = L.sum(axis=0)
+    etree = np.array([int(np.flatnonzero(L[:, j])[0]) if counts[j] else -1 for j in range(n)])
+    return etree, counts
+
+
+def test_etree_counts_match_their_definition():
     rng = np.random.default_rng(3)
-    for n in (1, 7, 273):
-        keys = rng.integers(0, n * n, 5000).astype(np.int64)
-        uniq, inv = kernels.unique_pair_keys(keys, n)
-        u2, i2 = np.unique(keys, return_inverse=True)
-        np.testing.assert_array_equal(uniq, u2)
-        np.testing.assert_array_equal(inv, i2.reshape(-1))
+    for asm in _assemblers(3, seed=2):
+        bp = linsolve.BlockPattern(asm.free_of, asm.indptr, asm.indices)
+        etree, Lnz = linsolve.etree_counts(bp.Ap, bp.Ai)
+        ref_tree, ref_counts = _etree_reference(bp.n, bp.Ap, bp.Ai)
+        np.testing.assert_array_equal(etree, ref_tree)
+        np.testing.assert_array_equal(Lnz, ref_counts)
+        np.testing.assert_array_equal(bp.etree, ref_tree)
+    n = 40  # and a random pattern
+    a, b = rng.integers(0, n, 70), rng.integers(0, n, 70)
+    Ap, Ai, _, _ = linsolve.block_pattern(n, a, b)
+    for g, w in zip(linsolve.etree_counts(Ap, Ai), _etree_reference(n, Ap, Ai)):
+        np.testing.assert_array_equal(g, w)

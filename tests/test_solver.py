@@ -310,24 +310,21 @@ def test_snap_window_lands_where_halving_to_min_step_lands(preset):
     assert np.max(aligned_distance(early.nodes, late.nodes)) < (1e-4 if preset == "final" else 0.05)
 
 
-@pytest.mark.parametrize("assemble_kernel", ["numba", "c"])
 @pytest.mark.parametrize("preset", ["final", "preview"])
-def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset, assemble_kernel):
-    # morph.FUSED_TRIAL (the full-step trial also assembles the next iterate, its energy a by-product) only saves
+def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset):
+    # SelfMorphing.fused_trial (the full-step trial also assembles the next iterate, its energy a by-product) only saves
     # a pass over the elements per accepted full step: the same iterates, counts and histories as separate energy
     # and assembly passes, here through a fold's snap (GA pattern), a last increment that jumps and a hand-over
     # to the plain tangent (the centre cell)
     from collections import Counter
 
-    from solver import kernels, morph
+    from solver import backend, kernels
+    from solver.morph import SelfMorphing
 
-    if not kernels.available():
-        pytest.skip("numba not importable")
-    if assemble_kernel == "c" and not kernels._c_assemble_available():
-        pytest.skip("C kernels not built")
-    # (with the C assembly the energies are its own, the backtracking trials' numba's: the same to roundoff,
+    if backend.default() != "c":
+        pytest.skip("the fused trial needs the C backend")
+    # (the assembly's energies are its own, the backtracking trials' the energy kernel's: the same to roundoff,
     # which moves no Armijo decision on these patterns)
-    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", assemble_kernel)
     centre = np.zeros((9, 9), bool)
     centre[4, 4] = True
     calls = Counter()
@@ -344,14 +341,14 @@ def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset, assemble_ke
     for p in (_ga_pattern("0000040000108004000000"), _ga_pattern("a0941500151097f6374e00"), centre):
         runs = {}
         for fused in (True, False):
-            monkeypatch.setattr(morph, "FUSED_TRIAL", fused)
+            monkeypatch.setattr(SelfMorphing, "fused_trial", fused)
             calls.clear()
             runs[fused] = (solver.solve(p, preset=preset), Counter(calls))
         (a, ca), (b, cb) = runs[True], runs[False]
         assert np.array_equal(a.nodes, b.nodes) and a.energy == b.energy
         for key in ("factorizations", "iterations", "attempts", "reasons", "snaps", "residual_history",
                     "energy_history", "relative_residual", "plain_increments", "mixed_dropped_at"):
-            if key == "energy_history" and assemble_kernel == "c":  # (Π from the C pass or numba's: roundoff apart)
+            if key == "energy_history":  # (Π from the assembly or from the energy kernel: roundoff apart)
                 ea, eb = a.stats[key], b.stats[key]
                 assert [(lam, len(e)) for lam, e in ea] == [(lam, len(e)) for lam, e in eb]
                 assert np.allclose(np.concatenate([e for _, e in ea]), np.concatenate([e for _, e in eb]), rtol=1e-13, atol=0)
@@ -473,22 +470,21 @@ def test_newton_converging_at_its_last_iterate_leaves_that_tangent(mixed):
 
 @pytest.mark.parametrize("mixed", [True, False])
 def test_newton_with_and_without_the_fused_trial_is_the_same_bit_for_bit(monkeypatch, mixed):
-    # the fused full-step trial (morph.FUSED_TRIAL) against separate energy and assembly passes, newton by newton:
+    # the fused full-step trial (SelfMorphing.fused_trial) against separate energy and assembly passes, newton by newton:
     # converging with iterations to spare, at the last allowed iterate (assembled without the tangent, then with
     # it), not converging; and steps that no trial accepts (inflated: the backtracking, the gradient fallback)
-    from solver import kernels, morph
+    from solver import backend
     from solver.morph import SelfMorphing, _norm, _prepare, newton
 
-    if not kernels.available():
-        pytest.skip("numba not importable")
-    monkeypatch.setattr(kernels, "ASSEMBLE_KERNEL", "numba")  # (bit for bit: the numba twins of each other)
+    if backend.default() != "c":
+        pytest.skip("the fused trial needs the C backend")
     p = np.zeros((5, 5), dtype=bool)
     p[2, 2] = True
     _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
 
     def run(fused, max_iter, inflate=1.0):
-        monkeypatch.setattr(morph, "FUSED_TRIAL", fused)
         model = SelfMorphing(mesh, fixed, asm)
+        model.fused_trial = fused
         model.mixed = mixed
         if inflate != 1.0:
             solve = model.solve
@@ -503,7 +499,8 @@ def test_newton_with_and_without_the_fused_trial_is_the_same_bit_for_bit(monkeyp
     for max_iter, inflate in ((30, 1.0), (its, 1.0), (its - 1, 1.0), (8, 1e12)):
         (xa, *ra), ha, ea, ma = run(True, max_iter, inflate)
         (xb, *rb), hb, eb, mb = run(False, max_iter, inflate)
-        assert np.array_equal(xa, xb) and ra == rb and ha == hb and ea == eb
+        # (Π from the assembly or from the energy kernel: roundoff apart)
+        assert np.array_equal(xa, xb) and ra == rb and ha == hb and np.allclose(ea, eb, rtol=1e-13, atol=0)
         assert ma.n_factorizations == mb.n_factorizations
         assert np.array_equal(ma.last_tangent[0], mb.last_tangent[0]) and ma.last_tangent[1] == mb.last_tangent[1]
         assert np.array_equal(ma.last_tangent[2].data, mb.last_tangent[2].data)
@@ -540,7 +537,7 @@ def test_mixed_tangent_needs_fewer_factorizations():
     p[4, 3:6] = p[3:6, 4] = True
     p[1, 1] = p[7, 2] = p[2, 6:8] = True
     a = solver.solve(p, preset="preview")
-    if a.stats["mixed_off"]:  # e.g. SNAGSTUDIO_KERNELS=numpy: QDLDL, which does not report definiteness
+    if a.stats["mixed_off"]:  # e.g. SNAGSTUDIO_BACKEND=numpy: QDLDL, which does not report definiteness
         assert a.stats["mixed_dropped_at"] == 0.0 and a.stats["options"].mixed is False
         pytest.skip(f"the mixed tangent is not used here: {a.stats['mixed_off']}")
     b = solver.solve(p, preset="preview", mixed=False)
