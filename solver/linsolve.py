@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from . import backend as backend_choice
 
@@ -734,6 +733,8 @@ class Factor:
 
     def _superlu(self, A: sp.csc_matrix) -> bool:
         try:
+            import scipy.sparse.linalg as spla  # (imported here: only this fallback needs it)
+
             lu = spla.splu(symmetric_full(A))
         except RuntimeError:  # exactly singular
             return False
