@@ -226,6 +226,21 @@ def test_environment_switch_falls_back_to_numpy():
     assert out.returncode != 0 and "SNAGSTUDIO_BACKEND must be 'c' or 'numpy'" in out.stderr
 
 
+def test_without_the_extension_the_numpy_backend_solves():
+    """As where no C compiler built solver._ckernels: "auto" is numpy (QDLDL factors), "c" is a clear error."""
+    code = ("import sys; sys.modules['solver._ckernels'] = None; sys.modules['numba'] = None\n"
+            "import numpy as np, solver\n"
+            "from solver import backend\n"
+            "p = np.zeros((5, 5), bool); p[2, 2] = True\n"
+            "s = solver.solve(p)\n"
+            "print(backend.default(), s.stats['backend'], s.stats['relative_residual'] <= 1e-8, "
+            "s.stats['mixed_off'] is not None)\n"
+            "solver.solve(p, backend='c')")
+    out = _run(code, {})
+    assert out.stdout.split() == ["numpy", "numpy", "True", "True"], out.stderr
+    assert out.returncode != 0 and "backend='c' asked for, but the C extension solver._ckernels was not built" in out.stderr
+
+
 def test_solver_never_imports_numba():
     """A solve (C backend where built, and numpy) and the setup kernels run with numba made unimportable."""
     code = ("import sys; sys.modules['numba'] = None\n"
