@@ -20,14 +20,21 @@ the code calls it that, and the Hausdorff distance proper is ``max_q d_q``.
 * :class:`ClosestTracker` answers the same queries for a point set that moves a little between calls
   (ICP iterations), reusing each point's candidate faces while a 1-Lipschitz bound proves them complete.
 * :meth:`Target.closest_fast` and :class:`BVHTracker` (from :meth:`Target.fast_tracker`) give the same
-  exact answers from a compiled (numba) walk of a box tree over the faces (:func:`build_bvh`, built once
-  per target); registration uses them. The tracker keeps each point's frontier of the tree and, while
-  the point moves, examines only the nodes that bounds do not rule out. Without numba they fall back to
-  the numpy search above, which stays the oracle of the compiled one.
+  exact answers from a compiled walk of a box tree over the faces (:func:`build_bvh`, built once per
+  target); registration uses them. The tracker keeps each point's frontier of the tree and, while the
+  point moves, examines only the nodes that bounds do not rule out. On the numpy backend they are the
+  numpy search above, which stays the oracle of the compiled one.
 * :meth:`Target.nearest_vertex` (and its face and coarse variants, the correspondences of the coarse
   registration stages) answers from grids over the vertices (:func:`build_point_grid`, built once per
   target) searched by compiled loops (:func:`nearest_point`): exactly the k-d tree's answers, several
-  times faster. Without numba the k-d trees answer.
+  times faster. On the numpy backend the k-d trees answer.
+
+The compiled kernels are the C extension ``solver._cgeometry`` (``solver/_cgeometry.c``, built by ``pip
+install``), each a line-by-line translation of a plain Python function here (``_closest_kernel``,
+``_tracked_kernel``, ``_grid_kernel``, ``_grid_list_kernel``) that stays the readable reference and gives
+the same bits. Which runs is a ``backend=`` argument ("auto", "c" or "numpy"; :func:`geometry_backend`),
+given to :class:`Target` (and overridable per query); "auto" is C where the extension was built, unless
+``SNAGSTUDIO_BACKEND=numpy`` (:mod:`solver.backend`).
 * :func:`closest_point_naive` is the slow, obvious oracle: every point against every triangle.
 * :func:`deviation` registers and measures; :func:`shape_deviation` does it for a rest shape's smoothed
   surface. Registration itself is in :mod:`solver.registration`.
@@ -42,10 +49,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import backend as _backend
+
 __all__ = [
     "Target", "ClosestTracker", "BVHTracker", "build_bvh", "bounding_spheres", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
     "deviation", "shape_deviation", "normalized_deviation", "mean_squared_deviation",
-    "build_point_grid", "nearest_point",
+    "build_point_grid", "nearest_point", "geometry_backend",
 ]
 
 # a triangle whose area is below this fraction of (bounding-box diagonal)^2 carries no surface of its own
@@ -54,6 +63,33 @@ _DEGENERATE_AREA = 1e-14
 _FAR_FACES = 4000
 # (point, face) pairs evaluated at once by the ball search
 _PAIR_BUDGET = 1_000_000
+
+
+def geometry_backend(backend: str | None = "auto") -> str:
+    """``"c"`` or ``"numpy"``: which kernels a ``backend=`` argument of this module and of
+    :mod:`solver.registration` selects.
+
+    ``"auto"`` (or None) follows :func:`solver.backend.default` (``SNAGSTUDIO_BACKEND``), and is
+    ``"numpy"`` where the extension ``solver._cgeometry`` was not built; ``"c"`` without it is a
+    ValueError.
+    """
+    if backend is None or backend == "auto":
+        if _backend.default() == "numpy":
+            return "numpy"
+        return "c" if _backend.extension("_cgeometry") is not None else "numpy"
+    if backend == "numpy":
+        return "numpy"
+    if backend == "c":
+        if _backend.extension("_cgeometry") is None:
+            raise ValueError("backend='c' asked for, but the C extension solver._cgeometry was not built "
+                             "(pip install -e . builds it; it needs a C compiler)")
+        return "c"
+    raise ValueError(f"backend must be one of {_backend.CHOICES}, got {backend!r}")
+
+
+def _cgeometry():
+    """The extension module (only called once :func:`geometry_backend` said "c")."""
+    return _backend.extension("_cgeometry")
 
 
 def _as_points(points, what: str = "points") -> np.ndarray:
@@ -230,10 +266,10 @@ def bounding_spheres(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # ------------------------------------------------------------------------ bounding volume hierarchy
 # Exact closest points for the registration loop: a tree of axis-aligned boxes over the faces, searched
-# per point by a compiled (numba) depth-first walk that prunes every box farther than the best face so
-# far, and every face whose enclosing disk is. Built once per target with numpy; the walk is plain Python
-# that numba compiles on first use
-# (lazily: numba is optional, and without it Target.closest_fast falls back to Target.closest).
+# per point by a compiled depth-first walk that prunes every box farther than the best face so far, and
+# every face whose enclosing disk is. Built once per target with numpy; the walk below is plain Python,
+# the reference of its C translation (solver/_cgeometry.c: bvh_closest, bvh_tracked); on the numpy
+# backend Target.closest_fast is Target.closest.
 _BVH_LEAF = 4  # faces per leaf: few enough that a leaf costs about what a box test saves
 _BVH_STACK = 256  # depth-first stack per point; the tree is balanced, depth ~ log2(F / leaf) + 1
 
@@ -306,7 +342,7 @@ def build_bvh(tris: np.ndarray, centres: np.ndarray, leaf: int = _BVH_LEAF) -> d
 
 def _triangle_point(px, py, pz, f, A, AB, AC):
     """Distance and closest point of face f to point (px, py, pz): :func:`closest_point_on_triangles`
-    (Ericson) for one pair, regions in the book's priority. Plain Python that numba compiles."""
+    (Ericson) for one pair, regions in the book's priority."""
     ax, ay, az = A[f, 0], A[f, 1], A[f, 2]
     bx, by, bz = AB[f, 0], AB[f, 1], AB[f, 2]
     cx, cy, cz = AC[f, 0], AC[f, 1], AC[f, 2]
@@ -553,43 +589,20 @@ def _tracked_kernel(P, prev, P0, boxes, bkey, nbox, margin, lo, hi, child, start
     return searched
 
 
-_BVH_KERNELS = None
-
-
-def _bvh_kernels():
-    """(closest, tracked) compiled walks, or None when numba is not installed. Compiled on first use and
-    cached on disk by numba; the helpers are compiled first and bound as module globals so the callers
-    compile against them (uncompiled, the same names are the plain Python functions)."""
-    global _BVH_KERNELS, _triangle_point, _box_d2, _disk_d2, _bound_slack, _walk_point
-    if _BVH_KERNELS is None:
-        try:
-            import numba
-        except ImportError:  # optional: Target.closest_fast then uses the numpy search
-            _BVH_KERNELS = False
-        else:
-            jit = numba.njit(cache=True, nogil=True)
-            _triangle_point = jit(_triangle_point)
-            _box_d2 = jit(_box_d2)
-            _disk_d2 = jit(_disk_d2)
-            _bound_slack = jit(_bound_slack)
-            _walk_point = jit(_walk_point)
-            _BVH_KERNELS = (jit(_closest_kernel), jit(_tracked_kernel))
-    return _BVH_KERNELS or None
-
-
 # ------------------------------------------------------------------------- nearest-point grids
 # Exact nearest vertices for the registration loop: its coarse and middle stages ask for the nearest
 # target vertex of ~1000 points per call, most of them within a few cm of the target. Two uniform grids
 # over a fixed point set, plain numpy arrays (so a Target pickles with them), searched by compiled
-# (numba) loops:
+# loops:
 # * a point grid: the points counting-sorted into cubic cells of about 12 points, searched per query by
 #   Chebyshev rings of cells around it; exact for any query point;
 # * a list grid over the points' box grown by a margin: for every cell, the points that can be the
 #   nearest of some point of the cell (a superset of the Voronoi regions meeting the cell, proved by
 #   bisector tests). A query inside it scans its cell's short list: no rings, no bounds, few branches
 #   (several times faster than the rings, which pay for their branches more than for their points).
-# The loops are plain Python that numba compiles on first use; without numba Target falls back to its
-# k-d trees (and the lists, built by a compiled loop, are left empty).
+# The loops below are plain Python, the references of their C translations (solver/_cgeometry.c:
+# grid_query, grid_lists); on the numpy backend Target answers from its k-d trees (and the lists, quick to
+# build only compiled, are left empty).
 # points per non-empty cell of the point grid: bigger cells mean fewer rings for queries a few cells
 # away (measured on 5k-30k vertex scans, queries 2-15 mm off: 12 is 1-3x faster than 3, and than cKDTree)
 _GRID_OCCUPANCY = 12.0
@@ -637,7 +650,8 @@ def _grid_cell_size(pts: np.ndarray, lo: np.ndarray, ext: np.ndarray, axes: np.n
     return h
 
 
-def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists: bool | None = None) -> dict:
+def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists: bool | None = None,
+                     backend: str | None = "auto") -> dict:
     """Grids over a fixed point set for exact nearest-point queries (:func:`nearest_point`).
 
     The point grid's cell side is chosen so that a non-empty cell holds about ``occupancy`` points (a
@@ -657,8 +671,11 @@ def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists
         point's row.
     occupancy : float
     lists : bool, optional
-        Build the list grid (quick only with the compiled loops: about 10 us per point). Default: when
-        numba is installed and M <= 4096 (larger sets are searched by the rings alone).
+        Build the list grid (quick only with the compiled loop: about 10 us per point). Default: on the C
+        backend and M <= 4096 (larger sets are searched by the rings alone).
+    backend : "auto", "c" or "numpy"
+        Which loop builds the lists (:func:`geometry_backend`; "numpy": the plain Python one). The lists
+        are the same either way.
 
     Returns
     -------
@@ -703,11 +720,11 @@ def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists
             "start": start,
             "points": np.ascontiguousarray(pts[order]),
             "ids": ids[order]}
-    kernels = _grid_kernels()
+    compiled = geometry_backend(backend) == "c"
     if lists is None:
-        lists = kernels is not None and M <= _LIST_POINTS
+        lists = compiled and M <= _LIST_POINTS
     if lists:
-        grid.update(_list_grid(grid, kernels[1] if kernels else _grid_list_kernel))
+        grid.update(_list_grid(grid, _c_list_kernel if compiled else _grid_list_kernel))
     else:
         grid.update(_no_list_grid())
     return grid
@@ -767,8 +784,8 @@ def _grid_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
     level ``levels`` is one cell of side 2^levels h listing all points; every cell of level l (side 2^l
     h, its index halved per axis gives its parent) filters its parent's list: first against the
     parent-list point nearest c, then the survivors against the 8 survivors nearest c. Level 0 is the
-    list grid; its lists are sorted nearest c first (the query's running minimum then rarely changes).
-    Plain Python that numba compiles.
+    list grid; its lists are sorted nearest c first (the query's running minimum then rarely changes;
+    equal distances keep their order).
     """
     llo0, llo1, llo2 = lgeo[0, 0], lgeo[0, 1], lgeo[0, 2]
     h, tiny = lgeo[1, 0], lgeo[1, 2]
@@ -850,7 +867,7 @@ def _grid_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
                             n_out += 1
                     nk = n_out - first
                     if lev == 0 and nk > _LIST_SORT:  # long lists (rare: equidistant points)
-                        order = np.argsort(bm[:nk])
+                        order = np.argsort(bm[:nk], kind="stable")
                         nxt[first:n_out] = nxt[first:n_out][order]
                     elif lev == 0:  # insertion sort by distance to the centre
                         for p in range(1, nk):
@@ -866,6 +883,12 @@ def _grid_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
         p1, p2 = m1, m2
     out_start[:] = cur_start
     return cur.copy()
+
+
+def _c_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
+    """:func:`_grid_list_kernel` in C (the same lists)."""
+    lst = _cgeometry().grid_lists(lgeo, ldims, int(levels), int(budget), pts, out_start)
+    return np.frombuffer(lst, dtype=np.int32)
 
 
 def _nearer(px, py, pz, pts, ids, s, best, bid):
@@ -912,8 +935,7 @@ def _grid_kernel(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N
     >= |q - q'|^2 + (k h)^2, the projection bound; the slab distance is tighter for queries far
     outside the box.) Rounding: cell boundaries are moved outwards by the grid's slack and every bound is
     shrunk by 1e-12 relative, far more than the rounding of bounds and distances, so a point is pruned
-    only when its computed distance is certainly above the best one (never a tie). Plain Python that
-    numba compiles.
+    only when its computed distance is certainly above the best one (never a tie).
     """
     lo0, lo1, lo2 = geo[0, 0], geo[0, 1], geo[0, 2]
     hi0, hi1, hi2 = geo[1, 0], geo[1, 1], geo[1, 2]
@@ -996,37 +1018,13 @@ def _grid_kernel(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N
     return bad
 
 
-_GRID_KERNELS = None
-
-
-def _grid_kernels():
-    """(query, list) compiled loops (:func:`_grid_kernel`, :func:`_grid_list_kernel`), or None when
-    numba is not installed. Compiled on first use and cached on disk by numba; the module's loops stay
-    the plain Python references (their helpers :func:`_nearer` and :func:`_slab_bound` are bound compiled, as in :func:`_bvh_kernels`)."""
-    global _GRID_KERNELS, _slab_bound, _nearer
-    if _GRID_KERNELS is None:
-        try:
-            import numba
-        except ImportError:  # optional: Target then uses its k-d trees
-            _GRID_KERNELS = False
-        else:
-            jit = numba.njit(cache=True, nogil=True)
-            _slab_bound = jit(_slab_bound)  # (bound first: the query loop compiles against them)
-            _nearer = jit(_nearer)
-            _GRID_KERNELS = (jit(_grid_kernel), jit(_grid_list_kernel))
-    return _GRID_KERNELS or None
-
-
 def _grid_query(grid: dict, points, V=None, N=None, kernel=None):
-    """Run a query loop (the compiled one by default) on (n, 3) points: (distance (n,) float, label
-    (n,) int64, V[label] (n, 3), N[label] (n, 3)), the last two only with V and N given. None when
-    there is no compiled loop, ``points`` is not (n, 3) or a row is not finite (callers then use a k-d
-    tree, which keeps its own behaviour for such input)."""
+    """Run a query loop (the C one, ``grid_query``, by default; or e.g. :func:`_grid_kernel`) on (n, 3)
+    points: (distance (n,) float, label (n,) int64, V[label] (n, 3), N[label] (n, 3)), the last two only
+    with V and N given. None when ``points`` is not (n, 3) or a row is not finite (callers then use a
+    k-d tree, which keeps its own behaviour for such input)."""
     if kernel is None:
-        kernels = _grid_kernels()
-        if kernels is None:
-            return None
-        kernel = kernels[0]
+        kernel = _cgeometry().grid_query
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         return None
@@ -1037,6 +1035,7 @@ def _grid_query(grid: dict, points, V=None, N=None, kernel=None):
     if V is None:
         V = N = x = nrm = np.empty((0, 3))
     else:
+        V, N = np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(N, dtype=np.float64)
         x, nrm = np.empty((n, 3)), np.empty((n, 3))
     g = grid
     if kernel(p, g["geo"], g["shape"], g["start"], g["points"], g["ids"], g["list_geo"], g["list_shape"],
@@ -1045,16 +1044,18 @@ def _grid_query(grid: dict, points, V=None, N=None, kernel=None):
     return d, i, x, nrm
 
 
-def nearest_point(grid: dict, points) -> tuple[np.ndarray, np.ndarray]:
+def nearest_point(grid: dict, points, backend: str | None = "auto") -> tuple[np.ndarray, np.ndarray]:
     """Exact nearest point of every query point among the points of a :func:`build_point_grid`: the
     same answers as a ``cKDTree`` over them (the same distance bits; equal distances go to the smallest
-    label, where cKDTree's choice is unspecified). Compiled when numba is installed, else plain Python
-    (slow: the reference).
+    label, where cKDTree's choice is unspecified). The C loop, or on the numpy backend the plain Python
+    one (slow: the reference).
 
     Parameters
     ----------
     points : (n, 3) float
         Finite.
+    backend : "auto", "c" or "numpy"
+        See :func:`geometry_backend`.
 
     Returns
     -------
@@ -1063,9 +1064,7 @@ def nearest_point(grid: dict, points) -> tuple[np.ndarray, np.ndarray]:
         The nearest point's label (its row in the points the grid was built from, by default).
     """
     p = _as_points(points)
-    got = _grid_query(grid, p)
-    if got is None:
-        got = _grid_query(grid, p, kernel=_grid_kernel)
+    got = _grid_query(grid, p, kernel=None if geometry_backend(backend) == "c" else _grid_kernel)
     return got[0], got[1]
 
 
@@ -1126,6 +1125,10 @@ class Target:
     k : int
         Triangle candidates per point and size class in the first pass of the k-nearest-centre search
         (used for points far from the surface).
+    backend : "auto", "c" or "numpy"
+        Kernels of :meth:`closest_fast`, :meth:`fast_tracker` and the nearest-vertex queries (and of a
+        registration onto this target): see :func:`geometry_backend`. Every query method takes a
+        ``backend=`` of its own too (None: this one).
 
     Attributes
     ----------
@@ -1146,9 +1149,11 @@ class Target:
         for a patch).
     variances : (3,) float
         Area-weighted variances along ``axes``, mm^2.
+    backend : str
+        "c" or "numpy", resolved.
     """
 
-    def __init__(self, vertices, faces, name: str = "target", k: int = 8):
+    def __init__(self, vertices, faces, name: str = "target", k: int = 8, backend: str | None = "auto"):
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces)
         if vertices.ndim != 2 or vertices.shape[1] != 3:
@@ -1167,6 +1172,7 @@ class Target:
             raise ValueError(f"target {name!r}: vertex {int(np.flatnonzero(bad)[0])} has non-finite coordinates")
         if int(k) < 1:
             raise ValueError(f"k must be >= 1, got {k!r}")
+        self.backend = geometry_backend(backend)
         tris = vertices[faces]
         cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
         areas = 0.5 * np.linalg.norm(cross, axis=1)
@@ -1231,8 +1237,11 @@ class Target:
         self.centroid, self.axes, self.variances = principal_frame(mean, cov=cov)
 
     def __setstate__(self, state):
-        # a Target pickled before the box tree, the vertex faces or the vertex grids existed gets them here
+        # a Target pickled before the box tree, the vertex faces or the vertex grids existed gets them here;
+        # one pickled where the C extension was built runs on numpy where it was not
         self.__dict__.update(state)
+        b = state.get("backend", "auto")
+        self.backend = "numpy" if b == "c" and _backend.extension("_cgeometry") is None else geometry_backend(b)
         if "_vertex_face" not in state:
             vf = np.full(len(self.vertices), len(self.faces), dtype=np.int64)
             np.minimum.at(vf, self.faces.ravel(), np.repeat(np.arange(len(self.faces)), 3))
@@ -1249,11 +1258,15 @@ class Target:
         """The grids of :meth:`nearest_vertex` (``_vertex_grid``, over the used vertices) and
         :meth:`nearest_coarse_vertex` (``_coarse_grid``, the same dict when the thinned set is all of
         them), labelled by vertex index: see :func:`build_point_grid`. Plain arrays, so they pickle."""
-        self._vertex_grid = build_point_grid(self.vertices[self._used], ids=self._used)
+        self._vertex_grid = build_point_grid(self.vertices[self._used], ids=self._used, backend=self.backend)
         if len(self._coarse) == len(self._used):
             self._coarse_grid = self._vertex_grid
         else:
-            self._coarse_grid = build_point_grid(self.vertices[self._coarse], ids=self._coarse)
+            self._coarse_grid = build_point_grid(self.vertices[self._coarse], ids=self._coarse, backend=self.backend)
+
+    def _backend(self, backend: str | None) -> str:
+        """A query's backend: this target's (None), else :func:`geometry_backend` of it."""
+        return self.backend if backend is None else geometry_backend(backend)
 
     # ----------------------------------------------------------------------------------------- info
     @property
@@ -1431,16 +1444,19 @@ class Target:
             k_prev, k = k, k * (8 if k_prev == 0 else 4)
         return dist, closest, face
 
-    def closest_fast(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def closest_fast(self, points, hint=None, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Same answers as :meth:`closest` (exact closest points, ties to the lowest face index), from a
         compiled walk of a box tree over the faces: a few microseconds per point near the surface, so the
-        registration loop can afford an exact query per iteration. Without numba it is :meth:`closest`.
+        registration loop can afford an exact query per iteration. On the numpy backend it is
+        :meth:`closest`.
 
         Parameters
         ----------
         points : (n, 3) float
         hint : (n,) int, optional
             A face per point believed near its closest one; it only tightens the first bound.
+        backend : "auto", "c" or "numpy", optional
+            Default: the target's.
 
         Returns
         -------
@@ -1448,10 +1464,9 @@ class Target:
         closest : (n, 3) float
         face : (n,) int
         """
-        kernels = _bvh_kernels()
-        if kernels is None:
+        if self._backend(backend) == "numpy":
             return self.closest(points, hint=hint)
-        return self._walk(kernels[0], points, hint)
+        return self._walk(_cgeometry().bvh_closest, points, hint)
 
     def _bvh_arrays(self) -> tuple:
         """The box tree's and the faces' arrays in kernel order (lo ... order, A, AB, AC, C, N, R, H)."""
@@ -1460,9 +1475,10 @@ class Target:
                 self._centroids, self.normals, self._radius, self._thick)
 
     def _walk(self, kernel, points, hint=None, prune=True):
-        """:meth:`closest_fast` with a given walk (the compiled one, or the plain Python one in tests);
-        ``prune`` False evaluates every face of every box reached (the reference)."""
-        p = _as_points(points)
+        """:meth:`closest_fast` with a given walk (``_cgeometry.bvh_closest``, or :func:`_closest_kernel`,
+        the plain Python one, in tests); ``prune`` False evaluates every face of every box reached (the
+        reference)."""
+        p = np.ascontiguousarray(_as_points(points))
         n = len(p)
         if hint is None:
             hint = np.full(n, -1, dtype=np.int64)
@@ -1474,23 +1490,30 @@ class Target:
         kernel(p, hint, *self._bvh_arrays(), bool(prune), self._tiny, d, x, f)
         return d, x, f
 
-    def fast_tracker(self, margin: float | None = None):
-        """A tracker for ICP-like loops: a :class:`BVHTracker` when numba is there, else a
-        :class:`ClosestTracker` (same answers, same ``closest(points, hint=None)``)."""
-        if _bvh_kernels() is None:
+    def fast_tracker(self, margin: float | None = None, backend: str | None = None):
+        """A tracker for ICP-like loops: a :class:`BVHTracker` on the C backend, else a
+        :class:`ClosestTracker` (same answers, same ``closest(points, hint=None)``). ``backend``: default
+        the target's."""
+        if self._backend(backend) == "numpy":
             return ClosestTracker(self, margin)
-        return BVHTracker(self, margin)
+        return BVHTracker(self, margin, backend="c")
 
     def distance(self, points) -> np.ndarray:
         """(n,) float: exact distance of every point to the target surface, mm."""
         return self.closest(points)[0]
 
-    def nearest_vertex(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _grid_answers(self, grid, points, backend):
+        """The C grid search's answers (:func:`_grid_query`), or None on the numpy backend."""
+        if self._backend(backend) == "numpy":
+            return None
+        return _grid_query(grid, points, self.vertices, self.vertex_normals)
+
+    def nearest_vertex(self, points, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest target vertex and its normal: the cheap correspondence of coarse registration.
 
         Exact, from the compiled grid search (:func:`nearest_point`; equidistant vertices: the lowest
-        index) when numba is installed, else (and for points that are not a finite (n, 3) array) from
-        the k-d tree; the distances are the same bits either way.
+        index) on the C backend, else (and for points that are not a finite (n, 3) array) from the k-d
+        tree; the distances are the same bits either way. ``backend``: default the target's.
 
         Returns
         -------
@@ -1498,25 +1521,25 @@ class Target:
         position : (n, 3) float
         normal : (n, 3) float
         """
-        got = _grid_query(self._vertex_grid, points, self.vertices, self.vertex_normals)
+        got = self._grid_answers(self._vertex_grid, points, backend)
         if got is not None:
             return got[0], got[2], got[3]
         d, i = self._vertex_tree.query(points)
         v = self._used[i]
         return d, self.vertices[v], self.vertex_normals[v]
 
-    def nearest_vertex_face(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def nearest_vertex_face(self, points, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`nearest_vertex` plus a face of that vertex, (n,) int (a hint for :meth:`closest_fast`)."""
-        got = _grid_query(self._vertex_grid, points, self.vertices, self.vertex_normals)
+        got = self._grid_answers(self._vertex_grid, points, backend)
         if got is not None:
             return got[0], got[2], got[3], self._vertex_face[got[1]]
         d, i = self._vertex_tree.query(points)
         v = self._used[i]
         return d, self.vertices[v], self.vertex_normals[v], self._vertex_face[v]
 
-    def nearest_coarse_vertex(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def nearest_coarse_vertex(self, points, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Like :meth:`nearest_vertex` on a thinned set of about 2000 vertices (coarse registration)."""
-        got = _grid_query(self._coarse_grid, points, self.vertices, self.vertex_normals)
+        got = self._grid_answers(self._coarse_grid, points, backend)
         if got is not None:
             return got[0], got[2], got[3]
         d, i = self._coarse_tree.query(points)
@@ -1614,7 +1637,7 @@ class BVHTracker:
     queries examine only the nodes that a 1-Lipschitz bound from there, or their box, puts within the
     point's distance to its previous closest face; they evaluate the faces of those leaves that pass a
     point-to-disk bound and open those boxes into their children (see :func:`_tracked_kernel`). Needs
-    numba (see :meth:`Target.fast_tracker`).
+    the C backend (:meth:`Target.fast_tracker` falls back to :class:`ClosestTracker`).
 
     Parameters
     ----------
@@ -1624,13 +1647,16 @@ class BVHTracker:
         Default half the median face radius.
     capacity : int
         Nodes kept per point at most; a point whose frontier outgrows it is walked afresh.
+    backend : "auto" or "c", optional
+        Default: the target's, which must be "c".
     """
 
-    def __init__(self, target: Target, margin: float | None = None, capacity: int = 128):
-        kernels = _bvh_kernels()
-        if kernels is None:
-            raise ValueError("BVHTracker needs numba; use Target.fast_tracker() to fall back to ClosestTracker")
-        self._kernel = kernels[1]
+    def __init__(self, target: Target, margin: float | None = None, capacity: int = 128,
+                 backend: str | None = None):
+        if target._backend(backend) != "c":
+            raise ValueError("BVHTracker needs the C backend (solver._cgeometry); Target.fast_tracker() falls back "
+                             "to ClosestTracker")
+        self._kernel = _cgeometry().bvh_tracked  # (tests swap in _tracked_kernel, the plain Python reference)
         self.target = target
         self.margin = _check_margin(0.5 * float(np.median(target._radius)) if margin is None else float(margin), margin)
         if int(capacity) < 1:
@@ -1652,7 +1678,7 @@ class BVHTracker:
         face : (n,) int
         """
         T = self.target
-        p = _as_points(points)
+        p = np.ascontiguousarray(_as_points(points))
         n = len(p)
         if self._n != n:
             if hint is None:

@@ -26,8 +26,12 @@ Rigid registration (rotation + translation; no scaling, no reflection) of simula
    (:meth:`~solver.deviation.Target.fast_tracker`). It stops when the model predicts less than ``rtol`` of
    the cost to gain, so the last exact query is the measurement returned.
 
-The normal equations of every step are built in one compiled pass (numba, :func:`_normal_equations_loop`;
-numpy :func:`_normal_equations_reference` without numba and as its test oracle).
+The normal equations of every step, the damped step and the pose update are one compiled call (the C
+extension ``solver._cgeometry``, a line-by-line translation of the plain Python
+:func:`_step_compose_loop` and :func:`_exact_step_loop`, which give the same bits); on the numpy backend
+the batched numpy functions (:func:`_normal_equations_reference`, :func:`_gauss_newton_step`,
+:func:`_compose`) run, also the compiled kernels' test oracle. :func:`register`'s ``backend=`` (default:
+the target's, :attr:`Target.backend`) chooses for it and for the target's queries.
 
 Everything is deterministic: no random sampling, fixed candidate order.
 """
@@ -39,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .deviation import Target, _as_points, principal_frame
+from .deviation import Target, _as_points, _cgeometry, geometry_backend, principal_frame
 
 __all__ = ["Registration", "register", "rotation_matrix", "apply_transform", "register_reference"]
 
@@ -217,7 +221,7 @@ def _normal_equations_reference(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, b
 
 def _normal_equations_loop(y, c, nrm, beta, centre, H, g, L):
     """Same as :func:`_normal_equations_reference`, one pass over the nodes per pose, into the given
-    arrays. Plain Python that numba compiles (:func:`_normal_kernel`)."""
+    arrays (plain Python: the reference of ``_cgeometry.normal_equations``)."""
     B, m = y.shape[0], y.shape[1]
     J = np.empty(6)
     for b in range(B):
@@ -283,7 +287,8 @@ def _normal_equations_loop(y, c, nrm, beta, centre, H, g, L):
 
 
 def _solve_compose_pose(H, g, L, centre, m, damping, R, t, R_out, t_out):
-    """One pose of :func:`_gauss_newton_step` followed by :func:`_compose`, written out for numba.
+    """One pose of :func:`_gauss_newton_step` followed by :func:`_compose`, written out (the C kernels'
+    reference).
 
     H (6, 6), g (6,), centre (3,), R (3, 3), t (3,) float in; the new pose into R_out (3, 3) and t_out (3,).
     Returns (predicted decrease of the mean squared residual, |ω|, |τ|). The 6 x 6 system is solved by
@@ -369,7 +374,8 @@ def _solve_compose_pose(H, g, L, centre, m, damping, R, t, R_out, t_out):
 
 
 def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, tn, xs, y_out):
-    """:func:`_gauss_newton_step` then :func:`_compose` for every pose, in one compiled call.
+    """:func:`_gauss_newton_step` then :func:`_compose` for every pose, in one pass (plain Python: the
+    reference of ``_cgeometry.step_compose``).
 
     y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float in; new poses into R_out (B, 3, 3), t_out (B, 3);
     predicted decreases, |ω| and |τ| into gain, wn, tn (B,); the points xs (k, 3) moved to every new pose
@@ -388,7 +394,8 @@ def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, t
 
 
 def _exact_step_loop(x, R, t, d, c, beta, damping, R_out, t_out, y_out):
-    """One refinement step of :func:`register`'s exact stage, compiled: the nodes x (Q, 3) at the pose
+    """One refinement step of :func:`register`'s exact stage (plain Python: the reference of
+    ``_cgeometry.exact_step``): the nodes x (Q, 3) at the pose
     R (3, 3), t (3,) with exact distances d (Q,) and closest points c (Q, 3); point-to-plane normals
     (y − c) / d (zero where d ≈ 0), the damped step, the new pose into R_out, t_out and the nodes moved
     there into y_out (Q, 3). Returns (predicted decrease, |ω|, |τ|)."""
@@ -411,37 +418,20 @@ def _exact_step_loop(x, R, t, d, c, beta, damping, R_out, t_out, y_out):
     return gain, wn, tn
 
 
-_NORMAL_KERNEL = None
-
-
-def _normal_kernel():
-    """(normal equations, step-and-compose, exact step) compiled, or None without numba (numpy used).
-    The helpers are compiled first and bound as module globals so the callers compile against them."""
-    global _NORMAL_KERNEL, _normal_equations_loop, _solve_compose_pose
-    if _NORMAL_KERNEL is None:
-        try:
-            import numba
-        except ImportError:
-            _NORMAL_KERNEL = False
-        else:
-            jit = numba.njit(cache=True, nogil=True)
-            _normal_equations_loop = jit(_normal_equations_loop)
-            _solve_compose_pose = jit(_solve_compose_pose)
-            _NORMAL_KERNEL = (_normal_equations_loop, jit(_step_compose_loop), jit(_exact_step_loop))
-    return _NORMAL_KERNEL or None
-
-
-def _normal_equations(y, c, nrm, beta):
-    kernels = _normal_kernel()
-    if kernels is None:
+def _normal_equations(y, c, nrm, beta, backend: str | None = "auto"):
+    """:func:`_normal_equations_reference` on the numpy backend, else its C kernel (same arguments and
+    results)."""
+    if geometry_backend(backend) == "numpy":
         return _normal_equations_reference(y, c, nrm, beta)
     B = y.shape[0]
     centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
-    kernels[0](np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), centre, H, g, L)
+    _cgeometry().normal_equations(np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(c, dtype=np.float64),
+                                  np.ascontiguousarray(nrm, dtype=np.float64), float(beta), centre, H, g, L)
     return centre, H, g, L
 
 
-def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9):
+def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9,
+                       backend: str | None = "numpy"):
     """Batched damped Gauss-Newton step for residuals r = (y - c)·n about each batch's centroid, plus
     ``beta`` times the point-to-point residuals y - c; ``damping`` is the Levenberg-Marquardt weight, a
     fraction of the mean eigenvalue of the (scaled) normal matrix.
@@ -450,9 +440,10 @@ def _gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: floa
     cylinder or off the edge of a patch for free when the correspondences are nearest vertices.
 
     y, c, nrm : (B, m, 3); returns rotation vectors (B, 3), translations (B, 3), centres (B, 3) and the
-    predicted decrease (B,) of the mean squared residual if the step is taken.
+    predicted decrease (B,) of the mean squared residual if the step is taken. ``backend``: of the normal
+    equations (the rest is numpy).
     """
-    centre, H, g, L = _normal_equations(y, c, nrm, beta)
+    centre, H, g, L = _normal_equations(y, c, nrm, beta, backend)
     # solve in (ω L, τ), L the nodes' rms radius, so rotation and translation weigh alike; the damping
     # keeps the step finite along directions the target does not fix (a plane's slide, a sphere's turn)
     L = L + 1e-300
@@ -481,15 +472,15 @@ def _compose(R, t, w, tau, centre):
     return R_new, t_new
 
 
-def _step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9, points=None):
-    """:func:`_gauss_newton_step` then :func:`_compose` (compiled when numba is there).
+def _step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9, points=None, backend: str | None = "auto"):
+    """:func:`_gauss_newton_step` then :func:`_compose`: numpy, or on the C backend one compiled call
+    (``_cgeometry.step_compose``, the translation of :func:`_step_compose_loop`).
 
     y, c, nrm (B, m, 3), R (B, 3, 3), t (B, 3) float; points (k, 3) float, optional. Returns the new
     R (B, 3, 3) and t (B, 3), the predicted decrease (B,), the norms (B,) of the rotation vector and of
     the translation, and ``points`` moved to every new pose (B, k, 3) (None without ``points``).
     """
-    kernels = _normal_kernel()
-    if kernels is None:
+    if geometry_backend(backend) == "numpy":
         w, tau, centre, gain = _gauss_newton_step(y, c, nrm, beta=beta, damping=damping)
         R_new, t_new = _compose(R, t, w, tau, centre)
         moved = None if points is None else np.einsum("bij,mj->bmi", R_new, points) + t_new[:, None, :]
@@ -498,17 +489,20 @@ def _step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9, point
     R_new, t_new, gain, wn, tn = np.empty((B, 3, 3)), np.empty((B, 3)), np.empty(B), np.empty(B), np.empty(B)
     xs = np.zeros((0, 3)) if points is None else np.ascontiguousarray(points, dtype=np.float64)
     moved = np.empty((B, len(xs), 3))
-    kernels[1](np.ascontiguousarray(y), np.ascontiguousarray(c), np.ascontiguousarray(nrm), float(beta), float(damping),
-               np.ascontiguousarray(R), np.ascontiguousarray(t), R_new, t_new, gain, wn, tn, xs, moved)
+    f64 = np.float64
+    _cgeometry().step_compose(np.ascontiguousarray(y, dtype=f64), np.ascontiguousarray(c, dtype=f64),
+                              np.ascontiguousarray(nrm, dtype=f64), float(beta), float(damping),
+                              np.ascontiguousarray(R, dtype=f64), np.ascontiguousarray(t, dtype=f64), R_new, t_new, gain,
+                              wn, tn, xs, moved)
     return R_new, t_new, gain, wn, tn, None if points is None else moved
 
 
-def _exact_step(x, R, t, d, c, beta: float, damping: float):
+def _exact_step(x, R, t, d, c, beta: float, damping: float, backend: str | None = "auto"):
     """One step of the exact stage from the pose R (3, 3), t (3,) where the nodes x (Q, 3) have exact
     distances d (Q,) and closest points c (Q, 3). Returns the new R, t, the nodes y (Q, 3) moved there,
-    the predicted decrease and the norms of the rotation vector and of the translation."""
-    kernels = _normal_kernel()
-    if kernels is None:
+    the predicted decrease and the norms of the rotation vector and of the translation: numpy, or on the C
+    backend one compiled call (``_cgeometry.exact_step``, the translation of :func:`_exact_step_loop`)."""
+    if geometry_backend(backend) == "numpy":
         yk = x @ R.T + t
         with np.errstate(invalid="ignore", divide="ignore"):
             nrm = np.where((d > 1e-12)[:, None], (yk - c) / d[:, None], 0.0)
@@ -516,16 +510,19 @@ def _exact_step(x, R, t, d, c, beta: float, damping: float):
         R_new, t_new = _compose(R[None], t[None], w, tau, centre)
         return (R_new[0], t_new[0], x @ R_new[0].T + t_new[0], float(gain[0]), float(np.linalg.norm(w)),
                 float(np.linalg.norm(tau)))
+    f64 = np.float64
+    x = np.ascontiguousarray(x, dtype=f64)
     R_new, t_new, y = np.empty((3, 3)), np.empty(3), np.empty_like(x)
-    gain, wn, tn = kernels[2](x, np.ascontiguousarray(R), np.ascontiguousarray(t), d, np.ascontiguousarray(c),
-                              float(beta), float(damping), R_new, t_new, y)
+    gain, wn, tn = _cgeometry().exact_step(x, np.ascontiguousarray(R, dtype=f64), np.ascontiguousarray(t, dtype=f64),
+                                           np.ascontiguousarray(d, dtype=f64), np.ascontiguousarray(c, dtype=f64),
+                                           float(beta), float(damping), R_new, t_new, y)
     return R_new, t_new, y, gain, wn, tn
 
 
 def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
              axial: bool | None = None,
              coarse_points: int = 32, coarse_iterations: int = 6, select_points: int | None = None, max_iterations: int = 20,
-             tol: float = 1e-7, rtol: float = 1e-6) -> Registration:
+             tol: float = 1e-7, rtol: float = 1e-6, backend: str | None = None) -> Registration:
     """Rigidly register simulated nodes to a target surface.
 
     Parameters
@@ -553,6 +550,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         rms distance from their centroid, a rigid invariant) fall below it.
     rtol : float
         Or when the next step is predicted to lower the mean squared distance by less than this fraction.
+    backend : "auto", "c" or "numpy", optional
+        Kernels of the steps and of the target's queries (:func:`solver.deviation.geometry_backend`);
+        default the target's (:attr:`Target.backend`).
 
     Returns
     -------
@@ -563,6 +563,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         raise ValueError(f"target must be a solver.deviation.Target, got {type(target).__name__}")
     if len(x) < 3:
         raise ValueError(f"registration needs at least 3 nodes, got {len(x)}")
+    be = target._backend(backend)
     # the nodes' size, rigid-invariant (a bounding box's diagonal is not) so the stopping rules are too
     size = 2.0 * math.sqrt(float(np.mean(np.sum((x - x.mean(axis=0)) ** 2, axis=1)))) or 1.0
     Rs, ts = [], []
@@ -592,7 +593,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
         y = np.einsum("bij,mj->bmi", R, xs) + t[:, None, :]
         for i in range(coarse_iterations):
             B = len(keep)
-            dv, c, nrm = target.nearest_coarse_vertex(y.reshape(-1, 3))
+            dv, c, nrm = target.nearest_coarse_vertex(y.reshape(-1, 3), backend=be)
             if i == coarse_iterations // 2 and B > survivors:
                 score = (dv.reshape(B, m) ** 2).mean(axis=1)
                 top = np.sort(np.argsort(score, kind="stable")[:survivors])
@@ -601,7 +602,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
                 B = len(keep)
             # (the kernel also moves the subsample to the new poses: the next iteration's y)
             R, t, _, _, _, y = _step_and_compose(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), R, t, beta=_BETA,
-                                                 points=xs)
+                                                 points=xs, backend=be)
     else:
         keep = np.zeros(1, dtype=np.int64)
 
@@ -614,9 +615,9 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     hint = None
     for _ in range(_MIDDLE_ITERATIONS if n_cand > 1 else 0):
         y = np.einsum("bij,mj->bmi", R, x) + t[:, None, :]
-        _, c, nrm, hint = target.nearest_vertex_face(y.reshape(-1, 3))
+        _, c, nrm, hint = target.nearest_vertex_face(y.reshape(-1, 3), backend=be)
         c, nrm = c.reshape(B, n, 3), nrm.reshape(B, n, 3)
-        R, t, gain, wn, tn, _ = _step_and_compose(y, c, nrm, R, t, beta=_BETA)
+        R, t, gain, wn, tn, _ = _step_and_compose(y, c, nrm, R, t, beta=_BETA, backend=be)
         # the model's cost after the step (its cost now less the predicted decrease) scores the poses
         # below without another nearest-vertex query
         e = y - c
@@ -642,14 +643,15 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     j = 0
     if B > 1:
         sub = _subsample(n, n if select_points is None else int(select_points))
-        ds, _, fs = target.closest_fast(y[:, sub].reshape(-1, 3), hint=None if hint is None else hint[:, sub].ravel())
+        ds, _, fs = target.closest_fast(y[:, sub].reshape(-1, 3), hint=None if hint is None else hint[:, sub].ravel(),
+                                        backend=be)
         j = int(np.argmin((ds.reshape(B, len(sub)) ** 2).mean(axis=1)))
         if len(sub) == n:  # the exact closest faces: the tightest start for the tracker's listing
             hint[j] = fs.reshape(B, n)[j]
     best = int(keep[j])
     R, t = R[j], t[j]
     # the nodes move little from here on: the tracker walks each node's box tree once, here, and keeps its frontier
-    tracker = target.fast_tracker()
+    tracker = target.fast_tracker(backend=be)
     d, c, f = tracker.closest(y[j], hint=None if hint is None else hint[j])
     cost = float(np.mean(d * d))
     Rk, tk, dk, ck, fk = R, t, d, c, f  # last accepted (measured) pose
@@ -665,7 +667,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     it = 1
     while True:
         # (one compiled call: the normals (y - c) / d, the damped step, the new pose and the nodes there)
-        R, t, y, gain, wn, tn = _exact_step(x, Rk, tk, dk, ck, beta, mu)
+        R, t, y, gain, wn, tn = _exact_step(x, Rk, tk, dk, ck, beta, mu, backend=be)
         small = wn < tol and tn < tol * size
         if small or gain <= rtol * cost or it >= max_iterations or mu > 1e6:
             break

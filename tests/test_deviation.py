@@ -14,6 +14,9 @@ from solver.deviation import (Target, closest_point_naive, closest_point_on_tria
                               normalized_deviation, shape_deviation)
 from solver.registration import register, register_reference, rotation_matrix
 from solver.smooth import smoothed_surface
+from solver import backend as _backend
+
+needs_c = pytest.mark.skipif(_backend.extension("_cgeometry") is None, reason="solver._cgeometry not built")
 
 
 # ----------------------------------------------------------------------------------- helpers
@@ -412,18 +415,18 @@ def test_closest_fast_equals_naive_and_numpy(seed):
         T.closest_fast(np.vstack([P[:2], [np.nan, 0, 0]]))
 
 
+@needs_c
 def test_plain_python_walk_equals_compiled():
-    # the walk is plain Python that numba compiles; run uncompiled it must give the same answers
+    # the C walk is a translation of the plain Python one: the same bits, hinted or not, pruned or not
     import solver.deviation as dv
 
-    if dv._bvh_kernels() is None:
-        pytest.skip("numba not installed: closest_fast is Target.closest")
     T, f = bumpy(n=9)
     P = _mixed_points(T, f, 3, n=20)
-    plain = T._walk(dv._closest_kernel, P)
-    compiled = T.closest_fast(P)
-    np.testing.assert_array_equal(plain[0], compiled[0])
-    np.testing.assert_array_equal(plain[2], compiled[2])
+    hint = np.random.default_rng(3).integers(0, T.n_faces, size=len(P))
+    for h in (None, hint):
+        for prune in (True, False):
+            _same_bits(T._walk(dv._closest_kernel, P, h, prune), T._walk(dv._cgeometry().bvh_closest, P, h, prune))
+    _same_bits(T._walk(dv._closest_kernel, P), T.closest_fast(P, backend="c"))
 
 
 def test_bvh_tracker_equals_fresh_queries_along_a_path():
@@ -431,7 +434,7 @@ def test_bvh_tracker_equals_fresh_queries_along_a_path():
 
     T, f = bumpy(n=21)
     if type(T.fast_tracker()) is not BVHTracker:
-        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
+        pytest.skip("the numpy backend: fast_tracker is ClosestTracker")
     rng = np.random.default_rng(14)
     xy = rng.uniform(-45, 45, size=(60, 2))
     P = np.column_stack([xy, f(xy[:, 0], xy[:, 1]) + rng.normal(scale=3.0, size=60)])
@@ -487,8 +490,8 @@ def test_bvh_tracker_equals_closest_fast_bit_for_bit(capacity, margin):
 
     T, f = bumpy(n=17)
     if type(T.fast_tracker()) is not dv.BVHTracker:
-        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
-    kernel = dv._bvh_kernels()[0]
+        pytest.skip("the numpy backend: fast_tracker is ClosestTracker")
+    kernel = dv._cgeometry().bvh_closest
     rng = np.random.default_rng(capacity + (7 if margin is None else int(margin)))
     P = _mixed_points(T, f, 11, n=40)
     path = _tracker_path(T, P, rng, 16)
@@ -520,7 +523,7 @@ def test_bvh_tracker_ties_go_to_the_lowest_face():
     X, Y = np.meshgrid(s, s, indexing="ij")
     T = Target(np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(-1, 3), st.grid_faces(n, n))
     if type(T.fast_tracker()) is not dv.BVHTracker:
-        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
+        pytest.skip("the numpy backend: fast_tracker is ClosestTracker")
     ij = np.array([(i, j) for i in range(2, n - 2) for j in range(2, n - 2)])
     above_vertex = np.column_stack([4.0 * ij, np.full(len(ij), 3.0)])
     above_edge = above_vertex + [2.0, 0.0, 0.0]
@@ -540,19 +543,23 @@ def test_bvh_tracker_ties_go_to_the_lowest_face():
                     assert face == np.flatnonzero((T.faces == vid).any(axis=1)).min()
 
 
-def test_plain_python_tracked_kernel_equals_compiled():
-    # the tracked kernel is plain Python that numba compiles; run uncompiled it must give the same bits
+@needs_c
+@pytest.mark.parametrize("capacity, prune", [(16, True), (3, True), (16, False)])
+def test_plain_python_tracked_kernel_equals_compiled(capacity, prune):
+    # the C tracked kernel is a translation of the plain Python one: the same bits, the same frontiers
     import solver.deviation as dv
 
     T, f = bumpy(n=9)
-    if type(T.fast_tracker()) is not dv.BVHTracker:
-        pytest.skip("numba not installed: fast_tracker is ClosestTracker")
     P = _mixed_points(T, f, 4, n=12)
-    path = _tracker_path(T, P, np.random.default_rng(5), 5)
-    compiled, plain = dv.BVHTracker(T, capacity=16), dv.BVHTracker(T, capacity=16)
+    path = _tracker_path(T, P, np.random.default_rng(5 + capacity), 6)
+    compiled, plain = dv.BVHTracker(T, capacity=capacity, backend="c"), dv.BVHTracker(T, capacity=capacity, backend="c")
     plain._kernel = dv._tracked_kernel
-    for Q in path:
-        _same_bits(plain.closest(Q), compiled.closest(Q))
+    compiled._prune = plain._prune = prune
+    for k, Q in enumerate(path):
+        hint = np.random.default_rng(k).integers(0, T.n_faces, size=len(Q)) if k == 0 else None
+        _same_bits(plain.closest(Q, hint=hint), compiled.closest(Q, hint=hint))
+        for a in ("_p0", "_boxes", "_bkey", "_nbox"):
+            np.testing.assert_array_equal(getattr(plain, a), getattr(compiled, a))
     assert plain.n_searched == compiled.n_searched
 
 
@@ -562,9 +569,9 @@ def test_disk_bounds_hold_for_slivers():
     # that offset away: the disk bound must not drop the sliver (the half-thickness keeps it a bound)
     import solver.deviation as dv
 
-    if dv._bvh_kernels() is None:
-        pytest.skip("numba not installed: closest_fast is Target.closest")
-    kernel = dv._bvh_kernels()[0]
+    if dv.geometry_backend() != "c":
+        pytest.skip("the numpy backend: closest_fast is Target.closest")
+    kernel = dv._cgeometry().bvh_closest
     rng = np.random.default_rng(1)
     tested = dropped = 0
     while tested < 20:
@@ -631,21 +638,29 @@ def test_vertex_faces_hold_their_vertex():
     assert (np.abs(tri - c[:, None, :]).max(axis=2) == 0).any(axis=1).all()
 
 
+@needs_c
 @pytest.mark.parametrize("beta", [0.0, 0.1])
 def test_compiled_normal_equations_match_numpy(beta):
-    from solver.registration import _normal_equations, _normal_equations_reference
+    # the C pass against the batched numpy formulas (to rounding: another summation order) and against
+    # its plain Python reference (bit for bit)
+    import solver.registration as rg
 
     rng = np.random.default_rng(int(beta * 10))
     y = rng.normal(scale=30.0, size=(5, 40, 3))
     c = y + rng.normal(size=y.shape)
     n = rng.normal(size=y.shape)
     n /= np.linalg.norm(n, axis=2, keepdims=True)
-    for a, b in zip(_normal_equations(y, c, n, beta), _normal_equations_reference(y, c, n, beta)):
+    got = rg._normal_equations(y, c, n, beta, backend="c")
+    for a, b in zip(got, rg._normal_equations(y, c, n, beta, backend="numpy")):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
+    plain = np.empty((5, 3)), np.empty((5, 6, 6)), np.empty((5, 6)), np.empty(5)
+    rg._normal_equations_loop(y, c, n, beta, *plain)
+    _same_bits(got, plain)
 
 
+@needs_c
 @pytest.mark.parametrize("beta, damping", [(0.0, 1e-9), (0.1, 1e-9), (0.03, 1e-3), (0.5, 16.0)])
-def test_compiled_steps_match_numpy(beta, damping, monkeypatch):
+def test_compiled_steps_match_numpy(beta, damping):
     # the compiled Gauss-Newton step with its pose update (coarse and middle stages) and the exact stage's
     # step (normals from the closest points) against the numpy functions they replace
     import solver.registration as rg
@@ -662,35 +677,43 @@ def test_compiled_steps_match_numpy(beta, damping, monkeypatch):
     d = np.abs(rng.normal(size=m)) + 0.1
     d[3] = 0.0  # a node on the surface: no normal
     cx = x @ R[0].T + t[0] + rng.normal(size=(m, 3))
-    assert rg._normal_kernel() is not None
-    fast = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x)
-    fast_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping)
-    monkeypatch.setattr(rg, "_NORMAL_KERNEL", False)
-    slow = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x)
-    slow_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping)
+    fast = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x, backend="c")
+    fast_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping, backend="c")
+    slow = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x, backend="numpy")
+    slow_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping, backend="numpy")
     for a, b in zip(fast, slow):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
     for a, b in zip(fast_exact, slow_exact):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
     assert np.all(np.abs(fast[0][0] - R[0]) > 0) and fast_exact[3] > 0  # the steps are not trivial
+    # and bit for bit their plain Python references
+    B = len(R)
+    out = np.empty((B, 3, 3)), np.empty((B, 3)), np.empty(B), np.empty(B), np.empty(B)
+    moved = np.empty((B, m, 3))
+    rg._step_compose_loop(y, c, n, beta, damping, R, t, *out, x, moved)
+    _same_bits(fast, out + (moved,))
+    Ro, to, yo = np.empty((3, 3)), np.empty(3), np.empty((m, 3))
+    gwt = rg._exact_step_loop(x, R[0], t[0], d, cx, beta, damping, Ro, to, yo)
+    _same_bits(fast_exact, (Ro, to, yo) + tuple(gwt))
 
 
-def test_registration_without_numba_matches(monkeypatch):
+@needs_c
+def test_registration_on_numpy_matches():
     # the numpy paths (closest, ClosestTracker, numpy normal equations) are kept as the fallback and oracle
     import solver.deviation as dv
-    import solver.registration as rg
 
     T, f = bumpy(n=41)
     s = np.linspace(-40, 40, 10)
     X, Y = np.meshgrid(s, s, indexing="ij")
     sim = np.stack([X, Y, f(X, Y) + 2.0 * np.cos(X / 17) * np.sin(Y / 23)], axis=-1).reshape(-1, 3)
     moved = sim @ Rotation.from_euler("xyz", [2.0, -0.7, 0.4]).as_matrix().T + [40, 10, -25]
-    fast = register(moved, T)
-    monkeypatch.setattr(dv, "_BVH_KERNELS", False)
-    monkeypatch.setattr(dv, "_GRID_KERNELS", False)  # nearest vertices from the k-d trees
-    monkeypatch.setattr(rg, "_NORMAL_KERNEL", False)
-    assert type(T.fast_tracker()) is dv.ClosestTracker
-    slow = register(moved, T)
+    fast = register(moved, T, backend="c")
+    assert type(T.fast_tracker(backend="numpy")) is dv.ClosestTracker
+    slow = register(moved, T, backend="numpy")  # nearest vertices from the k-d trees
+    T2 = Target(T.vertices, T.faces, backend="numpy")
+    same = register(moved, T2)  # the target's backend is the default
+    _same_bits((same.rotation, same.translation, same.distance, same.face),
+               (slow.rotation, slow.translation, slow.distance, slow.face))
     np.testing.assert_allclose(fast.rotation, slow.rotation, atol=1e-6)
     np.testing.assert_allclose(fast.distance, slow.distance, atol=1e-6)
     assert fast.rms > 0.3  # not an exact fit, so the optimum is a real compromise

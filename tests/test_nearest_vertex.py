@@ -14,7 +14,10 @@ from solver.deviation import Target, build_point_grid, nearest_point
 
 CALF = Path(__file__).resolve().parents[1] / "assets" / "targets" / "calf_9x9.ply"
 
-needs_numba = pytest.mark.skipif(dv._grid_kernels() is None, reason="numba not installed: the k-d trees answer")
+from solver import backend as _backend
+
+HAS_C = _backend.extension("_cgeometry") is not None
+needs_c = pytest.mark.skipif(not HAS_C, reason="solver._cgeometry not built: the k-d trees answer")
 
 
 # ----------------------------------------------------------------------------------- helpers
@@ -169,8 +172,6 @@ def test_lists_hold_every_nearest_point_of_their_cell():
     rng = np.random.default_rng(2)
     pts = random_sets()["sheet"]
     g = build_point_grid(pts, lists=True)
-    if not g["list_shape"].any():
-        pytest.skip("no list grid without numba")
     llo, lh, dims = g["list_geo"][0], g["list_geo"][1, 0], g["list_shape"]
     for cell in rng.integers(0, np.prod(dims), size=40):
         i = np.array(np.unravel_index(cell, dims))
@@ -183,15 +184,15 @@ def test_lists_hold_every_nearest_point_of_their_cell():
     assert (lengths >= 1).all() and np.median(lengths) < 20  # short lists: the point of the grid
 
 
-@needs_numba
+@needs_c
 def test_plain_python_loops_equal_compiled():
-    # the loops are plain Python that numba compiles; run uncompiled they give the same answers
+    # the C loops are translations of the plain Python ones: the same lists, the same answers
     rng = np.random.default_rng(4)
     xy = rng.uniform(-20, 20, size=(90, 2))
     pts = np.column_stack([xy, 0.02 * xy[:, 0] ** 2 + np.sin(xy[:, 1] / 5)])
     g = build_point_grid(pts, lists=False)
     plain = dv._list_grid(g, dv._grid_list_kernel)
-    compiled = dv._list_grid(g, dv._grid_kernels()[1])
+    compiled = dv._list_grid(g, dv._c_list_kernel)
     for k in plain:
         np.testing.assert_array_equal(plain[k], compiled[k])
     g.update(compiled)
@@ -208,7 +209,7 @@ def test_plain_python_loops_equal_compiled():
 def test_list_grid_over_budget_is_dropped_and_the_rings_answer():
     pts = random_sets()["sphere"]
     g = build_point_grid(pts, lists=False)
-    kernel = (dv._grid_kernels() or (None, dv._grid_list_kernel))[1]
+    kernel = dv._c_list_kernel if HAS_C else dv._grid_list_kernel
     small = dv._list_grid(g, lambda lgeo, dims, levels, budget, p, lstart: kernel(lgeo, dims, levels, 50, p, lstart))
     assert not small["list_shape"].any() and len(small["list"]) == 0
     g.update(small)
@@ -227,8 +228,9 @@ def test_bad_input():
     g = build_point_grid(np.eye(3))
     with pytest.raises(ValueError, match="row 0"):
         nearest_point(g, [[np.inf, 0, 0]])
-    assert dv._grid_query(g, [[np.nan, 0, 0]]) is None  # the Target then asks its k-d tree
-    assert dv._grid_query(g, [1.0, 2.0, 3.0]) is None  # not (n, 3): likewise
+    for kernel in ((None, dv._grid_kernel) if HAS_C else (dv._grid_kernel,)):
+        assert dv._grid_query(g, [[np.nan, 0, 0]], kernel=kernel) is None  # the Target then asks its k-d tree
+        assert dv._grid_query(g, [1.0, 2.0, 3.0], kernel=kernel) is None  # not (n, 3): likewise
     d, lab = nearest_point(g, [0.2, 0.9, 0.0])
     assert lab.shape == (1,) and lab[0] == 1
 
@@ -293,7 +295,7 @@ def test_calf_target_equals_kdtree():
     rng = np.random.default_rng(9)
     P = target_queries(T, rng)
     assert_target_same_as_trees(T, P)
-    if dv._grid_kernels() is not None:
+    if T.backend == "c":
         assert T._vertex_grid["list_shape"].any()
         # most queries were answered from the lists, the far ones by the rings
         g = T._vertex_grid
@@ -314,19 +316,24 @@ def test_target_with_a_thinned_coarse_set():
     np.testing.assert_array_equal(x, T.vertices[lab_ref])
 
 
-def test_target_without_numba_uses_the_trees(monkeypatch):
+@needs_c
+def test_target_on_numpy_uses_the_trees():
     T = bumpy(n=21)
+    T.backend = "c"
     P = target_queries(T, np.random.default_rng(12))
     fast = (T.nearest_vertex(P), T.nearest_vertex_face(P), T.nearest_coarse_vertex(P))
-    monkeypatch.setattr(dv, "_GRID_KERNELS", False)
-    assert dv._grid_query(T._vertex_grid, P) is None
-    slow = (T.nearest_vertex(P), T.nearest_vertex_face(P), T.nearest_coarse_vertex(P))
-    for a, b in zip(fast, slow):
-        for x, y in zip(a, b):
-            np.testing.assert_array_equal(x, y)
-    T2 = bumpy(n=21)  # built without numba: no list grid, and the trees answer
-    assert not T2._vertex_grid["list_shape"].any()
+    slow = (T.nearest_vertex(P, backend="numpy"), T.nearest_vertex_face(P, backend="numpy"),
+            T.nearest_coarse_vertex(P, backend="numpy"))
+    tree = tree_answers(T, P)
+    for a, b, c in zip(fast, slow, tree):
+        for y, z in zip(b, c):
+            np.testing.assert_array_equal(y, z)  # numpy: the k-d trees' answers
+        np.testing.assert_array_equal(a[0], b[0])  # C: the same distance bits
+    T2 = Target(T.vertices, T.faces, backend="numpy")  # built on numpy: no list grid, and the trees answer
+    assert T2.backend == "numpy" and not T2._vertex_grid["list_shape"].any()
     np.testing.assert_array_equal(T2.nearest_vertex(P)[0], fast[0][0])
+    with pytest.raises(ValueError, match="backend"):
+        Target(T.vertices, T.faces, backend="numba")
 
 
 def test_target_single_point_and_other_shapes_behave_as_before():
