@@ -1,4 +1,4 @@
-"""Exact point-to-surface distance, registration and deviation (issue 5)."""
+"""Exact point-to-surface distance, registration and deviation."""
 
 import math
 import pickle
@@ -717,6 +717,36 @@ def test_registration_on_numpy_matches():
     np.testing.assert_allclose(fast.rotation, slow.rotation, atol=1e-6)
     np.testing.assert_allclose(fast.distance, slow.distance, atol=1e-6)
     assert fast.rms > 0.3  # not an exact fit, so the optimum is a real compromise
+
+
+def test_without_the_extension_geometry_runs_on_numpy():
+    # as where no C compiler built solver._cgeometry (and numba is absent): "auto" is numpy, distances,
+    # trackers and registration answer, and backend='c' is one clear error
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['solver._cgeometry'] = None; sys.modules['numba'] = None\n"
+            "import numpy as np\n"
+            "from solver import targets as st\n"
+            "from solver.deviation import Target, closest_point_naive, geometry_backend\n"
+            "from solver.registration import register, rotation_matrix\n"
+            "T = st.plane(resolution=9)\n"
+            "P = np.random.default_rng(0).normal(scale=20.0, size=(30, 3))\n"
+            "d, _, _ = T.closest_fast(P)\n"
+            "dt, _, _ = T.fast_tracker().closest(P)\n"
+            "V = T.vertices[::7] @ rotation_matrix([0.1, -0.2, 0.3]).T + [3.0, -2.0, 1.0]\n"
+            "reg = register(V, T)\n"
+            "print(geometry_backend(), T.backend, type(T.fast_tracker()).__name__,\n"
+            "      np.allclose(d, closest_point_naive(P, T.vertices, T.faces)[0], atol=1e-10),\n"
+            "      np.array_equal(d, dt), reg.rms < 1e-6,\n"
+            "      'numba' in [m.split('.')[0] for m in sys.modules if sys.modules[m] is not None])\n"
+            "Target(T.vertices, T.faces, backend='c')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ))
+    assert out.stdout.split() == ["numpy", "numpy", "ClosestTracker", "True", "True", "True", "False"], out.stderr
+    assert out.returncode != 0 and "backend='c' asked for, but the C extension solver._cgeometry was not built" \
+        in out.stderr
 
 
 @pytest.mark.parametrize("patch", ["calf_9x9", "knee_9x9"])
