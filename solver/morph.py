@@ -324,9 +324,13 @@ def support_dofs(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, quad: 
         c = cell_c[trivial.quad_cell[cand]]
         marked = trivial.block >= 0
         if marked.any() and len(sub):
-            from scipy.spatial import cKDTree
+            m = cell_c[marked]
+            if len(c) * len(m) <= 250_000:  # all pairs (cKDTree's bits): cheaper than importing scipy.spatial (0.2 s)
+                dist = np.sqrt(np.min(((c[:, None, :] - m[None, :, :]) ** 2).sum(axis=2), axis=1))
+            else:
+                from scipy.spatial import cKDTree
 
-            dist, _ = cKDTree(cell_c[marked]).query(c)
+                dist, _ = cKDTree(m).query(c)
         else:
             dist = np.zeros(len(cand))
         centre = np.linalg.norm(c - cell_c.mean(axis=0), axis=1)

@@ -22,9 +22,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
+
+# scipy.linalg and scipy.sparse.linalg (0.4 s to import) are imported where used: only backends that do not
+# report inertia need them, so a solve on the C backend never loads them
 
 #: An eigenvalue of K counts as negative only below ``-NEGATIVE_EIGENVALUE · max |K_ii|``: far above roundoff
 #: (about 1e-16 of the largest entry) and far below the lowest eigenvalues of the paper's weaves at their rest
@@ -109,6 +110,8 @@ def lowest_eigenpair(upper: sp.csc_matrix, factor, shift: float = 0.0, tol: floa
 def dense_lowest(upper: sp.csc_matrix) -> tuple[float, np.ndarray]:
     """(lowest eigenvalue, its unit eigenvector) of K from a dense solve: the fallback for backends that do not
     report inertia, and the tests' oracle."""
+    import scipy.linalg as sla
+
     A = symmetric_full(upper).toarray()
     w, V = sla.eigh(A, subset_by_index=[0, 0])
     v = V[:, 0]
@@ -120,6 +123,8 @@ def dense_lowest(upper: sp.csc_matrix) -> tuple[float, np.ndarray]:
 def sparse_lowest(upper: sp.csc_matrix) -> tuple[float, np.ndarray]:
     """(lowest eigenvalue, its unit eigenvector) of a large K by Lanczos (ARPACK, smallest algebraic), with a
     fixed start vector: the fallback for big weaves on backends that do not report inertia."""
+    import scipy.sparse.linalg as spla
+
     K = symmetric_full(upper)
     w, V = spla.eigsh(K, k=1, which="SA", v0=start_vector(K.shape[0]), tol=1e-10, maxiter=20 * K.shape[0])
     v = V[:, 0]
