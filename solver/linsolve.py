@@ -472,9 +472,9 @@ class Factor:
         The last refactor produced a usable factorization (False: singular; ``solve`` must not be used).
     positive_definite : bool or None
         True when the last refactor's Cholesky (LLᵀ) succeeded, False when it met a non-positive pivot
-        (the step then comes from LDLᵀ); for the block backend, whether all pivot blocks are positive
-        definite (Sylvester: the inertia of K is that of D). None when the backend does not tell
-        (QDLDL, SuperLU).
+        (the step then comes from LDLᵀ); for the block and QDLDL backends, whether all pivots (blocks) of
+        D are positive definite (Sylvester: the inertia of K is that of D). None when the backend does not
+        tell (SuperLU).
     backend : str
         The backend chosen for this topology.
     used : str
@@ -728,6 +728,9 @@ class Factor:
             # ValueError, the first factorization RuntimeError
             self._qd = None
             return False
+        # K = P L D Lᵀ Pᵀ with D diagonal: by Sylvester K's inertia is D's, as for the block LDLᵀ (factors()
+        # copies L: about a tenth of the factorization's time)
+        self.positive_definite = bool(np.all(self._qd.factors()[1] > 0.0))
         self.used = "qdldl"
         return True
 

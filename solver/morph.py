@@ -105,7 +105,7 @@ class SolverOptions:
         for the rest of the solve.
     plain_if_indefinite : with the mixed tangent, a Newton iterate whose tangent is not positive definite
         switches to the plain tangent for the rest of its increment (module docstring). Needs a linear solver
-        that reports definiteness (the block LDLᵀ, CHOLMOD); with one that does not (QDLDL, SuperLU) the
+        that reports definiteness (the block LDLᵀ, CHOLMOD, QDLDL); with one that does not (SuperLU) the
         whole solve uses the plain tangent.
     indefinite_cuts : with ``plain_if_indefinite``, the first this many intermediate increments (λ < 1, not
         snaps) whose Newton iterate meets such a tangent are cut at once instead: the plain tangent's failure
@@ -802,7 +802,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
         v = model.apply_inverse(K, model.load_derivative(x_eq))
         if model.mixed and options.plain_if_indefinite and model.factor is not None \
                 and model.factor.ok and model.factor.positive_definite is None:
-            # this linear solver (QDLDL, SuperLU) does not say where K is indefinite, so the mixed
+            # this linear solver (SuperLU) does not say where K is indefinite, so the mixed
             # tangent could not hand over to the plain one there: the plain tangent throughout, with the
             # step control validated for it (PLAIN_STEPS)
             model.mixed = False

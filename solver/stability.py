@@ -32,7 +32,7 @@ import scipy.sparse as sp
 #: shapes (1e-8 to 1e-6 of it).
 NEGATIVE_EIGENVALUE = 1e-10
 
-#: Free DOFs up to which a backend that does not report inertia (QDLDL, SuperLU) gets a dense eigenvalue check.
+#: Free DOFs up to which a backend that does not report inertia (SuperLU) gets a dense eigenvalue check.
 DENSE_MAX_DOF = 2500
 
 _START_SEED = 20240521

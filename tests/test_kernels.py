@@ -183,9 +183,9 @@ def test_solve_with_either_backend_gives_the_same_rest_shape():
     a = solver.solve(p, backend="numpy")
     b = solver.solve(p, backend="c")
     assert a.stats["backend"] == "numpy" and b.stats["backend"] == "c"
-    # (numpy's QDLDL does not report definiteness, so that solve takes the plain tangent: another path, the
-    # same rest shape to the solver's tolerance)
-    assert np.abs(a.nodes - b.nodes).max() < 1e-6 * np.ptp(b.nodes)
+    # (numpy's QDLDL reports definiteness as the block LDLᵀ does: the same path, rounding apart)
+    assert a.stats["iterations"] == b.stats["iterations"] and a.stats["factorizations"] == b.stats["factorizations"]
+    assert np.abs(a.nodes - b.nodes).max() < 1e-9 * np.ptp(b.nodes)
     c = solver.solve(p, backend="numpy", mixed=False, **solver.morph.PLAIN_STEPS)
     d = solver.solve(p, backend="c", mixed=False, **solver.morph.PLAIN_STEPS)
     assert c.stats["iterations"] == d.stats["iterations"] and np.abs(c.nodes - d.nodes).max() < 1e-9
@@ -227,14 +227,15 @@ def test_environment_switch_falls_back_to_numpy():
 
 
 def test_without_the_extension_the_numpy_backend_solves():
-    """As where no C compiler built solver._ckernels: "auto" is numpy (QDLDL factors), "c" is a clear error."""
+    """As where no C compiler built solver._ckernels: "auto" is numpy (QDLDL factors, and reports definiteness,
+    so the mixed tangent is kept), "c" is a clear error."""
     code = ("import sys; sys.modules['solver._ckernels'] = None; sys.modules['numba'] = None\n"
             "import numpy as np, solver\n"
             "from solver import backend\n"
             "p = np.zeros((5, 5), bool); p[2, 2] = True\n"
             "s = solver.solve(p)\n"
             "print(backend.default(), s.stats['backend'], s.stats['relative_residual'] <= 1e-8, "
-            "s.stats['mixed_off'] is not None)\n"
+            "s.stats['mixed_off'] is None)\n"
             "solver.solve(p, backend='c')")
     out = _run(code, {})
     assert out.stdout.split() == ["numpy", "numpy", "True", "True"], out.stderr

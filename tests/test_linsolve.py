@@ -324,10 +324,9 @@ def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
     used = spy_on_refactor(monkeypatch)
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)  # the size-based choice
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
-    # (final: QDLDL does not report definiteness, so it takes the plain tangent throughout and CHOLMOD the
-    # mixed one; to final's tolerance they meet)
+    # (final: both report definiteness, so both take the mixed tangent; to final's tolerance they meet)
     ref = solver.solve(p, preset="final")
-    assert set(used) == {"qdldl"} and ref.stats["mixed_off"]
+    assert set(used) == {"qdldl"} and ref.stats["mixed_off"] is None
     used.clear()
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 0)
     rs = solver.solve(p, preset="final")
@@ -372,10 +371,12 @@ def test_solve_finite_is_solve_or_none(backend):
         f.solve_finite(b[:-1])
 
 
-def test_block_inertia_flag_follows_the_eigenvalues():
+@pytest.mark.parametrize("backend", ["block", "qdldl"])
+def test_inertia_flag_follows_the_eigenvalues(backend):
     for seed in range(4):
         U = indefinite(5, seed) if seed % 2 else sheet_like(5, seed)
-        f = make_factor(U, "block")
+        f = make_factor(U, backend)
+        assert f.used == backend
         assert f.positive_definite is bool(np.linalg.eigvalsh(symmetric_full(U).toarray()).min() > 0)
 
 
@@ -416,9 +417,9 @@ def test_block_unavailable_falls_back_by_size(monkeypatch):
 
 
 def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
-    """solver.solve uses the block factorization by default and lands where QDLDL lands. With the plain
-    tangent on both sides the two take the same factorizations and differ by rounding only; by default
-    QDLDL, which does not report definiteness, falls back to the plain tangent and still lands there."""
+    """solver.solve uses the block factorization by default and lands where QDLDL lands. Both report
+    definiteness (the inertia of D), so with the plain tangent and with the default mixed one the two take the
+    same factorizations and differ by rounding only."""
     import solver
     from solver import morph
 
@@ -432,12 +433,11 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
     morph._PREPARED.clear()
     ref_plain = solver.solve(p, backend="numpy", **plain)  # (numpy: QDLDL factors)
     ref = solver.solve(p, backend="numpy")
-    assert set(used) == {"qdldl"} and "does not report definiteness" in ref.stats["mixed_off"]
+    assert set(used) == {"qdldl"} and ref.stats["mixed_off"] is None
     assert rs_plain.stats["factorizations"] == ref_plain.stats["factorizations"]
     assert np.max(np.abs(rs_plain.nodes - ref_plain.nodes)) < 1e-9 * np.ptp(ref.nodes)
-    assert ref.stats["factorizations"] == ref_plain.stats["factorizations"]  # the plain path, taken whole
-    assert rs.stats["factorizations"] < ref.stats["factorizations"]
-    assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-6 * np.ptp(ref.nodes)
+    assert rs.stats["factorizations"] == ref.stats["factorizations"] < ref_plain.stats["factorizations"]
+    assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-9 * np.ptp(ref.nodes)
     morph._PREPARED.clear()
 
 

@@ -537,7 +537,7 @@ def test_mixed_tangent_needs_fewer_factorizations():
     p[4, 3:6] = p[3:6, 4] = True
     p[1, 1] = p[7, 2] = p[2, 6:8] = True
     a = solver.solve(p, preset="preview")
-    if a.stats["mixed_off"]:  # e.g. SNAGSTUDIO_BACKEND=numpy: QDLDL, which does not report definiteness
+    if a.stats["mixed_off"]:  # e.g. SuperLU alone, which does not report definiteness
         assert a.stats["mixed_dropped_at"] == 0.0 and a.stats["options"].mixed is False
         pytest.skip(f"the mixed tangent is not used here: {a.stats['mixed_off']}")
     b = solver.solve(p, preset="preview", mixed=False)
@@ -618,17 +618,19 @@ def test_indefinite_cuts_are_limited_where_the_mixed_tangent_stays_indefinite():
         solver.SolverOptions(indefinite_cuts=-1)
 
 def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatch):
-    """Without the block LDLᵀ or CHOLMOD (QDLDL does not tell where K is indefinite) the mixed tangent could
-    not hand over, so the solve takes the plain tangent with its own step control, as the stats say."""
+    """With SuperLU alone (no block LDLᵀ, CHOLMOD or QDLDL; SuperLU does not tell where K is indefinite) the
+    mixed tangent could not hand over, so the solve takes the plain tangent with its own step control, as the
+    stats say."""
     from solver import linsolve, morph
 
     p = np.zeros((7, 7), dtype=bool)
     p[3, 2:5] = True
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "_have_qdldl", lambda: False)
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     morph._PREPARED.clear()
     s = solver.solve(p)
-    assert "qdldl factorization does not report definiteness" in s.stats["mixed_off"]
+    assert "superlu factorization does not report definiteness" in s.stats["mixed_off"]
     plain = solver.solve(p, mixed=False, **morph.PLAIN_STEPS)
     assert s.stats["factorizations"] == plain.stats["factorizations"]
     assert np.abs(s.nodes - plain.nodes).max() == 0.0
@@ -722,11 +724,12 @@ def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
     refined = solver.refine(preview)
     fresh = solver.solve(theta, weave=w)
     assert refined.stats["refined_from"] == "preview" and np.abs(refined.nodes - fresh.nodes).max() < 1e-5
-    # QDLDL cannot report definiteness, so both presets fall back to the plain tangent with its steps: the
+    # SuperLU cannot report definiteness, so both presets fall back to the plain tangent with its steps: the
     # preview is still carried on, to the same shape as that fallback's fresh final solve
     p = np.zeros((7, 7), dtype=bool)
     p[3, 2:5] = True
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "_have_qdldl", lambda: False)
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     morph._PREPARED.clear()
     try:
