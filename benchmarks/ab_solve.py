@@ -56,6 +56,18 @@ def worker(root: str) -> None:
               flush=True)
 
 
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown CPU"
+
+
 class Worker:
     def __init__(self, root: Path, env: dict):
         e = {**os.environ, **env, "PYTHONPATH": str(root)}
@@ -80,6 +92,7 @@ def main() -> None:
     ap.add_argument("--random", type=int, default=40)
     ap.add_argument("--quick", action="store_true", help="skip the 41 x 41 and 60 x 60 sheets")
     ap.add_argument("--out", default=str(HERE / "results"))
+    ap.add_argument("--name", default="ab_solve", help="the table is written to OUT/NAME.md")
     args = ap.parse_args()
     import numpy as np
 
@@ -139,10 +152,11 @@ def main() -> None:
     ratios = [r[4] for r in rows]
     lines = [
         "# Solve speed and rest shapes, side by side", "",
-        f"Measured {time.strftime('%Y-%m-%d %H:%M')} UTC on {platform.machine()}, {os.cpu_count()} cores (shared), Python "
+        f"Measured {time.strftime('%Y-%m-%d %H:%M')} UTC on {cpu_model()} ({platform.machine()}), {os.cpu_count()} cores "
+        f"(shared), Python "
         f"{platform.python_version()}, numpy {np.__version__}; load average {load0[0]:.2f} at the start, "
         f"{load1[0]:.2f} at the end, {time.perf_counter() - t_start:.0f} s in all. "
-        f"`python benchmarks/ab_solve.py --base BASE --repeat {args.repeat} --random {args.random}"
+        f"`python benchmarks/ab_solve.py --base {args.base} --repeat {args.repeat} --random {args.random}"
         f"{' --quick' if args.quick else ''}`: new = this tree ({commit}, C backend), base = {base_commit} (its "
         "default: C assembly and factorization, numba for the rest), numpy = this tree with SNAGSTUDIO_BACKEND=numpy "
         f"(the fallback without a C compiler: numpy kernels, QDLDL). Cold solves (setup included), medians of "
@@ -164,7 +178,7 @@ def main() -> None:
               f"{max(s[2] for s in shapes):.2e} mm."]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "ab_solve.md").write_text("\n".join(lines) + "\n")
+    (out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
