@@ -7,9 +7,10 @@ One worker process per variant, each importing ``solver`` from its own tree (its
 ``base`` (the other tree, its default backend), ``new`` (this tree, its default backend) and ``numpy`` (this
 tree with ``SNAGSTUDIO_BACKEND=numpy``, the no-compiler fallback). The scenes of ``benchmarks/solve.py`` (shipped
 patterns and 9 x 9 ... 60 x 60 sheets) are timed round-robin over the variants (cold: setup included), so load
-changes hit all alike; medians and the new / base ratio per scene. Then ``--random`` random 9 x 9 patterns (30 %
+changes hit all alike; medians and the new / base ratio per scene, of wall and of process CPU time (which other
+jobs on a loaded machine disturb less). Then ``--random`` random 9 x 9 patterns (30 %
 snagged, seeded) and every scene are solved once at ``final`` by each variant and the rest shapes compared: max
-|Δ node| against base, and whether iterations and factorizations agree. Writes ``ab_solve.md``.
+|Δ node| against base, and whether iterations and factorizations agree. Writes ``ab_solve.md`` (``--name``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ ROOT = HERE.parent
 
 
 def worker(root: str) -> None:
-    """Read {"pattern": file, "preset": p, "cold": b, "nodes": file | null} lines, answer {"t": s, ...} lines."""
+    """Read {"pattern": file, "preset": p, "cold": b, "nodes": file | null} lines, answer {"t": wall s, "cpu": process
+    CPU s, ...} lines."""
     sys.path.insert(0, root)
     sys.path.insert(1, str(HERE))
     import numpy as np
@@ -46,13 +48,13 @@ def worker(root: str) -> None:
         pattern = np.load(job["pattern"])
         if job["cold"]:
             morph._PREPARED.clear()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         shape = solver.solve(pattern, preset=job["preset"])
-        t = time.perf_counter() - t0
+        t, cpu = time.perf_counter() - t0, time.process_time() - c0
         if job.get("nodes"):
             np.save(job["nodes"], shape.nodes)
         st = shape.stats
-        print(json.dumps({"t": t, "iterations": st["iterations"], "factorizations": st["factorizations"]}),
+        print(json.dumps({"t": t, "cpu": cpu, "iterations": st["iterations"], "factorizations": st["factorizations"]}),
               flush=True)
 
 
@@ -121,14 +123,19 @@ def main() -> None:
         for preset in ("preview", "final"):
             n_rep = args.repeat if scenes[name].size <= 500 else 2
             times = {k: [] for k in variants}
+            cpus = {k: [] for k in variants}
             order = list(variants)
             for r in range(n_rep):
                 for k in (order if r % 2 == 0 else order[::-1]):
                     if k == "numpy" and (scenes[name].size > 500 or (scenes[name].size > 81 and r >= 3)):
                         continue
-                    times[k].append(variants[k].run(pattern=path, preset=preset, cold=True)["t"])
+                    got = variants[k].run(pattern=path, preset=preset, cold=True)
+                    times[k].append(got["t"])
+                    cpus[k].append(got["cpu"])
             med = {k: statistics.median(v) if v else float("nan") for k, v in times.items()}
-            rows.append((name, preset, med["base"], med["new"], med["new"] / med["base"], med["numpy"]))
+            cpu = {k: statistics.median(v) for k, v in cpus.items() if v}
+            rows.append((name, preset, med["base"], med["new"], med["new"] / med["base"], med["numpy"],
+                         cpu["new"] / cpu["base"]))
             print(rows[-1], flush=True)
     shapes = []
     for name, path in {**files, **randoms}.items():
@@ -150,6 +157,7 @@ def main() -> None:
     import platform
 
     ratios = [r[4] for r in rows]
+    cpu_ratios = [r[6] for r in rows]
     lines = [
         "# Solve speed and rest shapes, side by side", "",
         f"Measured {time.strftime('%Y-%m-%d %H:%M')} UTC on {cpu_model()} ({platform.machine()}), {os.cpu_count()} cores "
@@ -162,12 +170,15 @@ def main() -> None:
         f"(the fallback without a C compiler: numpy kernels, QDLDL). Cold solves (setup included), medians of "
         f"{args.repeat} round-robin runs (2 for sheets over 500 cells, numpy not run there; numpy 3 for the other "
         "sheets over 81 cells).", "",
-        "| scene | preset | base ms | new ms | new / base | numpy ms | numpy / new |", "|---|---|---:|---:|---:|---:|---:|"]
-    for name, preset, b, n, r, npy in rows:
-        lines.append(f"| {name} | {preset} | {1e3 * b:.1f} | {1e3 * n:.1f} | {r:.3f} | "
+        "| scene | preset | base ms | new ms | new / base | CPU new / base | numpy ms | numpy / new |",
+        "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for name, preset, b, n, r, npy, rc in rows:
+        lines.append(f"| {name} | {preset} | {1e3 * b:.1f} | {1e3 * n:.1f} | {r:.3f} | {rc:.3f} | "
                      + (f"{1e3 * npy:.1f} | {npy / n:.2f} |" if npy == npy else " | |"))
     lines += ["", f"new / base over the {len(ratios)} rows: median {statistics.median(ratios):.3f}, "
-              f"min {min(ratios):.3f}, max {max(ratios):.3f}.", "",
+              f"min {min(ratios):.3f}, max {max(ratios):.3f}; of the process CPU times (less hit by other jobs on "
+              f"a loaded machine) median {statistics.median(cpu_ratios):.3f}, min {min(cpu_ratios):.3f}, max "
+              f"{max(cpu_ratios):.3f}.", "",
               "## Rest shapes at `final` (max |Δ node| against base, mm; the scene's extent for scale)", "",
               "| scene | new | numpy | extent | new: same iterations and factorizations |", "|---|---:|---:|---:|---|"]
     for name, dn, dp, scale, same in shapes:
