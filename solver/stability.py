@@ -47,7 +47,7 @@ def start_vector(n: int, which: int = 0) -> np.ndarray:
 
 def negative_pivots(factor) -> int | None:
     """Number of negative eigenvalues of the matrix ``factor`` (a :class:`solver.linsolve.Factor`) holds,
-    from its pivots; None where the backend does not give them (QDLDL, SuperLU)."""
+    from its pivots; None where the backend does not give them (SuperLU)."""
     if not factor.ok:
         return None
     if factor.used == "block":
@@ -57,6 +57,8 @@ def negative_pivots(factor) -> int | None:
         return 0
     if factor.used == "cholmod-ldlt":
         return int(np.count_nonzero(factor._ldlt.D() < 0.0))
+    if factor.used == "qdldl":
+        return int(np.count_nonzero(factor._qd.factors()[1] < 0.0))
     return None
 
 

@@ -105,7 +105,7 @@ def test_inertia_and_lowest_eigenpair_agree_with_dense_eigenvalues():
             fast.apply_inverse(K, np.zeros(K.shape[0]))
             w, V = np.linalg.eigh(symmetric_full(K).toarray())
             count = negative_pivots(fast.factor)
-            if fast.factor.used in ("block", "cholmod-llt", "cholmod-ldlt"):  # (the others do not give inertia)
+            if fast.factor.used in ("block", "cholmod-llt", "cholmod-ldlt", "qdldl"):  # (SuperLU gives no inertia)
                 assert count == int(np.sum(w < 0)), (name, stable, w[:3])
             else:
                 assert count is None

@@ -10,6 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from solver import backend, linsolve
+from solver.stability import negative_pivots
 from solver.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full,
                              upper_to_lower_map, upper_to_lower_reference)
 
@@ -377,7 +378,9 @@ def test_inertia_flag_follows_the_eigenvalues(backend):
         U = indefinite(5, seed) if seed % 2 else sheet_like(5, seed)
         f = make_factor(U, backend)
         assert f.used == backend
-        assert f.positive_definite is bool(np.linalg.eigvalsh(symmetric_full(U).toarray()).min() > 0)
+        w = np.linalg.eigvalsh(symmetric_full(U).toarray())
+        assert f.positive_definite is bool(w.min() > 0)
+        assert negative_pivots(f) == int(np.sum(w < 0))
 
 
 def test_block_zero_pivot_block_falls_back_to_superlu():
