@@ -1340,3 +1340,60 @@ def test_own_temporary_work_folder_is_removed_at_stop_only_while_empty():
     import shutil
 
     shutil.rmtree(kept)
+
+
+# ------------------------------------------------------------------ click script (snagstudio/app/clicks.py)
+def test_click_messages_parse_and_reject_anything_else():
+    from snagstudio.app import clicks
+
+    assert clicks.parse("ab12 0 hello") == ("ab12", 0, None)
+    assert clicks.parse("ab12 7 -0.250000 0.125000") == ("ab12", 7, (-0.25, 0.125))
+    for bad in ("", "ab12 7", "ab12 x 0 0", "ab12 1 nan 0", "a b 1 0 0", "ab12 1 0 0 0", "ab12 1 1e400 0"):
+        assert clicks.parse(bad) is None, bad
+    html = clicks.script_html("uuid-1")
+    assert '"uuid-1"' not in html and "&quot;uuid-1&quot;" in html and "<script" not in html
+
+
+def test_click_ray_goes_through_the_projected_point():
+    """Oracle: project a point with the pinhole model (camera frame: R^T (p - c), pixels f x / z), then the
+    ray built from that offset must pass through the point."""
+    from scipy.spatial.transform import Rotation
+
+    from snagstudio.app import clicks
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        c = rng.normal(size=3)
+        q = Rotation.random(random_state=rng)
+        x, y, z, w = q.as_quat()
+        fov = rng.uniform(0.4, 1.4)
+        R = q.as_matrix()
+        p = c + R @ np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(1.0, 3.0)])
+        pc = R.T @ (p - c)
+        offset = pc[:2] / pc[2] / np.tan(0.5 * fov)  # half-heights from the centre
+        o, d = clicks.ray_from_offset(c, (w, x, y, z), fov, offset)
+        s = (p - o) @ d
+        assert np.allclose(o + s * d, p, atol=1e-9) and abs(np.linalg.norm(d) - 1) < 1e-12
+
+
+def test_click_at_ray_picks_the_board_cell_and_the_nearer_hit(app):
+    assert app.worker.wait_idle(10)
+    app.state.clear()
+    centres = app.layout.cell_centres()
+    p = centres[2 * app.layout.N + 5]
+    cam = p + np.array([0.05, -0.4, 1.2])
+    assert app.click_at_ray(cam, p - cam)
+    assert app.state.design.pattern[2, 5] and app.state.design.pattern.sum() == 1
+    # a ray missing the board and the shape changes nothing
+    assert not app.click_at_ray(np.array([0, 0, 5.0]), np.array([0, 1.0, 0]))
+    # a ray through the shape's substrate picks a cell of the shape, also with the colormap drawn
+    shape = app.shape
+    s, off = app._surface_xf
+    target = s * np.asarray(shape.nodes)[np.asarray(shape.triangles)[0]].mean(axis=0) + off
+    cell = app.pick_cell(target + np.array([0, 0, 1.0]), np.array([0, 0, -1.0]))
+    assert cell == int(sc.triangle_cells(shape)[0])
+    app.cut_mode = True
+    try:
+        assert not app.click_at_ray(cam, p - cam)  # the scan takes clicks in cut mode
+    finally:
+        app.cut_mode = False

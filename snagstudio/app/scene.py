@@ -128,8 +128,12 @@ class Layout:
             return int(self.grid[i, j])
         return None
 
-    def board_cell_from_ray(self, origin, direction) -> int | None:
-        """Cell id hit by a ray on the board plane z = 0 (fallback when viser gives no instance index)."""
+    def board_cell_from_ray(self, origin, direction, with_distance: bool = False):
+        """Cell id hit by a ray on the board plane z = 0 (fallback when viser gives no instance index).
+
+        With ``with_distance`` the result is ``(cell, ray parameter s)`` (the hit is origin + s * direction)
+        or None.
+        """
         o = np.asarray(origin, dtype=np.float64)
         d = np.asarray(direction, dtype=np.float64)
         if abs(d[2]) < 1e-12:
@@ -137,7 +141,10 @@ class Layout:
         s = (self.board_origin[2] - o[2]) / d[2]
         if s < 0:
             return None
-        return self.board_cell_at(o + s * d)
+        cell = self.board_cell_at(o + s * d)
+        if with_distance:
+            return None if cell is None else (cell, float(s))
+        return cell
 
     def surface_transform(self, nodes: np.ndarray, node_kind: np.ndarray) -> tuple[float, np.ndarray]:
         """Scale and offset taking rest-shape nodes (mm) to the scene: x_scene = s * x + offset."""
@@ -254,10 +261,11 @@ def triangle_cells(shape) -> np.ndarray:
     return np.asarray(shape.trivial.quad_cell)[np.arange(len(shape.triangles)) // 4]
 
 
-def pick_surface_cell(shape, scale: float, offset: np.ndarray, origin, direction) -> int | None:
+def pick_surface_cell(shape, scale: float, offset: np.ndarray, origin, direction, with_distance: bool = False):
     """Weave cell under a ray on the scene's rest shape, None if the ray misses.
 
-    Uses trimesh's ray-triangle test (pure numpy, no embree needed).
+    Uses trimesh's ray-triangle test (pure numpy, no embree needed). With ``with_distance`` the result
+    is ``(cell, distance along the ray in units of |direction|)`` or None.
     """
     import trimesh
 
@@ -268,8 +276,10 @@ def pick_surface_cell(shape, scale: float, offset: np.ndarray, origin, direction
     locs, _, tri = mesh.ray.intersects_location(o, d, multiple_hits=True)
     if len(tri) == 0:
         return None
-    nearest = int(np.argmin(np.linalg.norm(locs - o, axis=1)))
-    return int(triangle_cells(shape)[tri[nearest]])
+    dist = np.linalg.norm(locs - o, axis=1)
+    nearest = int(np.argmin(dist))
+    cell = int(triangle_cells(shape)[tri[nearest]])
+    return (cell, float(dist[nearest]) / float(np.linalg.norm(d))) if with_distance else cell
 
 
 def morph_frames(trivial_nodes: np.ndarray, nodes: np.ndarray, n_frames: int) -> np.ndarray:

@@ -16,6 +16,7 @@ import functools
 import inspect
 import logging
 import os
+import queue
 import threading
 import time
 from pathlib import Path
@@ -24,6 +25,7 @@ import numpy as np
 
 from snagstudio.patterns import format_pattern_text
 
+from . import clicks
 from . import overlay as ov
 from . import scene as sc
 from .ga import GAParams, GARun, default_workers
@@ -154,6 +156,10 @@ class SnagStudioApp:
         self._scene_lock = threading.RLock()
         self._syncing = False  # True while the app writes GUI values (their on_update must not edit)
         self._drag: dict[int, dict] = {}
+        self._click_pages: dict[int, str] = {}  # client id -> page id of its click script (see clicks.py)
+        self._click_queue: queue.Queue = queue.Queue()
+        self._click_thread: threading.Thread | None = None
+        self.clicks_applied = 0  # clicks from the click script that reached click_at_ray
         self._board_key: tuple | None = None  # weave the board squares were built for
         self._board_drawn: tuple | None = None  # (weave, pitch, pattern) the board shows
         self._outline = None  # (S, 2, 2) block outline segments drawn
@@ -210,6 +216,8 @@ class SnagStudioApp:
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
         self._build_gui()
         self._rebuild_board()
+        self._click_thread = threading.Thread(target=self._click_loop, name="snagstudio-clicks", daemon=True)
+        self._click_thread.start()
         self.worker.start()
         self.overlay_worker.start()
         self.ga_best_worker.start()
@@ -239,6 +247,7 @@ class SnagStudioApp:
 
     def stop(self) -> None:
         self._morph_stop.set()
+        self._click_queue.put(None)
         self.ga.stop()  # the run keeps its checkpoint and can be resumed next time
         self.ga.wait(5.0)
         self.worker.stop()
@@ -312,6 +321,10 @@ class SnagStudioApp:
         gui = self.server.gui
         g = self._guard
         gui.configure_theme(control_width="medium", show_share_button=False)
+        # every click on the 3D view, unthrottled (clicks.py): a hidden input and the script that writes it
+        self.click_input = gui.add_text("click queue", "", visible=False)
+        self.click_script = gui.add_html(clicks.script_html(self.click_input._impl.uuid))
+        self.click_input.on_update(g(self._on_click_message))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Design"):
             gui.add_markdown("**Snag Studio** — click or drag on the board (left) or on the surface (right).")
@@ -945,6 +958,8 @@ class SnagStudioApp:
                     # re-adding under the same name replaces the node; keep only the newest handle
                     self._overlay_handle = self.server.scene.add_mesh_trimesh(
                         "/target/deviation", tm, cast_shadow=False, receive_shadow=False)
+                    # drawn in place of the substrate, so it takes the substrate's clicks
+                    self._overlay_handle.on_click(self._guard(self._on_surface_click))
                 elif self._overlay_handle is not None:
                     self._overlay_handle.visible = False
                 if self._target_handle is not None:
@@ -1308,7 +1323,69 @@ class SnagStudioApp:
                     put(lab, "visible", False)
         self._board_drawn = drawn
 
+    async def _on_click_message(self, ev) -> None:
+        """A message of the click script: queued in arrival order with the camera it was made with.
+
+        Runs on viser's event loop (an ``async`` callback), so the input's value and the camera are read
+        before the next message can change them.
+        """
+        msg = clicks.parse(self.click_input.value)
+        if msg is None:
+            return
+        page, _seq, offset = msg
+        self._click_pages[ev.client_id] = page
+        if offset is None:
+            return
+        cam = ev.client.camera
+        origin, direction = clicks.ray_from_offset(cam.position, cam.wxyz, cam.fov, offset)
+        self._click_queue.put((origin, direction, ev.client))
+
+    def _click_loop(self) -> None:
+        """Apply the click script's clicks one by one, in the order they were made."""
+        while True:
+            item = self._click_queue.get()
+            if item is None:
+                return
+            origin, direction, client = item
+            try:
+                self.click_at_ray(origin, direction)
+            except Exception as exc:
+                self._report(exc, type("Event", (), {"client": client})())
+            finally:
+                self.clicks_applied += 1
+
+    def pick_cell(self, origin, direction) -> int | None:
+        """The cell under a scene ray: the nearer of the board and the rest shape (substrate, tops and
+        walls, whether the plain substrate or the deviation colormap is drawn), None on a miss."""
+        hits = []
+        layout = getattr(self, "layout", None)
+        if layout is not None:
+            b = layout.board_cell_from_ray(origin, direction, with_distance=True)
+            if b is not None and b[0] < self.state.design.n_cells:
+                hits.append((b[1] * float(np.linalg.norm(direction)), b[0]))
+        shape, shape_design = self.shape, self._shape_design
+        if shape is not None and hasattr(self, "_surface_xf") and shape_design is not None \
+                and shape_design.weave_key == self.state.design.weave_key:
+            s, off = self._surface_xf
+            h = sc.pick_surface_cell(shape, s, off, origin, direction, with_distance=True)
+            if h is not None:
+                hits.append((h[1] * float(np.linalg.norm(direction)), h[0]))
+        return min(hits)[1] if hits else None
+
+    def click_at_ray(self, origin, direction) -> bool:
+        """A click along a scene ray: the current tool on the cell under it; True if the design changed.
+        Nothing happens in cut mode (the scan takes the click) or off the board and the shape."""
+        if self.cut_mode:
+            return False
+        with self.state.lock:
+            cell = self.pick_cell(origin, direction)
+            if cell is None:
+                return False
+            return self.click_cell(cell)
+
     def _on_board_click(self, ev) -> None:
+        if getattr(ev, "client_id", None) in self._click_pages:
+            return  # this page's click script sent the click already, unthrottled
         k = ev.instance_index
         if k is None:  # first click without hover comes without an index (viser-notes): use the ray
             cell = self.layout.board_cell_from_ray(ev.ray_origin, ev.ray_direction)
@@ -1330,6 +1407,8 @@ class SnagStudioApp:
 
     def _on_surface_click(self, ev) -> None:
         """Ray-pick on the rest shape: the hit triangle's cell (a wall's marked cell), for any weave."""
+        if getattr(ev, "client_id", None) in self._click_pages:
+            return  # this page's click script sent the click already, unthrottled
         shape, shape_design = self.shape, self._shape_design
         if shape is None:
             return

@@ -35,7 +35,7 @@ from playwright.sync_api import sync_playwright  # noqa: E402
 FIRST_USE_MS = 90000
 
 
-def wait_until(pred, timeout=15.0, step=0.05):
+def wait_until(pred, timeout=60.0, step=0.05):
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         if pred():
@@ -68,12 +68,18 @@ def app(tmp_path):
 @pytest.fixture
 def page(browser, app):
     pg = browser.new_page()
+    # generous deadlines for every Playwright action: on 2 busy cores a click on a tab can take longer than
+    # Playwright's default 30 s; each wait below still ends as soon as the app's state says so
+    pg.set_default_timeout(FIRST_USE_MS)
     requests = []
     pg.on("request", lambda r: requests.append(r.url))
     pg.goto(app.url)
     pg.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=FIRST_USE_MS)
     pg.wait_for_function("() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/surface/substrate']",
                          timeout=FIRST_USE_MS, polling=100)
+    # the click script (snagstudio/app/clicks.py) has announced itself: the server takes this page's clicks from it
+    pg.wait_for_function("() => window.__snagClicks && window.__snagClicks.hello", timeout=FIRST_USE_MS, polling=100)
+    assert wait_until(lambda: len(app._click_pages) > 0, 60)
     pg.requests = requests
     yield pg
     pg.close()
@@ -86,6 +92,12 @@ def surface_positions(page, name):
                out = Array.from(c.geometry.attributes.position.array); }); return out; }""", name)
 
 
+def canvas_box(page):
+    """The 3D canvas's rectangle in page pixels (read in the page: no actionability wait)."""
+    return page.evaluate("""() => { const r = window.__viserMutable.canvas.getBoundingClientRect();
+                                    return {x: r.left, y: r.top, width: r.width, height: r.height}; }""")
+
+
 def cell_pixel(app, page, i, j):
     """Project board cell (i, j) into page pixels with the client's camera."""
     from viser import transforms as tf
@@ -95,7 +107,7 @@ def cell_pixel(app, page, i, j):
     p = app.layout.cell_centres()[i * app.layout.N + j]
     R = tf.SO3(np.asarray(cam.wxyz)).as_matrix()  # camera -> world, OpenCV axes (+z forward, +y down)
     pc = R.T @ (p - np.asarray(cam.position))
-    box = page.locator("canvas").first.bounding_box()
+    box = canvas_box(page)
     f = 0.5 * box["height"] / np.tan(0.5 * cam.fov)
     return box["x"] + box["width"] / 2 + f * pc[0] / pc[2], box["y"] + box["height"] / 2 + f * pc[1] / pc[2]
 
@@ -261,3 +273,36 @@ def test_switch_to_a_cone_changes_the_shape(app, page):
         page.get_by_role("tab", name="Design").click()
         page.wait_for_timeout(1500)
         shot(page, "app-cone.png")
+
+
+def board_colours(page):
+    """The board's per-cell colours as the browser holds them ((P, 3) ints), None before the board is drawn."""
+    return page.evaluate(
+        """() => { const o = window.__viserMutable.nodeRefFromName['/board/cells']; if (!o) return null;
+             let out = null; o.traverse(c => { if (out === null && c.isInstancedMesh && c.geometry.attributes.instanceColor)
+               out = Array.from(c.geometry.attributes.instanceColor.array); }); return out; }""")
+
+
+def test_rapid_clicks_all_land(app, page):
+    """20 clicks on 20 different cells in about 2 s: every one toggles its cell."""
+    assert app.worker.wait_idle(60)
+    app.state.clear()
+    assert app.worker.wait_idle(60)
+    N = app.layout.N
+    cells = [(i, j) for i in range(1, 8) for j in range(1, 8) if (i + j) % 2 == 0][:20]
+    pts = [cell_pixel(app, page, i, j) for i, j in cells]
+    page.mouse.move(*pts[0])
+    page.wait_for_timeout(300)  # hover first
+    t0 = time.monotonic()
+    for x, y in pts:
+        page.mouse.click(x, y)
+        page.wait_for_timeout(100)  # a designer's pace: 10 clicks a second
+    burst = time.monotonic() - t0
+    want = np.zeros_like(app.state.design.pattern)
+    for i, j in cells:
+        want[i, j] = True
+    landed = wait_until(lambda: int(app.state.design.pattern.sum()) == len(cells), 60)
+    print(f"burst {burst:.2f} s, landed after {time.monotonic() - t0:.2f} s")
+    assert landed and np.array_equal(app.state.design.pattern, want), (
+        f"{int(app.state.design.pattern.sum())} of {len(cells)} clicks landed (burst {burst:.1f} s)")
+    assert N == 9
