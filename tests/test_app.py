@@ -1346,12 +1346,15 @@ def test_own_temporary_work_folder_is_removed_at_stop_only_while_empty():
 def test_click_messages_parse_and_reject_anything_else():
     from snagstudio.app import clicks
 
-    assert clicks.parse("ab12 0 hello") == ("ab12", 0, None)
-    assert clicks.parse("ab12 7 -0.250000 0.125000") == ("ab12", 7, (-0.25, 0.125))
-    for bad in ("", "ab12 7", "ab12 x 0 0", "ab12 1 nan 0", "a b 1 0 0", "ab12 1 0 0 0", "ab12 1 1e400 0"):
+    assert clicks.parse("ab12 0 hello") == ("ab12", 0, "hello", ())
+    assert clicks.parse("ab12 7 -0.250000 0.125000") == ("ab12", 7, "click", (-0.25, 0.125))
+    assert clicks.parse("ab12 8 big u-1 62914560 big%20scan.stl") == ("ab12", 8, "big", ("u-1", 62914560, "big scan.stl"))
+    for bad in ("", "ab12 7", "ab12 x 0 0", "ab12 1 nan 0", "a b 1 0 0", "ab12 1 0 0 0", "ab12 1 1e400 0",
+                "ab12 1 big u 12"):
         assert clicks.parse(bad) is None, bad
-    html = clicks.script_html("uuid-1")
+    html = clicks.script_html("uuid-1", {"up-2": 1024})
     assert '"uuid-1"' not in html and "&quot;uuid-1&quot;" in html and "<script" not in html
+    assert "{&quot;up-2&quot;: 1024}" in html
 
 
 def test_click_ray_goes_through_the_projected_point():

@@ -12,7 +12,9 @@ So the page gets a small script (an inline handler in a ``gui.add_html`` element
 ``innerHTML`` runs no ``<script>`` tags, but it keeps inline event handlers) that listens to the
 canvas itself and sends each stationary left click, unthrottled, as its own ``GuiUpdateMessage`` to a
 hidden text input: ``"<page id> <seq> <x> <y>"`` with the pointer's offset from the canvas centre in
-units of half the canvas height. The server turns that into the camera ray (:func:`ray_from_offset`)
+units of half the canvas height. The same script refuses an upload larger than its button's limit in
+the page, before any byte is sent (viser's client sends every part without waiting, and its server
+only hands the file over once all of it has arrived). The server turns that into the camera ray (:func:`ray_from_offset`)
 and picks the cell itself. A page that has announced the script (``"<page id> 0 hello"``) has its
 viser node clicks ignored, so no click counts twice; a page without it keeps viser's clicks.
 """
@@ -30,9 +32,9 @@ MOTION_THRESHOLD_PX = 3
 
 _JS = r"""
 (function () {
-  if (window.__snagClicks) { window.__snagClicks.uuid = UUID; return; }
-  var q = window.__snagClicks = {uuid: UUID, page: Math.random().toString(36).slice(2, 10), seq: 0, sent: 0,
-                                 hello: false};
+  if (window.__snagClicks) { window.__snagClicks.uuid = UUID; window.__snagClicks.limits = LIMITS; return; }
+  var q = window.__snagClicks = {uuid: UUID, limits: LIMITS, page: Math.random().toString(36).slice(2, 10),
+                                 seq: 0, sent: 0, refused: 0, hello: false};
   var down = null;
   function send(text) {
     var m = window.__viserMutable;
@@ -59,19 +61,33 @@ _JS = r"""
     if (send(q.page + " " + q.seq + " " + ((e.clientX - r.left - 0.5 * r.width) / h).toFixed(6) + " "
              + ((e.clientY - r.top - h) / h).toFixed(6))) q.sent = q.seq;
   }, true);
+  window.addEventListener("change", function (e) {
+    var t = e.target;
+    if (!t || t.tagName !== "INPUT" || t.type !== "file" || !t.files || !t.files.length) return;
+    var id = (t.id || "").replace(/^file_upload_/, ""), limit = q.limits[id], f = t.files[0];
+    if (limit === undefined || f.size <= limit) return;
+    e.stopImmediatePropagation();
+    t.value = "";
+    q.seq += 1; q.refused += 1;
+    send(q.page + " " + q.seq + " big " + id + " " + f.size + " " + encodeURIComponent(f.name));
+  }, true);
 })();
 """
 
-_LINE = re.compile(r"^([A-Za-z0-9]{1,16}) (\d+) (?:(hello)|(-?[0-9.]+) (-?[0-9.]+))$")
+_LINE = re.compile(r"^([A-Za-z0-9]{1,16}) (\d+) (?:(hello)|(-?[0-9.]+) (-?[0-9.]+)|big (\S+) (\d+) (\S*))$")
 
 
-def script_html(uuid: str) -> str:
+def script_html(uuid: str, upload_limits: dict[str, int] | None = None) -> str:
     """The ``gui.add_html`` content that installs the click script, sending to the text input ``uuid``.
 
-    A 1 x 1 transparent GIF's ``onload`` runs it once per page (it is idempotent: a second run only
-    updates the input's uuid).
+    ``upload_limits`` maps an upload button's uuid to its size limit in bytes: a larger file chosen
+    there is stopped in the page, before viser starts sending it, and reported as ``big`` instead.
+    A 1 x 1 transparent GIF's ``onload`` runs the script once per page (it is idempotent: a second
+    run only updates the uuids and limits).
     """
-    js = _JS.replace("UUID", json.dumps(str(uuid))).replace("LIMIT", str(MOTION_THRESHOLD_PX))
+    limits = json.dumps({str(k): int(v) for k, v in (upload_limits or {}).items()})
+    js = (_JS.replace("UUID", json.dumps(str(uuid))).replace("LIMITS", limits)
+          .replace("LIMIT", str(MOTION_THRESHOLD_PX)))
     js = " ".join(line.strip() for line in js.strip().splitlines())
     attr = js.replace("&", "&amp;").replace('"', "&quot;")
     return ('<img alt="" width="1" height="1" style="display:block;height:0;width:0" '
@@ -79,19 +95,27 @@ def script_html(uuid: str) -> str:
             f'onload="{attr}">')
 
 
-def parse(value: str) -> tuple[str, int, tuple[float, float] | None] | None:
-    """One message of the script: (page id, sequence number, (x, y) offset or None for hello), or None
-    for anything else (an input the script did not write is ignored)."""
+def parse(value: str) -> tuple[str, int, str, tuple] | None:
+    """One message of the script as (page id, sequence number, kind, data), None for anything else (an
+    input the script did not write is ignored).
+
+    Kinds: ``"hello"`` (data ``()``), ``"click"`` (data: the (x, y) offset, see :func:`ray_from_offset`),
+    ``"big"`` (a refused upload; data: (upload button uuid, size in bytes, file name)).
+    """
+    from urllib.parse import unquote
+
     m = _LINE.match(str(value).strip())
     if m is None:
         return None
     page, seq = m.group(1), int(m.group(2))
     if m.group(3):
-        return page, seq, None
+        return page, seq, "hello", ()
+    if m.group(6) is not None:
+        return page, seq, "big", (m.group(6), int(m.group(7)), unquote(m.group(8)))
     x, y = float(m.group(4)), float(m.group(5))
     if not (math.isfinite(x) and math.isfinite(y)):
         return None
-    return page, seq, (x, y)
+    return page, seq, "click", (x, y)
 
 
 def ray_from_offset(position, wxyz, fov: float, offset) -> tuple[np.ndarray, np.ndarray]:

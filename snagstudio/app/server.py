@@ -108,6 +108,28 @@ def default_autosave_path() -> Path:
     return Path(base) / "snagstudio" / "autosave.json"
 
 
+class _UploadAcksToUploader:
+    """The GUI API's message interface (viser's server-wide one), except that an upload's progress acks
+    (``FileTransferPartAck``) go to the page that sends the file rather than to every page."""
+
+    def __init__(self, gui, server) -> None:
+        self._inner, self._gui, self._server = gui._websock_interface, gui, server
+
+    def queue_message(self, message) -> None:
+        import viser._messages as vm
+
+        if isinstance(message, vm.FileTransferPartAck):
+            state = self._gui._current_file_upload_states.get(message.transfer_uuid)
+            client = self._server.get_clients().get(state["client_id"]) if state is not None else None
+            if client is not None:
+                client._websock_connection.queue_message(message)
+            return
+        self._inner.queue_message(message)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
 class SnagStudioApp:
     """The app: one viser server, one design, one solver worker.
 
@@ -160,6 +182,7 @@ class SnagStudioApp:
         self._click_queue: queue.Queue = queue.Queue()
         self._click_thread: threading.Thread | None = None
         self.clicks_applied = 0  # clicks from the click script that reached click_at_ray
+        self.upload_refusals = 0  # uploads refused for their size before the transfer
         self._board_key: tuple | None = None  # weave the board squares were built for
         self._board_drawn: tuple | None = None  # (weave, pitch, pattern) the board shows
         self._outline = None  # (S, 2, 2) block outline segments drawn
@@ -197,6 +220,7 @@ class SnagStudioApp:
         self._ga_best_version = 0
         self._ga_best_handle = None
         self._ga_best_label = None
+        self._ga_best_weave = None  # weave key of the shape drawn
         self.ga_best_shape = None
         self.state.listeners.append(self._on_design_change)
         if self.autosaver is not None:
@@ -214,6 +238,11 @@ class SnagStudioApp:
         self.server.initial_camera.position = (-0.3, -1.2, 1.6)
         self.server.initial_camera.look_at = (-0.3, 0.35, 0.0)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        # solver.deviation binds its compiled search kernels on first use, and two threads doing that at once
+        # jit an already jitted function (TypeError): bind them here, before any worker thread runs
+        from solver import deviation
+
+        deviation._bvh_kernels()
         self._build_gui()
         self._rebuild_board()
         self._click_thread = threading.Thread(target=self._click_loop, name="snagstudio-clicks", daemon=True)
@@ -281,8 +310,10 @@ class SnagStudioApp:
             fn(event, info)
 
     # ------------------------------------------------------------------ error handling
-    def notify(self, title: str, body: str, client=None, color: str | None = None, seconds: float = 4.0) -> None:
-        """Show a notification to one client, or to every client when ``client`` is None."""
+    def notify(self, title: str, body: str, client=None, color: str | None = None,
+               seconds: float | None = 4.0) -> None:
+        """Show a notification to one client, or to every client when ``client`` is None
+        (``seconds=None``: until the user closes it)."""
         if self.server is None:
             return
         clients = [client] if client is not None else list(self.server.get_clients().values())
@@ -299,7 +330,7 @@ class SnagStudioApp:
             async def async_wrapper(event):
                 try:
                     return await fn(event)
-                except Exception as exc:
+                except (Exception, SystemExit) as exc:  # SystemExit: a library that exits on bad input
                     self._report(exc, event)
             return async_wrapper
 
@@ -307,14 +338,16 @@ class SnagStudioApp:
         def wrapper(event):
             try:
                 return fn(event)
-            except Exception as exc:
+            except (Exception, SystemExit) as exc:  # SystemExit: a library that exits on bad input
                 self._report(exc, event)
         return wrapper
 
-    def _report(self, exc: Exception, event) -> None:
+    def _report(self, exc: BaseException, event) -> None:
         log.exception("callback failed")
         title = "Not done" if isinstance(exc, ValueError) else "Error"
-        self.notify(title, str(exc) or type(exc).__name__, client=getattr(event, "client", None), color="red")
+        # an error stays until the user closes it: a few seconds are easily missed
+        self.notify(title, str(exc) or type(exc).__name__, client=getattr(event, "client", None), color="red",
+                    seconds=None)
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
@@ -323,7 +356,7 @@ class SnagStudioApp:
         gui.configure_theme(control_width="medium", show_share_button=False)
         # every click on the 3D view, unthrottled (clicks.py): a hidden input and the script that writes it
         self.click_input = gui.add_text("click queue", "", visible=False)
-        self.click_script = gui.add_html(clicks.script_html(self.click_input._impl.uuid))
+        self.click_script = gui.add_html("")
         self.click_input.on_update(g(self._on_click_message))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Design"):
@@ -402,6 +435,18 @@ class SnagStudioApp:
             self.fab_btn = gui.add_button("Download fabrication sheet (PDF)")
             where = self.autosaver.path if self.autosaver is not None else "off"
             self.autosave_md = gui.add_markdown(f"Autosave: `{where}`")
+        self._upload_limits = {self.target_up._impl.uuid: (TARGET_UPLOAD_LIMIT, "target files"),
+                               self.load_up._impl.uuid: (DESIGN_UPLOAD_LIMIT, "design files")}
+        self.click_script.content = clicks.script_html(
+            self.click_input._impl.uuid, {k: v[0] for k, v in self._upload_limits.items()})
+        # a page without the script: refuse an oversized upload when its transfer starts (viser would
+        # otherwise buffer all of it before on_upload)
+        import viser._messages as vm
+
+        self.server._websock_server.register_handler(vm.FileTransferStartUpload, self._on_upload_start)
+        # viser broadcasts each upload's progress acks to every page; a page that did not start the
+        # upload then shows "Uploading undefined": send them to the uploading page only
+        gui._websock_interface = _UploadAcksToUploader(gui, self.server)
 
         @self.undo_btn.on_click
         @g
@@ -498,7 +543,7 @@ class SnagStudioApp:
                 try:
                     self.load_target_bytes(f.name, f.content)
                     self.notify("Target loaded", f.name, client=client, color="green")
-                except Exception as exc:
+                except (Exception, SystemExit) as exc:
                     self._report(exc, ev)
 
             threading.Thread(target=load, name="snagstudio-target-upload", daemon=True).start()
@@ -542,9 +587,7 @@ class SnagStudioApp:
         @self.ga_best_cb.on_update
         @g
         def _(_) -> None:
-            if self._ga_best_handle is not None:
-                self._ga_best_handle.visible = bool(self.ga_best_cb.value)
-                self._ga_best_label.visible = bool(self.ga_best_cb.value)
+            self._show_ga_best()
 
     @staticmethod
     def _preset_name(material) -> str:
@@ -840,7 +883,7 @@ class SnagStudioApp:
                     self.target = self._get_target(ref)
                 except Exception as exc:  # a missing or broken file: say so, keep the design
                     self.target_error = str(exc)
-                    self.notify("Target not loaded", str(exc), color="red")
+                    self.notify("Target not loaded", str(exc), color="red", seconds=None)
             self._publish_target_mesh()
             if self._cut_after_load and self.target is not None:
                 self._cut_after_load = False
@@ -1197,6 +1240,16 @@ class SnagStudioApp:
             lines.append(f"no run yet ({default_workers()} cores for workers)")
         self.ga_md.content = "\n\n".join(lines)
 
+    def _show_ga_best(self) -> None:
+        """The GA's best shape is shown while the box is ticked and the editor has the run's weave
+        (on another weave it would stand behind a board it does not belong to)."""
+        if self._ga_best_handle is None:
+            return
+        visible = bool(self.ga_best_cb.value) and self._ga_best_weave == self.state.design.weave_key
+        with self._scene_lock:
+            _assign_changed(self._ga_best_handle, "visible", visible)
+            _assign_changed(self._ga_best_label, "visible", visible)
+
     def _on_ga_best_shape(self, res: SolveResult) -> None:
         """Best-shape worker: draw the GA's best pattern so far behind the board."""
         if res.error is not None or res.shape is None or self.server is None:
@@ -1208,7 +1261,8 @@ class SnagStudioApp:
         s, off = layout.surface_transform(nodes, np.asarray(shape.node_kind))
         verts = (s * nodes + off + GA_BEST_OFFSET).astype(np.float32)
         faces = np.asarray(shape.triangles, dtype=np.int32)
-        visible = bool(self.ga_best_cb.value)
+        self._ga_best_weave = res.design.weave_key
+        visible = bool(self.ga_best_cb.value) and self._ga_best_weave == self.state.design.weave_key
         with self._scene_lock, self.server.atomic():
             if self._ga_best_handle is None:
                 self._ga_best_handle = self.server.scene.add_mesh_simple(
@@ -1219,6 +1273,8 @@ class SnagStudioApp:
             else:
                 self._ga_best_handle.vertices = verts
                 self._ga_best_handle.faces = faces
+                _assign_changed(self._ga_best_handle, "visible", visible)
+                _assign_changed(self._ga_best_label, "visible", visible)
             top = verts.max(axis=0)
             self._ga_best_label.position = (float(verts[:, 0].mean()), float(verts[:, 1].mean()), float(top[2]) + 0.08)
             st = self.ga.status()
@@ -1235,6 +1291,8 @@ class SnagStudioApp:
             self._rebuild_board()
             if self.state._stroke_start is None:  # mid-stroke the buttons are updated at the stroke's end
                 self._sync_gui(design)
+            if self._ga_best_handle is not None:
+                self._show_ga_best()
         self.worker.submit(design, self.state.version)
         if ov.ref_key(design.target) != self._target_key:
             self.overlay_worker.request()  # load the new target (or drop the old one) off this thread
@@ -1332,13 +1390,33 @@ class SnagStudioApp:
         msg = clicks.parse(self.click_input.value)
         if msg is None:
             return
-        page, _seq, offset = msg
+        page, _seq, kind, data = msg
         self._click_pages[ev.client_id] = page
-        if offset is None:
+        if kind == "big":
+            uuid, size, name = data
+            limit, what = self._upload_limits.get(uuid, (TARGET_UPLOAD_LIMIT, "uploads"))
+            self._refuse_upload(name, size, limit, what, ev.client)
             return
+        if kind != "click":
+            return
+        offset = data
         cam = ev.client.camera
         origin, direction = clicks.ray_from_offset(cam.position, cam.wxyz, cam.fov, offset)
         self._click_queue.put((origin, direction, ev.client))
+
+    def _refuse_upload(self, name: str, size: int, limit: int, what: str, client) -> None:
+        self.upload_refusals += 1
+        self.notify("Upload refused", f"{name}: {size} bytes is larger than the {limit} byte ({limit / 2**20:.0f} MB) "
+                    f"limit for {what}; nothing was uploaded", client=client, color="red", seconds=None)
+
+    def _on_upload_start(self, client_id: int, message) -> None:
+        """viser's upload start message: an oversized file is dropped now (its parts are then ignored)."""
+        entry = self._upload_limits.get(message.source_component_uuid)
+        if entry is None or message.size_bytes <= entry[0]:
+            return
+        self.server.gui._current_file_upload_states.pop(message.transfer_uuid, None)
+        client = self.server.get_clients().get(client_id)
+        self._refuse_upload(message.filename, int(message.size_bytes), entry[0], entry[1], client)
 
     def _click_loop(self) -> None:
         """Apply the click script's clicks one by one, in the order they were made."""

@@ -100,11 +100,15 @@ def canvas_box(page):
 
 def cell_pixel(app, page, i, j):
     """Project board cell (i, j) into page pixels with the client's camera."""
+    return scene_pixel(app, page, app.layout.cell_centres()[i * app.layout.N + j])
+
+
+def scene_pixel(app, page, p):
+    """Project a scene point into page pixels with the client's camera."""
     from viser import transforms as tf
 
     client = next(iter(app.server.get_clients().values()))
     cam = client.camera
-    p = app.layout.cell_centres()[i * app.layout.N + j]
     R = tf.SO3(np.asarray(cam.wxyz)).as_matrix()  # camera -> world, OpenCV axes (+z forward, +y down)
     pc = R.T @ (p - np.asarray(cam.position))
     box = canvas_box(page)
@@ -127,6 +131,13 @@ def close_notifications(page):
         page.wait_for_timeout(300)  # the close animation
         if n == 0:
             break
+
+
+def node_visible_js(name, visible):
+    """A page predicate: scene node ``name`` exists and its visibility is ``visible``."""
+    want = "true" if visible else "false"
+    return f"""() => {{ const o = window.__viserMutable.nodeRefFromName[{json.dumps(name)}];
+                        return !!o && o.visible === {want}; }}"""
 
 
 def run_ga(app, page, timeout, **settings):
@@ -231,6 +242,14 @@ def test_short_ga_run_and_apply(app, page):
     app.state.set_pattern(~st.pattern)
     page.get_by_role("button", name="Apply best pattern to the editor").click()
     assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 15)
+    # the best shape stands behind the board of its own weave only
+    assert app.ga_best_worker.wait_idle(60)
+    page.wait_for_function(node_visible_js("/ga/best", True), timeout=FIRST_USE_MS, polling=100)
+    app.state.set_weave("cone", {"n": 3})
+    page.wait_for_function(node_visible_js("/ga/best", False), timeout=FIRST_USE_MS, polling=100)
+    assert not app._ga_best_label.visible  # viser draws labels on its 2D canvas: no node to ask in the page
+    app.state.undo()  # back on the run's 3 x 3 sheet
+    page.wait_for_function(node_visible_js("/ga/best", True), timeout=FIRST_USE_MS, polling=100)
 
 
 @pytest.mark.skipif(not os.environ.get("SNAGSTUDIO_SCREENSHOTS"), reason="README screenshot only (SNAGSTUDIO_SCREENSHOTS)")
@@ -306,3 +325,103 @@ def test_rapid_clicks_all_land(app, page):
     assert landed and np.array_equal(app.state.design.pattern, want), (
         f"{int(app.state.design.pattern.sum())} of {len(cells)} clicks landed (burst {burst:.1f} s)")
     assert N == 9
+
+
+def test_clicking_the_coloured_substrate_toggles_its_cell(app, page):
+    """With the deviation colormap drawn in place of the substrate, a click on it still toggles the cell."""
+    assert app.worker.wait_idle(60) and app.overlay_worker.wait_idle(60)
+    assert app.overlay is not None and app.colour_cb.value
+    page.wait_for_function(node_visible_js("/target/deviation", True), timeout=FIRST_USE_MS, polling=100)
+    page.wait_for_function(node_visible_js("/surface/substrate", False), timeout=FIRST_USE_MS, polling=100)
+    shape = app.shape
+    i, j = 1, 6
+    p = i * app.layout.N + j
+    assert not app.state.design.pattern[i, j]
+    tri = np.flatnonzero((sc_triangle_cells(shape) == p) & (np.asarray(shape.triangle_kind) == 0))
+    s, off = app._surface_xf
+    centre = s * np.asarray(shape.nodes)[np.asarray(shape.triangles)[tri]].reshape(-1, 3).mean(axis=0) + off
+    x, y = scene_pixel(app, page, centre)
+    version = app.state.version
+    page.mouse.click(x, y)
+    assert wait_until(lambda: app.state.version > version, 60), "the click on the colormap changed nothing"
+    assert app.state.design.pattern[i, j], "the click toggled another cell"
+    assert int(app.state.design.pattern.sum()) == 2
+
+
+def sc_triangle_cells(shape):
+    from snagstudio.app.scene import triangle_cells
+
+    return triangle_cells(shape)
+
+
+def notification_text_js(*parts):
+    """A page predicate: one notification's text holds every part."""
+    return f"""() => Array.from(document.querySelectorAll('.mantine-Notification-root')).some(
+                 n => {json.dumps(list(parts))}.every(p => n.innerText.includes(p)))"""
+
+
+def test_a_ply_that_is_not_a_mesh_is_reported_and_not_kept(app, page, tmp_path):
+    assert app.worker.wait_idle(60)
+    before = app.state.design
+    bad = tmp_path / "notmesh.ply"
+    bad.write_text("hello, this is no mesh\n")
+    page.get_by_role("tab", name="Target").click()
+    page.locator(f"#file_upload_{app.target_up._impl.uuid}").set_input_files(str(bad))
+    page.wait_for_function(notification_text_js("notmesh.ply", "not a PLY mesh"), timeout=FIRST_USE_MS, polling=100)
+    assert app.state.design is before
+    assert not list((Path(app.work_dir) / "targets").glob("notmesh*"))
+    # the server lives on: a click still lands
+    x, y = cell_pixel(app, page, 2, 2)
+    page.mouse.click(x, y)
+    assert wait_until(lambda: bool(app.state.design.pattern[2, 2]), 60)
+
+
+def test_a_too_large_upload_is_refused_before_the_transfer_and_the_error_stays(app, page, tmp_path):
+    from snagstudio.app.server import TARGET_UPLOAD_LIMIT
+
+    assert app.worker.wait_idle(60)
+    big = tmp_path / "huge.stl"
+    with open(big, "wb") as f:  # sparse: no 50 MB written
+        f.truncate(TARGET_UPLOAD_LIMIT + 1)
+    page.get_by_role("tab", name="Target").click()
+    t0 = time.monotonic()
+    page.locator(f"#file_upload_{app.target_up._impl.uuid}").set_input_files(str(big))
+    page.wait_for_function(notification_text_js("huge.stl", "larger than", "nothing was uploaded"),
+                           timeout=60000, polling=100)
+    refused_after = time.monotonic() - t0
+    assert app.upload_refusals == 1
+    assert not app.server.gui._current_file_upload_states, "the transfer was not stopped"
+    assert not list((Path(app.work_dir) / "targets").glob("huge*"))
+    # still there well after viser's default auto-close (4 s), until the user closes it
+    page.evaluate("() => { window.__t_refused = performance.now(); }")
+    page.wait_for_function("() => performance.now() - window.__t_refused > 6000", timeout=FIRST_USE_MS, polling=200)
+    assert page.evaluate(notification_text_js("huge.stl", "larger than"))
+    print(f"refused after {refused_after:.2f} s")
+
+
+def test_an_upload_shows_progress_on_its_own_page_only(browser, app, page, tmp_path):
+    """A second page open on the app sees no "Uploading undefined" notice while the first one uploads."""
+    other = browser.new_page()
+    try:
+        other.goto(app.url)
+        other.wait_for_function("() => window.__snagClicks && window.__snagClicks.hello", timeout=FIRST_USE_MS,
+                                polling=100)
+        app.state.rectangle((0, 0), (1, 1))
+        path = tmp_path / "two.json"
+        from snagstudio.app.state import design_to_json
+
+        path.write_text(design_to_json(app.state.design))
+        app.state.clear()
+        page.get_by_role("tab", name="File").click()
+        page.locator(f"#file_upload_{app.load_up._impl.uuid}").set_input_files(str(path))
+        # the uploading page has its progress notice (it closes by itself a few seconds after the end)
+        page.wait_for_function(notification_text_js("Uploading two.json"), timeout=FIRST_USE_MS, polling=50)
+        page.wait_for_function(notification_text_js("Design loaded", "two.json"), timeout=FIRST_USE_MS, polling=100)
+        # a notice to every page after the upload's acks: once the other page shows it, it has had them all
+        app.notify("marker", "after the upload")
+        other.wait_for_function(notification_text_js("marker"), timeout=FIRST_USE_MS, polling=100)
+        texts = other.evaluate("() => Array.from(document.querySelectorAll('.mantine-Notification-root'))"
+                               ".map(n => n.innerText)")
+        assert not [t for t in texts if "Uploading" in t], texts
+    finally:
+        other.close()
