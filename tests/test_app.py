@@ -1400,3 +1400,37 @@ def test_click_at_ray_picks_the_board_cell_and_the_nearer_hit(app):
         assert not app.click_at_ray(cam, p - cam)  # the scan takes clicks in cut mode
     finally:
         app.cut_mode = False
+
+
+def test_a_pattern_with_several_stable_states_gets_a_note_and_a_viewer(tmp_path):
+    """The default 9 x 9 centre snag loses stability on its path: the note counts the rest shape and its mirror
+    image and gives ΔΠ of the symmetric state from a solve without the stability check; the viewer draws it."""
+    pytest.importorskip("viser")
+    import solver
+    from snagstudio.app.server import SnagStudioApp
+
+    a = SnagStudioApp(design=default_design(target=False), port=0, autosave_path=None, shadows=False,
+                      idle_seconds=0.05).start()
+    try:
+        assert wait_for(lambda: a._shape_preset == a.worker.final and a.worker.idle(), 120)
+        assert wait_for(lambda: a.alt_md.visible, 120), "no note on a pattern whose path switched branch"
+        rest = solver.solve(a.state.design.pattern, material=a.state.design.material)
+        symmetric = solver.solve(a.state.design.pattern, material=a.state.design.material, stable=False)
+        margin = symmetric.energy - rest.energy
+        assert margin > 0
+        assert "2 stable shapes" in a.alt_md.content
+        assert f"ΔΠ = {margin:.3g} N·mm" in a.alt_md.content
+        assert len(a.alt_dd.options) == 2 and a.alt_dd.visible
+        before = np.array(a._surface["substrate"].vertices)
+        a.alt_dd.value = a.alt_dd.options[1]
+        s, off = a._surface_xf
+        np.testing.assert_allclose(np.array(a._surface["substrate"].vertices), s * symmetric.nodes + off, atol=1e-4)
+        assert not np.allclose(np.array(a._surface["substrate"].vertices), before, atol=1e-6)
+        a.alt_dd.value = a.alt_dd.options[0]
+        np.testing.assert_allclose(np.array(a._surface["substrate"].vertices), before)
+        # an edit whose shape has a single state takes the note away
+        a.state.set_pattern(np.zeros((9, 9), bool))
+        assert wait_for(lambda: a._shape_preset == a.worker.final and a.worker.idle() and not a.alt_md.visible, 120)
+        assert not a.alt_dd.visible
+    finally:
+        a.stop()

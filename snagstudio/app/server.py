@@ -212,6 +212,11 @@ class SnagStudioApp:
         self.cut_mode = False
         self._cut_after_load = False
         self.overlay_worker = LatestWorker(self._overlay_job, name="snagstudio-overlay")
+        # other stable states of a settled shape (solver.RestShape.alternatives: extra solves, so only for
+        # the final shape and off the callback threads)
+        self.alternatives_worker = LatestWorker(self._alternatives_job, name="snagstudio-alternatives")
+        self.alternatives: tuple = (None, [])  # (shape, list of solver.morph.Alternative) shown in the note
+        self._alt_view = 0  # index of the alternative drawn on the surface (0: the rest shape)
         # inverse design: one GA run living in the server, its best shape solved on its own worker
         self.ga = GARun(self.work_dir / "ga", on_generation=self._on_ga_generation, on_finish=self._on_ga_finish)
         self.ga_best_worker = SolveWorker(self._on_ga_best_shape, solve=solve or solve_design, idle_seconds=0.0,
@@ -249,6 +254,7 @@ class SnagStudioApp:
         self._click_thread.start()
         self.worker.start()
         self.overlay_worker.start()
+        self.alternatives_worker.start()
         self.ga_best_worker.start()
         if self.autosaver is not None:
             self.autosaver.start()
@@ -281,6 +287,7 @@ class SnagStudioApp:
         self.ga.wait(5.0)
         self.worker.stop()
         self.overlay_worker.stop()
+        self.alternatives_worker.stop()
         self.ga_best_worker.stop()
         if self.autosaver is not None:
             self.autosaver.stop()
@@ -370,6 +377,9 @@ class SnagStudioApp:
             self.morph_btn = gui.add_button("Play self-morphing")
             with gui.add_folder("Rest shape"):
                 self.stats_md = gui.add_markdown("solving…")
+                self.alt_md = gui.add_markdown("", visible=False)
+                self.alt_dd = gui.add_dropdown("View stable shape", options=("rest shape",), visible=False,
+                                               hint="the other states this pattern can take (a maker may meet them)")
         with tabs.add_tab("Weave"):
             d = self.state.design
             self.weave_dd = gui.add_dropdown("Weave", options=WEAVE_KINDS, initial_value=d.weave_kind,
@@ -583,6 +593,12 @@ class SnagStudioApp:
         @g
         def _(_) -> None:
             self.apply_ga_best()
+
+        @self.alt_dd.on_update
+        @g
+        def _(_) -> None:
+            if not self._syncing:
+                self.view_alternative(self.alt_dd.value)
 
         @self.ga_best_cb.on_update
         @g
@@ -987,7 +1003,7 @@ class SnagStudioApp:
             return
         t0 = time.perf_counter()
         ovl, target = self.overlay, self.target
-        show_colour = bool(self.colour_cb.value) and ovl is not None and not self.cut_mode
+        show_colour = bool(self.colour_cb.value) and ovl is not None and not self.cut_mode and self._alt_view == 0
         with self._scene_lock, self.server.atomic():
             if ovl is not None and hasattr(self, "_surface_xf"):
                 s, off = self._surface_xf
@@ -1510,11 +1526,15 @@ class SnagStudioApp:
         t0 = time.perf_counter()
         self.shape, self.shape_version, self._shape_design = res.shape, res.version, res.design
         self._shape_preset = res.preset
+        self._alt_view = 0  # a new shape is drawn as its rest shape
         if self.server is not None:
             self._update_surface(res.shape, res.design)
         self.timings = {"solve_s": res.seconds, "scene_s": time.perf_counter() - t0}
         self.results_published += 1
         self._set_stats(res, failed=False)
+        self._publish_alternatives()  # the note of the last shape goes; the new one's follows if it has one
+        if res.preset == self.worker.final and (getattr(res.shape, "stats", None) or {}).get("switches"):
+            self.alternatives_worker.request()
         if self.state.design.target is not None or not self.kernels_warm:
             # deviation only when there is a target to show it against (or, once, to warm its kernels)
             self.overlay_worker.request()
@@ -1556,7 +1576,83 @@ class SnagStudioApp:
     def _substrate_covered(self) -> bool:
         """True while the deviation colormap is drawn in place of the plain substrate (until it is replaced)."""
         return (self.server is not None and self.overlay is not None and self.target is not None
-                and bool(self.colour_cb.value))
+                and bool(self.colour_cb.value) and self._alt_view == 0)
+
+    # ------------------------------------------------------------------ other stable states
+    def _alternatives_job(self) -> None:
+        """Alternatives worker: the other states of the settled shape shown (solver.RestShape.alternatives,
+        a few extra solves), then the note and the viewer; dropped when a newer shape came meanwhile."""
+        shape = self.shape
+        if shape is None or self._shape_preset != self.worker.final or not (shape.stats or {}).get("switches"):
+            return
+        alts = list(shape.alternatives)
+        if self.shape is not shape:
+            return
+        self.alternatives = (shape, alts)
+        self._publish_alternatives()
+
+    @staticmethod
+    def _alternative_label(k: int, a) -> str:
+        if k == 0:
+            return "rest shape"
+        return f"{k}. {a.name} ({'stable' if a.stable else 'unstable'}, ΔΠ = {a.margin:+.3g} N·mm)"
+
+    @staticmethod
+    def alternatives_note(alts) -> str:
+        """The Design tab's note on a pattern with several states (``alts``: list of Alternative, rest shape first),
+        '' for none."""
+        if len(alts) < 2:
+            return ""
+        stable = sum(a.mirror_images for a in alts if a.stable)
+        mirror = " (mirror images of each other)" if alts[0].mirror_images > 1 and stable == alts[0].mirror_images else ""
+        parts = [f"**This pattern has {stable} stable shape{'s' if stable != 1 else ''}**{mirror}"]
+        for a in alts[1:]:
+            if a.name == "left equilibrium" and not a.stable:
+                parts.append(f"its symmetric state is unstable by ΔΠ = {a.margin:.3g} N·mm (a real sheet may "
+                             "rest near it when that is small: friction)")
+            elif a.stable:
+                parts.append(f"another stable state lies ΔΠ = {a.margin:+.3g} N·mm from the rest shape")
+        return "; ".join(parts) + ". View each below."
+
+    def _publish_alternatives(self) -> None:
+        if self.server is None:
+            return
+        shape, alts = self.alternatives
+        if shape is not self.shape:
+            alts = []
+        note = self.alternatives_note(alts)
+        options = tuple(self._alternative_label(k, a) for k, a in enumerate(alts)) or ("rest shape",)
+        self._syncing = True
+        try:
+            with self.server.atomic():
+                if tuple(self.alt_dd.options) != options:
+                    self.alt_dd.options = options
+                want = options[self._alt_view] if self._alt_view < len(options) else options[0]
+                if self.alt_dd.value != want:
+                    self.alt_dd.value = want
+                _assign_changed(self.alt_md, "content", note)
+                _assign_changed(self.alt_md, "visible", bool(note))
+                _assign_changed(self.alt_dd, "visible", bool(note))
+        finally:
+            self._syncing = False
+
+    def view_alternative(self, label: str) -> None:
+        """Draw the alternative named ``label`` (an option of the viewer) on the surface, in the rest shape's
+        place; the deviation colormap, which measures the rest shape, is hidden meanwhile."""
+        shape, alts = self.alternatives
+        labels = [self._alternative_label(k, a) for k, a in enumerate(alts)]
+        if shape is not self.shape or label not in labels:
+            raise ValueError(f"no stable shape {label!r} for the pattern shown")
+        k = labels.index(label)
+        self._alt_view = k
+        s, off = self._surface_xf
+        verts = (s * np.asarray(alts[k].nodes) + off).astype(np.float32)
+        with self._scene_lock, self.server.atomic():
+            for name in ("substrate", "top", "wall"):
+                h = self._surface.get(name)
+                if h is not None:
+                    h.vertices = verts
+        self._publish_overlay()
 
     def _set_stats(self, res: SolveResult, failed: bool) -> None:
         if self.server is None:
