@@ -108,6 +108,14 @@ def default_autosave_path() -> Path:
     return Path(base) / "snagstudio" / "autosave.json"
 
 
+#: the framed view looks along this direction (from the front, above: the start view's)
+FRAME_DIRECTION = np.array([0.0, 1.0, -1.6])
+#: part of the canvas's width the GUI panel covers (viser's "medium" panel on a 1280 px page)
+FRAME_PANEL_FRACTION = 0.25
+#: room around the scene's bounding sphere
+FRAME_MARGIN = 1.08
+
+
 class _UploadAcksToUploader:
     """The GUI API's message interface (viser's server-wide one), except that an upload's progress acks
     (``FileTransferPartAck``) go to the page that sends the file rather than to every page."""
@@ -217,6 +225,8 @@ class SnagStudioApp:
         self.alternatives_worker = LatestWorker(self._alternatives_job, name="snagstudio-alternatives")
         self.alternatives: tuple = (None, [])  # (shape, list of solver.morph.Alternative) shown in the note
         self._alt_view = 0  # index of the alternative drawn on the surface (0: the rest shape)
+        self._framed_weave = None  # weave key the view was last framed for
+        self.frames = 0  # frame_view calls
         # inverse design: one GA run living in the server, its best shape solved on its own worker
         self.ga = GARun(self.work_dir / "ga", on_generation=self._on_ga_generation, on_finish=self._on_ga_finish)
         self.ga_best_worker = SolveWorker(self._on_ga_best_shape, solve=solve or solve_design, idle_seconds=0.0,
@@ -375,6 +385,9 @@ class SnagStudioApp:
             self.clear_btn = gui.add_button("Clear")
             self.invert_btn = gui.add_button("Invert")
             self.morph_btn = gui.add_button("Play self-morphing")
+            self.frame_btn = gui.add_button("Frame all", hint="point the view at the board and the shape")
+            # the colormap is drawn on the shape by default: its legend belongs where the shape is edited
+            self.design_legend_html = gui.add_html(ov.legend_html(1.0), visible=False)
             with gui.add_folder("Rest shape"):
                 self.stats_md = gui.add_markdown("solving…")
                 self.alt_md = gui.add_markdown("", visible=False)
@@ -593,6 +606,11 @@ class SnagStudioApp:
         @g
         def _(_) -> None:
             self.apply_ga_best()
+
+        @self.frame_btn.on_click
+        @g
+        def _(ev) -> None:
+            self.frame_view([ev.client])
 
         @self.alt_dd.on_update
         @g
@@ -1030,8 +1048,10 @@ class SnagStudioApp:
                         h.visible = view == self.target_view.value and not self.cut_mode
                 if vmax != self._legend_vmax:  # the auto scale follows the largest δ/L̄: often unchanged
                     self.legend_html.content = ov.legend_html(vmax)
+                    self.design_legend_html.content = self.legend_html.content
                     self._legend_vmax = vmax
                 _assign_changed(self.legend_html, "visible", show_colour)
+                _assign_changed(self.design_legend_html, "visible", show_colour)
                 self.target_md.content = ov.overlay_markdown(ovl, target.name if target is not None else "target")
             else:
                 if self._overlay_handle is not None:
@@ -1039,6 +1059,7 @@ class SnagStudioApp:
                 for h in (self._target_handle or {}).values():
                     h.visible = False
                 self.legend_html.visible = False
+                self.design_legend_html.visible = False
                 if self.target_error:
                     self.target_md.content = f"**Target not loaded**: {self.target_error}"
                 elif self.state.design.target is None:
@@ -1529,6 +1550,9 @@ class SnagStudioApp:
         self._alt_view = 0  # a new shape is drawn as its rest shape
         if self.server is not None:
             self._update_surface(res.shape, res.design)
+            if self._framed_weave != res.design.weave_key:  # the app's first shape, or a new weave's
+                self._framed_weave = res.design.weave_key
+                self.frame_view()
         self.timings = {"solve_s": res.seconds, "scene_s": time.perf_counter() - t0}
         self.results_published += 1
         self._set_stats(res, failed=False)
@@ -1578,6 +1602,63 @@ class SnagStudioApp:
         return (self.server is not None and self.overlay is not None and self.target is not None
                 and bool(self.colour_cb.value) and self._alt_view == 0)
 
+    # ------------------------------------------------------------------ view
+    def scene_points(self) -> np.ndarray:
+        """(K, 3) float, scene units: the board's cell corners and the rest shape's nodes (what a view frames)."""
+        layout = self.layout
+        c = layout.cell_centres()
+        pts = [c + [sx * 0.5 * layout.h, sy * 0.5 * layout.h, 0] for sx in (-1, 1) for sy in (-1, 1)]
+        shape = self.shape
+        if shape is not None and hasattr(self, "_surface_xf"):
+            s, off = self._surface_xf
+            pts.append(s * np.asarray(shape.nodes) + off)
+        return np.concatenate(pts)
+
+    def camera_pose(self, aspect: float, fov: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position, look_at) that show :meth:`scene_points` whole, seen from the front above, left of the GUI
+        panel, for a view of ``aspect`` (width / height) and vertical field of view ``fov`` (radians)."""
+        pts = self.scene_points()
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        d = FRAME_DIRECTION / np.linalg.norm(FRAME_DIRECTION)
+        right = np.cross(d, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, d)
+        rel = pts - centre
+        cx, cy, cz = rel @ right, rel @ up, rel @ d
+        tv = np.tan(0.5 * fov) / FRAME_MARGIN
+        th = tv * max(aspect, 0.1)
+        # the nearest camera distance at which every point is in view, left of the panel (which covers
+        # the canvas's right part): |x| / (D + z) <= th (1 - f), |y| / (D + z) <= tv
+        dist = float(max(np.max(np.abs(cx) / (th * (1.0 - FRAME_PANEL_FRACTION)) - cz), np.max(np.abs(cy) / tv - cz),
+                         1e-3))
+        # the scene's centre goes to the middle of the part left of the panel
+        look = centre + FRAME_PANEL_FRACTION * dist * th * right
+        return look - dist * d, look
+
+    def frame_view(self, clients=None) -> None:
+        """Point the camera of ``clients`` (default: every page, and the pose new pages open with) at the board
+        and the shape."""
+        if self.server is None:
+            return
+        if clients is None:
+            pos, look = self.camera_pose(16 / 9, float(self.server.initial_camera.fov))
+            self.server.initial_camera.position = tuple(pos)
+            self.server.initial_camera.look_at = tuple(look)
+            clients = list(self.server.get_clients().values())
+        for client in clients:
+            try:
+                cam = client.camera
+                aspect, fov = float(cam.aspect), float(cam.fov)
+            except (AssertionError, AttributeError):  # the page has not reported its camera yet
+                continue
+            pos, look = self.camera_pose(aspect, fov)
+            with client.atomic():
+                cam.up_direction = (0.0, 0.0, 1.0)
+                cam.position = tuple(pos)
+                cam.look_at = tuple(look)  # after position: setting the position moves look_at along
+        self.frames += 1
+
     # ------------------------------------------------------------------ other stable states
     def _alternatives_job(self) -> None:
         """Alternatives worker: the other states of the settled shape shown (solver.RestShape.alternatives,
@@ -1608,8 +1689,7 @@ class SnagStudioApp:
         parts = [f"**This pattern has {stable} stable shape{'s' if stable != 1 else ''}**{mirror}"]
         for a in alts[1:]:
             if a.name == "left equilibrium" and not a.stable:
-                parts.append(f"its symmetric state is unstable by ΔΠ = {a.margin:.3g} N·mm (a real sheet may "
-                             "rest near it when that is small: friction)")
+                parts.append(f"its symmetric state is unstable by ΔΠ = {a.margin:.3g} N·mm")
             elif a.stable:
                 parts.append(f"another stable state lies ΔΠ = {a.margin:+.3g} N·mm from the rest shape")
         return "; ".join(parts) + ". View each below."

@@ -402,10 +402,12 @@ def test_a_too_large_upload_is_refused_before_the_transfer_and_the_error_stays(a
 def test_an_upload_shows_progress_on_its_own_page_only(browser, app, page, tmp_path):
     """A second page open on the app sees no "Uploading undefined" notice while the first one uploads."""
     other = browser.new_page()
+    other.set_default_timeout(FIRST_USE_MS)  # as the page fixture: a busy machine is slow, not wrong
     try:
         other.goto(app.url)
         other.wait_for_function("() => window.__snagClicks && window.__snagClicks.hello", timeout=FIRST_USE_MS,
                                 polling=100)
+        other.get_by_role("tab", name="File").click()  # its upload button is drawn: it would show the notice
         app.state.rectangle((0, 0), (1, 1))
         path = tmp_path / "two.json"
         from snagstudio.app.state import design_to_json
@@ -425,3 +427,53 @@ def test_an_upload_shows_progress_on_its_own_page_only(browser, app, page, tmp_p
         assert not [t for t in texts if "Uploading" in t], texts
     finally:
         other.close()
+
+
+#: what the page draws: every board cell centre and substrate vertex projected with the page's own camera, whether
+#: all lie in the canvas left of the GUI panel, and the board's cell pitch in pixels
+VIEW_JS = """() => {
+  const M = window.__viserMutable, cam = M.camera, r = M.canvas.getBoundingClientRect();
+  const tabs = document.querySelector('[role=tablist]');
+  const right = tabs ? Math.min(r.right, tabs.getBoundingClientRect().left) : r.right;
+  const v = cam.position.clone(), px = [];
+  cam.updateMatrixWorld();
+  function put() { v.project(cam); px.push([r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height]); }
+  const board = M.nodeRefFromName['/board/cells'], sub = M.nodeRefFromName['/surface/substrate'];
+  if (!board || !sub) return null;
+  let cells = 0;
+  board.traverse(c => { if (!c.isInstancedMesh) return; const m = c.matrixWorld.clone();
+    for (let i = 0; i < c.count; i++) { c.getMatrixAt(i, m); v.set(0, 0, 0).applyMatrix4(m).applyMatrix4(c.matrixWorld);
+                                        put(); cells++; } });
+  const pitch = cells > 1 ? Math.hypot(px[1][0] - px[0][0], px[1][1] - px[0][1]) : 0;
+  sub.traverse(c => { if (!c.isMesh) return; const a = c.geometry.attributes.position.array;
+    for (let i = 0; i < a.length; i += 3) { v.set(a[i], a[i + 1], a[i + 2]).applyMatrix4(c.matrixWorld); put(); } });
+  const inside = px.every(p => p[0] >= r.left && p[0] <= right && p[1] >= r.top && p[1] <= r.bottom);
+  return {inside: inside, cells: cells, pitch: pitch, points: px.length, right: right};
+}"""
+
+
+def test_the_view_frames_board_and_shape_on_every_weave_change_and_on_frame_all(app, page):
+    assert app.worker.wait_idle(60)
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
+                           polling=200)
+    frames = app.frames
+    app.state.set_weave("saddle", {"n": 5})
+    assert wait_until(lambda: app.frames > frames and app.shape is not None
+                      and app._shape_design.weave_key == app.state.design.weave_key, 120)
+    n = app.state.design.n_cells
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.cells === {n} && s.inside; }}",
+                           timeout=FIRST_USE_MS, polling=200)
+    view = page.evaluate(VIEW_JS)
+    print(f"saddle n = 5: cell pitch {view['pitch']:.1f} px")
+    assert view["pitch"] >= 10, view  # the start view showed these cells 9 px wide
+    # the user turns away; "Frame all" brings board and shape back
+    client = next(iter(app.server.get_clients().values()))
+    with client.atomic():
+        client.camera.position = (3.0, -4.0, 0.5)
+        client.camera.look_at = (3.0, 0.0, 0.5)
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && !s.inside; }}", timeout=FIRST_USE_MS,
+                           polling=200)
+    page.get_by_role("tab", name="Design").click()
+    page.get_by_role("button", name="Frame all").click()
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
+                           polling=200)
