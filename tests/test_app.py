@@ -1434,3 +1434,40 @@ def test_a_pattern_with_several_stable_states_gets_a_note_and_a_viewer(tmp_path)
         assert not a.alt_dd.visible
     finally:
         a.stop()
+
+
+def test_the_inverse_tab_estimates_solves_and_time_before_a_run(tmp_path):
+    """The estimate bounds the solves a run makes (the whole population, then all but the elites per generation)
+    and its time is the measured run's within a factor of a few."""
+    pytest.importorskip("viser")
+    from snagstudio.app.server import SnagStudioApp
+    from snagstudio.targets import save_mesh
+    from solver.targets import sphere_cap
+
+    a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05, work_dir=tmp_path).start()
+    try:
+        cap = sphere_cap(60.0, size=31.5, resolution=9)
+        save_mesh(tmp_path / "cap.ply", cap.vertices, cap.faces)
+        a.state.set_size(3, 3)
+        a.state.set_target({"path": str(tmp_path / "cap.ply"), "scale": 1.0})
+        assert wait_for(lambda: a._final_seconds is not None and a._final_seconds[0] == a.state.design.weave_key, 120)
+        assert "at most 19 200 solves" in a.ga_estimate_md.content and " with " in a.ga_estimate_md.content
+        a.ga_inputs["population"].value = 6
+        a.ga_inputs["generations"].value = 3
+        a.ga_inputs["elites"].value = 2
+        a.ga_inputs["workers"].value = 1
+        assert "at most 18 solves" in a.ga_estimate_md.content
+        p = a.ga_params()
+        solves, secs = a.ga_estimate(p)
+        t0 = time.perf_counter()
+        a.start_ga(p)
+        assert a.ga.wait(300)
+        took = time.perf_counter() - t0
+        st = a.ga.status()
+        assert st.error is None
+        assert st.history["evaluations"][-1] <= solves
+        assert took / 4 < secs < took * 4, (secs, took)
+        a.ga_inputs["elites"].value = 99  # more elites than the population: the estimate says what is wrong
+        assert "check the settings" in a.ga_estimate_md.content
+    finally:
+        a.stop()

@@ -116,6 +116,16 @@ FRAME_PANEL_FRACTION = 0.25
 FRAME_MARGIN = 1.08
 
 
+def _duration(seconds: float) -> str:
+    """'40 s', '12 min', '3 h 10 min'."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    h, m = divmod(int(round(seconds / 60)), 60)
+    return f"{h} h {m} min"
+
+
 class _UploadAcksToUploader:
     """The GUI API's message interface (viser's server-wide one), except that an upload's progress acks
     (``FileTransferPartAck``) go to the page that sends the file rather than to every page."""
@@ -222,10 +232,12 @@ class SnagStudioApp:
         self.overlay_worker = LatestWorker(self._overlay_job, name="snagstudio-overlay")
         # other stable states of a settled shape (solver.RestShape.alternatives: extra solves, so only for
         # the final shape and off the callback threads)
-        self.alternatives_worker = LatestWorker(self._alternatives_job, name="snagstudio-alternatives")
+        self.alternatives_worker = LatestWorker(self._background_job, name="snagstudio-alternatives")
+        self._ga_unit_key = None  # (weave, material, target) the GA's unit of work was timed for
         self.alternatives: tuple = (None, [])  # (shape, list of solver.morph.Alternative) shown in the note
         self._alt_view = 0  # index of the alternative drawn on the surface (0: the rest shape)
         self._framed_weave = None  # weave key the view was last framed for
+        self._final_seconds = None  # (weave key, s): one GA evaluation (a fresh final solve and its fit), timed
         self.frames = 0  # frame_view calls
         # inverse design: one GA run living in the server, its best shape solved on its own worker
         self.ga = GARun(self.work_dir / "ga", on_generation=self._on_ga_generation, on_finish=self._on_ga_finish)
@@ -271,6 +283,7 @@ class SnagStudioApp:
         self.worker.submit(self.state.design, self.state.version)
         self.overlay_worker.request()  # loads the design's target (if any) off the main thread
         self._show_ga_status(self.ga.status())
+        self._show_ga_estimate()
         log.info("Snag Studio at http://%s:%d", self.host, self.port)
         return self
 
@@ -434,6 +447,7 @@ class SnagStudioApp:
                 for name, label, step in GA_FIELDS:
                     value = getattr(p, name) if name != "workers" else 0
                     self.ga_inputs[name] = gui.add_number(label, value, step=step, min=0)
+            self.ga_estimate_md = gui.add_markdown("")
             self.ga_start_btn = gui.add_button("Start GA")
             self.ga_stop_btn = gui.add_button("Stop", disabled=True)
             self.ga_resume_btn = gui.add_button("Resume last run", disabled=True)
@@ -606,6 +620,9 @@ class SnagStudioApp:
         @g
         def _(_) -> None:
             self.apply_ga_best()
+
+        for h in self.ga_inputs.values():
+            h.on_update(lambda _: self._show_ga_estimate())
 
         @self.frame_btn.on_click
         @g
@@ -946,6 +963,8 @@ class SnagStudioApp:
                               overlay.translation)
             self.timings["deviation_s"] = overlay.seconds if overlay is not None else float("nan")
             measured = time.perf_counter() - t0
+            if preset == self.worker.final and self._ga_unit_key != self._ga_unit_key_of(shape_design):
+                self.alternatives_worker.request()  # time one GA evaluation there (for the estimate)
         t1 = time.perf_counter()
         self._publish_overlay()
         if measured is not None:
@@ -1175,6 +1194,36 @@ class SnagStudioApp:
         p = GAParams(**vals)
         p.check()
         return p
+
+    def ga_estimate(self, params: GAParams | None = None) -> tuple[int, float | None]:
+        """(solves, seconds) a GA run with ``params`` needs at most: generation 0 scores the whole population and
+        each later one all but the elites (the cache of repeated patterns only lowers this); seconds from the last
+        final solve and deviation of the design on the same weave, shared among the workers (None before one)."""
+        p = params or self.ga_params()
+        solves = int(p.population) + int(p.generations) * max(int(p.population) - int(p.elites), 0)
+        fs = self._final_seconds
+        if fs is None or fs[0] != self.state.design.weave_key:
+            return solves, None
+        workers = int(p.workers) or default_workers()
+        return solves, solves * fs[1] / max(1, min(workers, int(p.population)))
+
+    def _show_ga_estimate(self) -> None:
+        if self.server is None or not hasattr(self, "ga_estimate_md"):
+            return
+        try:
+            p = self.ga_params()
+            solves, secs = self.ga_estimate(p)
+        except ValueError as exc:
+            text = f"**check the settings**: {exc}"
+        else:
+            workers = int(p.workers) or default_workers()
+            text = f"Estimate: at most {solves:,} solves".replace(",", " ")
+            if secs is None:
+                text += " (time: once this weave's rest shape has settled)"
+            else:
+                text += (f", about {_duration(secs)} with {workers} worker{'s' if workers != 1 else ''} "
+                         f"({self._final_seconds[1]:.2g} s per solve and fit on the current design)")
+        _assign_changed(self.ga_estimate_md, "content", text)
 
     def start_ga(self, params: GAParams | None = None):
         """Start a GA run for the current weave, material and target (ValueError: nothing started)."""
@@ -1659,7 +1708,31 @@ class SnagStudioApp:
                 cam.look_at = tuple(look)  # after position: setting the position moves look_at along
         self.frames += 1
 
-    # ------------------------------------------------------------------ other stable states
+    # ------------------------------------------------------------------ other stable states, GA unit of work
+    def _background_job(self) -> None:
+        self._alternatives_job()
+        self._time_ga_unit()
+
+    @staticmethod
+    def _ga_unit_key_of(design: Design | None):
+        if design is None:
+            return None
+        return design.weave_key, design.material, ov.ref_key(design.target)
+
+    def _time_ga_unit(self) -> None:
+        """Time what one GA evaluation does, a final solve from scratch and its fit to the target, on the design
+        shown: once per weave, material and target (the pattern changes it less than the weave does)."""
+        design, target = self._shape_design, self.target
+        key = self._ga_unit_key_of(design)
+        if key is None or target is None or key == self._ga_unit_key or self._shape_preset != self.worker.final:
+            return
+        t0 = time.perf_counter()
+        shape = self.worker.solve(design, "final", None)
+        ov.compute_overlay(shape, target, lam=self._lam())
+        self._final_seconds = (design.weave_key, time.perf_counter() - t0)
+        self._ga_unit_key = key
+        self._show_ga_estimate()
+
     def _alternatives_job(self) -> None:
         """Alternatives worker: the other states of the settled shape shown (solver.RestShape.alternatives,
         a few extra solves), then the note and the viewer; dropped when a newer shape came meanwhile."""
