@@ -1471,3 +1471,27 @@ def test_the_inverse_tab_estimates_solves_and_time_before_a_run(tmp_path):
         assert "check the settings" in a.ga_estimate_md.content
     finally:
         a.stop()
+
+
+def test_a_target_that_does_not_fit_the_design_is_said_so():
+    """A 13 x 13 patch on the 9 x 9 sheet: a warning in the Design and Target tabs naming it and its area ratio;
+    the 9 x 9 patch gets none."""
+    pytest.importorskip("viser")
+    from snagstudio.app.server import SnagStudioApp
+
+    a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05).start()
+    try:
+        assert wait_for(lambda: a.overlay is not None and a.worker.idle() and a.overlay_worker.idle(), 120)
+        assert not a.fit_md.visible and "does not fit" not in a.target_md.content
+        a.select_target("calf_13x13")
+        assert wait_for(lambda: a.fit_md.visible, 120), a.target_md.content
+        area = ov.mesh_area(a.target.vertices, a.target.faces)
+        ratio = area / (81 * a.state.design.material.a ** 2)
+        assert 1.9 < ratio < 2.3
+        assert "does not fit this design" in a.fit_md.content and f"× {ratio:.2g}" in a.fit_md.content
+        assert a.fit_md.content in a.target_md.content
+        a.state.set_size(13, 13)
+        assert wait_for(lambda: a._shape_design.weave_key == a.state.design.weave_key and a.overlay_worker.idle()
+                        and not a.fit_md.visible, 120), a.fit_md.content
+    finally:
+        a.stop()

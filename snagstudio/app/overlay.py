@@ -327,6 +327,44 @@ def overlay_markdown(ov: Overlay, target_name: str) -> str:
     ])
 
 
+#: a target whose area or size is off the design's by more than this factor (either way) does not fit it
+FIT_FACTOR = 1.4
+
+
+def mesh_area(vertices, faces) -> float:
+    """Surface area of a triangle mesh ((V, 3) vertices, (F, 3) faces), in the vertices' units squared."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    return 0.5 * float(np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+
+def span(points) -> float:
+    """Twice the largest distance of ``points`` (K, 3) from their centroid: a size that does not depend on the
+    pose, same units."""
+    p = np.asarray(points, dtype=np.float64)
+    return 2.0 * float(np.linalg.norm(p - p.mean(axis=0), axis=1).max())
+
+
+def fit_warning(target, shape, design_area: float, target_name: str = "the target") -> str:
+    """'' when ``target`` (vertices, faces in mm) could cover the design, else one line saying why not.
+
+    ``design_area``: the design's woven area, mm² (cells × pitch²); the rest shape's nodes (mm) give its size. A
+    target more than :data:`FIT_FACTOR` times larger or smaller in area or span than the design does not fit it
+    (a 13 × 13 patch on a 9 × 9 sheet: area × 2.1).
+    """
+    ta = mesh_area(target.vertices, target.faces)
+    ts, ss = span(target.vertices), span(shape.nodes)
+    why = []
+    for what, t, d, unit in (("area", ta, float(design_area), "mm²"), ("span", ts, ss, "mm")):
+        r = t / d if d > 0 else np.inf
+        if not (1.0 / FIT_FACTOR <= r <= FIT_FACTOR):
+            why.append(f"{what} {t:.0f} {unit} against the design's {d:.0f} {unit} (× {r:.2g})")
+    if not why:
+        return ""
+    return (f"**{target_name} does not fit this design**: " + "; ".join(why)
+            + ". Choose a weave of its size, or cut a patch of the design's size from a scan.")
+
+
 # ----------------------------------------------------------------------------- scene placement
 def registered_pose(rotation, translation, scale: float, offset) -> tuple[np.ndarray, np.ndarray]:
     """Scene pose of the target mesh so that it sits where the registration put it under the shape.

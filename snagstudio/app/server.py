@@ -237,6 +237,7 @@ class SnagStudioApp:
         self.alternatives: tuple = (None, [])  # (shape, list of solver.morph.Alternative) shown in the note
         self._alt_view = 0  # index of the alternative drawn on the surface (0: the rest shape)
         self._framed_weave = None  # weave key the view was last framed for
+        self._fit_for, self._fit_text = None, ""  # (target, weave, pitch) of the fit warning, its text
         self._final_seconds = None  # (weave key, s): one GA evaluation (a fresh final solve and its fit), timed
         self.frames = 0  # frame_view calls
         # inverse design: one GA run living in the server, its best shape solved on its own worker
@@ -401,6 +402,7 @@ class SnagStudioApp:
             self.frame_btn = gui.add_button("Frame all", hint="point the view at the board and the shape")
             # the colormap is drawn on the shape by default: its legend belongs where the shape is edited
             self.design_legend_html = gui.add_html(ov.legend_html(1.0), visible=False)
+            self.fit_md = gui.add_markdown("", visible=False)  # the target does not fit the design
             with gui.add_folder("Rest shape"):
                 self.stats_md = gui.add_markdown("solving…")
                 self.alt_md = gui.add_markdown("", visible=False)
@@ -1071,7 +1073,11 @@ class SnagStudioApp:
                     self._legend_vmax = vmax
                 _assign_changed(self.legend_html, "visible", show_colour)
                 _assign_changed(self.design_legend_html, "visible", show_colour)
-                self.target_md.content = ov.overlay_markdown(ovl, target.name if target is not None else "target")
+                warning = self._fit_warning()
+                _assign_changed(self.fit_md, "content", warning)
+                _assign_changed(self.fit_md, "visible", bool(warning))
+                self.target_md.content = "\n\n".join(
+                    [t for t in (warning, ov.overlay_markdown(ovl, target.name if target is not None else "target")) if t])
             else:
                 if self._overlay_handle is not None:
                     self._overlay_handle.visible = False
@@ -1079,6 +1085,7 @@ class SnagStudioApp:
                     h.visible = False
                 self.legend_html.visible = False
                 self.design_legend_html.visible = False
+                self.fit_md.visible = False
                 if self.target_error:
                     self.target_md.content = f"**Target not loaded**: {self.target_error}"
                 elif self.state.design.target is None:
@@ -1650,6 +1657,18 @@ class SnagStudioApp:
         """True while the deviation colormap is drawn in place of the plain substrate (until it is replaced)."""
         return (self.server is not None and self.overlay is not None and self.target is not None
                 and bool(self.colour_cb.value) and self._alt_view == 0)
+
+    def _fit_warning(self) -> str:
+        """ov.fit_warning for the target and the shape shown, kept per (target, weave, pitch)."""
+        target, shape, design = self.target, self.shape, self._shape_design
+        if target is None or shape is None or design is None:
+            return ""
+        key = (self._target_key, design.weave_key, float(design.material.a))
+        if self._fit_for != key:
+            name = getattr(target, "name", None) or "the target"
+            self._fit_text = ov.fit_warning(target, shape, design.n_cells * float(design.material.a) ** 2, name)
+            self._fit_for = key
+        return self._fit_text
 
     # ------------------------------------------------------------------ view
     def scene_points(self) -> np.ndarray:
