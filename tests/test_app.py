@@ -1495,3 +1495,35 @@ def test_a_target_that_does_not_fit_the_design_is_said_so():
                         and not a.fit_md.visible, 120), a.fit_md.content
     finally:
         a.stop()
+
+
+def test_a_saved_design_names_its_target_beside_it(app, tmp_path):
+    """The downloaded design names an uploaded target by file name; kept beside it, the pair opens in the CLI's
+    reader from any folder, and uploaded back into the app it finds the target in the work folder."""
+    from solver.targets import sphere_cap
+    from snagstudio import design_file as df
+    from snagstudio.targets import save_mesh
+
+    cap = sphere_cap(60.0, size=94.5, resolution=9)
+    save_mesh(tmp_path / "cap.ply", cap.vertices, cap.faces)
+    ref = app.load_target_bytes("cap.ply", (tmp_path / "cap.ply").read_bytes())
+    stored = Path(ref["path"])
+    assert stored.parent == app.work_dir / "targets"
+    data = json.loads(app.export_design_json())
+    assert data["target"]["path"] == stored.name
+    name, content = app.export_target_file()
+    assert name == stored.name and content == stored.read_bytes()
+    moved = tmp_path / "elsewhere"
+    moved.mkdir()
+    (moved / "design.json").write_bytes(app.export_design_json())
+    (moved / name).write_bytes(content)
+    fd = df.load_design(moved / "design.json")  # checks that the target file exists
+    assert Path(fd.target.path) == moved / name
+    app.state.set_target(None)
+    app.load_design_bytes("design.json", (moved / "design.json").read_bytes())
+    assert Path(app.state.design.target["path"]) == stored
+    # a design whose target is nowhere to be found still opens; the Target tab names the missing file
+    data["target"]["path"] = "nothere.ply"
+    app.load_design_bytes("other.json", json.dumps(data).encode())
+    assert app.overlay_worker.wait_idle(30)
+    assert wait_for(lambda: app.target_error is not None and "nothere.ply" in app.target_error, 30)

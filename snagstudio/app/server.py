@@ -466,7 +466,10 @@ class SnagStudioApp:
                 scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, log=10)},
                 title="fitness per generation", aspect=1.4, visible=False)
         with tabs.add_tab("File"):
-            self.save_btn = gui.add_button("Download design (JSON)")
+            self.save_btn = gui.add_button("Download design (JSON)",
+                                           hint="the design names its target by file name: keep that file beside it")
+            self.target_file_btn = gui.add_button("Download target file", hint="the design's target, to keep beside "
+                                                  "the design file (it opens in the CLI and in the app from there)")
             self.load_up = gui.add_upload_button("Load design (JSON)", mime_type="application/json")
             self.pattern_btn = gui.add_button("Download pattern (text)")
             self.export_fmt = gui.add_dropdown("Rest shape format", options=EXPORT_FORMATS, initial_value="stl")
@@ -538,8 +541,13 @@ class SnagStudioApp:
         @self.save_btn.on_click
         @g
         def _(ev) -> None:
-            data = design_to_json(self.state.design).encode()
-            ev.client.send_file_download("snag-design.json", data, save_immediately=True)
+            ev.client.send_file_download("snag-design.json", self.export_design_json(), save_immediately=True)
+
+        @self.target_file_btn.on_click
+        @g
+        def _(ev) -> None:
+            name, content = self.export_target_file()
+            ev.client.send_file_download(name, content, save_immediately=True)
 
         @self.pattern_btn.on_click
         @g
@@ -817,7 +825,39 @@ class SnagStudioApp:
             raise ValueError(f"{name}: {len(content)} bytes is larger than the {DESIGN_UPLOAD_LIMIT} byte limit "
                              "for design files")
         design = design_from_json(content, source=name)
+        if design.target is not None and not Path(design.target["path"]).is_absolute():
+            design = design.replace(target={**design.target, "path": str(self._resolve_target_name(design.target["path"]))})
         self.state.load(design)
+
+    def _resolve_target_name(self, rel: str) -> Path:
+        """Where a design's target named relative to the design file is, for a design uploaded without its folder:
+        an uploaded target in the work folder, else a shipped one; the work folder's path when neither exists (the
+        Target tab then says the file is missing)."""
+        candidates = [self.work_dir / "targets" / rel, ov.TARGETS_DIR / rel,
+                      self.work_dir / "targets" / Path(rel).name, ov.TARGETS_DIR / Path(rel).name]
+        for c in candidates:
+            if c.is_file():
+                return c
+        return candidates[0]
+
+    def export_design_json(self) -> bytes:
+        """The design file of the current design, its target named by file name only: the file is portable when the
+        target file (:meth:`export_target_file`) is kept beside it."""
+        design = self.state.design
+        if design.target is not None:
+            design = design.replace(target={**design.target, "path": Path(design.target["path"]).name})
+        return design_to_json(design).encode()
+
+    def export_target_file(self) -> tuple[str, bytes]:
+        """(file name, content) of the design's target file (ValueError without one)."""
+        ref = self.state.design.target
+        if ref is None:
+            raise ValueError("this design has no target to download")
+        path = Path(ref["path"])
+        try:
+            return path.name, path.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"cannot read the target file {path}: {exc.strerror or exc}") from exc
 
     def export_rest_shape(self, fmt: str) -> bytes:
         """The last good rest shape as file bytes (mm), written by :func:`snagstudio.export.write_shape`
