@@ -1527,3 +1527,25 @@ def test_a_saved_design_names_its_target_beside_it(app, tmp_path):
     app.load_design_bytes("other.json", json.dumps(data).encode())
     assert app.overlay_worker.wait_idle(30)
     assert wait_for(lambda: app.target_error is not None and "nothere.ply" in app.target_error, 30)
+
+
+def test_block_numbers_stay_within_their_cells_on_any_board(app):
+    """Block numbers are sized in the scene as a fraction of a cell (a 30 x 30 board's numbers are as small as its
+    cells) and keep the fabrication sheet's numbering."""
+    from solver.snags import snag_blocks
+
+    for size in (9, 30):
+        app.state.set_size(size, size)
+        p = np.zeros((size, size), bool)
+        p[1, 1] = p[3, 3:6] = p[size - 2, size - 2] = True
+        app.state.set_pattern(p)
+        h = app.layout.h
+        shown = [lab for lab in app._labels if lab.visible]
+        assert len(shown) == 3
+        block, n = snag_blocks(app.state.design.weave(), app.state.design.theta)
+        for k, lab in enumerate(shown):
+            assert lab.font_size_mode == "scene" and lab.font_scene_height <= 0.5 * h
+            assert lab.text == str(k + 1)
+            cell = np.flatnonzero(block == k)
+            centres = app.layout.cell_centres()[cell]
+            assert np.min(np.linalg.norm(centres[:, :2] - np.asarray(lab.position)[:2], axis=1)) < 1e-6

@@ -108,6 +108,8 @@ def default_autosave_path() -> Path:
     return Path(base) / "snagstudio" / "autosave.json"
 
 
+#: height of a block number on the board, in cells
+BLOCK_LABEL_HEIGHT = 0.45
 #: the framed view looks along this direction (from the front, above: the start view's)
 FRAME_DIRECTION = np.array([0.0, 1.0, -1.6])
 #: part of the canvas's width the GUI panel covers (viser's "medium" panel on a 1280 px page)
@@ -1502,13 +1504,18 @@ class SnagStudioApp:
                                                 colors=(20, 20, 20), visible=False)
                 self._outline = seg
             pos = sc.block_label_positions(grid_block, n_blocks)
+            # block numbers are the fabrication sheet's (first cell, row-major); sized in the scene, a fraction of
+            # a cell, so on any board and at any zoom a number stays within its cell
+            label_h = BLOCK_LABEL_HEIGHT * layout.h
             for k in range(len(self._labels), n_blocks):
                 self._labels.append(srv.scene.add_label(f"/board/labels/{k}", str(k + sc.BLOCK_LABEL_BASE),
-                                                        anchor="center-center", font_screen_scale=0.8))
+                                                        anchor="center-center", font_size_mode="scene",
+                                                        font_scene_height=label_h))
             for k, lab in enumerate(self._labels):
                 if k < n_blocks:
                     xy = pos[k] * layout.h + layout.board_origin[:2]
                     put(lab, "position", (float(xy[0]), float(xy[1]), 0.01))
+                    put(lab, "font_scene_height", label_h)
                     put(lab, "visible", True)
                 else:
                     put(lab, "visible", False)
