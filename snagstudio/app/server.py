@@ -1793,7 +1793,7 @@ class SnagStudioApp:
         if key is None or target is None or key == self._ga_unit_key or self._shape_preset != self.worker.final:
             return
         t0 = time.perf_counter()
-        shape = self.worker.solve(design, "final", None)
+        shape = solve_design(design, "final")  # what the GA runs (never the editor's stand-in solver of a test)
         ov.compute_overlay(shape, target, lam=self._lam())
         self._final_seconds = (design.weave_key, time.perf_counter() - t0)
         self._ga_unit_key = key
