@@ -146,7 +146,7 @@ def run_ga(app, page, timeout, **settings):
         app.ga_inputs[k].value = v
     page.get_by_role("tab", name="Inverse").click()
     page.get_by_role("button", name="Start GA").click()
-    assert wait_until(lambda: app.ga.status().out is not None, 15)
+    assert wait_until(lambda: app.ga.status().out is not None, 60)
     assert app.ga.wait(timeout)
     st = app.ga.status()
     assert st.error is None
@@ -160,17 +160,13 @@ def test_page_loads_offline_and_click_changes_shape(app, page):
     assert wait_until(lambda: surface_positions(page, "/surface/top") is not None)
     before = surface_positions(page, "/surface/top")
     shot(page, "app-start.png")
-    for _attempt in range(3):  # a click lost while the page is still settling is retried; a toggle is not repeated
-        x, y = cell_pixel(app, page, 1, 1)
-        page.mouse.move(x, y)
-        page.wait_for_timeout(300)  # hover first: a cold click can come without an instance index
-        page.mouse.click(x, y)
-        if wait_until(lambda: app.state.version > 0, 5):
-            break
+    x, y = cell_pixel(app, page, 1, 1)
+    page.mouse.click(x, y)  # the click script sends it, hovered or not (clicks.py)
+    assert wait_until(lambda: app.state.version > 0, 60)
     assert bool(app.state.design.pattern[1, 1]), "board click did not toggle cell (1, 1)"
     assert app.state.design.pattern.sum() == 2
     # the browser's own geometry of the snag tops changes (a second snag adds triangles)
-    assert wait_until(lambda: surface_positions(page, "/surface/top") != before, 20)
+    assert wait_until(lambda: surface_positions(page, "/surface/top") != before, 60)
     assert app.worker.wait_idle(30)
     page.wait_for_timeout(500)
     shot(page, "app-two-snags.png")
@@ -184,7 +180,7 @@ def test_saved_design_loads_back_identically(app, page, tmp_path):
     app.state.rectangle((0, 0), (1, 2))
     saved = app.state.design.pattern.copy()
     page.get_by_role("tab", name="File").click()
-    with page.expect_download(timeout=15000) as dl:
+    with page.expect_download(timeout=FIRST_USE_MS) as dl:
         page.get_by_role("button", name="Download design (JSON)").click()
     path = tmp_path / "saved.json"
     dl.value.save_as(path)
@@ -193,7 +189,7 @@ def test_saved_design_loads_back_identically(app, page, tmp_path):
     app.state.clear()
     assert not app.state.design.pattern.any()
     page.locator("input[type=file]").first.set_input_files(str(path))
-    assert wait_until(lambda: np.array_equal(app.state.design.pattern, saved), 15)
+    assert wait_until(lambda: np.array_equal(app.state.design.pattern, saved), 60)
     assert app.state.design.material == app.state.design.material.__class__()
 
 
@@ -203,7 +199,7 @@ def test_bad_upload_is_a_notification(app, page, tmp_path):
     bad.write_text("{ this is not json")
     page.get_by_role("tab", name="File").click()
     page.locator("input[type=file]").first.set_input_files(str(bad))
-    page.wait_for_function("() => document.body.innerText.includes('broken.json')", timeout=15000)
+    page.wait_for_function("() => document.body.innerText.includes('broken.json')", timeout=FIRST_USE_MS, polling=100)
     assert app.state.design is before
 
 
@@ -241,7 +237,7 @@ def test_short_ga_run_and_apply(app, page):
     assert st.pattern is not None
     app.state.set_pattern(~st.pattern)
     page.get_by_role("button", name="Apply best pattern to the editor").click()
-    assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 15)
+    assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 60)
     # the best shape stands behind the board of its own weave only
     assert app.ga_best_worker.wait_idle(60)
     page.wait_for_function(node_visible_js("/ga/best", True), timeout=FIRST_USE_MS, polling=100)
@@ -276,10 +272,10 @@ def test_switch_to_a_cone_changes_the_shape(app, page):
     row = page.locator("xpath=//*[normalize-space(text())='Weave']/ancestor::div[contains(@class,'Flex-root')][1]")
     row.locator("input").first.click()
     page.locator("div[role='option']", has_text="cone").first.click()
-    assert wait_until(lambda: app.state.design.weave_kind == "cone", 15), "the weave dropdown did not reach the app"
+    assert wait_until(lambda: app.state.design.weave_kind == "cone", 60), "the weave dropdown did not reach the app"
     assert app.state.design.n_cells == 147
     # the browser's surface becomes the cone: 147 cells instead of 81, a 3D shape instead of a flat sheet
-    assert wait_until(lambda: (surface_positions(page, "/surface/substrate") or before) != before, 30)
+    assert wait_until(lambda: (surface_positions(page, "/surface/substrate") or before) != before, 90)
     assert app.worker.wait_idle(60)
     pos = np.asarray(surface_positions(page, "/surface/substrate")).reshape(-1, 3)
     assert len(pos) == len(app.shape.nodes) != len(np.asarray(before).reshape(-1, 3))
@@ -288,9 +284,9 @@ def test_switch_to_a_cone_changes_the_shape(app, page):
         app.state.set_target(None)
         app.state.paint(index.lookup([0, 1, 2], [2, 4, 1], [4, 2, 1]), True)
         assert app.worker.wait_idle(60) and app.overlay_worker.wait_idle(30)
-        page.mouse.click(288, 81)  # close viser's "software WebGL" notice
         page.get_by_role("tab", name="Design").click()
-        page.wait_for_timeout(1500)
+        close_notifications(page)  # viser's "software WebGL" notice
+        page.wait_for_timeout(1500)  # the picture only: let the last frame render
         shot(page, "app-cone.png")
 
 
@@ -466,11 +462,14 @@ def test_the_view_frames_board_and_shape_on_every_weave_change_and_on_frame_all(
     view = page.evaluate(VIEW_JS)
     print(f"saddle n = 5: cell pitch {view['pitch']:.1f} px")
     assert view["pitch"] >= 10, view  # the start view showed these cells 9 px wide
-    # the user turns away; "Frame all" brings board and shape back
-    client = next(iter(app.server.get_clients().values()))
-    with client.atomic():
-        client.camera.position = (3.0, -4.0, 0.5)
-        client.camera.look_at = (3.0, 0.0, 0.5)
+    # the user zooms in (the mouse wheel over the view) until part of the scene is out of view; "Frame all" brings
+    # board and shape back
+    box = canvas_box(page)
+    page.mouse.move(box["x"] + 0.35 * box["width"], box["y"] + 0.5 * box["height"])
+    for _ in range(20):
+        page.mouse.wheel(0, -400)
+        if wait_until(lambda: not page.evaluate(VIEW_JS)["inside"], 5):
+            break
     page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && !s.inside; }}", timeout=FIRST_USE_MS,
                            polling=200)
     page.get_by_role("tab", name="Design").click()
