@@ -1719,7 +1719,8 @@ class SnagStudioApp:
 
     # ------------------------------------------------------------------ view
     def scene_points(self) -> np.ndarray:
-        """(K, 3) float, scene units: the board's cell corners and the rest shape's nodes (what a view frames)."""
+        """(K, 3) float, scene units: the board's cell corners, the rest shape's nodes and, while shown, the GA's best
+        shape (what a view frames)."""
         layout = self.layout
         c = layout.cell_centres()
         pts = [c + [sx * 0.5 * layout.h, sy * 0.5 * layout.h, 0] for sx in (-1, 1) for sy in (-1, 1)]
@@ -1727,6 +1728,8 @@ class SnagStudioApp:
         if shape is not None and hasattr(self, "_surface_xf"):
             s, off = self._surface_xf
             pts.append(s * np.asarray(shape.nodes) + off)
+        if self._ga_best_handle is not None and self._ga_best_handle.visible:
+            pts.append(np.asarray(self._ga_best_handle.vertices, dtype=np.float64))
         return np.concatenate(pts)
 
     def camera_pose(self, aspect: float, fov: float) -> tuple[np.ndarray, np.ndarray]:

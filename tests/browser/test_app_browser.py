@@ -259,6 +259,9 @@ def test_readme_screenshot_of_a_ga_run(app, page):
     assert st.best_pattern is not None
     assert app.ga_best_worker.wait_idle(60)
     page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=FIRST_USE_MS, polling=100)
+    app.frame_view()  # as "Frame all" in the Design tab: board, shape and the best shape behind them
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
+                           polling=200)
     close_notifications(page)
     page.wait_for_timeout(800)
     shot(page, "app-inverse.png")
