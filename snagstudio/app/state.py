@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snagstudio.errors import OutputError
 from snagstudio.patterns import write_atomic
 from solver.material import Material
 from solver.snags import snag_blocks
@@ -913,7 +914,7 @@ class Autosaver:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             save_design(self.path, self.state.design)
-        except OSError as exc:  # a full disk must not kill the app; retry on the next edit
+        except (OSError, OutputError) as exc:  # a full disk must not kill the app; retry on the next edit
             self.last_error = f"autosave to {self.path} failed: {exc}"
             log.error(self.last_error)
             self._dirty.set()
