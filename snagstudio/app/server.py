@@ -268,11 +268,6 @@ class SnagStudioApp:
         self.server.initial_camera.position = (-0.3, -1.2, 1.6)
         self.server.initial_camera.look_at = (-0.3, 0.35, 0.0)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
-        # solver.deviation binds its compiled search kernels on first use, and two threads doing that at once
-        # jit an already jitted function (TypeError): bind them here, before any worker thread runs
-        from solver import deviation
-
-        deviation._bvh_kernels()
         self._build_gui()
         self._rebuild_board()
         self._click_thread = threading.Thread(target=self._click_loop, name="snagstudio-clicks", daemon=True)
