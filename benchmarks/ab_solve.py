@@ -166,7 +166,7 @@ def main() -> None:
         f"{load1[0]:.2f} at the end, {time.perf_counter() - t_start:.0f} s in all. "
         f"`python benchmarks/ab_solve.py --base {args.base} --repeat {args.repeat} --random {args.random}"
         f"{' --quick' if args.quick else ''}`: new = this tree ({commit}, C backend), base = {base_commit} (its "
-        "default: C assembly and factorization, numba for the rest), numpy = this tree with SNAGSTUDIO_BACKEND=numpy "
+        "default backend), numpy = this tree with SNAGSTUDIO_BACKEND=numpy "
         f"(the fallback without a C compiler: numpy kernels, QDLDL). Cold solves (setup included), medians of "
         f"{args.repeat} round-robin runs (2 for sheets over 500 cells, numpy not run there; numpy 3 for the other "
         "sheets over 81 cells).", "",

@@ -22,8 +22,8 @@ one attribute test when unused); nothing polls or sleeps in the measured path (t
 event between repeats). ``--baseline REV`` also runs ``snagstudio/app`` as of git revision REV (a temporary
 copy imported as another package; its events come from thin subclass wrappers at the same method
 boundaries), interleaved with the working tree in the same run, so the ratio is not a comparison across
-machine states. Then start-up probes, each in a fresh process, with an empty numba cache (a fresh
-checkout) and with the disk cache: how long ``main`` waits before it reports the address, the first
+machine states. Then start-up probes, each in a fresh process (nothing is compiled at run time, so
+there is no cache to empty): how long ``main`` waits before it reports the address, the first
 click's latency right after, and the first target choice's. Writes a markdown table and a csv of medians
 over the repeats.
 """
@@ -306,13 +306,11 @@ def startup_probe(variant: str, baseline: str | None) -> dict:
     return out
 
 
-def run_probe(variant: str, baseline: str | None, fresh: bool) -> dict:
-    """:func:`startup_probe` in a subprocess; ``fresh`` gives numba an empty cache (a fresh checkout)."""
+def run_probe(variant: str, baseline: str | None) -> dict:
+    """:func:`startup_probe` in a subprocess."""
     import json
 
     env = dict(os.environ)
-    if fresh:
-        env["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="snagstudio-numba-")
     cmd = [sys.executable, __file__, "--probe", variant] + (["--baseline", baseline] if baseline else [])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     for line in out.stdout.splitlines():
@@ -372,11 +370,10 @@ def main(argv=None) -> int:
             print(f"done: {sname}, target={with_target}", flush=True)
     probes = []
     if not args.no_startup:
-        for fresh in (True, False):
-            for label, _cls, _d in variants:
-                variant = "work" if label == "work" else "base"
-                probes.append((label, fresh, run_probe(variant, args.baseline, fresh)))
-                print(f"probe done: {label}, fresh={fresh}", flush=True)
+        for label, _cls, _d in variants:
+            variant = "work" if label == "work" else "base"
+            probes.append((label, run_probe(variant, args.baseline)))
+            print(f"probe done: {label}", flush=True)
     load1 = os.getloadavg()
     wall = time.perf_counter() - t_start
 
@@ -468,14 +465,13 @@ def main(argv=None) -> int:
                          f"{ratio('click_to_preview_ms')} | {ratio('click_to_final_colormap_ms')} | "
                          f"{ratio('colormap_scene_ms')} |")
     if probes:
-        lines += ["", "Start-up (each in a fresh process; a 9 x 9 design without a target; \"fresh\" = an empty numba "
-                  "cache, as in a fresh checkout, else the kernels load from the disk cache). \"wait before "
+        lines += ["", "Start-up (each in a fresh process; a 9 x 9 design without a target). \"wait before "
                   "ready\" is what `snagstudio app` now waits (warm-up: first solve + deviation kernels) before it "
                   "prints the address; then a cell is clicked at once and later the calf target chosen:", "",
-                  "| variant | numba cache | start() s | wait before ready s | first click → shape ms "
-                  "| first target → colormap ms |", "|---|---|---:|---:|---:|---:|"]
-        for label, fresh, r in probes:
-            lines.append(f"| {label} | {'empty' if fresh else 'on disk'} | {r['start_s']:.2f} | {r['ready_wait_s']:.2f} "
+                  "| variant | start() s | wait before ready s | first click → shape ms "
+                  "| first target → colormap ms |", "|---|---:|---:|---:|---:|"]
+        for label, r in probes:
+            lines.append(f"| {label} | {r['start_s']:.2f} | {r['ready_wait_s']:.2f} "
                          f"| {r['first_click_to_shape_ms']:.0f} | {r['first_target_to_colormap_ms']:.0f} |")
     out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -68,12 +68,11 @@ def median_ms(fns, repeat: int) -> list[tuple[float, float]]:
     return [(1e3 * statistics.median(w), 1e3 * statistics.median(c)) for w, c in zip(wall, cpu)]
 
 
-def numba_version() -> str:
-    try:
-        import numba
-    except ImportError:
-        return "absent (numpy paths)"
-    return numba.__version__
+def geometry_kernels() -> str:
+    """Which geometry kernels this run measures: the C extension solver._cgeometry, or the numpy paths."""
+    from solver.deviation import geometry_backend
+
+    return "C (solver._cgeometry)" if geometry_backend() == "c" else "numpy (solver._cgeometry not built)"
 
 
 def baseline_package(rev: str):
@@ -150,7 +149,7 @@ def main(argv=None) -> int:
         + (f" --baseline {args.baseline}" if args.baseline else "")
         + f"`; median of {args.repeat} runs after a warm-up (wall clock, and CPU time of the thread). "
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
-        f"Python {platform.python_version()}, numpy {np.__version__}, numba {numba_version()}; load average at the start "
+        f"Python {platform.python_version()}, numpy {np.__version__}, geometry kernels {geometry_kernels()}; load average at the start "
         f"{load0[0]:.1f} (1 min), at the end {os.getloadavg()[0]:.1f} (1 min), {os.getloadavg()[1]:.1f} (5 min).",
         "",
         "Rest shapes: " + "; ".join(f"{M}x{M}: {src}" for M, (_, src) in shapes.items()) + ". "
