@@ -233,7 +233,7 @@ def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Ov
 
 
 def warm_up_kernels(shape) -> float:
-    """Compile (or load from the disk cache) the core's deviation kernels with a throw-away registration
+    """Run the core's deviation kernels once (imports and first-use setup) with a throw-away registration
     of ``shape`` on a small sphere cap, so the first real target is not slow. Returns the seconds it took."""
     from solver.deviation import shape_deviation
     from solver.targets import sphere_cap

@@ -289,9 +289,10 @@ class SnagStudioApp:
         """Block until the opening design's first rest shape is in the scene (or its solve failed) and the
         overlay worker has loaded the target and run the deviation kernels once.
 
-        The solver's and the deviation's compiled kernels compile on their first call in a fresh checkout
-        (seconds; then cached on disk): :meth:`start` already sets both going off the callback threads,
-        and :func:`main` waits here before it reports the address, so the first click is not the slow one.
+        A process's first solve and first registration pay for imports and first-use setup (the kernels are
+        the prebuilt C extensions, nothing compiles at run time): :meth:`start` already sets both going off the
+        callback threads, and :func:`main` waits here before it reports the address, so the first click is not
+        the slow one.
         """
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
@@ -1025,8 +1026,8 @@ class SnagStudioApp:
         return pose[3], pose[4]
 
     def _warm_up(self, shape) -> None:
-        """Overlay worker, once, when the design opens without a target: load (or compile) the deviation
-        kernels on the first shape, and load the shipped default target into the cache, so choosing a
+        """Overlay worker, once, when the design opens without a target: run the deviation kernels once
+        on the first shape, and load the shipped default target into the cache, so choosing a
         target later is not slow."""
         t0 = time.perf_counter()
         try:

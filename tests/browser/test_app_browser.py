@@ -29,9 +29,8 @@ if not os.environ.get("CI"):
 from playwright.sync_api import sync_playwright  # noqa: E402
 
 
-#: waits that may include numba compiling kernels on first use: in a fresh checkout (empty cache) the first shape
-#: needs about 12 s of compilation and the first target and registration about 14 s more on this 2-core machine
-#: (session 9, measured with an empty NUMBA_CACHE_DIR); later runs load the kernels from disk
+#: waits that include a process's first solve, first target and first registration (imports and first-use setup;
+#: nothing is compiled at run time), with a wide margin for a loaded 2-core machine
 FIRST_USE_MS = 90000
 
 
