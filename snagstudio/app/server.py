@@ -1972,7 +1972,7 @@ def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, a
         start = base.replace(target=ref)
     app = SnagStudioApp(design=start, host=host, port=port, autosave_path=autosave_path, shadows=shadows).start()
     t0 = time.perf_counter()
-    log.info("warming up: first solve and deviation (compiles the kernels in a fresh checkout)")
+    log.info("warming up: first solve and deviation")
     if not app.wait_ready():
         log.warning("warm-up did not finish; serving anyway")
     log.info("ready after %.1f s", time.perf_counter() - t0)
