@@ -40,10 +40,17 @@ from .weave import Weave
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SnagFitness", "FitnessEvaluation", "DEFAULT_LAMBDA"]
+__all__ = ["SnagFitness", "FitnessEvaluation", "DEFAULT_LAMBDA", "SOLVER_VERSION"]
 
 #: the paper's sparsity weight λ
 DEFAULT_LAMBDA = 0.3
+
+#: Which rest shapes the solver gives (its equilibrium rule). Every fitness value carries it
+#: (:attr:`SnagFitness.version`, stored in the search checkpoints with their caches), and a checkpoint
+#: made under another version is not resumed: its cached values belong to other rest shapes. Change it
+#: whenever a change of the solver moves rest shapes (not for round-off). "2": rest shapes are stable
+#: equilibria (:mod:`solver.stability`; symmetric patterns leave an unstable symmetric branch).
+SOLVER_VERSION = "2"
 
 
 @dataclass
@@ -123,6 +130,11 @@ class SnagFitness:
         self.penalty = diag * diag if penalty is None else float(penalty)
         if not (math.isfinite(self.penalty) and self.penalty > 0):
             raise ValueError(f"penalty must be a positive finite number of mm², got {penalty!r}")
+
+    @property
+    def version(self) -> str:
+        """What computes this fitness's values: the solver's rest-shape rule (:data:`SOLVER_VERSION`)."""
+        return f"solver {SOLVER_VERSION}"
 
     @property
     def n_genes(self) -> int:

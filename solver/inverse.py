@@ -277,6 +277,9 @@ class GAState:
     best_score : float
     done : str or None
         Why the run stopped (``None`` while it can continue).
+    fitness_version : str or None
+        What computed the cached values (the fitness's ``version``: the solver's rest-shape rule); a
+        resume with another version is refused, so no cached value of another solver is reused.
     """
 
     options: GAOptions
@@ -291,6 +294,7 @@ class GAState:
     best_theta: np.ndarray
     best_score: float
     done: str | None = None
+    fitness_version: str | None = None
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Serialise to plain numpy arrays (for ``np.savez``; no pickles needed to load).
@@ -314,6 +318,7 @@ class GAState:
             "history": self.history,
             "best_score": self.best_score,
             "done": self.done,
+            "fitness_version": self.fitness_version,
         }
         return {
             "meta": np.array(json.dumps(meta)),
@@ -361,6 +366,7 @@ class GAState:
             best_theta=np.asarray(arrays["best_theta"], dtype=bool),
             best_score=float(meta["best_score"]),
             done=meta["done"],
+            fitness_version=meta.get("fitness_version"),
         )
 
 
@@ -862,6 +868,9 @@ def run_ga(
     initial: np.ndarray | None = None,
     callback: Callable[[GAState], Any] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    max_solves: int | None = None,
+    time_limit: float | None = None,
+    stop_below: float | None = None,
 ) -> GAResult:
     """Minimise ``fitness`` over binary design vectors with the MATLAB-style GA.
 
@@ -894,6 +903,14 @@ def run_ga(
         ``state.to_arrays()`` to checkpoint. Returning True stops the run.
     should_stop : callable () -> bool, optional
         Polled after every generation (e.g. ``threading.Event().is_set``); True stops the run.
+    max_solves : int, optional
+        Budget of solves (cache hits are free), over the whole run including before a resume. A
+        generation that would need more is not started (its draws are not kept, so a resume with a
+        larger budget continues exactly); generation 0 must fit.
+    time_limit : float, optional
+        Seconds of search (the history's cumulative time); checked before each generation.
+    stop_below : float, optional
+        Stop once the best fitness is at most this.
 
     Returns
     -------
@@ -904,13 +921,18 @@ def run_ga(
     n_genes = int(n_genes)
     if not callable(fitness):
         raise ValueError(f"fitness must be callable, got {type(fitness).__name__}")
+    version = getattr(fitness, "version", None)
+    version = None if version is None else str(version)
 
     if resume is not None:
         if resume.n_genes != n_genes:
             raise ValueError(f"checkpoint is for {resume.n_genes} cells, this run has {n_genes}")
+        from .search import check_version
+
+        check_version(resume.fitness_version, version)
         state = resume
-        if state.done in ("stopped", "stopped by callback"):
-            state.done = None  # a stop request is not an end of the run
+        if state.done in _RESUMABLE:
+            state.done = None  # a stop request or a used-up budget is not an end of the run
         if options is not None and options.max_generations != state.options.max_generations:
             state.options = state.options.replace(max_generations=options.max_generations)
             if state.done and state.done.startswith("maximum number of generations"):
@@ -924,6 +946,9 @@ def run_ga(
         options = options.replace(seed=seed)
         rng = np.random.default_rng(seed)
         state = None
+        if max_solves is not None and max_solves < options.population_size:
+            raise ValueError(f"max_solves ({max_solves}) is smaller than the GA's first generation "
+                             f"({options.population_size} patterns)")
 
     with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
         if state is None:
@@ -948,6 +973,7 @@ def run_ga(
                 failures={},
                 best_theta=pop[0].copy(),
                 best_score=math.inf,
+                fitness_version=version,
             )
             state.scores, n_new = _score(pop, state, evaluate)
             n_req = len(pop)
@@ -966,11 +992,24 @@ def run_ga(
             if stall_reached(state.history["best"], options.stall_generations, options.function_tolerance):
                 state.done = "average change in the fitness value less than function_tolerance"
                 break
+            if stop_below is not None and state.best_score <= stop_below:
+                state.done = "fitness reached stop_below"
+                break
+            if time_limit is not None and state.history["time"][-1] >= time_limit:
+                state.done = "time limit reached"
+                break
             if should_stop is not None and should_stop():
                 state.done = "stopped"
                 break
             t0 = time.perf_counter()
             pop = next_generation(state.population, state.scores, options, rng)
+            if max_solves is not None:
+                unseen = len({k for k in map(pack, pop) if k not in state.cache})
+                unseen += options.local_search  # at most this many more for the refinement
+                if state.history["evaluations"][-1] + unseen > max_solves:
+                    rng.bit_generator.state = state.rng_state  # undrawn: a resume goes on from here
+                    state.done = "solve budget reached"
+                    break
             scores, n_new = _score(pop, state, evaluate)
             n_req = len(pop)
             if options.local_search:
@@ -992,6 +1031,11 @@ def run_ga(
         n_evaluations=h["evaluations"][-1],
         n_requests=h["requests"][-1],
     )
+
+
+#: reasons of an end that a resume continues from (a stop request or a budget, not convergence)
+_RESUMABLE = ("stopped", "stopped by callback", "solve budget reached", "time limit reached",
+              "fitness reached stop_below")
 
 
 def brute_force(fitness: Callable[[np.ndarray], Any], n_genes: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,628 @@
+"""search.py
+------------
+Search methods for the inverse design that spend rest-shape solves where they pay, beside the paper's GA
+(:func:`solver.inverse.run_ga`). All of them minimise the same fitness (paper eq. 3) over binary design
+vectors θ (one bit per cell) and count their cost in *solves*: distinct patterns evaluated; a pattern seen
+before comes from the cache for free.
+
+Methods (:data:`METHODS`):
+
+``descent`` (the default of ``snagstudio design``)
+    Iterated local search. Starting from the bare sheet it takes improving single-cell flips (add or
+    remove one snag) and, at a local optimum of those, *moves* (one snag to a cell sharing a corner with
+    it). Flips are tried in chunks of ``chunk`` patterns, ordered by the change in L each flip made the
+    last time it was evaluated, and the best improving flip of the first chunk that has one is taken
+    (first-improvement with learned move ordering). The first sweep, from the bare sheet, evaluates every
+    single-snag pattern: the single-snag responses rank every later step. At a local optimum of flips and
+    moves the search restarts from the best pattern found with ``perturb`` (2 or 3) random flips, drawn
+    three times as often among the best pattern's snags and their neighbours as elsewhere, and descends
+    again (Lourenço, Martin & Stützle, "Iterated local search", Handbook of Metaheuristics, 2003).
+``memetic``
+    The paper's generation (rank scaling, stochastic uniform selection, elites, scattered crossover,
+    bit-flip mutation: :func:`solver.inverse.next_generation`) on a small population (``population``)
+    seeded with sparse patterns, with the same descent applied to the generation's best individual,
+    which is written back (Lamarckian).
+
+``paper-ga`` is :func:`solver.inverse.run_ga` with the paper's settings; :func:`run_search` runs it too.
+
+**Budgets.** ``max_solves`` (cache hits free), ``time_limit`` (s of search) and ``stop_below`` (a fitness
+that ends the search once reached) end a run cleanly with the best pattern found; ``should_stop`` and the
+callback stop it from outside.
+
+**Resume by replay.** The methods are deterministic functions of their seed and the fitness values they
+see. A checkpoint (:class:`SearchState`) holds the cache; resuming runs the method again from its start
+with that cache, so every pattern evaluated before comes back without a solve, the run retraces its own
+path exactly and goes on where it stopped. A run resumed with a larger budget therefore ends exactly as a
+run given the larger budget from the start.
+
+Evaluation goes through the GA's back ends (serial, process pool, Dask; :class:`solver.inverse._Evaluator`);
+chunks do not depend on the number of workers, so a seeded run gives the same result on any of them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Callable
+
+import numpy as np
+
+from .inverse import (
+    FitnessRecord,
+    GAOptions,
+    GAResult,
+    GAState,
+    _Evaluator,
+    next_generation,
+    pack,
+    unpack,
+)
+
+__all__ = [
+    "METHODS",
+    "DEFAULT_METHOD",
+    "SearchOptions",
+    "SearchState",
+    "load_state",
+    "run_search",
+    "cell_neighbours",
+    "fitness_version_of",
+]
+
+#: search methods by name; ``paper-ga`` is solver.inverse.run_ga with the paper's settings
+METHODS = ("descent", "memetic", "paper-ga")
+DEFAULT_METHOD = "descent"
+
+STATE_FORMAT = "snagstudio-search-state/1"
+#: patterns evaluated together in a descent step (fixed: results must not depend on the worker count)
+DEFAULT_CHUNK = 8
+HISTORY_KEYS = ("generation", "best", "mean", "evaluations", "requests", "time")
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """Settings of the ``descent`` and ``memetic`` methods.
+
+    Attributes
+    ----------
+    method : str
+        ``"descent"`` or ``"memetic"``.
+    seed : int
+        Seed of the one ``numpy.random.Generator`` the method draws from.
+    chunk : int
+        Patterns evaluated together in a descent step; the best improving one of the first chunk with an
+        improvement is taken. Fixed, not tied to the number of workers, so results do not depend on them.
+    perturb : int
+        Flips of a restart are 2 .. ``perturb`` (descent).
+    population : int
+        Population size of the memetic GA (the paper's operators; elites and crossover share derived as
+        in :class:`solver.inverse.GAOptions`).
+    max_seed_snags : int or None
+        Memetic GA: the initial patterns get 1 .. this many snags (None: an eighth of the cells, at least 2).
+    """
+
+    method: str = DEFAULT_METHOD
+    seed: int = 0
+    chunk: int | None = None
+    perturb: int = 3
+    population: int = 30
+    max_seed_snags: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in ("descent", "memetic"):
+            raise ValueError(f"search method must be 'descent' or 'memetic' here, got {self.method!r}")
+        for name, lo in (("seed", 0), ("perturb", 2), ("population", 4)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"search option {name} must be an integer >= {lo}, got {v!r}")
+        v = self.chunk
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+            raise ValueError(f"search option chunk must be an integer >= 1 or None, got {v!r}")
+        v = self.max_seed_snags
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+            raise ValueError(f"search option max_seed_snags must be an integer >= 1 or None, got {v!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def fitness_version_of(fitness) -> str | None:
+    """The fitness's ``version`` attribute (what made its values; stored in checkpoints), or None."""
+    v = getattr(fitness, "version", None)
+    return None if v is None else str(v)
+
+
+def check_version(saved: str | None, current: str | None, what: str = "checkpoint") -> None:
+    """ValueError unless a checkpoint's fitness values were made by the current fitness version.
+
+    A cache filled by another solver version holds other rest shapes' fitness values: reusing them would
+    mix two landscapes, so such a run is not resumed.
+    """
+    if current is None or saved == current:
+        return
+    made = f"by {saved!r}" if saved else "before fitness versions were recorded"
+    raise ValueError(f"the {what}'s fitness values were computed {made}, this fitness is {current!r}: "
+                     "its cached values must not be reused; start a new run in a new folder")
+
+
+@dataclass
+class SearchState:
+    """Checkpoint of a ``descent`` or ``memetic`` run (resumed by replay, see the module docstring).
+
+    Attributes
+    ----------
+    options : SearchOptions
+    n_genes : int
+    fitness_version : str or None
+    generation : int
+        Descent steps or GA generations made (the ``generation`` column of the history).
+    history : dict of lists
+        Per step: ``generation``, ``best`` (best L so far), ``mean`` (mean L of the step's patterns),
+        ``evaluations`` (cumulative solves), ``requests`` (cumulative look-ups), ``time`` (cumulative s).
+    cache : dict bytes -> float
+        Fitness by packed pattern, in the order the patterns were solved.
+    failures : dict bytes -> str
+    best_theta : (P,) bool
+    best_score : float
+    population : (S, P) bool
+        The current pattern (descent, S = 1) or population (memetic).
+    scores : (S,) float
+    done : str or None
+    """
+
+    options: SearchOptions
+    n_genes: int
+    fitness_version: str | None
+    generation: int = 0
+    history: dict = field(default_factory=lambda: {k: [] for k in HISTORY_KEYS})
+    cache: dict = field(default_factory=dict)
+    failures: dict = field(default_factory=dict)
+    best_theta: np.ndarray | None = None
+    best_score: float = math.inf
+    population: np.ndarray | None = None
+    scores: np.ndarray | None = None
+    done: str | None = None
+
+    @property
+    def method(self) -> str:
+        return self.options.method
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain numpy arrays for ``np.savez`` (no pickles), like :meth:`GAState.to_arrays`."""
+        nbytes = (self.n_genes + 7) // 8
+        keys, fkeys = list(self.cache), list(self.failures)
+        P = self.n_genes
+        pop = np.zeros((0, P), bool) if self.population is None else np.asarray(self.population, bool)
+        meta = {"format": STATE_FORMAT, "options": self.options.to_dict(), "n_genes": P,
+                "fitness_version": self.fitness_version, "generation": self.generation, "history": self.history,
+                "best_score": self.best_score if math.isfinite(self.best_score) else None, "done": self.done}
+        return {
+            "meta": np.array(json.dumps(meta)),
+            "cache_keys": np.frombuffer(b"".join(keys), dtype=np.uint8).reshape(len(keys), nbytes),
+            "cache_values": np.array([self.cache[k] for k in keys], dtype=np.float64),
+            "failure_keys": np.frombuffer(b"".join(fkeys), dtype=np.uint8).reshape(len(fkeys), nbytes),
+            "failure_messages": np.array([self.failures[k] for k in fkeys], dtype=str),
+            "best_theta": np.zeros(P, bool) if self.best_theta is None else np.asarray(self.best_theta, bool),
+            "population": pop,
+            "scores": np.zeros(len(pop)) if self.scores is None else np.asarray(self.scores, np.float64),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "SearchState":
+        meta = json.loads(str(arrays["meta"][()]))
+        if meta.get("format") != STATE_FORMAT:
+            raise ValueError(f"not a search checkpoint: format {meta.get('format')!r}")
+        P = int(meta["n_genes"])
+        ck = np.asarray(arrays["cache_keys"], dtype=np.uint8)
+        fk = np.asarray(arrays["failure_keys"], dtype=np.uint8)
+        best = meta["best_score"]
+        return cls(
+            options=SearchOptions(**meta["options"]), n_genes=P, fitness_version=meta.get("fitness_version"),
+            generation=int(meta["generation"]), history={k: list(v) for k, v in meta["history"].items()},
+            cache={bytes(k): float(v) for k, v in zip(ck, np.asarray(arrays["cache_values"], np.float64))},
+            failures={bytes(k): str(m) for k, m in zip(fk, np.asarray(arrays["failure_messages"]))},
+            best_theta=np.asarray(arrays["best_theta"], bool), best_score=math.inf if best is None else float(best),
+            population=np.asarray(arrays["population"], bool), scores=np.asarray(arrays["scores"], np.float64),
+            done=meta["done"])
+
+
+def load_state(arrays):
+    """A checkpoint of any method: :class:`GAState` (paper GA) or :class:`SearchState`."""
+    try:
+        fmt = json.loads(str(arrays["meta"][()])).get("format")
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ValueError(f"not a design checkpoint (bad or missing 'meta'): {exc}") from exc
+    if fmt == STATE_FORMAT:
+        return SearchState.from_arrays(arrays)
+    return GAState.from_arrays(arrays)
+
+
+def method_of(state) -> str:
+    """``paper-ga`` for a :class:`GAState`, else the search state's method."""
+    return state.method if isinstance(state, SearchState) else "paper-ga"
+
+
+# ----------------------------------------------------------------------------------------------
+# budgeted, cached evaluation
+# ----------------------------------------------------------------------------------------------
+
+
+class _Stop(Exception):
+    """Unwinds a method when its budget ends (the reason is the message)."""
+
+
+class _Budget:
+    """Cache, solve count, budget and history of a replayed run.
+
+    ``seen`` are the patterns this run has requested so far, in order: the solves of the run (on a
+    replay most of them come from the checkpoint's cache). The budget is on ``len(seen)``.
+    """
+
+    def __init__(self, evaluate, state: SearchState, max_solves, time_limit, stop_below, should_stop,
+                 callback, saved_history):
+        self.evaluate, self.state = evaluate, state
+        self.max_solves, self.time_limit, self.stop_below = max_solves, time_limit, stop_below
+        self.should_stop, self.callback = should_stop, callback
+        self.saved = saved_history  # history of the checkpoint: its times are kept on replay
+        self.seen: dict[bytes, None] = {}
+        self.requests = 0
+        self.t0 = time.perf_counter()
+        self.time_offset = float(saved_history["time"][-1]) if saved_history["time"] else 0.0
+        self.last_callback = -math.inf
+        self.best_key = None
+
+    def elapsed(self) -> float:
+        return self.time_offset + time.perf_counter() - self.t0
+
+    def score(self, thetas: np.ndarray) -> np.ndarray:
+        """Fitness of each row of ``thetas`` ((B, P) bool) through the cache; (B,) float.
+
+        Raises _Stop when the budget ends; the patterns that fit in it are evaluated first.
+        """
+        st = self.state
+        thetas = np.asarray(thetas, dtype=bool).reshape(-1, st.n_genes)
+        keys = [pack(t) for t in thetas]
+        unseen = list(dict.fromkeys(k for k in keys if k not in self.seen))
+        must_solve = any(k not in st.cache for k in unseen)
+        if must_solve:  # replayed steps (everything cached) never stop on time or on request
+            if self.time_limit is not None and self.elapsed() >= self.time_limit:
+                raise _Stop("time limit reached")
+            if self.should_stop is not None and self.should_stop():
+                raise _Stop("stopped")
+        over = False
+        if self.max_solves is not None and len(self.seen) + len(unseen) > self.max_solves:
+            unseen = unseen[: max(self.max_solves - len(self.seen), 0)]
+            over = True
+        new = [k for k in unseen if k not in st.cache]
+        for k, rec in zip(new, self.evaluate(new)):
+            v = float(rec.value)
+            if not math.isfinite(v):
+                raise ValueError(f"fitness returned {v} for pattern {unpack(k, st.n_genes).astype(int).tolist()}")
+            st.cache[k] = v
+            if rec.failed:
+                st.failures[k] = str(rec.failed)
+        for k in unseen:
+            self.seen[k] = None
+            v = st.cache[k]
+            if v < st.best_score:
+                st.best_score, self.best_key = v, k
+                st.best_theta = unpack(k, st.n_genes)
+        if over:
+            self._record(keys, bool(new))
+            raise _Stop("solve budget reached")
+        self.requests += len(keys)
+        self._record(keys, bool(new))
+        if self.stop_below is not None and st.best_score <= self.stop_below:
+            raise _Stop("fitness reached stop_below")
+        return np.array([st.cache[k] for k in keys], dtype=np.float64)
+
+    def _record(self, keys, solved: bool) -> None:
+        st = self.state
+        h = st.history
+        i = len(h["generation"])
+        h["generation"].append(i)
+        h["best"].append(float(st.best_score))
+        vals = [st.cache[k] for k in keys if k in st.cache]
+        h["mean"].append(float(np.mean(vals)) if vals else float(st.best_score))
+        h["evaluations"].append(len(self.seen))
+        h["requests"].append(self.requests)
+        saved_t = self.saved["time"]
+        h["time"].append(float(saved_t[i]) if (i < len(saved_t) and not solved) else self.elapsed())
+        st.generation = i + 1
+        if solved and self.callback is not None and time.perf_counter() - self.last_callback >= 0.5:
+            self.last_callback = time.perf_counter()
+            if self.callback(st) is True:
+                raise _Stop("stopped by callback")
+
+
+# ----------------------------------------------------------------------------------------------
+# structure of the weave
+# ----------------------------------------------------------------------------------------------
+
+
+def cell_neighbours(weave) -> list[np.ndarray]:
+    """Cells sharing at least one corner point with each cell (8-neighbourhood on a sheet).
+
+    Parameters
+    ----------
+    weave : solver.Weave
+
+    Returns
+    -------
+    list of P int arrays, sorted, without the cell itself.
+    """
+    cells = np.asarray(weave.cells)
+    P = len(cells)
+    point_cells: dict[int, list[int]] = {}
+    for c in range(P):
+        for p in cells[c]:
+            point_cells.setdefault(int(p), []).append(c)
+    out = []
+    for c in range(P):
+        s = {d for p in cells[c] for d in point_cells[int(p)]}
+        s.discard(c)
+        out.append(np.array(sorted(s), dtype=np.int64))
+    return out
+
+
+def cell_lines(weave) -> list[np.ndarray]:
+    """Rows and columns of cells within each face (from ``weave.address``), each in order, at least 2 long.
+
+    Returns
+    -------
+    list of int arrays (cell indices along a row or column of a face).
+    """
+    addr = np.asarray(weave.address)
+    out = []
+    for face in np.unique(addr[:, 0]):
+        on = np.flatnonzero(addr[:, 0] == face)
+        for axis in (1, 2):
+            other = 3 - axis
+            for v in np.unique(addr[on, axis]):
+                cells = on[addr[on, axis] == v]
+                cells = cells[np.argsort(addr[cells, other])]
+                # split where the run is not consecutive
+                gaps = np.flatnonzero(np.diff(addr[cells, other]) != 1) + 1
+                out += [c for c in np.split(cells, gaps) if len(c) >= 2]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the methods
+# ----------------------------------------------------------------------------------------------
+
+_TOL = 1e-9  # an improvement must exceed this (relative to max(1, |L|)): ties never cycle
+
+
+def _better(a: float, b: float) -> bool:
+    return a < b - _TOL * max(1.0, abs(b))
+
+
+class _Descent:
+    """First-improvement descent over flips and moves with learned move ordering (see module docstring)."""
+
+    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines):
+        P = len(neighbours)
+        self.ev, self.nb, self.chunk = ev, neighbours, chunk or DEFAULT_CHUNK
+        self.delta = np.full(P, np.nan)  # change in L the flip of each cell made when last evaluated
+        # orthogonally adjacent cell pairs (consecutive along a row or column of a face)
+        pairs = {(int(a), int(b)) for line in lines for a, b in zip(line[:-1], line[1:])}
+        self.pairs = np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+
+    def _first_improving(self, x, fx, cands, prio):
+        """Evaluate candidate patterns in priority order, chunk by chunk; (index, value) of the best improving
+        one of the first chunk that has one, or (None, fx). Returns also all values found (NaN: not evaluated)."""
+        order = np.argsort(prio, kind="stable")
+        vals = np.full(len(cands), np.nan)
+        for s in range(0, len(order), self.chunk):
+            idx = order[s : s + self.chunk]
+            v = self.ev.score(cands[idx])
+            vals[idx] = v
+            j = int(np.argmin(v))
+            if _better(v[j], fx):
+                return int(idx[j]), float(v[j]), vals
+        return None, fx, vals
+
+    def run(self, x: np.ndarray, fx: float) -> tuple[np.ndarray, float]:
+        P = len(x)
+        eye = np.eye(P, dtype=bool)
+        while True:
+            unknown = np.isnan(self.delta)
+            if unknown.any():  # first sweep: every flip once (the single-snag responses from the bare sheet)
+                cands = x[None, :] ^ eye[unknown]
+                v = self.ev.score(cands)
+                self.delta[unknown] = v - fx
+            cands = x[None, :] ^ eye
+            j, fj, vals = self._first_improving(x, fx, cands, self.delta)
+            done = ~np.isnan(vals)
+            self.delta[done] = vals[done] - fx
+            if j is not None:
+                self.delta[j] = fx - fj  # undoing it would cost what it gained
+                x, fx = cands[j], fj
+                continue
+            # local optimum of flips. Two-cell steps: move one snag to a cell sharing a corner with it, or add
+            # two orthogonally adjacent snags (snags act together: in a row, each alone can make L worse
+            # while the row makes it better)
+            snags = np.flatnonzero(x)
+            two = [(i, c) for i in snags for c in self.nb[i] if not x[c]]
+            two += [(int(a), int(b)) for a, b in self.pairs if not x[a] and not x[b]]
+            if not two:
+                return x, fx
+            two = np.array(two, dtype=np.int64)
+            cands = np.repeat(x[None, :], len(two), axis=0)
+            r = np.arange(len(two))
+            cands[r, two[:, 0]] ^= True
+            cands[r, two[:, 1]] ^= True
+            j, fj, _ = self._first_improving(x, fx, cands, self.delta[two[:, 0]] + self.delta[two[:, 1]])
+            if j is None:
+                return x, fx
+            x, fx = cands[j], fj
+
+
+def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines) -> None:
+    st = ev.state
+    x = np.zeros(P, dtype=bool)
+    fx = float(ev.score(x[None])[0])
+    desc = _Descent(ev, neighbours, opts.chunk, lines)
+    idle = 0  # restarts in a row that met no unseen pattern
+    while True:
+        before = len(ev.seen)
+        x, fx = desc.run(x, fx)
+        st.population, st.scores = x[None].copy(), np.array([fx])
+        best = st.best_theta.copy()
+        # restart: a few flips of the best pattern, mostly near its snags
+        region = np.zeros(P, dtype=bool)
+        for i in np.flatnonzero(best):
+            region[i] = True
+            region[neighbours[i]] = True
+        x = best.copy()
+        if rng.random() < 0.5 or not lines:
+            w = np.where(region, 3.0, 1.0)
+            k = int(rng.integers(2, opts.perturb + 1))
+            x[rng.choice(P, size=min(k, P), replace=False, p=w / w.sum())] ^= True
+        else:
+            # a strip of 2-4 snags somewhere, and up to two snags of the best removed: a block in one
+            # step, which single flips reach only across worse patterns
+            snags = np.flatnonzero(x)
+            if len(snags):
+                x[rng.choice(snags, size=min(int(rng.integers(0, 3)), len(snags)), replace=False)] = False
+            line = lines[int(rng.integers(len(lines)))]
+            n = int(rng.integers(2, min(4, len(line)) + 1))
+            s0 = int(rng.integers(0, len(line) - n + 1))
+            x[line[s0 : s0 + n]] = True
+        fx = float(ev.score(x[None])[0])
+        idle = idle + 1 if len(ev.seen) == before else 0
+        if len(ev.seen) >= 2**P or idle > 200:
+            raise _Stop("no unseen patterns left near the best")
+
+
+def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines) -> None:
+    st = ev.state
+    go = GAOptions(population_size=opts.population, max_generations=10**9, seed=opts.seed)
+    # sparse seeds: with λ per snag the good patterns have few snags (the paper seeds 1 .. P ones)
+    pop = np.zeros((opts.population, P), dtype=bool)
+    kmax = opts.max_seed_snags or max(2, P // 8)
+    k = rng.integers(1, min(kmax, P) + 1, size=len(pop) - 1)
+    ranks = np.argsort(rng.random((len(pop) - 1, P)), axis=1)
+    pop[0] = False
+    pop[1:] = ranks < k[:, None]
+    scores = ev.score(pop)
+    desc = _Descent(ev, neighbours, opts.chunk, lines)
+    while True:
+        i = int(np.argmin(scores))
+        x, fx = desc.run(pop[i].copy(), float(scores[i]))
+        pop[i], scores[i] = x, fx
+        st.population, st.scores = pop.copy(), scores.copy()
+        pop = next_generation(pop, scores, go, rng)
+        scores = ev.score(pop)
+
+
+def run_search(
+    fitness: Callable[[np.ndarray], Any],
+    n_genes: int,
+    method: str = DEFAULT_METHOD,
+    *,
+    options: SearchOptions | GAOptions | None = None,
+    weave=None,
+    max_solves: int | None = None,
+    time_limit: float | None = None,
+    stop_below: float | None = None,
+    executor: Any = "process",
+    n_workers: int | None = None,
+    mp_context: str | None = None,
+    resume=None,
+    callback: Callable[[Any], Any] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> GAResult:
+    """Minimise ``fitness`` over (P,) bool design vectors with one of :data:`METHODS`.
+
+    Parameters
+    ----------
+    fitness : callable (P,) bool -> float or FitnessRecord
+        As for :func:`solver.inverse.run_ga` (picklable for the process pool and Dask). Its ``version``
+        attribute, if any, is stored in the checkpoint; a checkpoint of another version is refused.
+    n_genes : int
+    method : str
+        ``"descent"`` (default), ``"memetic"`` or ``"paper-ga"``.
+    options : SearchOptions (descent, memetic) or GAOptions (paper-ga), optional
+        Defaults: ``SearchOptions(method=method)``, the paper's ``GAOptions()``.
+    weave : solver.Weave, optional
+        Gives the moves' neighbourhood (cells sharing a corner). Without it the cells are taken as a row
+        of n_genes (neighbours i ± 1); for a sheet pass ``solver.sheet(M, N)``.
+    max_solves, time_limit, stop_below
+        Budget: at most this many solves (cache hits free), this many seconds of search (including the
+        time before a resume), stop once the best L is at most this.
+    executor, n_workers, mp_context
+        As for :func:`solver.inverse.run_ga`.
+    resume : SearchState or GAState, optional
+        A checkpoint of the same method (from ``callback``); see the module docstring.
+    callback : callable(state) -> bool or None
+        Called after solves (at most every 0.5 s, and at the end); True stops the run.
+    should_stop : callable () -> bool, optional
+
+    Returns
+    -------
+    solver.inverse.GAResult
+        ``state`` is a :class:`SearchState` (or the GA's :class:`GAState`).
+    """
+    from .inverse import run_ga
+
+    if method not in METHODS:
+        raise ValueError(f"unknown search method {method!r}; choose from {', '.join(METHODS)}")
+    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
+                                   or max_solves < 1):
+        raise ValueError(f"max_solves must be a positive integer, got {max_solves!r}")
+    if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
+        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+    version = fitness_version_of(fitness)
+    if method == "paper-ga":
+        if resume is not None and not isinstance(resume, GAState):
+            raise ValueError(f"the checkpoint is of method {method_of(resume)!r}, not 'paper-ga'")
+        return run_ga(fitness, n_genes, options, executor=executor, n_workers=n_workers, mp_context=mp_context,
+                      resume=resume, callback=callback, should_stop=should_stop, max_solves=max_solves,
+                      time_limit=time_limit, stop_below=stop_below)
+    n_genes = int(n_genes)
+    if options is None:
+        options = SearchOptions(method=method)
+    if not isinstance(options, SearchOptions):
+        raise ValueError(f"options of method {method!r} must be SearchOptions, got {type(options).__name__}")
+    if options.method != method:
+        options = replace(options, method=method)
+    if weave is not None:
+        if weave.n_cells != n_genes:
+            raise ValueError(f"the weave has {weave.n_cells} cells, the search has {n_genes}")
+        neighbours, lines = cell_neighbours(weave), cell_lines(weave)
+    else:
+        neighbours = [np.array([j for j in (i - 1, i + 1) if 0 <= j < n_genes]) for i in range(n_genes)]
+        lines = [np.arange(n_genes)] if n_genes >= 2 else []
+
+    if resume is not None:
+        if not isinstance(resume, SearchState) or resume.method != method:
+            raise ValueError(f"the checkpoint is of method {method_of(resume)!r}, not {method!r}")
+        if resume.n_genes != n_genes:
+            raise ValueError(f"checkpoint is for {resume.n_genes} cells, this run has {n_genes}")
+        check_version(resume.fitness_version, version)
+        options = resume.options
+        saved = resume.history
+        state = SearchState(options=options, n_genes=n_genes, fitness_version=version, cache=resume.cache,
+                            failures=resume.failures)
+    else:
+        saved = {k: [] for k in HISTORY_KEYS}
+        state = SearchState(options=options, n_genes=n_genes, fitness_version=version)
+    rng = np.random.default_rng(options.seed)
+    with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
+        ev = _Budget(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved)
+        try:
+            (_run_descent if method == "descent" else _run_memetic)(ev, options, n_genes, neighbours, rng, lines)
+        except _Stop as stop:
+            state.done = str(stop)
+    if state.population is None and state.best_theta is not None:
+        state.population, state.scores = state.best_theta[None].copy(), np.array([state.best_score])
+    if callback is not None:
+        callback(state)
+    h = state.history
+    return GAResult(best_theta=state.best_theta.copy(), best_score=state.best_score, state=state, reason=state.done,
+                    n_evaluations=h["evaluations"][-1] if h["evaluations"] else 0,
+                    n_requests=h["requests"][-1] if h["requests"] else 0)

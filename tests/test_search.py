@@ -1,0 +1,177 @@
+"""Search methods of solver.search: budgets, resume by replay, the solver-version key of checkpoints, and
+that the methods find a brute-forced optimum. A cheap analytic fitness stands in for the rest-shape solve."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+import solver
+from solver.inverse import GAOptions, GAState, brute_force, run_ga
+from solver.search import (
+    DEFAULT_METHOD,
+    METHODS,
+    SearchOptions,
+    SearchState,
+    cell_lines,
+    cell_neighbours,
+    load_state,
+    run_search,
+)
+
+
+class Linear:
+    """L(θ) = |A θ - b|² / m + λ Σθ with b = A θ*: a response superposition with a known optimum.
+
+    Counts its calls (serial executor) so tests can check that cache hits are free.
+    """
+
+    def __init__(self, M=4, N=4, seed=0, known=(5, 6, 9, 10), version="test 1", lam=0.3, delay=0.0):
+        rng = np.random.default_rng(seed)
+        self.P = M * N
+        self.A = rng.normal(size=(3 * self.P, self.P))
+        self.known = np.zeros(self.P, bool)
+        self.known[list(known)] = True
+        self.b = self.A @ self.known
+        self.version, self.lam, self.delay = version, lam, delay
+        self.calls = 0
+
+    def __call__(self, theta):
+        self.calls += 1
+        if self.delay:
+            time.sleep(self.delay)
+        r = self.A @ np.asarray(theta, float) - self.b
+        return float(r @ r / len(r) + self.lam * np.sum(theta))
+
+
+def _history(state):
+    return {k: v for k, v in state.history.items() if k != "time"}
+
+
+def test_neighbours_and_lines_of_a_sheet():
+    w = solver.sheet(3, 4)
+    nb = cell_neighbours(w)
+    counts = sorted(len(n) for n in nb)
+    # 4 corners (3), 6 edge cells (5), 2 inner cells (8)
+    assert counts == [3] * 4 + [5] * 6 + [8] * 2
+    assert all(i not in n for i, n in enumerate(nb))
+    assert all(i in nb[j] for i, n in enumerate(nb) for j in n)  # symmetric
+    lines = cell_lines(w)
+    assert len(lines) == 3 + 4  # rows and columns
+    assert sorted(len(line) for line in lines) == [3] * 4 + [4] * 3
+    pairs = {tuple(sorted(p)) for line in lines for p in zip(line[:-1], line[1:])}
+    assert len(pairs) == 3 * 3 + 2 * 4  # orthogonally adjacent cell pairs
+
+
+@pytest.mark.parametrize("method", ["descent", "memetic"])
+def test_methods_find_the_brute_forced_optimum(method):
+    fit = Linear()
+    _, values = brute_force(fit, fit.P)
+    best = float(values.min())
+    assert math.isclose(best, fit(fit.known), rel_tol=1e-12)
+    w = solver.sheet(4, 4)
+    for seed in range(3):
+        fit.calls = 0
+        res = run_search(fit, fit.P, method, options=SearchOptions(method=method, seed=seed), weave=w,
+                         max_solves=400, stop_below=best + 1e-9, executor="serial")
+        assert res.best_score <= best + 1e-9, (seed, res.best_score, best)
+        np.testing.assert_array_equal(res.best_theta, fit.known)
+        assert res.reason == "fitness reached stop_below"
+        assert fit.calls == res.n_evaluations <= 400  # every solve counted once, cache hits free
+
+
+@pytest.mark.parametrize("method", ["descent", "memetic"])
+def test_budget_then_resume_equals_one_longer_run(method):
+    w = solver.sheet(4, 4)
+    opts = SearchOptions(method=method, seed=2)
+    full_fit = Linear(known=(0, 3, 5, 10, 15))
+    full = run_search(full_fit, 16, method, options=opts, weave=w, max_solves=90, executor="serial")
+    assert full.reason == "solve budget reached" and full.n_evaluations == 90 == full_fit.calls
+
+    cut_fit = Linear(known=(0, 3, 5, 10, 15))
+    cut = run_search(cut_fit, 16, method, options=opts, weave=w, max_solves=35, executor="serial")
+    assert cut.reason == "solve budget reached" and cut.n_evaluations == 35 == cut_fit.calls
+    saved = SearchState.from_arrays(cut.state.to_arrays())  # through the checkpoint format
+    assert saved.cache == cut.state.cache and saved.fitness_version == "test 1"
+    cut_fit.calls = 0
+    resumed = run_search(cut_fit, 16, method, weave=w, max_solves=90, resume=saved, executor="serial")
+    assert cut_fit.calls == 90 - 35  # the replayed part came from the cache
+    assert _history(resumed.state) == _history(full.state)
+    assert resumed.best_score == full.best_score
+    np.testing.assert_array_equal(resumed.best_theta, full.best_theta)
+    assert list(resumed.state.cache) == list(full.state.cache)
+
+
+def test_checkpoint_of_another_solver_version_is_refused():
+    w = solver.sheet(4, 4)
+    old = run_search(Linear(version="solver 1"), 16, "descent", weave=w, max_solves=20, executor="serial")
+    with pytest.raises(ValueError, match="solver 1"):
+        run_search(Linear(version="solver 2"), 16, "descent", weave=w, max_solves=40, resume=old.state,
+                   executor="serial")
+    unversioned = SearchState.from_arrays(old.state.to_arrays())
+    unversioned.fitness_version = None
+    with pytest.raises(ValueError, match="before fitness versions were recorded"):
+        run_search(Linear(version="solver 2"), 16, "descent", weave=w, resume=unversioned, executor="serial")
+    # the paper's GA keys its checkpoint the same way
+    ga = run_ga(Linear(version="solver 1"), 16, GAOptions(population_size=6, max_generations=1), executor="serial")
+    assert GAState.from_arrays(ga.state.to_arrays()).fitness_version == "solver 1"
+    with pytest.raises(ValueError, match="solver 1"):
+        run_ga(Linear(version="solver 2"), 16, GAOptions(population_size=6, max_generations=3), executor="serial",
+               resume=ga.state)
+    # and the real fitness names the solver version
+    from solver.fitness import SOLVER_VERSION, SnagFitness
+    from solver.targets import plane
+
+    t = plane(60.0, resolution=5)
+    assert SOLVER_VERSION in SnagFitness(t.vertices, t.faces, solver.sheet(2)).version
+
+
+def test_time_limit_and_stop_request_end_cleanly():
+    w = solver.sheet(4, 4)
+    fit = Linear(delay=0.01)
+    t0 = time.perf_counter()
+    res = run_search(fit, 16, "descent", weave=w, time_limit=0.3, executor="serial")
+    assert res.reason == "time limit reached"
+    assert time.perf_counter() - t0 < 3.0 and 0 < res.n_evaluations < 300
+    assert res.state.history["time"][-1] >= 0.3 - 1e-9 or res.n_evaluations == fit.calls
+    seen = []
+    res = run_search(Linear(), 16, "memetic", weave=w, executor="serial", should_stop=lambda: len(seen) > 0,
+                     callback=lambda s: seen.append(s.history["evaluations"][-1]))
+    assert res.reason == "stopped" and res.n_evaluations > 0
+    assert np.isfinite(res.best_score) and res.best_theta.shape == (16,)
+
+
+def test_paper_ga_through_run_search_is_run_ga():
+    opts = GAOptions(population_size=10, max_generations=4, seed=3)
+    a = run_ga(Linear(), 16, opts, executor="serial")
+    b = run_search(Linear(), 16, "paper-ga", options=opts, executor="serial")
+    assert _history(a.state) == _history(b.state) and a.best_score == b.best_score
+    # a solve budget stops before a generation that would exceed it, and a resume goes on exactly
+    cut = run_search(Linear(), 16, "paper-ga", options=opts, max_solves=25, executor="serial")
+    assert cut.reason == "solve budget reached" and cut.n_evaluations <= 25
+    again = run_search(Linear(), 16, "paper-ga", options=opts,
+                       resume=GAState.from_arrays(cut.state.to_arrays()), executor="serial")
+    assert _history(again.state) == _history(a.state)
+    with pytest.raises(ValueError, match="smaller than the GA's first generation"):
+        run_search(Linear(), 16, "paper-ga", options=opts, max_solves=5, executor="serial")
+
+
+def test_bad_arguments_name_the_problem():
+    fit = Linear()
+    with pytest.raises(ValueError, match="unknown search method 'annealing'"):
+        run_search(fit, 16, "annealing")
+    with pytest.raises(ValueError, match="max_solves must be a positive integer"):
+        run_search(fit, 16, "descent", max_solves=0)
+    with pytest.raises(ValueError, match="time_limit"):
+        run_search(fit, 16, "descent", time_limit=-1)
+    with pytest.raises(ValueError, match="perturb"):
+        SearchOptions(perturb=1)
+    done = run_search(fit, 16, "descent", max_solves=10, executor="serial")
+    with pytest.raises(ValueError, match="method 'descent', not 'memetic'"):
+        run_search(fit, 16, "memetic", resume=done.state, executor="serial")
+    with pytest.raises(ValueError, match="not a design checkpoint"):
+        load_state({})
+    assert DEFAULT_METHOD in METHODS and "paper-ga" in METHODS
