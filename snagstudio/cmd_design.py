@@ -2,17 +2,25 @@
 ----------------
 ``snagstudio design``: inverse design of a snag pattern for a target surface (paper section 5).
 
-    snagstudio design --target FILE --size 9x9 --out DIR [--population P --generations G --lam L
-                      --seed S --dask ADDRESS --resume --workers N --preset NAME]
+    snagstudio design --target FILE --size 9x9 --out DIR [--method M --max-solves N --time-limit S
+                      --population P --generations G --lam L --seed S --dask ADDRESS --resume
+                      --workers N --preset NAME]
     snagstudio design --target FILE --weave cone:5 --out DIR [...]
 
 ``--size MxN`` designs a flat sheet; ``--weave SPEC`` any weave: ``cone:N``, ``saddle:N``,
 ``column:AxBxH`` (closed), ``column:AxBxH,open``, ``sheet:MxN``, or a design ``.json`` file whose weave
 is used (:func:`snagstudio.patterns3d.parse_weave_spec`). The paper's elbow example is a cone.
 
+``--method`` picks the search (:mod:`solver.search`): ``descent`` (the default), ``memetic`` or
+``paper-ga`` (the paper's GA with its settings; also chosen when ``--population`` or ``--generations``
+is given without ``--method``). ``--max-solves N`` (cache hits are free) and ``--time-limit S`` end the
+search cleanly with the best pattern found; both count the whole run, including what came before a
+``--resume``, so resuming with a larger budget goes on from where it stopped.
+
 Writes to DIR, updated after every generation so a run can always be resumed:
 
-* ``checkpoint.npz``: the full GA state (population, scores, random-generator state, cache);
+* ``checkpoint.npz``: the full search state (cache of fitness values with the solver version that made
+  them; the GA's population and random-generator state);
 * ``run.json``: what the run is (target file and its SHA-256, size, λ, presets, GA options);
 * ``history.csv``: per generation ``generation,best,mean,evaluations,requests,time``;
 
@@ -113,8 +121,8 @@ def _history_csv(history: dict) -> str:
     return "\n".join(rows) + "\n"
 
 
-def plot_convergence(history: dict, path, title: str = "") -> Path:
-    """Best and mean fitness per generation (paper Fig. S2) to a PNG (matplotlib, Agg)."""
+def plot_convergence(history: dict, path, title: str = "", x: str = "generation") -> Path:
+    """Best and mean fitness per generation (paper Fig. S2), or against ``x="evaluations"`` (solves), to a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -122,14 +130,14 @@ def plot_convergence(history: dict, path, title: str = "") -> Path:
     import matplotlib.ticker
 
     fig, ax = plt.subplots(figsize=(5.0, 3.6), dpi=120)
-    g = np.asarray(history["generation"])
+    g = np.asarray(history[x])
     ax.plot(g, history["mean"], ".", color="tab:blue", ms=3, label="mean fitness")
     ax.plot(g, history["best"], ".", color="k", ms=4, label="best fitness")
     vals = np.asarray(history["mean"] + history["best"], dtype=float)
     if vals.min() > 0 and vals.max() / vals.min() > 50:  # penalised patterns inflate the mean
         ax.set_yscale("log")
     ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
-    ax.set_xlabel("generation")
+    ax.set_xlabel("generation" if x == "generation" else "solves")
     ax.set_ylabel("fitness value")
     if title:
         ax.set_title(title, fontsize=9)
@@ -216,6 +224,9 @@ def design(
     callback=None,
     should_stop=None,
     check_fit: bool = False,
+    method: str | None = None,
+    max_solves: int | None = None,
+    time_limit: float | None = None,
 ) -> DesignResult:
     """Run the inverse design and write its files (see the module docstring).
 
@@ -254,19 +265,39 @@ def design(
         given here override their fields.
     progress : bool
         Show a tqdm progress bar with the best fitness.
-    callback : callable(GAState) -> bool or None
-        Called after every generation; True stops the run (it can be resumed).
+    callback : callable(GAState or SearchState) -> bool or None
+        Called after every generation (paper-ga) or after solves, at most every 0.5 s (other methods);
+        True stops the run (it can be resumed).
     should_stop : callable () -> bool
         Polled after every generation (e.g. ``threading.Event().is_set``).
     check_fit : bool
         Refuse (ValueError) a sheet whose flat size is less than half or more than twice the target's
         (:func:`check_weave_fits_target`): its fitness would not say how well it makes the target.
+    method : str, optional
+        ``"descent"``, ``"memetic"`` or ``"paper-ga"`` (:data:`solver.search.METHODS`). Default: the
+        checkpoint's method on resume, ``"paper-ga"`` when GA settings (``population``, ``generations``,
+        ``ga_options``) are given, else :data:`solver.search.DEFAULT_METHOD`.
+    max_solves : int, optional
+        End the search after this many solves (cache hits free), counted over the whole run.
+    time_limit : float, optional
+        End the search after this many seconds of search, counted over the whole run.
     """
     from solver.fitness import SnagFitness
-    from solver.inverse import GAState, run_ga
+    from solver.search import DEFAULT_METHOD, METHODS, SearchOptions, load_state, method_of, run_search
     from snagstudio.errors import UsageError
 
     options = resolve_options(ga_options, population, generations, seed)  # bad settings fail first
+    if method is not None and method not in METHODS:
+        raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
+                                   or max_solves < 1):
+        raise UsageError(f"--max-solves must be a positive integer, got {max_solves!r}")
+    if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
+        raise UsageError(f"--time-limit must be a positive number of seconds, got {time_limit!r}")
+    ga_settings = population is not None or generations is not None or ga_options is not None
+    if method not in (None, "paper-ga") and ga_settings:
+        raise UsageError(f"--population, --generations and GA options are settings of --method paper-ga, "
+                         f"not of {method!r}")
     weave, spec = _resolve_weave(weave, size)
     out = Path(out)
     V, F, label = _load_target(target)
@@ -307,23 +338,36 @@ def design(
             if not zipfile.is_zipfile(ckpt_path):  # numpy would call any other file "pickled data"
                 raise ValueError("not an .npz file (damaged or written by another program)")
             with np.load(ckpt_path) as z:
-                resume_state = GAState.from_arrays(z)
+                resume_state = load_state(z)
         except (OSError, ValueError, KeyError, EOFError) as exc:  # not an npz, damaged, or another program's
             from snagstudio.errors import InputError
 
             raise InputError(f"--resume: {ckpt_path} is not a usable checkpoint: {exc}") from None
+        if method is not None and method != method_of(resume_state):
+            raise UsageError(f"--resume: the checkpoint in {out} is of method {method_of(resume_state)!r}, "
+                             f"not {method!r}")
+        method = method_of(resume_state)
         if resume_state.n_genes != weave.n_cells:
             raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
                              f"has {weave.n_cells}")
         # the checkpoint fixes the population and the random stream: a different value cannot be honoured
-        for name, given, kept in (("population", population, resume_state.options.population_size),
+        kept_population = resume_state.options.population_size if method == "paper-ga" else None
+        for name, given, kept in (("population", population, kept_population),
                                   ("seed", seed, resume_state.options.seed)):
             if given is not None and given != kept:
                 raise UsageError(f"--resume: the checkpoint in {out} has {name} {kept}; --{name} {given} cannot "
                                  f"change it (leave --{name} out, or start a new run in another --out folder)")
-        if generations is None and ga_options is None:
+        if method == "paper-ga" and generations is None and ga_options is None:
             # nothing asked for: continue to the checkpoint's own end, not the paper's 100
             options = options.replace(max_generations=resume_state.options.max_generations)
+    if method is None:
+        method = "paper-ga" if ga_settings else DEFAULT_METHOD
+    if method == "paper-ga" and resume_state is None and max_solves is not None and max_solves < options.population_size:
+        raise UsageError(f"--max-solves {max_solves} is smaller than the GA's first generation "
+                         f"({options.population_size} patterns)")
+    if method != "paper-ga":
+        options = resume_state.options if resume_state is not None else \
+            SearchOptions(method=method, seed=0 if seed is None else seed)
     client, own_client = _dask_client(dask)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -335,8 +379,12 @@ def design(
         raise OutputError(f"--out {out}: cannot make the folder ({exc.strerror or exc})") from None
 
     # what this run uses: on resume the checkpoint's options with the maximum generations asked for
-    used = resume_state.options.replace(max_generations=options.max_generations) if resume_state else options
-    run_info["ga"] = used.to_dict()
+    if method == "paper-ga":
+        used = resume_state.options.replace(max_generations=options.max_generations) if resume_state else options
+    else:
+        used = options
+    run_info["method"] = method
+    run_info["ga" if method == "paper-ga" else "search"] = used.to_dict()
     run_info["final_preset"], run_info["top"] = final_preset, int(top_k)
     # files of the run's end describe a state this run is about to change; a new run also drops the old
     # checkpoint and history, so that an interrupt before its first generation leaves no mix of two runs
@@ -352,8 +400,11 @@ def design(
 
         # generation 0 (the initial population) then generations 1..max: the bar counts the latter, as
         # --generations does; it shows 0/G once generation 0 is scored
-        bar = tqdm(total=options.max_generations, desc="design", unit="gen",
-                   initial=min(resume_state.generation, options.max_generations) if resume_state else 0)
+        if method == "paper-ga" and max_solves is None:
+            bar = tqdm(total=options.max_generations, desc="design", unit="gen",
+                       initial=min(resume_state.generation, options.max_generations) if resume_state else 0)
+        else:  # a bar of solves against the budget
+            bar = tqdm(total=max_solves, desc=f"design ({method})", unit="solve")
 
     last = [resume_state]
 
@@ -362,18 +413,24 @@ def design(
         write_atomic(ckpt_path, _npz_bytes(state.to_arrays()))
         last[0] = state
         write_atomic(out / HISTORY, _history_csv(state.history))
-        if bar is not None:
-            if state.generation > bar.n:
-                bar.update(state.generation - bar.n)
-            bar.set_postfix(best=f"{state.history['best'][-1]:.5g}", solves=state.history["evaluations"][-1])
+        h = state.history
+        if bar is not None and h["evaluations"]:
+            done = state.generation if bar.unit == "gen" else h["evaluations"][-1]
+            if done > bar.n:
+                bar.update(done - bar.n)
+            bar.set_postfix(best=f"{h['best'][-1]:.5g}", solves=h["evaluations"][-1])
         return callback(state) if callback is not None else None
 
     t0 = time.perf_counter()
     try:
-        res = run_ga(
+        res = run_search(
             fitness,
             weave.n_cells,
-            options,
+            method,
+            options=options,
+            weave=weave,
+            max_solves=max_solves,
+            time_limit=time_limit,
             executor=executor,
             n_workers=workers,
             resume=resume_state,
@@ -411,10 +468,12 @@ def design(
 
         write_shape(best.shape, out / "best_shape.ply")
     what = f"{weave.grid_shape[0]}x{weave.grid_shape[1]} sheet" if weave.grid_shape is not None else (spec or weave.name)
-    plot_convergence(res.state.history, out / "convergence.png", title=f"{what}, λ = {lam}")
+    plot_convergence(res.state.history, out / "convergence.png", title=f"{what}, λ = {lam}, {method}",
+                     x="generation" if method == "paper-ga" else "evaluations")
     parts = {"deviation": best.deviation, "sparsity": best.sparsity, "lam": float(lam), "hausdorff": best.hausdorff}
     summary = {
         "weave": run_info["weave"],
+        "method": method,
         "best_fitness": best.value,
         "best_fitness_search": res.best_score,
         "parts": parts,
@@ -514,10 +573,12 @@ def register(subparsers) -> None:
     from snagstudio.cmd_solve import add_material_arguments, add_max_cells_argument, add_preset_argument
     from snagstudio.errors import finite_float, int_at_least
     from snagstudio.patterns3d import WEAVE_SPEC_HELP
+    from solver.search import DEFAULT_METHOD, METHODS
 
     p = subparsers.add_parser(
         "design", help="inverse design: find the snag pattern whose rest shape fits a target",
-        description="Inverse design (paper section 5): a genetic algorithm finds the snag pattern whose rest "
+        description="Inverse design (paper section 5): a search (by default a descent over single-cell flips; "
+                    "the paper's genetic algorithm with --method paper-ga) finds the snag pattern whose rest "
                     "shape best fits a target surface. Sheets: --size 9x9. 3D weaves: --weave cone:5 (the "
                     "paper's elbow example starts from a cone), saddle:7, column:3x3x5. best.txt is written "
                     "in the format 'snagstudio solve' reads.")
@@ -527,9 +588,15 @@ def register(subparsers) -> None:
     g.add_argument("--size", default=None, help="sheet size in cells, e.g. 9x9 (default 9x9)")
     g.add_argument("--weave", default=None, metavar="SPEC", help=f"the weave to design instead of a sheet: {WEAVE_SPEC_HELP}")
     p.add_argument("--out", required=True, help="output folder (checkpoint, best.txt, history.csv, ...)")
-    p.add_argument("--population", type=int_at_least(2), default=None, help="population size (paper: 200)")
+    p.add_argument("--method", default=None, choices=METHODS,
+                   help=f"search method (default {DEFAULT_METHOD}; paper-ga: the paper's GA; see docs/inverse.md)")
+    p.add_argument("--max-solves", type=int, default=None, metavar="N",
+                   help="end after N solves (cache hits free), counted over the whole run including --resume")
+    p.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="end after S seconds of search, counted over the whole run including --resume")
+    p.add_argument("--population", type=int_at_least(2), default=None, help="paper-ga: population size (paper: 200)")
     p.add_argument("--generations", type=int_at_least(0), default=None,
-                   help="maximum generations after the initial one (paper: 100)")
+                   help="paper-ga: maximum generations after the initial one (paper: 100)")
     p.add_argument("--lam", type=finite_float(0.0), default=None, help="sparsity weight λ, mm² per snag (paper: 0.3)")
     p.add_argument("--seed", type=int_at_least(0), default=None, help="random seed (default 0; runs are reproducible)")
     p.add_argument("--dask", metavar="ADDRESS", default=None, help="evaluate on an existing Dask cluster")
@@ -588,7 +655,7 @@ def run(args: argparse.Namespace) -> int:
     g = res.ga
     print(
         f"best fitness {res.fitness:.6g} (deviation {res.parts['deviation']:.4g} mm², {int(res.parts['sparsity'])} snags); "
-        f"{g.reason}; {g.n_evaluations} solves, cache hit rate {g.cache_hit_rate:.1%}; files in {res.out}"
+        f"{g.reason or 'search ended'}; {g.n_evaluations} solves, cache hit rate {g.cache_hit_rate:.1%}; files in {res.out}"
     )
     print((res.out / "best.txt").read_text(encoding="utf-8"), end="")
     return 0
@@ -668,4 +735,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
         material=material,
         progress=not args.quiet,
         check_fit=True,
+        method=args.method,
+        max_solves=args.max_solves,
+        time_limit=args.time_limit,
     )

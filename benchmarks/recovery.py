@@ -1,0 +1,349 @@
+"""Recovery benchmark of the inverse-design search methods: can a method find a known pattern again?
+
+    python benchmarks/recovery.py [--quick] [--methods descent,memetic,paper-ga] [--seeds 0,1,2]
+                                  [--workers 2] [--out benchmarks/results] [--targets-dir DIR]
+
+Targets are made by the project's own pipeline from known patterns (fixed seeds; generated, not chosen):
+7 x 7, 9 x 9 and 13 x 13 sheets and a cone(5), 1-8 snags laid out as a single cell, a block, a strip or
+scattered cells. Each target is the pattern's rest shape (``solver.solve``, preset ``final``) with its snag
+holes filled (``solver.smooth.filled_surface``, the surface the fitness smooths to), 0.05 mm of Gaussian
+noise on every vertex and a random rigid motion; the meshes are written as PLY files (``--targets-dir``).
+The shipped calf (9 x 9) and forearm (13 x 13) patches have no known answer; for them the best L is
+reported.
+
+Every method runs on every target with every seed under the size's solve budget (7 x 7: 1,500;
+9 x 9: 3,000; 13 x 13: 4,000; cone: 3,000; ``--quick`` uses fewer targets, seeds and smaller budgets)
+and stops once it reaches the known pattern's L + 0.05 (success; it may be another pattern as good).
+The best L after every solve is the running minimum of the cache in solve order. Writes
+``recovery.csv`` (one row per run), ``recovery_curves.csv`` (best L against solves),
+``recovery.md`` (table) and ``recovery.png`` (median and quartiles of best L - L_known against solves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import solver  # noqa: E402
+from solver.fitness import SnagFitness  # noqa: E402
+from solver.registration import rotation_matrix  # noqa: E402
+from solver.search import SearchOptions, cell_neighbours, run_search  # noqa: E402
+from solver.smooth import filled_surface  # noqa: E402
+
+SUCCESS_MARGIN = 0.05  # mm²: success is L <= L_known + this
+NOISE = 0.05  # mm
+BUDGETS = {"7x7": 1500, "9x9": 3000, "13x13": 4000, "cone5": 3000}
+QUICK_BUDGETS = {"7x7": 1000, "9x9": 1500, "13x13": 1500, "cone5": 1000}
+#: targets per family: (family, how many, layouts cycled)
+FAMILIES = [("7x7", 8), ("9x9", 8), ("13x13", 4), ("cone5", 4)]
+QUICK_FAMILIES = [("7x7", 3), ("9x9", 2), ("13x13", 0), ("cone5", 1)]
+LAYOUTS = ("single", "block", "strip", "scattered")
+
+
+def weave_of(family: str):
+    if family == "cone5":
+        from solver.weaves3d import cone
+
+        return cone(5)
+    m, n = (int(v) for v in family.split("x"))
+    return solver.sheet(m, n)
+
+
+def _cell_index(weave, face, row, col):
+    hit = np.flatnonzero((weave.address == [face, row, col]).all(axis=1))
+    return int(hit[0]) if len(hit) else None
+
+
+def make_pattern(weave, layout: str, rng) -> np.ndarray:
+    """A (P,) bool pattern of the given layout on ``weave``, placed at random (1-8 snags).
+
+    single: one cell; block: a 2 x 2 or 2 x 3 block; strip: 3-5 cells in a row or column; scattered: 2-8
+    cells with no two sharing a corner. Rows and columns are within one face (sheet: face 0).
+    """
+    addr = weave.address
+    faces = np.unique(addr[:, 0])
+    face = int(rng.choice(faces))
+    rows = addr[addr[:, 0] == face, 1]
+    cols = addr[addr[:, 0] == face, 2]
+    R, C = int(rows.max()) + 1, int(cols.max()) + 1
+    theta = np.zeros(weave.n_cells, bool)
+
+    def put(cells):
+        for r, c in cells:
+            i = _cell_index(weave, face, r, c)
+            if i is None:
+                return False
+            theta[i] = True
+        return True
+
+    if layout == "single":
+        ok = put([(int(rng.integers(1, R - 1)), int(rng.integers(1, C - 1)))])
+    elif layout == "block":
+        h, w = (2, 2) if rng.random() < 0.5 else (2, 3)
+        if rng.random() < 0.5:
+            h, w = w, h
+        r0, c0 = int(rng.integers(0, R - h + 1)), int(rng.integers(0, C - w + 1))
+        ok = put([(r0 + a, c0 + b) for a in range(h) for b in range(w)])
+    elif layout == "strip":
+        n = int(rng.integers(3, min(5, min(R, C) - 1) + 1))
+        if rng.random() < 0.5:
+            r0, c0 = int(rng.integers(0, R)), int(rng.integers(0, C - n + 1))
+            ok = put([(r0, c0 + b) for b in range(n)])
+        else:
+            r0, c0 = int(rng.integers(0, R - n + 1)), int(rng.integers(0, C))
+            ok = put([(r0 + a, c0) for a in range(n)])
+    elif layout == "scattered":
+        n = int(rng.integers(2, 9))
+
+        nb = cell_neighbours(weave)
+        free = np.ones(weave.n_cells, bool)
+        for _ in range(n):
+            cand = np.flatnonzero(free)
+            if len(cand) == 0:
+                break
+            i = int(rng.choice(cand))
+            theta[i] = True
+            free[i] = False
+            free[nb[i]] = False
+        ok = True
+    else:
+        raise ValueError(f"unknown layout {layout!r}")
+    return theta if ok else None
+
+
+def make_target(weave, theta, rng):
+    """(vertices (m, 3) float mm, faces (f, 3) int): filled rest shape of theta, noisy, rigidly moved."""
+    surf = filled_surface(solver.solve(theta, weave=weave, preset="final"))
+    R = rotation_matrix(rng.normal(size=3))
+    V = surf.nodes @ R.T + rng.normal(scale=20.0, size=3) + rng.normal(scale=NOISE, size=surf.nodes.shape)
+    return V, np.asarray(surf.triangles)
+
+
+def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
+    """The known-pattern targets (written to out_dir as PLY + pattern), generated from one seed."""
+    import trimesh
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    targets = []
+    for fam, count in families:
+        weave = weave_of(fam)
+        rng = np.random.default_rng([seed, len(fam), sum(map(ord, fam))])
+        made = 0
+        while made < count:
+            layout = LAYOUTS[made % len(LAYOUTS)]
+            theta = make_pattern(weave, layout, rng)
+            if theta is None:
+                continue
+            try:
+                V, F = make_target(weave, theta, rng)
+            except (solver.SolverError, solver.NoTrivialShape) as exc:  # not a target; draw the next one
+                print(f"  skipped a {layout} pattern on {fam}: {exc}", flush=True)
+                continue
+            name = f"{fam}-{made}-{layout}"
+            path = out_dir / f"{name}.ply"
+            trimesh.Trimesh(V, F, process=False).export(path)
+            (out_dir / f"{name}.json").write_text(json.dumps({"family": fam, "layout": layout,
+                                                               "cells": np.flatnonzero(theta).tolist()}) + "\n")
+            targets.append({"name": name, "family": fam, "layout": layout, "weave": weave, "theta": theta,
+                            "V": V, "F": F, "path": path})
+            made += 1
+    return targets
+
+
+def shipped_targets(quick: bool) -> list[dict]:
+    from snagstudio.targets import load_target
+
+    out = []
+    for fam, fname in (("9x9", "calf_9x9.ply"), ("13x13", "forearm_13x13.ply")):
+        if quick and fam == "13x13":
+            continue
+        t = load_target(ROOT / "assets" / "targets" / fname)
+        out.append({"name": fname.removesuffix(".ply"), "family": fam, "layout": "scan", "weave": weave_of(fam),
+                    "theta": None, "V": np.asarray(t.vertices), "F": np.asarray(t.faces), "path": None})
+    return out
+
+
+def run_one(target, method, seed, budget, workers):
+    fit = SnagFitness(target["V"], target["F"], target["weave"], name=target["name"])
+    known = float(fit(target["theta"]).value) if target["theta"] is not None else None
+    stop = known + SUCCESS_MARGIN if known is not None else None
+    t0 = time.perf_counter()
+    if method == "paper-ga":
+        from solver.inverse import GAOptions
+
+        kw = dict(options=GAOptions(seed=seed))
+    else:
+        from solver.search import SearchOptions
+
+        kw = dict(options=SearchOptions(method=method, seed=seed))
+    res = run_search(fit, fit.n_genes, method, weave=target["weave"], max_solves=budget, stop_below=stop,
+                     executor="serial" if workers == 1 else "process", n_workers=workers, **kw)
+    wall = time.perf_counter() - t0
+    vals = np.array(list(res.state.cache.values()), dtype=np.float64)
+    curve = np.minimum.accumulate(vals) if len(vals) else vals
+    solves_to = None
+    if stop is not None:
+        hit = np.flatnonzero(curve <= stop)
+        solves_to = int(hit[0]) + 1 if len(hit) else None
+    best = res.best_theta
+    same = bool(target["theta"] is not None and np.array_equal(best, target["theta"]))
+    return {"target": target["name"], "family": target["family"], "layout": target["layout"], "method": method,
+            "seed": seed, "budget": budget, "known_L": known, "best_L": float(res.best_score),
+            "success": solves_to is not None and solves_to <= budget, "solves_to_success": solves_to,
+            "known_pattern_found": same, "best_snags": int(best.sum()),
+            "known_snags": None if target["theta"] is None else int(target["theta"].sum()),
+            "solves": int(len(vals)), "wall_s": wall, "reason": res.reason}, curve
+
+
+def _fmt(v, nd=2):
+    return "—" if v is None else f"{v:.{nd}f}"
+
+
+def write_results(rows, curves, out: Path, args, t_total, load0):
+    out.mkdir(parents=True, exist_ok=True)
+    keys = list(rows[0])
+    with open(out / "recovery.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    with open(out / "recovery_curves.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["target", "method", "seed", "solves", "best_L"])
+        for (tname, method, seed), c in curves.items():
+            # the steps of the running minimum only
+            idx = np.flatnonzero(np.r_[True, np.diff(c) != 0, True][: len(c)]) if len(c) else []
+            for i in idx:
+                w.writerow([tname, method, seed, int(i) + 1, f"{c[i]:.6g}"])
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    fams = list(dict.fromkeys(r["family"] for r in rows))
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True).stdout.strip()
+    except OSError:
+        commit = "?"
+    lines = [f"# Recovery benchmark\n",
+             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, {platform.node()} "
+             f"({os.cpu_count()} cores, {args.workers} workers, load average {load0:.1f} at the start), "
+             f"{t_total / 60:.1f} min in all. `python benchmarks/recovery.py {' '.join(sys.argv[1:])}`.",
+             "", f"Success: best L ≤ L_known + {SUCCESS_MARGIN} within the budget (any pattern); 'known found': "
+             "the best pattern is the known one itself. Solves to success: median [quartiles] over the "
+             "successful runs. Wall time: median per run.", "",
+             "| family | budget | method | runs | success | known found | solves to success | best L − L_known (median) | wall s |",
+             "|---|---:|---|---:|---:|---:|---|---:|---:|"]
+    for fam in fams:
+        for m in methods:
+            sel = [r for r in rows if r["family"] == fam and r["method"] == m and r["known_L"] is not None]
+            if not sel:
+                continue
+            ok = [r for r in sel if r["success"]]
+            st = [r["solves_to_success"] for r in ok]
+            q = np.percentile(st, [25, 50, 75]) if st else None
+            gap = np.median([r["best_L"] - r["known_L"] for r in sel])
+            lines.append(f"| {fam} | {sel[0]['budget']} | {m} | {len(sel)} | {len(ok)}/{len(sel)} "
+                         f"({100 * len(ok) / len(sel):.0f} %) | {sum(r['known_pattern_found'] for r in sel)} | "
+                         + (f"{q[1]:.0f} [{q[0]:.0f}, {q[2]:.0f}]" if q is not None else "—")
+                         + f" | {gap:.3f} | {np.median([r['wall_s'] for r in sel]):.0f} |")
+    scans = [r for r in rows if r["known_L"] is None]
+    if scans:
+        lines += ["", "Shipped patches (no known answer): best L after the budget.", "",
+                  "| target | budget | method | best L per seed | snags | solves | wall s |", "|---|---:|---|---|---|---:|---:|"]
+        for tname in dict.fromkeys(r["target"] for r in scans):
+            for m in methods:
+                sel = [r for r in scans if r["target"] == tname and r["method"] == m]
+                if sel:
+                    lines.append(f"| {tname} | {sel[0]['budget']} | {m} | "
+                                 + ", ".join(f"{r['best_L']:.3f}" for r in sel) + " | "
+                                 + ", ".join(str(r["best_snags"]) for r in sel)
+                                 + f" | {int(np.median([r['solves'] for r in sel]))} | "
+                                 f"{np.median([r['wall_s'] for r in sel]):.0f} |")
+    lines += ["", "Per run: `recovery.csv`; best L against solves: `recovery_curves.csv`, `recovery.png`."]
+    (out / "recovery.md").write_text("\n".join(lines) + "\n")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(fams), figsize=(4.0 * len(fams), 3.4), squeeze=False)
+    for ax, fam in zip(axes[0], fams):
+        budget = max(r["budget"] for r in rows if r["family"] == fam)
+        grid = np.unique(np.geomspace(1, budget, 200).astype(int))
+        for k, m in enumerate(methods):
+            gaps = []
+            for r in rows:
+                if r["family"] != fam or r["method"] != m or r["known_L"] is None:
+                    continue
+                c = curves[(r["target"], m, r["seed"])] - r["known_L"]
+                # after success the run stops: its best stays
+                g = np.array([c[min(i, len(c)) - 1] for i in grid])
+                gaps.append(np.maximum(g, 1e-3))
+            if not gaps:
+                continue
+            q = np.percentile(np.array(gaps), [25, 50, 75], axis=0)
+            ax.plot(grid, q[1], color=f"C{k}", label=m)
+            ax.fill_between(grid, q[0], q[2], color=f"C{k}", alpha=0.2, lw=0)
+        ax.axhline(SUCCESS_MARGIN, color="k", ls=":", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(fam, fontsize=9)
+        ax.set_xlabel("solves")
+    axes[0][0].set_ylabel("best L − L_known (mm²)")
+    axes[0][0].legend(fontsize=7, frameon=False)
+    fig.tight_layout()
+    fig.savefig(out / "recovery.png", dpi=110)
+    plt.close(fig)
+    print("\n".join(lines), flush=True)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few targets and seeds, small budgets (minutes)")
+    ap.add_argument("--methods", default="descent,memetic,paper-ga")
+    ap.add_argument("--seeds", default=None, help="default 0,1,2 (quick: 0)")
+    ap.add_argument("--families", default=None, help="e.g. 7x7,9x9 (default all)")
+    ap.add_argument("--no-scans", action="store_true", help="leave out the calf and forearm patches")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap.add_argument("--targets-dir", default=None, help="where the target meshes go (default OUT/recovery_targets)")
+    args = ap.parse_args(argv)
+    seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
+    methods = [m for m in args.methods.split(",") if m]
+    fams = QUICK_FAMILIES if args.quick else FAMILIES
+    budgets = QUICK_BUDGETS if args.quick else BUDGETS
+    if args.families:
+        want = args.families.split(",")
+        fams = [(f, n) for f, n in fams if f in want]
+    out = Path(args.out)
+    tdir = Path(args.targets_dir) if args.targets_dir else out / "recovery_targets"
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    targets = build_targets(fams, tdir)
+    if not args.no_scans:
+        targets += [t for t in shipped_targets(args.quick) if t["family"] in dict(fams)]
+    print(f"{len(targets)} targets built in {time.perf_counter() - t0:.0f} s", flush=True)
+    rows, curves = [], {}
+    for target in targets:
+        for seed in seeds:
+            for method in methods:  # interleaved: the machine's phase hits every method alike
+                row, curve = run_one(target, method, seed, budgets[target["family"]], args.workers)
+                rows.append(row)
+                curves[(target["name"], method, seed)] = curve
+                print({k: row[k] for k in ("target", "method", "seed", "known_L", "best_L", "success",
+                                             "solves_to_success", "solves", "wall_s")}, flush=True)
+        write_results(rows, curves, out, args, time.perf_counter() - t0, load0)
+
+
+if __name__ == "__main__":
+    main()

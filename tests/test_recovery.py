@@ -1,0 +1,139 @@
+"""The recovery benchmark's targets (benchmarks/recovery.py) and ``snagstudio design`` with a solve budget,
+a time limit and a resume, on a small sheet."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import solver
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def recovery():
+    spec = importlib.util.spec_from_file_location("recovery", ROOT / "benchmarks" / "recovery.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_patterns_have_their_layout(recovery):
+    w = solver.sheet(7, 7)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        single = recovery.make_pattern(w, "single", rng)
+        assert single.sum() == 1
+        r, c = divmod(int(np.flatnonzero(single)[0]), 7)
+        assert 0 < r < 6 and 0 < c < 6  # not on the border
+        block = recovery.make_pattern(w, "block", rng).reshape(7, 7)
+        rows, cols = np.flatnonzero(block.any(1)), np.flatnonzero(block.any(0))
+        assert block.sum() == len(rows) * len(cols) and sorted((len(rows), len(cols)))[0] == 2  # a full 2 x k block
+        strip = recovery.make_pattern(w, "strip", rng).reshape(7, 7)
+        assert 3 <= strip.sum() <= 5 and (strip.any(1).sum() == 1 or strip.any(0).sum() == 1)
+        scat = recovery.make_pattern(w, "scattered", rng)
+        assert 2 <= scat.sum() <= 8
+        nb = recovery.cell_neighbours(w)
+        assert not any(scat[nb[i]].any() for i in np.flatnonzero(scat))  # no two share a corner
+
+
+def test_targets_are_the_noisy_moved_rest_shape_of_their_pattern(recovery, tmp_path):
+    from solver.fitness import SnagFitness
+    from snagstudio.targets import load_target
+
+    targets = recovery.build_targets([("7x7", 2)], tmp_path)
+    assert [t["layout"] for t in targets] == ["single", "block"]
+    for t in targets:
+        meta = json.loads((tmp_path / f"{t['name']}.json").read_text())
+        assert meta["cells"] == np.flatnonzero(t["theta"]).tolist()
+        mesh = load_target(t["path"])
+        np.testing.assert_allclose(np.asarray(mesh.vertices), t["V"], atol=1e-4)
+        fit = SnagFitness(t["V"], t["F"], t["weave"])
+        known = fit.evaluate(t["theta"])
+        # the registration undoes the rigid motion; what is left is the 0.05 mm noise (0.0025 mm²)
+        assert known.deviation < 4 * recovery.NOISE**2
+        assert fit(np.zeros(49, bool)).value > known.value + 0.3
+    again = recovery.build_targets([("7x7", 2)], tmp_path / "again")
+    assert all(np.array_equal(a["V"], b["V"]) for a, b in zip(targets, again))  # fixed seeds
+
+
+@pytest.fixture(scope="module")
+def target3(tmp_path_factory, recovery):
+    import trimesh
+
+    theta = np.zeros(9, bool)
+    theta[4] = True
+    V, F = recovery.make_target(solver.sheet(3), theta, np.random.default_rng(1))
+    path = tmp_path_factory.mktemp("t") / "target.ply"
+    trimesh.Trimesh(V, F, process=False).export(path)
+    return path
+
+
+def test_cli_design_with_a_solve_budget_and_resume(target3, tmp_path, capsys):
+    from snagstudio.cli import main
+
+    out = tmp_path / "run"
+    base = ["design", "--target", str(target3), "--size", "3x3", "--out", str(out), "--seed", "1", "--workers", "1",
+            "--top", "1", "--quiet"]
+    assert main(base + ["--max-solves", "6"]) == 0
+    assert "solve budget reached" in capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "descent" and s["solves"] == 6 and s["reason"] == "solve budget reached"
+    assert json.loads((out / "run.json").read_text())["method"] == "descent"
+    assert (out / "best.txt").is_file() and len((out / "history.csv").read_text().splitlines()) > 1
+    # resume with a larger budget: the first 6 come from the checkpoint's cache, the known pattern is found
+    assert main(base + ["--max-solves", "40", "--resume"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert 6 < s["solves"] <= 40
+    from snagstudio.patterns import read_pattern
+
+    assert read_pattern(out / "best.txt").sum() == 1 and read_pattern(out / "best.txt")[1, 1]
+    # the paper's GA is one option away; a method that does not match the checkpoint is refused
+    assert main(base + ["--method", "paper-ga", "--resume"]) == 2
+    assert "of method 'descent', not 'paper-ga'" in capsys.readouterr().err
+    ga = tmp_path / "ga"
+    args = base[:6] + [str(ga)] + base[7:] + ["--method", "paper-ga", "--population", "6", "--max-solves", "12"]
+    assert main(args) == 0
+    s = json.loads((ga / "summary.json").read_text())
+    assert s["method"] == "paper-ga" and s["solves"] <= 12
+
+
+def test_cli_design_refuses_bad_budgets_and_other_solver_versions(target3, tmp_path, capsys):
+    from snagstudio.cli import main
+
+    out = tmp_path / "run"
+    base = ["design", "--target", str(target3), "--size", "3x3", "--out", str(out), "--workers", "1", "--quiet"]
+    assert main(base + ["--max-solves", "0"]) == 2
+    assert "--max-solves must be a positive integer, got 0" in capsys.readouterr().err
+    assert main(base + ["--time-limit", "-3"]) == 2
+    assert "--time-limit" in capsys.readouterr().err
+    assert main(base + ["--method", "descent", "--population", "10"]) == 2
+    assert "settings of --method paper-ga" in capsys.readouterr().err
+    assert not out.exists()  # nothing written for bad input
+    assert main(base + ["--max-solves", "4", "--top", "1"]) == 0
+    capsys.readouterr()
+    # a checkpoint made with another solver version: its cached values are not reused
+    with np.load(out / "checkpoint.npz") as z:
+        arrays = dict(z)
+    meta = json.loads(str(arrays["meta"][()]))
+    meta["fitness_version"] = "solver 1"
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(out / "checkpoint.npz", **arrays)
+    assert main(base + ["--max-solves", "10", "--resume"]) == 2
+    assert "'solver 1'" in capsys.readouterr().err
+
+
+def test_cli_time_limit_ends_cleanly(target3, tmp_path):
+    from snagstudio.cli import main
+
+    out = tmp_path / "run"
+    assert main(["design", "--target", str(target3), "--size", "3x3", "--out", str(out), "--workers", "1",
+                 "--quiet", "--time-limit", "0.5", "--top", "1"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["reason"] in ("time limit reached", "no unseen patterns left near the best")
+    assert (out / "best.txt").is_file()
