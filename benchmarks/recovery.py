@@ -1,6 +1,7 @@
 """Recovery benchmark of the inverse-design search methods: can a method find a known pattern again?
 
     python benchmarks/recovery.py [--quick] [--methods descent,memetic,paper-ga] [--seeds 0,1,2]
+                                  [--families 7x7,9x9,13x13,cone5] [--no-scans] [--merge]
                                   [--workers 2] [--out benchmarks/results] [--targets-dir DIR]
 
 Targets are made by the project's own pipeline from known patterns (fixed seeds; generated, not chosen):
@@ -45,10 +46,10 @@ from solver.smooth import filled_surface  # noqa: E402
 SUCCESS_MARGIN = 0.05  # mm²: success is L <= L_known + this
 NOISE = 0.05  # mm
 BUDGETS = {"7x7": 1500, "9x9": 3000, "13x13": 4000, "cone5": 3000}
-QUICK_BUDGETS = {"7x7": 1000, "9x9": 1500, "13x13": 1500, "cone5": 1000}
+QUICK_BUDGETS = {"7x7": 800, "9x9": 1000, "13x13": 1500, "cone5": 800}
 #: targets per family: (family, how many, layouts cycled)
 FAMILIES = [("7x7", 8), ("9x9", 8), ("13x13", 4), ("cone5", 4)]
-QUICK_FAMILIES = [("7x7", 3), ("9x9", 2), ("13x13", 0), ("cone5", 1)]
+QUICK_FAMILIES = [("7x7", 2), ("9x9", 1), ("13x13", 0), ("cone5", 1)]
 LAYOUTS = ("single", "block", "strip", "scattered")
 
 
@@ -207,11 +208,40 @@ def run_one(target, method, seed, budget, workers):
             "solves": int(len(vals)), "wall_s": wall, "reason": res.reason}, curve
 
 
+def read_results(out: Path):
+    """Rows and curves of an earlier run in ``out`` (for ``--merge``); ({}, {}) when there is none."""
+    path, cpath = out / "recovery.csv", out / "recovery_curves.csv"
+    if not path.is_file() or not cpath.is_file():
+        return {}, {}
+    conv = {"seed": int, "budget": int, "known_L": float, "best_L": float, "solves_to_success": int,
+            "best_snags": int, "known_snags": int, "solves": int, "wall_s": float}
+    rows = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            for k, f in conv.items():
+                r[k] = None if r[k] in ("", "None") else f(r[k])
+            for k in ("success", "known_pattern_found"):
+                r[k] = r[k] == "True"
+            rows[(r["target"], r["method"], r["seed"])] = r
+    steps: dict = {}
+    with open(cpath, newline="") as fh:
+        for r in csv.DictReader(fh):
+            steps.setdefault((r["target"], r["method"], int(r["seed"])), []).append((int(r["solves"]), float(r["best_L"])))
+    curves = {}
+    for key, row in rows.items():
+        st = steps.get(key, [])
+        c = np.full(row["solves"], np.nan)
+        for n, v in st:  # the running minimum's steps, forward-filled
+            c[n - 1 :] = v
+        curves[key] = c
+    return rows, curves
+
+
 def _fmt(v, nd=2):
     return "—" if v is None else f"{v:.{nd}f}"
 
 
-def write_results(rows, curves, out: Path, args, t_total, load0):
+def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
     out.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0])
     with open(out / "recovery.csv", "w", newline="") as fh:
@@ -233,11 +263,20 @@ def write_results(rows, curves, out: Path, args, t_total, load0):
                                 text=True).stdout.strip()
     except OSError:
         commit = "?"
-    lines = [f"# Recovery benchmark\n",
-             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, {platform.node()} "
-             f"({os.cpu_count()} cores, {args.workers} workers, load average {load0:.1f} at the start), "
-             f"{t_total / 60:.1f} min in all. `python benchmarks/recovery.py {' '.join(sys.argv[1:])}`.",
-             "", f"Success: best L ≤ L_known + {SUCCESS_MARGIN} within the budget (any pattern); 'known found': "
+    # one line per invocation; --merge keeps the earlier ones
+    log_path = out / "recovery_runs.log"
+    runs = log_path.read_text().splitlines() if (args.merge and log_path.is_file()) else []
+    if log:
+        if getattr(args, "_logged", False):
+            runs = runs[:-1]  # this invocation's line, rewritten after each target
+        runs.append(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, {os.cpu_count()} cores, "
+                    f"{args.workers} workers, load average {load0:.1f} at the start, {t_total / 60:.1f} min: "
+                    f"`python benchmarks/recovery.py {' '.join(sys.argv[1:])}`")
+        args._logged = True
+        log_path.write_text("\n".join(runs) + "\n")
+    lines = ["# Recovery benchmark", "", "Runs (each one's rows join those before it; a rerun replaces its rows):", ""]
+    lines += [f"- {r}" for r in runs]
+    lines += ["", f"Success: best L ≤ L_known + {SUCCESS_MARGIN} within the budget (any pattern); 'known found': "
              "the best pattern is the known one itself. Solves to success: median [quartiles] over the "
              "successful runs. Wall time: median per run.", "",
              "| family | budget | method | runs | success | known found | solves to success | best L − L_known (median) | wall s |",
@@ -314,7 +353,13 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", default=None, help="default 0,1,2 (quick: 0)")
     ap.add_argument("--families", default=None, help="e.g. 7x7,9x9 (default all)")
     ap.add_argument("--no-scans", action="store_true", help="leave out the calf and forearm patches")
+    ap.add_argument("--scans-only", action="store_true", help="only the calf and forearm patches")
+    ap.add_argument("--per-family", type=int, default=None, help="only the first N targets of each family")
+    ap.add_argument("--combine", default=None, metavar="DIR[,DIR...]",
+                    help="run nothing: join the results of these output folders (and OUT's) into OUT")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the runs already in OUT (a run of the same target, method and seed replaces its row)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--targets-dir", default=None, help="where the target meshes go (default OUT/recovery_targets)")
     args = ap.parse_args(argv)
@@ -326,23 +371,40 @@ def main(argv=None) -> None:
         want = args.families.split(",")
         fams = [(f, n) for f, n in fams if f in want]
     out = Path(args.out)
+    if args.combine:
+        done, curves = read_results(out)
+        runs = (out / "recovery_runs.log").read_text().splitlines() if (out / "recovery_runs.log").is_file() else []
+        for d in args.combine.split(","):
+            r, c = read_results(Path(d))
+            done.update(r)
+            curves.update(c)
+            if (Path(d) / "recovery_runs.log").is_file():
+                runs += (Path(d) / "recovery_runs.log").read_text().splitlines()
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "recovery_runs.log").write_text("\n".join(dict.fromkeys(runs)) + "\n")
+        args.merge, args._logged = True, False
+        write_results(list(done.values()), curves, out, args, 0.0, os.getloadavg()[0], log=False)
+        return
+    if args.per_family is not None:
+        fams = [(f, min(n, args.per_family)) for f, n in fams]
     tdir = Path(args.targets_dir) if args.targets_dir else out / "recovery_targets"
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    targets = build_targets(fams, tdir)
+    targets = [] if args.scans_only else build_targets(fams, tdir)
     if not args.no_scans:
         targets += [t for t in shipped_targets(args.quick) if t["family"] in dict(fams)]
     print(f"{len(targets)} targets built in {time.perf_counter() - t0:.0f} s", flush=True)
-    rows, curves = [], {}
+    done, curves = read_results(out) if args.merge else ({}, {})
     for target in targets:
         for seed in seeds:
             for method in methods:  # interleaved: the machine's phase hits every method alike
                 row, curve = run_one(target, method, seed, budgets[target["family"]], args.workers)
-                rows.append(row)
-                curves[(target["name"], method, seed)] = curve
+                key = (target["name"], method, seed)
+                done[key] = row
+                curves[key] = curve
                 print({k: row[k] for k in ("target", "method", "seed", "known_L", "best_L", "success",
                                              "solves_to_success", "solves", "wall_s")}, flush=True)
-        write_results(rows, curves, out, args, time.perf_counter() - t0, load0)
+        write_results(list(done.values()), curves, out, args, time.perf_counter() - t0, load0)
 
 
 if __name__ == "__main__":

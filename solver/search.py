@@ -8,15 +8,18 @@ before comes from the cache for free.
 Methods (:data:`METHODS`):
 
 ``descent`` (the default of ``snagstudio design``)
-    Iterated local search. Starting from the bare sheet it takes improving single-cell flips (add or
-    remove one snag) and, at a local optimum of those, *moves* (one snag to a cell sharing a corner with
-    it). Flips are tried in chunks of ``chunk`` patterns, ordered by the change in L each flip made the
-    last time it was evaluated, and the best improving flip of the first chunk that has one is taken
-    (first-improvement with learned move ordering). The first sweep, from the bare sheet, evaluates every
-    single-snag pattern: the single-snag responses rank every later step. At a local optimum of flips and
-    moves the search restarts from the best pattern found with ``perturb`` (2 or 3) random flips, drawn
-    three times as often among the best pattern's snags and their neighbours as elsewhere, and descends
-    again (Lourenço, Martin & Stützle, "Iterated local search", Handbook of Metaheuristics, 2003).
+    Iterated local search (Lourenço, Martin & Stützle, "Iterated local search", Handbook of Metaheuristics,
+    2003). First the bare sheet's responses: every single-snag pattern and every group pattern (a 2 x 2 block
+    or three in a row, :func:`cell_groups`) is evaluated once; the single-snag responses rank every later flip
+    and the ``starts`` best of all these patterns start the first descents (snags act together: a group can
+    score far better than any of its cells alone). A descent takes improving single-cell flips; at a local
+    optimum of those, two-cell steps (move a snag up to two cells away, or add two orthogonally adjacent
+    snags); then groups with at least two new snags. Each neighbourhood is tried in chunks of ``chunk``
+    patterns, ordered by the change in L each flip made the last time it was evaluated (the two-cell and group
+    neighbourhoods for at most ``scan`` candidates), and the best improving pattern of the first chunk that has one is taken (first-improvement
+    with learned move ordering). After the first descents the search restarts from the best pattern with 2
+    or 3 random flips near its snags, from the best with a row of 2-4 snags added, or from the bare sheet with
+    one of the 8 best single snags or a row (a randomised greedy start), a third of the time each.
 ``memetic``
     The paper's generation (rank scaling, stochastic uniform selection, elites, scattered crossover,
     bit-flip mutation: :func:`solver.inverse.next_generation`) on a small population (``population``)
@@ -78,6 +81,8 @@ DEFAULT_METHOD = "descent"
 STATE_FORMAT = "snagstudio-search-state/1"
 #: patterns evaluated together in a descent step (fixed: results must not depend on the worker count)
 DEFAULT_CHUNK = 8
+#: candidates of one neighbourhood tried, best-ranked first, before the descent moves on to the next one
+DEFAULT_SCAN = 24
 HISTORY_KEYS = ("generation", "best", "mean", "evaluations", "requests", "time")
 
 
@@ -96,6 +101,12 @@ class SearchOptions:
         improvement is taken. Fixed, not tied to the number of workers, so results do not depend on them.
     perturb : int
         Flips of a restart are 2 .. ``perturb`` (descent).
+    scan : int or None
+        At most this many candidates of the two-cell and the group neighbourhoods are tried, in the order of
+        their learned change in L, before the descent counts the pattern as a local optimum of it (None: all;
+        every single flip is always tried: a flip that was bad alone may be the one that completes a group). Keeps a local optimum cheap to reach, so the budget pays for more restarts.
+    starts : int
+        Descent: the first descents start from this many of the best patterns of one snag or one group.
     population : int
         Population size of the memetic GA (the paper's operators; elites and crossover share derived as
         in :class:`solver.inverse.GAOptions`).
@@ -107,19 +118,24 @@ class SearchOptions:
     seed: int = 0
     chunk: int | None = None
     perturb: int = 3
+    scan: int | None = DEFAULT_SCAN
+    starts: int = 10
     population: int = 30
     max_seed_snags: int | None = None
 
     def __post_init__(self) -> None:
         if self.method not in ("descent", "memetic"):
             raise ValueError(f"search method must be 'descent' or 'memetic' here, got {self.method!r}")
-        for name, lo in (("seed", 0), ("perturb", 2), ("population", 4)):
+        for name, lo in (("seed", 0), ("perturb", 2), ("starts", 0), ("population", 4)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"search option {name} must be an integer >= {lo}, got {v!r}")
         v = self.chunk
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise ValueError(f"search option chunk must be an integer >= 1 or None, got {v!r}")
+        v = self.scan
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
+            raise ValueError(f"search option scan must be an integer >= 1 or None, got {v!r}")
         v = self.max_seed_snags
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise ValueError(f"search option max_seed_snags must be an integer >= 1 or None, got {v!r}")
@@ -389,6 +405,30 @@ def cell_lines(weave) -> list[np.ndarray]:
     return out
 
 
+def cell_groups(weave, lines) -> list[np.ndarray]:
+    """Groups of cells a descent may add in one step: 2 x 2 blocks within a face and runs of three along
+    ``lines``.
+
+    Parameters
+    ----------
+    weave : solver.Weave or None
+        Gives the blocks (from ``weave.address``: face, row, column); None: runs only.
+    lines : list of int arrays (:func:`cell_lines`)
+
+    Returns
+    -------
+    list of int arrays (3 or 4 cells each), without duplicates.
+    """
+    out = {tuple(sorted(int(c) for c in line[i : i + 3])) for line in lines for i in range(len(line) - 2)}
+    if weave is not None:
+        index = {tuple(int(v) for v in a): i for i, a in enumerate(np.asarray(weave.address))}
+        for (f, r, c), i in index.items():
+            block = [index.get((f, r + dr, c + dc)) for dr in (0, 1) for dc in (0, 1)]
+            if None not in block:
+                out.add(tuple(sorted(block)))
+    return [np.array(g, dtype=np.int64) for g in sorted(out)]
+
+
 # ----------------------------------------------------------------------------------------------
 # the methods
 # ----------------------------------------------------------------------------------------------
@@ -403,18 +443,24 @@ def _better(a: float, b: float) -> bool:
 class _Descent:
     """First-improvement descent over flips and moves with learned move ordering (see module docstring)."""
 
-    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines):
+    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines, groups, scan: int | None = None):
         P = len(neighbours)
-        self.ev, self.nb, self.chunk = ev, neighbours, chunk or DEFAULT_CHUNK
+        self.ev, self.chunk = ev, chunk or DEFAULT_CHUNK
+        # cells within two steps of each cell (neighbours of neighbours): where a move may take a snag
+        self.nb = [np.setdiff1d(np.unique(np.concatenate([n] + [neighbours[j] for j in n])), [i])
+                   for i, n in enumerate(neighbours)]
+        self.scan = scan  # at most this many two-cell steps or groups are tried (None: all); flips: all
+        self.single = None  # L(one snag) - L(bare) of every cell, from the first sweep
         self.delta = np.full(P, np.nan)  # change in L the flip of each cell made when last evaluated
         # orthogonally adjacent cell pairs (consecutive along a row or column of a face)
         pairs = {(int(a), int(b)) for line in lines for a, b in zip(line[:-1], line[1:])}
         self.pairs = np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+        self.groups = groups
 
-    def _first_improving(self, x, fx, cands, prio):
+    def _first_improving(self, x, fx, cands, prio, limit=None):
         """Evaluate candidate patterns in priority order, chunk by chunk; (index, value) of the best improving
         one of the first chunk that has one, or (None, fx). Returns also all values found (NaN: not evaluated)."""
-        order = np.argsort(prio, kind="stable")
+        order = np.argsort(prio, kind="stable")[:limit]
         vals = np.full(len(cands), np.nan)
         for s in range(0, len(order), self.chunk):
             idx = order[s : s + self.chunk]
@@ -434,6 +480,8 @@ class _Descent:
                 cands = x[None, :] ^ eye[unknown]
                 v = self.ev.score(cands)
                 self.delta[unknown] = v - fx
+                if self.single is None and not x.any():
+                    self.single = self.delta.copy()
             cands = x[None, :] ^ eye
             j, fj, vals = self._first_improving(x, fx, cands, self.delta)
             done = ~np.isnan(vals)
@@ -442,7 +490,7 @@ class _Descent:
                 self.delta[j] = fx - fj  # undoing it would cost what it gained
                 x, fx = cands[j], fj
                 continue
-            # local optimum of flips. Two-cell steps: move one snag to a cell sharing a corner with it, or add
+            # local optimum of flips. Two-cell steps: move one snag up to two cells away, or add
             # two orthogonally adjacent snags (snags act together: in a row, each alone can make L worse
             # while the row makes it better)
             snags = np.flatnonzero(x)
@@ -455,21 +503,49 @@ class _Descent:
             r = np.arange(len(two))
             cands[r, two[:, 0]] ^= True
             cands[r, two[:, 1]] ^= True
-            j, fj, _ = self._first_improving(x, fx, cands, self.delta[two[:, 0]] + self.delta[two[:, 1]])
+            j, fj, _ = self._first_improving(x, fx, cands, self.delta[two[:, 0]] + self.delta[two[:, 1]], self.scan)
+            if j is not None:
+                x, fx = cands[j], fj
+                continue
+            # local optimum of one- and two-cell steps: add a group (a 2 x 2 block or three in a row) with at
+            # least two new snags, which may reach a better basin where its parts alone do not
+            new = [g[~x[g]] for g in self.groups]
+            new = [g for g in new if len(g) >= 2]
+            if not new:
+                return x, fx
+            cands = np.repeat(x[None, :], len(new), axis=0)
+            for r, g in enumerate(new):
+                cands[r, g] = True
+            j, fj, _ = self._first_improving(x, fx, cands, np.array([self.delta[g].sum() for g in new]), self.scan)
             if j is None:
                 return x, fx
             x, fx = cands[j], fj
 
 
-def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines) -> None:
+def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups) -> None:
     st = ev.state
-    x = np.zeros(P, dtype=bool)
-    fx = float(ev.score(x[None])[0])
-    desc = _Descent(ev, neighbours, opts.chunk, lines)
+    bare = np.zeros(P, dtype=bool)
+    f0 = float(ev.score(bare[None])[0])
+    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan)
+    # the responses of the bare sheet to one snag and to one group (a 2 x 2 block, three in a row): they rank
+    # every flip, and the best of them are the starts of the first descents (a group may be far better than
+    # any of its cells alone)
+    eye = np.eye(P, dtype=bool)
+    desc.delta = ev.score(eye) - f0
+    desc.single = desc.delta.copy()
+    starts = np.concatenate([eye, np.array([bare | eye[g].any(axis=0) for g in groups], dtype=bool).reshape(-1, P)])
+    start_vals = np.concatenate([desc.single + f0, ev.score(starts[P:]) if len(starts) > P else np.zeros(0)])
+    order = list(np.argsort(start_vals, kind="stable")[: opts.starts])
+    x, fx = bare, f0
     idle = 0  # restarts in a row that met no unseen pattern
     while True:
         before = len(ev.seen)
+        if order:  # the first descents: from the best single-snag and group patterns
+            i = order.pop(0)
+            x, fx = starts[i].copy(), float(start_vals[i])
         x, fx = desc.run(x, fx)
+        if order:
+            continue
         st.population, st.scores = x[None].copy(), np.array([fx])
         best = st.best_theta.copy()
         # restart: a few flips of the best pattern, mostly near its snags
@@ -478,15 +554,26 @@ def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
             region[i] = True
             region[neighbours[i]] = True
         x = best.copy()
-        if rng.random() < 0.5 or not lines:
+        kind = rng.random()
+        if kind < 1 / 3 or not lines:
             w = np.where(region, 3.0, 1.0)
             k = int(rng.integers(2, opts.perturb + 1))
             x[rng.choice(P, size=min(k, P), replace=False, p=w / w.sum())] ^= True
         else:
-            # a strip of 2-4 snags somewhere, and up to two snags of the best removed: a block in one
-            # step, which single flips reach only across worse patterns
+            # a strip of 2-4 snags somewhere, on the best with up to two of its snags removed or (a third
+            # of the restarts) on the bare sheet: a group in one step, which single flips reach only across
+            # worse patterns, and away from the best's basin
             snags = np.flatnonzero(x)
-            if len(snags):
+            if kind >= 2 / 3:
+                x[:] = False
+                if rng.random() < 0.5 and desc.single is not None:
+                    # a greedy start from another of the best single snags (GRASP: a random one of the 8 best)
+                    top = np.argsort(desc.single, kind="stable")[:8]
+                    x[int(rng.choice(top))] = True
+                    fx = float(ev.score(x[None])[0])
+                    idle = idle + 1 if len(ev.seen) == before else 0
+                    continue
+            elif len(snags):
                 x[rng.choice(snags, size=min(int(rng.integers(0, 3)), len(snags)), replace=False)] = False
             line = lines[int(rng.integers(len(lines)))]
             n = int(rng.integers(2, min(4, len(line)) + 1))
@@ -498,7 +585,7 @@ def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
             raise _Stop("no unseen patterns left near the best")
 
 
-def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines) -> None:
+def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups) -> None:
     st = ev.state
     go = GAOptions(population_size=opts.population, max_generations=10**9, seed=opts.seed)
     # sparse seeds: with λ per snag the good patterns have few snags (the paper seeds 1 .. P ones)
@@ -509,7 +596,7 @@ def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
     pop[0] = False
     pop[1:] = ranks < k[:, None]
     scores = ev.score(pop)
-    desc = _Descent(ev, neighbours, opts.chunk, lines)
+    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan)
     while True:
         i = int(np.argmin(scores))
         x, fx = desc.run(pop[i].copy(), float(scores[i]))
@@ -597,6 +684,7 @@ def run_search(
     else:
         neighbours = [np.array([j for j in (i - 1, i + 1) if 0 <= j < n_genes]) for i in range(n_genes)]
         lines = [np.arange(n_genes)] if n_genes >= 2 else []
+    groups = cell_groups(weave, lines)
 
     if resume is not None:
         if not isinstance(resume, SearchState) or resume.method != method:
@@ -615,7 +703,7 @@ def run_search(
     with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
         ev = _Budget(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved)
         try:
-            (_run_descent if method == "descent" else _run_memetic)(ev, options, n_genes, neighbours, rng, lines)
+            (_run_descent if method == "descent" else _run_memetic)(ev, options, n_genes, neighbours, rng, lines, groups)
         except _Stop as stop:
             state.done = str(stop)
     if state.population is None and state.best_theta is not None:
