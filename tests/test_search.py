@@ -16,6 +16,7 @@ from solver.search import (
     METHODS,
     SearchOptions,
     SearchState,
+    cell_groups,
     cell_lines,
     cell_neighbours,
     load_state,
@@ -64,6 +65,11 @@ def test_neighbours_and_lines_of_a_sheet():
     assert sorted(len(line) for line in lines) == [3] * 4 + [4] * 3
     pairs = {tuple(sorted(p)) for line in lines for p in zip(line[:-1], line[1:])}
     assert len(pairs) == 3 * 3 + 2 * 4  # orthogonally adjacent cell pairs
+    groups = cell_groups(w, lines)
+    # runs of three: 3 rows x 2 + 4 columns x 1; 2 x 2 blocks: 2 x 3
+    assert sorted(len(g) for g in groups) == [3] * 10 + [4] * 6
+    blocks = [g for g in groups if len(g) == 4]
+    assert all(np.ptp(g // 4) == 1 and np.ptp(g % 4) == 1 for g in blocks)
 
 
 @pytest.mark.parametrize("method", ["descent", "memetic"])
