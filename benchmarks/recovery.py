@@ -241,6 +241,14 @@ def _fmt(v, nd=2):
     return "—" if v is None else f"{v:.{nd}f}"
 
 
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True).stdout.strip() or "?"
+    except OSError:
+        return "?"
+
+
 def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
     out.mkdir(parents=True, exist_ok=True)
     keys = list(rows[0])
@@ -258,11 +266,7 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
                 w.writerow([tname, method, seed, int(i) + 1, f"{c[i]:.6g}"])
     methods = list(dict.fromkeys(r["method"] for r in rows))
     fams = list(dict.fromkeys(r["family"] for r in rows))
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True).stdout.strip()
-    except OSError:
-        commit = "?"
+    commit = getattr(args, "_commit", None) or _commit()
     # one line per invocation; --merge keeps the earlier ones
     log_path = out / "recovery_runs.log"
     runs = log_path.read_text().splitlines() if (args.merge and log_path.is_file()) else []
@@ -363,6 +367,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--targets-dir", default=None, help="where the target meshes go (default OUT/recovery_targets)")
     args = ap.parse_args(argv)
+    args._commit = _commit()  # the code the runs use, not what HEAD is when the results are written
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     methods = [m for m in args.methods.split(",") if m]
     fams = QUICK_FAMILIES if args.quick else FAMILIES
