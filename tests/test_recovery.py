@@ -124,8 +124,11 @@ def test_cli_design_refuses_bad_budgets_and_other_solver_versions(target3, tmp_p
     meta["fitness_version"] = "solver 1"
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez(out / "checkpoint.npz", **arrays)
-    assert main(base + ["--max-solves", "10", "--resume"]) == 2
-    assert "'solver 1'" in capsys.readouterr().err
+    before = (out / "history.csv").read_text()
+    assert main(base + ["--max-solves", "10", "--resume"]) == 3  # an input file that cannot be used
+    err = capsys.readouterr().err
+    assert "checkpoint.npz" in err and "'solver 1'" in err and "'solver 2'" in err
+    assert (out / "history.csv").read_text() == before  # nothing changed
 
 
 def test_cli_time_limit_ends_cleanly(target3, tmp_path):
