@@ -347,6 +347,9 @@ def design(
             raise UsageError(f"--resume: the checkpoint in {out} is of method {method_of(resume_state)!r}, "
                              f"not {method!r}")
         method = method_of(resume_state)
+        if resume_state.n_genes != weave.n_cells:
+            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
+                             f"has {weave.n_cells}")
         from solver.search import check_version
         from snagstudio.errors import InputError
 
@@ -354,9 +357,6 @@ def design(
             check_version(resume_state.fitness_version, fitness.version)
         except ValueError as exc:
             raise InputError(f"--resume: {ckpt_path}: {exc}") from None
-        if resume_state.n_genes != weave.n_cells:
-            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
-                             f"has {weave.n_cells}")
         # the checkpoint fixes the population and the random stream: a different value cannot be honoured
         kept_population = resume_state.options.population_size if method == "paper-ga" else None
         for name, given, kept in (("population", population, kept_population),
