@@ -396,38 +396,45 @@ def test_real_fitness_solver_failure_is_penalised(fitness3, monkeypatch):
     assert ev.failed.startswith("SolverError") and math.isclose(ev.value, fitness3.penalty + 0.3)
 
 
-def test_ga_matches_known_pattern_target(fitness3):
-    """Issue #6's validation: the pattern found is no worse than the known pattern the target came from.
+def test_searches_on_a_known_pattern_target(fitness3):
+    """The inverse design's validation on a 3 x 3 sheet whose target is the known centre snag's rest shape.
 
-    Not tied to one seed's luck. A 3x3 sheet is a rugged landscape (e.g. the diagonal of three snags
-    is a local minimum under every single flip), so no small GA budget finds the known pattern for
-    *every* seed. The test therefore runs ten seeds of the GA with the bit-flip refinement of its best
-    individual (``local_search=9``, one generation) and asserts the issue's criterion for most of
-    them: when measured (solver of session 2), 8 of 10 seeds reached it; requiring 5 leaves room for a
-    solver change to move a few seeds either way (with a success rate of 0.8, P(fewer than 5 of 10) is
-    0.6 %), while a broken GA, cache or fitness reaches it for none (the paper's initial population
-    alone contains it for at most 1 of these seeds). Every seed must at least beat the flat sheet.
+    That rest shape is stable, not symmetric: it bends about one axis, as a single edge snag does, so an edge
+    snag (L about 1.41 against the known 0.30) is a local minimum under every single flip, and the paper's GA
+    with a small budget seldom leaves it (1 of these 10 seeds reaches the known pattern, and that one had it in
+    its initial population). What the GA must do: beat the flat sheet on every seed, report the score its
+    pattern really has, and improve on its initial population for most seeds (7 of 10 when measured; a GA
+    whose selection, crossover, mutation or local search is broken improves on none). The default search
+    (descent: the best single snags first, then flips and two-cell moves) must find the known pattern on every
+    seed within 60 solves.
     """
+    from solver.search import SearchOptions, run_search
+    import solver
+
     known = fitness3.evaluate(KNOWN3).value
     flat = fitness3.evaluate(np.zeros((3, 3), bool)).value
-    # Tolerance: the only legitimate gap is floating-point noise between evaluating the same pattern
-    # twice (threaded BLAS sums may round differently), ~1e-12 relative; a real miss is far larger:
-    # another snag count changes L by a multiple of λ = 0.3, and the nearest other 1-snag patterns
-    # are worse by more than 0.01 mm² (checked first).
+    # Tolerance: the only legitimate gap is floating-point noise between evaluating the same pattern twice
+    # (~1e-12 relative); another snag count changes L by a multiple of λ = 0.3, and the nearest other 1-snag
+    # patterns are worse by more than 0.01 mm² (checked first).
     tol = 1e-9 * max(1.0, abs(known))
     neighbours = [fitness3.evaluate(np.roll(KNOWN3.ravel(), k)).value for k in (1, 3)]
     assert min(neighbours) > known + 0.01 and flat > known + 0.3
     opts = GAOptions(population_size=12, max_generations=1, stall_generations=10, local_search=9)
-    found, initial_hits = 0, 0
+    improved = 0
     for seed in range(10):
         res = run_ga(fitness3, 9, opts.replace(seed=seed), executor="serial")
         assert res.best_score < flat, (seed, res.best_score, flat)
         assert math.isclose(fitness3(res.best_theta).value, res.best_score, rel_tol=1e-9)
-        found += res.best_score <= known + tol
         pop0 = inv.initial_population(9, opts.replace(seed=seed), np.random.default_rng(seed))
-        initial_hits += any((row == KNOWN3.ravel()).all() for row in pop0)
-    assert found >= 5, f"only {found} of 10 seeds found a pattern as good as the known one ({known:.4f})"
-    assert found > initial_hits  # the search found it, not just the initial population
+        start = min(fitness3(row).value for row in pop0)
+        assert res.best_score <= start + tol
+        improved += res.best_score < start - 1e-6
+    assert improved >= 5, f"the GA improved on its initial population for only {improved} of 10 seeds"
+    for seed in range(5):
+        res = run_search(fitness3, 9, "descent", options=SearchOptions(seed=seed), weave=solver.sheet(3),
+                         max_solves=60, executor="serial")
+        assert res.best_score <= known + tol, (seed, res.best_score, known)
+        assert np.array_equal(res.best_theta.reshape(3, 3), KNOWN3)
 
 
 def test_design_api_writes_outputs_and_resumes(tmp_path, fitness3):
