@@ -115,7 +115,11 @@ def main() -> None:
         w.writerows(rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
-    lines = [f"Measured {time.strftime('%Y-%m-%d')} on {machine()}, load average {load0:.1f} at the start and "
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).resolve().parent).stdout.strip() or "?"
+    lines = [f"Measured {time.strftime('%Y-%m-%d')} at commit {commit} on {machine()}, load average {load0:.1f} at the start and "
              f"{load1:.1f} at the end; `python benchmarks/solve.py {' '.join(sys.argv[1:])}`: medians of {args.repeat} "
              "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
              "ms_per_factorization: warm time over factorizations, i.e. one Newton iteration's full cost; "
