@@ -503,7 +503,7 @@ def test_bvh_tracker_equals_closest_fast_bit_for_bit(capacity, margin):
             got = tr.closest(Q, hint=hint)
             _same_bits(got, ref.closest(Q, hint=hint))
             _same_bits(got, T.closest_fast(Q))
-            _same_bits(got, T._walk(kernel, Q, prune=False))  # the session-9 walk: no disk bounds
+            _same_bits(got, T._walk(kernel, Q, prune=False))  # the walk without disk bounds
             _assert_same_closest(got, T.closest(Q))
             if k in (4, 11):  # after a jump and after small moves: the slow oracle, a third of the points
                 _assert_same_closest(tuple(a[::3] for a in got), closest_point_naive(Q[::3], T.vertices, T.faces))
@@ -615,7 +615,7 @@ def test_target_pickles_with_box_tree_and_old_pickles_rebuild_it():
     ref = T.closest_fast(P)
     T2 = pickle.loads(pickle.dumps(T))
     np.testing.assert_array_equal(T2.closest_fast(P)[0], ref[0])
-    # a Target pickled before the box tree existed (session 1) gets it on loading
+    # a Target pickled before it had a box tree gets one on loading
     T3 = pickle.loads(pickle.dumps(T))
     state = dict(vars(T3))
     del state["_bvh"], state["_vertex_face"], state["_thick"]
