@@ -17,9 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 import solver
+from report import commit, machine, write_markdown
 
 
 def cases() -> dict[str, np.ndarray]:
@@ -53,19 +52,6 @@ def cases() -> dict[str, np.ndarray]:
         p.flat[rng.choice(81, 5, replace=False)] = True
         out[f"9x9 five random cells #{k}"] = p
     return out
-
-
-def machine() -> str:
-    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-            f"Python {platform.python_version()}, numpy {np.__version__}")
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def main() -> None:
@@ -108,17 +94,14 @@ def main() -> None:
         w.writerows(rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
-    lines = [f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average "
+    header = (f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average "
              f"{load0:.1f} at the start and {load1:.1f} at the end; `python benchmarks/branches.py "
              f"{' '.join(sys.argv[1:])}`: medians of {args.repeat} warm solves per variant, round-robin. "
              "stable: the default rest shape (a stable equilibrium reached along the path); path_end: "
              "`stable=False`, the path followed to λ = 1; path_end_stable: whether that end point's tangent "
              "is positive definite; max_node_distance_mm: largest distance of a node between the two shapes "
-             "(both carry the same 3-2-1 support).", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
-    (out / "branches.md").write_text("\n".join(lines) + "\n")
-    print((out / "branches.md").read_text())
+             "(both carry the same 3-2-1 support).")
+    print(write_markdown(out / "branches.md", header, cols, rows))
 
 
 if __name__ == "__main__":

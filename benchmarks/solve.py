@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import platform
 import statistics
 import sys
 import time
@@ -23,6 +22,7 @@ import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
 from solver import linsolve, morph  # noqa: E402
+from report import commit, machine, write_markdown  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 
@@ -56,10 +56,6 @@ def interleaved(pattern, preset: str, repeat: int, variants: dict) -> tuple[dict
             if name == "cold":
                 shape = sh
     return {k: statistics.median(v) for k, v in times.items()}, shape
-
-
-def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
 
 
 def main() -> None:
@@ -115,22 +111,15 @@ def main() -> None:
         w.writerows(rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
-    import subprocess
-
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).resolve().parent).stdout.strip() or "?"
-    lines = [f"Measured {time.strftime('%Y-%m-%d')} at commit {commit} on {machine()}, load average {load0:.1f} at the start and "
+    header = (f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average {load0:.1f} at the start and "
              f"{load1:.1f} at the end; `python benchmarks/solve.py {' '.join(sys.argv[1:])}`: medians of {args.repeat} "
              "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
              "ms_per_factorization: warm time over factorizations, i.e. one Newton iteration's full cost; "
              "size_based_ms_cold: cold, without the node-block factorization (QDLDL below "
              f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above); "
              "numpy_kernels_ms_warm: the same solve with the numpy reference kernels; all variants of a row "
-             "run round-robin).", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
-    (out / "solve.md").write_text("\n".join(lines) + "\n")
-    print((out / "solve.md").read_text())
+             "run round-robin).")
+    print(write_markdown(out / "solve.md", header, cols, rows))
 
 
 if __name__ == "__main__":
