@@ -15,7 +15,6 @@ factorizations, median wall time (warm: the design's setup cached, as in the app
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import statistics
 import sys
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import solver
-from report import commit, machine, write_markdown
+from report import commit, machine, write_csv, write_markdown
 
 
 def cases() -> dict[str, np.ndarray]:
@@ -88,10 +87,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "branches.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "branches.csv", rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
     header = (f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average "

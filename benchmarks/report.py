@@ -32,3 +32,13 @@ def write_markdown(path: Path, header: str, cols: list[str], rows: list[dict]) -
     text = "\n".join(lines) + "\n"
     Path(path).write_text(text)
     return text
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """``rows`` as CSV, the first row's keys as the header."""
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)

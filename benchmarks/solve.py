@@ -10,7 +10,6 @@ design, as the app does for preview then final), Newton iterations, increments a
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import statistics
 import sys
@@ -22,7 +21,7 @@ import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
 from solver import linsolve, morph  # noqa: E402
-from report import commit, machine, write_markdown  # noqa: E402
+from report import commit, machine, write_csv, write_markdown  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 
@@ -105,10 +104,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "solve.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "solve.csv", rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
     header = (f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average {load0:.1f} at the start and "
