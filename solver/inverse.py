@@ -814,11 +814,9 @@ class _Evaluator:
 # ----------------------------------------------------------------------------------------------
 
 
-def _score(population, state: GAState, evaluate) -> tuple[np.ndarray, int]:
-    """Scores of a population through the cache; evaluates only unseen patterns, each once."""
-    keys = [pack(row) for row in population]
-    new = list(dict.fromkeys(k for k in keys if k not in state.cache))  # first-appearance order
-    for k, rec in zip(new, evaluate(new)):
+def store_scores(state: GAState, keys: list, records) -> None:
+    """Put the fitness records of the packed patterns ``keys`` into ``state``'s cache (failures noted)."""
+    for k, rec in zip(keys, records):
         v = float(rec.value)
         if not math.isfinite(v):
             raise ValueError(f"fitness returned {v} for pattern {unpack(k, state.n_genes).astype(int).tolist()}")
@@ -826,6 +824,13 @@ def _score(population, state: GAState, evaluate) -> tuple[np.ndarray, int]:
         if rec.failed:
             state.failures[k] = str(rec.failed)
             log.warning("pattern %s could not be evaluated (%s); penalty fitness %g used", k.hex(), rec.failed, v)
+
+
+def _score(population, state: GAState, evaluate) -> tuple[np.ndarray, int]:
+    """Scores of a population through the cache; evaluates only unseen patterns, each once."""
+    keys = [pack(row) for row in population]
+    new = list(dict.fromkeys(k for k in keys if k not in state.cache))  # first-appearance order
+    store_scores(state, new, evaluate(new))
     return np.array([state.cache[k] for k in keys], dtype=np.float64), len(new)
 
 

@@ -53,6 +53,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .inverse import (
+    store_scores,
     FitnessRecord,
     GAOptions,
     GAResult,
@@ -312,13 +313,7 @@ class _Budget:
             unseen = unseen[: max(self.max_solves - len(self.seen), 0)]
             over = True
         new = [k for k in unseen if k not in st.cache]
-        for k, rec in zip(new, self.evaluate(new)):
-            v = float(rec.value)
-            if not math.isfinite(v):
-                raise ValueError(f"fitness returned {v} for pattern {unpack(k, st.n_genes).astype(int).tolist()}")
-            st.cache[k] = v
-            if rec.failed:
-                st.failures[k] = str(rec.failed)
+        store_scores(st, new, self.evaluate(new))
         for k in unseen:
             self.seen[k] = None
             v = st.cache[k]
