@@ -65,7 +65,7 @@ def scenes(full: bool) -> dict[str, tuple]:
     theta = np.zeros(w.n_cells, bool)
     theta[[5, 25, 38]] = True  # one snag in three of the four sectors: a limit point and a snap near λ = 0.66
     out["saddle n=4, three snags"] = (theta, w)
-    for seed in (0, 1):  # model.md's bistable case: 7 x 7, three single-cell snags (tests/test_solver.py seeds)
+    for seed in (0, 1):  # a bistable case (docs/model.md, "Self-morphing"): 7 x 7, three single-cell snags (tests/test_solver.py seeds)
         rng = np.random.default_rng(seed)
         p = np.zeros(49, dtype=bool)
         p[rng.choice(49, 3, replace=False)] = True

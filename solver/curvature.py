@@ -20,7 +20,7 @@ Axes
 Pose
     A rest shape is in an arbitrary rigid pose (the solver's 3-2-1 support). The substrate nodes are
     first registered rigidly (Kabsch, least squares, no scaling, proper rotation) onto their flat
-    lattice positions (i, j, 0) — the alignment ``model.md`` uses for its reference figures. The
+    lattice positions (i, j, 0) — the alignment ``docs/model.md`` "Reference figures" uses. The
     aligned frame has x along the lattice's i direction, y along j, z along the sheet's outward
     normal (the side the snag tops stand on), origin at the substrate centroid. Profiles are the
     (x, z) or (y, z) coordinates of the samples, i.e. projections onto the mid-plane of the line.

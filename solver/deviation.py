@@ -1,6 +1,6 @@
 """deviation.py
 ---------------
-Distance from a simulated surface to a target surface (paper eq. 3, ``model.md`` "Measures").
+Distance from a simulated surface to a target surface (paper eq. (4), ``docs/model.md`` "Measures").
 
 For each node q of the smoothed simulated surface, ``d_q`` is the exact Euclidean distance from the node
 to the target triangle mesh (not to points sampled on it) after a rigid registration. The paper calls

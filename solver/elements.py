@@ -11,11 +11,11 @@ computational approach", Proc. R. Soc. A 473: 20170348, and reuse its symbols: a
     θ = atan2(|r_kj| (m · r_kl), m · n)  mod 2π      (flat = π)
 
 The atan2 form replaces the paper's ``sign(m·r_kl) arccos(m̂·n̂)``, which loses accuracy near flat
-hinges (model.md). The gradient is Liu & Paulino's eq. (A.9)-(A.12); the Hessian is the exact
+hinges (docs/model.md, "Self-morphing"). The gradient is Liu & Paulino's eq. (A.9)-(A.12); the Hessian is the exact
 derivative of that gradient, written out with the same symbols (checked against finite differences
 in tests/test_elements.py).
 
-Bars store energy in the length change, ½ K_A (L − L0)² (model.md), not in a Green–Lagrange strain.
+Bars store energy in the length change, ½ K_A (L − L0)² (docs/model.md, "Self-morphing"), not in a Green–Lagrange strain.
 
 Every kernel takes ``x : (n_nodes, 3) float`` and an element connectivity array and returns
 per-element values; assembly into global vectors and matrices is in :mod:`solver.assembly`.

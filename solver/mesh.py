@@ -1,6 +1,6 @@
 """mesh.py
 -----------
-The N5B8 bar & hinge mesh of a trivial shape (paper section 3, model.md "Bar & hinge mesh").
+The N5B8 bar & hinge mesh of a trivial shape (paper section 3, docs/model.md "Bar & hinge mesh").
 
 Each square gets 4 corner nodes + 1 centre node and 4 triangles (c_k, c_k+1, centre). Bars sit on every
 triangle edge (4 cell edges, shared with neighbours, and 4 half-diagonals per square). A hinge sits on

@@ -1,13 +1,13 @@
 """morph.py
 -------------
-Self-morphing: the rest shape of a snagged weave (paper section 3, model.md "Self-morphing").
+Self-morphing: the rest shape of a snagged weave (paper section 3, docs/model.md "Self-morphing").
 
 The stress-free angles of all hinges are ramped from their trivial-shape values θ0 to π,
 
     θ_SF(λ) = θ0 + λ (π − θ0),   λ: 0 → 1,
 
 and Newton–Raphson follows the equilibrium path r(x, λ) = ∂Π/∂x = 0 from the trivial shape. The rest
-shape is the end of that path followed continuously (model.md): a too-large increment can let Newton land
+shape is the end of that path followed continuously (docs/model.md, "Self-morphing"): a too-large increment can let Newton land
 on another equilibrium, so every increment is checked and cut when
 
 * Newton does not converge in a few iterations, or the line search fails (energy would increase;
@@ -121,7 +121,7 @@ class SolverOptions:
     final_hold : after the last increment (to λ = 1) fails by a jump, approach λ = 1 in halves, trying λ = 1
         again only within max(snap_window, snap_step) of it or after a snap, instead of retrying it with
         ``final_iter`` iterations after every easy increment.
-    stable : the rest shape is a *stable* equilibrium (docs/model.md): every equilibrium the path reaches is
+    stable : the rest shape is a *stable* equilibrium (docs/model.md, "Self-morphing"): every equilibrium the path reaches is
         checked (the inertia of its plain tangent); where one is not stable, the loss is located by bisection on λ
         to ``bisect_tol``, the state is pushed along the eigenvector of its lowest eigenvalue and Π is minimised
         at that λ (both signs; the lower energy wins, ties go to the sign convention of

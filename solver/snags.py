@@ -1,6 +1,6 @@
 """snags.py
 ------------
-Snag pattern → snag blocks → trivial shape (``model.md``, "Snags and the trivial shape").
+Snag pattern → snag blocks → trivial shape (``docs/model.md``, "Snags and the trivial shape").
 
 * Snag blocks are the 4-connected components of marked cells: cells that share an edge belong to
   one block, cells that share only a vertex do not.

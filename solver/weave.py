@@ -1,7 +1,7 @@
 """weave.py
 ------------
-A weave is a surface of unit-square cells glued edge to edge (``model.md``: "Weave = a surface of
-unit squares"). Every cell is one crossing of two ribbons. Flat sheets are built here; 3D plain weaves
+A weave is a surface of unit-square cells glued edge to edge (``docs/model.md``,
+"Weave"). Every cell is one crossing of two ribbons. Flat sheets are built here; 3D plain weaves
 (cone, saddle, column) use the same data model.
 
 Coordinates of a :class:`Weave` are in cell units (pitch 1); the mesh scales them by the pitch

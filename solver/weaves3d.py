@@ -2,7 +2,7 @@
 --------------
 3D plain weaves (paper section 2.2, after Tu & Filipov 2025): surfaces of unit-square cells on the
 integer lattice, placed flat and glued at 90° folds. This *is* their trivial shape; the solver's
-self-morphing then rounds it off (``model.md``, "Weave = a surface of unit squares").
+self-morphing then rounds it off (``docs/model.md``, "Weave").
 
 * :func:`cone` - three n × n sectors around a valence-3 vertex (a cube corner); n = 7 gives the
   paper's 21 ribbons of 2n cells.

@@ -52,7 +52,7 @@ def shapes():
 
 
 def test_the_issue_examples_reach_their_stable_states():
-    # docs/model.md: 11 x 11, four single-cell snags; 9 x 9 centre cell; 9 x 9 3 x 3 centre block
+    # docs/model.md "Reference figures": 11 x 11, four single-cell snags; 9 x 9 centre cell; 9 x 9 3 x 3 centre block
     for p, stable, path_end in ((SYMMETRIC["four-fold 11x11"], 3719.492, 3726.614),
                                 (SYMMETRIC["four-fold centre 9x9"], 933.652, 933.837),
                                 (cells(9, *[(r, c) for r in (3, 4, 5) for c in (3, 4, 5)]), 1870.141, 1873.912)):

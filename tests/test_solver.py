@@ -24,7 +24,7 @@ def centre_block(M, a, b):
 
 
 def substrate_height_spread(shape):
-    """model.md's figure: spread of substrate heights after aligning the substrate nodes to the flat sheet."""
+    """docs/model.md "Reference figures": spread of substrate heights after aligning the substrate nodes to the flat sheet."""
     g = shape.grid.reshape(-1, 3)
     flat = (np.asarray(shape.weave.points) * shape.material.a)
     ok = np.isfinite(g[:, 0])
@@ -54,7 +54,7 @@ def path_end_shapes():
     }
 
 
-# docs/model.md's reference figures: substrate height spread (mm) and Π (N·mm) of the stable state and of the
+# docs/model.md "Reference figures": substrate height spread (mm) and Π (N·mm) of the stable state and of the
 # symmetric path end (None: the same state, the path end is stable)
 REFERENCE = {"centre": (5.7, 933.652, 4.5, 933.837), "3x3": (15.6, 1870.141, 9.3, 1873.912), "strip": (38.0, None, 38.0, None)}
 
@@ -150,7 +150,7 @@ def test_rest_shape_does_not_depend_on_the_support():
 def test_default_solve_agrees_with_fine_ramp(seed, preset):
     rng = np.random.default_rng(seed)
     p = np.zeros(49, dtype=int)
-    p[rng.choice(49, 3, replace=False)] = 1  # model.md: 7 x 7 with three single-cell snags
+    p[rng.choice(49, 3, replace=False)] = 1  # docs/model.md "Self-morphing": 7 x 7 with three single-cell snags
     p = p.reshape(7, 7)
     default = solver.solve(p, preset=preset)
     fine = solver.solve(p, preset="reference")
