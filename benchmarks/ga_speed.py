@@ -51,7 +51,7 @@ def time_split(fitness, patterns: np.ndarray, preset: str | None = None) -> dict
     Returns
     -------
     dict of str -> (K,) float
-        ``solve``, ``smooth``, ``register`` and ``fitness`` (the arithmetic of eq. 3) in s, ``total`` (their
+        ``solve``, ``smooth``, ``register`` and ``fitness`` (the arithmetic of eq. (4)) in s, ``total`` (their
         sum), ``value`` (L, or the penalty when the pattern has no rest shape or no substrate) and
         ``snags``. The steps are those of :meth:`SnagFitness.evaluate`; ``value`` equals its result.
     """

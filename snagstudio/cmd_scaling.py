@@ -1,7 +1,7 @@
-"""``snagstudio scaling``: the paper's scaling study (section 4, Fig. 5 a-f).
+"""``snagstudio scaling``: the paper's scaling study (section 4, Fig. 4 a-f).
 
 Two snags on an M × M sheet: a symmetric N × N square at the centre ("square", left column of
-Fig. 5) and a 1 × N strip along y at the centre ("strip", right column). Panels:
+Fig. 4) and a 1 × N strip along y at the centre ("strip", right column). Panels:
 
     a, b   κ against M/N for several N (t, E of Mylar)
     c, d   κ against t (a range around the Mylar thickness t0), fixed M, several N
@@ -13,7 +13,7 @@ are solved once. Runs go to a process pool (both cores). Outputs in ``--out``:
     runs.csv               one row per run: parameters, solver stats, κ_x, κ_y of every measure
                            (``solver.curvature.MEASURES``) on both node sets (all substrate nodes,
                            and "offsnag": substrate nodes not on a snag's boundary either)
-    fig5_<measure>[_offsnag].png   log-log panels like the paper's (|κ| in 1/mm)
+    fig4_<measure>[_offsnag].png   log-log panels like the paper's (|κ| in 1/mm)
     slopes.md              fitted log-log slopes with their fit range beside the paper's claims
 
 The model is not tuned here: Mylar defaults, the solver preset given by ``--preset``.
@@ -286,7 +286,7 @@ def _fmt_claim(c: float) -> str:
 
 def slopes_markdown(rows, panels, measures, fit_min_ratio) -> str:
     """Markdown: slope tables per node set, the strip's κ_y > κ_x check and the failed runs."""
-    lines = ["# Fitted log-log slopes of |κ| (paper Fig. 5)", "",
+    lines = ["# Fitted log-log slopes of |κ| (paper Fig. 4)", "",
              f"Slope of log|κ| against log x by least squares. Fit range: M/N >= {fit_min_ratio:g} for "
              "panels a, b (the paper's claim is for large M/N); the whole range for t and E/E0 panels. "
              f"Verdict: **yes** if |slope − claim| ≤ {SLOPE_TOL:g}, **sign only** if only the sign agrees, "
@@ -334,7 +334,7 @@ def _short_tick(v: float, _pos=None) -> str:
 
 
 def plot_panels(rows, panels, measure, nodes, path: Path) -> None:
-    """Log-log panels like Fig. 5: filled circles κ_x, open squares κ_y, one colour per N, and a
+    """Log-log panels like Fig. 4: filled circles κ_x, open squares κ_y, one colour per N, and a
     dashed guide with the paper's exponent."""
     import matplotlib
     import matplotlib.ticker
@@ -405,9 +405,9 @@ def _ints(text: str) -> list[int]:
 def register(subparsers) -> None:
     from snagstudio.errors import int_at_least
 
-    p = subparsers.add_parser("scaling", help="run the paper's scaling study (Fig. 5) and write CSV, plots, slopes",
+    p = subparsers.add_parser("scaling", help="run the paper's scaling study (Fig. 4) and write CSV, plots, slopes",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--panels", default="abcdef", help="which panels of Fig. 5 (letters a-f; default abcdef)")
+    p.add_argument("--panels", default="abcdef", help="which panels of Fig. 4 (letters a-f; default abcdef)")
     p.add_argument("--N", default="3,5,7", help="snag sizes N (odd; default 3,5,7)")
     p.add_argument("--m-max", type=int, default=31, help="largest sheet M for panels a, b (default 31)")
     p.add_argument("--m-values", default=None, help="explicit sheet sizes M for panels a, b (overrides --m-max)")
@@ -478,8 +478,8 @@ def run(args) -> int:
     (out / "slopes.md").write_text(md)
     for nodes in NODE_SETS:
         for m in measures:
-            plot_panels(rows, panels, m, nodes, out / f"fig5_{m}{'' if nodes == 'substrate' else '_' + nodes}.png")
+            plot_panels(rows, panels, m, nodes, out / f"fig4_{m}{'' if nodes == 'substrate' else '_' + nodes}.png")
     n_failed = sum(r["status"] != "ok" for r in rows)
     done = f"from {args.from_csv}" if args.from_csv else f"in {wall:.1f} s"
-    print(f"scaling: {len(rows)} runs ({n_failed} failed) {done} -> {out}: runs.csv, slopes.md, fig5_*.png")
+    print(f"scaling: {len(rows)} runs ({n_failed} failed) {done} -> {out}: runs.csv, slopes.md, fig4_*.png")
     return 0

@@ -1,6 +1,6 @@
 """curvature.py
 ----------------
-Curvatures κ_x, κ_y of a snagged sheet's substrate (paper, section 4 and Fig. 5).
+Curvatures κ_x, κ_y of a snagged sheet's substrate (paper, section 4 and Fig. 4).
 
 The paper computes κ_x and κ_y "based on the coordinates of the sampled nodes on the sheet
 substrates and not on the snags" and calls them "the maximum absolute curvature value of the

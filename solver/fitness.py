@@ -1,6 +1,6 @@
 """fitness.py
 -------------
-The inverse-design fitness of the paper (eq. 3):
+The inverse-design fitness of the paper (eq. (4)):
 
     L(θ) = (1/Q) Σ_q d_q² + λ Σ_p θ_p
 
@@ -85,7 +85,7 @@ class FitnessEvaluation:
 
 
 class SnagFitness:
-    """Paper eq. 3 as a callable on design vectors, for :func:`solver.inverse.run_ga`.
+    """Paper eq. (4) as a callable on design vectors, for :func:`solver.inverse.run_ga`.
 
     Parameters
     ----------

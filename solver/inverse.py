@@ -1,7 +1,7 @@
 """inverse.py
 -------------
 Inverse design (paper section 5): a genetic algorithm over binary design vectors θ (one bit per cell,
-1 = snag) that minimises a fitness callable, e.g. :class:`solver.fitness.SnagFitness` (paper eq. 3).
+1 = snag) that minimises a fitness callable, e.g. :class:`solver.fitness.SnagFitness` (paper eq. (4)).
 
 The engine follows MATLAB ``ga`` with the paper's settings (population 200, at most 100 generations,
 10 elites, crossover fraction 0.8, mutation probability 0.3, function tolerance 1e-6). One generation is

@@ -1,7 +1,7 @@
 """search.py
 ------------
 Search methods for the inverse design that spend rest-shape solves where they pay, beside the paper's GA
-(:func:`solver.inverse.run_ga`). All of them minimise the same fitness (paper eq. 3) over binary design
+(:func:`solver.inverse.run_ga`). All of them minimise the same fitness (paper eq. (4)) over binary design
 vectors θ (one bit per cell) and count their cost in *solves*: distinct patterns evaluated; a pattern seen
 before comes from the cache for free.
 

@@ -130,7 +130,7 @@ def test_tiny_study_writes_finite_outputs(tmp_path):
         for col in ("kx_circle", "ky_circle", "kx_local-all", "ky_local-all", "energy", "seconds"):
             assert np.isfinite(float(r[col])), (col, r)
         assert float(r["kx_circle"]) != 0
-    for png in ("fig5_circle.png", "fig5_circle_offsnag.png"):
+    for png in ("fig4_circle.png", "fig4_circle_offsnag.png"):
         assert (out / png).stat().st_size > 10_000
     md = (out / "slopes.md").read_text()
     assert "| e | square | E/E0 | 3 | κ_x | 0 |" in md and "yes" in md
@@ -142,7 +142,7 @@ def test_tiny_study_writes_finite_outputs(tmp_path):
                                   "--E-factors", "0.1,10", "--measure", "circle", "--out", str(again),
                                   "--from-csv", str(out / "runs.csv")])) == 0
     assert (again / "slopes.md").read_text().split("## Runs:")[0] == md.split("## Runs:")[0]
-    assert (again / "fig5_circle.png").stat().st_size > 10_000
+    assert (again / "fig4_circle.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError):
         cmd_scaling.run(parse(["--from-csv", str(tmp_path / "nope.csv"), "--out", str(again)]))
 

@@ -1,7 +1,7 @@
 """overlay.py
 -------------
 Target comparison for the app, with no viser in sight: shipped targets, checked uploads, the
-per-node deviation δ/L̄ of a rest shape's smoothed surface (paper eq. 3 and Fig. S1), its colormap and
+per-node deviation δ/L̄ of a rest shape's smoothed surface (paper eq. (4) and Fig. S1), its colormap and
 legend, and where the registered target is drawn in the scene.
 
 The numbers come from the core: :func:`solver.smooth.smoothed_surface` (snag tops and walls removed),
@@ -164,7 +164,7 @@ class Overlay:
     lam : float
         Sparsity weight λ used in ``fitness``.
     fitness : float
-        Paper eq. 3: mean_squared + λ n_snags.
+        Paper eq. (4): mean_squared + λ n_snags.
     rotation : (3, 3) float
     translation : (3,) float
         Registration: target-frame point = rotation @ node + translation.
