@@ -245,7 +245,7 @@ def main() -> None:
     search = float(h["time"][-1])
     solves, requests = int(h["evaluations"][-1]), int(h["requests"][-1])
     lines = [
-        f"# GA speed: paper settings, 9 x 9 sheet, calf patch",
+        "# GA speed: paper settings, 9 x 9 sheet, calf patch",
         "",
         f"Measured {started}, `{command}` ({os.cpu_count()} cores, {n_workers} worker processes). Load average "
         f"(1, 5, 15 min) {load_start[0]:.2f}, {load_start[1]:.2f}, {load_start[2]:.2f} at the start and "

@@ -12,7 +12,8 @@ factorization of a "final" solve of the M x M sheet through ``solver.linsolve.Fa
 (what the Newton loop really asks for: how many are positive definite, total factorization time);
 ``--e2e M`` times whole solves with the node-block factorization and with the size-based choice before it.
 
-Backends: the solver's node-block LDLᵀ (``solver/_ckernels.c``, AMD on the node graph), QDLDL (AMD), CHOLMOD supernodal LLᵀ (AMD / METIS / NESDIS orderings) and simplicial LDLᵀ
+Backends: the solver's node-block LDLᵀ (``solver/_ckernels.c``, AMD on the node graph), QDLDL (AMD), CHOLMOD
+supernodal LLᵀ (AMD / METIS / NESDIS orderings) and simplicial LDLᵀ
 (scikit-sparse), SciPy SuperLU (from scratch), MKL PARDISO through pypardiso (mtype 2 = SPD,
 -2 = symmetric indefinite), and ``Factor`` as the solver uses it. Missing packages are skipped.
 Writes ``linsolve.md``.

@@ -26,7 +26,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -40,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 import solver  # noqa: E402
 from solver.fitness import SnagFitness  # noqa: E402
 from solver.registration import rotation_matrix  # noqa: E402
-from solver.search import SearchOptions, cell_neighbours, run_search  # noqa: E402
+from solver.search import cell_neighbours, run_search  # noqa: E402
 from solver.smooth import filled_surface  # noqa: E402
 
 SUCCESS_MARGIN = 0.05  # mm²: success is L <= L_known + this

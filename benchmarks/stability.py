@@ -105,7 +105,8 @@ def main() -> None:
                f"{r['t_over_a']:.3f} | {r['outcome']} | {r['max_bar_strain']:.2f} | {r['message'][:90]} |" for r in fails]
     text = (f"# Stability: random weaves over the issue's parameter ranges\n\n"
             f"`python benchmarks/stability.py --cases {args.cases} --seed {args.seed} --thin-cases {args.thin_cases} "
-            f"--thin-seed {args.thin_seed} --thin-max {' '.join(f'{v:g}' for v in args.thin_max)}` on {time.strftime('%Y-%m-%d')}, preset final; "
+            f"--thin-seed {args.thin_seed} --thin-max {' '.join(f'{v:g}' for v in args.thin_max)}` "
+            f"on {time.strftime('%Y-%m-%d')}, preset final; "
             f"load average {load0:.1f} at the start, {time.perf_counter() - t0:.0f} s in all. "
             "*crushed*: the solver's diagnosis that a square of the weave is squeezed flat "
             "(`SolverError.diagnostics['crushed']`). Bar strain: largest |L / L0 − 1|.\n\n"

@@ -162,7 +162,8 @@ def main() -> None:
     text = (f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit} on {platform.machine()} "
             f"({os.cpu_count()} cores, load average {load_start:.1f} at the start and {load:.1f} at the end), "
             f"medians of {args.repeat} cold solves; error = max node distance "
-            "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n" + "\n".join(detail) + "\n")
+            "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n"
+            + "\n".join(detail) + "\n")
     (out / "time_vs_error.md").write_text(text)
     print(text)
 

@@ -52,7 +52,8 @@ from scipy.spatial import cKDTree
 from . import backend as _backend
 
 __all__ = [
-    "Target", "ClosestTracker", "BVHTracker", "build_bvh", "bounding_spheres", "Deviation", "closest_point_on_triangles", "closest_point_naive", "point_to_surface_distance",
+    "Target", "ClosestTracker", "BVHTracker", "build_bvh", "bounding_spheres", "Deviation", "closest_point_on_triangles",
+    "closest_point_naive", "point_to_surface_distance",
     "deviation", "shape_deviation", "normalized_deviation", "mean_squared_deviation",
     "build_point_grid", "nearest_point", "geometry_backend",
 ]
@@ -1351,7 +1352,8 @@ class Target:
         """(row, face) pairs of every face whose enclosing disk (centre, radius r_f, in the face's plane)
         comes within ``reach`` (m,) of point ``p[row]``: a ball query per size class with the class's
         largest radius, then the point-to-disk distance |p - disk|^2 = max(0, |h| - t_f)^2 + max(0, s - r_f)^2
-        (h off the plane, s in it, t_f the face's corners' largest distance off it) prunes before the triangle kernel. Point-to-disk distance is a lower
+        (h off the plane, s in it, t_f the face's corners' largest distance off it) prunes before the triangle
+        kernel. Point-to-disk distance is a lower
         bound of the point-to-face distance and 1-Lipschitz in p."""
         m = len(p)
         rows, faces = [], []

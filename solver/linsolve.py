@@ -9,7 +9,8 @@ Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the
 
 ``"block"``
     LDLᵀ with 3 × 3 node blocks (``solver/_ckernels.c``: its symbolic passes, numeric factorization with short
-    vectors and solves; only where that extension was built): QDLDL's up-looking algorithm on the node graph, ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
+    vectors and solves; only where that extension was built): QDLDL's up-looking algorithm on the node graph,
+    ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
     dissection on big sheets when scikit-sparse is installed), symbolic analysis once
     per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
     solver passes that. Like QDLDL it does not pivot, except inside the 3 × 3 pivot blocks, which it
@@ -599,7 +600,6 @@ class Factor:
         if self.backend == "block":
             # the values are copied into the blocks first; that pass finds a non-finite entry before the
             # factor itself is touched
-            bp, w = self._nodes, self._blk
             fn, fixed = self._scatter
             bad = fn(*fixed, np.ascontiguousarray(upper_csc.data))
             if bad >= 0:

@@ -206,8 +206,9 @@ PRESETS: dict[str, SolverOptions] = {
     "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
                            indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
     # the same path to a looser residual
-    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60, grow=1.4, tol_increment=1e-5,
-                           indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
+    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60,
+                             grow=1.4, tol_increment=1e-5, indefinite_cuts=2, snap_window=0.004,
+                             post_snap_step=0.02, final_hold=True),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,

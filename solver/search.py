@@ -16,7 +16,8 @@ Methods (:data:`METHODS`):
     optimum of those, two-cell steps (move a snag up to two cells away, or add two orthogonally adjacent
     snags); then groups with at least two new snags. Each neighbourhood is tried in chunks of ``chunk``
     patterns, ordered by the change in L each flip made the last time it was evaluated (the two-cell and group
-    neighbourhoods for at most ``scan`` candidates), and the best improving pattern of the first chunk that has one is taken (first-improvement
+    neighbourhoods for at most ``scan`` candidates), and the best improving pattern of the first chunk that has
+    one is taken (first-improvement
     with learned move ordering). After the first descents the search restarts from the best pattern with 2
     or 3 random flips near its snags, from the best with a row of 2-4 snags added, or from the bare sheet with
     one of the 8 best single snags or a row (a randomised greedy start), a third of the time each.
@@ -54,7 +55,6 @@ import numpy as np
 
 from .inverse import (
     store_scores,
-    FitnessRecord,
     GAOptions,
     GAResult,
     GAState,
@@ -105,7 +105,8 @@ class SearchOptions:
     scan : int or None
         At most this many candidates of the two-cell and the group neighbourhoods are tried, in the order of
         their learned change in L, before the descent counts the pattern as a local optimum of it (None: all;
-        every single flip is always tried: a flip that was bad alone may be the one that completes a group). Keeps a local optimum cheap to reach, so the budget pays for more restarts.
+        every single flip is always tried: a flip that was bad alone may be the one that completes a group). Keeps
+        a local optimum cheap to reach, so the budget pays for more restarts.
     starts : int
         Descent: the first descents start from this many of the best patterns of one snag or one group.
     population : int

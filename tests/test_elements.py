@@ -8,7 +8,7 @@ import solver
 from solver.assembly import Assembler, assemble_matrix_naive
 from solver.elements import (
     bar_energy, bar_force_stiffness, dihedral_angle, dihedral_angle_naive, dihedral_gradient_hessian,
-    hinge_energy, hinge_force_stiffness,
+    hinge_force_stiffness,
 )
 from solver.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs

@@ -12,9 +12,9 @@ import solver.deviation as dv
 from solver import targets as st
 from solver.deviation import Target, build_point_grid, nearest_point
 
-CALF = Path(__file__).resolve().parents[1] / "assets" / "targets" / "calf_9x9.ply"
-
 from solver import backend as _backend
+
+CALF = Path(__file__).resolve().parents[1] / "assets" / "targets" / "calf_9x9.ply"
 
 HAS_C = _backend.extension("_cgeometry") is not None
 needs_c = pytest.mark.skipif(not HAS_C, reason="solver._cgeometry not built: the k-d trees answer")

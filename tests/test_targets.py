@@ -1,7 +1,6 @@
 """Target files, analytic targets, patch cutting, shipped assets, smoothed surfaces (issue 5)."""
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -10,9 +9,8 @@ import pytest
 
 import solver
 from solver import targets as st
-from solver.deviation import Target
 from solver.smooth import filled_surface, harmonic_fill, harmonic_fill_reference, smoothed_surface
-from snagstudio.targets import cut_patch, load_mesh, load_target, save_mesh
+from snagstudio.targets import cut_patch, load_target, save_mesh
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_deviation import stand_in_shape  # noqa: E402
