@@ -350,7 +350,7 @@ def design(
         if resume_state.n_genes != weave.n_cells:
             raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
                              f"has {weave.n_cells}")
-        from solver.search import check_version
+        from solver.inverse import check_version
         from snagstudio.errors import InputError
 
         try:

@@ -814,6 +814,19 @@ class _Evaluator:
 # ----------------------------------------------------------------------------------------------
 
 
+def check_version(saved: str | None, current: str | None, what: str = "checkpoint") -> None:
+    """ValueError unless a checkpoint's fitness values were made by the current fitness version.
+
+    A cache filled by another solver version holds other rest shapes' fitness values: reusing them would
+    mix two landscapes, so such a run is not resumed.
+    """
+    if current is None or saved == current:
+        return
+    made = f"by {saved!r}" if saved else "before fitness versions were recorded"
+    raise ValueError(f"the {what}'s fitness values were computed {made}, this fitness is {current!r}: "
+                     "its cached values must not be reused; start a new run in a new folder")
+
+
 def store_scores(state: GAState, keys: list, records) -> None:
     """Put the fitness records of the packed patterns ``keys`` into ``state``'s cache (failures noted)."""
     for k, rec in zip(keys, records):
@@ -932,8 +945,6 @@ def run_ga(
     if resume is not None:
         if resume.n_genes != n_genes:
             raise ValueError(f"checkpoint is for {resume.n_genes} cells, this run has {n_genes}")
-        from .search import check_version
-
         check_version(resume.fitness_version, version)
         state = resume
         if state.done in _RESUMABLE:

@@ -75,16 +75,46 @@ def element_slots(pe: np.ndarray, pslot: np.ndarray, n_elem: int, ne: int, backe
     return out
 
 
+def pair_slots_numpy(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free: int, upper: bool):
+    """NumPy version of :func:`pair_slots` (the fallback without the C extension, and its test oracle).
+
+    Returns ``indptr`` (n_free + 1,), ``pslot`` (n_pairs, 3, 3) and ``indices`` (nnz,), all int64.
+    """
+    n_pairs = len(pi)
+    # the 3 x 3 DOF block of every pair: rows (i, p), columns (j, q)
+    r = free_of[3 * pi[:, None, None] + np.arange(3)[None, :, None]]  # (n_pairs, 3(p), 1)
+    c = free_of[3 * pj[:, None, None] + np.arange(3)[None, None, :]]  # (n_pairs, 1, 3(q))
+    valid = (r >= 0) & (c >= 0)
+    if upper:
+        valid &= r <= c
+    valid = np.broadcast_to(valid, (n_pairs, 3, 3))
+    # entries per (pair, q), and their position within column (j, q): pairs are sorted by (j, i), so
+    # the entries of column (j, q) come pair by pair, p by p
+    cnt = valid.sum(axis=1)  # (n_pairs, 3)
+    col = np.broadcast_to(c[:, 0, :], cnt.shape)  # free column of (pair, q), -1 if fixed
+    ok = col >= 0
+    indptr = np.zeros(n_free + 1, dtype=np.int64)
+    np.cumsum(np.bincount(col[ok], weights=cnt[ok], minlength=n_free).astype(np.int64), out=indptr[1:])
+    # exclusive running count over the pairs of one column node j, per q
+    run = np.cumsum(cnt, axis=0) - cnt
+    first = np.searchsorted(pj, pj)  # first pair of each column node
+    before = run - run[first]
+    within = np.cumsum(valid, axis=1) - valid  # valid rows p' < p in the same pair and column
+    pslot = np.where(valid, indptr[np.maximum(col, 0)][:, None, :] + before[:, None, :] + within, -1)
+    indices = np.zeros(indptr[-1], dtype=np.int64)
+    rows = np.broadcast_to(r, valid.shape)
+    indices[pslot[valid]] = rows[valid]
+    return indptr, pslot, indices
+
+
 def pair_slots(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free: int, upper: bool,
                backend: str = "auto"):
     """CSC ``indptr`` (n_free + 1,), the slots ``pslot`` (n_pairs, 3, 3) of every node pair's 3 x 3 block (-1 not
     stored) and ``indices`` (nnz,), all int64, from node pairs ``pi``, ``pj`` (n_pairs,) sorted by (pj, pi) and the
     free index ``free_of`` (3 n_nodes,) of every DOF: C (one counting pass, one filling pass) or
-    :func:`solver.assembly.pair_slots_numpy` (same result)."""
+    :func:`pair_slots_numpy` (same result)."""
     c = _c(backend)
     if c is None:
-        from .assembly import pair_slots_numpy
-
         return pair_slots_numpy(pi, pj, free_of, n_free, upper)
     pi, pj, free_of = _i64(pi), _i64(pj), _i64(free_of)
     n_pairs = len(pi)

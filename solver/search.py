@@ -54,6 +54,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .inverse import (
+    check_version,
     store_scores,
     GAOptions,
     GAResult,
@@ -150,19 +151,6 @@ def fitness_version_of(fitness) -> str | None:
     """The fitness's ``version`` attribute (what made its values; stored in checkpoints), or None."""
     v = getattr(fitness, "version", None)
     return None if v is None else str(v)
-
-
-def check_version(saved: str | None, current: str | None, what: str = "checkpoint") -> None:
-    """ValueError unless a checkpoint's fitness values were made by the current fitness version.
-
-    A cache filled by another solver version holds other rest shapes' fitness values: reusing them would
-    mix two landscapes, so such a run is not resumed.
-    """
-    if current is None or saved == current:
-        return
-    made = f"by {saved!r}" if saved else "before fitness versions were recorded"
-    raise ValueError(f"the {what}'s fitness values were computed {made}, this fitness is {current!r}: "
-                     "its cached values must not be reused; start a new run in a new folder")
 
 
 @dataclass
