@@ -501,6 +501,18 @@ def _tile_pages(design, ll, size, block, n_blocks, cuts, tiles) -> list:
     return pages
 
 
+def sheet_caption(M: int, N: int) -> str:
+    """Page 1's key to the grid of an M x N sheet: the axes and what the edge labels name.
+
+    The labels are the ribbons (``ribbon_labels``): ``X j``, written at the left edge, runs along x at
+    cell row ``j - 1`` from the bottom; ``Y i``, written below the grid, runs along y at cell column
+    ``i - 1`` from the left.
+    """
+    return ("x to the right, y up; dark cells are snags, red lines outline the numbered snag blocks.\n"
+            f"The labels name the ribbons: X1..X{N} (left edge) run along x, one per cell row, X1 at the bottom;\n"
+            f"Y1..Y{M} (below the grid) run along y, one per cell column, Y1 at the left.")
+
+
 def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockPulls | None = None) -> list:
     """Build the pages of the fabrication sheet.
 
@@ -528,7 +540,7 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
 
     # page 1 at 1:1; grow the page past A4 when the weave does not fit
     info_h = 95.0
-    head = 30.0 if weave.grid_shape is not None else 40.0  # 3D: a longer caption and face titles
+    head = 38.0 if weave.grid_shape is not None else 40.0  # 3D: face titles under the caption
     tiles = _tile_windows(pw, ph)
     # a grid larger than one A4 page is printed 1:1 on A4 tiles (pages 2..); page 1 is then an A4 overview
     f = 1.0 if len(tiles) == 1 else min((A4[0] - 2 * _MARGIN - 12) / pw, (A4[1] - info_h - 2 * _MARGIN - head + 5) / ph)
@@ -539,7 +551,7 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
     fig.text(_MARGIN / W, 1 - 10 / H, f"Snag Studio fabrication sheet: {design.name}", fontsize=13,
              weight="bold", va="top")
     if weave.grid_shape is not None:
-        how = "x to the right, y up; dark cells are snags, red lines outline the numbered snag blocks."
+        how = sheet_caption(*weave.grid_shape)
     else:
         how = (f"The {weave.n_cells} cells of the {weave.name}, face by face ([face k] of pattern.txt): rows to the "
                "right, columns up.\nEdges of faces that carry the same ribbon label are joined at a fold. Dark "

@@ -286,3 +286,35 @@ def test_sheet_says_when_a_design_has_more_than_one_stable_shape():
     q = p.copy()
     q[1, 6] = True  # no symmetry left: one rest shape, no line
     assert not [t for t in _shape_numbers(solver.solve(q)) if t.startswith("multistable")]
+
+
+def test_sheet_caption_names_the_edge_labels_the_grid_draws():
+    """Page 1's caption says which ribbons the edge labels name: for every label family drawn on the
+    grid, its range, the edge it is written at and the axis its ribbons run along, as the cut list has it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from snagstudio.fabrication import sheet_figures
+
+    M, N = 4, 3  # unequal, so X and Y ranges cannot be swapped unnoticed
+    p = _pattern(M, N, [(1, 1)])
+    page = sheet_figures(sheet_design(p))[0]
+    grid = next(ax for ax in page.axes if ax.get_gid() == "pattern")
+    drawn = {}
+    for t in grid.texts:
+        m = re.fullmatch(r"([A-Z])(\d+)", t.get_text())
+        if m:
+            drawn.setdefault(m.group(1), []).append((int(m.group(2)), t.get_position()))
+    assert set(drawn) == {"X", "Y"}
+    caption = " ".join(t.get_text() for t in page.texts if "x to the right" in t.get_text())
+    cuts = _cuts(p)
+    edge_of = {"left edge": lambda xy: xy[0] < 0, "below the grid": lambda xy: xy[1] < 0}
+    for fam, labels in drawn.items():
+        last = max(i for i, _ in labels)
+        m = re.search(rf"{fam}1\.\.{fam}(\d+) \(([^)]*)\) run along ([xy])", caption)
+        assert m, f"caption does not name the {fam} labels: {caption!r}"
+        assert int(m.group(1)) == last == sum(str(lb).startswith(fam) for lb in cuts.label)
+        assert all(edge_of[m.group(2)](xy) for _, xy in labels)
+        # the cut list's family of those ribbons is the axis the caption names
+        family = {cuts.family[r] for r in range(len(cuts.label)) if str(cuts.label[r]).startswith(fam)}
+        assert family == {solver.ribbons.ALONG_X if m.group(3) == "x" else solver.ribbons.ALONG_Y}
