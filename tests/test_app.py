@@ -1549,3 +1549,36 @@ def test_block_numbers_stay_within_their_cells_on_any_board(app):
             cell = np.flatnonzero(block == k)
             centres = app.layout.cell_centres()[cell]
             assert np.min(np.linalg.norm(centres[:, :2] - np.asarray(lab.position)[:2], axis=1)) < 1e-6
+
+
+# ------------------------------------------------------------------ long target names in the panel
+@pytest.mark.parametrize("name", ["calf_9x9", "x" * 28, "openlimb_skin_patch_12.3_-45.6_78.9_94.5mm",
+                                  "a" * 29, "ab" * 80])
+def test_display_name_keeps_start_and_end_around_one_ellipsis(name):
+    short = ov.display_name(name)
+    if len(name) <= ov.DISPLAY_NAME_CHARS:
+        assert short == name
+        return
+    assert len(short) == ov.DISPLAY_NAME_CHARS and short.count("…") == 1
+    head, tail = short.split("…")
+    assert name.startswith(head) and name.endswith(tail) and abs(len(head) - len(tail)) <= 1
+    assert ov.display_name(name, limit=10) == name[:5] + "…" + name[-4:]
+    with pytest.raises(ValueError, match="limit 2"):
+        ov.display_name(name, limit=2)
+
+
+def test_a_long_cut_patch_name_is_shortened_in_the_panel_only(app, small_target):
+    """A patch cut from an upload with a long name: the Target tab shows the name shortened, the dropdown's hover
+    hint and the design keep the full one."""
+    assert _wait_all(app)
+    app.state.set_size(3, 3)  # a patch the size of the small cap
+    long_name = "left_calf_scan_of_the_second_volunteer_session_three.ply"
+    app.load_target_bytes(long_name, _ply_bytes(small_target))
+    assert _wait_all(app)
+    ref = app.cut_patch_at(app.target.closest(app.target.centroid[None])[1][0])
+    assert _wait_all(app) and app.overlay is not None
+    full = Path(ref["path"]).stem
+    assert app.target.name == full and len(full) > ov.DISPLAY_NAME_CHARS and full.startswith("left_calf_scan")
+    assert app.state.design.target["path"] == ref["path"]  # the design keeps the real file
+    assert f"**{ov.display_name(full)}**" in app.target_md.content and full not in app.target_md.content
+    assert Path(ref["path"]).name in app.target_dd.hint

@@ -133,6 +133,25 @@ def check_target_upload(name: str, content: bytes, limit: int = TARGET_UPLOAD_LI
     return suffix
 
 
+#: longest target name the GUI panel shows whole, characters: a cut patch of an uploaded scan is named
+#: ``<upload stem>-<sha8>_patch_<x>_<y>_<z>_<size>mm`` and would run past the panel's edge
+DISPLAY_NAME_CHARS = 28
+
+
+def display_name(name: str, limit: int = DISPLAY_NAME_CHARS) -> str:
+    """``name`` shortened for the GUI panel: unchanged when at most ``limit`` characters, else its
+    start and its end (the cut patch's centre and size) around one "…", ``limit`` characters in all.
+    The full name stays in the design, the files and the notifications."""
+    name = str(name)
+    if limit < 3:
+        raise ValueError(f"display name limit {limit}: must be at least 3 characters")
+    if len(name) <= limit:
+        return name
+    head = limit // 2
+    tail = limit - 1 - head
+    return name[:head] + "…" + name[len(name) - tail:]
+
+
 def safe_file_name(name: str, content: bytes) -> str:
     """A file name for an upload that cannot escape its folder and does not clash: ``stem-<sha8>.ext``."""
     p = Path(str(name).replace("\\", "/")).name

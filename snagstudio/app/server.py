@@ -57,6 +57,7 @@ EXPORT_FORMATS = ("stl", "obj", "ply", "vtu", "glb")
 TARGET_VIEWS = ("through the shape", "beside the shape", "hidden")
 NO_TARGET = "(none)"
 UPLOADED = "(uploaded or cut)"
+TARGET_HINT = "shipped targets (assets/targets); scans are cut by clicking"
 GA_FIELDS = (("population", "Population", 1), ("generations", "Generations", 1), ("elites", "Elites", 1),
              ("crossover_fraction", "Crossover fraction", 0.05), ("mutation_rate", "Mutation rate", 0.05),
              ("lam", "λ (per snag, mm²)", 0.05), ("seed", "Seed", 1), ("workers", "Workers (0 = all cores)", 1))
@@ -428,7 +429,7 @@ class SnagStudioApp:
             self.shipped = ov.shipped_targets()
             self.target_dd = gui.add_dropdown("Target", options=(NO_TARGET, UPLOADED) + tuple(self.shipped),
                                               initial_value=self._target_choice(self.state.design.target),
-                                              hint="shipped targets (assets/targets); scans are cut by clicking")
+                                              hint=self._target_hint(self.state.design.target))
             self.target_up = gui.add_upload_button("Upload target (STL/PLY/OBJ)", mime_type="*/*",
                                                    hint=f"at most {TARGET_UPLOAD_LIMIT >> 20} MB, in mm")
             self.target_view = gui.add_dropdown("Show target", options=TARGET_VIEWS, initial_value=TARGET_VIEWS[0])
@@ -727,8 +728,27 @@ class SnagStudioApp:
             put(self.undo_btn, "disabled", not self.state.can_undo())
             put(self.redo_btn, "disabled", not self.state.can_redo())
             put(self.target_dd, "value", self._target_choice(design.target))
+            put(self.target_dd, "hint", self._target_hint(design.target))
         finally:
             self._syncing = False
+
+    @staticmethod
+    def _target_label(target) -> str:
+        """The target's name as the GUI panel shows it (ov.display_name: a long cut-patch name loses its middle)."""
+        return ov.display_name(target.name) if target is not None else "target"
+
+    def _target_summary(self, target) -> str:
+        """One line on a loaded target for the Target tab, its name shortened for the panel."""
+        ext = np.ptp(target.bounds, axis=0)
+        return (f"**{self._target_label(target)}**: {target.n_faces} faces, area {target.area:.0f} mm², "
+                f"extent {ext[0]:.1f} × {ext[1]:.1f} × {ext[2]:.1f} mm")
+
+    def _target_hint(self, ref: dict | None) -> str:
+        """The Target dropdown's hover text: an uploaded or cut target's full file name (the panel shows it
+        shortened), then what the list holds."""
+        if ref is None or self._target_choice(ref) != UPLOADED:
+            return TARGET_HINT
+        return f"current target: {Path(ref['path']).name}. {TARGET_HINT}"
 
     def _target_choice(self, ref: dict | None) -> str:
         """Target dropdown entry of a target reference."""
@@ -1115,7 +1135,7 @@ class SnagStudioApp:
                 _assign_changed(self.fit_md, "content", warning)
                 _assign_changed(self.fit_md, "visible", bool(warning))
                 self.target_md.content = "\n\n".join(
-                    [t for t in (warning, ov.overlay_markdown(ovl, target.name if target is not None else "target")) if t])
+                    [t for t in (warning, ov.overlay_markdown(ovl, self._target_label(target))) if t])
             else:
                 if self._overlay_handle is not None:
                     self._overlay_handle.visible = False
@@ -1129,9 +1149,9 @@ class SnagStudioApp:
                 elif self.state.design.target is None:
                     self.target_md.content = "no target: choose one above or upload a scan"
                 elif target is not None and getattr(self, "_overlay_error", None):
-                    self.target_md.content = f"{target!r}\n\nno deviation: {self._overlay_error}"
+                    self.target_md.content = f"{self._target_summary(target)}\n\nno deviation: {self._overlay_error}"
                 elif target is not None:
-                    self.target_md.content = f"{target!r}\n\nmeasuring…"
+                    self.target_md.content = f"{self._target_summary(target)}\n\nmeasuring…"
                 else:
                     self.target_md.content = "loading the target…"
             sub = self._surface.get("substrate")
@@ -1708,7 +1728,7 @@ class SnagStudioApp:
             return ""
         key = (self._target_key, design.weave_key, float(design.material.a))
         if self._fit_for != key:
-            name = getattr(target, "name", None) or "the target"
+            name = self._target_label(target) if getattr(target, "name", None) else "the target"
             self._fit_text = ov.fit_warning(target, shape, design.n_cells * float(design.material.a) ** 2, name)
             self._fit_for = key
         return self._fit_text
