@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from pathlib import Path
@@ -1580,5 +1581,6 @@ def test_a_long_cut_patch_name_is_shortened_in_the_panel_only(app, small_target)
     full = Path(ref["path"]).stem
     assert app.target.name == full and len(full) > ov.DISPLAY_NAME_CHARS and full.startswith("left_calf_scan")
     assert app.state.design.target["path"] == ref["path"]  # the design keeps the real file
-    assert f"**{ov.display_name(full)}**" in app.target_md.content and full not in app.target_md.content
+    shown = re.sub(r"\\(.)", r"\1", app.target_md.content)  # the markdown's escapes: "_" is text, not emphasis
+    assert f"**{ov.display_name(full)}**" in shown and full not in shown
     assert Path(ref["path"]).name in app.target_dd.hint

@@ -17,6 +17,7 @@ import inspect
 import logging
 import os
 import queue
+import re
 import threading
 import time
 from pathlib import Path
@@ -735,7 +736,10 @@ class SnagStudioApp:
     @staticmethod
     def _target_label(target) -> str:
         """The target's name as the GUI panel shows it (ov.display_name: a long cut-patch name loses its middle)."""
-        return ov.display_name(target.name) if target is not None else "target"
+        if target is None:
+            return "target"
+        # markdown: a name's "_" and "*" are text, not emphasis ("calf_-0_-0" must not lose its underscores)
+        return re.sub(r"([\\`*_\[\]<>~|#])", r"\\\1", ov.display_name(target.name))
 
     def _target_summary(self, target) -> str:
         """One line on a loaded target for the Target tab, its name shortened for the panel."""

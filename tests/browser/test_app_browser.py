@@ -478,3 +478,46 @@ def test_the_view_frames_board_and_shape_on_every_weave_change_and_on_frame_all(
     page.get_by_role("button", name="Frame all").click()
     page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
                            polling=200)
+
+
+#: where ``text`` is shown in the GUI panel, whether every visible piece of text of that panel ends left of the
+#: panel's right edge (a long unbroken name runs past it) and nothing in it scrolls sideways
+PANEL_FITS_JS = """(text) => {
+  const w = document.createTreeWalker(document.body, NodeFilter.SHOW_TEXT);
+  let n, at = null;
+  while ((n = w.nextNode())) if (n.textContent.includes(text)) { at = n.parentElement; break; }
+  const panel = at && at.closest('.mantine-ScrollArea-viewport');
+  if (!panel) return null;
+  const right = panel.getBoundingClientRect().right, range = document.createRange();
+  let widest = -Infinity, over = [];
+  const t = document.createTreeWalker(panel, NodeFilter.SHOW_TEXT);
+  while ((n = t.nextNode())) { range.selectNodeContents(n); const r = range.getBoundingClientRect();
+    if (r.width > 0) { widest = Math.max(widest, r.right); if (r.right > right + 0.5) over.push(n.textContent); } }
+  return {right: right, widest: widest, over: over, scroll: panel.scrollWidth, client: panel.clientWidth,
+          fits: over.length === 0 && panel.scrollWidth <= panel.clientWidth};
+}"""
+
+
+def test_a_long_cut_patch_name_fits_the_panel(app, page, tmp_path):
+    """A patch cut from an upload with a long file name: the Target tab shows its shortened name, and nothing in
+    the panel runs past the panel's right edge."""
+    import trimesh
+    from snagstudio.app import overlay as ov
+    from solver.targets import sphere_cap
+
+    assert app.worker.wait_idle(60)
+    cap = sphere_cap(60.0, size=31.5, resolution=9)
+    app.state.set_size(3, 3)
+    data = trimesh.Trimesh(cap.vertices, cap.faces, process=False).export(file_type="ply")
+    app.load_target_bytes("left_calf_scan_of_the_second_volunteer_session_three.ply", data)
+    assert app.overlay_worker.wait_idle(60) and app.target is not None
+    ref = app.cut_patch_at(app.target.closest(app.target.centroid[None])[1][0])
+    assert app.worker.wait_idle(60) and app.overlay_worker.wait_idle(60)
+    short = ov.display_name(Path(ref["path"]).stem)
+    assert short != Path(ref["path"]).stem
+    page.get_by_role("tab", name="Target").click()
+    page.wait_for_function(f"() => /RMS δ/.test(document.body.innerText) && "
+                           f"document.body.innerText.includes({json.dumps(short)})", timeout=FIRST_USE_MS, polling=100)
+    fit = page.evaluate(PANEL_FITS_JS, short)
+    print(f"target panel: text ends at {fit['widest']:.0f} px, panel edge {fit['right']:.0f} px")
+    assert fit and fit["fits"], fit
