@@ -293,11 +293,15 @@ def test_switch_to_a_cone_changes_the_shape(app, page):
 
 
 def board_colours(page):
-    """The board's per-cell colours as the browser holds them ((P, 3) ints), None before the board is drawn."""
+    """The board's per-cell colours as the browser holds them ((P * 3) floats, instance k = cell k), None before the
+    board is drawn (viser draws it as an InstancedMesh2, whose colours are read with getColorAt)."""
     return page.evaluate(
         """() => { const o = window.__viserMutable.nodeRefFromName['/board/cells']; if (!o) return null;
-             let out = null; o.traverse(c => { if (out === null && c.isInstancedMesh && c.geometry.attributes.instanceColor)
-               out = Array.from(c.geometry.attributes.instanceColor.array); }); return out; }""")
+             let out = null; o.traverse(c => { if (out !== null || !c.isInstancedMesh) return;
+               if (c.getColorAt && c.count) { out = []; const col = c.material.color.clone();
+                 for (let i = 0; i < c.count; i++) { c.getColorAt(i, col); out.push(col.r, col.g, col.b); } }
+               else if (c.geometry.attributes.instanceColor) out = Array.from(c.geometry.attributes.instanceColor.array); });
+             return out; }""")
 
 
 def test_rapid_clicks_all_land(app, page):
@@ -521,3 +525,79 @@ def test_a_long_cut_patch_name_fits_the_panel(app, page, tmp_path):
     fit = page.evaluate(PANEL_FITS_JS, short)
     print(f"target panel: text ends at {fit['widest']:.0f} px, panel edge {fit['right']:.0f} px")
     assert fit and fit["fits"], fit
+
+
+def test_drag_paints_every_cell_entered_and_reports_its_latency(app, page):
+    """A drag along an L of 10 board cells (right along a row, then up a column): every cell the pointer entered is
+    snagged, no other. The output gives what a pointermove costs this page when hovering and when dragging, the time
+    per cell from the press until the app has all 10, and how long after the release the page's board shows them."""
+    import threading
+
+    assert app.worker.wait_idle(60)
+    app.state.clear()
+    assert app.worker.wait_idle(60)
+    cells = [(2, j) for j in range(1, 7)] + [(i, 6) for i in range(3, 7)]
+    steps = 4  # pointermoves from one cell centre to the next
+    want = np.zeros_like(app.state.design.pattern)
+    for c in cells:
+        want[c] = True
+    pts = [cell_pixel(app, page, i, j) for i, j in cells]
+    assert not app.state.design.pattern.any()
+    # the cleared board has reached the page when all its cells have one colour: the reference below
+    assert wait_until(lambda: (c := board_colours(page)) is not None and len({tuple(c[k:k + 3]) for k in
+                                                                             range(0, len(c), 3)}) == 1, 60)
+    before = np.asarray(board_colours(page))
+    landed: dict[tuple, float] = {}
+    done = threading.Event()
+
+    def watch():  # the app's state, polled: when each cell of the path became a snag
+        while not done.is_set():
+            pat = app.state.design.pattern
+            now = time.monotonic()
+            for c in cells:
+                if c not in landed and pat[c]:
+                    landed[c] = now
+            time.sleep(0.005)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    page.mouse.move(*pts[0])
+    page.wait_for_timeout(300)  # hover first, as a hand does
+    th = time.monotonic()
+    for x, y in pts[1:4] + pts[:1]:  # the same kind of moves without the button: what a pointermove costs this page
+        page.mouse.move(x, y, steps=steps)
+    hover_ms = (time.monotonic() - th) / (4 * steps) * 1e3
+    page.mouse.down()
+    t0 = time.monotonic()
+    for x, y in pts[1:]:
+        page.mouse.move(x, y, steps=steps)  # Playwright returns once the page has taken each pointermove
+    page.mouse.up()
+    t_up = time.monotonic()
+    try:
+        all_in = wait_until(lambda: len(landed) == len(cells), 120, step=0.01)
+    finally:
+        done.set()
+        watcher.join(5)
+    t_all = max(landed.values()) if landed else float("nan")
+    assert all_in, f"{len(landed)} of {len(cells)} cells entered were snagged: missing {set(cells) - set(landed)}"
+    assert app.worker.wait_idle(120)
+    extra = np.argwhere(app.state.design.pattern & ~want).tolist()
+    assert np.array_equal(app.state.design.pattern, want), f"cells not entered were snagged: {extra}"
+    # the page's board: exactly the path's cells have changed colour
+    path_ids = sorted(i * app.layout.N + j for i, j in cells)
+
+    def page_shows_path():
+        now = board_colours(page)
+        if now is None or len(now) != len(before):
+            return False
+        changed = np.flatnonzero(np.abs(np.asarray(now) - before).reshape(-1, 3).max(axis=1) > 1e-3)
+        return changed.tolist() == path_ids
+
+    assert wait_until(page_shows_path, 120, step=0.02), "the page's board does not show the painted cells"
+    t_page = time.monotonic()
+    n_moves = steps * (len(cells) - 1)
+    print(f"\nhover {hover_ms:.0f} ms per pointermove; drag {(t_up - t0) / n_moves * 1e3:.0f} ms per pointermove "
+          f"({n_moves} moves, {len(cells)} cells, {t_up - t0:.2f} s); app had all cells {t_all - t0:.2f} s after the "
+          f"press = {(t_all - t0) / len(cells) * 1e3:.0f} ms per cell ({t_all - t_up:+.2f} s from the release); page "
+          f"board shows them {t_page - t_up:.2f} s after the release; solves completed {app.worker.completed}, "
+          f"abandoned {app.worker.abandoned}")
