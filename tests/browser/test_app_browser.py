@@ -567,6 +567,7 @@ def test_drag_paints_every_cell_entered_and_reports_its_latency(app, page):
     for x, y in pts[1:4] + pts[:1]:  # the same kind of moves without the button: what a pointermove costs this page
         page.mouse.move(x, y, steps=steps)
     hover_ms = (time.monotonic() - th) / (4 * steps) * 1e3
+    v0 = app.state.version
     page.mouse.down()
     t0 = time.monotonic()
     for x, y in pts[1:]:
@@ -599,5 +600,5 @@ def test_drag_paints_every_cell_entered_and_reports_its_latency(app, page):
     print(f"\nhover {hover_ms:.0f} ms per pointermove; drag {(t_up - t0) / n_moves * 1e3:.0f} ms per pointermove "
           f"({n_moves} moves, {len(cells)} cells, {t_up - t0:.2f} s); app had all cells {t_all - t0:.2f} s after the "
           f"press = {(t_all - t0) / len(cells) * 1e3:.0f} ms per cell ({t_all - t_up:+.2f} s from the release); page "
-          f"board shows them {t_page - t_up:.2f} s after the release; solves completed {app.worker.completed}, "
+          f"board shows them {t_page - t_up:.2f} s after the release; {app.state.version - v0} edits; solves completed {app.worker.completed}, "
           f"abandoned {app.worker.abandoned}")
