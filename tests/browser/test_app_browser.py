@@ -600,5 +600,5 @@ def test_drag_paints_every_cell_entered_and_reports_its_latency(app, page):
     print(f"\nhover {hover_ms:.0f} ms per pointermove; drag {(t_up - t0) / n_moves * 1e3:.0f} ms per pointermove "
           f"({n_moves} moves, {len(cells)} cells, {t_up - t0:.2f} s); app had all cells {t_all - t0:.2f} s after the "
           f"press = {(t_all - t0) / len(cells) * 1e3:.0f} ms per cell ({t_all - t_up:+.2f} s from the release); page "
-          f"board shows them {t_page - t_up:.2f} s after the release; {app.state.version - v0} edits; solves completed {app.worker.completed}, "
-          f"abandoned {app.worker.abandoned}")
+          f"board shows them {t_page - t_up:.2f} s after the release; {app.state.version - v0} edits; "
+          f"solves completed {app.worker.completed}, abandoned {app.worker.abandoned}")
