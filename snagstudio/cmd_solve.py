@@ -229,5 +229,10 @@ def run(args) -> int:
         "preset": preset, "material": material.to_dict(),
         "newton_iterations": st["iterations"], "relative_residual": st["relative_residual"],
         "energy_Nmm": shape.energy, "max_bar_strain": st.get("max_bar_strain"), "time_s": round(st["total_time"], 4),
+        # the rest shape is a stable equilibrium; a switch means the pattern's symmetric state was left for it
+        "stable": bool(st.get("stable")),
+        "branch_switches": [{"lambda": round(float(w["lambda"]), 6), "energy_before_Nmm": float(w["energy_before"]),
+                             "energy_after_Nmm": float(w["energy_after"]), "kind": w["kind"]}
+                            for w in st.get("switches", [])],
     }))
     return 0

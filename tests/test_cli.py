@@ -42,6 +42,10 @@ def test_solve_command_writes_every_format(tmp_path, capsys, suffix):
     report = json.loads(capsys.readouterr().out)
     assert report["snag_cells"] == 1 and report["relative_residual"] <= 1e-5
     assert 0.0 < report["max_bar_strain"] < 0.04  # the paper's Mylar: small strains
+    # the centre cell's symmetric state loses stability on the way: the report says it left it for a stable one
+    assert report["stable"] is True and len(report["branch_switches"]) == 1
+    sw = report["branch_switches"][0]
+    assert 0.0 < sw["lambda"] < 1.0 and sw["energy_after_Nmm"] < sw["energy_before_Nmm"]
     if suffix != ".npz":
         v, f = read_mesh(out)
         assert len(v) > 0 and len(f) > 0 and np.isfinite(v).all()
