@@ -821,6 +821,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
         nonlocal slope
         v, K = equilibrium_tangent(x_eq, lam_eq)
         slope = (x_eq, v)
+        if not options.stable and lam_eq < 1.0:
+            return x_eq, lam_eq  # (without branch switching only the end point's stability is reported)
         bad = model.instability(K)
         checked[:] = [x_eq, bad]
         if not bad or not options.stable:
@@ -847,9 +849,7 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
                 else:
                     x_eq, lam_eq, v, K, bad = x_m, lam_m, v_m, K_m, bad_m
             stats["bisections"] += 1
-        for _ in range(options.max_switches - len(stats["switches"]) + 1):
-            if len(stats["switches"]) >= options.max_switches:
-                break
+        while len(stats["switches"]) < options.max_switches:
             x_eq, v, K, bad = switch_branch(x_eq, lam_eq, K)
             slope = (x_eq, v)
             if not bad:
