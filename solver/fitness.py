@@ -73,6 +73,9 @@ class FitnessEvaluation:
         The solved rest shape (kept only by :meth:`SnagFitness.evaluate`).
     distance : (Q,) float or None
         d_q of every smoothed-surface node, mm.
+    points : (V, 3) float or None
+        The rest shape's lattice points (:attr:`RestShape.point_positions`) in the registered pose, target
+        frame, mm; NaN where a lattice point has no substrate node.
     """
 
     value: float
@@ -82,6 +85,7 @@ class FitnessEvaluation:
     failed: str | None = None
     shape: object = None
     distance: np.ndarray | None = None
+    points: np.ndarray | None = None
 
 
 class SnagFitness:
@@ -179,9 +183,10 @@ class SnagFitness:
         except ValueError as exc:  # e.g. every cell snagged: no substrate left to compare
             return self._unsolved(theta, sparsity, n_snags, f"no deviation: {exc}")
         value = float(dev.mean_squared) + sparsity
+        points = np.asarray(shape.point_positions, dtype=np.float64) @ dev.rotation.T + dev.translation
         return FitnessEvaluation(value=value, deviation=float(dev.mean_squared), sparsity=n_snags,
                                  hausdorff=float(dev.hausdorff), shape=shape if keep_shape else None,
-                                 distance=np.asarray(dev.distance) if keep_shape else None)
+                                 distance=np.asarray(dev.distance) if keep_shape else None, points=points)
 
     def _unsolved(self, theta, sparsity, n_snags, reason) -> FitnessEvaluation:
         """The documented penalty D² + λ Σθ, logged."""
@@ -191,9 +196,37 @@ class SnagFitness:
                                  hausdorff=math.nan, failed=reason)
 
     def __call__(self, theta) -> FitnessRecord:
-        """The GA's view: value and failure reason only (small to send back from a worker)."""
+        """The searches' view: value, failure reason and the registered lattice points ((V, 3) float, a few
+        kB: small to send back from a worker)."""
         ev = self.evaluate(theta, keep_shape=False)
-        return FitnessRecord(ev.value, ev.failed)
+        return FitnessRecord(ev.value, ev.failed, ev.points)
+
+    def signed_residual(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance of registered points to the target along the closest face's normal.
+
+        Parameters
+        ----------
+        points : (V, 3) float
+            Target frame, mm; NaN rows are skipped.
+
+        Returns
+        -------
+        s : (V,) float
+            (y - c) . n, mm, with c the closest target point and n its face's unit normal (NaN where the
+            point is NaN): the point-to-plane residual whose first-order change under a small move δy of the
+            point is n . δy.
+        normals : (V, 3) float
+            n (NaN where the point is NaN).
+        """
+        y = np.asarray(points, dtype=np.float64)
+        ok = np.all(np.isfinite(y), axis=1)
+        s = np.full(len(y), np.nan)
+        n = np.full(y.shape, np.nan)
+        if ok.any():
+            _, c, f = self.target.closest(y[ok])
+            n[ok] = self.target.normals[f]
+            s[ok] = np.einsum("ij,ij->i", y[ok] - c, n[ok])
+        return s, n
 
     def __repr__(self) -> str:
         return (f"SnagFitness({self.target!r}, {self.weave.n_cells} cells, lam={self.lam}, "

@@ -233,10 +233,15 @@ class FitnessRecord:
     failed : str or None
         Why the pattern could not be evaluated (e.g. the solver did not converge); ``value`` then
         holds the fitness's documented penalty. The GA logs it and keeps going.
+    points : (V, 3) float or None
+        The rest shape's lattice points as registered on the target, mm (NaN where a lattice point has no
+        substrate node), if the fitness gives them: the descent's linearised step
+        (:mod:`solver.search`) predicts flips from them. The GA ignores them.
     """
 
     value: float
     failed: str | None = None
+    points: np.ndarray | None = None
 
 
 def pack(theta: np.ndarray) -> bytes:

@@ -86,6 +86,11 @@ DEFAULT_CHUNK = 8
 #: candidates of one neighbourhood tried, best-ranked first, before the descent moves on to the next one
 DEFAULT_SCAN = 24
 HISTORY_KEYS = ("generation", "best", "mean", "evaluations", "requests", "time")
+#: registered lattice points kept for the linearised step (a few kB each)
+POINTS_KEPT = 2048
+#: linearised step: flip sets of up to this many cells, a beam of this many sets per size
+LINEAR_DEPTH = 6
+LINEAR_BEAM = 16
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,12 @@ class SearchOptions:
         in :class:`solver.inverse.GAOptions`).
     max_seed_snags : int or None
         Memetic GA: the initial patterns get 1 .. this many snags (None: an eighth of the cells, at least 2).
+    linearised : bool
+        Take the linearised step at local optima of single flips (:meth:`_Descent._linearised`), when the
+        fitness gives registered points and a residual (:class:`solver.fitness.SnagFitness` does).
+    symmetry : bool
+        Solve one pattern of each orbit of the weave's symmetries (:func:`weave_symmetries`; needs
+        ``weave``): a pattern rotated onto a solved one takes its fitness from the cache.
     """
 
     method: str = DEFAULT_METHOD
@@ -125,6 +136,8 @@ class SearchOptions:
     starts: int = 10
     population: int = 30
     max_seed_snags: int | None = None
+    linearised: bool = True
+    symmetry: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in ("descent", "memetic"):
@@ -133,6 +146,9 @@ class SearchOptions:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"search option {name} must be an integer >= {lo}, got {v!r}")
+        for name in ("linearised", "symmetry"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"search option {name} must be True or False, got {getattr(self, name)!r}")
         v = self.chunk
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise ValueError(f"search option chunk must be an integer >= 1 or None, got {v!r}")
@@ -267,8 +283,10 @@ class _Budget:
     """
 
     def __init__(self, evaluate, state: SearchState, max_solves, time_limit, stop_below, should_stop,
-                 callback, saved_history):
+                 callback, saved_history, symmetries=None):
         self.evaluate, self.state = evaluate, state
+        # (cell_map, point_map) of the weave's symmetries (weave_symmetries): one pattern per orbit is solved
+        self.sym = list(symmetries or [])[1:]
         self.max_solves, self.time_limit, self.stop_below = max_solves, time_limit, stop_below
         self.should_stop, self.callback = should_stop, callback
         self.saved = saved_history  # history of the checkpoint: its times are kept on replay
@@ -278,9 +296,48 @@ class _Budget:
         self.time_offset = float(saved_history["time"][-1]) if saved_history["time"] else 0.0
         self.last_callback = -math.inf
         self.best_key = None
+        self.points: dict[bytes, np.ndarray | None] = {}  # registered lattice points of recent patterns
+
+    def _keep_points(self, key: bytes, points) -> None:
+        self.points[key] = None if points is None else np.asarray(points, dtype=np.float64)
+        if len(self.points) > max(POINTS_KEPT, 2 * self.state.n_genes + 2):  # oldest first (insertion order)
+            del self.points[next(iter(self.points))]
+
+    def points_of(self, thetas: np.ndarray) -> list:
+        """Registered lattice points ((V, 3) float or None) of the rows of ``thetas`` ((B, P) bool), patterns
+        already scored in this run (a pattern's points are those of its orbit's solved pattern, relabelled).
+
+        A pattern whose points are not kept (scored from a resumed checkpoint's cache, or evicted) is
+        evaluated again for them: that costs time but no solve of the budget (its fitness is known), and
+        gives the same points, so a resumed run still retraces its path.
+        """
+        keys, which = self.canonical(np.asarray(thetas, dtype=bool))
+        missing = [k for k in dict.fromkeys(keys) if k not in self.points]
+        if missing:
+            for k, rec in zip(missing, self.evaluate(missing)):
+                self._keep_points(k, getattr(rec, "points", None))
+        out = []
+        for k, g in zip(keys, which):
+            y = self.points.get(k)
+            out.append(y if (y is None or g == 0) else y[self.sym[g - 1][1]])
+        return out
 
     def elapsed(self) -> float:
         return self.time_offset + time.perf_counter() - self.t0
+
+    def canonical(self, thetas: np.ndarray) -> tuple[list[bytes], np.ndarray]:
+        """Cache keys of the rows of ``thetas`` ((B, P) bool): the smallest packed image under the weave's
+        symmetries, and (B,) int the symmetry that gives it (0: the pattern itself; else 1 + its index)."""
+        keys = [pack(t) for t in thetas]
+        which = np.zeros(len(keys), dtype=np.int64)
+        for g, (cmap, _) in enumerate(self.sym, start=1):
+            img = np.zeros_like(thetas)
+            img[:, cmap] = thetas
+            for i, t in enumerate(img):
+                k = pack(t)
+                if k < keys[i]:
+                    keys[i], which[i] = k, g
+        return keys, which
 
     def score(self, thetas: np.ndarray) -> np.ndarray:
         """Fitness of each row of ``thetas`` ((B, P) bool) through the cache; (B,) float.
@@ -289,7 +346,7 @@ class _Budget:
         """
         st = self.state
         thetas = np.asarray(thetas, dtype=bool).reshape(-1, st.n_genes)
-        keys = [pack(t) for t in thetas]
+        keys = self.canonical(thetas)[0]
         unseen = list(dict.fromkeys(k for k in keys if k not in self.seen))
         must_solve = any(k not in st.cache for k in unseen)
         if must_solve:  # replayed steps (everything cached) never stop on time or on request
@@ -302,7 +359,10 @@ class _Budget:
             unseen = unseen[: max(self.max_solves - len(self.seen), 0)]
             over = True
         new = [k for k in unseen if k not in st.cache]
-        store_scores(st, new, self.evaluate(new))
+        records = self.evaluate(new)
+        store_scores(st, new, records)
+        for k, rec in zip(new, records):
+            self._keep_points(k, getattr(rec, "points", None))
         for k in unseen:
             self.seen[k] = None
             v = st.cache[k]
@@ -413,6 +473,82 @@ def cell_groups(weave, lines) -> list[np.ndarray]:
     return [np.array(g, dtype=np.int64) for g in sorted(out)]
 
 
+def weave_symmetries(weave, material=None, seed: int = 0, tol: float = 1e-6) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The symmetries of a flat weave that map every pattern's rest shape to a rigid motion of itself.
+
+    A candidate is a rotation or reflection of the weave's plane (the dihedral group of the square, about
+    the lattice's centre) that maps cells onto cells and lattice points onto lattice points. It is kept
+    only if it passes a physical check: a random asymmetric pattern (about a sixth of the cells) and its
+    image are solved, and the two rest shapes agree at corresponding lattice points after the best rigid
+    motion (Kabsch) to ``tol`` times the weave's size. On a square plain weave of odd size the rotations by
+    90 degrees pass and the reflections fail (they swap which ribbon is on top); rest shapes of patterns
+    mapped onto each other then have the same fitness, so a search need solve one pattern of each orbit.
+
+    Parameters
+    ----------
+    weave : solver.Weave
+        Only planar weaves (every lattice point at z = 0) have candidates; others return the identity only.
+    material : solver.Material, optional
+    seed : int
+        Seed of the random check pattern.
+    tol : float
+        Relative rms tolerance of the check.
+
+    Returns
+    -------
+    list of (cell_map (P,) int, point_map (V,) int)
+        For each symmetry g (the identity first): pattern θ maps to θ' with θ'[cell_map] = θ, and lattice
+        point v of θ's rest shape corresponds to point ``point_map[v]`` of θ''s.
+    """
+    from .morph import solve
+
+    pts = np.asarray(weave.points, dtype=np.float64)
+    P, V = weave.n_cells, len(pts)
+    ident = (np.arange(P), np.arange(V))
+    if np.ptp(pts[:, 2]) > 0:
+        return [ident]
+    c = (pts[:, :2].min(axis=0) + pts[:, :2].max(axis=0)) / 2
+    xy = pts[:, :2] - c
+    centres = xy[np.asarray(weave.cells)].mean(axis=1)
+
+    def lookup(a, b):  # index of each row of b in a (by coordinates on the half-cell lattice), or None
+        ka = {tuple(v): i for i, v in enumerate(np.round(2 * a).astype(np.int64))}
+        out = [ka.get(tuple(v)) for v in np.round(2 * b).astype(np.int64)]
+        return None if None in out else np.array(out, dtype=np.int64)
+
+    rng = np.random.default_rng(seed)
+    theta = rng.random(P) < 1 / 6
+    theta[int(rng.integers(P))] = True
+    base = None
+    out = [ident]
+    for k in range(4):
+        for refl in (False, True):
+            if k == 0 and not refl:
+                continue
+            ang = k * np.pi / 2
+            A = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]).round()
+            if refl:
+                A = A @ np.diag([1.0, -1.0])
+            cmap, pmap = lookup(centres, centres @ A.T), lookup(xy, xy @ A.T)
+            if cmap is None or pmap is None:
+                continue
+            image = np.zeros(P, dtype=bool)
+            image[cmap] = theta
+            if np.array_equal(image, theta):
+                continue  # the check pattern would not tell
+            if base is None:
+                base = np.asarray(solve(theta, weave=weave, material=material).point_positions)
+            other = np.asarray(solve(image, weave=weave, material=material).point_positions)[pmap]
+            ok = np.all(np.isfinite(base), axis=1) & np.all(np.isfinite(other), axis=1)
+            a, b = base[ok] - base[ok].mean(axis=0), other[ok] - other[ok].mean(axis=0)
+            U, _, Vt = np.linalg.svd(a.T @ b)
+            D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+            rms = float(np.sqrt(np.mean(np.sum((a @ (U @ D @ Vt) - b) ** 2, axis=1))))
+            if rms <= tol * float(np.ptp(base[ok], axis=0).max()):
+                out.append((cmap, pmap))
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # the methods
 # ----------------------------------------------------------------------------------------------
@@ -427,9 +563,11 @@ def _better(a: float, b: float) -> bool:
 class _Descent:
     """First-improvement descent over flips and moves with learned move ordering (see module docstring)."""
 
-    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines, groups, scan: int | None = None):
+    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines, groups, scan: int | None = None,
+                 residual=None, lam: float = 0.0):
         P = len(neighbours)
         self.ev, self.chunk = ev, chunk or DEFAULT_CHUNK
+        self.residual, self.lam = residual, float(lam)  # the linearised step's model (None: no such step)
         # cells within two steps of each cell (neighbours of neighbours): where a move may take a snag
         self.nb = [np.setdiff1d(np.unique(np.concatenate([n] + [neighbours[j] for j in n])), [i])
                    for i, n in enumerate(neighbours)]
@@ -455,6 +593,69 @@ class _Descent:
                 return int(idx[j]), float(v[j]), vals
         return None, fx, vals
 
+    def _linearised(self, x, fx):
+        """Flip sets predicted from the single-flip responses at a local optimum of single flips.
+
+        With y the registered lattice points of x, s = n . (y - c) their point-to-plane residual on the target
+        (:meth:`SnagFitness.signed_residual`) and g_p = n . (y_p - y) the change the flip of cell p made (every
+        flip of x has just been solved), a set S of flips is predicted to give the residual s + Σ_{p∈S} g_p, so
+
+            L(x ⊕ S) ≈ κ mean((s + Σ_S g_p)²) + λ (Σθ + Σ_S ±1),     κ = (L(x) - λΣθ) / mean(s²)
+
+        (κ rescales the lattice points' mean to the fitness's nodes). The flip effects are added as in a
+        Gauss-Newton step, with their registrations already in them. A beam search finds the sets of 2 ..
+        LINEAR_DEPTH flips with the lowest predicted L; they are solved best-predicted first (two chunks).
+        Several flips that each make L worse can together make it better: that is the local optimum this
+        leaves.
+
+        Returns (candidates (B, P) bool, predicted L (B,)) or None when the fitness gives no points.
+        """
+        P = len(x)
+        eye = np.eye(P, dtype=bool)
+        pts = self.ev.points_of(np.concatenate([x[None, :], x[None, :] ^ eye]))
+        if pts[0] is None:
+            return None
+        s, n = self.residual(pts[0])
+        ok = np.isfinite(s)
+        if not ok.any():
+            return None
+        s, n, y0 = s[ok], n[ok], pts[0][ok]
+        ms = float(np.mean(s * s))
+        if ms <= 0:
+            return None
+        kappa = max(fx - self.lam * x.sum(), 0.0) / ms
+        G = np.zeros((P, len(s)))
+        valid = np.zeros(P, dtype=bool)
+        for p, yp in enumerate(pts[1:]):
+            if yp is not None:
+                g = np.einsum("ij,ij->i", yp[ok] - y0, n)
+                G[p] = np.nan_to_num(g)  # a point the flip removed: no change
+                valid[p] = True
+        sign = np.where(x, -1.0, 1.0)
+        base = self.lam * x.sum()
+        beam = [((), s, 0.0)]
+        found: dict[tuple, float] = {}
+        for _ in range(min(LINEAR_DEPTH, P)):
+            level: dict[tuple, tuple] = {}
+            for S, v, cnt in beam:
+                pred = kappa * np.mean((v[None, :] + G) ** 2, axis=1) + self.lam * (sign + cnt) + base
+                pred[~valid] = np.inf
+                pred[list(S)] = np.inf
+                for p in np.argsort(pred, kind="stable")[:LINEAR_BEAM]:
+                    if not np.isfinite(pred[p]):
+                        break
+                    S2 = tuple(sorted(S + (int(p),)))
+                    if S2 not in level:
+                        level[S2] = (v + G[p], cnt + sign[p], float(pred[p]))
+            best = sorted(level, key=lambda S2: (level[S2][2], S2))[:LINEAR_BEAM]
+            beam = [(S2, level[S2][0], level[S2][1]) for S2 in best]
+            found.update({S2: level[S2][2] for S2 in best if len(S2) >= 2})
+        sets = sorted(found, key=lambda S2: (found[S2], S2))
+        cands = np.repeat(x[None, :], len(sets), axis=0)
+        for r, S2 in enumerate(sets):
+            cands[r, list(S2)] ^= True
+        return cands, np.array([found[S2] for S2 in sets])
+
     def run(self, x: np.ndarray, fx: float) -> tuple[np.ndarray, float]:
         P = len(x)
         eye = np.eye(P, dtype=bool)
@@ -474,7 +675,15 @@ class _Descent:
                 self.delta[j] = fx - fj  # undoing it would cost what it gained
                 x, fx = cands[j], fj
                 continue
-            # local optimum of flips. Two-cell steps: move one snag up to two cells away, or add
+            # local optimum of flips: the flip sets the single-flip responses predict to be better together
+            if self.residual is not None:
+                lin = self._linearised(x, fx)
+                if lin is not None and len(lin[0]):
+                    j, fj, _ = self._first_improving(x, fx, lin[0], lin[1], 2 * self.chunk)
+                    if j is not None:
+                        x, fx = lin[0][j], fj
+                        continue
+            # Two-cell steps: move one snag up to two cells away, or add
             # two orthogonally adjacent snags (snags act together: in a row, each alone can make L worse
             # while the row makes it better)
             snags = np.flatnonzero(x)
@@ -506,11 +715,11 @@ class _Descent:
             x, fx = cands[j], fj
 
 
-def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups) -> None:
+def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups, model) -> None:
     st = ev.state
     bare = np.zeros(P, dtype=bool)
     f0 = float(ev.score(bare[None])[0])
-    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan)
+    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan, *model)
     # the responses of the bare sheet to one snag and to one group (a 2 x 2 block, three in a row): they rank
     # every flip, and the best of them are the starts of the first descents (a group may be far better than
     # any of its cells alone)
@@ -569,7 +778,7 @@ def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
             raise _Stop("no unseen patterns left near the best")
 
 
-def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups) -> None:
+def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups, model) -> None:
     st = ev.state
     go = GAOptions(population_size=opts.population, max_generations=10**9, seed=opts.seed)
     # sparse seeds: with λ per snag the good patterns have few snags (the paper seeds 1 .. P ones)
@@ -580,7 +789,7 @@ def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
     pop[0] = False
     pop[1:] = ranks < k[:, None]
     scores = ev.score(pop)
-    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan)
+    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan, *model)
     while True:
         i = int(np.argmin(scores))
         x, fx = desc.run(pop[i].copy(), float(scores[i]))
@@ -684,10 +893,15 @@ def run_search(
         saved = {k: [] for k in HISTORY_KEYS}
         state = SearchState(options=options, n_genes=n_genes, fitness_version=version)
     rng = np.random.default_rng(options.seed)
+    symmetries = weave_symmetries(weave, getattr(fitness, "material", None)) if (weave is not None and options.symmetry) else None
+    # the linearised step needs the fitness's residual model (SnagFitness has one)
+    residual = getattr(fitness, "signed_residual", None) if options.linearised else None
+    model = (residual, float(getattr(fitness, "lam", 0.0))) if callable(residual) else (None, 0.0)
     with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
-        ev = _Budget(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved)
+        ev = _Budget(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved, symmetries)
         try:
-            (_run_descent if method == "descent" else _run_memetic)(ev, options, n_genes, neighbours, rng, lines, groups)
+            (_run_descent if method == "descent" else _run_memetic)(ev, options, n_genes, neighbours, rng, lines,
+                                                                    groups, model)
         except _Stop as stop:
             state.done = str(stop)
     if state.population is None and state.best_theta is not None:
