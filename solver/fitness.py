@@ -132,6 +132,7 @@ class SnagFitness:
         lo, hi = self.target.bounds
         diag = float(np.linalg.norm(hi - lo))
         self.penalty = diag * diag if penalty is None else float(penalty)
+        self._symmetries = None
         if not (math.isfinite(self.penalty) and self.penalty > 0):
             raise ValueError(f"penalty must be a positive finite number of mm², got {penalty!r}")
 
@@ -139,6 +140,16 @@ class SnagFitness:
     def version(self) -> str:
         """What computes this fitness's values: the solver's rest-shape rule (:data:`SOLVER_VERSION`)."""
         return f"solver {SOLVER_VERSION}"
+
+    def symmetries(self):
+        """The weave's symmetries that map rest shapes to rigid motions of themselves
+        (:class:`solver.symmetry.Symmetries`, from :func:`solver.symmetry.weave_symmetries`): L takes the same
+        value on a pattern and its images. Computed once (a few solves)."""
+        if self._symmetries is None:
+            from .symmetry import weave_symmetries
+
+            self._symmetries = weave_symmetries(self.weave, self.material)
+        return self._symmetries
 
     @property
     def n_genes(self) -> int:

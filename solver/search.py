@@ -9,18 +9,21 @@ Methods (:data:`METHODS`):
 
 ``descent`` (the default of ``snagstudio design``)
     Iterated local search (Lourenço, Martin & Stützle, "Iterated local search", Handbook of Metaheuristics,
-    2003). First the bare sheet's responses: every single-snag pattern and every group pattern (a 2 x 2 block
-    or three in a row, :func:`cell_groups`) is evaluated once; the single-snag responses rank every later flip
-    and the ``starts`` best of all these patterns start the first descents (snags act together: a group can
-    score far better than any of its cells alone). A descent takes improving single-cell flips; at a local
-    optimum of those, two-cell steps (move a snag up to two cells away, or add two orthogonally adjacent
-    snags); then groups with at least two new snags. Each neighbourhood is tried in chunks of ``chunk``
-    patterns, ordered by the change in L each flip made the last time it was evaluated (the two-cell and group
-    neighbourhoods for at most ``scan`` candidates), and the best improving pattern of the first chunk that has
-    one is taken (first-improvement
-    with learned move ordering). After the first descents the search restarts from the best pattern with 2
-    or 3 random flips near its snags, from the best with a row of 2-4 snags added, or from the bare sheet with
-    one of the 8 best single snags or a row (a randomised greedy start), a third of the time each.
+    2003). First the bare sheet's responses: every single-snag pattern and every snag block and row (runs of
+    3-5 cells, blocks of 2 x 2 to 3 x 3: the paper's cylinders and domes, :func:`cell_groups`) is evaluated
+    once; the single-snag responses rank every later flip and the ``starts`` best of all these patterns
+    start the first descents (snags act together: a group can score far better than any of its cells
+    alone). A descent takes improving single-cell flips; at a local optimum of those, the *linearised
+    step*: the responses of all single flips, measured on the registered lattice points, predict which sets
+    of 2-6 flips improve together (a quadratic model minimised without solves, :meth:`_Descent._linearised`),
+    and the best-predicted sets are solved; then two-cell steps (move a snag up to two cells away, or add two
+    orthogonally adjacent snags); then groups with at least two new snags. Each neighbourhood is tried in
+    chunks of ``chunk`` patterns, ordered by the change in L each flip made the last time it was evaluated
+    (the two-cell and group neighbourhoods for at most ``scan`` candidates), and the best improving pattern
+    of the first chunk that has one is taken (first-improvement with learned move ordering). After the
+    first descents the search restarts from the best pattern with 2 or 3 random flips near its snags, from
+    the best with a row of 2-4 snags added, or from the bare sheet with one of the 8 best single snags or a
+    row (a randomised greedy start), a third of the time each.
 ``memetic``
     The paper's generation (rank scaling, stochastic uniform selection, elites, scattered crossover,
     bit-flip mutation: :func:`solver.inverse.next_generation`) on a small population (``population``)
@@ -28,6 +31,11 @@ Methods (:data:`METHODS`):
     which is written back (Lamarckian).
 
 ``paper-ga`` is :func:`solver.inverse.run_ga` with the paper's settings; :func:`run_search` runs it too.
+
+**Symmetry.** A fitness that knows the symmetries it is invariant under (``fitness.symmetries()``;
+:class:`solver.fitness.SnagFitness` gives its weave's, :func:`solver.symmetry.weave_symmetries`: the
+quarter turns of a square sheet) has one pattern of each orbit solved; a pattern rotated onto a solved one
+is a cache hit, free like any other.
 
 **Budgets.** ``max_solves`` (cache hits free), ``time_limit`` (s of search) and ``stop_below`` (a fitness
 that ends the search once reached) end a run cleanly with the best pattern found; ``should_stop`` and the
@@ -88,7 +96,7 @@ DEFAULT_SCAN = 24
 HISTORY_KEYS = ("generation", "best", "mean", "evaluations", "requests", "time")
 #: registered lattice points kept for the linearised step (a few kB each)
 POINTS_KEPT = 2048
-#: linearised step: flip sets of up to this many cells, a beam of this many sets per size
+#: linearised step: flip sets of at most this many cells; descents of the model from this many best pairs
 LINEAR_DEPTH = 6
 LINEAR_BEAM = 16
 
@@ -124,8 +132,9 @@ class SearchOptions:
         Take the linearised step at local optima of single flips (:meth:`_Descent._linearised`), when the
         fitness gives registered points and a residual (:class:`solver.fitness.SnagFitness` does).
     symmetry : bool
-        Solve one pattern of each orbit of the weave's symmetries (:func:`weave_symmetries`; needs
-        ``weave``): a pattern rotated onto a solved one takes its fitness from the cache.
+        Solve one pattern of each orbit of the symmetries the fitness is invariant under (its
+        ``symmetries()``, :func:`solver.symmetry.weave_symmetries` for :class:`solver.fitness.SnagFitness`):
+        a pattern rotated onto a solved one takes its fitness from the cache.
     """
 
     method: str = DEFAULT_METHOD
@@ -285,8 +294,8 @@ class _Budget:
     def __init__(self, evaluate, state: SearchState, max_solves, time_limit, stop_below, should_stop,
                  callback, saved_history, symmetries=None):
         self.evaluate, self.state = evaluate, state
-        # (cell_map, point_map) of the weave's symmetries (weave_symmetries): one pattern per orbit is solved
-        self.sym = list(symmetries or [])[1:]
+        # the fitness's symmetries (solver.symmetry.Symmetries) or None: one pattern per orbit is solved
+        self.sym = symmetries
         self.max_solves, self.time_limit, self.stop_below = max_solves, time_limit, stop_below
         self.should_stop, self.callback = should_stop, callback
         self.saved = saved_history  # history of the checkpoint: its times are kept on replay
@@ -319,25 +328,18 @@ class _Budget:
         out = []
         for k, g in zip(keys, which):
             y = self.points.get(k)
-            out.append(y if (y is None or g == 0) else y[self.sym[g - 1][1]])
+            out.append(y if (y is None or g == 0) else y[self.sym.maps[g - 1][1]])
         return out
 
     def elapsed(self) -> float:
         return self.time_offset + time.perf_counter() - self.t0
 
     def canonical(self, thetas: np.ndarray) -> tuple[list[bytes], np.ndarray]:
-        """Cache keys of the rows of ``thetas`` ((B, P) bool): the smallest packed image under the weave's
-        symmetries, and (B,) int the symmetry that gives it (0: the pattern itself; else 1 + its index)."""
-        keys = [pack(t) for t in thetas]
-        which = np.zeros(len(keys), dtype=np.int64)
-        for g, (cmap, _) in enumerate(self.sym, start=1):
-            img = np.zeros_like(thetas)
-            img[:, cmap] = thetas
-            for i, t in enumerate(img):
-                k = pack(t)
-                if k < keys[i]:
-                    keys[i], which[i] = k, g
-        return keys, which
+        """Cache keys of the rows of ``thetas`` ((B, P) bool), one per orbit of the fitness's symmetries
+        (:meth:`solver.symmetry.Symmetries.canonical`), and which symmetry gives each."""
+        if self.sym is None:
+            return [pack(t) for t in thetas], np.zeros(len(thetas), dtype=np.int64)
+        return self.sym.canonical(thetas)
 
     def score(self, thetas: np.ndarray) -> np.ndarray:
         """Fitness of each row of ``thetas`` ((B, P) bool) through the cache; (B,) float.
@@ -449,104 +451,33 @@ def cell_lines(weave) -> list[np.ndarray]:
     return out
 
 
-def cell_groups(weave, lines) -> list[np.ndarray]:
-    """Groups of cells a descent may add in one step: 2 x 2 blocks within a face and runs of three along
-    ``lines``.
+def cell_groups(weave, lines, runs=(3, 4, 5), blocks=((2, 2), (2, 3), (3, 2), (3, 3))) -> list[np.ndarray]:
+    """Snag blocks a descent may add in one step: runs along ``lines`` and rectangular blocks within a face.
 
     Parameters
     ----------
     weave : solver.Weave or None
         Gives the blocks (from ``weave.address``: face, row, column); None: runs only.
     lines : list of int arrays (:func:`cell_lines`)
+    runs : tuple of int
+        Lengths of the runs (rows of snags: the paper's cylinders).
+    blocks : tuple of (rows, cols)
+        Block sizes (the paper's snag blocks: domes).
 
     Returns
     -------
-    list of int arrays (3 or 4 cells each), without duplicates.
+    list of int arrays (sorted cells of each group), without duplicates, in a fixed order.
     """
-    out = {tuple(sorted(int(c) for c in line[i : i + 3])) for line in lines for i in range(len(line) - 2)}
+    out = {tuple(sorted(int(c) for c in line[i : i + n])) for n in runs for line in lines
+           for i in range(len(line) - n + 1)}
     if weave is not None:
         index = {tuple(int(v) for v in a): i for i, a in enumerate(np.asarray(weave.address))}
         for (f, r, c), i in index.items():
-            block = [index.get((f, r + dr, c + dc)) for dr in (0, 1) for dc in (0, 1)]
-            if None not in block:
-                out.add(tuple(sorted(block)))
-    return [np.array(g, dtype=np.int64) for g in sorted(out)]
-
-
-def weave_symmetries(weave, material=None, seed: int = 0, tol: float = 1e-6) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The symmetries of a flat weave that map every pattern's rest shape to a rigid motion of itself.
-
-    A candidate is a rotation or reflection of the weave's plane (the dihedral group of the square, about
-    the lattice's centre) that maps cells onto cells and lattice points onto lattice points. It is kept
-    only if it passes a physical check: a random asymmetric pattern (about a sixth of the cells) and its
-    image are solved, and the two rest shapes agree at corresponding lattice points after the best rigid
-    motion (Kabsch) to ``tol`` times the weave's size. On a square plain weave of odd size the rotations by
-    90 degrees pass and the reflections fail (they swap which ribbon is on top); rest shapes of patterns
-    mapped onto each other then have the same fitness, so a search need solve one pattern of each orbit.
-
-    Parameters
-    ----------
-    weave : solver.Weave
-        Only planar weaves (every lattice point at z = 0) have candidates; others return the identity only.
-    material : solver.Material, optional
-    seed : int
-        Seed of the random check pattern.
-    tol : float
-        Relative rms tolerance of the check.
-
-    Returns
-    -------
-    list of (cell_map (P,) int, point_map (V,) int)
-        For each symmetry g (the identity first): pattern θ maps to θ' with θ'[cell_map] = θ, and lattice
-        point v of θ's rest shape corresponds to point ``point_map[v]`` of θ''s.
-    """
-    from .morph import solve
-
-    pts = np.asarray(weave.points, dtype=np.float64)
-    P, V = weave.n_cells, len(pts)
-    ident = (np.arange(P), np.arange(V))
-    if np.ptp(pts[:, 2]) > 0:
-        return [ident]
-    c = (pts[:, :2].min(axis=0) + pts[:, :2].max(axis=0)) / 2
-    xy = pts[:, :2] - c
-    centres = xy[np.asarray(weave.cells)].mean(axis=1)
-
-    def lookup(a, b):  # index of each row of b in a (by coordinates on the half-cell lattice), or None
-        ka = {tuple(v): i for i, v in enumerate(np.round(2 * a).astype(np.int64))}
-        out = [ka.get(tuple(v)) for v in np.round(2 * b).astype(np.int64)]
-        return None if None in out else np.array(out, dtype=np.int64)
-
-    rng = np.random.default_rng(seed)
-    theta = rng.random(P) < 1 / 6
-    theta[int(rng.integers(P))] = True
-    base = None
-    out = [ident]
-    for k in range(4):
-        for refl in (False, True):
-            if k == 0 and not refl:
-                continue
-            ang = k * np.pi / 2
-            A = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]).round()
-            if refl:
-                A = A @ np.diag([1.0, -1.0])
-            cmap, pmap = lookup(centres, centres @ A.T), lookup(xy, xy @ A.T)
-            if cmap is None or pmap is None:
-                continue
-            image = np.zeros(P, dtype=bool)
-            image[cmap] = theta
-            if np.array_equal(image, theta):
-                continue  # the check pattern would not tell
-            if base is None:
-                base = np.asarray(solve(theta, weave=weave, material=material).point_positions)
-            other = np.asarray(solve(image, weave=weave, material=material).point_positions)[pmap]
-            ok = np.all(np.isfinite(base), axis=1) & np.all(np.isfinite(other), axis=1)
-            a, b = base[ok] - base[ok].mean(axis=0), other[ok] - other[ok].mean(axis=0)
-            U, _, Vt = np.linalg.svd(a.T @ b)
-            D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-            rms = float(np.sqrt(np.mean(np.sum((a @ (U @ D @ Vt) - b) ** 2, axis=1))))
-            if rms <= tol * float(np.ptp(base[ok], axis=0).max()):
-                out.append((cmap, pmap))
-    return out
+            for h, w in blocks:
+                block = [index.get((f, r + dr, c + dc)) for dr in range(h) for dc in range(w)]
+                if None not in block:
+                    out.add(tuple(sorted(block)))
+    return [np.array(g, dtype=np.int64) for g in sorted(out, key=lambda g: (len(g), g))]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -597,16 +528,18 @@ class _Descent:
         """Flip sets predicted from the single-flip responses at a local optimum of single flips.
 
         With y the registered lattice points of x, s = n . (y - c) their point-to-plane residual on the target
-        (:meth:`SnagFitness.signed_residual`) and g_p = n . (y_p - y) the change the flip of cell p made (every
-        flip of x has just been solved), a set S of flips is predicted to give the residual s + Σ_{p∈S} g_p, so
+        (:meth:`solver.fitness.SnagFitness.signed_residual`) and g_p = n . (y_p - y) the change the flip of
+        cell p made (every flip of x has just been solved), a set S of flips is predicted to give the residual
+        s + Σ_{p∈S} g_p (the flip effects added as in a Gauss-Newton step, their registrations in them), so
 
-            L(x ⊕ S) ≈ κ mean((s + Σ_S g_p)²) + λ (Σθ + Σ_S ±1),     κ = (L(x) - λΣθ) / mean(s²)
+            L(x ⊕ S) ≈ κ/V |s + Σ_S g_p|² + λ (Σθ + Σ_S ±1),     κ = (L(x) - λΣθ) V / |s|²
 
-        (κ rescales the lattice points' mean to the fitness's nodes). The flip effects are added as in a
-        Gauss-Newton step, with their registrations already in them. A beam search finds the sets of 2 ..
-        LINEAR_DEPTH flips with the lowest predicted L; they are solved best-predicted first (two chunks).
-        Several flips that each make L worse can together make it better: that is the local optimum this
-        leaves.
+        with V lattice points (κ rescales their mean to the fitness's nodes). Expanded, this is a quadratic
+        in the indicator of S, κ/V (|s|² + 2 Σ_S g_p.s + Σ_{p,q∈S} g_p.g_q), minimised here without any
+        solve: every pair exactly, then a steepest descent over sets of at most LINEAR_DEPTH flips from each
+        single flip and each of the LINEAR_BEAM best pairs. Several flips that each make L worse can together
+        make it better: that is the local optimum this leaves. The sets of two or more flips are returned
+        best-predicted first.
 
         Returns (candidates (B, P) bool, predicted L (B,)) or None when the fitness gives no points.
         """
@@ -617,44 +550,53 @@ class _Descent:
             return None
         s, n = self.residual(pts[0])
         ok = np.isfinite(s)
-        if not ok.any():
+        ss = float(s[ok] @ s[ok]) if ok.any() else 0.0
+        if ss <= 0:
             return None
         s, n, y0 = s[ok], n[ok], pts[0][ok]
-        ms = float(np.mean(s * s))
-        if ms <= 0:
-            return None
-        kappa = max(fx - self.lam * x.sum(), 0.0) / ms
         G = np.zeros((P, len(s)))
         valid = np.zeros(P, dtype=bool)
         for p, yp in enumerate(pts[1:]):
             if yp is not None:
-                g = np.einsum("ij,ij->i", yp[ok] - y0, n)
-                G[p] = np.nan_to_num(g)  # a point the flip removed: no change
+                G[p] = np.nan_to_num(np.einsum("ij,ij->i", yp[ok] - y0, n))  # a point the flip removed: no change
                 valid[p] = True
-        sign = np.where(x, -1.0, 1.0)
-        base = self.lam * x.sum()
-        beam = [((), s, 0.0)]
+        c = max(fx - self.lam * x.sum(), 0.0) / ss  # κ/V
+        Q = c * (G @ G.T)  # (P, P)
+        lin = c * 2.0 * (G @ s) + self.lam * np.where(x, -1.0, 1.0)  # (P,)
+        lin[~valid] = np.inf
+        # every pair: E({p, q}) - E(∅) = lin_p + lin_q + Q_pp + Q_qq + 2 Q_pq
+        single = lin + np.diag(Q)
+        pair = single[:, None] + single[None, :] + 2.0 * Q
+        iu = np.triu_indices(P, 1)
+        pv = pair[iu]
+        top = np.argsort(pv, kind="stable")[:LINEAR_BEAM]
         found: dict[tuple, float] = {}
-        for _ in range(min(LINEAR_DEPTH, P)):
-            level: dict[tuple, tuple] = {}
-            for S, v, cnt in beam:
-                pred = kappa * np.mean((v[None, :] + G) ** 2, axis=1) + self.lam * (sign + cnt) + base
-                pred[~valid] = np.inf
-                pred[list(S)] = np.inf
-                for p in np.argsort(pred, kind="stable")[:LINEAR_BEAM]:
-                    if not np.isfinite(pred[p]):
-                        break
-                    S2 = tuple(sorted(S + (int(p),)))
-                    if S2 not in level:
-                        level[S2] = (v + G[p], cnt + sign[p], float(pred[p]))
-            best = sorted(level, key=lambda S2: (level[S2][2], S2))[:LINEAR_BEAM]
-            beam = [(S2, level[S2][0], level[S2][1]) for S2 in best]
-            found.update({S2: level[S2][2] for S2 in best if len(S2) >= 2})
+        starts = [[p] for p in range(P) if valid[p]] + [[int(iu[0][t]), int(iu[1][t])] for t in top if np.isfinite(pv[t])]
+        for S in starts:
+            m = np.zeros(P, dtype=bool)
+            m[S] = True
+            e = float(lin[m].sum() + Q[np.ix_(m, m)].sum())
+            while True:
+                qm = Q[:, m].sum(axis=1)  # Σ_{q∈S} Q_pq
+                # change of E on adding p (not in S) or removing p (in S)
+                d = np.where(m, -(lin + 2.0 * qm - np.diag(Q)), lin + 2.0 * qm + np.diag(Q))
+                if m.sum() >= min(LINEAR_DEPTH, P):
+                    d[~m] = np.inf
+                j = int(np.argmin(d))
+                if not d[j] < -1e-12:
+                    break
+                m[j] = ~m[j]
+                e += float(d[j])
+            if m.sum() >= 2:
+                found[tuple(np.flatnonzero(m).tolist())] = e
+        for t in top:
+            if np.isfinite(pv[t]):
+                found.setdefault((int(iu[0][t]), int(iu[1][t])), float(pv[t]))
         sets = sorted(found, key=lambda S2: (found[S2], S2))
         cands = np.repeat(x[None, :], len(sets), axis=0)
         for r, S2 in enumerate(sets):
             cands[r, list(S2)] ^= True
-        return cands, np.array([found[S2] for S2 in sets])
+        return cands, np.array([fx + found[S2] for S2 in sets])
 
     def run(self, x: np.ndarray, fx: float) -> tuple[np.ndarray, float]:
         P = len(x)
@@ -893,7 +835,9 @@ def run_search(
         saved = {k: [] for k in HISTORY_KEYS}
         state = SearchState(options=options, n_genes=n_genes, fitness_version=version)
     rng = np.random.default_rng(options.seed)
-    symmetries = weave_symmetries(weave, getattr(fitness, "material", None)) if (weave is not None and options.symmetry) else None
+    # fitnesses that know the symmetries they are invariant under give them (SnagFitness: its weave's)
+    sym_of = getattr(fitness, "symmetries", None)
+    symmetries = sym_of() if (options.symmetry and callable(sym_of)) else None
     # the linearised step needs the fitness's residual model (SnagFitness has one)
     residual = getattr(fitness, "signed_residual", None) if options.linearised else None
     model = (residual, float(getattr(fitness, "lam", 0.0))) if callable(residual) else (None, 0.0)

@@ -66,10 +66,13 @@ def test_neighbours_and_lines_of_a_sheet():
     pairs = {tuple(sorted(p)) for line in lines for p in zip(line[:-1], line[1:])}
     assert len(pairs) == 3 * 3 + 2 * 4  # orthogonally adjacent cell pairs
     groups = cell_groups(w, lines)
-    # runs of three: 3 rows x 2 + 4 columns x 1; 2 x 2 blocks: 2 x 3
-    assert sorted(len(g) for g in groups) == [3] * 10 + [4] * 6
-    blocks = [g for g in groups if len(g) == 4]
-    assert all(np.ptp(g // 4) == 1 and np.ptp(g % 4) == 1 for g in blocks)
+    # runs of three: 3 rows x 2 + 4 columns x 1; runs of four: 3 rows; 2 x 2 blocks: 2 x 3;
+    # 2 x 3: 2 x 2; 3 x 2: 1 x 3; 3 x 3: 1 x 2
+    assert sorted(len(g) for g in groups) == [3] * 10 + [4] * (3 + 6) + [6] * (4 + 3) + [9] * 2
+    for g in groups:
+        rows, cols = g // 4, g % 4
+        assert len(g) == (np.ptp(rows) + 1) * (np.ptp(cols) + 1)  # a full rectangle
+    assert len({tuple(g) for g in groups}) == len(groups)
 
 
 @pytest.mark.parametrize("method", ["descent", "memetic"])
@@ -181,3 +184,154 @@ def test_bad_arguments_name_the_problem():
     with pytest.raises(ValueError, match="not a design checkpoint"):
         load_state({})
     assert DEFAULT_METHOD in METHODS and "paper-ga" in METHODS
+
+
+class Superposed:
+    """Registered points y(θ) = y0 + Σ_p θ_p D_p (along z) against a target plane field z*, with
+    L = mean((y_z - z*)²) + λ Σθ: the linearised step's model is exact here.
+
+    Cells ``pair`` respond with u + e and -u + e and z* = 2e: each alone makes L worse (by |u|²), both
+    together fit the target exactly. Every other cell responds weakly and at random.
+    """
+
+    def __init__(self, M=5, N=5, pair=(0, 24), seed=1, lam=0.3):
+        rng = np.random.default_rng(seed)
+        self.P, V = M * N, 40
+        self.D = rng.normal(scale=0.3, size=(self.P, V))
+        u, e = 3.0 * rng.normal(size=V), rng.normal(size=V)
+        self.D[pair[0]], self.D[pair[1]] = u + e, -u + e
+        self.zt = 2.0 * e
+        self.xy = rng.normal(size=(V, 2))
+        self.known = np.zeros(self.P, bool)
+        self.known[list(pair)] = True
+        self.lam, self.version, self.calls = lam, "test 1", 0
+
+    def points(self, theta):
+        z = np.asarray(theta, float) @ self.D
+        return np.column_stack([self.xy, z])
+
+    def __call__(self, theta):
+        from solver.inverse import FitnessRecord
+
+        self.calls += 1
+        y = self.points(theta)
+        return FitnessRecord(float(np.mean((y[:, 2] - self.zt) ** 2) + self.lam * np.sum(theta)), None, y)
+
+    def signed_residual(self, points):
+        return points[:, 2] - self.zt, np.tile([0.0, 0.0, 1.0], (len(points), 1))
+
+
+def test_linearised_step_finds_flips_that_only_work_together():
+    fit = Superposed()
+    P = fit.P
+    bare = np.zeros(P, bool)
+    eye = np.eye(P, dtype=bool)
+    f0 = fit(bare).value
+    # the premise: every single flip of the bare sheet and of the pair's halves makes L worse
+    assert all(fit(eye[p]).value > f0 for p in range(P))
+    assert fit(fit.known).value < f0 - 2
+    w = solver.sheet(5, 5)
+    found = {}
+    for lin in (True, False):
+        fit.calls = 0
+        res = run_search(fit, P, "descent", options=SearchOptions(linearised=lin), weave=w, max_solves=300,
+                         stop_below=fit(fit.known).value + 1e-9, executor="serial")
+        found[lin] = (bool(np.array_equal(res.best_theta, fit.known)), res.n_evaluations)
+    assert found[True][0], found
+    assert not found[False][0], found  # the two-cell steps, groups and restarts miss it on this budget
+
+
+def test_weave_symmetries_of_sheets_and_weaves():
+    from solver.symmetry import weave_symmetries
+    from solver.weaves3d import cone
+
+    s = weave_symmetries(solver.sheet(7, 7))
+    assert len(s.maps) == 3 and len(s.cell_maps) == 7  # rotations by 90, 180, 270 degrees pass, reflections fail
+    s = weave_symmetries(solver.sheet(7, 5))
+    assert len(s.maps) == 1 and len(s.cell_maps) == 3  # the half turn
+    s = weave_symmetries(cone(5))
+    assert s.maps == [] and len(s.cell_maps) == 0
+
+
+def test_symmetric_rest_shapes_give_equal_fitness_and_reflections_do_not():
+    """Oracle of another kind: the fitness of each image solved and registered on its own."""
+    from solver.fitness import SnagFitness
+    from solver.smooth import filled_surface
+    from solver.symmetry import plane_transforms
+
+    w = solver.sheet(7, 7)
+    known = np.zeros(w.n_cells, bool)
+    known[[1, 10, 13, 24, 40]] = True
+    surf = filled_surface(solver.solve(known, weave=w))
+    fit = SnagFitness(surf.nodes, surf.triangles, w)
+    sym = fit.symmetries()
+    physical = {tuple(c) for c, _ in sym.maps}
+    base = fit(known).value
+    n_reflections = 0
+    for cmap, _ in plane_transforms(w):
+        image = np.zeros_like(known)
+        image[cmap] = known
+        v = fit(image).value
+        if tuple(cmap) in physical:
+            assert math.isclose(v, base, rel_tol=1e-6, abs_tol=1e-6), (v, base)
+        else:
+            n_reflections += 1
+            assert v > base + 0.5, (v, base)  # a mirror image does not fit: the check can tell
+    assert n_reflections == 4
+    # patterns a transform maps onto themselves keep their own key (their stable branch is not equivariant)
+    block = np.zeros(w.n_cells, bool)
+    block[[16, 17, 23, 24]] = True  # 2 x 2 block on the diagonal: the reflection in it maps it onto itself
+    keys, which = sym.canonical(np.array([block, known]))
+    assert which[0] == 0 and keys[0] == solver.inverse.pack(block)
+
+
+def test_search_solves_one_pattern_per_orbit():
+    from solver.fitness import SnagFitness
+    from solver.inverse import unpack
+    from solver.smooth import filled_surface
+
+    w = solver.sheet(5, 5)
+    known = np.zeros(w.n_cells, bool)
+    known[[1, 8]] = True
+    surf = filled_surface(solver.solve(known, weave=w))
+    fit = SnagFitness(surf.nodes, surf.triangles, w)
+    sym = fit.symmetries()
+    res = run_search(fit, w.n_cells, "descent", weave=w, max_solves=60, executor="serial")
+    keys = list(res.state.cache)
+    solved = np.array([unpack(k, w.n_cells) for k in keys])
+    canon, _ = sym.canonical(solved)
+    assert canon == keys  # every solved pattern is its orbit's key: no two in one orbit
+    off = run_search(fit, w.n_cells, "descent", weave=w, max_solves=60, executor="serial",
+                     options=SearchOptions(symmetry=False))
+    off_keys = [unpack(k, w.n_cells) for k in off.state.cache]
+    assert len(set(sym.canonical(np.array(off_keys))[0])) < len(off_keys)  # without it, orbits are solved twice
+
+
+def test_fitness_points_are_the_registered_lattice_points():
+    """The points SnagFitness returns lie on the target when the pattern is the target's own, and their
+    point-to-plane residual matches the exact distance there (oracle: Target.closest, brute force)."""
+    from solver.deviation import closest_point_naive
+    from solver.fitness import SnagFitness
+    from solver.registration import rotation_matrix
+    from solver.smooth import filled_surface
+
+    w = solver.sheet(5, 5)
+    known = np.zeros(w.n_cells, bool)
+    known[[7, 13]] = True
+    surf = filled_surface(solver.solve(known, weave=w))
+    R = rotation_matrix(np.array([0.3, -0.2, 0.9]))
+    V = surf.nodes @ R.T + [5.0, -3.0, 2.0]
+    fit = SnagFitness(V, surf.triangles, w)
+    rec = fit(known)
+    y = rec.points
+    assert y.shape == (len(w.points), 3)
+    ok = np.all(np.isfinite(y), axis=1)
+    assert ok.sum() >= len(w.points) - 4 * known.sum()
+    d, _, _ = closest_point_naive(y[ok], V, surf.triangles)
+    assert d.max() < 1e-3  # mm: the registered lattice points sit on their own target
+    s, n = fit.signed_residual(y)
+    np.testing.assert_allclose(np.abs(s[ok]), d, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(n[ok], axis=1), 1.0)
+    other = fit(np.eye(w.n_cells, dtype=bool)[12])
+    d2, _, _ = closest_point_naive(other.points[np.all(np.isfinite(other.points), axis=1)], V, surf.triangles)
+    assert d2.max() > 0.1  # another pattern's points do not: the check can fail
