@@ -880,11 +880,11 @@ def test_autosave_of_a_column(tmp_path):
 
 @pytest.mark.parametrize("kind, params", KINDS[1:])
 def test_board_lays_faces_out_like_the_fabrication_sheet(kind, params):
-    from snagstudio.fabrication import _cell_layout
+    from snagstudio.fabrication import cell_layout
 
     d = _design(kind, params)
     lay = sc.Layout.for_weave(d.weave(), d.material.a)
-    np.testing.assert_allclose(lay.cell_xy * d.material.a, _cell_layout(d.weave(), d.material.a)[0])
+    np.testing.assert_allclose(lay.cell_xy * d.material.a, cell_layout(d.weave(), d.material.a)[0])
     faces = np.unique(d.weave().address[:, 0])
     assert [f for f, _, _ in lay.face_titles] == list(faces)
     c = lay.cell_centres()

@@ -79,7 +79,7 @@ def test_fabrication_texts_count_and_explain_the_totals():
     """Page 1's total is page 2's straight ribbons plus the circumferential ones, both say so; counts
     of one are singular; the weaving steps say how many pins."""
     from snagstudio.design_file import sheet_design
-    from snagstudio.fabrication import _weaving_steps, block_pulls, cut_list, sheet_figures
+    from snagstudio.fabrication import weaving_steps, block_pulls, cut_list, sheet_figures
 
     d = sheet_design(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), name="one")
     figs = sheet_figures(d)
@@ -91,7 +91,7 @@ def test_fabrication_texts_count_and_explain_the_totals():
     assert f"{circ:.0f} mm of 1 circumferential ribbon " in texts
     assert f"{straight + circ:.1f} mm (page 1)" in texts
     assert "snags: 1 cell in 1 block" in texts and "1 cells" not in texts
-    steps = " ".join(_weaving_steps(d, cuts, pulls))
+    steps = " ".join(weaving_steps(d, cuts, pulls))
     assert "20 pins for 10 ribbons" in steps
 
 
@@ -127,15 +127,15 @@ def test_large_sheet_tiles_onto_a4_pages_with_crop_marks():
     assert "Print at 100 %" in small[0].texts[1].get_text() and "tile" not in small[1].texts[0].get_text()
 
 
-def test_weaving_steps_say_reference_cell_pull_direction_joins_and_pins():
+def testweaving_steps_say_reference_cell_pull_direction_joins_and_pins():
     import solver
 
     from snagstudio.design_file import Design, sheet_design
-    from snagstudio.fabrication import _weaving_steps, block_pulls, cut_list
+    from snagstudio.fabrication import weaving_steps, block_pulls, cut_list
 
     def steps(d):
         cuts, pulls = cut_list(d.weave, d.theta, d.material, d.end_allowance), block_pulls(d.weave, d.theta, d.material)
-        return " ".join(" ".join(_weaving_steps(d, cuts, pulls)).split()), cuts, pulls  # unwrapped
+        return " ".join(" ".join(weaving_steps(d, cuts, pulls)).split()), cuts, pulls  # unwrapped
 
     text, _, pulls = steps(sheet_design(parse_pattern_text(".....\n.....\n..#..\n.....\n....."), name="one"))
     assert "at X1 x Y1 (lower left) Y1 goes over X1" in text

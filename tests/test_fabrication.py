@@ -14,7 +14,7 @@ import solver
 from snagstudio.design_file import (
     load_design, parse_pattern_csv, format_pattern_csv, save_design, sheet_design, read_any_pattern,
 )
-from snagstudio.fabrication import block_pulls, block_pulls_reference, cut_list, write_fabrication
+from snagstudio.fabrication import block_pulls, cut_list, write_fabrication
 
 A = 10.5  # default pitch w + d, mm
 MAT = solver.Material()
@@ -33,6 +33,50 @@ def _cuts(p, allowance=0.0):
 
 def _by_label(cuts):
     return dict(zip(cuts.label, cuts.length))
+
+
+def block_pulls_reference(pattern, pitch: float) -> dict:
+    """Slow, obvious oracle for :func:`snagstudio.fabrication.block_pulls` on a sheet: walk every ribbon cell by cell.
+
+    Parameters
+    ----------
+    pattern : (M, N) bool
+    pitch : float
+        a = w + d, mm.
+
+    Returns
+    -------
+    dict
+        ``{(label, block_number_1_based): take_up_mm}`` plus ``{("circ", block): length_mm}``.
+    """
+    pattern = np.asarray(pattern, dtype=bool)
+    M, N = pattern.shape
+    block = solver.snag_blocks(solver.sheet(M, N), pattern)[0].reshape(M, N)
+    out: dict = {}
+
+    def marked(i, j):
+        return 0 <= i < M and 0 <= j < N and pattern[i, j]
+
+    # along x (X ribbons, constant j) and along y (Y ribbons, constant i)
+    for fam, n_rib, n_len in (("X", N, M), ("Y", M, N)):
+        for r in range(n_rib):
+            for s in range(n_len):
+                i, j = (s, r) if fam == "X" else (r, s)
+                if not pattern[i, j]:
+                    continue
+                before = (i - 1, j) if fam == "X" else (i, j - 1)
+                after = (i + 1, j) if fam == "X" else (i, j + 1)
+                walls = (not marked(*before)) + (not marked(*after))
+                if walls:
+                    k = (f"{fam}{r + 1}", int(block[i, j]) + 1)
+                    out[k] = out.get(k, 0.0) + walls * pitch
+    for i in range(M):
+        for j in range(N):
+            if pattern[i, j]:
+                walls = sum(not marked(i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+                k = ("circ", int(block[i, j]) + 1)
+                out[k] = out.get(k, 0.0) + walls * pitch
+    return out
 
 
 # Hand-worked: a ribbon gets a (= 10.5 mm) per wall it crosses; base a * N_c.
@@ -274,18 +318,18 @@ def test_cli_export(tmp_path):
 
 
 def test_sheet_says_when_a_design_has_more_than_one_stable_shape():
-    from snagstudio.fabrication import _shape_numbers
+    from snagstudio.fabrication import shape_numbers
 
     p = np.zeros((9, 9), dtype=bool)
     p[4, 4] = True  # symmetric: the path's symmetric state loses stability; two mirror-image rest shapes
     shape = solver.solve(p)
-    line = [t for t in _shape_numbers(shape) if t.startswith("multistable")]
+    line = [t for t in shape_numbers(shape) if t.startswith("multistable")]
     assert len(line) == 1 and "2 stable shapes" in line[0]
     margin = float(re.search(r"unstable by ([\d.e-]+) N mm", line[0]).group(1))
     assert margin == pytest.approx(solver.solve(p, stable=False).energy - shape.energy, rel=1e-2)
     q = p.copy()
     q[1, 6] = True  # no symmetry left: one rest shape, no line
-    assert not [t for t in _shape_numbers(solver.solve(q)) if t.startswith("multistable")]
+    assert not [t for t in shape_numbers(solver.solve(q)) if t.startswith("multistable")]
 
 
 def test_sheet_caption_names_the_edge_labels_the_grid_draws():
