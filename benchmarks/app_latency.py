@@ -1,4 +1,4 @@
-"""Benchmark: the web app's click-to-shape latency on a 9 x 9 sheet (issue 7's speed bar).
+"""Benchmark: the web app's click-to-shape latency on a 9 x 9 sheet.
 
     python benchmarks/app_latency.py [--repeat 7] [--baseline HEAD] [--drag-interval 0.05] [--no-client]
                                      [--no-startup] [--out benchmarks/results/app_latency.md]
@@ -400,7 +400,7 @@ def main(argv=None) -> int:
         return "–" if v != v else f"{v:.{nd}f}"
 
     lines = [
-        "# App latency: click to shape, 9 x 9 sheet (issue 7)",
+        "# App latency: click to shape, 9 x 9 sheet",
         "",
         f"`python benchmarks/app_latency.py --repeat {args.repeat}"
         + (f" --baseline {args.baseline}" if args.baseline else "") + "`",

@@ -1,4 +1,4 @@
-"""Benchmark: registration + deviation of a rest shape against prepared targets (issue 5).
+"""Benchmark: registration + deviation of a rest shape against prepared targets.
 
     python benchmarks/deviation.py [--repeat 15] [--sizes 9,41] [--baseline REV] [--out benchmarks/results/deviation.md]
 

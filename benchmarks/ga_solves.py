@@ -2,7 +2,7 @@
 
     python benchmarks/ga_solves.py [--seeds 0,1] [--generations 12] [--population 40] [--local 8]
 
-Targets are made from known patterns on 7 x 7 sheets (issue 6's validation): the filled smoothed rest shape
+Targets are made from known patterns on 7 x 7 sheets: the filled smoothed rest shape
 of the pattern with 0.05 mm noise and a random rigid motion, so the known pattern's own fitness (eq. (4),
 λ = 0.3) is a fitness the search can reach. For every target, seed and variant the GA's history gives the
 best fitness after each generation and the cumulative number of solves (cache hits excluded). Writes

@@ -1,7 +1,7 @@
-"""Speed of the paper-settings GA (issue #6): a 9 x 9 sheet against the calf patch.
+"""Speed of the paper-settings GA: a 9 x 9 sheet against the calf patch.
 
     python benchmarks/ga_speed.py [--generations 3] [--workers 2] [--seed 0] [--no-split] [--no-preview]
-    python benchmarks/ga_speed.py --generations 100          # the issue's full 200 x 100 run
+    python benchmarks/ga_speed.py --generations 100          # the paper's full 200 x 100 run
 
 Runs :func:`snagstudio.cmd_design.design` with the paper's GA settings (population 200, 10 elites, crossover
 fraction 0.8, mutation rate 0.3, λ = 0.3, search and final preset ``final``), the same path as
@@ -314,7 +314,7 @@ def main() -> None:
                   f"The compiled kernels of the solve alone (fused kernel, energy, factorization, triangular solves, "
                   f"other) take {1e3 * compiled:.1f} ms per evaluation: the run's {solves} solves on {n_workers} "
                   f"workers would need {solves * compiled / n_workers:.0f} s for them alone, "
-                  f"{solves * ks['total'] / n_workers:.0f} s with everything else (issue #6 asks for 180 s for the full 200 x 100 run)."]
+                  f"{solves * ks['total'] / n_workers:.0f} s with everything else (the aim is 180 s for the full 200 x 100 run)."]
         if not args.no_preview:
             lines += ["", "## Search preset: preview against final (same patterns, serial)", "",
                       "| patterns | final median / sum (ms / s) | preview median / sum | Spearman of L | max abs ΔL (mm²) "

@@ -1,4 +1,4 @@
-"""How run time and memory of one rest shape grow with the sheet size (issue #3: "about linearly, up to 60 x 60").
+"""How run time and memory of one rest shape grow with the sheet size (the aim: about linearly, up to 60 x 60).
 
     python benchmarks/size_scaling.py [--sizes 9 15 21 31 41 51 60] [--repeat 3] [--out benchmarks/results]
 

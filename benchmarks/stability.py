@@ -1,9 +1,9 @@
-"""Random all-parameter stress of the self-morphing solver (issue #3, part 2), counted and written down.
+"""Random all-parameter stress of the self-morphing solver, counted and written down.
 
     python benchmarks/stability.py [--cases 60] [--seed 4242] [--thin-cases 400] [--thin-seed 9] [--thin-max 0.05 0.08]
 
 Sets of random weaves from ``tests/stability_cases.random_weave``, each a random sheet (3 to 13 cells a side,
-snag density 5-60 %) with a random material over the issue's ranges: t 0.02-2 mm, E 10⁻³-10³ × Mylar, ν 0-0.49,
+snag density 5-60 %) with a random material over these ranges: t 0.02-2 mm, E 10⁻³-10³ × Mylar, ν 0-0.49,
 ribbon width 0.95-95 mm and gap 0.05-5 mm (pitch a = w + d about 1-100 mm), all drawn log-uniform except t and ν:
 
 * ``all``: every draw (seed 4242 gives the 60-weave set of ``results/stability.md``);
@@ -103,7 +103,7 @@ def main() -> None:
               "|---|---|---|---|---|---|---|---|---|---|"]
     detail += [f"| {r['set']} | {r['case']} | {r['M']} x {r['N']} | {r['snags']} | {r['t']:.2f} | {r['w'] + r['d']:.2f} | "
                f"{r['t_over_a']:.3f} | {r['outcome']} | {r['max_bar_strain']:.2f} | {r['message'][:90]} |" for r in fails]
-    text = (f"# Stability: random weaves over the issue's parameter ranges\n\n"
+    text = (f"# Stability: random weaves over the solver's parameter ranges\n\n"
             f"`python benchmarks/stability.py --cases {args.cases} --seed {args.seed} --thin-cases {args.thin_cases} "
             f"--thin-seed {args.thin_seed} --thin-max {' '.join(f'{v:g}' for v in args.thin_max)}` "
             f"on {time.strftime('%Y-%m-%d')}, preset final; "

@@ -1,4 +1,4 @@
-"""Would a warm start from the design before an edit give the same rest shape faster? (issue #3)
+"""Would a warm start from the design before an edit give the same rest shape faster?
 
     python benchmarks/warm_start.py [--out benchmarks/results]
 

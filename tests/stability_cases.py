@@ -57,7 +57,7 @@ def extreme_materials() -> dict[str, solver.Material]:
 
 
 def random_weave(rng: np.random.Generator, thin_max: float | None = None) -> tuple[np.ndarray, solver.Material]:
-    """A random sheet and material over issue #3's ranges.
+    """A random sheet and material over the ranges the solver must handle.
 
     Sheet 3 to 13 cells a side with 5-60 % snags; t 0.02-2 mm, E 10⁻³-10³ × Mylar, ν 0-0.49, ribbon width
     0.95-95 mm and gap 0.05-5 mm (log-uniform; pitch a = w + d about 1-100 mm). With ``thin_max`` the material is

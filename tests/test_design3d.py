@@ -233,7 +233,7 @@ def test_process_pool_uses_the_fork_server():
     assert res.best_score != os.getpid()
 
 
-# ---------------------------------------------------------------- issue #6's validation on a cone
+# --------------------------------------------------- inverse design finds a known pattern on a cone
 def _cone_known_target(n=4, noise=0.05, seed=0):
     """Target = filled rest shape of a known 2-snag pattern of cone(n), with noise and a rigid motion."""
     from solver.registration import rotation_matrix

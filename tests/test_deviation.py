@@ -286,7 +286,7 @@ def test_deviation_without_registration_and_options():
     assert reg.hausdorff < 1e-6
 
 
-# ------------------------------------------------------------------- fast search internals (issue 5 speed)
+# ------------------------------------------------------------------------------- fast search internals
 def test_bounding_spheres_contain_and_are_smallest():
     from solver.deviation import bounding_spheres
 
@@ -354,7 +354,7 @@ def test_tracker_equals_fresh_queries_along_a_path():
     assert min(searched[1:5]) < len(P)  # the cache did answer some points
 
 
-# ------------------------------------------------ compiled box-tree search and tracker (issue 5 speed bar)
+# ------------------------------------------------ compiled box-tree search and tracker
 def _assert_same_closest(a, b, atol=1e-10):
     """Exact answers agree: distances and points; faces too, except where two faces tie (a shared edge
     or vertex, where rounding may pick either)."""

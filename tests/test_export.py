@@ -94,7 +94,7 @@ def test_real_rest_shape(tmp_path):
         assert np.array_equal(t, rest.triangles)
 
 
-# ------------------------------------------------------------------------- smoothed surface (issue 8)
+# ------------------------------------------------------------------------------------ smoothed surface
 @pytest.fixture(scope="module")
 def block_rest():
     """A real rest shape whose 2 x 2 snag block has a lattice point inside it (filled by the export)."""

@@ -1,4 +1,4 @@
-"""Issue 9 part 5: smoothing, deviation (registration), export and the fabrication sheet on 3D weaves."""
+"""Smoothing, deviation (registration), export and the fabrication sheet on 3D weaves."""
 
 from __future__ import annotations
 

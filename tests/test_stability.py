@@ -49,7 +49,7 @@ def test_thickest_ribbons_end_converged_or_in_a_clear_error():
 
 
 def test_about_20_snag_cells_on_9x9_need_no_tuning():
-    # issue 3: some such patterns fail with a handful of fixed increments; the default must not
+    # some such patterns fail with a handful of fixed increments; the default must not
     rng = np.random.default_rng(11)
     for _ in range(3):
         p = np.zeros(81, bool)
@@ -140,7 +140,7 @@ def test_max_bar_strain_is_reported_and_large_for_thick_ribbons():
 
 @pytest.mark.parametrize("seed", [2, 3])
 def test_random_materials_with_thin_ribbons_converge(seed):
-    # issue #3's ranges of t, E, ν and pitch, with t / a <= 0.05: 400 of 400 such weaves converged in
+    # the stress benchmark's ranges of t, E, ν and pitch, with t / a <= 0.05: 400 of 400 such weaves converged in
     # benchmarks/results/stability.md; these 12 per seed take under a second
     rng = np.random.default_rng(seed)
     for _ in range(12):

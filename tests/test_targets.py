@@ -1,4 +1,4 @@
-"""Target files, analytic targets, patch cutting, shipped assets, smoothed surfaces (issue 5)."""
+"""Target files, analytic targets, patch cutting, shipped assets, smoothed surfaces."""
 
 import json
 import sys

@@ -1,4 +1,4 @@
-"""3D plain weaves (issue 9): construction, ribbons, snags on folds, self-morphing and symmetry."""
+"""3D plain weaves: construction, ribbons, snags on folds, self-morphing and symmetry."""
 
 import numpy as np
 import pytest

@@ -1,8 +1,8 @@
 """Regenerate the shipped target scans, patches and analytic targets in this folder.
 
-    python assets/targets/make_patches.py [--raw /work/shared/targets/raw]
+    python assets/targets/make_patches.py --raw RAW
 
-Reads the raw scans (see README.md for sources and licences), writes binary PLY files (mm) and
+Reads the raw scans from the folder RAW (see README.md for sources, licences and file names), writes binary PLY files (mm) and
 ``patches.json`` (how each patch was cut). Deterministic: running it again gives the same files.
 """
 
@@ -28,9 +28,8 @@ SCANS = {
     "openlimb_skin": ("openlimbtt_v2025-04_fullsize_mean_skin.stl", "CC-BY-SA-4.0", False),
     "meshtbd_forearm": ("meshtbd_just_forearm.stl", "MIT", True),
 }
-# Patch centres. The calf and forearm centres are the best-fitting sides in
-# ../shared/targets/patch_analysis_tangentplane.json (OpenLimb axial fraction 0.35 at angle 270;
-# forearm axial fraction 0.5 at angle 270). The knee sits on the same side of the limb as the calf at
+# Patch centres. The calf and forearm centres are on the side of each limb where a quadric fits a
+# patch best (OpenLimb at axial fraction 0.35, the forearm at 0.5). The knee sits on the same side of the limb as the calf at
 # a larger axial fraction (0 = distal stump end, 1 = proximal cut); 13 x 13 patches move inward so
 # the larger square stays off the stump dome and the open proximal cut.
 CALF_SIDE = np.array([30.34, -21.12, -63.38])
@@ -70,7 +69,7 @@ def limb_point(target: Target, side_point: np.ndarray, fraction: float) -> np.nd
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--raw", default="/work/shared/targets/raw", help="folder with the raw scans")
+    ap.add_argument("--raw", required=True, help="folder with the raw scans (file names in SCANS)")
     args = ap.parse_args(argv)
     raw = Path(args.raw)
     info = {"scans": {}, "patches": {}, "analytic": {}}
