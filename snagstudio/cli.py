@@ -20,8 +20,10 @@ COMMAND_MODULES = [
     "snagstudio.cmd_scaling",
 ]
 
-EXIT_CODES_EPILOG = ("exit codes: 0 ok, 1 solver failure, 2 usage (bad option), 3 bad input file, "
-                     "4 output not writable, 130 interrupted, 141 output pipe closed, 143 terminated (docs/cli.md)")
+EXIT_CODES_EPILOG = (
+    "exit codes: 0 ok, 1 solver failure, 2 usage (bad option), 3 bad input file, "
+    "4 output not writable, 130 interrupted, 141 output pipe closed, 143 terminated (docs/cli.md)"
+)
 
 
 class Terminated(KeyboardInterrupt):
@@ -51,8 +53,7 @@ def _stay_stopped() -> None:
 def build_parser() -> argparse.ArgumentParser:
     from snagstudio import __version__
 
-    parser = _Parser(prog="snagstudio", description="Design snagged woven surfaces.",
-                                     epilog=EXIT_CODES_EPILOG)
+    parser = _Parser(prog="snagstudio", description="Design snagged woven surfaces.", epilog=EXIT_CODES_EPILOG)
     parser.add_argument("--version", action="version", version=f"snagstudio {__version__}")
     sub = parser.add_subparsers(dest="command")
     for name in COMMAND_MODULES:

@@ -34,17 +34,27 @@ def register(subparsers) -> None:
     from snagstudio.errors import finite_float
 
     p = subparsers.add_parser(
-        "export", help="write the fabrication sheet (SVG, PDF), cut list, pattern files and rest shape",
-        description=__doc__.split("\n", 3)[-1], formatter_class=argparse.RawDescriptionHelpFormatter,
+        "export",
+        help="write the fabrication sheet (SVG, PDF), cut list, pattern files and rest shape",
+        description=__doc__.split("\n", 3)[-1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("design", help="design file (.json) or sheet pattern (.txt grid or .csv)")
     p.add_argument("--out", required=True, help="output folder (created if missing)")
-    p.add_argument("--end-allowance", type=finite_float(0.0), default=None, metavar="MM",
-                   help="extra ribbon length at each end, mm (default: the design's, 20 mm)")
+    p.add_argument(
+        "--end-allowance",
+        type=finite_float(0.0),
+        default=None,
+        metavar="MM",
+        help="extra ribbon length at each end, mm (default: the design's, 20 mm)",
+    )
     add_preset_argument(p, default_text="the design's, else final")
     add_max_cells_argument(p)
-    p.add_argument("--shape-formats", default=DEFAULT_SHAPE_FORMATS,
-                   help=f"comma-separated rest shape formats (default {DEFAULT_SHAPE_FORMATS}); empty for none")
+    p.add_argument(
+        "--shape-formats",
+        default=DEFAULT_SHAPE_FORMATS,
+        help=f"comma-separated rest shape formats (default {DEFAULT_SHAPE_FORMATS}); empty for none",
+    )
     p.add_argument("--no-solve", action="store_true", help="skip the solve: no rest shape picture or files")
     p.set_defaults(func=run)
 
@@ -69,8 +79,7 @@ def _load_design_target(design):
         raise ValueError(f"design {design.name!r}: {exc}") from None
 
 
-def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print,
-                  target=None) -> list[Path]:
+def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print, target=None) -> list[Path]:
     """Write all export files of ``design`` to ``out_dir`` (see the module docstring).
 
     Parameters
@@ -109,13 +118,17 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
         try:
             shape = solver.solve(design.theta, weave=design.weave, material=design.material, preset=design.preset)
         except solver.SolverError as exc:
-            raise solver.SolverError(f"{design.name}: no rest shape ({exc}); nothing written (--no-solve writes "
-                                     "the fabrication files without it)", getattr(exc, "diagnostics", {})) from None
+            raise solver.SolverError(
+                f"{design.name}: no rest shape ({exc}); nothing written (--no-solve writes the fabrication files without it)",
+                getattr(exc, "diagnostics", {}),
+            ) from None
     return _publish(out, lambda stage: _write_all(design, stage, shape, shape_formats, target, log), log)
 
 
-STALE = re.compile(r"(fabrication(-\d+)?\.(svg|pdf)|cut-list\.csv|blocks\.csv|design\.json|pattern\.(txt|csv)|"
-                   r"(rest-shape|smoothed|smoothed-filled)\.[a-z0-9]+|deviation\.csv)")
+STALE = re.compile(
+    r"(fabrication(-\d+)?\.(svg|pdf)|cut-list\.csv|blocks\.csv|design\.json|pattern\.(txt|csv)|"
+    r"(rest-shape|smoothed|smoothed-filled)\.[a-z0-9]+|deviation\.csv)"
+)
 """Names of the files an export writes: one of these left in the folder by an earlier export that this
 one does not write (another design's deviation.csv, rest-shape.glb, fabrication-3.svg) is removed, so
 the folder never mixes two designs."""
@@ -172,16 +185,17 @@ def _write_all(design, out: Path, shape, shape_formats, target, log) -> list[Pat
 
     cuts = cut_list(design.weave, design.theta, design.material, design.end_allowance)
     rows = ["ribbon,family,index,n_cells,base_mm,take_up_mm,allowance_mm,cut_length_mm,closed"]
-    rows += [f"{cuts.label[r]},{cuts.family[r]},{cuts.index[r]},{cuts.n_cells[r]},{cuts.base[r]:.3f},"
-             f"{cuts.take_up[r]:.3f},{cuts.allowance[r]:.3f},{cuts.length[r]:.3f},{int(cuts.closed[r])}"
-             for r in range(len(cuts.label))]
+    rows += [
+        f"{cuts.label[r]},{cuts.family[r]},{cuts.index[r]},{cuts.n_cells[r]},{cuts.base[r]:.3f},"
+        f"{cuts.take_up[r]:.3f},{cuts.allowance[r]:.3f},{cuts.length[r]:.3f},{int(cuts.closed[r])}"
+        for r in range(len(cuts.label))
+    ]
     write_atomic(out / "cut-list.csv", "\n".join(rows) + "\n")
     pulls = block_pulls(design.weave, design.theta, design.material)
     rows = ["block,cells,circumferential_mm,ribbon,take_up_mm"]
     for k in range(len(pulls.block)):
         b = pulls.block[k]
-        rows.append(f"{b + 1},{pulls.n_cells[b]},{pulls.circumferential[b]:.3f},{cuts.label[pulls.ribbon[k]]},"
-                    f"{pulls.take_up[k]:.3f}")
+        rows.append(f"{b + 1},{pulls.n_cells[b]},{pulls.circumferential[b]:.3f},{cuts.label[pulls.ribbon[k]]},{pulls.take_up[k]:.3f}")
     write_atomic(out / "blocks.csv", "\n".join(rows) + "\n")
     written += [out / "cut-list.csv", out / "blocks.csv"]
 
@@ -195,16 +209,17 @@ def _write_all(design, out: Path, shape, shape_formats, target, log) -> list[Pat
         from snagstudio.patterns3d import format_face_pattern
 
         # the [weave ...] header lets `snagstudio solve pattern.txt` rebuild the weave without --weave
-        write_atomic(out / "pattern.txt", format_face_pattern(
-            design.weave, design.theta, comment=f"{design.name} ({design.weave.name}): # snag, . substrate",
-            spec=design.weave_spec))
+        write_atomic(
+            out / "pattern.txt",
+            format_face_pattern(
+                design.weave, design.theta, comment=f"{design.name} ({design.weave.name}): # snag, . substrate", spec=design.weave_spec
+            ),
+        )
         written.append(out / "pattern.txt")
 
     if shape is not None and shape_formats:
         written += _write_shapes(shape, out, shape_formats, target, log)
     return written
-
-
 
 
 def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
@@ -219,23 +234,22 @@ def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
         from solver.registration import apply_transform
 
         dev = shape_deviation(shape, target)
-        log(f"deviation to {target.name}: rms {dev.rms:.3f} mm, max {dev.hausdorff:.3f} mm "
-            f"over {len(dev.distance)} substrate nodes")
+        log(f"deviation to {target.name}: rms {dev.rms:.3f} mm, max {dev.hausdorff:.3f} mm over {len(dev.distance)} substrate nodes")
         # every rest-shape node (tops and walls too) measured in the pose found for the substrate
         rest_fields["deviation"] = target.distance(apply_transform(shape.nodes, dev.rotation, dev.translation))
-    surfaces = {name: smoothed_export(shape, filled=filled, target=target, deviation=dev)[:3]
-                for name, filled in (("smoothed", False), ("smoothed-filled", True))}
+    surfaces = {
+        name: smoothed_export(shape, filled=filled, target=target, deviation=dev)[:3]
+        for name, filled in (("smoothed", False), ("smoothed-filled", True))
+    }
     written = []
     for fmt in shape_formats:
         written.append(write_shape(shape, out / f"rest-shape.{fmt}", fields=rest_fields))
         for name, (surf, point_data, cell_data) in surfaces.items():
-            written.append(write_mesh(surf.nodes, surf.triangles, out / f"{name}.{fmt}", point_data=point_data,
-                                      cell_data=cell_data))
+            written.append(write_mesh(surf.nodes, surf.triangles, out / f"{name}.{fmt}", point_data=point_data, cell_data=cell_data))
     if dev is not None:
         rows = ["node,rest_node,x_mm,y_mm,z_mm,deviation_mm"]
         rest_node = surfaces["smoothed"][1]["rest_node"]
-        rows += [f"{q},{rest_node[q]},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{d:.6f}"
-                 for q, (p, d) in enumerate(zip(dev.points, dev.distance))]
+        rows += [f"{q},{rest_node[q]},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},{d:.6f}" for q, (p, d) in enumerate(zip(dev.points, dev.distance))]
         write_atomic(out / "deviation.csv", "\n".join(rows) + "\n")
         written.append(out / "deviation.csv")
     return written
@@ -267,8 +281,7 @@ def run(args) -> int:
             data["solver"]["preset"] = args.preset
         # re-validate through the schema so CLI overrides get the same checks as the file
         design = replace(parse_design(data, source="command line", check_target=False), target=design.target)
-    files = export_design(design, args.out, shape_formats=formats, solve=not args.no_solve,
-                          log=lambda m: print(m, file=sys.stderr))
+    files = export_design(design, args.out, shape_formats=formats, solve=not args.no_solve, log=lambda m: print(m, file=sys.stderr))
     for f in files:
         print(f)
     return 0

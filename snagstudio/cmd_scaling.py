@@ -30,19 +30,28 @@ from pathlib import Path
 import numpy as np
 
 PANELS = {
-    "a": ("square", "M/N"), "b": ("strip", "M/N"),
-    "c": ("square", "t"), "d": ("strip", "t"),
-    "e": ("square", "E/E0"), "f": ("strip", "E/E0"),
+    "a": ("square", "M/N"),
+    "b": ("strip", "M/N"),
+    "c": ("square", "t"),
+    "d": ("strip", "t"),
+    "e": ("square", "E/E0"),
+    "f": ("strip", "E/E0"),
 }
 NODE_SETS = ("substrate", "offsnag")
 # the paper's claims (section 4 and conclusions), exponent of |κ| per (snag, x-quantity, component)
 CLAIMS = {
-    ("square", "M/N", "kx"): -1 / 3, ("square", "M/N", "ky"): -1 / 3,
-    ("strip", "M/N", "kx"): -1 / 3, ("strip", "M/N", "ky"): -1 / 3,
-    ("square", "t", "kx"): 1 / 3, ("square", "t", "ky"): 1 / 3,
-    ("strip", "t", "kx"): 1 / 3, ("strip", "t", "ky"): -1 / 3,
-    ("square", "E/E0", "kx"): 0.0, ("square", "E/E0", "ky"): 0.0,
-    ("strip", "E/E0", "kx"): 0.0, ("strip", "E/E0", "ky"): 0.0,
+    ("square", "M/N", "kx"): -1 / 3,
+    ("square", "M/N", "ky"): -1 / 3,
+    ("strip", "M/N", "kx"): -1 / 3,
+    ("strip", "M/N", "ky"): -1 / 3,
+    ("square", "t", "kx"): 1 / 3,
+    ("square", "t", "ky"): 1 / 3,
+    ("strip", "t", "kx"): 1 / 3,
+    ("strip", "t", "ky"): -1 / 3,
+    ("square", "E/E0", "kx"): 0.0,
+    ("square", "E/E0", "ky"): 0.0,
+    ("strip", "E/E0", "kx"): 0.0,
+    ("strip", "E/E0", "ky"): 0.0,
 }
 SLOPE_TOL = 0.1  # |fitted - claimed exponent| counted as "reproduced"
 
@@ -66,9 +75,9 @@ def snag_pattern(snag: str, M: int, N: int) -> np.ndarray:
     p = np.zeros((M, M), dtype=bool)
     c = (M - N) // 2
     if snag == "square":
-        p[c:c + N, c:c + N] = True
+        p[c : c + N, c : c + N] = True
     else:
-        p[(M - 1) // 2, c:c + N] = True  # one cell wide in x, N long in y
+        p[(M - 1) // 2, c : c + N] = True  # one cell wide in x, N long in y
     return p
 
 
@@ -95,8 +104,7 @@ def build_jobs(panels, N_values, M_values, M_fixed, t_factors, E_factors) -> lis
             if xq == "M/N":
                 Ms = [M for M in M_values if M >= N + 2 and (M - N) % 2 == 0]
                 if not Ms:
-                    raise ValueError(f"panel {panel}: no sheet size in {list(M_values)} fits N={N} "
-                                     "(need M >= N + 2, M - N even)")
+                    raise ValueError(f"panel {panel}: no sheet size in {list(M_values)} fits N={N} (need M >= N + 2, M - N even)")
                 for M in Ms:
                     add(panel, snag, M, N, 1.0, 1.0)
             elif xq == "t":
@@ -105,8 +113,7 @@ def build_jobs(panels, N_values, M_values, M_fixed, t_factors, E_factors) -> lis
             else:
                 for ef in E_factors:
                     add(panel, snag, M_fixed, N, 1.0, ef)
-    return [dict(snag=k[0], M=k[1], N=k[2], t_factor=k[3], E_factor=k[4], panels=";".join(sorted(v)))
-            for k, v in sorted(jobs.items())]
+    return [dict(snag=k[0], M=k[1], N=k[2], t_factor=k[3], E_factor=k[4], panels=";".join(sorted(v))) for k, v in sorted(jobs.items())]
 
 
 def run_job(job: dict, preset: str = "final", stable: bool = True) -> dict:
@@ -126,9 +133,17 @@ def run_job(job: dict, preset: str = "final", stable: bool = True) -> dict:
         row.update(status="failed", error=str(exc).replace("\n", " "), seconds=time.perf_counter() - t0)
         return row
     st = shape.stats
-    row.update(status="ok", error="", seconds=time.perf_counter() - t0, increments=st.get("increments"),
-               iterations=st.get("iterations"), relative_residual=st.get("relative_residual"),
-               energy=shape.energy, stable_state=int(shape.stable), switches=len(st.get("switches", [])))
+    row.update(
+        status="ok",
+        error="",
+        seconds=time.perf_counter() - t0,
+        increments=st.get("increments"),
+        iterations=st.get("iterations"),
+        relative_residual=st.get("relative_residual"),
+        energy=shape.energy,
+        stable_state=int(shape.stable),
+        switches=len(st.get("switches", [])),
+    )
     grid = shape.grid
     for nodes, exclude in (("substrate", None), ("offsnag", snag_corner_mask(pattern))):
         for measure, (kx, ky) in all_curvatures(grid, exclude).items():
@@ -142,8 +157,7 @@ def column(component: str, measure: str, nodes: str) -> str:
     return f"{component}_{measure}" + ("" if nodes == "substrate" else f"_{nodes}")
 
 
-def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progress: bool = True,
-              stable: bool = True) -> list[dict]:
+def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progress: bool = True, stable: bool = True) -> list[dict]:
     """Run every job (in a pool of ``workers`` processes when > 1), with a tqdm progress bar.
 
     Returns
@@ -163,8 +177,7 @@ def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progres
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # one BLAS thread per worker: the cores are shared by the runs, not by one run's BLAS
-        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                                                "SNAGSTUDIO_LDL_THREADS")}
+        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "SNAGSTUDIO_LDL_THREADS")}
         os.environ.update({k: "1" for k in saved})
         try:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
@@ -231,9 +244,15 @@ def panel_series(rows, panel, measure, nodes):
     for comp in ("kx", "ky"):
         col = column(comp, measure, nodes)
         for N in sorted({r["N"] for r in rows if panel in r["panels"].split(";")}):
-            pts = [(x_value(r, xq), abs(r[col])) for r in rows
-                   if panel in r["panels"].split(";") and r["N"] == N and r["status"] == "ok"
-                   and np.isfinite(r.get(col, np.nan)) and r[col] != 0]
+            pts = [
+                (x_value(r, xq), abs(r[col]))
+                for r in rows
+                if panel in r["panels"].split(";")
+                and r["N"] == N
+                and r["status"] == "ok"
+                and np.isfinite(r.get(col, np.nan))
+                and r[col] != 0
+            ]
             pts.sort()
             out[(N, comp)] = (np.array([p[0] for p in pts]), np.array([p[1] for p in pts]))
     return out
@@ -286,31 +305,46 @@ def _fmt_claim(c: float) -> str:
 
 def slopes_markdown(rows, panels, measures, fit_min_ratio) -> str:
     """Markdown: slope tables per node set, the strip's κ_y > κ_x check and the failed runs."""
-    lines = ["# Fitted log-log slopes of |κ| (paper Fig. 4)", "",
-             f"Slope of log|κ| against log x by least squares. Fit range: M/N >= {fit_min_ratio:g} for "
-             "panels a, b (the paper's claim is for large M/N); the whole range for t and E/E0 panels. "
-             f"Verdict: **yes** if |slope − claim| ≤ {SLOPE_TOL:g}, **sign only** if only the sign agrees, "
-             "**no** otherwise. Each cell: slope (range of x, number of runs) verdict.", ""]
+    lines = [
+        "# Fitted log-log slopes of |κ| (paper Fig. 4)",
+        "",
+        f"Slope of log|κ| against log x by least squares. Fit range: M/N >= {fit_min_ratio:g} for "
+        "panels a, b (the paper's claim is for large M/N); the whole range for t and E/E0 panels. "
+        f"Verdict: **yes** if |slope − claim| ≤ {SLOPE_TOL:g}, **sign only** if only the sign agrees, "
+        "**no** otherwise. Each cell: slope (range of x, number of runs) verdict.",
+        "",
+    ]
     for nodes in NODE_SETS:
-        title = ("all substrate nodes (NaN only inside snag blocks)" if nodes == "substrate"
-                 else "substrate nodes off the snags (wall feet dropped too)")
-        lines += [f"## Nodes: {title}", "",
-                  "| panel | snag | x | N | κ | paper | " + " | ".join(measures) + " |",
-                  "|---|---|---|---|---|---|" + "---|" * len(measures)]
+        title = (
+            "all substrate nodes (NaN only inside snag blocks)"
+            if nodes == "substrate"
+            else "substrate nodes off the snags (wall feet dropped too)"
+        )
+        lines += [
+            f"## Nodes: {title}",
+            "",
+            "| panel | snag | x | N | κ | paper | " + " | ".join(measures) + " |",
+            "|---|---|---|---|---|---|" + "---|" * len(measures),
+        ]
         for e in slope_table(rows, panels, measures, nodes, fit_min_ratio):
             cells = []
             for m in measures:
                 s, lo, hi, n = e["fits"][m]
-                cells.append("n/a" if not np.isfinite(s) else
-                             f"{s:+.3f} ({lo:.3g}–{hi:.3g}, {n}) {verdict(s, e['claim'])}")
-            lines.append(f"| {e['panel']} | {e['snag']} | {e['x']} | {e['N']} | {'κ_x' if e['comp'] == 'kx' else 'κ_y'} "
-                         f"| {_fmt_claim(e['claim'])} | " + " | ".join(cells) + " |")
+                cells.append("n/a" if not np.isfinite(s) else f"{s:+.3f} ({lo:.3g}–{hi:.3g}, {n}) {verdict(s, e['claim'])}")
+            lines.append(
+                f"| {e['panel']} | {e['snag']} | {e['x']} | {e['N']} | {'κ_x' if e['comp'] == 'kx' else 'κ_y'} "
+                f"| {_fmt_claim(e['claim'])} | " + " | ".join(cells) + " |"
+            )
         lines.append("")
     # the qualitative claim: strip κ_y > κ_x
     strip = [r for r in rows if r["snag"] == "strip" and r["status"] == "ok"]
     if strip:
-        lines += ["## Strip: is |κ_y| > |κ_x| (paper: always)?", "",
-                  "| measure | nodes | runs with \\|κ_y\\| > \\|κ_x\\| |", "|---|---|---|"]
+        lines += [
+            "## Strip: is |κ_y| > |κ_x| (paper: always)?",
+            "",
+            "| measure | nodes | runs with \\|κ_y\\| > \\|κ_x\\| |",
+            "|---|---|---|",
+        ]
         for nodes in NODE_SETS:
             for m in measures:
                 kx = np.array([abs(r[column("kx", m, nodes)]) for r in strip])
@@ -357,8 +391,15 @@ def plot_panels(rows, panels, measure, nodes, path: Path) -> None:
             for comp, mk, fill in (("kx", "o", c), ("ky", "s", "none")):
                 x, k = series[(N, comp)]
                 if len(x):
-                    ax.plot(x, k, marker=mk, color=c, mfc=fill, ls="-" if comp == "kx" else "--",
-                            label=f"{'κ_x' if comp == 'kx' else 'κ_y'} N={N}")
+                    ax.plot(
+                        x,
+                        k,
+                        marker=mk,
+                        color=c,
+                        mfc=fill,
+                        ls="-" if comp == "kx" else "--",
+                        label=f"{'κ_x' if comp == 'kx' else 'κ_y'} N={N}",
+                    )
                     allx.append(x)
                     allk.append(k)
         if allx:
@@ -366,8 +407,14 @@ def plot_panels(rows, panels, measure, nodes, path: Path) -> None:
             k = np.concatenate(allk)
             xs = np.geomspace(x.min(), x.max(), 20)
             for comp_claim in sorted({CLAIMS[(snag, xq, c)] for c in ("kx", "ky")}):
-                ax.plot(xs, np.exp(np.mean(np.log(k))) * (xs / np.exp(np.mean(np.log(x)))) ** comp_claim,
-                        color="0.5", ls=":", lw=1.5, label=f"paper slope {_fmt_claim(comp_claim)}")
+                ax.plot(
+                    xs,
+                    np.exp(np.mean(np.log(k))) * (xs / np.exp(np.mean(np.log(x)))) ** comp_claim,
+                    color="0.5",
+                    ls=":",
+                    lw=1.5,
+                    label=f"paper slope {_fmt_claim(comp_claim)}",
+                )
             ax.set_xscale("log")
             ax.set_yscale("log")
             short = matplotlib.ticker.FuncFormatter(_short_tick)  # "2" not "2x10^0": no overlap
@@ -405,28 +452,31 @@ def _ints(text: str) -> list[int]:
 def register(subparsers) -> None:
     from snagstudio.errors import int_at_least
 
-    p = subparsers.add_parser("scaling", help="run the paper's scaling study (Fig. 4) and write CSV, plots, slopes",
-                              description=__doc__.split("\n\n")[0])
+    p = subparsers.add_parser(
+        "scaling", help="run the paper's scaling study (Fig. 4) and write CSV, plots, slopes", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--panels", default="abcdef", help="which panels of Fig. 4 (letters a-f; default abcdef)")
     p.add_argument("--N", default="3,5,7", help="snag sizes N (odd; default 3,5,7)")
     p.add_argument("--m-max", type=int, default=31, help="largest sheet M for panels a, b (default 31)")
     p.add_argument("--m-values", default=None, help="explicit sheet sizes M for panels a, b (overrides --m-max)")
     p.add_argument("--m-fixed", type=int, default=17, help="sheet M for the t and E panels (default 17)")
-    p.add_argument("--t-factors", default="0.25,0.397,0.63,1,1.587,2.52,4",
-                   help="t / t0 (Mylar 0.1905 mm) for panels c, d")
+    p.add_argument("--t-factors", default="0.25,0.397,0.63,1,1.587,2.52,4", help="t / t0 (Mylar 0.1905 mm) for panels c, d")
     p.add_argument("--E-factors", default="0.1,0.316,1,3.16,10", help="E / E0 (Mylar) for panels e, f")
-    p.add_argument("--measure", default="circle,parabola,local,local-all",
-                   help="curvature measures for plots and table (CSV always has all)")
+    p.add_argument(
+        "--measure", default="circle,parabola,local,local-all", help="curvature measures for plots and table (CSV always has all)"
+    )
     p.add_argument("--fit-min-ratio", type=float, default=3.0, help="fit slopes of panels a, b over M/N >= this")
     p.add_argument("--preset", default="final", help="solver preset (final, preview, reference)")
-    p.add_argument("--path-end", action="store_true",
-                   help="measure the path's end point instead of the stable rest shape (what a solver without the "
-                        "stability check reports; on symmetric snags it can be an unstable equilibrium)")
+    p.add_argument(
+        "--path-end",
+        action="store_true",
+        help="measure the path's end point instead of the stable rest shape (what a solver without the "
+        "stability check reports; on symmetric snags it can be an unstable equilibrium)",
+    )
     p.add_argument("--workers", type=int_at_least(1), default=2, help="processes (default 2: both cores)")
     p.add_argument("--out", default="docs/scaling", help="output folder (default docs/scaling)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--from-csv", default=None,
-                   help="skip solving: rebuild plots and slopes.md from an earlier runs.csv")
+    p.add_argument("--from-csv", default=None, help="skip solving: rebuild plots and slopes.md from an earlier runs.csv")
     p.set_defaults(func=run)
 
 
@@ -464,8 +514,7 @@ def run(args) -> int:
     else:
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        rows = run_study(jobs, workers=args.workers, preset=args.preset, progress=not args.no_progress,
-                         stable=not args.path_end)
+        rows = run_study(jobs, workers=args.workers, preset=args.preset, progress=not args.no_progress, stable=not args.path_end)
         wall = time.perf_counter() - t0
         write_csv(rows, out / "runs.csv")
     md = slopes_markdown(rows, panels, measures, args.fit_min_ratio)
@@ -473,8 +522,10 @@ def run(args) -> int:
     if args.from_csv:
         md += f"\nRebuilt from {args.from_csv}: {len(rows)} runs, solver time summed over runs {solver_time:.1f} s.\n"
     else:
-        md += (f"\n{len(rows)} runs in {wall:.1f} s wall time with {args.workers} worker(s), preset "
-               f"'{args.preset}'{', path end' if args.path_end else ''}; solver time summed over runs {solver_time:.1f} s.\n")
+        md += (
+            f"\n{len(rows)} runs in {wall:.1f} s wall time with {args.workers} worker(s), preset "
+            f"'{args.preset}'{', path end' if args.path_end else ''}; solver time summed over runs {solver_time:.1f} s.\n"
+        )
     (out / "slopes.md").write_text(md)
     for nodes in NODE_SETS:
         for m in measures:

@@ -51,16 +51,21 @@ def add_preset_argument(parser, default_text: str = "final", help_text: str = "s
     """``--preset`` with the solver's preset names as choices."""
     import solver
 
-    parser.add_argument(flag, default=None, choices=list(solver.PRESETS),
-                        help=f"{help_text}: {', '.join(solver.PRESETS)} (default {default_text})")
+    parser.add_argument(
+        flag, default=None, choices=list(solver.PRESETS), help=f"{help_text}: {', '.join(solver.PRESETS)} (default {default_text})"
+    )
 
 
 def add_max_cells_argument(parser) -> None:
     from snagstudio.errors import int_at_least
 
-    parser.add_argument("--max-cells", type=int_at_least(1), default=DEFAULT_MAX_CELLS, metavar="N",
-                        help=f"refuse weaves of more cells than this (default {DEFAULT_MAX_CELLS}, the app's limit: "
-                             "a larger solve takes minutes to hours)")
+    parser.add_argument(
+        "--max-cells",
+        type=int_at_least(1),
+        default=DEFAULT_MAX_CELLS,
+        metavar="N",
+        help=f"refuse weaves of more cells than this (default {DEFAULT_MAX_CELLS}, the app's limit: a larger solve takes minutes to hours)",
+    )
 
 
 def check_cells(n_cells: int, max_cells: int, what: str = "the weave") -> None:
@@ -68,8 +73,10 @@ def check_cells(n_cells: int, max_cells: int, what: str = "the weave") -> None:
     from snagstudio.errors import UsageError
 
     if n_cells > max_cells:
-        raise UsageError(f"{what} has {n_cells} cells, more than --max-cells {max_cells}; a solve of that size "
-                         f"takes minutes or more: pass --max-cells {n_cells} to run it anyway")
+        raise UsageError(
+            f"{what} has {n_cells} cells, more than --max-cells {max_cells}; a solve of that size "
+            f"takes minutes or more: pass --max-cells {n_cells} to run it anyway"
+        )
 
 
 class SolveProgress:
@@ -93,8 +100,12 @@ class SolveProgress:
         import time
 
         while True:  # at once, then every second
-            print(f"\r{self.label}: {time.perf_counter() - self.t0:.0f} s, {self.iterations} Newton iterations",
-                  end="", file=sys.stderr, flush=True)
+            print(
+                f"\r{self.label}: {time.perf_counter() - self.t0:.0f} s, {self.iterations} Newton iterations",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
             if self._stop.wait(1.0):
                 break
 
@@ -117,17 +128,21 @@ class SolveProgress:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("solve", help="solve the rest shape of a snag pattern",
-                              description="Solve the rest shape of a snag pattern: a sheet's text grid ('#'/'.') or "
-                                          ".csv, a per-face text pattern of a 3D weave ('[weave cone:7]', "
-                                          "'[face 0]', ... as written by 'snagstudio design' and 'export'), "
-                                          "or a design .json.")
+    p = subparsers.add_parser(
+        "solve",
+        help="solve the rest shape of a snag pattern",
+        description="Solve the rest shape of a snag pattern: a sheet's text grid ('#'/'.') or "
+        ".csv, a per-face text pattern of a 3D weave ('[weave cone:7]', "
+        "'[face 0]', ... as written by 'snagstudio design' and 'export'), "
+        "or a design .json.",
+    )
     p.add_argument("pattern", help="pattern file: text grid ('#' snag, '.' substrate), per-face text, .csv or design .json")
     p.add_argument("--out", required=True, help="output file: .npz, .ply, .obj, .stl, .vtu or .glb")
     from snagstudio.patterns3d import WEAVE_SPEC_HELP
 
-    p.add_argument("--weave", default=None, metavar="SPEC",
-                   help=f"the weave of a per-face pattern without a '[weave ...]' line: {WEAVE_SPEC_HELP}")
+    p.add_argument(
+        "--weave", default=None, metavar="SPEC", help=f"the weave of a per-face pattern without a '[weave ...]' line: {WEAVE_SPEC_HELP}"
+    )
     add_preset_argument(p, default_text="the design's, else final")
     add_max_cells_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -223,16 +238,34 @@ def run(args) -> int:
         shape = solver.solve(pattern, weave=weave, material=material, preset=preset, should_stop=progress.poll)
     write_shape(shape, out)
     st = shape.stats
-    print(json.dumps({
-        "out": str(out), "cells": int(shape.weave.n_cells), "snag_cells": int(shape.theta.sum()),
-        "snag_blocks": int(shape.trivial.n_blocks), "dof": st["n_dof"], "increments": st["increments"],
-        "preset": preset, "material": material.to_dict(),
-        "newton_iterations": st["iterations"], "relative_residual": st["relative_residual"],
-        "energy_Nmm": shape.energy, "max_bar_strain": st.get("max_bar_strain"), "time_s": round(st["total_time"], 4),
-        # the rest shape is a stable equilibrium; a switch means the pattern's symmetric state was left for it
-        "stable": bool(st.get("stable")),
-        "branch_switches": [{"lambda": round(float(w["lambda"]), 6), "energy_before_Nmm": float(w["energy_before"]),
-                             "energy_after_Nmm": float(w["energy_after"]), "kind": w["kind"]}
-                            for w in st.get("switches", [])],
-    }))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "cells": int(shape.weave.n_cells),
+                "snag_cells": int(shape.theta.sum()),
+                "snag_blocks": int(shape.trivial.n_blocks),
+                "dof": st["n_dof"],
+                "increments": st["increments"],
+                "preset": preset,
+                "material": material.to_dict(),
+                "newton_iterations": st["iterations"],
+                "relative_residual": st["relative_residual"],
+                "energy_Nmm": shape.energy,
+                "max_bar_strain": st.get("max_bar_strain"),
+                "time_s": round(st["total_time"], 4),
+                # the rest shape is a stable equilibrium; a switch means the pattern's symmetric state was left for it
+                "stable": bool(st.get("stable")),
+                "branch_switches": [
+                    {
+                        "lambda": round(float(w["lambda"]), 6),
+                        "energy_before_Nmm": float(w["energy_before"]),
+                        "energy_after_Nmm": float(w["energy_after"]),
+                        "kind": w["kind"],
+                    }
+                    for w in st.get("switches", [])
+                ],
+            }
+        )
+    )
     return 0

@@ -27,8 +27,7 @@ from snagstudio.patterns import write_atomic
 SHAPE_SUFFIXES = (".npz", ".ply", ".obj", ".stl", ".vtu", ".glb")
 
 #: RGBA vertex colours by node kind (substrate, top, wall, filled) for viewers of GLB/PLY files
-KIND_COLOURS = np.array([[150, 170, 190, 255], [235, 140, 50, 255], [90, 160, 90, 255], [205, 205, 215, 255]],
-                        dtype=np.uint8)
+KIND_COLOURS = np.array([[150, 170, 190, 255], [235, 140, 50, 255], [90, 160, 90, 255], [205, 205, 215, 255]], dtype=np.uint8)
 
 #: ``node_kind`` of nodes that hole filling made (smoothed-surface export only)
 FILLED = 3
@@ -37,9 +36,7 @@ FILLED = 3
 def _suffix(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix not in SHAPE_SUFFIXES:
-        raise ValueError(
-            f"cannot export {path}: unknown suffix {path.suffix!r}; use one of {', '.join(SHAPE_SUFFIXES)}"
-        )
+        raise ValueError(f"cannot export {path}: unknown suffix {path.suffix!r}; use one of {', '.join(SHAPE_SUFFIXES)}")
     return suffix
 
 
@@ -123,7 +120,9 @@ def write_mesh(nodes, triangles, path, point_data=None, cell_data=None) -> Path:
         import meshio
 
         mesh = meshio.Mesh(
-            nodes, [("triangle", triangles)], point_data=dict(point_data),
+            nodes,
+            [("triangle", triangles)],
+            point_data=dict(point_data),
             cell_data={k: [v] for k, v in cell_data.items()},
         )
         # meshio writes to a path only; write next to the target, then rename
@@ -286,8 +285,15 @@ def _trivial_stand_in(shape):
     pn = np.asarray(shape.trivial.point_node, dtype=np.int64)
     tn = np.asarray(shape.trivial_nodes, dtype=np.float64)
     pp = np.where((pn >= 0)[:, None], tn[np.maximum(pn, 0)], np.nan)
-    return types.SimpleNamespace(nodes=tn, triangles=shape.triangles, triangle_kind=shape.triangle_kind,
-                                 weave=shape.weave, theta=shape.theta, trivial=shape.trivial, point_positions=pp)
+    return types.SimpleNamespace(
+        nodes=tn,
+        triangles=shape.triangles,
+        triangle_kind=shape.triangle_kind,
+        weave=shape.weave,
+        theta=shape.theta,
+        trivial=shape.trivial,
+        point_positions=pp,
+    )
 
 
 def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None, frame: str = "shape"):
@@ -349,8 +355,7 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
     else:
         disp = surf.nodes - trivial[surf.node_index]
     kind = np.where(made, FILLED, node_kind[np.maximum(surf.node_index, 0)]).astype(np.int8)
-    point_data = {"node_kind": kind, "rest_node": np.where(made, -1, surf.node_index).astype(np.int64),
-                  "displacement": disp}
+    point_data = {"node_kind": kind, "rest_node": np.where(made, -1, surf.node_index).astype(np.int64), "displacement": disp}
     if deviation is None and target is not None:
         from solver.deviation import shape_deviation
 
@@ -359,8 +364,9 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
     if deviation is not None:
         d = np.asarray(deviation.distance, dtype=np.float64)
         if d.shape != (base_n,):
-            raise ValueError(f"the deviation has {d.size} nodes, the smoothed surface of this shape has {base_n}: "
-                             "it was computed for another shape")
+            raise ValueError(
+                f"the deviation has {d.size} nodes, the smoothed surface of this shape has {base_n}: it was computed for another shape"
+            )
         R, t = np.asarray(deviation.rotation), np.asarray(deviation.translation)
         if made.any():
             if target is None:
@@ -380,8 +386,7 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
     return surf, point_data, {"filled": surf.filled.astype(np.int8)}, deviation
 
 
-def write_smoothed(shape, path, *, filled: bool = False, target=None, deviation=None, frame: str = "shape",
-                   fields=None) -> Path:
+def write_smoothed(shape, path, *, filled: bool = False, target=None, deviation=None, frame: str = "shape", fields=None) -> Path:
     """Write the smoothed surface of a rest shape (or its hole-filled display surface).
 
     Parameters
@@ -407,8 +412,7 @@ def write_smoothed(shape, path, *, filled: bool = False, target=None, deviation=
     """
     path = Path(path)
     _suffix(path)
-    surf, point_data, cell_data, _ = smoothed_export(shape, filled=filled, target=target, deviation=deviation,
-                                                     frame=frame)
+    surf, point_data, cell_data, _ = smoothed_export(shape, filled=filled, target=target, deviation=deviation, frame=frame)
     extra = _check_fields(fields, len(surf.nodes), "per-node")
     clash = set(extra) & set(point_data)
     if clash:

@@ -37,8 +37,7 @@ def _scale(units: str, scale: float | None) -> float:
     return s
 
 
-def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: bool = False,
-              check_size: bool = True):
+def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: bool = False, check_size: bool = True):
     """Read a triangle mesh file into a :class:`trimesh.Trimesh` in mm.
 
     Parameters
@@ -90,8 +89,7 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
             m = meshio.read(str(path))
             tri = [c.data for c in m.cells if c.type == "triangle"]
             quad = [c.data for c in m.cells if c.type == "quad"]
-            faces = [np.asarray(t) for t in tri] + [np.asarray(q)[:, [0, 1, 2]] for q in quad] + \
-                    [np.asarray(q)[:, [0, 2, 3]] for q in quad]
+            faces = [np.asarray(t) for t in tri] + [np.asarray(q)[:, [0, 1, 2]] for q in quad] + [np.asarray(q)[:, [0, 2, 3]] for q in quad]
             if faces:
                 mesh = trimesh.Trimesh(np.asarray(m.points)[:, :3], np.concatenate(faces), process=False)
         except Exception as exc:
@@ -105,8 +103,9 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
     f = np.asarray(mesh.faces)
     if f.size and (f.min() < 0 or f.max() >= len(v)):
         k = int(np.flatnonzero((f < 0).any(axis=1) | (f >= len(v)).any(axis=1))[0])
-        raise InputError(f"target file {str(path)!r}: face {k} uses vertex {int(f[k].max())} (counted from 0), "
-                         f"but the file has only {len(v)} vertices")
+        raise InputError(
+            f"target file {str(path)!r}: face {k} uses vertex {int(f[k].max())} (counted from 0), but the file has only {len(v)} vertices"
+        )
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
         raise ValueError(f"target file {str(path)!r}: vertex {int(np.flatnonzero(bad)[0])} has non-finite coordinates")
@@ -118,8 +117,10 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
     diag = float(np.linalg.norm(mesh.extents))
     if check_size and not MIN_SIZE_MM <= diag <= MAX_SIZE_MM:
         hint = " (in metres? pass units='m')" if diag < MIN_SIZE_MM else " (wrong units?)"
-        raise ValueError(f"target file {str(path)!r} is {diag:.4g} mm across after scaling by {s:g}; "
-                         f"expected {MIN_SIZE_MM:g} mm .. {MAX_SIZE_MM:g} mm{hint}")
+        raise ValueError(
+            f"target file {str(path)!r} is {diag:.4g} mm across after scaling by {s:g}; "
+            f"expected {MIN_SIZE_MM:g} mm .. {MAX_SIZE_MM:g} mm{hint}"
+        )
     mesh.metadata["name"] = path.stem
     return mesh
 
@@ -133,8 +134,7 @@ def largest_piece(mesh):
     return pieces[int(np.argmax(areas))]  # argmax: the first on ties, so the choice is reproducible
 
 
-def load_target(path, *, units: str = "mm", scale: float | None = None, largest: bool = False,
-                check_size: bool = True) -> Target:
+def load_target(path, *, units: str = "mm", scale: float | None = None, largest: bool = False, check_size: bool = True) -> Target:
     """Read a mesh file as a :class:`solver.deviation.Target` (see :func:`load_mesh` for options)."""
     mesh = load_mesh(path, units=units, scale=scale, largest=largest, check_size=check_size)
     return Target(np.asarray(mesh.vertices), np.asarray(mesh.faces), name=mesh.metadata["name"])
@@ -184,9 +184,14 @@ class Patch:
 
     def describe(self) -> dict:
         """How the patch was cut, for notes and JSON."""
-        return {"center_mm": np.round(self.center, 3).tolist(), "normal": np.round(self.normal, 4).tolist(),
-                "axis_u": np.round(self.axis, 4).tolist(), "size_mm": self.size,
-                "faces": int(len(self.faces)), "vertices": int(len(self.vertices))}
+        return {
+            "center_mm": np.round(self.center, 3).tolist(),
+            "normal": np.round(self.normal, 4).tolist(),
+            "axis_u": np.round(self.axis, 4).tolist(),
+            "size_mm": self.size,
+            "faces": int(len(self.faces)),
+            "vertices": int(len(self.vertices)),
+        }
 
 
 def _transport(e: np.ndarray, n_from: np.ndarray, n_to: np.ndarray) -> np.ndarray:
@@ -292,5 +297,4 @@ def cut_patch(mesh, center, size: float = 94.5, *, axis=None) -> Patch:
     if len(where):
         keep = keep[labels == labels[where[0]]]
     used, inv = np.unique(F[keep], return_inverse=True)
-    return Patch(vertices=V[used], faces=inv.reshape(-1, 3), uv=uv[used], center=p0, normal=n0, axis=e1,
-                 size=size, source_faces=keep)
+    return Patch(vertices=V[used], faces=inv.reshape(-1, 3), uv=uv[used], center=p0, normal=n0, axis=e1, size=size, source_faces=keep)

@@ -23,8 +23,9 @@ def cli(*args, cwd, env_extra=None, timeout=300, **kw):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     env.update(env_extra or {})
-    return subprocess.run([sys.executable, "-m", "snagstudio", *map(str, args)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "snagstudio", *map(str, args)], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout, **kw
+    )
 
 
 def snapshot(folder: Path) -> dict:
@@ -53,17 +54,24 @@ def files(tmp_path_factory):
     data = (d / "t3.ply").read_bytes()
     (d / "cut.ply").write_bytes(data[: len(data) // 2])
     # an ASCII PLY whose second face uses a vertex that does not exist
-    (d / "badface.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                                   "property float z\nelement face 2\nproperty list uchar int vertex_indices\n"
-                                   "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n3 0 1 7\n")
+    (d / "badface.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 2\nproperty list uchar int vertex_indices\n"
+        "end_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n3 0 1 7\n"
+    )
     (d / "folder.ply").mkdir()
-    design = {"format": "snagstudio-design", "version": 1, "name": "soft", "weave": {"kind": "sheet", "M": 5, "N": 5},
-              "material": {"E": 1550.0}, "pattern": {"rows": [".....", ".....", "..#..", ".....", "....."]},
-              "solver": {"preset": "preview"}}
+    design = {
+        "format": "snagstudio-design",
+        "version": 1,
+        "name": "soft",
+        "weave": {"kind": "sheet", "M": 5, "N": 5},
+        "material": {"E": 1550.0},
+        "pattern": {"rows": [".....", ".....", "..#..", ".....", "....."]},
+        "solver": {"preset": "preview"},
+    }
     (d / "soft.json").write_text(json.dumps(design))
     (d / "huge.json").write_text(json.dumps({**design, "weave": {"kind": "sheet", "M": 100000}, "pattern": {"cells": [0]}}))
-    (d / "big.json").write_text(json.dumps({**design, "weave": {"kind": "sheet", "M": 200, "N": 200},
-                                            "pattern": {"cells": [0]}}))
+    (d / "big.json").write_text(json.dumps({**design, "weave": {"kind": "sheet", "M": 200, "N": 200}, "pattern": {"cells": [0]}}))
     (d / "latin1.txt").write_bytes(b"..\xe9\n...\n")
     (d / "badchar.txt").write_text("..x\n...\n")
     (d / "bom.txt").write_bytes("\ufeff.....\n.....\n..#..\n.....\n.....\n".encode("utf-8"))
@@ -164,11 +172,21 @@ def test_design_output_that_is_a_file_and_dask_without_its_extra(files, tmp_path
     d = work_dir(files, tmp_path)
     before = snapshot(d)
     check_error(cli("design", "--target", "t3.ply", "--size", "3x3", "--out", "a-file", cwd=d), OUTPUT, "a-file")
-    res = cli("design", "--target", "t3.ply", "--size", "3x3", "--out", "run", "--dask", "tcp://127.0.0.1:9",
-              cwd=d, env_extra={"PYTHONPATH": f"{files / 'no-dask'}{os.pathsep}{REPO}"})
+    res = cli(
+        "design",
+        "--target",
+        "t3.ply",
+        "--size",
+        "3x3",
+        "--out",
+        "run",
+        "--dask",
+        "tcp://127.0.0.1:9",
+        cwd=d,
+        env_extra={"PYTHONPATH": f"{files / 'no-dask'}{os.pathsep}{REPO}"},
+    )
     check_error(res, USAGE, "--dask", "snagstudio[dist]")
-    check_error(cli("scaling", "--out", "a-file", "--panels", "a", "--m-values", "5", "--N", "3", cwd=d),
-                OUTPUT, "a-file")
+    check_error(cli("scaling", "--out", "a-file", "--panels", "a", "--m-values", "5", "--N", "3", cwd=d), OUTPUT, "a-file")
     assert snapshot(d) == before
 
 
@@ -186,8 +204,7 @@ def test_export_errors(files, tmp_path):
 def test_argparse_errors_are_one_line(files, tmp_path):
     check_error(cli("solve", cwd=tmp_path), USAGE, "pattern")
     check_error(cli("bogus-command", cwd=tmp_path), USAGE, "bogus-command")
-    check_error(cli("design", "--target", "x", "--out", "y", "--size", "3", "--weave", "cone:3", cwd=tmp_path),
-                USAGE, "--weave")
+    check_error(cli("design", "--target", "x", "--out", "y", "--size", "3", "--weave", "cone:3", cwd=tmp_path), USAGE, "--weave")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -209,9 +226,24 @@ def test_bom_pattern_and_broken_pipe(files, tmp_path):
     assert json.loads(res.stdout)["snag_cells"] == 1
     # the reader goes away before the report is printed (``| head -0``): no traceback, no noise
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-m", "snagstudio", "solve", str(files / "p.txt"), "--out",
-                             str(tmp_path / "pipe.npz"), "--preset", "preview", "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "snagstudio",
+            "solve",
+            str(files / "p.txt"),
+            "--out",
+            str(tmp_path / "pipe.npz"),
+            "--preset",
+            "preview",
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=tmp_path,
+    )
     proc.stdout.close()
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=300) == 141, err
@@ -241,7 +273,8 @@ def test_a_failed_solve_writes_nothing(files, tmp_path):
         "import solver\n"
         "def _fail(*a, **k):\n"
         "    raise solver.SolverError('self-morphing did not converge', {'reason': 'test'})\n"
-        "solver.solve = _fail\n")
+        "solver.solve = _fail\n"
+    )
     env = {"PYTHONPATH": f"{fail}{os.pathsep}{REPO}"}
     (tmp_path / "w").mkdir()
     d = work_dir(files, tmp_path / "w")
@@ -305,8 +338,13 @@ def test_solve_shows_progress_on_a_terminal(tmp_path):
 
     def run(*extra):
         master, slave = pty.openpty()
-        proc = subprocess.Popen([sys.executable, "-m", "snagstudio", "solve", "p30.txt", "--out", "x.npz", *extra],
-                                cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=slave)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "snagstudio", "solve", "p30.txt", "--out", "x.npz", *extra],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=slave,
+        )
         os.close(slave)
         seen = b""
         while True:
@@ -334,9 +372,28 @@ def test_solve_shows_progress_on_a_terminal(tmp_path):
 def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
     """--weave Soft.JSON: the file is found as spelled and its material (E = 1550 MPa) is the run's."""
     (tmp_path / "Soft.JSON").write_bytes((files / "soft.json").read_bytes())
-    res = cli("design", "--target", files / "t3.ply", "--weave", "Soft.JSON", "--out", "run", "--population", "4",
-              "--generations", "1", "--workers", "1", "--top", "1", "--preset", "preview", "--final-preset", "preview",
-              cwd=tmp_path)
+    res = cli(
+        "design",
+        "--target",
+        files / "t3.ply",
+        "--weave",
+        "Soft.JSON",
+        "--out",
+        "run",
+        "--population",
+        "4",
+        "--generations",
+        "1",
+        "--workers",
+        "1",
+        "--top",
+        "1",
+        "--preset",
+        "preview",
+        "--final-preset",
+        "preview",
+        cwd=tmp_path,
+    )
     assert res.returncode == 0, res.stderr
     # the progress bar counts the generations asked for (after the initial one), not one more
     assert "1/1 [" in res.stderr and "/2 [" not in res.stderr and "2/1" not in res.stderr, res.stderr
@@ -361,10 +418,19 @@ def test_design_resume_with_a_broken_checkpoint_or_run_file(files, tmp_path):
     check_error(cli("design", "--resume", "--out", "run", cwd=d), INPUT, "checkpoint.npz", "not an .npz")
     assert snapshot(d) == before
     opts = GAOptions(population_size=4, max_generations=2, elite_count=1, n_seeded=2)
-    state = GAState(options=opts, n_genes=5, generation=0, population=np.zeros((4, 5), bool), scores=np.zeros(4),
-                    rng_state=np.random.default_rng(0).bit_generator.state, history={k: [0] for k in
-                    ("generation", "best", "mean", "evaluations", "requests", "time")}, cache={}, failures={},
-                    best_theta=np.zeros(5, bool), best_score=0.0)
+    state = GAState(
+        options=opts,
+        n_genes=5,
+        generation=0,
+        population=np.zeros((4, 5), bool),
+        scores=np.zeros(4),
+        rng_state=np.random.default_rng(0).bit_generator.state,
+        history={k: [0] for k in ("generation", "best", "mean", "evaluations", "requests", "time")},
+        cache={},
+        failures={},
+        best_theta=np.zeros(5, bool),
+        best_score=0.0,
+    )
     np.savez(run / "checkpoint.npz", **state.to_arrays())
     before = snapshot(d)
     check_error(cli("design", "--resume", "--out", "run", cwd=d), INPUT, "checkpoint", "5 cells")
@@ -373,6 +439,5 @@ def test_design_resume_with_a_broken_checkpoint_or_run_file(files, tmp_path):
     before = snapshot(d)
     check_error(cli("design", "--resume", "--out", "run", cwd=d), INPUT, "run.json")
     assert snapshot(d) == before
-    check_error(cli("design", "--target", "t3.ply", "--size", "3x3", "--out", "/proc/self/run", cwd=d),
-                OUTPUT, "/proc/self/run")
+    check_error(cli("design", "--target", "t3.ply", "--size", "3x3", "--out", "/proc/self/run", cwd=d), OUTPUT, "/proc/self/run")
     assert snapshot(d) == before

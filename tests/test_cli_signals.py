@@ -31,7 +31,7 @@ def group(pgid: int) -> list[int]:
             stat = (p / "stat").read_text()
         except OSError:  # gone meanwhile
             continue
-        fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) ": state ppid pgrp ...
+        fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) ": state ppid pgrp ...
         if fields[0] != "Z" and int(fields[2]) == pgid:
             pids.append(int(p.name))
     return pids
@@ -66,19 +66,37 @@ def env():
 
 
 def cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "snagstudio", *map(str, args)], cwd=cwd, env=env(),
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "snagstudio", *map(str, args)], cwd=cwd, env=env(), capture_output=True, text=True, timeout=600
+    )
 
 
 def start_design(target, out: Path) -> subprocess.Popen:
     """A long search (50 generations) on two worker processes, in its own process group."""
-    args = [sys.executable, "-m", "snagstudio", "design", "--target", str(target), "--size", "6x6", "--out", str(out),
-            "--population", "30", "--generations", "50", "--workers", "2", "--quiet"]
-    proc = subprocess.Popen(args, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    args = [
+        sys.executable,
+        "-m",
+        "snagstudio",
+        "design",
+        "--target",
+        str(target),
+        "--size",
+        "6x6",
+        "--out",
+        str(out),
+        "--population",
+        "30",
+        "--generations",
+        "50",
+        "--workers",
+        "2",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(args, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     # the first generation is saved and the two workers are running
-    wait_for(lambda: (out / "checkpoint.npz").is_file() and len(group(proc.pid)) >= 5 or proc.poll() is not None,
-             300, "the first checkpoint")
+    wait_for(
+        lambda: (out / "checkpoint.npz").is_file() and len(group(proc.pid)) >= 5 or proc.poll() is not None, 300, "the first checkpoint"
+    )
     assert proc.poll() is None, proc.communicate()
     return proc
 

@@ -21,9 +21,13 @@ def _stand_in(pattern, pitch=10.5, seed=0):
     tris = np.stack([np.stack([q[:, k], q[:, (k + 1) % 4], c], axis=1) for k in range(4)], axis=1).reshape(-1, 3)
     kind = np.concatenate([tr.node_kind, tr.quad_kind]).astype(np.int8)
     rng = np.random.default_rng(seed)
-    return types.SimpleNamespace(nodes=trivial + rng.normal(0, 0.5, trivial.shape), trivial_nodes=trivial,
-                                 triangles=tris, triangle_kind=np.repeat(tr.quad_kind, 4).astype(np.int8),
-                                 node_kind=kind)
+    return types.SimpleNamespace(
+        nodes=trivial + rng.normal(0, 0.5, trivial.shape),
+        trivial_nodes=trivial,
+        triangles=tris,
+        triangle_kind=np.repeat(tr.quad_kind, 4).astype(np.int8),
+        node_kind=kind,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -138,8 +142,7 @@ def test_smoothed_fields_and_deviation(tmp_path, block_rest, block_target):
     m = meshio.read(write_smoothed(block_rest, tmp_path / "s.vtu", target=block_target))
     np.testing.assert_allclose(m.points, sm.nodes)
     assert np.array_equal(m.point_data["node_kind"], np.zeros(len(sm.nodes)))  # substrate only
-    np.testing.assert_allclose(m.point_data["displacement"], block_rest.nodes[sm.node_index]
-                               - block_rest.trivial_nodes[sm.node_index])
+    np.testing.assert_allclose(m.point_data["displacement"], block_rest.nodes[sm.node_index] - block_rest.trivial_nodes[sm.node_index])
     d = m.point_data["deviation"]
     assert d.shape == (len(sm.nodes),) and np.isfinite(d).all()
     assert d.max() < 1e-6  # the target is the shape itself, moved
@@ -208,11 +211,16 @@ def test_export_command_writes_smoothed_and_deviation(tmp_path, block_rest, caps
 
     from snagstudio.cli import main
 
-    trimesh.Trimesh(block_rest.nodes + [3.0, 1.0, -2.0], block_rest.triangles, process=False).export(
-        tmp_path / "scan.ply")
-    design = {"format": "snagstudio-design", "version": 1, "name": "block",
-              "weave": {"kind": "sheet", "M": 4, "N": 4}, "pattern": {"rows": ["....", ".##.", ".##.", "...."]},
-              "target": {"path": "scan.ply"}, "solver": {"preset": "preview"}}
+    trimesh.Trimesh(block_rest.nodes + [3.0, 1.0, -2.0], block_rest.triangles, process=False).export(tmp_path / "scan.ply")
+    design = {
+        "format": "snagstudio-design",
+        "version": 1,
+        "name": "block",
+        "weave": {"kind": "sheet", "M": 4, "N": 4},
+        "pattern": {"rows": ["....", ".##.", ".##.", "...."]},
+        "target": {"path": "scan.ply"},
+        "solver": {"preset": "preview"},
+    }
     (tmp_path / "d.json").write_text(json.dumps(design))
     assert main(["export", str(tmp_path / "d.json"), "--out", str(tmp_path / "out"), "--shape-formats", "vtu,obj"]) == 0
     out = tmp_path / "out"

@@ -12,7 +12,12 @@ import pytest
 
 import solver
 from snagstudio.design_file import (
-    load_design, parse_pattern_csv, format_pattern_csv, save_design, sheet_design, read_any_pattern,
+    load_design,
+    parse_pattern_csv,
+    format_pattern_csv,
+    save_design,
+    sheet_design,
+    read_any_pattern,
 )
 from snagstudio.fabrication import block_pulls, cut_list, write_fabrication
 
@@ -167,6 +172,7 @@ def test_block_pulls_match_reference_and_ribbon_lengths():
 
 # ------------------------------------------------------------------------------- files and scale
 
+
 def _svg_path_bbox(elem):
     nums = []
     for path in elem.iter("{http://www.w3.org/2000/svg}path"):
@@ -236,13 +242,15 @@ def test_write_fabrication_bad_folder(tmp_path):
 
 # ------------------------------------------------------------------------------- design file, CSV
 
+
 def test_design_round_trip(tmp_path):
     p = _pattern(4, 3, [(0, 0), (2, 1)])
     (tmp_path / "t.stl").write_text("solid x\nendsolid x\n")
     from snagstudio.design_file import TargetRef
 
-    d = sheet_design(p, material=MAT.replace(w=12.0), name="rt", end_allowance=7.5,
-                     target=TargetRef(tmp_path / "t.stl", 1000.0), preset="preview")
+    d = sheet_design(
+        p, material=MAT.replace(w=12.0), name="rt", end_allowance=7.5, target=TargetRef(tmp_path / "t.stl", 1000.0), preset="preview"
+    )
     f = save_design(d, tmp_path / "d.json")
     data = json.loads(f.read_text())
     assert data["version"] == 1 and data["target"]["path"] == "t.stl"
@@ -252,20 +260,23 @@ def test_design_round_trip(tmp_path):
     assert np.array_equal(read_any_pattern(f), p)
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda d: d.update(version=99), "version 99"),
-    (lambda d: d.update(format="x"), "'format'"),
-    (lambda d: d.update(colour=1), "unknown key"),
-    (lambda d: d["weave"].update(M=0), "weave.M"),
-    (lambda d: d["weave"].update(kind="torus"), "weave.kind"),
-    (lambda d: d["pattern"].update(rows=["#..", "..."]), "3 x 3|2 x 3|weave is"),
-    (lambda d: d["pattern"].update(rows=["#x.", "...", "...", "..."]), "column 2"),
-    (lambda d: d["material"].update(nu=0.7), "nu"),
-    (lambda d: d["material"].update(colour=0.7), "unknown Material"),
-    (lambda d: d["solver"].update(preset="fastest"), "preset"),
-    (lambda d: d["fabrication"].update(end_allowance=-1), "end_allowance"),
-    (lambda d: d.update(target={"path": "missing.stl"}), "does not exist"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: d.update(version=99), "version 99"),
+        (lambda d: d.update(format="x"), "'format'"),
+        (lambda d: d.update(colour=1), "unknown key"),
+        (lambda d: d["weave"].update(M=0), "weave.M"),
+        (lambda d: d["weave"].update(kind="torus"), "weave.kind"),
+        (lambda d: d["pattern"].update(rows=["#..", "..."]), "3 x 3|2 x 3|weave is"),
+        (lambda d: d["pattern"].update(rows=["#x.", "...", "...", "..."]), "column 2"),
+        (lambda d: d["material"].update(nu=0.7), "nu"),
+        (lambda d: d["material"].update(colour=0.7), "unknown Material"),
+        (lambda d: d["solver"].update(preset="fastest"), "preset"),
+        (lambda d: d["fabrication"].update(end_allowance=-1), "end_allowance"),
+        (lambda d: d.update(target={"path": "missing.stl"}), "does not exist"),
+    ],
+)
 def test_design_errors_name_the_problem(tmp_path, change, message):
     d = sheet_design(_pattern(4, 3, [(1, 1)]))
     f = save_design(d, tmp_path / "d.json")
@@ -279,7 +290,7 @@ def test_design_errors_name_the_problem(tmp_path, change, message):
 
 def test_design_not_json(tmp_path):
     f = tmp_path / "bad.json"
-    f.write_text("{\n  \"format\": ,\n}")
+    f.write_text('{\n  "format": ,\n}')
     with pytest.raises(ValueError, match=r"line 2"):
         load_design(f)
 
@@ -305,8 +316,7 @@ def test_cli_export(tmp_path):
     (tmp_path / "p.txt").write_text("...\n.#.\n...\n")
     ap = argparse.ArgumentParser()
     cmd_export.register(ap.add_subparsers(dest="command"))
-    args = ap.parse_args(["export", str(tmp_path / "p.txt"), "--out", str(tmp_path / "out"),
-                          "--end-allowance", "5", "--no-solve"])
+    args = ap.parse_args(["export", str(tmp_path / "p.txt"), "--out", str(tmp_path / "out"), "--end-allowance", "5", "--no-solve"])
     assert args.func(args) == 0
     out = tmp_path / "out"
     rows = (out / "cut-list.csv").read_text().splitlines()

@@ -8,7 +8,14 @@ import pytest
 
 from snagstudio import cmd_scaling
 from snagstudio.cmd_scaling import (
-    NODE_SETS, build_jobs, column, fit_slope, run_job, run_study, snag_pattern, verdict,
+    NODE_SETS,
+    build_jobs,
+    column,
+    fit_slope,
+    run_job,
+    run_study,
+    snag_pattern,
+    verdict,
 )
 from solver.curvature import MEASURES
 
@@ -96,7 +103,7 @@ def test_build_jobs_shares_runs_and_validates():
 def test_fit_slope_and_verdict():
     rng = np.random.default_rng(1)
     x = np.geomspace(1, 30, 9)
-    k = 0.02 * x ** -0.31 * np.exp(rng.normal(scale=1e-3, size=x.size))
+    k = 0.02 * x**-0.31 * np.exp(rng.normal(scale=1e-3, size=x.size))
     s, lo, hi, n = fit_slope(x, k, x_min=3.0)
     assert s == pytest.approx(-0.31, abs=0.01)
     assert lo >= 3.0 and hi == pytest.approx(30) and n == int((x >= 3).sum())
@@ -117,9 +124,27 @@ def test_bad_options_are_refused(tmp_path):
 
 def test_tiny_study_writes_finite_outputs(tmp_path):
     out = tmp_path / "study"
-    args = parse(["--panels", "abe", "--N", "3", "--m-values", "5,7", "--m-fixed", "7",
-                  "--E-factors", "0.1,10", "--measure", "circle", "--workers", "2",
-                  "--no-progress", "--out", str(out)])
+    args = parse(
+        [
+            "--panels",
+            "abe",
+            "--N",
+            "3",
+            "--m-values",
+            "5,7",
+            "--m-fixed",
+            "7",
+            "--E-factors",
+            "0.1,10",
+            "--measure",
+            "circle",
+            "--workers",
+            "2",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
     assert cmd_scaling.run(args) == 0
     with open(out / "runs.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -138,9 +163,31 @@ def test_tiny_study_writes_finite_outputs(tmp_path):
 
     # plots and tables rebuilt from the CSV alone are the same tables
     again = tmp_path / "again"
-    assert cmd_scaling.run(parse(["--panels", "abe", "--N", "3", "--m-values", "5,7", "--m-fixed", "7",
-                                  "--E-factors", "0.1,10", "--measure", "circle", "--out", str(again),
-                                  "--from-csv", str(out / "runs.csv")])) == 0
+    assert (
+        cmd_scaling.run(
+            parse(
+                [
+                    "--panels",
+                    "abe",
+                    "--N",
+                    "3",
+                    "--m-values",
+                    "5,7",
+                    "--m-fixed",
+                    "7",
+                    "--E-factors",
+                    "0.1,10",
+                    "--measure",
+                    "circle",
+                    "--out",
+                    str(again),
+                    "--from-csv",
+                    str(out / "runs.csv"),
+                ]
+            )
+        )
+        == 0
+    )
     assert (again / "slopes.md").read_text().split("## Runs:")[0] == md.split("## Runs:")[0]
     assert (again / "fig4_circle.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError):

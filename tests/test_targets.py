@@ -22,15 +22,19 @@ ASSETS = Path(__file__).resolve().parents[1] / "assets" / "targets"
 def test_analytic_targets_lie_on_their_surfaces():
     T = st.sphere_cap(radius=100.0, size=94.5, resolution=21)
     np.testing.assert_allclose(np.linalg.norm(T.vertices - [0, 0, -100.0], axis=1), 100.0, atol=1e-9)
-    assert T.area == pytest.approx(94.5 ** 2, rel=0.1)
+    assert T.area == pytest.approx(94.5**2, rel=0.1)
     C = st.cylinder(radius=50.0, size=94.5, resolution=21)
     np.testing.assert_allclose(np.hypot(C.vertices[:, 0], C.vertices[:, 2] + 50.0), 50.0, atol=1e-9)
-    assert C.area == pytest.approx(94.5 ** 2, rel=2e-3)  # arc length along the wrap is kept
+    assert C.area == pytest.approx(94.5**2, rel=2e-3)  # arc length along the wrap is kept
     S = st.saddle(80.0, 120.0, resolution=21)
     x, y, z = S.vertices.T
-    np.testing.assert_allclose(z, x ** 2 / 160 - y ** 2 / 240, atol=1e-12)
-    for bad in (lambda: st.sphere_cap(radius=-1), lambda: st.cylinder(radius=10, size=100),
-                lambda: st.saddle(resolution=1), lambda: st.plane(size=float("nan"))):
+    np.testing.assert_allclose(z, x**2 / 160 - y**2 / 240, atol=1e-12)
+    for bad in (
+        lambda: st.sphere_cap(radius=-1),
+        lambda: st.cylinder(radius=10, size=100),
+        lambda: st.saddle(resolution=1),
+        lambda: st.plane(size=float("nan")),
+    ):
         with pytest.raises(ValueError):
             bad()
 
@@ -70,8 +74,9 @@ def test_bad_files(tmp_path):
     with pytest.raises(ValueError, match="no triangles"):
         load_target(junk)
     cloud = tmp_path / "cloud.ply"
-    cloud.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-                     "end_header\n0 0 0\n1 0 0\n0 1 0\n")
+    cloud.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+    )
     with pytest.raises(ValueError, match="no triangles"):
         load_target(cloud)
     nan = tmp_path / "nan.obj"
@@ -91,7 +96,7 @@ def test_cut_patch_unrolls_a_cylinder():
     T = st.cylinder(radius=30.0, size=150.0, length=150.0, resolution=101)
     P = cut_patch(T, [0.0, 0.0, 4.0], size=60.0, axis=[0, 1, 0])
     np.testing.assert_allclose(P.center, [0, 0, 0], atol=1e-9)
-    assert P.target().area == pytest.approx(60.0 ** 2, rel=0.05)
+    assert P.target().area == pytest.approx(60.0**2, rel=0.05)
     # the unrolled coordinates are the arc length and the axial coordinate
     arc = 30.0 * np.arctan2(P.vertices[:, 0], P.vertices[:, 2] + 30.0)
     np.testing.assert_allclose(P.uv[:, 0], P.vertices[:, 1], atol=0.05)
@@ -113,7 +118,7 @@ def test_shipped_assets_have_notes_and_load():
             T = load_target(f)
             size = n * solver.Material().a
             assert info["patches"][f.stem]["size_mm"] == pytest.approx(size)
-            assert 0.8 * size ** 2 < T.area < 1.2 * size ** 2
+            assert 0.8 * size**2 < T.area < 1.2 * size**2
             assert f.stat().st_size < 2_000_000
     for lic in ("OpenLimbTT_DATA-LICENSE_CC-BY-SA-4.0.txt", "MeshTBD_LICENSE_MIT.txt"):
         assert (ASSETS / "licenses" / lic).is_file()

@@ -24,9 +24,24 @@ from snagstudio.fabrication.layout import cell_layout, face_ribbon_labels
 from snagstudio.fabrication.lengths import BlockPulls, CutList, block_pulls, cut_list, ribbon_labels
 from snagstudio.fabrication.text import shape_numbers, sheet_caption, weaving_steps
 
-__all__ = ["A4", "MM_PER_INCH", "SCALE_BAR_MM", "TILE_MM", "BlockPulls", "CutList", "block_pulls", "cell_layout",
-           "cut_list", "face_ribbon_labels", "ribbon_labels", "shape_numbers", "sheet_caption", "sheet_figures",
-           "weaving_steps", "write_fabrication"]
+__all__ = [
+    "A4",
+    "MM_PER_INCH",
+    "SCALE_BAR_MM",
+    "TILE_MM",
+    "BlockPulls",
+    "CutList",
+    "block_pulls",
+    "cell_layout",
+    "cut_list",
+    "face_ribbon_labels",
+    "ribbon_labels",
+    "shape_numbers",
+    "sheet_caption",
+    "sheet_figures",
+    "weaving_steps",
+    "write_fabrication",
+]
 
 
 def write_fabrication(design, out_dir, shape=None, stem: str = "fabrication") -> list[Path]:

@@ -69,11 +69,10 @@ def _text_pages(title: str, lines: list[str], size_mm) -> list:
     figs = []
     for start in range(0, max(len(lines), 1), _LINES_PER_PAGE):
         fig = _page(size_mm)
-        chunk = lines[start:start + _LINES_PER_PAGE]
+        chunk = lines[start : start + _LINES_PER_PAGE]
         head = title if start == 0 else f"{title} (continued)"
         fig.text(_MARGIN / size_mm[0], 1 - 12 / size_mm[1], head, fontsize=13, weight="bold", va="top")
-        fig.text(_MARGIN / size_mm[0], 1 - 22 / size_mm[1], "\n".join(chunk), fontsize=7.5,
-                 family="monospace", va="top", linespacing=1.35)
+        fig.text(_MARGIN / size_mm[0], 1 - 22 / size_mm[1], "\n".join(chunk), fontsize=7.5, family="monospace", va="top", linespacing=1.35)
         figs.append(fig)
     return figs
 
@@ -106,15 +105,13 @@ def _draw_grid(ax, design, ll, size, block, n_blocks, cuts) -> None:
         c = centres[cells_b]
         # label on the block's cell nearest its centroid, so L-shapes get the number inside
         at = c[np.argmin(((c - c.mean(axis=0)) ** 2).sum(axis=1))]
-        ax.text(at[0], at[1], str(b + 1), color="white", fontsize=7, weight="bold", ha="center",
-                va="center", gid=f"block-{b + 1}")
+        ax.text(at[0], at[1], str(b + 1), color="white", fontsize=7, weight="bold", ha="center", va="center", gid=f"block-{b + 1}")
     if weave.grid_shape is not None:
         M, N = weave.grid_shape
         for j in range(N):
             ax.text(-1.5, (j + 0.5) * a, f"X{j + 1}", fontsize=6, ha="right", va="center", clip_on=False)
         for i in range(M):
-            ax.text((i + 0.5) * a, -1.5, f"Y{i + 1}", fontsize=6, ha="center", va="top", clip_on=False,
-                    rotation=90)
+            ax.text((i + 0.5) * a, -1.5, f"Y{i + 1}", fontsize=6, ha="center", va="top", clip_on=False, rotation=90)
     else:
         addr = weave.address
         faces = np.unique(addr[:, 0])
@@ -123,13 +120,21 @@ def _draw_grid(ax, design, ll, size, block, n_blocks, cuts) -> None:
         for fc in faces:
             on = addr[:, 0] == fc
             top = float((ll[on, 1].max()) + a)
-            ax.text(x0[fc] + 0.5 * (ll[on, 0].max() + a - x0[fc]), top + 2.0, f"face {fc}", fontsize=7,
-                    weight="bold", ha="center", va="bottom", clip_on=False, gid=f"face-{fc}")
+            ax.text(
+                x0[fc] + 0.5 * (ll[on, 0].max() + a - x0[fc]),
+                top + 2.0,
+                f"face {fc}",
+                fontsize=7,
+                weight="bold",
+                ha="center",
+                va="bottom",
+                clip_on=False,
+                gid=f"face-{fc}",
+            )
         col0 = addr[:, 2].min()
         for fc, direction, idx, lab in face_ribbon_labels(weave, cuts.label):
             if direction == "col":
-                ax.text(x0[fc] + (idx + 0.5) * a, (col0 * a) - 1.5, lab, fontsize=5, ha="center", va="top",
-                        rotation=90, clip_on=False)
+                ax.text(x0[fc] + (idx + 0.5) * a, (col0 * a) - 1.5, lab, fontsize=5, ha="center", va="top", rotation=90, clip_on=False)
             else:
                 ax.text(x0[fc] - 1.0, (idx + 0.5) * a, lab, fontsize=5, ha="right", va="center", clip_on=False)
 
@@ -140,8 +145,11 @@ def _tile_windows(pw: float, ph: float) -> list[tuple[int, int, float, float, fl
     import math
 
     nx, ny = max(1, math.ceil(pw / TILE_MM[0] - 1e-9)), max(1, math.ceil(ph / TILE_MM[1] - 1e-9))
-    return [(i, j, i * TILE_MM[0], j * TILE_MM[1], min(TILE_MM[0], pw - i * TILE_MM[0]),
-             min(TILE_MM[1], ph - j * TILE_MM[1])) for j in range(ny) for i in range(nx)]
+    return [
+        (i, j, i * TILE_MM[0], j * TILE_MM[1], min(TILE_MM[0], pw - i * TILE_MM[0]), min(TILE_MM[1], ph - j * TILE_MM[1]))
+        for j in range(ny)
+        for i in range(nx)
+    ]
 
 
 def _tile_pages(design, ll, size, block, n_blocks, cuts, tiles) -> list:
@@ -154,11 +162,22 @@ def _tile_pages(design, ll, size, block, n_blocks, cuts, tiles) -> list:
     pages = []
     for k, (i, j, x0, y0, w, h) in enumerate(tiles, start=2):
         fig = _page(A4)
-        fig.text(_MARGIN / W, 1 - 10 / H, f"{design.name}: tile column {i + 1}, row {j + 1} of {nx} x {ny} "
-                 f"(page {k})", fontsize=11, weight="bold", va="top")
-        fig.text(_MARGIN / W, 1 - 16 / H, f"grid x {x0:.0f} to {x0 + w:.0f} mm, y {y0:.0f} to {y0 + h:.0f} mm; "
-                 "the tile to the right continues at the right crop marks, the one above at the top ones.",
-                 fontsize=7, va="top")
+        fig.text(
+            _MARGIN / W,
+            1 - 10 / H,
+            f"{design.name}: tile column {i + 1}, row {j + 1} of {nx} x {ny} (page {k})",
+            fontsize=11,
+            weight="bold",
+            va="top",
+        )
+        fig.text(
+            _MARGIN / W,
+            1 - 16 / H,
+            f"grid x {x0:.0f} to {x0 + w:.0f} mm, y {y0:.0f} to {y0 + h:.0f} mm; "
+            "the tile to the right continues at the right crop marks, the one above at the top ones.",
+            fontsize=7,
+            va="top",
+        )
         px, py = _MARGIN + 10.0, H - _MARGIN - 10.0 - h
         ax = _mm_axes(fig, A4, px, py, w, h, gid=f"tile-{i + 1}-{j + 1}")
         _draw_grid(ax, design, ll, size, block, n_blocks, cuts)
@@ -181,8 +200,9 @@ def _tile_pages(design, ll, size, block, n_blocks, cuts, tiles) -> list:
         bar = Rectangle((_MARGIN, _MARGIN), SCALE_BAR_MM, 1.2, color="black")
         bar.set_gid("scale-bar")
         page.add_patch(bar)
-        page.text(_MARGIN + SCALE_BAR_MM + 2, _MARGIN + 0.6, f"scale check: this bar must measure "
-                  f"{SCALE_BAR_MM:.0f} mm", fontsize=7, va="center")
+        page.text(
+            _MARGIN + SCALE_BAR_MM + 2, _MARGIN + 0.6, f"scale check: this bar must measure {SCALE_BAR_MM:.0f} mm", fontsize=7, va="center"
+        )
         pages.append(fig)
     return pages
 
@@ -222,19 +242,22 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
     size = (max(A4[0], gw + 2 * _MARGIN + 12), max(A4[1], gh + info_h + 2 * _MARGIN + head - 5))
     fig = _page(size)
     W, H = size
-    fig.text(_MARGIN / W, 1 - 10 / H, f"Snag Studio fabrication sheet: {design.name}", fontsize=13,
-             weight="bold", va="top")
+    fig.text(_MARGIN / W, 1 - 10 / H, f"Snag Studio fabrication sheet: {design.name}", fontsize=13, weight="bold", va="top")
     if weave.grid_shape is not None:
         how = sheet_caption(*weave.grid_shape)
     else:
-        how = (f"The {weave.n_cells} cells of the {weave.name}, face by face ([face k] of pattern.txt): rows to the "
-               "right, columns up.\nEdges of faces that carry the same ribbon label are joined at a fold. Dark "
-               "cells are snags, red lines outline the numbered snag blocks.")
+        how = (
+            f"The {weave.n_cells} cells of the {weave.name}, face by face ([face k] of pattern.txt): rows to the "
+            "right, columns up.\nEdges of faces that carry the same ribbon label are joined at a fold. Dark "
+            "cells are snags, red lines outline the numbered snag blocks."
+        )
     if len(tiles) > 1:
         nx, ny = tiles[-1][0] + 1, tiles[-1][1] + 1
-        printing = (f"Overview at 1:{1 / f:.3g}, not to scale: the {pw:.0f} x {ph:.0f} mm grid is printed 1:1 on pages 2 "
-                    f"to {len(tiles) + 1} ({nx} x {ny} A4 tiles):\nprint them at 100 % (no fit-to-page) and join them "
-                    "at the crop marks.\n")
+        printing = (
+            f"Overview at 1:{1 / f:.3g}, not to scale: the {pw:.0f} x {ph:.0f} mm grid is printed 1:1 on pages 2 "
+            f"to {len(tiles) + 1} ({nx} x {ny} A4 tiles):\nprint them at 100 % (no fit-to-page) and join them "
+            "at the crop marks.\n"
+        )
     else:
         printing = "Print at 100 % (no fit-to-page): the grid is drawn 1:1 in mm.\n"
     fig.text(_MARGIN / W, 1 - 17 / H, printing + how, fontsize=8, va="top")

@@ -76,8 +76,12 @@ def boundary_segments(weave, theta, ll, a):
     for p in np.flatnonzero(theta):
         f, r, c = addr[p]
         x0, y0 = ll[p]
-        for dr, dc, seg in ((-1, 0, ((x0, y0), (x0, y0 + a))), (1, 0, ((x0 + a, y0), (x0 + a, y0 + a))),
-                            (0, -1, ((x0, y0), (x0 + a, y0))), (0, 1, ((x0, y0 + a), (x0 + a, y0 + a)))):
+        for dr, dc, seg in (
+            (-1, 0, ((x0, y0), (x0, y0 + a))),
+            (1, 0, ((x0 + a, y0), (x0 + a, y0 + a))),
+            (0, -1, ((x0, y0), (x0 + a, y0))),
+            (0, 1, ((x0, y0 + a), (x0 + a, y0 + a))),
+        ):
             q = key.get((f, r + dr, c + dc))
             if q is None or not theta[q]:
                 segs.append(seg)

@@ -106,9 +106,15 @@ def cut_list(weave, theta, material, end_allowance: float = 0.0) -> CutList:
     bare = ribbon_lengths(weave, theta, material, 0.0)
     base = a * rb.n_cells
     return CutList(
-        label=ribbon_labels(rb.family, rb.index), family=rb.family.copy(), index=rb.index.copy(),
-        n_cells=rb.n_cells.astype(np.int64), base=base, take_up=bare - base, allowance=with_ends - bare,
-        length=with_ends, closed=rb.closed.copy(),
+        label=ribbon_labels(rb.family, rb.index),
+        family=rb.family.copy(),
+        index=rb.index.copy(),
+        n_cells=rb.n_cells.astype(np.int64),
+        base=base,
+        take_up=bare - base,
+        allowance=with_ends - bare,
+        length=with_ends,
+        closed=rb.closed.copy(),
     )
 
 
@@ -146,7 +152,10 @@ def block_pulls(weave, theta, material) -> BlockPulls:
     uniq, inv = np.unique(key, return_inverse=True)
     take = a * np.bincount(inv, weights=walls[sel], minlength=len(uniq))
     return BlockPulls(
-        ribbon=(uniq % rb.n_ribbons).astype(np.int64), block=(uniq // rb.n_ribbons).astype(np.int64),
-        take_up=take, circumferential=circumferential_lengths(weave, theta, material),
-        n_cells=np.bincount(block[theta], minlength=n_blocks).astype(np.int64), n_blocks=n_blocks,
+        ribbon=(uniq % rb.n_ribbons).astype(np.int64),
+        block=(uniq // rb.n_ribbons).astype(np.int64),
+        take_up=take,
+        circumferential=circumferential_lengths(weave, theta, material),
+        n_cells=np.bincount(block[theta], minlength=n_blocks).astype(np.int64),
+        n_blocks=n_blocks,
     )
