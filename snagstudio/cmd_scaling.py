@@ -484,6 +484,7 @@ def run(args) -> int:
     from solver.curvature import MEASURES
     from solver.morph import PRESETS
     from snagstudio.errors import UsageError
+    from snagstudio.provenance import provenance_line
 
     try:  # every option's value is checked before anything runs or is written
         panels = [c for c in args.panels.replace(",", "") if c.strip()]
@@ -520,11 +521,16 @@ def run(args) -> int:
     md = slopes_markdown(rows, panels, measures, args.fit_min_ratio)
     solver_time = sum(r["seconds"] for r in rows)
     if args.from_csv:
-        md += f"\nRebuilt from {args.from_csv}: {len(rows)} runs, solver time summed over runs {solver_time:.1f} s.\n"
+        md += (
+            f"\nRebuilt from {args.from_csv}: {len(rows)} runs, solver time summed over runs {solver_time:.1f} s. "
+            f"{provenance_line().replace('Measured', 'Rebuilt', 1)}; the runs' own date, commit and machine are those of "
+            "the run that wrote the CSV.\n"
+        )
     else:
         md += (
             f"\n{len(rows)} runs in {wall:.1f} s wall time with {args.workers} worker(s), preset "
             f"'{args.preset}'{', path end' if args.path_end else ''}; solver time summed over runs {solver_time:.1f} s.\n"
+            f"{provenance_line()}.\n"
         )
     (out / "slopes.md").write_text(md)
     for nodes in NODE_SETS:

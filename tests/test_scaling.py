@@ -2,6 +2,10 @@
 
 import argparse
 import csv
+import os
+import re
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +23,7 @@ from snagstudio.cmd_scaling import (
 )
 from solver.curvature import MEASURES
 
+REPO = Path(__file__).resolve().parents[1]
 KAPPA_COLS = [column(c, m, n) for c in ("kx", "ky") for m in MEASURES for n in NODE_SETS]
 
 
@@ -160,6 +165,10 @@ def test_tiny_study_writes_finite_outputs(tmp_path):
     md = (out / "slopes.md").read_text()
     assert "| e | square | E/E0 | 3 | κ_x | 0 |" in md and "yes" in md
     assert "6 solved, 0 failed" in md
+    # the runs name their date, the code's commit and the machine
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    stamp = re.search(r"Measured (\d{4}-\d\d-\d\d \d\d:\d\d) UTC at commit (\S+)( \+ local changes)? on (.+), (\d+) cores, Python", md)
+    assert stamp and stamp.group(2) == head and int(stamp.group(5)) == os.cpu_count()
 
     # plots and tables rebuilt from the CSV alone are the same tables
     again = tmp_path / "again"
