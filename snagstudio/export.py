@@ -219,8 +219,8 @@ def write_shape(shape, path, fields=None) -> Path:
         ``triangle_kind`` (T,) int8, ``trivial_nodes`` (n, 3) float (the last three optional).
     path : str or PathLike
         ``.npz`` (all arrays, numpy), ``.ply``, ``.obj``, ``.stl``, ``.glb`` (trimesh) or ``.vtu``
-        (meshio, with per-node ``node_kind``, ``displacement`` and ``fields`` and per-triangle
-        ``triangle_kind``).
+        (meshio, with per-node ``node_kind``, ``displacement`` and ``fields`` and the per-triangle
+        kind as ``kind``; NPZ prefixes them ``node_`` and ``triangle_``).
     fields : dict of str -> (n,) or (n, k) numeric, optional
         Extra per-node fields such as ``deviation`` to the target.
 
