@@ -24,7 +24,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from snagstudio.cmd_scaling import PANELS, fit_slope, read_csv, x_value  # noqa: E402
+from snagstudio.scaling import PANELS, fit_slope, read_csv, x_value  # noqa: E402
 
 CLAIMS = {"M/N": "-1/3", "t": "+1/3", "E/E0": "0"}
 

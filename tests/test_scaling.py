@@ -1,4 +1,4 @@
-"""The scaling study (snagstudio/cmd_scaling.py) on a few small runs of the real solver."""
+"""The scaling study (snagstudio/scaling/, snagstudio scaling) on a few small runs of the real solver."""
 
 import argparse
 import csv
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from snagstudio import cmd_scaling
-from snagstudio.cmd_scaling import (
+from snagstudio.scaling import (
     NODE_SETS,
     build_jobs,
     column,
