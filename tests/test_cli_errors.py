@@ -265,6 +265,7 @@ def test_solve_honours_the_design_files_material_and_preset(files, tmp_path):
     assert stiff["energy_Nmm"] == pytest.approx(2 * soft["energy_Nmm"], rel=0.02)
 
 
+@pytest.mark.slow
 def test_a_failed_solve_writes_nothing(files, tmp_path):
     """Solver failure (exit 1): export and solve write nothing and say how to get the sheet anyway."""
     fail = tmp_path / "fail-solver"
@@ -291,6 +292,7 @@ def test_a_failed_solve_writes_nothing(files, tmp_path):
     assert snapshot(d) == before
 
 
+@pytest.mark.slow
 def test_export_into_a_used_folder_leaves_no_stale_files(files, tmp_path):
     d = work_dir(files, tmp_path)
     first = cli("export", "soft.json", "--out", "ex", "--shape-formats", "ply,glb", cwd=d)
@@ -369,6 +371,7 @@ def test_solve_shows_progress_on_a_terminal(tmp_path):
     assert "Newton" not in run("--quiet")
 
 
+@pytest.mark.slow
 def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
     """--weave Soft.JSON: the file is found as spelled and its material (E = 1550 MPa) is the run's."""
     (tmp_path / "Soft.JSON").write_bytes((files / "soft.json").read_bytes())
@@ -404,6 +407,7 @@ def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
     assert summary["generations"] == 1
 
 
+@pytest.mark.slow
 def test_design_resume_with_a_broken_checkpoint_or_run_file(files, tmp_path):
     """A checkpoint that is not an npz, one of another weave, and a run.json that is not JSON: one line
     naming the file (exit 3), nothing changed; an --out that cannot be made is exit 4."""

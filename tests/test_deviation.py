@@ -83,6 +83,7 @@ def test_kernel_matches_reference_on_random_triangles():
     np.testing.assert_allclose(np.linalg.norm(pr - x, axis=1).reshape(len(P), -1).min(axis=1), d0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_fast_equals_naive_with_mixed_face_sizes_and_far_points():
     # a fine grid with a few huge triangles attached: size classes and retries must keep it exact
     T0, _ = bumpy(n=25)
@@ -481,6 +482,7 @@ def _tracker_path(T, P, rng, steps):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("capacity, margin", [(128, None), (8, None), (2, None), (128, 0.0), (128, 50.0)])
 def test_bvh_tracker_equals_closest_fast_bit_for_bit(capacity, margin):
     # the tracker's answers (distance, closest point, face) are exactly those of one walk per query, with

@@ -305,6 +305,7 @@ def test_process_pool_matches_serial(tmp_path):
     assert pooled.n_evaluations > 10 * len(files)
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_matches_local(tmp_path):
     distributed = pytest.importorskip("distributed")
     serial = run_ga(PatternMatch(HIDDEN), 9, SMALL, executor="serial")
@@ -396,6 +397,7 @@ def test_real_fitness_solver_failure_is_penalised(fitness3, monkeypatch):
     assert ev.failed.startswith("SolverError") and math.isclose(ev.value, fitness3.penalty + 0.3)
 
 
+@pytest.mark.slow
 def test_searches_on_a_known_pattern_target(fitness3):
     """The inverse design's validation on a 3 x 3 sheet whose target is the known centre snag's rest shape.
 

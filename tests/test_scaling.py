@@ -127,6 +127,7 @@ def test_bad_options_are_refused(tmp_path):
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+@pytest.mark.slow
 def test_tiny_study_writes_finite_outputs(tmp_path):
     out = tmp_path / "study"
     args = parse(

@@ -617,6 +617,7 @@ def test_indefinite_cuts_are_limited_where_the_mixed_tangent_stays_indefinite():
     with pytest.raises(ValueError, match="indefinite_cuts"):
         solver.SolverOptions(indefinite_cuts=-1)
 
+@pytest.mark.slow
 def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatch):
     """With SuperLU alone (no block LDLᵀ, CHOLMOD or QDLDL; SuperLU does not tell where K is indefinite) the
     mixed tangent could not hand over, so the solve takes the plain tangent with its own step control, as the

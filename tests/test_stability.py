@@ -149,6 +149,7 @@ def test_random_materials_with_thin_ribbons_converge(seed):
         assert outcome == "converged", f"{pattern.shape} {m}: {message}"
 
 
+@pytest.mark.slow
 def test_random_materials_with_thick_ribbons_end_converged_or_crushed():
     # t / a >= 0.2: all 26 failures of the all-range set in benchmarks/results/stability.md were diagnosed as
     # crushing; every outcome here must be a rest shape or that diagnosis, never an unexplained error

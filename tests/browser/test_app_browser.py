@@ -17,6 +17,8 @@ from urllib.parse import urlparse
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # a browser and the app server per test: minutes in all
+
 CHROMIUM = "/usr/bin/chromium"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
