@@ -188,7 +188,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args()
 
-    from snagstudio.cmd_design import _history_csv, _npz_bytes, design
+    from snagstudio.design_run import history_csv as _history_csv, npz_bytes as _npz_bytes, run_design as design
     from solver.fitness import SnagFitness
     from solver.inverse import GAState
 
@@ -333,7 +333,7 @@ def main() -> None:
 
 
 def _target_arrays(path):
-    from snagstudio.cmd_design import _load_target
+    from snagstudio.design_run import load_target as _load_target
 
     V, F, _ = _load_target(path)
     return V, F

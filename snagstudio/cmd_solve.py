@@ -175,7 +175,7 @@ def read_solve_input(path, weave_spec=None):
     from snagstudio.patterns import read_text_file
 
     p = Path(path)
-    given = patterns3d.build_weave_spec(weave_spec)[0] if weave_spec is not None else None
+    given = patterns3d.build_weave(weave_spec) if weave_spec is not None else None
     if p.suffix.lower() == ".json":
         d = load_design(p, check_target=False)
         if given is not None and not patterns3d._same_weave(given, d.weave):

@@ -2,10 +2,10 @@
 ------------------
 The JSON design file (a versioned schema, see ``docs/design-file.md``) and CSV snag patterns.
 
-A design is everything needed to make and check one snagged weave: the weave, the ribbon material,
-the snag pattern, an optional target surface and the solver preset, plus the end allowance the
-fabrication sheet adds to every ribbon. Files are validated on load; every error is a ValueError
-that names the file and the offending key or cell, and nothing is half-loaded.
+A design file holds one :class:`snagstudio.design.Design`: the weave, the ribbon material, the snag
+pattern, an optional target surface and the solver preset, plus the end allowance the fabrication sheet
+adds to every ribbon. Files are validated on load; every error is a ValueError that names the file and
+the offending key or cell, and nothing is half-loaded.
 
 The plain-text grid format (``#``/``.``) lives in :mod:`snagstudio.patterns`; this module reuses it.
 """
@@ -15,168 +15,27 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from snagstudio.design import (  # noqa: F401  (Design, TargetRef, sheet_design: the type a design file holds)
+    DEFAULT_END_ALLOWANCE,
+    DEFAULT_PRESET,
+    MAX_DESIGN_CELLS,
+    WEAVE_KINDS,
+    Design,
+    TargetRef,
+    build_weave,
+    check_weave_spec,
+    sheet_design,
+)
 from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_pattern, read_text_file, write_atomic
 
 FORMAT_NAME = "snagstudio-design"
 SCHEMA_VERSION = 1
-#: weave kinds a design may name; "sheet" takes M (and N), the 3D weaves take n (cells per sector side)
-WEAVE_KINDS = ("sheet", "cone", "saddle", "column")
-DEFAULT_PRESET = "final"
-DEFAULT_END_ALLOWANCE = 20.0  # mm added to each ribbon end for the split pins
-
-#: more cells than this in a design file is refused before anything is built (a 1000 x 1000 sheet;
-#: a solve of even the commands' default limit of 3600 cells takes minutes)
-MAX_DESIGN_CELLS = 1_000_000
 
 _TOP_KEYS = {"format", "version", "name", "weave", "material", "pattern", "target", "solver", "fabrication", "notes"}
-
-
-@dataclass(frozen=True)
-class TargetRef:
-    """Reference to a target surface file.
-
-    Attributes
-    ----------
-    path : Path
-        Target mesh file (any format trimesh reads), resolved against the design file's folder.
-    scale : float
-        Factor taking the file's units to mm (e.g. 1000 for a file in metres).
-    """
-
-    path: Path
-    scale: float = 1.0
-
-
-@dataclass(frozen=True, eq=False)
-class Design:
-    """One snagged-weave design.
-
-    Attributes
-    ----------
-    weave_spec : dict
-        ``{"kind": "sheet", "M": 9, "N": 9}`` or ``{"kind": "cone", "n": 7}`` etc.
-    theta : (P,) bool
-        Snag pattern, one entry per cell of the weave.
-    material : solver.material.Material
-    target : TargetRef or None
-    preset : str
-        Solver preset name handed to ``solver.solve``.
-    end_allowance : float
-        Extra ribbon length per ribbon end, mm.
-    name : str
-    notes : str
-    """
-
-    weave_spec: dict
-    theta: np.ndarray
-    material: object
-    target: TargetRef | None = None
-    preset: str = DEFAULT_PRESET
-    end_allowance: float = DEFAULT_END_ALLOWANCE
-    name: str = "design"
-    notes: str = ""
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
-
-    @property
-    def weave(self):
-        """The :class:`solver.weave.Weave` named by ``weave_spec`` (built once)."""
-        if "weave" not in self._cache:
-            self._cache["weave"] = build_weave(self.weave_spec)
-        return self._cache["weave"]
-
-    @property
-    def pattern(self) -> np.ndarray:
-        """(M, N) bool for sheets, else (P,) bool."""
-        return self.weave.theta_to_pattern(self.theta)
-
-
-def _int_param(spec: dict, key: str, where: str) -> int:
-    v = spec[key]
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise ValueError(f"{where}: weave.{key} must be a positive integer, got {v!r}")
-    return v
-
-
-def build_weave(spec: dict):
-    """Build the weave a design names.
-
-    Parameters
-    ----------
-    spec : dict
-        ``{"kind": "sheet", "M": int, "N": int (optional)}``; ``cone`` and ``saddle`` take ``{"n": int}``,
-        ``column`` ``{"a", "b", "h": int, "cover": bool}`` (all optional); 3D kinds are built by the
-        function of that name in ``solver.weaves3d``.
-
-    Returns
-    -------
-    solver.weave.Weave
-    """
-    from solver import weave as weave_mod
-
-    kind = spec.get("kind")
-    if kind == "sheet":
-        return weave_mod.sheet(int(spec["M"]), int(spec.get("N", spec["M"])))
-    import importlib
-
-    # 3D weaves are written elsewhere in the core; find the builder by the kind's name
-    for modname in ("solver.weaves3d", "solver"):
-        try:
-            mod = importlib.import_module(modname)
-        except ImportError:
-            continue
-        fn = getattr(mod, kind, None)
-        if callable(fn):
-            return fn(**{k: v for k, v in spec.items() if k != "kind"})
-    raise ValueError(f"weave kind {kind!r} is not available in this version of the solver")
-
-
-def _check_weave(raw, where: str) -> dict:
-    if not isinstance(raw, dict):
-        raise ValueError(f"{where}: 'weave' must be an object like {{\"kind\": \"sheet\", \"M\": 9}}, got {raw!r}")
-    kind = raw.get("kind")
-    if kind not in WEAVE_KINDS:
-        raise ValueError(f"{where}: weave.kind must be one of {list(WEAVE_KINDS)}, got {kind!r}")
-    allowed = {"sheet": {"kind", "M", "N"}, "column": {"kind", "a", "b", "h", "cover"}}.get(kind, {"kind", "n"})
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise ValueError(f"{where}: unknown weave key(s) {unknown} for kind {kind!r} (allowed: {sorted(allowed)})")
-    need = {"sheet": ["M"], "column": []}.get(kind, ["n"])
-    for key in need:
-        if key not in raw:
-            raise ValueError(f"{where}: weave of kind {kind!r} needs key {key!r}")
-    spec = {"kind": kind}
-    for key in sorted(allowed - {"kind"}):
-        if key == "cover" and key in raw:
-            if not isinstance(raw[key], bool):
-                raise ValueError(f"{where}: weave.cover must be true or false, got {raw[key]!r}")
-            spec[key] = raw[key]
-        elif key in raw:
-            spec[key] = _int_param(raw, key, where)
-    if kind == "sheet":
-        spec.setdefault("N", spec["M"])
-    n = weave_cell_count(spec)
-    if n > MAX_DESIGN_CELLS:
-        raise ValueError(f"{where}: the weave {spec} has {n} cells; at most {MAX_DESIGN_CELLS} are supported")
-    return spec
-
-
-def weave_cell_count(spec: dict) -> int:
-    """Number of cells of a checked weave spec, without building the weave (sheet M N, cone 3 n²,
-    saddle 6 n², column 2 (a + b) h + a b (+ a b for the cover))."""
-    kind = spec["kind"]
-    if kind == "sheet":
-        return int(spec["M"]) * int(spec.get("N", spec["M"]))
-    if kind == "cone":
-        return 3 * int(spec["n"]) ** 2
-    if kind == "saddle":
-        return 6 * int(spec["n"]) ** 2
-    a, b, h = int(spec.get("a", 3)), int(spec.get("b", spec.get("a", 3))), int(spec.get("h", 5))
-    return 2 * (a + b) * h + a * b * (2 if spec.get("cover", True) else 1)
 
 
 def _check_pattern(raw, weave, where: str) -> np.ndarray:
@@ -260,11 +119,8 @@ def parse_design(data, source: str = "<design>", base_dir=None, check_target: bo
         if key not in data:
             raise ValueError(f"{where}: missing required key {key!r}")
 
-    spec = _check_weave(data["weave"], where)
-    try:
-        weave = build_weave(spec)
-    except ValueError as exc:
-        raise ValueError(f"{where}: weave: {exc}") from exc
+    spec = check_weave_spec(data["weave"], where)
+    weave = build_weave(spec)
     theta = _check_pattern(data["pattern"], weave, where)
 
     mat_raw = data.get("material", {})
@@ -312,10 +168,8 @@ def parse_design(data, source: str = "<design>", base_dir=None, check_target: bo
     for key, v in (("name", name), ("notes", notes)):
         if not isinstance(v, str):
             raise ValueError(f"{where}: {key!r} must be a string, got {v!r}")
-    d = Design(weave_spec=spec, theta=theta, material=material, target=target, preset=preset,
-               end_allowance=allowance, name=name, notes=notes)
-    d._cache["weave"] = weave
-    return d
+    return Design(weave_spec=spec, theta=theta, material=material, target=target, preset=preset,
+                  end_allowance=allowance, name=name, notes=notes)
 
 
 def _known_presets():
@@ -402,21 +256,6 @@ def save_design(design: Design, path) -> Path:
     data = design_to_dict(design, base_dir=p.parent)
     write_atomic(p, json.dumps(data, indent=2) + "\n")
     return p
-
-
-def sheet_design(pattern, material=None, **kw) -> Design:
-    """A sheet design from an (M, N) pattern (convenience for the CLI and tests)."""
-    from solver.material import Material
-    from solver.weave import sheet
-
-    grid = np.asarray(pattern)
-    if grid.ndim != 2:
-        raise ValueError(f"a sheet pattern must be 2D, got shape {grid.shape}")
-    weave = sheet(*grid.shape)
-    d = Design(weave_spec={"kind": "sheet", "M": grid.shape[0], "N": grid.shape[1]},
-               theta=weave.pattern_to_theta(grid), material=material or Material(), **kw)
-    d._cache["weave"] = weave
-    return d
 
 
 # ---------------------------------------------------------------------------------------------- CSV

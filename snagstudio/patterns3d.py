@@ -2,7 +2,7 @@
 -----------------
 Per-face text form of snag patterns for any weave (cones, saddles, columns, polycube surfaces).
 
-An optional first header ``[weave SPEC]`` names the weave (SPEC as in :func:`parse_weave_spec`,
+An optional first header ``[weave SPEC]`` names the weave (SPEC as in :func:`snagstudio.design.parse_weave_spec`,
 e.g. ``[weave cone:7]``), so that a file can be read without being told its weave
 (``snagstudio solve`` and ``snagstudio design`` write and read it).
 
@@ -29,111 +29,12 @@ import re
 
 import numpy as np
 
+from .design import WEAVE_SPEC_HELP, build_weave, parse_weave_spec, weave_spec_text  # noqa: F401  (the spec texts)
 from .patterns import SNAG, SUBSTRATE, read_text_file, write_atomic
 
 NO_CELL = "-"
 _HEADER = re.compile(r"^\[\s*(face|sector)\s+(-?\d+)\s*\]$", re.IGNORECASE)
 _WEAVE_HEADER = re.compile(r"^\[\s*weave\s+([^\]]*?)\s*\]$", re.IGNORECASE)
-
-#: the --weave syntax, for help texts and error messages
-WEAVE_SPEC_HELP = ("sheet:MxN, cone:N, saddle:N, column:AxBxH (closed by its cover), column:AxBxH,open "
-                   "(a basket, no cover), or a design .json file (its weave)")
-_DIMS = {"sheet": 2, "cone": 1, "saddle": 1, "column": 3}
-
-
-def parse_weave_spec(text) -> dict:
-    """Parse a weave specification such as ``"cone:7"`` into a design-file weave object.
-
-    Parameters
-    ----------
-    text : str or dict or path
-        ``sheet:MxN`` (or ``sheet:M``), ``cone:N``, ``saddle:N``, ``column:AxBxH`` (the closed column:
-        box sides, base and cover; ``,cover`` may be added), ``column:AxBxH,open`` (no cover),
-        ``column:A`` (A x A x A) / ``column:AxH`` (A x A x H); or a path to a design ``.json``
-        file, whose weave is used; or an already parsed dict (returned checked).
-
-    Returns
-    -------
-    dict
-        As in a design file (``docs/design-file.md``): ``{"kind": "cone", "n": 7}``,
-        ``{"kind": "sheet", "M": 9, "N": 9}``, ``{"kind": "column", "a": 3, "b": 3, "h": 5, "cover": True}``.
-
-    Raises
-    ------
-    ValueError
-        Naming the text and what is wrong with it.
-    """
-    if isinstance(text, dict):
-        text = weave_spec_text(text)
-    if isinstance(text, os.PathLike) or (isinstance(text, str) and text.lower().endswith(".json")):
-        from snagstudio.design_file import load_design
-
-        return dict(load_design(text, check_target=False).weave_spec)
-    if not isinstance(text, str):
-        raise ValueError(f"weave must be a text like 'cone:7' ({WEAVE_SPEC_HELP}), got {text!r}")
-    raw = text
-    kind, _, rest = text.strip().lower().partition(":")
-    kind = kind.strip()
-    if kind not in _DIMS:
-        raise ValueError(f"weave {raw!r}: unknown kind {kind!r}; use {WEAVE_SPEC_HELP}")
-    dims_text, _, flag = rest.partition(",")
-    flag = flag.strip()
-    try:
-        dims = [int(v) for v in dims_text.replace("×", "x").split("x")] if dims_text.strip() else []
-    except ValueError:
-        raise ValueError(f"weave {raw!r}: sizes must be positive integers separated by 'x'") from None
-    if not dims or min(dims) < 1:
-        raise ValueError(f"weave {raw!r}: give the size in cells, e.g. {kind}:" +
-                         {"sheet": "9x9", "cone": "7", "saddle": "7", "column": "3x3x5"}[kind])
-    if flag and kind != "column":
-        raise ValueError(f"weave {raw!r}: only a column takes ',{flag}' (cover or open)")
-    if kind == "column":
-        if flag not in ("", "cover", "open"):
-            raise ValueError(f"weave {raw!r}: a column takes ',cover' or ',open', got ',{flag}'")
-        if len(dims) > 3:
-            raise ValueError(f"weave {raw!r}: a column is AxBxH cells (at most three sizes), got {len(dims)}")
-        a, b, h = (dims * 3)[:3] if len(dims) == 1 else (dims[0], dims[0], dims[1]) if len(dims) == 2 else dims
-        return {"kind": "column", "a": a, "b": b, "h": h, "cover": flag != "open"}
-    if len(dims) > _DIMS[kind]:
-        raise ValueError(f"weave {raw!r}: a {kind} takes {_DIMS[kind]} size(s), got {len(dims)}")
-    if kind == "sheet":
-        return {"kind": "sheet", "M": dims[0], "N": dims[-1]}
-    return {"kind": kind, "n": dims[0]}
-
-
-def weave_spec_text(spec: dict) -> str:
-    """Inverse of :func:`parse_weave_spec` for a weave object: ``{"kind": "cone", "n": 7}`` -> ``"cone:7"``."""
-    if not isinstance(spec, dict) or spec.get("kind") not in _DIMS:
-        raise ValueError(f"weave spec must be a dict with kind in {sorted(_DIMS)}, got {spec!r}")
-    kind = spec["kind"]
-    try:
-        if kind == "sheet":
-            return f"sheet:{int(spec['M'])}x{int(spec.get('N', spec['M']))}"
-        if kind == "column":
-            a = int(spec.get("a", 3))
-            b, h = int(spec.get("b") or a), int(spec.get("h", 5))  # solver.column's defaults
-            return f"column:{a}x{b}x{h}" + ("" if spec.get("cover", True) else ",open")
-        return f"{kind}:{int(spec['n'])}"
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"weave spec {spec!r} is incomplete: {exc}") from None
-
-
-def build_weave_spec(spec):
-    """The :class:`solver.weave.Weave` of a spec (text as in :func:`parse_weave_spec`, or its dict).
-
-    Returns
-    -------
-    (Weave, dict)
-        The weave and its parsed spec.
-    """
-    from snagstudio.design_file import build_weave
-
-    parsed = parse_weave_spec(spec)
-    try:
-        return build_weave(parsed), parsed
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"weave {weave_spec_text(parsed)!r}: {exc}") from exc
-
 
 def _same_weave(a, b) -> bool:
     return a.n_cells == b.n_cells and np.array_equal(a.cells, b.cells) and np.allclose(a.points, b.points) \
@@ -171,7 +72,8 @@ def format_face_pattern(weave, theta, comment: str | None = None, spec=None) -> 
     theta = weave.pattern_to_theta(theta)
     lines = [f"; {c}" for c in (comment.splitlines() if comment else [])]
     if spec is not None:
-        built, parsed = build_weave_spec(spec)
+        parsed = parse_weave_spec(spec)
+        built = build_weave(parsed)
         if not _same_weave(built, weave):
             raise ValueError(f"weave spec {weave_spec_text(parsed)!r} does not describe this {weave.name} "
                              f"weave of {weave.n_cells} cells")
@@ -241,7 +143,7 @@ def parse_weave_pattern(text: str, weave=None, source: str = "<text>"):
     """Like :func:`parse_face_pattern`, returning ``(weave, theta (P,) bool, spec dict or None)``."""
     spec, spec_line = weave_header(text, source)
     if spec is not None:
-        built, _ = build_weave_spec(spec)
+        built = build_weave(spec)
         if weave is None:
             weave = built
         elif not _same_weave(built, weave):

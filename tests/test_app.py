@@ -10,27 +10,27 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from app_oracles import (
+    block_outline_segments_reference,
+    colormap_rgba_reference,
+    line_cells_reference,
+    mirror_ids_reference,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from snagstudio.app import scene as sc
-from snagstudio.app.solving import SolveWorker, trivial_rest_shape
-from snagstudio.app.state import (
-    Autosaver,
-    Design,
-    DesignState,
+from snagstudio.app.autosave import Autosaver
+from snagstudio.app.design import Design, default_design, design_from_json, design_to_json, load_design, save_design
+from snagstudio.app.painting import (
     apply_paint,
-    default_design,
-    design_from_json,
-    design_to_json,
     line_cells,
-    line_cells_reference,
-    load_design,
     mirror_cells,
     rectangle_cells,
     resize_pattern,
-    save_design,
 )
+from snagstudio.app.solving import SolveWorker, trivial_rest_shape
+from snagstudio.app.state import DesignState
 from solver.material import Material
 
 cell = st.tuples(st.integers(-20, 20), st.integers(-20, 20))
@@ -187,7 +187,7 @@ def test_state_is_safe_under_threads():
 def test_json_round_trip_identical(tmp_path):
     p = np.zeros((5, 7), bool)
     p[1, 2] = p[3, 3] = True
-    d = Design(pattern=p, material=Material(t=0.254, E=2800.0))
+    d = Design.sheet(p, material=Material(t=0.254, E=2800.0))
     path = tmp_path / "d.json"
     save_design(path, d)
     back = load_design(path)
@@ -258,7 +258,7 @@ def test_block_outline_matches_reference(M, N, seed):
 
     p = np.random.default_rng(seed).random((M, N)) < 0.4
     block = snag_blocks(sheet(M, N), p)[0].reshape(M, N)
-    np.testing.assert_array_equal(sc.block_outline_segments(block), sc.block_outline_segments_reference(block))
+    np.testing.assert_array_equal(sc.block_outline_segments(block), block_outline_segments_reference(block))
 
 
 def test_block_labels_sit_on_their_block():
@@ -422,7 +422,7 @@ from snagstudio.app import overlay as ov  # noqa: E402
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(-1.0, 3.0, allow_nan=False), min_size=1, max_size=50), st.floats(0.01, 2.5))
 def test_colormap_matches_reference(values, vmax):
-    np.testing.assert_array_equal(ov.colormap_rgba(values, vmax), ov.colormap_rgba_reference(values, vmax))
+    np.testing.assert_array_equal(ov.colormap_rgba(values, vmax), colormap_rgba_reference(values, vmax))
 
 
 def test_colormap_ends_and_srgb():
@@ -565,7 +565,7 @@ def _ply_bytes(target) -> bytes:
 
 
 def test_server_target_upload(app, small_target, monkeypatch):
-    import snagstudio.app.server as srv
+    import snagstudio.app.tabs.target as srv
 
     assert _wait_all(app)
     before = app.state.design
@@ -581,7 +581,7 @@ def test_server_target_upload(app, small_target, monkeypatch):
     assert app.state.design is before
     assert not list((app.work_dir / "targets").glob("*"))  # nothing kept of the rejected files
     ref = app.load_target_bytes("cap.ply", _ply_bytes(small_target))
-    assert app.state.design.target == ref and Path(ref["path"]).is_file()
+    assert app.state.design.target == ref and ref.path.is_file()
     assert _wait_all(app)
     assert app.target_dd.value == "(uploaded or cut)"
     assert app.target is not None and app.target.n_faces == small_target.n_faces
@@ -603,24 +603,41 @@ def test_server_cut_patch_by_clicking_the_scan(app):
     p = app.scan_point_from_ray(hit_scene + [0, 0, 0.5], (0, 0, -1))
     assert p is not None and np.linalg.norm(p - v) < 5.0
     ref = app.cut_patch_at(app.target.closest(app.target.centroid[None])[1][0])
-    assert not app.cut_mode and app.state.design.target == ref and Path(ref["path"]).is_file()
+    assert not app.cut_mode and app.state.design.target == ref and ref.path.is_file()
     assert _wait_all(app)
     assert app.target.area == pytest.approx(app.patch_size() ** 2, rel=0.3)
     assert app.overlay is not None
 
 
-def test_ga_params_defaults_and_errors():
-    from snagstudio.app.ga import GAParams
+def test_the_inverse_tab_opens_with_the_librarys_method_and_offers_the_papers_ga(app):
+    from snagstudio.app.tabs.inverse import DEFAULT_BUDGET
+    from solver.fitness import DEFAULT_LAMBDA
     from solver.inverse import GAOptions
+    from solver.search import DEFAULT_METHOD, SearchOptions
 
-    p = GAParams.paper()
-    o = p.ga_options()
-    assert o == GAOptions().replace(seed=o.seed)  # the paper's settings, unchanged
+    s = app.run_settings()
+    assert s["method"] == DEFAULT_METHOD and s["options"] == SearchOptions(method=DEFAULT_METHOD, seed=0)
+    assert s["max_solves"] == DEFAULT_BUDGET and s["lam"] == DEFAULT_LAMBDA and s["workers"] == 0
+    app.ga_method.value = "paper-ga"
+    s = app.run_settings()
+    assert s["options"] == GAOptions().replace(seed=s["options"].seed)  # the paper's settings, unchanged
+    assert s["max_solves"] is None  # no budget: the paper's GA ends by its generations
+    app.ga_inputs["elites"].value = 200
     with pytest.raises(ValueError, match="elite_count"):
-        GAParams(population=4, elites=4).check()
+        app.run_settings()
+    app.ga_inputs["elites"].value = 10
+    app.ga_inputs["lam"].value = -1.0
     with pytest.raises(ValueError, match="λ"):
-        GAParams(lam=-1.0).check()
-    assert GAParams(population=10, elites=1).ga_options().n_seeded == 5
+        app.run_settings()
+    app.ga_inputs["lam"].value = 0.3
+    app.ga_method.value = "descent"
+    assert app.run_settings()["max_solves"] == DEFAULT_BUDGET  # the budget comes back with the method that needs it
+    app.ga_inputs["max_solves"].value = 0
+    with pytest.raises(ValueError, match="budget"):
+        app.run_settings()
+    app.ga_inputs["max_solves"].value = -5
+    with pytest.raises(ValueError, match="whole number >= 0"):
+        app.run_settings()
 
 
 def _small_ga_app(app, small_target, tmp_path):
@@ -630,23 +647,26 @@ def _small_ga_app(app, small_target, tmp_path):
     save_mesh(path, small_target.vertices, small_target.faces)
     app.state.set_size(3, 3)
     app.state.set_target(ov.target_ref(path))
-    for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=2).items():
+    app.ga_method.value = "paper-ga"
+    for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=2, max_solves=0).items():
         app.ga_inputs[k].value = v
     assert _wait_all(app)
 
 
 def test_server_ga_run_and_apply(app, small_target, tmp_path):
     _small_ga_app(app, small_target, tmp_path)
+    app.ga_inputs["elites"].value = 5
     with pytest.raises(ValueError, match="elite"):
-        app.start_ga(app.ga_params().__class__(population=4, elites=5, workers=1))
+        app.start_ga()
+    app.ga_inputs["elites"].value = 1
     out = app.start_ga()
     assert app.ga.wait(120)
     st = app.ga.status()
     assert st.error is None and st.reason.startswith("maximum number of generations")
     assert st.generation == 1 and st.progress == 100.0 and app.ga_progress.value == 100.0
     assert (out / "checkpoint.npz").is_file() and (out / "best.txt").is_file()
-    x, best, mean = app.ga_plot.data
-    assert list(x) == [0, 1] and np.all(np.diff(best) <= 0) and np.all(mean >= best)
+    x, best = app.ga_plot.data  # best L against solves
+    assert list(x) == st.history["evaluations"] and x[-1] == st.solves > 0 and np.all(np.diff(best) <= 0)
     assert st.pattern.shape == (3, 3) and st.fitness == pytest.approx(min(app.ga.last_result.ga.state.cache.values()),
                                                                       rel=1e-6)
     assert app.ga_best_worker.wait_idle(30) and app.ga_best_shape is not None
@@ -698,6 +718,32 @@ def test_server_ga_stop_and_resume(app, small_target, tmp_path):
     assert st.pattern is not None and st.pattern.shape == (3, 3)
 
 
+def test_server_descent_run_spends_its_solve_budget_and_resumes_with_a_larger_one(app, small_target, tmp_path):
+    _small_ga_app(app, small_target, tmp_path)
+    app.ga_method.value = "descent"
+    app.ga_inputs["max_solves"].value = 12
+    out = app.start_ga()
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.method == "descent" and st.reason == "solve budget reached"
+    assert st.solves == 12 and st.progress == 100.0 and st.pattern.shape == (3, 3)
+    assert json.loads((out / "run.json").read_text())["method"] == "descent"
+    assert "12 solves of 12" in app.ga_md.content and f"best L {st.history['best'][-1]:.4g}" in app.ga_md.content
+    x, best = app.ga_plot.data
+    assert x[-1] == 12 and best[-1] == pytest.approx(st.best_score)
+    app.ga_inputs["max_solves"].value = 20
+    assert app.resume_ga() == out
+    assert app.ga.wait(120)
+    again = app.ga.status()
+    assert again.error is None and again.solves == 20 and again.max_solves == 20
+    assert again.best_score <= st.best_score
+    # the resumed run replays the first 12 solves from its cache: its history starts as the first run's did (up to
+    # the step the budget cut short)
+    n = len(st.history["evaluations"]) - 1
+    assert n > 0 and again.history["evaluations"][:n] == st.history["evaluations"][:n]
+    assert again.history["best"][:n] == st.history["best"][:n]
+
+
 def test_listeners_run_outside_the_state_lock():
     # a worker that reads the design while a listener waits for it must not deadlock (seen in a GA
     # test: the overlay thread held the scene lock and read the design while an edit held the state lock)
@@ -723,21 +769,15 @@ def test_listeners_run_outside_the_state_lock():
 # ------------------------------------------------------------------ 3D weaves (cone, saddle, column)
 from types import SimpleNamespace  # noqa: E402
 
-from snagstudio.app.state import (  # noqa: E402
-    empty_design_for,
-    line_ids,
-    mirror_ids,
-    mirror_ids_reference,
-    rectangle_ids,
-    weave_params,
-)
+from snagstudio.app.design import cell_index, empty_design_for, weave_params  # noqa: E402
+from snagstudio.app.painting import line_ids, mirror_ids, rectangle_ids  # noqa: E402
 
 KINDS = [("sheet", {"M": 4, "N": 6}), ("cone", {"n": 3}), ("saddle", {"n": 2}),
          ("column", {"a": 2, "b": 3, "h": 2, "cover": True}), ("column", {"a": 2, "b": 2, "h": 3, "cover": False})]
 
 
 def _design(kind, params, seed=0, **kw):
-    d = empty_design_for(Design(pattern=np.zeros((3, 3), bool), **kw), kind, params)
+    d = empty_design_for(Design.sheet(np.zeros((3, 3), bool), **kw), kind, params)
     rng = np.random.default_rng(seed)
     return d.with_pattern(rng.random(d.shape) < 0.2)
 
@@ -749,7 +789,7 @@ def _design(kind, params, seed=0, **kw):
     ("column", {"a": 3, "cover": "yes"}, "cover must be true or false"),
     ("column", {"a": 3, "c": 1}, r"no parameter\(s\) \['c'\]"),
     ("cone", {"n": 40}, "4800 cells, more than"),
-    ("dome", {}, "weave kind must be one of"),
+    ("dome", {}, "weave.kind must be one of"),
 ])
 def test_bad_weave_parameters_name_the_problem(kind, params, msg):
     with pytest.raises(ValueError, match=msg):
@@ -767,17 +807,17 @@ def test_weave_params_fill_defaults_and_cell_counts():
     assert weave_params("cone", {"n": 7.0}) == {"n": 7}  # GUI numbers arrive as floats
     for kind, params in KINDS:
         d = _design(kind, params)
-        assert d.n_cells == d.weave().n_cells  # counted without building the weave = the real weave
+        assert d.n_cells == d.weave.n_cells  # counted without building the weave = the real weave
 
 
 def test_design_on_a_cone_validates_its_pattern():
-    d = Design(pattern=np.zeros(27, bool), weave_kind="cone", weave_params={"n": 3})
-    assert d.shape == (27,) and d.weave().name == "cone" and d.weave() is d.weave()  # built once
+    d = Design({"kind": "cone", "n": 3}, np.zeros(27, bool))
+    assert d.shape == (27,) and d.weave.name == "cone" and d.weave is d.weave  # built once
     assert d.weave_spec == {"kind": "cone", "n": 3} and d.describe() == "cone n=3"
     with pytest.raises(ValueError, match=r"cone n=3 has 27 cells; its pattern must be \(27,\)"):
-        Design(pattern=np.zeros((3, 9), bool), weave_kind="cone", weave_params={"n": 3})
-    with pytest.raises(ValueError, match="do not match"):
-        Design(pattern=np.zeros((3, 3), bool), weave_params={"M": 4, "N": 3})
+        Design({"kind": "cone", "n": 3}, np.zeros((3, 9), bool))
+    with pytest.raises(ValueError, match=r"4 x 3 sheet has 12 cells; its pattern must be \(12,\) or 4 x 3"):
+        Design({"kind": "sheet", "M": 4, "N": 3}, np.zeros((3, 3), bool))
     # changing the target or material keeps the weave (these rebuilt a sheet before)
     s = DesignState(d)
     s.set_target(None)
@@ -788,7 +828,7 @@ def test_design_on_a_cone_validates_its_pattern():
 @pytest.mark.parametrize("kind, params", KINDS)
 def test_cell_index_and_mirror_match_references(kind, params):
     d = _design(kind, params)
-    w, index = d.weave(), d.cell_index()
+    w, index = d.weave, cell_index(d)
     a = w.address
     np.testing.assert_array_equal(index.lookup(a[:, 0], a[:, 1], a[:, 2]), np.arange(w.n_cells))
     assert index.lookup([a[0, 0]], [-1], [0])[0] == -1 and index.lookup([99], [0], [0])[0] == -1
@@ -806,7 +846,7 @@ def test_cell_index_and_mirror_match_references(kind, params):
 
 def test_rectangle_and_line_work_within_one_face():
     d = _design("cone", {"n": 4})
-    index = d.cell_index()
+    index = cell_index(d)
     p, q = (int(index.lookup([1], [r], [c])[0]) for r, c in ((0, 1), (2, 3)))
     rect = rectangle_ids(p, q, index)
     assert sorted(map(tuple, index.address[rect])) == [(1, r, c) for r in range(3) for c in range(1, 4)]
@@ -849,7 +889,7 @@ def test_save_load_round_trip_every_weave(tmp_path, kind, params):
     path = tmp_path / f"{kind}.json"
     save_design(path, d)
     back = load_design(path)
-    assert back.replace(meta=None).same_as(d) and back.weave_spec == d.weave_spec  # meta: the file's defaults
+    assert back.same_as(d) and back.weave_spec == d.weave_spec
     assert design_to_json(back) == path.read_text()  # byte for byte on the second trip
     data = json.loads(path.read_text())
     assert data["weave"] == d.weave_spec and data["version"] == 1
@@ -883,14 +923,14 @@ def test_board_lays_faces_out_like_the_fabrication_sheet(kind, params):
     from snagstudio.fabrication import cell_layout
 
     d = _design(kind, params)
-    lay = sc.Layout.for_weave(d.weave(), d.material.a)
-    np.testing.assert_allclose(lay.cell_xy * d.material.a, cell_layout(d.weave(), d.material.a)[0])
-    faces = np.unique(d.weave().address[:, 0])
+    lay = sc.Layout.for_weave(d.weave, d.material.a)
+    np.testing.assert_allclose(lay.cell_xy * d.material.a, cell_layout(d.weave, d.material.a)[0])
+    faces = np.unique(d.weave.address[:, 0])
     assert [f for f, _, _ in lay.face_titles] == list(faces)
     c = lay.cell_centres()
     for p in (0, d.n_cells // 2, d.n_cells - 1):
         assert lay.board_cell_from_ray(c[p] + [0.01, 0.02, 1.0], (0, 0, -1)) == p
-    gap_x = (lay.cell_xy[d.weave().address[:, 0] == faces[0], 0].max() + 1.5) * lay.h + lay.board_origin[0]
+    gap_x = (lay.cell_xy[d.weave.address[:, 0] == faces[0], 0].max() + 1.5) * lay.h + lay.board_origin[0]
     assert lay.board_cell_at((gap_x, lay.board_origin[1] + 0.5 * lay.h, 0)) is None  # between two faces
 
 
@@ -898,16 +938,16 @@ def test_board_and_outline_of_a_block_spanning_a_fold():
     from solver.ribbons import edge_neighbours
 
     d = _design("cone", {"n": 3}).with_pattern(np.zeros(27, bool))
-    index = d.cell_index()
+    index = cell_index(d)
     # two edge neighbours on different sectors: they share an edge across the fold
-    nbr, _ = edge_neighbours(d.weave())
+    nbr, _ = edge_neighbours(d.weave)
     p, k = np.argwhere((nbr >= 0) & (index.address[np.maximum(nbr, 0), 0] != index.address[:, :1]))[0]
     pair = (int(p), int(nbr[p, k]))
     s = DesignState(d)
     s.paint(list(pair), True)
     block, n = s.blocks()
     assert n == 1 and (block[list(pair)] == 0).all()
-    lay = sc.Layout.for_weave(d.weave(), d.material.a)
+    lay = sc.Layout.for_weave(d.weave, d.material.a)
     seg = sc.block_outline_segments(lay.on_board(block))
     assert len(seg) == 8  # two separate unit squares on the board: one block drawn on two faces
 
@@ -958,7 +998,7 @@ def test_server_cone_solve_round_trip_and_surface_pick(tmp_path):
     app = _cone_app(tmp_path)  # the real solver
     try:
         assert app.worker.wait_idle(30)
-        index = app.state.design.cell_index()
+        index = cell_index(app.state.design)
         p = int(index.lookup([1], [1], [1])[0])
         app.click_cell(p)
         assert wait_for(lambda: app.worker.idle() and app._shape_design is not None
@@ -986,7 +1026,7 @@ def test_server_cone_solve_round_trip_and_surface_pick(tmp_path):
         assert app.worker.wait_idle(30)
         text = app.export_pattern_text()
         assert "[face 2]" in text and "[weave cone:3]" in text
-        np.testing.assert_array_equal(parse_face_pattern(text, app.state.design.weave()), app.state.design.theta)
+        np.testing.assert_array_equal(parse_face_pattern(text, app.state.design.weave), app.state.design.theta)
         assert len(app.export_rest_shape("stl")) == 84 + 50 * len(app.shape.triangles)
         assert app.export_fabrication()[:4] == b"%PDF"
     finally:
@@ -1000,7 +1040,7 @@ def test_server_rectangle_and_mirror_on_cone_faces(tmp_path):
         app.tool.value = "Rectangle"
         assert not app.click_cell(1, 0, 0)
         assert app.click_cell(1, 1, 1)
-        assert sorted(map(tuple, st.design.cell_index().address[st.design.theta])) == \
+        assert sorted(map(tuple, cell_index(st.design).address[st.design.theta])) == \
             [(1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)]
         assert not app.click_cell(0, 0, 0)
         before = st.design
@@ -1011,7 +1051,7 @@ def test_server_rectangle_and_mirror_on_cone_faces(tmp_path):
         app.tool.value = "Toggle"
         app.mirror.value = "xy"
         app.click_cell(2, 0, 1)
-        assert sorted(map(tuple, st.design.cell_index().address[st.design.theta])) == \
+        assert sorted(map(tuple, cell_index(st.design).address[st.design.theta])) == \
             [(2, 0, 1), (2, 0, 2), (2, 3, 1), (2, 3, 2)]
         app.mirror.value = "none"
         # a drag across a fold paints the cells it visits, one stroke
@@ -1034,7 +1074,7 @@ def test_overlay_registers_a_cone_against_its_own_rest_shape():
     d = _design("cone", {"n": 3}).with_pattern(np.zeros(27, bool))
     theta = np.zeros(27, bool)
     theta[13] = True
-    shape = solver.solve(theta, weave=d.weave(), preset="final")
+    shape = solver.solve(theta, weave=d.weave, preset="final")
     sub = smoothed_surface(shape)
     # the target is the same surface moved and turned: registration must find it back
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -1050,14 +1090,15 @@ def test_server_ga_run_on_a_cone_and_apply(tmp_path):
 
     app = _cone_app(tmp_path, n=2)
     try:
-        w = app.state.design.weave()
+        w = app.state.design.weave
         theta = np.zeros(w.n_cells, bool)
         theta[[1, 7]] = True
         sub = smoothed_surface(solver.solve(theta, weave=w, preset="final"))
         path = tmp_path / "cone-target.ply"
         save_mesh(path, sub.nodes, sub.triangles)
         app.state.set_target(ov.target_ref(path))
-        for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=2).items():
+        app.ga_method.value = "paper-ga"
+        for k, v in dict(population=4, generations=1, elites=1, workers=1, seed=2, max_solves=0).items():
             app.ga_inputs[k].value = v
         assert _wait_all(app)
         out = app.start_ga()
@@ -1103,7 +1144,7 @@ def _board_snapshot(app) -> dict:
 
 
 def test_assign_changed_writes_only_differences():
-    from snagstudio.app.server import _assign_changed
+    from snagstudio.app.widgets import _assign_changed
 
     class Handle:
         def __init__(self):
@@ -1257,8 +1298,8 @@ def test_warm_up_kernels_runs_a_throw_away_registration():
 def test_solve_design_hands_should_stop_to_the_real_solver():
     # a superseded solve ends early (the worker then drops it) instead of running to the end
     import solver
+    from snagstudio.app.design import default_design
     from snagstudio.app.solving import solve_design
-    from snagstudio.app.state import default_design
 
     with pytest.raises(solver.SolveCancelled):
         solve_design(default_design(target=False), "preview", should_stop=lambda: True)
@@ -1302,7 +1343,7 @@ def test_worker_final_solve_carries_the_preview_on():
     preview, final = results[0].shape, results[1].shape
     assert final.stats["refined_from"] == "preview" and final.stats["iterations"] >= preview.stats["iterations"]
     assert final.stats["relative_residual"] <= solver.PRESETS["final"].tol < preview.stats["options"].tol
-    fresh = solver.solve(s.design.pattern, weave=s.design.weave(), material=s.design.material, preset="final")
+    fresh = solver.solve(s.design.pattern, weave=s.design.weave, material=s.design.material, preset="final")
     assert np.abs(final.nodes - fresh.nodes).max() < 1e-5
 
 
@@ -1452,13 +1493,15 @@ def test_the_inverse_tab_estimates_solves_and_time_before_a_run(tmp_path):
         a.state.set_size(3, 3)
         a.state.set_target({"path": str(tmp_path / "cap.ply"), "scale": 1.0})
         assert wait_for(lambda: a._final_seconds is not None and a._final_seconds[0] == a.state.design.weave_key, 120)
+        assert "at most 1 500 solves" in a.ga_estimate_md.content and " with " in a.ga_estimate_md.content
+        a.ga_method.value = "paper-ga"
         assert "at most 19 200 solves" in a.ga_estimate_md.content and " with " in a.ga_estimate_md.content
         a.ga_inputs["population"].value = 6
         a.ga_inputs["generations"].value = 3
         a.ga_inputs["elites"].value = 2
         a.ga_inputs["workers"].value = 1
         assert "at most 18 solves" in a.ga_estimate_md.content
-        p = a.ga_params()
+        p = a.run_settings()
         solves, secs = a.ga_estimate(p)
         t0 = time.perf_counter()
         a.start_ga(p)
@@ -1501,14 +1544,14 @@ def test_a_target_that_does_not_fit_the_design_is_said_so():
 def test_a_saved_design_names_its_target_beside_it(app, tmp_path):
     """The downloaded design names an uploaded target by file name; kept beside it, the pair opens in the CLI's
     reader from any folder, and uploaded back into the app it finds the target in the work folder."""
-    from solver.targets import sphere_cap
     from snagstudio import design_file as df
     from snagstudio.targets import save_mesh
+    from solver.targets import sphere_cap
 
     cap = sphere_cap(60.0, size=94.5, resolution=9)
     save_mesh(tmp_path / "cap.ply", cap.vertices, cap.faces)
     ref = app.load_target_bytes("cap.ply", (tmp_path / "cap.ply").read_bytes())
-    stored = Path(ref["path"])
+    stored = ref.path
     assert stored.parent == app.work_dir / "targets"
     data = json.loads(app.export_design_json())
     assert data["target"]["path"] == stored.name
@@ -1522,7 +1565,7 @@ def test_a_saved_design_names_its_target_beside_it(app, tmp_path):
     assert Path(fd.target.path) == moved / name
     app.state.set_target(None)
     app.load_design_bytes("design.json", (moved / "design.json").read_bytes())
-    assert Path(app.state.design.target["path"]) == stored
+    assert app.state.design.target.path == stored
     # a design whose target is nowhere to be found still opens; the Target tab names the missing file
     data["target"]["path"] = "nothere.ply"
     app.load_design_bytes("other.json", json.dumps(data).encode())
@@ -1543,7 +1586,7 @@ def test_block_numbers_stay_within_their_cells_on_any_board(app):
         h = app.layout.h
         shown = [lab for lab in app._labels if lab.visible]
         assert len(shown) == 3
-        block, n = snag_blocks(app.state.design.weave(), app.state.design.theta)
+        block, n = snag_blocks(app.state.design.weave, app.state.design.theta)
         for k, lab in enumerate(shown):
             assert lab.font_size_mode == "scene" and lab.font_scene_height <= 0.5 * h
             assert lab.text == str(k + 1)
@@ -1578,9 +1621,9 @@ def test_a_long_cut_patch_name_is_shortened_in_the_panel_only(app, small_target)
     assert _wait_all(app)
     ref = app.cut_patch_at(app.target.closest(app.target.centroid[None])[1][0])
     assert _wait_all(app) and app.overlay is not None
-    full = Path(ref["path"]).stem
+    full = ref.path.stem
     assert app.target.name == full and len(full) > ov.DISPLAY_NAME_CHARS and full.startswith("left_calf_scan")
-    assert app.state.design.target["path"] == ref["path"]  # the design keeps the real file
+    assert app.state.design.target.path == ref.path  # the design keeps the real file
     shown = re.sub(r"\\(.)", r"\1", app.target_md.content)  # the markdown's escapes: "_" is text, not emphasis
     assert f"**{ov.display_name(full)}**" in shown and full not in shown
-    assert Path(ref["path"]).name in app.target_dd.hint
+    assert ref.path.name in app.target_dd.hint

@@ -17,6 +17,7 @@ import solver
 from solver.inverse import GAOptions, paper_proportions, pool_context, run_ga
 from solver.weaves3d import column, cone
 from snagstudio import patterns3d as P3
+from snagstudio.design import build_weave, parse_weave_spec, weave_spec_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,16 +33,17 @@ ROOT = Path(__file__).resolve().parents[1]
     ("sheet:5", {"kind": "sheet", "M": 5, "N": 5}, "sheet:5x5"),
 ])
 def test_weave_spec_parses_and_round_trips(text, spec, canonical):
-    assert P3.parse_weave_spec(text) == spec
-    assert P3.weave_spec_text(spec) == canonical
-    assert P3.parse_weave_spec(canonical) == spec
+    assert parse_weave_spec(text) == spec
+    assert weave_spec_text(spec) == canonical
+    assert parse_weave_spec(canonical) == spec
 
 
 def test_weave_spec_builds_the_solver_weave():
-    w, _ = P3.build_weave_spec("cone:4")
+    w = build_weave("cone:4")
     ref = cone(4)
     assert np.array_equal(w.cells, ref.cells) and np.array_equal(w.address, ref.address)
-    w, _ = P3.build_weave_spec("column:2x3x2,open")
+    w = build_weave("column:2x3x2,open")
+    assert w is build_weave({"kind": "column", "a": 2, "b": 3, "h": 2, "cover": False})  # built once per spec
     assert w.n_cells == column(2, 3, 2, cover=False).n_cells
 
 
@@ -57,7 +59,7 @@ def test_weave_spec_builds_the_solver_weave():
 ])
 def test_bad_weave_specs_name_the_problem(text, match):
     with pytest.raises(ValueError, match=match):
-        P3.parse_weave_spec(text)
+        parse_weave_spec(text)
 
 
 def test_weave_spec_from_design_file(tmp_path):
@@ -66,7 +68,7 @@ def test_weave_spec_from_design_file(tmp_path):
     w = cone(3)
     d = Design(weave_spec={"kind": "cone", "n": 3}, theta=np.zeros(w.n_cells, bool), material=solver.Material())
     path = save_design(d, tmp_path / "d.json")
-    assert P3.parse_weave_spec(str(path)) == {"kind": "cone", "n": 3}
+    assert parse_weave_spec(str(path)) == {"kind": "cone", "n": 3}
 
 
 # ------------------------------------------------------------------ per-face files name their weave

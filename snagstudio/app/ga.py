@@ -2,12 +2,12 @@
 --------
 Inverse-design runs inside the app server, with no viser in sight.
 
-A :class:`GARun` runs :func:`snagstudio.cmd_design.design` (the GA of ``solver.inverse`` on the paper's
-fitness, ``solver.fitness``) on its own thread, so a run lives in the server and survives a closed
-browser tab. ``design`` writes a checkpoint after every generation into the run's folder; a stopped
-run (or one cut short by a server restart) is resumed from it with :meth:`GARun.resume`. The app
-reads :meth:`GARun.status` (a snapshot copied under a lock) to draw the progress bar, the
-convergence plot and the best shape so far.
+A :class:`GARun` runs :func:`snagstudio.design_run.run_design` (the search of ``solver.search`` on the
+paper's fitness, ``solver.fitness``: ``descent`` by default, ``memetic`` or the paper's GA) on its own
+thread, so a run lives in the server and survives a closed browser tab. The run writes a checkpoint after
+every generation or search step into its folder; a stopped run (or one cut short by a server restart) is
+resumed from it with :meth:`GARun.resume`. The app reads :meth:`GARun.status` (a snapshot copied under a
+lock) to draw the progress bar, the plot of best L against solves and the best shape so far.
 """
 
 from __future__ import annotations
@@ -24,55 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
+from snagstudio.design import TargetRef, build_weave, check_weave_spec, parse_weave_spec
+from solver.search import DEFAULT_METHOD, METHODS
+
 log = logging.getLogger("snagstudio.app")
 
 APP_RUN = "app-run.json"  # what the app needs to resume: the target reference (run.json holds the rest)
-
-
-@dataclass(frozen=True)
-class GAParams:
-    """The GA settings the app offers; defaults are the paper's (``solver.inverse.GAOptions``, λ = 0.3).
-
-    The seeded rows keep the paper's share (100 of 200) for other population sizes: ``GAOptions`` derives them.
-    """
-
-    population: int = 200
-    generations: int = 100
-    elites: int = 10
-    crossover_fraction: float = 0.8
-    mutation_rate: float = 0.3
-    lam: float = 0.3
-    seed: int = 0
-    workers: int = 0  # 0: every core; 1: in the server process
-    preset: str = "final"
-
-    @classmethod
-    def paper(cls) -> "GAParams":
-        """The defaults read from the core (so the app follows ``solver.inverse`` if they change)."""
-        from solver.fitness import DEFAULT_LAMBDA
-        from solver.inverse import GAOptions
-
-        o = GAOptions()
-        return cls(population=o.population_size, generations=o.max_generations, elites=o.elite_count,
-                   crossover_fraction=o.crossover_fraction, mutation_rate=o.mutation_rate, lam=DEFAULT_LAMBDA,
-                   seed=int(o.seed or 0))
-
-    def ga_options(self):
-        """As ``solver.inverse.GAOptions`` (which checks every value and names the bad one)."""
-        from solver.inverse import GAOptions
-
-        # the seeded rows stay derived from the population by the core's rule (solver.inverse.paper_proportions)
-        return GAOptions().replace(population_size=int(self.population), max_generations=int(self.generations),
-                                   elite_count=int(self.elites), crossover_fraction=float(self.crossover_fraction),
-                                   mutation_rate=float(self.mutation_rate), seed=int(self.seed))
-
-    def check(self) -> None:
-        """ValueError naming the first bad setting."""
-        self.ga_options()
-        if not (isinstance(self.lam, (int, float)) and math.isfinite(self.lam) and self.lam >= 0):
-            raise ValueError(f"GA setting λ must be a finite number >= 0, got {self.lam!r}")
-        if isinstance(self.workers, bool) or not isinstance(self.workers, (int, np.integer)) or self.workers < 0:
-            raise ValueError(f"GA setting workers must be an integer >= 0 (0 = every core), got {self.workers!r}")
 
 
 @dataclass
@@ -104,6 +61,10 @@ class GAStatus:
         The run's folder.
     weave_spec : dict or None
         The run's weave, e.g. ``{"kind": "cone", "n": 4}`` (a design file's weave object).
+    method : str
+        Search method (:data:`solver.search.METHODS`).
+    max_solves : int or None
+        The run's solve budget (cache hits free); None: none (the paper's GA ends by its generations).
     """
 
     running: bool = False
@@ -119,6 +80,8 @@ class GAStatus:
     error: str | None = None
     out: Path | None = None
     weave_spec: dict | None = None
+    method: str = DEFAULT_METHOD
+    max_solves: int | None = None
 
     @property
     def best_pattern(self) -> np.ndarray | None:
@@ -133,11 +96,23 @@ class GAStatus:
         return theta.reshape(self.size)  # sheet cells are row-major (i, j)
 
     @property
+    def solves(self) -> int:
+        """Solves made so far (cache hits are free)."""
+        ev = self.history.get("evaluations") or [0]
+        return int(ev[-1])
+
+    @property
     def progress(self) -> float:
-        """0..100."""
-        if self.max_generations <= 0:
-            return 100.0 if self.generation >= 0 else 0.0
-        return float(np.clip(100.0 * (self.generation + 1) / (self.max_generations + 1), 0.0, 100.0))
+        """0..100: solves against the budget, or (the paper's GA without one) generations against its maximum."""
+        parts = []
+        if self.max_solves:
+            parts.append(self.solves / self.max_solves)
+        if self.method == "paper-ga" and self.max_generations > 0:
+            parts.append((self.generation + 1) / (self.max_generations + 1))
+        if not parts:
+            return 100.0 if self.generation >= 0 and not self.running else 0.0
+        done = 1.0 if (not self.running and self.reason and self.reason != "stopped") else max(parts)
+        return float(np.clip(100.0 * done, 0.0, 100.0))
 
 
 def _empty_history() -> dict:
@@ -145,26 +120,23 @@ def _empty_history() -> dict:
 
 
 class GARun:
-    """One GA run at a time, on a background thread, with its files under ``root``.
+    """One inverse-design run at a time, on a background thread, with its files under ``root``.
 
     Parameters
     ----------
     root : path
         Folder holding one sub-folder per run (``run-YYYYmmdd-HHMMSS``).
     on_generation : callable(GAStatus), optional
-        Called on the GA thread after every generation (checkpoint already written).
+        Called on the run's thread after every generation or search step (checkpoint already written).
     on_finish : callable(GAStatus), optional
-        Called on the GA thread when the run ends (finished, stopped or failed).
-    design : callable, optional
-        Replaces :func:`snagstudio.cmd_design.design` (tests).
+        Called on the run's thread when the run ends (finished, stopped or failed).
     """
 
-    def __init__(self, root: str | Path, on_generation: Callable | None = None, on_finish: Callable | None = None,
-                 design: Callable | None = None) -> None:
+    def __init__(self, root: str | Path, on_generation: Callable | None = None,
+                 on_finish: Callable | None = None) -> None:
         self.root = Path(root)
         self.on_generation = on_generation
         self.on_finish = on_finish
-        self._design = design
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._done = threading.Event()  # set whenever no run is going (joining a thread could race its start)
@@ -173,11 +145,11 @@ class GARun:
         self._status = GAStatus()
         self.last_result = None
         latest = self.latest_run()
-        if latest is not None:  # a run from an earlier session can be looked at and resumed
+        if latest is not None:  # a run made before this server started can be looked at and resumed
             try:
                 self._status = self.read_status(latest)
             except (OSError, ValueError, KeyError) as exc:
-                log.warning("cannot read the GA run in %s: %s", latest, exc)
+                log.warning("cannot read the design run in %s: %s", latest, exc)
 
     # -- reading
     def status(self) -> GAStatus:
@@ -201,16 +173,20 @@ class GARun:
     @staticmethod
     def read_status(out: Path) -> GAStatus:
         """Status of a run from its files (checkpoint, run.json, summary.json if it finished)."""
-        from solver.inverse import GAState
+        from solver.search import load_state, method_of
 
         with np.load(out / "checkpoint.npz") as z:
-            st = GAState.from_arrays(z)
+            st = load_state(z)
         info = json.loads((out / "run.json").read_text(encoding="utf-8"))
+        app_info = _app_info(out)
         spec = _run_weave(out, info)
-        size = tuple(int(v) for v in info["size"]) if info.get("size") is not None else None
-        status = GAStatus(running=False, generation=st.generation, max_generations=st.options.max_generations,
+        method = method_of(st)
+        size = (spec["M"], spec["N"]) if spec["kind"] == "sheet" else None
+        status = GAStatus(running=False, generation=st.generation,
+                          max_generations=st.options.max_generations if method == "paper-ga" else 0,
                           history={k: list(v) for k, v in st.history.items()}, best_theta=st.best_theta.copy(),
-                          best_score=st.best_score, size=size, reason=st.done, out=out, weave_spec=spec)
+                          best_score=st.best_score, size=size, reason=st.done, out=out, weave_spec=spec,
+                          method=method, max_solves=app_info.get("max_solves"))
         best = out / "best.txt"
         if (out / "summary.json").is_file() and best.is_file():
             summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
@@ -220,7 +196,6 @@ class GARun:
 
                 status.pattern = np.asarray(parse_pattern_text(text), dtype=bool)
             else:
-                from snagstudio.design_file import build_weave
                 from snagstudio.patterns3d import parse_face_pattern
 
                 status.pattern = np.asarray(parse_face_pattern(text, build_weave(spec), source=str(best)), dtype=bool)
@@ -229,26 +204,40 @@ class GARun:
         return status
 
     # -- control
-    def start(self, params: GAParams, target_ref: dict | None, target_arrays, material, size=None,
-              weave: dict | None = None) -> Path:
+    def start(self, target_ref, target_arrays, material, weave: dict, *, method: str = DEFAULT_METHOD,
+              options=None, lam: float | None = None, workers: int = 0, max_solves: int | None = None,
+              preset: str = "final") -> Path:
         """Start a new run in a new folder; ValueError (nothing started) on bad settings or a running run.
 
         Parameters
         ----------
-        params : GAParams
-        target_ref : dict or None
+        target_ref : snagstudio.design.TargetRef or None
             The design's target reference, kept in ``app-run.json`` so the run can be resumed later.
         target_arrays : (vertices (m, 3) float mm, faces (f, 3) int)
         material : solver.Material
-        size : (M, N), optional
-            A sheet's size (when ``weave`` is not given).
-        weave : dict, optional
-            Any weave as a design file's weave object (``{"kind": "cone", "n": 4}``); a sheet's gives ``size``.
+        weave : dict
+            The weave as a design file's weave object (``{"kind": "sheet", "M": 9, "N": 9}``, ``{"kind": "cone",
+            "n": 4}``).
+        method : str
+            One of :data:`solver.search.METHODS`.
+        options : solver.inverse.GAOptions (paper-ga) or solver.search.SearchOptions (descent, memetic), optional
+            The library's settings of the method (defaults: the paper's GA, ``SearchOptions(method)``).
+        lam : float, optional
+            Sparsity weight λ, mm² per snag (default :data:`solver.fitness.DEFAULT_LAMBDA`, the paper's 0.3).
+        workers : int
+            Worker processes; 0: every core, 1: in the server process.
+        max_solves : int, optional
+            Solve budget (cache hits free); required by ``descent`` and ``memetic``, which otherwise go on.
+        preset : str
+            Solver preset of the search.
         """
+        from solver.fitness import DEFAULT_LAMBDA
+
         if self.running:
-            raise ValueError("a GA run is already going; stop it first")
-        params.check()
-        spec = _weave_spec(size, weave)
+            raise ValueError("a design run is already going; stop it first")
+        lam = DEFAULT_LAMBDA if lam is None else lam
+        check_run(method, options, lam, workers, max_solves)
+        spec = check_weave_spec(weave, defaults=True)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = self.root / f"run-{stamp}"
         k = 1
@@ -258,52 +247,72 @@ class GARun:
         out.mkdir(parents=True)
         from snagstudio.patterns import write_atomic
 
-        write_atomic(out / APP_RUN, json.dumps({"target": target_ref, "params": params.__dict__, "weave": spec},
-                                               indent=2) + "\n")
-        kwargs = dict(population=params.population, generations=params.generations, lam=params.lam,
-                      seed=params.seed, workers=params.workers or None, preset=params.preset, material=material,
-                      ga_options=params.ga_options(), resume=False)
+        ref = TargetRef.of(target_ref)
+        write_atomic(out / APP_RUN, json.dumps({"target": None if ref is None else ref.to_dict(), "weave": spec,
+                                                "workers": int(workers), "max_solves": max_solves}, indent=2) + "\n")
+        kwargs = dict(method=method, lam=float(lam), workers=int(workers) or None, preset=preset, material=material,
+                      max_solves=max_solves, resume=False)
+        if method == "paper-ga":
+            kwargs["ga_options"] = options
+        else:
+            kwargs["search_options"] = options
+        gens = options.max_generations if method == "paper-ga" and options is not None else \
+            (100 if method == "paper-ga" else 0)
         size = (spec["M"], spec["N"]) if spec["kind"] == "sheet" else None
-        self._launch(target_arrays, spec, out, kwargs, GAStatus(running=True, max_generations=params.generations,
-                                                                 history=_empty_history(), size=size, out=out,
-                                                                 weave_spec=spec))
+        self._launch(target_arrays, spec, out, kwargs,
+                     GAStatus(running=True, max_generations=gens, history=_empty_history(), size=size, out=out,
+                              weave_spec=spec, method=method, max_solves=max_solves))
         return out
 
-    def resume(self, load_target: Callable[[dict], object], generations: int | None = None) -> Path:
+    def resume(self, load_target: Callable[[dict], object], generations: int | None = None,
+               max_solves: int | None = None) -> Path:
         """Continue the newest run from its checkpoint (after a stop or a server restart).
 
         Parameters
         ----------
-        load_target : callable(dict) -> Target
+        load_target : callable(TargetRef) -> Target
             Loads the run's target reference (from ``app-run.json``).
         generations : int, optional
-            Raise the run's maximum generations (extends a finished run).
+            The paper's GA: raise the run's maximum generations (extends a finished run).
+        max_solves : int, optional
+            Raise the run's solve budget (counted over the whole run; the run's own budget when None).
         """
         if self.running:
-            raise ValueError("the GA run is still going")
+            raise ValueError("the design run is still going")
         out = self.latest_run()
         if out is None:
-            raise ValueError("there is no GA run with a checkpoint to resume")
+            raise ValueError("there is no design run with a checkpoint to resume")
         from solver.material import Material
 
         info = json.loads((out / "run.json").read_text(encoding="utf-8"))
-        app_info = json.loads((out / APP_RUN).read_text(encoding="utf-8")) if (out / APP_RUN).is_file() else {}
+        app_info = _app_info(out)
         ref = app_info.get("target")
         if ref is None:
             raise ValueError(f"{out}: the run does not record its target file, it cannot be resumed here")
-        target = load_target(ref)
-        params = app_info.get("params", {})
+        target = load_target(TargetRef.of(ref))
         old = self.read_status(out)
-        gens = max(int(generations or 0), old.max_generations)
-        kwargs = dict(population=int(info["ga"]["population_size"]), generations=gens, lam=float(info["lam"]),
-                      seed=int(info["ga"]["seed"]), workers=int(params.get("workers", 0)) or None,
-                      preset=info["preset"], material=Material.from_dict(info["material"]), resume=True)
-        status = replace(old, running=True, max_generations=gens, pattern=None, fitness=None, reason=None, error=None)
+        budget = max_solves if max_solves is not None else old.max_solves
+        if budget is not None and old.max_solves is not None:
+            budget = max(int(budget), int(old.max_solves))
+        kwargs = dict(lam=float(info["lam"]), workers=int(app_info.get("workers", 0)) or None, preset=info["preset"],
+                      material=Material.from_dict(info["material"]), max_solves=budget, resume=True)
+        gens = 0
+        if old.method == "paper-ga":
+            gens = max(int(generations or 0), old.max_generations)
+            kwargs["generations"] = gens
+        elif budget is None:
+            raise ValueError(f"{out}: a {old.method} run needs a solve budget to go on")
+        if budget != old.max_solves:
+            from snagstudio.patterns import write_atomic
+
+            write_atomic(out / APP_RUN, json.dumps({**app_info, "max_solves": budget}, indent=2) + "\n")
+        status = replace(old, running=True, max_generations=gens, max_solves=budget, pattern=None, fitness=None,
+                         reason=None, error=None)
         self._launch((target.vertices, target.faces), old.weave_spec, out, kwargs, status)
         return out
 
     def stop(self) -> None:
-        """Ask the run to stop after the current generation (it keeps its checkpoint)."""
+        """Ask the run to stop after the current generation or step (it keeps its checkpoint)."""
         self._stop.set()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -312,20 +321,11 @@ class GARun:
 
     # -- thread
     def _launch(self, target_arrays, spec: dict, out: Path, kwargs: dict, status: GAStatus) -> None:
-        design = self._design
-        if design is None:
-            from snagstudio.cmd_design import design
-        if spec["kind"] == "sheet":
-            size = (spec["M"], spec["N"])
-        else:
-            import inspect
+        from snagstudio.design_run import run_design
 
-            if "weave" not in inspect.signature(design).parameters:
-                raise ValueError("this snagstudio's inverse design works on sheets only (no 'weave' argument)")
-            size, kwargs = None, dict(kwargs, weave=dict(spec))  # cmd_design.design takes a weave object
         with self._lock:
             if not self._done.is_set():
-                raise ValueError("a GA run is already going; stop it first")
+                raise ValueError("a design run is already going; stop it first")
             self._done.clear()
             self._stop.clear()
             self._status = status
@@ -334,20 +334,23 @@ class GARun:
             with self._lock:
                 s = self._status
                 s.generation = int(state.generation)
-                s.max_generations = int(state.options.max_generations)
+                if s.method == "paper-ga":
+                    s.max_generations = int(state.options.max_generations)
                 s.history = {k: list(v) for k, v in state.history.items()}
-                s.best_theta = np.asarray(state.best_theta, dtype=bool).copy()
+                if state.best_theta is not None:
+                    s.best_theta = np.asarray(state.best_theta, dtype=bool).copy()
                 s.best_score = float(state.best_score)
             if self.on_generation is not None:
                 try:
                     self.on_generation(self.status())
                 except Exception:  # the GUI's trouble must not end the run
-                    log.exception("GA progress update failed")
+                    log.exception("design run progress update failed")
 
         def run() -> None:
             try:
-                res = design((np.asarray(target_arrays[0]), np.asarray(target_arrays[1])), size, out,
-                             progress=False, callback=on_state, should_stop=self._stop.is_set, **kwargs)
+                res = run_design((np.asarray(target_arrays[0]), np.asarray(target_arrays[1])), out=out,
+                                 weave=dict(spec), progress=False, callback=on_state, should_stop=self._stop.is_set,
+                                 **kwargs)
                 self.last_result = res
                 with self._lock:
                     s = self._status
@@ -355,7 +358,7 @@ class GARun:
                     s.pattern = np.asarray(res.pattern, dtype=bool).copy()
                     s.fitness = float(res.fitness)
             except Exception as exc:  # reported to the user; the checkpoint of the last generation stays
-                log.exception("GA run in %s failed", out)
+                log.exception("design run in %s failed", out)
                 with self._lock:
                     self._status.error = f"{type(exc).__name__}: {exc}"
             finally:
@@ -365,24 +368,42 @@ class GARun:
                     try:
                         self.on_finish(self.status())
                     except Exception:
-                        log.exception("GA finish update failed")
+                        log.exception("design run finish update failed")
                 self._done.set()  # after the GUI shows the end, so wait() means "all done"
 
         self._thread = threading.Thread(target=run, name="snagstudio-ga", daemon=True)
         self._thread.start()
 
 
-def _weave_spec(size, weave) -> dict:
-    """A run's weave object from a sheet size or a weave object (checked by the app's weave rules)."""
-    from .state import weave_params
+def check_run(method: str, options, lam, workers, max_solves) -> None:
+    """ValueError naming the first bad setting of a run (before any folder is made)."""
+    from solver.inverse import GAOptions
+    from solver.search import SearchOptions
 
-    if weave is None:
-        if size is None:
-            raise ValueError("a GA run needs a sheet size or a weave")
-        M, N = (int(v) for v in size)
-        weave = {"kind": "sheet", "M": M, "N": N}
-    kind = weave.get("kind")
-    return {"kind": kind, **weave_params(kind, {k: v for k, v in weave.items() if k != "kind"})}
+    if method not in METHODS:
+        raise ValueError(f"search method must be one of {', '.join(METHODS)}, got {method!r}")
+    want = GAOptions if method == "paper-ga" else SearchOptions
+    if options is not None and not isinstance(options, want):
+        raise ValueError(f"the settings of {method} are a {want.__name__}, got {type(options).__name__}")
+    if not (isinstance(lam, (int, float)) and not isinstance(lam, bool) and math.isfinite(lam) and lam >= 0):
+        raise ValueError(f"λ must be a finite number >= 0, got {lam!r}")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 0:
+        raise ValueError(f"workers must be an integer >= 0 (0 = every core), got {workers!r}")
+    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
+                                   or max_solves < 1):
+        raise ValueError(f"the solve budget must be a positive whole number, got {max_solves!r}")
+    if method != "paper-ga" and max_solves is None:
+        raise ValueError(f"{method} searches until its budget ends: give a solve budget")
+    if method == "paper-ga" and max_solves is not None:
+        population = (options or GAOptions()).population_size
+        if max_solves < population:
+            raise ValueError(f"a solve budget of {max_solves} is smaller than the GA's first generation "
+                             f"({population} patterns)")
+
+
+def _app_info(out: Path) -> dict:
+    f = out / APP_RUN
+    return json.loads(f.read_text(encoding="utf-8")) if f.is_file() else {}
 
 
 def _run_weave(out: Path, info: dict) -> dict:
@@ -395,9 +416,7 @@ def _run_weave(out: Path, info: dict) -> dict:
     if info.get("size") is not None:
         M, N = (int(v) for v in info["size"])
         return {"kind": "sheet", "M": M, "N": N}
-    from snagstudio.patterns3d import parse_weave_spec  # runs started by `snagstudio design --weave`
-
-    return parse_weave_spec(info["weave"])
+    return parse_weave_spec(info["weave"])  # runs started by `snagstudio design --weave`
 
 
 def default_workers() -> int:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snagstudio.design import TargetRef
+
 TARGETS_DIR = Path(__file__).resolve().parents[2] / "assets" / "targets"
 DEFAULT_TARGET = "calf_9x9"  # the issue: the app opens with a 9 x 9 sheet and the shipped calf patch
 TARGET_SUFFIXES = (".stl", ".ply", ".obj")
@@ -82,31 +84,34 @@ def shipped_targets(folder: str | Path | None = None) -> dict[str, ShippedTarget
     return out
 
 
-def target_ref(path: str | Path, scale: float = 1.0) -> dict:
-    """The design's target reference for a file: ``{"path": absolute path, "scale": scale}``."""
-    return {"path": str(Path(path).resolve()), "scale": float(scale)}
+def target_ref(path: str | Path, scale: float = 1.0) -> TargetRef:
+    """The design's target reference for a file: its absolute path and the scale to mm."""
+    return TargetRef(Path(path).resolve(), float(scale))
 
 
-def default_target_ref() -> dict | None:
+def default_target_ref() -> TargetRef | None:
     """Reference to the shipped calf patch, None when the assets are not there."""
     t = shipped_targets().get(DEFAULT_TARGET)
     return target_ref(t.path) if t is not None else None
 
 
-def ref_key(ref: dict | None) -> tuple | None:
-    """Hashable identity of a target reference (path and scale)."""
+def ref_key(ref) -> tuple | None:
+    """Hashable identity of a target reference (TargetRef or its dict: path and scale)."""
+    ref = TargetRef.of(ref)
     if ref is None:
         return None
-    return (str(Path(ref["path"])), float(ref.get("scale", 1.0)))
+    return (str(ref.path), ref.scale)
 
 
-def load_target_ref(ref: dict):
-    """Load a design's target reference as a :class:`solver.deviation.Target` (ValueError if it cannot be)."""
+def load_target_ref(ref):
+    """Load a design's target reference (TargetRef or its dict) as a :class:`solver.deviation.Target`
+    (ValueError if it cannot be)."""
     from snagstudio.targets import load_target
 
-    path = Path(ref["path"])
+    ref = TargetRef.of(ref)
+    path = ref.path
     try:
-        return load_target(path, scale=float(ref.get("scale", 1.0)))
+        return load_target(path, scale=ref.scale)
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from exc
     except SystemExit:  # meshio's readers call sys.exit(1) on a file they cannot parse
@@ -292,21 +297,6 @@ def colormap_rgba(values, vmax: float, name: str = COLORMAP) -> np.ndarray:
     cmap = matplotlib.colormaps[name]
     s = np.clip(np.asarray(values, dtype=np.float64) / vmax, 0.0, 1.0)
     return cmap(s, bytes=True)
-
-
-def colormap_rgba_reference(values, vmax: float, name: str = COLORMAP) -> np.ndarray:
-    """Slow obvious version of :func:`colormap_rgba`: one value at a time, table entry picked by hand."""
-    import matplotlib
-
-    cmap = matplotlib.colormaps[name]
-    out = []
-    for v in np.asarray(values, dtype=np.float64):
-        s = min(max(v / vmax, 0.0), 1.0)
-        # matplotlib picks table entry floor(s * N), the last entry for s == 1
-        k = min(int(s * cmap.N), cmap.N - 1)
-        # matplotlib's bytes=True truncates (x * 255), it does not round
-        out.append([int(c * 255) for c in cmap(k)])
-    return np.array(out, dtype=np.uint8).reshape(-1, 4)
 
 
 def srgb_to_linear(rgba) -> np.ndarray:

@@ -197,24 +197,6 @@ def block_outline_segments(block: np.ndarray) -> np.ndarray:
     return _sort_segments(seg)
 
 
-def block_outline_segments_reference(block: np.ndarray) -> np.ndarray:
-    """Slow obvious version of :func:`block_outline_segments`: visit every cell's four edges."""
-    b = np.asarray(block)
-    M, N = b.shape
-    get = lambda i, j: int(b[i, j]) if 0 <= i < M and 0 <= j < N else -1  # noqa: E731
-    seen = set()
-    for i in range(M):
-        for j in range(N):
-            if b[i, j] < 0:
-                continue
-            for (ni, nj), seg in (((i - 1, j), ((i, j), (i, j + 1))), ((i + 1, j), ((i + 1, j), (i + 1, j + 1))),
-                                  ((i, j - 1), ((i, j), (i + 1, j))), ((i, j + 1), ((i, j + 1), (i + 1, j + 1)))):
-                if get(ni, nj) != b[i, j]:
-                    seen.add(seg)
-    seg = np.array(sorted(seen), dtype=np.float64).reshape(-1, 2, 2)
-    return _sort_segments(seg)
-
-
 def _sort_segments(seg: np.ndarray) -> np.ndarray:
     if len(seg) == 0:
         return seg

@@ -51,7 +51,7 @@ def trivial_rest_shape(design: Design):
         node_kind : (n,) int8
         theta : (P,) bool, weave, material, trivial, energy (0.0), stats (dict)
     """
-    weave = design.weave()
+    weave = design.weave
     theta = weave.pattern_to_theta(design.pattern)
     triv = trivial_shape(weave, theta, design.material.a)
     Q = len(triv.quads)
@@ -85,7 +85,7 @@ def solve_design(design: Design, preset: str, should_stop: Callable[[], bool] | 
     solve = _solver_solve()
     if solve is None:
         return trivial_rest_shape(design)
-    weave = design.weave()
+    weave = design.weave
     if (previous is not None and isinstance(getattr(previous, "stats", None), dict) and "options" in previous.stats
             and previous.material == design.material and previous.weave.n_cells == weave.n_cells
             and np.array_equal(previous.theta, weave.pattern_to_theta(design.pattern))):

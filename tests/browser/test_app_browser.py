@@ -142,11 +142,13 @@ def node_visible_js(name, visible):
 
 
 def run_ga(app, page, timeout, **settings):
-    """Set the GA inputs, press Start in the Inverse tab, wait until the run ends and the page says so."""
+    """Choose the paper's GA, set its inputs, press Start in the Inverse tab, wait until the run ends and the page
+    says so."""
+    app.ga_method.value = "paper-ga"
     for k, v in settings.items():
         app.ga_inputs[k].value = v
     page.get_by_role("tab", name="Inverse").click()
-    page.get_by_role("button", name="Start GA").click()
+    page.get_by_role("button", name="Start search").click()
     assert wait_until(lambda: app.ga.status().out is not None, 60)
     assert app.ga.wait(timeout)
     st = app.ga.status()
@@ -249,14 +251,71 @@ def test_short_ga_run_and_apply(app, page):
     page.wait_for_function(node_visible_js("/ga/best", True), timeout=FIRST_USE_MS, polling=100)
 
 
+def test_a_budgeted_descent_shows_best_l_against_solves_and_its_best_shape(app, page):
+    """The Inverse tab's default method on a 3 x 3 sheet and a small cap, with a solve budget typed into the page:
+    the run spends exactly that budget, the page shows best L and the solves used, the plot of best L against
+    solves appears, and the best pattern's shape stands behind the board."""
+    from solver.targets import sphere_cap
+    from snagstudio.targets import save_mesh
+
+    cap = sphere_cap(60.0, size=31.5, resolution=9)
+    path = Path(app.work_dir) / "cap.ply"
+    save_mesh(path, cap.vertices, cap.faces)
+    app.state.set_size(3, 3)
+    app.state.set_target({"path": str(path), "scale": 1.0})
+    app.ga_inputs["workers"].value = 1
+    page.get_by_role("tab", name="Inverse").click()
+    assert app.ga_method.value == "descent"  # the library's default method
+    budget = page.get_by_label("Solve budget", exact=False)
+    budget.fill("30")
+    budget.press("Tab")
+    assert wait_until(lambda: app.ga_inputs["max_solves"].value == 30, 30)
+    page.wait_for_function("() => document.body.innerText.includes('at most 30 solves')", timeout=FIRST_USE_MS,
+                           polling=100)
+    page.get_by_role("button", name="Start search").click()
+    assert wait_until(lambda: app.ga.status().out is not None, 60)
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.method == "descent" and st.solves == 30 and st.reason == "solve budget reached"
+    best = f"best L {st.history['best'][-1]:.4g} after 30 solves"
+    page.wait_for_function(f"""() => {{ const t = document.body.innerText;
+                                         return t.includes('solve budget reached') && t.includes('30 solves of 30')
+                                                && t.includes({json.dumps(best)}); }}""",
+                           timeout=FIRST_USE_MS, polling=100)
+    # the plot: uPlot's title and its drawn canvas
+    page.wait_for_function("""() => [...document.querySelectorAll('.u-title')].some(e =>
+                                  e.textContent === 'best L against solves' && e.closest('.uplot')
+                                  && e.closest('.uplot').querySelector('canvas').width > 0)""",
+                           timeout=FIRST_USE_MS, polling=100)
+    x, best_l = app.ga_plot.data
+    assert x[-1] == 30 and np.all(np.diff(best_l) <= 0) and best_l[-1] == st.history["best"][-1]
+    # the result: its shape behind the board, and the pattern in the editor
+    assert st.pattern is not None and st.pattern.shape == (3, 3)
+    assert app.ga_best_worker.wait_idle(60)
+    page.wait_for_function(node_visible_js("/ga/best", True), timeout=FIRST_USE_MS, polling=100)
+    app.state.set_pattern(~st.pattern)
+    page.get_by_role("button", name="Apply best pattern to the editor").click()
+    assert wait_until(lambda: np.array_equal(app.state.design.pattern, st.pattern), 60)
+    shot(page, "app-descent.png")
+
+
 @pytest.mark.skipif(not os.environ.get("SNAGSTUDIO_SCREENSHOTS"), reason="README screenshot only (SNAGSTUDIO_SCREENSHOTS)")
-def test_readme_screenshot_of_a_ga_run(app, page):
-    """The Inverse tab after a short GA run on the default 9 x 9 sheet and calf target: progress, the
-    convergence plot and the best shape so far (behind the board)."""
+def test_readme_screenshot_of_an_inverse_run(app, page):
+    """The Inverse tab after a short budgeted descent (the default method) on the default 9 x 9 sheet and calf
+    target: progress, the plot of best L against solves and the best shape so far (behind the board)."""
     assert app.worker.wait_idle(30) and app.overlay_worker.wait_idle(30)
     assert app.target is not None, app.target_error
-    page.set_viewport_size({"width": 1280, "height": 860})  # room for the convergence plot
-    st = run_ga(app, page, 600, population=12, generations=6, elites=2, workers=2, seed=3)
+    page.set_viewport_size({"width": 1280, "height": 860})  # room for the plot
+    app.ga_inputs["workers"].value = 2
+    app.ga_inputs["max_solves"].value = 300
+    page.get_by_role("tab", name="Inverse").click()
+    page.get_by_role("button", name="Start search").click()
+    assert wait_until(lambda: app.ga.status().out is not None, 60)
+    assert app.ga.wait(600)
+    st = app.ga.status()
+    assert st.error is None
+    page.wait_for_function("() => document.body.innerText.includes('solve budget reached')", timeout=FIRST_USE_MS,
+                           polling=100)
     assert st.best_pattern is not None
     assert app.ga_best_worker.wait_idle(60)
     page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=FIRST_USE_MS, polling=100)
@@ -284,7 +343,9 @@ def test_switch_to_a_cone_changes_the_shape(app, page):
     pos = np.asarray(surface_positions(page, "/surface/substrate")).reshape(-1, 3)
     assert len(pos) == len(app.shape.nodes) != len(np.asarray(before).reshape(-1, 3))
     if os.environ.get("SNAGSTUDIO_SCREENSHOTS"):  # the README picture: the paper's three sparse snags, no target
-        index = app.state.design.cell_index()
+        from snagstudio.app.design import cell_index
+
+        index = cell_index(app.state.design)
         app.state.set_target(None)
         app.state.paint(index.lookup([0, 1, 2], [2, 4, 1], [4, 2, 1]), True)
         assert app.worker.wait_idle(60) and app.overlay_worker.wait_idle(30)
@@ -381,7 +442,7 @@ def test_a_ply_that_is_not_a_mesh_is_reported_and_not_kept(app, page, tmp_path):
 
 
 def test_a_too_large_upload_is_refused_before_the_transfer_and_the_error_stays(app, page, tmp_path):
-    from snagstudio.app.server import TARGET_UPLOAD_LIMIT
+    from snagstudio.app.tabs.target import TARGET_UPLOAD_LIMIT
 
     assert app.worker.wait_idle(60)
     big = tmp_path / "huge.stl"
@@ -414,7 +475,7 @@ def test_an_upload_shows_progress_on_its_own_page_only(browser, app, page, tmp_p
         other.get_by_role("tab", name="File").click()  # its upload button is drawn: it would show the notice
         app.state.rectangle((0, 0), (1, 1))
         path = tmp_path / "two.json"
-        from snagstudio.app.state import design_to_json
+        from snagstudio.app.design import design_to_json
 
         path.write_text(design_to_json(app.state.design))
         app.state.clear()
@@ -519,8 +580,8 @@ def test_a_long_cut_patch_name_fits_the_panel(app, page, tmp_path):
     assert app.overlay_worker.wait_idle(60) and app.target is not None
     ref = app.cut_patch_at(app.target.closest(app.target.centroid[None])[1][0])
     assert app.worker.wait_idle(60) and app.overlay_worker.wait_idle(60)
-    short = ov.display_name(Path(ref["path"]).stem)
-    assert short != Path(ref["path"]).stem
+    short = ov.display_name(ref.path.stem)
+    assert short != ref.path.stem
     page.get_by_role("tab", name="Target").click()
     page.wait_for_function(f"() => /RMS δ/.test(document.body.innerText) && "
                            f"document.body.innerText.includes({json.dumps(short)})", timeout=FIRST_USE_MS, polling=100)
