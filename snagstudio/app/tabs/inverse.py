@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from solver.fitness import DEFAULT_LAMBDA
 from solver.inverse import GAOptions
 from solver.search import DEFAULT_METHOD, METHODS
 
@@ -31,9 +32,9 @@ log = logging.getLogger("snagstudio.app")
 
 #: the solve budget a run opens with (cache hits are free); the paper's GA opens without one
 DEFAULT_BUDGET = 1500
-#: (input, label, step, initial value) of every method's settings; λ is the paper's
+#: (input, label, step, initial value) of every method's settings (λ: the paper's)
 RUN_FIELDS = (("max_solves", "Solve budget (0 = none: paper GA only)", 100, DEFAULT_BUDGET),
-              ("lam", "λ (per snag, mm²)", 0.05, 0.3), ("seed", "Seed", 1, 0),
+              ("lam", "λ (per snag, mm²)", 0.05, DEFAULT_LAMBDA), ("seed", "Seed", 1, 0),
               ("workers", "Workers (0 = all cores)", 1, 0))
 #: (input, label, step) of the paper GA's settings (their initial values are GAOptions' defaults)
 GA_FIELDS = (("population", "Population", 1), ("generations", "Generations", 1), ("elites", "Elites", 1),
