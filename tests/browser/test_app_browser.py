@@ -324,6 +324,9 @@ def test_readme_screenshot_of_an_inverse_run(app, page):
                            polling=200)
     close_notifications(page)
     page.wait_for_timeout(800)
+    # the panel scrolls: bring the progress and the plot of best L against solves into the picture
+    page.evaluate("() => document.querySelector('.uplot').scrollIntoView({block: 'end'})")
+    page.wait_for_timeout(300)
     shot(page, "app-inverse.png")
 
 
