@@ -13,6 +13,7 @@ so far is solved on its own worker and drawn behind the board.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -82,11 +83,21 @@ class InverseTab:
             scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, log=10)},
             title=PLOT_TITLE, aspect=1.4, visible=False)
 
+        def off_the_callback(ev, job, title: str, what: str) -> None:
+            # starting may load the run's target (a scan and its search trees): not on a callback thread
+            def run() -> None:
+                try:
+                    job()
+                    self.notify(title, f"{what} {self.ga.status().out}", client=ev.client, seconds=3.0)
+                except (Exception, SystemExit) as exc:
+                    self._report(exc, ev)
+
+            threading.Thread(target=run, name="snagstudio-run-start", daemon=True).start()
+
         @self.ga_start_btn.on_click
         @g
         def _(ev) -> None:
-            self.start_ga()
-            self.notify("Search started", f"run folder {self.ga.status().out}", client=ev.client, seconds=3.0)
+            off_the_callback(ev, self.start_ga, "Search started", "run folder")
 
         @self.ga_stop_btn.on_click
         @g
@@ -96,8 +107,7 @@ class InverseTab:
         @self.ga_resume_btn.on_click
         @g
         def _(ev) -> None:
-            self.resume_ga()
-            self.notify("Search resumed", f"from {self.ga.status().out}", client=ev.client, seconds=3.0)
+            off_the_callback(ev, self.resume_ga, "Search resumed", "from")
 
         @self.ga_apply_btn.on_click
         @g
