@@ -32,8 +32,8 @@ sys.path.insert(0, str(HERE))
 
 import solver  # noqa: E402
 from solver import linsolve, morph  # noqa: E402
-from solver.material import Material  # noqa: E402
-from solver.weave import sheet  # noqa: E402
+from solver.model.material import Material  # noqa: E402
+from solver.model.weave import sheet  # noqa: E402
 from scenes import several_blocks  # noqa: E402
 
 

@@ -46,9 +46,9 @@ def stiffness(M: int, rest: bool) -> tuple[sp.csc_matrix, np.ndarray]:
     """Upper-triangle K (n, n) CSC and residual r (n,) of the M x M several-blocks sheet (its node
     blocks in ``NODES[id(K)]`` for the block backend)."""
     import solver
-    from solver.material import Material
+    from solver.model.material import Material
     from solver.morph import SelfMorphing, _prepare
-    from solver.weave import sheet
+    from solver.model.weave import sheet
 
     p = several_blocks(M)
     w = sheet(M, M)

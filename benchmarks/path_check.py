@@ -76,7 +76,7 @@ def _three_snags() -> list:
 
 
 def _weaves3d() -> list:
-    from solver.weaves3d import column, cone, saddle
+    from solver.model.weaves3d import column, cone, saddle
 
     rng = np.random.default_rng(1001)
     out = []

@@ -54,7 +54,7 @@ LAYOUTS = ("single", "block", "strip", "scattered")
 
 def weave_of(family: str):
     if family == "cone5":
-        from solver.weaves3d import cone
+        from solver.model.weaves3d import cone
 
         return cone(5)
     m, n = (int(v) for v in family.split("x"))

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import solver  # noqa: E402
 from solver import morph  # noqa: E402
 from solver.align import aligned_distance  # noqa: E402
-from solver.ribbons import mean_ribbon_length  # noqa: E402
+from solver.model.ribbons import mean_ribbon_length  # noqa: E402
 from scenes import several_blocks, shipped_patterns  # noqa: E402
 
 SETTINGS = {
@@ -53,13 +53,13 @@ def scenes(full: bool) -> dict[str, tuple]:
     out = {f"paper {k}": (v, None) for k, v in shipped_patterns().items()}
     out["21x21 several blocks"] = (several_blocks(21), None)
     out["11x21 several blocks"] = (several_blocks(11, 21), None)
-    from solver.weaves3d import cone
+    from solver.model.weaves3d import cone
 
     w = cone(5)
     theta = np.zeros(w.n_cells, bool)
     theta[[12, 25 + 6, 50 + 18]] = True  # three sparse snags, one per 5 x 5 sector
     out["cone n=5, three snags"] = (theta, w)
-    from solver.weaves3d import saddle
+    from solver.model.weaves3d import saddle
 
     w = saddle(4)
     theta = np.zeros(w.n_cells, bool)

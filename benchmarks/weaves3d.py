@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 import solver
-from solver import weaves3d
+from solver.model import weaves3d
 
 
 def three_snags(weave) -> np.ndarray:

@@ -6,10 +6,10 @@
 (4, 4, 3)
 """
 
-from .material import MYLAR, Material
-from .weave import Weave, sheet
-from .snags import KIND_NAMES, SUBSTRATE, TOP, WALL, NoTrivialShape, TrivialShape, snag_blocks, trivial_shape
-from .mesh import TYPE_I, TYPE_II, BarHingeMesh, bar_hinge_mesh
+from .model.material import MYLAR, Material
+from .model.weave import Weave, sheet
+from .model.snags import KIND_NAMES, SUBSTRATE, TOP, WALL, NoTrivialShape, TrivialShape, snag_blocks, trivial_shape
+from .model.mesh import TYPE_I, TYPE_II, BarHingeMesh, bar_hinge_mesh
 from .morph import (PRESETS, Alternative, RestShape, SelfMorphing, SolveCancelled, SolverError, SolverOptions,
                     alternatives, refine, solve)
 

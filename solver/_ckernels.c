@@ -197,7 +197,7 @@ int64_t snag_ldl_solve_free(int64_t n, const int64_t *Lp, const int64_t *Li, con
 }
 
 /* ------------------------------------------------------------------------------------------------
- * Residual and tangent of the bar & hinge model in one pass (the formulas of solver/elements.py, Liu & Paulino
+ * Residual and tangent of the bar & hinge model in one pass (the formulas of solver/model/elements.py, Liu & Paulino
  * 2017 for the hinges, with the assembler's slot maps). Each 3-vector and each row of a
  * 3 x 3 node block is one 4-wide vector (fourth lane 0), so the hinge Hessian, 16 node blocks of
  * chain-rule sums, is built a row at a time.
@@ -221,7 +221,7 @@ static inline double dot4(v4 u, v4 v) { return u[0] * v[0] + u[1] * v[1] + u[2] 
 
 #define TWO_PI 6.283185307179586
 
-/* Python's float modulo (numpy's % and Python's, as solver/elements.py takes θ mod 2π): the sign of the divisor */
+/* Python's float modulo (numpy's % and Python's, as solver/model/elements.py takes θ mod 2π): the sign of the divisor */
 static inline double pymod(double a, double b)
 {
     double m = fmod(a, b);

@@ -1720,7 +1720,7 @@ def normalized_deviation(distance, mean_ribbon_length: float) -> np.ndarray:
     distance : (Q,) float
         Per-node deviation δ, mm.
     mean_ribbon_length : float
-        L̄, the mean length of all ribbons, mm (``solver.ribbons.mean_ribbon_length``).
+        L̄, the mean length of all ribbons, mm (``solver.model.ribbons.mean_ribbon_length``).
 
     Returns
     -------
@@ -1831,7 +1831,7 @@ def shape_deviation(shape, target: Target, *, mean_ribbon_length: float | None =
         Anything with ``nodes``, ``triangles`` and ``triangle_kind`` (see :func:`solver.smooth.smoothed_surface`).
     target : Target
     mean_ribbon_length : float, optional
-        L̄ for δ/L̄; when omitted and ``solver.ribbons.mean_ribbon_length`` exists it is computed from
+        L̄ for δ/L̄; when omitted and ``solver.model.ribbons.mean_ribbon_length`` exists it is computed from
         ``shape.weave``, ``shape.theta`` and ``shape.material``.
     **options
         Passed to :func:`deviation`.
@@ -1846,7 +1846,7 @@ def shape_deviation(shape, target: Target, *, mean_ribbon_length: float | None =
     surface = smoothed_surface(shape)
     if mean_ribbon_length is None and all(hasattr(shape, a) for a in ("weave", "theta", "material")):
         try:
-            from .ribbons import mean_ribbon_length as _mrl
+            from .model.ribbons import mean_ribbon_length as _mrl
         except ImportError:  # the ribbons module is optional for this measure
             _mrl = None
         if _mrl is not None:

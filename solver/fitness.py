@@ -35,8 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .inverse import FitnessRecord, pack
-from .material import Material
-from .weave import Weave
+from .model.material import Material
+from .model.weave import Weave
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,7 @@ class SnagFitness:
         from .deviation import deviation
         from .morph import SolverError, solve
         from .smooth import smoothed_surface
-        from .snags import NoTrivialShape
+        from .model.snags import NoTrivialShape
 
         theta = self.weave.pattern_to_theta(theta)
         n_snags = int(theta.sum())

@@ -5,13 +5,13 @@ numpy versions that are their fallback and the tests' oracle.
 
 * :class:`FusedSystem`: one pass over all bars and hinges gives the energy, the free-DOF residual and the CSC
   data of the tangent stiffness, plus the Newton loop's small steps (line-search trial, predicted bar forces,
-  load derivative). The formulas are those of :mod:`solver.elements` (Liu & Paulino 2017, same symbols: hinge
+  load derivative). The formulas are those of :mod:`solver.model.elements` (Liu & Paulino 2017, same symbols: hinge
   nodes (i, j, k, l), a = r_ij, e = r_kj, b = r_kl, m = a × e, n = e × b); the batched numpy kernels there plus
   :class:`solver.assembly.Assembler` are the numpy path (:class:`solver.morph.SelfMorphing` with
   ``backend="numpy"``). Fusing matters: in numpy the (n, 12, 12) temporaries and the scatter through
   ``np.bincount`` cost more than the arithmetic.
 * Setup kernels of a design's topology (:func:`unique_pair_keys`, :func:`pair_slots`, :func:`element_slots`,
-  :func:`components`) and :func:`max_abs_diff`: C or numpy by their ``backend=`` argument (same results).
+  :func:`block_kinds`) and :func:`max_abs_diff`: C or numpy by their ``backend=`` argument (same results).
 
 Which one runs is chosen by :func:`solver.backend.resolve` (``backend="auto"``: C where the extension was built,
 unless ``SNAGSTUDIO_BACKEND=numpy``). The extension's functions take the arrays that are fixed for a pattern as
@@ -145,30 +145,6 @@ def unique_pair_keys(keys: np.ndarray, n: int, backend: str = "auto") -> tuple[n
     return uniq[:m].copy(), inv
 
 
-def components_scipy(n: int, s0: np.ndarray, s1: np.ndarray) -> tuple[int, np.ndarray]:
-    """SciPy version of :func:`components` (the fallback and its test oracle)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    g = coo_matrix((np.ones(len(s0)), (s0, s1)), shape=(n, n))
-    m, labels = connected_components(g, directed=False)
-    return int(m), labels
-
-
-def components(n: int, s0: np.ndarray, s1: np.ndarray, backend: str = "auto") -> tuple[int, np.ndarray]:
-    """Connected components of the undirected graph on ``n`` vertices with edges (s0[e], s1[e]) (int arrays):
-    their number and the label (n,) of every vertex, numbered by smallest vertex as
-    ``scipy.sparse.csgraph.connected_components`` numbers them (C union-find, or SciPy; same result)."""
-    c = _c(backend)
-    if c is None:
-        return components_scipy(n, s0, s1)
-    s0, s1 = _i64(s0).reshape(-1), _i64(s1).reshape(-1)
-    if len(s0) != len(s1) or (len(s0) and (min(s0.min(), s1.min()) < 0 or max(s0.max(), s1.max()) >= n)):
-        raise ValueError(f"components: edges must join vertices in [0, {n})")
-    labels = np.empty(n, dtype=np.int64)
-    return int(c.components(int(n), s0, s1, labels)), labels
-
-
 def block_kinds_numpy(slot: np.ndarray, ne: int) -> np.ndarray:
     """NumPy version of :func:`block_kinds` (its test oracle)."""
     stored = (slot.reshape(len(slot), ne, 3, ne, 3) >= 0).sum(axis=(2, 4)).reshape(len(slot), ne * ne)
@@ -193,7 +169,7 @@ class FusedSystem:
 
     Parameters
     ----------
-    mesh : solver.mesh.BarHingeMesh
+    mesh : solver.model.mesh.BarHingeMesh
     asm : solver.assembly.Assembler
         Its ``slot`` maps (bars first, then hinges) and ``free_of`` are reused as they are.
     """
@@ -281,7 +257,7 @@ class FusedSystem:
         """Free-DOF residual (n_free,) and, with ``stiffness``, the CSC data (nnz,) of the tangent (else None).
 
         ``bar_force`` (n_bars,) float, optional: bar forces for the geometric stiffness instead of those at
-        ``x`` (see :func:`solver.elements.bar_force_stiffness`, ``N_geometric``).
+        ``x`` (see :func:`solver.model.elements.bar_force_stiffness`, ``N_geometric``).
         """
         return self.assemble_energy(x, theta_sf, stiffness, bar_force)[:2]  # (the energies cost next to nothing)
 

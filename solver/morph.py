@@ -56,11 +56,11 @@ from . import kernels as _kernels
 from . import stability as _stability
 from .assembly import Assembler
 from .linsolve import BlockPattern, Factor
-from .elements import bar_energy, bar_force_stiffness, bar_lengths, hinge_energy, hinge_force_stiffness
-from .material import Material
-from .mesh import BarHingeMesh, bar_hinge_mesh
-from .snags import KIND_NAMES, SUBSTRATE, TOP, TrivialShape, trivial_shape
-from .weave import Weave, sheet
+from .model.elements import bar_energy, bar_force_stiffness, bar_lengths, hinge_energy, hinge_force_stiffness
+from .model.material import Material
+from .model.mesh import BarHingeMesh, bar_hinge_mesh
+from .model.snags import KIND_NAMES, SUBSTRATE, TOP, TrivialShape, trivial_shape
+from .model.weave import Weave, sheet
 
 
 class SolverError(RuntimeError):
@@ -578,7 +578,7 @@ class SelfMorphing:
         """∂r/∂λ at x (n_free,): −Σ K_B (π − θ0) ∂θ/∂x."""
         if self.fused is not None:
             return self.fused.hinge_load(x, self.load_coef)
-        from .elements import dihedral_gradient_hessian
+        from .model.elements import dihedral_gradient_hessian
 
         m = self.mesh
         h = m.hinges[self.active]
@@ -1237,7 +1237,7 @@ def solve(
     backend : "auto", "c" or "numpy"
         Who computes (:mod:`solver.backend`): ``"c"``, the C extension (bar & hinge kernels fused with assembly,
         node-block LDLᵀ; the default where it was built), or ``"numpy"``, the batched numpy kernels of
-        :mod:`solver.elements` with QDLDL (same rest shape to roundoff).
+        :mod:`solver.model.elements` with QDLDL (same rest shape to roundoff).
     kernels : str, optional
         The old name of ``backend``; ``"numba"`` means ``"c"`` (with a DeprecationWarning).
     should_stop : callable () -> bool, optional

@@ -13,9 +13,9 @@ import scipy.optimize as so
 
 import solver
 from solver.assembly import Assembler
-from solver.mesh import bar_hinge_mesh
+from solver.model.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs
-from solver.snags import trivial_shape
+from solver.model.snags import trivial_shape
 from solver.stability import symmetric_full
 
 

@@ -15,7 +15,7 @@ import solver
 from branch_oracle import dense_eigenvalues, minimise, numpy_system, perturb
 from solver.align import rigid_align
 from solver.stability import negative_pivots, symmetric_full
-from solver.weaves3d import cone
+from solver.model.weaves3d import cone
 
 
 def cells(M, *rc):

@@ -209,7 +209,7 @@ def test_bad_input_is_refused():
 def test_curvature_of_a_3d_weave_is_a_clear_error():
     import solver
     from solver.curvature import sheet_curvature
-    from solver.weaves3d import cone
+    from solver.model.weaves3d import cone
 
     w = cone(3)
     shape = solver.solve(np.zeros(w.n_cells), weave=w, preset="preview")

@@ -15,7 +15,7 @@ import pytest
 
 import solver
 from solver.inverse import GAOptions, paper_proportions, pool_context, run_ga
-from solver.weaves3d import column, cone
+from solver.model.weaves3d import column, cone
 from snagstudio import patterns3d as P3
 from snagstudio.design import build_weave, parse_weave_spec, weave_spec_text
 

@@ -258,7 +258,7 @@ def test_deviation_invariant_to_rigid_motion_of_the_shape():
 
 
 def test_normalized_deviation_uses_mean_ribbon_length():
-    from solver.ribbons import mean_ribbon_length
+    from solver.model.ribbons import mean_ribbon_length
 
     M, N = 9, 9
     w = solver.sheet(M, N)

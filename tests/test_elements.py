@@ -6,11 +6,9 @@ from hypothesis import given, settings, strategies as st
 
 import solver
 from solver.assembly import Assembler, assemble_matrix_naive
-from solver.elements import (
-    bar_energy, bar_force_stiffness, dihedral_angle, dihedral_angle_naive, dihedral_gradient_hessian,
-    hinge_force_stiffness,
-)
-from solver.mesh import bar_hinge_mesh
+from solver.model.elements import (bar_energy, bar_force_stiffness, dihedral_angle, dihedral_angle_naive, dihedral_gradient_hessian,
+                                   hinge_force_stiffness)
+from solver.model.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs
 
 
@@ -132,7 +130,7 @@ def test_node_pair_index_maps_match_the_plain_construction(case, upper):
     # Assembler.build (node pairs expanded to 3 x 3 blocks) against build_reference (one unique over all
     # element-matrix entries): the same CSC structure and the same slot of every element entry
     from solver.morph import _prepare
-    from solver.weaves3d import cone
+    from solver.model.weaves3d import cone
 
     if case.startswith("sheet"):
         weave, theta = solver.sheet(6, 5), np.zeros(30, bool)

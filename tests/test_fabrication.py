@@ -371,4 +371,4 @@ def test_sheet_caption_names_the_edge_labels_the_grid_draws():
         assert all(edge_of[m.group(2)](xy) for _, xy in labels)
         # the cut list's family of those ribbons is the axis the caption names
         family = {cuts.family[r] for r in range(len(cuts.label)) if str(cuts.label[r]).startswith(fam)}
-        assert family == {solver.ribbons.ALONG_X if m.group(3) == "x" else solver.ribbons.ALONG_Y}
+        assert family == {solver.model.ribbons.ALONG_X if m.group(3) == "x" else solver.model.ribbons.ALONG_Y}

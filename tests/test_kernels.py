@@ -1,5 +1,5 @@
 """The C bar & hinge kernels fused with assembly (solver/kernels.py, solver/_ckernels.c) against the numpy
-reference kernels (solver/elements.py) assembled by solver/assembly.py, and the choice between them."""
+reference kernels (solver/model/elements.py) assembled by solver/assembly.py, and the choice between them."""
 
 import os
 import subprocess
@@ -10,9 +10,10 @@ import pytest
 
 import solver
 from solver import backend, kernels
-from solver.material import Material
+from solver.model import graph
+from solver.model.material import Material
 from solver.morph import SelfMorphing, _prepare
-from solver.weaves3d import cone
+from solver.model.weaves3d import cone
 
 needs_c = pytest.mark.skipif(backend.extension("_ckernels") is None, reason="solver._ckernels not built")
 
@@ -308,8 +309,8 @@ def test_components_match_scipy(seed):
     n = int(rng.integers(1, 300))
     m = int(rng.integers(0, 2 * n))
     s0, s1 = rng.integers(0, n, m), rng.integers(0, n, m)
-    got_m, got = kernels.components(n, s0, s1, backend="c")
-    want_m, want = kernels.components(n, s0, s1, backend="numpy")
+    got_m, got = graph.components(n, s0, s1, backend="c")
+    want_m, want = graph.components(n, s0, s1, backend="numpy")
     assert got_m == want_m
     np.testing.assert_array_equal(got, want)
 
@@ -369,8 +370,8 @@ def test_c_free_step_and_max_abs_diff_are_numpy_bit_for_bit():
 
 @needs_c
 def test_c_energy_and_predicted_bar_forces_match_numpy():
-    """The C energy kernel and predicted bar forces against the numpy formulas of solver.elements."""
-    from solver.elements import bar_energy, hinge_energy
+    """The C energy kernel and predicted bar forces against the numpy formulas of solver.model.elements."""
+    from solver.model.elements import bar_energy, hinge_energy
 
     for name in CASES:
         mesh, ref, fast = _models(*CASES[name])

@@ -258,9 +258,9 @@ def test_auto_picks_by_size_and_falls_back_when_cholmod_missing(monkeypatch):
 @pytest.fixture(scope="module")
 def sheet_stiffness():
     """Free-DOF tangent stiffness of a real 13x13 several-blocks sheet (~1.5k DOF) at λ = 0.3."""
-    from solver.material import Material
+    from solver.model.material import Material
     from solver.morph import SelfMorphing, _prepare
-    from solver.weave import sheet
+    from solver.model.weave import sheet
 
     M = 13
     p = np.zeros((M, M), dtype=bool)

@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 import solver
-from solver import weaves3d as W3
+from solver.model import weaves3d as W3
 from solver.deviation import Target, shape_deviation
 from solver.registration import initial_poses, rotation_matrix
 from solver.smooth import filled_surface, harmonic_fill, harmonic_fill_reference, smoothed_surface

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import solver
-from solver import ribbons as R
-from solver import weaves3d as W3
+from solver.model import ribbons as R
+from solver.model import weaves3d as W3
 
 MAT = solver.Material()
 A = MAT.a

@@ -5,8 +5,8 @@ import pytest
 import scipy.sparse as sp
 
 from solver import backend, linsolve, morph
-from solver.material import Material
-from solver.weave import sheet
+from solver.model.material import Material
+from solver.model.weave import sheet
 
 pytestmark = pytest.mark.skipif(backend.extension("_ckernels") is None, reason="solver._ckernels not built")
 

@@ -520,7 +520,7 @@ def test_mixed_and_plain_tangents_reach_the_same_rest_shape(case):
     elif case == "random 9x9":
         p = np.random.default_rng(3).random((9, 9)) < 0.25
     else:
-        from solver.weaves3d import cone
+        from solver.model.weaves3d import cone
 
         weave = cone(5)
         p = np.zeros(weave.n_cells, bool)
@@ -561,7 +561,7 @@ def test_a_failed_increment_is_never_retried_at_the_same_target():
 def test_near_a_limit_point_the_plain_tangent_lands_the_snap_where_the_reference_does():
     # a saddle with one snag in three of its four sectors meets a limit point near λ = 0.66 and snaps; with
     # the mixed tangent kept to the end (mixed_until=0) it landed 16 mm away, on another equilibrium
-    from solver.weaves3d import saddle
+    from solver.model.weaves3d import saddle
 
     w = saddle(4)
     theta = np.zeros(w.n_cells, bool)
@@ -716,7 +716,7 @@ def test_refine_can_be_cancelled():
 
 def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
     from solver import linsolve, morph
-    from solver.weaves3d import cone
+    from solver.model.weaves3d import cone
 
     w = cone(5)
     theta = np.zeros(w.n_cells, dtype=bool)

@@ -5,8 +5,8 @@ import pytest
 import trimesh
 
 import solver
-from solver import ribbons as R
-from solver import weaves3d as W3
+from solver.model import ribbons as R
+from solver.model import weaves3d as W3
 from snagstudio import patterns3d as P3
 
 MAT = solver.Material()
@@ -359,7 +359,7 @@ def test_block_across_a_concave_fold_has_no_trivial_shape_and_says_so():
     the GA scores with its penalty instead of stopping."""
     import solver
     from solver.fitness import SnagFitness
-    from solver.weaves3d import saddle
+    from solver.model.weaves3d import saddle
 
     w = saddle(4)
     th = np.zeros(w.n_cells, dtype=bool)
@@ -369,7 +369,7 @@ def test_block_across_a_concave_fold_has_no_trivial_shape_and_says_so():
     th[60] = False
     solver.solve(th, weave=w, preset="preview")  # either cell alone is fine
     # across a convex fold (the cone's cube corner) a block is fine: its top wraps round the corner
-    from solver.weaves3d import cone
+    from solver.model.weaves3d import cone
 
     c = cone(3)
     cen = c.points[c.cells].mean(axis=1)

@@ -6,7 +6,7 @@ legend, and where the registered target is drawn in the scene.
 
 The numbers come from the core: :func:`solver.smooth.smoothed_surface` (snag tops and walls removed),
 :func:`solver.deviation.shape_deviation` (rigid registration + exact point-to-surface distance),
-:func:`solver.ribbons.mean_ribbon_length` (L̄) and the fitness of :mod:`solver.fitness`
+:func:`solver.model.ribbons.mean_ribbon_length` (L̄) and the fitness of :mod:`solver.fitness`
 (L = (1/Q) Σ d_q² + λ Σ θ_p).
 """
 
@@ -235,7 +235,7 @@ def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Ov
     """
     from solver.deviation import shape_deviation
     from solver.fitness import DEFAULT_LAMBDA
-    from solver.ribbons import mean_ribbon_length
+    from solver.model.ribbons import mean_ribbon_length
     from solver.smooth import smoothed_surface
 
     t0 = time.perf_counter()

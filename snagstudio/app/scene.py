@@ -87,7 +87,7 @@ class Layout:
 
     @classmethod
     def for_sheet(cls, M: int, N: int, pitch: float) -> "Layout":
-        from solver.weave import sheet
+        from solver.model.weave import sheet
 
         return cls.for_weave(sheet(M, N), pitch)
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver.snags import trivial_shape
+from solver.model.snags import trivial_shape
 
 from .state import Design
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from .kernels import components  # (scipy's connected_components numbering; C where the extension is built)
+from .graph import components
 from .weave import Weave
 
 SUBSTRATE, TOP, WALL = 0, 1, 2

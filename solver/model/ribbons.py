@@ -355,7 +355,7 @@ def circumferential_lengths(weave: Weave, theta, material) -> np.ndarray:
     -------
     lengths : (n_blocks,) float64
         ``a`` times the number of wall squares of the block (its boundary edges), in block order
-        of :func:`solver.snags.snag_blocks`.
+        of :func:`solver.model.snags.snag_blocks`.
     """
     theta = weave.pattern_to_theta(theta)
     a = _pitch(material)
