@@ -31,7 +31,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import solver  # noqa: E402
-from solver import linsolve, morph  # noqa: E402
+from solver.numerics import linsolve  # noqa: E402
+from solver import morph  # noqa: E402
 from solver.model.material import Material  # noqa: E402
 from solver.model.weave import sheet  # noqa: E402
 from scenes import several_blocks  # noqa: E402

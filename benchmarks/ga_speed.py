@@ -87,19 +87,19 @@ def time_split(fitness, patterns: np.ndarray, preset: str | None = None) -> dict
 
 #: the compiled kernels a solve spends its time in, as (module, class or None, attribute, group)
 KERNELS = (
-    ("solver.kernels", "FusedSystem", "assemble_energy", "residual and tangent (fused kernel)"),
-    ("solver.kernels", "FusedSystem", "energy", "energy (line search)"),
-    ("solver.kernels", "FusedSystem", "hinge_load", "other compiled kernels"),
-    ("solver.kernels", "FusedSystem", "predicted_bar_force", "other compiled kernels"),
-    ("solver.linsolve", "Factor", "refactor", "block LDLᵀ factorization"),
-    ("solver.linsolve", "Factor", "_block", "block LDLᵀ factorization"),
-    ("solver.linsolve", "Factor", "solve", "triangular solves"),
-    ("solver.linsolve", "Factor", "solve_finite", "triangular solves"),
-    ("solver.kernels", "FusedSystem", "trial_energy", "energy (line search)"),
-    ("solver.kernels", "FusedSystem", "free_step", "other compiled kernels"),
-    ("solver.kernels", None, "max_abs_diff", "other compiled kernels"),
+    ("solver.numerics.kernels", "FusedSystem", "assemble_energy", "residual and tangent (fused kernel)"),
+    ("solver.numerics.kernels", "FusedSystem", "energy", "energy (line search)"),
+    ("solver.numerics.kernels", "FusedSystem", "hinge_load", "other compiled kernels"),
+    ("solver.numerics.kernels", "FusedSystem", "predicted_bar_force", "other compiled kernels"),
+    ("solver.numerics.linsolve", "Factor", "refactor", "block LDLᵀ factorization"),
+    ("solver.numerics.linsolve", "Factor", "_block", "block LDLᵀ factorization"),
+    ("solver.numerics.linsolve", "Factor", "solve", "triangular solves"),
+    ("solver.numerics.linsolve", "Factor", "solve_finite", "triangular solves"),
+    ("solver.numerics.kernels", "FusedSystem", "trial_energy", "energy (line search)"),
+    ("solver.numerics.kernels", "FusedSystem", "free_step", "other compiled kernels"),
+    ("solver.numerics.kernels", None, "max_abs_diff", "other compiled kernels"),
     # the line search's full-step trial fused with the next assembly: mostly assembly (its energy is a by-product)
-    ("solver.kernels", "FusedSystem", "trial_assemble", "residual and tangent (fused kernel)"),
+    ("solver.numerics.kernels", "FusedSystem", "trial_assemble", "residual and tangent (fused kernel)"),
     ("solver.morph", None, "_prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
 )
 #: the groups of :data:`KERNELS` that are the solve's compiled arithmetic (all but the setup)

@@ -8,7 +8,7 @@ For each sheet size, the tangent stiffness K at the trivial shape (λ = 0.3) and
 slow at 41x41 and up, so it is opt-in per size). Per backend: the one-off analysis (ordering +
 symbolic), the numeric refactor and one solve, medians (and minima) of ``--repeat`` runs in one
 process, interleaved so that load changes hit all backends alike. ``--replay M`` also replays every
-factorization of a "final" solve of the M x M sheet through ``solver.linsolve.Factor`` backends
+factorization of a "final" solve of the M x M sheet through ``solver.numerics.linsolve.Factor`` backends
 (what the Newton loop really asks for: how many are positive definite, total factorization time);
 ``--e2e M`` times whole solves with the node-block factorization and with the size-based choice before it.
 
@@ -38,8 +38,8 @@ import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.linalg as spla  # noqa: E402
 
 from scenes import several_blocks  # noqa: E402
-from solver import linsolve  # noqa: E402
-from solver.linsolve import Factor, symmetric_full, upper_to_lower_map  # noqa: E402
+from solver.numerics import linsolve  # noqa: E402
+from solver.numerics.linsolve import Factor, symmetric_full, upper_to_lower_map  # noqa: E402
 
 
 def stiffness(M: int, rest: bool) -> tuple[sp.csc_matrix, np.ndarray]:

@@ -20,7 +20,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
-from solver import linsolve, morph  # noqa: E402
+from solver.numerics import linsolve  # noqa: E402
+from solver import morph
 from report import commit, machine, write_csv, write_markdown  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 

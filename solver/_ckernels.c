@@ -1,6 +1,6 @@
-/* The solver's C kernels, a Python extension module (called from solver/kernels.py and solver/linsolve.py; the
+/* The solver's C kernels, a Python extension module (called from solver/numerics/kernels.py and solver/numerics/linsolve.py; the
  * numpy versions there are the fallback without a C compiler and the tests' oracle):
- * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.linsolve (QDLDL's up-looking algorithm on 3 x 3
+ * - snag_ldl_factor_rows: the numeric node-block LDLᵀ of solver.numerics.linsolve (QDLDL's up-looking algorithm on 3 x 3
  *   blocks), snag_ldl_solve_free its triangular solves, and its setup passes (block pattern, elimination tree,
  *   entry maps, the values' scatter);
  * - snag_assemble: residual, tangent and energy of the bar & hinge model in one pass, and the Newton loop's small
@@ -362,8 +362,8 @@ void snag_assemble(const double *x, int64_t n_bars, const int64_t *bars, const d
 }
 
 /* ------------------------------------------------------------------------------------------------
- * The Newton loop's small kernels and the per-design setup kernels (their numpy versions in solver/kernels.py,
- * solver/assembly.py and solver/linsolve.py are the fallback and the tests' oracle). No contraction into fused
+ * The Newton loop's small kernels and the per-design setup kernels (their numpy versions in solver/numerics/kernels.py,
+ * solver/numerics/assembly.py and solver/numerics/linsolve.py are the fallback and the tests' oracle). No contraction into fused
  * multiply-adds here: free_step must give numpy's x + alpha d bit for bit, and the energies, the load vector and
  * the predicted bar forces keep the rounding of their numpy formulas' order of operations.
  * ------------------------------------------------------------------------------------------------ */
@@ -909,7 +909,7 @@ static PyObject *py_assemble(PyObject *self, PyObject *const *args, Py_ssize_t n
 /* ------------------------------------------------------------------------------------------------
  * Entry points of the kernels above, through one argument parser: spec letters 'i' int, 'f' float, 'a' address
  * (an int, or None for NULL), 'r' a C-contiguous buffer read, 'w' one written, 'o' a buffer read or None. The
- * Python side (solver/kernels.py, solver/linsolve.py) passes arrays of the right dtype and size.
+ * Python side (solver/numerics/kernels.py, solver/numerics/linsolve.py) passes arrays of the right dtype and size.
  * ------------------------------------------------------------------------------------------------ */
 #define MAXARGS 16
 typedef struct {
@@ -1205,7 +1205,7 @@ static PyMethodDef methods[] = {
     FC(scatter, "CSC values into the node blocks."),
     {NULL, NULL, 0, NULL}};
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernels", "C kernels of the solver (solver/kernels.py, solver/linsolve.py).",
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_ckernels", "C kernels of the solver (solver/numerics/kernels.py, solver/numerics/linsolve.py).",
                                     -1, methods};
 
 PyMODINIT_FUNC PyInit__ckernels(void) { return PyModule_Create(&module); }

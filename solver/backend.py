@@ -9,7 +9,7 @@ The environment variable ``SNAGSTUDIO_BACKEND`` (``c`` or ``numpy``), read once,
 means, e.g. to run a whole program on the numpy fallback.
 
 The thread count of the block factorization is chosen here too (:func:`threads`): a ``threads=`` argument of
-:class:`solver.linsolve.Factor`, else the process default, which is ``SNAGSTUDIO_LDL_THREADS`` (read once) or 2
+:class:`solver.numerics.linsolve.Factor`, else the process default, which is ``SNAGSTUDIO_LDL_THREADS`` (read once) or 2
 where the process may use two cores; a process of many workers sets it to 1 with :func:`set_default_threads`.
 """
 

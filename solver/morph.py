@@ -52,10 +52,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import backend as _backend
-from . import kernels as _kernels
+from .numerics import kernels as _kernels
 from . import stability as _stability
-from .assembly import Assembler
-from .linsolve import BlockPattern, Factor
+from .numerics.assembly import Assembler
+from .numerics.linsolve import BlockPattern, Factor
 from .model.elements import bar_energy, bar_force_stiffness, bar_lengths, hinge_energy, hinge_force_stiffness
 from .model.material import Material
 from .model.mesh import BarHingeMesh, bar_hinge_mesh

@@ -7,7 +7,7 @@ DOFs, i.e. the tangent stiffness K there is positive definite. The functions her
 of K and find the lowest eigenpair where it is not; :mod:`solver.morph` uses them to switch branch.
 
 * Inertia (Sylvester's law): the number of negative eigenvalues of K equals that of the pivots D of an LDLᵀ
-  factorization K = L D Lᵀ. The block LDLᵀ of :mod:`solver.linsolve` keeps the inverse of its 3 × 3 pivot
+  factorization K = L D Lᵀ. The block LDLᵀ of :mod:`solver.numerics.linsolve` keeps the inverse of its 3 × 3 pivot
   blocks, so the count costs one batched 3 × 3 eigenvalue call; CHOLMOD's LLᵀ succeeding means none.
 * The lowest eigenpair: inverse iteration, x ← K⁻¹ x, reusing that factorization. It converges to the
   eigenvalue nearest zero, which near a critical point is the one that crossed it. Its start vector is fixed,
@@ -46,7 +46,7 @@ def start_vector(n: int, which: int = 0) -> np.ndarray:
 
 
 def negative_pivots(factor) -> int | None:
-    """Number of negative eigenvalues of the matrix ``factor`` (a :class:`solver.linsolve.Factor`) holds,
+    """Number of negative eigenvalues of the matrix ``factor`` (a :class:`solver.numerics.linsolve.Factor`) holds,
     from its pivots; None where the backend does not give them (SuperLU)."""
     if not factor.ok:
         return None
@@ -75,7 +75,7 @@ def lowest_eigenpair(upper: sp.csc_matrix, factor, shift: float = 0.0, tol: floa
     ----------
     upper : (n, n) scipy.sparse.csc_matrix, float64
         Upper triangle of the symmetric K.
-    factor : solver.linsolve.Factor
+    factor : solver.numerics.linsolve.Factor
         A successful factorization of K + shift I.
     shift : float
     tol : float

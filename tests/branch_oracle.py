@@ -12,7 +12,7 @@ import numpy as np
 import scipy.optimize as so
 
 import solver
-from solver.assembly import Assembler
+from solver.numerics.assembly import Assembler
 from solver.model.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs
 from solver.model.snags import trivial_shape

@@ -3,7 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m pip install -q -e ".[test]"
-# CHOLMOD for the big sheets' factorizations (solver/linsolve.py): scikit-sparse builds against Debian's
+# CHOLMOD for the big sheets' factorizations (solver/numerics/linsolve.py): scikit-sparse builds against Debian's
 # SuiteSparse; OpenBLAS replaces the reference BLAS CHOLMOD would otherwise run on (2.2x slower at 41x41). Optional:
 # without it the solver uses QDLDL, so a failed build only warns.
 if [ ! -e /usr/include/suitesparse/cholmod.h ] && [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import solver
-from solver.assembly import Assembler, assemble_matrix_naive
+from solver.numerics.assembly import Assembler, assemble_matrix_naive
 from solver.model.elements import (bar_energy, bar_force_stiffness, dihedral_angle, dihedral_angle_naive, dihedral_gradient_hessian,
                                    hinge_force_stiffness)
 from solver.model.mesh import bar_hinge_mesh

@@ -1,5 +1,5 @@
-"""The C bar & hinge kernels fused with assembly (solver/kernels.py, solver/_ckernels.c) against the numpy
-reference kernels (solver/model/elements.py) assembled by solver/assembly.py, and the choice between them."""
+"""The C bar & hinge kernels fused with assembly (solver/numerics/kernels.py, solver/_ckernels.c) against the numpy
+reference kernels (solver/model/elements.py) assembled by solver/numerics/assembly.py, and the choice between them."""
 
 import os
 import subprocess
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import solver
-from solver import backend, kernels
+from solver import backend
+from solver.numerics import kernels
 from solver.model import graph
 from solver.model.material import Material
 from solver.morph import SelfMorphing, _prepare
@@ -285,7 +286,7 @@ def test_element_slots_is_the_numpy_gather():
 @pytest.mark.parametrize("upper", [True, False])
 def test_pair_slots_is_the_numpy_construction(upper):
     """The C CSC structure and block slots of node pairs equal the NumPy construction, with fixed DOFs."""
-    from solver.assembly import free_numbering
+    from solver.numerics.assembly import free_numbering
 
     rng = np.random.default_rng(2)
     n = 40
@@ -318,7 +319,7 @@ def test_components_match_scipy(seed):
 @needs_c
 def test_assembler_maps_are_the_same_with_either_backend():
     """Assembler.build with the C setup kernels and with the numpy ones, and its plain reference construction."""
-    from solver.assembly import Assembler
+    from solver.numerics.assembly import Assembler
 
     _, mesh, fixed, _, _ = _prepare(*CASES["sheet 7x7 two blocks"], Material(), None)
     built = [Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True, backend=b)

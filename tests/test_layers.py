@@ -32,7 +32,7 @@ LAYERS = [
     "design",  # inverse design: fitness, searches, executors
 ]
 # modules still at the top of solver/ and the layer they belong to
-FLAT = {"kernels": "numerics", "assembly": "numerics", "linsolve": "numerics", "stability": "morph",
+FLAT = {"stability": "morph",
         "deviation": "geometry", "registration": "geometry", "smooth": "geometry", "align": "geometry",
         "targets": "geometry", "curvature": "measure", "inverse": "design", "fitness": "design", "search": "design"}
 

@@ -1,4 +1,4 @@
-"""Sparse factorization backends of the tangent stiffness (solver/linsolve.py)."""
+"""Sparse factorization backends of the tangent stiffness (solver/numerics/linsolve.py)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from solver import backend, linsolve
+from solver import backend
+from solver.numerics import linsolve
 from solver.stability import negative_pivots
-from solver.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full,
-                             upper_to_lower_map, upper_to_lower_reference)
+from solver.numerics.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full, upper_to_lower_map,
+                                      upper_to_lower_reference)
 
 BACKENDS = ["block", "qdldl", "superlu", "auto"] + (["cholmod"] if have_cholmod() else [])
 needs_cholmod = pytest.mark.skipif(not have_cholmod(), reason="scikit-sparse (CHOLMOD) not installed")
@@ -462,7 +463,7 @@ def test_block_with_nested_dissection_order(monkeypatch, kind):
 
 # ---------------------------------------------------------------------------- two-thread block factorization
 def test_subtree_split_of_small_trees():
-    from solver.linsolve import subtree_split
+    from solver.numerics.linsolve import subtree_split
 
     # 0, 1 -> 2; 3, 4 -> 5; 2, 5 -> 6 (the lowest node of the top separator); 6 -> 7 (root)
     assert subtree_split(np.array([2, 2, 6, 5, 5, 6, 7, -1])) == (3, 6)
@@ -486,7 +487,7 @@ def _split_oracle(etree):
 
 
 def test_subtree_split_matches_its_definition_on_random_trees():
-    from solver.linsolve import subtree_split
+    from solver.numerics.linsolve import subtree_split
 
     rng = np.random.default_rng(17)
     for _ in range(200):

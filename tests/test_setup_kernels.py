@@ -1,10 +1,11 @@
-"""The block factorization's setup passes in C (solver/linsolve.py) against numpy versions and definitions."""
+"""The block factorization's setup passes in C (solver/numerics/linsolve.py) against numpy versions and definitions."""
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from solver import backend, linsolve, morph
+from solver import backend, morph
+from solver.numerics import linsolve
 from solver.model.material import Material
 from solver.model.weave import sheet
 

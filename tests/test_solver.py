@@ -318,7 +318,8 @@ def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset):
     # to the plain tangent (the centre cell)
     from collections import Counter
 
-    from solver import backend, kernels
+    from solver import backend
+    from solver.numerics import kernels
     from solver.morph import SelfMorphing
 
     if backend.default() != "c":
@@ -622,7 +623,8 @@ def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatc
     """With SuperLU alone (no block LDLᵀ, CHOLMOD or QDLDL; SuperLU does not tell where K is indefinite) the
     mixed tangent could not hand over, so the solve takes the plain tangent with its own step control, as the
     stats say."""
-    from solver import linsolve, morph
+    from solver.numerics import linsolve
+    from solver import morph
 
     p = np.zeros((7, 7), dtype=bool)
     p[3, 2:5] = True
@@ -715,7 +717,8 @@ def test_refine_can_be_cancelled():
 
 
 def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
-    from solver import linsolve, morph
+    from solver.numerics import linsolve
+    from solver import morph
     from solver.model.weaves3d import cone
 
     w = cone(5)

@@ -18,7 +18,7 @@ in tests/test_elements.py).
 Bars store energy in the length change, ½ K_A (L − L0)² (docs/model.md, "Self-morphing"), not in a Green–Lagrange strain.
 
 Every kernel takes ``x : (n_nodes, 3) float`` and an element connectivity array and returns
-per-element values; assembly into global vectors and matrices is in :mod:`solver.assembly`.
+per-element values; assembly into global vectors and matrices is in :mod:`solver.numerics.assembly`.
 """
 
 from __future__ import annotations

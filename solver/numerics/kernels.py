@@ -7,7 +7,7 @@ numpy versions that are their fallback and the tests' oracle.
   data of the tangent stiffness, plus the Newton loop's small steps (line-search trial, predicted bar forces,
   load derivative). The formulas are those of :mod:`solver.model.elements` (Liu & Paulino 2017, same symbols: hinge
   nodes (i, j, k, l), a = r_ij, e = r_kj, b = r_kl, m = a × e, n = e × b); the batched numpy kernels there plus
-  :class:`solver.assembly.Assembler` are the numpy path (:class:`solver.morph.SelfMorphing` with
+  :class:`solver.numerics.assembly.Assembler` are the numpy path (:class:`solver.morph.SelfMorphing` with
   ``backend="numpy"``). Fusing matters: in numpy the (n, 12, 12) temporaries and the scatter through
   ``np.bincount`` cost more than the arithmetic.
 * Setup kernels of a design's topology (:func:`unique_pair_keys`, :func:`pair_slots`, :func:`element_slots`,
@@ -25,7 +25,7 @@ import functools
 
 import numpy as np
 
-from . import backend as _backend
+from .. import backend as _backend
 
 
 def _c(backend: str | None):
@@ -170,7 +170,7 @@ class FusedSystem:
     Parameters
     ----------
     mesh : solver.model.mesh.BarHingeMesh
-    asm : solver.assembly.Assembler
+    asm : solver.numerics.assembly.Assembler
         Its ``slot`` maps (bars first, then hinges) and ``free_of`` are reused as they are.
     """
 

@@ -39,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from . import backend as backend_choice
+from .. import backend as backend_choice
 
 BACKENDS = ("auto", "block", "cholmod", "qdldl", "superlu")
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from .kernels import element_slots, pair_slots, unique_pair_keys
+
 
 def element_dofs(connectivity: np.ndarray) -> np.ndarray:
     """(n_elem, n_en) node indices -> (n_elem, 3 n_en) DOF indices (x, y, z per node)."""
@@ -82,8 +84,6 @@ class Assembler:
         n_free = len(free)
         # node pairs (i row node, j column node) of every element, unique in column-major order
         pair_keys = [(c[:, None, :] * n_nodes + c[:, :, None]).reshape(-1) for c in groups]  # key j*n + i
-        from .kernels import element_slots, pair_slots, unique_pair_keys  # (lazy: no import cycle)
-
         uniq, inv = unique_pair_keys(np.concatenate(pair_keys).astype(np.int64), n_nodes, backend=backend)
         pj, pi = np.divmod(uniq, n_nodes)
         indptr, pslot, indices = pair_slots(pi, pj, free_of, n_free, upper, backend=backend)
