@@ -10,8 +10,8 @@ warm-started evaluation (``initial=`` the pose found before, ``global_search=Fal
 child whose parent's pose is known. Writes a markdown table of medians of wall-clock time and of
 the thread's CPU time (the latter much less disturbed by other jobs on a shared machine).
 
-``--baseline REV`` also times the full evaluation with ``solver/deviation.py`` and
-``solver/registration.py`` as of git revision REV (a temporary copy of the package), interleaved
+``--baseline REV`` also times the full evaluation with the Python files of ``solver/`` as of git revision REV
+(a temporary copy of the package), interleaved
 with the current code in the same run, so the ratio is not a comparison across machine states.
 """
 
@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 import solver  # noqa: E402
-from solver import targets as st  # noqa: E402
-from solver.deviation import shape_deviation  # noqa: E402
+from solver.geometry import targets as st  # noqa: E402
+from solver.measure.deviation import shape_deviation  # noqa: E402
 from snagstudio.targets import load_target  # noqa: E402
 
 
@@ -70,25 +70,28 @@ def median_ms(fns, repeat: int) -> list[tuple[float, float]]:
 
 def geometry_kernels() -> str:
     """Which geometry kernels this run measures: the C extension solver._cgeometry, or the numpy paths."""
-    from solver.deviation import geometry_backend
+    from solver.backend import geometry_backend
 
     return "C (solver._cgeometry)" if geometry_backend() == "c" else "numpy (solver._cgeometry not built)"
 
 
 def baseline_package(rev: str):
-    """A copy of ``solver/`` under the name ``baseline_solver`` with deviation.py and registration.py as of
-    git revision ``rev``; returns its deviation module."""
+    """The Python files of ``solver/`` as of git revision ``rev``, under the name ``baseline_solver`` (the
+    compiled extensions are the current build's); returns its deviation module (``solver/deviation.py`` before
+    the package had layers, ``solver/measure/deviation.py`` after)."""
     import atexit
+    import io
+    import tarfile
 
     tmp = Path(tempfile.mkdtemp(prefix="devbench_"))
     atexit.register(shutil.rmtree, tmp, True)
-    shutil.copytree(ROOT / "solver", tmp / "baseline_solver", ignore=shutil.ignore_patterns("__pycache__"))
-    for name in ("deviation.py", "registration.py"):
-        text = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:solver/{name}"], check=True,
-                              capture_output=True, text=True).stdout
-        (tmp / "baseline_solver" / name).write_text(text)
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "solver"], check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+        t.extractall(tmp, filter="data")
+    (tmp / "solver").rename(tmp / "baseline_solver")
     sys.path.insert(0, str(tmp))
-    return importlib.import_module("baseline_solver.deviation")
+    old = (tmp / "baseline_solver" / "deviation.py").exists()
+    return importlib.import_module("baseline_solver.deviation" if old else "baseline_solver.measure.deviation")
 
 
 def main(argv=None) -> int:

@@ -24,8 +24,8 @@ import numpy as np
 import solver
 from solver.fitness import SnagFitness
 from solver.inverse import GAOptions, run_ga
-from solver.registration import rotation_matrix
-from solver.smooth import filled_surface
+from solver.geometry.registration import rotation_matrix
+from solver.geometry.smooth import filled_surface
 
 
 def known_patterns() -> dict[str, np.ndarray]:

@@ -55,9 +55,9 @@ def time_split(fitness, patterns: np.ndarray, preset: str | None = None) -> dict
         sum), ``value`` (L, or the penalty when the pattern has no rest shape or no substrate) and
         ``snags``. The steps are those of :meth:`SnagFitness.evaluate`; ``value`` equals its result.
     """
-    from solver.deviation import deviation
+    from solver.measure.deviation import deviation
     from solver.morph import SolverError, solve
-    from solver.smooth import smoothed_surface
+    from solver.geometry.smooth import smoothed_surface
 
     preset = fitness.preset if preset is None else preset
     names = ("solve", "smooth", "register", "fitness", "total", "value", "snags")

@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
-from solver.align import aligned_distance  # noqa: E402
+from solver.geometry.align import aligned_distance  # noqa: E402
 from scenes import ROOT, shipped_patterns  # noqa: E402
 
 OFF_MM = 0.1  # a node this far from the reference (after rigid alignment): another equilibrium

@@ -7,7 +7,7 @@
 Targets are made by the project's own pipeline from known patterns (fixed seeds; generated, not chosen):
 7 x 7, 9 x 9 and 13 x 13 sheets and a cone(5), 1-8 snags laid out as a single cell, a block, a strip or
 scattered cells. Each target is the pattern's rest shape (``solver.solve``, preset ``final``) with its snag
-holes filled (``solver.smooth.filled_surface``, the surface the fitness smooths to), 0.05 mm of Gaussian
+holes filled (``solver.geometry.smooth.filled_surface``, the surface the fitness smooths to), 0.05 mm of Gaussian
 noise on every vertex and a random rigid motion; the meshes are written as PLY files (``--targets-dir``).
 The shipped calf (9 x 9) and forearm (13 x 13) patches have no known answer; for them the best L is
 reported.
@@ -38,9 +38,9 @@ sys.path.insert(0, str(ROOT))
 
 import solver  # noqa: E402
 from solver.fitness import SnagFitness  # noqa: E402
-from solver.registration import rotation_matrix  # noqa: E402
+from solver.geometry.registration import rotation_matrix  # noqa: E402
 from solver.search import cell_neighbours, run_search  # noqa: E402
-from solver.smooth import filled_surface  # noqa: E402
+from solver.geometry.smooth import filled_surface  # noqa: E402
 
 SUCCESS_MARGIN = 0.05  # mm²: success is L <= L_known + this
 NOISE = 0.05  # mm

@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
 from solver import morph  # noqa: E402
-from solver.align import aligned_distance  # noqa: E402
+from solver.geometry.align import aligned_distance  # noqa: E402
 from solver.model.ribbons import mean_ribbon_length  # noqa: E402
 from scenes import several_blocks, shipped_patterns  # noqa: E402
 

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 
 import solver  # noqa: E402
 from solver import morph  # noqa: E402
-from solver.align import aligned_distance, rigid_align  # noqa: E402
+from solver.geometry.align import aligned_distance, rigid_align  # noqa: E402
 from scenes import several_blocks  # noqa: E402
 
 

@@ -68,7 +68,7 @@ def _parse_formats(text: str) -> list[str]:
 
 
 def _load_design_target(design):
-    """The design's target as a :class:`solver.deviation.Target`, or None when it names none."""
+    """The design's target as a :class:`solver.geometry.target.Target`, or None when it names none."""
     if design.target is None:
         return None
     from snagstudio.targets import load_target
@@ -95,7 +95,7 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
         Solve the design when ``shape`` is not given.
     log : callable
         Progress messages.
-    target : solver.deviation.Target, optional
+    target : solver.geometry.target.Target, optional
         Target to measure the deviation to; by default the design's target file (if it names one),
         loaded before anything is written.
 
@@ -230,8 +230,8 @@ def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
     dev = None
     rest_fields = {}
     if target is not None:
-        from solver.deviation import shape_deviation
-        from solver.registration import apply_transform
+        from solver.measure.deviation import shape_deviation
+        from solver.geometry.registration import apply_transform
 
         dev = shape_deviation(shape, target)
         log(f"deviation to {target.name}: rms {dev.rms:.3f} mm, max {dev.hausdorff:.3f} mm over {len(dev.distance)} substrate nodes")

@@ -5,9 +5,9 @@ read. The writing itself is done by trimesh (PLY, OBJ, STL, GLB) and meshio (VTU
 gathers the arrays, checks them and picks the writer by suffix.
 
 :func:`write_shape` writes the rest shape; :func:`write_smoothed` writes its smoothed surface
-(``solver.smooth.smoothed_surface``: substrate only, snag tops and walls removed) or the hole-filled
-display surface (``solver.smooth.filled_surface``), with per-node node kind, displacement and, when a
-target is given, the deviation to it (``solver.deviation.shape_deviation``).
+(``solver.geometry.smooth.smoothed_surface``: substrate only, snag tops and walls removed) or the hole-filled
+display surface (``solver.geometry.smooth.filled_surface``), with per-node node kind, displacement and, when a
+target is given, the deviation to it (``solver.measure.deviation.shape_deviation``).
 
 Every file is written atomically (temp file in the same folder, then rename), so a failed export
 never leaves half a file behind, and bad input raises ValueError before anything is written.
@@ -278,7 +278,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _trivial_stand_in(shape):
-    """The shape's trivial configuration with the same topology, so :func:`solver.smooth.filled_surface`
+    """The shape's trivial configuration with the same topology, so :func:`solver.geometry.smooth.filled_surface`
     of it gives the trivial position of every filled node (the fill is linear in the positions)."""
     import types
 
@@ -306,20 +306,20 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
         ``trivial_nodes`` (n, 3); ``filled=True`` also needs ``weave``, ``theta``, ``trivial`` and
         ``point_positions`` (the full RestShape contract).
     filled : bool
-        False: :func:`solver.smooth.smoothed_surface` (what the deviation is measured on).
-        True: :func:`solver.smooth.filled_surface` (snag holes filled, for display).
-    target : solver.deviation.Target, optional
+        False: :func:`solver.geometry.smooth.smoothed_surface` (what the deviation is measured on).
+        True: :func:`solver.geometry.smooth.filled_surface` (snag holes filled, for display).
+    target : solver.geometry.target.Target, optional
         Measure the deviation to it (rigid registration of the smoothed nodes, then exact distances).
         Filled nodes are measured in the same pose.
-    deviation : solver.deviation.Deviation, optional
-        A deviation already computed by :func:`solver.deviation.shape_deviation` for this shape (saves
+    deviation : solver.measure.deviation.Deviation, optional
+        A deviation already computed by :func:`solver.measure.deviation.shape_deviation` for this shape (saves
         registering again when several files are written). Needs ``target`` too when ``filled``.
     frame : {"shape", "target"}
         Coordinates of the written nodes: the rest shape's frame, or registered onto the target.
 
     Returns
     -------
-    surface : solver.smooth.SmoothedSurface
+    surface : solver.geometry.smooth.SmoothedSurface
         With ``nodes`` (Q, 3) float mm in the chosen frame, ``triangles`` (S, 3) int.
     point_data : dict
         ``node_kind`` (Q,) int8 (0 substrate, 3 = :data:`FILLED` for nodes made by hole filling),
@@ -329,7 +329,7 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
         ``deviation_normalized`` (Q,) float (δ/L̄).
     cell_data : dict
         ``filled`` (S,) int8: 1 for the triangles that fill a snag hole.
-    deviation : solver.deviation.Deviation or None
+    deviation : solver.measure.deviation.Deviation or None
         The deviation used (computed here when only ``target`` was given).
 
     Raises
@@ -337,7 +337,7 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
     ValueError
         Inconsistent shape arrays, a deviation of another surface, a bad ``frame``.
     """
-    from solver.smooth import filled_surface, smoothed_surface
+    from solver.geometry.smooth import filled_surface, smoothed_surface
 
     if frame not in ("shape", "target"):
         raise ValueError(f"frame must be 'shape' or 'target', got {frame!r}")
@@ -357,7 +357,7 @@ def smoothed_export(shape, *, filled: bool = False, target=None, deviation=None,
     kind = np.where(made, FILLED, node_kind[np.maximum(surf.node_index, 0)]).astype(np.int8)
     point_data = {"node_kind": kind, "rest_node": np.where(made, -1, surf.node_index).astype(np.int64), "displacement": disp}
     if deviation is None and target is not None:
-        from solver.deviation import shape_deviation
+        from solver.measure.deviation import shape_deviation
 
         deviation = shape_deviation(shape, target)
     out_nodes = surf.nodes

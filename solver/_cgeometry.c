@@ -1,5 +1,5 @@
-/* C kernels of the geometry side, a Python extension module (solver._cgeometry; used by solver/deviation.py
- * and solver/registration.py through solver.backend):
+/* C kernels of the geometry side, a Python extension module (solver._cgeometry; used by solver/geometry/boxtree.py, pointgrid.py
+ * and solver/geometry/registration.py through solver.backend):
  * - bvh_closest, bvh_tracked: exact closest faces by a walk of the target's box tree, from scratch or from
  *   each point's kept frontier (deviation.py::_closest_kernel, _tracked_kernel);
  * - grid_query, grid_lists: exact nearest points from the point grid and the list grid, and the list
@@ -1198,6 +1198,6 @@ static PyMethodDef methods[] = {
     {"exact_step", (PyCFunction)(void (*)(void))py_exact_step, METH_FASTCALL, "One exact-stage step."},
     {NULL, NULL, 0, NULL}};
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cgeometry",
-                                    "C kernels of the geometry (solver/deviation.py, solver/registration.py).", -1,
+                                    "C kernels of the geometry (solver/geometry: box tree, point grids, registration).", -1,
                                     methods};
 PyMODINIT_FUNC PyInit__cgeometry(void) { return PyModule_Create(&module); }

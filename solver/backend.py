@@ -8,6 +8,8 @@ The choice is made in one place. Code that runs kernels takes a ``backend=`` arg
 The environment variable ``SNAGSTUDIO_BACKEND`` (``c`` or ``numpy``), read once, changes what ``"auto"``
 means, e.g. to run a whole program on the numpy fallback.
 
+The geometry kernels (``solver/_cgeometry.c``) are chosen the same way, by :func:`geometry_backend`.
+
 The thread count of the block factorization is chosen here too (:func:`threads`): a ``threads=`` argument of
 :class:`solver.numerics.linsolve.Factor`, else the process default, which is ``SNAGSTUDIO_LDL_THREADS`` (read once) or 2
 where the process may use two cores; a process of many workers sets it to 1 with :func:`set_default_threads`.
@@ -94,3 +96,30 @@ def set_default_threads(n: int | None) -> None:
     _THREADS.clear()
     if n is not None:
         _THREADS.append(threads(n))
+
+
+def geometry_backend(backend: str | None = "auto") -> str:
+    """``"c"`` or ``"numpy"``: which geometry kernels (closest points, grids, registration:
+    :mod:`solver.geometry`) a ``backend=`` argument selects.
+
+    ``"auto"`` (or None) follows :func:`solver.backend.default` (``SNAGSTUDIO_BACKEND``), and is
+    ``"numpy"`` where the extension ``solver._cgeometry`` was not built; ``"c"`` without it is a
+    ValueError.
+    """
+    if backend is None or backend == "auto":
+        if default() == "numpy":
+            return "numpy"
+        return "c" if extension("_cgeometry") is not None else "numpy"
+    if backend == "numpy":
+        return "numpy"
+    if backend == "c":
+        if extension("_cgeometry") is None:
+            raise ValueError("backend='c' asked for, but the C extension solver._cgeometry was not built "
+                             "(pip install -e . builds it; it needs a C compiler)")
+        return "c"
+    raise ValueError(f"backend must be one of {CHOICES}, got {backend!r}")
+
+
+def cgeometry():
+    """The extension module ``solver._cgeometry`` (only called once :func:`geometry_backend` said "c")."""
+    return extension("_cgeometry")

@@ -6,9 +6,9 @@ The inverse-design fitness of the paper (eq. (4)):
 
 θ is the binary design vector (one entry per cell), the rest shape of θ is solved
 (:func:`solver.solve`), its snag tops and walls are removed (the smoothed surface, paper Fig. S1,
-:func:`solver.smooth.smoothed_surface`), the remaining Q substrate nodes are registered rigidly to the
+:func:`solver.geometry.smooth.smoothed_surface`), the remaining Q substrate nodes are registered rigidly to the
 target and d_q is the exact distance from node q to the target surface in mm
-(:func:`solver.deviation.shape_deviation`). λ = 0.3 by default.
+(:func:`solver.measure.deviation.shape_deviation`). λ = 0.3 by default.
 
 **Unsolvable patterns.** When the solver cannot reach a rest shape (:class:`solver.SolverError`, a
 singular system, non-finite nodes) or leaves nothing to compare (every cell snagged, so no substrate
@@ -21,7 +21,7 @@ that overlaps the target. The penalty is deterministic (the GA stays reproducibl
 returned in :attr:`FitnessEvaluation.failed` and logged (INFO here; :func:`solver.inverse.run_ga` logs
 each failed pattern once as a WARNING and keeps it in its checkpoint), and the run goes on.
 
-:class:`SnagFitness` is picklable and light: it carries the target (a :class:`solver.deviation.Target`
+:class:`SnagFitness` is picklable and light: it carries the target (a :class:`solver.geometry.target.Target`
 with its search trees, built once in the calling process) and is sent to each worker process once
 (process-pool initializer or Dask scatter), never per evaluation.
 """
@@ -106,7 +106,7 @@ class SnagFitness:
         Solver preset (``"final"``; ``"preview"`` follows the same path to a looser residual and, on the
         9 x 9 calf run, ranked the same at about the same cost, docs/inverse.md).
     register_options : dict, optional
-        Passed to the registration (see :func:`solver.deviation.deviation`).
+        Passed to the registration (see :func:`solver.measure.deviation.deviation`).
     penalty : float, optional
         Deviation term of an unsolvable pattern, mm²; default the squared target diagonal.
     """
@@ -114,7 +114,7 @@ class SnagFitness:
     def __init__(self, target_vertices, target_faces, weave: Weave, material: Material | None = None,
                  lam: float = DEFAULT_LAMBDA, preset: str = "final", register_options: dict | None = None,
                  penalty: float | None = None, name: str = "target"):
-        from .deviation import Target
+        from .geometry.target import Target
         from .morph import PRESETS
 
         if not isinstance(weave, Weave):
@@ -172,9 +172,9 @@ class SnagFitness:
         -------
         FitnessEvaluation
         """
-        from .deviation import deviation
+        from .measure.deviation import deviation
         from .morph import SolverError, solve
-        from .smooth import smoothed_surface
+        from .geometry.smooth import smoothed_surface
         from .model.snags import NoTrivialShape
 
         theta = self.weave.pattern_to_theta(theta)

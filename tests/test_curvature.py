@@ -1,4 +1,4 @@
-"""Curvature measures on substrate grids of known curvature (solver/curvature.py)."""
+"""Curvature measures on substrate grids of known curvature (solver/measure/curvature.py)."""
 
 import numpy as np
 import pytest
@@ -6,18 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from solver.curvature import (
-    MEASURES,
-    align_substrate,
-    all_curvatures,
-    fit_circle,
-    fit_circle_reference,
-    menger_curvature,
-    menger_curvature_reference,
-    profiles,
-    sheet_curvature,
-    snag_corner_mask,
-)
+from solver.measure.curvature import (MEASURES, align_substrate, all_curvatures, fit_circle, fit_circle_reference, menger_curvature,
+                                      menger_curvature_reference, profiles, sheet_curvature, snag_corner_mask)
 
 A = 10.5  # pitch, mm
 
@@ -208,7 +198,7 @@ def test_bad_input_is_refused():
 
 def test_curvature_of_a_3d_weave_is_a_clear_error():
     import solver
-    from solver.curvature import sheet_curvature
+    from solver.measure.curvature import sheet_curvature
     from solver.model.weaves3d import cone
 
     w = cone(3)

@@ -124,14 +124,14 @@ def test_solve_reads_3d_patterns(tmp_path, capsys):
 
 # ------------------------------------------------------------------------------- the elbow target
 def _elbow_point_reference(s, t, r, R):
-    """Slow reference: one point of :func:`solver.targets.elbow` from its parameters, with math."""
+    """Slow reference: one point of :func:`solver.geometry.targets.elbow` from its parameters, with math."""
     phi, psi = s / (R + r), t / r
     ring = R + r * math.cos(psi)
     return (ring * math.sin(phi), r * math.sin(psi), ring * math.cos(phi) - (R + r))
 
 
 def test_elbow_target_geometry():
-    from solver.targets import elbow, elbow_for_cone
+    from solver.geometry.targets import elbow, elbow_for_cone
 
     r, R, L, A, n = 35.0, 50.0, 100.0, 90.0, 9
     t = elbow(r, R, L, A, resolution=n)
@@ -162,7 +162,7 @@ def test_elbow_target_geometry():
     (dict(resolution=1), "resolution"),
 ])
 def test_elbow_bad_parameters(kw, match):
-    from solver.targets import elbow
+    from solver.geometry.targets import elbow
 
     with pytest.raises(ValueError, match=match):
         elbow(**kw)
@@ -170,7 +170,7 @@ def test_elbow_bad_parameters(kw, match):
 
 def test_shipped_elbow_asset_is_the_generator_output():
     from snagstudio.targets import load_target
-    from solver.targets import elbow_for_cone
+    from solver.geometry.targets import elbow_for_cone
 
     sys.path.insert(0, str(ROOT / "docs" / "examples"))
     import elbow_cone
@@ -209,7 +209,7 @@ def test_design_with_ga_options_of_a_small_population(tmp_path):
     """design(ga_options=GAOptions(population_size=6)): n_seeded and elite_count follow the small population
     (the paper's 100 seeded rows would not fit)."""
     from snagstudio.cmd_design import design
-    from solver.targets import plane
+    from solver.geometry.targets import plane
 
     t = plane(60.0, resolution=9)  # larger than the sheet: any in-plane placement fits
     res = design((t.vertices, t.faces), (3, 3), tmp_path / "a", ga_options=GAOptions(population_size=6, max_generations=0),
@@ -238,8 +238,8 @@ def test_process_pool_uses_the_fork_server():
 # --------------------------------------------------- inverse design finds a known pattern on a cone
 def _cone_known_target(n=4, noise=0.05, seed=0):
     """Target = filled rest shape of a known 2-snag pattern of cone(n), with noise and a rigid motion."""
-    from solver.registration import rotation_matrix
-    from solver.smooth import filled_surface
+    from solver.geometry.registration import rotation_matrix
+    from solver.geometry.smooth import filled_surface
 
     w = cone(n)
     theta = np.zeros(w.n_cells, bool)

@@ -9,11 +9,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import solver
-from solver import targets as st
-from solver.deviation import (Target, closest_point_naive, closest_point_on_triangles, deviation,
-                              normalized_deviation, shape_deviation)
-from solver.registration import register, register_reference, rotation_matrix
-from solver.smooth import smoothed_surface
+from solver.geometry import targets as st
+from solver.geometry.target import Target
+from solver.geometry.triangles import closest_point_naive, closest_point_on_triangles
+from solver.measure.deviation import deviation, normalized_deviation, shape_deviation
+from solver.geometry.registration import register, register_reference, rotation_matrix
+from solver.geometry.smooth import smoothed_surface
 from solver import backend as _backend
 
 needs_c = pytest.mark.skipif(_backend.extension("_cgeometry") is None, reason="solver._cgeometry not built")
@@ -289,7 +290,7 @@ def test_deviation_without_registration_and_options():
 
 # ------------------------------------------------------------------------------- fast search internals
 def test_bounding_spheres_contain_and_are_smallest():
-    from solver.deviation import bounding_spheres
+    from solver.geometry.triangles import bounding_spheres
 
     rng = np.random.default_rng(11)
     tris = rng.normal(size=(300, 3, 3))
@@ -310,10 +311,12 @@ def test_bounding_spheres_contain_and_are_smallest():
 @pytest.mark.parametrize("far_faces, budget", [(4000, 1_000_000), (5, 1_000_000), (10 ** 9, 50)])
 def test_closest_paths_agree_with_naive(monkeypatch, far_faces, budget):
     # near points (ball search), far points (k-nearest-centroid search) and tiny chunks must all be exact
-    import solver.deviation as dv
+    import solver.geometry.target as gtarget
+    import solver.geometry.trackers as gtrack
 
-    monkeypatch.setattr(dv, "_FAR_FACES", far_faces)
-    monkeypatch.setattr(dv, "_PAIR_BUDGET", budget)
+    monkeypatch.setattr(gtarget, "_FAR_FACES", far_faces)
+    monkeypatch.setattr(gtrack, "_FAR_FACES", far_faces)
+    monkeypatch.setattr(gtarget, "_PAIR_BUDGET", budget)
     T, f = bumpy(n=15)
     rng = np.random.default_rng(12)
     xy = rng.uniform(-60, 60, size=(40, 2))
@@ -373,7 +376,7 @@ def _mixed_points(T, f, seed, n=50):
 
 
 def test_box_tree_covers_every_face_once_and_nests():
-    from solver.deviation import build_bvh
+    from solver.geometry.boxtree import build_bvh
 
     T, _ = bumpy(n=23)
     b = T._bvh
@@ -419,19 +422,20 @@ def test_closest_fast_equals_naive_and_numpy(seed):
 @needs_c
 def test_plain_python_walk_equals_compiled():
     # the C walk is a translation of the plain Python one: the same bits, hinted or not, pruned or not
-    import solver.deviation as dv
+    import solver.backend as gback
+    import solver.geometry.boxtree as gbox
 
     T, f = bumpy(n=9)
     P = _mixed_points(T, f, 3, n=20)
     hint = np.random.default_rng(3).integers(0, T.n_faces, size=len(P))
     for h in (None, hint):
         for prune in (True, False):
-            _same_bits(T._walk(dv._closest_kernel, P, h, prune), T._walk(dv._cgeometry().bvh_closest, P, h, prune))
-    _same_bits(T._walk(dv._closest_kernel, P), T.closest_fast(P, backend="c"))
+            _same_bits(T._walk(gbox._closest_kernel, P, h, prune), T._walk(gback.cgeometry().bvh_closest, P, h, prune))
+    _same_bits(T._walk(gbox._closest_kernel, P), T.closest_fast(P, backend="c"))
 
 
 def test_bvh_tracker_equals_fresh_queries_along_a_path():
-    from solver.deviation import BVHTracker
+    from solver.geometry.trackers import BVHTracker
 
     T, f = bumpy(n=21)
     if type(T.fast_tracker()) is not BVHTracker:
@@ -488,17 +492,18 @@ def test_bvh_tracker_equals_closest_fast_bit_for_bit(capacity, margin):
     # the tracker's answers (distance, closest point, face) are exactly those of one walk per query, with
     # or without its pruning bounds, along paths of small and large moves; every bound of the tracker is
     # checked by the unpruned reference (every face of every leaf within the best evaluated)
-    import solver.deviation as dv
+    import solver.backend as gback
+    import solver.geometry.trackers as gtrack
 
     T, f = bumpy(n=17)
-    if type(T.fast_tracker()) is not dv.BVHTracker:
+    if type(T.fast_tracker()) is not gtrack.BVHTracker:
         pytest.skip("the numpy backend: fast_tracker is ClosestTracker")
-    kernel = dv._cgeometry().bvh_closest
+    kernel = gback.cgeometry().bvh_closest
     rng = np.random.default_rng(capacity + (7 if margin is None else int(margin)))
     P = _mixed_points(T, f, 11, n=40)
     path = _tracker_path(T, P, rng, 16)
     for hinted in (False, True):
-        tr, ref = dv.BVHTracker(T, margin=margin, capacity=capacity), dv.BVHTracker(T, margin=margin, capacity=capacity)
+        tr, ref = gtrack.BVHTracker(T, margin=margin, capacity=capacity), gtrack.BVHTracker(T, margin=margin, capacity=capacity)
         ref._prune = False
         for k, Q in enumerate(path):
             hint = rng.integers(0, T.n_faces, size=len(Q)) if hinted and k == 0 else None
@@ -518,13 +523,13 @@ def test_bvh_tracker_ties_go_to_the_lowest_face():
     # points right above grid vertices and edge midpoints of a flat, exactly representable grid are
     # equidistant (bit for bit, above a vertex) from several faces: every query must pick what one walk
     # picks, the lowest index among the nearest, also after moves that keep the ties exact
-    import solver.deviation as dv
+    import solver.geometry.trackers as gtrack
 
     n = 9
     s = np.arange(n, dtype=float) * 4.0
     X, Y = np.meshgrid(s, s, indexing="ij")
     T = Target(np.stack([X, Y, np.zeros_like(X)], axis=-1).reshape(-1, 3), st.grid_faces(n, n))
-    if type(T.fast_tracker()) is not dv.BVHTracker:
+    if type(T.fast_tracker()) is not gtrack.BVHTracker:
         pytest.skip("the numpy backend: fast_tracker is ClosestTracker")
     ij = np.array([(i, j) for i in range(2, n - 2) for j in range(2, n - 2)])
     above_vertex = np.column_stack([4.0 * ij, np.full(len(ij), 3.0)])
@@ -532,7 +537,7 @@ def test_bvh_tracker_ties_go_to_the_lowest_face():
     P = np.vstack([above_vertex, above_edge, above_vertex[:5] * [1, 1, -1]])
     naive = closest_point_naive(above_vertex, T.vertices, T.faces)
     for margin in (None, 0.0):
-        tr = dv.BVHTracker(T, margin=margin)
+        tr = gtrack.BVHTracker(T, margin=margin)
         for shift in ([0, 0, 0], [4, 0, 0], [4, 4, 1], [-8, 4, 0.5], [0, 0, 0], [4, -4, 0]):
             Q = P + shift
             got = tr.closest(Q)
@@ -549,13 +554,14 @@ def test_bvh_tracker_ties_go_to_the_lowest_face():
 @pytest.mark.parametrize("capacity, prune", [(16, True), (3, True), (16, False)])
 def test_plain_python_tracked_kernel_equals_compiled(capacity, prune):
     # the C tracked kernel is a translation of the plain Python one: the same bits, the same frontiers
-    import solver.deviation as dv
+    import solver.geometry.boxtree as gbox
+    import solver.geometry.trackers as gtrack
 
     T, f = bumpy(n=9)
     P = _mixed_points(T, f, 4, n=12)
     path = _tracker_path(T, P, np.random.default_rng(5 + capacity), 6)
-    compiled, plain = dv.BVHTracker(T, capacity=capacity, backend="c"), dv.BVHTracker(T, capacity=capacity, backend="c")
-    plain._kernel = dv._tracked_kernel
+    compiled, plain = gtrack.BVHTracker(T, capacity=capacity, backend="c"), gtrack.BVHTracker(T, capacity=capacity, backend="c")
+    plain._kernel = gbox._tracked_kernel
     compiled._prune = plain._prune = prune
     for k, Q in enumerate(path):
         hint = np.random.default_rng(k).integers(0, T.n_faces, size=len(Q)) if k == 0 else None
@@ -569,11 +575,11 @@ def test_disk_bounds_hold_for_slivers():
     # a sliver's normal is ill-determined: its vertices lie up to ~1e5 tiny off the plane of its
     # enclosing disk. Points 1 mm from a sliver's vertex along that normal, with a second face 1 + half
     # that offset away: the disk bound must not drop the sliver (the half-thickness keeps it a bound)
-    import solver.deviation as dv
+    import solver.backend as gback
 
-    if dv.geometry_backend() != "c":
+    if gback.geometry_backend() != "c":
         pytest.skip("the numpy backend: closest_fast is Target.closest")
-    kernel = dv._cgeometry().bvh_closest
+    kernel = gback.cgeometry().bvh_closest
     rng = np.random.default_rng(1)
     tested = dropped = 0
     while tested < 20:
@@ -645,7 +651,7 @@ def test_vertex_faces_hold_their_vertex():
 def test_compiled_normal_equations_match_numpy(beta):
     # the C pass against the batched numpy formulas (to rounding: another summation order) and against
     # its plain Python reference (bit for bit)
-    import solver.registration as rg
+    import solver.geometry.registration as rg
 
     rng = np.random.default_rng(int(beta * 10))
     y = rng.normal(scale=30.0, size=(5, 40, 3))
@@ -665,7 +671,7 @@ def test_compiled_normal_equations_match_numpy(beta):
 def test_compiled_steps_match_numpy(beta, damping):
     # the compiled Gauss-Newton step with its pose update (coarse and middle stages) and the exact stage's
     # step (normals from the closest points) against the numpy functions they replace
-    import solver.registration as rg
+    import solver.geometry.registration as rg
 
     rng = np.random.default_rng(int(beta * 100) + 7)
     B, m = 5, 40
@@ -702,7 +708,7 @@ def test_compiled_steps_match_numpy(beta, damping):
 @needs_c
 def test_registration_on_numpy_matches():
     # the numpy paths (closest, ClosestTracker, numpy normal equations) are kept as the fallback and oracle
-    import solver.deviation as dv
+    import solver.geometry.trackers as gtrack
 
     T, f = bumpy(n=41)
     s = np.linspace(-40, 40, 10)
@@ -710,7 +716,7 @@ def test_registration_on_numpy_matches():
     sim = np.stack([X, Y, f(X, Y) + 2.0 * np.cos(X / 17) * np.sin(Y / 23)], axis=-1).reshape(-1, 3)
     moved = sim @ Rotation.from_euler("xyz", [2.0, -0.7, 0.4]).as_matrix().T + [40, 10, -25]
     fast = register(moved, T, backend="c")
-    assert type(T.fast_tracker(backend="numpy")) is dv.ClosestTracker
+    assert type(T.fast_tracker(backend="numpy")) is gtrack.ClosestTracker
     slow = register(moved, T, backend="numpy")  # nearest vertices from the k-d trees
     T2 = Target(T.vertices, T.faces, backend="numpy")
     same = register(moved, T2)  # the target's backend is the default
@@ -730,9 +736,11 @@ def test_without_the_extension_geometry_runs_on_numpy():
 
     code = ("import sys; sys.modules['solver._cgeometry'] = None; sys.modules['numba'] = None\n"
             "import numpy as np\n"
-            "from solver import targets as st\n"
-            "from solver.deviation import Target, closest_point_naive, geometry_backend\n"
-            "from solver.registration import register, rotation_matrix\n"
+            "from solver.geometry import targets as st\n"
+            "from solver.geometry.target import Target\n"
+            "from solver.geometry.triangles import closest_point_naive\n"
+            "from solver.backend import geometry_backend\n"
+            "from solver.geometry.registration import register, rotation_matrix\n"
             "T = st.plane(resolution=9)\n"
             "P = np.random.default_rng(0).normal(scale=20.0, size=(30, 3))\n"
             "d, _, _ = T.closest_fast(P)\n"

@@ -109,8 +109,8 @@ def block_rest():
 
 @pytest.fixture(scope="module")
 def block_target(block_rest):
-    from solver.deviation import Target
-    from solver.registration import rotation_matrix
+    from solver.geometry.target import Target
+    from solver.geometry.registration import rotation_matrix
 
     R = rotation_matrix([0.4, -0.3, 0.9])
     return Target(block_rest.nodes @ R.T + [12.0, -4.0, 7.0], block_rest.triangles, name="moved")
@@ -134,8 +134,8 @@ def test_smoothed_round_trip_same_vertices(tmp_path, block_rest, suffix, filled)
 def test_smoothed_fields_and_deviation(tmp_path, block_rest, block_target):
     import meshio
 
-    from solver.deviation import shape_deviation
-    from solver.smooth import harmonic_fill_reference, smoothed_surface
+    from solver.measure.deviation import shape_deviation
+    from solver.geometry.smooth import harmonic_fill_reference, smoothed_surface
 
     sm = smoothed_surface(block_rest)
     write_smoothed = __import__("snagstudio.export", fromlist=["write_smoothed"]).write_smoothed
@@ -180,8 +180,8 @@ def test_smoothed_in_target_frame_lies_on_the_target(block_rest, block_target):
 
 
 def test_smoothed_bad_input_writes_nothing(tmp_path, block_rest, block_target):
-    from solver.deviation import shape_deviation
-    from solver.smooth import smoothed_surface
+    from solver.measure.deviation import shape_deviation
+    from solver.geometry.smooth import smoothed_surface
     from snagstudio.export import write_smoothed
 
     other = solver.solve(np.eye(3, dtype=int), preset="preview")

@@ -346,8 +346,8 @@ def test_local_search_option_reaches_optimum_and_resumes(tmp_path):
 def known_target(pattern, noise=0.05, seed=0):
     """Target = filled smoothed rest shape of a known pattern, with noise and a random rigid motion."""
     import solver
-    from solver.registration import rotation_matrix
-    from solver.smooth import filled_surface
+    from solver.geometry.registration import rotation_matrix
+    from solver.geometry.smooth import filled_surface
 
     surf = filled_surface(solver.solve(np.asarray(pattern, bool), preset="final"))
     rng = np.random.default_rng(seed)
@@ -482,9 +482,9 @@ def test_cli_design_with_target_file(tmp_path, fitness3, capsys):
 
 def test_real_fitness_matches_shape_deviation_reference(fitness3):
     """The fitness skips the mean ribbon length (unused by eq. 3) but must give exactly the value of the
-    plain path through :func:`solver.deviation.shape_deviation`, also with registration options."""
+    plain path through :func:`solver.measure.deviation.shape_deviation`, also with registration options."""
     import solver
-    from solver.deviation import shape_deviation
+    from solver.measure.deviation import shape_deviation
     from solver.fitness import SnagFitness
 
     rng = np.random.default_rng(3)

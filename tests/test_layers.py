@@ -32,9 +32,7 @@ LAYERS = [
     "design",  # inverse design: fitness, searches, executors
 ]
 # modules still at the top of solver/ and the layer they belong to
-FLAT = {"stability": "morph",
-        "deviation": "geometry", "registration": "geometry", "smooth": "geometry", "align": "geometry",
-        "targets": "geometry", "curvature": "measure", "inverse": "design", "fitness": "design", "search": "design"}
+FLAT = {"stability": "morph", "inverse": "design", "fitness": "design", "search": "design"}
 
 
 def _modules() -> dict[str, Path]:
@@ -168,7 +166,7 @@ def test_imports_run_down_the_layers():
 
 def test_no_import_cycles_in_solver():
     found = _cycles(_graph())
-    assert [c for c in found if c != {"deviation", "registration"}] == [], found
+    assert found == [], found
 
 
 def test_solver_never_imports_the_app_or_the_command_line():

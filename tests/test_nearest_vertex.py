@@ -1,4 +1,4 @@
-"""Exact nearest-point grids (solver.deviation.build_point_grid / nearest_point) and the Target's
+"""Exact nearest-point grids (solver.geometry.pointgrid.build_point_grid / nearest_point) and the Target's
 nearest-vertex queries built on them: the same answers as scipy's cKDTree."""
 
 import pickle
@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-import solver.deviation as dv
-from solver import targets as st
-from solver.deviation import Target, build_point_grid, nearest_point
+import solver.geometry.pointgrid as ggrid
+from solver.geometry import targets as st
+from solver.geometry.target import Target
+from solver.geometry.pointgrid import build_point_grid, nearest_point
 
 from solver import backend as _backend
 
@@ -43,7 +44,7 @@ def assert_same_as_tree(pts, Q, grid=None, ids=None, kernel=None):
     if kernel is None:
         d, lab = nearest_point(grid, Q)
     else:
-        d, lab = dv._grid_query(grid, Q, kernel=kernel)[:2]
+        d, lab = ggrid.grid_query(grid, Q, kernel=kernel)[:2]
     np.testing.assert_array_equal(d, d_ref)
     np.testing.assert_array_equal(lab, lab_ref)
     # where the nearest point is unique, the tree's own index too
@@ -191,26 +192,26 @@ def test_plain_python_loops_equal_compiled():
     xy = rng.uniform(-20, 20, size=(90, 2))
     pts = np.column_stack([xy, 0.02 * xy[:, 0] ** 2 + np.sin(xy[:, 1] / 5)])
     g = build_point_grid(pts, lists=False)
-    plain = dv._list_grid(g, dv._grid_list_kernel)
-    compiled = dv._list_grid(g, dv._c_list_kernel)
+    plain = ggrid._list_grid(g, ggrid._grid_list_kernel)
+    compiled = ggrid._list_grid(g, ggrid._c_list_kernel)
     for k in plain:
         np.testing.assert_array_equal(plain[k], compiled[k])
     g.update(compiled)
     Q = queries(pts, rng, n=60)
     V, N = rng.normal(size=(90, 3)), rng.normal(size=(90, 3))
     for grid in (g, build_point_grid(pts, lists=False)):  # the lists, and the rings alone
-        a = dv._grid_query(grid, Q, V, N, kernel=dv._grid_kernel)
-        b = dv._grid_query(grid, Q, V, N)
+        a = ggrid.grid_query(grid, Q, V, N, kernel=ggrid._grid_kernel)
+        b = ggrid.grid_query(grid, Q, V, N)
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
-        assert_same_as_tree(pts, Q, grid=grid, kernel=dv._grid_kernel)
+        assert_same_as_tree(pts, Q, grid=grid, kernel=ggrid._grid_kernel)
 
 
 def test_list_grid_over_budget_is_dropped_and_the_rings_answer():
     pts = random_sets()["sphere"]
     g = build_point_grid(pts, lists=False)
-    kernel = dv._c_list_kernel if HAS_C else dv._grid_list_kernel
-    small = dv._list_grid(g, lambda lgeo, dims, levels, budget, p, lstart: kernel(lgeo, dims, levels, 50, p, lstart))
+    kernel = ggrid._c_list_kernel if HAS_C else ggrid._grid_list_kernel
+    small = ggrid._list_grid(g, lambda lgeo, dims, levels, budget, p, lstart: kernel(lgeo, dims, levels, 50, p, lstart))
     assert not small["list_shape"].any() and len(small["list"]) == 0
     g.update(small)
     assert_same_as_tree(pts, queries(pts, np.random.default_rng(6), n=100), grid=g)
@@ -228,9 +229,9 @@ def test_bad_input():
     g = build_point_grid(np.eye(3))
     with pytest.raises(ValueError, match="row 0"):
         nearest_point(g, [[np.inf, 0, 0]])
-    for kernel in ((None, dv._grid_kernel) if HAS_C else (dv._grid_kernel,)):
-        assert dv._grid_query(g, [[np.nan, 0, 0]], kernel=kernel) is None  # the Target then asks its k-d tree
-        assert dv._grid_query(g, [1.0, 2.0, 3.0], kernel=kernel) is None  # not (n, 3): likewise
+    for kernel in ((None, ggrid._grid_kernel) if HAS_C else (ggrid._grid_kernel,)):
+        assert ggrid.grid_query(g, [[np.nan, 0, 0]], kernel=kernel) is None  # the Target then asks its k-d tree
+        assert ggrid.grid_query(g, [1.0, 2.0, 3.0], kernel=kernel) is None  # not (n, 3): likewise
     d, lab = nearest_point(g, [0.2, 0.9, 0.0])
     assert lab.shape == (1,) and lab[0] == 1
 

@@ -21,7 +21,7 @@ from snagstudio.scaling import (
     snag_pattern,
     verdict,
 )
-from solver.curvature import MEASURES
+from solver.measure.curvature import MEASURES
 
 REPO = Path(__file__).resolve().parents[1]
 KAPPA_COLS = [column(c, m, n) for c in ("kx", "ky") for m in MEASURES for n in NODE_SETS]

@@ -132,7 +132,7 @@ def test_checkpoint_of_another_solver_version_is_refused():
                resume=ga.state)
     # and the real fitness names the solver version
     from solver.fitness import SOLVER_VERSION, SnagFitness
-    from solver.targets import plane
+    from solver.geometry.targets import plane
 
     t = plane(60.0, resolution=5)
     assert SOLVER_VERSION in SnagFitness(t.vertices, t.faces, solver.sheet(2)).version

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import solver
-from solver.align import aligned_distance
+from solver.geometry.align import aligned_distance
 
 
 def pattern(M, cells):
@@ -28,7 +28,7 @@ def substrate_height_spread(shape):
     g = shape.grid.reshape(-1, 3)
     flat = (np.asarray(shape.weave.points) * shape.material.a)
     ok = np.isfinite(g[:, 0])
-    from solver.align import rigid_align
+    from solver.geometry.align import rigid_align
 
     R, t = rigid_align(g[ok], flat[ok])
     z = (g[ok] @ R.T + t)[:, 2]
@@ -269,7 +269,7 @@ def test_bad_solver_options_are_refused(option):
 def test_early_snap_lands_where_cutting_to_min_step_lands():
     # the 1 x 5 strip meets a limit point near λ = 0.855 when its path is followed with small steps; trying the
     # snap increment after 3 failed cuts must land on the same rest shape as halving down to min_step
-    from solver.align import aligned_distance
+    from solver.geometry.align import aligned_distance
 
     p = np.zeros((9, 9), dtype=bool)
     p[4, 2:7] = True
@@ -297,7 +297,7 @@ def test_snap_window_lands_where_halving_to_min_step_lands(preset):
     # a 4-snag pattern of a GA run whose path meets a fold at λ ≈ 0.730: halving towards it down to min_step
     # failed 13 increments before the snap; the snap window snaps as soon as the fold is bracketed within
     # 0.004, and the shape after the snap and the rest of the path is the same
-    from solver.align import aligned_distance
+    from solver.geometry.align import aligned_distance
 
     p = _ga_pattern("0000040000108004000000")
     late = solver.solve(p, preset=preset, **_NO_FOLD_RULES)
@@ -370,7 +370,7 @@ def test_final_hold_stops_retrying_a_jumping_last_increment():
     # this GA pattern's last increment (to λ = 1) jumps to another branch from λ = 0.81 up to 0.99 (a fold at
     # λ ≈ 0.997 lies before it): without final_hold it is retried, 20-odd iterations each time, after every
     # easy increment; with it the path approaches λ = 1 in halves and ends on the same shape
-    from solver.align import aligned_distance
+    from solver.geometry.align import aligned_distance
 
     p = _ga_pattern("a0941500151097f6374e00")
     retry = solver.solve(p, final_hold=False)
@@ -654,7 +654,7 @@ def _refine_patterns():
 
 @pytest.mark.parametrize("name", sorted(_refine_patterns()))
 def test_refine_from_preview_matches_a_fresh_final_solve(name):
-    from solver.align import aligned_distance
+    from solver.geometry.align import aligned_distance
 
     p = _refine_patterns()[name]
     preview = solver.solve(p, preset="preview")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import solver
-from solver import targets as st
-from solver.smooth import filled_surface, harmonic_fill, harmonic_fill_reference, smoothed_surface
+from solver.geometry import targets as st
+from solver.geometry.smooth import filled_surface, harmonic_fill, harmonic_fill_reference, smoothed_surface
 from snagstudio.targets import cut_patch, load_target, save_mesh
 
 sys.path.insert(0, str(Path(__file__).parent))

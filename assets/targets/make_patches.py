@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from snagstudio.targets import cut_patch, load_mesh, save_mesh
-from solver import targets as analytic
-from solver.deviation import Target
+from solver.geometry import targets as analytic
+from solver.geometry.target import Target
 
 HERE = Path(__file__).resolve().parent
 PITCH = 10.5  # Mylar cell pitch a = w + d, mm
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
                     "saddle_R80_R120": analytic.saddle(80.0, 120.0, resolution=41)}.items():
         out = HERE / f"analytic_{name}.ply"
         save_mesh(out, t.vertices, t.faces)
-        info["analytic"][out.stem] = {"generator": f"solver.targets ({t.name}, resolution 41)", "faces": t.n_faces,
+        info["analytic"][out.stem] = {"generator": f"solver.geometry.targets ({t.name}, resolution 41)", "faces": t.n_faces,
                                       "licence": "MIT (project)", "file": out.name}
     (HERE / "patches.json").write_text(json.dumps(info, indent=1) + "\n")
     return 0

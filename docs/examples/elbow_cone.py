@@ -3,7 +3,7 @@ that its rest shape fits an elbow-like target.
 
 There is no elbow scan among the project's targets, so the target is analytic: the outer side of a
 bent tube (tube radius 40 mm, bent centre line of radius 60 mm), sized for a cone of three 5 x 5
-sectors (``solver.targets.elbow_for_cone(5)``), shipped as ``assets/targets/analytic_elbow_cone5.ply``.
+sectors (``solver.geometry.targets.elbow_for_cone(5)``), shipped as ``assets/targets/analytic_elbow_cone5.ply``.
 
     python docs/examples/elbow_cone.py                      # cone 5, population 20, 5 generations
     python docs/examples/elbow_cone.py --n 3 --population 6 --generations 1 --out /tmp/elbow
@@ -34,8 +34,8 @@ TARGET_RESOLUTION = 41
 
 
 def make_target(path=TARGET, n: int = 5) -> Path:
-    """Write the elbow-like target for a cone of n (``solver.targets.elbow_for_cone``) as PLY, mm."""
-    from solver.targets import elbow_for_cone
+    """Write the elbow-like target for a cone of n (``solver.geometry.targets.elbow_for_cone``) as PLY, mm."""
+    from solver.geometry.targets import elbow_for_cone
     from snagstudio.targets import save_mesh
 
     t = elbow_for_cone(n, resolution=TARGET_RESOLUTION)

@@ -228,7 +228,7 @@ def test_default_target_shows_the_deviation_colormap(app, page):
 
 
 def test_short_ga_run_and_apply(app, page):
-    from solver.targets import sphere_cap
+    from solver.geometry.targets import sphere_cap
     from snagstudio.targets import save_mesh
 
     cap = sphere_cap(60.0, size=31.5, resolution=9)
@@ -573,7 +573,7 @@ def test_a_long_cut_patch_name_fits_the_panel(app, page, tmp_path):
     the panel runs past the panel's right edge."""
     import trimesh
     from snagstudio.app import overlay as ov
-    from solver.targets import sphere_cap
+    from solver.geometry.targets import sphere_cap
 
     assert app.worker.wait_idle(60)
     cap = sphere_cap(60.0, size=31.5, resolution=9)

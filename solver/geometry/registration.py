@@ -1,7 +1,7 @@
 """registration.py
 ------------------
 Rigid registration (rotation + translation; no scaling, no reflection) of simulated nodes to a
-:class:`~solver.deviation.Target`, minimising the paper's Deviation term (1/Q) sum_q d_q^2.
+:class:`~solver.geometry.target.Target`, minimising the paper's Deviation term (1/Q) sum_q d_q^2.
 
 1. **Initial poses** from centroids and principal axes: the nodes' principal frame is turned onto
    the target's, in each of the 4 proper sign flips of the axes (upside-down included). When the two
@@ -17,13 +17,13 @@ Rigid registration (rotation + translation; no scaling, no reflection) of simula
    the nearest target vertex and its normal (cheap; one k-d query per iteration for all candidates).
    After half the iterations only the best few candidates go on.
 3. **Selection**: one point-to-plane step of the survivors on all nodes and nearest vertices; the
-   model's cost after the step scores them, and one exact query (:meth:`~solver.deviation.Target.closest_fast`,
+   model's cost after the step scores them, and one exact query (:meth:`~solver.geometry.target.Target.closest_fast`,
    seeded with the nearest vertices' faces) of the best two poses (more for near-isotropic shapes)
    picks the one of least exact mean squared distance (ties to the first).
 4. **Refinement** of that pose: Levenberg-Marquardt on the exact point-to-surface distances of all nodes
    (the gradient of d_q is the unit vector from the closest point) with an adaptive share of
    point-to-point standing in for the target's curvature; the exact queries reuse candidate faces
-   (:meth:`~solver.deviation.Target.fast_tracker`). It stops when the model predicts less than ``rtol`` of
+   (:meth:`~solver.geometry.target.Target.fast_tracker`). It stops when the model predicts less than ``rtol`` of
    the cost to gain, so the last exact query is the measurement returned.
 
 The normal equations of every step, the damped step and the pose update are one compiled call (the C
@@ -43,7 +43,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .deviation import Target, _as_points, _cgeometry, geometry_backend, principal_frame
+from .target import Target, principal_frame
+from .triangles import as_points
+from ..backend import cgeometry as _cgeometry, geometry_backend
 
 __all__ = ["Registration", "register", "rotation_matrix", "apply_transform", "register_reference"]
 
@@ -551,16 +553,16 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     rtol : float
         Or when the next step is predicted to lower the mean squared distance by less than this fraction.
     backend : "auto", "c" or "numpy", optional
-        Kernels of the steps and of the target's queries (:func:`solver.deviation.geometry_backend`);
+        Kernels of the steps and of the target's queries (:func:`solver.backend.geometry_backend`);
         default the target's (:attr:`Target.backend`).
 
     Returns
     -------
     Registration
     """
-    x = _as_points(points, "simulated nodes")
+    x = as_points(points, "simulated nodes")
     if not isinstance(target, Target):
-        raise ValueError(f"target must be a solver.deviation.Target, got {type(target).__name__}")
+        raise ValueError(f"target must be a solver.geometry.target.Target, got {type(target).__name__}")
     if len(x) < 3:
         raise ValueError(f"registration needs at least 3 nodes, got {len(x)}")
     be = target._backend(backend)
@@ -703,7 +705,7 @@ def register_reference(points, target: Target, n_starts: int = 24, iterations: i
     translation : (3,) float
     mean_squared : float
     """
-    x = _as_points(points, "simulated nodes")
+    x = as_points(points, "simulated nodes")
     R0, t0 = initial_poses(x, target, in_plane=True)
     mu = x.mean(axis=0)
     starts = [(R, t) for R, t in zip(R0, t0)]

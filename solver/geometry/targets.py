@@ -6,7 +6,7 @@ parameter direction (94.5 mm fits a 9 x 9 Mylar sheet), so a sheet of that size 
 :func:`elbow` is the outer side of a bent tube, an elbow-like target for the cone weave (the paper's
 elbow example, section 5, starts from a cone); :func:`elbow_for_cone` sizes it for a cone of n.
 
-Each returns a :class:`~solver.deviation.Target`; its surface has the outward side (the side a sheet
+Each returns a :class:`~solver.geometry.target.Target`; its surface has the outward side (the side a sheet
 bows toward) facing +z at the patch centre, which sits at the origin.
 """
 
@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from .deviation import Target
+from .target import Target
 
 __all__ = ["grid_faces", "sphere_cap", "cylinder", "saddle", "plane", "elbow", "elbow_for_cone"]
 
