@@ -42,12 +42,14 @@ def worker(root: str) -> None:
     p = np.zeros((9, 9), bool)
     p[4, 4] = True
     solver.solve(p)  # (load or compile the kernels outside the timings)
+    # the base clone may predate solver.morph.clear_prepared (then its cache is the module's _PREPARED)
+    clear = getattr(morph, "clear_prepared", None) or getattr(morph, "_PREPARED").clear
     print(json.dumps({"ready": solver.__file__}), flush=True)
     for line in sys.stdin:
         job = json.loads(line)
         pattern = np.load(job["pattern"])
         if job["cold"]:
-            morph._PREPARED.clear()
+            clear()
         t0, c0 = time.perf_counter(), time.process_time()
         shape = solver.solve(pattern, preset=job["preset"])
         t, cpu = time.perf_counter() - t0, time.process_time() - c0

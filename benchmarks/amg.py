@@ -74,7 +74,7 @@ def main() -> None:
         pattern = several_blocks(M)
         weave = sheet(M, M)
         theta = weave.pattern_to_theta(pattern)
-        _, mesh, fixed, _, asm, blocks = morph._prepare_all(weave, theta, Material(), None)
+        _, mesh, fixed, _, asm, blocks = morph.prepare_all(weave, theta, Material(), None)
         model = morph.SelfMorphing(mesh, fixed, asm, nodes=blocks)
         rest = solver.solve(pattern, preset="preview")
         for where, x, lam in (("trivial shape, λ = 0", mesh.X0.copy(), 0.0),

@@ -100,7 +100,7 @@ KERNELS = (
     ("solver.numerics.kernels", None, "max_abs_diff", "other compiled kernels"),
     # the line search's full-step trial fused with the next assembly: mostly assembly (its energy is a by-product)
     ("solver.numerics.kernels", "FusedSystem", "trial_assemble", "residual and tangent (fused kernel)"),
-    ("solver.morph", None, "_prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
+    ("solver.morph.api", None, "prepare_all", "setup (trivial shape, mesh, maps, ordering)"),
 )
 #: the groups of :data:`KERNELS` that are the solve's compiled arithmetic (all but the setup)
 COMPILED = {g for *_, g in KERNELS[:-1]}

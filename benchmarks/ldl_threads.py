@@ -57,7 +57,7 @@ def main() -> None:
         for name in args.scenes:
             p = size_scenes()[name]
             w = solver.sheet(*p.shape)
-            bp = morph._prepare_all(w, w.pattern_to_theta(p), solver.Material(), None)[5]
+            bp = morph.prepare_all(w, w.pattern_to_theta(p), solver.Material(), None)[5]
             solver.solve(p, preset="preview", tol=1e-2)  # setup cached, kernels warm
             rows = {1: [], 2: []}
             same = True

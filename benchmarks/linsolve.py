@@ -47,12 +47,12 @@ def stiffness(M: int, rest: bool) -> tuple[sp.csc_matrix, np.ndarray]:
     blocks in ``NODES[id(K)]`` for the block backend)."""
     import solver
     from solver.model.material import Material
-    from solver.morph import SelfMorphing, _prepare
+    from solver.morph import SelfMorphing, prepare
     from solver.model.weave import sheet
 
     p = several_blocks(M)
     w = sheet(M, M)
-    _, mesh, fixed, _, asm = _prepare(w, w.pattern_to_theta(p), Material(), None)
+    _, mesh, fixed, _, asm = prepare(w, w.pattern_to_theta(p), Material(), None)
     model = SelfMorphing(mesh, fixed, asm)
     x = solver.solve(p, preset="preview").nodes if rest else mesh.X0.copy()
     r, K = model.residual(x, 1.0 if rest else 0.3)
@@ -230,7 +230,7 @@ def end_to_end(M: int, repeat: int = 2):
         for _ in range(repeat):
             for label, on in (("block", True), ("size-based", False)):
                 linsolve._have_block = saved if on else (lambda: False)
-                morph._PREPARED.clear()
+                morph.clear_prepared()
                 t0 = time.perf_counter()
                 rs = solver.solve(several_blocks(M), preset="final")
                 dt = time.perf_counter() - t0
@@ -238,7 +238,7 @@ def end_to_end(M: int, repeat: int = 2):
                 out[label] = (prev + [dt], rs.stats["iterations"], rs.energy, rs.nodes)
     finally:
         linsolve._have_block = saved
-        morph._PREPARED.clear()
+        morph.clear_prepared()
     return out
 
 

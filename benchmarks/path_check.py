@@ -124,7 +124,7 @@ def _scenes(name: str) -> list:
 
 def _solve(pattern, weave, kwargs):
     """(factorizations, nodes, seconds) or (None, reason, seconds)."""
-    solver.morph._PREPARED.clear()  # every solve cold, as a new design is
+    solver.morph.clear_prepared()  # every solve cold, as a new design is
     t0 = time.perf_counter()
     try:
         s = solver.solve(pattern, weave=weave, **kwargs)

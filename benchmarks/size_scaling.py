@@ -36,12 +36,12 @@ rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 p = several_blocks(n)
 times = []
 for _ in range(repeat):
-    morph._PREPARED.clear()
+    morph.clear_prepared()
     t0 = time.perf_counter()
     s = solver.solve(p)
     times.append(time.perf_counter() - t0)
 rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-morph._PREPARED.clear()
+morph.clear_prepared()
 tracemalloc.start()
 solver.solve(p)
 _, peak = tracemalloc.get_traced_memory()

@@ -34,14 +34,14 @@ def solve_once(pattern, preset: str, cold: bool, backend: str = "auto", block: b
         linsolve._have_block = lambda: False
     try:
         if cold:
-            morph._PREPARED.clear()
+            morph.clear_prepared()
         t0 = time.perf_counter()
         shape = solver.solve(pattern, preset=preset, backend=backend)
         return time.perf_counter() - t0, shape
     finally:
         linsolve._have_block = saved
         if not block:
-            morph._PREPARED.clear()  # no cached design without its block pattern for the next solve
+            morph.clear_prepared()  # no cached design without its block pattern for the next solve
 
 
 def interleaved(pattern, preset: str, repeat: int, variants: dict) -> tuple[dict, object]:

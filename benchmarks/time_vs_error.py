@@ -78,7 +78,7 @@ def scenes(full: bool) -> dict[str, tuple]:
 def run(pattern, weave, repeat, **kw):
     times, shape, err = [], None, None
     for _ in range(repeat):
-        morph._PREPARED.clear()
+        morph.clear_prepared()
         t0 = time.perf_counter()
         try:
             shape = solver.solve(pattern, weave=weave, **kw)

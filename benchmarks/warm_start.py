@@ -30,7 +30,7 @@ from scenes import several_blocks  # noqa: E402
 def warm_solve(pattern, prev: solver.RestShape):
     """Newton at λ = 1 from ``prev``'s rest shape carried over; (x, converged, factorizations)."""
     theta = prev.weave.pattern_to_theta(pattern)
-    trivial, mesh, fixed, quad, asm = morph._prepare(prev.weave, theta, prev.material, None)
+    trivial, mesh, fixed, quad, asm = morph.prepare(prev.weave, theta, prev.material, None)
     model = morph.SelfMorphing(mesh, fixed, asm)
     model.mixed = True
     _, near = cKDTree(prev.mesh.X0).query(mesh.X0)

@@ -49,7 +49,7 @@ DEFAULT_LAMBDA = 0.3
 #: (:attr:`SnagFitness.version`, stored in the search checkpoints with their caches), and a checkpoint
 #: made under another version is not resumed: its cached values belong to other rest shapes. Change it
 #: whenever a change of the solver moves rest shapes (not for round-off). "2": rest shapes are stable
-#: equilibria (:mod:`solver.stability`; symmetric patterns leave an unstable symmetric branch).
+#: equilibria (:mod:`solver.morph.stability`; symmetric patterns leave an unstable symmetric branch).
 SOLVER_VERSION = "2"
 
 

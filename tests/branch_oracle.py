@@ -16,7 +16,7 @@ from solver.numerics.assembly import Assembler
 from solver.model.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs
 from solver.model.snags import trivial_shape
-from solver.stability import symmetric_full
+from solver.morph.stability import symmetric_full
 
 
 def numpy_system(shape: solver.RestShape) -> SelfMorphing:

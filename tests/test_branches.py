@@ -14,7 +14,7 @@ import pytest
 import solver
 from branch_oracle import dense_eigenvalues, minimise, numpy_system, perturb
 from solver.geometry.align import rigid_align
-from solver.stability import negative_pivots, symmetric_full
+from solver.morph.stability import negative_pivots, symmetric_full
 from solver.model.weaves3d import cone
 
 

@@ -129,7 +129,7 @@ def test_fast_assembly_matches_naive_loop():
 def test_node_pair_index_maps_match_the_plain_construction(case, upper):
     # Assembler.build (node pairs expanded to 3 x 3 blocks) against build_reference (one unique over all
     # element-matrix entries): the same CSC structure and the same slot of every element entry
-    from solver.morph import _prepare
+    from solver.morph import prepare
     from solver.model.weaves3d import cone
 
     if case.startswith("sheet"):
@@ -137,7 +137,7 @@ def test_node_pair_index_maps_match_the_plain_construction(case, upper):
         theta[[0, 1, 12, 13, 29]] = True  # a corner block, a 1 x 2 block, the opposite corner
     else:
         weave, theta = cone(3), np.eye(27, dtype=bool)[13]
-    _, mesh, fixed, _, _ = _prepare(weave, theta, solver.Material(), None)
+    _, mesh, fixed, _, _ = prepare(weave, theta, solver.Material(), None)
     a = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
     b = Assembler.build_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
     assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)

@@ -13,14 +13,14 @@ from solver import backend
 from solver.numerics import kernels
 from solver.model import graph
 from solver.model.material import Material
-from solver.morph import SelfMorphing, _prepare
+from solver.morph import SelfMorphing, prepare
 from solver.model.weaves3d import cone
 
 needs_c = pytest.mark.skipif(backend.extension("_ckernels") is None, reason="solver._ckernels not built")
 
 
 def _models(weave, theta, material=None):
-    _, mesh, fixed, _, asm = _prepare(weave, theta, material or Material(), None)
+    _, mesh, fixed, _, asm = prepare(weave, theta, material or Material(), None)
     return mesh, SelfMorphing(mesh, fixed, asm, backend="numpy"), SelfMorphing(mesh, fixed, asm, backend="c")
 
 
@@ -321,7 +321,7 @@ def test_assembler_maps_are_the_same_with_either_backend():
     """Assembler.build with the C setup kernels and with the numpy ones, and its plain reference construction."""
     from solver.numerics.assembly import Assembler
 
-    _, mesh, fixed, _, _ = _prepare(*CASES["sheet 7x7 two blocks"], Material(), None)
+    _, mesh, fixed, _, _ = prepare(*CASES["sheet 7x7 two blocks"], Material(), None)
     built = [Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True, backend=b)
              for b in ("c", "numpy")]
     ref = Assembler.build_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
@@ -422,7 +422,7 @@ def test_c_entry_points_reject_bad_calls_clearly():
     with pytest.raises(ValueError, match="differ in size"):
         m.free_step(np.zeros(6), np.zeros(2), 1.0, np.zeros(3, dtype=np.int64), np.zeros(6), np.zeros(6))
     weave, theta = CASES["sheet 7x7 two blocks"]
-    _, mesh, fixed, _, asm = _prepare(weave, theta, Material(), None)
+    _, mesh, fixed, _, asm = prepare(weave, theta, Material(), None)
     f = kernels.FusedSystem(mesh, asm)
     assert f.kernel == "c"
     with pytest.raises(ValueError, match="positions"):  # (the C kernel would read out of bounds)

@@ -11,7 +11,7 @@ import scipy.sparse.linalg as spla
 
 from solver import backend
 from solver.numerics import linsolve
-from solver.stability import negative_pivots
+from solver.morph.stability import negative_pivots
 from solver.numerics.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full, upper_to_lower_map,
                                       upper_to_lower_reference)
 
@@ -260,7 +260,7 @@ def test_auto_picks_by_size_and_falls_back_when_cholmod_missing(monkeypatch):
 def sheet_stiffness():
     """Free-DOF tangent stiffness of a real 13x13 several-blocks sheet (~1.5k DOF) at λ = 0.3."""
     from solver.model.material import Material
-    from solver.morph import SelfMorphing, _prepare
+    from solver.morph import SelfMorphing, prepare
     from solver.model.weave import sheet
 
     M = 13
@@ -268,7 +268,7 @@ def sheet_stiffness():
     p[5:8, 5:8] = True
     p[2, 3:6] = True
     w = sheet(M, M)
-    _, mesh, fixed, _, asm = _prepare(w, w.pattern_to_theta(p), Material(), None)
+    _, mesh, fixed, _, asm = prepare(w, w.pattern_to_theta(p), Material(), None)
     m = SelfMorphing(mesh, fixed, asm)
     r, K = m.residual(mesh.X0.copy(), 0.3)
     return K, r, BlockPattern(asm.free_of, asm.indptr, asm.indices)
@@ -434,7 +434,7 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
     rs = solver.solve(p)
     assert set(used) == {"block"} and rs.stats["mixed_off"] is None and rs_plain.stats["mixed_off"] is None
     used.clear()
-    morph._PREPARED.clear()
+    morph.clear_prepared()
     ref_plain = solver.solve(p, backend="numpy", **plain)  # (numpy: QDLDL factors)
     ref = solver.solve(p, backend="numpy")
     assert set(used) == {"qdldl"} and ref.stats["mixed_off"] is None
@@ -442,7 +442,7 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
     assert np.max(np.abs(rs_plain.nodes - ref_plain.nodes)) < 1e-9 * np.ptp(ref.nodes)
     assert rs.stats["factorizations"] == ref.stats["factorizations"] < ref_plain.stats["factorizations"]
     assert np.max(np.abs(rs.nodes - ref.nodes)) < 1e-9 * np.ptp(ref.nodes)
-    morph._PREPARED.clear()
+    morph.clear_prepared()
 
 
 @needs_cholmod

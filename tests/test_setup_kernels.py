@@ -17,8 +17,8 @@ def _assemblers(count=12, seed=0):
     w, mat = sheet(9, 9), Material()
     for _ in range(count):
         theta = rng.random(81) < 0.3
-        morph._PREPARED.clear()
-        yield morph._prepare_all(w, theta, mat, None)[4]
+        morph.clear_prepared()
+        yield morph.prepare_all(w, theta, mat, None)[4]
 
 
 def test_block_pattern_passes_match_numpy():

@@ -415,11 +415,11 @@ def test_should_stop_cancels_a_solve_and_changes_nothing():
 
 def test_mixed_bar_forces_are_the_linearised_step():
     # step_taken(x, dx) predicts N(x + dx) to first order: the error of N + K_A u·Δ shrinks as |Δ|²
-    from solver.morph import SelfMorphing, _prepare
+    from solver.morph import SelfMorphing, prepare
 
     p = np.zeros((5, 5), dtype=bool)
     p[2, 2] = True
-    _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
+    _, mesh, fixed, _, asm = prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
     model = SelfMorphing(mesh, fixed, asm)
     model.mixed = True
     rng = np.random.default_rng(2)
@@ -442,17 +442,18 @@ def test_mixed_bar_forces_are_the_linearised_step():
 def test_newton_converging_at_its_last_iterate_leaves_that_tangent(mixed):
     # the last allowed iterate gets its residual without the tangent; when it has converged the tangent is taken
     # there after all, as the predictor of the next increment needs it: the same as with iterations to spare
-    from solver.morph import SelfMorphing, _norm, _prepare, newton
+    from solver.morph import SelfMorphing, newton, prepare
+    from solver.morph.newton import norm
 
     p = np.zeros((5, 5), dtype=bool)
     p[2, 2] = True
-    _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
+    _, mesh, fixed, _, asm = prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
 
     def run(max_iter):
         model = SelfMorphing(mesh, fixed, asm)
         model.mixed = mixed
         x0 = mesh.X0.copy()
-        tol = 1e-8 * _norm(model.residual(x0, 1.0, stiffness=False)[0])
+        tol = 1e-8 * norm(model.residual(x0, 1.0, stiffness=False)[0])
         return model, newton(model, x0, 0.3, tol, max_iter, [])
 
     free, (x, ok, its, _) = run(30)
@@ -475,13 +476,14 @@ def test_newton_with_and_without_the_fused_trial_is_the_same_bit_for_bit(monkeyp
     # converging with iterations to spare, at the last allowed iterate (assembled without the tangent, then with
     # it), not converging; and steps that no trial accepts (inflated: the backtracking, the gradient fallback)
     from solver import backend
-    from solver.morph import SelfMorphing, _norm, _prepare, newton
+    from solver.morph import SelfMorphing, newton, prepare
+    from solver.morph.newton import norm
 
     if backend.default() != "c":
         pytest.skip("the fused trial needs the C backend")
     p = np.zeros((5, 5), dtype=bool)
     p[2, 2] = True
-    _, mesh, fixed, _, asm = _prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
+    _, mesh, fixed, _, asm = prepare(solver.sheet(5, 5), p.reshape(-1), solver.Material(), None)
 
     def run(fused, max_iter, inflate=1.0):
         model = SelfMorphing(mesh, fixed, asm)
@@ -491,7 +493,7 @@ def test_newton_with_and_without_the_fused_trial_is_the_same_bit_for_bit(monkeyp
             solve = model.solve
             model.solve = lambda K, r, shift=0.0: inflate * solve(K, r, shift)
         x0 = mesh.X0.copy()
-        tol = 1e-8 * _norm(model.residual(x0, 1.0, stiffness=False)[0])
+        tol = 1e-8 * norm(model.residual(x0, 1.0, stiffness=False)[0])
         hist, energies = [], []
         out = newton(model, x0, 0.3, tol, max_iter, hist, energies)
         return out, hist, energies, model
@@ -631,13 +633,13 @@ def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatc
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)
     monkeypatch.setattr(linsolve, "_have_qdldl", lambda: False)
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
-    morph._PREPARED.clear()
+    morph.clear_prepared()
     s = solver.solve(p)
     assert "superlu factorization does not report definiteness" in s.stats["mixed_off"]
     plain = solver.solve(p, mixed=False, **morph.PLAIN_STEPS)
     assert s.stats["factorizations"] == plain.stats["factorizations"]
     assert np.abs(s.nodes - plain.nodes).max() == 0.0
-    morph._PREPARED.clear()
+    morph.clear_prepared()
 
 
 # ------------------------------------------------------------------ refine: preview carried on to final
@@ -735,7 +737,7 @@ def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
     monkeypatch.setattr(linsolve, "_have_block", lambda: False)
     monkeypatch.setattr(linsolve, "_have_qdldl", lambda: False)
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
-    morph._PREPARED.clear()
+    morph.clear_prepared()
     try:
         preview = solver.solve(p, preset="preview")
         assert preview.stats["mixed_off"] is not None
@@ -744,4 +746,4 @@ def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
         assert refined.stats["refined_from"] == "preview"
         assert np.abs(refined.nodes - fresh.nodes).max() < 1e-5
     finally:
-        morph._PREPARED.clear()
+        morph.clear_prepared()

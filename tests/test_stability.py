@@ -96,7 +96,7 @@ def test_a_crushing_weave_fails_with_the_crushed_square_named():
     assert crushed["kind"] == "wall" and crushed["block"] == 0 and crushed["cell"] == 12
     # independently: that triangle of the last iterate has (almost) no area left, and it is one of the
     # square's four; the strain quoted is that of the last equilibrium
-    shape_mesh = solver.morph._prepare_all(solver.sheet(5, 5), solver.sheet(5, 5).pattern_to_theta(p), m, None)[1]
+    shape_mesh = solver.morph.prepare_all(solver.sheet(5, 5), solver.sheet(5, 5).pattern_to_theta(p), m, None)[1]
     tri = shape_mesh.triangles[crushed["triangle"]]
     assert crushed["triangle"] // 4 == crushed["square"]
     ratio = _triangle_area(d["last_iterate"], tri) / _triangle_area(shape_mesh.X0, tri)

@@ -84,7 +84,7 @@ class Deviation:
     mean_ribbon_length : float or None
         L̄ if given, mm.
     registration : object or None
-        The :class:`solver.registration.Registration`, when one was run.
+        The :class:`solver.geometry.registration.Registration`, when one was run.
     """
 
     distance: np.ndarray
@@ -121,7 +121,7 @@ def deviation(points, target: Target, *, register: bool = True, mean_ribbon_leng
     mean_ribbon_length : float, optional
         L̄, kept for :attr:`Deviation.normalized`.
     **register_options
-        Passed to :func:`solver.registration.register` (``initial``, ``global_search``, ...).
+        Passed to :func:`solver.geometry.registration.register` (``initial``, ``global_search``, ...).
 
     Returns
     -------
@@ -152,7 +152,7 @@ def shape_deviation(shape, target: Target, *, mean_ribbon_length: float | None =
     Parameters
     ----------
     shape : RestShape
-        Anything with ``nodes``, ``triangles`` and ``triangle_kind`` (see :func:`solver.smooth.smoothed_surface`).
+        Anything with ``nodes``, ``triangles`` and ``triangle_kind`` (see :func:`solver.geometry.smooth.smoothed_surface`).
     target : Target
     mean_ribbon_length : float, optional
         L̄ for δ/L̄; when omitted it is computed (:func:`solver.model.ribbons.mean_ribbon_length`) from
