@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 
 import solver
-from solver.fitness import SnagFitness
-from solver.inverse import GAOptions, run_ga
+from solver.design.fitness import SnagFitness
+from solver.design.state import GAOptions
+from solver.design.ga import run_ga
 from solver.geometry.registration import rotation_matrix
 from solver.geometry.smooth import filled_surface
 

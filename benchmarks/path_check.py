@@ -91,7 +91,7 @@ def _weaves3d() -> list:
 
 
 def _ga_run() -> list:
-    from solver.inverse import unpack
+    from solver.design.state import unpack
 
     out = []
     for line in GA_PATTERNS.read_text().splitlines():

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import solver  # noqa: E402
-from solver.fitness import SnagFitness  # noqa: E402
+from solver.design.fitness import SnagFitness  # noqa: E402
 from solver.geometry.registration import rotation_matrix  # noqa: E402
 from solver.search import cell_neighbours, run_search  # noqa: E402
 from solver.geometry.smooth import filled_surface  # noqa: E402
@@ -181,7 +181,7 @@ def run_one(target, method, seed, budget, workers):
     stop = known + SUCCESS_MARGIN if known is not None else None
     t0 = time.perf_counter()
     if method == "paper-ga":
-        from solver.inverse import GAOptions
+        from solver.design.state import GAOptions
 
         kw = dict(options=GAOptions(seed=seed))
     else:

@@ -411,7 +411,7 @@ def test_design_weave_file_keeps_its_case_and_material(files, tmp_path):
 def test_design_resume_with_a_broken_checkpoint_or_run_file(files, tmp_path):
     """A checkpoint that is not an npz, one of another weave, and a run.json that is not JSON: one line
     naming the file (exit 3), nothing changed; an --out that cannot be made is exit 4."""
-    from solver.inverse import GAOptions, GAState
+    from solver.design.state import GAOptions, GAState
 
     d = work_dir(files, tmp_path)
     run = d / "run"

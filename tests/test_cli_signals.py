@@ -105,7 +105,7 @@ def start_design(target, out: Path) -> subprocess.Popen:
 @pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
 def test_signal_stops_search_and_workers_keeps_best_and_resumes(target, tmp_path, sig, code, word):
     from snagstudio.patterns import read_pattern
-    from solver.inverse import GAState
+    from solver.design.state import GAState
 
     out = tmp_path / "run"
     proc = start_design(target, out)

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 import solver
-from solver.inverse import GAOptions, paper_proportions, pool_context, run_ga
+from solver.design.state import GAOptions, paper_proportions
+from solver.design.executors import pool_context
+from solver.design.ga import run_ga
 from solver.model.weaves3d import column, cone
 from snagstudio import patterns3d as P3
 from snagstudio.design import build_weave, parse_weave_spec, weave_spec_text
@@ -261,7 +263,7 @@ def test_ga_on_a_cone_matches_a_known_pattern_target():
     GA runs with the bit-flip refinement of its best individual over all 48 cells (one generation):
     measured with seeds 0-3, each reached the known pattern at generation 1.
     """
-    from solver.fitness import SnagFitness
+    from solver.design.fitness import SnagFitness
 
     w, theta, V, F = _cone_known_target()
     fit = SnagFitness(V, F, w, lam=0.01, preset="final")

@@ -1,4 +1,4 @@
-"""Tests of the inverse-design GA (solver/inverse.py), its fitness (solver/fitness.py) and the
+"""Tests of the inverse-design GA (solver/design/ga.py), its fitness (solver/design/fitness.py) and the
 ``snagstudio design`` command. The GA is checked against a brute-force oracle over all 512 patterns
 of a 3x3 sheet with cheap synthetic fitness functions; the real fitness on tiny sheets."""
 
@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from solver import inverse as inv
-from solver.inverse import GAOptions, GAState, run_ga
+from solver.design import ga, operators, state
+from solver.design.state import GAOptions, GAState
+from solver.design.ga import run_ga
 
 
 # ---------------------------------------------------------------------------------------------
@@ -59,7 +60,7 @@ class CountingFitness:
         self.seen = []
 
     def __call__(self, theta):
-        self.seen.append(inv.pack(theta))
+        self.seen.append(state.pack(theta))
         return self.inner(theta)
 
 
@@ -71,7 +72,7 @@ class FailingSome:
 
     def __call__(self, theta):
         if theta[4]:
-            return inv.FitnessRecord(self.penalty + float(theta.sum()), failed="did not converge")
+            return state.FitnessRecord(self.penalty + float(theta.sum()), failed="did not converge")
         return self.inner(theta)
 
 
@@ -102,8 +103,8 @@ def test_paper_counts():
 def test_rank_expectation_matches_reference(seed):
     rng = np.random.default_rng(seed)
     scores = rng.integers(0, 6, size=30).astype(float)  # many ties
-    fast = inv.rank_expectation(scores, 50)
-    slow = inv._rank_expectation_reference(scores, 50)
+    fast = operators.rank_expectation(scores, 50)
+    slow = operators._rank_expectation_reference(scores, 50)
     np.testing.assert_allclose(fast, slow, rtol=1e-12)
     assert math.isclose(fast.sum(), 50.0)
     best = np.argsort(scores, kind="stable")
@@ -113,13 +114,13 @@ def test_rank_expectation_matches_reference(seed):
 @pytest.mark.parametrize("seed", range(5))
 def test_stochastic_uniform_matches_reference(seed):
     rng = np.random.default_rng(seed)
-    expectation = inv.rank_expectation(rng.random(40), 70)
+    expectation = operators.rank_expectation(rng.random(40), 70)
     for start in (0.0, rng.random(), 0.999999):
-        fast = inv._sus_positions(expectation, 70, start)
-        slow = inv._select_stochastic_uniform_reference(expectation, 70, start)
+        fast = operators._sus_positions(expectation, 70, start)
+        slow = operators._select_stochastic_uniform_reference(expectation, 70, start)
         np.testing.assert_array_equal(fast, slow)
     # SUS property: each individual is selected floor or ceil of its expectation times
-    counts = np.bincount(inv.select_stochastic_uniform(expectation, 70, rng), minlength=40)
+    counts = np.bincount(operators.select_stochastic_uniform(expectation, 70, rng), minlength=40)
     assert np.all(counts >= np.floor(expectation) - 1e-9) and np.all(counts <= np.ceil(expectation) + 1e-9)
 
 
@@ -127,15 +128,15 @@ def test_crossover_and_mutation_match_reference():
     rng = np.random.default_rng(5)
     a, b = rng.random((7, 9)) < 0.5, rng.random((7, 9)) < 0.5
     coins = np.random.default_rng(11).random((7, 9))
-    fast = inv.crossover_scattered(a, b, np.random.default_rng(11))
-    np.testing.assert_array_equal(fast, inv._crossover_scattered_reference(a, b, coins))
-    flips = inv.mutate_flip(np.zeros((2000, 9), bool), 0.3, np.random.default_rng(1))
+    fast = operators.crossover_scattered(a, b, np.random.default_rng(11))
+    np.testing.assert_array_equal(fast, operators._crossover_scattered_reference(a, b, coins))
+    flips = operators.mutate_flip(np.zeros((2000, 9), bool), 0.3, np.random.default_rng(1))
     assert abs(flips.mean() - 0.3) < 0.01
 
 
 def test_initial_population_paper_and_top_up():
     o = GAOptions()
-    pop = inv.initial_population(81, o, np.random.default_rng(0))
+    pop = operators.initial_population(81, o, np.random.default_rng(0))
     assert pop.shape == (200, 81) and pop.dtype == bool
     assert not pop[0].any()
     ones = pop[1:100].sum(axis=1)
@@ -146,9 +147,9 @@ def test_initial_population_paper_and_top_up():
 def test_next_generation_keeps_elites():
     o = GAOptions(population_size=20, elite_count=3, n_seeded=5)
     rng = np.random.default_rng(0)
-    pop = inv.initial_population(9, o, rng)
+    pop = operators.initial_population(9, o, rng)
     scores = np.array([onemax(p) for p in pop])
-    nxt = inv.next_generation(pop, scores, o, rng)
+    nxt = operators.next_generation(pop, scores, o, rng)
     assert nxt.shape == pop.shape
     np.testing.assert_array_equal(nxt[:3], pop[np.argsort(scores, kind="stable")[:3]])
 
@@ -157,14 +158,14 @@ def test_stall_rule_matches_matlab_formula():
     best = [5.0] * 3 + [2.0 - 1e-9 * i for i in range(10)]
     W = 4
     for g in range(len(best)):
-        got = inv.stall_reached(best[: g + 1], W, 1e-6)
+        got = operators.stall_reached(best[: g + 1], W, 1e-6)
         if g < W:
             assert not got
         else:
             f = best[: g + 1]
             want = abs(f[-1 - W] - f[-1]) / (W * max(1, abs(f[-1]))) <= 1e-6
             assert got == want
-    assert inv.stall_reached([2.0] * 5, 4, 1e-6) and not inv.stall_reached([3.0, 2.0, 2.0, 2.0, 2.0], 4, 1e-6)
+    assert operators.stall_reached([2.0] * 5, 4, 1e-6) and not operators.stall_reached([3.0, 2.0, 2.0, 2.0, 2.0], 4, 1e-6)
 
 
 def test_bad_options_raise():
@@ -186,7 +187,7 @@ def test_bad_options_raise():
 @pytest.mark.parametrize("hidden", [HIDDEN, [[1, 0, 0], [0, 0, 0], [0, 0, 1]], [[1, 1, 1], [1, 0, 1], [1, 1, 1]]])
 def test_ga_finds_brute_force_optimum(hidden):
     fit = PatternMatch(hidden)
-    thetas, values = inv.brute_force(fit, 9)
+    thetas, values = ga.brute_force(fit, 9)
     assert thetas.shape == (512, 9) and len(np.unique(thetas, axis=0)) == 512
     opt = values.min()
     res = run_ga(fit, 9, SMALL, executor="serial")
@@ -219,10 +220,10 @@ def test_seeded_runs_are_reproducible_and_seeds_differ():
 
 def test_failures_are_penalised_and_logged(caplog):
     fit = FailingSome(PatternMatch(HIDDEN))
-    with caplog.at_level("WARNING", logger="solver.inverse"):
+    with caplog.at_level("WARNING", logger="solver.design.ga"):
         res = run_ga(fit, 9, SMALL, executor="serial")
     assert len(res.state.failures) > 0
-    assert all(inv.unpack(k, 9)[4] for k in res.state.failures)
+    assert all(state.unpack(k, 9)[4] for k in res.state.failures)
     assert "could not be evaluated" in caplog.text
     assert not res.best_theta[4]
 
@@ -321,7 +322,7 @@ def test_dask_local_cluster_matches_local(tmp_path):
 
 def test_local_search_option_reaches_optimum_and_resumes(tmp_path):
     fit = PatternMatch([[1, 1, 1], [1, 0, 1], [1, 1, 1]])
-    _, values = inv.brute_force(fit, 9)
+    _, values = ga.brute_force(fit, 9)
     opts = SMALL.replace(local_search=4)
     full = run_ga(fit, 9, opts, executor="serial")
     assert math.isclose(full.best_score, values.min(), abs_tol=1e-12)
@@ -363,7 +364,7 @@ TINY = GAOptions(population_size=12, max_generations=4, elite_count=1, n_seeded=
 @pytest.fixture(scope="module")
 def fitness3():
     import solver
-    from solver.fitness import SnagFitness
+    from solver.design.fitness import SnagFitness
 
     V, F = known_target(KNOWN3)
     return SnagFitness(V, F, solver.sheet(3), lam=0.3, preset="preview")
@@ -377,8 +378,8 @@ def test_real_fitness_parts_and_penalty(fitness3, caplog):
     flat = fitness3.evaluate(np.zeros((3, 3), bool))
     assert flat.value > ev.value  # the flat sheet does not fit the snagged target
     rec = fitness3(KNOWN3)
-    assert isinstance(rec, inv.FitnessRecord) and rec.value == ev.value
-    with caplog.at_level("INFO", logger="solver.fitness"):
+    assert isinstance(rec, state.FitnessRecord) and rec.value == ev.value
+    with caplog.at_level("INFO", logger="solver.design.fitness"):
         full = fitness3.evaluate(np.ones((3, 3), bool))  # no substrate left to compare
     assert full.failed and math.isclose(full.value, fitness3.penalty + 0.3 * 9)
     assert "penalty" in caplog.text
@@ -427,7 +428,7 @@ def test_searches_on_a_known_pattern_target(fitness3):
         res = run_ga(fitness3, 9, opts.replace(seed=seed), executor="serial")
         assert res.best_score < flat, (seed, res.best_score, flat)
         assert math.isclose(fitness3(res.best_theta).value, res.best_score, rel_tol=1e-9)
-        pop0 = inv.initial_population(9, opts.replace(seed=seed), np.random.default_rng(seed))
+        pop0 = operators.initial_population(9, opts.replace(seed=seed), np.random.default_rng(seed))
         start = min(fitness3(row).value for row in pop0)
         assert res.best_score <= start + tol
         improved += res.best_score < start - 1e-6
@@ -485,7 +486,7 @@ def test_real_fitness_matches_shape_deviation_reference(fitness3):
     plain path through :func:`solver.measure.deviation.shape_deviation`, also with registration options."""
     import solver
     from solver.measure.deviation import shape_deviation
-    from solver.fitness import SnagFitness
+    from solver.design.fitness import SnagFitness
 
     rng = np.random.default_rng(3)
     patterns = [KNOWN3, np.zeros((3, 3), bool)] + [rng.random((3, 3)) < 0.3 for _ in range(3)]

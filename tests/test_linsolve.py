@@ -559,7 +559,8 @@ def test_ldl_threads_setting_is_read_from_the_environment(monkeypatch):
 
 
 def test_ga_workers_factor_on_one_thread():
-    from solver import backend, inverse
+    from solver import backend
+    from solver.design import ga as inverse
 
     try:
         backend.set_default_threads(2)

@@ -43,7 +43,7 @@ def test_patterns_have_their_layout(recovery):
 
 
 def test_targets_are_the_noisy_moved_rest_shape_of_their_pattern(recovery, tmp_path):
-    from solver.fitness import SnagFitness
+    from solver.design.fitness import SnagFitness
     from snagstudio.targets import load_target
 
     targets = recovery.build_targets([("7x7", 2)], tmp_path)

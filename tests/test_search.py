@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import solver
-from solver.inverse import GAOptions, GAState, brute_force, run_ga
+from solver.design.state import GAOptions, GAState
+from solver.design.ga import brute_force, run_ga
 from solver.search import (
     DEFAULT_METHOD,
     METHODS,
@@ -131,7 +132,7 @@ def test_checkpoint_of_another_solver_version_is_refused():
         run_ga(Linear(version="solver 2"), 16, GAOptions(population_size=6, max_generations=3), executor="serial",
                resume=ga.state)
     # and the real fitness names the solver version
-    from solver.fitness import SOLVER_VERSION, SnagFitness
+    from solver.design.fitness import SOLVER_VERSION, SnagFitness
     from solver.geometry.targets import plane
 
     t = plane(60.0, resolution=5)

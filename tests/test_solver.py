@@ -283,7 +283,7 @@ def test_early_snap_lands_where_cutting_to_min_step_lands():
 
 
 def _ga_pattern(hexkey):
-    from solver.inverse import unpack
+    from solver.design.state import unpack
 
     return unpack(bytes.fromhex(hexkey), 81).reshape(9, 9)
 

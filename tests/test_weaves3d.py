@@ -358,7 +358,7 @@ def test_block_across_a_concave_fold_has_no_trivial_shape_and_says_so():
     clear error naming the block and its cells (it used to end in a division by zero in the kernels), which
     the GA scores with its penalty instead of stopping."""
     import solver
-    from solver.fitness import SnagFitness
+    from solver.design.fitness import SnagFitness
     from solver.model.weaves3d import saddle
 
     w = saddle(4)

@@ -18,7 +18,7 @@ remains), the pattern gets the penalty
 
 i.e. it scores as if every node were one target diagonal away, worse than any registered rest shape
 that overlaps the target. The penalty is deterministic (the GA stays reproducible), the reason is
-returned in :attr:`FitnessEvaluation.failed` and logged (INFO here; :func:`solver.inverse.run_ga` logs
+returned in :attr:`FitnessEvaluation.failed` and logged (INFO here; :func:`solver.design.ga.run_ga` logs
 each failed pattern once as a WARNING and keeps it in its checkpoint), and the run goes on.
 
 :class:`SnagFitness` is picklable and light: it carries the target (a :class:`solver.geometry.target.Target`
@@ -34,9 +34,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inverse import FitnessRecord, pack
-from .model.material import Material
-from .model.weave import Weave
+from .. import morph as _morph  # (solve looked up at call time, so that it can be replaced)
+from ..geometry.smooth import smoothed_surface
+from ..geometry.target import Target
+from ..measure.deviation import deviation
+from ..model.material import Material
+from ..model.snags import NoTrivialShape
+from ..model.weave import Weave
+from .state import FitnessRecord, pack
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +94,7 @@ class FitnessEvaluation:
 
 
 class SnagFitness:
-    """Paper eq. (4) as a callable on design vectors, for :func:`solver.inverse.run_ga`.
+    """Paper eq. (4) as a callable on design vectors, for :func:`solver.design.ga.run_ga`.
 
     Parameters
     ----------
@@ -114,9 +119,6 @@ class SnagFitness:
     def __init__(self, target_vertices, target_faces, weave: Weave, material: Material | None = None,
                  lam: float = DEFAULT_LAMBDA, preset: str = "final", register_options: dict | None = None,
                  penalty: float | None = None, name: str = "target"):
-        from .geometry.target import Target
-        from .morph import PRESETS
-
         if not isinstance(weave, Weave):
             raise ValueError(f"weave must be a solver.Weave, got {type(weave).__name__}")
         material = Material() if material is None else material
@@ -124,8 +126,8 @@ class SnagFitness:
             raise ValueError(f"material must be a solver.Material, got {type(material).__name__}")
         if not (isinstance(lam, (int, float)) and math.isfinite(lam) and lam >= 0):
             raise ValueError(f"sparsity weight lam must be a finite number >= 0, got {lam!r}")
-        if preset not in PRESETS:
-            raise ValueError(f"unknown solver preset {preset!r}; choose from {sorted(PRESETS)}")
+        if preset not in _morph.PRESETS:
+            raise ValueError(f"unknown solver preset {preset!r}; choose from {sorted(_morph.PRESETS)}")
         self.target = target_vertices if isinstance(target_vertices, Target) else Target(target_vertices, target_faces, name=name)
         self.weave, self.material, self.lam, self.preset = weave, material, float(lam), preset
         self.register_options = dict(register_options or {})
@@ -172,19 +174,14 @@ class SnagFitness:
         -------
         FitnessEvaluation
         """
-        from .measure.deviation import deviation
-        from .morph import SolverError, solve
-        from .geometry.smooth import smoothed_surface
-        from .model.snags import NoTrivialShape
-
         theta = self.weave.pattern_to_theta(theta)
         n_snags = int(theta.sum())
         sparsity = self.lam * n_snags
         try:
-            shape = solve(theta, weave=self.weave, material=self.material, preset=self.preset)
+            shape = _morph.solve(theta, weave=self.weave, material=self.material, preset=self.preset)
             if not np.all(np.isfinite(shape.nodes)):
-                raise SolverError("rest shape has non-finite node positions", {"reason": "non-finite"})
-        except (SolverError, NoTrivialShape, np.linalg.LinAlgError, FloatingPointError) as exc:
+                raise _morph.SolverError("rest shape has non-finite node positions", {"reason": "non-finite"})
+        except (_morph.SolverError, NoTrivialShape, np.linalg.LinAlgError, FloatingPointError) as exc:
             return self._unsolved(theta, sparsity, n_snags, f"{type(exc).__name__}: {exc}")
         try:
             # the smoothed surface and its registration only: shape_deviation (the reference, same values)
