@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 import solver  # noqa: E402
 from solver.design.fitness import SnagFitness  # noqa: E402
 from solver.geometry.registration import rotation_matrix  # noqa: E402
-from solver.search import cell_neighbours, run_search  # noqa: E402
+from solver.design.search import cell_neighbours, run_search  # noqa: E402
 from solver.geometry.smooth import filled_surface  # noqa: E402
 
 SUCCESS_MARGIN = 0.05  # mm²: success is L <= L_known + this
@@ -185,7 +185,7 @@ def run_one(target, method, seed, budget, workers):
 
         kw = dict(options=GAOptions(seed=seed))
     else:
-        from solver.search import SearchOptions
+        from solver.design.search import SearchOptions
 
         kw = dict(options=SearchOptions(method=method, seed=seed))
     res = run_search(fit, fit.n_genes, method, weave=target["weave"], max_solves=budget, stop_below=stop,

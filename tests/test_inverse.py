@@ -411,7 +411,7 @@ def test_searches_on_a_known_pattern_target(fitness3):
     (descent: the best single snags first, then flips and two-cell moves) must find the known pattern on every
     seed within 60 solves.
     """
-    from solver.search import SearchOptions, run_search
+    from solver.design.search import SearchOptions, run_search
     import solver
 
     known = fitness3.evaluate(KNOWN3).value

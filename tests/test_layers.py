@@ -32,7 +32,7 @@ LAYERS = [
     "design",  # inverse design: fitness, searches, executors
 ]
 # modules still at the top of solver/ and the layer they belong to
-FLAT = {"search": "design"}
+FLAT: dict[str, str] = {}
 
 
 def _modules() -> dict[str, Path]:

@@ -1,4 +1,4 @@
-"""Search methods of solver.search: budgets, resume by replay, the solver-version key of checkpoints, and
+"""Search methods of solver.design.search: budgets, resume by replay, the solver-version key of checkpoints, and
 that the methods find a brute-forced optimum. A cheap analytic fitness stands in for the rest-shape solve."""
 
 from __future__ import annotations
@@ -12,17 +12,8 @@ import pytest
 import solver
 from solver.design.state import GAOptions, GAState
 from solver.design.ga import brute_force, run_ga
-from solver.search import (
-    DEFAULT_METHOD,
-    METHODS,
-    SearchOptions,
-    SearchState,
-    cell_groups,
-    cell_lines,
-    cell_neighbours,
-    load_state,
-    run_search,
-)
+from solver.design.search import (DEFAULT_METHOD, METHODS, SearchOptions, SearchState, cell_groups, cell_lines, cell_neighbours,
+                                  load_state, run_search)
 
 
 class Linear:
@@ -212,7 +203,7 @@ class Superposed:
         return np.column_stack([self.xy, z])
 
     def __call__(self, theta):
-        from solver.inverse import FitnessRecord
+        from solver.design.state import FitnessRecord
 
         self.calls += 1
         y = self.points(theta)
@@ -243,8 +234,8 @@ def test_linearised_step_finds_flips_that_only_work_together():
 
 
 def test_weave_symmetries_of_sheets_and_weaves():
-    from solver.symmetry import weave_symmetries
-    from solver.weaves3d import cone
+    from solver.design.symmetry import weave_symmetries
+    from solver.model.weaves3d import cone
 
     s = weave_symmetries(solver.sheet(7, 7))
     assert len(s.maps) == 3 and len(s.cell_maps) == 7  # rotations by 90, 180, 270 degrees pass, reflections fail
@@ -256,9 +247,9 @@ def test_weave_symmetries_of_sheets_and_weaves():
 
 def test_symmetric_rest_shapes_give_equal_fitness_and_reflections_do_not():
     """Oracle of another kind: the fitness of each image solved and registered on its own."""
-    from solver.fitness import SnagFitness
-    from solver.smooth import filled_surface
-    from solver.symmetry import plane_transforms
+    from solver.design.fitness import SnagFitness
+    from solver.geometry.smooth import filled_surface
+    from solver.design.symmetry import plane_transforms
 
     w = solver.sheet(7, 7)
     known = np.zeros(w.n_cells, bool)
@@ -283,13 +274,13 @@ def test_symmetric_rest_shapes_give_equal_fitness_and_reflections_do_not():
     block = np.zeros(w.n_cells, bool)
     block[[16, 17, 23, 24]] = True  # 2 x 2 block on the diagonal: the reflection in it maps it onto itself
     keys, which = sym.canonical(np.array([block, known]))
-    assert which[0] == 0 and keys[0] == solver.inverse.pack(block)
+    assert which[0] == 0 and keys[0] == solver.design.state.pack(block)
 
 
 def test_search_solves_one_pattern_per_orbit():
-    from solver.fitness import SnagFitness
-    from solver.inverse import unpack
-    from solver.smooth import filled_surface
+    from solver.design.fitness import SnagFitness
+    from solver.design.state import unpack
+    from solver.geometry.smooth import filled_surface
 
     w = solver.sheet(5, 5)
     known = np.zeros(w.n_cells, bool)
@@ -311,10 +302,10 @@ def test_search_solves_one_pattern_per_orbit():
 def test_fitness_points_are_the_registered_lattice_points():
     """The points SnagFitness returns lie on the target when the pattern is the target's own, and their
     point-to-plane residual matches the exact distance there (oracle: Target.closest, brute force)."""
-    from solver.deviation import closest_point_naive
-    from solver.fitness import SnagFitness
-    from solver.registration import rotation_matrix
-    from solver.smooth import filled_surface
+    from solver.geometry.triangles import closest_point_naive
+    from solver.design.fitness import SnagFitness
+    from solver.geometry.registration import rotation_matrix
+    from solver.geometry.smooth import filled_surface
 
     w = solver.sheet(5, 5)
     known = np.zeros(w.n_cells, bool)

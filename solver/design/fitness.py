@@ -145,7 +145,7 @@ class SnagFitness:
 
     def symmetries(self):
         """The weave's symmetries that map rest shapes to rigid motions of themselves
-        (:class:`solver.symmetry.Symmetries`, from :func:`solver.symmetry.weave_symmetries`): L takes the same
+        (:class:`solver.design.symmetry.Symmetries`, from :func:`solver.design.symmetry.weave_symmetries`): L takes the same
         value on a pattern and its images. Computed once (a few solves)."""
         if self._symmetries is None:
             from .symmetry import weave_symmetries

@@ -174,7 +174,7 @@ class FitnessRecord:
     points : (V, 3) float or None
         The rest shape's lattice points as registered on the target, mm (NaN where a lattice point has no
         substrate node), if the fitness gives them: the descent's linearised step
-        (:mod:`solver.search`) predicts flips from them. The GA ignores them.
+        (:mod:`solver.design.search`) predicts flips from them. The GA ignores them.
     """
 
     value: float

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inverse import pack
-from .morph import solve
+from ..morph import solve
+from .state import pack
 
 __all__ = ["Symmetries", "plane_transforms", "weave_symmetries"]
 
@@ -50,7 +50,7 @@ class Symmetries:
         Returns
         -------
         keys : list of B bytes
-            The smallest :func:`solver.inverse.pack` of a pattern's images under :attr:`maps`; a pattern that
+            The smallest :func:`solver.design.state.pack` of a pattern's images under :attr:`maps`; a pattern that
             some transform in :attr:`cell_maps` maps onto itself keeps its own key.
         which : (B,) int
             0 when the key is the pattern's own, else 1 + the index in :attr:`maps` of the symmetry giving it.

@@ -61,10 +61,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .design.ga import check_version, store_scores
-from .design.state import GAOptions, GAResult, GAState, pack, unpack
-from .design.executors import Evaluator as _Evaluator
-from .design.operators import next_generation
+from .ga import check_version, store_scores
+from .state import GAOptions, GAResult, GAState, pack, unpack
+from .executors import Evaluator as _Evaluator
+from .operators import next_generation
 
 __all__ = [
     "METHODS",
@@ -782,7 +782,7 @@ def run_search(
     solver.inverse.GAResult
         ``state`` is a :class:`SearchState` (or the GA's :class:`GAState`).
     """
-    from .design.ga import run_ga
+    from .ga import run_ga
 
     if method not in METHODS:
         raise ValueError(f"unknown search method {method!r}; choose from {', '.join(METHODS)}")
