@@ -3,7 +3,7 @@
     python benchmarks/ldl_threads.py [--pairs 6] [--scenes "41x41 several blocks" "60x60 several blocks"]
 
 From ``BLOCK_THREADS_MIN_NODES`` nodes the two halves of the elimination tree below its top separator are
-factored at the same time, then the separator's rows (``solver.numerics.linsolve.subtree_split``). Each pair of
+factored at the same time, then the separator's rows (``solver.numerics.blockpattern.subtree_split``). Each pair of
 ``final`` solves (setup cached) runs once with one thread and once with two, back to back, and the time spent
 in the block factorization is summed per solve; the ratios are taken pair by pair, so that the machine's drift
 between pairs cancels. Writes ``results/ldl_threads.md``. The rest shapes must be equal bit for bit.

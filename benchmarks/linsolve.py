@@ -39,6 +39,7 @@ import scipy.sparse.linalg as spla  # noqa: E402
 
 from scenes import several_blocks  # noqa: E402
 from solver.numerics import linsolve  # noqa: E402
+from solver.numerics.blockpattern import BlockPattern  # noqa: E402
 from solver.numerics.linsolve import Factor, symmetric_full, upper_to_lower_map  # noqa: E402
 
 
@@ -56,7 +57,7 @@ def stiffness(M: int, rest: bool) -> tuple[sp.csc_matrix, np.ndarray]:
     model = SelfMorphing(mesh, fixed, asm)
     x = solver.solve(p, preset="preview").nodes if rest else mesh.X0.copy()
     r, K = model.residual(x, 1.0 if rest else 0.3)
-    NODES[id(K)] = linsolve.BlockPattern(asm.free_of, asm.indptr, asm.indices)
+    NODES[id(K)] = BlockPattern(asm.free_of, asm.indptr, asm.indices)
     return K, r
 
 
@@ -74,10 +75,10 @@ def candidates(K: sp.csc_matrix):
     out = {}
     n = K.shape[0]
     nodes = NODES.get(id(K))
-    if nodes is not None and linsolve._have_block():
+    if nodes is not None and linsolve.have_block():
         out["block LDLt (AMD on the node graph)"] = (
             lambda: Factor(K, backend="block", nodes=nodes), lambda f: f.refactor(K), lambda f, b: f.solve(b),
-            lambda f: f"{9 * int(f._nodes.Lp[-1])} / {9 * 3 * float(np.dot(np.diff(f._nodes.Lp), np.diff(f._nodes.Lp))) / 1e6:.0f}")
+            lambda f: f"{9 * int(f.nodes.Lp[-1])} / {9 * 3 * float(np.dot(np.diff(f.nodes.Lp), np.diff(f.nodes.Lp))) / 1e6:.0f}")
     try:
         import qdldl
 
@@ -225,11 +226,11 @@ def end_to_end(M: int, repeat: int = 2):
     from solver import morph
 
     out = {}
-    saved = linsolve._have_block
+    saved = linsolve.have_block
     try:
         for _ in range(repeat):
             for label, on in (("block", True), ("size-based", False)):
-                linsolve._have_block = saved if on else (lambda: False)
+                linsolve.have_block = saved if on else (lambda: False)
                 morph.clear_prepared()
                 t0 = time.perf_counter()
                 rs = solver.solve(several_blocks(M), preset="final")
@@ -237,7 +238,7 @@ def end_to_end(M: int, repeat: int = 2):
                 prev = out.get(label, ([], None, None, None))[0]
                 out[label] = (prev + [dt], rs.stats["iterations"], rs.energy, rs.nodes)
     finally:
-        linsolve._have_block = saved
+        linsolve.have_block = saved
         morph.clear_prepared()
     return out
 

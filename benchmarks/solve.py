@@ -29,9 +29,9 @@ from scenes import shipped_patterns, size_scenes  # noqa: E402
 def solve_once(pattern, preset: str, cold: bool, backend: str = "auto", block: bool = True):
     """One timed solve; ``block=False`` switches the node-block factorization off (the size-based
     QDLDL / CHOLMOD choice that came before it)."""
-    saved = linsolve._have_block
+    saved = linsolve.have_block
     if not block:
-        linsolve._have_block = lambda: False
+        linsolve.have_block = lambda: False
     try:
         if cold:
             morph.clear_prepared()
@@ -39,7 +39,7 @@ def solve_once(pattern, preset: str, cold: bool, backend: str = "auto", block: b
         shape = solver.solve(pattern, preset=preset, backend=backend)
         return time.perf_counter() - t0, shape
     finally:
-        linsolve._have_block = saved
+        linsolve.have_block = saved
         if not block:
             morph.clear_prepared()  # no cached design without its block pattern for the next solve
 

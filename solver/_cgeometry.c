@@ -1,11 +1,11 @@
 /* C kernels of the geometry side, a Python extension module (solver._cgeometry; used by solver/geometry/boxtree.py, pointgrid.py
- * and solver/geometry/registration.py through solver.backend):
+ * and solver/geometry/icp.py through solver.backend):
  * - bvh_closest, bvh_tracked: exact closest faces by a walk of the target's box tree, from scratch or from
- *   each point's kept frontier (deviation.py::_closest_kernel, _tracked_kernel);
+ *   each point's kept frontier (geometry/boxtree.py::_closest_kernel, _tracked_kernel);
  * - grid_query, grid_lists: exact nearest points from the point grid and the list grid, and the list
- *   grid's candidate lists (deviation.py::_grid_kernel, _grid_list_kernel);
+ *   grid's candidate lists (geometry/pointgrid.py::_grid_kernel, _grid_list_kernel);
  * - normal_equations, step_compose, exact_step: the registration's Gauss-Newton normal equations, the
- *   damped step with its pose update, and the exact stage's step (registration.py::_normal_equations_loop,
+ *   damped step with its pose update, and the exact stage's step (geometry/icp.py::_normal_equations_loop,
  *   _step_compose_loop, _exact_step_loop).
  *
  * Each is a line-by-line translation of the plain Python function named, which stays the readable
@@ -27,11 +27,11 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define BVH_STACK 256 /* deviation._BVH_STACK: the tree is balanced, its depth ~ log2(F / leaf) + 1 */
-#define LIST_EPS 1e-9  /* deviation._LIST_EPS */
-#define LIST_RIVALS 8  /* deviation._LIST_RIVALS */
-#define LIST_SORT 32   /* deviation._LIST_SORT */
-#define GRID_SLACK 1e-12 /* deviation._GRID_SLACK */
+#define BVH_STACK 256 /* boxtree._BVH_STACK: the tree is balanced, its depth ~ log2(F / leaf) + 1 */
+#define LIST_EPS 1e-9  /* pointgrid._LIST_EPS */
+#define LIST_RIVALS 8  /* pointgrid._LIST_RIVALS */
+#define LIST_SORT 32   /* pointgrid._LIST_SORT */
+#define GRID_SLACK 1e-12 /* pointgrid._GRID_SLACK */
 
 static inline double max2(double a, double b) { return b > a ? b : a; }
 static inline double min2(double a, double b) { return b < a ? b : a; }
@@ -46,7 +46,7 @@ typedef struct {
     double tiny;
 } bvh_t;
 
-/* deviation._triangle_point: distance and closest point q of face f to p (Ericson 5.1.5) */
+/* boxtree._triangle_point: distance and closest point q of face f to p (Ericson 5.1.5) */
 static inline double triangle_point(double px, double py, double pz, int64_t f, const bvh_t *T, double *q)
 {
     const double *a = T->A + 3 * f, *b = T->AB + 3 * f, *c = T->AC + 3 * f;
@@ -91,7 +91,7 @@ static inline double triangle_point(double px, double py, double pz, int64_t f, 
     return sqrt(ex * ex + ey * ey + ez * ez);
 }
 
-/* deviation._box_d2 */
+/* boxtree._box_d2 */
 static inline double box_d2(const bvh_t *T, int64_t nd, double px, double py, double pz)
 {
     const double *lo = T->lo + 3 * nd, *hi = T->hi + 3 * nd;
@@ -101,7 +101,7 @@ static inline double box_d2(const bvh_t *T, int64_t nd, double px, double py, do
     return ex * ex + ey * ey + ez * ez;
 }
 
-/* deviation._disk_d2 */
+/* boxtree._disk_d2 */
 static inline double disk_d2(double px, double py, double pz, int64_t f, const bvh_t *T)
 {
     const double *c = T->C + 3 * f, *n = T->N + 3 * f;
@@ -112,7 +112,7 @@ static inline double disk_d2(double px, double py, double pz, int64_t f, const b
     return (h > 0.0 ? h * h : 0.0) + (g > 0.0 ? g * g : 0.0);
 }
 
-/* deviation._bound_slack */
+/* boxtree._bound_slack */
 static inline double bound_slack(double px, double py, double pz, double tiny)
 {
     return 4.0 * tiny + 1e-12 * (fabs(px) + fabs(py) + fabs(pz));
@@ -124,7 +124,7 @@ typedef struct {
     double x[3];
 } best_t;
 
-/* deviation._walk_point: the walk from the best face so far (b), listing the frontier into boxes/bkey
+/* boxtree._walk_point: the walk from the best face so far (b), listing the frontier into boxes/bkey
  * (cap entries; cap 0: no listing). Returns the number listed, -1 on overflow. */
 static int64_t walk_point(double px, double py, double pz, best_t *b, int64_t *boxes, double *bkey, int64_t cap,
                           const bvh_t *T)
@@ -190,7 +190,7 @@ static int64_t walk_point(double px, double py, double pz, best_t *b, int64_t *b
     return nb;
 }
 
-/* deviation._closest_kernel */
+/* boxtree._closest_kernel */
 static void closest_kernel(int64_t n, const double *P, const int64_t *hint, const bvh_t *T, double *out_d,
                            double *out_x, int64_t *out_f)
 {
@@ -207,7 +207,7 @@ static void closest_kernel(int64_t n, const double *P, const int64_t *hint, cons
     }
 }
 
-/* deviation._tracked_kernel (see there and BVHTracker); returns the number of points walked afresh */
+/* boxtree._tracked_kernel (see there and BVHTracker); returns the number of points walked afresh */
 static int64_t tracked_kernel(int64_t n, const double *P, const int64_t *prev, double *P0, int64_t *boxes,
                               double *bkey, int64_t *nbox, int64_t cap, double margin, const bvh_t *T,
                               double *out_d, double *out_x, int64_t *out_f)
@@ -308,7 +308,7 @@ typedef struct {
     const int32_t *lstart, *lst;
 } grid_t;
 
-/* deviation._nearer */
+/* pointgrid._nearer */
 static inline void nearer(double px, double py, double pz, const grid_t *G, int64_t s, double *best, int64_t *bid)
 {
     double dx = px - G->pts[3 * s];
@@ -319,7 +319,7 @@ static inline void nearer(double px, double py, double pz, const grid_t *G, int6
         *best = dd, *bid = G->ids[s];
 }
 
-/* deviation._slab_bound */
+/* pointgrid._slab_bound */
 static inline double slab_bound(double q, double lo, double hi, int64_t j, int64_t k, int64_t n, double h,
                                 double tiny, double rest, double lb)
 {
@@ -334,7 +334,7 @@ static inline double slab_bound(double q, double lo, double hi, int64_t j, int64
     return lb;
 }
 
-/* deviation._grid_kernel; returns the number of rows not finite, or -1 if a label is not a row of V */
+/* pointgrid._grid_kernel; returns the number of rows not finite, or -1 if a label is not a row of V */
 static int64_t grid_kernel(int64_t n, const double *P, const grid_t *G, int64_t K, const double *V,
                            const double *Nv, double *out_d, int64_t *out_i, double *out_x, double *out_n)
 {
@@ -459,7 +459,7 @@ static void sort_by_key(int32_t *idx, double *key, int64_t n, int32_t *tidx, dou
     }
 }
 
-/* deviation._grid_list_kernel. Returns the list (malloc'd, *n_list entries) and fills out_start (D + 1);
+/* pointgrid._grid_list_kernel. Returns the list (malloc'd, *n_list entries) and fills out_start (D + 1);
  * over budget: NULL with out_start[0] = -1 and *n_list = 0; out of memory: NULL with *n_list = -1. */
 static int32_t *list_kernel(const double *lgeo, const int64_t *ldims, int64_t levels, int64_t budget, int64_t M,
                             const double *pts, int32_t *out_start, int64_t *n_list)
@@ -609,7 +609,7 @@ fail:
 }
 
 /* ------------------------------------------------------------------------------------ registration */
-/* registration._normal_equations_loop for the m nodes of one pose: centre (3), H (36), g (6), *L */
+/* icp._normal_equations_loop for the m nodes of one pose: centre (3), H (36), g (6), *L */
 static void normal_equations(int64_t m, const double *y, const double *c, const double *nrm, double beta,
                              double *centre, double *H, double *g, double *L)
 {
@@ -676,7 +676,7 @@ static void normal_equations(int64_t m, const double *y, const double *c, const 
     }
 }
 
-/* registration._solve_compose_pose; out[0..2] = gain, |w|, |tau| */
+/* icp._solve_compose_pose; out[0..2] = gain, |w|, |tau| */
 static void solve_compose_pose(const double *H, const double *g, double L, const double *centre, int64_t m,
                                double damping, const double *R, const double *t, double *R_out, double *t_out,
                                double *out)
@@ -893,7 +893,7 @@ static int faces_in_range(const int64_t *f, Py_ssize_t n, Py_ssize_t F, const ch
 }
 
 /* bvh_closest(P, hint, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, out_d, out_x,
- * out_f): deviation._closest_kernel */
+ * out_f): boxtree._closest_kernel */
 static PyObject *py_bvh_closest(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "bvh_closest";
@@ -922,7 +922,7 @@ static PyObject *py_bvh_closest(PyObject *self, PyObject *const *args, Py_ssize_
 }
 
 /* bvh_tracked(P, prev, P0, boxes, bkey, nbox, margin, lo, ..., H, prune, tiny, out_d, out_x, out_f) -> walked:
- * deviation._tracked_kernel */
+ * boxtree._tracked_kernel */
 static PyObject *py_bvh_tracked(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "bvh_tracked";
@@ -971,7 +971,7 @@ static PyObject *py_bvh_tracked(PyObject *self, PyObject *const *args, Py_ssize_
 }
 
 /* grid_query(P, geo, shape, start, pts, ids, lgeo, lshape, lstart, lst, V, N, out_d, out_i, out_x, out_n)
- * -> rows not finite: deviation._grid_kernel */
+ * -> rows not finite: pointgrid._grid_kernel */
 static PyObject *py_grid_query(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "grid_query";
@@ -1024,7 +1024,7 @@ static PyObject *py_grid_query(PyObject *self, PyObject *const *args, Py_ssize_t
 }
 
 /* grid_lists(lgeo, ldims, levels, budget, pts, out_start) -> bytearray of the int32 list:
- * deviation._grid_list_kernel */
+ * pointgrid._grid_list_kernel */
 static PyObject *py_grid_lists(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "grid_lists";
@@ -1059,7 +1059,7 @@ static PyObject *py_grid_lists(PyObject *self, PyObject *const *args, Py_ssize_t
     return out;
 }
 
-/* normal_equations(y, c, nrm, beta, centre, H, g, L): registration._normal_equations_loop */
+/* normal_equations(y, c, nrm, beta, centre, H, g, L): icp._normal_equations_loop */
 static PyObject *py_normal_equations(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "normal_equations";
@@ -1090,7 +1090,7 @@ static PyObject *py_normal_equations(PyObject *self, PyObject *const *args, Py_s
 }
 
 /* step_compose(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, tn, xs, y_out):
- * registration._step_compose_loop */
+ * icp._step_compose_loop */
 static PyObject *py_step_compose(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "step_compose";
@@ -1142,7 +1142,7 @@ static PyObject *py_step_compose(PyObject *self, PyObject *const *args, Py_ssize
 }
 
 /* exact_step(x, R, t, d, c, beta, damping, R_out, t_out, y_out) -> (gain, |w|, |tau|):
- * registration._exact_step_loop */
+ * icp._exact_step_loop */
 static PyObject *py_exact_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     const char *FN = "exact_step";

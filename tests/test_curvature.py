@@ -6,8 +6,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from solver.measure.curvature import (MEASURES, align_substrate, all_curvatures, fit_circle, fit_circle_reference, menger_curvature,
-                                      menger_curvature_reference, profiles, sheet_curvature, snag_corner_mask)
+from solver.measure.curvature import (MEASURES, align_substrate, all_curvatures, fit_circle, menger_curvature, profiles,
+                                      sheet_curvature, snag_corner_mask)
+from oracles import fit_circle_reference, menger_curvature_reference
 
 A = 10.5  # pitch, mm
 

@@ -13,9 +13,10 @@ from solver.geometry import targets as st
 from solver.geometry.target import Target
 from solver.geometry.triangles import closest_point_naive, closest_point_on_triangles
 from solver.measure.deviation import deviation, normalized_deviation, shape_deviation
-from solver.geometry.registration import register, register_reference, rotation_matrix
+from solver.geometry.registration import register, rotation_matrix
 from solver.geometry.smooth import smoothed_surface
 from solver import backend as _backend
+from oracles import register_reference
 
 needs_c = pytest.mark.skipif(_backend.extension("_cgeometry") is None, reason="solver._cgeometry not built")
 
@@ -651,15 +652,15 @@ def test_vertex_faces_hold_their_vertex():
 def test_compiled_normal_equations_match_numpy(beta):
     # the C pass against the batched numpy formulas (to rounding: another summation order) and against
     # its plain Python reference (bit for bit)
-    import solver.geometry.registration as rg
+    import solver.geometry.icp as rg
 
     rng = np.random.default_rng(int(beta * 10))
     y = rng.normal(scale=30.0, size=(5, 40, 3))
     c = y + rng.normal(size=y.shape)
     n = rng.normal(size=y.shape)
     n /= np.linalg.norm(n, axis=2, keepdims=True)
-    got = rg._normal_equations(y, c, n, beta, backend="c")
-    for a, b in zip(got, rg._normal_equations(y, c, n, beta, backend="numpy")):
+    got = rg.normal_equations(y, c, n, beta, backend="c")
+    for a, b in zip(got, rg.normal_equations(y, c, n, beta, backend="numpy")):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-9)
     plain = np.empty((5, 3)), np.empty((5, 6, 6)), np.empty((5, 6)), np.empty(5)
     rg._normal_equations_loop(y, c, n, beta, *plain)
@@ -671,7 +672,7 @@ def test_compiled_normal_equations_match_numpy(beta):
 def test_compiled_steps_match_numpy(beta, damping):
     # the compiled Gauss-Newton step with its pose update (coarse and middle stages) and the exact stage's
     # step (normals from the closest points) against the numpy functions they replace
-    import solver.geometry.registration as rg
+    import solver.geometry.icp as rg
 
     rng = np.random.default_rng(int(beta * 100) + 7)
     B, m = 5, 40
@@ -685,10 +686,10 @@ def test_compiled_steps_match_numpy(beta, damping):
     d = np.abs(rng.normal(size=m)) + 0.1
     d[3] = 0.0  # a node on the surface: no normal
     cx = x @ R[0].T + t[0] + rng.normal(size=(m, 3))
-    fast = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x, backend="c")
-    fast_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping, backend="c")
-    slow = rg._step_and_compose(y, c, n, R, t, beta, damping, points=x, backend="numpy")
-    slow_exact = rg._exact_step(x, R[0], t[0], d, cx, beta, damping, backend="numpy")
+    fast = rg.step_and_compose(y, c, n, R, t, beta, damping, points=x, backend="c")
+    fast_exact = rg.exact_step(x, R[0], t[0], d, cx, beta, damping, backend="c")
+    slow = rg.step_and_compose(y, c, n, R, t, beta, damping, points=x, backend="numpy")
+    slow_exact = rg.exact_step(x, R[0], t[0], d, cx, beta, damping, backend="numpy")
     for a, b in zip(fast, slow):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-10)
     for a, b in zip(fast_exact, slow_exact):

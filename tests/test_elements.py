@@ -10,6 +10,7 @@ from solver.model.elements import (bar_energy, bar_force_stiffness, dihedral_ang
                                    hinge_force_stiffness)
 from solver.model.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs
+from oracles import assembler_reference
 
 
 def _fd_gradient(f, x, eps=1e-6):
@@ -127,7 +128,7 @@ def test_fast_assembly_matches_naive_loop():
 @pytest.mark.parametrize("upper", [True, False])
 @pytest.mark.parametrize("case", ["sheet 6x5, blocks", "cone n=3, one snag"])
 def test_node_pair_index_maps_match_the_plain_construction(case, upper):
-    # Assembler.build (node pairs expanded to 3 x 3 blocks) against build_reference (one unique over all
+    # Assembler.build (node pairs expanded to 3 x 3 blocks) against oracles.assembler_reference (one unique over all
     # element-matrix entries): the same CSC structure and the same slot of every element entry
     from solver.morph import prepare
     from solver.model.weaves3d import cone
@@ -139,7 +140,7 @@ def test_node_pair_index_maps_match_the_plain_construction(case, upper):
         weave, theta = cone(3), np.eye(27, dtype=bool)[13]
     _, mesh, fixed, _, _ = prepare(weave, theta, solver.Material(), None)
     a = Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
-    b = Assembler.build_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
+    b = assembler_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=upper)
     assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
     for sa, sb in zip(a.slot, b.slot):
         assert np.array_equal(sa, sb)

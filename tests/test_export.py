@@ -135,7 +135,8 @@ def test_smoothed_fields_and_deviation(tmp_path, block_rest, block_target):
     import meshio
 
     from solver.measure.deviation import shape_deviation
-    from solver.geometry.smooth import harmonic_fill_reference, smoothed_surface
+    from oracles import harmonic_fill_reference
+    from solver.geometry.smooth import smoothed_surface
 
     sm = smoothed_surface(block_rest)
     write_smoothed = __import__("snagstudio.export", fromlist=["write_smoothed"]).write_smoothed

@@ -14,6 +14,7 @@ import pytest
 from solver.design import ga, operators, state
 from solver.design.state import GAOptions, GAState
 from solver.design.ga import run_ga
+import oracles
 
 
 # ---------------------------------------------------------------------------------------------
@@ -104,7 +105,7 @@ def test_rank_expectation_matches_reference(seed):
     rng = np.random.default_rng(seed)
     scores = rng.integers(0, 6, size=30).astype(float)  # many ties
     fast = operators.rank_expectation(scores, 50)
-    slow = operators._rank_expectation_reference(scores, 50)
+    slow = oracles.rank_expectation_reference(scores, 50)
     np.testing.assert_allclose(fast, slow, rtol=1e-12)
     assert math.isclose(fast.sum(), 50.0)
     best = np.argsort(scores, kind="stable")
@@ -117,7 +118,7 @@ def test_stochastic_uniform_matches_reference(seed):
     expectation = operators.rank_expectation(rng.random(40), 70)
     for start in (0.0, rng.random(), 0.999999):
         fast = operators._sus_positions(expectation, 70, start)
-        slow = operators._select_stochastic_uniform_reference(expectation, 70, start)
+        slow = oracles.select_stochastic_uniform_reference(expectation, 70, start)
         np.testing.assert_array_equal(fast, slow)
     # SUS property: each individual is selected floor or ceil of its expectation times
     counts = np.bincount(operators.select_stochastic_uniform(expectation, 70, rng), minlength=40)
@@ -129,7 +130,7 @@ def test_crossover_and_mutation_match_reference():
     a, b = rng.random((7, 9)) < 0.5, rng.random((7, 9)) < 0.5
     coins = np.random.default_rng(11).random((7, 9))
     fast = operators.crossover_scattered(a, b, np.random.default_rng(11))
-    np.testing.assert_array_equal(fast, operators._crossover_scattered_reference(a, b, coins))
+    np.testing.assert_array_equal(fast, oracles.crossover_scattered_reference(a, b, coins))
     flips = operators.mutate_flip(np.zeros((2000, 9), bool), 0.3, np.random.default_rng(1))
     assert abs(flips.mean() - 0.3) < 0.01
 

@@ -15,6 +15,7 @@ from solver.model import graph
 from solver.model.material import Material
 from solver.morph import SelfMorphing, prepare
 from solver.model.weaves3d import cone
+from oracles import assembler_reference
 
 needs_c = pytest.mark.skipif(backend.extension("_ckernels") is None, reason="solver._ckernels not built")
 
@@ -324,7 +325,7 @@ def test_assembler_maps_are_the_same_with_either_backend():
     _, mesh, fixed, _, _ = prepare(*CASES["sheet 7x7 two blocks"], Material(), None)
     built = [Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True, backend=b)
              for b in ("c", "numpy")]
-    ref = Assembler.build_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
+    ref = assembler_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
     for a in built:
         assert np.array_equal(a.indptr, ref.indptr) and np.array_equal(a.indices, ref.indices)
         for s, t in zip(a.slot, ref.slot):

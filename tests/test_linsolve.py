@@ -10,10 +10,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from solver import backend
-from solver.numerics import linsolve
+from solver.numerics import blockpattern, linsolve
 from solver.morph.stability import negative_pivots
-from solver.numerics.linsolve import (BlockPattern, Factor, dense_solve_reference, have_cholmod, symmetric_full, upper_to_lower_map,
-                                      upper_to_lower_reference)
+from solver.numerics.blockpattern import BlockPattern, have_cholmod
+from solver.numerics.linsolve import Factor, symmetric_full, upper_to_lower_map
+from oracles import dense_solve_reference, upper_to_lower_reference
 
 BACKENDS = ["block", "qdldl", "superlu", "auto"] + (["cholmod"] if have_cholmod() else [])
 needs_cholmod = pytest.mark.skipif(not have_cholmod(), reason="scikit-sparse (CHOLMOD) not installed")
@@ -324,7 +325,7 @@ def test_solver_gives_same_rest_shape_with_cholmod(monkeypatch):
 
     p = square_and_strip()
     used = spy_on_refactor(monkeypatch)
-    monkeypatch.setattr(linsolve, "_have_block", lambda: False)  # the size-based choice
+    monkeypatch.setattr(linsolve, "have_block", lambda: False)  # the size-based choice
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     # (final: both report definiteness, so both take the mixed tangent; to final's tolerance they meet)
     ref = solver.solve(p, preset="final")
@@ -414,7 +415,7 @@ def test_block_unavailable_falls_back_by_size(monkeypatch):
     U = sheet_like(3, 0)
     nodes = consecutive_nodes(U)
     assert Factor(U, nodes=nodes).backend == "block"
-    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "have_block", lambda: False)
     f = Factor(U, nodes=nodes)
     assert f.backend == "qdldl" and f.ok
     assert Factor(U, backend="block").backend == "qdldl"  # no node structure given
@@ -449,11 +450,11 @@ def test_solver_gives_same_rest_shape_with_block_and_qdldl(monkeypatch):
 @pytest.mark.parametrize("kind", ["spd", "indefinite"])
 def test_block_with_nested_dissection_order(monkeypatch, kind):
     """Big sheets order the node graph by CHOLMOD's nested dissection: still a permutation, still the solve."""
-    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
+    monkeypatch.setattr(blockpattern, "BLOCK_ND_MIN_NODES", 0)
     U = sheet_like(8, 11) if kind == "spd" else indefinite(8, 11)
     nodes = consecutive_nodes(U)
     assert np.array_equal(np.sort(nodes.perm), np.arange(64))
-    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 10**9)
+    monkeypatch.setattr(blockpattern, "BLOCK_ND_MIN_NODES", 10**9)
     assert not np.array_equal(nodes.perm, consecutive_nodes(U).perm)  # another order than AMD's
     f = Factor(U, nodes=nodes)
     assert f.used == "block"
@@ -463,7 +464,7 @@ def test_block_with_nested_dissection_order(monkeypatch, kind):
 
 # ---------------------------------------------------------------------------- two-thread block factorization
 def test_subtree_split_of_small_trees():
-    from solver.numerics.linsolve import subtree_split
+    from solver.numerics.blockpattern import subtree_split
 
     # 0, 1 -> 2; 3, 4 -> 5; 2, 5 -> 6 (the lowest node of the top separator); 6 -> 7 (root)
     assert subtree_split(np.array([2, 2, 6, 5, 5, 6, 7, -1])) == (3, 6)
@@ -487,7 +488,7 @@ def _split_oracle(etree):
 
 
 def test_subtree_split_matches_its_definition_on_random_trees():
-    from solver.numerics.linsolve import subtree_split
+    from solver.numerics.blockpattern import subtree_split
 
     rng = np.random.default_rng(17)
     for _ in range(200):
@@ -502,8 +503,8 @@ def test_subtree_split_matches_its_definition_on_random_trees():
 @needs_cholmod
 @pytest.mark.parametrize("kind", ["spd", "indefinite"])
 def test_block_factor_on_two_threads_is_bit_for_bit_the_sequential_one(monkeypatch, kind):
-    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
-    monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
+    monkeypatch.setattr(blockpattern, "BLOCK_ND_MIN_NODES", 0)
+    monkeypatch.setattr(blockpattern, "BLOCK_THREADS_MIN_NODES", 0)
     U = sheet_like(12, 13) if kind == "spd" else indefinite(12, 13)
     nodes = consecutive_nodes(U)
     assert nodes.split is not None
@@ -524,8 +525,8 @@ def test_block_factor_on_two_threads_is_bit_for_bit_the_sequential_one(monkeypat
 
 @needs_cholmod
 def test_block_factor_on_two_threads_recovers_from_a_zero_pivot_in_one_half(monkeypatch):
-    monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0)
-    monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
+    monkeypatch.setattr(blockpattern, "BLOCK_ND_MIN_NODES", 0)
+    monkeypatch.setattr(blockpattern, "BLOCK_THREADS_MIN_NODES", 0)
     U = sheet_like(12, 15)
     nodes = consecutive_nodes(U)
     s, e = nodes.split
@@ -560,12 +561,12 @@ def test_ldl_threads_setting_is_read_from_the_environment(monkeypatch):
 
 def test_ga_workers_factor_on_one_thread():
     from solver import backend
-    from solver.design import ga as inverse
+    from solver.design import executors
 
     try:
         backend.set_default_threads(2)
         assert Factor(sheet_like(3, 0)).threads == 2
-        inverse._one_thread_per_worker()
+        executors._one_thread_per_worker()
         assert backend.threads() == 1 and Factor(sheet_like(3, 0)).threads == 1
         assert Factor(sheet_like(3, 0), threads=2).threads == 2  # (an argument overrides the default)
     finally:
@@ -604,8 +605,8 @@ def test_c_block_factor_is_the_dense_numpy_block_ldlt(monkeypatch, kind, threads
     one thread and on two (a split of the elimination tree): L's blocks outside the symbolic pattern (Lp, Li)
     are zero, those inside match to roundoff, ``_blk["Dinv"]`` holds the inverse pivot blocks."""
     if threads == 2:
-        monkeypatch.setattr(linsolve, "BLOCK_ND_MIN_NODES", 0 if have_cholmod() else 10**9)
-        monkeypatch.setattr(linsolve, "BLOCK_THREADS_MIN_NODES", 0)
+        monkeypatch.setattr(blockpattern, "BLOCK_ND_MIN_NODES", 0 if have_cholmod() else 10**9)
+        monkeypatch.setattr(blockpattern, "BLOCK_THREADS_MIN_NODES", 0)
     U = indefinite(10, 21) if kind == "indefinite" else sheet_like(10, 21)
     if kind == "fixed":
         U, free_of = with_fixed(U, np.array([0, 1, 2, 4, 5, 20]), np.random.default_rng(22).permutation(100))

@@ -13,7 +13,8 @@ from solver.model import weaves3d as W3
 from solver.geometry.target import Target
 from solver.measure.deviation import shape_deviation
 from solver.geometry.registration import initial_poses, rotation_matrix
-from solver.geometry.smooth import filled_surface, harmonic_fill, harmonic_fill_reference, smoothed_surface
+from solver.geometry.smooth import filled_surface, harmonic_fill, smoothed_surface
+from oracles import harmonic_fill_reference
 from snagstudio.design_file import Design, load_design, save_design
 from snagstudio.export import SHAPE_SUFFIXES, read_mesh, smoothed_export
 

@@ -1,11 +1,11 @@
-"""The block factorization's setup passes in C (solver/numerics/linsolve.py) against numpy versions and definitions."""
+"""The block factorization's setup passes in C (solver/numerics/blockpattern.py) against numpy versions and definitions."""
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
 from solver import backend, morph
-from solver.numerics import linsolve
+from solver.numerics import blockpattern
 from solver.model.material import Material
 from solver.model.weave import sheet
 
@@ -24,23 +24,23 @@ def _assemblers(count=12, seed=0):
 def test_block_pattern_passes_match_numpy():
     for asm in _assemblers():
         free_of = asm.free_of.astype(np.int64)
-        got = linsolve.entry_nodes(free_of, asm.indptr, asm.indices)
-        want = linsolve.entry_nodes_numpy(free_of, asm.indptr, asm.indices)
+        got = blockpattern.entry_nodes(free_of, asm.indptr, asm.indices)
+        want = blockpattern.entry_nodes_numpy(free_of, asm.indptr, asm.indices)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype
             np.testing.assert_array_equal(g, w)
         na, nb, pr, pc = want
         n = len(free_of) // 3
-        perm = linsolve.BlockPattern._order_reference(n, na, nb)
-        np.testing.assert_array_equal(linsolve.BlockPattern._order(n, na, nb), perm)  # AMD called directly
+        perm = blockpattern.BlockPattern._order_reference(n, na, nb)
+        np.testing.assert_array_equal(blockpattern.BlockPattern._order(n, na, nb), perm)  # AMD called directly
         pinv = np.empty(n, dtype=np.int64)
         pinv[perm] = np.arange(n)
-        got = linsolve.block_pattern(n, pinv[na], pinv[nb])
-        for g, w in zip(got, linsolve.block_pattern_numpy(n, pinv[na], pinv[nb])):
+        got = blockpattern.block_pattern(n, pinv[na], pinv[nb])
+        for g, w in zip(got, blockpattern.block_pattern_numpy(n, pinv[na], pinv[nb])):
             assert g.dtype == w.dtype
             np.testing.assert_array_equal(g, w)
         blk = got[2]
-        for g, w in zip(linsolve.entry_slots(pinv, na, nb, pr, pc, blk), linsolve.entry_slots_numpy(pinv, na, nb, pr, pc, blk)):
+        for g, w in zip(blockpattern.entry_slots(pinv, na, nb, pr, pc, blk), blockpattern.entry_slots_numpy(pinv, na, nb, pr, pc, blk)):
             assert g.dtype == w.dtype
             np.testing.assert_array_equal(g, w)
 
@@ -49,24 +49,24 @@ def test_block_pattern_of_random_pairs_matches_numpy_and_its_definition():
     rng = np.random.default_rng(7)
     for n in (1, 5, 60):
         a, b = rng.integers(0, n, 4 * n), rng.integers(0, n, 4 * n)
-        Ap, Ai, blk, diag = linsolve.block_pattern(n, a, b)
-        for g, w in zip((Ap, Ai, blk, diag), linsolve.block_pattern_numpy(n, a, b)):
+        Ap, Ai, blk, diag = blockpattern.block_pattern(n, a, b)
+        for g, w in zip((Ap, Ai, blk, diag), blockpattern.block_pattern_numpy(n, a, b)):
             np.testing.assert_array_equal(g, w)
         col = np.repeat(np.arange(n), np.diff(Ap))
         assert np.array_equal(Ai[diag], np.arange(n)) and np.array_equal(col[diag], np.arange(n))
         assert np.array_equal(Ai[blk], np.minimum(a, b)) and np.array_equal(col[blk], np.maximum(a, b))
         assert len(set(zip(col, Ai))) == len(Ai)  # every block once
     with pytest.raises(ValueError, match="node pairs"):
-        linsolve.block_pattern(3, np.array([0, 3]), np.array([1, 1]))
+        blockpattern.block_pattern(3, np.array([0, 3]), np.array([1, 1]))
 
 
 def test_node_graph_is_sorted_block_pattern():
     for asm in _assemblers(4, seed=1):
         free_of = asm.free_of.astype(np.int64)
-        na, nb, _, _ = linsolve.entry_nodes_numpy(free_of, asm.indptr, asm.indices)
+        na, nb, _, _ = blockpattern.entry_nodes_numpy(free_of, asm.indptr, asm.indices)
         n = len(free_of) // 3
-        Gp, Gi, _, _ = linsolve.block_pattern(n, na, nb, sorted_rows=True)
-        Hp, Hi, _, _ = linsolve.block_pattern_numpy(n, na, nb)
+        Gp, Gi, _, _ = blockpattern.block_pattern(n, na, nb, sorted_rows=True)
+        Hp, Hi, _, _ = blockpattern.block_pattern_numpy(n, na, nb)
         H = sp.csc_matrix((np.ones(len(Hi)), Hi, Hp), shape=(n, n))
         H.sort_indices()
         np.testing.assert_array_equal(Gp, H.indptr)
@@ -91,14 +91,14 @@ def _etree_reference(n: int, Ap: np.ndarray, Ai: np.ndarray):
 def test_etree_counts_match_their_definition():
     rng = np.random.default_rng(3)
     for asm in _assemblers(3, seed=2):
-        bp = linsolve.BlockPattern(asm.free_of, asm.indptr, asm.indices)
-        etree, Lnz = linsolve.etree_counts(bp.Ap, bp.Ai)
+        bp = blockpattern.BlockPattern(asm.free_of, asm.indptr, asm.indices)
+        etree, Lnz = blockpattern.etree_counts(bp.Ap, bp.Ai)
         ref_tree, ref_counts = _etree_reference(bp.n, bp.Ap, bp.Ai)
         np.testing.assert_array_equal(etree, ref_tree)
         np.testing.assert_array_equal(Lnz, ref_counts)
         np.testing.assert_array_equal(bp.etree, ref_tree)
     n = 40  # and a random pattern
     a, b = rng.integers(0, n, 70), rng.integers(0, n, 70)
-    Ap, Ai, _, _ = linsolve.block_pattern(n, a, b)
-    for g, w in zip(linsolve.etree_counts(Ap, Ai), _etree_reference(n, Ap, Ai)):
+    Ap, Ai, _, _ = blockpattern.block_pattern(n, a, b)
+    for g, w in zip(blockpattern.etree_counts(Ap, Ai), _etree_reference(n, Ap, Ai)):
         np.testing.assert_array_equal(g, w)

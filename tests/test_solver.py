@@ -630,8 +630,8 @@ def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatc
 
     p = np.zeros((7, 7), dtype=bool)
     p[3, 2:5] = True
-    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
-    monkeypatch.setattr(linsolve, "_have_qdldl", lambda: False)
+    monkeypatch.setattr(linsolve, "have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "have_qdldl", lambda: False)
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     morph.clear_prepared()
     s = solver.solve(p)
@@ -734,8 +734,8 @@ def test_refine_on_a_3d_weave_and_without_the_block_factorization(monkeypatch):
     # preview is still carried on, to the same shape as that fallback's fresh final solve
     p = np.zeros((7, 7), dtype=bool)
     p[3, 2:5] = True
-    monkeypatch.setattr(linsolve, "_have_block", lambda: False)
-    monkeypatch.setattr(linsolve, "_have_qdldl", lambda: False)
+    monkeypatch.setattr(linsolve, "have_block", lambda: False)
+    monkeypatch.setattr(linsolve, "have_qdldl", lambda: False)
     monkeypatch.setattr(linsolve, "CHOLMOD_MIN_DOF", 10**9)
     morph.clear_prepared()
     try:

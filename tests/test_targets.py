@@ -9,11 +9,12 @@ import pytest
 
 import solver
 from solver.geometry import targets as st
-from solver.geometry.smooth import filled_surface, harmonic_fill, harmonic_fill_reference, smoothed_surface
+from solver.geometry.smooth import filled_surface, harmonic_fill, smoothed_surface
 from snagstudio.targets import cut_patch, load_target, save_mesh
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_deviation import stand_in_shape  # noqa: E402
+from oracles import harmonic_fill_reference
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets" / "targets"
 

@@ -8,7 +8,6 @@ random number comes from the ``numpy.random.Generator`` passed in, in a fixed or
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np
@@ -64,19 +63,6 @@ def rank_expectation(scores: np.ndarray, n_parents: int) -> np.ndarray:
     return n_parents * expectation / expectation.sum()
 
 
-def _rank_expectation_reference(scores, n_parents):
-    """Slow reference for :func:`rank_expectation` (explicit rank counting)."""
-    scores = list(map(float, scores))
-    S = len(scores)
-    raw = []
-    for i in range(S):
-        # rank = 1 + number of strictly better + number of equal ones before i
-        rank = 1 + sum(1 for j in range(S) if scores[j] < scores[i] or (scores[j] == scores[i] and j < i))
-        raw.append(1.0 / math.sqrt(rank))
-    total = sum(raw)
-    return np.array([n_parents * r / total for r in raw])
-
-
 def select_stochastic_uniform(expectation: np.ndarray, n_parents: int, rng: np.random.Generator) -> np.ndarray:
     """MATLAB ``selectionstochunif`` (stochastic universal sampling).
 
@@ -108,23 +94,6 @@ def _sus_positions(expectation, n_parents, start):
     return np.minimum(idx, len(wheel) - 1)
 
 
-def _select_stochastic_uniform_reference(expectation, n_parents, start):
-    """Slow reference: MATLAB's double loop, given the start draw."""
-    wheel = np.cumsum(expectation) / np.sum(expectation)
-    step = 1.0 / n_parents
-    position = start * step
-    lowest = 0
-    parents = []
-    for _ in range(n_parents):
-        for j in range(lowest, len(wheel)):
-            if position < wheel[j] or j == len(wheel) - 1:
-                parents.append(j)
-                lowest = j
-                break
-        position += step
-    return np.array(parents, dtype=np.int64)
-
-
 def crossover_scattered(first: np.ndarray, second: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """MATLAB ``crossoverscattered``: each gene from the first parent where a coin says so.
 
@@ -141,15 +110,6 @@ def crossover_scattered(first: np.ndarray, second: np.ndarray, rng: np.random.Ge
     """
     take_first = rng.random(first.shape) < 0.5
     return np.where(take_first, first, second)
-
-
-def _crossover_scattered_reference(first, second, coins):
-    """Slow reference given the (C, P) coin array."""
-    child = np.zeros(first.shape, dtype=bool)
-    for c in range(first.shape[0]):
-        for g in range(first.shape[1]):
-            child[c, g] = first[c, g] if coins[c, g] < 0.5 else second[c, g]
-    return child
 
 
 def mutate_flip(parents: np.ndarray, rate: float, rng: np.random.Generator) -> np.ndarray:

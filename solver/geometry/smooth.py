@@ -17,7 +17,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.sparse.linalg import spsolve
 
-__all__ = ["SmoothedSurface", "smoothed_surface", "filled_surface", "harmonic_fill", "harmonic_fill_reference"]
+__all__ = ["SmoothedSurface", "smoothed_surface", "filled_surface", "harmonic_fill"]
 
 _SUBSTRATE = 0
 
@@ -131,29 +131,6 @@ def harmonic_fill(weave, point_positions) -> np.ndarray:
     L = sp.diags(deg[unknown]) - Auu
     rhs = A[unknown][:, ~unknown] @ X[~unknown]
     X[unknown] = np.asarray(spsolve(L.tocsc(), rhs)).reshape(-1, 3)
-    return X
-
-
-def harmonic_fill_reference(weave, point_positions, iterations: int = 20000, tol: float = 1e-13) -> np.ndarray:
-    """Slow reference for :func:`harmonic_fill`: Gauss-Seidel sweeps, one point at a time."""
-    X = np.array(point_positions, dtype=np.float64)
-    unknown = np.flatnonzero(np.isnan(X).any(axis=1))
-    edges, _ = weave.edges
-    nbrs = {int(i): [] for i in unknown}
-    for a, b in edges:
-        if int(a) in nbrs:
-            nbrs[int(a)].append(int(b))
-        if int(b) in nbrs:
-            nbrs[int(b)].append(int(a))
-    X[unknown] = np.nanmean(X, axis=0)
-    for _ in range(iterations):
-        change = 0.0
-        for i in unknown:
-            new = X[nbrs[int(i)]].mean(axis=0)
-            change = max(change, float(np.abs(new - X[i]).max()))
-            X[i] = new
-        if change < tol:
-            break
     return X
 
 

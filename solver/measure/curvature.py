@@ -346,39 +346,3 @@ def all_curvatures(grid, exclude=None) -> dict:
     return {m: sheet_curvature(grid, m, exclude, strict=False) for m in MEASURES}
 
 
-# --------------------------------------------------------------------------- slow references
-def menger_curvature_reference(line: np.ndarray) -> list:
-    """Slow obvious :func:`menger_curvature` for one (L, 2) line: circumradius R = abc / (4 area)
-    of each triangle, by a Python loop; sign from the turn direction."""
-    out = []
-    for l in range(len(line) - 2):
-        a, b, c = (np.asarray(line[l + k], dtype=float) for k in range(3))
-        if not (np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(c).all()):
-            out.append(np.nan)
-            continue
-        la, lb, lc = np.hypot(*(c - b)), np.hypot(*(c - a)), np.hypot(*(b - a))
-        area2 = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-        if la * lb * lc == 0:
-            out.append(np.nan)
-            continue
-        out.append(np.sign(area2) * 4.0 * (abs(area2) / 2.0) / (la * lb * lc))
-    return out
-
-
-def fit_circle_reference(profile: np.ndarray) -> float:
-    """Slow obvious :func:`fit_circle`: minimise over the centre c the spread of |p - c| about its
-    mean (Nelder-Mead from the algebraic Kåsa fit). Not usable for nearly straight profiles."""
-    from scipy.optimize import minimize
-
-    s, z = _valid(profile)
-    A = np.stack([s, z, np.ones_like(s)], axis=1)
-    sol, *_ = np.linalg.lstsq(A, s * s + z * z, rcond=None)
-    c0 = sol[:2] / 2.0
-
-    def cost(c):
-        r = np.hypot(s - c[0], z - c[1])
-        return np.sum((r - r.mean()) ** 2)
-
-    c = minimize(cost, c0, method="Nelder-Mead", options={"xatol": 1e-12, "fatol": 1e-20, "maxiter": 20000}).x
-    R = np.hypot(s - c[0], z - c[1]).mean()
-    return float(np.sign(c[1] - z.mean()) / R)

@@ -75,7 +75,7 @@ class SolverOptions:
         checked (the inertia of its plain tangent); where one is not stable, the loss is located by bisection on λ
         to ``bisect_tol``, the state is pushed along the eigenvector of its lowest eigenvalue and Π is minimised
         at that λ (both signs; the lower energy wins, ties go to the sign convention of
-        :func:`solver.stability.lowest_eigenpair`), and the ramp goes on from there. False: follow the path only
+        :func:`solver.morph.stability.lowest_eigenpair`), and the ramp goes on from there. False: follow the path only
         (it may end on an unstable equilibrium, e.g. the symmetric state of a mirror-symmetric pattern).
     bisect_tol : width in λ to which a loss of stability is located before the switch.
     max_switches : branch switches allowed in one solve.

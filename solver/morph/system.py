@@ -20,7 +20,8 @@ from .. import backend as _backend
 from ..numerics import kernels as _kernels
 from . import stability as _stability
 from ..numerics.assembly import Assembler
-from ..numerics.linsolve import BlockPattern, Factor
+from ..numerics.blockpattern import BlockPattern
+from ..numerics.linsolve import Factor
 from ..model.elements import bar_energy, bar_force_stiffness, dihedral_gradient_hessian, hinge_energy, hinge_force_stiffness
 from ..model.material import Material
 from ..model.mesh import BarHingeMesh, bar_hinge_mesh
@@ -151,7 +152,7 @@ class SelfMorphing:
 
     def instability(self, K: sp.csc_matrix) -> bool:
         """True where the plain tangent ``K`` (whose factorization ``self.factor`` holds) has an eigenvalue below
-        :func:`solver.stability.negative_threshold`: the equilibrium is not stable. Free where the factorization is
+        :func:`solver.morph.stability.negative_threshold`: the equilibrium is not stable. Free where the factorization is
         positive definite; otherwise one more factorization, of K − threshold · I, whose inertia decides (a dense or
         Lanczos eigenvalue solve where the factorization does not report inertia)."""
         f = self.factor
@@ -165,7 +166,7 @@ class SelfMorphing:
 
     def lowest_mode(self, K: sp.csc_matrix) -> tuple[float, np.ndarray]:
         """(μ, φ): the lowest eigenvalue of the plain tangent ``K`` and its unit eigenvector (n_free,), signed by
-        :func:`solver.stability.lowest_eigenpair`'s convention. Shifts s = 4^k s0 are tried until K + s I is positive
+        :func:`solver.morph.stability.lowest_eigenpair`'s convention. Shifts s = 4^k s0 are tried until K + s I is positive
         definite (then once halved where that stays so), and inverse iteration on K + s I, reusing that
         factorization, converges to the lowest eigenpair at a rate of at most 1/2 per step."""
         f = self.factor

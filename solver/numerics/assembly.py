@@ -61,7 +61,7 @@ class Assembler:
     @classmethod
     def build(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False,
               backend: str = "auto") -> "Assembler":
-        """Index maps of a mesh from its node pairs (fast path of :meth:`build_reference`, same result).
+        """Index maps of a mesh from its node pairs (its oracle is ``tests/oracles.py``'s ``assembler_reference``: same result).
 
         Every element couples all its nodes, so the sparsity is that of the node graph with each node
         pair expanded to a 3 x 3 DOF block. Only the node pairs are sorted (one unique over
@@ -99,41 +99,6 @@ class Assembler:
             dofs.append(element_dofs(g))
         return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
                    indptr=indptr, indices=indices, upper=upper)
-
-    @classmethod
-    def build_reference(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray,
-                        upper: bool = False) -> "Assembler":
-        """The plain construction (one unique over all element-matrix entries): the oracle of :meth:`build`."""
-        n_dof = 3 * n_nodes
-        free, free_of = free_numbering(n_dof, fixed_dofs)
-        n_free = len(free)
-        dofs = [element_dofs(c) for c in groups]
-        keys, masks = [], []
-        for d in dofs:
-            fd = free_of[d]
-            ne = d.shape[1]
-            r = np.repeat(fd, ne, axis=1).reshape(-1)  # row = dof of entry (a, b): a
-            c = np.tile(fd, (1, ne)).reshape(-1)
-            ok = (r >= 0) & (c >= 0)
-            if upper:
-                ok &= r <= c
-            keys.append(np.where(ok, c * n_free + r, -1))  # column-major key for CSC
-            masks.append(ok)
-        allk = np.concatenate([k[m] for k, m in zip(keys, masks)])
-        uniq, inv = np.unique(allk, return_inverse=True)
-        slot, start = [], 0
-        for k, m in zip(keys, masks):
-            s = np.full(len(k), -1, dtype=np.int64)
-            nk = int(m.sum())
-            s[m] = inv[start:start + nk]
-            start += nk
-            slot.append(s)
-        cols, rows = np.divmod(uniq, n_free)
-        indptr = np.zeros(n_free + 1, dtype=np.int64)
-        np.add.at(indptr, cols + 1, 1)
-        indptr = np.cumsum(indptr)
-        return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
-                   indptr=indptr, indices=rows.astype(np.int64), upper=upper)
 
     @property
     def diagonal_slots(self) -> np.ndarray:

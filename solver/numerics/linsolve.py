@@ -1,5 +1,5 @@
 """linsolve.py
----------------
+-----------
 Sparse symmetric factorization of the free-DOF tangent stiffness, reused across Newton iterations.
 
 The sparsity pattern is fixed per topology, so the fill-reducing ordering and symbolic analysis are
@@ -12,7 +12,7 @@ Backends (see ``benchmarks/results/linsolve.md`` for the measurements behind the
     vectors and solves; only where that extension was built): QDLDL's up-looking algorithm on the node graph,
     ordered by AMD (QDLDL's, run on the node graph; CHOLMOD's nested
     dissection on big sheets when scikit-sparse is installed), symbolic analysis once
-    per topology (:class:`BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
+    per topology (:class:`~solver.numerics.blockpattern.BlockPattern`). It needs to know which DOFs form a node (``nodes=``); the
     solver passes that. Like QDLDL it does not pivot, except inside the 3 × 3 pivot blocks, which it
     inverts whole; unlike QDLDL it reads its pivots for free and flags roundoff-level ones.
 ``"cholmod"``
@@ -40,6 +40,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import backend as backend_choice
+from .blockpattern import BlockPattern, ckernels, have_block, have_cholmod, have_qdldl
+
 
 BACKENDS = ("auto", "block", "cholmod", "qdldl", "superlu")
 
@@ -56,20 +58,6 @@ CHOLMOD_MIN_DOF = 8000
 CHOLMOD_ORDERING = "nesdis"
 
 
-#: From this many nodes the block factorization orders the node graph by CHOLMOD's nested dissection (when
-#: scikit-sparse is installed) instead of AMD: on several-blocks sheets 10 % fewer flops at 41x41 (3.5k nodes;
-#: refactor 33.8 against 37.7 ms) and 28 % at 60x60 (118 against 159 ms); no gain at 21x21 (1k nodes).
-BLOCK_ND_MIN_NODES = 2000
-
-
-#: From this many nodes the block factorization runs the two halves of the elimination tree below its top
-#: separator (the nested dissection's first cut) on two threads, then the separator's rows: the same
-#: arithmetic in the same order, so the factor is bit for bit the sequential one. The separator's rows carry
-#: about 40 % of the block updates at 41 x 41 and 60 x 60, so the gain is bounded near 1.4 x (docs/solver.md;
-#: measured inside solves in benchmarks/results/ldl_threads.md).
-BLOCK_THREADS_MIN_NODES = 2000
-
-
 _HELPER = None  # the one helper thread of the block factorization, started on first use
 
 
@@ -81,51 +69,6 @@ def _helper():
         _HELPER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="snagstudio-ldl")
     return _HELPER
 
-
-def subtree_split(etree: np.ndarray, min_share: float = 0.1) -> tuple[int, int] | None:
-    """Rows (0, s) and (s, e) that can be factored at the same time, the rows from e on after both; or None.
-
-    ``etree`` (n,) int64, an elimination tree (every parent after its child, -1 at roots). Row k of the
-    up-looking factorization reads only rows of its own subtree, so the two runs are independent when no node
-    of (0, s) has its parent in (s, e): for each s the largest such e is the smallest parent at or beyond s of
-    the nodes before s. The s that maximises the smaller run is taken (after a nested dissection: the two
-    halves below the top separator, which is the tail). None when that run would hold less than
-    ``min_share`` of the rows.
-    """
-    import heapq
-
-    n = len(etree)
-    best, best_s, best_e = 0, 0, 0
-    heap: list = []
-    for s in range(1, n):
-        p = int(etree[s - 1])
-        heapq.heappush(heap, p if p >= 0 else n)
-        while heap[0] < s:
-            heapq.heappop(heap)
-        e = heap[0]
-        run = min(s, e - s)
-        if run > best:
-            best, best_s, best_e = run, s, e
-    if best < max(1, min_share * n):
-        return None
-    return best_s, best_e
-
-
-def have_cholmod() -> bool:
-    """True when scikit-sparse's CHOLMOD wrapper imports."""
-    try:
-        import sksparse.cholmod  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def _have_qdldl() -> bool:
-    try:
-        import qdldl  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 def upper_to_lower_map(upper_csc: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -158,33 +101,9 @@ def upper_to_lower_map(upper_csc: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray
     return indptr.astype(np.int32), cols[take].astype(np.int32), take
 
 
-def upper_to_lower_reference(upper_csc: sp.csc_matrix) -> sp.csc_matrix:
-    """Slow, obvious oracle for :func:`upper_to_lower_map`: SciPy's transpose (keeps explicit zeros)."""
-    lower = upper_csc.T.tocsc()
-    lower.sort_indices()
-    return lower
-
-
 def symmetric_full(upper_csc: sp.csc_matrix) -> sp.csc_matrix:
     """Full symmetric matrix U + Uᵀ − diag(U) (n, n) CSC from its upper triangle."""
     return (upper_csc + sp.triu(upper_csc, k=1, format="csc").T).tocsc()
-
-
-def dense_solve_reference(upper_csc: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
-    """Slow, obvious oracle for :meth:`Factor.solve`: dense LAPACK solve of the full symmetric matrix.
-
-    Parameters
-    ----------
-    upper_csc : (n, n) scipy.sparse.csc_matrix, float64
-    b : (n,) float64
-
-    Returns
-    -------
-    (n,) float64
-    """
-    U = upper_csc.toarray()
-    A = U + np.triu(U, 1).T
-    return np.linalg.solve(A, b)
 
 
 def _singular_pivots(d: np.ndarray) -> bool:
@@ -201,250 +120,6 @@ def _singular_pivots(d: np.ndarray) -> bool:
 
 
 _EPS = float(np.finfo(float).eps)  # (np.finfo costs a call per use; refactor needs it every time)
-
-
-def _ck():
-    """The C extension (solver._ckernels), which the block factorization needs; RuntimeError where not built."""
-    c = backend_choice.extension("_ckernels")
-    if c is None:
-        raise RuntimeError("the block factorization needs the C extension solver._ckernels (pip install -e . builds it)")
-    return c
-
-
-def _have_block() -> bool:
-    """True when the node-block LDLᵀ can run: the C extension is built and the default backend is C
-    (:func:`solver.backend.resolve`; ``SNAGSTUDIO_BACKEND=numpy`` turns it off)."""
-    return backend_choice.default() == "c"
-
-
-_AMD = []  # [amd_l_order of QDLDL's extension module, or None], looked up on first use
-
-
-def _qdldl_amd():
-    """SuiteSparse's ``amd_l_order`` as compiled into QDLDL's extension module (ctypes), or None.
-
-    ``qdldl.Solver`` calls exactly this function (``amd_l_order(n, Ap, Ai, P, NULL, NULL)``: default
-    controls) on the upper-triangular pattern it is given, then factors numerically; calling it directly
-    gives the same permutation for a fraction of the time.
-    """
-    if not _AMD:
-        fn = None
-        try:
-            import ctypes
-
-            import qdldl
-
-            fn = ctypes.CDLL(qdldl.__file__).amd_l_order
-            fn.restype = ctypes.c_int64
-            fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 5
-        except (ImportError, OSError, AttributeError):
-            fn = None
-        _AMD.append(fn)
-    return _AMD[0]
-
-
-def entry_nodes_numpy(free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
-    """NumPy version of :func:`entry_nodes` (its test oracle): row node, column node, row component,
-    column component (nnz,) int64 of every entry of the free-DOF CSC pattern."""
-    free_of = np.asarray(free_of, dtype=np.int64)
-    nf = len(indptr) - 1
-    ok = free_of >= 0
-    dof = np.flatnonzero(ok)
-    node_of = np.empty(nf, dtype=np.int64)
-    comp_of = np.empty(nf, dtype=np.int64)
-    node_of[free_of[ok]], comp_of[free_of[ok]] = np.divmod(dof, 3)
-    rows = np.asarray(indices, dtype=np.int64)
-    cols = np.repeat(np.arange(nf, dtype=np.int64), np.diff(indptr))
-    return node_of[rows], node_of[cols], comp_of[rows], comp_of[cols]
-
-
-def entry_slots_numpy(pinv, na, nb, pr, pc, blk):
-    """NumPy version of :func:`entry_slots` (its test oracle): ``dst``, ``dst_sym`` (nnz,) int64."""
-    a, b = pinv[na], pinv[nb]
-    swap = a > b
-    p_, q_ = np.where(swap, pc, pr), np.where(swap, pr, pc)
-    dst = blk * 9 + p_ * 3 + q_
-    dst_sym = np.where((a == b) & (p_ != q_), blk * 9 + q_ * 3 + p_, -1)
-    return dst, dst_sym
-
-
-def _i64(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.int64)
-
-
-def entry_nodes(free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
-    """Row node, column node, row component, column component (nnz,) int64 of every entry of a free-DOF CSC
-    pattern (``indptr`` (nf + 1,), ``indices`` (nnz,)) from the free index ``free_of`` (3 n,) of every DOF (-1
-    fixed): one C pass (:func:`entry_nodes_numpy` is the same with numpy gathers)."""
-    free_of, indptr, indices = _i64(free_of), _i64(indptr), _i64(indices)
-    out = [np.empty(len(indices), dtype=np.int64) for _ in range(4)]
-    _ck().entry_nodes(free_of, indptr, indices, *out)
-    return tuple(out)
-
-
-def entry_slots(pinv, na, nb, pr, pc, blk):
-    """``dst`` and ``dst_sym`` of :class:`BlockPattern` (nnz,) int64 from the entries' nodes and components, the
-    inverse node permutation and the block of every entry (one C pass; :func:`entry_slots_numpy`)."""
-    dst, dst_sym = np.empty(len(na), dtype=np.int64), np.empty(len(na), dtype=np.int64)
-    _ck().entry_slots(*(_i64(a) for a in (pinv, na, nb, pr, pc, blk)), dst, dst_sym)
-    return dst, dst_sym
-
-
-def block_pattern(n: int, a: np.ndarray, b: np.ndarray, sorted_rows: bool = False):
-    """Upper block pattern of the node pairs (a[e], b[e]) of every matrix entry (nnz,), each node's diagonal added.
-
-    Returns Ap (n + 1,), Ai (nA,) (block column hi = max(a, b); the diagonal first, then the rows lo = min(a, b) in
-    first-seen order, or sorted with ``sorted_rows``), blk (nnz,) the block of every entry, diag (n,) the block of
-    every node's diagonal, all int64. O(nnz + n) in C, no sort; :func:`block_pattern_numpy` is its oracle.
-    """
-    a, b = _i64(a), _i64(b)
-    if len(a) != len(b) or (len(a) and (min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= n)):
-        raise ValueError(f"block_pattern: node pairs must lie in [0, {n})")
-    Ap = np.empty(n + 1, dtype=np.int64)
-    Ai = np.empty(len(a) + n, dtype=np.int64)
-    blk, diag = np.empty(len(a), dtype=np.int64), np.empty(n, dtype=np.int64)
-    nA = _ck().block_pattern(int(n), a, b, 1 if sorted_rows else 0, Ap, Ai, blk, diag)
-    return Ap, Ai[:nA].copy(), blk, diag
-
-
-def block_pattern_numpy(n: int, a: np.ndarray, b: np.ndarray):
-    """NumPy version of :func:`block_pattern` (rows in first-seen order; its test oracle)."""
-    a, b = _i64(a), _i64(b)
-    hi, lo = np.maximum(a, b), np.minimum(a, b)
-    order = np.argsort(hi, kind="stable")  # the entries column by column, in their order within a column
-    diag_keys = np.arange(n, dtype=np.int64) * (n + 1)
-    keys = np.concatenate([diag_keys, hi[order] * n + lo[order]])  # diagonals first: seen before any entry
-    uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
-    col = uniq // n
-    rank = np.lexsort((first, col))  # blocks by column, then by first sighting
-    block_of = np.empty(len(uniq), dtype=np.int64)
-    block_of[rank] = np.arange(len(uniq))
-    Ap = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(col, minlength=n), out=Ap[1:])
-    Ai = (uniq % n)[rank]
-    blk = np.empty(len(a), dtype=np.int64)
-    blk[order] = block_of[inv.reshape(-1)[n:]]
-    return Ap, Ai, blk, block_of[inv.reshape(-1)[:n]]
-
-
-def etree_counts(Ap: np.ndarray, Ai: np.ndarray):
-    """Elimination tree (n,) int64 (-1 at roots) and the block counts (n,) int64 of the columns of L, from the upper
-    block pattern ``Ap`` (n + 1,), ``Ai`` (QDLDL's etree, in C)."""
-    Ap, Ai = _i64(Ap), _i64(Ai)
-    n = len(Ap) - 1
-    etree, Lnz = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-    _ck().etree_counts(Ap, Ai, etree, Lnz)
-    return etree, Lnz
-
-
-class BlockPattern:
-    """Topology-only part of the node-block LDLᵀ: ordering, block pattern, elimination tree, value maps.
-
-    Built once per mesh topology and support (cached beside the assembler), shared read-only by every
-    :class:`Factor` of that topology.
-
-    Parameters
-    ----------
-    free_of : (3 n_nodes,) int
-        Free index of every node DOF (x, y, z of node i at 3 i .. 3 i + 2), -1 where fixed
-        (``Assembler.free_of``). Free DOFs of one node must be numbered in component order.
-    indptr, indices : (n_free + 1,) int, (nnz,) int
-        Upper-triangle CSC pattern of the free-DOF matrix.
-
-    Attributes
-    ----------
-    n : int
-        Nodes (block rows).
-    perm : (n,) int64
-        Elimination order of the nodes (AMD on the node graph).
-    Ap, Ai : block CSC pattern of P K Pᵀ's upper triangle, every diagonal block present.
-    etree, Lp : elimination tree and column pointers of L.
-    split : (s, e) or None
-        Rows of two independent sets of subtrees (0, s) and (s, e), factored on two threads (:func:`subtree_split`).
-    dst, dst_sym : (nnz,) int64
-        Flat position in the (nA, 3, 3) block values of every CSC entry, and of its mirror inside a
-        diagonal block (-1 elsewhere).
-    ones : (k,) int64
-        Flat positions of the diagonal entries of fixed DOFs (held at 1: the fixed DOF decouples).
-    pos : (n_free,) int64
-        The (permuted node k, component c) slot, index 3 k + c, of every free DOF: the solve scatters
-        ``b`` into those slots and gathers the solution from them.
-    """
-
-    def __init__(self, free_of: np.ndarray, indptr: np.ndarray, indices: np.ndarray):
-        free_of = np.asarray(free_of, dtype=np.int64)
-        if free_of.ndim != 1 or len(free_of) % 3:
-            raise ValueError(f"free_of must list 3 DOFs per node, got shape {free_of.shape}")
-        n = len(free_of) // 3
-        nf = len(indptr) - 1
-        ok = free_of >= 0
-        v = free_of[ok]
-        if len(v) != nf or (nf and int(v.max()) >= nf) or not np.all(np.bincount(v, minlength=nf) == 1):
-            raise ValueError(f"free_of must number the {nf} free DOFs 0..{nf - 1} once each")
-        self.indptr, self.indices = indptr, indices
-        self.n = n
-        na, nb, pr, pc = entry_nodes(free_of, indptr, indices)
-        self.perm = self._order(n, na, nb)
-        pinv = np.empty(n, dtype=np.int64)
-        pinv[self.perm] = np.arange(n)
-        self.Ap, self.Ai, blk, diag_blk = block_pattern(n, pinv[na], pinv[nb])
-        self.nA = len(self.Ai)
-        # K[r, c] = K[c, r]: the entry lands at (p, q) of block (min, max), transposed when a > b
-        self.dst, self.dst_sym = entry_slots(pinv, na, nb, pr, pc, blk)
-        take = free_of.reshape(n, 3)[self.perm].reshape(-1)  # free DOF at (permuted node, component), -1 fixed
-        fixed_k, fixed_c = np.nonzero(take.reshape(n, 3) < 0)
-        self.ones = diag_blk[fixed_k] * 9 + fixed_c * 4
-        self.etree, Lnz = etree_counts(self.Ap, self.Ai)
-        self.Lp = np.zeros(n + 1, dtype=np.int64)
-        np.cumsum(Lnz, out=self.Lp[1:])
-        self.pos = np.empty(nf, dtype=np.int64)
-        free_at = np.flatnonzero(take >= 0)
-        self.pos[take[free_at]] = free_at
-        self.split = subtree_split(self.etree) if n >= BLOCK_THREADS_MIN_NODES else None
-
-    @staticmethod
-    def _order(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
-        """Elimination order of the node graph: CHOLMOD's nested dissection from ``BLOCK_ND_MIN_NODES`` nodes
-        when scikit-sparse is installed, else AMD (QDLDL's own ``amd_l_order``, called directly on the sorted
-        upper node pattern: the permutation ``qdldl.Solver(G).factors()[2]`` hands back, without QDLDL's
-        numeric factorization of G); :meth:`_order_reference` otherwise (and as the oracle)."""
-        if not (n >= BLOCK_ND_MIN_NODES and have_cholmod()):
-            amd = _qdldl_amd()
-            if amd is not None:
-                Gp, Gi, _, _ = block_pattern(n, na, nb, sorted_rows=True)
-                P = np.empty(n, dtype=np.int64)
-                if amd(n, Gp.ctypes.data, Gi.ctypes.data, P.ctypes.data, None, None) >= 0:  # AMD_OK(_BUT_JUMBLED)
-                    return P
-        return BlockPattern._order_reference(n, na, nb)
-
-    @staticmethod
-    def _order_reference(n: int, na: np.ndarray, nb: np.ndarray) -> np.ndarray:
-        """:meth:`_order` through SciPy and ``qdldl.Solver`` (AMD on a node Laplacian + I); RCM without qdldl."""
-        Gp, Gi, _, _ = block_pattern_numpy(n, na, nb)
-        vals = np.full(len(Gi), -1.0)
-        off = np.ones(len(Gi), dtype=bool)
-        off[Gp[:-1]] = False  # the diagonal leads every column
-        deg = np.diff(Gp) - 1 + np.bincount(Gi[off], minlength=n)
-        vals[Gp[:-1]] = deg + 1.0  # diagonally dominant: QDLDL's numeric pass meets no zero pivot
-        G = sp.csc_matrix((vals, Gi, Gp), shape=(n, n))
-        G.sort_indices()
-        if n >= BLOCK_ND_MIN_NODES and have_cholmod():
-            from sksparse.cholmod import analyze
-
-            return np.asarray(analyze(G.T.tocsc(), ordering_method="nesdis").P(), dtype=np.int64)
-        if _have_qdldl():
-            import qdldl
-
-            return np.asarray(qdldl.Solver(G, upper=True).factors()[2], dtype=np.int64)
-        from scipy.sparse.csgraph import reverse_cuthill_mckee
-
-        return np.asarray(reverse_cuthill_mckee((G + G.T).tocsr(), symmetric_mode=True), dtype=np.int64)
-
-    def matches(self, A: sp.csc_matrix) -> bool:
-        """True when ``A`` has the pattern this was built for."""
-        if A.indptr is self.indptr and A.indices is self.indices:
-            return True
-        return np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices)
 
 
 class Factor:
@@ -494,7 +169,7 @@ class Factor:
         self._check(upper_csc)
         self._nodes = nodes
         self.threads = backend_choice.threads(threads)
-        if backend in ("auto", "block") and nodes is not None and _have_block():
+        if backend in ("auto", "block") and nodes is not None and have_block():
             backend = "block"  # (_analyse leaves it for the size-based choice if nodes is for another pattern)
         elif backend == "block":
             backend = "auto"
@@ -506,6 +181,11 @@ class Factor:
         self.used = ""
         self.refactor(upper_csc)
 
+    @property
+    def nodes(self) -> BlockPattern | None:
+        """The node-block pattern given (its ``Lp`` (n + 1,) gives the block factor's column counts), or None."""
+        return self._nodes
+
     @classmethod
     def _by_size(cls, n: int) -> str:
         return cls._available("cholmod" if n >= CHOLMOD_MIN_DOF else "qdldl")
@@ -514,7 +194,7 @@ class Factor:
     def _available(backend: str) -> str:
         if backend == "cholmod" and not have_cholmod():
             backend = "qdldl"
-        if backend == "qdldl" and not _have_qdldl():
+        if backend == "qdldl" and not have_qdldl():
             backend = "superlu"
         return backend
 
@@ -572,7 +252,7 @@ class Factor:
                                  z=np.zeros((bp.n, 3)))
                 w = self._blk
                 # (the values' scatter: the pattern's arrays as addresses, once)
-                self._scatter = (_ck().scatter, (len(bp.dst), bp.dst.ctypes.data, bp.dst_sym.ctypes.data,
+                self._scatter = (ckernels().scatter, (len(bp.dst), bp.dst.ctypes.data, bp.dst_sym.ctypes.data,
                                                  w["Ab"].ctypes.data))
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
@@ -668,7 +348,7 @@ class Factor:
         work = [(w["Y"], w["mark"], w["yidx"], w["ebuf"], w["nxt"])]
         if "Y2" in w:
             work.append((w["Y2"], w["mark2"], w["yidx2"], w["ebuf2"], w["nxt"]))
-        fn = _ck().factor_rows
+        fn = ckernels().factor_rows
         # the arrays live as long as this pattern's work arrays: their addresses are taken once
         outs = [w["out"], w["out2"], w["out3"]]
         ptrs = [tuple(a.ctypes.data for a in common + (work[-1] if part == 1 else work[0]) + (w["D4"], outs[part]))
@@ -778,7 +458,7 @@ class Factor:
         """(x, all finite) of the block factor's solve (−x with ``negate``) (``b`` checked by :meth:`_rhs`)."""
         if self._solve_args is None:  # the pattern's arrays, as addresses, once
             bp, w = self._nodes, self._blk
-            self._solve_args = (_ck().solve_free, (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
+            self._solve_args = (ckernels().solve_free, (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
                                                   w["Dinv"].ctypes.data, bp.pos.ctypes.data, w["z"].ctypes.data))
         fn, fixed = self._solve_args
         x = np.empty(len(b))
