@@ -8,6 +8,8 @@ rule):
   independent layer of the same height;
 * no two modules import each other, directly or round a cycle;
 * every module of ``solver`` is in a layer (a new subpackage must be placed);
+* modules of ``solver`` import each other at module level only: an import inside a function is for an
+  optional or heavy third-party package, never a way round the order of imports;
 * ``solver`` (the physics and geometry) never imports ``snagstudio`` (the app, the command line, files).
 
 ``solver/__init__.py`` (the public API) stands above all layers and may import any of them.
@@ -154,6 +156,22 @@ def _violations(graph: dict[str, set[str]]) -> list[str]:
     return bad
 
 
+def _lazy_solver_imports(path: Path) -> list[int]:
+    """Lines of ``path`` where a function imports a module of ``solver``."""
+    out = []
+
+    def walk(node, inside):
+        for c in ast.iter_child_nodes(node):
+            if inside and isinstance(c, ast.ImportFrom) and (c.level or (c.module or "").split(".")[0] == "solver"):
+                out.append(c.lineno)
+            elif inside and isinstance(c, ast.Import) and any(a.name.split(".")[0] == "solver" for a in c.names):
+                out.append(c.lineno)
+            walk(c, inside or isinstance(c, (ast.FunctionDef, ast.AsyncFunctionDef)))
+
+    walk(ast.parse(path.read_text()), False)
+    return out
+
+
 def test_every_module_is_in_a_layer():
     unplaced = sorted(m for m in _modules() if m and _layer(m) is None)
     assert not unplaced, f"modules in no layer of LAYERS: {unplaced}"
@@ -167,6 +185,11 @@ def test_imports_run_down_the_layers():
 def test_no_import_cycles_in_solver():
     found = _cycles(_graph())
     assert found == [], found
+
+
+def test_solver_modules_import_each_other_at_module_level():
+    bad = {str(p.relative_to(ROOT)): lines for p in SOLVER.rglob("*.py") if (lines := _lazy_solver_imports(p))}
+    assert not bad, f"imports of solver modules inside functions (file: lines): {bad}"
 
 
 def test_solver_never_imports_the_app_or_the_command_line():
@@ -198,6 +221,7 @@ def test_the_checker_sees_what_it_must(tmp_path):
     assert _violations({"morph.x": {"geometry.target"}}) == [
         "solver.morph.x (layer morph) imports solver.geometry.target of the independent layer geometry"]
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [{"a", "b"}]
+    assert _lazy_solver_imports(f) == [2, 3]
 
 
 def _write(path: Path, text: str) -> Path:

@@ -42,6 +42,7 @@ from ..model.material import Material
 from ..model.snags import NoTrivialShape
 from ..model.weave import Weave
 from .state import FitnessRecord, pack
+from .symmetry import weave_symmetries
 
 log = logging.getLogger(__name__)
 
@@ -148,8 +149,6 @@ class SnagFitness:
         (:class:`solver.design.symmetry.Symmetries`, from :func:`solver.design.symmetry.weave_symmetries`): L takes the same
         value on a pattern and its images. Computed once (a few solves)."""
         if self._symmetries is None:
-            from .symmetry import weave_symmetries
-
             self._symmetries = weave_symmetries(self.weave, self.material)
         return self._symmetries
 

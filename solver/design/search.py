@@ -61,7 +61,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .ga import check_version, store_scores
+from .ga import check_version, run_ga, store_scores
 from .state import GAOptions, GAResult, GAState, pack, unpack
 from .executors import Evaluator as _Evaluator
 from .operators import next_generation
@@ -782,8 +782,6 @@ def run_search(
     solver.inverse.GAResult
         ``state`` is a :class:`SearchState` (or the GA's :class:`GAState`).
     """
-    from .ga import run_ga
-
     if method not in METHODS:
         raise ValueError(f"unknown search method {method!r}; choose from {', '.join(METHODS)}")
     if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
