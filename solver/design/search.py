@@ -1,7 +1,7 @@
 """search.py
-------------
+---------
 Search methods for the inverse design that spend rest-shape solves where they pay, beside the paper's GA
-(:func:`solver.inverse.run_ga`). All of them minimise the same fitness (paper eq. (4)) over binary design
+(:func:`solver.design.ga.run_ga`). All of them minimise the same fitness (paper eq. (4)) over binary design
 vectors θ (one bit per cell) and count their cost in *solves*: distinct patterns evaluated; a pattern seen
 before comes from the cache for free.
 
@@ -26,14 +26,14 @@ Methods (:data:`METHODS`):
     row (a randomised greedy start), a third of the time each.
 ``memetic``
     The paper's generation (rank scaling, stochastic uniform selection, elites, scattered crossover,
-    bit-flip mutation: :func:`solver.inverse.next_generation`) on a small population (``population``)
+    bit-flip mutation: :func:`solver.design.operators.next_generation`) on a small population (``population``)
     seeded with sparse patterns, with the same descent applied to the generation's best individual,
     which is written back (Lamarckian).
 
-``paper-ga`` is :func:`solver.inverse.run_ga` with the paper's settings; :func:`run_search` runs it too.
+``paper-ga`` is :func:`solver.design.ga.run_ga` with the paper's settings; :func:`run_search` runs it too.
 
 **Symmetry.** A fitness that knows the symmetries it is invariant under (``fitness.symmetries()``;
-:class:`solver.fitness.SnagFitness` gives its weave's, :func:`solver.symmetry.weave_symmetries`: the
+:class:`solver.design.fitness.SnagFitness` gives its weave's, :func:`solver.design.symmetry.weave_symmetries`: the
 quarter turns of a square sheet) has one pattern of each orbit solved; a pattern rotated onto a solved one
 is a cache hit, free like any other.
 
@@ -42,29 +42,31 @@ that ends the search once reached) end a run cleanly with the best pattern found
 callback stop it from outside.
 
 **Resume by replay.** The methods are deterministic functions of their seed and the fitness values they
-see. A checkpoint (:class:`SearchState`) holds the cache; resuming runs the method again from its start
+see. A checkpoint (:class:`~solver.design.searchstate.SearchState`) holds the cache; resuming runs the method again from its start
 with that cache, so every pattern evaluated before comes back without a solve, the run retraces its own
 path exactly and goes on where it stopped. A run resumed with a larger budget therefore ends exactly as a
 run given the larger budget from the start.
 
-Evaluation goes through the GA's back ends (serial, process pool, Dask; :class:`solver.inverse._Evaluator`);
+Evaluation goes through the GA's back ends (serial, process pool, Dask; :class:`solver.design.executors.Evaluator`);
 chunks do not depend on the number of workers, so a seeded run gives the same result on any of them.
+
+The options, the checkpoint state and the budgeted, cached evaluation are in :mod:`solver.design.searchstate`.
 """
 
 from __future__ import annotations
 
-import json
-import math
-import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import replace
 from typing import Any, Callable
 
 import numpy as np
 
-from .ga import check_version, run_ga, store_scores
-from .state import GAOptions, GAResult, GAState, pack, unpack
+from .ga import check_version, run_ga
+from .state import GAOptions, GAResult, GAState
 from .executors import Evaluator as _Evaluator
 from .operators import next_generation
+from .searchstate import (DEFAULT_CHUNK, DEFAULT_METHOD, HISTORY_KEYS, LINEAR_BEAM, LINEAR_DEPTH, METHODS, SearchOptions, SearchState,
+                          _Budget, _Stop, fitness_version_of, load_state, method_of)
+
 
 __all__ = [
     "METHODS",
@@ -76,321 +78,6 @@ __all__ = [
     "cell_neighbours",
     "fitness_version_of",
 ]
-
-#: search methods by name; ``paper-ga`` is solver.inverse.run_ga with the paper's settings
-METHODS = ("descent", "memetic", "paper-ga")
-DEFAULT_METHOD = "descent"
-
-STATE_FORMAT = "snagstudio-search-state/1"
-#: patterns evaluated together in a descent step (fixed: results must not depend on the worker count)
-DEFAULT_CHUNK = 8
-#: candidates of one neighbourhood tried, best-ranked first, before the descent moves on to the next one
-DEFAULT_SCAN = 24
-HISTORY_KEYS = ("generation", "best", "mean", "evaluations", "requests", "time")
-#: registered lattice points kept for the linearised step (a few kB each)
-POINTS_KEPT = 2048
-#: linearised step: flip sets of at most this many cells; descents of the model from this many best pairs
-LINEAR_DEPTH = 6
-LINEAR_BEAM = 16
-
-
-@dataclass(frozen=True)
-class SearchOptions:
-    """Settings of the ``descent`` and ``memetic`` methods.
-
-    Attributes
-    ----------
-    method : str
-        ``"descent"`` or ``"memetic"``.
-    seed : int
-        Seed of the one ``numpy.random.Generator`` the method draws from.
-    chunk : int
-        Patterns evaluated together in a descent step; the best improving one of the first chunk with an
-        improvement is taken. Fixed, not tied to the number of workers, so results do not depend on them.
-    perturb : int
-        Flips of a restart are 2 .. ``perturb`` (descent).
-    scan : int or None
-        At most this many candidates of the two-cell and the group neighbourhoods are tried, in the order of
-        their learned change in L, before the descent counts the pattern as a local optimum of it (None: all;
-        every single flip is always tried: a flip that was bad alone may be the one that completes a group). Keeps
-        a local optimum cheap to reach, so the budget pays for more restarts.
-    starts : int
-        Descent: the first descents start from this many of the best patterns of one snag or one group.
-    population : int
-        Population size of the memetic GA (the paper's operators; elites and crossover share derived as
-        in :class:`solver.inverse.GAOptions`).
-    max_seed_snags : int or None
-        Memetic GA: the initial patterns get 1 .. this many snags (None: an eighth of the cells, at least 2).
-    linearised : bool
-        Take the linearised step at local optima of single flips (:meth:`_Descent._linearised`), when the
-        fitness gives registered points and a residual (:class:`solver.fitness.SnagFitness` does).
-    symmetry : bool
-        Solve one pattern of each orbit of the symmetries the fitness is invariant under (its
-        ``symmetries()``, :func:`solver.symmetry.weave_symmetries` for :class:`solver.fitness.SnagFitness`):
-        a pattern rotated onto a solved one takes its fitness from the cache.
-    """
-
-    method: str = DEFAULT_METHOD
-    seed: int = 0
-    chunk: int | None = None
-    perturb: int = 3
-    scan: int | None = DEFAULT_SCAN
-    starts: int = 10
-    population: int = 30
-    max_seed_snags: int | None = None
-    linearised: bool = True
-    symmetry: bool = True
-
-    def __post_init__(self) -> None:
-        if self.method not in ("descent", "memetic"):
-            raise ValueError(f"search method must be 'descent' or 'memetic' here, got {self.method!r}")
-        for name, lo in (("seed", 0), ("perturb", 2), ("starts", 0), ("population", 4)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ValueError(f"search option {name} must be an integer >= {lo}, got {v!r}")
-        for name in ("linearised", "symmetry"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"search option {name} must be True or False, got {getattr(self, name)!r}")
-        v = self.chunk
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
-            raise ValueError(f"search option chunk must be an integer >= 1 or None, got {v!r}")
-        v = self.scan
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
-            raise ValueError(f"search option scan must be an integer >= 1 or None, got {v!r}")
-        v = self.max_seed_snags
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
-            raise ValueError(f"search option max_seed_snags must be an integer >= 1 or None, got {v!r}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def fitness_version_of(fitness) -> str | None:
-    """The fitness's ``version`` attribute (what made its values; stored in checkpoints), or None."""
-    v = getattr(fitness, "version", None)
-    return None if v is None else str(v)
-
-
-@dataclass
-class SearchState:
-    """Checkpoint of a ``descent`` or ``memetic`` run (resumed by replay, see the module docstring).
-
-    Attributes
-    ----------
-    options : SearchOptions
-    n_genes : int
-    fitness_version : str or None
-    generation : int
-        Descent steps or GA generations made (the ``generation`` column of the history).
-    history : dict of lists
-        Per step: ``generation``, ``best`` (best L so far), ``mean`` (mean L of the step's patterns),
-        ``evaluations`` (cumulative solves), ``requests`` (cumulative look-ups), ``time`` (cumulative s).
-    cache : dict bytes -> float
-        Fitness by packed pattern, in the order the patterns were solved.
-    failures : dict bytes -> str
-    best_theta : (P,) bool
-    best_score : float
-    population : (S, P) bool
-        The current pattern (descent, S = 1) or population (memetic).
-    scores : (S,) float
-    done : str or None
-    """
-
-    options: SearchOptions
-    n_genes: int
-    fitness_version: str | None
-    generation: int = 0
-    history: dict = field(default_factory=lambda: {k: [] for k in HISTORY_KEYS})
-    cache: dict = field(default_factory=dict)
-    failures: dict = field(default_factory=dict)
-    best_theta: np.ndarray | None = None
-    best_score: float = math.inf
-    population: np.ndarray | None = None
-    scores: np.ndarray | None = None
-    done: str | None = None
-
-    @property
-    def method(self) -> str:
-        return self.options.method
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """Plain numpy arrays for ``np.savez`` (no pickles), like :meth:`GAState.to_arrays`."""
-        nbytes = (self.n_genes + 7) // 8
-        keys, fkeys = list(self.cache), list(self.failures)
-        P = self.n_genes
-        pop = np.zeros((0, P), bool) if self.population is None else np.asarray(self.population, bool)
-        meta = {"format": STATE_FORMAT, "options": self.options.to_dict(), "n_genes": P,
-                "fitness_version": self.fitness_version, "generation": self.generation, "history": self.history,
-                "best_score": self.best_score if math.isfinite(self.best_score) else None, "done": self.done}
-        return {
-            "meta": np.array(json.dumps(meta)),
-            "cache_keys": np.frombuffer(b"".join(keys), dtype=np.uint8).reshape(len(keys), nbytes),
-            "cache_values": np.array([self.cache[k] for k in keys], dtype=np.float64),
-            "failure_keys": np.frombuffer(b"".join(fkeys), dtype=np.uint8).reshape(len(fkeys), nbytes),
-            "failure_messages": np.array([self.failures[k] for k in fkeys], dtype=str),
-            "best_theta": np.zeros(P, bool) if self.best_theta is None else np.asarray(self.best_theta, bool),
-            "population": pop,
-            "scores": np.zeros(len(pop)) if self.scores is None else np.asarray(self.scores, np.float64),
-        }
-
-    @classmethod
-    def from_arrays(cls, arrays) -> "SearchState":
-        meta = json.loads(str(arrays["meta"][()]))
-        if meta.get("format") != STATE_FORMAT:
-            raise ValueError(f"not a search checkpoint: format {meta.get('format')!r}")
-        P = int(meta["n_genes"])
-        ck = np.asarray(arrays["cache_keys"], dtype=np.uint8)
-        fk = np.asarray(arrays["failure_keys"], dtype=np.uint8)
-        best = meta["best_score"]
-        return cls(
-            options=SearchOptions(**meta["options"]), n_genes=P, fitness_version=meta.get("fitness_version"),
-            generation=int(meta["generation"]), history={k: list(v) for k, v in meta["history"].items()},
-            cache={bytes(k): float(v) for k, v in zip(ck, np.asarray(arrays["cache_values"], np.float64))},
-            failures={bytes(k): str(m) for k, m in zip(fk, np.asarray(arrays["failure_messages"]))},
-            best_theta=np.asarray(arrays["best_theta"], bool), best_score=math.inf if best is None else float(best),
-            population=np.asarray(arrays["population"], bool), scores=np.asarray(arrays["scores"], np.float64),
-            done=meta["done"])
-
-
-def load_state(arrays):
-    """A checkpoint of any method: :class:`GAState` (paper GA) or :class:`SearchState`."""
-    try:
-        fmt = json.loads(str(arrays["meta"][()])).get("format")
-    except (KeyError, ValueError, TypeError) as exc:
-        raise ValueError(f"not a design checkpoint (bad or missing 'meta'): {exc}") from exc
-    if fmt == STATE_FORMAT:
-        return SearchState.from_arrays(arrays)
-    return GAState.from_arrays(arrays)
-
-
-def method_of(state) -> str:
-    """``paper-ga`` for a :class:`GAState`, else the search state's method."""
-    return state.method if isinstance(state, SearchState) else "paper-ga"
-
-
-# ----------------------------------------------------------------------------------------------
-# budgeted, cached evaluation
-# ----------------------------------------------------------------------------------------------
-
-
-class _Stop(Exception):
-    """Unwinds a method when its budget ends (the reason is the message)."""
-
-
-class _Budget:
-    """Cache, solve count, budget and history of a replayed run.
-
-    ``seen`` are the patterns this run has requested so far, in order: the solves of the run (on a
-    replay most of them come from the checkpoint's cache). The budget is on ``len(seen)``.
-    """
-
-    def __init__(self, evaluate, state: SearchState, max_solves, time_limit, stop_below, should_stop,
-                 callback, saved_history, symmetries=None):
-        self.evaluate, self.state = evaluate, state
-        # the fitness's symmetries (solver.symmetry.Symmetries) or None: one pattern per orbit is solved
-        self.sym = symmetries
-        self.max_solves, self.time_limit, self.stop_below = max_solves, time_limit, stop_below
-        self.should_stop, self.callback = should_stop, callback
-        self.saved = saved_history  # history of the checkpoint: its times are kept on replay
-        self.seen: dict[bytes, None] = {}
-        self.requests = 0
-        self.t0 = time.perf_counter()
-        self.time_offset = float(saved_history["time"][-1]) if saved_history["time"] else 0.0
-        self.last_callback = -math.inf
-        self.best_key = None
-        self.points: dict[bytes, np.ndarray | None] = {}  # registered lattice points of recent patterns
-
-    def _keep_points(self, key: bytes, points) -> None:
-        self.points[key] = None if points is None else np.asarray(points, dtype=np.float64)
-        if len(self.points) > max(POINTS_KEPT, 2 * self.state.n_genes + 2):  # oldest first (insertion order)
-            del self.points[next(iter(self.points))]
-
-    def points_of(self, thetas: np.ndarray) -> list:
-        """Registered lattice points ((V, 3) float or None) of the rows of ``thetas`` ((B, P) bool), patterns
-        already scored in this run (a pattern's points are those of its orbit's solved pattern, relabelled).
-
-        A pattern whose points are not kept (scored from a resumed checkpoint's cache, or evicted) is
-        evaluated again for them: that costs time but no solve of the budget (its fitness is known), and
-        gives the same points, so a resumed run still retraces its path.
-        """
-        keys, which = self.canonical(np.asarray(thetas, dtype=bool))
-        missing = [k for k in dict.fromkeys(keys) if k not in self.points]
-        if missing:
-            for k, rec in zip(missing, self.evaluate(missing)):
-                self._keep_points(k, getattr(rec, "points", None))
-        out = []
-        for k, g in zip(keys, which):
-            y = self.points.get(k)
-            out.append(y if (y is None or g == 0) else y[self.sym.maps[g - 1][1]])
-        return out
-
-    def elapsed(self) -> float:
-        return self.time_offset + time.perf_counter() - self.t0
-
-    def canonical(self, thetas: np.ndarray) -> tuple[list[bytes], np.ndarray]:
-        """Cache keys of the rows of ``thetas`` ((B, P) bool), one per orbit of the fitness's symmetries
-        (:meth:`solver.symmetry.Symmetries.canonical`), and which symmetry gives each."""
-        if self.sym is None:
-            return [pack(t) for t in thetas], np.zeros(len(thetas), dtype=np.int64)
-        return self.sym.canonical(thetas)
-
-    def score(self, thetas: np.ndarray) -> np.ndarray:
-        """Fitness of each row of ``thetas`` ((B, P) bool) through the cache; (B,) float.
-
-        Raises _Stop when the budget ends; the patterns that fit in it are evaluated first.
-        """
-        st = self.state
-        thetas = np.asarray(thetas, dtype=bool).reshape(-1, st.n_genes)
-        keys = self.canonical(thetas)[0]
-        unseen = list(dict.fromkeys(k for k in keys if k not in self.seen))
-        must_solve = any(k not in st.cache for k in unseen)
-        if must_solve:  # replayed steps (everything cached) never stop on time or on request
-            if self.time_limit is not None and self.elapsed() >= self.time_limit:
-                raise _Stop("time limit reached")
-            if self.should_stop is not None and self.should_stop():
-                raise _Stop("stopped")
-        over = False
-        if self.max_solves is not None and len(self.seen) + len(unseen) > self.max_solves:
-            unseen = unseen[: max(self.max_solves - len(self.seen), 0)]
-            over = True
-        new = [k for k in unseen if k not in st.cache]
-        records = self.evaluate(new)
-        store_scores(st, new, records)
-        for k, rec in zip(new, records):
-            self._keep_points(k, getattr(rec, "points", None))
-        for k in unseen:
-            self.seen[k] = None
-            v = st.cache[k]
-            if v < st.best_score:
-                st.best_score, self.best_key = v, k
-                st.best_theta = unpack(k, st.n_genes)
-        if over:
-            self._record(keys, bool(new))
-            raise _Stop("solve budget reached")
-        self.requests += len(keys)
-        self._record(keys, bool(new))
-        if self.stop_below is not None and st.best_score <= self.stop_below:
-            raise _Stop("fitness reached stop_below")
-        return np.array([st.cache[k] for k in keys], dtype=np.float64)
-
-    def _record(self, keys, solved: bool) -> None:
-        st = self.state
-        h = st.history
-        i = len(h["generation"])
-        h["generation"].append(i)
-        h["best"].append(float(st.best_score))
-        vals = [st.cache[k] for k in keys if k in st.cache]
-        h["mean"].append(float(np.mean(vals)) if vals else float(st.best_score))
-        h["evaluations"].append(len(self.seen))
-        h["requests"].append(self.requests)
-        saved_t = self.saved["time"]
-        h["time"].append(float(saved_t[i]) if (i < len(saved_t) and not solved) else self.elapsed())
-        st.generation = i + 1
-        if solved and self.callback is not None and time.perf_counter() - self.last_callback >= 0.5:
-            self.last_callback = time.perf_counter()
-            if self.callback(st) is True:
-                raise _Stop("stopped by callback")
-
 
 # ----------------------------------------------------------------------------------------------
 # structure of the weave
@@ -521,7 +208,7 @@ class _Descent:
         """Flip sets predicted from the single-flip responses at a local optimum of single flips.
 
         With y the registered lattice points of x, s = n . (y - c) their point-to-plane residual on the target
-        (:meth:`solver.fitness.SnagFitness.signed_residual`) and g_p = n . (y_p - y) the change the flip of
+        (:meth:`solver.design.fitness.SnagFitness.signed_residual`) and g_p = n . (y_p - y) the change the flip of
         cell p made (every flip of x has just been solved), a set S of flips is predicted to give the residual
         s + Σ_{p∈S} g_p (the flip effects added as in a Gauss-Newton step, their registrations in them), so
 
@@ -756,7 +443,7 @@ def run_search(
     Parameters
     ----------
     fitness : callable (P,) bool -> float or FitnessRecord
-        As for :func:`solver.inverse.run_ga` (picklable for the process pool and Dask). Its ``version``
+        As for :func:`solver.design.ga.run_ga` (picklable for the process pool and Dask). Its ``version``
         attribute, if any, is stored in the checkpoint; a checkpoint of another version is refused.
     n_genes : int
     method : str
@@ -770,7 +457,7 @@ def run_search(
         Budget: at most this many solves (cache hits free), this many seconds of search (including the
         time before a resume), stop once the best L is at most this.
     executor, n_workers, mp_context
-        As for :func:`solver.inverse.run_ga`.
+        As for :func:`solver.design.ga.run_ga`.
     resume : SearchState or GAState, optional
         A checkpoint of the same method (from ``callback``); see the module docstring.
     callback : callable(state) -> bool or None
@@ -779,7 +466,7 @@ def run_search(
 
     Returns
     -------
-    solver.inverse.GAResult
+    solver.design.state.GAResult
         ``state`` is a :class:`SearchState` (or the GA's :class:`GAState`).
     """
     if method not in METHODS:
