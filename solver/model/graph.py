@@ -10,8 +10,6 @@ C union-find from the compiled extension (:mod:`solver.backend` chooses), or Sci
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .. import backend as _backend
 
@@ -20,6 +18,10 @@ __all__ = ["components", "components_scipy"]
 
 def components_scipy(n: int, s0: np.ndarray, s1: np.ndarray) -> tuple[int, np.ndarray]:
     """SciPy version of :func:`components` (the fallback and its test oracle)."""
+    # (imported here: where the C extension runs, a solve never needs scipy.sparse.csgraph)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     g = coo_matrix((np.ones(len(s0)), (s0, s1)), shape=(n, n))
     m, labels = connected_components(g, directed=False)
     return int(m), labels
