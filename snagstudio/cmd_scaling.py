@@ -3,7 +3,7 @@
 The runs and panels are described in :mod:`snagstudio.scaling`. Outputs in ``--out``:
 
     runs.csv               one row per run: parameters, solver stats, κ_x, κ_y of every measure
-                           (``solver.curvature.MEASURES``) on both node sets (all substrate nodes,
+                           (``solver.measure.curvature.MEASURES``) on both node sets (all substrate nodes,
                            and "offsnag": substrate nodes not on a snag's boundary either)
     fig4_<measure>[_offsnag].png   log-log panels like the paper's (|κ| in 1/mm)
     slopes.md              fitted log-log slopes with their fit range beside the paper's claims, and the
@@ -71,7 +71,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from solver.curvature import MEASURES
+    from solver.measure.curvature import MEASURES
     from solver.morph import PRESETS
     from snagstudio.errors import UsageError
     from snagstudio.provenance import provenance_line

@@ -1,7 +1,7 @@
 """targets.py
 --------------
 Target surfaces from files: load STL/PLY/OBJ (and anything trimesh or meshio reads) as a
-:class:`solver.deviation.Target`, in mm, optionally keeping only the largest connected piece; and cut
+:class:`solver.geometry.target.Target`, in mm, optionally keeping only the largest connected piece; and cut
 a patch the size of a sheet around a point of a larger scan.
 
 Patch cutting (:func:`cut_patch`): the centre is snapped to the surface; geodesic distances from it
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.deviation import Target
+from solver.geometry.target import Target
 
 __all__ = ["UNITS", "load_mesh", "load_target", "largest_piece", "cut_patch", "Patch", "save_mesh"]
 
@@ -135,7 +135,7 @@ def largest_piece(mesh):
 
 
 def load_target(path, *, units: str = "mm", scale: float | None = None, largest: bool = False, check_size: bool = True) -> Target:
-    """Read a mesh file as a :class:`solver.deviation.Target` (see :func:`load_mesh` for options)."""
+    """Read a mesh file as a :class:`solver.geometry.target.Target` (see :func:`load_mesh` for options)."""
     mesh = load_mesh(path, units=units, scale=scale, largest=largest, check_size=check_size)
     return Target(np.asarray(mesh.vertices), np.asarray(mesh.faces), name=mesh.metadata["name"])
 

@@ -8,7 +8,7 @@ cut list and, for every snag block, which ribbons to pull out and by how much an
 circumferential ribbon; the weaving order step by step (:mod:`~snagstudio.fabrication.text`).
 
 Lengths (:mod:`~snagstudio.fabrication.lengths`) follow the paper (section 2.1): a ribbon is ``(w + d) N_c``
-long, plus ``a`` for every wall square of a snag block it crosses (:mod:`solver.ribbons`), plus the end
+long, plus ``a`` for every wall square of a snag block it crosses (:mod:`solver.model.ribbons`), plus the end
 allowance at each open end. Cells go on paper as :mod:`~snagstudio.fabrication.layout` places them.
 
 Numbering on the sheet is 1-based: block ``k`` is ``solver.snag_blocks`` block ``k - 1``; ribbon

@@ -223,7 +223,7 @@ def sheet_figures(design, shape=None, cuts: CutList | None = None, pulls: BlockP
     list of matplotlib.figure.Figure
         Page 1 (pattern to scale), cut list and block pages, weaving order page.
     """
-    from solver.snags import snag_blocks
+    from solver.model.snags import snag_blocks
 
     weave, theta, mat = design.weave, design.theta, design.material
     a = float(mat.a)

@@ -37,7 +37,7 @@ def face_ribbon_labels(weave, labels) -> list[tuple[int, str, int, str]]:
     ----------
     weave : solver.Weave
     labels : (R,) str
-        Ribbon labels in :func:`solver.ribbons.ribbons` order.
+        Ribbon labels in :func:`solver.model.ribbons.ribbons` order.
 
     Returns
     -------
@@ -45,7 +45,7 @@ def face_ribbon_labels(weave, labels) -> list[tuple[int, str, int, str]]:
         "col": vertical ribbon of row ``index``; "row": horizontal ribbon of column ``index``. Sorted,
         one entry per (face, direction, index).
     """
-    from solver.ribbons import ribbons
+    from solver.model.ribbons import ribbons
 
     rb = ribbons(weave)
     addr = weave.address

@@ -2,7 +2,7 @@
 ribbons it pulls out and its circumferential ribbon.
 
 Lengths follow the paper (section 2.1): a ribbon is ``(w + d) N_c`` long, plus ``a`` for every wall
-square of a snag block it crosses (:mod:`solver.ribbons`), plus the end allowance at each open end.
+square of a snag block it crosses (:mod:`solver.model.ribbons`), plus the end allowance at each open end.
 Block numbering is ``solver.snag_blocks``'s (0-based); the sheet prints it 1-based.
 """
 
@@ -22,7 +22,7 @@ class CutList:
     label : (R,) str
         ``X1..`` / ``Y1..`` on sheets, ``R1..`` on other weaves.
     family : (R,) int64
-        ``solver.ribbons.ALONG_X`` (0), ``ALONG_Y`` (1), or -1 on non-sheet weaves.
+        ``solver.model.ribbons.ALONG_X`` (0), ``ALONG_Y`` (1), or -1 on non-sheet weaves.
     index : (R,) int64
         Ribbon index within its family (0-based).
     n_cells : (R,) int64
@@ -56,7 +56,7 @@ class BlockPulls:
     Attributes
     ----------
     ribbon : (K,) int64
-        Ribbon of each (ribbon, block) pair, in :func:`solver.ribbons.ribbons` order.
+        Ribbon of each (ribbon, block) pair, in :func:`solver.model.ribbons.ribbons` order.
     block : (K,) int64
         Block of the pair (0-based, ``solver.snag_blocks`` numbering); pairs sorted by block, ribbon.
     take_up : (K,) float64
@@ -98,7 +98,7 @@ def cut_list(weave, theta, material, end_allowance: float = 0.0) -> CutList:
     -------
     CutList
     """
-    from solver.ribbons import ribbon_lengths, ribbons
+    from solver.model.ribbons import ribbon_lengths, ribbons
 
     rb = ribbons(weave)
     a = float(material.a)
@@ -135,8 +135,8 @@ def block_pulls(weave, theta, material) -> BlockPulls:
     -------
     BlockPulls
     """
-    from solver.ribbons import circumferential_lengths, edge_neighbours, ribbons
-    from solver.snags import snag_blocks
+    from solver.model.ribbons import circumferential_lengths, edge_neighbours, ribbons
+    from solver.model.snags import snag_blocks
 
     theta = weave.pattern_to_theta(theta)
     a = float(material.a)

@@ -9,7 +9,7 @@ Fig. 4) and a 1 × N strip along y at the centre ("strip", right column). Panels
 
 Every run is an independent ``solver.solve``; runs shared by several panels (e.g. t = t0 and E = E0)
 are solved once (:func:`build_jobs`), in a process pool (:func:`run_study`). A run's row holds its parameters,
-solver stats and κ_x, κ_y of every measure (``solver.curvature.MEASURES``) on both node sets (all substrate
+solver stats and κ_x, κ_y of every measure (``solver.measure.curvature.MEASURES``) on both node sets (all substrate
 nodes, and "offsnag": substrate nodes not on a snag's boundary either); :func:`write_csv` and :func:`read_csv`
 keep them in ``runs.csv``. The model is not tuned: Mylar defaults and the solver preset given.
 """
@@ -99,7 +99,7 @@ def run_job(job: dict, preset: str = "final", stable: bool = True) -> dict:
     """Solve one run and measure it (top level so a process pool can pickle it). ``stable=False``: the path's end
     point instead of the stable rest shape (``solver.SolverOptions.stable``), for comparison."""
     import solver
-    from solver.curvature import all_curvatures, snag_corner_mask
+    from solver.measure.curvature import all_curvatures, snag_corner_mask
 
     mat0 = solver.Material()
     mat = mat0.replace(t=mat0.t * job["t_factor"], E=mat0.E * job["E_factor"])
