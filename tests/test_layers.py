@@ -177,6 +177,13 @@ def test_every_module_is_in_a_layer():
     assert not unplaced, f"modules in no layer of LAYERS: {unplaced}"
 
 
+def test_every_subpackage_is_a_package():
+    # setuptools' find_packages (pyproject.toml) installs only folders with an __init__.py
+    missing = sorted(str(d.relative_to(ROOT)) for d in SOLVER.rglob("*") if d.is_dir() and any(d.glob("*.py"))
+                     and not (d / "__init__.py").exists())
+    assert not missing, f"folders of solver without __init__.py: {missing}"
+
+
 def test_imports_run_down_the_layers():
     bad = _violations(_graph())
     assert not bad, "\n".join(bad)
