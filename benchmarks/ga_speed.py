@@ -42,7 +42,7 @@ def time_split(fitness, patterns: np.ndarray, preset: str | None = None) -> dict
 
     Parameters
     ----------
-    fitness : solver.fitness.SnagFitness
+    fitness : solver.design.fitness.SnagFitness
     patterns : (K, P) bool
         Design vectors.
     preset : str, optional
@@ -153,13 +153,14 @@ def _trivial_fitness(theta):
 
 
 def pool_round_trip(n_genes: int, n_workers: int, n_tasks: int = 1000) -> float:
-    """Seconds per task of the GA's process pool (:class:`solver.inverse._Evaluator`, the path
+    """Seconds per task of the GA's process pool (:class:`solver.design.executors.Evaluator`, the path
     :func:`run_ga` uses) on a fitness that costs nothing: packing, pickling, IPC and unpacking."""
-    from solver.inverse import _Evaluator, pack
+    from solver.design.executors import Evaluator
+    from solver.design.state import pack
 
     rng = np.random.default_rng(0)
     keys = [pack(rng.random(n_genes) < 0.4) for _ in range(n_tasks)]
-    with _Evaluator(_trivial_fitness, n_genes, "process", n_workers, None) as evaluate:
+    with Evaluator(_trivial_fitness, n_genes, "process", n_workers, None) as evaluate:
         evaluate(keys[:2 * n_workers])  # workers started
         t0 = time.perf_counter()
         evaluate(keys)
@@ -189,8 +190,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from snagstudio.design_run import history_csv as _history_csv, npz_bytes as _npz_bytes, run_design as design
-    from solver.fitness import SnagFitness
-    from solver.inverse import GAState
+    from solver.design.fitness import SnagFitness
+    from solver.design.state import GAState
 
     command = "python benchmarks/ga_speed.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     load_start = os.getloadavg()
@@ -298,7 +299,7 @@ def main() -> None:
         # what the solves of the whole run cost, and what the compiled kernels alone would take
         keys = list(res.ga.state.cache)
         rng = np.random.default_rng(args.seed)
-        from solver.inverse import unpack
+        from solver.design.state import unpack
 
         sample = np.array([unpack(keys[i], res.weave.n_cells) for i in rng.choice(len(keys), min(200, len(keys)), replace=False)])
         ks = kernel_split(fit, sample)

@@ -44,7 +44,7 @@ def register(subparsers) -> None:
     from snagstudio.cmd_solve import add_material_arguments, add_max_cells_argument, add_preset_argument
     from snagstudio.errors import finite_float, int_at_least
     from snagstudio.design import WEAVE_SPEC_HELP
-    from solver.search import DEFAULT_METHOD, METHODS
+    from solver.design.search import DEFAULT_METHOD, METHODS
 
     p = subparsers.add_parser(
         "design", help="inverse design: find the snag pattern whose rest shape fits a target",
@@ -167,7 +167,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
 
         base = load_design(weave, check_target=False).material  # the design's ribbons, not Mylar's
     elif old.get("material"):
-        from solver.material import Material
+        from solver.model.material import Material
 
         base = Material.from_dict(old["material"])
     material = material_from_args(args, base=base)

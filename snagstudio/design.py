@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from solver.material import Material
+from solver.model.material import Material
 
 WEAVE_KINDS = ("sheet", "cone", "saddle", "column")
 #: parameters of each weave kind, in order (design-file keys, ``solver.weaves3d`` arguments)
@@ -144,8 +144,8 @@ def weave_key(spec: dict) -> tuple:
 
 @functools.lru_cache(maxsize=16)
 def weave_of_key(key: tuple):
-    from solver import weaves3d
-    from solver.weave import sheet
+    from solver.model import weaves3d
+    from solver.model.weave import sheet
 
     kind, values = key[0], key[1:]
     p = dict(zip(WEAVE_PARAMS[kind], values))

@@ -98,7 +98,7 @@ def parse_design(data, source: str = "<design>", base_dir=None, check_target: bo
     ValueError
         Naming ``source`` and the bad key, value or cell.
     """
-    from solver.material import Material
+    from solver.model.material import Material
 
     where = source
     if not isinstance(data, dict):

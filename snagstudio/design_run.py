@@ -179,7 +179,7 @@ def resolve_options(ga_options=None, population: int | None = None, generations:
     -------
     solver.inverse.GAOptions
     """
-    from solver.inverse import GAOptions
+    from solver.design.state import GAOptions
 
     base = ga_options if ga_options is not None else GAOptions()
     if not isinstance(base, GAOptions):
@@ -276,8 +276,8 @@ def run_design(
     time_limit : float, optional
         End the search after this many seconds of search, counted over the whole run.
     """
-    from solver.fitness import SnagFitness
-    from solver.search import DEFAULT_METHOD, METHODS, SearchOptions, load_state, method_of, run_search
+    from solver.design.fitness import SnagFitness
+    from solver.design.search import DEFAULT_METHOD, METHODS, SearchOptions, load_state, method_of, run_search
     from snagstudio.errors import UsageError
 
     options = resolve_options(ga_options, population, generations, seed)  # bad settings fail first
@@ -344,7 +344,7 @@ def run_design(
         if resume_state.n_genes != weave.n_cells:
             raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
                              f"has {weave.n_cells}")
-        from solver.inverse import check_version
+        from solver.design.ga import check_version
         from snagstudio.errors import InputError
 
         try:
@@ -525,7 +525,7 @@ def check_weave_fits_target(weave, material, V, what: str = "the weave", target:
     against the target surface, so a sheet much smaller than the target "fits" anywhere on it and one
     much larger cannot fit at all: either way its value says nothing about making the target.
     """
-    from solver.material import Material
+    from solver.model.material import Material
 
     a = (material if material is not None else Material()).a
     pts = np.asarray(weave.points, dtype=np.float64)
@@ -547,7 +547,7 @@ def check_weave_fits_target(weave, material, V, what: str = "the weave", target:
 
 def _resolve_weave(weave, size):
     """(Weave, spec text or None) of a run: the ``weave`` spec / Weave, or an M x N sheet from ``size``."""
-    from solver.weave import Weave
+    from solver.model.weave import Weave
     from snagstudio.design import build_weave, parse_weave_spec, weave_spec_text
 
     if weave is None:

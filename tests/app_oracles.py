@@ -7,7 +7,7 @@ import numpy as np
 
 from snagstudio.app.overlay import COLORMAP
 from snagstudio.app.scene import _sort_segments
-from solver.weave import Weave
+from solver.model.weave import Weave
 
 def line_cells_reference(a, b) -> np.ndarray:
     """Slow obvious version of :func:`snagstudio.app.painting.line_cells`: step the long axis, round the short one by hand."""

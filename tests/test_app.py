@@ -31,7 +31,7 @@ from snagstudio.app.painting import (
 )
 from snagstudio.app.solving import SolveWorker, trivial_rest_shape
 from snagstudio.app.state import DesignState
-from solver.material import Material
+from solver.model.material import Material
 
 cell = st.tuples(st.integers(-20, 20), st.integers(-20, 20))
 
@@ -253,8 +253,8 @@ def test_autosave_thread(tmp_path):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(1, 7), st.integers(1, 7), st.integers(0, 2**31 - 1))
 def test_block_outline_matches_reference(M, N, seed):
-    from solver.snags import snag_blocks
-    from solver.weave import sheet
+    from solver.model.snags import snag_blocks
+    from solver.model.weave import sheet
 
     p = np.random.default_rng(seed).random((M, N)) < 0.4
     block = snag_blocks(sheet(M, N), p)[0].reshape(M, N)
@@ -482,16 +482,16 @@ def test_pick_mesh_point():
 
 @pytest.fixture(scope="module")
 def small_target():
-    from solver.targets import sphere_cap
+    from solver.geometry.targets import sphere_cap
 
     return sphere_cap(60.0, size=31.5, resolution=9)  # a 3 x 3 sheet's size
 
 
 def test_overlay_matches_the_core_fitness(small_target):
     import solver
-    from solver.fitness import SnagFitness
-    from solver.ribbons import mean_ribbon_length
-    from solver.smooth import smoothed_surface
+    from solver.design.fitness import SnagFitness
+    from solver.model.ribbons import mean_ribbon_length
+    from solver.geometry.smooth import smoothed_surface
 
     p = np.zeros((3, 3), bool)
     p[1, 1] = True
@@ -611,9 +611,9 @@ def test_server_cut_patch_by_clicking_the_scan(app):
 
 def test_the_inverse_tab_opens_with_the_librarys_method_and_offers_the_papers_ga(app):
     from snagstudio.app.tabs.inverse import DEFAULT_BUDGET
-    from solver.fitness import DEFAULT_LAMBDA
-    from solver.inverse import GAOptions
-    from solver.search import DEFAULT_METHOD, SearchOptions
+    from solver.design.fitness import DEFAULT_LAMBDA
+    from solver.design.state import GAOptions
+    from solver.design.search import DEFAULT_METHOD, SearchOptions
 
     s = app.run_settings()
     assert s["method"] == DEFAULT_METHOD and s["options"] == SearchOptions(method=DEFAULT_METHOD, seed=0)
@@ -935,7 +935,7 @@ def test_board_lays_faces_out_like_the_fabrication_sheet(kind, params):
 
 
 def test_board_and_outline_of_a_block_spanning_a_fold():
-    from solver.ribbons import edge_neighbours
+    from solver.model.ribbons import edge_neighbours
 
     d = _design("cone", {"n": 3}).with_pattern(np.zeros(27, bool))
     index = cell_index(d)
@@ -1068,8 +1068,8 @@ def test_server_rectangle_and_mirror_on_cone_faces(tmp_path):
 
 def test_overlay_registers_a_cone_against_its_own_rest_shape():
     import solver
-    from solver.deviation import Target
-    from solver.smooth import smoothed_surface
+    from solver.geometry.target import Target
+    from solver.geometry.smooth import smoothed_surface
 
     d = _design("cone", {"n": 3}).with_pattern(np.zeros(27, bool))
     theta = np.zeros(27, bool)
@@ -1086,7 +1086,7 @@ def test_overlay_registers_a_cone_against_its_own_rest_shape():
 def test_server_ga_run_on_a_cone_and_apply(tmp_path):
     import solver
     from snagstudio.targets import save_mesh
-    from solver.smooth import smoothed_surface
+    from solver.geometry.smooth import smoothed_surface
 
     app = _cone_app(tmp_path, n=2)
     try:
@@ -1484,7 +1484,7 @@ def test_the_inverse_tab_estimates_solves_and_time_before_a_run(tmp_path):
     pytest.importorskip("viser")
     from snagstudio.app.server import SnagStudioApp
     from snagstudio.targets import save_mesh
-    from solver.targets import sphere_cap
+    from solver.geometry.targets import sphere_cap
 
     a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05, work_dir=tmp_path).start()
     try:
@@ -1546,7 +1546,7 @@ def test_a_saved_design_names_its_target_beside_it(app, tmp_path):
     reader from any folder, and uploaded back into the app it finds the target in the work folder."""
     from snagstudio import design_file as df
     from snagstudio.targets import save_mesh
-    from solver.targets import sphere_cap
+    from solver.geometry.targets import sphere_cap
 
     cap = sphere_cap(60.0, size=94.5, resolution=9)
     save_mesh(tmp_path / "cap.ply", cap.vertices, cap.faces)
@@ -1576,7 +1576,7 @@ def test_a_saved_design_names_its_target_beside_it(app, tmp_path):
 def test_block_numbers_stay_within_their_cells_on_any_board(app):
     """Block numbers are sized in the scene as a fraction of a cell (a 30 x 30 board's numbers are as small as its
     cells) and keep the fabrication sheet's numbering."""
-    from solver.snags import snag_blocks
+    from solver.model.snags import snag_blocks
 
     for size in (9, 30):
         app.state.set_size(size, size)

@@ -32,8 +32,8 @@ from snagstudio.design import (  # noqa: F401  (the weave names every app module
     weave_of_key,
 )
 from snagstudio.patterns import write_atomic
-from solver.material import Material
-from solver.weave import Weave
+from solver.model.material import Material
+from solver.model.weave import Weave
 
 MAX_SHEET = 60  # cells per side; more makes the browser and the solver crawl
 MAX_CELLS = MAX_SHEET * MAX_SHEET  # any weave: no more cells than the largest sheet

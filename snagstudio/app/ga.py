@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from snagstudio.design import TargetRef, build_weave, check_weave_spec, parse_weave_spec
-from solver.search import DEFAULT_METHOD, METHODS
+from solver.design.search import DEFAULT_METHOD, METHODS
 
 log = logging.getLogger("snagstudio.app")
 
@@ -173,7 +173,7 @@ class GARun:
     @staticmethod
     def read_status(out: Path) -> GAStatus:
         """Status of a run from its files (checkpoint, run.json, summary.json if it finished)."""
-        from solver.search import load_state, method_of
+        from solver.design.search import load_state, method_of
 
         with np.load(out / "checkpoint.npz") as z:
             st = load_state(z)
@@ -231,7 +231,7 @@ class GARun:
         preset : str
             Solver preset of the search.
         """
-        from solver.fitness import DEFAULT_LAMBDA
+        from solver.design.fitness import DEFAULT_LAMBDA
 
         if self.running:
             raise ValueError("a design run is already going; stop it first")
@@ -282,7 +282,7 @@ class GARun:
         out = self.latest_run()
         if out is None:
             raise ValueError("there is no design run with a checkpoint to resume")
-        from solver.material import Material
+        from solver.model.material import Material
 
         info = json.loads((out / "run.json").read_text(encoding="utf-8"))
         app_info = _app_info(out)
@@ -377,8 +377,8 @@ class GARun:
 
 def check_run(method: str, options, lam, workers, max_solves) -> None:
     """ValueError naming the first bad setting of a run (before any folder is made)."""
-    from solver.inverse import GAOptions
-    from solver.search import SearchOptions
+    from solver.design.state import GAOptions
+    from solver.design.search import SearchOptions
 
     if method not in METHODS:
         raise ValueError(f"search method must be one of {', '.join(METHODS)}, got {method!r}")

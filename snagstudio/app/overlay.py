@@ -233,10 +233,10 @@ def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Ov
     ValueError
         From the core, e.g. when every cell is snagged and no substrate is left to compare.
     """
-    from solver.deviation import shape_deviation
-    from solver.fitness import DEFAULT_LAMBDA
+    from solver.measure.deviation import shape_deviation
+    from solver.design.fitness import DEFAULT_LAMBDA
     from solver.model.ribbons import mean_ribbon_length
-    from solver.smooth import smoothed_surface
+    from solver.geometry.smooth import smoothed_surface
 
     t0 = time.perf_counter()
     lam = DEFAULT_LAMBDA if lam is None else float(lam)
@@ -259,8 +259,8 @@ def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Ov
 def warm_up_kernels(shape) -> float:
     """Run the core's deviation kernels once (imports and first-use setup) with a throw-away registration
     of ``shape`` on a small sphere cap, so the first real target is not slow. Returns the seconds it took."""
-    from solver.deviation import shape_deviation
-    from solver.targets import sphere_cap
+    from solver.measure.deviation import shape_deviation
+    from solver.geometry.targets import sphere_cap
 
     t0 = time.perf_counter()
     pts = np.asarray(shape.nodes, dtype=np.float64)

@@ -15,8 +15,8 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from solver.material import Material
-from solver.snags import snag_blocks
+from solver.model.material import Material
+from solver.model.snags import snag_blocks
 
 from .design import (  # noqa: F401  (the names every app module reads the design through)
     DEFAULT_WEAVE_PARAMS,

@@ -50,7 +50,7 @@ class SceneView:
         key = (design.weave_key, design.theta.tobytes())
         hit = self._blocks_cache.get(key)
         if hit is None:
-            from solver.snags import snag_blocks
+            from solver.model.snags import snag_blocks
 
             block, n = snag_blocks(design.weave, design.theta)
             hit = (np.asarray(block).reshape(-1), int(n))

@@ -255,7 +255,7 @@ def test_a_budgeted_descent_shows_best_l_against_solves_and_its_best_shape(app, 
     """The Inverse tab's default method on a 3 x 3 sheet and a small cap, with a solve budget typed into the page:
     the run spends exactly that budget, the page shows best L and the solves used, the plot of best L against
     solves appears, and the best pattern's shape stands behind the board."""
-    from solver.targets import sphere_cap
+    from solver.geometry.targets import sphere_cap
     from snagstudio.targets import save_mesh
 
     cap = sphere_cap(60.0, size=31.5, resolution=9)

@@ -18,9 +18,9 @@ import time
 
 import numpy as np
 
-from solver.fitness import DEFAULT_LAMBDA
-from solver.inverse import GAOptions
-from solver.search import DEFAULT_METHOD, METHODS
+from solver.design.fitness import DEFAULT_LAMBDA
+from solver.design.state import GAOptions
+from solver.design.search import DEFAULT_METHOD, METHODS
 
 from .. import overlay as ov
 from ..ga import default_workers
@@ -141,7 +141,7 @@ class InverseTab:
         """The Inverse tab's run: ``method``, ``options`` (the library's :class:`solver.inverse.GAOptions` or
         :class:`solver.search.SearchOptions`), ``lam``, ``workers`` and ``max_solves`` (None: no budget), as
         :meth:`GARun.start` takes them. ValueError naming a bad setting."""
-        from solver.search import SearchOptions
+        from solver.design.search import SearchOptions
 
         vals = {}
         for name, label, *_ in RUN_FIELDS + GA_FIELDS:

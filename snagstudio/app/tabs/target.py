@@ -255,7 +255,7 @@ class TargetTab:
         self.kernels_warm = True
 
     def _lam(self) -> float:
-        from solver.fitness import DEFAULT_LAMBDA
+        from solver.design.fitness import DEFAULT_LAMBDA
 
         h = getattr(self, "ga_inputs", {}).get("lam")
         try:
