@@ -1,6 +1,6 @@
 """Recovery benchmark of the inverse-design search methods: can a method find a known pattern again?
 
-    python benchmarks/recovery.py [--quick] [--methods descent,memetic,paper-ga] [--seeds 0,1,2]
+    python benchmarks/recovery.py [--quick] [--methods descent,paper-ga] [--seeds 0,1,2]
                                   [--families 7x7,9x9,13x13,cone5] [--no-scans] [--merge]
                                   [--workers 2] [--out benchmarks/results] [--targets-dir DIR]
 
@@ -352,7 +352,7 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few targets and seeds, small budgets (minutes)")
-    ap.add_argument("--methods", default="descent,memetic,paper-ga")
+    ap.add_argument("--methods", default="descent,paper-ga")
     ap.add_argument("--seeds", default=None, help="default 0,1,2 (quick: 0)")
     ap.add_argument("--families", default=None, help="e.g. 7x7,9x9 (default all)")
     ap.add_argument("--no-scans", action="store_true", help="leave out the calf and forearm patches")

@@ -1,7 +1,7 @@
 """design_run.py
 ----------------
 One inverse-design run, as a library function: target -> fitness (paper eq. (4), :mod:`solver.fitness`) ->
-search (:func:`solver.search.run_search`: ``descent`` by default, ``memetic`` or the paper's GA) -> the best
+search (:func:`solver.search.run_search`: ``descent`` by default, or the paper's GA) -> the best
 pattern re-solved at the final preset, with every file a run keeps in its folder.
 
 :func:`run_design` is what ``snagstudio design`` (:mod:`snagstudio.cmd_design`) and the web app's Inverse tab
@@ -255,7 +255,7 @@ def run_design(
         All GA settings (paper defaults when omitted); ``population``/``generations``/``seed``
         given here override their fields.
     search_options : solver.search.SearchOptions, optional
-        Settings of the ``descent`` and ``memetic`` methods (default ``SearchOptions(method, seed)``); a
+        Settings of the ``descent`` method (default ``SearchOptions(method, seed)``); a
         resumed run keeps its checkpoint's.
     progress : bool
         Show a tqdm progress bar with the best fitness.
@@ -268,7 +268,7 @@ def run_design(
         Refuse (ValueError) a sheet whose flat size is less than half or more than twice the target's
         (:func:`check_weave_fits_target`): its fitness would not say how well it makes the target.
     method : str, optional
-        ``"descent"``, ``"memetic"`` or ``"paper-ga"`` (:data:`solver.search.METHODS`). Default: the
+        ``"descent"`` or ``"paper-ga"`` (:data:`solver.search.METHODS`). Default: the
         checkpoint's method on resume, ``"paper-ga"`` when GA settings (``population``, ``generations``,
         ``ga_options``) are given, else :data:`solver.search.DEFAULT_METHOD`.
     max_solves : int, optional

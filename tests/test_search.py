@@ -67,7 +67,7 @@ def test_neighbours_and_lines_of_a_sheet():
     assert len({tuple(g) for g in groups}) == len(groups)
 
 
-@pytest.mark.parametrize("method", ["descent", "memetic"])
+@pytest.mark.parametrize("method", ["descent"])
 def test_methods_find_the_brute_forced_optimum(method):
     fit = Linear()
     _, values = brute_force(fit, fit.P)
@@ -84,7 +84,7 @@ def test_methods_find_the_brute_forced_optimum(method):
         assert fit.calls == res.n_evaluations <= 400  # every solve counted once, cache hits free
 
 
-@pytest.mark.parametrize("method", ["descent", "memetic"])
+@pytest.mark.parametrize("method", ["descent"])
 def test_budget_then_resume_equals_one_longer_run(method):
     w = solver.sheet(4, 4)
     opts = SearchOptions(method=method, seed=2)
@@ -139,7 +139,7 @@ def test_time_limit_and_stop_request_end_cleanly():
     assert time.perf_counter() - t0 < 3.0 and 0 < res.n_evaluations < 300
     assert res.state.history["time"][-1] >= 0.3 - 1e-9 or res.n_evaluations == fit.calls
     seen = []
-    res = run_search(Linear(), 16, "memetic", weave=w, executor="serial", should_stop=lambda: len(seen) > 0,
+    res = run_search(Linear(), 16, "descent", weave=w, executor="serial", should_stop=lambda: len(seen) > 0,
                      callback=lambda s: seen.append(s.history["evaluations"][-1]))
     assert res.reason == "stopped" and res.n_evaluations > 0
     assert np.isfinite(res.best_score) and res.best_theta.shape == (16,)
@@ -171,8 +171,10 @@ def test_bad_arguments_name_the_problem():
     with pytest.raises(ValueError, match="perturb"):
         SearchOptions(perturb=1)
     done = run_search(fit, 16, "descent", max_solves=10, executor="serial")
-    with pytest.raises(ValueError, match="method 'descent', not 'memetic'"):
-        run_search(fit, 16, "memetic", resume=done.state, executor="serial")
+    with pytest.raises(ValueError, match="method 'descent', not 'paper-ga'"):
+        run_search(fit, 16, "paper-ga", resume=done.state, executor="serial")
+    with pytest.raises(ValueError, match="unknown search method 'memetic'"):
+        run_search(fit, 16, "memetic")
     with pytest.raises(ValueError, match="not a design checkpoint"):
         load_state({})
     assert DEFAULT_METHOD in METHODS and "paper-ga" in METHODS

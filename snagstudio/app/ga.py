@@ -3,7 +3,7 @@
 Inverse-design runs inside the app server, with no viser in sight.
 
 A :class:`GARun` runs :func:`snagstudio.design_run.run_design` (the search of ``solver.search`` on the
-paper's fitness, ``solver.fitness``: ``descent`` by default, ``memetic`` or the paper's GA) on its own
+paper's fitness, ``solver.fitness``: ``descent`` by default, or the paper's GA) on its own
 thread, so a run lives in the server and survives a closed browser tab. The run writes a checkpoint after
 every generation or search step into its folder; a stopped run (or one cut short by a server restart) is
 resumed from it with :meth:`GARun.resume`. The app reads :meth:`GARun.status` (a snapshot copied under a
@@ -220,14 +220,14 @@ class GARun:
             "n": 4}``).
         method : str
             One of :data:`solver.search.METHODS`.
-        options : solver.inverse.GAOptions (paper-ga) or solver.search.SearchOptions (descent, memetic), optional
+        options : solver.inverse.GAOptions (paper-ga) or solver.search.SearchOptions (descent), optional
             The library's settings of the method (defaults: the paper's GA, ``SearchOptions(method)``).
         lam : float, optional
             Sparsity weight λ, mm² per snag (default :data:`solver.fitness.DEFAULT_LAMBDA`, the paper's 0.3).
         workers : int
             Worker processes; 0: every core, 1: in the server process.
         max_solves : int, optional
-            Solve budget (cache hits free); required by ``descent`` and ``memetic``, which otherwise go on.
+            Solve budget (cache hits free); required by ``descent``, which otherwise goes on.
         preset : str
             Solver preset of the search.
         """

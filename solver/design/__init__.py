@@ -2,7 +2,7 @@
 section 5).
 
 * :mod:`.fitness` L(θ) = deviation of the rest shape from the target + λ · number of snags (paper eq. (4));
-* :mod:`.search` the searches over patterns (``descent``, ``memetic``, the paper's GA), with
+* :mod:`.search` the searches over patterns (``descent``, the paper's GA), with
   :mod:`.searchstate` (their options, budget and resumable state) and :mod:`.symmetry` (one solve per orbit of
   the weave's symmetries);
 * :mod:`.ga` the paper's genetic algorithm (MATLAB ``ga`` settings), with :mod:`.operators` (selection,

@@ -24,12 +24,6 @@ Methods (:data:`METHODS`):
     first descents the search restarts from the best pattern with 2 or 3 random flips near its snags, from
     the best with a row of 2-4 snags added, or from the bare sheet with one of the 8 best single snags or a
     row (a randomised greedy start), a third of the time each.
-``memetic``
-    The paper's generation (rank scaling, stochastic uniform selection, elites, scattered crossover,
-    bit-flip mutation: :func:`solver.design.operators.next_generation`) on a small population (``population``)
-    seeded with sparse patterns, with the same descent applied to the generation's best individual,
-    which is written back (Lamarckian).
-
 ``paper-ga`` is :func:`solver.design.ga.run_ga` with the paper's settings; :func:`run_search` runs it too.
 
 **Symmetry.** A fitness that knows the symmetries it is invariant under (``fitness.symmetries()``;
@@ -63,7 +57,6 @@ import numpy as np
 from .ga import check_version, run_ga
 from .state import GAOptions, GAResult, GAState
 from .executors import Evaluator as _Evaluator
-from .operators import next_generation
 from .searchstate import (DEFAULT_CHUNK, DEFAULT_METHOD, HISTORY_KEYS, LINEAR_BEAM, LINEAR_DEPTH, METHODS, SearchOptions, SearchState,
                           _Budget, _Stop, fitness_version_of, load_state, method_of)
 
@@ -400,27 +393,6 @@ def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
             raise _Stop("no unseen patterns left near the best")
 
 
-def _run_memetic(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups, model) -> None:
-    st = ev.state
-    go = GAOptions(population_size=opts.population, max_generations=10**9, seed=opts.seed)
-    # sparse seeds: with λ per snag the good patterns have few snags (the paper seeds 1 .. P ones)
-    pop = np.zeros((opts.population, P), dtype=bool)
-    kmax = opts.max_seed_snags or max(2, P // 8)
-    k = rng.integers(1, min(kmax, P) + 1, size=len(pop) - 1)
-    ranks = np.argsort(rng.random((len(pop) - 1, P)), axis=1)
-    pop[0] = False
-    pop[1:] = ranks < k[:, None]
-    scores = ev.score(pop)
-    desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan, *model)
-    while True:
-        i = int(np.argmin(scores))
-        x, fx = desc.run(pop[i].copy(), float(scores[i]))
-        pop[i], scores[i] = x, fx
-        st.population, st.scores = pop.copy(), scores.copy()
-        pop = next_generation(pop, scores, go, rng)
-        scores = ev.score(pop)
-
-
 def run_search(
     fitness: Callable[[np.ndarray], Any],
     n_genes: int,
@@ -447,8 +419,8 @@ def run_search(
         attribute, if any, is stored in the checkpoint; a checkpoint of another version is refused.
     n_genes : int
     method : str
-        ``"descent"`` (default), ``"memetic"`` or ``"paper-ga"``.
-    options : SearchOptions (descent, memetic) or GAOptions (paper-ga), optional
+        ``"descent"`` (default) or ``"paper-ga"``.
+    options : SearchOptions (descent) or GAOptions (paper-ga), optional
         Defaults: ``SearchOptions(method=method)``, the paper's ``GAOptions()``.
     weave : solver.Weave, optional
         Gives the moves' neighbourhood (cells sharing a corner). Without it the cells are taken as a row
@@ -522,8 +494,7 @@ def run_search(
     with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
         ev = _Budget(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved, symmetries)
         try:
-            (_run_descent if method == "descent" else _run_memetic)(ev, options, n_genes, neighbours, rng, lines,
-                                                                    groups, model)
+            _run_descent(ev, options, n_genes, neighbours, rng, lines, groups, model)
         except _Stop as stop:
             state.done = str(stop)
     if state.population is None and state.best_theta is not None:

@@ -1,8 +1,8 @@
 """searchstate.py
 --------------
 What the searches of :mod:`solver.design.search` are given and keep: :class:`SearchOptions` (settings of
-``descent`` and ``memetic``), :class:`SearchState` (the checkpoint: method, seed, the cache of evaluated
-patterns with their values and registered points, history; :func:`load_state` reads it back) and the
+``descent``), :class:`SearchState` (the checkpoint: method, seed, the cache of evaluated
+patterns with their values, history; :func:`load_state` reads it back) and the
 budgeted, cached evaluation every method goes through (``_Budget``: solve count, ``max_solves``,
 ``time_limit``, ``stop_below``, the callback, and one solve per orbit of the fitness's symmetries).
 """
@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from .state import GAState, pack, unpack
 
 
 #: search methods by name; ``paper-ga`` is solver.design.ga.run_ga with the paper's settings
-METHODS = ("descent", "memetic", "paper-ga")
+METHODS = ("descent", "paper-ga")
 DEFAULT_METHOD = "descent"
 
 STATE_FORMAT = "snagstudio-search-state/1"
@@ -39,12 +39,12 @@ LINEAR_BEAM = 16
 
 @dataclass(frozen=True)
 class SearchOptions:
-    """Settings of the ``descent`` and ``memetic`` methods.
+    """Settings of the ``descent`` method.
 
     Attributes
     ----------
     method : str
-        ``"descent"`` or ``"memetic"``.
+        ``"descent"``.
     seed : int
         Seed of the one ``numpy.random.Generator`` the method draws from.
     chunk : int
@@ -59,11 +59,6 @@ class SearchOptions:
         a local optimum cheap to reach, so the budget pays for more restarts.
     starts : int
         Descent: the first descents start from this many of the best patterns of one snag or one group.
-    population : int
-        Population size of the memetic GA (the paper's operators; elites and crossover share derived as
-        in :class:`solver.design.state.GAOptions`).
-    max_seed_snags : int or None
-        Memetic GA: the initial patterns get 1 .. this many snags (None: an eighth of the cells, at least 2).
     linearised : bool
         Take the linearised step at local optima of single flips (:meth:`_Descent._linearised`), when the
         fitness gives registered points and a residual (:class:`solver.design.fitness.SnagFitness` does).
@@ -79,15 +74,13 @@ class SearchOptions:
     perturb: int = 3
     scan: int | None = DEFAULT_SCAN
     starts: int = 10
-    population: int = 30
-    max_seed_snags: int | None = None
     linearised: bool = True
     symmetry: bool = True
 
     def __post_init__(self) -> None:
-        if self.method not in ("descent", "memetic"):
-            raise ValueError(f"search method must be 'descent' or 'memetic' here, got {self.method!r}")
-        for name, lo in (("seed", 0), ("perturb", 2), ("starts", 0), ("population", 4)):
+        if self.method != "descent":
+            raise ValueError(f"search method must be 'descent' here, got {self.method!r}")
+        for name, lo in (("seed", 0), ("perturb", 2), ("starts", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"search option {name} must be an integer >= {lo}, got {v!r}")
@@ -100,9 +93,6 @@ class SearchOptions:
         v = self.scan
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise ValueError(f"search option scan must be an integer >= 1 or None, got {v!r}")
-        v = self.max_seed_snags
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
-            raise ValueError(f"search option max_seed_snags must be an integer >= 1 or None, got {v!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -114,9 +104,13 @@ def fitness_version_of(fitness) -> str | None:
     return None if v is None else str(v)
 
 
+#: fields a checkpoint's options may set (older checkpoints may carry others, which are left out)
+_OPTION_NAMES = frozenset(f.name for f in fields(SearchOptions))
+
+
 @dataclass
 class SearchState:
-    """Checkpoint of a ``descent`` or ``memetic`` run (resumed by replay, see the module docstring).
+    """Checkpoint of a ``descent`` run (resumed by replay, see the module docstring).
 
     Attributes
     ----------
@@ -134,7 +128,7 @@ class SearchState:
     best_theta : (P,) bool
     best_score : float
     population : (S, P) bool
-        The current pattern (descent, S = 1) or population (memetic).
+        The current pattern (S = 1).
     scores : (S,) float
     done : str or None
     """
@@ -186,7 +180,8 @@ class SearchState:
         fk = np.asarray(arrays["failure_keys"], dtype=np.uint8)
         best = meta["best_score"]
         return cls(
-            options=SearchOptions(**meta["options"]), n_genes=P, fitness_version=meta.get("fitness_version"),
+            options=SearchOptions(**{k: v for k, v in meta["options"].items() if k in _OPTION_NAMES}),
+            n_genes=P, fitness_version=meta.get("fitness_version"),
             generation=int(meta["generation"]), history={k: list(v) for k, v in meta["history"].items()},
             cache={bytes(k): float(v) for k, v in zip(ck, np.asarray(arrays["cache_values"], np.float64))},
             failures={bytes(k): str(m) for k, m in zip(fk, np.asarray(arrays["failure_messages"]))},

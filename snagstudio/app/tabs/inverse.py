@@ -43,8 +43,8 @@ GA_FIELDS = (("population", "Population", 1), ("generations", "Generations", 1),
 GA_OPTION_OF = {"population": "population_size", "generations": "max_generations", "elites": "elite_count",
                 "crossover_fraction": "crossover_fraction", "mutation_rate": "mutation_rate"}
 WHOLE_FIELDS = ("max_solves", "seed", "workers", "population", "generations", "elites")
-METHOD_HINT = ("descent: single-cell flips ranked by each snag's effect, with restarts; memetic: a small GA whose "
-               "best individual descends; paper-ga: the paper's genetic algorithm and settings")
+METHOD_HINT = ("descent: single-cell flips ranked by each snag's effect, flip sets predicted from them, snag blocks "
+               "and rows, restarts; paper-ga: the paper's genetic algorithm and settings")
 PLOT_TITLE = "best L against solves"
 GA_BEST_OFFSET = np.array([-1.3, 1.2, 0.0])  # the run's best shape sits behind the board (target: behind the shape)
 
