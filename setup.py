@@ -13,5 +13,9 @@ from setuptools import Extension, setup
 
 args = ["/O2"] if sys.platform == "win32" else ["-O3"]
 geometry_args = args if sys.platform == "win32" else args + ["-ffp-contract=off"]
-setup(ext_modules=[Extension("solver._ckernels", ["solver/_ckernels.c"], extra_compile_args=args, optional=True),
-                   Extension("solver._cgeometry", ["solver/_cgeometry.c"], extra_compile_args=geometry_args, optional=True)])
+setup(
+    ext_modules=[
+        Extension("solver._ckernels", ["solver/_ckernels.c"], extra_compile_args=args, optional=True),
+        Extension("solver._cgeometry", ["solver/_cgeometry.c"], extra_compile_args=geometry_args, optional=True),
+    ]
+)

@@ -56,8 +56,7 @@ def worker(root: str) -> None:
         if job.get("nodes"):
             np.save(job["nodes"], shape.nodes)
         st = shape.stats
-        print(json.dumps({"t": t, "cpu": cpu, "iterations": st["iterations"], "factorizations": st["factorizations"]}),
-              flush=True)
+        print(json.dumps({"t": t, "cpu": cpu, "iterations": st["iterations"], "factorizations": st["factorizations"]}), flush=True)
 
 
 def cpu_model() -> str:
@@ -75,8 +74,9 @@ def cpu_model() -> str:
 class Worker:
     def __init__(self, root: Path, env: dict):
         e = {**os.environ, **env, "PYTHONPATH": str(root)}
-        self.p = subprocess.Popen([sys.executable, __file__, "--worker", str(root)], stdin=subprocess.PIPE,
-                                  stdout=subprocess.PIPE, text=True, env=e)
+        self.p = subprocess.Popen(
+            [sys.executable, __file__, "--worker", str(root)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=e
+        )
         self.ready = json.loads(self.p.stdout.readline())["ready"]
 
     def run(self, **job) -> dict:
@@ -118,8 +118,7 @@ def main() -> None:
         np.save(randoms[f"random 9x9 #{i}"], rng.random((9, 9)) < 0.3)
     load0 = os.getloadavg()
     t_start = time.perf_counter()
-    variants = {"base": Worker(Path(args.base), {}), "new": Worker(ROOT, {}),
-                "numpy": Worker(ROOT, {"SNAGSTUDIO_BACKEND": "numpy"})}
+    variants = {"base": Worker(Path(args.base), {}), "new": Worker(ROOT, {}), "numpy": Worker(ROOT, {"SNAGSTUDIO_BACKEND": "numpy"})}
     rows = []
     for name, path in files.items():
         for preset in ("preview", "final"):
@@ -128,7 +127,7 @@ def main() -> None:
             cpus = {k: [] for k in variants}
             order = list(variants)
             for r in range(n_rep):
-                for k in (order if r % 2 == 0 else order[::-1]):
+                for k in order if r % 2 == 0 else order[::-1]:
                     if k == "numpy" and (scenes[name].size > 500 or (scenes[name].size > 81 and r >= 3)):
                         continue
                     got = variants[k].run(pattern=path, preset=preset, cold=True)
@@ -136,8 +135,7 @@ def main() -> None:
                     cpus[k].append(got["cpu"])
             med = {k: statistics.median(v) if v else float("nan") for k, v in times.items()}
             cpu = {k: statistics.median(v) for k, v in cpus.items() if v}
-            rows.append((name, preset, med["base"], med["new"], med["new"] / med["base"], med["numpy"],
-                         cpu["new"] / cpu["base"]))
+            rows.append((name, preset, med["base"], med["new"], med["new"] / med["base"], med["numpy"], cpu["new"] / cpu["base"]))
             print(rows[-1], flush=True)
     shapes = []
     for name, path in {**files, **randoms}.items():
@@ -147,21 +145,28 @@ def main() -> None:
             got[k] = (w.run(pattern=path, preset="final", cold=True, nodes=nodes), np.load(nodes))
         ref = got["base"][1]
         scale = float(np.ptp(ref))
-        shapes.append((name, float(np.abs(got["new"][1] - ref).max()), float(np.abs(got["numpy"][1] - ref).max()),
-                       scale, got["new"][0]["iterations"] == got["base"][0]["iterations"]
-                       and got["new"][0]["factorizations"] == got["base"][0]["factorizations"]))
+        shapes.append(
+            (
+                name,
+                float(np.abs(got["new"][1] - ref).max()),
+                float(np.abs(got["numpy"][1] - ref).max()),
+                scale,
+                got["new"][0]["iterations"] == got["base"][0]["iterations"]
+                and got["new"][0]["factorizations"] == got["base"][0]["factorizations"],
+            )
+        )
     for w in variants.values():
         w.close()
     load1 = os.getloadavg()
     commit = subprocess.run(["git", "-C", str(ROOT), "log", "-1", "--format=%h"], capture_output=True, text=True).stdout.strip()
-    base_commit = subprocess.run(["git", "-C", args.base, "log", "-1", "--format=%h"], capture_output=True,
-                                 text=True).stdout.strip()
+    base_commit = subprocess.run(["git", "-C", args.base, "log", "-1", "--format=%h"], capture_output=True, text=True).stdout.strip()
     import platform
 
     ratios = [r[4] for r in rows]
     cpu_ratios = [r[6] for r in rows]
     lines = [
-        "# Solve speed and rest shapes, side by side", "",
+        "# Solve speed and rest shapes, side by side",
+        "",
         f"Measured {time.strftime('%Y-%m-%d %H:%M')} UTC on {cpu_model()} ({platform.machine()}), {os.cpu_count()} cores "
         f"(shared), Python "
         f"{platform.python_version()}, numpy {np.__version__}; load average {load0[0]:.2f} at the start, "
@@ -171,24 +176,37 @@ def main() -> None:
         "default backend), numpy = this tree with SNAGSTUDIO_BACKEND=numpy "
         f"(the fallback without a C compiler: numpy kernels, QDLDL). Cold solves (setup included), medians of "
         f"{args.repeat} round-robin runs (2 for sheets over 500 cells, numpy not run there; numpy 3 for the other "
-        "sheets over 81 cells).", "",
+        "sheets over 81 cells).",
+        "",
         "| scene | preset | base ms | new ms | new / base | CPU new / base | numpy ms | numpy / new |",
-        "|---|---|---:|---:|---:|---:|---:|---:|"]
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for name, preset, b, n, r, npy, rc in rows:
-        lines.append(f"| {name} | {preset} | {1e3 * b:.1f} | {1e3 * n:.1f} | {r:.3f} | {rc:.3f} | "
-                     + (f"{1e3 * npy:.1f} | {npy / n:.2f} |" if npy == npy else " | |"))
-    lines += ["", f"new / base over the {len(ratios)} rows: median {statistics.median(ratios):.3f}, "
-              f"min {min(ratios):.3f}, max {max(ratios):.3f}; of the process CPU times (less hit by other jobs on "
-              f"a loaded machine) median {statistics.median(cpu_ratios):.3f}, min {min(cpu_ratios):.3f}, max "
-              f"{max(cpu_ratios):.3f}.", "",
-              "## Rest shapes at `final` (max |Δ node| against base, mm; the scene's extent for scale)", "",
-              "| scene | new | numpy | extent | new: same iterations and factorizations |", "|---|---:|---:|---:|---|"]
+        lines.append(
+            f"| {name} | {preset} | {1e3 * b:.1f} | {1e3 * n:.1f} | {r:.3f} | {rc:.3f} | "
+            + (f"{1e3 * npy:.1f} | {npy / n:.2f} |" if npy == npy else " | |")
+        )
+    lines += [
+        "",
+        f"new / base over the {len(ratios)} rows: median {statistics.median(ratios):.3f}, "
+        f"min {min(ratios):.3f}, max {max(ratios):.3f}; of the process CPU times (less hit by other jobs on "
+        f"a loaded machine) median {statistics.median(cpu_ratios):.3f}, min {min(cpu_ratios):.3f}, max "
+        f"{max(cpu_ratios):.3f}.",
+        "",
+        "## Rest shapes at `final` (max |Δ node| against base, mm; the scene's extent for scale)",
+        "",
+        "| scene | new | numpy | extent | new: same iterations and factorizations |",
+        "|---|---:|---:|---:|---|",
+    ]
     for name, dn, dp, scale, same in shapes:
         lines.append(f"| {name} | {dn:.2e} | {dp:.2e} | {scale:.1f} | {'yes' if same else 'no'} |")
     dn = [s[1] for s in shapes]
-    lines += ["", f"Largest |Δ node| of new against base over the {len(shapes)} designs: {max(dn):.2e} mm; "
-              f"same counts in {sum(s[4] for s in shapes)} of {len(shapes)}; largest numpy against base: "
-              f"{max(s[2] for s in shapes):.2e} mm."]
+    lines += [
+        "",
+        f"Largest |Δ node| of new against base over the {len(shapes)} designs: {max(dn):.2e} mm; "
+        f"same counts in {sum(s[4] for s in shapes)} of {len(shapes)}; largest numpy against base: "
+        f"{max(s[2] for s in shapes):.2e} mm.",
+    ]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{args.name}.md").write_text("\n".join(lines) + "\n")

@@ -77,8 +77,7 @@ def main() -> None:
         _, mesh, fixed, _, asm, blocks = morph.prepare_all(weave, theta, Material(), None)
         model = morph.SelfMorphing(mesh, fixed, asm, nodes=blocks)
         rest = solver.solve(pattern, preset="preview")
-        for where, x, lam in (("trivial shape, λ = 0", mesh.X0.copy(), 0.0),
-                              ("rest shape, λ = 1", np.ascontiguousarray(rest.nodes), 1.0)):
+        for where, x, lam in (("trivial shape, λ = 0", mesh.X0.copy(), 0.0), ("rest shape, λ = 1", np.ascontiguousarray(rest.nodes), 1.0)):
             _, K = model.residual(x, lam)
             A = linsolve.symmetric_full(K).tocsr()
             b = rng.normal(size=A.shape[0])
@@ -99,11 +98,20 @@ def main() -> None:
                 xs = ml.solve(b, tol=1e-10, maxiter=args.maxiter, accel="cg", residuals=res)
                 t_solve = time.perf_counter() - t0
                 rel = float(np.linalg.norm(A @ xs - b) / b_norm)
-                row = {"sheet": f"{M} x {M}", "dof": A.shape[0], "tangent": where, "amg": variant,
-                       "levels": len(ml.levels), "its_1e-6": first_below(res, b_norm, 1e-6),
-                       "its_1e-8": first_below(res, b_norm, 1e-8), "its_1e-10": first_below(res, b_norm, 1e-10),
-                       "final_rel_residual": f"{rel:.1e}", "amg_setup_ms": round(t_setup * 1e3, 1),
-                       "amg_solve_ms": round(t_solve * 1e3, 1), "block_ldlt_ms": round(t_direct * 1e3, 2)}
+                row = {
+                    "sheet": f"{M} x {M}",
+                    "dof": A.shape[0],
+                    "tangent": where,
+                    "amg": variant,
+                    "levels": len(ml.levels),
+                    "its_1e-6": first_below(res, b_norm, 1e-6),
+                    "its_1e-8": first_below(res, b_norm, 1e-8),
+                    "its_1e-10": first_below(res, b_norm, 1e-10),
+                    "final_rel_residual": f"{rel:.1e}",
+                    "amg_setup_ms": round(t_setup * 1e3, 1),
+                    "amg_solve_ms": round(t_solve * 1e3, 1),
+                    "block_ldlt_ms": round(t_direct * 1e3, 2),
+                }
                 rows.append(row)
                 print(row, flush=True)
 

@@ -76,12 +76,12 @@ def head_package(rev: str, tmp: Path) -> str:
     name = "snagstudio_app_base"
     out = tmp / name
     out.mkdir(parents=True)
-    files = subprocess.run(["git", "ls-tree", "--name-only", rev, "snagstudio/app/"], cwd=ROOT, check=True,
-                           capture_output=True, text=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-tree", "--name-only", rev, "snagstudio/app/"], cwd=ROOT, check=True, capture_output=True, text=True
+    ).stdout.split()
     for f in files:
         if f.endswith(".py"):
-            text = subprocess.run(["git", "show", f"{rev}:{f}"], cwd=ROOT, check=True, capture_output=True,
-                                  text=True).stdout
+            text = subprocess.run(["git", "show", f"{rev}:{f}"], cwd=ROOT, check=True, capture_output=True, text=True).stdout
             (out / Path(f).name).write_text(text)
     sys.path.insert(0, str(tmp))
     return name
@@ -102,8 +102,7 @@ def traced_baseline_class(mod):
             t0 = time.perf_counter()
             super()._on_solve_result(res)
             if res.error is None:
-                self._emit("shape", version=res.version, preset=res.preset, solve_s=res.seconds,
-                           scene_s=time.perf_counter() - t0)
+                self._emit("shape", version=res.version, preset=res.preset, solve_s=res.seconds, scene_s=time.perf_counter() - t0)
 
         def _overlay_job(self):
             shape, version = self.shape, self.shape_version
@@ -112,10 +111,15 @@ def traced_baseline_class(mod):
             t0 = time.perf_counter()
             super()._overlay_job()
             if shape is not None and self._overlay_for[0] is shape and before is not shape:
-                self._emit("overlay", version=version, preset=preset,
-                           compute_s=self.timings.get("deviation_s", float("nan")),
-                           scene_s=self.timings.get("overlay_scene_s", float("nan")), warm=False,
-                           job_s=time.perf_counter() - t0)
+                self._emit(
+                    "overlay",
+                    version=version,
+                    preset=preset,
+                    compute_s=self.timings.get("deviation_s", float("nan")),
+                    scene_s=self.timings.get("overlay_scene_s", float("nan")),
+                    warm=False,
+                    job_s=time.perf_counter() - t0,
+                )
 
     return Traced
 
@@ -171,8 +175,7 @@ def one_edit(app, rec: Recorder, kind: str, cells, with_target: bool, drag_inter
     handler = []
     if kind == "click":
         i, j = cells[0]
-        ev = types.SimpleNamespace(instance_index=i * N + j, client=None, client_id=0,
-                                   ray_origin=None, ray_direction=None)
+        ev = types.SimpleNamespace(instance_index=i * N + j, client=None, client_id=0, ray_origin=None, ray_direction=None)
         t_click = time.perf_counter()
         app._on_board_click(ev)
         handler.append(time.perf_counter() - t_click)
@@ -207,14 +210,16 @@ def one_edit(app, rec: Recorder, kind: str, cells, with_target: bool, drag_inter
     if with_target:
         o1 = rec.first(lambda e, i: e == "overlay" and i["version"] == v)
         of = rec.first(lambda e, i: e == "overlay" and i["version"] == v and i["preset"] == "final")
-        row.update({
-            "click_to_first_colormap_ms": 1e3 * (o1["t"] - t_click) if o1 else float("nan"),
-            "click_to_final_colormap_ms": 1e3 * (of["t"] - t_click) if of else float("nan"),
-            "preview_deviation_ms": 1e3 * o1["compute_s"] if o1 and o1["preset"] == "preview" else float("nan"),
-            "deviation_ms": 1e3 * of["compute_s"] if of else float("nan"),
-            "colormap_scene_ms": 1e3 * of["scene_s"] if of else float("nan"),
-            "overlays_per_edit": sum(1 for e, i in rec.events if e == "overlay"),
-        })
+        row.update(
+            {
+                "click_to_first_colormap_ms": 1e3 * (o1["t"] - t_click) if o1 else float("nan"),
+                "click_to_final_colormap_ms": 1e3 * (of["t"] - t_click) if of else float("nan"),
+                "preview_deviation_ms": 1e3 * o1["compute_s"] if o1 and o1["preset"] == "preview" else float("nan"),
+                "deviation_ms": 1e3 * of["compute_s"] if of else float("nan"),
+                "colormap_scene_ms": 1e3 * of["scene_s"] if of else float("nan"),
+                "overlays_per_edit": sum(1 for e, i in rec.events if e == "overlay"),
+            }
+        )
     row["shapes_per_edit"] = sum(1 for e, i in rec.events if e == "shape")
     return row
 
@@ -230,8 +235,7 @@ def connect_sink(port: int) -> threading.Thread:
 
     def run():
         try:
-            with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                         max_size=None) as ws:
+            with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
                 ready.set()
                 while True:
                     ws.recv()
@@ -248,8 +252,7 @@ def make_app(cls, design_mod, with_target: bool, pattern_kind: str, idle: float,
     d = design_mod.default_design(target=with_target)
     d = d.with_pattern(start_pattern(pattern_kind))
     # autosave on, as in the real app (its thread writes the design after edits)
-    app = cls(design=d, port=0, autosave_path=Path(tempfile.mkdtemp(dir=tmp)) / "autosave.json", shadows=False,
-              idle_seconds=idle)
+    app = cls(design=d, port=0, autosave_path=Path(tempfile.mkdtemp(dir=tmp)) / "autosave.json", shadows=False, idle_seconds=idle)
     rec = Recorder()
     app.trace = rec
     app.start()
@@ -300,8 +303,12 @@ def startup_probe(variant: str, baseline: str | None) -> dict:
     rec.wait_for(lambda e, i: e == "overlay", 120)
     t_ov = rec.first(lambda e, i: e == "overlay")["t"]
     app.stop()
-    out = {"start_s": t_started - t0, "ready_wait_s": t_ready - t_started, "first_click_to_shape_ms":
-           1e3 * (t_shape - t_click), "first_target_to_colormap_ms": 1e3 * (t_ov - t_sel)}
+    out = {
+        "start_s": t_started - t0,
+        "ready_wait_s": t_ready - t_started,
+        "first_click_to_shape_ms": 1e3 * (t_shape - t_click),
+        "first_target_to_colormap_ms": 1e3 * (t_ov - t_sel),
+    }
     print("PROBE " + json.dumps(out), flush=True)
     return out
 
@@ -357,13 +364,11 @@ def main(argv=None) -> int:
     results = []  # (variant, scenario, target, row)
     for sname, pkind, kind, cells in SCENARIOS:
         for with_target in (True, False):
-            apps = [(label, *make_app(cls, dmod, with_target, pkind, args.idle, not args.no_client, tmp))
-                    for label, cls, dmod in variants]
+            apps = [(label, *make_app(cls, dmod, with_target, pkind, args.idle, not args.no_client, tmp)) for label, cls, dmod in variants]
             try:
                 for _rep in range(args.repeat):
                     for label, app, rec in apps:  # interleaved: load changes hit both variants alike
-                        results.append((label, sname, with_target,
-                                        one_edit(app, rec, kind, cells, with_target, args.drag_interval)))
+                        results.append((label, sname, with_target, one_edit(app, rec, kind, cells, with_target, args.drag_interval)))
             finally:
                 for _label, app, _rec in apps:
                     app.stop()
@@ -377,16 +382,35 @@ def main(argv=None) -> int:
     load1 = os.getloadavg()
     wall = time.perf_counter() - t_start
 
-    keys = ["handler_ms", "outside_solver_ms", "preview_solve_ms", "preview_scene_ms", "click_to_preview_ms", "final_solve_ms",
-            "final_scene_ms", "click_to_final_ms", "click_to_first_colormap_ms", "click_to_final_colormap_ms",
-            "preview_deviation_ms", "deviation_ms", "colormap_scene_ms", "overlays_per_edit"]
+    keys = [
+        "handler_ms",
+        "outside_solver_ms",
+        "preview_solve_ms",
+        "preview_scene_ms",
+        "click_to_preview_ms",
+        "final_solve_ms",
+        "final_scene_ms",
+        "click_to_final_ms",
+        "click_to_first_colormap_ms",
+        "click_to_final_colormap_ms",
+        "preview_deviation_ms",
+        "deviation_ms",
+        "colormap_scene_ms",
+        "overlays_per_edit",
+    ]
     table = []
     for sname, _p, _k, _c in SCENARIOS:
         for with_target in (True, False):
             for label, _cls, _d in variants:
                 rows = [r for v, s, t, r in results if v == label and s == sname and t == with_target]
-                table.append({"variant": label, "scenario": sname, "target": "calf_9x9" if with_target else "none",
-                              **{k: median([r.get(k, float("nan")) for r in rows]) for k in keys}})
+                table.append(
+                    {
+                        "variant": label,
+                        "scenario": sname,
+                        "target": "calf_9x9" if with_target else "none",
+                        **{k: median([r.get(k, float("nan")) for r in rows]) for k in keys},
+                    }
+                )
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -402,17 +426,20 @@ def main(argv=None) -> int:
     lines = [
         "# App latency: click to shape, 9 x 9 sheet",
         "",
-        f"`python benchmarks/app_latency.py --repeat {args.repeat}"
-        + (f" --baseline {args.baseline}" if args.baseline else "") + "`",
+        f"`python benchmarks/app_latency.py --repeat {args.repeat}" + (f" --baseline {args.baseline}" if args.baseline else "") + "`",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
         f"{platform.python_version()}; load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f}, "
         f"at end {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f} (1/5/15 min); run took {wall:.0f} s.",
         "",
         "How it was measured: the real `SnagStudioApp` in-process (viser on a free 127.0.0.1 port, "
-        + ("no browser; a websocket client that reads and drops every message is connected, so the server "
-           "serialises and sends each update as for an open tab" if not args.no_client else
-           "no client connected") + "; shadows off; autosave on), the click handler called as viser calls it "
+        + (
+            "no browser; a websocket client that reads and drops every message is connected, so the server "
+            "serialises and sends each update as for an open tab"
+            if not args.no_client
+            else "no client connected"
+        )
+        + "; shadows off; autosave on), the click handler called as viser calls it "
         "(`_on_board_click` with an instance index; a drag is `drag_cell` start, 2 updates, end, "
         f"{1e3 * args.drag_interval:.0f} ms apart). Every time is a `time.perf_counter()` "
         "difference; the app's stamps come from its `trace` hook (`SnagStudioApp._emit`), the baseline's from "
@@ -420,7 +447,7 @@ def main(argv=None) -> int:
         f"{args.repeat} repeats per row (a toggle's repeats alternate between the cell on and off, two patterns "
         "with different solve times); variants interleaved edit by edit. Each edit waits until the previous "
         "one has settled (final shape and colormap shown). The final solve starts after the app's idle pause "
-        f"({args.idle:.1f} s), which is included in \"to final\". \"to preview\" counts from the start of the "
+        f'({args.idle:.1f} s), which is included in "to final". "to preview" counts from the start of the '
         "(last) click handler to the end of the scene update of that edit's preview shape (solve + scene "
         "update + waking the worker). Times in ms.",
         "",
@@ -437,42 +464,57 @@ def main(argv=None) -> int:
             f"{f(r['final_solve_ms'])} | {f(r['final_scene_ms'], 1)} | {f(r['click_to_final_ms'])} | "
             f"{f(r['click_to_first_colormap_ms'])} | {f(r['click_to_final_colormap_ms'])} | "
             f"{f(r['preview_deviation_ms'], 1)} / {f(r['deviation_ms'], 1)} | {f(r['colormap_scene_ms'], 1)} | "
-            f"{f(r['overlays_per_edit'], 1)} |")
+            f"{f(r['overlays_per_edit'], 1)} |"
+        )
     work_rows = [r for r in table if r["variant"] == "work"]
     over = [r["outside_solver_ms"] for r in work_rows]
     base_over = [r["outside_solver_ms"] for r in table if r["variant"] != "work"]
-    lines += ["", f"Server side outside the solver (per edit \"to preview\" minus its \"preview solve\": handler, "
-              f"waking the worker, scene update; medians): work {min(over):.1f} to {max(over):.1f} ms"
-              + (f", baseline {min(base_over):.1f} to {max(base_over):.1f} ms" if base_over else "")
-              + ". In a drag this also holds the wait for the previous cell's solve (until it notices, at its next Newton "
-              "iteration, that it was superseded). Edits under the 100 ms bar (to preview): "
-              f"{sum(r['click_to_preview_ms'] < 100 for r in work_rows)} of {len(work_rows)}; the preview solve "
-              f"itself takes {min(r['preview_solve_ms'] for r in work_rows):.0f} to "
-              f"{max(r['preview_solve_ms'] for r in work_rows):.0f} ms."]
+    lines += [
+        "",
+        f'Server side outside the solver (per edit "to preview" minus its "preview solve": handler, '
+        f"waking the worker, scene update; medians): work {min(over):.1f} to {max(over):.1f} ms"
+        + (f", baseline {min(base_over):.1f} to {max(base_over):.1f} ms" if base_over else "")
+        + ". In a drag this also holds the wait for the previous cell's solve (until it notices, at its next Newton "
+        "iteration, that it was superseded). Edits under the 100 ms bar (to preview): "
+        f"{sum(r['click_to_preview_ms'] < 100 for r in work_rows)} of {len(work_rows)}; the preview solve "
+        f"itself takes {min(r['preview_solve_ms'] for r in work_rows):.0f} to "
+        f"{max(r['preview_solve_ms'] for r in work_rows):.0f} ms.",
+    ]
     if len(variants) > 1:
-        lines += ["", "Ratios base / work (medians):", "",
-                  "| edit | target | handler | outside solver | preview scene | to preview | to final colormap "
-                  "| colormap scene |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            "Ratios base / work (medians):",
+            "",
+            "| edit | target | handler | outside solver | preview scene | to preview | to final colormap | colormap scene |",
+            "|---|---|---:|---:|---:|---:|---:|---:|",
+        ]
         for k in range(0, len(table), 2):
             b, w = table[k], table[k + 1]
 
             def ratio(key):
                 return f"{b[key] / w[key]:.1f}x" if w[key] == w[key] and w[key] > 0 and b[key] == b[key] else "–"
 
-            lines.append(f"| {w['scenario']} | {w['target']} | {ratio('handler_ms')} | {ratio('outside_solver_ms')} | "
-                         f"{ratio('preview_scene_ms')} | "
-                         f"{ratio('click_to_preview_ms')} | {ratio('click_to_final_colormap_ms')} | "
-                         f"{ratio('colormap_scene_ms')} |")
+            lines.append(
+                f"| {w['scenario']} | {w['target']} | {ratio('handler_ms')} | {ratio('outside_solver_ms')} | "
+                f"{ratio('preview_scene_ms')} | "
+                f"{ratio('click_to_preview_ms')} | {ratio('click_to_final_colormap_ms')} | "
+                f"{ratio('colormap_scene_ms')} |"
+            )
     if probes:
-        lines += ["", "Start-up (each in a fresh process; a 9 x 9 design without a target). \"wait before "
-                  "ready\" is what `snagstudio app` now waits (warm-up: first solve + deviation kernels) before it "
-                  "prints the address; then a cell is clicked at once and later the calf target chosen:", "",
-                  "| variant | start() s | wait before ready s | first click → shape ms "
-                  "| first target → colormap ms |", "|---|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            'Start-up (each in a fresh process; a 9 x 9 design without a target). "wait before '
+            'ready" is what `snagstudio app` now waits (warm-up: first solve + deviation kernels) before it '
+            "prints the address; then a cell is clicked at once and later the calf target chosen:",
+            "",
+            "| variant | start() s | wait before ready s | first click → shape ms | first target → colormap ms |",
+            "|---|---:|---:|---:|---:|",
+        ]
         for label, r in probes:
-            lines.append(f"| {label} | {r['start_s']:.2f} | {r['ready_wait_s']:.2f} "
-                         f"| {r['first_click_to_shape_ms']:.0f} | {r['first_target_to_colormap_ms']:.0f} |")
+            lines.append(
+                f"| {label} | {r['start_s']:.2f} | {r['ready_wait_s']:.2f} "
+                f"| {r['first_click_to_shape_ms']:.0f} | {r['first_target_to_colormap_ms']:.0f} |"
+            )
     out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     import shutil

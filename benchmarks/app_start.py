@@ -67,21 +67,31 @@ def main() -> None:
         r = one(args.python, args.cwd)
         r["load"] = load
         runs.append(r)
-        print(f"run {i + 1}: imports {r['imports']:.2f} s, shape {r['shape']:.2f} s, ready {r['ready']:.2f} s "
-              f"(load {load:.1f}; {r['solver']})", flush=True)
+        print(
+            f"run {i + 1}: imports {r['imports']:.2f} s, shape {r['shape']:.2f} s, ready {r['ready']:.2f} s "
+            f"(load {load:.1f}; {r['solver']})",
+            flush=True,
+        )
     tree = args.cwd or str(Path(runs[0]["solver"]).parent.parent)
     commit = subprocess.run(["git", "-C", tree, "log", "-1", "--format=%h"], capture_output=True, text=True).stdout.strip()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from ab_solve import cpu_model
 
-    lines = [f"`python benchmarks/app_start.py --python {args.python} --repeat {args.repeat}` on "
-             f"{time.strftime('%Y-%m-%d %H:%M')} UTC, tree {tree} at {commit or '?'}, {cpu_model()}, "
-             f"{os.cpu_count()} cores (shared); seconds from the launch:", "",
-             "| run | imports done | first shape | ready | load (1 min) |", "|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"`python benchmarks/app_start.py --python {args.python} --repeat {args.repeat}` on "
+        f"{time.strftime('%Y-%m-%d %H:%M')} UTC, tree {tree} at {commit or '?'}, {cpu_model()}, "
+        f"{os.cpu_count()} cores (shared); seconds from the launch:",
+        "",
+        "| run | imports done | first shape | ready | load (1 min) |",
+        "|---:|---:|---:|---:|---:|",
+    ]
     for i, r in enumerate(runs):
         lines.append(f"| {i + 1} | {r['imports']:.2f} | {r['shape']:.2f} | {r['ready']:.2f} | {r['load']:.1f} |")
-    lines += ["", f"Median first shape {statistics.median(r['shape'] for r in runs):.2f} s, ready "
-              f"{statistics.median(r['ready'] for r in runs):.2f} s."]
+    lines += [
+        "",
+        f"Median first shape {statistics.median(r['shape'] for r in runs):.2f} s, ready "
+        f"{statistics.median(r['ready'] for r in runs):.2f} s.",
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

@@ -73,30 +73,38 @@ def main() -> None:
             a, b = shapes[True], shapes[False]
             t_on, t_off = statistics.median(times[True]), statistics.median(times[False])
             moved = float(np.linalg.norm(a.nodes - b.nodes, axis=1).max())
-            rows.append({
-                "pattern": name, "preset": preset,
-                "energy_stable": f"{a.energy:.4f}", "energy_path_end": f"{b.energy:.4f}",
-                "path_end_stable": bool(b.stats["stable"]),
-                "max_node_distance_mm": f"{moved:.3f}",
-                "switches": len(a.stats["switches"]), "bisections": a.stats["bisections"],
-                "factorizations_stable": a.stats["factorizations"],
-                "factorizations_path_end": b.stats["factorizations"],
-                "ms_stable": round(1e3 * t_on, 2), "ms_path_end": round(1e3 * t_off, 2),
-                "ratio": round(t_on / t_off, 2),
-            })
+            rows.append(
+                {
+                    "pattern": name,
+                    "preset": preset,
+                    "energy_stable": f"{a.energy:.4f}",
+                    "energy_path_end": f"{b.energy:.4f}",
+                    "path_end_stable": bool(b.stats["stable"]),
+                    "max_node_distance_mm": f"{moved:.3f}",
+                    "switches": len(a.stats["switches"]),
+                    "bisections": a.stats["bisections"],
+                    "factorizations_stable": a.stats["factorizations"],
+                    "factorizations_path_end": b.stats["factorizations"],
+                    "ms_stable": round(1e3 * t_on, 2),
+                    "ms_path_end": round(1e3 * t_off, 2),
+                    "ratio": round(t_on / t_off, 2),
+                }
+            )
             print(rows[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "branches.csv", rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
-    header = (f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average "
-             f"{load0:.1f} at the start and {load1:.1f} at the end; `python benchmarks/branches.py "
-             f"{' '.join(sys.argv[1:])}`: medians of {args.repeat} warm solves per variant, round-robin. "
-             "stable: the default rest shape (a stable equilibrium reached along the path); path_end: "
-             "`stable=False`, the path followed to λ = 1; path_end_stable: whether that end point's tangent "
-             "is positive definite; max_node_distance_mm: largest distance of a node between the two shapes "
-             "(both carry the same 3-2-1 support).")
+    header = (
+        f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average "
+        f"{load0:.1f} at the start and {load1:.1f} at the end; `python benchmarks/branches.py "
+        f"{' '.join(sys.argv[1:])}`: medians of {args.repeat} warm solves per variant, round-robin. "
+        "stable: the default rest shape (a stable equilibrium reached along the path); path_end: "
+        "`stable=False`, the path followed to λ = 1; path_end_stable: whether that end point's tangent "
+        "is positive definite; max_node_distance_mm: largest distance of a node between the two shapes "
+        "(both carry the same 3-2-1 support)."
+    )
     print(write_markdown(out / "branches.md", header, cols, rows))
 
 

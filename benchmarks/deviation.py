@@ -128,21 +128,45 @@ def main(argv=None) -> int:
             shape = shapes[M][0]
             dev = shape_deviation(shape, t)
             reg = dev.registration
-            fns = [lambda: shape_deviation(shape, t),
-                   lambda: shape_deviation(shape, t, initial=(reg.rotation, reg.translation), global_search=False)]
+            fns = [
+                lambda: shape_deviation(shape, t),
+                lambda: shape_deviation(shape, t, initial=(reg.rotation, reg.translation), global_search=False),
+            ]
             if base is not None:
                 dev_b = base.shape_deviation(shape, tb)
                 fns.append(lambda: base.shape_deviation(shape, tb))
             times = median_ms(fns, args.repeat)
             (full, full_cpu), (warm, warm_cpu) = times[:2]
-            row = [t.name, str(t.n_faces), f"{prep:.0f}", f"{M}x{M}", str(len(dev.distance)), f"{full:.1f}",
-                   f"{full_cpu:.1f}", f"{warm:.1f}", f"{warm_cpu:.1f}", f"{dev.rms:.3f}", str(reg.iterations)]
+            row = [
+                t.name,
+                str(t.n_faces),
+                f"{prep:.0f}",
+                f"{M}x{M}",
+                str(len(dev.distance)),
+                f"{full:.1f}",
+                f"{full_cpu:.1f}",
+                f"{warm:.1f}",
+                f"{warm_cpu:.1f}",
+                f"{dev.rms:.3f}",
+                str(reg.iterations),
+            ]
             if base is not None:
                 row += [f"{times[2][0]:.1f}", f"{times[2][1]:.1f}", f"{times[2][1] / full_cpu:.1f}", f"{dev_b.rms:.3f}"]
             rows.append(row)
             print(" | ".join(row), flush=True)
-    head = ["target", "faces", "prepare ms", "sheet", "nodes", "full ms", "full CPU ms", "warm ms", "warm CPU ms",
-            "rms mm", "exact iterations"]
+    head = [
+        "target",
+        "faces",
+        "prepare ms",
+        "sheet",
+        "nodes",
+        "full ms",
+        "full CPU ms",
+        "warm ms",
+        "warm CPU ms",
+        "rms mm",
+        "exact iterations",
+    ]
     if base is not None:
         head += [f"{args.baseline} full ms", f"{args.baseline} full CPU ms", "CPU ratio", f"{args.baseline} rms mm"]
     lines = [

@@ -71,18 +71,40 @@ def main() -> None:
         known = float(fitness(pattern.reshape(-1)).value)
         for seed in seeds:
             for variant, local in (("paper GA", 0), (f"GA + local_search={args.local}", args.local)):
-                opts = GAOptions(population_size=args.population, max_generations=args.generations, seed=seed,
-                                 local_search=local, stall_generations=max(args.generations, 1))
+                opts = GAOptions(
+                    population_size=args.population,
+                    max_generations=args.generations,
+                    seed=seed,
+                    local_search=local,
+                    stall_generations=max(args.generations, 1),
+                )
                 res = run_ga(fitness, fitness.n_genes, opts, n_workers=args.workers)
                 h = res.state.history
                 reached = next((int(e) for e, b in zip(h["evaluations"], h["best"]) if b <= known * (1 + 1e-9)), None)
                 for g, e, b in zip(h["generation"], h["evaluations"], h["best"]):
-                    rows.append({"target": tname, "variant": variant, "seed": seed, "generation": int(g),
-                                 "solves": int(e), "best": float(b), "known_pattern_fitness": known})
-                summary.append({"target": tname, "known pattern L": f"{known:.3f}", "seed": seed, "variant": variant,
-                                "solves": int(h["evaluations"][-1]), "final best L": f"{h['best'][-1]:.3f}",
-                                "solves to reach the known L": reached if reached is not None else "not reached",
-                                "cache hit rate": f"{100 * res.cache_hit_rate:.0f} %"})
+                    rows.append(
+                        {
+                            "target": tname,
+                            "variant": variant,
+                            "seed": seed,
+                            "generation": int(g),
+                            "solves": int(e),
+                            "best": float(b),
+                            "known_pattern_fitness": known,
+                        }
+                    )
+                summary.append(
+                    {
+                        "target": tname,
+                        "known pattern L": f"{known:.3f}",
+                        "seed": seed,
+                        "variant": variant,
+                        "solves": int(h["evaluations"][-1]),
+                        "final best L": f"{h['best'][-1]:.3f}",
+                        "solves to reach the known L": reached if reached is not None else "not reached",
+                        "cache hit rate": f"{100 * res.cache_hit_rate:.0f} %",
+                    }
+                )
                 print(summary[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -99,10 +121,15 @@ def main() -> None:
     fig, axes = plt.subplots(1, len(targets), figsize=(4.2 * len(targets), 3.6), squeeze=False)
     for ax, tname in zip(axes[0], targets):
         sel = [r for r in rows if r["target"] == tname]
-        for (variant, seed) in sorted({(r["variant"], r["seed"]) for r in sel}):
+        for variant, seed in sorted({(r["variant"], r["seed"]) for r in sel}):
             pts = [(r["solves"], r["best"]) for r in sel if r["variant"] == variant and r["seed"] == seed]
-            ax.step(*zip(*pts), where="post", color="C0" if variant == "paper GA" else "C1",
-                    ls="-" if seed == seeds[0] else "--", label=f"{variant}, seed {seed}")
+            ax.step(
+                *zip(*pts),
+                where="post",
+                color="C0" if variant == "paper GA" else "C1",
+                ls="-" if seed == seeds[0] else "--",
+                label=f"{variant}, seed {seed}",
+            )
         ax.axhline(sel[0]["known_pattern_fitness"], color="k", lw=0.8, ls=":", label="known pattern")
         ax.set_yscale("log")
         ax.set_title(tname)
@@ -112,12 +139,16 @@ def main() -> None:
     fig.tight_layout()
     fig.savefig(out / "ga_solves.png", dpi=110)
     cols = list(summary[0])
-    lines = [f"Measured {time.strftime('%Y-%m-%d')}, 2 cores, load average {load0:.1f} at the start, "
-             f"{time.perf_counter() - t_start:.0f} s in all; `python benchmarks/ga_solves.py {' '.join(sys.argv[1:])}`: "
-             f"population {args.population}, {args.generations} generations, paper proportions for elites and seeded "
-             "rows, preset final, λ = 0.3; targets from known 7 x 7 patterns (0.05 mm noise, random rigid motion). "
-             "Curves: `ga_solves.png`.", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines = [
+        f"Measured {time.strftime('%Y-%m-%d')}, 2 cores, load average {load0:.1f} at the start, "
+        f"{time.perf_counter() - t_start:.0f} s in all; `python benchmarks/ga_solves.py {' '.join(sys.argv[1:])}`: "
+        f"population {args.population}, {args.generations} generations, paper proportions for elites and seeded "
+        "rows, preset final, λ = 0.3; targets from known 7 x 7 patterns (0.05 mm noise, random rigid motion). "
+        "Curves: `ga_solves.png`.",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
     lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in summary]
     (out / "ga_solves.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

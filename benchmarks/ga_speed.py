@@ -127,6 +127,7 @@ def kernel_split(fitness, patterns: np.ndarray) -> dict[str, float]:
             finally:
                 acc[group] = acc.get(group, 0.0) + time.perf_counter() - t0
                 depth[0] -= 1
+
         return g
 
     for mod, cls, attr, group in KERNELS:
@@ -161,7 +162,7 @@ def pool_round_trip(n_genes: int, n_workers: int, n_tasks: int = 1000) -> float:
     rng = np.random.default_rng(0)
     keys = [pack(rng.random(n_genes) < 0.4) for _ in range(n_tasks)]
     with Evaluator(_trivial_fitness, n_genes, "process", n_workers, None) as evaluate:
-        evaluate(keys[:2 * n_workers])  # workers started
+        evaluate(keys[: 2 * n_workers])  # workers started
         t0 = time.perf_counter()
         evaluate(keys)
         return (time.perf_counter() - t0) / n_tasks
@@ -181,9 +182,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--target", default=str(TARGET))
     ap.add_argument("--run-dir", default=None, help="design output folder (default: a temporary one)")
-    ap.add_argument("--budget-min", type=float, default=None,
-                    help="stop the search after the generation that passes this many minutes (resumable; the "
-                         "table then says so)")
+    ap.add_argument(
+        "--budget-min",
+        type=float,
+        default=None,
+        help="stop the search after the generation that passes this many minutes (resumable; the table then says so)",
+    )
     ap.add_argument("--no-split", action="store_true", help="skip the per-evaluation time split")
     ap.add_argument("--no-preview", action="store_true", help="skip the preview-against-final comparison")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -207,8 +211,11 @@ def main() -> None:
         per_gen.append((tc, os.getloadavg()[0], float(state.population.sum(axis=1).mean())))
         if state.generation == 0:
             pop0["population"] = state.population.copy()
-        print(f"generation {state.generation}: best {state.history['best'][-1]:.5g}, "
-              f"{state.history['evaluations'][-1]} solves, {state.history['time'][-1]:.1f} s", flush=True)
+        print(
+            f"generation {state.generation}: best {state.history['best'][-1]:.5g}, "
+            f"{state.history['evaluations'][-1]} solves, {state.history['time'][-1]:.1f} s",
+            flush=True,
+        )
 
     tmp = None
     run_dir = args.run_dir
@@ -217,9 +224,17 @@ def main() -> None:
         run_dir = tmp.name
     t0 = time.perf_counter()
     budget = None if args.budget_min is None else t0 + 60.0 * args.budget_min
-    res = design(args.target, (9, 9), run_dir, generations=args.generations, seed=args.seed, workers=args.workers,
-                 progress=False, callback=on_generation,
-                 should_stop=None if budget is None else (lambda: time.perf_counter() > budget))
+    res = design(
+        args.target,
+        (9, 9),
+        run_dir,
+        generations=args.generations,
+        seed=args.seed,
+        workers=args.workers,
+        progress=False,
+        callback=on_generation,
+        should_stop=None if budget is None else (lambda: time.perf_counter() > budget),
+    )
     wall = time.perf_counter() - t0
     load_end = os.getloadavg()
     n_workers = args.workers or os.cpu_count() or 1
@@ -227,15 +242,23 @@ def main() -> None:
 
     rows = []
     for g in range(len(h["generation"])):
-        prev = (lambda k: h[k][g - 1] if g else 0)
+        prev = lambda k: h[k][g - 1] if g else 0
         new = int(h["evaluations"][g] - prev("evaluations"))
         req = int(h["requests"][g] - prev("requests"))
-        rows.append({"generation": int(h["generation"][g]), "time_s": round(h["time"][g] - prev("time"), 3),
-                     "cumulative_s": round(h["time"][g], 3), "new_solves": new, "cache_hits": req - new,
-                     "best_L": round(h["best"][g], 6), "mean_L": round(h["mean"][g], 4),
-                     "mean_snags": round(per_gen[g][2], 2) if g < len(per_gen) else "",
-                     "load_1min": round(per_gen[g][1], 2) if g < len(per_gen) else "",
-                     "checkpoint_ms": round(1e3 * per_gen[g][0], 2) if g < len(per_gen) else ""})
+        rows.append(
+            {
+                "generation": int(h["generation"][g]),
+                "time_s": round(h["time"][g] - prev("time"), 3),
+                "cumulative_s": round(h["time"][g], 3),
+                "new_solves": new,
+                "cache_hits": req - new,
+                "best_L": round(h["best"][g], 6),
+                "mean_L": round(h["mean"][g], 4),
+                "mean_snags": round(per_gen[g][2], 2) if g < len(per_gen) else "",
+                "load_1min": round(per_gen[g][1], 2) if g < len(per_gen) else "",
+                "checkpoint_ms": round(1e3 * per_gen[g][0], 2) if g < len(per_gen) else "",
+            }
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "ga_speed.csv", "w", newline="") as fh:
@@ -270,18 +293,23 @@ def main() -> None:
         pats = [pop0["population"], res.ga.state.population][: 1 if res.ga.state.generation == 0 else 2]
         labels = ["generation 0", f"generation {res.ga.state.generation}"]
         ipc = pool_round_trip(res.weave.n_cells, n_workers)
-        lines += ["", "## Time of one evaluation (serial, in this process, after the run)", "",
-                  f"Load average at the start of the split: {os.getloadavg()[0]:.2f}. "
-                  "'left' = the GA's wall time per new solve x workers − the in-process mean. Of it, the pool's "
-                  f"hand-off of one task (pack, pickle, IPC, unpack; {n_workers} workers, a fitness that costs "
-                  f"nothing, 1000 tasks) took {1e3 * ipc:.3f} ms, and writing the checkpoint and history "
-                  f"{1e3 * float(np.median([p[0] for p in per_gen])):.1f} ms per generation (median; column "
-                  "checkpoint_ms). The rest of 'left' is the difference in CPU share between the run and this serial "
-                  "measurement (other jobs on the machine): positive when the workers waited for a core, "
-                  "negative when this measurement ran under more load than the run.", "",
-                  "| patterns | distinct | solve median / mean (ms) | smoothing | registration | fitness arithmetic "
-                  "| in-process total median / mean | GA wall per solve x workers | left |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Time of one evaluation (serial, in this process, after the run)",
+            "",
+            f"Load average at the start of the split: {os.getloadavg()[0]:.2f}. "
+            "'left' = the GA's wall time per new solve x workers − the in-process mean. Of it, the pool's "
+            f"hand-off of one task (pack, pickle, IPC, unpack; {n_workers} workers, a fitness that costs "
+            f"nothing, 1000 tasks) took {1e3 * ipc:.3f} ms, and writing the checkpoint and history "
+            f"{1e3 * float(np.median([p[0] for p in per_gen])):.1f} ms per generation (median; column "
+            "checkpoint_ms). The rest of 'left' is the difference in CPU share between the run and this serial "
+            "measurement (other jobs on the machine): positive when the workers waited for a core, "
+            "negative when this measurement ran under more load than the run.",
+            "",
+            "| patterns | distinct | solve median / mean (ms) | smoothing | registration | fitness arithmetic "
+            "| in-process total median / mean | GA wall per solve x workers | left |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         split_rows = []
         for label, P, gen in zip(labels, pats, (0, res.ga.state.generation)):
             P = np.unique(P, axis=0)
@@ -293,8 +321,10 @@ def main() -> None:
             def ms(k):
                 return f"{1e3 * np.median(s[k]):.2f} / {1e3 * s[k].mean():.2f}"
 
-            lines.append(f"| {label} | {len(P)} | {ms('solve')} | {ms('smooth')} | {ms('register')} | {ms('fitness')} "
-                         f"| {ms('total')} | {1e3 * per_solve:.1f} | {1e3 * left:.1f} |")
+            lines.append(
+                f"| {label} | {len(P)} | {ms('solve')} | {ms('smooth')} | {ms('register')} | {ms('fitness')} "
+                f"| {ms('total')} | {1e3 * per_solve:.1f} | {1e3 * left:.1f} |"
+            )
             split_rows.append((label, P, s))
         # what the solves of the whole run cost, and what the compiled kernels alone would take
         keys = list(res.ga.state.cache)
@@ -304,29 +334,44 @@ def main() -> None:
         sample = np.array([unpack(keys[i], res.weave.n_cells) for i in rng.choice(len(keys), min(200, len(keys)), replace=False)])
         ks = kernel_split(fit, sample)
         compiled = sum(v for k, v in ks.items() if k in COMPILED)
-        lines += ["", f"## Where an evaluation's time goes ({len(sample)} patterns drawn from all {solves} solved, serial)", "",
-                  f"Load average at the start: {os.getloadavg()[0]:.2f}. Each part's mean per evaluation; the compiled "
-                  "kernels are timed around their calls.", "",
-                  "| part | ms per evaluation | share |", "|---|---:|---:|"]
+        lines += [
+            "",
+            f"## Where an evaluation's time goes ({len(sample)} patterns drawn from all {solves} solved, serial)",
+            "",
+            f"Load average at the start: {os.getloadavg()[0]:.2f}. Each part's mean per evaluation; the compiled "
+            "kernels are timed around their calls.",
+            "",
+            "| part | ms per evaluation | share |",
+            "|---|---:|---:|",
+        ]
         for k, v in sorted(ks.items(), key=lambda kv: -kv[1]):
             if k != "total":
                 lines.append(f"| {k} | {1e3 * v:.2f} | {100 * v / ks['total']:.0f} % |")
-        lines += [f"| **total** | **{1e3 * ks['total']:.2f}** | |", "",
-                  f"The compiled kernels of the solve alone (fused kernel, energy, factorization, triangular solves, "
-                  f"other) take {1e3 * compiled:.1f} ms per evaluation: the run's {solves} solves on {n_workers} "
-                  f"workers would need {solves * compiled / n_workers:.0f} s for them alone, "
-                  f"{solves * ks['total'] / n_workers:.0f} s with everything else (the aim is 180 s for the full 200 x 100 run)."]
+        lines += [
+            f"| **total** | **{1e3 * ks['total']:.2f}** | |",
+            "",
+            f"The compiled kernels of the solve alone (fused kernel, energy, factorization, triangular solves, "
+            f"other) take {1e3 * compiled:.1f} ms per evaluation: the run's {solves} solves on {n_workers} "
+            f"workers would need {solves * compiled / n_workers:.0f} s for them alone, "
+            f"{solves * ks['total'] / n_workers:.0f} s with everything else (the aim is 180 s for the full 200 x 100 run).",
+        ]
         if not args.no_preview:
-            lines += ["", "## Search preset: preview against final (same patterns, serial)", "",
-                      "| patterns | final median / sum (ms / s) | preview median / sum | Spearman of L | max abs ΔL (mm²) "
-                      "| same best |", "|---|---|---|---|---|---|"]
+            lines += [
+                "",
+                "## Search preset: preview against final (same patterns, serial)",
+                "",
+                "| patterns | final median / sum (ms / s) | preview median / sum | Spearman of L | max abs ΔL (mm²) | same best |",
+                "|---|---|---|---|---|---|",
+            ]
             for label, P, s in split_rows:
                 p = time_split(fit, P, preset="preview")
                 d = np.abs(p["value"] - s["value"])
-                lines.append(f"| {label} | {1e3 * np.median(s['total']):.1f} / {s['total'].sum():.1f} "
-                             f"| {1e3 * np.median(p['total']):.1f} / {p['total'].sum():.1f} "
-                             f"| {spearman(s['value'], p['value']):.6f} | {d.max():.3g} "
-                             f"| {int(np.argmin(s['value'])) == int(np.argmin(p['value']))} |")
+                lines.append(
+                    f"| {label} | {1e3 * np.median(s['total']):.1f} / {s['total'].sum():.1f} "
+                    f"| {1e3 * np.median(p['total']):.1f} / {p['total'].sum():.1f} "
+                    f"| {spearman(s['value'], p['value']):.6f} | {d.max():.3g} "
+                    f"| {int(np.argmin(s['value'])) == int(np.argmin(p['value']))} |"
+                )
     (out / "ga_speed.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if tmp is not None:

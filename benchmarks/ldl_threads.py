@@ -48,9 +48,11 @@ def main() -> None:
     linsolve.Factor._block = timed
     load0 = os.getloadavg()[0]
     t_start = time.perf_counter()
-    lines = ["| scene | nodes | split (rows in parallel) | factorizations | factorization, 1 thread (ms, median) | "
-             "2 threads | ratio, pair by pair (median; range) | whole solve, 1 thread (s) | 2 threads | ratio | same shape |",
-             "|---|---:|---|---:|---:|---:|---|---:|---:|---:|---|"]
+    lines = [
+        "| scene | nodes | split (rows in parallel) | factorizations | factorization, 1 thread (ms, median) | "
+        "2 threads | ratio, pair by pair (median; range) | whole solve, 1 thread (s) | 2 threads | ratio | same shape |",
+        "|---|---:|---|---:|---:|---:|---|---:|---:|---:|---|",
+    ]
     from solver import backend
 
     try:
@@ -77,19 +79,22 @@ def main() -> None:
             s1 = [r[0] for r in rows[1]]
             s2 = [r[0] for r in rows[2]]
             split = f"{bp.split[0]} + {bp.split[1] - bp.split[0]} of {bp.n}" if bp.split else "none"
-            lines.append(f"| {name} | {bp.n} | {split} | {shape.stats['factorizations']} | {statistics.median(f1) * 1e3:.1f} | "
-                         f"{statistics.median(f2) * 1e3:.1f} | {statistics.median(ratio):.2f} ({min(ratio):.2f}-{max(ratio):.2f}) | "
-                         f"{statistics.median(s1):.2f} | {statistics.median(s2):.2f} | "
-                         f"{statistics.median([a / b for a, b in zip(s1, s2)]):.2f} | {'yes' if same else 'NO'} |")
+            lines.append(
+                f"| {name} | {bp.n} | {split} | {shape.stats['factorizations']} | {statistics.median(f1) * 1e3:.1f} | "
+                f"{statistics.median(f2) * 1e3:.1f} | {statistics.median(ratio):.2f} ({min(ratio):.2f}-{max(ratio):.2f}) | "
+                f"{statistics.median(s1):.2f} | {statistics.median(s2):.2f} | "
+                f"{statistics.median([a / b for a, b in zip(s1, s2)]):.2f} | {'yes' if same else 'NO'} |"
+            )
             print(lines[-1], flush=True)
     finally:
         backend.set_default_threads(None)
         linsolve.Factor._block = block
-    text = ("# Block factorization: one thread against two, inside `final` solves\n\n"
-            f"`python benchmarks/ldl_threads.py --pairs {args.pairs}` on {time.strftime('%Y-%m-%d')}, 2 cores, load "
-            f"average {load0:.1f} at the start, {time.perf_counter() - t_start:.0f} s in all. Per factorization: the "
-            "time in `Factor._block` (scatter and numeric factorization) over the solve's factorizations.\n\n"
-            + "\n".join(lines) + "\n")
+    text = (
+        "# Block factorization: one thread against two, inside `final` solves\n\n"
+        f"`python benchmarks/ldl_threads.py --pairs {args.pairs}` on {time.strftime('%Y-%m-%d')}, 2 cores, load "
+        f"average {load0:.1f} at the start, {time.perf_counter() - t_start:.0f} s in all. Per factorization: the "
+        "time in `Factor._block` (scatter and numeric factorization) over the solve's factorizations.\n\n" + "\n".join(lines) + "\n"
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "ldl_threads.md").write_text(text)
     print(text)

@@ -77,14 +77,15 @@ def candidates(K: sp.csc_matrix):
     nodes = NODES.get(id(K))
     if nodes is not None and linsolve.have_block():
         out["block LDLt (AMD on the node graph)"] = (
-            lambda: Factor(K, backend="block", nodes=nodes), lambda f: f.refactor(K), lambda f, b: f.solve(b),
-            lambda f: f"{9 * int(f.nodes.Lp[-1])} / {9 * 3 * float(np.dot(np.diff(f.nodes.Lp), np.diff(f.nodes.Lp))) / 1e6:.0f}")
+            lambda: Factor(K, backend="block", nodes=nodes),
+            lambda f: f.refactor(K),
+            lambda f, b: f.solve(b),
+            lambda f: f"{9 * int(f.nodes.Lp[-1])} / {9 * 3 * float(np.dot(np.diff(f.nodes.Lp), np.diff(f.nodes.Lp))) / 1e6:.0f}",
+        )
     try:
         import qdldl
 
-        out["qdldl (AMD)"] = (lambda: qdldl.Solver(K, upper=True),
-                              lambda s: s.update(K, upper=True),
-                              lambda s, b: s.solve(b), None)
+        out["qdldl (AMD)"] = (lambda: qdldl.Solver(K, upper=True), lambda s: s.update(K, upper=True), lambda s, b: s.solve(b), None)
     except ImportError:
         pass
     if linsolve.have_cholmod():
@@ -92,8 +93,8 @@ def candidates(K: sp.csc_matrix):
 
         ip, ix, take = upper_to_lower_map(K)
         lower = sp.csc_matrix((K.data[take], ix, ip), shape=K.shape)
-        for mode, order in [("supernodal", "amd"), ("supernodal", "metis"), ("supernodal", "nesdis"),
-                            ("simplicial", "nesdis")]:
+        for mode, order in [("supernodal", "amd"), ("supernodal", "metis"), ("supernodal", "nesdis"), ("simplicial", "nesdis")]:
+
             def ana(mode=mode, order=order):
                 return analyze(lower, mode=mode, ordering_method=order)
 
@@ -107,14 +108,14 @@ def candidates(K: sp.csc_matrix):
             label = f"cholmod {'LLt' if mode == 'supernodal' else 'LDLt simplicial'} ({order})"
             out[label] = (ana, fac, lambda f, b: f(b), _l_stats)
     full = symmetric_full(K)
-    out["superlu (COLAMD, from scratch)"] = (lambda: None, lambda s: spla.splu(full),
-                                            lambda s, b: None, None)
+    out["superlu (COLAMD, from scratch)"] = (lambda: None, lambda s: spla.splu(full), lambda s, b: None, None)
     try:
         from pypardiso.pardiso_wrapper import PyPardisoSolver
 
         U = K.tocsr()
         U.sort_indices()
         for mtype in (2, -2):
+
             def ana(mtype=mtype):
                 ps = PyPardisoSolver(mtype=mtype)
                 ps.set_iparm(12, 0)
@@ -137,8 +138,12 @@ def candidates(K: sp.csc_matrix):
         if backend == "cholmod" and not linsolve.have_cholmod():
             continue
         # without node blocks: "auto" is the size-based choice
-        out[f"Factor(backend={backend!r})"] = (lambda backend=backend: Factor(K, backend=backend),
-                                              lambda f: f.refactor(K), lambda f, b: f.solve(b), None)
+        out[f"Factor(backend={backend!r})"] = (
+            lambda backend=backend: Factor(K, backend=backend),
+            lambda f: f.refactor(K),
+            lambda f, b: f.solve(b),
+            None,
+        )
     return out
 
 
@@ -172,8 +177,7 @@ def bench_matrix(K, r, repeat):
         if name.startswith("Factor"):
             notes[name] = (notes[name] + " " + f"backend {states[name].backend}, {states[name].used}").strip()
         sol_ms = float(np.median(stimes[name])) if not name.startswith("superlu") else float("nan")
-        rows.append((name, t_ana[name], float(np.median(times[name])), float(np.min(times[name])), sol_ms,
-                     nz, notes[name]))
+        rows.append((name, t_ana[name], float(np.median(times[name])), float(np.min(times[name])), sol_ms, nz, notes[name]))
     return rows
 
 
@@ -249,18 +253,25 @@ def install_sizes() -> dict[str, str]:
     import sysconfig
 
     def size(paths):
-        tot = sum(os.path.getsize(p) for q in paths for p in ([q] if os.path.isfile(q) else
-                  [os.path.join(d, f) for d, _, fs in os.walk(q) for f in fs]))
+        tot = sum(
+            os.path.getsize(p)
+            for q in paths
+            for p in ([q] if os.path.isfile(q) else [os.path.join(d, f) for d, _, fs in os.walk(q) for f in fs])
+        )
         return f"{tot / 2**20:.0f} MiB"
 
     site = sysconfig.get_paths()["purelib"]
     lib = os.path.join(sys.prefix, "lib")
     out = {}
-    for name, pats in {"qdldl": [f"{site}/qdldl*"], "scikit-sparse (+ Debian libsuitesparse, libopenblas)":
-                       [f"{site}/sksparse*", "/usr/lib/x86_64-linux-gnu/libcholmod*",
-                        "/usr/lib/x86_64-linux-gnu/openblas-serial"],
-                       "pypardiso + mkl": [f"{site}/pypardiso*", f"{lib}/libmkl*", f"{lib}/libiomp*",
-                                           f"{lib}/libtbb*"]}.items():
+    for name, pats in {
+        "qdldl": [f"{site}/qdldl*"],
+        "scikit-sparse (+ Debian libsuitesparse, libopenblas)": [
+            f"{site}/sksparse*",
+            "/usr/lib/x86_64-linux-gnu/libcholmod*",
+            "/usr/lib/x86_64-linux-gnu/openblas-serial",
+        ],
+        "pypardiso + mkl": [f"{site}/pypardiso*", f"{lib}/libmkl*", f"{lib}/libiomp*", f"{lib}/libtbb*"],
+    }.items():
         paths = [p for pat in pats for p in glob.glob(pat)]
         if paths:
             out[name] = size(paths)
@@ -273,43 +284,62 @@ def main(argv=None):
     ap.add_argument("--rest", type=int, nargs="*", default=[9, 21, 41])
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--replay", type=int, nargs="*", default=[21])
-    ap.add_argument("--e2e", type=int, nargs="*", default=[],
-                    help="sheet sizes to time a whole 'final' solve for, block vs size-based (slow: 41x41 ~ 10 s)")
+    ap.add_argument(
+        "--e2e",
+        type=int,
+        nargs="*",
+        default=[],
+        help="sheet sizes to time a whole 'final' solve for, block vs size-based (slow: 41x41 ~ 10 s)",
+    )
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     a = ap.parse_args(argv)
-    lines = ["# Sparse factorization of the tangent stiffness", "",
-             f"`python benchmarks/linsolve.py {' '.join(sys.argv[1:])}`".replace("  ", " "), "",
-             f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-             f"load average before: {os.getloadavg()[0]:.2f}. Median (and min) of {a.repeat} runs in one process, "
-             "backends interleaved. Times in ms. *analysis*: ordering + symbolic, once per topology; "
-             "*refactor*: numeric factorization with it reused; *solve*: one right-hand side. "
-             "Mflop = Σ over columns of L of (column count)², independent of load.", ""]
+    lines = [
+        "# Sparse factorization of the tangent stiffness",
+        "",
+        f"`python benchmarks/linsolve.py {' '.join(sys.argv[1:])}`".replace("  ", " "),
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"load average before: {os.getloadavg()[0]:.2f}. Median (and min) of {a.repeat} runs in one process, "
+        "backends interleaved. Times in ms. *analysis*: ordering + symbolic, once per topology; "
+        "*refactor*: numeric factorization with it reused; *solve*: one right-hand side. "
+        "Mflop = Σ over columns of L of (column count)², independent of load.",
+        "",
+    ]
     for M in a.sizes:
-        for rest in ([False, True] if M in a.rest else [False]):
+        for rest in [False, True] if M in a.rest else [False]:
             K, r = stiffness(M, rest)
             shape = "rest shape (preview solve)" if rest else "trivial shape, λ = 0.3"
             print(f"{M}x{M} {shape}: {K.shape[0]} DOF, nnz upper {K.nnz}", flush=True)
-            lines += [f"## {M}x{M}, {shape}: {K.shape[0]} DOF, {K.nnz} nnz (upper)", "",
-                      "| backend | analysis | refactor median | refactor min | solve | nnz L (/ Mflop) | note |",
-                      "|---|---:|---:|---:|---:|---:|---|"]
+            lines += [
+                f"## {M}x{M}, {shape}: {K.shape[0]} DOF, {K.nnz} nnz (upper)",
+                "",
+                "| backend | analysis | refactor median | refactor min | solve | nnz L (/ Mflop) | note |",
+                "|---|---:|---:|---:|---:|---:|---|",
+            ]
             for name, ta, tm, tmin, ts, nz, note in bench_matrix(K, r, a.repeat):
-                lines.append(f"| {name} | {ta:.1f} | {tm:.2f} | {tmin:.2f} | {ts:.2f} | "
-                             f"{nz if nz is not None else ''} | {note} |")
-                print(f"  {name:40s} ana {ta:8.1f} fac {tm:8.2f} (min {tmin:8.2f}) solve {ts:6.2f} {note}",
-                      flush=True)
+                lines.append(f"| {name} | {ta:.1f} | {tm:.2f} | {tmin:.2f} | {ts:.2f} | {nz if nz is not None else ''} | {note} |")
+                print(f"  {name:40s} ana {ta:8.1f} fac {tm:8.2f} (min {tmin:8.2f}) solve {ts:6.2f} {note}", flush=True)
             lines.append("")
     for M in a.replay:
         n, count, res = replay(M)
-        lines += [f"## Replay of a 'final' solve, {M}x{M} ({n} DOF): {count} factorizations", "",
-                  "| backend | total ms | per factorization ms | what factored |", "|---|---:|---:|---|"]
+        lines += [
+            f"## Replay of a 'final' solve, {M}x{M} ({n} DOF): {count} factorizations",
+            "",
+            "| backend | total ms | per factorization ms | what factored |",
+            "|---|---:|---:|---|",
+        ]
         for backend, (ms, used) in res.items():
             lines.append(f"| {backend} | {ms:.0f} | {ms / count:.2f} | {dict(used)} |")
             print(f"replay {M}: {backend} {ms:.0f} ms {dict(used)}", flush=True)
         lines.append("")
     for M in a.e2e:
         res = end_to_end(M)
-        lines += [f"## Whole 'final' solve of the {M}x{M} sheet (solver.solve)", "",
-                  "| linear solver | wall s (each run) | Newton iterations | energy N·mm |", "|---|---|---:|---:|"]
+        lines += [
+            f"## Whole 'final' solve of the {M}x{M} sheet (solver.solve)",
+            "",
+            "| linear solver | wall s (each run) | Newton iterations | energy N·mm |",
+            "|---|---|---:|---:|",
+        ]
         for label, (ts, its, E, _) in res.items():
             lines.append(f"| {label} | {', '.join(f'{t:.2f}' for t in ts)} | {its} | {E:.12g} |")
             print(f"e2e {M}: {label} {ts} s, {its} iterations, energy {E}", flush=True)

@@ -80,8 +80,7 @@ def _weaves3d() -> list:
 
     rng = np.random.default_rng(1001)
     out = []
-    for name, make in [("cone n=5", lambda: cone(5)), ("saddle n=4", lambda: saddle(4)),
-                       ("column 3x3x3", lambda: column(3, 3, 3))]:
+    for name, make in [("cone n=5", lambda: cone(5)), ("saddle n=4", lambda: saddle(4)), ("column 3x3x3", lambda: column(3, 3, 3))]:
         for k in (2, 4, 6, 9):
             w = make()
             theta = np.zeros(w.n_cells, dtype=bool)
@@ -143,10 +142,12 @@ def check_scene(job: tuple[str, int, dict]) -> dict:
         return {**row, "skip": ref}
     for name, kwargs in settings.items():
         f, nodes, t = _solve(pattern, weave, kwargs)
-        row[name] = {"factorizations": f, "seconds": t,
-                     "failed": nodes if f is None else None,
-                     "distance": (float(np.max(aligned_distance(nodes, ref))) if f is not None and row["reference"]
-                                  else None)}
+        row[name] = {
+            "factorizations": f,
+            "seconds": t,
+            "failed": nodes if f is None else None,
+            "distance": (float(np.max(aligned_distance(nodes, ref))) if f is not None and row["reference"] else None),
+        }
     return row
 
 
@@ -164,11 +165,15 @@ def _parse_setting(text: str) -> tuple[str, dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS), metavar="SET",
-                    help="scene sets (default all): " + "; ".join(SETS))
-    ap.add_argument("--setting", action="append", default=None,
-                    help="'LABEL=key=value,key=value' solve() arguments (repeatable; default the presets with "
-                         "and without steps doubling)")
+    ap.add_argument(
+        "--sets", nargs="+", default=list(SETS), choices=list(SETS), metavar="SET", help="scene sets (default all): " + "; ".join(SETS)
+    )
+    ap.add_argument(
+        "--setting",
+        action="append",
+        default=None,
+        help="'LABEL=key=value,key=value' solve() arguments (repeatable; default the presets with and without steps doubling)",
+    )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args()
@@ -188,8 +193,18 @@ def main() -> None:
         for r in rows:
             for name in settings:
                 c = r[name]
-                w.writerow([r["set"], r["scene"], r["reference"], name, c["factorizations"], f"{c['seconds']:.4f}",
-                            "" if c["distance"] is None else f"{c['distance']:.3g}", c["failed"] or ""])
+                w.writerow(
+                    [
+                        r["set"],
+                        r["scene"],
+                        r["reference"],
+                        name,
+                        c["factorizations"],
+                        f"{c['seconds']:.4f}",
+                        "" if c["distance"] is None else f"{c['distance']:.3g}",
+                        c["failed"] or "",
+                    ]
+                )
 
     def summary(sub: list, name: str) -> tuple[int, int, int, float]:
         fact = sum(r[name]["factorizations"] or 0 for r in sub)
@@ -224,14 +239,19 @@ def main() -> None:
         lines.append(f"| {label} | {len(sub)} | {sum(r['reference'] for r in sub)} |" + "".join(cells))
     lines += ["", "Scenes off their reference (distance in mm) or failed:", ""]
     for k in settings:
-        bad = [f"{r['scene']} ({r[k]['distance']:.3g})" for r in rows
-               if r[k]["distance"] is not None and r[k]["distance"] > OFF_MM]
+        bad = [f"{r['scene']} ({r[k]['distance']:.3g})" for r in rows if r[k]["distance"] is not None and r[k]["distance"] > OFF_MM]
         bad += [f"{r['scene']} (failed: {r[k]['failed']})" for r in rows if r[k]["failed"]]
         lines.append(f"- **{k}**: " + ("; ".join(bad) if bad else "none"))
     no_ref = [r["scene"] for r in rows if not r["reference"]]
-    lines += ["", f"References that failed (scenes not judged): {'; '.join(no_ref) if no_ref else 'none'}.",
-              "", "Drawn but left out, having no trivial shape: "
-              + ("; ".join(f"{r['scene']} ({r['skip']})" for r in skipped) if skipped else "none") + ".", ""]
+    lines += [
+        "",
+        f"References that failed (scenes not judged): {'; '.join(no_ref) if no_ref else 'none'}.",
+        "",
+        "Drawn but left out, having no trivial shape: "
+        + ("; ".join(f"{r['scene']} ({r['skip']})" for r in skipped) if skipped else "none")
+        + ".",
+        "",
+    ]
     (args.out / "path_check.md").write_text("\n".join(lines))
     print("\n".join(lines))
 

@@ -60,15 +60,18 @@ def main() -> None:
     args = ap.parse_args()
     all_scenes = {**{f"paper: {k}": v for k, v in shipped_patterns().items()}, **size_scenes()}
     load0 = os.getloadavg()[0]
-    order = ["kernels + assembly", "line-search energy", "factorization", "triangular solves",
-             "predictor load derivative"]
+    order = ["kernels + assembly", "line-search energy", "factorization", "triangular solves", "predictor load derivative"]
     rows = []
     for name in [s.strip() for s in args.scenes.split(",") if s.strip()]:
         pattern = all_scenes[name]
         rep = args.repeat if pattern.size <= 500 else 1
         parts, total, stats = profile(pattern, rep)
-        row = {"scene": name, "dof": stats["n_dof"], "factorizations": stats["factorizations"],
-               "profiled_ms_per_solve": round(1e3 * total, 1)}
+        row = {
+            "scene": name,
+            "dof": stats["n_dof"],
+            "factorizations": stats["factorizations"],
+            "profiled_ms_per_solve": round(1e3 * total, 1),
+        }
         known = 0.0
         for p in order:
             v = parts.get(p, 0.0)
@@ -79,10 +82,14 @@ def main() -> None:
         rows.append(row)
         print(row, flush=True)
     cols = list(rows[0])
-    lines = [f"Measured {time.strftime('%Y-%m-%d')}, load average {load0:.1f}; "
-             f"`python benchmarks/profile_solve.py {' '.join(sys.argv[1:])}`; preset final, setup cached. "
-             "Shares of the profiled time (cProfile inflates Python-call-heavy parts).", "",
-             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines = [
+        f"Measured {time.strftime('%Y-%m-%d')}, load average {load0:.1f}; "
+        f"`python benchmarks/profile_solve.py {' '.join(sys.argv[1:])}`; preset final, setup cached. "
+        "Shares of the profiled time (cProfile inflates Python-call-heavy parts).",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
     lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -154,10 +154,10 @@ def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
             name = f"{fam}-{made}-{layout}"
             path = out_dir / f"{name}.ply"
             trimesh.Trimesh(V, F, process=False).export(path)
-            (out_dir / f"{name}.json").write_text(json.dumps({"family": fam, "layout": layout,
-                                                               "cells": np.flatnonzero(theta).tolist()}) + "\n")
-            targets.append({"name": name, "family": fam, "layout": layout, "weave": weave, "theta": theta,
-                            "V": V, "F": F, "path": path})
+            (out_dir / f"{name}.json").write_text(
+                json.dumps({"family": fam, "layout": layout, "cells": np.flatnonzero(theta).tolist()}) + "\n"
+            )
+            targets.append({"name": name, "family": fam, "layout": layout, "weave": weave, "theta": theta, "V": V, "F": F, "path": path})
             made += 1
     return targets
 
@@ -170,8 +170,18 @@ def shipped_targets(quick: bool) -> list[dict]:
         if quick and fam == "13x13":
             continue
         t = load_target(ROOT / "assets" / "targets" / fname)
-        out.append({"name": fname.removesuffix(".ply"), "family": fam, "layout": "scan", "weave": weave_of(fam),
-                    "theta": None, "V": np.asarray(t.vertices), "F": np.asarray(t.faces), "path": None})
+        out.append(
+            {
+                "name": fname.removesuffix(".ply"),
+                "family": fam,
+                "layout": "scan",
+                "weave": weave_of(fam),
+                "theta": None,
+                "V": np.asarray(t.vertices),
+                "F": np.asarray(t.faces),
+                "path": None,
+            }
+        )
     return out
 
 
@@ -188,8 +198,17 @@ def run_one(target, method, seed, budget, workers):
         from solver.design.search import SearchOptions
 
         kw = dict(options=SearchOptions(method=method, seed=seed))
-    res = run_search(fit, fit.n_genes, method, weave=target["weave"], max_solves=budget, stop_below=stop,
-                     executor="serial" if workers == 1 else "process", n_workers=workers, **kw)
+    res = run_search(
+        fit,
+        fit.n_genes,
+        method,
+        weave=target["weave"],
+        max_solves=budget,
+        stop_below=stop,
+        executor="serial" if workers == 1 else "process",
+        n_workers=workers,
+        **kw,
+    )
     wall = time.perf_counter() - t0
     vals = np.array(list(res.state.cache.values()), dtype=np.float64)
     curve = np.minimum.accumulate(vals) if len(vals) else vals
@@ -199,12 +218,24 @@ def run_one(target, method, seed, budget, workers):
         solves_to = int(hit[0]) + 1 if len(hit) else None
     best = res.best_theta
     same = bool(target["theta"] is not None and np.array_equal(best, target["theta"]))
-    return {"target": target["name"], "family": target["family"], "layout": target["layout"], "method": method,
-            "seed": seed, "budget": budget, "known_L": known, "best_L": float(res.best_score),
-            "success": solves_to is not None and solves_to <= budget, "solves_to_success": solves_to,
-            "known_pattern_found": same, "best_snags": int(best.sum()),
-            "known_snags": None if target["theta"] is None else int(target["theta"].sum()),
-            "solves": int(len(vals)), "wall_s": wall, "reason": res.reason}, curve
+    return {
+        "target": target["name"],
+        "family": target["family"],
+        "layout": target["layout"],
+        "method": method,
+        "seed": seed,
+        "budget": budget,
+        "known_L": known,
+        "best_L": float(res.best_score),
+        "success": solves_to is not None and solves_to <= budget,
+        "solves_to_success": solves_to,
+        "known_pattern_found": same,
+        "best_snags": int(best.sum()),
+        "known_snags": None if target["theta"] is None else int(target["theta"].sum()),
+        "solves": int(len(vals)),
+        "wall_s": wall,
+        "reason": res.reason,
+    }, curve
 
 
 def read_results(out: Path):
@@ -212,8 +243,17 @@ def read_results(out: Path):
     path, cpath = out / "recovery.csv", out / "recovery_curves.csv"
     if not path.is_file() or not cpath.is_file():
         return {}, {}
-    conv = {"seed": int, "budget": int, "known_L": float, "best_L": float, "solves_to_success": int,
-            "best_snags": int, "known_snags": int, "solves": int, "wall_s": float}
+    conv = {
+        "seed": int,
+        "budget": int,
+        "known_L": float,
+        "best_L": float,
+        "solves_to_success": int,
+        "best_snags": int,
+        "known_snags": int,
+        "solves": int,
+        "wall_s": float,
+    }
     rows = {}
     with open(path, newline="") as fh:
         for r in csv.DictReader(fh):
@@ -242,8 +282,9 @@ def _fmt(v, nd=2):
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True).stdout.strip() or "?"
+        return (
+            subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip() or "?"
+        )
     except OSError:
         return "?"
 
@@ -272,18 +313,24 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
     if log:
         if getattr(args, "_logged", False):
             runs = runs[:-1]  # this invocation's line, rewritten after each target
-        runs.append(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, {os.cpu_count()} cores, "
-                    f"{args.workers} workers, load average {load0:.1f} at the start, {t_total / 60:.1f} min: "
-                    f"`python benchmarks/recovery.py {' '.join(sys.argv[1:])}`")
+        runs.append(
+            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, {os.cpu_count()} cores, "
+            f"{args.workers} workers, load average {load0:.1f} at the start, {t_total / 60:.1f} min: "
+            f"`python benchmarks/recovery.py {' '.join(sys.argv[1:])}`"
+        )
         args._logged = True
         log_path.write_text("\n".join(runs) + "\n")
     lines = ["# Recovery benchmark", "", "Runs (each one's rows join those before it; a rerun replaces its rows):", ""]
     lines += [f"- {r}" for r in runs]
-    lines += ["", f"Success: best L ≤ L_known + {SUCCESS_MARGIN} within the budget (any pattern); 'known found': "
-             "the best pattern is the known one itself. Solves to success: median [quartiles] over the "
-             "successful runs. Wall time: median per run.", "",
-             "| family | budget | method | runs | success | known found | solves to success | best L − L_known (median) | wall s |",
-             "|---|---:|---|---:|---:|---:|---|---:|---:|"]
+    lines += [
+        "",
+        f"Success: best L ≤ L_known + {SUCCESS_MARGIN} within the budget (any pattern); 'known found': "
+        "the best pattern is the known one itself. Solves to success: median [quartiles] over the "
+        "successful runs. Wall time: median per run.",
+        "",
+        "| family | budget | method | runs | success | known found | solves to success | best L − L_known (median) | wall s |",
+        "|---|---:|---|---:|---:|---:|---|---:|---:|",
+    ]
     for fam in fams:
         for m in methods:
             sel = [r for r in rows if r["family"] == fam and r["method"] == m and r["known_L"] is not None]
@@ -293,23 +340,33 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
             st = [r["solves_to_success"] for r in ok]
             q = np.percentile(st, [25, 50, 75]) if st else None
             gap = np.median([r["best_L"] - r["known_L"] for r in sel])
-            lines.append(f"| {fam} | {sel[0]['budget']} | {m} | {len(sel)} | {len(ok)}/{len(sel)} "
-                         f"({100 * len(ok) / len(sel):.0f} %) | {sum(r['known_pattern_found'] for r in sel)} | "
-                         + (f"{q[1]:.0f} [{q[0]:.0f}, {q[2]:.0f}]" if q is not None else "—")
-                         + f" | {gap:.3f} | {np.median([r['wall_s'] for r in sel]):.0f} |")
+            lines.append(
+                f"| {fam} | {sel[0]['budget']} | {m} | {len(sel)} | {len(ok)}/{len(sel)} "
+                f"({100 * len(ok) / len(sel):.0f} %) | {sum(r['known_pattern_found'] for r in sel)} | "
+                + (f"{q[1]:.0f} [{q[0]:.0f}, {q[2]:.0f}]" if q is not None else "—")
+                + f" | {gap:.3f} | {np.median([r['wall_s'] for r in sel]):.0f} |"
+            )
     scans = [r for r in rows if r["known_L"] is None]
     if scans:
-        lines += ["", "Shipped patches (no known answer): best L after the budget.", "",
-                  "| target | budget | method | best L per seed | snags | solves | wall s |", "|---|---:|---|---|---|---:|---:|"]
+        lines += [
+            "",
+            "Shipped patches (no known answer): best L after the budget.",
+            "",
+            "| target | budget | method | best L per seed | snags | solves | wall s |",
+            "|---|---:|---|---|---|---:|---:|",
+        ]
         for tname in dict.fromkeys(r["target"] for r in scans):
             for m in methods:
                 sel = [r for r in scans if r["target"] == tname and r["method"] == m]
                 if sel:
-                    lines.append(f"| {tname} | {sel[0]['budget']} | {m} | "
-                                 + ", ".join(f"{r['best_L']:.3f}" for r in sel) + " | "
-                                 + ", ".join(str(r["best_snags"]) for r in sel)
-                                 + f" | {int(np.median([r['solves'] for r in sel]))} | "
-                                 f"{np.median([r['wall_s'] for r in sel]):.0f} |")
+                    lines.append(
+                        f"| {tname} | {sel[0]['budget']} | {m} | "
+                        + ", ".join(f"{r['best_L']:.3f}" for r in sel)
+                        + " | "
+                        + ", ".join(str(r["best_snags"]) for r in sel)
+                        + f" | {int(np.median([r['solves'] for r in sel]))} | "
+                        f"{np.median([r['wall_s'] for r in sel]):.0f} |"
+                    )
     lines += ["", "Per run: `recovery.csv`; best L against solves: `recovery_curves.csv`, `recovery.png`."]
     (out / "recovery.md").write_text("\n".join(lines) + "\n")
 
@@ -358,11 +415,13 @@ def main(argv=None) -> None:
     ap.add_argument("--no-scans", action="store_true", help="leave out the calf and forearm patches")
     ap.add_argument("--scans-only", action="store_true", help="only the calf and forearm patches")
     ap.add_argument("--per-family", type=int, default=None, help="only the first N targets of each family")
-    ap.add_argument("--combine", default=None, metavar="DIR[,DIR...]",
-                    help="run nothing: join the results of these output folders (and OUT's) into OUT")
+    ap.add_argument(
+        "--combine", default=None, metavar="DIR[,DIR...]", help="run nothing: join the results of these output folders (and OUT's) into OUT"
+    )
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--merge", action="store_true",
-                    help="keep the runs already in OUT (a run of the same target, method and seed replaces its row)")
+    ap.add_argument(
+        "--merge", action="store_true", help="keep the runs already in OUT (a run of the same target, method and seed replaces its row)"
+    )
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--targets-dir", default=None, help="where the target meshes go (default OUT/recovery_targets)")
     args = ap.parse_args(argv)
@@ -406,8 +465,13 @@ def main(argv=None) -> None:
                 key = (target["name"], method, seed)
                 done[key] = row
                 curves[key] = curve
-                print({k: row[k] for k in ("target", "method", "seed", "known_L", "best_L", "success",
-                                             "solves_to_success", "solves", "wall_s")}, flush=True)
+                print(
+                    {
+                        k: row[k]
+                        for k in ("target", "method", "seed", "known_L", "best_L", "success", "solves_to_success", "solves", "wall_s")
+                    },
+                    flush=True,
+                )
         write_results(list(done.values()), curves, out, args, time.perf_counter() - t0, load0)
 
 

@@ -38,8 +38,10 @@ def main() -> None:
     scenes.update({k: v for k, v in size_scenes().items() if not (args.quick and ("41x41" in k or "60x60" in k))})
     load0 = os.getloadavg()[0]
     t_start = time.perf_counter()
-    lines = ["| scene | DOF | refine (ms) | fresh final (ms) | ratio | factorizations added | carried on | "
-             "max node distance (mm) |", "|---|---:|---:|---:|---:|---:|---|---:|"]
+    lines = [
+        "| scene | DOF | refine (ms) | fresh final (ms) | ratio | factorizations added | carried on | max node distance (mm) |",
+        "|---|---:|---:|---:|---:|---:|---|---:|",
+    ]
     for name, p in scenes.items():
         solver.solve(p, preset="preview")  # setup cached, compiled kernels warm
         big = "41x41" in name or "60x60" in name
@@ -56,18 +58,22 @@ def main() -> None:
             added.append(r.stats["factorizations"] - pv.stats["factorizations"] if carried[-1] else r.stats["factorizations"])
             dist.append(float(np.abs(r.nodes - f.nodes).max()))
         mr, mf = statistics.median(tr) * 1e3, statistics.median(tf) * 1e3
-        lines.append(f"| {name} | {f.stats['n_dof']} | {mr:.1f} | {mf:.1f} | {mf / mr:.1f} | "
-                     f"{statistics.median(added):.0f} | {'yes' if all(carried) else ('no' if not any(carried) else 'some')} | "
-                     f"{max(dist):.1e} |")
+        lines.append(
+            f"| {name} | {f.stats['n_dof']} | {mr:.1f} | {mf:.1f} | {mf / mr:.1f} | "
+            f"{statistics.median(added):.0f} | {'yes' if all(carried) else ('no' if not any(carried) else 'some')} | "
+            f"{max(dist):.1e} |"
+        )
         print(lines[-1], flush=True)
-    text = ("# Settled solve after a preview: `solver.refine` against a fresh `final` solve\n\n"
-            f"`python benchmarks/refine.py --repeat {args.repeat}{' --quick' if args.quick else ''}` on "
-            f"{time.strftime('%Y-%m-%d')}, 2 cores, load average {load0:.1f} at the start, "
-            f"{time.perf_counter() - t_start:.0f} s in all. Medians (3 repeats for the 41 x 41 and 60 x 60 sheets); "
-            "setup cached for both (the app has just solved the preview). *carried on*: `refine` continued the "
-            "preview's last iterate (else it solved afresh, where that would not be the same computation; its "
-            "factorizations are then the fresh solve's). Distance: largest node difference between `refine`'s "
-            "and the fresh solve's final shapes (same support, no alignment).\n\n" + "\n".join(lines) + "\n")
+    text = (
+        "# Settled solve after a preview: `solver.refine` against a fresh `final` solve\n\n"
+        f"`python benchmarks/refine.py --repeat {args.repeat}{' --quick' if args.quick else ''}` on "
+        f"{time.strftime('%Y-%m-%d')}, 2 cores, load average {load0:.1f} at the start, "
+        f"{time.perf_counter() - t_start:.0f} s in all. Medians (3 repeats for the 41 x 41 and 60 x 60 sheets); "
+        "setup cached for both (the app has just solved the preview). *carried on*: `refine` continued the "
+        "preview's last iterate (else it solved afresh, where that would not be the same computation; its "
+        "factorizations are then the fresh solve's). Distance: largest node difference between `refine`'s "
+        "and the fresh solve's final shapes (same support, no alignment).\n\n" + "\n".join(lines) + "\n"
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "refine.md").write_text(text)
     print(text)

@@ -52,8 +52,15 @@ def main() -> None:
     rows = []
     for panel, (snag, xq) in PANELS.items():
         for N in sorted({r["N"] for r in stable}):
-            runs = [r for r in stable if r["snag"] == snag and r["N"] == N and panel in str(r["panels"]).split(";")
-                    and r["status"] == "ok" and _key(r) in path_end]
+            runs = [
+                r
+                for r in stable
+                if r["snag"] == snag
+                and r["N"] == N
+                and panel in str(r["panels"]).split(";")
+                and r["status"] == "ok"
+                and _key(r) in path_end
+            ]
             if not runs:
                 continue
             runs.sort(key=lambda r: x_value(r, xq))
@@ -65,23 +72,37 @@ def main() -> None:
             py = np.array([path_end[_key(r)]["ky_circle"] for r in runs], float)
             switched = sum(int(r["switches"] or 0) > 0 for r in runs)
             drop = [path_end[_key(r)]["energy"] - r["energy"] for r in runs]
-            rows.append((panel, snag, xq, N, len(runs), switched, max(drop),
-                         *(_slope(xs, k, xq) for k in (kx, ky, major, minor, px, py)), CLAIMS[xq]))
+            rows.append(
+                (
+                    panel,
+                    snag,
+                    xq,
+                    N,
+                    len(runs),
+                    switched,
+                    max(drop),
+                    *(_slope(xs, k, xq) for k in (kx, ky, major, minor, px, py)),
+                    CLAIMS[xq],
+                )
+            )
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").exists() else "?"
-    lines.append(f"Measured {datetime.date.today()} at commit {commit} on {platform.machine()}, Python "
-                 f"{platform.python_version()}, load {load}; from `{args.stable_csv}` (stable rest shapes) and "
-                 f"`{args.path_end_csv}` (`--path-end`), `python benchmarks/scaling_branches.py` (its docstring has "
-                 "the commands). κ: the `circle` measure on all substrate nodes, |κ| in 1/mm. major / minor: the larger "
-                 "and smaller of |κ_x|, |κ_y| of the rest shape; path end: the path's end point (a square's symmetric state has "
-                 "|κ_x| = |κ_y|). "
-                 "Slopes fitted like `snagstudio scaling` (M/N ≥ 3 for panels a, b).\n")
-    lines.append("| panel | snag | x | N | runs | switched branch | largest ΔΠ (N·mm) | κ_x | κ_y | major | minor | "
-                 "path end κ_x | path end κ_y | paper |")
+    lines.append(
+        f"Measured {datetime.date.today()} at commit {commit} on {platform.machine()}, Python "
+        f"{platform.python_version()}, load {load}; from `{args.stable_csv}` (stable rest shapes) and "
+        f"`{args.path_end_csv}` (`--path-end`), `python benchmarks/scaling_branches.py` (its docstring has "
+        "the commands). κ: the `circle` measure on all substrate nodes, |κ| in 1/mm. major / minor: the larger "
+        "and smaller of |κ_x|, |κ_y| of the rest shape; path end: the path's end point (a square's symmetric state has "
+        "|κ_x| = |κ_y|). "
+        "Slopes fitted like `snagstudio scaling` (M/N ≥ 3 for panels a, b).\n"
+    )
+    lines.append(
+        "| panel | snag | x | N | runs | switched branch | largest ΔΠ (N·mm) | κ_x | κ_y | major | minor | "
+        "path end κ_x | path end κ_y | paper |"
+    )
     lines.append("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for p, snag, xq, N, n, sw, dmax, *slopes, c in rows:
-        lines.append(f"| {p} | {snag} | {xq} | {N} | {n} | {sw} | {dmax:.3g} | "
-                     + " | ".join(f"{v:+.3f}" for v in slopes) + f" | {c} |")
+        lines.append(f"| {p} | {snag} | {xq} | {N} | {n} | {sw} | {dmax:.3g} | " + " | ".join(f"{v:+.3f}" for v in slopes) + f" | {c} |")
     args.out.mkdir(parents=True, exist_ok=True)
     text = "# Scaling study: stable rest shapes against the symmetric end point\n\n" + "\n".join(lines) + "\n"
     (args.out / "scaling_branches.md").write_text(text)

@@ -20,11 +20,11 @@ def several_blocks(M: int, N: int | None = None) -> np.ndarray:
     N = M if N is None else N
     p = np.zeros((M, N), dtype=bool)
     ci, cj = M // 2, N // 2
-    p[ci - 1:ci + 2, cj - 1:cj + 2] = True                      # 3 x 3 square at the centre
-    p[M // 5, N // 4:N // 4 + max(3, N // 8)] = True             # strip along y
-    for k in range(max(3, M // 8)):                              # diagonal cells (separate blocks)
+    p[ci - 1 : ci + 2, cj - 1 : cj + 2] = True  # 3 x 3 square at the centre
+    p[M // 5, N // 4 : N // 4 + max(3, N // 8)] = True  # strip along y
+    for k in range(max(3, M // 8)):  # diagonal cells (separate blocks)
         p[(3 * M) // 4 - k, N // 5 + k] = True
-    p[(4 * M) // 5, (4 * N) // 5] = True                         # single cells
+    p[(4 * M) // 5, (4 * N) // 5] = True  # single cells
     p[M // 5, (4 * N) // 5] = True
     return p
 

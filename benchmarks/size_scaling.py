@@ -86,8 +86,19 @@ def main() -> None:
     beta_tr = fit_exponent(cells, [r["traced_mib"] for r in rows])
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    cols = ["n", "cells", "dof", "time_s", "ms_per_cell", "factorizations", "increments", "rss_mib",
-            "rss_kib_per_cell", "traced_mib", "traced_kib_per_cell"]
+    cols = [
+        "n",
+        "cells",
+        "dof",
+        "time_s",
+        "ms_per_cell",
+        "factorizations",
+        "increments",
+        "rss_mib",
+        "rss_kib_per_cell",
+        "traced_mib",
+        "traced_kib_per_cell",
+    ]
     with open(out_dir / "size_scaling.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols)
         w.writeheader()
@@ -97,15 +108,19 @@ def main() -> None:
         return f"{v:.3g}" if isinstance(v, float) else str(v)
 
     lines = [
-        "# Run time and memory against sheet size (several-blocks sheets, preset `final`, cold)", "",
+        "# Run time and memory against sheet size (several-blocks sheets, preset `final`, cold)",
+        "",
         f"`python benchmarks/{Path(__file__).name} {' '.join(sys.argv[1:])}` on {os.cpu_count()} cores, "
         f"{time.strftime('%Y-%m-%d')}; load average {load0:.1f} at the start and {os.getloadavg()[0]:.1f} at the end; "
         f"{time.time() - t_start:.0f} s in all. One fresh process per size; time: median of "
         f"{args.repeat} solves up to 41 x 41, one above. rss: peak resident memory growth during the solves "
-        "(includes the sparse factor); traced: tracemalloc peak of one solve (numpy and Python, not the factor).", "",
+        "(includes the sparse factor); traced: tracemalloc peak of one solve (numpy and Python, not the factor).",
+        "",
         f"Fitted exponents (log-log least squares): time ∝ cells^{alpha:.2f} over all sizes; "
-        f"rss ∝ cells^{beta_rss:.2f} over the sheets of 400 cells and more; traced ∝ cells^{beta_tr:.2f}.", "",
-        "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols),
+        f"rss ∝ cells^{beta_rss:.2f} over the sheets of 400 cells and more; traced ∝ cells^{beta_tr:.2f}.",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
     ]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
     (out_dir / "size_scaling.md").write_text("\n".join(lines) + "\n")

@@ -64,11 +64,15 @@ def main() -> None:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     ap.add_argument("--quick", action="store_true", help="skip the 41 x 41 and 60 x 60 sheets")
     ap.add_argument("--skip", default="", help="comma-separated scene-name prefixes to leave out")
-    ap.add_argument("--numpy-too", action="store_true",
-                    help="also time the numpy reference kernels on sheets up to 500 cells (before/after ratio)")
-    ap.add_argument("--size-based-too", action="store_true",
-                    help="also time cold solves without the node-block factorization (QDLDL below "
-                         f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above: the linear solver before it)")
+    ap.add_argument(
+        "--numpy-too", action="store_true", help="also time the numpy reference kernels on sheets up to 500 cells (before/after ratio)"
+    )
+    ap.add_argument(
+        "--size-based-too",
+        action="store_true",
+        help="also time cold solves without the node-block factorization (QDLDL below "
+        f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above: the linear solver before it)",
+    )
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
     scenes = {**{f"paper: {k}": v for k, v in shipped_patterns().items()}, **size_scenes()}
@@ -91,10 +95,16 @@ def main() -> None:
             t_cold, t_warm = t["cold"], t["warm"]
             st = shape.stats
             row = {
-                "scene": name, "preset": preset, "cells": pattern.size, "dof": st["n_dof"],
-                "median_ms_cold": round(1e3 * t_cold, 1), "median_ms_warm": round(1e3 * t_warm, 1),
+                "scene": name,
+                "preset": preset,
+                "cells": pattern.size,
+                "dof": st["n_dof"],
+                "median_ms_cold": round(1e3 * t_cold, 1),
+                "median_ms_warm": round(1e3 * t_warm, 1),
                 "ms_per_cell_cold": round(1e3 * t_cold / pattern.size, 3),
-                "increments": st["increments"], "rejected": st["rejected"], "newton_iterations": st["iterations"],
+                "increments": st["increments"],
+                "rejected": st["rejected"],
+                "newton_iterations": st["iterations"],
                 "factorizations": st["factorizations"],
                 "ms_per_factorization": round(1e3 * t_warm / st["factorizations"], 2),
                 "relative_residual": f"{st['relative_residual']:.1e}",
@@ -108,14 +118,16 @@ def main() -> None:
     write_csv(out / "solve.csv", rows)
     cols = list(rows[0])
     load1 = os.getloadavg()[0]
-    header = (f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average {load0:.1f} at the start and "
-             f"{load1:.1f} at the end; `python benchmarks/solve.py {' '.join(sys.argv[1:])}`: medians of {args.repeat} "
-             "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
-             "ms_per_factorization: warm time over factorizations, i.e. one Newton iteration's full cost; "
-             "size_based_ms_cold: cold, without the node-block factorization (QDLDL below "
-             f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above); "
-             "numpy_kernels_ms_warm: the same solve with the numpy reference kernels; all variants of a row "
-             "run round-robin).")
+    header = (
+        f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average {load0:.1f} at the start and "
+        f"{load1:.1f} at the end; `python benchmarks/solve.py {' '.join(sys.argv[1:])}`: medians of {args.repeat} "
+        "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
+        "ms_per_factorization: warm time over factorizations, i.e. one Newton iteration's full cost; "
+        "size_based_ms_cold: cold, without the node-block factorization (QDLDL below "
+        f"{linsolve.CHOLMOD_MIN_DOF} free DOFs, CHOLMOD above); "
+        "numpy_kernels_ms_warm: the same solve with the numpy reference kernels; all variants of a row "
+        "run round-robin)."
+    )
     print(write_markdown(out / "solve.md", header, cols, rows))
 
 

@@ -41,28 +41,46 @@ def run_set(name: str, n: int, seed: int, thin_max: float | None) -> list[dict]:
     rows = []
     for k in tqdm(range(n), desc=name, leave=False):
         pattern, m = random_weave(rng, thin_max)
-        row = {"set": name, "case": k, "M": pattern.shape[0], "N": pattern.shape[1], "snags": int(pattern.sum()),
-               "t": m.t, "E": m.E, "nu": m.nu, "w": m.w, "d": m.d, "t_over_a": m.t / m.a}
+        row = {
+            "set": name,
+            "case": k,
+            "M": pattern.shape[0],
+            "N": pattern.shape[1],
+            "snags": int(pattern.sum()),
+            "t": m.t,
+            "E": m.E,
+            "nu": m.nu,
+            "w": m.w,
+            "d": m.d,
+            "t_over_a": m.t / m.a,
+        }
         t0 = time.perf_counter()
         try:
             shape = solver.solve(pattern, material=m)
             st = shape.stats
             assert np.all(np.isfinite(shape.nodes)) and st["relative_residual"] <= solver.PRESETS["final"].tol
-            row.update(outcome="converged", max_bar_strain=st.get("max_bar_strain", 0.0),
-                       factorizations=st.get("factorizations", 0), message="")
+            row.update(
+                outcome="converged", max_bar_strain=st.get("max_bar_strain", 0.0), factorizations=st.get("factorizations", 0), message=""
+            )
         except solver.SolverError as exc:
             dg = exc.diagnostics
-            row.update(outcome="crushed" if "crushed" in dg else "error", max_bar_strain=dg.get("max_bar_strain", np.nan),
-                       factorizations=dg.get("factorizations", 0), message=str(exc).split(" -- ")[0])
+            row.update(
+                outcome="crushed" if "crushed" in dg else "error",
+                max_bar_strain=dg.get("max_bar_strain", np.nan),
+                factorizations=dg.get("factorizations", 0),
+                message=str(exc).split(" -- ")[0],
+            )
         row["seconds"] = time.perf_counter() - t0
         rows.append(row)
     return rows
 
 
 def summary(rows: list[dict]) -> str:
-    lines = ["| set | cases | converged | failed: crushed | failed: other | largest t/a converged | "
-             "smallest t/a failed | bar strain of converged, median / max | factorizations median / max | time (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| set | cases | converged | failed: crushed | failed: other | largest t/a converged | "
+        "smallest t/a failed | bar strain of converged, median / max | factorizations median / max | time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name in dict.fromkeys(r["set"] for r in rows):
         rs = [r for r in rows if r["set"] == name]
         ok = [r for r in rs if r["outcome"] == "converged"]
@@ -75,7 +93,8 @@ def summary(rows: list[dict]) -> str:
             f"{min((r['t_over_a'] for r in bad), default=float('nan')):.3f} | "
             f"{statistics.median([r['max_bar_strain'] for r in ok]) if ok else float('nan'):.3f} / "
             f"{max((r['max_bar_strain'] for r in ok), default=float('nan')):.3f} | "
-            f"{statistics.median(facts):.0f} / {max(facts)} | {sum(r['seconds'] for r in rs):.0f} |")
+            f"{statistics.median(facts):.0f} / {max(facts)} | {sum(r['seconds'] for r in rs):.0f} |"
+        )
     return "\n".join(lines)
 
 
@@ -99,18 +118,28 @@ def main() -> None:
         wr.writeheader()
         wr.writerows(rows)
     fails = [r for r in rows if r["outcome"] != "converged"]
-    detail = ["| set | case | sheet | snags | t (mm) | pitch (mm) | t/a | outcome | bar strain at the last equilibrium | message |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    detail += [f"| {r['set']} | {r['case']} | {r['M']} x {r['N']} | {r['snags']} | {r['t']:.2f} | {r['w'] + r['d']:.2f} | "
-               f"{r['t_over_a']:.3f} | {r['outcome']} | {r['max_bar_strain']:.2f} | {r['message'][:90]} |" for r in fails]
-    text = (f"# Stability: random weaves over the solver's parameter ranges\n\n"
-            f"`python benchmarks/stability.py --cases {args.cases} --seed {args.seed} --thin-cases {args.thin_cases} "
-            f"--thin-seed {args.thin_seed} --thin-max {' '.join(f'{v:g}' for v in args.thin_max)}` "
-            f"on {time.strftime('%Y-%m-%d')}, preset final; "
-            f"load average {load0:.1f} at the start, {time.perf_counter() - t0:.0f} s in all. "
-            "*crushed*: the solver's diagnosis that a square of the weave is squeezed flat "
-            "(`SolverError.diagnostics['crushed']`). Bar strain: largest |L / L0 − 1|.\n\n"
-            + summary(rows) + "\n\n## Every failure\n\n" + ("\n".join(detail) if fails else "none") + "\n")
+    detail = [
+        "| set | case | sheet | snags | t (mm) | pitch (mm) | t/a | outcome | bar strain at the last equilibrium | message |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    detail += [
+        f"| {r['set']} | {r['case']} | {r['M']} x {r['N']} | {r['snags']} | {r['t']:.2f} | {r['w'] + r['d']:.2f} | "
+        f"{r['t_over_a']:.3f} | {r['outcome']} | {r['max_bar_strain']:.2f} | {r['message'][:90]} |"
+        for r in fails
+    ]
+    text = (
+        f"# Stability: random weaves over the solver's parameter ranges\n\n"
+        f"`python benchmarks/stability.py --cases {args.cases} --seed {args.seed} --thin-cases {args.thin_cases} "
+        f"--thin-seed {args.thin_seed} --thin-max {' '.join(f'{v:g}' for v in args.thin_max)}` "
+        f"on {time.strftime('%Y-%m-%d')}, preset final; "
+        f"load average {load0:.1f} at the start, {time.perf_counter() - t0:.0f} s in all. "
+        "*crushed*: the solver's diagnosis that a square of the weave is squeezed flat "
+        "(`SolverError.diagnostics['crushed']`). Bar strain: largest |L / L0 − 1|.\n\n"
+        + summary(rows)
+        + "\n\n## Every failure\n\n"
+        + ("\n".join(detail) if fails else "none")
+        + "\n"
+    )
     (args.out / "stability.md").write_text(text)
     print(text)
 

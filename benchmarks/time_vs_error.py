@@ -106,12 +106,30 @@ def main() -> None:
         for name, kw in SETTINGS.items():
             t, s, err = run(pattern, weave, args.repeat, **kw)
             if s is None:
-                rows.append(dict(scene=scene, setting=name, median_ms=float("nan"), error_mm=float("nan"),
-                                 error_rel=float("nan"), iterations=0, outcome="SolverError"))
+                rows.append(
+                    dict(
+                        scene=scene,
+                        setting=name,
+                        median_ms=float("nan"),
+                        error_mm=float("nan"),
+                        error_rel=float("nan"),
+                        iterations=0,
+                        outcome="SolverError",
+                    )
+                )
             else:
                 d = float(np.max(aligned_distance(s.nodes, ref.nodes)))
-                rows.append(dict(scene=scene, setting=name, median_ms=round(1e3 * t, 1), error_mm=d,
-                                 error_rel=d / Lbar, iterations=s.stats["iterations"], outcome="converged"))
+                rows.append(
+                    dict(
+                        scene=scene,
+                        setting=name,
+                        median_ms=round(1e3 * t, 1),
+                        error_mm=d,
+                        error_rel=d / Lbar,
+                        iterations=s.stats["iterations"],
+                        outcome="converged",
+                    )
+                )
             print(rows[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -126,17 +144,21 @@ def main() -> None:
 
     fig, ax = plt.subplots(figsize=(8, 5.5))
     for scene in dict.fromkeys(r["scene"] for r in rows):
-        pts = sorted((r["median_ms"], max(r["error_mm"], 1e-12)) for r in rows
-                     if r["scene"] == scene and r["outcome"] == "converged")
+        pts = sorted((r["median_ms"], max(r["error_mm"], 1e-12)) for r in rows if r["scene"] == scene and r["outcome"] == "converged")
         front, best = [], np.inf
         for t, e in pts:
             if e < best:
                 front.append((t, e))
                 best = e
-        line, = ax.plot(*zip(*front), "-", lw=1)
+        (line,) = ax.plot(*zip(*front), "-", lw=1)
         ax.plot(*zip(*pts), "o", ms=3, color=line.get_color(), label=scene)
-    ax.set(xscale="log", yscale="log", xlabel="median solve time (ms)", ylabel="max node error vs reference (mm)",
-           title="Run time against error (lines: Pareto fronts)")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="median solve time (ms)",
+        ylabel="max node error vs reference (mm)",
+        title="Run time against error (lines: Pareto fronts)",
+    )
     ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(out / "time_vs_error.png", dpi=120)
@@ -151,19 +173,27 @@ def main() -> None:
         ratio = statistics.median([r["median_ms"] / base[r["scene"]] for r in ok if base.get(r["scene"])] or [float("nan")])
         lines.append(f"| {name} | {worst:.2e} | {worst_rel:.2e} | {ratio:.2f} | {len(rs) - len(ok)} |")
     detail = ["| scene | setting | median ms | error mm | error / L̄ | Newton its | outcome |", "|---|---|---|---|---|---|---|"]
-    detail += [f"| {r['scene']} | {r['setting']} | {r['median_ms']} | {r['error_mm']:.2e} | {r['error_rel']:.2e} | "
-               f"{r['iterations']} | {r['outcome']} |" for r in rows]
+    detail += [
+        f"| {r['scene']} | {r['setting']} | {r['median_ms']} | {r['error_mm']:.2e} | {r['error_rel']:.2e} | "
+        f"{r['iterations']} | {r['outcome']} |"
+        for r in rows
+    ]
     import platform
     import subprocess
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=Path(__file__).resolve().parent).stdout.strip() or "?"
+    commit = (
+        subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).resolve().parent
+        ).stdout.strip()
+        or "?"
+    )
     load = os.getloadavg()[0]
-    text = (f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit} on {platform.machine()} "
-            f"({os.cpu_count()} cores, load average {load_start:.1f} at the start and {load:.1f} at the end), "
-            f"medians of {args.repeat} cold solves; error = max node distance "
-            "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n"
-            + "\n".join(detail) + "\n")
+    text = (
+        f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit} on {platform.machine()} "
+        f"({os.cpu_count()} cores, load average {load_start:.1f} at the start and {load:.1f} at the end), "
+        f"medians of {args.repeat} cold solves; error = max node distance "
+        "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n" + "\n".join(detail) + "\n"
+    )
     (out / "time_vs_error.md").write_text(text)
     print(text)
 

@@ -56,13 +56,15 @@ def edits():
     cross = np.zeros((9, 9), bool)
     cross[4, 3:6] = cross[3:6, 4] = True
     cross[1, 1] = cross[7, 2] = True
-    out = [("9x9 centre cell, add (2, 2)", centre, flip(centre, (2, 2))),
-           ("9x9 several blocks, add (6, 6)", several_blocks(9), flip(several_blocks(9), (6, 6))),
-           ("9x9 several blocks, remove (4, 4)", several_blocks(9), flip(several_blocks(9), (4, 4))),
-           ("21x21 several blocks, add (15, 5)", several_blocks(21), flip(several_blocks(21), (15, 5))),
-           ("41x41 several blocks, add (30, 8)", several_blocks(41), flip(several_blocks(41), (30, 8))),
-           ("9x9 cross + 2 cells, add (6, 6)", cross, flip(cross, (6, 6))),
-           ("9x9 cross + 2 cells, remove (4, 4)", cross, flip(cross, (4, 4)))]
+    out = [
+        ("9x9 centre cell, add (2, 2)", centre, flip(centre, (2, 2))),
+        ("9x9 several blocks, add (6, 6)", several_blocks(9), flip(several_blocks(9), (6, 6))),
+        ("9x9 several blocks, remove (4, 4)", several_blocks(9), flip(several_blocks(9), (4, 4))),
+        ("21x21 several blocks, add (15, 5)", several_blocks(21), flip(several_blocks(21), (15, 5))),
+        ("41x41 several blocks, add (30, 8)", several_blocks(41), flip(several_blocks(41), (30, 8))),
+        ("9x9 cross + 2 cells, add (6, 6)", cross, flip(cross, (6, 6))),
+        ("9x9 cross + 2 cells, remove (4, 4)", cross, flip(cross, (4, 4))),
+    ]
     rng = np.random.default_rng(0)
     for i in range(4):
         p = rng.random((9, 9)) < 0.3
@@ -90,13 +92,17 @@ def main() -> None:
         rows.append((name, cold.stats["factorizations"], 1e3 * t_cold, ok, n_fact, 1e3 * t_warm, dist))
         print(rows[-1], flush=True)
     same = sum(1 for r in rows if r[3] and r[6] < 1e-4)
-    lines = ["# Warm start from the design before an edit (not offered by the solver)", "",
-             f"`python benchmarks/warm_start.py`, {time.strftime('%Y-%m-%d')}, load average {load0:.1f} → "
-             f"{os.getloadavg()[0]:.1f}. Cold: `solver.solve` (path from the trivial shape, preset `final`). Warm: "
-             "Newton at λ = 1 from the carried-over rest shape. Same shape: max node distance after rigid "
-             f"alignment below 1e-4 mm. **{same} of {len(rows)} edits** ended on the path-followed rest shape.", "",
-             "| edit | cold factorizations | cold ms | warm converged | warm factorizations | warm ms | distance mm |",
-             "|---|---:|---:|---|---:|---:|---:|"]
+    lines = [
+        "# Warm start from the design before an edit (not offered by the solver)",
+        "",
+        f"`python benchmarks/warm_start.py`, {time.strftime('%Y-%m-%d')}, load average {load0:.1f} → "
+        f"{os.getloadavg()[0]:.1f}. Cold: `solver.solve` (path from the trivial shape, preset `final`). Warm: "
+        "Newton at λ = 1 from the carried-over rest shape. Same shape: max node distance after rigid "
+        f"alignment below 1e-4 mm. **{same} of {len(rows)} edits** ended on the path-followed rest shape.",
+        "",
+        "| edit | cold factorizations | cold ms | warm converged | warm factorizations | warm ms | distance mm |",
+        "|---|---:|---:|---|---:|---:|---:|",
+    ]
     lines += [f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]} | {r[4]} | {r[5]:.0f} | {r[6]:.2g} |" for r in rows]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

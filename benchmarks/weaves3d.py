@@ -53,12 +53,16 @@ def main() -> None:
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
     solver.solve(np.eye(3, dtype=bool))  # kernels loaded outside the timings
-    lines = [f"Measured {time.strftime('%Y-%m-%d')} on {platform.processor() or platform.machine()}, "
-             f"{os.cpu_count()} cores, Python {platform.python_version()}, load average {load0:.1f}; "
-             f"`python benchmarks/weaves3d.py {' '.join(sys.argv[1:])}`: median of {args.repeats} solves "
-             "(preset final, setup cached after the first), distance to the fine-ramp reference solve.", "",
-             "| case | cells | DOF | median time (s) | Newton iterations | factorizations | relative residual "
-             "| max distance to fine ramp (mm) |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Measured {time.strftime('%Y-%m-%d')} on {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, Python {platform.python_version()}, load average {load0:.1f}; "
+        f"`python benchmarks/weaves3d.py {' '.join(sys.argv[1:])}`: median of {args.repeats} solves "
+        "(preset final, setup cached after the first), distance to the fine-ramp reference solve.",
+        "",
+        "| case | cells | DOF | median time (s) | Newton iterations | factorizations | relative residual "
+        "| max distance to fine ramp (mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name, (w, theta) in cases().items():
         times = []
         for _ in range(args.repeats):
@@ -68,8 +72,10 @@ def main() -> None:
         ref = solver.solve(theta, weave=w, preset="reference")
         dev = float(np.abs(shape.nodes - ref.nodes).max())
         st = shape.stats
-        lines.append(f"| {name} | {w.n_cells} | {st['n_dof']} | {statistics.median(times):.3f} | {st['iterations']} "
-                     f"| {st['factorizations']} | {st['relative_residual']:.1e} | {dev:.2e} |")
+        lines.append(
+            f"| {name} | {w.n_cells} | {st['n_dof']} | {statistics.median(times):.3f} | {st['iterations']} "
+            f"| {st['factorizations']} | {st['relative_residual']:.1e} | {dev:.2e} |"
+        )
         print(lines[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

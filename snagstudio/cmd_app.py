@@ -14,8 +14,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-autosave", action="store_true", help="do not autosave")
     p.add_argument("--resume", action="store_true", help="open the autosaved design")
     p.add_argument("--no-shadows", action="store_true", help="no shadows (software GL, tests)")
-    p.add_argument("--target", default=None,
-                   help="target surface (STL/PLY/OBJ, mm) to compare with (default: the shipped 9x9 calf patch)")
+    p.add_argument("--target", default=None, help="target surface (STL/PLY/OBJ, mm) to compare with (default: the shipped 9x9 calf patch)")
     p.add_argument("--no-target", action="store_true", help="open without a target (no deviation work)")
     p.set_defaults(func=run)
 
@@ -27,9 +26,17 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--port must be in 0..65535, got {args.port}")
     if args.target is not None and args.no_target:
         raise ValueError("--target and --no-target contradict each other")
-    return main(host=args.host, port=args.port, design=args.design, autosave=args.autosave,
-                no_autosave=args.no_autosave, resume=args.resume, shadows=not args.no_shadows,
-                target=args.target, no_target=args.no_target)
+    return main(
+        host=args.host,
+        port=args.port,
+        design=args.design,
+        autosave=args.autosave,
+        no_autosave=args.no_autosave,
+        resume=args.resume,
+        shadows=not args.no_shadows,
+        target=args.target,
+        no_target=args.no_target,
+    )
 
 
 def run_default() -> int:

@@ -40,6 +40,7 @@ from snagstudio.design_run import (  # noqa: F401  (design, parse_size, resolve_
 
 design = run_design
 
+
 def register(subparsers) -> None:
     from snagstudio.cmd_solve import add_material_arguments, add_max_cells_argument, add_preset_argument
     from snagstudio.errors import finite_float, int_at_least
@@ -47,32 +48,49 @@ def register(subparsers) -> None:
     from solver.design.search import DEFAULT_METHOD, METHODS
 
     p = subparsers.add_parser(
-        "design", help="inverse design: find the snag pattern whose rest shape fits a target",
+        "design",
+        help="inverse design: find the snag pattern whose rest shape fits a target",
         description="Inverse design (paper section 5): a search (by default a descent over single-cell flips; "
-                    "the paper's genetic algorithm with --method paper-ga) finds the snag pattern whose rest "
-                    "shape best fits a target surface. Sheets: --size 9x9. 3D weaves: --weave cone:5 (the "
-                    "paper's elbow example starts from a cone), saddle:7, column:3x3x5. best.txt is written "
-                    "in the format 'snagstudio solve' reads.")
-    p.add_argument("--target", default=None,
-                   help="target surface mesh (STL/PLY/OBJ, mm); required unless --resume (the run's own target)")
+        "the paper's genetic algorithm with --method paper-ga) finds the snag pattern whose rest "
+        "shape best fits a target surface. Sheets: --size 9x9. 3D weaves: --weave cone:5 (the "
+        "paper's elbow example starts from a cone), saddle:7, column:3x3x5. best.txt is written "
+        "in the format 'snagstudio solve' reads.",
+    )
+    p.add_argument("--target", default=None, help="target surface mesh (STL/PLY/OBJ, mm); required unless --resume (the run's own target)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--size", default=None, help="sheet size in cells, e.g. 9x9 (default 9x9)")
     g.add_argument("--weave", default=None, metavar="SPEC", help=f"the weave to design instead of a sheet: {WEAVE_SPEC_HELP}")
     p.add_argument("--out", required=True, help="output folder (checkpoint, best.txt, history.csv, ...)")
-    p.add_argument("--method", default=None, choices=METHODS,
-                   help=f"search method (default {DEFAULT_METHOD}; paper-ga: the paper's GA; see docs/inverse.md)")
-    p.add_argument("--max-solves", type=int, default=None, metavar="N",
-                   help="end after N solves (cache hits free), counted over the whole run including --resume")
-    p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="end after S seconds of search, counted over the whole run including --resume")
+    p.add_argument(
+        "--method",
+        default=None,
+        choices=METHODS,
+        help=f"search method (default {DEFAULT_METHOD}; paper-ga: the paper's GA; see docs/inverse.md)",
+    )
+    p.add_argument(
+        "--max-solves",
+        type=int,
+        default=None,
+        metavar="N",
+        help="end after N solves (cache hits free), counted over the whole run including --resume",
+    )
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="end after S seconds of search, counted over the whole run including --resume",
+    )
     p.add_argument("--population", type=int_at_least(2), default=None, help="paper-ga: population size (paper: 200)")
-    p.add_argument("--generations", type=int_at_least(0), default=None,
-                   help="paper-ga: maximum generations after the initial one (paper: 100)")
+    p.add_argument(
+        "--generations", type=int_at_least(0), default=None, help="paper-ga: maximum generations after the initial one (paper: 100)"
+    )
     p.add_argument("--lam", type=finite_float(0.0), default=None, help="sparsity weight λ, mm² per snag (paper: 0.3)")
     p.add_argument("--seed", type=int_at_least(0), default=None, help="random seed (default 0; runs are reproducible)")
     p.add_argument("--dask", metavar="ADDRESS", default=None, help="evaluate on an existing Dask cluster")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from OUT/checkpoint.npz (target, weave, λ, presets and material from OUT/run.json)")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from OUT/checkpoint.npz (target, weave, λ, presets and material from OUT/run.json)"
+    )
     p.add_argument("--overwrite", action="store_true", help="start a new run in an OUT that holds a checkpoint")
     p.add_argument("--workers", type=int_at_least(1), default=None, help="local worker processes (default: all cores)")
     add_preset_argument(p, help_text="solver preset during the search")
@@ -111,8 +129,7 @@ def run(args: argparse.Namespace) -> int:
         what = "terminated" if isinstance(exc, Terminated) else "interrupted"
         if (Path(args.out) / CHECKPOINT).is_file():
             best = " best so far in " + str(Path(args.out) / "best.txt") + ";" if (Path(args.out) / "best.txt").is_file() else ""
-            print(f"\nsnagstudio design: {what};{best} continue with: snagstudio design --resume --out {args.out}",
-                  file=sys.stderr)
+            print(f"\nsnagstudio design: {what};{best} continue with: snagstudio design --resume --out {args.out}", file=sys.stderr)
         else:
             print(f"\nsnagstudio design: {what} before the first generation was saved", file=sys.stderr)
         # the handlers stay ignoring (set by _stop_once): the command is ending, a second Ctrl-C changes nothing
@@ -149,8 +166,10 @@ def _run(args: argparse.Namespace) -> DesignResult:
         except (OSError, ValueError) as exc:
             raise InputError(f"--resume: cannot read {run_file}: {exc}") from None
     elif (out / CHECKPOINT).exists() and not args.overwrite:
-        raise UsageError(f"--out {out} holds the checkpoint of another run: continue it with --resume, "
-                         "start again with --overwrite, or choose another --out folder")
+        raise UsageError(
+            f"--out {out} holds the checkpoint of another run: continue it with --resume, "
+            "start again with --overwrite, or choose another --out folder"
+        )
     target = args.target if args.target is not None else old.get("target")
     if target is None:
         raise UsageError("--target is required (unless --resume continues a run that names its target)")

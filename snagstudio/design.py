@@ -32,22 +32,24 @@ WEAVE_PARAMS = {"sheet": ("M", "N"), "cone": ("n",), "saddle": ("n",), "column":
 #: keys a design file must give (a sheet's N follows its M; a column's sizes default to solver.weaves3d.column's)
 REQUIRED_PARAMS = {"sheet": ("M",), "cone": ("n",), "saddle": ("n",), "column": ()}
 #: what a weave opens with when only its kind is given (cone n = 7 is the paper's 21-ribbon cone)
-DEFAULT_WEAVE_PARAMS = {"sheet": {"M": 9, "N": 9}, "cone": {"n": 7}, "saddle": {"n": 5},
-                        "column": {"a": 3, "b": 3, "h": 5, "cover": True}}
+DEFAULT_WEAVE_PARAMS = {"sheet": {"M": 9, "N": 9}, "cone": {"n": 7}, "saddle": {"n": 5}, "column": {"a": 3, "b": 3, "h": 5, "cover": True}}
 #: more cells than this is refused before anything is built (a 1000 x 1000 sheet)
 MAX_DESIGN_CELLS = 1_000_000
 DEFAULT_PRESET = "final"
 DEFAULT_END_ALLOWANCE = 20.0  # mm added to each ribbon end for the split pins
 
 #: the text form of a weave spec, for help texts and error messages
-WEAVE_SPEC_HELP = ("sheet:MxN, cone:N, saddle:N, column:AxBxH (closed by its cover), column:AxBxH,open "
-                   "(a basket, no cover), or a design .json file (its weave)")
+WEAVE_SPEC_HELP = (
+    "sheet:MxN, cone:N, saddle:N, column:AxBxH (closed by its cover), column:AxBxH,open "
+    "(a basket, no cover), or a design .json file (its weave)"
+)
 _DIMS = {"sheet": 2, "cone": 1, "saddle": 1, "column": 3}
 
 
 # ----------------------------------------------------------------------------- weave specs
-def check_weave_spec(spec, where: str | None = None, *, defaults: bool = False, max_side: int | None = None,
-                     max_cells: int = MAX_DESIGN_CELLS) -> dict:
+def check_weave_spec(
+    spec, where: str | None = None, *, defaults: bool = False, max_side: int | None = None, max_cells: int = MAX_DESIGN_CELLS
+) -> dict:
     """Check a weave spec and complete it.
 
     Parameters
@@ -77,15 +79,14 @@ def check_weave_spec(spec, where: str | None = None, *, defaults: bool = False, 
     """
     pre = f"{where}: " if where else ""
     if not isinstance(spec, dict):
-        raise ValueError(f"{pre}a weave must be an object like {{\"kind\": \"sheet\", \"M\": 9}}, got {spec!r}")
+        raise ValueError(f'{pre}a weave must be an object like {{"kind": "sheet", "M": 9}}, got {spec!r}')
     kind = spec.get("kind")
     if kind not in WEAVE_KINDS:
         raise ValueError(f"{pre}weave.kind must be one of {', '.join(WEAVE_KINDS)}, got {kind!r}")
     params = {k: v for k, v in spec.items() if k != "kind"}
     unknown = sorted(set(params) - set(WEAVE_PARAMS[kind]))
     if unknown:
-        raise ValueError(f"{pre}the {kind} weave has no parameter(s) {unknown} (it takes "
-                         f"{', '.join(WEAVE_PARAMS[kind])})")
+        raise ValueError(f"{pre}the {kind} weave has no parameter(s) {unknown} (it takes {', '.join(WEAVE_PARAMS[kind])})")
     if not defaults:
         for key in REQUIRED_PARAMS[kind]:
             if key not in params:
@@ -105,8 +106,7 @@ def check_weave_spec(spec, where: str | None = None, *, defaults: bool = False, 
         if isinstance(v, (float, np.floating)) and float(v).is_integer():
             v = int(v)  # GUI number inputs hand over 7.0
         top = max_side if max_side is not None else None
-        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 1 \
-                or (top is not None and v > top):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 1 or (top is not None and v > top):
             rng = f"in 1..{top}" if top is not None else ">= 1"
             raise ValueError(f"{pre}weave.{key} must be an integer {rng} ({kind}), got {v!r}")
         out[key] = int(v)
@@ -202,8 +202,9 @@ def parse_weave_spec(text) -> dict:
     except ValueError:
         raise ValueError(f"weave {raw!r}: sizes must be positive integers separated by 'x'") from None
     if not dims or min(dims) < 1:
-        raise ValueError(f"weave {raw!r}: give the size in cells, e.g. {kind}:" +
-                         {"sheet": "9x9", "cone": "7", "saddle": "7", "column": "3x3x5"}[kind])
+        raise ValueError(
+            f"weave {raw!r}: give the size in cells, e.g. {kind}:" + {"sheet": "9x9", "cone": "7", "saddle": "7", "column": "3x3x5"}[kind]
+        )
     if flag and kind != "column":
         raise ValueError(f"weave {raw!r}: only a column takes ',{flag}' (cover or open)")
     if kind == "column":
@@ -287,7 +288,7 @@ class TargetRef:
             return cls(Path(ref["path"]), float(ref.get("scale", 1.0)))
         if isinstance(ref, (str, os.PathLike)):
             return cls(Path(ref))
-        raise ValueError(f"a target reference is a path or {{\"path\": ..., \"scale\": ...}}, got {ref!r}")
+        raise ValueError(f'a target reference is a path or {{"path": ..., "scale": ...}}, got {ref!r}')
 
     def to_dict(self) -> dict:
         return {"path": str(self.path), "scale": self.scale}
@@ -332,8 +333,7 @@ class Design:
         grid = (spec["M"], spec["N"]) if spec["kind"] == "sheet" else None
         if arr.shape != (n,) and not (grid is not None and arr.shape == grid):
             want = f"({n},)" + (f" or {grid[0]} x {grid[1]}" if grid else "")
-            raise ValueError(f"the {describe_weave(spec)} has {n} cells; its pattern must be {want}, "
-                             f"got shape {arr.shape}")
+            raise ValueError(f"the {describe_weave(spec)} has {n} cells; its pattern must be {want}, got shape {arr.shape}")
         if arr.dtype.kind not in "biu" or not np.isin(arr, (0, 1)).all():
             raise ValueError("a design's pattern must hold 0/1 values")
         if not isinstance(self.material, Material):

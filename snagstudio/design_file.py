@@ -41,9 +41,7 @@ _TOP_KEYS = {"format", "version", "name", "weave", "material", "pattern", "targe
 def _check_pattern(raw, weave, where: str) -> np.ndarray:
     """Pattern object -> (P,) bool theta."""
     if not isinstance(raw, dict) or len(raw) != 1 or next(iter(raw)) not in ("rows", "cells"):
-        raise ValueError(
-            f"{where}: 'pattern' must be {{\"rows\": [\"..#..\", ...]}} (sheets) or {{\"cells\": [index, ...]}}, got {raw!r}"
-        )
+        raise ValueError(f'{where}: \'pattern\' must be {{"rows": ["..#..", ...]}} (sheets) or {{"cells": [index, ...]}}, got {raw!r}')
     key, value = next(iter(raw.items()))
     if key == "rows":
         if weave.grid_shape is None:
@@ -53,8 +51,7 @@ def _check_pattern(raw, weave, where: str) -> np.ndarray:
         grid = parse_pattern_text("\n".join(value), source=f"{where}: pattern.rows")
         if grid.shape != tuple(weave.grid_shape):
             raise ValueError(
-                f"{where}: pattern.rows is {grid.shape[0]} x {grid.shape[1]} cells, weave is "
-                f"{weave.grid_shape[0]} x {weave.grid_shape[1]}"
+                f"{where}: pattern.rows is {grid.shape[0]} x {grid.shape[1]} cells, weave is {weave.grid_shape[0]} x {weave.grid_shape[1]}"
             )
         return weave.pattern_to_theta(grid)
     if not isinstance(value, list):
@@ -109,9 +106,7 @@ def parse_design(data, source: str = "<design>", base_dir=None, check_target: bo
     if isinstance(version, bool) or not isinstance(version, int):
         raise ValueError(f"{where}: 'version' must be an integer, got {version!r}")
     if version > SCHEMA_VERSION or version < 1:
-        raise ValueError(
-            f"{where}: design schema version {version} is not supported (this snagstudio reads 1..{SCHEMA_VERSION})"
-        )
+        raise ValueError(f"{where}: design schema version {version} is not supported (this snagstudio reads 1..{SCHEMA_VERSION})")
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(_TOP_KEYS)}")
@@ -135,7 +130,7 @@ def parse_design(data, source: str = "<design>", base_dir=None, check_target: bo
     t_raw = data.get("target")
     if t_raw is not None:
         if not isinstance(t_raw, dict) or "path" not in t_raw or not isinstance(t_raw["path"], str):
-            raise ValueError(f"{where}: 'target' must be null or {{\"path\": \"file\", \"scale\": 1.0}}, got {t_raw!r}")
+            raise ValueError(f'{where}: \'target\' must be null or {{"path": "file", "scale": 1.0}}, got {t_raw!r}')
         bad = sorted(set(t_raw) - {"path", "scale"})
         if bad:
             raise ValueError(f"{where}: unknown target key(s) {bad} (allowed: ['path', 'scale'])")
@@ -160,16 +155,15 @@ def parse_design(data, source: str = "<design>", base_dir=None, check_target: bo
     f_raw = data.get("fabrication", {})
     if not isinstance(f_raw, dict) or sorted(set(f_raw) - {"end_allowance"}):
         raise ValueError(f"{where}: 'fabrication' must be an object {{\"end_allowance\": mm}}, got {f_raw!r}")
-    allowance = _check_number(
-        f_raw.get("end_allowance", DEFAULT_END_ALLOWANCE), where, "fabrication.end_allowance", nonneg=True
-    )
+    allowance = _check_number(f_raw.get("end_allowance", DEFAULT_END_ALLOWANCE), where, "fabrication.end_allowance", nonneg=True)
     name = data.get("name", "design")
     notes = data.get("notes", "")
     for key, v in (("name", name), ("notes", notes)):
         if not isinstance(v, str):
             raise ValueError(f"{where}: {key!r} must be a string, got {v!r}")
-    return Design(weave_spec=spec, theta=theta, material=material, target=target, preset=preset,
-                  end_allowance=allowance, name=name, notes=notes)
+    return Design(
+        weave_spec=spec, theta=theta, material=material, target=target, preset=preset, end_allowance=allowance, name=name, notes=notes
+    )
 
 
 def _known_presets():

@@ -165,8 +165,7 @@ class DesignResult:
     shape: object = None
 
 
-def resolve_options(ga_options=None, population: int | None = None, generations: int | None = None,
-                    seed: int | None = None):
+def resolve_options(ga_options=None, population: int | None = None, generations: int | None = None, seed: int | None = None):
     """The GA options of a run: ``ga_options`` (paper defaults when None) with the given overrides.
 
     One rule for every path: ``population``, ``generations`` and ``seed`` replace the fields of
@@ -184,8 +183,7 @@ def resolve_options(ga_options=None, population: int | None = None, generations:
     base = ga_options if ga_options is not None else GAOptions()
     if not isinstance(base, GAOptions):
         raise ValueError(f"ga_options must be a solver.inverse.GAOptions, got {type(base).__name__}")
-    changes = {k: v for k, v in (("population_size", population), ("max_generations", generations), ("seed", seed))
-               if v is not None}
+    changes = {k: v for k, v in (("population_size", population), ("max_generations", generations), ("seed", seed)) if v is not None}
     try:
         return base.replace(**changes) if changes else base
     except ValueError as exc:
@@ -283,15 +281,13 @@ def run_design(
     options = resolve_options(ga_options, population, generations, seed)  # bad settings fail first
     if method is not None and method not in METHODS:
         raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
-    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
-                                   or max_solves < 1):
+    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer)) or max_solves < 1):
         raise UsageError(f"--max-solves must be a positive integer, got {max_solves!r}")
     if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
         raise UsageError(f"--time-limit must be a positive number of seconds, got {time_limit!r}")
     ga_settings = population is not None or generations is not None or ga_options is not None
     if method not in (None, "paper-ga") and ga_settings:
-        raise UsageError(f"--population, --generations and GA options are settings of --method paper-ga, "
-                         f"not of {method!r}")
+        raise UsageError(f"--population, --generations and GA options are settings of --method paper-ga, not of {method!r}")
     weave, spec = _resolve_weave(weave, size)
     out = Path(out)
     V, F, label = load_target(target)
@@ -318,14 +314,22 @@ def run_design(
 
             raise InputError(f"--resume: no checkpoint {ckpt_path}")
         old = json.loads((out / RUN).read_text()) if (out / RUN).is_file() else {}
-        options_of = {"target_sha256": "--target", "size": "--size", "weave": "--weave", "lam": "--lam",
-                      "preset": "--preset", "material": "the material options"}
+        options_of = {
+            "target_sha256": "--target",
+            "size": "--size",
+            "weave": "--weave",
+            "lam": "--lam",
+            "preset": "--preset",
+            "material": "the material options",
+        }
         for key, option in options_of.items():
             if key in old and old[key] != run_info[key]:
-                what = (f"target {old.get('target')!r}, not this target's content ({label})" if key == "target_sha256"
-                        else f"{key} {old[key]!r}, this one {run_info[key]!r}")
-                raise UsageError(f"--resume: checkpoint in {out} is for a different run ({what}); leave {option} "
-                                 "out to continue that run")
+                what = (
+                    f"target {old.get('target')!r}, not this target's content ({label})"
+                    if key == "target_sha256"
+                    else f"{key} {old[key]!r}, this one {run_info[key]!r}"
+                )
+                raise UsageError(f"--resume: checkpoint in {out} is for a different run ({what}); leave {option} out to continue that run")
         try:
             import zipfile
 
@@ -338,12 +342,10 @@ def run_design(
 
             raise InputError(f"--resume: {ckpt_path} is not a usable checkpoint: {exc}") from None
         if method is not None and method != method_of(resume_state):
-            raise UsageError(f"--resume: the checkpoint in {out} is of method {method_of(resume_state)!r}, "
-                             f"not {method!r}")
+            raise UsageError(f"--resume: the checkpoint in {out} is of method {method_of(resume_state)!r}, not {method!r}")
         method = method_of(resume_state)
         if resume_state.n_genes != weave.n_cells:
-            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave "
-                             f"has {weave.n_cells}")
+            raise ValueError(f"--resume: checkpoint has {resume_state.n_genes} cells, the {run_info['weave']} weave has {weave.n_cells}")
         from solver.design.ga import check_version
         from snagstudio.errors import InputError
 
@@ -353,26 +355,25 @@ def run_design(
             raise InputError(f"--resume: {ckpt_path}: {exc}") from None
         # the checkpoint fixes the population and the random stream: a different value cannot be honoured
         kept_population = resume_state.options.population_size if method == "paper-ga" else None
-        for name, given, kept in (("population", population, kept_population),
-                                  ("seed", seed, resume_state.options.seed)):
+        for name, given, kept in (("population", population, kept_population), ("seed", seed, resume_state.options.seed)):
             if given is not None and given != kept:
-                raise UsageError(f"--resume: the checkpoint in {out} has {name} {kept}; --{name} {given} cannot "
-                                 f"change it (leave --{name} out, or start a new run in another --out folder)")
+                raise UsageError(
+                    f"--resume: the checkpoint in {out} has {name} {kept}; --{name} {given} cannot "
+                    f"change it (leave --{name} out, or start a new run in another --out folder)"
+                )
         if method == "paper-ga" and generations is None and ga_options is None:
             # nothing asked for: continue to the checkpoint's own end, not the paper's 100
             options = options.replace(max_generations=resume_state.options.max_generations)
     if method is None:
         method = "paper-ga" if ga_settings else DEFAULT_METHOD
     if method == "paper-ga" and resume_state is None and max_solves is not None and max_solves < options.population_size:
-        raise UsageError(f"--max-solves {max_solves} is smaller than the GA's first generation "
-                         f"({options.population_size} patterns)")
+        raise UsageError(f"--max-solves {max_solves} is smaller than the GA's first generation ({options.population_size} patterns)")
     if method != "paper-ga":
         if resume_state is not None:
             options = resume_state.options
         elif search_options is not None:
             if not isinstance(search_options, SearchOptions):
-                raise ValueError(f"search_options must be a solver.search.SearchOptions, got "
-                                 f"{type(search_options).__name__}")
+                raise ValueError(f"search_options must be a solver.search.SearchOptions, got {type(search_options).__name__}")
             options = dataclasses.replace(search_options, method=method)
         else:
             options = SearchOptions(method=method, seed=0 if seed is None else seed)
@@ -409,8 +410,12 @@ def run_design(
         # generation 0 (the initial population) then generations 1..max: the bar counts the latter, as
         # --generations does; it shows 0/G once generation 0 is scored
         if method == "paper-ga" and max_solves is None:
-            bar = tqdm(total=options.max_generations, desc="design", unit="gen",
-                       initial=min(resume_state.generation, options.max_generations) if resume_state else 0)
+            bar = tqdm(
+                total=options.max_generations,
+                desc="design",
+                unit="gen",
+                initial=min(resume_state.generation, options.max_generations) if resume_state else 0,
+            )
         else:  # a bar of solves against the budget
             bar = tqdm(total=max_solves, desc=f"design ({method})", unit="solve")
 
@@ -449,8 +454,10 @@ def run_design(
         # Ctrl-C or SIGTERM (the workers are already ended): keep the best found so far beside the checkpoint
         state = last[0]
         if state is not None and state.best_theta is not None:
-            comment = (f"snagstudio design: interrupted after generation {state.generation}; search fitness "
-                       f"{state.best_score:.6g} ({preset}, not re-solved at {final_preset}); target {label}")
+            comment = (
+                f"snagstudio design: interrupted after generation {state.generation}; search fitness "
+                f"{state.best_score:.6g} ({preset}, not re-solved at {final_preset}); target {label}"
+            )
             write_atomic(out / "best.txt", format_best(weave, np.asarray(state.best_theta, bool), spec, comment))
         raise
     finally:
@@ -476,8 +483,12 @@ def run_design(
 
         write_shape(best.shape, out / "best_shape.ply")
     what = f"{weave.grid_shape[0]}x{weave.grid_shape[1]} sheet" if weave.grid_shape is not None else (spec or weave.name)
-    plot_convergence(res.state.history, out / "convergence.png", title=f"{what}, λ = {lam}, {method}",
-                     x="generation" if method == "paper-ga" else "evaluations")
+    plot_convergence(
+        res.state.history,
+        out / "convergence.png",
+        title=f"{what}, λ = {lam}, {method}",
+        x="generation" if method == "paper-ga" else "evaluations",
+    )
     parts = {"deviation": best.deviation, "sparsity": best.sparsity, "lam": float(lam), "hausdorff": best.hausdorff}
     summary = {
         "weave": run_info["weave"],
@@ -541,8 +552,10 @@ def check_weave_fits_target(weave, material, V, what: str = "the weave", target:
         hint = f"; a sheet of about --size {max(1, round(M * k))}x{max(1, round(N * k))} matches it"
     from snagstudio.errors import UsageError
 
-    raise UsageError(f"{what} is {weave_mm:.1f} mm across flat, {target} {target_mm:.1f} mm: its fitness would not "
-                     f"say how well it makes the target{hint}")
+    raise UsageError(
+        f"{what} is {weave_mm:.1f} mm across flat, {target} {target_mm:.1f} mm: its fitness would not "
+        f"say how well it makes the target{hint}"
+    )
 
 
 def _resolve_weave(weave, size):

@@ -36,9 +36,14 @@ NO_CELL = "-"
 _HEADER = re.compile(r"^\[\s*(face|sector)\s+(-?\d+)\s*\]$", re.IGNORECASE)
 _WEAVE_HEADER = re.compile(r"^\[\s*weave\s+([^\]]*?)\s*\]$", re.IGNORECASE)
 
+
 def _same_weave(a, b) -> bool:
-    return a.n_cells == b.n_cells and np.array_equal(a.cells, b.cells) and np.allclose(a.points, b.points) \
+    return (
+        a.n_cells == b.n_cells
+        and np.array_equal(a.cells, b.cells)
+        and np.allclose(a.points, b.points)
         and np.array_equal(a.address, b.address)
+    )
 
 
 def face_grids(weave) -> dict[int, tuple[tuple[int, int], np.ndarray]]:
@@ -75,8 +80,7 @@ def format_face_pattern(weave, theta, comment: str | None = None, spec=None) -> 
         parsed = parse_weave_spec(spec)
         built = build_weave(parsed)
         if not _same_weave(built, weave):
-            raise ValueError(f"weave spec {weave_spec_text(parsed)!r} does not describe this {weave.name} "
-                             f"weave of {weave.n_cells} cells")
+            raise ValueError(f"weave spec {weave_spec_text(parsed)!r} does not describe this {weave.name} weave of {weave.n_cells} cells")
         lines.append(f"[weave {weave_spec_text(parsed)}]")
     for f, (_, cell_at) in face_grids(weave).items():
         lines.append(f"[face {f}]")
@@ -147,11 +151,14 @@ def parse_weave_pattern(text: str, weave=None, source: str = "<text>"):
         if weave is None:
             weave = built
         elif not _same_weave(built, weave):
-            raise ValueError(f"{source}: line {spec_line}: the file is for weave {weave_spec_text(spec)!r} "
-                             f"({built.n_cells} cells), not this {weave.name} weave of {weave.n_cells} cells")
+            raise ValueError(
+                f"{source}: line {spec_line}: the file is for weave {weave_spec_text(spec)!r} "
+                f"({built.n_cells} cells), not this {weave.name} weave of {weave.n_cells} cells"
+            )
     elif weave is None:
-        raise ValueError(f"{source}: the pattern does not name its weave; add a first line like "
-                         f"'[weave cone:7]' or give the weave ({WEAVE_SPEC_HELP})")
+        raise ValueError(
+            f"{source}: the pattern does not name its weave; add a first line like '[weave cone:7]' or give the weave ({WEAVE_SPEC_HELP})"
+        )
     grids = face_grids(weave)
     rows: dict[int, list[tuple[int, str]]] = {}
     current = None
@@ -165,8 +172,7 @@ def parse_weave_pattern(text: str, weave=None, source: str = "<text>"):
         if m:
             f = int(m.group(2))
             if f not in grids:
-                raise ValueError(f"{source}: line {lineno}: the {weave.name} weave has no face {f} "
-                                 f"(faces {sorted(grids)})")
+                raise ValueError(f"{source}: line {lineno}: the {weave.name} weave has no face {f} (faces {sorted(grids)})")
             if f in rows:
                 raise ValueError(f"{source}: line {lineno}: face {f} appears twice")
             rows[f] = []
@@ -190,14 +196,13 @@ def parse_weave_pattern(text: str, weave=None, source: str = "<text>"):
             for c, ch in enumerate(line):
                 p = cell_at[r, c]
                 if ch not in (SNAG, SUBSTRATE, NO_CELL):
-                    raise ValueError(f"{source}: line {lineno}, column {c + 1}: {ch!r} is not '#' (snag), "
-                                     f"'.' (substrate) or '-' (no cell)")
+                    raise ValueError(f"{source}: line {lineno}, column {c + 1}: {ch!r} is not '#' (snag), '.' (substrate) or '-' (no cell)")
                 if p < 0 and ch != NO_CELL:
-                    raise ValueError(f"{source}: line {lineno}, column {c + 1}: face {f} has no cell at row {r}, "
-                                     f"col {c}; write '-' there")
+                    raise ValueError(f"{source}: line {lineno}, column {c + 1}: face {f} has no cell at row {r}, col {c}; write '-' there")
                 if p >= 0 and ch == NO_CELL:
-                    raise ValueError(f"{source}: line {lineno}, column {c + 1}: cell {p} (face {f}, row {r}, col {c}) "
-                                     f"exists; write '#' or '.'")
+                    raise ValueError(
+                        f"{source}: line {lineno}, column {c + 1}: cell {p} (face {f}, row {r}, col {c}) exists; write '#' or '.'"
+                    )
                 if ch == SNAG:
                     theta[p] = True
     return weave, theta, spec

@@ -57,13 +57,15 @@ def resolve(backend: str | None = "auto") -> str:
     if backend is None or backend == "auto":
         backend = default()
     if backend == "numba":
-        raise ValueError("backend 'numba' is gone: the compiled kernels are the C extension's, backend='c' "
-                         f"(or 'auto'); choose from {CHOICES}")
+        raise ValueError(
+            f"backend 'numba' is gone: the compiled kernels are the C extension's, backend='c' (or 'auto'); choose from {CHOICES}"
+        )
     if backend not in ("c", "numpy"):
         raise ValueError(f"backend must be one of {CHOICES}, got {backend!r}")
     if backend == "c" and extension("_ckernels") is None:
-        raise ValueError("backend='c' asked for, but the C extension solver._ckernels was not built "
-                         "(pip install -e . builds it; it needs a C compiler)")
+        raise ValueError(
+            "backend='c' asked for, but the C extension solver._ckernels was not built (pip install -e . builds it; it needs a C compiler)"
+        )
     return backend
 
 
@@ -114,8 +116,10 @@ def geometry_backend(backend: str | None = "auto") -> str:
         return "numpy"
     if backend == "c":
         if extension("_cgeometry") is None:
-            raise ValueError("backend='c' asked for, but the C extension solver._cgeometry was not built "
-                             "(pip install -e . builds it; it needs a C compiler)")
+            raise ValueError(
+                "backend='c' asked for, but the C extension solver._cgeometry was not built "
+                "(pip install -e . builds it; it needs a C compiler)"
+            )
         return "c"
     raise ValueError(f"backend must be one of {CHOICES}, got {backend!r}")
 

@@ -9,6 +9,7 @@ from snagstudio.app.overlay import COLORMAP
 from snagstudio.app.scene import _sort_segments
 from solver.model.weave import Weave
 
+
 def line_cells_reference(a, b) -> np.ndarray:
     """Slow obvious version of :func:`snagstudio.app.painting.line_cells`: step the long axis, round the short one by hand."""
     (i0, j0), (i1, j1) = [int(v) for v in a], [int(v) for v in b]
@@ -56,8 +57,12 @@ def block_outline_segments_reference(block: np.ndarray) -> np.ndarray:
         for j in range(N):
             if b[i, j] < 0:
                 continue
-            for (ni, nj), seg in (((i - 1, j), ((i, j), (i, j + 1))), ((i + 1, j), ((i + 1, j), (i + 1, j + 1))),
-                                  ((i, j - 1), ((i, j), (i + 1, j))), ((i, j + 1), ((i, j + 1), (i + 1, j + 1)))):
+            for (ni, nj), seg in (
+                ((i - 1, j), ((i, j), (i, j + 1))),
+                ((i + 1, j), ((i + 1, j), (i + 1, j + 1))),
+                ((i, j - 1), ((i, j), (i + 1, j))),
+                ((i, j + 1), ((i, j + 1), (i + 1, j + 1))),
+            ):
                 if get(ni, nj) != b[i, j]:
                     seen.add(seg)
     seg = np.array(sorted(seen), dtype=np.float64).reshape(-1, 2, 2)

@@ -59,9 +59,14 @@ def minimise(shape: solver.RestShape, start: np.ndarray, gtol: float = 1e-9, max
             cache[key] = (model.total_energy(x, 1.0), r, symmetric_full(K))
         return cache[key]
 
-    res = so.minimize(lambda u: system(u)[0], x0.reshape(-1)[free].copy(), jac=lambda u: system(u)[1],
-                      hessp=lambda u, p: system(u)[2] @ p, method="trust-krylov",
-                      options={"gtol": gtol, "maxiter": maxiter})
+    res = so.minimize(
+        lambda u: system(u)[0],
+        x0.reshape(-1)[free].copy(),
+        jac=lambda u: system(u)[1],
+        hessp=lambda u, p: system(u)[2] @ p,
+        method="trust-krylov",
+        options={"gtol": gtol, "maxiter": maxiter},
+    )
     x = full(res.x)
     return x, model.total_energy(x, 1.0), res
 

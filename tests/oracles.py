@@ -209,12 +209,13 @@ def assembler_reference(n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.n
     for k, m in zip(keys, masks):
         s = np.full(len(k), -1, dtype=np.int64)
         nk = int(m.sum())
-        s[m] = inv[start:start + nk]
+        s[m] = inv[start : start + nk]
         start += nk
         slot.append(s)
     cols, rows = np.divmod(uniq, n_free)
     indptr = np.zeros(n_free + 1, dtype=np.int64)
     np.add.at(indptr, cols + 1, 1)
     indptr = np.cumsum(indptr)
-    return Assembler(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
-                     indptr=indptr, indices=rows.astype(np.int64), upper=upper)
+    return Assembler(
+        n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot, indptr=indptr, indices=rows.astype(np.int64), upper=upper
+    )

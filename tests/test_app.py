@@ -273,7 +273,7 @@ def test_block_labels_sit_on_their_block():
 
 def test_board_ray_pick():
     lay = sc.Layout.for_sheet(9, 9, 10.5)
-    for (i, j) in [(0, 0), (4, 4), (8, 2)]:
+    for i, j in [(0, 0), (4, 4), (8, 2)]:
         c = lay.cell_centres()[i * 9 + j]
         origin = c + np.array([0.3, -1.0, 2.0])
         assert lay.board_cell_from_ray(origin, c - origin) == i * 9 + j  # the cell id
@@ -353,8 +353,9 @@ def app(tmp_path):
     pytest.importorskip("viser")
     from snagstudio.app.server import SnagStudioApp
 
-    a = SnagStudioApp(port=0, autosave_path=tmp_path / "auto.json", shadows=False, idle_seconds=0.05,
-                      solve=lambda d, preset, stop: trivial_rest_shape(d)).start()
+    a = SnagStudioApp(
+        port=0, autosave_path=tmp_path / "auto.json", shadows=False, idle_seconds=0.05, solve=lambda d, preset, stop: trivial_rest_shape(d)
+    ).start()
     yield a
     a.stop()
 
@@ -501,7 +502,7 @@ def test_overlay_matches_the_core_fitness(small_target):
     assert o.nodes.shape == sub.nodes.shape and len(o.distance) == len(sub.nodes)
     L = mean_ribbon_length(shape.weave, shape.theta, shape.material)
     np.testing.assert_allclose(o.normalized, o.distance / L)
-    assert o.hausdorff == pytest.approx(o.distance.max()) and o.rms == pytest.approx(np.sqrt(np.mean(o.distance ** 2)))
+    assert o.hausdorff == pytest.approx(o.distance.max()) and o.rms == pytest.approx(np.sqrt(np.mean(o.distance**2)))
     # the app's number is the GA's number (paper eq. 3) for the same pattern
     ev = SnagFitness(small_target, None, shape.weave, lam=0.3).evaluate(shape.theta)
     assert o.fitness == pytest.approx(ev.value, rel=1e-9)
@@ -538,8 +539,7 @@ def test_server_opens_with_the_calf_target_and_shows_the_overlay(app):
     app.overlay_worker.request()
     assert _wait_all(app)
     assert app._target_handle["beside the shape"].visible and not through.visible
-    np.testing.assert_allclose(np.asarray(app._target_handle["beside the shape"].position) - through.position,
-                               ov.BESIDE_OFFSET, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(app._target_handle["beside the shape"].position) - through.position, ov.BESIDE_OFFSET, atol=1e-9)
 
 
 def test_server_does_no_deviation_work_without_a_target(app, monkeypatch):
@@ -569,9 +569,11 @@ def test_server_target_upload(app, small_target, monkeypatch):
 
     assert _wait_all(app)
     before = app.state.design
-    for name, data, msg in (("junk.stl", b"solid nothing here\nendsolid\n", "junk.stl"),
-                            ("notes.txt", b"hello", "notes.txt"),
-                            ("broken.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n", "broken.ply")):
+    for name, data, msg in (
+        ("junk.stl", b"solid nothing here\nendsolid\n", "junk.stl"),
+        ("notes.txt", b"hello", "notes.txt"),
+        ("broken.ply", b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n", "broken.ply"),
+    ):
         with pytest.raises(ValueError, match=msg):
             app.load_target_bytes(name, data)
     monkeypatch.setattr(srv, "TARGET_UPLOAD_LIMIT", 100)
@@ -667,8 +669,7 @@ def test_server_ga_run_and_apply(app, small_target, tmp_path):
     assert (out / "checkpoint.npz").is_file() and (out / "best.txt").is_file()
     x, best = app.ga_plot.data  # best L against solves
     assert list(x) == st.history["evaluations"] and x[-1] == st.solves > 0 and np.all(np.diff(best) <= 0)
-    assert st.pattern.shape == (3, 3) and st.fitness == pytest.approx(min(app.ga.last_result.ga.state.cache.values()),
-                                                                      rel=1e-6)
+    assert st.pattern.shape == (3, 3) and st.fitness == pytest.approx(min(app.ga.last_result.ga.state.cache.values()), rel=1e-6)
     assert app.ga_best_worker.wait_idle(30) and app.ga_best_shape is not None
     assert app._ga_best_handle is not None
     app.state.set_pattern(~st.pattern)
@@ -772,8 +773,13 @@ from types import SimpleNamespace  # noqa: E402
 from snagstudio.app.design import cell_index, empty_design_for, weave_params  # noqa: E402
 from snagstudio.app.painting import line_ids, mirror_ids, rectangle_ids  # noqa: E402
 
-KINDS = [("sheet", {"M": 4, "N": 6}), ("cone", {"n": 3}), ("saddle", {"n": 2}),
-         ("column", {"a": 2, "b": 3, "h": 2, "cover": True}), ("column", {"a": 2, "b": 2, "h": 3, "cover": False})]
+KINDS = [
+    ("sheet", {"M": 4, "N": 6}),
+    ("cone", {"n": 3}),
+    ("saddle", {"n": 2}),
+    ("column", {"a": 2, "b": 3, "h": 2, "cover": True}),
+    ("column", {"a": 2, "b": 2, "h": 3, "cover": False}),
+]
 
 
 def _design(kind, params, seed=0, **kw):
@@ -782,15 +788,18 @@ def _design(kind, params, seed=0, **kw):
     return d.with_pattern(rng.random(d.shape) < 0.2)
 
 
-@pytest.mark.parametrize("kind, params, msg", [
-    ("cone", {"n": 0}, "n must be an integer"),
-    ("cone", {"n": "7"}, "n must be an integer"),
-    ("saddle", {"n": 2.5}, "n must be an integer"),
-    ("column", {"a": 3, "cover": "yes"}, "cover must be true or false"),
-    ("column", {"a": 3, "c": 1}, r"no parameter\(s\) \['c'\]"),
-    ("cone", {"n": 40}, "4800 cells, more than"),
-    ("dome", {}, "weave.kind must be one of"),
-])
+@pytest.mark.parametrize(
+    "kind, params, msg",
+    [
+        ("cone", {"n": 0}, "n must be an integer"),
+        ("cone", {"n": "7"}, "n must be an integer"),
+        ("saddle", {"n": 2.5}, "n must be an integer"),
+        ("column", {"a": 3, "cover": "yes"}, "cover must be true or false"),
+        ("column", {"a": 3, "c": 1}, r"no parameter\(s\) \['c'\]"),
+        ("cone", {"n": 40}, "4800 cells, more than"),
+        ("dome", {}, "weave.kind must be one of"),
+    ],
+)
 def test_bad_weave_parameters_name_the_problem(kind, params, msg):
     with pytest.raises(ValueError, match=msg):
         weave_params(kind, params)
@@ -958,8 +967,7 @@ def _cone_app(tmp_path, solve=None, n=3):
 
     d = empty_design_for(default_design(target=False), "cone", {"n": n})
     kw = {} if solve is None else {"solve": solve}
-    return SnagStudioApp(design=d, port=0, autosave_path=tmp_path / "auto.json", shadows=False, idle_seconds=0.05,
-                         **kw).start()
+    return SnagStudioApp(design=d, port=0, autosave_path=tmp_path / "auto.json", shadows=False, idle_seconds=0.05, **kw).start()
 
 
 def test_server_weave_selector_switches_and_bad_values_change_nothing(app):
@@ -1001,8 +1009,7 @@ def test_server_cone_solve_round_trip_and_surface_pick(tmp_path):
         index = cell_index(app.state.design)
         p = int(index.lookup([1], [1], [1])[0])
         app.click_cell(p)
-        assert wait_for(lambda: app.worker.idle() and app._shape_design is not None
-                        and app._shape_design.theta[p], 30)
+        assert wait_for(lambda: app.worker.idle() and app._shape_design is not None and app._shape_design.theta[p], 30)
         assert app.worker.wait_idle(30)
         shape = app.shape
         assert np.array_equal(np.asarray(shape.theta), app.state.design.theta)
@@ -1040,8 +1047,7 @@ def test_server_rectangle_and_mirror_on_cone_faces(tmp_path):
         app.tool.value = "Rectangle"
         assert not app.click_cell(1, 0, 0)
         assert app.click_cell(1, 1, 1)
-        assert sorted(map(tuple, cell_index(st.design).address[st.design.theta])) == \
-            [(1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)]
+        assert sorted(map(tuple, cell_index(st.design).address[st.design.theta])) == [(1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)]
         assert not app.click_cell(0, 0, 0)
         before = st.design
         with pytest.raises(ValueError, match="within one face"):
@@ -1051,8 +1057,7 @@ def test_server_rectangle_and_mirror_on_cone_faces(tmp_path):
         app.tool.value = "Toggle"
         app.mirror.value = "xy"
         app.click_cell(2, 0, 1)
-        assert sorted(map(tuple, cell_index(st.design).address[st.design.theta])) == \
-            [(2, 0, 1), (2, 0, 2), (2, 3, 1), (2, 3, 2)]
+        assert sorted(map(tuple, cell_index(st.design).address[st.design.theta])) == [(2, 0, 1), (2, 0, 2), (2, 3, 1), (2, 3, 2)]
         app.mirror.value = "none"
         # a drag across a fold paints the cells it visits, one stroke
         st.clear()
@@ -1127,9 +1132,17 @@ def test_server_ga_run_on_a_cone_and_apply(tmp_path):
 # ------------------------------------------------------------------ latency work: lean updates, warm pose, warm-up
 def _gui_snapshot(app) -> dict:
     """Every value and prop the GUI sync writes, read back from the handles."""
-    out = {"weave": app.weave_dd.value, "weave_hint": app.weave_dd.hint, "weave_md": app.weave_md.content,
-           "mirror_hint": app.mirror.hint, "tool_hint": app.tool.hint, "preset": app.preset.value,
-           "undo": app.undo_btn.disabled, "redo": app.redo_btn.disabled, "target": app.target_dd.value}
+    out = {
+        "weave": app.weave_dd.value,
+        "weave_hint": app.weave_dd.hint,
+        "weave_md": app.weave_md.content,
+        "mirror_hint": app.mirror.hint,
+        "tool_hint": app.tool.hint,
+        "preset": app.preset.value,
+        "undo": app.undo_btn.disabled,
+        "redo": app.redo_btn.disabled,
+        "target": app.target_dd.value,
+    }
     for k, h in app.weave_inputs.items():
         out[f"w_{k}"] = (h.value, h.visible)
     for k, h in app.mat_inputs.items():
@@ -1138,9 +1151,11 @@ def _gui_snapshot(app) -> dict:
 
 
 def _board_snapshot(app) -> dict:
-    return {"colours": np.array(app.board.batched_colors).tolist(),
-            "labels": [(tuple(np.round(lab.position, 9)), lab.visible) for lab in app._labels],
-            "outline": None if app._outline is None else app._outline.tolist()}
+    return {
+        "colours": np.array(app.board.batched_colors).tolist(),
+        "labels": [(tuple(np.round(lab.position, 9)), lab.visible) for lab in app._labels],
+        "outline": None if app._outline is None else app._outline.tolist(),
+    }
 
 
 def test_assign_changed_writes_only_differences():
@@ -1168,10 +1183,17 @@ def test_lean_gui_sync_and_board_equal_the_full_redraw(app):
     """After each kind of edit the incremental GUI sync and board update leave the same state as writing
     and redrawing everything (the reference)."""
     assert app.worker.wait_idle(10)
-    edits = [lambda: app.click_cell(0, 0), lambda: app.state.rectangle((2, 2), (3, 4)),
-             lambda: app.state.set_material(app.state.design.material.replace(E=3000.0)),
-             lambda: app.state.undo(), lambda: app.state.undo(), lambda: app.state.redo(),
-             lambda: app.state.set_size(7, 8), lambda: app.click_cell(6, 7), lambda: app.state.clear()]
+    edits = [
+        lambda: app.click_cell(0, 0),
+        lambda: app.state.rectangle((2, 2), (3, 4)),
+        lambda: app.state.set_material(app.state.design.material.replace(E=3000.0)),
+        lambda: app.state.undo(),
+        lambda: app.state.undo(),
+        lambda: app.state.redo(),
+        lambda: app.state.set_size(7, 8),
+        lambda: app.click_cell(6, 7),
+        lambda: app.state.clear(),
+    ]
     for edit in edits:
         edit()
         lean_gui, lean_board = _gui_snapshot(app), _board_snapshot(app)
@@ -1275,8 +1297,14 @@ def test_wait_ready_warms_the_kernels_and_preloads_the_default_target(tmp_path):
         pytest.skip("assets/targets not present")
     from snagstudio.app.server import SnagStudioApp
 
-    a = SnagStudioApp(design=default_design(target=False), port=0, autosave_path=None, shadows=False,
-                      idle_seconds=0.05, solve=lambda d, preset, stop: trivial_rest_shape(d))
+    a = SnagStudioApp(
+        design=default_design(target=False),
+        port=0,
+        autosave_path=None,
+        shadows=False,
+        idle_seconds=0.05,
+        solve=lambda d, preset, stop: trivial_rest_shape(d),
+    )
     assert not a.kernels_warm
     a.start()
     try:
@@ -1368,8 +1396,7 @@ def test_own_temporary_work_folder_is_removed_at_stop_only_while_empty():
 
     kept = None
     for put_something in (False, True):
-        a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05,
-                          solve=lambda d, preset, stop: trivial_rest_shape(d))
+        a = SnagStudioApp(port=0, autosave_path=None, shadows=False, idle_seconds=0.05, solve=lambda d, preset, stop: trivial_rest_shape(d))
         wd = a.work_dir
         assert wd.is_dir()
         if put_something:  # e.g. an uploaded target: the user's file is never deleted
@@ -1391,8 +1418,7 @@ def test_click_messages_parse_and_reject_anything_else():
     assert clicks.parse("ab12 0 hello") == ("ab12", 0, "hello", ())
     assert clicks.parse("ab12 7 -0.250000 0.125000") == ("ab12", 7, "click", (-0.25, 0.125))
     assert clicks.parse("ab12 8 big u-1 62914560 big%20scan.stl") == ("ab12", 8, "big", ("u-1", 62914560, "big scan.stl"))
-    for bad in ("", "ab12 7", "ab12 x 0 0", "ab12 1 nan 0", "a b 1 0 0", "ab12 1 0 0 0", "ab12 1 1e400 0",
-                "ab12 1 big u 12"):
+    for bad in ("", "ab12 7", "ab12 x 0 0", "ab12 1 nan 0", "a b 1 0 0", "ab12 1 0 0 0", "ab12 1 1e400 0", "ab12 1 big u 12"):
         assert clicks.parse(bad) is None, bad
     html = clicks.script_html("uuid-1", {"up-2": 1024})
     assert '"uuid-1"' not in html and "&quot;uuid-1&quot;" in html and "<script" not in html
@@ -1451,8 +1477,7 @@ def test_a_pattern_with_several_stable_states_gets_a_note_and_a_viewer(tmp_path)
     import solver
     from snagstudio.app.server import SnagStudioApp
 
-    a = SnagStudioApp(design=default_design(target=False), port=0, autosave_path=None, shadows=False,
-                      idle_seconds=0.05).start()
+    a = SnagStudioApp(design=default_design(target=False), port=0, autosave_path=None, shadows=False, idle_seconds=0.05).start()
     try:
         assert wait_for(lambda: a._shape_preset == a.worker.final and a.worker.idle(), 120)
         assert wait_for(lambda: a.alt_md.visible, 120), "no note on a pattern whose path switched branch"
@@ -1530,13 +1555,14 @@ def test_a_target_that_does_not_fit_the_design_is_said_so():
         a.select_target("calf_13x13")
         assert wait_for(lambda: a.fit_md.visible, 120), a.target_md.content
         area = ov.mesh_area(a.target.vertices, a.target.faces)
-        ratio = area / (81 * a.state.design.material.a ** 2)
+        ratio = area / (81 * a.state.design.material.a**2)
         assert 1.9 < ratio < 2.3
         assert "does not fit this design" in a.fit_md.content and f"× {ratio:.2g}" in a.fit_md.content
         assert a.fit_md.content in a.target_md.content
         a.state.set_size(13, 13)
-        assert wait_for(lambda: a._shape_design.weave_key == a.state.design.weave_key and a.overlay_worker.idle()
-                        and not a.fit_md.visible, 120), a.fit_md.content
+        assert wait_for(
+            lambda: a._shape_design.weave_key == a.state.design.weave_key and a.overlay_worker.idle() and not a.fit_md.visible, 120
+        ), a.fit_md.content
     finally:
         a.stop()
 
@@ -1596,8 +1622,7 @@ def test_block_numbers_stay_within_their_cells_on_any_board(app):
 
 
 # ------------------------------------------------------------------ long target names in the panel
-@pytest.mark.parametrize("name", ["calf_9x9", "x" * 28, "openlimb_skin_patch_12.3_-45.6_78.9_94.5mm",
-                                  "a" * 29, "ab" * 80])
+@pytest.mark.parametrize("name", ["calf_9x9", "x" * 28, "openlimb_skin_patch_12.3_-45.6_78.9_94.5mm", "a" * 29, "ab" * 80])
 def test_display_name_keeps_start_and_end_around_one_ellipsis(name):
     short = ov.display_name(name)
     if len(name) <= ov.DISPLAY_NAME_CHARS:

@@ -53,9 +53,11 @@ def shapes():
 
 def test_the_issue_examples_reach_their_stable_states():
     # docs/model.md "Reference figures": 11 x 11, four single-cell snags; 9 x 9 centre cell; 9 x 9 3 x 3 centre block
-    for p, stable, path_end in ((SYMMETRIC["four-fold 11x11"], 3719.492, 3726.614),
-                                (SYMMETRIC["four-fold centre 9x9"], 933.652, 933.837),
-                                (cells(9, *[(r, c) for r in (3, 4, 5) for c in (3, 4, 5)]), 1870.141, 1873.912)):
+    for p, stable, path_end in (
+        (SYMMETRIC["four-fold 11x11"], 3719.492, 3726.614),
+        (SYMMETRIC["four-fold centre 9x9"], 933.652, 933.837),
+        (cells(9, *[(r, c) for r in (3, 4, 5) for c in (3, 4, 5)]), 1870.141, 1873.912),
+    ):
         s = solver.solve(p)
         assert s.energy == pytest.approx(stable, abs=1e-3)
         assert s.stats["stable"] and s.stable
@@ -132,8 +134,10 @@ def test_the_branch_is_chosen_deterministically_in_every_process():
     p = SYMMETRIC["four-fold centre 9x9"]
     a, b = solver.solve(p), solver.solve(p)
     assert np.array_equal(a.nodes, b.nodes)
-    code = ("import numpy as np, solver, hashlib; p = np.zeros((9, 9), bool); p[4, 4] = True; "
-            "print(hashlib.sha256(solver.solve(p).nodes.tobytes()).hexdigest())")
+    code = (
+        "import numpy as np, solver, hashlib; p = np.zeros((9, 9), bool); p[4, 4] = True; "
+        "print(hashlib.sha256(solver.solve(p).nodes.tobytes()).hexdigest())"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == hashlib.sha256(a.nodes.tobytes()).hexdigest()
 

@@ -16,11 +16,14 @@ def test_text_pattern_rows_are_x_and_characters_are_y():
     assert (parse_pattern_text(format_pattern_text(p)) == p).all()
 
 
-@pytest.mark.parametrize("text, message", [
-    ("..x\n...", "line 1, column 3"),
-    ("...\n..\n", "line 2 has 2 cells"),
-    ("; only a comment\n", "empty"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("..x\n...", "line 1, column 3"),
+        ("...\n..\n", "line 2 has 2 cells"),
+        ("; only a comment\n", "empty"),
+    ],
+)
 def test_bad_text_patterns_are_named(text, message):
     with pytest.raises(ValueError, match=message):
         parse_pattern_text(text)

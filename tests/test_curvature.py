@@ -6,8 +6,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from solver.measure.curvature import (MEASURES, align_substrate, all_curvatures, fit_circle, menger_curvature, profiles,
-                                      sheet_curvature, snag_corner_mask)
+from solver.measure.curvature import (
+    MEASURES,
+    align_substrate,
+    all_curvatures,
+    fit_circle,
+    menger_curvature,
+    profiles,
+    sheet_curvature,
+    snag_corner_mask,
+)
 from oracles import fit_circle_reference, menger_curvature_reference
 
 A = 10.5  # pitch, mm
@@ -40,7 +48,7 @@ def centre_hole(g, n):
     g = g.copy()
     M, N = g.shape[0] - 1, g.shape[1] - 1
     i0, j0 = (M - n) // 2, (N - n) // 2
-    g[i0 + 1:i0 + n, j0 + 1:j0 + n] = np.nan
+    g[i0 + 1 : i0 + n, j0 + 1 : j0 + n] = np.nan
     return g
 
 
@@ -167,8 +175,7 @@ def test_exclude_snag_corners_drops_wall_feet():
     wrecked = g.copy()
     wrecked[mask & np.isfinite(g[..., 0])] += np.array([0.0, 0.0, 7.0])
     for m in MEASURES:
-        assert sheet_curvature(wrecked, m, exclude=mask) == pytest.approx(sheet_curvature(g, m, exclude=mask),
-                                                                          rel=1e-6, abs=1e-9)
+        assert sheet_curvature(wrecked, m, exclude=mask) == pytest.approx(sheet_curvature(g, m, exclude=mask), rel=1e-6, abs=1e-9)
         assert sheet_curvature(wrecked, m) != pytest.approx(sheet_curvature(g, m), rel=1e-3)
     p = profiles(g, exclude=mask)["y"]
     assert np.isnan(p[3:7]).all() and np.isfinite(p[:3]).all()

@@ -25,15 +25,18 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # ------------------------------------------------------------------------------------ weave specs
-@pytest.mark.parametrize("text, spec, canonical", [
-    ("cone:7", {"kind": "cone", "n": 7}, "cone:7"),
-    ("Saddle : 3", {"kind": "saddle", "n": 3}, "saddle:3"),
-    ("column:3x4x5", {"kind": "column", "a": 3, "b": 4, "h": 5, "cover": True}, "column:3x4x5"),
-    ("column:3x4x5,cover", {"kind": "column", "a": 3, "b": 4, "h": 5, "cover": True}, "column:3x4x5"),
-    ("column:2x3,open", {"kind": "column", "a": 2, "b": 2, "h": 3, "cover": False}, "column:2x2x3,open"),
-    ("sheet:9x7", {"kind": "sheet", "M": 9, "N": 7}, "sheet:9x7"),
-    ("sheet:5", {"kind": "sheet", "M": 5, "N": 5}, "sheet:5x5"),
-])
+@pytest.mark.parametrize(
+    "text, spec, canonical",
+    [
+        ("cone:7", {"kind": "cone", "n": 7}, "cone:7"),
+        ("Saddle : 3", {"kind": "saddle", "n": 3}, "saddle:3"),
+        ("column:3x4x5", {"kind": "column", "a": 3, "b": 4, "h": 5, "cover": True}, "column:3x4x5"),
+        ("column:3x4x5,cover", {"kind": "column", "a": 3, "b": 4, "h": 5, "cover": True}, "column:3x4x5"),
+        ("column:2x3,open", {"kind": "column", "a": 2, "b": 2, "h": 3, "cover": False}, "column:2x2x3,open"),
+        ("sheet:9x7", {"kind": "sheet", "M": 9, "N": 7}, "sheet:9x7"),
+        ("sheet:5", {"kind": "sheet", "M": 5, "N": 5}, "sheet:5x5"),
+    ],
+)
 def test_weave_spec_parses_and_round_trips(text, spec, canonical):
     assert parse_weave_spec(text) == spec
     assert weave_spec_text(spec) == canonical
@@ -49,16 +52,19 @@ def test_weave_spec_builds_the_solver_weave():
     assert w.n_cells == column(2, 3, 2, cover=False).n_cells
 
 
-@pytest.mark.parametrize("text, match", [
-    ("cube:3", "unknown kind 'cube'"),
-    ("cone", "give the size in cells, e.g. cone:7"),
-    ("cone:0", "give the size"),
-    ("cone:3x3", "a cone takes 1 size"),
-    ("cone:3,open", "only a column"),
-    ("column:3,lid", "',cover' or ',open'"),
-    ("column:1x2x3x4", "at most three"),
-    ("sheet:9by9", "positive integers"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("cube:3", "unknown kind 'cube'"),
+        ("cone", "give the size in cells, e.g. cone:7"),
+        ("cone:0", "give the size"),
+        ("cone:3x3", "a cone takes 1 size"),
+        ("cone:3,open", "only a column"),
+        ("column:3,lid", "',cover' or ',open'"),
+        ("column:1x2x3x4", "at most three"),
+        ("sheet:9by9", "positive integers"),
+    ],
+)
 def test_bad_weave_specs_name_the_problem(text, match):
     with pytest.raises(ValueError, match=match):
         parse_weave_spec(text)
@@ -157,12 +163,15 @@ def test_elbow_target_geometry():
     assert hi[0] - lo[0] > 2 * 5 * 10.5  # longer than a ribbon of the cone along the bend
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(tube_radius=-1.0), "tube_radius"),
-    (dict(around=300.0), "circumference"),
-    (dict(length=400.0, around=100.0), "180"),
-    (dict(resolution=1), "resolution"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(tube_radius=-1.0), "tube_radius"),
+        (dict(around=300.0), "circumference"),
+        (dict(length=400.0, around=100.0), "180"),
+        (dict(resolution=1), "resolution"),
+    ],
+)
 def test_elbow_bad_parameters(kw, match):
     from solver.geometry.targets import elbow
 
@@ -214,8 +223,15 @@ def test_design_with_ga_options_of_a_small_population(tmp_path):
     from solver.geometry.targets import plane
 
     t = plane(60.0, resolution=9)  # larger than the sheet: any in-plane placement fits
-    res = design((t.vertices, t.faces), (3, 3), tmp_path / "a", ga_options=GAOptions(population_size=6, max_generations=0),
-                 workers=1, progress=False, top_k=1)
+    res = design(
+        (t.vertices, t.faces),
+        (3, 3),
+        tmp_path / "a",
+        ga_options=GAOptions(population_size=6, max_generations=0),
+        workers=1,
+        progress=False,
+        top_k=1,
+    )
     o = res.ga.state.options
     assert (o.population_size, o.elite_count, o.n_seeded) == (6, 1, 3)
     info = json.loads((tmp_path / "a" / "run.json").read_text())
@@ -286,8 +302,26 @@ def test_cli_design_on_a_cone_round_trips_through_solve(tmp_path, capsys):
 
     target = ROOT / "assets" / "targets" / "analytic_elbow_cone5.ply"
     out = tmp_path / "run"
-    args = ["design", "--target", str(target), "--weave", "cone:3", "--out", str(out), "--population", "4",
-            "--generations", "1", "--workers", "1", "--top", "1", "--seed", "1", "--quiet"]
+    args = [
+        "design",
+        "--target",
+        str(target),
+        "--weave",
+        "cone:3",
+        "--out",
+        str(out),
+        "--population",
+        "4",
+        "--generations",
+        "1",
+        "--workers",
+        "1",
+        "--top",
+        "1",
+        "--seed",
+        "1",
+        "--quiet",
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "best fitness" in printed and "[weave cone:3]" in printed
@@ -308,7 +342,7 @@ def test_cli_design_on_a_cone_round_trips_through_solve(tmp_path, capsys):
     np.testing.assert_allclose(np.sort(v_design, axis=0), np.sort(nodes, axis=0), atol=1e-3)
     # resuming without --generations continues to the checkpoint's own end (here: already there)
     i = args.index("--generations")
-    assert main(args[:i] + args[i + 2:] + ["--resume"]) == 0
+    assert main(args[:i] + args[i + 2 :] + ["--resume"]) == 0
     capsys.readouterr()
     again = json.loads((out / "summary.json").read_text())
     assert again["generations"] == 1 and again["solves"] == summary["solves"]

@@ -24,7 +24,7 @@ needs_c = pytest.mark.skipif(_backend.extension("_cgeometry") is None, reason="s
 # ----------------------------------------------------------------------------------- helpers
 def bumpy(n=41, size=100.0):
     """A generic curved patch (no symmetry) as a Target, and the function z(x, y)."""
-    f = lambda x, y: x ** 2 / 120 - y ** 2 / 300 + 3 * np.sin(x / 15) + 0.02 * x * y / 10
+    f = lambda x, y: x**2 / 120 - y**2 / 300 + 3 * np.sin(x / 15) + 0.02 * x * y / 10
     s = np.linspace(-size / 2, size / 2, n)
     X, Y = np.meshgrid(s, s, indexing="ij")
     P = np.stack([X, Y, f(X, Y)], axis=-1).reshape(-1, 3)
@@ -53,8 +53,9 @@ def stand_in_shape(pattern, radius=60.0, a=10.5):
     nodes = np.stack([r * np.sin(phi), X[:, 1], r * np.cos(phi) - radius], axis=1)
     pp = np.full((len(w.points), 3), np.nan)
     pp[tv.point_node >= 0] = nodes[tv.point_node[tv.point_node >= 0]]
-    return types.SimpleNamespace(weave=w, theta=theta, trivial=tv, nodes=nodes, triangles=tri, triangle_kind=kind,
-                                 point_positions=pp, material=solver.Material())
+    return types.SimpleNamespace(
+        weave=w, theta=theta, trivial=tv, nodes=nodes, triangles=tri, triangle_kind=kind, point_positions=pp, material=solver.Material()
+    )
 
 
 def rest_shape(pattern):
@@ -214,7 +215,7 @@ def test_registration_is_deterministic_and_matches_reference():
     np.testing.assert_array_equal(a.distance, b.distance)
     R, t, ms_ref = register_reference(moved, T, n_starts=8, iterations=40)
     # the fast path reaches at least the plain reference's optimum
-    assert a.rms ** 2 <= ms_ref * (1 + 1e-3) + 1e-9
+    assert a.rms**2 <= ms_ref * (1 + 1e-3) + 1e-9
 
 
 def test_registration_bad_input():
@@ -303,13 +304,12 @@ def test_bounding_spheres_contain_and_are_smallest():
     nrm = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     np.testing.assert_allclose(np.einsum("ij,ij->i", c - tris[:, 0], nrm), 0.0, atol=1e-9)
     # known answers: a right triangle (midpoint of the hypotenuse) and an equilateral one (its centre)
-    c, r = bounding_spheres(np.array([[[0, 0, 0], [4, 0, 0], [0, 3, 0]],
-                                      [[0, 0, 0], [2, 0, 0], [1, math.sqrt(3), 0]]], float))
+    c, r = bounding_spheres(np.array([[[0, 0, 0], [4, 0, 0], [0, 3, 0]], [[0, 0, 0], [2, 0, 0], [1, math.sqrt(3), 0]]], float))
     np.testing.assert_allclose(c, [[2, 1.5, 0], [1, 1 / math.sqrt(3), 0]], atol=1e-12)
     np.testing.assert_allclose(r, [2.5, 2 / math.sqrt(3)], atol=1e-12)
 
 
-@pytest.mark.parametrize("far_faces, budget", [(4000, 1_000_000), (5, 1_000_000), (10 ** 9, 50)])
+@pytest.mark.parametrize("far_faces, budget", [(4000, 1_000_000), (5, 1_000_000), (10**9, 50)])
 def test_closest_paths_agree_with_naive(monkeypatch, far_faces, budget):
     # near points (ball search), far points (k-nearest-centroid search) and tiny chunks must all be exact
     import solver.geometry.target as gtarget
@@ -383,11 +383,11 @@ def test_box_tree_covers_every_face_once_and_nests():
     b = T._bvh
     leaves = np.flatnonzero(b["child"][:, 0] < 0)
     assert (b["count"][leaves] > 0).all()
-    listed = np.concatenate([b["order"][s:s + c] for s, c in zip(b["start"][leaves], b["count"][leaves])])
+    listed = np.concatenate([b["order"][s : s + c] for s, c in zip(b["start"][leaves], b["count"][leaves])])
     np.testing.assert_array_equal(np.sort(listed), np.arange(T.n_faces))
     tris = T.vertices[T.faces]
     for node in leaves:  # a leaf's box holds its faces
-        fs = b["order"][b["start"][node]:b["start"][node] + b["count"][node]]
+        fs = b["order"][b["start"][node] : b["start"][node] + b["count"][node]]
         assert (tris[fs].min(axis=(0, 1)) >= b["lo"][node]).all() and (tris[fs].max(axis=(0, 1)) <= b["hi"][node]).all()
     inner = np.flatnonzero(b["child"][:, 0] >= 0)
     assert (b["count"][inner] == 0).all()
@@ -544,9 +544,9 @@ def test_bvh_tracker_ties_go_to_the_lowest_face():
             got = tr.closest(Q)
             _same_bits(got, T.closest_fast(Q))
             if shift == [0, 0, 0]:  # above a vertex: 6 faces at exactly 3 mm, the lowest index wins
-                np.testing.assert_array_equal(got[0][:len(ij)], 3.0)
-                np.testing.assert_array_equal(got[2][:len(ij)], naive[2])
-                for v, face in zip(ij, got[2][:len(ij)]):
+                np.testing.assert_array_equal(got[0][: len(ij)], 3.0)
+                np.testing.assert_array_equal(got[2][: len(ij)], naive[2])
+                for v, face in zip(ij, got[2][: len(ij)]):
                     vid = v[0] * n + v[1]
                     assert face == np.flatnonzero((T.faces == vid).any(axis=1)).min()
 
@@ -604,8 +604,9 @@ def test_disk_bounds_hold_for_slivers():
         u = np.cross(N, a)
         u /= np.linalg.norm(u)
         q = P - sgn * N * (1.0 + 0.5 * abs(off[k]))
-        T = Target(np.vstack([sl, q - 500 * a - 500 * u, q + 500 * a - 500 * u, q + 500 * u]),
-                   np.array([[3, 4, 5], [0, 1, 2]]))  # the sliver last: the other face sets the bound first
+        T = Target(
+            np.vstack([sl, q - 500 * a - 500 * u, q + 500 * a - 500 * u, q + 500 * u]), np.array([[3, 4, 5], [0, 1, 2]])
+        )  # the sliver last: the other face sets the bound first
         if T.n_faces < 2:
             continue
         tested += 1
@@ -721,8 +722,7 @@ def test_registration_on_numpy_matches():
     slow = register(moved, T, backend="numpy")  # nearest vertices from the k-d trees
     T2 = Target(T.vertices, T.faces, backend="numpy")
     same = register(moved, T2)  # the target's backend is the default
-    _same_bits((same.rotation, same.translation, same.distance, same.face),
-               (slow.rotation, slow.translation, slow.distance, slow.face))
+    _same_bits((same.rotation, same.translation, same.distance, same.face), (slow.rotation, slow.translation, slow.distance, slow.face))
     np.testing.assert_allclose(fast.rotation, slow.rotation, atol=1e-6)
     np.testing.assert_allclose(fast.distance, slow.distance, atol=1e-6)
     assert fast.rms > 0.3  # not an exact fit, so the optimum is a real compromise
@@ -735,29 +735,29 @@ def test_without_the_extension_geometry_runs_on_numpy():
     import subprocess
     import sys
 
-    code = ("import sys; sys.modules['solver._cgeometry'] = None; sys.modules['numba'] = None\n"
-            "import numpy as np\n"
-            "from solver.geometry import targets as st\n"
-            "from solver.geometry.target import Target\n"
-            "from solver.geometry.triangles import closest_point_naive\n"
-            "from solver.backend import geometry_backend\n"
-            "from solver.geometry.registration import register, rotation_matrix\n"
-            "T = st.plane(resolution=9)\n"
-            "P = np.random.default_rng(0).normal(scale=20.0, size=(30, 3))\n"
-            "d, _, _ = T.closest_fast(P)\n"
-            "dt, _, _ = T.fast_tracker().closest(P)\n"
-            "V = T.vertices[::7] @ rotation_matrix([0.1, -0.2, 0.3]).T + [3.0, -2.0, 1.0]\n"
-            "reg = register(V, T)\n"
-            "print(geometry_backend(), T.backend, type(T.fast_tracker()).__name__,\n"
-            "      np.allclose(d, closest_point_naive(P, T.vertices, T.faces)[0], atol=1e-10),\n"
-            "      np.array_equal(d, dt), reg.rms < 1e-6,\n"
-            "      'numba' in [m.split('.')[0] for m in sys.modules if sys.modules[m] is not None])\n"
-            "Target(T.vertices, T.faces, backend='c')")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         env=dict(os.environ))
+    code = (
+        "import sys; sys.modules['solver._cgeometry'] = None; sys.modules['numba'] = None\n"
+        "import numpy as np\n"
+        "from solver.geometry import targets as st\n"
+        "from solver.geometry.target import Target\n"
+        "from solver.geometry.triangles import closest_point_naive\n"
+        "from solver.backend import geometry_backend\n"
+        "from solver.geometry.registration import register, rotation_matrix\n"
+        "T = st.plane(resolution=9)\n"
+        "P = np.random.default_rng(0).normal(scale=20.0, size=(30, 3))\n"
+        "d, _, _ = T.closest_fast(P)\n"
+        "dt, _, _ = T.fast_tracker().closest(P)\n"
+        "V = T.vertices[::7] @ rotation_matrix([0.1, -0.2, 0.3]).T + [3.0, -2.0, 1.0]\n"
+        "reg = register(V, T)\n"
+        "print(geometry_backend(), T.backend, type(T.fast_tracker()).__name__,\n"
+        "      np.allclose(d, closest_point_naive(P, T.vertices, T.faces)[0], atol=1e-10),\n"
+        "      np.array_equal(d, dt), reg.rms < 1e-6,\n"
+        "      'numba' in [m.split('.')[0] for m in sys.modules if sys.modules[m] is not None])\n"
+        "Target(T.vertices, T.faces, backend='c')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=dict(os.environ))
     assert out.stdout.split() == ["numpy", "numpy", "ClosestTracker", "True", "True", "True", "False"], out.stderr
-    assert out.returncode != 0 and "backend='c' asked for, but the C extension solver._cgeometry was not built" \
-        in out.stderr
+    assert out.returncode != 0 and "backend='c' asked for, but the C extension solver._cgeometry was not built" in out.stderr
 
 
 @pytest.mark.parametrize("patch", ["calf_9x9", "knee_9x9"])
@@ -782,6 +782,6 @@ def test_registration_on_scans_finds_the_same_optimum_from_any_pose(patch):
             Rm = Rm @ rotation_matrix([0.0, math.pi, 0.0])
         moved = x @ Rm.T + np.random.default_rng(seed).normal(scale=150.0, size=3)
         reg = register(moved, T)
-        assert reg.rms ** 2 <= base.rms ** 2 * (1 + 2e-3), (seed, reg.rms, base.rms)
+        assert reg.rms**2 <= base.rms**2 * (1 + 2e-3), (seed, reg.rms, base.rms)
     _, _, ms_ref = register_reference(x, T, n_starts=4, iterations=15)
-    assert base.rms ** 2 <= ms_ref * (1 + 1e-3) + 1e-9
+    assert base.rms**2 <= ms_ref * (1 + 1e-3) + 1e-9

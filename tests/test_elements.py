@@ -6,8 +6,14 @@ from hypothesis import given, settings, strategies as st
 
 import solver
 from solver.numerics.assembly import Assembler, assemble_matrix_naive
-from solver.model.elements import (bar_energy, bar_force_stiffness, dihedral_angle, dihedral_angle_naive, dihedral_gradient_hessian,
-                                   hinge_force_stiffness)
+from solver.model.elements import (
+    bar_energy,
+    bar_force_stiffness,
+    dihedral_angle,
+    dihedral_angle_naive,
+    dihedral_gradient_hessian,
+    hinge_force_stiffness,
+)
 from solver.model.mesh import bar_hinge_mesh
 from solver.morph import SelfMorphing, support_dofs
 from oracles import assembler_reference
@@ -102,8 +108,10 @@ def test_global_residual_and_stiffness_match_finite_differences():
     K_full = np.triu(K_up) + np.triu(K_up, 1).T
     cols = []
     for dof in free[::7]:  # a sample of columns keeps the test quick
+
         def f(y, dof=dof):
             return model.residual(y, lam, stiffness=False)[0]
+
         xp, xm = x.copy().reshape(-1), x.copy().reshape(-1)
         xp[dof] += 1e-6
         xm[dof] -= 1e-6

@@ -435,8 +435,7 @@ def test_searches_on_a_known_pattern_target(fitness3):
         improved += res.best_score < start - 1e-6
     assert improved >= 5, f"the GA improved on its initial population for only {improved} of 10 seeds"
     for seed in range(5):
-        res = run_search(fitness3, 9, "descent", options=SearchOptions(seed=seed), weave=solver.sheet(3),
-                         max_solves=60, executor="serial")
+        res = run_search(fitness3, 9, "descent", options=SearchOptions(seed=seed), weave=solver.sheet(3), max_solves=60, executor="serial")
         assert res.best_score <= known + tol, (seed, res.best_score, known)
         assert np.array_equal(res.best_theta.reshape(3, 3), KNOWN3)
 
@@ -472,8 +471,24 @@ def test_cli_design_with_target_file(tmp_path, fitness3, capsys):
     target = tmp_path / "target.ply"
     trimesh.Trimesh(fitness3.target.vertices, fitness3.target.faces, process=False).export(target)
     out = tmp_path / "run"
-    args = ["design", "--target", str(target), "--size", "3x3", "--out", str(out), "--population", "6",
-            "--generations", "1", "--workers", "1", "--top", "1", "--quiet"]
+    args = [
+        "design",
+        "--target",
+        str(target),
+        "--size",
+        "3x3",
+        "--out",
+        str(out),
+        "--population",
+        "6",
+        "--generations",
+        "1",
+        "--workers",
+        "1",
+        "--top",
+        "1",
+        "--quiet",
+    ]
     assert main(args) == 0
     assert "best fitness" in capsys.readouterr().out
     assert (out / "best.txt").is_file() and (out / "checkpoint.npz").is_file()

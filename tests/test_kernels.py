@@ -26,8 +26,7 @@ def _models(weave, theta, material=None):
 
 
 CASES = {
-    "sheet 7x7 two blocks": (solver.sheet(7, 7), np.r_[np.zeros(16, bool), [1, 1], np.zeros(13, bool), [1],
-                                                       np.zeros(17, bool)]),
+    "sheet 7x7 two blocks": (solver.sheet(7, 7), np.r_[np.zeros(16, bool), [1, 1], np.zeros(13, bool), [1], np.zeros(17, bool)]),
     "cone n=3 one snag": (cone(3), np.eye(27, dtype=bool)[13]),
 }
 
@@ -96,7 +95,7 @@ def test_c_line_search_trial_is_the_numpy_one_bit_for_bit(name):
     rng = np.random.default_rng(3)
     x = mesh.X0 + rng.normal(scale=0.2, size=mesh.X0.shape)
     d = rng.normal(scale=0.05, size=fast.asm.n_free)
-    for alpha in (1.0, 0.5 ** 7, 0.3):
+    for alpha in (1.0, 0.5**7, 0.3):
         dx = np.zeros_like(x)
         dx.reshape(-1)[fast.asm.free] = alpha * d
         E1, x1, dx1 = fast.trial_energy(x, d, alpha, 0.6)
@@ -214,14 +213,15 @@ def test_old_kernels_argument_still_works():
 
 
 def _run(code: str, env: dict) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, **env})
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={**os.environ, **env})
 
 
 def test_environment_switch_falls_back_to_numpy():
-    code = ("import numpy as np, solver; from solver import backend; "
-            "s = solver.solve(np.eye(3, dtype=bool)); "
-            "print(backend.default(), s.stats['backend'], s.stats['relative_residual'] <= 1e-8)")
+    code = (
+        "import numpy as np, solver; from solver import backend; "
+        "s = solver.solve(np.eye(3, dtype=bool)); "
+        "print(backend.default(), s.stats['backend'], s.stats['relative_residual'] <= 1e-8)"
+    )
     out = _run(code, {"SNAGSTUDIO_BACKEND": "numpy"})
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["numpy", "numpy", "True"]
@@ -232,14 +232,16 @@ def test_environment_switch_falls_back_to_numpy():
 def test_without_the_extension_the_numpy_backend_solves():
     """As where no C compiler built solver._ckernels: "auto" is numpy (QDLDL factors, and reports definiteness,
     so the mixed tangent is kept), "c" is a clear error."""
-    code = ("import sys; sys.modules['solver._ckernels'] = None; sys.modules['numba'] = None\n"
-            "import numpy as np, solver\n"
-            "from solver import backend\n"
-            "p = np.zeros((5, 5), bool); p[2, 2] = True\n"
-            "s = solver.solve(p)\n"
-            "print(backend.default(), s.stats['backend'], s.stats['relative_residual'] <= 1e-8, "
-            "s.stats['mixed_off'] is None)\n"
-            "solver.solve(p, backend='c')")
+    code = (
+        "import sys; sys.modules['solver._ckernels'] = None; sys.modules['numba'] = None\n"
+        "import numpy as np, solver\n"
+        "from solver import backend\n"
+        "p = np.zeros((5, 5), bool); p[2, 2] = True\n"
+        "s = solver.solve(p)\n"
+        "print(backend.default(), s.stats['backend'], s.stats['relative_residual'] <= 1e-8, "
+        "s.stats['mixed_off'] is None)\n"
+        "solver.solve(p, backend='c')"
+    )
     out = _run(code, {})
     assert out.stdout.split() == ["numpy", "numpy", "True", "True"], out.stderr
     assert out.returncode != 0 and "backend='c' asked for, but the C extension solver._ckernels was not built" in out.stderr
@@ -247,12 +249,14 @@ def test_without_the_extension_the_numpy_backend_solves():
 
 def test_solver_never_imports_numba():
     """A solve (C backend where built, and numpy) and the setup kernels run with numba made unimportable."""
-    code = ("import sys; sys.modules['numba'] = None\n"
-            "import numpy as np, solver\n"
-            "p = np.zeros((5, 5), bool); p[2, 2] = True\n"
-            "a = solver.solve(p); b = solver.solve(p, backend='numpy')\n"
-            "print(a.stats['backend'], b.stats['backend'], a.stats['relative_residual'] <= 1e-8, "
-            "'numba' in [m.split('.')[0] for m in sys.modules if sys.modules[m] is not None])")
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import numpy as np, solver\n"
+        "p = np.zeros((5, 5), bool); p[2, 2] = True\n"
+        "a = solver.solve(p); b = solver.solve(p, backend='numpy')\n"
+        "print(a.stats['backend'], b.stats['backend'], a.stats['relative_residual'] <= 1e-8, "
+        "'numba' in [m.split('.')[0] for m in sys.modules if sys.modules[m] is not None])"
+    )
     out = _run(code, {})
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [backend.default(), "numpy", "True", "False"]
@@ -323,8 +327,7 @@ def test_assembler_maps_are_the_same_with_either_backend():
     from solver.numerics.assembly import Assembler
 
     _, mesh, fixed, _, _ = prepare(*CASES["sheet 7x7 two blocks"], Material(), None)
-    built = [Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True, backend=b)
-             for b in ("c", "numpy")]
+    built = [Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True, backend=b) for b in ("c", "numpy")]
     ref = assembler_reference(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed, upper=True)
     for a in built:
         assert np.array_equal(a.indptr, ref.indptr) and np.array_equal(a.indices, ref.indices)

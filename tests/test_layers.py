@@ -82,7 +82,7 @@ def _imports(path: Path, mods: dict[str, Path] | None = None) -> set[str]:
             if node.level == 0:
                 base = node.module or ""
             else:
-                up = pkg[:len(pkg) - (node.level - 1)]
+                up = pkg[: len(pkg) - (node.level - 1)]
                 base = ".".join(up + ([node.module] if node.module else []))
             if not base:
                 continue
@@ -96,8 +96,7 @@ def _imports(path: Path, mods: dict[str, Path] | None = None) -> set[str]:
 
 def _graph() -> dict[str, set[str]]:
     mods = _modules()
-    return {m: {i.split(".", 1)[1] for i in _imports(p, mods) if i.startswith("solver.")} & set(mods) - {m, ""}
-            for m, p in mods.items()}
+    return {m: {i.split(".", 1)[1] for i in _imports(p, mods) if i.startswith("solver.")} & set(mods) - {m, ""} for m, p in mods.items()}
 
 
 def _layer(module: str) -> tuple[int, str] | None:
@@ -179,8 +178,9 @@ def test_every_module_is_in_a_layer():
 
 def test_every_subpackage_is_a_package():
     # setuptools' find_packages (pyproject.toml) installs only folders with an __init__.py
-    missing = sorted(str(d.relative_to(ROOT)) for d in SOLVER.rglob("*") if d.is_dir() and any(d.glob("*.py"))
-                     and not (d / "__init__.py").exists())
+    missing = sorted(
+        str(d.relative_to(ROOT)) for d in SOLVER.rglob("*") if d.is_dir() and any(d.glob("*.py")) and not (d / "__init__.py").exists()
+    )
     assert not missing, f"folders of solver without __init__.py: {missing}"
 
 
@@ -211,22 +211,36 @@ def test_the_checker_sees_what_it_must(tmp_path):
     (pkg / "model").mkdir(parents=True)
     (pkg / "geometry").mkdir()
     (pkg / "morph").mkdir()
-    for p in (pkg / "__init__.py", pkg / "model" / "__init__.py", pkg / "geometry" / "__init__.py",
-              pkg / "morph" / "__init__.py", pkg / "backend.py", pkg / "geometry" / "target.py"):
+    for p in (
+        pkg / "__init__.py",
+        pkg / "model" / "__init__.py",
+        pkg / "geometry" / "__init__.py",
+        pkg / "morph" / "__init__.py",
+        pkg / "backend.py",
+        pkg / "geometry" / "target.py",
+    ):
         p.write_text("")
     f = pkg / "model" / "a.py"
     f.write_text("def g():\n    from ..geometry import target\n    from .. import backend\n    import snagstudio.cli\n")
     (pkg / "model" / "b.py").write_text("")
-    mods = {"": pkg / "__init__.py", "model": pkg / "model" / "__init__.py", "model.a": f,
-            "model.b": pkg / "model" / "b.py", "geometry": pkg / "geometry" / "__init__.py",
-            "geometry.target": pkg / "geometry" / "target.py", "backend": pkg / "backend.py",
-            "morph": pkg / "morph" / "__init__.py"}
+    mods = {
+        "": pkg / "__init__.py",
+        "model": pkg / "model" / "__init__.py",
+        "model.a": f,
+        "model.b": pkg / "model" / "b.py",
+        "geometry": pkg / "geometry" / "__init__.py",
+        "geometry.target": pkg / "geometry" / "target.py",
+        "backend": pkg / "backend.py",
+        "morph": pkg / "morph" / "__init__.py",
+    }
     assert {"solver.geometry.target", "solver.backend", "snagstudio"} <= _imports(f, mods)
     assert "solver.model.b" in _imports(_write(pkg / "model" / "c.py", "from solver.model import b\n"), mods)
     assert _violations({"model.a": {"geometry.target", "backend"}}) == [
-        "solver.model.a (layer model) imports solver.geometry.target of the higher layer geometry"]
+        "solver.model.a (layer model) imports solver.geometry.target of the higher layer geometry"
+    ]
     assert _violations({"morph.x": {"geometry.target"}}) == [
-        "solver.morph.x (layer morph) imports solver.geometry.target of the independent layer geometry"]
+        "solver.morph.x (layer morph) imports solver.geometry.target of the independent layer geometry"
+    ]
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [{"a", "b"}]
     assert _lazy_solver_imports(f) == [2, 3]
 

@@ -185,9 +185,11 @@ def zero_dof(m: int) -> sp.csc_matrix:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("make", [lambda: path_laplacian(40), lambda: zero_dof(5)]
-                         + [lambda s=s: grid_laplacian(12, s) for s in range(4)],
-                         ids=["path-laplacian", "zero-dof"] + [f"grid-laplacian-{s}" for s in range(4)])
+@pytest.mark.parametrize(
+    "make",
+    [lambda: path_laplacian(40), lambda: zero_dof(5)] + [lambda s=s: grid_laplacian(12, s) for s in range(4)],
+    ids=["path-laplacian", "zero-dof"] + [f"grid-laplacian-{s}" for s in range(4)],
+)
 def test_singular_gives_ok_false_never_nan(backend, make, request):
     U = make()
     f = make_factor(U, backend)
@@ -591,9 +593,9 @@ def block_ldl_dense_reference(U: sp.csc_matrix, nodes: BlockPattern):
     D = np.zeros((n, 3, 3))
     for k in range(n):
         D[k] = S[k, k]
-        Lk = S[k + 1:, k] @ np.linalg.inv(D[k])  # (n - k - 1, 3, 3)
-        L[k + 1:, k] = Lk
-        S[k + 1:, k + 1:] -= np.einsum("iab,bc,jdc->ijad", Lk, D[k], Lk)
+        Lk = S[k + 1 :, k] @ np.linalg.inv(D[k])  # (n - k - 1, 3, 3)
+        L[k + 1 :, k] = Lk
+        S[k + 1 :, k + 1 :] -= np.einsum("iab,bc,jdc->ijad", Lk, D[k], Lk)
     return L, D
 
 

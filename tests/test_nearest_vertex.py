@@ -72,7 +72,7 @@ def random_sets():
     rng = np.random.default_rng(3)
     s = np.linspace(-40, 40, 23)
     X, Y = np.meshgrid(s, s, indexing="ij")
-    sheet = np.stack([X, Y, X ** 2 / 100 - Y ** 2 / 150 + 3 * np.sin(X / 9)], axis=-1).reshape(-1, 3)
+    sheet = np.stack([X, Y, X**2 / 100 - Y**2 / 150 + 3 * np.sin(X / 9)], axis=-1).reshape(-1, 3)
     u = rng.normal(size=(800, 3))
     sphere = 30.0 * u / np.linalg.norm(u, axis=1, keepdims=True)
     return {
@@ -177,7 +177,7 @@ def test_lists_hold_every_nearest_point_of_their_cell():
     for cell in rng.integers(0, np.prod(dims), size=40):
         i = np.array(np.unravel_index(cell, dims))
         q = llo + (i + rng.uniform(0, 1, size=(50, 3))) * lh
-        listed = set(g["ids"][g["list"][g["list_start"][cell]:g["list_start"][cell + 1]]])
+        listed = set(g["ids"][g["list"][g["list_start"][cell] : g["list_start"][cell + 1]]])
         d2 = ((q[:, None, :] - pts[None]) ** 2).sum(axis=2)
         for row in d2:
             assert set(np.flatnonzero(row == row.min())) <= listed
@@ -229,7 +229,7 @@ def test_bad_input():
     g = build_point_grid(np.eye(3))
     with pytest.raises(ValueError, match="row 0"):
         nearest_point(g, [[np.inf, 0, 0]])
-    for kernel in ((None, ggrid._grid_kernel) if HAS_C else (ggrid._grid_kernel,)):
+    for kernel in (None, ggrid._grid_kernel) if HAS_C else (ggrid._grid_kernel,):
         assert ggrid.grid_query(g, [[np.nan, 0, 0]], kernel=kernel) is None  # the Target then asks its k-d tree
         assert ggrid.grid_query(g, [1.0, 2.0, 3.0], kernel=kernel) is None  # not (n, 3): likewise
     d, lab = nearest_point(g, [0.2, 0.9, 0.0])
@@ -245,7 +245,7 @@ def calf():
 
 
 def bumpy(n=41, size=100.0):
-    f = lambda x, y: x ** 2 / 120 - y ** 2 / 300 + 3 * np.sin(x / 15) + 0.02 * x * y / 10
+    f = lambda x, y: x**2 / 120 - y**2 / 300 + 3 * np.sin(x / 15) + 0.02 * x * y / 10
     s = np.linspace(-size / 2, size / 2, n)
     X, Y = np.meshgrid(s, s, indexing="ij")
     P = np.stack([X, Y, f(X, Y)], axis=-1).reshape(-1, 3)
@@ -258,8 +258,11 @@ def tree_answers(T, P):
     v = T._used[i]
     dc, ic = T._coarse_tree.query(P)
     c = T._coarse[ic]
-    return ((d, T.vertices[v], T.vertex_normals[v]), (d, T.vertices[v], T.vertex_normals[v], T._vertex_face[v]),
-            (dc, T.vertices[c], T.vertex_normals[c]))
+    return (
+        (d, T.vertices[v], T.vertex_normals[v]),
+        (d, T.vertices[v], T.vertex_normals[v], T._vertex_face[v]),
+        (dc, T.vertices[c], T.vertex_normals[c]),
+    )
 
 
 def target_queries(T, rng):
@@ -268,13 +271,15 @@ def target_queries(T, rng):
     f = rng.integers(0, T.n_faces, 400)
     w = rng.dirichlet([1, 1, 1], 400)
     on_faces = np.einsum("fij,fi->fj", T.vertices[T.faces[f]], w)
-    return np.vstack([
-        v[rng.integers(0, len(v), 1024)] + rng.normal(scale=5.0, size=(1024, 3)),  # the registration's kind
-        on_faces + T.normals[f] * rng.normal(scale=0.5, size=(400, 1)),  # near the surface
-        v[::3],  # exactly on vertices
-        queries(v, rng, n=200),  # around, and 1000 sizes away
-        T.centroid + 1000.0 * size * np.eye(3),
-    ])
+    return np.vstack(
+        [
+            v[rng.integers(0, len(v), 1024)] + rng.normal(scale=5.0, size=(1024, 3)),  # the registration's kind
+            on_faces + T.normals[f] * rng.normal(scale=0.5, size=(400, 1)),  # near the surface
+            v[::3],  # exactly on vertices
+            queries(v, rng, n=200),  # around, and 1000 sizes away
+            T.centroid + 1000.0 * size * np.eye(3),
+        ]
+    )
 
 
 def assert_target_same_as_trees(T, P):
@@ -323,8 +328,7 @@ def test_target_on_numpy_uses_the_trees():
     T.backend = "c"
     P = target_queries(T, np.random.default_rng(12))
     fast = (T.nearest_vertex(P), T.nearest_vertex_face(P), T.nearest_coarse_vertex(P))
-    slow = (T.nearest_vertex(P, backend="numpy"), T.nearest_vertex_face(P, backend="numpy"),
-            T.nearest_coarse_vertex(P, backend="numpy"))
+    slow = (T.nearest_vertex(P, backend="numpy"), T.nearest_vertex_face(P, backend="numpy"), T.nearest_coarse_vertex(P, backend="numpy"))
     tree = tree_answers(T, P)
     for a, b, c in zip(fast, slow, tree):
         for y, z in zip(b, c):

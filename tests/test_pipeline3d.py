@@ -80,8 +80,9 @@ def test_filled_column_is_watertight(column):
     f = filled_surface(column)
     m = trimesh.Trimesh(f.nodes, f.triangles, process=False)
     assert m.is_watertight and m.is_winding_consistent and m.volume > 0
-    assert not trimesh.Trimesh(*(lambda s: (s.nodes, s.triangles))(smoothed_surface(column)),
-                               process=False).is_watertight  # the holes are really there before filling
+    assert not trimesh.Trimesh(
+        *(lambda s: (s.nodes, s.triangles))(smoothed_surface(column)), process=False
+    ).is_watertight  # the holes are really there before filling
 
 
 def test_harmonic_fill_matches_reference_across_folds(cone):
@@ -114,8 +115,7 @@ def test_column_registration_tries_every_axis_order(column):
 # -------------------------------------------------------------------------------- export, fabrication
 @pytest.fixture(scope="module")
 def cone_design(cone):
-    return Design(weave_spec={"kind": "cone", "n": 4}, theta=cone.theta, material=cone.material, name="cone4",
-                  preset="preview")
+    return Design(weave_spec={"kind": "cone", "n": 4}, theta=cone.theta, material=cone.material, name="cone4", preset="preview")
 
 
 def test_cone_export_files_reload(tmp_path, cone, cone_design):

@@ -78,8 +78,22 @@ def test_cli_design_with_a_solve_budget_and_resume(target3, tmp_path, capsys):
     from snagstudio.cli import main
 
     out = tmp_path / "run"
-    base = ["design", "--target", str(target3), "--size", "3x3", "--out", str(out), "--seed", "1", "--workers", "1",
-            "--top", "1", "--quiet"]
+    base = [
+        "design",
+        "--target",
+        str(target3),
+        "--size",
+        "3x3",
+        "--out",
+        str(out),
+        "--seed",
+        "1",
+        "--workers",
+        "1",
+        "--top",
+        "1",
+        "--quiet",
+    ]
     assert main(base + ["--max-solves", "6"]) == 0
     assert "solve budget reached" in capsys.readouterr().out
     s = json.loads((out / "summary.json").read_text())
@@ -135,8 +149,27 @@ def test_cli_time_limit_ends_cleanly(target3, tmp_path):
     from snagstudio.cli import main
 
     out = tmp_path / "run"
-    assert main(["design", "--target", str(target3), "--size", "3x3", "--out", str(out), "--workers", "1",
-                 "--quiet", "--time-limit", "0.5", "--top", "1"]) == 0
+    assert (
+        main(
+            [
+                "design",
+                "--target",
+                str(target3),
+                "--size",
+                "3x3",
+                "--out",
+                str(out),
+                "--workers",
+                "1",
+                "--quiet",
+                "--time-limit",
+                "0.5",
+                "--top",
+                "1",
+            ]
+        )
+        == 0
+    )
     s = json.loads((out / "summary.json").read_text())
     assert s["reason"] in ("time limit reached", "no unseen patterns left near the best")
     assert (out / "best.txt").is_file()

@@ -69,12 +69,15 @@ def test_sheet_ribbons_families(M, N):
             assert (i[cells] == idx[r]).all() and (j[cells] == np.arange(N)).all()
 
 
-@pytest.mark.parametrize("make,n_rib,n_closed", [
-    (lambda: W3.cone(4), 12, 0),
-    (lambda: W3.saddle(3), 18, 0),
-    (lambda: W3.column(2, 3, 4), 4 + 2 + 3, 9),
-    (lambda: W3.column(2, 3, 4, cover=False), 9, 4),
-])
+@pytest.mark.parametrize(
+    "make,n_rib,n_closed",
+    [
+        (lambda: W3.cone(4), 12, 0),
+        (lambda: W3.saddle(3), 18, 0),
+        (lambda: W3.column(2, 3, 4), 4 + 2 + 3, 9),
+        (lambda: W3.column(2, 3, 4, cover=False), 9, 4),
+    ],
+)
 def test_3d_ribbons_match_walker(make, n_rib, n_closed):
     w = make()
     rb = fast_vs_walker(w)
@@ -113,7 +116,7 @@ def test_single_snag_take_up():
     th[2, 2] = True
     rb = R.ribbons(w)
     L = R.ribbon_lengths(w, th, MAT)
-    through = (rb.index == 2)
+    through = rb.index == 2
     assert np.allclose(L[through], 7 * A)
     assert np.allclose(L[~through], 5 * A)
     assert np.allclose(R.circumferential_lengths(w, th, MAT), [4 * A])
@@ -124,8 +127,8 @@ def test_single_snag_take_up():
 def test_snag_on_border_and_blocks():
     w = solver.sheet(4, 4)
     th = np.zeros((4, 4), bool)
-    th[0, 0] = True          # corner: two walls on the border
-    th[2:4, 1] = True        # 2 x 1 block touching the x border
+    th[0, 0] = True  # corner: two walls on the border
+    th[2:4, 1] = True  # 2 x 1 block touching the x border
     rb = R.ribbons(w)
     L = R.ribbon_lengths(w, th, MAT)
     n_walls = np.round((L - A * rb.n_cells) / A).astype(int)
@@ -163,8 +166,10 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="ribbon 6 does not exist"):
         R.ribbons(w).ribbon(6)
     # three squares on one edge: not a surface
-    bad = solver.Weave(points=np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [1, 0, 1], [0, 0, 1],
-                                        [1, -1, 0], [0, -1, 0]], float),
-                       cells=np.array([[0, 1, 2, 3], [0, 5, 4, 1], [0, 1, 6, 7]]), address=np.zeros((3, 3), int))
+    bad = solver.Weave(
+        points=np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [1, 0, 1], [0, 0, 1], [1, -1, 0], [0, -1, 0]], float),
+        cells=np.array([[0, 1, 2, 3], [0, 5, 4, 1], [0, 1, 6, 7]]),
+        address=np.zeros((3, 3), int),
+    )
     with pytest.raises(ValueError, match="shared by 3 cells"):
         R.ribbons(bad)

@@ -12,8 +12,17 @@ import pytest
 import solver
 from solver.design.state import GAOptions, GAState
 from solver.design.ga import brute_force, run_ga
-from solver.design.search import (DEFAULT_METHOD, METHODS, SearchOptions, SearchState, cell_groups, cell_lines, cell_neighbours,
-                                  load_state, run_search)
+from solver.design.search import (
+    DEFAULT_METHOD,
+    METHODS,
+    SearchOptions,
+    SearchState,
+    cell_groups,
+    cell_lines,
+    cell_neighbours,
+    load_state,
+    run_search,
+)
 
 
 class Linear:
@@ -76,8 +85,16 @@ def test_methods_find_the_brute_forced_optimum(method):
     w = solver.sheet(4, 4)
     for seed in range(3):
         fit.calls = 0
-        res = run_search(fit, fit.P, method, options=SearchOptions(method=method, seed=seed), weave=w,
-                         max_solves=400, stop_below=best + 1e-9, executor="serial")
+        res = run_search(
+            fit,
+            fit.P,
+            method,
+            options=SearchOptions(method=method, seed=seed),
+            weave=w,
+            max_solves=400,
+            stop_below=best + 1e-9,
+            executor="serial",
+        )
         assert res.best_score <= best + 1e-9, (seed, res.best_score, best)
         np.testing.assert_array_equal(res.best_theta, fit.known)
         assert res.reason == "fitness reached stop_below"
@@ -110,8 +127,7 @@ def test_checkpoint_of_another_solver_version_is_refused():
     w = solver.sheet(4, 4)
     old = run_search(Linear(version="solver 1"), 16, "descent", weave=w, max_solves=20, executor="serial")
     with pytest.raises(ValueError, match="solver 1"):
-        run_search(Linear(version="solver 2"), 16, "descent", weave=w, max_solves=40, resume=old.state,
-                   executor="serial")
+        run_search(Linear(version="solver 2"), 16, "descent", weave=w, max_solves=40, resume=old.state, executor="serial")
     unversioned = SearchState.from_arrays(old.state.to_arrays())
     unversioned.fitness_version = None
     with pytest.raises(ValueError, match="before fitness versions were recorded"):
@@ -120,8 +136,7 @@ def test_checkpoint_of_another_solver_version_is_refused():
     ga = run_ga(Linear(version="solver 1"), 16, GAOptions(population_size=6, max_generations=1), executor="serial")
     assert GAState.from_arrays(ga.state.to_arrays()).fitness_version == "solver 1"
     with pytest.raises(ValueError, match="solver 1"):
-        run_ga(Linear(version="solver 2"), 16, GAOptions(population_size=6, max_generations=3), executor="serial",
-               resume=ga.state)
+        run_ga(Linear(version="solver 2"), 16, GAOptions(population_size=6, max_generations=3), executor="serial", resume=ga.state)
     # and the real fitness names the solver version
     from solver.design.fitness import SOLVER_VERSION, SnagFitness
     from solver.geometry.targets import plane
@@ -139,8 +154,15 @@ def test_time_limit_and_stop_request_end_cleanly():
     assert time.perf_counter() - t0 < 3.0 and 0 < res.n_evaluations < 300
     assert res.state.history["time"][-1] >= 0.3 - 1e-9 or res.n_evaluations == fit.calls
     seen = []
-    res = run_search(Linear(), 16, "descent", weave=w, executor="serial", should_stop=lambda: len(seen) > 0,
-                     callback=lambda s: seen.append(s.history["evaluations"][-1]))
+    res = run_search(
+        Linear(),
+        16,
+        "descent",
+        weave=w,
+        executor="serial",
+        should_stop=lambda: len(seen) > 0,
+        callback=lambda s: seen.append(s.history["evaluations"][-1]),
+    )
     assert res.reason == "stopped" and res.n_evaluations > 0
     assert np.isfinite(res.best_score) and res.best_theta.shape == (16,)
 
@@ -153,8 +175,7 @@ def test_paper_ga_through_run_search_is_run_ga():
     # a solve budget stops before a generation that would exceed it, and a resume goes on exactly
     cut = run_search(Linear(), 16, "paper-ga", options=opts, max_solves=25, executor="serial")
     assert cut.reason == "solve budget reached" and cut.n_evaluations <= 25
-    again = run_search(Linear(), 16, "paper-ga", options=opts,
-                       resume=GAState.from_arrays(cut.state.to_arrays()), executor="serial")
+    again = run_search(Linear(), 16, "paper-ga", options=opts, resume=GAState.from_arrays(cut.state.to_arrays()), executor="serial")
     assert _history(again.state) == _history(a.state)
     with pytest.raises(ValueError, match="smaller than the GA's first generation"):
         run_search(Linear(), 16, "paper-ga", options=opts, max_solves=5, executor="serial")
@@ -228,8 +249,16 @@ def test_linearised_step_finds_flips_that_only_work_together():
     found = {}
     for lin in (True, False):
         fit.calls = 0
-        res = run_search(fit, P, "descent", options=SearchOptions(linearised=lin), weave=w, max_solves=300,
-                         stop_below=fit(fit.known).value + 1e-9, executor="serial")
+        res = run_search(
+            fit,
+            P,
+            "descent",
+            options=SearchOptions(linearised=lin),
+            weave=w,
+            max_solves=300,
+            stop_below=fit(fit.known).value + 1e-9,
+            executor="serial",
+        )
         found[lin] = (bool(np.array_equal(res.best_theta, fit.known)), res.n_evaluations)
     assert found[True][0], found
     assert not found[False][0], found  # the two-cell steps, groups and restarts miss it on this budget
@@ -295,8 +324,7 @@ def test_search_solves_one_pattern_per_orbit():
     solved = np.array([unpack(k, w.n_cells) for k in keys])
     canon, _ = sym.canonical(solved)
     assert canon == keys  # every solved pattern is its orbit's key: no two in one orbit
-    off = run_search(fit, w.n_cells, "descent", weave=w, max_solves=60, executor="serial",
-                     options=SearchOptions(symmetry=False))
+    off = run_search(fit, w.n_cells, "descent", weave=w, max_solves=60, executor="serial", options=SearchOptions(symmetry=False))
     off_keys = [unpack(k, w.n_cells) for k in off.state.cache]
     assert len(set(sym.canonical(np.array(off_keys))[0])) < len(off_keys)  # without it, orbits are solved twice
 

@@ -80,7 +80,7 @@ def _etree_reference(n: int, Ap: np.ndarray, Ai: np.ndarray):
     col = np.repeat(np.arange(n), np.diff(Ap))
     S[Ai, col] = S[col, Ai] = True
     for k in range(n):
-        rows = np.flatnonzero(S[k + 1:, k]) + k + 1
+        rows = np.flatnonzero(S[k + 1 :, k]) + k + 1
         S[np.ix_(rows, rows)] = True
     L = np.tril(S, -1)
     counts = L.sum(axis=0)

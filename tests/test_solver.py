@@ -19,14 +19,14 @@ def pattern(M, cells):
 def centre_block(M, a, b):
     p = np.zeros((M, M), dtype=int)
     i0, j0 = (M - a) // 2, (M - b) // 2
-    p[i0:i0 + a, j0:j0 + b] = 1
+    p[i0 : i0 + a, j0 : j0 + b] = 1
     return p
 
 
 def substrate_height_spread(shape):
     """docs/model.md "Reference figures": spread of substrate heights after aligning the substrate nodes to the flat sheet."""
     g = shape.grid.reshape(-1, 3)
-    flat = (np.asarray(shape.weave.points) * shape.material.a)
+    flat = np.asarray(shape.weave.points) * shape.material.a
     ok = np.isfinite(g[:, 0])
     from solver.geometry.align import rigid_align
 
@@ -119,11 +119,14 @@ def test_thickness_changes_the_shape():
     assert np.max(np.abs(a.nodes - b.nodes)) > 0.1
 
 
-@pytest.mark.parametrize("cells", [
-    [(3, 3)],
-    [(1, 3), (5, 3)],            # mirror about x = M/2
-    [(2, 1), (2, 2), (2, 3), (2, 4), (2, 5)],  # a strip, mirror about y = N/2
-])
+@pytest.mark.parametrize(
+    "cells",
+    [
+        [(3, 3)],
+        [(1, 3), (5, 3)],  # mirror about x = M/2
+        [(2, 1), (2, 2), (2, 3), (2, 4), (2, 5)],  # a strip, mirror about y = N/2
+    ],
+)
 def test_mirror_symmetric_patterns_give_mirror_symmetric_shapes(cells):
     p = pattern(7, cells)
     s = solver.solve(p, tol=1e-11)
@@ -167,13 +170,16 @@ def test_seeded_random_9x9_with_20_snags_follows_the_path():
     assert np.max(aligned_distance(default.nodes, fine.nodes)) < 1e-3
 
 
-@pytest.mark.parametrize("name, p", [
-    ("all snag", np.ones((4, 4), int)),
-    ("checkerboard", (np.indices((5, 5)).sum(axis=0) % 2).astype(int)),
-    ("corners", pattern(5, [(0, 0), (0, 4), (4, 0), (4, 4)])),
-    ("border", pattern(5, [(0, 2), (2, 0), (4, 2)])),
-    ("ring with a hole", np.pad(np.pad(np.zeros((1, 1), int), 1, constant_values=1), 2)),
-])
+@pytest.mark.parametrize(
+    "name, p",
+    [
+        ("all snag", np.ones((4, 4), int)),
+        ("checkerboard", (np.indices((5, 5)).sum(axis=0) % 2).astype(int)),
+        ("corners", pattern(5, [(0, 0), (0, 4), (4, 0), (4, 4)])),
+        ("border", pattern(5, [(0, 2), (2, 0), (4, 2)])),
+        ("ring with a hole", np.pad(np.pad(np.zeros((1, 1), int), 1, constant_values=1), 2)),
+    ],
+)
 def test_hard_but_valid_patterns_solve(name, p):
     s = solver.solve(p)
     assert np.isfinite(s.nodes).all()
@@ -182,12 +188,14 @@ def test_hard_but_valid_patterns_solve(name, p):
 
 def test_pinched_block_gets_separate_top_corners():
     # one block that touches itself only at lattice point (2, 2): cells (1, 1) and (2, 2)
-    p = np.array([
-        [1, 1, 1, 1],
-        [1, 1, 0, 1],
-        [1, 0, 1, 1],
-        [1, 1, 1, 1],
-    ])
+    p = np.array(
+        [
+            [1, 1, 1, 1],
+            [1, 1, 0, 1],
+            [1, 0, 1, 1],
+            [1, 1, 1, 1],
+        ]
+    )
     w = solver.sheet(4)
     _, n = solver.snag_blocks(w, p)
     assert n == 1
@@ -200,12 +208,14 @@ def test_pinched_block_gets_separate_top_corners():
 
 
 def test_snag_blocks_are_4_connected_and_numbered_by_first_cell():
-    p = np.array([
-        [1, 0, 0, 1],
-        [0, 1, 0, 1],
-        [0, 1, 0, 0],
-        [0, 0, 0, 0],
-    ])
+    p = np.array(
+        [
+            [1, 0, 0, 1],
+            [0, 1, 0, 1],
+            [0, 1, 0, 0],
+            [0, 0, 0, 0],
+        ]
+    )
     block, n = solver.snag_blocks(solver.sheet(4), p)
     assert n == 3
     b = block.reshape(4, 4)
@@ -224,20 +234,24 @@ def test_trivial_shape_counts():
     np.testing.assert_allclose(top[:, 2], 10.5)
 
 
-@pytest.mark.parametrize("bad, message", [
-    (np.array([[0, 2], [0, 0]]), "cell (0, 1)"),
-    (np.zeros((0, 3)), "empty"),
-    (np.zeros(5), "2D"),
-    (np.array([["a", "b"]]), "0/1"),
-    (np.array([[0.5, 0]]), "0/1"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (np.array([[0, 2], [0, 0]]), "cell (0, 1)"),
+        (np.zeros((0, 3)), "empty"),
+        (np.zeros(5), "2D"),
+        (np.array([["a", "b"]]), "0/1"),
+        (np.array([[0.5, 0]]), "0/1"),
+    ],
+)
 def test_bad_patterns_are_named(bad, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         solver.solve(bad)
 
 
-@pytest.mark.parametrize("field, value", [("t", 0.0), ("t", -1.0), ("nu", 0.5), ("nu", -1.0), ("E", float("nan")),
-                                          ("w", 0.0), ("d", -0.1), ("C_B", 0.0)])
+@pytest.mark.parametrize(
+    "field, value", [("t", 0.0), ("t", -1.0), ("nu", 0.5), ("nu", -1.0), ("E", float("nan")), ("w", 0.0), ("d", -0.1), ("C_B", 0.0)]
+)
 def test_non_physical_material_is_refused(field, value):
     with pytest.raises(ValueError, match=f"Material.{field}"):
         solver.Material(**{field: value})
@@ -257,10 +271,25 @@ def test_solver_failure_raises_with_diagnostics_not_nan():
     assert d["rejected"] > 0 and "reason" in d and len(d["residual_history"]) > 0
 
 
-@pytest.mark.parametrize("option", [dict(tol=0.0), dict(tol=-1e-8), dict(initial_step=2.0), dict(max_iter=0),
-                                    dict(min_step=float("nan")), dict(snap_after=-1), dict(increment_dof=0),
-                                    dict(grow_delay=1.5), dict(mixed=1), dict(hold="yes"), dict(mixed_until=2.0),
-                                    dict(snap_window=-0.1), dict(post_snap_step=2.0), dict(final_hold=1)])
+@pytest.mark.parametrize(
+    "option",
+    [
+        dict(tol=0.0),
+        dict(tol=-1e-8),
+        dict(initial_step=2.0),
+        dict(max_iter=0),
+        dict(min_step=float("nan")),
+        dict(snap_after=-1),
+        dict(increment_dof=0),
+        dict(grow_delay=1.5),
+        dict(mixed=1),
+        dict(hold="yes"),
+        dict(mixed_until=2.0),
+        dict(snap_window=-0.1),
+        dict(post_snap_step=2.0),
+        dict(final_hold=1),
+    ],
+)
 def test_bad_solver_options_are_refused(option):
     with pytest.raises(ValueError, match="solver option"):
         solver.solve(np.zeros((3, 3)), **option)
@@ -334,6 +363,7 @@ def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset):
         def g(*args, **kw):
             calls[name] += 1
             return f(*args, **kw)
+
         return g
 
     for name in ("energy", "trial_energy", "assemble", "trial_assemble"):
@@ -347,8 +377,18 @@ def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset):
             runs[fused] = (solver.solve(p, preset=preset), Counter(calls))
         (a, ca), (b, cb) = runs[True], runs[False]
         assert np.array_equal(a.nodes, b.nodes) and a.energy == b.energy
-        for key in ("factorizations", "iterations", "attempts", "reasons", "snaps", "residual_history",
-                    "energy_history", "relative_residual", "plain_increments", "mixed_dropped_at"):
+        for key in (
+            "factorizations",
+            "iterations",
+            "attempts",
+            "reasons",
+            "snaps",
+            "residual_history",
+            "energy_history",
+            "relative_residual",
+            "plain_increments",
+            "mixed_dropped_at",
+        ):
             if key == "energy_history":  # (Π from the assembly or from the energy kernel: roundoff apart)
                 ea, eb = a.stats[key], b.stats[key]
                 assert [(lam, len(e)) for lam, e in ea] == [(lam, len(e)) for lam, e in eb]
@@ -357,8 +397,9 @@ def test_fused_line_search_trial_changes_no_bit(monkeypatch, preset):
             assert a.stats[key] == b.stats[key], key
         assert ca["trial_assemble"] > 0 and cb["trial_assemble"] == 0
         assert ca["trial_energy"] + ca["trial_assemble"] == cb["trial_energy"]  # every trial, one way or the other
-        assert ca["assemble"] + ca["energy"] + ca["trial_energy"] + ca["trial_assemble"] < \
-            cb["assemble"] + cb["energy"] + cb["trial_energy"]
+        assert (
+            ca["assemble"] + ca["energy"] + ca["trial_energy"] + ca["trial_assemble"] < cb["assemble"] + cb["energy"] + cb["trial_energy"]
+        )
         seen |= {"snap"} if a.stats["snaps"] else set()
         seen |= {"plain"} if a.stats["plain_increments"] else set()
         seen |= {"final jump"} if any(r.startswith("λ=1:") and "jump" in r for r in a.stats["reasons"]) else set()
@@ -602,7 +643,6 @@ def test_the_presets_follow_the_path_where_the_mixed_tangent_alone_jumps(preset)
     assert safe.stats["factorizations"] < handed.stats["factorizations"]
 
 
-
 def test_indefinite_cuts_are_limited_where_the_mixed_tangent_stays_indefinite():
     # the app's default design: above λ ≈ 0.79 the mixed tangent is indefinite at every predictor, the plain one
     # converges there; cutting every such increment crawls up the path, so only the first two are cut
@@ -619,6 +659,7 @@ def test_indefinite_cuts_are_limited_where_the_mixed_tangent_stays_indefinite():
     assert np.max(aligned_distance(s.nodes, crawl.nodes)) < 1e-5
     with pytest.raises(ValueError, match="indefinite_cuts"):
         solver.SolverOptions(indefinite_cuts=-1)
+
 
 @pytest.mark.slow
 def test_plain_if_indefinite_needs_a_solver_that_reports_definiteness(monkeypatch):
@@ -699,8 +740,9 @@ def test_refine_carries_on_only_where_it_is_the_same_computation():
     its = preview.stats["last_increment"]["iterations"]
     assert its >= 2 and preview.stats["relative_residual"] > solver.PRESETS["final"].tol
     assert "refined_from" not in solver.refine(preview, final_iter=its - 1).stats
-    squeezed = solver.morph.RestShape(**{**preview.__dict__, "stats": {
-        **preview.stats, "last_increment": {**preview.stats["last_increment"], "jump_margin": 0.0}}})
+    squeezed = solver.morph.RestShape(
+        **{**preview.__dict__, "stats": {**preview.stats, "last_increment": {**preview.stats["last_increment"], "jump_margin": 0.0}}}
+    )
     assert "refined_from" not in solver.refine(squeezed).stats
     # a final shape refined to final: already there, nothing iterated
     final = solver.solve(q)

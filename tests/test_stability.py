@@ -7,9 +7,18 @@ import solver
 from stability_cases import check, extreme_materials, random_pattern, random_weave, special_patterns
 
 
-@pytest.mark.parametrize("M, density, seed", [
-    (5, 0.1, 0), (5, 0.3, 1), (5, 0.6, 2), (7, 0.15, 3), (7, 0.4, 4), (9, 0.25, 5), (9, 0.5, 6),
-])
+@pytest.mark.parametrize(
+    "M, density, seed",
+    [
+        (5, 0.1, 0),
+        (5, 0.3, 1),
+        (5, 0.6, 2),
+        (7, 0.15, 3),
+        (7, 0.4, 4),
+        (9, 0.25, 5),
+        (9, 0.5, 6),
+    ],
+)
 def test_random_patterns_converge(M, density, seed):
     outcome, message = check(random_pattern(M, density, seed))
     assert outcome == "converged", message
@@ -63,7 +72,7 @@ def test_about_20_snag_cells_on_9x9_need_no_tuning():
 def test_large_sheets_converge(M):
     p = np.zeros((M, M), bool)
     c = M // 2
-    p[c - 1:c + 2, c - 1:c + 2] = True
+    p[c - 1 : c + 2, c - 1 : c + 2] = True
     p[M // 4, M // 4] = True
     outcome, message = check(p, preset="preview")
     assert outcome == "converged", message

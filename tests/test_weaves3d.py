@@ -87,12 +87,15 @@ def column_rest():
 
 
 # ------------------------------------------------------------------------------------ construction
-@pytest.mark.parametrize("make,n_cells,n_ribbons,lengths", [
-    (lambda: W3.cone(7), 147, 21, {14}),
-    (lambda: W3.saddle(7), 294, 42, {14}),
-    (lambda: W3.column(3, 3, 5), 78, 11, {12, 16}),
-    (lambda: W3.column(3, 3, 5, cover=False), 69, 11, {12, 13}),
-])
+@pytest.mark.parametrize(
+    "make,n_cells,n_ribbons,lengths",
+    [
+        (lambda: W3.cone(7), 147, 21, {14}),
+        (lambda: W3.saddle(7), 294, 42, {14}),
+        (lambda: W3.column(3, 3, 5), 78, 11, {12, 16}),
+        (lambda: W3.column(3, 3, 5, cover=False), 69, 11, {12, 13}),
+    ],
+)
 def test_ribbon_counts(make, n_cells, n_ribbons, lengths):
     w = make()
     rb = R.ribbons(w)
@@ -110,9 +113,16 @@ def test_cone_ribbons_cross_one_fold(cone7):
         assert (np.diff(sectors) != 0).sum() == 1
 
 
-@pytest.mark.parametrize("make", [lambda: W3.cone(3), lambda: W3.saddle(3), lambda: W3.column(2, 3, 2),
-                                  lambda: W3.column(2, 2, 3, cover=False),
-                                  lambda: W3.polycube_surface(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [1, 1, 1]]))])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: W3.cone(3),
+        lambda: W3.saddle(3),
+        lambda: W3.column(2, 3, 2),
+        lambda: W3.column(2, 2, 3, cover=False),
+        lambda: W3.polycube_surface(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [1, 1, 1]])),
+    ],
+)
 def test_weave_is_a_merged_oriented_surface(make):
     w = make()
     # one lattice point per position, every point used
@@ -156,16 +166,19 @@ def test_lattice_weave_rows_and_corners_agree():
     assert rb.n_ribbons == 3 and rb.closed.all() and (rb.n_cells == 4).all()
 
 
-@pytest.mark.parametrize("squares,match", [
-    (np.array([[0, 0, 0, 3, 1]]), "axis must be 0, 1 or 2"),
-    (np.array([[0, 0, 0, 2, 0]]), "sign"),
-    (np.array([[[0, 0, 0], [2, 0, 0], [2, 1, 0], [0, 1, 0]]]), "square 0 is not a unit lattice square"),
-    (np.array([[[0, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [0, 1, 0]]]), "square 0 has corners off the integer lattice"),
-    (np.array([[0, 0, 0, 2, 1], [0, 0, 0, 2, -1]]), r"squares \[0, 1\] are the same square"),
-    (np.array([[0, 0, 0, 2, 1], [1, 0, 0, 2, -1]]), "cells 0 and 1 are oriented against each other"),
-    (np.array([[0, 0, 0, 2, 1], [0, 0, 0, 1, -1], [0, 0, -1, 1, 1], [0, -1, 0, 2, 1]]), "shared by 4 cells"),
-    (np.zeros((0, 5)), "squares must be"),
-])
+@pytest.mark.parametrize(
+    "squares,match",
+    [
+        (np.array([[0, 0, 0, 3, 1]]), "axis must be 0, 1 or 2"),
+        (np.array([[0, 0, 0, 2, 0]]), "sign"),
+        (np.array([[[0, 0, 0], [2, 0, 0], [2, 1, 0], [0, 1, 0]]]), "square 0 is not a unit lattice square"),
+        (np.array([[[0, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [0, 1, 0]]]), "square 0 has corners off the integer lattice"),
+        (np.array([[0, 0, 0, 2, 1], [0, 0, 0, 2, -1]]), r"squares \[0, 1\] are the same square"),
+        (np.array([[0, 0, 0, 2, 1], [1, 0, 0, 2, -1]]), "cells 0 and 1 are oriented against each other"),
+        (np.array([[0, 0, 0, 2, 1], [0, 0, 0, 1, -1], [0, 0, -1, 1, 1], [0, -1, 0, 2, 1]]), "shared by 4 cells"),
+        (np.zeros((0, 5)), "squares must be"),
+    ],
+)
 def test_bad_squares_raise(squares, match):
     with pytest.raises(ValueError, match=match):
         W3.lattice_weave(squares)
@@ -228,8 +241,7 @@ def test_bad_3d_patterns_raise(cone7):
 # ------------------------------------------------------------------------------- per-face patterns
 def test_face_pattern_round_trip(tmp_path):
     rng = np.random.default_rng(0)
-    for w in (W3.cone(3), W3.column(2, 3, 2),
-              W3.polycube_surface(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]]))):
+    for w in (W3.cone(3), W3.column(2, 3, 2), W3.polycube_surface(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0]]))):
         th = rng.random(w.n_cells) < 0.3
         text = P3.format_face_pattern(w, th, comment=f"{w.name}\nrandom")
         assert np.array_equal(P3.parse_face_pattern(text, w), th)
@@ -247,17 +259,20 @@ def test_face_pattern_layout_matches_address():
     assert sorted(map(tuple, w.address[th].tolist())) == [(0, 1, 2), (2, 0, 0)]
 
 
-@pytest.mark.parametrize("text,match", [
-    ("[face 0]\n...\n...\n...\n[face 1]\n...\n...\n...\n", "face 2 is missing"),
-    ("[face 3]\n...\n", "has no face 3"),
-    ("[face 0]\n...\n[face 0]\n", "face 0 appears twice"),
-    ("...\n", "before any"),
-    ("[face 0]\n...\n.x.\n...\n", r"line 3, column 2: 'x'"),
-    ("[face 0]\n...\n....\n...\n", r"line 3 \(face 0, row 1\) has 4 cells"),
-    ("[face 0]\n...\n...\n", "face 0 has 2 rows"),
-    ("[face 0]\n...\n.-.\n...\n", "cell .* exists"),
-    ("[fase 0]\n", "not a face header"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("[face 0]\n...\n...\n...\n[face 1]\n...\n...\n...\n", "face 2 is missing"),
+        ("[face 3]\n...\n", "has no face 3"),
+        ("[face 0]\n...\n[face 0]\n", "face 0 appears twice"),
+        ("...\n", "before any"),
+        ("[face 0]\n...\n.x.\n...\n", r"line 3, column 2: 'x'"),
+        ("[face 0]\n...\n....\n...\n", r"line 3 \(face 0, row 1\) has 4 cells"),
+        ("[face 0]\n...\n...\n", "face 0 has 2 rows"),
+        ("[face 0]\n...\n.-.\n...\n", "cell .* exists"),
+        ("[fase 0]\n", "not a face header"),
+    ],
+)
 def test_bad_face_patterns_name_the_problem(text, match):
     w = W3.cone(3)
     full = text
@@ -320,6 +335,7 @@ def test_column_fourfold_symmetric_closed_and_rounded(column_rest):
     bars = column_rest.mesh.bars
     L = np.linalg.norm(column_rest.nodes[bars[:, 0]] - column_rest.nodes[bars[:, 1]], axis=1)
     assert np.abs(L - L0).max() < 0.05 * A
+
     # rounder: the mid-height ring's radius varies less than on the square box
     def ring_ratio(points):
         ring = points[np.isclose(w.points[:, 2], 2)]
@@ -331,7 +347,7 @@ def test_column_fourfold_symmetric_closed_and_rounded(column_rest):
         return radius.max() / radius.min()
 
     square = ring_ratio(A * w.points)
-    assert square == pytest.approx(np.sqrt(1.5 ** 2 * 2) / np.sqrt(1.5 ** 2 + 0.5 ** 2))
+    assert square == pytest.approx(np.sqrt(1.5**2 * 2) / np.sqrt(1.5**2 + 0.5**2))
     assert ring_ratio(column_rest.point_positions) < 1 + 0.5 * (square - 1)  # measured 1.075 vs 1.342
 
 
@@ -374,8 +390,12 @@ def test_block_across_a_concave_fold_has_no_trivial_shape_and_says_so():
     c = cone(3)
     cen = c.points[c.cells].mean(axis=1)
     _, ce = c.edges
-    pair = next((i, j) for i in range(c.n_cells) for j in range(c.n_cells)
-                if i < j and set(ce[i]) & set(ce[j]) and abs(c.normals[i] @ c.normals[j]) < 0.5)
+    pair = next(
+        (i, j)
+        for i in range(c.n_cells)
+        for j in range(c.n_cells)
+        if i < j and set(ce[i]) & set(ce[j]) and abs(c.normals[i] @ c.normals[j]) < 0.5
+    )
     assert (cen[pair[1]] - cen[pair[0]]) @ c.normals[pair[0]] < 0  # convex
     tc = np.zeros(c.n_cells, dtype=bool)
     tc[list(pair)] = True

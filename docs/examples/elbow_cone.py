@@ -44,8 +44,16 @@ def make_target(path=TARGET, n: int = 5) -> Path:
     return path
 
 
-def run(n: int = 5, population: int = 20, generations: int = 5, out="elbow-cone-out", seed: int = 0,
-        workers: int | None = None, target=None, progress: bool = True):
+def run(
+    n: int = 5,
+    population: int = 20,
+    generations: int = 5,
+    out="elbow-cone-out",
+    seed: int = 0,
+    workers: int | None = None,
+    target=None,
+    progress: bool = True,
+):
     """Run the short GA on the cone of n against the elbow target and write its files to ``out``.
 
     Returns
@@ -58,17 +66,37 @@ def run(n: int = 5, population: int = 20, generations: int = 5, out="elbow-cone-
 
     target = TARGET if target is None else target
     t0 = time.perf_counter()
-    res = design(target, out=out, weave=f"cone:{n}", population=population, generations=generations,
-                 seed=seed, workers=workers, progress=progress, top_k=1)
+    res = design(
+        target,
+        out=out,
+        weave=f"cone:{n}",
+        population=population,
+        generations=generations,
+        seed=seed,
+        workers=workers,
+        progress=progress,
+        top_k=1,
+    )
     elapsed = time.perf_counter() - t0
     g = res.ga
-    print(json.dumps({
-        "weave": f"cone:{n}", "cells": int(res.weave.n_cells), "population": population, "generations": g.state.generation,
-        "best_fitness": round(res.fitness, 4), "deviation_mm2": round(res.parts["deviation"], 4),
-        "snags": int(res.parts["sparsity"]), "fitness_per_generation": [round(v, 4) for v in g.state.history["best"]],
-        "solves": g.n_evaluations, "cache_hit_rate": round(g.cache_hit_rate, 3), "time_s": round(elapsed, 1),
-        "out": str(res.out),
-    }))
+    print(
+        json.dumps(
+            {
+                "weave": f"cone:{n}",
+                "cells": int(res.weave.n_cells),
+                "population": population,
+                "generations": g.state.generation,
+                "best_fitness": round(res.fitness, 4),
+                "deviation_mm2": round(res.parts["deviation"], 4),
+                "snags": int(res.parts["sparsity"]),
+                "fitness_per_generation": [round(v, 4) for v in g.state.history["best"]],
+                "solves": g.n_evaluations,
+                "cache_hit_rate": round(g.cache_hit_rate, 3),
+                "time_s": round(elapsed, 1),
+                "out": str(res.out),
+            }
+        )
+    )
     return res
 
 

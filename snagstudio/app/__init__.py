@@ -9,8 +9,7 @@ from .autosave import Autosaver
 from .design import Design, default_design, design_from_json, design_to_json
 from .state import DesignState
 
-__all__ = ["Autosaver", "Design", "DesignState", "SnagStudioApp", "default_design", "design_from_json",
-           "design_to_json", "main"]
+__all__ = ["Autosaver", "Design", "DesignState", "SnagStudioApp", "default_design", "design_from_json", "design_to_json", "main"]
 
 
 def __getattr__(name: str):

@@ -86,13 +86,14 @@ def script_html(uuid: str, upload_limits: dict[str, int] | None = None) -> str:
     run only updates the uuids and limits).
     """
     limits = json.dumps({str(k): int(v) for k, v in (upload_limits or {}).items()})
-    js = (_JS.replace("UUID", json.dumps(str(uuid))).replace("LIMITS", limits)
-          .replace("LIMIT", str(MOTION_THRESHOLD_PX)))
+    js = _JS.replace("UUID", json.dumps(str(uuid))).replace("LIMITS", limits).replace("LIMIT", str(MOTION_THRESHOLD_PX))
     js = " ".join(line.strip() for line in js.strip().splitlines())
     attr = js.replace("&", "&amp;").replace('"', "&quot;")
-    return ('<img alt="" width="1" height="1" style="display:block;height:0;width:0" '
-            'src="data:image/gif;base64,R0lGODlhAQABAIAAAAAAAP///yH5BAEAAAAALAAAAAABAAEAAAIBRAA7" '
-            f'onload="{attr}">')
+    return (
+        '<img alt="" width="1" height="1" style="display:block;height:0;width:0" '
+        'src="data:image/gif;base64,R0lGODlhAQABAIAAAAAAAP///yH5BAEAAAAALAAAAAABAAEAAAIBRAA7" '
+        f'onload="{attr}">'
+    )
 
 
 def parse(value: str) -> tuple[str, int, str, tuple] | None:

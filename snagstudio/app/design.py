@@ -66,8 +66,7 @@ def weave_params(kind: str, params: dict | None = None) -> dict:
     ValueError
         Naming the kind and the bad key or value (unknown key, not an integer in 1..60, more than 3600 cells).
     """
-    spec = check_weave_spec({"kind": kind, **dict(params or {})}, defaults=True, max_side=MAX_SHEET,
-                            max_cells=MAX_CELLS)
+    spec = check_weave_spec({"kind": kind, **dict(params or {})}, defaults=True, max_side=MAX_SHEET, max_cells=MAX_CELLS)
     return {k: v for k, v in spec.items() if k != "kind"}
 
 
@@ -113,8 +112,7 @@ class CellIndex:
         shapes = np.array([grids[int(f)][0] for f in faces], dtype=np.int64).reshape(-1, 2)
         offset = np.concatenate([[0], np.cumsum(shapes[:, 0] * shapes[:, 1])]).astype(np.int64)
         table = np.concatenate([grids[int(f)][1].ravel() for f in faces]).astype(np.int64)
-        return cls(address=np.asarray(weave.address, dtype=np.int64), faces=faces, face_shape=shapes,
-                   offset=offset, table=table)
+        return cls(address=np.asarray(weave.address, dtype=np.int64), faces=faces, face_shape=shapes, offset=offset, table=table)
 
     def _slot(self, face: np.ndarray) -> np.ndarray:
         k = np.searchsorted(self.faces, face)
@@ -133,8 +131,6 @@ class CellIndex:
 
 
 @functools.lru_cache(maxsize=16)
-
-
 @functools.lru_cache(maxsize=16)
 def _index_for(key: tuple) -> CellIndex:
     return CellIndex.of(weave_of_key(key))

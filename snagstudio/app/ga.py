@@ -132,8 +132,7 @@ class GARun:
         Called on the run's thread when the run ends (finished, stopped or failed).
     """
 
-    def __init__(self, root: str | Path, on_generation: Callable | None = None,
-                 on_finish: Callable | None = None) -> None:
+    def __init__(self, root: str | Path, on_generation: Callable | None = None, on_finish: Callable | None = None) -> None:
         self.root = Path(root)
         self.on_generation = on_generation
         self.on_finish = on_finish
@@ -155,9 +154,12 @@ class GARun:
     def status(self) -> GAStatus:
         with self._lock:
             s = self._status
-            return replace(s, history={k: list(v) for k, v in s.history.items()},
-                           best_theta=None if s.best_theta is None else s.best_theta.copy(),
-                           pattern=None if s.pattern is None else s.pattern.copy())
+            return replace(
+                s,
+                history={k: list(v) for k, v in s.history.items()},
+                best_theta=None if s.best_theta is None else s.best_theta.copy(),
+                pattern=None if s.pattern is None else s.pattern.copy(),
+            )
 
     @property
     def running(self) -> bool:
@@ -182,11 +184,20 @@ class GARun:
         spec = _run_weave(out, info)
         method = method_of(st)
         size = (spec["M"], spec["N"]) if spec["kind"] == "sheet" else None
-        status = GAStatus(running=False, generation=st.generation,
-                          max_generations=st.options.max_generations if method == "paper-ga" else 0,
-                          history={k: list(v) for k, v in st.history.items()}, best_theta=st.best_theta.copy(),
-                          best_score=st.best_score, size=size, reason=st.done, out=out, weave_spec=spec,
-                          method=method, max_solves=app_info.get("max_solves"))
+        status = GAStatus(
+            running=False,
+            generation=st.generation,
+            max_generations=st.options.max_generations if method == "paper-ga" else 0,
+            history={k: list(v) for k, v in st.history.items()},
+            best_theta=st.best_theta.copy(),
+            best_score=st.best_score,
+            size=size,
+            reason=st.done,
+            out=out,
+            weave_spec=spec,
+            method=method,
+            max_solves=app_info.get("max_solves"),
+        )
         best = out / "best.txt"
         if (out / "summary.json").is_file() and best.is_file():
             summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
@@ -204,9 +215,20 @@ class GARun:
         return status
 
     # -- control
-    def start(self, target_ref, target_arrays, material, weave: dict, *, method: str = DEFAULT_METHOD,
-              options=None, lam: float | None = None, workers: int = 0, max_solves: int | None = None,
-              preset: str = "final") -> Path:
+    def start(
+        self,
+        target_ref,
+        target_arrays,
+        material,
+        weave: dict,
+        *,
+        method: str = DEFAULT_METHOD,
+        options=None,
+        lam: float | None = None,
+        workers: int = 0,
+        max_solves: int | None = None,
+        preset: str = "final",
+    ) -> Path:
         """Start a new run in a new folder; ValueError (nothing started) on bad settings or a running run.
 
         Parameters
@@ -248,24 +270,48 @@ class GARun:
         from snagstudio.patterns import write_atomic
 
         ref = TargetRef.of(target_ref)
-        write_atomic(out / APP_RUN, json.dumps({"target": None if ref is None else ref.to_dict(), "weave": spec,
-                                                "workers": int(workers), "max_solves": max_solves}, indent=2) + "\n")
-        kwargs = dict(method=method, lam=float(lam), workers=int(workers) or None, preset=preset, material=material,
-                      max_solves=max_solves, resume=False)
+        write_atomic(
+            out / APP_RUN,
+            json.dumps(
+                {"target": None if ref is None else ref.to_dict(), "weave": spec, "workers": int(workers), "max_solves": max_solves},
+                indent=2,
+            )
+            + "\n",
+        )
+        kwargs = dict(
+            method=method,
+            lam=float(lam),
+            workers=int(workers) or None,
+            preset=preset,
+            material=material,
+            max_solves=max_solves,
+            resume=False,
+        )
         if method == "paper-ga":
             kwargs["ga_options"] = options
         else:
             kwargs["search_options"] = options
-        gens = options.max_generations if method == "paper-ga" and options is not None else \
-            (100 if method == "paper-ga" else 0)
+        gens = options.max_generations if method == "paper-ga" and options is not None else (100 if method == "paper-ga" else 0)
         size = (spec["M"], spec["N"]) if spec["kind"] == "sheet" else None
-        self._launch(target_arrays, spec, out, kwargs,
-                     GAStatus(running=True, max_generations=gens, history=_empty_history(), size=size, out=out,
-                              weave_spec=spec, method=method, max_solves=max_solves))
+        self._launch(
+            target_arrays,
+            spec,
+            out,
+            kwargs,
+            GAStatus(
+                running=True,
+                max_generations=gens,
+                history=_empty_history(),
+                size=size,
+                out=out,
+                weave_spec=spec,
+                method=method,
+                max_solves=max_solves,
+            ),
+        )
         return out
 
-    def resume(self, load_target: Callable[[dict], object], generations: int | None = None,
-               max_solves: int | None = None) -> Path:
+    def resume(self, load_target: Callable[[dict], object], generations: int | None = None, max_solves: int | None = None) -> Path:
         """Continue the newest run from its checkpoint (after a stop or a server restart).
 
         Parameters
@@ -294,8 +340,14 @@ class GARun:
         budget = max_solves if max_solves is not None else old.max_solves
         if budget is not None and old.max_solves is not None:
             budget = max(int(budget), int(old.max_solves))
-        kwargs = dict(lam=float(info["lam"]), workers=int(app_info.get("workers", 0)) or None, preset=info["preset"],
-                      material=Material.from_dict(info["material"]), max_solves=budget, resume=True)
+        kwargs = dict(
+            lam=float(info["lam"]),
+            workers=int(app_info.get("workers", 0)) or None,
+            preset=info["preset"],
+            material=Material.from_dict(info["material"]),
+            max_solves=budget,
+            resume=True,
+        )
         gens = 0
         if old.method == "paper-ga":
             gens = max(int(generations or 0), old.max_generations)
@@ -306,8 +358,7 @@ class GARun:
             from snagstudio.patterns import write_atomic
 
             write_atomic(out / APP_RUN, json.dumps({**app_info, "max_solves": budget}, indent=2) + "\n")
-        status = replace(old, running=True, max_generations=gens, max_solves=budget, pattern=None, fitness=None,
-                         reason=None, error=None)
+        status = replace(old, running=True, max_generations=gens, max_solves=budget, pattern=None, fitness=None, reason=None, error=None)
         self._launch((target.vertices, target.faces), old.weave_spec, out, kwargs, status)
         return out
 
@@ -348,9 +399,15 @@ class GARun:
 
         def run() -> None:
             try:
-                res = run_design((np.asarray(target_arrays[0]), np.asarray(target_arrays[1])), out=out,
-                                 weave=dict(spec), progress=False, callback=on_state, should_stop=self._stop.is_set,
-                                 **kwargs)
+                res = run_design(
+                    (np.asarray(target_arrays[0]), np.asarray(target_arrays[1])),
+                    out=out,
+                    weave=dict(spec),
+                    progress=False,
+                    callback=on_state,
+                    should_stop=self._stop.is_set,
+                    **kwargs,
+                )
                 self.last_result = res
                 with self._lock:
                     s = self._status
@@ -389,16 +446,14 @@ def check_run(method: str, options, lam, workers, max_solves) -> None:
         raise ValueError(f"λ must be a finite number >= 0, got {lam!r}")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 0:
         raise ValueError(f"workers must be an integer >= 0 (0 = every core), got {workers!r}")
-    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
-                                   or max_solves < 1):
+    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer)) or max_solves < 1):
         raise ValueError(f"the solve budget must be a positive whole number, got {max_solves!r}")
     if method != "paper-ga" and max_solves is None:
         raise ValueError(f"{method} searches until its budget ends: give a solve budget")
     if method == "paper-ga" and max_solves is not None:
         population = (options or GAOptions()).population_size
         if max_solves < population:
-            raise ValueError(f"a solve budget of {max_solves} is smaller than the GA's first generation "
-                             f"({population} patterns)")
+            raise ValueError(f"a solve budget of {max_solves} is smaller than the GA's first generation ({population} patterns)")
 
 
 def _app_info(out: Path) -> dict:

@@ -115,8 +115,9 @@ def load_target_ref(ref):
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from exc
     except SystemExit:  # meshio's readers call sys.exit(1) on a file they cannot parse
-        raise ValueError(f"target file '{path}' is not a {path.suffix[1:].upper() or 'mesh'} mesh that trimesh or "
-                         "meshio can read") from None
+        raise ValueError(
+            f"target file '{path}' is not a {path.suffix[1:].upper() or 'mesh'} mesh that trimesh or meshio can read"
+        ) from None
 
 
 def check_target_upload(name: str, content: bytes, limit: int = TARGET_UPLOAD_LIMIT) -> str:
@@ -129,8 +130,10 @@ def check_target_upload(name: str, content: bytes, limit: int = TARGET_UPLOAD_LI
     """
     suffix = Path(str(name)).suffix.lower()
     if suffix not in TARGET_SUFFIXES:
-        raise ValueError(f"{name}: target files must be {', '.join(s[1:].upper() for s in TARGET_SUFFIXES)}, "
-                         f"not {suffix or 'a file without extension'!r}")
+        raise ValueError(
+            f"{name}: target files must be {', '.join(s[1:].upper() for s in TARGET_SUFFIXES)}, "
+            f"not {suffix or 'a file without extension'!r}"
+        )
     if len(content) == 0:
         raise ValueError(f"{name}: the file is empty")
     if len(content) > limit:
@@ -154,7 +157,7 @@ def display_name(name: str, limit: int = DISPLAY_NAME_CHARS) -> str:
         return name
     head = limit // 2
     tail = limit - 1 - head
-    return name[:head] + "…" + name[len(name) - tail:]
+    return name[:head] + "…" + name[len(name) - tail :]
 
 
 def safe_file_name(name: str, content: bytes) -> str:
@@ -248,11 +251,20 @@ def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Ov
     dev = shape_deviation(shape, target, mean_ribbon_length=L, **options)
     n_snags = int(np.asarray(shape.theta, dtype=bool).sum())
     return Overlay(
-        nodes=surface.nodes, triangles=surface.triangles, distance=np.asarray(dev.distance),
-        normalized=np.asarray(dev.normalized), mean_ribbon_length=L, mean_squared=float(dev.mean_squared),
-        rms=float(dev.rms), hausdorff=float(dev.hausdorff), n_snags=n_snags, lam=lam,
-        fitness=float(dev.mean_squared) + lam * n_snags, rotation=np.asarray(dev.rotation),
-        translation=np.asarray(dev.translation), seconds=time.perf_counter() - t0,
+        nodes=surface.nodes,
+        triangles=surface.triangles,
+        distance=np.asarray(dev.distance),
+        normalized=np.asarray(dev.normalized),
+        mean_ribbon_length=L,
+        mean_squared=float(dev.mean_squared),
+        rms=float(dev.rms),
+        hausdorff=float(dev.hausdorff),
+        n_snags=n_snags,
+        lam=lam,
+        fitness=float(dev.mean_squared) + lam * n_snags,
+        rotation=np.asarray(dev.rotation),
+        translation=np.asarray(dev.translation),
+        seconds=time.perf_counter() - t0,
     )
 
 
@@ -327,13 +339,15 @@ def legend_html(vmax: float, name: str = COLORMAP, n_ticks: int = 5) -> str:
 
 def overlay_markdown(ov: Overlay, target_name: str) -> str:
     """The numbers of an overlay: RMS, max, δ/L̄, fitness."""
-    return "\n\n".join([
-        f"**{target_name}**: RMS δ **{ov.rms:.3g} mm**, max δ **{ov.hausdorff:.3g} mm**",
-        f"RMS δ/L̄ {ov.rms / ov.mean_ribbon_length:.3g}, max δ/L̄ {ov.hausdorff / ov.mean_ribbon_length:.3g} "
-        f"(L̄ = {ov.mean_ribbon_length:.4g} mm)",
-        f"fitness L = {ov.mean_squared:.4g} mm² + {ov.lam:g} × {ov.n_snags} snags = **{ov.fitness:.4g}**",
-        f"{len(ov.nodes)} substrate nodes, {ov.seconds * 1e3:.0f} ms",
-    ])
+    return "\n\n".join(
+        [
+            f"**{target_name}**: RMS δ **{ov.rms:.3g} mm**, max δ **{ov.hausdorff:.3g} mm**",
+            f"RMS δ/L̄ {ov.rms / ov.mean_ribbon_length:.3g}, max δ/L̄ {ov.hausdorff / ov.mean_ribbon_length:.3g} "
+            f"(L̄ = {ov.mean_ribbon_length:.4g} mm)",
+            f"fitness L = {ov.mean_squared:.4g} mm² + {ov.lam:g} × {ov.n_snags} snags = **{ov.fitness:.4g}**",
+            f"{len(ov.nodes)} substrate nodes, {ov.seconds * 1e3:.0f} ms",
+        ]
+    )
 
 
 #: a target whose area or size is off the design's by more than this factor (either way) does not fit it
@@ -370,8 +384,11 @@ def fit_warning(target, shape, design_area: float, target_name: str = "the targe
             why.append(f"{what} {t:.0f} {unit} against the design's {d:.0f} {unit} (× {r:.2g})")
     if not why:
         return ""
-    return (f"**{target_name} does not fit this design**: " + "; ".join(why)
-            + ". Choose a weave of its size, or cut a patch of the design's size from a scan.")
+    return (
+        f"**{target_name} does not fit this design**: "
+        + "; ".join(why)
+        + ". Choose a weave of its size, or cut a patch of the design's size from a scan."
+    )
 
 
 # ----------------------------------------------------------------------------- scene placement

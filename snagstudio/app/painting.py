@@ -58,8 +58,7 @@ def mirror_cells(cells, shape: tuple[int, int], mirror: str) -> np.ndarray:
 def rectangle_cells(a, b) -> np.ndarray:
     """All cells of the axis-aligned rectangle with corners a and b (inclusive): (K, 2) int."""
     (i0, j0), (i1, j1) = np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
-    ii, jj = np.meshgrid(np.arange(min(i0, i1), max(i0, i1) + 1), np.arange(min(j0, j1), max(j0, j1) + 1),
-                         indexing="ij")
+    ii, jj = np.meshgrid(np.arange(min(i0, i1), max(i0, i1) + 1), np.arange(min(j0, j1), max(j0, j1) + 1), indexing="ij")
     return np.column_stack([ii.ravel(), jj.ravel()])
 
 
@@ -110,7 +109,7 @@ def resize_pattern(pattern: np.ndarray, M: int, N: int) -> np.ndarray:
     m, n = min(M, src.shape[0]), min(N, src.shape[1])
     si, sj = (src.shape[0] - m) // 2, (src.shape[1] - n) // 2
     di, dj = (M - m) // 2, (N - n) // 2
-    out[di:di + m, dj:dj + n] = src[si:si + m, sj:sj + n]
+    out[di : di + m, dj : dj + n] = src[si : si + m, sj : sj + n]
     return out
 
 
@@ -139,8 +138,10 @@ def cell_ids(index: CellIndex, cells, what: str = "cell") -> np.ndarray:
         return ids
     if arr.shape[-1] == 2:
         if len(index.faces) != 1:
-            raise ValueError(f"{what} (i, j) = {tuple(int(v) for v in arr.reshape(-1, 2)[0])} names a sheet cell; "
-                             "cells of a 3D weave are (face, row, col) or cell ids")
+            raise ValueError(
+                f"{what} (i, j) = {tuple(int(v) for v in arr.reshape(-1, 2)[0])} names a sheet cell; "
+                "cells of a 3D weave are (face, row, col) or cell ids"
+            )
         arr = np.column_stack([np.full(arr.reshape(-1, 2).shape[0], index.faces[0]), arr.reshape(-1, 2)])
     if arr.shape[-1] != 3:
         raise ValueError(f"{what}s must be ids (K,), (i, j) pairs or (face, row, col) triples, got shape {arr.shape}")

@@ -21,10 +21,21 @@ BOARD_EMPTY_RGB = np.array([190, 196, 205], dtype=np.uint8)
 BLOCK_LABEL_BASE = 1  # blocks are shown 1, 2, ... in snag_blocks order (first cell, row-major)
 
 # snag block colours: distinct warm/cool hues, cycled
-_PALETTE = np.array([
-    [230, 85, 13], [49, 130, 189], [49, 163, 84], [117, 107, 177], [214, 39, 40],
-    [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [255, 127, 14],
-], dtype=np.uint8)
+_PALETTE = np.array(
+    [
+        [230, 85, 13],
+        [49, 130, 189],
+        [49, 163, 84],
+        [117, 107, 177],
+        [214, 39, 40],
+        [140, 86, 75],
+        [227, 119, 194],
+        [188, 189, 34],
+        [23, 190, 207],
+        [255, 127, 14],
+    ],
+    dtype=np.uint8,
+)
 
 
 def board_positions(weave) -> tuple[np.ndarray, tuple[int, int]]:
@@ -105,10 +116,20 @@ class Layout:
         titles = ()
         faces = np.asarray(weave.address)[:, 0]
         if len(np.unique(faces)) > 1:
-            titles = tuple((int(f), float(xy[faces == f, 0].min() + 0.5 * (np.ptp(xy[faces == f, 0]) + 1)),
-                            float(N + 0.6)) for f in np.unique(faces))  # a handful of faces
-        return cls(M=M, N=N, h=h, board_origin=origin, scale=1.0 / (extent * pitch),
-                   surface_centre=np.array([0.15, 0.0, 0.0]), cell_xy=xy, grid=grid, face_titles=titles)
+            titles = tuple(
+                (int(f), float(xy[faces == f, 0].min() + 0.5 * (np.ptp(xy[faces == f, 0]) + 1)), float(N + 0.6)) for f in np.unique(faces)
+            )  # a handful of faces
+        return cls(
+            M=M,
+            N=N,
+            h=h,
+            board_origin=origin,
+            scale=1.0 / (extent * pitch),
+            surface_centre=np.array([0.15, 0.0, 0.0]),
+            cell_xy=xy,
+            grid=grid,
+            face_titles=titles,
+        )
 
     def cell_centres(self) -> np.ndarray:
         """(P, 3) float: board position of every cell centre, in cell-id order (a sheet's i * N + j)."""

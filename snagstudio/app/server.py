@@ -71,17 +71,24 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
         or a fresh temporary folder without autosave, removed at :meth:`stop` if it is still empty).
     """
 
-    def __init__(self, design: Design | None = None, host: str = "127.0.0.1", port: int = 8080,
-                 autosave_path: str | Path | None = None, shadows: bool = True, idle_seconds: float = 0.6,
-                 solve=None, work_dir: str | Path | None = None) -> None:
+    def __init__(
+        self,
+        design: Design | None = None,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        autosave_path: str | Path | None = None,
+        shadows: bool = True,
+        idle_seconds: float = 0.6,
+        solve=None,
+        work_dir: str | Path | None = None,
+    ) -> None:
         self.state = DesignState(design)
         # a temporary folder made here is removed at stop() if nothing was put in it (uploads and GA runs stay)
         self._own_work_dir = work_dir is None and autosave_path is None
         if work_dir is None:
             import tempfile
 
-            work_dir = Path(autosave_path).parent if autosave_path is not None else \
-                Path(tempfile.mkdtemp(prefix="snagstudio-"))
+            work_dir = Path(autosave_path).parent if autosave_path is not None else Path(tempfile.mkdtemp(prefix="snagstudio-"))
         self.work_dir = Path(work_dir)
         self.host, self.port = host, int(port)
         self.shadows = bool(shadows)
@@ -144,8 +151,9 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
         self.frames = 0  # frame_view calls
         # inverse design: one GA run living in the server, its best shape solved on its own worker
         self.ga = GARun(self.work_dir / "ga", on_generation=self._on_ga_generation, on_finish=self._on_ga_finish)
-        self.ga_best_worker = SolveWorker(self._on_ga_best_shape, solve=solve or solve_design, idle_seconds=0.0,
-                                          preview="final", final="final")
+        self.ga_best_worker = SolveWorker(
+            self._on_ga_best_shape, solve=solve or solve_design, idle_seconds=0.0, preview="final", final="final"
+        )
         self._ga_best_key = None
         self._ga_best_version = 0
         self._ga_best_handle = None
@@ -237,8 +245,7 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
             info["t"] = time.perf_counter()
             fn(event, info)
 
-    def notify(self, title: str, body: str, client=None, color: str | None = None,
-               seconds: float | None = 4.0) -> None:
+    def notify(self, title: str, body: str, client=None, color: str | None = None, seconds: float | None = 4.0) -> None:
         """Show a notification to one client, or to every client when ``client`` is None
         (``seconds=None``: until the user closes it)."""
         if self.server is None:
@@ -253,12 +260,14 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
     def _guard(self, fn):
         """Wrap a viser callback: exceptions become a log entry and a red notification."""
         if inspect.iscoroutinefunction(fn):
+
             @functools.wraps(fn)
             async def async_wrapper(event):
                 try:
                     return await fn(event)
                 except (Exception, SystemExit) as exc:  # SystemExit: a library that exits on bad input
                     self._report(exc, event)
+
             return async_wrapper
 
         @functools.wraps(fn)
@@ -267,14 +276,14 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
                 return fn(event)
             except (Exception, SystemExit) as exc:  # SystemExit: a library that exits on bad input
                 self._report(exc, event)
+
         return wrapper
 
     def _report(self, exc: BaseException, event) -> None:
         log.exception("callback failed")
         title = "Not done" if isinstance(exc, ValueError) else "Error"
         # an error stays until the user closes it: a few seconds are easily missed
-        self.notify(title, str(exc) or type(exc).__name__, client=getattr(event, "client", None), color="red",
-                    seconds=None)
+        self.notify(title, str(exc) or type(exc).__name__, client=getattr(event, "client", None), color="red", seconds=None)
 
     def _build_gui(self) -> None:
         """The GUI panel: one tab per job (``tabs/``), then the click script and the upload limits."""
@@ -296,8 +305,7 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
         with tabs.add_tab("File"):
             self._build_file_tab(gui)
         self._guard_uploads(gui)
-        self.click_script.content = clicks.script_html(
-            self.click_input._impl.uuid, {k: v[0] for k, v in self._upload_limits.items()})
+        self.click_script.content = clicks.script_html(self.click_input._impl.uuid, {k: v[0] for k, v in self._upload_limits.items()})
 
     def _sync_gui(self, design: Design, full: bool = False) -> None:
         """Write the design's values into the GUI (after undo, load, ...) without re-triggering edits.
@@ -356,17 +364,24 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
         if self.state.design.target is not None or not self.kernels_warm:
             # deviation only when there is a target to show it against (or, once, to warm its kernels)
             self.overlay_worker.request()
-        self._emit("shape", version=res.version, preset=res.preset, solve_s=res.seconds,
-                   scene_s=time.perf_counter() - t0)
+        self._emit("shape", version=res.version, preset=res.preset, solve_s=res.seconds, scene_s=time.perf_counter() - t0)
 
     def _background_job(self) -> None:
         self._alternatives_job()
         self._time_ga_unit()
 
 
-def main(host: str = "127.0.0.1", port: int = 8080, design: str | None = None, autosave: str | None = None,
-         no_autosave: bool = False, resume: bool = False, shadows: bool = True, target: str | None = None,
-         no_target: bool = False) -> int:
+def main(
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    design: str | None = None,
+    autosave: str | None = None,
+    no_autosave: bool = False,
+    resume: bool = False,
+    shadows: bool = True,
+    target: str | None = None,
+    no_target: bool = False,
+) -> int:
     """Start Snag Studio and serve until interrupted.
 
     Args:

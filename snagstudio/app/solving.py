@@ -59,15 +59,23 @@ def trivial_rest_shape(design: Design):
     centres = triv.nodes[triv.quads].mean(axis=1)
     nodes = np.concatenate([triv.nodes, centres])
     k = np.arange(4)
-    tri = np.stack([triv.quads[:, k], triv.quads[:, (k + 1) % 4],
-                    np.broadcast_to((n0 + np.arange(Q))[:, None], (Q, 4))], axis=2).reshape(-1, 3)
+    tri = np.stack([triv.quads[:, k], triv.quads[:, (k + 1) % 4], np.broadcast_to((n0 + np.arange(Q))[:, None], (Q, 4))], axis=2).reshape(
+        -1, 3
+    )
     tri_kind = np.repeat(triv.quad_kind.astype(np.int8), 4)
     centre_kind = np.where(triv.quad_kind == 2, 2, triv.quad_kind).astype(np.int8)
     return types.SimpleNamespace(
-        weave=weave, material=design.material, theta=theta, trivial=triv,
-        nodes=nodes, trivial_nodes=nodes.copy(), triangles=tri.astype(np.int64), triangle_kind=tri_kind,
+        weave=weave,
+        material=design.material,
+        theta=theta,
+        trivial=triv,
+        nodes=nodes,
+        trivial_nodes=nodes.copy(),
+        triangles=tri.astype(np.int64),
+        triangle_kind=tri_kind,
         node_kind=np.concatenate([triv.node_kind.astype(np.int8), centre_kind]),
-        energy=0.0, stats={"stand_in": True, "iterations": 0, "converged": True},
+        energy=0.0,
+        stats={"stand_in": True, "iterations": 0, "converged": True},
     )
 
 
@@ -86,9 +94,14 @@ def solve_design(design: Design, preset: str, should_stop: Callable[[], bool] | 
     if solve is None:
         return trivial_rest_shape(design)
     weave = design.weave
-    if (previous is not None and isinstance(getattr(previous, "stats", None), dict) and "options" in previous.stats
-            and previous.material == design.material and previous.weave.n_cells == weave.n_cells
-            and np.array_equal(previous.theta, weave.pattern_to_theta(design.pattern))):
+    if (
+        previous is not None
+        and isinstance(getattr(previous, "stats", None), dict)
+        and "options" in previous.stats
+        and previous.material == design.material
+        and previous.weave.n_cells == weave.n_cells
+        and np.array_equal(previous.theta, weave.pattern_to_theta(design.pattern))
+    ):
         import solver
 
         return solver.refine(previous, preset, should_stop=should_stop)
@@ -174,8 +187,14 @@ class SolveWorker(_BackgroundThread):
         Pause after the last edit before the ``final`` solve starts.
     """
 
-    def __init__(self, on_result: Callable[[SolveResult], None], solve: Callable | None = None,
-                 idle_seconds: float = 0.6, preview: str = "preview", final: str = "final") -> None:
+    def __init__(
+        self,
+        on_result: Callable[[SolveResult], None],
+        solve: Callable | None = None,
+        idle_seconds: float = 0.6,
+        preview: str = "preview",
+        final: str = "final",
+    ) -> None:
         super().__init__()
         self.name = "snagstudio-solver"
         self.on_result = on_result

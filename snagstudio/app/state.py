@@ -115,7 +115,7 @@ class DesignState:
                 return False
             if record and self._stroke_start is None:
                 self._undo.append(old)
-                del self._undo[:-self._limit]
+                del self._undo[: -self._limit]
                 self._redo.clear()
             self._design = new
             self.version += 1
@@ -161,15 +161,13 @@ class DesignState:
         """Paint the rectangle between cells a and b (sheet (i, j), (face, row, col) or id) of one face."""
         with self._editing():
             d = self._design
-            return self.paint(rectangle_ids(self.cell_id(*np.atleast_1d(a)), self.cell_id(*np.atleast_1d(b)),
-                                            cell_index(d)), value, mirror)
+            return self.paint(rectangle_ids(self.cell_id(*np.atleast_1d(a)), self.cell_id(*np.atleast_1d(b)), cell_index(d)), value, mirror)
 
     def line(self, a, b, value: bool = True, mirror: str = "none") -> bool:
         """Paint the straight line of cells from a to b of one face."""
         with self._editing():
             d = self._design
-            return self.paint(line_ids(self.cell_id(*np.atleast_1d(a)), self.cell_id(*np.atleast_1d(b)),
-                                       cell_index(d)), value, mirror)
+            return self.paint(line_ids(self.cell_id(*np.atleast_1d(a)), self.cell_id(*np.atleast_1d(b)), cell_index(d)), value, mirror)
 
     def clear(self) -> bool:
         with self._editing():
@@ -202,7 +200,7 @@ class DesignState:
             start, self._stroke_start = self._stroke_start, None
             if start is not None and not start.same_as(self._design):
                 self._undo.append(start)
-                del self._undo[:-self._limit]
+                del self._undo[: -self._limit]
                 self._redo.clear()
 
     # -- weave, material, whole designs

@@ -20,6 +20,7 @@ from .widgets import _assign, _assign_changed
 
 log = logging.getLogger("snagstudio.app")
 
+
 @functools.lru_cache(maxsize=8)
 def _layout_for(weave_key: tuple, pitch: float) -> sc.Layout:
     """Board and surface layout of a weave (built once per weave and pitch)."""
@@ -38,7 +39,6 @@ FRAME_DIRECTION = np.array([0.0, 1.0, -1.6])
 FRAME_PANEL_FRACTION = 0.25
 #: room around the scene's bounding sphere
 FRAME_MARGIN = 1.08
-
 
 
 class SceneView:
@@ -81,10 +81,15 @@ class SceneView:
                 sq = np.array([[-0.46, -0.46, 0], [0.46, -0.46, 0], [0.46, 0.46, 0], [-0.46, 0.46, 0]]) * [h, h, 1]
                 # instance k is cell k of the weave, so a click's instance_index is the cell id
                 self.board = srv.scene.add_batched_meshes_simple(
-                    "/board/cells", vertices=sq.astype(np.float32), faces=np.array([[0, 1, 2], [0, 2, 3]], np.int32),
+                    "/board/cells",
+                    vertices=sq.astype(np.float32),
+                    faces=np.array([[0, 1, 2], [0, 2, 3]], np.int32),
                     batched_wxyzs=np.tile([1.0, 0, 0, 0], (P, 1)),
                     batched_positions=layout.cell_centres().astype(np.float32),
-                    batched_colors=sc.board_colors(block), side="double", cast_shadow=False, receive_shadow=False,
+                    batched_colors=sc.board_colors(block),
+                    side="double",
+                    cast_shadow=False,
+                    receive_shadow=False,
                     lod="off",
                 )
                 self.board.on_click(self._guard(self._on_board_click))
@@ -97,9 +102,15 @@ class SceneView:
                 self._face_labels = []
                 for f, x, y in layout.face_titles:
                     xy = np.array([x, y]) * layout.h + layout.board_origin[:2]
-                    self._face_labels.append(srv.scene.add_label(
-                        f"/board/faces/{f}", f"face {f}", position=(float(xy[0]), float(xy[1]), 0.01),
-                        anchor="center-center", font_screen_scale=0.8))
+                    self._face_labels.append(
+                        srv.scene.add_label(
+                            f"/board/faces/{f}",
+                            f"face {f}",
+                            position=(float(xy[0]), float(xy[1]), 0.01),
+                            anchor="center-center",
+                            font_screen_scale=0.8,
+                        )
+                    )
             else:
                 self.layout = layout
                 self.board.batched_colors = sc.board_colors(block)
@@ -109,20 +120,31 @@ class SceneView:
                 if len(seg):
                     pts = np.concatenate([seg * layout.h, np.full(seg.shape[:2] + (1,), 0.002)], axis=2)
                     pts[..., :2] += layout.board_origin[:2]
-                    srv.scene.add_line_segments("/board/outline", points=pts.astype(np.float32), colors=(20, 20, 20),
-                                                thickness=0.006 * layout.h * max(layout.M, layout.N) / 9)
+                    srv.scene.add_line_segments(
+                        "/board/outline",
+                        points=pts.astype(np.float32),
+                        colors=(20, 20, 20),
+                        thickness=0.006 * layout.h * max(layout.M, layout.N) / 9,
+                    )
                 else:
-                    srv.scene.add_line_segments("/board/outline", points=np.zeros((1, 2, 3), np.float32),
-                                                colors=(20, 20, 20), visible=False)
+                    srv.scene.add_line_segments(
+                        "/board/outline", points=np.zeros((1, 2, 3), np.float32), colors=(20, 20, 20), visible=False
+                    )
                 self._outline = seg
             pos = sc.block_label_positions(grid_block, n_blocks)
             # block numbers are the fabrication sheet's (first cell, row-major); sized in the scene, a fraction of
             # a cell, so on any board and at any zoom a number stays within its cell
             label_h = BLOCK_LABEL_HEIGHT * layout.h
             for k in range(len(self._labels), n_blocks):
-                self._labels.append(srv.scene.add_label(f"/board/labels/{k}", str(k + sc.BLOCK_LABEL_BASE),
-                                                        anchor="center-center", font_size_mode="scene",
-                                                        font_scene_height=label_h))
+                self._labels.append(
+                    srv.scene.add_label(
+                        f"/board/labels/{k}",
+                        str(k + sc.BLOCK_LABEL_BASE),
+                        anchor="center-center",
+                        font_size_mode="scene",
+                        font_scene_height=label_h,
+                    )
+                )
             for k, lab in enumerate(self._labels):
                 if k < n_blocks:
                     xy = pos[k] * layout.h + layout.board_origin[:2]
@@ -150,8 +172,14 @@ class SceneView:
                     continue
                 if h is None:
                     h = self.server.scene.add_mesh_simple(
-                        f"/surface/{name}", vertices=verts, faces=faces, color=colours[name], side="double",
-                        cast_shadow=self.shadows, receive_shadow=self.shadows)
+                        f"/surface/{name}",
+                        vertices=verts,
+                        faces=faces,
+                        color=colours[name],
+                        side="double",
+                        cast_shadow=self.shadows,
+                        receive_shadow=self.shadows,
+                    )
                     h.on_click(self._guard(self._on_surface_click))
                     self._surface[name] = h
                 else:
@@ -159,8 +187,7 @@ class SceneView:
                     h.vertices = verts
                     if not np.array_equal(self._surface_faces.get(name), faces):
                         h.faces = faces
-                    _assign_changed(h, "visible", not self.cut_mode
-                                    and not (name == "substrate" and self._substrate_covered()))
+                    _assign_changed(h, "visible", not self.cut_mode and not (name == "substrate" and self._substrate_covered()))
                 self._surface_faces[name] = faces
                 if self.cut_mode:
                     _assign_changed(h, "visible", False)
@@ -195,8 +222,7 @@ class SceneView:
         th = tv * max(aspect, 0.1)
         # the nearest camera distance at which every point is in view, left of the panel (which covers
         # the canvas's right part): |x| / (D + z) <= th (1 - f), |y| / (D + z) <= tv
-        dist = float(max(np.max(np.abs(cx) / (th * (1.0 - FRAME_PANEL_FRACTION)) - cz), np.max(np.abs(cy) / tv - cz),
-                         1e-3))
+        dist = float(max(np.max(np.abs(cx) / (th * (1.0 - FRAME_PANEL_FRACTION)) - cz), np.max(np.abs(cy) / tv - cz), 1e-3))
         # the scene's centre goes to the middle of the part left of the panel
         look = centre + FRAME_PANEL_FRACTION * dist * th * right
         return look - dist * d, look

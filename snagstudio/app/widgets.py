@@ -29,7 +29,6 @@ def _assign_changed(handle, attr: str, value) -> bool:
     return not same
 
 
-
 def duration_text(seconds: float) -> str:
     """'40 s', '12 min', '3 h 10 min'."""
     if seconds < 90:
@@ -38,4 +37,3 @@ def duration_text(seconds: float) -> str:
         return f"{seconds / 60:.0f} min"
     h, m = divmod(int(round(seconds / 60)), 60)
     return f"{h} h {m} min"
-

@@ -178,8 +178,7 @@ class Evaluator:
             n = self.n_workers or os.cpu_count() or 1
             ctx = pool_context(self.mp_context)
             # the fitness (with its target) goes to each worker once, via the initializer
-            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pool_init,
-                                             initargs=(self.fitness, os.getpid()))
+            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_pool_init, initargs=(self.fitness, os.getpid()))
             self.n_workers = n
         elif hasattr(ex, "scatter") and hasattr(ex, "map") and hasattr(ex, "gather"):
             self._client = ex

@@ -117,9 +117,18 @@ class SnagFitness:
         Deviation term of an unsolvable pattern, mm²; default the squared target diagonal.
     """
 
-    def __init__(self, target_vertices, target_faces, weave: Weave, material: Material | None = None,
-                 lam: float = DEFAULT_LAMBDA, preset: str = "final", register_options: dict | None = None,
-                 penalty: float | None = None, name: str = "target"):
+    def __init__(
+        self,
+        target_vertices,
+        target_faces,
+        weave: Weave,
+        material: Material | None = None,
+        lam: float = DEFAULT_LAMBDA,
+        preset: str = "final",
+        register_options: dict | None = None,
+        penalty: float | None = None,
+        name: str = "target",
+    ):
         if not isinstance(weave, Weave):
             raise ValueError(f"weave must be a solver.Weave, got {type(weave).__name__}")
         material = Material() if material is None else material
@@ -191,16 +200,21 @@ class SnagFitness:
             return self._unsolved(theta, sparsity, n_snags, f"no deviation: {exc}")
         value = float(dev.mean_squared) + sparsity
         points = np.asarray(shape.point_positions, dtype=np.float64) @ dev.rotation.T + dev.translation
-        return FitnessEvaluation(value=value, deviation=float(dev.mean_squared), sparsity=n_snags,
-                                 hausdorff=float(dev.hausdorff), shape=shape if keep_shape else None,
-                                 distance=np.asarray(dev.distance) if keep_shape else None, points=points)
+        return FitnessEvaluation(
+            value=value,
+            deviation=float(dev.mean_squared),
+            sparsity=n_snags,
+            hausdorff=float(dev.hausdorff),
+            shape=shape if keep_shape else None,
+            distance=np.asarray(dev.distance) if keep_shape else None,
+            points=points,
+        )
 
     def _unsolved(self, theta, sparsity, n_snags, reason) -> FitnessEvaluation:
         """The documented penalty D² + λ Σθ, logged."""
         # INFO here: run_ga logs every failure once as a WARNING in the main process
         log.info("pattern %s (%d snags): %s; penalty %g mm² used", pack(theta).hex(), n_snags, reason, self.penalty)
-        return FitnessEvaluation(value=self.penalty + sparsity, deviation=math.nan, sparsity=n_snags,
-                                 hausdorff=math.nan, failed=reason)
+        return FitnessEvaluation(value=self.penalty + sparsity, deviation=math.nan, sparsity=n_snags, hausdorff=math.nan, failed=reason)
 
     def __call__(self, theta) -> FitnessRecord:
         """The searches' view: value, failure reason and the registered lattice points ((V, 3) float, a few
@@ -236,5 +250,4 @@ class SnagFitness:
         return s, n
 
     def __repr__(self) -> str:
-        return (f"SnagFitness({self.target!r}, {self.weave.n_cells} cells, lam={self.lam}, "
-                f"preset={self.preset!r})")
+        return f"SnagFitness({self.target!r}, {self.weave.n_cells} cells, lam={self.lam}, preset={self.preset!r})"

@@ -73,8 +73,10 @@ def check_version(saved: str | None, current: str | None, what: str = "checkpoin
     if current is None or saved == current:
         return
     made = f"by {saved!r}" if saved else "before fitness versions were recorded"
-    raise ValueError(f"the {what}'s fitness values were computed {made}, this fitness is {current!r}: "
-                     "its cached values must not be reused; start a new run in a new folder")
+    raise ValueError(
+        f"the {what}'s fitness values were computed {made}, this fitness is {current!r}: "
+        "its cached values must not be reused; start a new run in a new folder"
+    )
 
 
 def store_scores(state: GAState, keys: list, records) -> None:
@@ -213,8 +215,7 @@ def run_ga(
         rng = np.random.default_rng(seed)
         state = None
         if max_solves is not None and max_solves < options.population_size:
-            raise ValueError(f"max_solves ({max_solves}) is smaller than the GA's first generation "
-                             f"({options.population_size} patterns)")
+            raise ValueError(f"max_solves ({max_solves}) is smaller than the GA's first generation ({options.population_size} patterns)")
 
     with Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
         if state is None:
@@ -223,9 +224,7 @@ def run_ga(
             if initial is not None:
                 ini = np.asarray(initial, dtype=bool)
                 if ini.ndim != 2 or ini.shape[1] != n_genes or len(ini) > options.population_size:
-                    raise ValueError(
-                        f"initial population must be (k <= {options.population_size}, {n_genes}), got {ini.shape}"
-                    )
+                    raise ValueError(f"initial population must be (k <= {options.population_size}, {n_genes}), got {ini.shape}")
                 pop[: len(ini)] = ini
             state = GAState(
                 options=options,
@@ -300,8 +299,7 @@ def run_ga(
 
 
 #: reasons of an end that a resume continues from (a stop request or a budget, not convergence)
-_RESUMABLE = ("stopped", "stopped by callback", "solve budget reached", "time limit reached",
-              "fitness reached stop_below")
+_RESUMABLE = ("stopped", "stopped by callback", "solve budget reached", "time limit reached", "fitness reached stop_below")
 
 
 def brute_force(fitness: Callable[[np.ndarray], Any], n_genes: int) -> tuple[np.ndarray, np.ndarray]:

@@ -57,8 +57,21 @@ import numpy as np
 from .ga import check_version, run_ga
 from .state import GAOptions, GAResult, GAState
 from .executors import Evaluator as _Evaluator
-from .searchstate import (DEFAULT_CHUNK, DEFAULT_METHOD, HISTORY_KEYS, LINEAR_BEAM, LINEAR_DEPTH, METHODS, SearchOptions, SearchState,
-                          _Budget, _Stop, fitness_version_of, load_state, method_of)
+from .searchstate import (
+    DEFAULT_CHUNK,
+    DEFAULT_METHOD,
+    HISTORY_KEYS,
+    LINEAR_BEAM,
+    LINEAR_DEPTH,
+    METHODS,
+    SearchOptions,
+    SearchState,
+    _Budget,
+    _Stop,
+    fitness_version_of,
+    load_state,
+    method_of,
+)
 
 
 __all__ = [
@@ -141,8 +154,7 @@ def cell_groups(weave, lines, runs=(3, 4, 5), blocks=((2, 2), (2, 3), (3, 2), (3
     -------
     list of int arrays (sorted cells of each group), without duplicates, in a fixed order.
     """
-    out = {tuple(sorted(int(c) for c in line[i : i + n])) for n in runs for line in lines
-           for i in range(len(line) - n + 1)}
+    out = {tuple(sorted(int(c) for c in line[i : i + n])) for n in runs for line in lines for i in range(len(line) - n + 1)}
     if weave is not None:
         index = {tuple(int(v) for v in a): i for i, a in enumerate(np.asarray(weave.address))}
         for (f, r, c), i in index.items():
@@ -167,14 +179,12 @@ def _better(a: float, b: float) -> bool:
 class _Descent:
     """First-improvement descent over flips and moves with learned move ordering (see module docstring)."""
 
-    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines, groups, scan: int | None = None,
-                 residual=None, lam: float = 0.0):
+    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines, groups, scan: int | None = None, residual=None, lam: float = 0.0):
         P = len(neighbours)
         self.ev, self.chunk = ev, chunk or DEFAULT_CHUNK
         self.residual, self.lam = residual, float(lam)  # the linearised step's model (None: no such step)
         # cells within two steps of each cell (neighbours of neighbours): where a move may take a snag
-        self.nb = [np.setdiff1d(np.unique(np.concatenate([n] + [neighbours[j] for j in n])), [i])
-                   for i, n in enumerate(neighbours)]
+        self.nb = [np.setdiff1d(np.unique(np.concatenate([n] + [neighbours[j] for j in n])), [i]) for i, n in enumerate(neighbours)]
         self.scan = scan  # at most this many two-cell steps or groups are tried (None: all); flips: all
         self.single = None  # L(one snag) - L(bare) of every cell, from the first sweep
         self.delta = np.full(P, np.nan)  # change in L the flip of each cell made when last evaluated
@@ -443,8 +453,7 @@ def run_search(
     """
     if method not in METHODS:
         raise ValueError(f"unknown search method {method!r}; choose from {', '.join(METHODS)}")
-    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer))
-                                   or max_solves < 1):
+    if max_solves is not None and (isinstance(max_solves, bool) or not isinstance(max_solves, (int, np.integer)) or max_solves < 1):
         raise ValueError(f"max_solves must be a positive integer, got {max_solves!r}")
     if time_limit is not None and not (isinstance(time_limit, (int, float)) and time_limit > 0):
         raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
@@ -452,9 +461,20 @@ def run_search(
     if method == "paper-ga":
         if resume is not None and not isinstance(resume, GAState):
             raise ValueError(f"the checkpoint is of method {method_of(resume)!r}, not 'paper-ga'")
-        return run_ga(fitness, n_genes, options, executor=executor, n_workers=n_workers, mp_context=mp_context,
-                      resume=resume, callback=callback, should_stop=should_stop, max_solves=max_solves,
-                      time_limit=time_limit, stop_below=stop_below)
+        return run_ga(
+            fitness,
+            n_genes,
+            options,
+            executor=executor,
+            n_workers=n_workers,
+            mp_context=mp_context,
+            resume=resume,
+            callback=callback,
+            should_stop=should_stop,
+            max_solves=max_solves,
+            time_limit=time_limit,
+            stop_below=stop_below,
+        )
     n_genes = int(n_genes)
     if options is None:
         options = SearchOptions(method=method)
@@ -479,8 +499,7 @@ def run_search(
         check_version(resume.fitness_version, version)
         options = resume.options
         saved = resume.history
-        state = SearchState(options=options, n_genes=n_genes, fitness_version=version, cache=resume.cache,
-                            failures=resume.failures)
+        state = SearchState(options=options, n_genes=n_genes, fitness_version=version, cache=resume.cache, failures=resume.failures)
     else:
         saved = {k: [] for k in HISTORY_KEYS}
         state = SearchState(options=options, n_genes=n_genes, fitness_version=version)
@@ -502,6 +521,11 @@ def run_search(
     if callback is not None:
         callback(state)
     h = state.history
-    return GAResult(best_theta=state.best_theta.copy(), best_score=state.best_score, state=state, reason=state.done,
-                    n_evaluations=h["evaluations"][-1] if h["evaluations"] else 0,
-                    n_requests=h["requests"][-1] if h["requests"] else 0)
+    return GAResult(
+        best_theta=state.best_theta.copy(),
+        best_score=state.best_score,
+        state=state,
+        reason=state.done,
+        n_evaluations=h["evaluations"][-1] if h["evaluations"] else 0,
+        n_requests=h["requests"][-1] if h["requests"] else 0,
+    )

@@ -156,9 +156,16 @@ class SearchState:
         keys, fkeys = list(self.cache), list(self.failures)
         P = self.n_genes
         pop = np.zeros((0, P), bool) if self.population is None else np.asarray(self.population, bool)
-        meta = {"format": STATE_FORMAT, "options": self.options.to_dict(), "n_genes": P,
-                "fitness_version": self.fitness_version, "generation": self.generation, "history": self.history,
-                "best_score": self.best_score if math.isfinite(self.best_score) else None, "done": self.done}
+        meta = {
+            "format": STATE_FORMAT,
+            "options": self.options.to_dict(),
+            "n_genes": P,
+            "fitness_version": self.fitness_version,
+            "generation": self.generation,
+            "history": self.history,
+            "best_score": self.best_score if math.isfinite(self.best_score) else None,
+            "done": self.done,
+        }
         return {
             "meta": np.array(json.dumps(meta)),
             "cache_keys": np.frombuffer(b"".join(keys), dtype=np.uint8).reshape(len(keys), nbytes),
@@ -181,13 +188,18 @@ class SearchState:
         best = meta["best_score"]
         return cls(
             options=SearchOptions(**{k: v for k, v in meta["options"].items() if k in _OPTION_NAMES}),
-            n_genes=P, fitness_version=meta.get("fitness_version"),
-            generation=int(meta["generation"]), history={k: list(v) for k, v in meta["history"].items()},
+            n_genes=P,
+            fitness_version=meta.get("fitness_version"),
+            generation=int(meta["generation"]),
+            history={k: list(v) for k, v in meta["history"].items()},
             cache={bytes(k): float(v) for k, v in zip(ck, np.asarray(arrays["cache_values"], np.float64))},
             failures={bytes(k): str(m) for k, m in zip(fk, np.asarray(arrays["failure_messages"]))},
-            best_theta=np.asarray(arrays["best_theta"], bool), best_score=math.inf if best is None else float(best),
-            population=np.asarray(arrays["population"], bool), scores=np.asarray(arrays["scores"], np.float64),
-            done=meta["done"])
+            best_theta=np.asarray(arrays["best_theta"], bool),
+            best_score=math.inf if best is None else float(best),
+            population=np.asarray(arrays["population"], bool),
+            scores=np.asarray(arrays["scores"], np.float64),
+            done=meta["done"],
+        )
 
 
 def load_state(arrays):
@@ -222,8 +234,9 @@ class _Budget:
     replay most of them come from the checkpoint's cache). The budget is on ``len(seen)``.
     """
 
-    def __init__(self, evaluate, state: SearchState, max_solves, time_limit, stop_below, should_stop,
-                 callback, saved_history, symmetries=None):
+    def __init__(
+        self, evaluate, state: SearchState, max_solves, time_limit, stop_below, should_stop, callback, saved_history, symmetries=None
+    ):
         self.evaluate, self.state = evaluate, state
         # the fitness's symmetries (solver.design.symmetry.Symmetries) or None: one pattern per orbit is solved
         self.sym = symmetries

@@ -15,7 +15,6 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 
-
 # ----------------------------------------------------------------------------------------------
 # options, records, state
 # ----------------------------------------------------------------------------------------------
@@ -292,10 +291,7 @@ class GAState:
         population = np.asarray(arrays["population"], dtype=bool)
         n_genes = int(meta["n_genes"])
         if population.shape != (options.population_size, n_genes):
-            raise ValueError(
-                f"GA checkpoint population has shape {population.shape}, expected "
-                f"({options.population_size}, {n_genes})"
-            )
+            raise ValueError(f"GA checkpoint population has shape {population.shape}, expected ({options.population_size}, {n_genes})")
         return cls(
             options=options,
             n_genes=n_genes,

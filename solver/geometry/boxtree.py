@@ -13,7 +13,6 @@ import math
 import numpy as np
 
 
-
 # ------------------------------------------------------------------------ bounding volume hierarchy
 # Exact closest points for the registration loop: a tree of axis-aligned boxes over the faces, searched
 # per point by a compiled depth-first walk that prunes every box farther than the best face so far, and
@@ -81,13 +80,18 @@ def build_bvh(tris: np.ndarray, centres: np.ndarray, leaf: int = _BVH_LEAF) -> d
     N = 2 * nleaf - 1
     k = np.arange(N, dtype=np.int64)
     child = np.stack([2 * k + 1, 2 * k + 2], axis=1)
-    child[nleaf - 1:] = -1
+    child[nleaf - 1 :] = -1
     start = np.zeros(N, dtype=np.int64)
     count = np.zeros(N, dtype=np.int64)
-    start[nleaf - 1:], count[nleaf - 1:] = bnd[:-1], cnt
-    return {"lo": np.ascontiguousarray(np.concatenate([lo for lo, _ in levels[::-1]])),
-            "hi": np.ascontiguousarray(np.concatenate([hi for _, hi in levels[::-1]])),
-            "child": child, "start": start, "count": count, "order": perm}
+    start[nleaf - 1 :], count[nleaf - 1 :] = bnd[:-1], cnt
+    return {
+        "lo": np.ascontiguousarray(np.concatenate([lo for lo, _ in levels[::-1]])),
+        "hi": np.ascontiguousarray(np.concatenate([hi for _, hi in levels[::-1]])),
+        "child": child,
+        "start": start,
+        "count": count,
+        "order": perm,
+    }
 
 
 def _triangle_point(px, py, pz, f, A, AB, AC):
@@ -139,8 +143,7 @@ def _box_d2(lo, hi, nd, px, py, pz):
     return ex * ex + ey * ey + ez * ez
 
 
-def disk_thickness(A: np.ndarray, AB: np.ndarray, AC: np.ndarray, centre: np.ndarray,
-                    normal: np.ndarray) -> np.ndarray:
+def disk_thickness(A: np.ndarray, AB: np.ndarray, AC: np.ndarray, centre: np.ndarray, normal: np.ndarray) -> np.ndarray:
     """(F,) float: largest distance of a triangle's corners (A, A + AB, A + AC; each (F, 3)) from the
     plane through its enclosing sphere's ``centre`` (F, 3) with its unit ``normal`` (F, 3). Rounding only
     (~1e-15 of the size) for well-shaped faces; for slivers, whose normal is ill-determined, it keeps
@@ -166,8 +169,9 @@ def _bound_slack(px, py, pz, tiny):
     return 4.0 * tiny + 1e-12 * (abs(px) + abs(py) + abs(pz))
 
 
-def _walk_point(px, py, pz, bd, bf, bx, by, bz, boxes, bkey, lo, hi, child, start, count, order, A, AB, AC, C, N, R,
-                H, prune, tiny, stack, sd2):
+def _walk_point(
+    px, py, pz, bd, bf, bx, by, bz, boxes, bkey, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, stack, sd2
+):
     """Depth-first walk of the box tree for one point, nearer child first, from a known face bf at
     distance bd (inf and -1 for none), to the closest face (equal distances: the lowest face index).
     Boxes farther than the best distance so far + ``tiny`` are skipped; with ``prune`` so are faces
@@ -230,8 +234,7 @@ def _walk_point(px, py, pz, bd, bf, bx, by, bz, boxes, bkey, lo, hi, child, star
     return bd, bf, bx, by, bz, nb
 
 
-def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, out_d,
-                    out_x, out_f):
+def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, out_d, out_x, out_f):
     """Exact closest face of every point (the hint face, if >= 0, as first bound); ``prune``: see
     :func:`_walk_point`."""
     stack = np.empty(_BVH_STACK, np.int64)
@@ -244,14 +247,16 @@ def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, C, N
         if hint[i] >= 0:
             bf = hint[i]
             bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
-        bd, bf, bx, by, bz, _ = _walk_point(px, py, pz, bd, bf, bx, by, bz, ids, keys, lo, hi, child, start, count,
-                                            order, A, AB, AC, C, N, R, H, prune, tiny, stack, sd2)
+        bd, bf, bx, by, bz, _ = _walk_point(
+            px, py, pz, bd, bf, bx, by, bz, ids, keys, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, stack, sd2
+        )
         out_d[i], out_f[i] = bd, bf
         out_x[i, 0], out_x[i, 1], out_x[i, 2] = bx, by, bz
 
 
-def _tracked_kernel(P, prev, P0, boxes, bkey, nbox, margin, lo, hi, child, start, count, order, A, AB, AC, C, N, R,
-                    H, prune, tiny, out_d, out_x, out_f):
+def _tracked_kernel(
+    P, prev, P0, boxes, bkey, nbox, margin, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, out_d, out_x, out_f
+):
     """Exact closest faces of points that moved since the last call (see :class:`BVHTracker`).
 
     Point i keeps boxes[i, :nbox[i]] (nbox -1: nothing kept), nodes of the tree that together hold every
@@ -330,9 +335,35 @@ def _tracked_kernel(P, prev, P0, boxes, bkey, nbox, margin, lo, hi, child, start
                 nbox[i] = nb
         if not ok:  # bd, if finite, is an upper bound of the distance: the walk starts from it
             searched += 1
-            bd, bf, bx, by, bz, nbox[i] = _walk_point(px, py, pz, bd, bf, bx, by, bz, boxes[i], bkey[i], lo, hi, child,
-                                                      start, count, order, A, AB, AC, C, N, R, H, prune, tiny, stack,
-                                                      sd2)
+            bd, bf, bx, by, bz, nbox[i] = _walk_point(
+                px,
+                py,
+                pz,
+                bd,
+                bf,
+                bx,
+                by,
+                bz,
+                boxes[i],
+                bkey[i],
+                lo,
+                hi,
+                child,
+                start,
+                count,
+                order,
+                A,
+                AB,
+                AC,
+                C,
+                N,
+                R,
+                H,
+                prune,
+                tiny,
+                stack,
+                sd2,
+            )
             P0[i, 0], P0[i, 1], P0[i, 2] = px, py, pz
         out_d[i], out_f[i] = bd, bf
         out_x[i, 0], out_x[i, 1], out_x[i, 2] = bx, by, bz

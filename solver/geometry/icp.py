@@ -27,8 +27,8 @@ def rotation_matrix(rotvec) -> np.ndarray:
     K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
     K = K - np.swapaxes(K, -1, -2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        a = np.where(th > 1e-8, np.sin(th) / th, 1.0 - th ** 2 / 6.0)
-        b = np.where(th > 1e-8, (1.0 - np.cos(th)) / th ** 2, 0.5 - th ** 2 / 24.0)
+        a = np.where(th > 1e-8, np.sin(th) / th, 1.0 - th**2 / 6.0)
+        b = np.where(th > 1e-8, (1.0 - np.cos(th)) / th**2, 0.5 - th**2 / 24.0)
     return np.eye(3) + a * K + b * (K @ K)
 
 
@@ -55,9 +55,13 @@ def _normal_equations_reference(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, b
         Hrt[:, 0, 1], Hrt[:, 0, 2], Hrt[:, 1, 2] = -qs[:, 2], qs[:, 1], -qs[:, 0]
         Hrt = Hrt - np.swapaxes(Hrt, 1, 2)  # skew(sum q)
         m = y.shape[1]
-        Hp = np.concatenate([np.concatenate([Hrr, Hrt], axis=2),
-                             np.concatenate([np.swapaxes(Hrt, 1, 2), m * np.broadcast_to(np.eye(3), Hrr.shape)], axis=2)],
-                            axis=1)
+        Hp = np.concatenate(
+            [
+                np.concatenate([Hrr, Hrt], axis=2),
+                np.concatenate([np.swapaxes(Hrt, 1, 2), m * np.broadcast_to(np.eye(3), Hrr.shape)], axis=2),
+            ],
+            axis=1,
+        )
         gp = np.concatenate([np.cross(q, e).sum(axis=1), e.sum(axis=1)], axis=1)
         H = H + beta * Hp
         g = g + beta * gp
@@ -231,12 +235,10 @@ def _step_compose_loop(y, c, nrm, beta, damping, R, t, R_out, t_out, gain, wn, t
     centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
     _normal_equations_loop(y, c, nrm, beta, centre, H, g, L)
     for b in range(B):
-        gain[b], wn[b], tn[b] = _solve_compose_pose(H[b], g[b], L[b], centre[b], m, damping, R[b], t[b],
-                                                    R_out[b], t_out[b])
+        gain[b], wn[b], tn[b] = _solve_compose_pose(H[b], g[b], L[b], centre[b], m, damping, R[b], t[b], R_out[b], t_out[b])
         for k in range(xs.shape[0]):
             for i in range(3):
-                y_out[b, k, i] = (xs[k, 0] * R_out[b, i, 0] + xs[k, 1] * R_out[b, i, 1] + xs[k, 2] * R_out[b, i, 2]
-                                  + t_out[b, i])
+                y_out[b, k, i] = xs[k, 0] * R_out[b, i, 0] + xs[k, 1] * R_out[b, i, 1] + xs[k, 2] * R_out[b, i, 2] + t_out[b, i]
 
 
 def _exact_step_loop(x, R, t, d, c, beta, damping, R_out, t_out, y_out):
@@ -271,13 +273,22 @@ def normal_equations(y, c, nrm, beta, backend: str | None = "auto"):
         return _normal_equations_reference(y, c, nrm, beta)
     B = y.shape[0]
     centre, H, g, L = np.empty((B, 3)), np.empty((B, 6, 6)), np.empty((B, 6)), np.empty(B)
-    _cgeometry().normal_equations(np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(c, dtype=np.float64),
-                                  np.ascontiguousarray(nrm, dtype=np.float64), float(beta), centre, H, g, L)
+    _cgeometry().normal_equations(
+        np.ascontiguousarray(y, dtype=np.float64),
+        np.ascontiguousarray(c, dtype=np.float64),
+        np.ascontiguousarray(nrm, dtype=np.float64),
+        float(beta),
+        centre,
+        H,
+        g,
+        L,
+    )
     return centre, H, g, L
 
 
-def gauss_newton_step(y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9,
-                       backend: str | None = "numpy"):
+def gauss_newton_step(
+    y: np.ndarray, c: np.ndarray, nrm: np.ndarray, beta: float = 0.0, damping: float = 1e-9, backend: str | None = "numpy"
+):
     """Batched damped Gauss-Newton step for residuals r = (y - c)·n about each batch's centroid, plus
     ``beta`` times the point-to-point residuals y - c; ``damping`` is the Levenberg-Marquardt weight, a
     fraction of the mean eigenvalue of the (scaled) normal matrix.
@@ -336,10 +347,22 @@ def step_and_compose(y, c, nrm, R, t, beta: float, damping: float = 1e-9, points
     xs = np.zeros((0, 3)) if points is None else np.ascontiguousarray(points, dtype=np.float64)
     moved = np.empty((B, len(xs), 3))
     f64 = np.float64
-    _cgeometry().step_compose(np.ascontiguousarray(y, dtype=f64), np.ascontiguousarray(c, dtype=f64),
-                              np.ascontiguousarray(nrm, dtype=f64), float(beta), float(damping),
-                              np.ascontiguousarray(R, dtype=f64), np.ascontiguousarray(t, dtype=f64), R_new, t_new, gain,
-                              wn, tn, xs, moved)
+    _cgeometry().step_compose(
+        np.ascontiguousarray(y, dtype=f64),
+        np.ascontiguousarray(c, dtype=f64),
+        np.ascontiguousarray(nrm, dtype=f64),
+        float(beta),
+        float(damping),
+        np.ascontiguousarray(R, dtype=f64),
+        np.ascontiguousarray(t, dtype=f64),
+        R_new,
+        t_new,
+        gain,
+        wn,
+        tn,
+        xs,
+        moved,
+    )
     return R_new, t_new, gain, wn, tn, None if points is None else moved
 
 
@@ -354,12 +377,20 @@ def exact_step(x, R, t, d, c, beta: float, damping: float, backend: str | None =
             nrm = np.where((d > 1e-12)[:, None], (yk - c) / d[:, None], 0.0)
         w, tau, centre, gain = gauss_newton_step(yk[None], c[None], nrm[None], beta=beta, damping=damping)
         R_new, t_new = compose(R[None], t[None], w, tau, centre)
-        return (R_new[0], t_new[0], x @ R_new[0].T + t_new[0], float(gain[0]), float(np.linalg.norm(w)),
-                float(np.linalg.norm(tau)))
+        return (R_new[0], t_new[0], x @ R_new[0].T + t_new[0], float(gain[0]), float(np.linalg.norm(w)), float(np.linalg.norm(tau)))
     f64 = np.float64
     x = np.ascontiguousarray(x, dtype=f64)
     R_new, t_new, y = np.empty((3, 3)), np.empty(3), np.empty_like(x)
-    gain, wn, tn = _cgeometry().exact_step(x, np.ascontiguousarray(R, dtype=f64), np.ascontiguousarray(t, dtype=f64),
-                                           np.ascontiguousarray(d, dtype=f64), np.ascontiguousarray(c, dtype=f64),
-                                           float(beta), float(damping), R_new, t_new, y)
+    gain, wn, tn = _cgeometry().exact_step(
+        x,
+        np.ascontiguousarray(R, dtype=f64),
+        np.ascontiguousarray(t, dtype=f64),
+        np.ascontiguousarray(d, dtype=f64),
+        np.ascontiguousarray(c, dtype=f64),
+        float(beta),
+        float(damping),
+        R_new,
+        t_new,
+        y,
+    )
     return R_new, t_new, y, gain, wn, tn

@@ -50,8 +50,7 @@ def _grid_keys(pts: np.ndarray, lo: np.ndarray, inv_h: float, dims: np.ndarray, 
     return (i[:, 0] * dims[1] + i[:, 1]) * dims[2] + i[:, 2]
 
 
-def _grid_cell_size(pts: np.ndarray, lo: np.ndarray, ext: np.ndarray, axes: np.ndarray, occupancy: float,
-                    cap: int) -> float:
+def _grid_cell_size(pts: np.ndarray, lo: np.ndarray, ext: np.ndarray, axes: np.ndarray, occupancy: float, cap: int) -> float:
     """A cell side for the point grid: about ``occupancy`` points per non-empty cell, at most ``cap``
     cells (grid axes ``axes``; ``lo``, ``ext`` in grid order)."""
     M = len(pts)
@@ -76,8 +75,7 @@ def _grid_cell_size(pts: np.ndarray, lo: np.ndarray, ext: np.ndarray, axes: np.n
     return h
 
 
-def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists: bool | None = None,
-                     backend: str | None = "auto") -> dict:
+def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists: bool | None = None, backend: str | None = "auto") -> dict:
     """Grids over a fixed point set for exact nearest-point queries (:func:`nearest_point`).
 
     The point grid's cell side is chosen so that a non-empty cell holds about ``occupancy`` points (a
@@ -141,11 +139,13 @@ def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists
     # cell boundaries lo + i h and the cells of the points are rounded: bounds that move every boundary
     # outwards by many ulps of the coordinates never exclude a point of the cell
     tiny = 1e-12 * (float(np.abs(lo).max()) + float(np.abs(hi).max()) + float(ext.max()) + h) + 1e-300
-    grid = {"geo": np.stack([lo, hi, np.array([h, inv_h, tiny])]),
-            "shape": np.stack([dims, axes]),
-            "start": start,
-            "points": np.ascontiguousarray(pts[order]),
-            "ids": ids[order]}
+    grid = {
+        "geo": np.stack([lo, hi, np.array([h, inv_h, tiny])]),
+        "shape": np.stack([dims, axes]),
+        "start": start,
+        "points": np.ascontiguousarray(pts[order]),
+        "ids": ids[order],
+    }
     compiled = geometry_backend(backend) == "c"
     if lists is None:
         lists = compiled and M <= _LIST_POINTS
@@ -157,8 +157,12 @@ def build_point_grid(points, ids=None, occupancy: float = _GRID_OCCUPANCY, lists
 
 
 def _no_list_grid() -> dict:
-    return {"list_geo": np.zeros((2, 3)), "list_shape": np.zeros(3, dtype=np.int64),
-            "list_start": np.zeros(1, dtype=np.int32), "list": np.zeros(0, dtype=np.int32)}
+    return {
+        "list_geo": np.zeros((2, 3)),
+        "list_shape": np.zeros(3, dtype=np.int64),
+        "list_start": np.zeros(1, dtype=np.int32),
+        "list": np.zeros(0, dtype=np.int32),
+    }
 
 
 def _list_grid(grid: dict, list_kernel) -> dict:
@@ -258,8 +262,7 @@ def _grid_list_kernel(lgeo, ldims, levels, budget, pts, out_start):
                             w2, jw = v2, j
                     wx, wy, wz = bx[jw], by[jw], bz[jw]
                     for j in range(nb):  # the test against the nearest point
-                        bm[j] = (b2[j] - w2 - hw2 * (abs(wx - bx[j]) + abs(wy - by[j]) + abs(wz - bz[j]))
-                                 - _LIST_EPS * (b2[j] + w2 + e4))
+                        bm[j] = b2[j] - w2 - hw2 * (abs(wx - bx[j]) + abs(wy - by[j]) + abs(wz - bz[j])) - _LIST_EPS * (b2[j] + w2 + e4)
                     n, nr = 0, 0
                     for j in range(nb):  # its survivors; the rivals are those nearest the centre
                         if bm[j] > 0.0:
@@ -464,8 +467,24 @@ def grid_query(grid: dict, points, V=None, N=None, kernel=None):
         V, N = np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(N, dtype=np.float64)
         x, nrm = np.empty((n, 3)), np.empty((n, 3))
     g = grid
-    if kernel(p, g["geo"], g["shape"], g["start"], g["points"], g["ids"], g["list_geo"], g["list_shape"],
-              g["list_start"], g["list"], V, N, d, i, x, nrm):
+    if kernel(
+        p,
+        g["geo"],
+        g["shape"],
+        g["start"],
+        g["points"],
+        g["ids"],
+        g["list_geo"],
+        g["list_shape"],
+        g["list_start"],
+        g["list"],
+        V,
+        N,
+        d,
+        i,
+        x,
+        nrm,
+    ):
         return None
     return d, i, x, nrm
 

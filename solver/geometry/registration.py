@@ -124,8 +124,9 @@ def _degenerate(var_x: np.ndarray, var_t: np.ndarray, i: int) -> bool:
     return bool(var_x[i + 1] > _DEGENERATE_RATIO * var_x[i] or var_t[i + 1] > _DEGENERATE_RATIO * var_t[i])
 
 
-def initial_poses(points: np.ndarray, target: Target, in_plane: bool | None = None,
-                  axial: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+def initial_poses(
+    points: np.ndarray, target: Target, in_plane: bool | None = None, axial: bool | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Candidate poses from centroids and principal axes.
 
     Parameters
@@ -173,10 +174,22 @@ def _subsample(n: int, m: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, min(n, m)).round().astype(np.int64))
 
 
-def register(points, target: Target, *, initial=None, global_search: bool = True, in_plane: bool | None = None,
-             axial: bool | None = None,
-             coarse_points: int = 32, coarse_iterations: int = 6, select_points: int | None = None, max_iterations: int = 20,
-             tol: float = 1e-7, rtol: float = 1e-6, backend: str | None = None) -> Registration:
+def register(
+    points,
+    target: Target,
+    *,
+    initial=None,
+    global_search: bool = True,
+    in_plane: bool | None = None,
+    axial: bool | None = None,
+    coarse_points: int = 32,
+    coarse_iterations: int = 6,
+    select_points: int | None = None,
+    max_iterations: int = 20,
+    tol: float = 1e-7,
+    rtol: float = 1e-6,
+    backend: str | None = None,
+) -> Registration:
     """Rigidly register simulated nodes to a target surface.
 
     Parameters
@@ -255,8 +268,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
                 c, nrm = c.reshape(B, m, 3)[top], nrm.reshape(B, m, 3)[top]
                 B = len(keep)
             # (the kernel also moves the subsample to the new poses: the next iteration's y)
-            R, t, _, _, _, y = step_and_compose(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), R, t, beta=_BETA,
-                                                 points=xs, backend=be)
+            R, t, _, _, _, y = step_and_compose(y, c.reshape(B, m, 3), nrm.reshape(B, m, 3), R, t, beta=_BETA, points=xs, backend=be)
     else:
         keep = np.zeros(1, dtype=np.int64)
 
@@ -281,7 +293,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     if B > 1:
         # only poses about as good as the best go on to the (dearer) exact stage; their nearest vertices'
         # faces (from just before the step) seed the exact search
-        top = np.argsort(score, kind="stable")[:max(_EXACT_SURVIVORS, n_cand // 12)]
+        top = np.argsort(score, kind="stable")[: max(_EXACT_SURVIVORS, n_cand // 12)]
         top = np.sort(top[score[top] <= 2.0 * score[top[0]] + 1e-8 * size * size])
         keep, R, t, hint = keep[top], R[top], t[top], hint.reshape(B, n)[top].ravel()
         B = len(keep)
@@ -297,8 +309,7 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     j = 0
     if B > 1:
         sub = _subsample(n, n if select_points is None else int(select_points))
-        ds, _, fs = target.closest_fast(y[:, sub].reshape(-1, 3), hint=None if hint is None else hint[:, sub].ravel(),
-                                        backend=be)
+        ds, _, fs = target.closest_fast(y[:, sub].reshape(-1, 3), hint=None if hint is None else hint[:, sub].ravel(), backend=be)
         j = int(np.argmin((ds.reshape(B, len(sub)) ** 2).mean(axis=1)))
         if len(sub) == n:  # the exact closest faces: the tightest start for the tracker's listing
             hint[j] = fs.reshape(B, n)[j]
@@ -341,6 +352,15 @@ def register(points, target: Target, *, initial=None, global_search: bool = True
     # re-orthonormalise against drift from many composed steps; the measured points are kept as measured
     u, _, vt = np.linalg.svd(Rk)
     Rf = u @ vt
-    return Registration(rotation=Rf, translation=tk, points=x @ Rk.T + tk, distance=dk, closest=ck,
-                        face=fk, rms=float(np.sqrt(cost)), iterations=it, candidate=candidate,
-                        n_candidates=n_cand)
+    return Registration(
+        rotation=Rf,
+        translation=tk,
+        points=x @ Rk.T + tk,
+        distance=dk,
+        closest=ck,
+        face=fk,
+        rms=float(np.sqrt(cost)),
+        iterations=it,
+        candidate=candidate,
+        n_candidates=n_cand,
+    )

@@ -91,8 +91,7 @@ def _lattice_laplacian(weave) -> sp.csr_matrix:
     edges, _ = weave.edges
     V = len(weave.points)
     ones = np.ones(len(edges))
-    A = sp.coo_matrix((np.r_[ones, ones], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
-                      shape=(V, V)).tocsr()
+    A = sp.coo_matrix((np.r_[ones, ones], (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])), shape=(V, V)).tocsr()
     return A
 
 

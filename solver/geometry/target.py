@@ -30,12 +30,20 @@ from scipy.spatial import cKDTree
 
 from .. import backend as _backend
 from ..backend import cgeometry as _cgeometry, geometry_backend
-from .triangles import (_DEGENERATE_AREA, _FAR_FACES, _PAIR_BUDGET, rowdot, surface_moments, as_points, bounding_spheres, check_hint,
-                         closest_point_on_triangles)
+from .triangles import (
+    _DEGENERATE_AREA,
+    _FAR_FACES,
+    _PAIR_BUDGET,
+    rowdot,
+    surface_moments,
+    as_points,
+    bounding_spheres,
+    check_hint,
+    closest_point_on_triangles,
+)
 from .boxtree import disk_thickness, build_bvh
 from .pointgrid import grid_query, build_point_grid
 from .trackers import BVHTracker, ClosestTracker
-
 
 
 def principal_frame(points: np.ndarray, weights: np.ndarray | None = None, cov: np.ndarray | None = None):
@@ -64,7 +72,6 @@ def principal_frame(points: np.ndarray, weights: np.ndarray | None = None, cov: 
     if np.linalg.det(vec) < 0:
         vec[:, 2] *= -1
     return mean, vec, np.maximum(val, 0.0)
-
 
 
 class Target:
@@ -243,8 +250,9 @@ class Target:
 
     def __repr__(self) -> str:
         ext = np.ptp(self.bounds, axis=0)
-        return (f"Target({self.name!r}, {self.n_faces} faces, area {self.area:.0f} mm^2, "
-                f"extent {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm)")
+        return (
+            f"Target({self.name!r}, {self.n_faces} faces, area {self.area:.0f} mm^2, extent {ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm)"
+        )
 
     # -------------------------------------------------------------------------------------- queries
     def closest(self, points, hint=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -429,8 +437,21 @@ class Target:
     def _bvh_arrays(self) -> tuple:
         """The box tree's and the faces' arrays in kernel order (lo ... order, A, AB, AC, C, N, R, H)."""
         b = self._bvh
-        return (b["lo"], b["hi"], b["child"], b["start"], b["count"], b["order"], self._a, self._ab, self._ac,
-                self._centroids, self.normals, self._radius, self._thick)
+        return (
+            b["lo"],
+            b["hi"],
+            b["child"],
+            b["start"],
+            b["count"],
+            b["order"],
+            self._a,
+            self._ab,
+            self._ac,
+            self._centroids,
+            self.normals,
+            self._radius,
+            self._thick,
+        )
 
     def _walk(self, kernel, points, hint=None, prune=True):
         """:meth:`closest_fast` with a given walk (``_cgeometry.bvh_closest``, or :func:`_closest_kernel`,
@@ -507,8 +528,12 @@ class Target:
     @classmethod
     def from_trimesh(cls, mesh, name: str | None = None, **kw) -> "Target":
         """Build from a :class:`trimesh.Trimesh`."""
-        return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces),
-                   name=name if name is not None else (mesh.metadata.get("name") or "target"), **kw)
+        return cls(
+            np.asarray(mesh.vertices),
+            np.asarray(mesh.faces),
+            name=name if name is not None else (mesh.metadata.get("name") or "target"),
+            **kw,
+        )
 
     def to_trimesh(self):
         """The kept faces as a :class:`trimesh.Trimesh` (trimesh imported lazily)."""

@@ -99,12 +99,13 @@ def saddle(radius_x: float = 80.0, radius_y: float = 120.0, size: float = 94.5, 
     _check("saddle", radius_x=radius_x, radius_y=radius_y, size=size)
     n = _resolution(resolution)
     U, V = _uv(size, n)
-    P = np.stack([U, V, U ** 2 / (2 * radius_x) - V ** 2 / (2 * radius_y)], axis=-1).reshape(-1, 3)
+    P = np.stack([U, V, U**2 / (2 * radius_x) - V**2 / (2 * radius_y)], axis=-1).reshape(-1, 3)
     return Target(P, grid_faces(n, n), name=f"saddle R{radius_x:g}/{radius_y:g}")
 
 
-def elbow(tube_radius: float = 40.0, bend_radius: float = 60.0, length: float = 130.0, around: float | None = None,
-          resolution: int = 61) -> Target:
+def elbow(
+    tube_radius: float = 40.0, bend_radius: float = 60.0, length: float = 130.0, around: float | None = None, resolution: int = 61
+) -> Target:
     """The outer side of a bent tube: an elbow-like target (not an anatomical model).
 
     A tube of ``tube_radius`` (a forearm / upper arm near the elbow, ~40 mm) bent about the y axis

@@ -109,11 +109,9 @@ class BVHTracker:
         Default: the target's, which must be "c".
     """
 
-    def __init__(self, target, margin: float | None = None, capacity: int = 128,
-                 backend: str | None = None):
+    def __init__(self, target, margin: float | None = None, capacity: int = 128, backend: str | None = None):
         if target._backend(backend) != "c":
-            raise ValueError("BVHTracker needs the C backend (solver._cgeometry); Target.fast_tracker() falls back "
-                             "to ClosestTracker")
+            raise ValueError("BVHTracker needs the C backend (solver._cgeometry); Target.fast_tracker() falls back to ClosestTracker")
         self._kernel = _cgeometry().bvh_tracked  # (tests swap in _tracked_kernel, the plain Python reference)
         self.target = target
         self.margin = check_margin(0.5 * float(np.median(target._radius)) if margin is None else float(margin), margin)
@@ -151,7 +149,10 @@ class BVHTracker:
         d = np.empty(n)
         x = np.empty((n, 3))
         f = np.empty(n, dtype=np.int64)
-        self.n_searched += int(self._kernel(p, self._face, self._p0, self._boxes, self._bkey, self._nbox, self.margin,
-                                            *T._bvh_arrays(), self._prune, T._tiny, d, x, f))
+        self.n_searched += int(
+            self._kernel(
+                p, self._face, self._p0, self._boxes, self._bkey, self._nbox, self.margin, *T._bvh_arrays(), self._prune, T._tiny, d, x, f
+            )
+        )
         self._face = f
         return d, x, f

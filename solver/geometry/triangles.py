@@ -14,7 +14,6 @@ import math
 import numpy as np
 
 
-
 # a triangle whose area is below this fraction of (bounding-box diagonal)^2 carries no surface of its own
 _DEGENERATE_AREA = 1e-14
 # points whose search ball could hold more faces than this use the k-nearest-centroid search

@@ -319,8 +319,7 @@ def sheet_curvature(grid, measure: str = "circle", exclude=None, strict: bool = 
     if measure == "local-all":
         a = _masked(align_substrate(grid), exclude)
         # lines along y (fixed i) give κ_x; lines along x (fixed j) give κ_y
-        jobs = [lambda: _max_abs(menger_curvature(a[:, :, [1, 2]])),
-                lambda: _max_abs(menger_curvature(np.swapaxes(a, 0, 1)[:, :, [0, 2]]))]
+        jobs = [lambda: _max_abs(menger_curvature(a[:, :, [1, 2]])), lambda: _max_abs(menger_curvature(np.swapaxes(a, 0, 1)[:, :, [0, 2]]))]
     else:
         prof = profiles(grid, exclude)
         if measure == "local":
@@ -344,5 +343,3 @@ def all_curvatures(grid, exclude=None) -> dict:
     grid (too few samples on its line) is NaN."""
     _as_grid(grid)  # bad input is still an error
     return {m: sheet_curvature(grid, m, exclude, strict=False) for m in MEASURES}
-
-

@@ -107,8 +107,7 @@ class Deviation:
         return normalized_deviation(self.distance, self.mean_ribbon_length)
 
 
-def deviation(points, target: Target, *, register: bool = True, mean_ribbon_length: float | None = None,
-              **register_options) -> Deviation:
+def deviation(points, target: Target, *, register: bool = True, mean_ribbon_length: float | None = None, **register_options) -> Deviation:
     """Register ``points`` rigidly to ``target`` and measure the per-node distance.
 
     Parameters
@@ -140,13 +139,22 @@ def deviation(points, target: Target, *, register: bool = True, mean_ribbon_leng
         reg, R, t, y = None, np.eye(3), np.zeros(3), points
         d, c, f = target.closest(points)
     ms = mean_squared_deviation(d)
-    return Deviation(distance=d, closest=c, face=f, points=y, rotation=R, translation=t, mean_squared=ms,
-                     hausdorff=float(d.max()), rms=math.sqrt(ms), mean_ribbon_length=mean_ribbon_length,
-                     registration=reg)
+    return Deviation(
+        distance=d,
+        closest=c,
+        face=f,
+        points=y,
+        rotation=R,
+        translation=t,
+        mean_squared=ms,
+        hausdorff=float(d.max()),
+        rms=math.sqrt(ms),
+        mean_ribbon_length=mean_ribbon_length,
+        registration=reg,
+    )
 
 
-def shape_deviation(shape, target: Target, *, mean_ribbon_length: float | None = None,
-                    **options) -> Deviation:
+def shape_deviation(shape, target: Target, *, mean_ribbon_length: float | None = None, **options) -> Deviation:
     """Deviation of a rest shape's smoothed surface (snag tops and walls removed) from ``target``.
 
     Parameters

@@ -78,7 +78,11 @@ def bar_energy(x: np.ndarray, bars: np.ndarray, L0: np.ndarray, K: np.ndarray) -
 
 
 def bar_force_stiffness(
-    x: np.ndarray, bars: np.ndarray, L0: np.ndarray, K: np.ndarray, stiffness: bool = True,
+    x: np.ndarray,
+    bars: np.ndarray,
+    L0: np.ndarray,
+    K: np.ndarray,
+    stiffness: bool = True,
     N_geometric: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Internal force and tangent stiffness of every bar.
@@ -152,9 +156,7 @@ def dihedral_angle_naive(x: np.ndarray, hinge) -> float:
     return float(np.mod(s * np.arccos(c), TWO_PI))
 
 
-def dihedral_gradient_hessian(
-    x: np.ndarray, hinges: np.ndarray, hessian: bool = True
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def dihedral_gradient_hessian(x: np.ndarray, hinges: np.ndarray, hessian: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Dihedral angle, its gradient and (optionally) its Hessian for every hinge.
 
     Returns
@@ -213,9 +215,14 @@ def dihedral_gradient_hessian(
     dgk_db = (B3 - 1.0) * dgl_db + gl_dB_b
 
     H = np.zeros((len(hinges), 4, 3, 4, 3))
-    for r, (da, de, db) in enumerate((
-        (dgi_da, dgi_de, None), (dgj_da, dgj_de, dgj_db), (dgk_da, dgk_de, dgk_db), (None, dgl_de, dgl_db),
-    )):
+    for r, (da, de, db) in enumerate(
+        (
+            (dgi_da, dgi_de, None),
+            (dgj_da, dgj_de, dgj_db),
+            (dgk_da, dgk_de, dgk_db),
+            (None, dgl_de, dgl_db),
+        )
+    ):
         if da is not None:
             H[:, r, :, 0] = da
             H[:, r, :, 1] = -da - de

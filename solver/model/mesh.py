@@ -152,6 +152,16 @@ def bar_hinge_mesh(trivial: TrivialShape, material: Material) -> BarHingeMesh:
     # flat hinges are exactly flat in the trivial shape; keep π exactly so that they start stress-free
     theta0 = np.where(np.abs(theta0 - np.pi) < 1e-9, np.pi, theta0)
     return BarHingeMesh(
-        X0=X0, node_kind=node_kind, n_corner=n_corner, triangles=triangles, triangle_kind=triangle_kind,
-        bars=bars, L0=L0, K_A=K_A, hinges=hinges, hinge_type=hinge_type, K_B=K_B, theta0=theta0,
+        X0=X0,
+        node_kind=node_kind,
+        n_corner=n_corner,
+        triangles=triangles,
+        triangle_kind=triangle_kind,
+        bars=bars,
+        L0=L0,
+        K_A=K_A,
+        hinges=hinges,
+        hinge_type=hinge_type,
+        K_B=K_B,
+        theta0=theta0,
     )

@@ -176,8 +176,7 @@ def ribbons(weave: Weave) -> Ribbons:
 
     # ribbon labels: components of undirected passages (2 p + e % 2)
     src = np.flatnonzero(succ >= 0)
-    g = coo_matrix((np.ones(len(src)), (2 * p_of[src] + e_of[src] % 2, 2 * p_of[succ[src]] + e_of[succ[src]] % 2)),
-                   shape=(2 * P, 2 * P))
+    g = coo_matrix((np.ones(len(src)), (2 * p_of[src] + e_of[src] % 2, 2 * p_of[succ[src]] + e_of[succ[src]] % 2)), shape=(2 * P, 2 * P))
     n_rib, lab = connected_components(g, directed=False)
     state_rib = lab[2 * p_of + e_of % 2]
 
@@ -366,8 +365,7 @@ def circumferential_lengths(weave: Weave, theta, material) -> np.ndarray:
     return a * np.bincount(block[marked], weights=per_cell[marked], minlength=n_blocks)
 
 
-def mean_ribbon_length(weave: Weave, theta, material, end_allowance: float = 0.0,
-                       include_circumferential: bool = True) -> float:
+def mean_ribbon_length(weave: Weave, theta, material, end_allowance: float = 0.0, include_circumferential: bool = True) -> float:
     """L̄, the mean length of all ribbons used (mm).
 
     The weave's ribbons (with snag take-up and ``end_allowance``) and, unless

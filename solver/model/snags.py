@@ -211,9 +211,7 @@ def trivial_shape(weave: Weave, theta, pitch: float) -> TrivialShape:
     wt1 = top_of[wall_p, (wall_k + 1) % 4]
     q_wall = np.stack([ws0, ws1, wt1, wt0], axis=1)  # normal = edge x n: facing out of the block
     quads = np.concatenate([q_sub, q_top, q_wall]).astype(np.int64)
-    quad_kind = np.concatenate([
-        np.full(len(q_sub), SUBSTRATE), np.full(len(q_top), TOP), np.full(len(q_wall), WALL)
-    ]).astype(np.int8)
+    quad_kind = np.concatenate([np.full(len(q_sub), SUBSTRATE), np.full(len(q_top), TOP), np.full(len(q_wall), WALL)]).astype(np.int8)
     quad_cell = np.concatenate([sub_cells, marked, wall_p]).astype(np.int64)
     quad_block = np.concatenate([np.full(len(q_sub), -1), block[marked], block[wall_p]]).astype(np.int64)
     nodes = np.concatenate([sub_xyz, top_xyz])
@@ -228,8 +226,19 @@ def trivial_shape(weave: Weave, theta, pitch: float) -> TrivialShape:
         raise NoTrivialShape(
             f"snag block {b} (cells {cells_b}) turns across a concave fold of the weave: its tops, lifted one "
             "pitch along each cell's outward normal, collapse onto each other (squares of zero size), so it has "
-            "no trivial shape; leave one of the cells on either side of the fold unmarked", b, cells_b)
+            "no trivial shape; leave one of the cells on either side of the fold unmarked",
+            b,
+            cells_b,
+        )
     return TrivialShape(
-        nodes=nodes, quads=quads, quad_kind=quad_kind, quad_cell=quad_cell, quad_block=quad_block,
-        node_kind=node_kind, point_node=point_node, block=block, n_blocks=n_blocks, pitch=a,
+        nodes=nodes,
+        quads=quads,
+        quad_kind=quad_kind,
+        quad_cell=quad_cell,
+        quad_block=quad_block,
+        node_kind=node_kind,
+        point_node=point_node,
+        block=block,
+        n_blocks=n_blocks,
+        pitch=a,
     )

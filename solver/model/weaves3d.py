@@ -225,11 +225,11 @@ def column(a: int = 3, b: int | None = None, h: int = 5, cover: bool = True) -> 
     h = _check_size("column height h", h)
     X, Y, Z = _E
     faces = [
-        ((0, b, 0), X, -Y, a, b),   # base, normal x × -y = -z
-        ((0, 0, 0), X, Z, a, h),    # y = 0, normal -y
-        ((a, 0, 0), Y, Z, b, h),    # x = a, normal +x
-        ((a, b, 0), -X, Z, a, h),   # y = b, normal +y
-        ((0, b, 0), -Y, Z, b, h),   # x = 0, normal -x
+        ((0, b, 0), X, -Y, a, b),  # base, normal x × -y = -z
+        ((0, 0, 0), X, Z, a, h),  # y = 0, normal -y
+        ((a, 0, 0), Y, Z, b, h),  # x = a, normal +x
+        ((a, b, 0), -X, Z, a, h),  # y = b, normal +y
+        ((0, b, 0), -Y, Z, b, h),  # x = 0, normal -x
     ]
     if cover:
         faces.append(((0, 0, h), X, Y, a, b))  # cover, normal +z
@@ -277,4 +277,4 @@ def _member(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     both = np.concatenate([b, a])
     _, inv = np.unique(both, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
-    return np.isin(inv[len(b):], inv[:len(b)])
+    return np.isin(inv[len(b) :], inv[: len(b)])

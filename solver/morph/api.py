@@ -200,12 +200,28 @@ def solve(
             raise
         raise diagnosed from exc
     Eb, Es = model.energy(x, 1.0)
-    stats.update(setup_time=t_setup, total_time=time.perf_counter() - t0, support_quad=quad, support=support,
-                 backend=backend, n_dof=model.asm.n_free, preset=preset if isinstance(preset, str) else "custom",
-                 max_bar_strain=max_bar_strain(mesh, x))
-    return RestShape(weave=weave, material=material, theta=theta, trivial=trivial, mesh=mesh, nodes=x,
-                     energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats,
-                     branch_states=model.branch_states)
+    stats.update(
+        setup_time=t_setup,
+        total_time=time.perf_counter() - t0,
+        support_quad=quad,
+        support=support,
+        backend=backend,
+        n_dof=model.asm.n_free,
+        preset=preset if isinstance(preset, str) else "custom",
+        max_bar_strain=max_bar_strain(mesh, x),
+    )
+    return RestShape(
+        weave=weave,
+        material=material,
+        theta=theta,
+        trivial=trivial,
+        mesh=mesh,
+        nodes=x,
+        energy=Eb + Es,
+        energies={"bending": Eb, "stretching": Es},
+        stats=stats,
+        branch_states=model.branch_states,
+    )
 
 
 def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_stop=None, **overrides) -> RestShape:
@@ -242,8 +258,15 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
     name = preset if isinstance(preset, str) else "custom"
 
     def fresh() -> RestShape:
-        return solve(shape.theta, weave=shape.weave, material=shape.material, preset=options,
-                     support=st.get("support"), backend=st.get("backend", "auto"), should_stop=should_stop)
+        return solve(
+            shape.theta,
+            weave=shape.weave,
+            material=shape.material,
+            preset=options,
+            support=st.get("support"),
+            backend=st.get("backend", "auto"),
+            should_stop=should_stop,
+        )
 
     src, last = st.get("options"), st.get("last_increment")
     if not isinstance(src, SolverOptions) or last is None or "reference_force" not in st:
@@ -256,8 +279,9 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
     budget = (target.snap_iter if last["snap"] else target.final_iter) - last["iterations"]
     if budget < 0:
         return fresh()
-    trivial, mesh, fixed, quad, asm, blocks = prepare_all(shape.weave, shape.theta, shape.material,
-                                                           st.get("support"), st.get("backend", "auto"))
+    trivial, mesh, fixed, quad, asm, blocks = prepare_all(
+        shape.weave, shape.theta, shape.material, st.get("support"), st.get("backend", "auto")
+    )
     model = SelfMorphing(mesh, fixed, asm, backend=st.get("backend", "auto"), nodes=blocks)
     model.should_stop = should_stop
     model.mixed = src.mixed and st.get("mixed_dropped_at") is None
@@ -285,15 +309,28 @@ def refine(shape: RestShape, preset: str | SolverOptions = "final", *, should_st
         energy_history=list(st["energy_history"]) + [(1.0, energies)],
         relative_residual=hist[-1] / f_ref,
         last_increment={**last, "iterations": last["iterations"] + its, "jump_margin": last["jump_margin"] - moved},
-        options=target, preset=name, refined_from=st.get("preset"),
+        options=target,
+        preset=name,
+        refined_from=st.get("preset"),
         max_bar_strain=max_bar_strain(mesh, x),
-        refine_time=time.perf_counter() - t0, total_time=time.perf_counter() - t0, setup_time=0.0,
+        refine_time=time.perf_counter() - t0,
+        total_time=time.perf_counter() - t0,
+        setup_time=0.0,
         stable=not unstable,
     )
     Eb, Es = model.energy(x, 1.0)
-    return RestShape(weave=shape.weave, material=shape.material, theta=shape.theta, trivial=shape.trivial,
-                     mesh=shape.mesh, nodes=x, energy=Eb + Es, energies={"bending": Eb, "stretching": Es}, stats=stats,
-                     branch_states=shape.branch_states)
+    return RestShape(
+        weave=shape.weave,
+        material=shape.material,
+        theta=shape.theta,
+        trivial=shape.trivial,
+        mesh=shape.mesh,
+        nodes=x,
+        energy=Eb + Es,
+        energies={"bending": Eb, "stretching": Es},
+        stats=stats,
+        branch_states=shape.branch_states,
+    )
 
 
 @dataclass
@@ -359,13 +396,13 @@ def alternatives(shape: RestShape, preset: str | SolverOptions | None = None) ->
         options = PRESETS["final"]
     rest = Alternative("rest shape", shape.nodes, shape.energy, shape.stable, 0.0)
     out = [rest]
-    trivial, mesh, fixed, quad, asm, blocks = prepare_all(shape.weave, shape.theta, shape.material,
-                                                           shape.stats.get("support"))
+    trivial, mesh, fixed, quad, asm, blocks = prepare_all(shape.weave, shape.theta, shape.material, shape.stats.get("support"))
     scale = float(np.max(np.abs(shape.nodes - shape.nodes.mean(axis=0))))
     for bs in shape.branch_states:
         for name, start, opts in (
-                ("left equilibrium", bs["unstable"], replace(options, stable=False)),
-                ("other stable state", None, options)):
+            ("left equilibrium", bs["unstable"], replace(options, stable=False)),
+            ("other stable state", None, options),
+        ):
             model = SelfMorphing(mesh, fixed, asm, kernels=shape.stats.get("kernels", "auto"), nodes=blocks)
             if start is None:
                 x0 = bs["unstable"].copy()
@@ -378,8 +415,16 @@ def alternatives(shape: RestShape, preset: str | SolverOptions | None = None) ->
                 continue
             Eb, Es = model.energy(x, 1.0)
             alt = Alternative(name, x, Eb + Es, bool(st.get("stable")), Eb + Es - shape.energy, lam=bs["lambda"])
-            same = next((o for o in out if o.stable == alt.stable and abs(o.energy - alt.energy) <= 1e-9 * abs(o.energy)
-                         and _same_up_to_isometry(o.nodes, alt.nodes, 1e-6 * max(scale, 1.0))), None)
+            same = next(
+                (
+                    o
+                    for o in out
+                    if o.stable == alt.stable
+                    and abs(o.energy - alt.energy) <= 1e-9 * abs(o.energy)
+                    and _same_up_to_isometry(o.nodes, alt.nodes, 1e-6 * max(scale, 1.0))
+                ),
+                None,
+            )
             if same is None:
                 out.append(alt)
             elif same is not alt and np.max(np.abs(same.nodes - alt.nodes)) > 1e-6 * max(scale, 1.0):

@@ -38,9 +38,11 @@ def max_bar_strain(mesh: BarHingeMesh, x: np.ndarray) -> float:
 
 def triangle_area_ratios(mesh: BarHingeMesh, x: np.ndarray) -> np.ndarray:
     """(T,) float: area of every mesh triangle at ``x`` (n_nodes, 3) over its trivial-shape area."""
+
     def area(X):
         t = mesh.triangles
         return 0.5 * np.linalg.norm(np.cross(X[t[:, 1]] - X[t[:, 0]], X[t[:, 2]] - X[t[:, 0]]), axis=1)
+
     return area(x) / area(mesh.X0)
 
 
@@ -64,25 +66,36 @@ def crushed_square(mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, x: n
         label = f"cell {cell} (row {r}, column {c})"
     else:
         label = f"cell {cell}"
-    return {"triangle": tri, "square": q, "kind": KIND_NAMES[int(trivial.quad_kind[q])], "cell": cell,
-            "label": label, "block": int(trivial.quad_block[q]), "area_ratio": float(ratio[tri])}
+    return {
+        "triangle": tri,
+        "square": q,
+        "kind": KIND_NAMES[int(trivial.quad_kind[q])],
+        "cell": cell,
+        "label": label,
+        "block": int(trivial.quad_block[q]),
+        "area_ratio": float(ratio[tri]),
+    }
 
 
-def crush_message(exc: SolverError, mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave,
-                   material: Material) -> SolverError:
+def crush_message(exc: SolverError, mesh: BarHingeMesh, trivial: TrivialShape, weave: Weave, material: Material) -> SolverError:
     """``exc`` with the diagnosis added when the failed Newton iterate crushed a square (thick ribbons)."""
     d = exc.diagnostics
     crushed = crushed_square(mesh, trivial, weave, d["last_iterate"]) if "last_iterate" in d else None
     if crushed is None:
         return exc
     strain = max_bar_strain(mesh, d["last_equilibrium"]) if "last_equilibrium" in d else np.nan
-    where = (f"a {crushed['kind']} square of snag block {crushed['block']} on {crushed['label']}"
-             if crushed["block"] >= 0 else f"the substrate square of {crushed['label']}")
-    msg = (f"{exc} -- the weave crushes: the last Newton iterate squeezes a triangle of {where} to "
-           f"{crushed['area_ratio']:.1e} of its area, and at the last equilibrium bars were already stretched "
-           f"or compressed by up to {100 * strain:.0f} % (about 2-4 % in the paper's Mylar weaves). The ribbons "
-           f"are too thick for their pitch (t / a = {material.t / material.a:.3g}): their bending stiffness "
-           f"outweighs their stretching, and the bar & hinge model, made for thin ribbons at small strains, "
-           f"finds no equilibrium past this point. Thinner ribbons or a larger pitch (w + d) bring the weave "
-           f"back into its range (docs/solver.md, 'Ribbons too thick for their pitch').")
+    where = (
+        f"a {crushed['kind']} square of snag block {crushed['block']} on {crushed['label']}"
+        if crushed["block"] >= 0
+        else f"the substrate square of {crushed['label']}"
+    )
+    msg = (
+        f"{exc} -- the weave crushes: the last Newton iterate squeezes a triangle of {where} to "
+        f"{crushed['area_ratio']:.1e} of its area, and at the last equilibrium bars were already stretched "
+        f"or compressed by up to {100 * strain:.0f} % (about 2-4 % in the paper's Mylar weaves). The ribbons "
+        f"are too thick for their pitch (t / a = {material.t / material.a:.3g}): their bending stiffness "
+        f"outweighs their stretching, and the bar & hinge model, made for thin ribbons at small strains, "
+        f"finds no equilibrium past this point. Thinner ribbons or a larger pitch (w + d) bring the weave "
+        f"back into its range (docs/solver.md, 'Ribbons too thick for their pitch')."
+    )
     return type(exc)(msg, {**d, "crushed": crushed, "max_bar_strain": float(strain)})

@@ -37,8 +37,17 @@ INDEFINITE = "tangent not positive definite"
 # ``fused_trial = False`` gives separate energy and assembly passes (the oracle of tests/test_solver.py).
 
 
-def newton(model: "SelfMorphing", x: np.ndarray, lam: float, tol_abs: float, max_iter: int, history: list,
-           energies: list | None = None, cut_if_indefinite: bool = False, descend: float = 0.0):
+def newton(
+    model: "SelfMorphing",
+    x: np.ndarray,
+    lam: float,
+    tol_abs: float,
+    max_iter: int,
+    history: list,
+    energies: list | None = None,
+    cut_if_indefinite: bool = False,
+    descend: float = 0.0,
+):
     """Newton–Raphson with an energy (Armijo) line search at fixed λ.
 
     Where the tangent is indefinite the step is shifted (Levenberg–Marquardt) until it descends, so Π

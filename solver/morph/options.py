@@ -12,7 +12,6 @@ from dataclasses import dataclass
 import numpy as np
 
 
-
 class SolverError(RuntimeError):
     """The self-morphing solver could not reach a converged rest shape.
 
@@ -119,8 +118,18 @@ class SolverOptions:
                 raise ValueError(f"solver option {name} must be True or False, got {getattr(self, name)!r}")
         if not (isinstance(self.mixed_until, (int, float)) and 0.0 <= self.mixed_until <= 1.0):
             raise ValueError(f"solver option mixed_until must be a load increment in [0, 1], got {self.mixed_until!r}")
-        for name in ("tol", "tol_increment", "initial_step", "max_step", "min_step", "jump_ratio", "jump_abs",
-                     "grow", "snap_step", "bisect_tol"):
+        for name in (
+            "tol",
+            "tol_increment",
+            "initial_step",
+            "max_step",
+            "min_step",
+            "jump_ratio",
+            "jump_abs",
+            "grow",
+            "snap_step",
+            "bisect_tol",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
                 raise ValueError(f"solver option {name} must be a positive number, got {v!r}")
@@ -131,8 +140,7 @@ class SolverOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"solver option {name} must be a load increment in [0, 1], got {v!r}")
-        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof", "indefinite_cuts",
-                     "max_switches"):
+        for name in ("max_iter", "final_iter", "snap_iter", "max_snaps", "snap_after", "increment_dof", "indefinite_cuts", "max_switches"):
             v = getattr(self, name)
             lo = 0 if name in ("max_snaps", "snap_after", "indefinite_cuts", "max_switches") else 1
             if not isinstance(v, int) or v < lo:
@@ -140,8 +148,15 @@ class SolverOptions:
 
 
 #: Step control of the plain tangent, validated for it, where the mixed one cannot be used safely.
-PLAIN_STEPS = {"hold": False, "max_step": 0.5, "grow": 2.0, "tol_increment": 1e-4, "snap_window": 0.0, "post_snap_step": 0.0,
-               "final_hold": False}
+PLAIN_STEPS = {
+    "hold": False,
+    "max_step": 0.5,
+    "grow": 2.0,
+    "tol_increment": 1e-4,
+    "snap_window": 0.0,
+    "post_snap_step": 0.0,
+    "final_hold": False,
+}
 
 PRESETS: dict[str, SolverOptions] = {
     # the mixed tangent, handing over to the plain one wherever a Newton iterate's tangent is not positive
@@ -153,14 +168,37 @@ PRESETS: dict[str, SolverOptions] = {
     # once (the plain tangent almost always failed there after 8 iterations); near folds, a fold bracketed within
     # 0.004 snaps at once, the step after a snap is 0.02, and a last increment that jumped is approached in halves
     # (a window of 0.01 sent one GA pattern 18 mm off). benchmarks/path_check.py judges these against the reference
-    "final": SolverOptions(mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=30, grow=1.4, tol_increment=1e-5,
-                           indefinite_cuts=2, snap_window=0.004, post_snap_step=0.02, final_hold=True),
+    "final": SolverOptions(
+        mixed=True,
+        plain_if_indefinite=True,
+        hold=True,
+        max_step=0.375,
+        final_iter=30,
+        grow=1.4,
+        tol_increment=1e-5,
+        indefinite_cuts=2,
+        snap_window=0.004,
+        post_snap_step=0.02,
+        final_hold=True,
+    ),
     # the same path to a looser residual
-    "preview": SolverOptions(tol=1e-5, mixed=True, plain_if_indefinite=True, hold=True, max_step=0.375, final_iter=60,
-                             grow=1.4, tol_increment=1e-5, indefinite_cuts=2, snap_window=0.004,
-                             post_snap_step=0.02, final_hold=True),
+    "preview": SolverOptions(
+        tol=1e-5,
+        mixed=True,
+        plain_if_indefinite=True,
+        hold=True,
+        max_step=0.375,
+        final_iter=60,
+        grow=1.4,
+        tol_increment=1e-5,
+        indefinite_cuts=2,
+        snap_window=0.004,
+        post_snap_step=0.02,
+        final_hold=True,
+    ),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
-    "reference": SolverOptions(tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0,
-                               increment_dof=10**9, mixed=False),
+    "reference": SolverOptions(
+        tol=1e-10, tol_increment=1e-8, initial_step=0.02, max_step=0.02, snap_after=0, increment_dof=10**9, mixed=False
+    ),
 }

@@ -29,8 +29,18 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
     t0 = time.perf_counter()
     mesh = model.mesh
     x = mesh.X0.copy()
-    stats = {"increments": 0, "rejected": 0, "iterations": 0, "lambda": [0.0], "residual_history": [],
-             "reasons": [], "snaps": [], "energy_history": [], "attempts": [], "indefinite_cuts": 0}
+    stats = {
+        "increments": 0,
+        "rejected": 0,
+        "iterations": 0,
+        "lambda": [0.0],
+        "residual_history": [],
+        "reasons": [],
+        "snaps": [],
+        "energy_history": [],
+        "attempts": [],
+        "indefinite_cuts": 0,
+    }
     r_ref, _ = model.residual(x, 1.0, stiffness=False)
     f_ref = norm(r_ref)
     stats["reference_force"] = f_ref
@@ -75,8 +85,13 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
         _, K = model.residual(x_eq, lam_eq)
         model.last_tangent = (x_eq, lam_eq, K)
         v = model.apply_inverse(K, model.load_derivative(x_eq))
-        if model.mixed and options.plain_if_indefinite and model.factor is not None \
-                and model.factor.ok and model.factor.positive_definite is None:
+        if (
+            model.mixed
+            and options.plain_if_indefinite
+            and model.factor is not None
+            and model.factor.ok
+            and model.factor.positive_definite is None
+        ):
             # this linear solver (SuperLU) does not say where K is indefinite, so the mixed
             # tangent could not hand over to the plain one there: the plain tangent throughout, with the
             # step control validated for it (PLAIN_STEPS)
@@ -131,8 +146,8 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
         raise SolverError(
             f"self-morphing found no stable equilibrium at λ = {lam_eq:.4g}: {len(stats['switches'])} branch "
             f"switches, the lowest tangent eigenvalue is still {model.lowest_mode(K)[0]:.3g} (negative)",
-            {**stats, "lambda_reached": lam_eq, "reason": "unstable", "last_equilibrium": x_eq.copy(),
-             "last_iterate": x_eq.copy()})
+            {**stats, "lambda_reached": lam_eq, "reason": "unstable", "last_equilibrium": x_eq.copy(), "last_iterate": x_eq.copy()},
+        )
 
     def switch_branch(x_eq, lam_eq, K):
         """Leave the unstable equilibrium ``x_eq`` (plain tangent ``K``): push it along the eigenvector of its lowest
@@ -169,20 +184,40 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
             raise SolverError(
                 f"self-morphing could not leave the unstable equilibrium at λ = {lam_eq:.4g} (lowest tangent "
                 f"eigenvalue {mu:.3g}): minimising Π from it along ± its eigenvector found no lower state",
-                {**stats, "lambda_reached": lam_eq, "reason": "unstable", "last_equilibrium": x_eq.copy(),
-                 "last_iterate": failed.copy(), "lowest_eigenvalue": mu})
+                {
+                    **stats,
+                    "lambda_reached": lam_eq,
+                    "reason": "unstable",
+                    "last_equilibrium": x_eq.copy(),
+                    "last_iterate": failed.copy(),
+                    "lowest_eigenvalue": mu,
+                },
+            )
         other = landed[1 - i] if len(landed) > 1 else None
-        stats["switches"].append({
-            "lambda": lam_eq, "eigenvalue": mu, "energy_before": E_sym, "energy_after": best[0],
-            "sign": 1 if i == 0 else -1,
-            "kind": "bifurcation" if nl == 0.0 or abs(dot(phi, load)) <= 1e-3 * nl else "limit point",
-            "other_energy": None if other is None else other[0],
-            "other_stable": None if other is None else not other[1]})
-        model.branch_states.append({"lambda": lam_eq, "unstable": x_eq.copy(), "energy_unstable": E_sym,
-                                    "direction": (1.0 if i == 0 else -1.0) * d, "eigenvalue": mu,
-                                    "other": None if other is None else other[2].copy(),
-                                    "energy_other": None if other is None else other[0],
-                                    "other_stable": None if other is None else not other[1]})
+        stats["switches"].append(
+            {
+                "lambda": lam_eq,
+                "eigenvalue": mu,
+                "energy_before": E_sym,
+                "energy_after": best[0],
+                "sign": 1 if i == 0 else -1,
+                "kind": "bifurcation" if nl == 0.0 or abs(dot(phi, load)) <= 1e-3 * nl else "limit point",
+                "other_energy": None if other is None else other[0],
+                "other_stable": None if other is None else not other[1],
+            }
+        )
+        model.branch_states.append(
+            {
+                "lambda": lam_eq,
+                "unstable": x_eq.copy(),
+                "energy_unstable": E_sym,
+                "direction": (1.0 if i == 0 else -1.0) * d,
+                "eigenvalue": mu,
+                "other": None if other is None else other[2].copy(),
+                "energy_other": None if other is None else other[0],
+                "other_stable": None if other is None else not other[1],
+            }
+        )
         checked[:] = [best[2], best[1]]
         return best[2], best[3], best[4], best[1]
 
@@ -197,8 +232,10 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
         shift = -_stability.negative_threshold(model.residual(x_start, lam)[1])
         (x, ok, _, reason), _ = attempt(x_start, lam, options.snap_iter, tol=options.tol, descend=shift)
         if not ok:
-            raise SolverError(f"self-morphing from the given state at λ = {lam:.4g} did not converge: {reason}",
-                              {**stats, "lambda_reached": lam, "reason": reason, "last_iterate": x.copy()})
+            raise SolverError(
+                f"self-morphing from the given state at λ = {lam:.4g} did not converge: {reason}",
+                {**stats, "lambda_reached": lam, "reason": reason, "last_iterate": x.copy()},
+            )
         x, lam = settle(x, lam, None)
         came_from = (x, lam, slope[1])
         stats["lambda"] = [lam]
@@ -225,8 +262,12 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
             x_pred = x + pred
         model.step_taken(x, pred)
         final = target >= 1.0
-        (x_new, ok, its, reason), hist = attempt(x_pred, target, options.final_iter if final else options.max_iter,
-                                                 cut=not final and stats["indefinite_cuts"] < options.indefinite_cuts)
+        (x_new, ok, its, reason), hist = attempt(
+            x_pred,
+            target,
+            options.final_iter if final else options.max_iter,
+            cut=not final and stats["indefinite_cuts"] < options.indefinite_cuts,
+        )
         if ok:
             corr = _kernels.max_abs_diff(x_new, x_pred, model.backend)  # (one C pass instead of three array operations)
             size = float(np.max(np.abs(pred)))  # (once per increment)
@@ -243,8 +284,11 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
             stats["increments"] += 1
             stats["lambda"].append(lam)
             if lam >= 1.0:  # what refine() needs to continue this increment to a tighter tolerance
-                stats["last_increment"] = {"iterations": its, "snap": False,
-                                           "jump_margin": options.jump_ratio * size + options.jump_abs * a - corr}
+                stats["last_increment"] = {
+                    "iterations": its,
+                    "snap": False,
+                    "jump_margin": options.jump_ratio * size + options.jump_abs * a - corr,
+                }
                 if len(stats["switches"]) > n_switches:  # (it ended in a branch switch: a descent, like a snap)
                     stats["last_increment"] = {"iterations": 0, "snap": True, "jump_margin": np.inf}
             if its <= 3:
@@ -313,14 +357,15 @@ def self_morph(model: SelfMorphing, options: SolverOptions, start: tuple | None 
             f"self-morphing failed at λ = {lam:.4g}: {reason} (increment cut below {options.min_step:g}); "
             f"{stats['increments']} increments, {stats['iterations']} Newton iterations, "
             f"last relative residual {hist[-1] / f_ref if hist else float('nan'):.3g}",
-            {**stats, "lambda_reached": lam, "reason": reason, "last_equilibrium": x.copy(),
-             "last_iterate": x_new.copy()},
+            {**stats, "lambda_reached": lam, "reason": reason, "last_equilibrium": x.copy(), "last_iterate": x_new.copy()},
         )
     r, _ = model.residual(x, 1.0, stiffness=False)
     rel = norm(r) / f_ref
     if not (np.all(np.isfinite(x)) and rel <= options.tol):
-        raise SolverError(f"self-morphing ended unconverged (relative residual {rel:.3g})",
-                          {**stats, "reason": "unconverged", "relative_residual": rel, "last_iterate": x.copy()})
+        raise SolverError(
+            f"self-morphing ended unconverged (relative residual {rel:.3g})",
+            {**stats, "reason": "unconverged", "relative_residual": rel, "last_iterate": x.copy()},
+        )
     if checked[0] is not x:  # (a weave with nothing to morph ends where it started, unchecked)
         checked[:] = [x, model.instability(equilibrium_tangent(x, 1.0)[1])]
     stats["relative_residual"] = rel

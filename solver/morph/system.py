@@ -86,14 +86,25 @@ class SelfMorphing:
     #: energy and assembly passes, the oracle of tests/test_solver.py)
     fused_trial = True
 
-    def __init__(self, mesh: BarHingeMesh, fixed_dofs: np.ndarray, assembler: Assembler | None = None,
-                 backend: str = "auto", nodes: BlockPattern | None | str = "auto", *, kernels: str | None = None):
+    def __init__(
+        self,
+        mesh: BarHingeMesh,
+        fixed_dofs: np.ndarray,
+        assembler: Assembler | None = None,
+        backend: str = "auto",
+        nodes: BlockPattern | None | str = "auto",
+        *,
+        kernels: str | None = None,
+    ):
         # backend: "auto", "c" or "numpy" (solver.backend; kernels= is its old name, see backend_arg)
         self.backend = _backend.resolve(backend_arg(backend, kernels))
         self.mesh = mesh
         self.fixed = fixed_dofs
-        self.asm = assembler if assembler is not None else Assembler.build(
-            mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True, backend=self.backend)
+        self.asm = (
+            assembler
+            if assembler is not None
+            else Assembler.build(mesh.n_nodes, [mesh.bars, mesh.hinges], fixed_dofs, upper=True, backend=self.backend)
+        )
         if isinstance(nodes, str):  # "auto": the node-block factorization with the C backend
             nodes = _block_pattern(self.asm) if self.backend == "c" else None
         self.nodes = nodes  # node blocks of the tangent for linsolve's block LDLᵀ (None: by size)
@@ -119,8 +130,9 @@ class SelfMorphing:
             # every tangent shares this pattern: a shallow copy with new data skips SciPy's constructor checks
             # (16 of the 250 µs of a 9 x 9 residual with stiffness)
             # (built once per assembler: SciPy's constructor checks cost 135 µs of every 9 x 9 solve's setup)
-            self._K_pattern = self.asm.derived("csc_pattern", lambda: sp.csc_matrix(
-                (np.zeros(len(self.asm.indices)), self.asm.indices, self.asm.indptr), shape=(n, n)))
+            self._K_pattern = self.asm.derived(
+                "csc_pattern", lambda: sp.csc_matrix((np.zeros(len(self.asm.indices)), self.asm.indices, self.asm.indptr), shape=(n, n))
+            )
 
     @property
     def diag(self) -> np.ndarray:
@@ -133,8 +145,7 @@ class SelfMorphing:
         """Newton step −(K + shift I)⁻¹ r; keeps the factorization for the next predictor."""
         return self.apply_inverse(K, r, shift, negate=True)
 
-    def apply_inverse(self, K: sp.csc_matrix, b: np.ndarray, shift: float = 0.0,
-                      negate: bool = False) -> np.ndarray | None:
+    def apply_inverse(self, K: sp.csc_matrix, b: np.ndarray, shift: float = 0.0, negate: bool = False) -> np.ndarray | None:
         """(K + shift I)⁻¹ b (its negative with ``negate``) for the upper-triangle CSC tangent ``K``, by a fresh
         factorization of it; None where singular or not finite."""
         if shift:
@@ -171,8 +182,7 @@ class SelfMorphing:
         factorization, converges to the lowest eigenpair at a rate of at most 1/2 per step."""
         f = self.factor
         if f is None or f.positive_definite is None:  # (no inertia from this linear solver)
-            return (_stability.dense_lowest(K) if K.shape[0] <= _stability.DENSE_MAX_DOF
-                    else _stability.sparse_lowest(K))
+            return _stability.dense_lowest(K) if K.shape[0] <= _stability.DENSE_MAX_DOF else _stability.sparse_lowest(K)
         zero = np.zeros(K.shape[0])
         s = -4.0 * _stability.negative_threshold(K)
         if f.ok:  # a first guess from a few steps of inverse iteration on the factorization at hand (of K + shift I)
@@ -210,8 +220,7 @@ class SelfMorphing:
         if self.fused is not None:
             Eb, Es = self.fused.energy(x, self.theta_sf(lam))
             return float(Eb), float(Es)
-        return (float(hinge_energy(x, m.hinges, self.theta_sf(lam), m.K_B).sum()),
-                float(bar_energy(x, m.bars, m.L0, m.K_A).sum()))
+        return (float(hinge_energy(x, m.hinges, self.theta_sf(lam), m.K_B).sum()), float(bar_energy(x, m.bars, m.L0, m.K_A).sum()))
 
     def trial_energy(self, x: np.ndarray, d: np.ndarray, alpha: float, lam: float):
         """Line-search trial (Π(x + dx), x + dx, dx), dx (n_nodes, 3) the free-DOF step ``alpha * d`` (0 at fixed
@@ -278,8 +287,7 @@ class SelfMorphing:
         :meth:`step_taken` (x, dx): (Π(x + dx), x + dx, dx, (r, K, bar_force)), bar_force what step_taken would
         record (None unless ``mixed``), K None without ``stiffness``. Compiled kernels only; bit for bit the
         separate calls."""
-        Eb, Es, x1, dx, r, data, bar_force = self.fused.trial_assemble(x, d, alpha, self.theta_sf(lam), stiffness,
-                                                                       self.mixed)
+        Eb, Es, x1, dx, r, data, bar_force = self.fused.trial_assemble(x, d, alpha, self.theta_sf(lam), stiffness, self.mixed)
         return Eb + Es, x1, dx, (r, self._tangent(data) if stiffness else None, bar_force)
 
     def step_taken(self, x: np.ndarray, dx: np.ndarray | None) -> None:
@@ -333,8 +341,9 @@ def backend_arg(backend: str, kernels: str | None) -> str:
     if kernels == "numba":
         import warnings
 
-        warnings.warn("kernels='numba' is backend='c' now (the compiled kernels are solver/_ckernels.c's)",
-                      DeprecationWarning, stacklevel=3)
+        warnings.warn(
+            "kernels='numba' is backend='c' now (the compiled kernels are solver/_ckernels.c's)", DeprecationWarning, stacklevel=3
+        )
         return "c"
     if kernels not in _backend.CHOICES:
         raise ValueError(f"kernels (now backend=) must be one of {_backend.CHOICES}, got {kernels!r}")

@@ -59,8 +59,9 @@ class Assembler:
     upper: bool = False
 
     @classmethod
-    def build(cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False,
-              backend: str = "auto") -> "Assembler":
+    def build(
+        cls, n_nodes: int, groups: list[np.ndarray], fixed_dofs: np.ndarray, upper: bool = False, backend: str = "auto"
+    ) -> "Assembler":
         """Index maps of a mesh from its node pairs (its oracle is ``tests/oracles.py``'s ``assembler_reference``: same result).
 
         Every element couples all its nodes, so the sparsity is that of the node graph with each node
@@ -92,13 +93,12 @@ class Assembler:
         for g in groups:
             ne = g.shape[1]
             n_pairs = len(g) * ne * ne
-            pe = inv[start:start + n_pairs]  # [elem, row node ia, column node ib], flattened
+            pe = inv[start : start + n_pairs]  # [elem, row node ia, column node ib], flattened
             start += n_pairs
             # entry (a, b) with a = 3 ia + p (row), b = 3 ib + q (column): pslot[pair, p, q]
             slot.append(element_slots(pe, pslot, len(g), ne, backend=backend))
             dofs.append(element_dofs(g))
-        return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot,
-                   indptr=indptr, indices=indices, upper=upper)
+        return cls(n_dof=n_dof, free=free, free_of=free_of, dofs=dofs, slot=slot, indptr=indptr, indices=indices, upper=upper)
 
     @property
     def diagonal_slots(self) -> np.ndarray:
@@ -155,7 +155,7 @@ def assemble_matrix_naive(n_nodes: int, groups, element_matrices, fixed_dofs) ->
     K = np.zeros((n_dof, n_dof))
     for conn, Ke in zip(groups, element_matrices):
         for e in range(len(conn)):
-            d = element_dofs(conn[e:e + 1])[0]
+            d = element_dofs(conn[e : e + 1])[0]
             for a in range(len(d)):
                 for b in range(len(d)):
                     K[d[a], d[b]] += Ke[e, a, b]

@@ -29,6 +29,7 @@ BLOCK_ND_MIN_NODES = 2000
 #: measured inside solves in benchmarks/results/ldl_threads.md).
 BLOCK_THREADS_MIN_NODES = 2000
 
+
 def subtree_split(etree: np.ndarray, min_share: float = 0.1) -> tuple[int, int] | None:
     """Rows (0, s) and (s, e) that can be factored at the same time, the rows from e on after both; or None.
 
@@ -73,6 +74,7 @@ def have_qdldl() -> bool:
     except ImportError:
         return False
     return True
+
 
 def ckernels():
     """The C extension (solver._ckernels), which the block factorization needs; RuntimeError where not built."""

@@ -67,8 +67,12 @@ def element_slots(pe: np.ndarray, pslot: np.ndarray, n_elem: int, ne: int, backe
     if c is None:
         return element_slots_numpy(pe, pslot, n_elem, ne)
     pe, pslot = _i64(pe), _i64(pslot)
-    if pe.shape != (n_elem * ne * ne,) or pslot.ndim != 3 or pslot.shape[1:] != (3, 3) \
-            or (len(pe) and (pe.min() < 0 or pe.max() >= len(pslot))):
+    if (
+        pe.shape != (n_elem * ne * ne,)
+        or pslot.ndim != 3
+        or pslot.shape[1:] != (3, 3)
+        or (len(pe) and (pe.min() < 0 or pe.max() >= len(pslot)))
+    ):
         raise ValueError(f"element_slots: pe {pe.shape} must index the (n_pairs, 3, 3) pslot {pslot.shape}")
     out = np.empty(n_elem * 9 * ne * ne, dtype=np.int64)
     c.element_slots(pe, pslot, int(n_elem), int(ne), out)
@@ -107,8 +111,7 @@ def pair_slots_numpy(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free
     return indptr, pslot, indices
 
 
-def pair_slots(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free: int, upper: bool,
-               backend: str = "auto"):
+def pair_slots(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free: int, upper: bool, backend: str = "auto"):
     """CSC ``indptr`` (n_free + 1,), the slots ``pslot`` (n_pairs, 3, 3) of every node pair's 3 x 3 block (-1 not
     stored) and ``indices`` (nnz,), all int64, from node pairs ``pi``, ``pj`` (n_pairs,) sorted by (pj, pi) and the
     free index ``free_of`` (3 n_nodes,) of every DOF: C (one counting pass, one filling pass) or
@@ -118,8 +121,11 @@ def pair_slots(pi: np.ndarray, pj: np.ndarray, free_of: np.ndarray, n_free: int,
         return pair_slots_numpy(pi, pj, free_of, n_free, upper)
     pi, pj, free_of = _i64(pi), _i64(pj), _i64(free_of)
     n_pairs = len(pi)
-    if pj.shape != (n_pairs,) or (n_pairs and (min(pi.min(), pj.min()) < 0 or 3 * max(pi.max(), pj.max()) + 2 >= len(free_of))) \
-            or (len(free_of) and free_of.max() >= n_free):
+    if (
+        pj.shape != (n_pairs,)
+        or (n_pairs and (min(pi.min(), pj.min()) < 0 or 3 * max(pi.max(), pj.max()) + 2 >= len(free_of)))
+        or (len(free_of) and free_of.max() >= n_free)
+    ):
         raise ValueError("pair_slots: node pairs out of range of free_of, or free_of beyond n_free")
     indptr = np.empty(n_free + 1, dtype=np.int64)
     pslot = np.empty((n_pairs, 3, 3), dtype=np.int64)
@@ -196,9 +202,10 @@ class FusedSystem:
         self.n_free = asm.n_free  # (a property of the assembler: read once, not per call)
         self.nnz = len(asm.indices)
         nb, nh = len(self.bars), len(self.hinges)
-        b, L0, KA, bs, hg, KB, hs, hb, fo = (a.ctypes.data for a in (
-            self.bars, self.L0, self.K_A, self.bar_slot, self.hinges, self.K_B, self.hinge_slot, self.hinge_blk,
-            self.free_of))
+        b, L0, KA, bs, hg, KB, hs, hb, fo = (
+            a.ctypes.data
+            for a in (self.bars, self.L0, self.K_A, self.bar_slot, self.hinges, self.K_B, self.hinge_slot, self.hinge_blk, self.free_of)
+        )
         # (the arrays above live with this object: their addresses are taken once)
         self._assemble = functools.partial(c.assemble, nb, b, L0, KA, bs, nh, hg, KB, hs, hb, fo)
         self._bars_args = (nb, b, L0, KA)
@@ -230,8 +237,7 @@ class FusedSystem:
         Eb, Es = self.energy(x1, theta_sf)
         return Eb, Es, x1, dx
 
-    def trial_assemble(self, x: np.ndarray, d: np.ndarray, alpha: float, theta_sf: np.ndarray, stiffness: bool,
-                       mixed: bool):
+    def trial_assemble(self, x: np.ndarray, d: np.ndarray, alpha: float, theta_sf: np.ndarray, stiffness: bool, mixed: bool):
         """:meth:`trial_energy` and :meth:`assemble` at its x + dx in one call: (Eb, Es, x + dx, dx, r, data,
         bar_force). With ``mixed`` the tangent takes the bar forces :meth:`predicted_bar_force` (x, dx) (returned
         as bar_force; None without ``mixed``); data is None without ``stiffness``. The energies are those the
@@ -252,8 +258,7 @@ class FusedSystem:
         self._k.free_step(x, d, float(alpha), self.free_of, x1, dx)
         return x1, dx
 
-    def assemble(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True,
-                 bar_force: np.ndarray | None = None):
+    def assemble(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True, bar_force: np.ndarray | None = None):
         """Free-DOF residual (n_free,) and, with ``stiffness``, the CSC data (nnz,) of the tangent (else None).
 
         ``bar_force`` (n_bars,) float, optional: bar forces for the geometric stiffness instead of those at
@@ -261,8 +266,7 @@ class FusedSystem:
         """
         return self.assemble_energy(x, theta_sf, stiffness, bar_force)[:2]  # (the energies cost next to nothing)
 
-    def assemble_energy(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True,
-                        bar_force: np.ndarray | None = None):
+    def assemble_energy(self, x: np.ndarray, theta_sf: np.ndarray, stiffness: bool = True, bar_force: np.ndarray | None = None):
         """:meth:`assemble` and the (bending, stretching) energies at ``x`` from the same pass: (r, data, Eb, Es)
         (the energies :meth:`energy`'s to roundoff)."""
         x, th = self._x(x), self._theta(theta_sf)

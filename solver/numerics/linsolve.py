@@ -70,7 +70,6 @@ def _helper():
     return _HELPER
 
 
-
 def upper_to_lower_map(upper_csc: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pattern of the lower triangle Uᵀ in CSC, and where its values sit in ``upper_csc.data``.
 
@@ -160,8 +159,7 @@ class Factor:
         ``"c"`` for the block backend (its kernels are the C extension's), None for the other backends.
     """
 
-    def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto", nodes: BlockPattern | None = None,
-                 threads: int | None = None):
+    def __init__(self, upper_csc: sp.csc_matrix, backend: str = "auto", nodes: BlockPattern | None = None, threads: int | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown linear-solver backend {backend!r}; choose from {list(BACKENDS)}")
         if nodes is not None and not isinstance(nodes, BlockPattern):
@@ -203,8 +201,10 @@ class Factor:
     def _check(upper_csc) -> None:
         # (the solver's own tangents are csc_matrix: the exact type test skips issparse's ABC check)
         if type(upper_csc) is not sp.csc_matrix and (not sp.issparse(upper_csc) or upper_csc.format != "csc"):
-            raise ValueError(f"tangent stiffness must be a scipy.sparse CSC matrix, got {type(upper_csc).__name__}"
-                             + (f" ({upper_csc.format})" if sp.issparse(upper_csc) else ""))
+            raise ValueError(
+                f"tangent stiffness must be a scipy.sparse CSC matrix, got {type(upper_csc).__name__}"
+                + (f" ({upper_csc.format})" if sp.issparse(upper_csc) else "")
+            )
         n, m = upper_csc.shape
         if n != m:
             raise ValueError(f"tangent stiffness must be square, got shape {upper_csc.shape}")
@@ -237,23 +237,29 @@ class Factor:
                 self.kernel = "c"
                 ycols = 4  # the C kernel's work rows are 4-wide vectors
                 self._blk = {
-                    "Ab": np.zeros((bp.nA, 3, 3)), "Li": np.zeros(bp.Lp[-1], dtype=np.int64),
-                    "Lx": np.zeros((bp.Lp[-1], 3, 3)), "Dinv": np.zeros((bp.n, 3, 3)),
-                    "Y": np.zeros((bp.n, 3, ycols)), "mark": np.zeros(bp.n, dtype=np.int64),
-                    "yidx": np.zeros(bp.n, dtype=np.int64), "ebuf": np.zeros(bp.n, dtype=np.int64),
+                    "Ab": np.zeros((bp.nA, 3, 3)),
+                    "Li": np.zeros(bp.Lp[-1], dtype=np.int64),
+                    "Lx": np.zeros((bp.Lp[-1], 3, 3)),
+                    "Dinv": np.zeros((bp.n, 3, 3)),
+                    "Y": np.zeros((bp.n, 3, ycols)),
+                    "mark": np.zeros(bp.n, dtype=np.int64),
+                    "yidx": np.zeros(bp.n, dtype=np.int64),
+                    "ebuf": np.zeros(bp.n, dtype=np.int64),
                     "nxt": np.zeros(bp.n, dtype=np.int64),
                 }
                 self._blk["Ab"].reshape(-1)[bp.ones] = 1.0
                 if bp.split is not None:  # the second thread's own work arrays
-                    self._blk.update(Y2=np.zeros((bp.n, 3, ycols)), mark2=np.zeros(bp.n, dtype=np.int64),
-                                     yidx2=np.zeros(bp.n, dtype=np.int64), ebuf2=np.zeros(bp.n, dtype=np.int64))
+                    self._blk.update(
+                        Y2=np.zeros((bp.n, 3, ycols)),
+                        mark2=np.zeros(bp.n, dtype=np.int64),
+                        yidx2=np.zeros(bp.n, dtype=np.int64),
+                        ebuf2=np.zeros(bp.n, dtype=np.int64),
+                    )
                 # D⁻¹ again as 4-wide rows, where each call leaves sigma, dmax, pd; solve's work
-                self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3),
-                                 z=np.zeros((bp.n, 3)))
+                self._blk.update(D4=np.zeros((bp.n, 3, 4)), out=np.zeros(3), out2=np.zeros(3), out3=np.zeros(3), z=np.zeros((bp.n, 3)))
                 w = self._blk
                 # (the values' scatter: the pattern's arrays as addresses, once)
-                self._scatter = (ckernels().scatter, (len(bp.dst), bp.dst.ctypes.data, bp.dst_sym.ctypes.data,
-                                                 w["Ab"].ctypes.data))
+                self._scatter = (ckernels().scatter, (len(bp.dst), bp.dst.ctypes.data, bp.dst_sym.ctypes.data, w["Ab"].ctypes.data))
         if self.backend == "cholmod":
             from sksparse.cholmod import analyze
 
@@ -351,8 +357,7 @@ class Factor:
         fn = ckernels().factor_rows
         # the arrays live as long as this pattern's work arrays: their addresses are taken once
         outs = [w["out"], w["out2"], w["out3"]]
-        ptrs = [tuple(a.ctypes.data for a in common + (work[-1] if part == 1 else work[0]) + (w["D4"], outs[part]))
-                for part in range(3)]
+        ptrs = [tuple(a.ctypes.data for a in common + (work[-1] if part == 1 else work[0]) + (w["D4"], outs[part])) for part in range(3)]
 
         def rows(k0, k1, part):
             bad = fn(k0, k1, *ptrs[part])
@@ -458,8 +463,18 @@ class Factor:
         """(x, all finite) of the block factor's solve (−x with ``negate``) (``b`` checked by :meth:`_rhs`)."""
         if self._solve_args is None:  # the pattern's arrays, as addresses, once
             bp, w = self._nodes, self._blk
-            self._solve_args = (ckernels().solve_free, (bp.n, bp.Lp.ctypes.data, w["Li"].ctypes.data, w["Lx"].ctypes.data,
-                                                  w["Dinv"].ctypes.data, bp.pos.ctypes.data, w["z"].ctypes.data))
+            self._solve_args = (
+                ckernels().solve_free,
+                (
+                    bp.n,
+                    bp.Lp.ctypes.data,
+                    w["Li"].ctypes.data,
+                    w["Lx"].ctypes.data,
+                    w["Dinv"].ctypes.data,
+                    bp.pos.ctypes.data,
+                    w["z"].ctypes.data,
+                ),
+            )
         fn, fixed = self._solve_args
         x = np.empty(len(b))
         return x, fn(*fixed, 1 if negate else 0, np.ascontiguousarray(b), x)

@@ -20,8 +20,16 @@ import pytest
 pytestmark = pytest.mark.slow  # a browser and the app server per test: minutes in all
 
 CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 if not os.environ.get("CI"):
     if not Path(CHROMIUM).exists() or shutil.which(CHROMIUM) is None:
@@ -50,8 +58,9 @@ def browser():
     profile = tempfile.mkdtemp(prefix="snagstudio-chromium-")
     with sync_playwright() as pw:
         # launch() refuses --user-data-dir; a persistent context on a fresh folder is Playwright's way to pass it
-        ctx = pw.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, headless=True, args=FLAGS,
-                                                    viewport={"width": 1280, "height": 720}, accept_downloads=True)
+        ctx = pw.chromium.launch_persistent_context(
+            profile, executable_path=CHROMIUM, headless=True, args=FLAGS, viewport={"width": 1280, "height": 720}, accept_downloads=True
+        )
         yield ctx
         ctx.close()
     shutil.rmtree(profile, ignore_errors=True)
@@ -76,8 +85,9 @@ def page(browser, app):
     pg.on("request", lambda r: requests.append(r.url))
     pg.goto(app.url)
     pg.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=FIRST_USE_MS)
-    pg.wait_for_function("() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/surface/substrate']",
-                         timeout=FIRST_USE_MS, polling=100)
+    pg.wait_for_function(
+        "() => window.__viserMutable && window.__viserMutable.nodeRefFromName['/surface/substrate']", timeout=FIRST_USE_MS, polling=100
+    )
     # the click script (snagstudio/app/clicks.py) has announced itself: the server takes this page's clicks from it
     pg.wait_for_function("() => window.__snagClicks && window.__snagClicks.hello", timeout=FIRST_USE_MS, polling=100)
     assert wait_until(lambda: len(app._click_pages) > 0, 60)
@@ -90,7 +100,9 @@ def surface_positions(page, name):
     return page.evaluate(
         """(name) => { const o = window.__viserMutable.nodeRefFromName[name]; if (!o) return null;
              let out = null; o.traverse(c => { if (c.isMesh && out === null)
-               out = Array.from(c.geometry.attributes.position.array); }); return out; }""", name)
+               out = Array.from(c.geometry.attributes.position.array); }); return out; }""",
+        name,
+    )
 
 
 def canvas_box(page):
@@ -153,8 +165,7 @@ def run_ga(app, page, timeout, **settings):
     assert app.ga.wait(timeout)
     st = app.ga.status()
     assert st.error is None
-    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=FIRST_USE_MS,
-                           polling=100)
+    page.wait_for_function("() => document.body.innerText.includes('maximum number of generations')", timeout=FIRST_USE_MS, polling=100)
     return st
 
 
@@ -174,8 +185,7 @@ def test_page_loads_offline_and_click_changes_shape(app, page):
     page.wait_for_timeout(500)
     shot(page, "app-two-snags.png")
     # data: and blob: URLs are made inside the page; everything with a host must be this machine
-    away = [u for u in page.requests if urlparse(u).scheme not in ("data", "blob")
-            and urlparse(u).hostname != "127.0.0.1"]
+    away = [u for u in page.requests if urlparse(u).scheme not in ("data", "blob") and urlparse(u).hostname != "127.0.0.1"]
     assert page.requests and not away, f"requests left 127.0.0.1: {away}"
 
 
@@ -219,7 +229,9 @@ def test_default_target_shows_the_deviation_colormap(app, page):
     has_colours = page.wait_for_function(
         """() => { const o = window.__viserMutable.nodeRefFromName['/target/deviation']; if (!o) return false;
              let ok = false; o.traverse(c => { if (c.isMesh && c.geometry.attributes.color) ok = true; }); return ok; }""",
-        timeout=FIRST_USE_MS, polling=100)
+        timeout=FIRST_USE_MS,
+        polling=100,
+    )
     assert has_colours
     if os.environ.get("SNAGSTUDIO_SCREENSHOTS"):  # the README picture: default sheet, calf target, δ/L̄ colormap
         close_notifications(page)
@@ -270,23 +282,28 @@ def test_a_budgeted_descent_shows_best_l_against_solves_and_its_best_shape(app, 
     budget.fill("30")
     budget.press("Tab")
     assert wait_until(lambda: app.ga_inputs["max_solves"].value == 30, 30)
-    page.wait_for_function("() => document.body.innerText.includes('at most 30 solves')", timeout=FIRST_USE_MS,
-                           polling=100)
+    page.wait_for_function("() => document.body.innerText.includes('at most 30 solves')", timeout=FIRST_USE_MS, polling=100)
     page.get_by_role("button", name="Start search").click()
     assert wait_until(lambda: app.ga.status().out is not None, 60)
     assert app.ga.wait(120)
     st = app.ga.status()
     assert st.error is None and st.method == "descent" and st.solves == 30 and st.reason == "solve budget reached"
     best = f"best L {st.history['best'][-1]:.4g} after 30 solves"
-    page.wait_for_function(f"""() => {{ const t = document.body.innerText;
+    page.wait_for_function(
+        f"""() => {{ const t = document.body.innerText;
                                          return t.includes('solve budget reached') && t.includes('30 solves of 30')
                                                 && t.includes({json.dumps(best)}); }}""",
-                           timeout=FIRST_USE_MS, polling=100)
+        timeout=FIRST_USE_MS,
+        polling=100,
+    )
     # the plot: uPlot's title and its drawn canvas
-    page.wait_for_function("""() => [...document.querySelectorAll('.u-title')].some(e =>
+    page.wait_for_function(
+        """() => [...document.querySelectorAll('.u-title')].some(e =>
                                   e.textContent === 'best L against solves' && e.closest('.uplot')
                                   && e.closest('.uplot').querySelector('canvas').width > 0)""",
-                           timeout=FIRST_USE_MS, polling=100)
+        timeout=FIRST_USE_MS,
+        polling=100,
+    )
     x, best_l = app.ga_plot.data
     assert x[-1] == 30 and np.all(np.diff(best_l) <= 0) and best_l[-1] == st.history["best"][-1]
     # the result: its shape behind the board, and the pattern in the editor
@@ -314,14 +331,12 @@ def test_readme_screenshot_of_an_inverse_run(app, page):
     assert app.ga.wait(600)
     st = app.ga.status()
     assert st.error is None
-    page.wait_for_function("() => document.body.innerText.includes('solve budget reached')", timeout=FIRST_USE_MS,
-                           polling=100)
+    page.wait_for_function("() => document.body.innerText.includes('solve budget reached')", timeout=FIRST_USE_MS, polling=100)
     assert st.best_pattern is not None
     assert app.ga_best_worker.wait_idle(60)
     page.wait_for_function("() => !!window.__viserMutable.nodeRefFromName['/ga/best']", timeout=FIRST_USE_MS, polling=100)
     app.frame_view()  # as "Frame all" in the Design tab: board, shape and the best shape behind them
-    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
-                           polling=200)
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS, polling=200)
     close_notifications(page)
     page.wait_for_timeout(800)
     # the panel scrolls: bring the progress and the plot of best L against solves into the picture
@@ -367,7 +382,8 @@ def board_colours(page):
                if (c.getColorAt && c.count) { out = []; const col = c.material.color.clone();
                  for (let i = 0; i < c.count; i++) { c.getColorAt(i, col); out.push(col.r, col.g, col.b); } }
                else if (c.geometry.attributes.instanceColor) out = Array.from(c.geometry.attributes.instanceColor.array); });
-             return out; }""")
+             return out; }"""
+    )
 
 
 def test_rapid_clicks_all_land(app, page):
@@ -391,7 +407,8 @@ def test_rapid_clicks_all_land(app, page):
     landed = wait_until(lambda: int(app.state.design.pattern.sum()) == len(cells), 60)
     print(f"burst {burst:.2f} s, landed after {time.monotonic() - t0:.2f} s")
     assert landed and np.array_equal(app.state.design.pattern, want), (
-        f"{int(app.state.design.pattern.sum())} of {len(cells)} clicks landed (burst {burst:.1f} s)")
+        f"{int(app.state.design.pattern.sum())} of {len(cells)} clicks landed (burst {burst:.1f} s)"
+    )
     assert N == 9
 
 
@@ -454,8 +471,7 @@ def test_a_too_large_upload_is_refused_before_the_transfer_and_the_error_stays(a
     page.get_by_role("tab", name="Target").click()
     t0 = time.monotonic()
     page.locator(f"#file_upload_{app.target_up._impl.uuid}").set_input_files(str(big))
-    page.wait_for_function(notification_text_js("huge.stl", "larger than", "nothing was uploaded"),
-                           timeout=60000, polling=100)
+    page.wait_for_function(notification_text_js("huge.stl", "larger than", "nothing was uploaded"), timeout=60000, polling=100)
     refused_after = time.monotonic() - t0
     assert app.upload_refusals == 1
     assert not app.server.gui._current_file_upload_states, "the transfer was not stopped"
@@ -473,8 +489,7 @@ def test_an_upload_shows_progress_on_its_own_page_only(browser, app, page, tmp_p
     other.set_default_timeout(FIRST_USE_MS)  # as the page fixture: a busy machine is slow, not wrong
     try:
         other.goto(app.url)
-        other.wait_for_function("() => window.__snagClicks && window.__snagClicks.hello", timeout=FIRST_USE_MS,
-                                polling=100)
+        other.wait_for_function("() => window.__snagClicks && window.__snagClicks.hello", timeout=FIRST_USE_MS, polling=100)
         other.get_by_role("tab", name="File").click()  # its upload button is drawn: it would show the notice
         app.state.rectangle((0, 0), (1, 1))
         path = tmp_path / "two.json"
@@ -490,8 +505,7 @@ def test_an_upload_shows_progress_on_its_own_page_only(browser, app, page, tmp_p
         # a notice to every page after the upload's acks: once the other page shows it, it has had them all
         app.notify("marker", "after the upload")
         other.wait_for_function(notification_text_js("marker"), timeout=FIRST_USE_MS, polling=100)
-        texts = other.evaluate("() => Array.from(document.querySelectorAll('.mantine-Notification-root'))"
-                               ".map(n => n.innerText)")
+        texts = other.evaluate("() => Array.from(document.querySelectorAll('.mantine-Notification-root')).map(n => n.innerText)")
         assert not [t for t in texts if "Uploading" in t], texts
     finally:
         other.close()
@@ -522,15 +536,16 @@ VIEW_JS = """() => {
 
 def test_the_view_frames_board_and_shape_on_every_weave_change_and_on_frame_all(app, page):
     assert app.worker.wait_idle(60)
-    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
-                           polling=200)
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS, polling=200)
     frames = app.frames
     app.state.set_weave("saddle", {"n": 5})
-    assert wait_until(lambda: app.frames > frames and app.shape is not None
-                      and app._shape_design.weave_key == app.state.design.weave_key, 120)
+    assert wait_until(
+        lambda: app.frames > frames and app.shape is not None and app._shape_design.weave_key == app.state.design.weave_key, 120
+    )
     n = app.state.design.n_cells
-    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.cells === {n} && s.inside; }}",
-                           timeout=FIRST_USE_MS, polling=200)
+    page.wait_for_function(
+        f"() => {{ const s = ({VIEW_JS})(); return s && s.cells === {n} && s.inside; }}", timeout=FIRST_USE_MS, polling=200
+    )
     view = page.evaluate(VIEW_JS)
     print(f"saddle n = 5: cell pitch {view['pitch']:.1f} px")
     assert view["pitch"] >= 10, view  # the start view showed these cells 9 px wide
@@ -542,12 +557,10 @@ def test_the_view_frames_board_and_shape_on_every_weave_change_and_on_frame_all(
         page.mouse.wheel(0, -400)
         if wait_until(lambda: not page.evaluate(VIEW_JS)["inside"], 5):
             break
-    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && !s.inside; }}", timeout=FIRST_USE_MS,
-                           polling=200)
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && !s.inside; }}", timeout=FIRST_USE_MS, polling=200)
     page.get_by_role("tab", name="Design").click()
     page.get_by_role("button", name="Frame all").click()
-    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS,
-                           polling=200)
+    page.wait_for_function(f"() => {{ const s = ({VIEW_JS})(); return s && s.inside; }}", timeout=FIRST_USE_MS, polling=200)
 
 
 #: where ``text`` is shown in the GUI panel, whether every visible piece of text of that panel ends left of the
@@ -586,8 +599,11 @@ def test_a_long_cut_patch_name_fits_the_panel(app, page, tmp_path):
     short = ov.display_name(ref.path.stem)
     assert short != ref.path.stem
     page.get_by_role("tab", name="Target").click()
-    page.wait_for_function(f"() => /RMS δ/.test(document.body.innerText) && "
-                           f"document.body.innerText.includes({json.dumps(short)})", timeout=FIRST_USE_MS, polling=100)
+    page.wait_for_function(
+        f"() => /RMS δ/.test(document.body.innerText) && document.body.innerText.includes({json.dumps(short)})",
+        timeout=FIRST_USE_MS,
+        polling=100,
+    )
     fit = page.evaluate(PANEL_FITS_JS, short)
     print(f"target panel: text ends at {fit['widest']:.0f} px, panel edge {fit['right']:.0f} px")
     assert fit and fit["fits"], fit
@@ -610,8 +626,7 @@ def test_drag_paints_every_cell_entered_and_reports_its_latency(app, page):
     pts = [cell_pixel(app, page, i, j) for i, j in cells]
     assert not app.state.design.pattern.any()
     # the cleared board has reached the page when all its cells have one colour: the reference below
-    assert wait_until(lambda: (c := board_colours(page)) is not None and len({tuple(c[k:k + 3]) for k in
-                                                                             range(0, len(c), 3)}) == 1, 60)
+    assert wait_until(lambda: (c := board_colours(page)) is not None and len({tuple(c[k : k + 3]) for k in range(0, len(c), 3)}) == 1, 60)
     before = np.asarray(board_colours(page))
     landed: dict[tuple, float] = {}
     done = threading.Event()
@@ -663,8 +678,10 @@ def test_drag_paints_every_cell_entered_and_reports_its_latency(app, page):
     assert wait_until(page_shows_path, 120, step=0.02), "the page's board does not show the painted cells"
     t_page = time.monotonic()
     n_moves = steps * (len(cells) - 1)
-    print(f"\nhover {hover_ms:.0f} ms per pointermove; drag {(t_up - t0) / n_moves * 1e3:.0f} ms per pointermove "
-          f"({n_moves} moves, {len(cells)} cells, {t_up - t0:.2f} s); app had all cells {t_all - t0:.2f} s after the "
-          f"press = {(t_all - t0) / len(cells) * 1e3:.0f} ms per cell ({t_all - t_up:+.2f} s from the release); page "
-          f"board shows them {t_page - t_up:.2f} s after the release; {app.state.version - v0} edits; "
-          f"solves completed {app.worker.completed}, abandoned {app.worker.abandoned}")
+    print(
+        f"\nhover {hover_ms:.0f} ms per pointermove; drag {(t_up - t0) / n_moves * 1e3:.0f} ms per pointermove "
+        f"({n_moves} moves, {len(cells)} cells, {t_up - t0:.2f} s); app had all cells {t_all - t0:.2f} s after the "
+        f"press = {(t_all - t0) / len(cells) * 1e3:.0f} ms per cell ({t_all - t_up:+.2f} s from the release); page "
+        f"board shows them {t_page - t_up:.2f} s after the release; {app.state.version - v0} edits; "
+        f"solves completed {app.worker.completed}, abandoned {app.worker.abandoned}"
+    )

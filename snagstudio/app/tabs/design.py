@@ -53,8 +53,12 @@ class DesignTab:
         with gui.add_folder("Rest shape"):
             self.stats_md = gui.add_markdown("solving…")
             self.alt_md = gui.add_markdown("", visible=False)
-            self.alt_dd = gui.add_dropdown("View stable shape", options=("rest shape",), visible=False,
-                                           hint="the other states this pattern can take (a maker may meet them)")
+            self.alt_dd = gui.add_dropdown(
+                "View stable shape",
+                options=("rest shape",),
+                visible=False,
+                hint="the other states this pattern can take (a maker may meet them)",
+            )
 
         @self.undo_btn.on_click
         @g
@@ -228,8 +232,12 @@ class DesignTab:
             if b is not None and b[0] < self.state.design.n_cells:
                 hits.append((b[1] * float(np.linalg.norm(direction)), b[0]))
         shape, shape_design = self.shape, self._shape_design
-        if shape is not None and hasattr(self, "_surface_xf") and shape_design is not None \
-                and shape_design.weave_key == self.state.design.weave_key:
+        if (
+            shape is not None
+            and hasattr(self, "_surface_xf")
+            and shape_design is not None
+            and shape_design.weave_key == self.state.design.weave_key
+        ):
             s, off = self._surface_xf
             h = sc.pick_surface_cell(shape, s, off, origin, direction, with_distance=True)
             if h is not None:
@@ -366,8 +374,7 @@ class DesignTab:
             text = f"**Solve failed** ({res.preset}): {res.error}\n\nShowing the last good shape."
         else:
             stats = getattr(res.shape, "stats", {}) or {}
-            lines = [f"**{res.design.describe()}**, {res.preset} in {res.seconds * 1e3:.0f} ms, "
-                     f"energy {float(res.shape.energy):.4g} N·mm"]
+            lines = [f"**{res.design.describe()}**, {res.preset} in {res.seconds * 1e3:.0f} ms, energy {float(res.shape.energy):.4g} N·mm"]
             if stats.get("stand_in"):
                 lines.append("(stand-in: trivial shape, solver.solve not available)")
             for key in ("iterations", "increments"):
@@ -383,8 +390,10 @@ class DesignTab:
                 line = f"largest bar strain: {100 * float(strain):.1f} %"
                 if strain > LARGE_STRAIN:
                     # the bar & hinge model is calibrated for thin ribbons at small strains
-                    line += (f" (**above {100 * LARGE_STRAIN:.0f} %**: ribbons thick for their pitch; the model "
-                             "assumes small strains, so read this shape as qualitative)")
+                    line += (
+                        f" (**above {100 * LARGE_STRAIN:.0f} %**: ribbons thick for their pitch; the model "
+                        "assumes small strains, so read this shape as qualitative)"
+                    )
                 lines.append(line)
             n = self._blocks_of(res.design)[1]
             lines.append(f"{int(res.design.pattern.sum())} snag cells in {n} blocks")

@@ -47,17 +47,17 @@ class _UploadAcksToUploader:
         return getattr(self._inner, name)
 
 
-
 class FileTab:
     """Builder and controller of the File tab."""
 
     def _build_file_tab(self, gui) -> None:
         """The File tab: design, target, pattern, rest shape and fabrication sheet downloads; design upload."""
         g = self._guard
-        self.save_btn = gui.add_button("Download design (JSON)",
-                                       hint="the design names its target by file name: keep that file beside it")
-        self.target_file_btn = gui.add_button("Download target file", hint="the design's target, to keep beside "
-                                              "the design file (it opens in the CLI and in the app from there)")
+        self.save_btn = gui.add_button("Download design (JSON)", hint="the design names its target by file name: keep that file beside it")
+        self.target_file_btn = gui.add_button(
+            "Download target file",
+            hint="the design's target, to keep beside the design file (it opens in the CLI and in the app from there)",
+        )
         self.load_up = gui.add_upload_button("Load design (JSON)", mime_type="application/json")
         self.pattern_btn = gui.add_button("Download pattern (text)")
         self.export_fmt = gui.add_dropdown("Rest shape format", options=EXPORT_FORMATS, initial_value="stl")
@@ -105,8 +105,10 @@ class FileTab:
         without the script: refused when its transfer starts, as viser would otherwise buffer all of it)."""
         import viser._messages as vm
 
-        self._upload_limits = {self.target_up._impl.uuid: (TARGET_UPLOAD_LIMIT, "target files"),
-                               self.load_up._impl.uuid: (DESIGN_UPLOAD_LIMIT, "design files")}
+        self._upload_limits = {
+            self.target_up._impl.uuid: (TARGET_UPLOAD_LIMIT, "target files"),
+            self.load_up._impl.uuid: (DESIGN_UPLOAD_LIMIT, "design files"),
+        }
         self.server._websock_server.register_handler(vm.FileTransferStartUpload, self._on_upload_start)
         # viser broadcasts each upload's progress acks to every page; a page that did not start the
         # upload then shows "Uploading undefined": send them to the uploading page only
@@ -115,8 +117,7 @@ class FileTab:
     def load_design_bytes(self, name: str, content: bytes) -> None:
         """Load an uploaded design file; a bad or oversized file raises ValueError and changes nothing."""
         if len(content) > DESIGN_UPLOAD_LIMIT:
-            raise ValueError(f"{name}: {len(content)} bytes is larger than the {DESIGN_UPLOAD_LIMIT} byte limit "
-                             "for design files")
+            raise ValueError(f"{name}: {len(content)} bytes is larger than the {DESIGN_UPLOAD_LIMIT} byte limit for design files")
         design = design_from_json(content, source=name)
         ref = design.target
         if ref is not None and not ref.path.is_absolute():
@@ -127,8 +128,12 @@ class FileTab:
         """Where a design's target named relative to the design file is, for a design uploaded without its folder:
         an uploaded target in the work folder, else a shipped one; the work folder's path when neither exists (the
         Target tab then says the file is missing)."""
-        candidates = [self.work_dir / "targets" / rel, ov.TARGETS_DIR / rel,
-                      self.work_dir / "targets" / Path(rel).name, ov.TARGETS_DIR / Path(rel).name]
+        candidates = [
+            self.work_dir / "targets" / rel,
+            ov.TARGETS_DIR / rel,
+            self.work_dir / "targets" / Path(rel).name,
+            ov.TARGETS_DIR / Path(rel).name,
+        ]
         for c in candidates:
             if c.is_file():
                 return c
@@ -194,13 +199,17 @@ class FileTab:
     def _shape_matches(self, design: Design) -> bool:
         """True when the shape shown is the rest shape of exactly this design's weave and pattern."""
         sd = self._shape_design
-        return (self.shape is not None and sd is not None and sd.weave_key == design.weave_key
-                and np.array_equal(sd.theta, design.theta))
+        return self.shape is not None and sd is not None and sd.weave_key == design.weave_key and np.array_equal(sd.theta, design.theta)
 
     def _refuse_upload(self, name: str, size: int, limit: int, what: str, client) -> None:
         self.upload_refusals += 1
-        self.notify("Upload refused", f"{name}: {size} bytes is larger than the {limit} byte ({limit / 2**20:.0f} MB) "
-                    f"limit for {what}; nothing was uploaded", client=client, color="red", seconds=None)
+        self.notify(
+            "Upload refused",
+            f"{name}: {size} bytes is larger than the {limit} byte ({limit / 2**20:.0f} MB) limit for {what}; nothing was uploaded",
+            client=client,
+            color="red",
+            seconds=None,
+        )
 
     def _on_upload_start(self, client_id: int, message) -> None:
         """viser's upload start message: an oversized file is dropped now (its parts are then ignored)."""

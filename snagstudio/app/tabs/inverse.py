@@ -34,17 +34,32 @@ log = logging.getLogger("snagstudio.app")
 #: the solve budget a run opens with (cache hits are free); the paper's GA opens without one
 DEFAULT_BUDGET = 1500
 #: (input, label, step, initial value) of every method's settings (λ: the paper's)
-RUN_FIELDS = (("max_solves", "Solve budget (0 = none: paper GA only)", 100, DEFAULT_BUDGET),
-              ("lam", "λ (per snag, mm²)", 0.05, DEFAULT_LAMBDA), ("seed", "Seed", 1, 0),
-              ("workers", "Workers (0 = all cores)", 1, 0))
+RUN_FIELDS = (
+    ("max_solves", "Solve budget (0 = none: paper GA only)", 100, DEFAULT_BUDGET),
+    ("lam", "λ (per snag, mm²)", 0.05, DEFAULT_LAMBDA),
+    ("seed", "Seed", 1, 0),
+    ("workers", "Workers (0 = all cores)", 1, 0),
+)
 #: (input, label, step) of the paper GA's settings (their initial values are GAOptions' defaults)
-GA_FIELDS = (("population", "Population", 1), ("generations", "Generations", 1), ("elites", "Elites", 1),
-             ("crossover_fraction", "Crossover fraction", 0.05), ("mutation_rate", "Mutation rate", 0.05))
-GA_OPTION_OF = {"population": "population_size", "generations": "max_generations", "elites": "elite_count",
-                "crossover_fraction": "crossover_fraction", "mutation_rate": "mutation_rate"}
+GA_FIELDS = (
+    ("population", "Population", 1),
+    ("generations", "Generations", 1),
+    ("elites", "Elites", 1),
+    ("crossover_fraction", "Crossover fraction", 0.05),
+    ("mutation_rate", "Mutation rate", 0.05),
+)
+GA_OPTION_OF = {
+    "population": "population_size",
+    "generations": "max_generations",
+    "elites": "elite_count",
+    "crossover_fraction": "crossover_fraction",
+    "mutation_rate": "mutation_rate",
+}
 WHOLE_FIELDS = ("max_solves", "seed", "workers", "population", "generations", "elites")
-METHOD_HINT = ("descent: single-cell flips ranked by each snag's effect, flip sets predicted from them, snag blocks "
-               "and rows, restarts; paper-ga: the paper's genetic algorithm and settings")
+METHOD_HINT = (
+    "descent: single-cell flips ranked by each snag's effect, flip sets predicted from them, snag blocks "
+    "and rows, restarts; paper-ga: the paper's genetic algorithm and settings"
+)
 PLOT_TITLE = "best L against solves"
 GA_BEST_OFFSET = np.array([-1.3, 1.2, 0.0])  # the run's best shape sits behind the board (target: behind the shape)
 
@@ -58,8 +73,9 @@ class InverseTab:
         import viser.uplot as uplot
 
         g = self._guard
-        gui.add_markdown("Inverse design (paper section 5): find the pattern whose rest shape fits the target, on the "
-                         "current weave and material.")
+        gui.add_markdown(
+            "Inverse design (paper section 5): find the pattern whose rest shape fits the target, on the current weave and material."
+        )
         self.ga_method = gui.add_dropdown("Method", options=METHODS, initial_value=DEFAULT_METHOD, hint=METHOD_HINT)
         self.ga_inputs = {}
         for name, label, step, value in RUN_FIELDS:
@@ -71,8 +87,9 @@ class InverseTab:
         self.ga_estimate_md = gui.add_markdown("")
         self.ga_start_btn = gui.add_button("Start search")
         self.ga_stop_btn = gui.add_button("Stop", disabled=True)
-        self.ga_resume_btn = gui.add_button("Resume last run", disabled=True,
-                                            hint="continues the newest run; a larger solve budget goes on further")
+        self.ga_resume_btn = gui.add_button(
+            "Resume last run", disabled=True, hint="continues the newest run; a larger solve budget goes on further"
+        )
         self.ga_apply_btn = gui.add_button("Apply best pattern to the editor", disabled=True)
         self.ga_best_cb = gui.add_checkbox("Show the best shape (behind the board)", True)
         self.ga_progress = gui.add_progress_bar(0.0, animated=False)
@@ -81,7 +98,10 @@ class InverseTab:
             data=(np.zeros(1), np.ones(1)),
             series=(uplot.Series(label="solves"), uplot.Series(label="best L", stroke="black", width=2)),
             scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, log=10)},
-            title=PLOT_TITLE, aspect=1.4, visible=False)
+            title=PLOT_TITLE,
+            aspect=1.4,
+            visible=False,
+        )
 
         def off_the_callback(ev, job, title: str, what: str) -> None:
             # starting may load the run's target (a scan and its search trees): not on a callback thread
@@ -159,8 +179,7 @@ class InverseTab:
             options = GAOptions().replace(**{GA_OPTION_OF[k]: vals[k] for k, *_ in GA_FIELDS}, seed=vals["seed"])
         else:
             options = SearchOptions(method=method, seed=vals["seed"])
-        settings = dict(method=method, options=options, lam=vals["lam"], workers=vals["workers"],
-                        max_solves=vals["max_solves"] or None)
+        settings = dict(method=method, options=options, lam=vals["lam"], workers=vals["workers"], max_solves=vals["max_solves"] or None)
         from ..ga import check_run
 
         check_run(**settings)
@@ -199,8 +218,10 @@ class InverseTab:
             if secs is None:
                 text += " (time: once this weave's rest shape has settled)"
             else:
-                text += (f", about {duration_text(secs)} with {workers} worker{'s' if workers != 1 else ''} "
-                         f"({self._final_seconds[1]:.2g} s per solve and fit on the current design)")
+                text += (
+                    f", about {duration_text(secs)} with {workers} worker{'s' if workers != 1 else ''} "
+                    f"({self._final_seconds[1]:.2g} s per solve and fit on the current design)"
+                )
         _assign_changed(self.ga_estimate_md, "content", text)
 
     def start_ga(self, settings: dict | None = None):
@@ -213,8 +234,7 @@ class InverseTab:
             raise ValueError("choose or upload a target first: the search fits the pattern to it")
         target = self._get_target(design.target)
         self._ga_best_key = None
-        out = self.ga.start(design.target, (target.vertices, target.faces), design.material, design.weave_spec,
-                            **settings)
+        out = self.ga.start(design.target, (target.vertices, target.faces), design.material, design.weave_spec, **settings)
         self._show_ga_status(self.ga.status())
         return out
 
@@ -245,8 +265,7 @@ class InverseTab:
             run = self._ga_design(st, pattern)
             if run.weave_key != d.weave_key:
                 what = "sheet size" if run.is_sheet and d.is_sheet else "weave"
-                raise ValueError(f"the run's pattern is for the {run.describe()}, the editor has the {d.describe()}; "
-                                 f"set the {what} first")
+                raise ValueError(f"the run's pattern is for the {run.describe()}, the editor has the {d.describe()}; set the {what} first")
             return self.state.set_pattern(pattern, reason="ga")
 
     def _ga_design(self, st, pattern) -> Design:
@@ -270,8 +289,7 @@ class InverseTab:
         if status.error:
             self.notify("Search failed", status.error, color="red", seconds=8.0)
         else:
-            self.notify("Search finished", f"{status.reason}; best L {status.fitness or status.best_score:.4g}",
-                        color="green")
+            self.notify("Search finished", f"{status.reason}; best L {status.fitness or status.best_score:.4g}", color="green")
         self._on_ga_generation(status)
 
     def _show_ga_status(self, st) -> None:
@@ -285,8 +303,7 @@ class InverseTab:
         self.ga_apply_btn.disabled = st.best_pattern is None
         self.ga_progress.value = st.progress
         if h.get("evaluations"):
-            self.ga_plot.data = (np.asarray(h["evaluations"], dtype=np.float64),
-                                 np.asarray(h["best"], dtype=np.float64))
+            self.ga_plot.data = (np.asarray(h["evaluations"], dtype=np.float64), np.asarray(h["best"], dtype=np.float64))
             self.ga_plot.visible = True
         lines = []
         if st.out is not None:
@@ -299,8 +316,7 @@ class InverseTab:
             if h.get("best"):
                 solves, req = h["evaluations"][-1], h["requests"][-1]
                 hit = 1.0 - solves / req if req else 0.0
-                lines.append(f"best L {h['best'][-1]:.4g} after {solves} solves, cache hits {hit:.0%}, "
-                             f"{h['time'][-1]:.0f} s")
+                lines.append(f"best L {h['best'][-1]:.4g} after {solves} solves, cache hits {hit:.0%}, {h['time'][-1]:.0f} s")
             if st.fitness is not None:
                 lines.append(f"final pattern: L = {st.fitness:.4g} (re-solved, final preset)")
             if st.error:
@@ -336,10 +352,18 @@ class InverseTab:
         with self._scene_lock, self.server.atomic():
             if self._ga_best_handle is None:
                 self._ga_best_handle = self.server.scene.add_mesh_simple(
-                    "/ga/best", vertices=verts, faces=faces, color=(150, 120, 200), side="double",
-                    cast_shadow=self.shadows, receive_shadow=self.shadows, visible=visible)
+                    "/ga/best",
+                    vertices=verts,
+                    faces=faces,
+                    color=(150, 120, 200),
+                    side="double",
+                    cast_shadow=self.shadows,
+                    receive_shadow=self.shadows,
+                    visible=visible,
+                )
                 self._ga_best_label = self.server.scene.add_label(
-                    "/ga/label", "best found", anchor="center-center", font_screen_scale=0.8, visible=visible)
+                    "/ga/label", "best found", anchor="center-center", font_screen_scale=0.8, visible=visible
+                )
             else:
                 self._ga_best_handle.vertices = verts
                 self._ga_best_handle.faces = faces

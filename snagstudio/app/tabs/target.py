@@ -38,16 +38,21 @@ class TargetTab:
         """The Target tab: the target surface, how it is shown, the deviation colormap and the patch cutter."""
         g = self._guard
         self.shipped = ov.shipped_targets()
-        self.target_dd = gui.add_dropdown("Target", options=(NO_TARGET, UPLOADED) + tuple(self.shipped),
-                                          initial_value=self._target_choice(self.state.design.target),
-                                          hint=self._target_hint(self.state.design.target))
-        self.target_up = gui.add_upload_button("Upload target (STL/PLY/OBJ)", mime_type="*/*",
-                                               hint=f"at most {TARGET_UPLOAD_LIMIT >> 20} MB, in mm")
+        self.target_dd = gui.add_dropdown(
+            "Target",
+            options=(NO_TARGET, UPLOADED) + tuple(self.shipped),
+            initial_value=self._target_choice(self.state.design.target),
+            hint=self._target_hint(self.state.design.target),
+        )
+        self.target_up = gui.add_upload_button(
+            "Upload target (STL/PLY/OBJ)", mime_type="*/*", hint=f"at most {TARGET_UPLOAD_LIMIT >> 20} MB, in mm"
+        )
         self.target_view = gui.add_dropdown("Show target", options=TARGET_VIEWS, initial_value=TARGET_VIEWS[0])
         self.colour_cb = gui.add_checkbox("Colour the substrate by δ/L̄", True)
         self.vmax_in = gui.add_number("Colour scale max δ/L̄ (0 = auto)", 0.0, min=0.0, step=0.01)
-        self.cut_btn = gui.add_button("Cut a patch from the target…",
-                                      hint="shows the whole target; click a point to cut a sheet-sized patch")
+        self.cut_btn = gui.add_button(
+            "Cut a patch from the target…", hint="shows the whole target; click a point to cut a sheet-sized patch"
+        )
         self.cut_cancel_btn = gui.add_button("Cancel cutting", visible=False)
         self.legend_html = gui.add_html(ov.legend_html(1.0), visible=False)
         self.target_md = gui.add_markdown("no target")
@@ -102,8 +107,10 @@ class TargetTab:
     def _target_summary(self, target) -> str:
         """One line on a loaded target for the Target tab, its name shortened for the panel."""
         ext = np.ptp(target.bounds, axis=0)
-        return (f"**{self._target_label(target)}**: {target.n_faces} faces, area {target.area:.0f} mm², "
-                f"extent {ext[0]:.1f} × {ext[1]:.1f} × {ext[2]:.1f} mm")
+        return (
+            f"**{self._target_label(target)}**: {target.n_faces} faces, area {target.area:.0f} mm², "
+            f"extent {ext[0]:.1f} × {ext[1]:.1f} × {ext[2]:.1f} mm"
+        )
 
     def _target_hint(self, ref: dict | None) -> str:
         """The Target dropdown's hover text: an uploaded or cut target's full file name (the panel shows it
@@ -196,8 +203,7 @@ class TargetTab:
         if target is None and shape is not None and not self.kernels_warm:
             self._warm_up(shape)
         measured, warm = None, None
-        if target is not None and shape is not None and not (self._overlay_for[0] is shape
-                                                              and self._overlay_for[1] == key):
+        if target is not None and shape is not None and not (self._overlay_for[0] is shape and self._overlay_for[1] == key):
             t0 = time.perf_counter()
             warm = self._warm_pose(shape_design, key, preset)
             try:
@@ -211,8 +217,7 @@ class TargetTab:
             self.overlay, self._overlay_for = overlay, (shape, key)
             self._overlay_error = error
             if overlay is not None and shape_design is not None:
-                self._pose = (shape_design.weave_key, shape_design.material, key, overlay.rotation,
-                              overlay.translation)
+                self._pose = (shape_design.weave_key, shape_design.material, key, overlay.rotation, overlay.translation)
             self.timings["deviation_s"] = overlay.seconds if overlay is not None else float("nan")
             measured = time.perf_counter() - t0
             if preset == self.worker.final and self._ga_unit_key != self._ga_unit_key_of(shape_design):
@@ -220,8 +225,9 @@ class TargetTab:
         t1 = time.perf_counter()
         self._publish_overlay()
         if measured is not None:
-            self._emit("overlay", version=version, preset=preset, compute_s=measured,
-                       scene_s=time.perf_counter() - t1, warm=warm is not None)
+            self._emit(
+                "overlay", version=version, preset=preset, compute_s=measured, scene_s=time.perf_counter() - t1, warm=warm is not None
+            )
 
     def _warm_pose(self, design: Design | None, key, preset: str | None):
         """The previous registration pose as a warm start for a ``preview`` shape of the same weave,
@@ -232,8 +238,15 @@ class TargetTab:
         cheaper refinement.
         """
         pose = self._pose
-        if (not self.warm_registration or pose is None or design is None or preset == self.worker.final
-                or pose[0] != design.weave_key or pose[1] != design.material or pose[2] != key):
+        if (
+            not self.warm_registration
+            or pose is None
+            or design is None
+            or preset == self.worker.final
+            or pose[0] != design.weave_key
+            or pose[1] != design.material
+            or pose[2] != key
+        ):
             return None
         return pose[3], pose[4]
 
@@ -280,11 +293,19 @@ class TargetTab:
                 # one handle per view: "through" is a wireframe (the colormap stays readable), "beside" solid
                 self._target_handle = {
                     view: self.server.scene.add_mesh_simple(
-                        f"/target/{key}", vertices=self.target.vertices.astype(np.float32),
-                        faces=self.target.faces.astype(np.int32), color=ov.TARGET_RGB, wireframe=wire,
-                        opacity=0.5 if wire else None, side="double", cast_shadow=False, receive_shadow=False,
-                        visible=False)
-                    for view, key, wire in ((TARGET_VIEWS[0], "through", True), (TARGET_VIEWS[1], "beside", False))}
+                        f"/target/{key}",
+                        vertices=self.target.vertices.astype(np.float32),
+                        faces=self.target.faces.astype(np.int32),
+                        color=ov.TARGET_RGB,
+                        wireframe=wire,
+                        opacity=0.5 if wire else None,
+                        side="double",
+                        cast_shadow=False,
+                        receive_shadow=False,
+                        visible=False,
+                    )
+                    for view, key, wire in ((TARGET_VIEWS[0], "through", True), (TARGET_VIEWS[1], "beside", False))
+                }
 
     def _publish_overlay(self) -> None:
         """Colormap mesh, target pose, legend and numbers from :attr:`overlay` and the Target tab's settings."""
@@ -301,11 +322,11 @@ class TargetTab:
                     import trimesh
 
                     tm = trimesh.Trimesh((s * ovl.nodes + off).astype(np.float32), ovl.triangles, process=False)
-                    tm.visual = trimesh.visual.ColorVisuals(tm, vertex_colors=ov.srgb_to_linear(
-                        ov.colormap_rgba(ovl.normalized, vmax)))
+                    tm.visual = trimesh.visual.ColorVisuals(tm, vertex_colors=ov.srgb_to_linear(ov.colormap_rgba(ovl.normalized, vmax)))
                     # re-adding under the same name replaces the node; keep only the newest handle
                     self._overlay_handle = self.server.scene.add_mesh_trimesh(
-                        "/target/deviation", tm, cast_shadow=False, receive_shadow=False)
+                        "/target/deviation", tm, cast_shadow=False, receive_shadow=False
+                    )
                     # drawn in place of the substrate, so it takes the substrate's clicks
                     self._overlay_handle.on_click(self._guard(self._on_surface_click))
                 elif self._overlay_handle is not None:
@@ -326,8 +347,7 @@ class TargetTab:
                 warning = self._fit_warning()
                 _assign_changed(self.fit_md, "content", warning)
                 _assign_changed(self.fit_md, "visible", bool(warning))
-                self.target_md.content = "\n\n".join(
-                    [t for t in (warning, ov.overlay_markdown(ovl, self._target_label(target))) if t])
+                self.target_md.content = "\n\n".join([t for t in (warning, ov.overlay_markdown(ovl, self._target_label(target))) if t])
             else:
                 if self._overlay_handle is not None:
                     self._overlay_handle.visible = False
@@ -363,17 +383,25 @@ class TargetTab:
         self.cut_mode = True
         with self._scene_lock, self.server.atomic():
             self._scan_handle = self.server.scene.add_mesh_simple(
-                "/target/scan", vertices=target.vertices.astype(np.float32), faces=target.faces.astype(np.int32),
-                color=ov.TARGET_RGB, side="double", scale=s, position=tuple(pos), cast_shadow=False,
-                receive_shadow=False)
+                "/target/scan",
+                vertices=target.vertices.astype(np.float32),
+                faces=target.faces.astype(np.int32),
+                color=ov.TARGET_RGB,
+                side="double",
+                scale=s,
+                position=tuple(pos),
+                cast_shadow=False,
+                receive_shadow=False,
+            )
             self._scan_handle.on_click(self._guard(self._on_scan_click))
             for h in self._surface.values():
                 h.visible = False
             self.cut_btn.visible = False
             self.cut_cancel_btn.visible = True
         self._publish_overlay()
-        self.notify("Cut a patch", f"click a point on {target.name}: the patch is "
-                    f"{self.patch_size():.1f} mm square (the sheet)", seconds=5.0)
+        self.notify(
+            "Cut a patch", f"click a point on {target.name}: the patch is {self.patch_size():.1f} mm square (the sheet)", seconds=5.0
+        )
 
     def exit_cut_mode(self) -> None:
         self.cut_mode = False
@@ -438,8 +466,13 @@ class TargetTab:
 
     def _substrate_covered(self) -> bool:
         """True while the deviation colormap is drawn in place of the plain substrate (until it is replaced)."""
-        return (self.server is not None and self.overlay is not None and self.target is not None
-                and bool(self.colour_cb.value) and self._alt_view == 0)
+        return (
+            self.server is not None
+            and self.overlay is not None
+            and self.target is not None
+            and bool(self.colour_cb.value)
+            and self._alt_view == 0
+        )
 
     def _fit_warning(self) -> str:
         """ov.fit_warning for the target and the shape shown, kept per (target, weave, pitch)."""

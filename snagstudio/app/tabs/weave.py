@@ -14,13 +14,29 @@ from ..state import DEFAULT_WEAVE_PARAMS, MATERIAL_PRESETS, MAX_SHEET, WEAVE_KIN
 
 log = logging.getLogger("snagstudio.app")
 
-MATERIAL_FIELDS = (("E", "E (MPa)"), ("nu", "ν"), ("t", "thickness t (mm)"), ("w", "ribbon width w (mm)"),
-                   ("d", "gap d (mm)"), ("C_B", "C_B"), ("C_A", "C_A"))
-WEAVE_LABELS = {"M": "Cells M (x)", "N": "Cells N (y)", "n": "Cells per sector side n", "a": "Base a (cells)",
-                "b": "Base b (cells)", "h": "Height h (cells)"}
-WEAVE_HINTS = {"sheet": "flat M x N sheet", "cone": "three n x n sectors around a cube corner (n = 7: the paper's "
-               "21 ribbons)", "saddle": "six n x n sectors around a valence-6 vertex (n = 7: 42 ribbons)",
-               "column": "surface of an a x b x h box, closed by its cover or open at the top"}
+MATERIAL_FIELDS = (
+    ("E", "E (MPa)"),
+    ("nu", "ν"),
+    ("t", "thickness t (mm)"),
+    ("w", "ribbon width w (mm)"),
+    ("d", "gap d (mm)"),
+    ("C_B", "C_B"),
+    ("C_A", "C_A"),
+)
+WEAVE_LABELS = {
+    "M": "Cells M (x)",
+    "N": "Cells N (y)",
+    "n": "Cells per sector side n",
+    "a": "Base a (cells)",
+    "b": "Base b (cells)",
+    "h": "Height h (cells)",
+}
+WEAVE_HINTS = {
+    "sheet": "flat M x N sheet",
+    "cone": "three n x n sectors around a cube corner (n = 7: the paper's 21 ribbons)",
+    "saddle": "six n x n sectors around a valence-6 vertex (n = 7: 42 ribbons)",
+    "column": "surface of an a x b x h box, closed by its cover or open at the top",
+}
 
 
 class WeaveTab:
@@ -30,19 +46,23 @@ class WeaveTab:
         """The Weave tab: the weave's kind and parameters, the ribbon material."""
         g = self._guard
         d = self.state.design
-        self.weave_dd = gui.add_dropdown("Weave", options=WEAVE_KINDS, initial_value=d.weave_kind,
-                                         hint="changing the weave starts an empty pattern (undo brings it back)")
+        self.weave_dd = gui.add_dropdown(
+            "Weave",
+            options=WEAVE_KINDS,
+            initial_value=d.weave_kind,
+            hint="changing the weave starts an empty pattern (undo brings it back)",
+        )
         self.weave_md = gui.add_markdown(self._weave_text(d))
         self.weave_inputs = {}
         for key, label in WEAVE_LABELS.items():
-            value = d.weave_params.get(key, DEFAULT_WEAVE_PARAMS["column" if key in "abh" else
-                                                               "cone" if key == "n" else "sheet"][key])
+            value = d.weave_params.get(key, DEFAULT_WEAVE_PARAMS["column" if key in "abh" else "cone" if key == "n" else "sheet"][key])
             self.weave_inputs[key] = gui.add_number(label, int(value), min=1, max=MAX_SHEET, step=1)
         self.weave_inputs["cover"] = gui.add_checkbox("Cover (closed column)", bool(d.weave_params.get("cover", True)))
         self.size_m, self.size_n = self.weave_inputs["M"], self.weave_inputs["N"]
         self._show_weave_inputs(d.weave_kind)
-        self.preset = gui.add_dropdown("Material preset", options=("custom",) + tuple(MATERIAL_PRESETS),
-                                       initial_value=self._preset_name(d.material))
+        self.preset = gui.add_dropdown(
+            "Material preset", options=("custom",) + tuple(MATERIAL_PRESETS), initial_value=self._preset_name(d.material)
+        )
         self.mat_inputs = {}
         for name, label in MATERIAL_FIELDS:
             self.mat_inputs[name] = gui.add_number(label, float(getattr(d.material, name)), step=1e-4)
