@@ -224,19 +224,11 @@ def parse_weave_spec(text) -> dict:
 def _weave_of_design_file(path) -> dict:
     """The checked weave spec of a design file (:mod:`snagstudio.design_file`: its ``weave`` object); an
     :class:`~snagstudio.errors.InputError` naming the file when it cannot be read or its weave is bad."""
-    import json
 
     from snagstudio.errors import InputError
-    from snagstudio.patterns import read_text_file
+    from snagstudio.patterns import read_design_json
 
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"design file {p} does not exist")
-    text, _ = read_text_file(p, what="design file")
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{p}: not valid JSON: line {exc.lineno}, column {exc.colno}: {exc.msg}") from None
+    data, p = read_design_json(path)
     if not isinstance(data, dict) or "weave" not in data:
         raise InputError(f"{p}: a design file is a JSON object with a 'weave' key")
     try:

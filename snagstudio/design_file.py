@@ -30,7 +30,7 @@ from snagstudio.design import (  # noqa: F401  (Design, TargetRef, sheet_design:
     check_weave_spec,
     sheet_design,
 )
-from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_pattern, read_text_file, write_atomic
+from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_design_json, read_pattern, read_text_file, write_atomic
 
 FORMAT_NAME = "snagstudio-design"
 SCHEMA_VERSION = 1
@@ -191,14 +191,7 @@ def load_design(path, check_target: bool = True) -> Design:
     """
     from snagstudio.errors import InputError
 
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"design file {p} does not exist")
-    text, _ = read_text_file(p, what="design file")
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{p}: not valid JSON: line {exc.lineno}, column {exc.colno}: {exc.msg}") from exc
+    data, p = read_design_json(path)
     try:
         return parse_design(data, source=str(p), base_dir=p.parent, check_target=check_target)
     except InputError:

@@ -58,6 +58,23 @@ def read_text_file(path: str | os.PathLike, what: str = "pattern file") -> tuple
         raise InputError(f"cannot read {what} {p}: {exc.strerror or exc}") from exc
 
 
+def read_design_json(path: str | os.PathLike) -> tuple[object, Path]:
+    """The parsed JSON of a design file and its Path; an :class:`~snagstudio.errors.InputError` naming the
+    file (and the line and column of a JSON error) when it cannot be read."""
+    import json
+
+    from snagstudio.errors import InputError
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"design file {p} does not exist")
+    text, _ = read_text_file(p, what="design file")
+    try:
+        return json.loads(text), p
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{p}: not valid JSON: line {exc.lineno}, column {exc.colno}: {exc.msg}") from None
+
+
 def read_pattern(path: str | os.PathLike) -> np.ndarray:
     """Read a text pattern file; errors name the file."""
     text, p = read_text_file(path)
