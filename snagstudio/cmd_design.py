@@ -11,7 +11,7 @@
 ``column:AxBxH`` (closed), ``column:AxBxH,open``, ``sheet:MxN``, or a design ``.json`` file whose weave
 is used (:func:`snagstudio.design.parse_weave_spec`). The paper's elbow example is a cone.
 
-``--method`` picks the search (:mod:`solver.search`): ``descent`` (the default) or
+``--method`` picks the search (:mod:`solver.design.search`): ``descent`` (the default) or
 ``paper-ga`` (the paper's GA with its settings; also chosen when ``--population`` or ``--generations``
 is given without ``--method``). ``--max-solves N`` (cache hits are free) and ``--time-limit S`` end the
 search cleanly with the best pattern found; both count the whole run, including what came before a

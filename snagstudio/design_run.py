@@ -1,7 +1,7 @@
 """design_run.py
 ----------------
-One inverse-design run, as a library function: target -> fitness (paper eq. (4), :mod:`solver.fitness`) ->
-search (:func:`solver.search.run_search`: ``descent`` by default, or the paper's GA) -> the best
+One inverse-design run, as a library function: target -> fitness (paper eq. (4), :mod:`solver.design.fitness`) ->
+search (:func:`solver.design.search.run_search`: ``descent`` by default, or the paper's GA) -> the best
 pattern re-solved at the final preset, with every file a run keeps in its folder.
 
 :func:`run_design` is what ``snagstudio design`` (:mod:`snagstudio.cmd_design`) and the web app's Inverse tab
@@ -152,7 +152,7 @@ class DesignResult:
         Its fitness at the final preset.
     parts : dict
         ``deviation`` (mm²), ``sparsity`` (Σθ), ``lam``, ``hausdorff`` (mm) of the best pattern.
-    ga : solver.inverse.GAResult
+    ga : solver.design.state.GAResult
     out : Path
     """
 
@@ -170,19 +170,19 @@ def resolve_options(ga_options=None, population: int | None = None, generations:
 
     One rule for every path: ``population``, ``generations`` and ``seed`` replace the fields of
     ``ga_options`` when given (not None). The elite count and the seeded rows follow the population
-    size by the paper's proportions (:func:`solver.inverse.paper_proportions`: 5 % elites, half the
+    size by the paper's proportions (:func:`solver.design.state.paper_proportions`: 5 % elites, half the
     population seeded) unless they were set explicitly in ``ga_options``; an explicit value that
     does not fit the population is a ValueError naming both.
 
     Returns
     -------
-    solver.inverse.GAOptions
+    solver.design.state.GAOptions
     """
     from solver.design.state import GAOptions
 
     base = ga_options if ga_options is not None else GAOptions()
     if not isinstance(base, GAOptions):
-        raise ValueError(f"ga_options must be a solver.inverse.GAOptions, got {type(base).__name__}")
+        raise ValueError(f"ga_options must be a solver.design.state.GAOptions, got {type(base).__name__}")
     changes = {k: v for k, v in (("population_size", population), ("max_generations", generations), ("seed", seed)) if v is not None}
     try:
         return base.replace(**changes) if changes else base
@@ -249,10 +249,10 @@ def run_design(
         Solver preset during the search (default ``final``; ``preview`` is about 1.5 x faster but ranks
         differently, see docs/inverse.md); when it differs from ``final_preset`` the ``top_k`` best patterns are
         re-solved at ``final_preset``, otherwise only the best one (for its mesh).
-    ga_options : solver.inverse.GAOptions, optional
+    ga_options : solver.design.state.GAOptions, optional
         All GA settings (paper defaults when omitted); ``population``/``generations``/``seed``
         given here override their fields.
-    search_options : solver.search.SearchOptions, optional
+    search_options : solver.design.search.SearchOptions, optional
         Settings of the ``descent`` method (default ``SearchOptions(method, seed)``); a
         resumed run keeps its checkpoint's.
     progress : bool
@@ -266,9 +266,9 @@ def run_design(
         Refuse (ValueError) a sheet whose flat size is less than half or more than twice the target's
         (:func:`check_weave_fits_target`): its fitness would not say how well it makes the target.
     method : str, optional
-        ``"descent"`` or ``"paper-ga"`` (:data:`solver.search.METHODS`). Default: the
+        ``"descent"`` or ``"paper-ga"`` (:data:`solver.design.search.METHODS`). Default: the
         checkpoint's method on resume, ``"paper-ga"`` when GA settings (``population``, ``generations``,
-        ``ga_options``) are given, else :data:`solver.search.DEFAULT_METHOD`.
+        ``ga_options``) are given, else :data:`solver.design.search.DEFAULT_METHOD`.
     max_solves : int, optional
         End the search after this many solves (cache hits free), counted over the whole run.
     time_limit : float, optional
@@ -373,7 +373,7 @@ def run_design(
             options = resume_state.options
         elif search_options is not None:
             if not isinstance(search_options, SearchOptions):
-                raise ValueError(f"search_options must be a solver.search.SearchOptions, got {type(search_options).__name__}")
+                raise ValueError(f"search_options must be a solver.design.search.SearchOptions, got {type(search_options).__name__}")
             options = dataclasses.replace(search_options, method=method)
         else:
             options = SearchOptions(method=method, seed=0 if seed is None else seed)

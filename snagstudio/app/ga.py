@@ -2,8 +2,8 @@
 --------
 Inverse-design runs inside the app server, with no viser in sight.
 
-A :class:`GARun` runs :func:`snagstudio.design_run.run_design` (the search of ``solver.search`` on the
-paper's fitness, ``solver.fitness``: ``descent`` by default, or the paper's GA) on its own
+A :class:`GARun` runs :func:`snagstudio.design_run.run_design` (the search of ``solver.design.search`` on the
+paper's fitness, ``solver.design.fitness``: ``descent`` by default, or the paper's GA) on its own
 thread, so a run lives in the server and survives a closed browser tab. The run writes a checkpoint after
 every generation or search step into its folder; a stopped run (or one cut short by a server restart) is
 resumed from it with :meth:`GARun.resume`. The app reads :meth:`GARun.status` (a snapshot copied under a
@@ -62,7 +62,7 @@ class GAStatus:
     weave_spec : dict or None
         The run's weave, e.g. ``{"kind": "cone", "n": 4}`` (a design file's weave object).
     method : str
-        Search method (:data:`solver.search.METHODS`).
+        Search method (:data:`solver.design.search.METHODS`).
     max_solves : int or None
         The run's solve budget (cache hits free); None: none (the paper's GA ends by its generations).
     """
@@ -241,11 +241,11 @@ class GARun:
             The weave as a design file's weave object (``{"kind": "sheet", "M": 9, "N": 9}``, ``{"kind": "cone",
             "n": 4}``).
         method : str
-            One of :data:`solver.search.METHODS`.
-        options : solver.inverse.GAOptions (paper-ga) or solver.search.SearchOptions (descent), optional
+            One of :data:`solver.design.search.METHODS`.
+        options : solver.design.state.GAOptions (paper-ga) or solver.design.search.SearchOptions (descent), optional
             The library's settings of the method (defaults: the paper's GA, ``SearchOptions(method)``).
         lam : float, optional
-            Sparsity weight λ, mm² per snag (default :data:`solver.fitness.DEFAULT_LAMBDA`, the paper's 0.3).
+            Sparsity weight λ, mm² per snag (default :data:`solver.design.fitness.DEFAULT_LAMBDA`, the paper's 0.3).
         workers : int
             Worker processes; 0: every core, 1: in the server process.
         max_solves : int, optional

@@ -6,7 +6,7 @@ legend, and where the registered target is drawn in the scene.
 
 The numbers come from the core: :func:`solver.smooth.smoothed_surface` (snag tops and walls removed),
 :func:`solver.deviation.shape_deviation` (rigid registration + exact point-to-surface distance),
-:func:`solver.model.ribbons.mean_ribbon_length` (L̄) and the fitness of :mod:`solver.fitness`
+:func:`solver.model.ribbons.mean_ribbon_length` (L̄) and the fitness of :mod:`solver.design.fitness`
 (L = (1/Q) Σ d_q² + λ Σ θ_p).
 """
 
@@ -224,7 +224,7 @@ def compute_overlay(shape, target, lam: float | None = None, initial=None) -> Ov
         Needs nodes, triangles, triangle_kind, weave, theta, material.
     target : solver.deviation.Target
     lam : float, optional
-        Sparsity weight λ (default the paper's, ``solver.fitness.DEFAULT_LAMBDA``).
+        Sparsity weight λ (default the paper's, ``solver.design.fitness.DEFAULT_LAMBDA``).
     initial : (rotation (3, 3) float, translation (3,) float), optional
         Warm start: refine only this pose (e.g. the previous edit's registration) instead of the global
         search from the principal-axes candidates (``solver.registration.register(initial=...,

@@ -2,8 +2,8 @@
 ------------
 The Inverse tab: an inverse-design run (:class:`snagstudio.app.ga.GARun`, which runs
 :func:`snagstudio.design_run.run_design`) on the current weave, material and target. The method is the
-library's default (:data:`solver.search.DEFAULT_METHOD`) unless another is chosen; the paper's GA is one option
-away with the paper's settings (:class:`solver.inverse.GAOptions`). A solve budget bounds the run (cache hits are
+library's default (:data:`solver.design.search.DEFAULT_METHOD`) unless another is chosen; the paper's GA is one option
+away with the paper's settings (:class:`solver.design.state.GAOptions`). A solve budget bounds the run (cache hits are
 free); progress shows best L and solves used, and a plot shows best L against solves. The run's best pattern
 so far is solved on its own worker and drawn behind the board.
 
@@ -158,8 +158,8 @@ class InverseTab:
         self._show_ga_estimate()
 
     def run_settings(self) -> dict:
-        """The Inverse tab's run: ``method``, ``options`` (the library's :class:`solver.inverse.GAOptions` or
-        :class:`solver.search.SearchOptions`), ``lam``, ``workers`` and ``max_solves`` (None: no budget), as
+        """The Inverse tab's run: ``method``, ``options`` (the library's :class:`solver.design.state.GAOptions` or
+        :class:`solver.design.search.SearchOptions`), ``lam``, ``workers`` and ``max_solves`` (None: no budget), as
         :meth:`GARun.start` takes them. ValueError naming a bad setting."""
         from solver.design.search import SearchOptions
 
