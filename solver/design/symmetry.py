@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.align import aligned_distance
 from ..morph import solve
 from .state import pack
 
@@ -152,17 +153,8 @@ def weave_symmetries(weave, material=None, seed: int = 0, tol: float = 1e-6) -> 
             if base is None:
                 base = np.asarray(solve(theta, weave=weave, material=material).point_positions)
             other = np.asarray(solve(image, weave=weave, material=material).point_positions)[pmap]
-            if rigid_rms(base, other) <= tol * float(np.nanmax(np.ptp(base, axis=0))):
+            rms = float(np.sqrt(np.nanmean(aligned_distance(base, other) ** 2)))
+            if rms <= tol * float(np.max(np.nanmax(base, axis=0) - np.nanmin(base, axis=0))):
                 kept.append((cmap, pmap))
     cell_maps = np.array([c for c, _ in cands], dtype=np.int64).reshape(len(cands), P)
     return Symmetries(maps=kept, cell_maps=cell_maps)
-
-
-def rigid_rms(a: np.ndarray, b: np.ndarray) -> float:
-    """Rms distance of corresponding points after the best proper rigid motion of ``a`` onto ``b``
-    (Kabsch; rows with a NaN in either are left out). a, b : (V, 3) float; mm."""
-    ok = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1)
-    a, b = a[ok] - a[ok].mean(axis=0), b[ok] - b[ok].mean(axis=0)
-    U, _, Vt = np.linalg.svd(a.T @ b)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return float(np.sqrt(np.mean(np.sum((a @ (U @ D @ Vt) - b) ** 2, axis=1))))
