@@ -287,15 +287,7 @@ def run_ga(
             if callback is not None and callback(state) is True:
                 state.done = "stopped by callback"
 
-    h = state.history
-    return GAResult(
-        best_theta=state.best_theta.copy(),
-        best_score=state.best_score,
-        state=state,
-        reason=state.done,
-        n_evaluations=h["evaluations"][-1],
-        n_requests=h["requests"][-1],
-    )
+    return GAResult.of(state)
 
 
 #: reasons of an end that a resume continues from (a stop request or a budget, not convergence)

@@ -520,12 +520,4 @@ def run_search(
         state.population, state.scores = state.best_theta[None].copy(), np.array([state.best_score])
     if callback is not None:
         callback(state)
-    h = state.history
-    return GAResult(
-        best_theta=state.best_theta.copy(),
-        best_score=state.best_score,
-        state=state,
-        reason=state.done,
-        n_evaluations=h["evaluations"][-1] if h["evaluations"] else 0,
-        n_requests=h["requests"][-1] if h["requests"] else 0,
-    )
+    return GAResult.of(state)

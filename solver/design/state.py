@@ -336,6 +336,20 @@ class GAResult:
     n_evaluations: int
     n_requests: int
 
+    @classmethod
+    def of(cls, state) -> "GAResult":
+        """The result a finished run's ``state`` (a GAState or SearchState) holds: its best pattern, why it
+        stopped and its cumulative counts (0 before any evaluation)."""
+        h = state.history
+        return cls(
+            best_theta=state.best_theta.copy(),
+            best_score=state.best_score,
+            state=state,
+            reason=state.done,
+            n_evaluations=h["evaluations"][-1] if h["evaluations"] else 0,
+            n_requests=h["requests"][-1] if h["requests"] else 0,
+        )
+
     @property
     def cache_hit_rate(self) -> float:
         return 1.0 - self.n_evaluations / self.n_requests if self.n_requests else 0.0
