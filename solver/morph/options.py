@@ -7,7 +7,7 @@ What a solve is asked for: :class:`SolverOptions` (tolerances, step control, tan
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -158,6 +158,20 @@ PLAIN_STEPS = {
     "final_hold": False,
 }
 
+_FINAL = SolverOptions(
+    mixed=True,
+    plain_if_indefinite=True,
+    hold=True,
+    max_step=0.375,
+    final_iter=30,
+    grow=1.4,
+    tol_increment=1e-5,
+    indefinite_cuts=2,
+    snap_window=0.004,
+    post_snap_step=0.02,
+    final_hold=True,
+)
+
 PRESETS: dict[str, SolverOptions] = {
     # the mixed tangent, handing over to the plain one wherever a Newton iterate's tangent is not positive
     # definite: on 262 test scenes (random 9 x 9 to 15 x 15, 7 x 7 bistable sheets, 3D weaves, the paper's
@@ -168,34 +182,9 @@ PRESETS: dict[str, SolverOptions] = {
     # once (the plain tangent almost always failed there after 8 iterations); near folds, a fold bracketed within
     # 0.004 snaps at once, the step after a snap is 0.02, and a last increment that jumped is approached in halves
     # (a window of 0.01 sent one GA pattern 18 mm off). benchmarks/path_check.py judges these against the reference
-    "final": SolverOptions(
-        mixed=True,
-        plain_if_indefinite=True,
-        hold=True,
-        max_step=0.375,
-        final_iter=30,
-        grow=1.4,
-        tol_increment=1e-5,
-        indefinite_cuts=2,
-        snap_window=0.004,
-        post_snap_step=0.02,
-        final_hold=True,
-    ),
+    "final": _FINAL,
     # the same path to a looser residual
-    "preview": SolverOptions(
-        tol=1e-5,
-        mixed=True,
-        plain_if_indefinite=True,
-        hold=True,
-        max_step=0.375,
-        final_iter=60,
-        grow=1.4,
-        tol_increment=1e-5,
-        indefinite_cuts=2,
-        snap_window=0.004,
-        post_snap_step=0.02,
-        final_hold=True,
-    ),
+    "preview": replace(_FINAL, tol=1e-5, final_iter=60),
     # the oracle keeps the plainest step control: fixed fine steps, cut-only, snaps only below min_step,
     # the displacement-form Newton tangent
     "reference": SolverOptions(
