@@ -20,6 +20,7 @@ from solver.design.ga import run_ga
 from solver.model.weaves3d import column, cone
 from snagstudio import patterns3d as P3
 from snagstudio.design import build_weave, parse_weave_spec, weave_spec_text
+from known_targets import known_target
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -256,18 +257,12 @@ def test_process_pool_uses_the_fork_server():
 # --------------------------------------------------- inverse design finds a known pattern on a cone
 def _cone_known_target(n=4, noise=0.05, seed=0):
     """Target = filled rest shape of a known 2-snag pattern of cone(n), with noise and a rigid motion."""
-    from solver.geometry.registration import rotation_matrix
-    from solver.geometry.smooth import filled_surface
-
     w = cone(n)
     theta = np.zeros(w.n_cells, bool)
     for face, row, col in ((0, 1, 1), (1, n - 2, 1)):  # two sectors, off the folds
         theta[np.flatnonzero((w.address == [face, row, col]).all(axis=1))[0]] = True
-    surf = filled_surface(solver.solve(theta, weave=w, preset="final"))
-    rng = np.random.default_rng(seed)
-    R = rotation_matrix(rng.normal(size=3))
-    V = surf.nodes @ R.T + rng.normal(scale=20.0, size=3) + rng.normal(scale=noise, size=surf.nodes.shape)
-    return w, theta, V, surf.triangles
+    V, F = known_target(theta, weave=w, rng=np.random.default_rng(seed), noise=noise)
+    return w, theta, V, F
 
 
 def test_ga_on_a_cone_matches_a_known_pattern_target():

@@ -15,6 +15,7 @@ from solver.design import ga, operators, state
 from solver.design.state import GAOptions, GAState
 from solver.design.ga import run_ga
 import oracles
+from known_targets import known_target
 
 
 # ---------------------------------------------------------------------------------------------
@@ -343,19 +344,6 @@ def test_local_search_option_reaches_optimum_and_resumes(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # the real fitness (paper eq. 3) on tiny sheets: targets made from known patterns
 # ---------------------------------------------------------------------------------------------
-
-
-def known_target(pattern, noise=0.05, seed=0):
-    """Target = filled smoothed rest shape of a known pattern, with noise and a random rigid motion."""
-    import solver
-    from solver.geometry.registration import rotation_matrix
-    from solver.geometry.smooth import filled_surface
-
-    surf = filled_surface(solver.solve(np.asarray(pattern, bool), preset="final"))
-    rng = np.random.default_rng(seed)
-    R = rotation_matrix(rng.normal(size=3))
-    V = surf.nodes @ R.T + rng.normal(scale=20.0, size=3) + rng.normal(scale=noise, size=surf.nodes.shape)
-    return V, surf.triangles
 
 
 KNOWN3 = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0]], bool)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import solver
+from known_targets import NOISE, known_target
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -56,19 +57,19 @@ def test_targets_are_the_noisy_moved_rest_shape_of_their_pattern(recovery, tmp_p
         fit = SnagFitness(t["V"], t["F"], t["weave"])
         known = fit.evaluate(t["theta"])
         # the registration undoes the rigid motion; what is left is the 0.05 mm noise (0.0025 mm²)
-        assert known.deviation < 4 * recovery.NOISE**2
+        assert known.deviation < 4 * NOISE**2
         assert fit(np.zeros(49, bool)).value > known.value + 0.3
     again = recovery.build_targets([("7x7", 2)], tmp_path / "again")
     assert all(np.array_equal(a["V"], b["V"]) for a, b in zip(targets, again))  # fixed seeds
 
 
 @pytest.fixture(scope="module")
-def target3(tmp_path_factory, recovery):
+def target3(tmp_path_factory):
     import trimesh
 
     theta = np.zeros(9, bool)
     theta[4] = True
-    V, F = recovery.make_target(solver.sheet(3), theta, np.random.default_rng(1))
+    V, F = known_target(theta, weave=solver.sheet(3), rng=np.random.default_rng(1))
     path = tmp_path_factory.mktemp("t") / "target.ply"
     trimesh.Trimesh(V, F, process=False).export(path)
     return path
