@@ -127,30 +127,14 @@ def test_bad_options_are_refused(tmp_path):
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+# panels a, b and e of Fig. 4, six solves: run once, then rebuilt from its CSV
+TINY_STUDY = ["--panels", "abe", "--N", "3", "--m-values", "5,7", "--m-fixed", "7", "--E-factors", "0.1,10", "--measure", "circle"]
+
+
 @pytest.mark.slow
 def test_tiny_study_writes_finite_outputs(tmp_path):
     out = tmp_path / "study"
-    args = parse(
-        [
-            "--panels",
-            "abe",
-            "--N",
-            "3",
-            "--m-values",
-            "5,7",
-            "--m-fixed",
-            "7",
-            "--E-factors",
-            "0.1,10",
-            "--measure",
-            "circle",
-            "--workers",
-            "2",
-            "--no-progress",
-            "--out",
-            str(out),
-        ]
-    )
+    args = parse(TINY_STUDY + ["--workers", "2", "--no-progress", "--out", str(out)])
     assert cmd_scaling.run(args) == 0
     with open(out / "runs.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -173,31 +157,7 @@ def test_tiny_study_writes_finite_outputs(tmp_path):
 
     # plots and tables rebuilt from the CSV alone are the same tables
     again = tmp_path / "again"
-    assert (
-        cmd_scaling.run(
-            parse(
-                [
-                    "--panels",
-                    "abe",
-                    "--N",
-                    "3",
-                    "--m-values",
-                    "5,7",
-                    "--m-fixed",
-                    "7",
-                    "--E-factors",
-                    "0.1,10",
-                    "--measure",
-                    "circle",
-                    "--out",
-                    str(again),
-                    "--from-csv",
-                    str(out / "runs.csv"),
-                ]
-            )
-        )
-        == 0
-    )
+    assert cmd_scaling.run(parse(TINY_STUDY + ["--out", str(again), "--from-csv", str(out / "runs.csv")])) == 0
     assert (again / "slopes.md").read_text().split("## Runs:")[0] == md.split("## Runs:")[0]
     assert (again / "fig4_circle.png").stat().st_size > 10_000
     with pytest.raises(FileNotFoundError):
