@@ -63,33 +63,35 @@ def test_largest_piece(tmp_path):
     assert load_target(p, largest=True).n_faces == len(a.faces)
 
 
-def test_bad_files(tmp_path):
+BAD_FILES = [
+    ("empty.stl", "", "empty"),
+    ("junk.obj", "this is not a mesh\n", "no triangles"),
+    (
+        "cloud.ply",
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n",
+        "no triangles",
+    ),
+    ("nan.obj", "v 0 0 0\nv 10 0 0\nv nan 10 0\nf 1 2 3\n", "non-finite"),
+    ("huge.obj", "v 0 0 0\nv 1e9 0 0\nv 0 1e9 0\nf 1 2 3\n", "mm across"),
+]
+
+
+@pytest.mark.parametrize("name, text, message", BAD_FILES, ids=[b[0] for b in BAD_FILES])
+def test_bad_files(tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_target(path)
+
+
+def test_missing_file_and_unknown_units(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_target(tmp_path / "missing.stl")
-    empty = tmp_path / "empty.stl"
-    empty.write_bytes(b"")
-    with pytest.raises(ValueError, match="empty"):
-        load_target(empty)
-    junk = tmp_path / "junk.obj"
-    junk.write_text("this is not a mesh\n")
-    with pytest.raises(ValueError, match="no triangles"):
-        load_target(junk)
-    cloud = tmp_path / "cloud.ply"
-    cloud.write_text(
-        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
-    )
-    with pytest.raises(ValueError, match="no triangles"):
-        load_target(cloud)
-    nan = tmp_path / "nan.obj"
-    nan.write_text("v 0 0 0\nv 10 0 0\nv nan 10 0\nf 1 2 3\n")
-    with pytest.raises(ValueError, match="non-finite"):
-        load_target(nan)
-    huge = tmp_path / "huge.obj"
-    huge.write_text("v 0 0 0\nv 1e9 0 0\nv 0 1e9 0\nf 1 2 3\n")
-    with pytest.raises(ValueError, match="mm across"):
-        load_target(huge)
+    good = tmp_path / "good.obj"
+    good.write_text("v 0 0 0\nv 10 0 0\nv 0 10 0\nf 1 2 3\n")
+    assert load_target(good).n_faces == 1
     with pytest.raises(ValueError, match="units"):
-        load_target(huge, units="furlong")
+        load_target(good, units="furlong")
 
 
 # ---------------------------------------------------------------------------------- patches
