@@ -135,6 +135,15 @@ def _triangle_point(px, py, pz, f, A, AB, AC):
     return math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2), qx, qy, qz
 
 
+def _first_bound(px, py, pz, f, A, AB, AC):
+    """(distance, face, x, y, z): face f (when >= 0) and its closest point to (px, py, pz), the bound a walk
+    starts from; (inf, -1, 0, 0, 0) when there is no face to start from."""
+    if f < 0:
+        return np.inf, -1, 0.0, 0.0, 0.0
+    d, x, y, z = _triangle_point(px, py, pz, f, A, AB, AC)
+    return d, f, x, y, z
+
+
 def _box_d2(lo, hi, nd, px, py, pz):
     """Squared distance from a point to box nd (0 inside)."""
     ex = max(lo[nd, 0] - px, 0.0, px - hi[nd, 0])
@@ -243,10 +252,7 @@ def _closest_kernel(P, hint, lo, hi, child, start, count, order, A, AB, AC, C, N
     keys = np.empty(0)
     for i in range(P.shape[0]):
         px, py, pz = P[i, 0], P[i, 1], P[i, 2]
-        bd, bf, bx, by, bz = np.inf, -1, 0.0, 0.0, 0.0
-        if hint[i] >= 0:
-            bf = hint[i]
-            bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
+        bd, bf, bx, by, bz = _first_bound(px, py, pz, hint[i], A, AB, AC)
         bd, bf, bx, by, bz, _ = _walk_point(
             px, py, pz, bd, bf, bx, by, bz, ids, keys, lo, hi, child, start, count, order, A, AB, AC, C, N, R, H, prune, tiny, stack, sd2
         )
@@ -278,10 +284,7 @@ def _tracked_kernel(
     searched = 0
     for i in range(P.shape[0]):
         px, py, pz = P[i, 0], P[i, 1], P[i, 2]
-        bd, bf, bx, by, bz = np.inf, -1, 0.0, 0.0, 0.0
-        if prev[i] >= 0:
-            bf = prev[i]
-            bd, bx, by, bz = _triangle_point(px, py, pz, bf, A, AB, AC)
+        bd, bf, bx, by, bz = _first_bound(px, py, pz, prev[i], A, AB, AC)
         nb = nbox[i]
         ok = nb >= 0 and bf >= 0
         if ok:
