@@ -35,6 +35,7 @@ from solver.numerics import linsolve  # noqa: E402
 from solver import morph  # noqa: E402
 from solver.model.material import Material  # noqa: E402
 from solver.model.weave import sheet  # noqa: E402
+from report import write_markdown  # noqa: E402
 from scenes import several_blocks  # noqa: E402
 
 
@@ -115,24 +116,17 @@ def main() -> None:
                 rows.append(row)
                 print(row, flush=True)
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    keys = list(rows[0])
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    lines = [
-        "# Smoothed-aggregation AMG + CG against the block LDLᵀ on the solver's tangents",
-        "",
+    header = (
+        "# Smoothed-aggregation AMG + CG against the block LDLᵀ on the solver's tangents\n\n"
         f"`python benchmarks/amg.py --sizes {' '.join(map(str, args.sizes))} --maxiter {args.maxiter}`, "
         f"{time.strftime('%Y-%m-%d')}, pyamg {pyamg.__version__}, load average {load:.1f}. "
         "its_*: CG iterations until pyamg's residual history (CG's recursively updated residual) first falls "
         "below that fraction of ‖b‖ (or the best it reached in `--maxiter`); final_rel_residual: ‖A x − b‖ / ‖b‖ "
-        "recomputed at the end; block_ldlt_ms: refactor + solve of the same matrix, median of 5.",
-        "",
-        "| " + " | ".join(keys) + " |",
-        "|" + "---|" * len(keys),
-    ]
-    lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
-    (out / "amg.md").write_text("\n".join(lines) + "\n")
+        "recomputed at the end; block_ldlt_ms: refactor + solve of the same matrix, median of 5."
+    )
+    out = Path(args.out)
+    write_markdown(out / "amg.md", header, list(rows[0]), rows)
     print(f"wrote {out / 'amg.md'}")
 
 

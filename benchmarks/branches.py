@@ -17,14 +17,13 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 import solver
-from report import commit, machine, write_csv, write_markdown
+from report import measured, write_csv, write_markdown
 
 
 def cases() -> dict[str, np.ndarray]:
@@ -95,11 +94,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "branches.csv", rows)
     cols = list(rows[0])
-    load1 = os.getloadavg()[0]
     header = (
-        f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average "
-        f"{load0:.1f} at the start and {load1:.1f} at the end; `python benchmarks/branches.py "
-        f"{' '.join(sys.argv[1:])}`: medians of {args.repeat} warm solves per variant, round-robin. "
+        f"{measured(load0)}: medians of {args.repeat} warm solves per variant, round-robin. "
         "stable: the default rest shape (a stable equilibrium reached along the path); path_end: "
         "`stable=False`, the path followed to λ = 1; path_end_stable: whether that end point's tangent "
         "is positive definite; max_node_distance_mm: largest distance of a node between the two shapes "

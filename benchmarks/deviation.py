@@ -38,6 +38,7 @@ import solver  # noqa: E402
 from solver.geometry import targets as st  # noqa: E402
 from solver.measure.deviation import shape_deviation  # noqa: E402
 from snagstudio.targets import load_target  # noqa: E402
+from report import write_markdown  # noqa: E402
 
 
 def rest_shape(M: int):
@@ -169,26 +170,20 @@ def main(argv=None) -> int:
     ]
     if base is not None:
         head += [f"{args.baseline} full ms", f"{args.baseline} full CPU ms", "CPU ratio", f"{args.baseline} rms mm"]
-    lines = [
-        "# Deviation benchmark",
-        "",
+    header = (
+        "# Deviation benchmark\n\n"
         f"`python benchmarks/deviation.py --repeat {args.repeat} --sizes {args.sizes}"
         + (f" --baseline {args.baseline}" if args.baseline else "")
         + f"`; median of {args.repeat} runs after a warm-up (wall clock, and CPU time of the thread). "
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
         f"Python {platform.python_version()}, numpy {np.__version__}, geometry kernels {geometry_kernels()}; load average at the start "
-        f"{load0[0]:.1f} (1 min), at the end {os.getloadavg()[0]:.1f} (1 min), {os.getloadavg()[1]:.1f} (5 min).",
-        "",
+        f"{load0[0]:.1f} (1 min), at the end {os.getloadavg()[0]:.1f} (1 min), {os.getloadavg()[1]:.1f} (5 min).\n\n"
         "Rest shapes: " + "; ".join(f"{M}x{M}: {src}" for M, (_, src) in shapes.items()) + ". "
         "'full' = global registration (principal-axes candidates with flips) + exact refinement + per-node "
         "distances (shape_deviation, smoothed surface included); 'warm' = refinement from the pose found before "
-        "(the GA case). rms = sqrt(mean d_q^2). 'prepare' = building the Target.",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
-    ] + ["| " + " | ".join(r) + " |" for r in rows]
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text("\n".join(lines) + "\n")
+        "(the GA case). rms = sqrt(mean d_q^2). 'prepare' = building the Target."
+    )
+    write_markdown(Path(args.out), header, head, [dict(zip(head, r)) for r in rows])
     print(f"wrote {args.out}")
     return 0
 

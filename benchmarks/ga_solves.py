@@ -13,7 +13,6 @@ best fitness after each generation and the cumulative number of solves (cache hi
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import sys
 import time
@@ -25,8 +24,10 @@ import solver
 from solver.design.fitness import SnagFitness
 from solver.design.state import GAOptions
 from solver.design.ga import run_ga
-from solver.geometry.registration import rotation_matrix
-from solver.geometry.smooth import filled_surface
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the known-pattern targets the tests use too
+from known_targets import known_target  # noqa: E402
+from report import command, conditions, write_csv, write_markdown  # noqa: E402
 
 
 def known_patterns() -> dict[str, np.ndarray]:
@@ -41,15 +42,6 @@ def known_patterns() -> dict[str, np.ndarray]:
     p[3, 1:5] = True
     out["1 x 4 strip"] = p
     return out
-
-
-def known_target(pattern: np.ndarray, noise: float = 0.05, seed: int = 0):
-    """(vertices (m, 3) float, faces (f, 3) int): the filled rest shape of ``pattern``, noisy, moved."""
-    surf = filled_surface(solver.solve(pattern, preset="final"))
-    rng = np.random.default_rng(seed)
-    R = rotation_matrix(rng.normal(size=3))
-    V = surf.nodes @ R.T + rng.normal(scale=20.0, size=3) + rng.normal(scale=noise, size=surf.nodes.shape)
-    return V, surf.triangles
 
 
 def main() -> None:
@@ -108,10 +100,7 @@ def main() -> None:
                 print(summary[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "ga_solves.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "ga_solves.csv", rows)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -138,20 +127,13 @@ def main() -> None:
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "ga_solves.png", dpi=110)
-    cols = list(summary[0])
-    lines = [
-        f"Measured {time.strftime('%Y-%m-%d')}, 2 cores, load average {load0:.1f} at the start, "
-        f"{time.perf_counter() - t_start:.0f} s in all; `python benchmarks/ga_solves.py {' '.join(sys.argv[1:])}`: "
+    header = (
+        f"Measured {conditions(load0, t_start)}; {command()}: "
         f"population {args.population}, {args.generations} generations, paper proportions for elites and seeded "
         "rows, preset final, λ = 0.3; targets from known 7 x 7 patterns (0.05 mm noise, random rigid motion). "
-        "Curves: `ga_solves.png`.",
-        "",
-        "| " + " | ".join(cols) + " |",
-        "|" + "---|" * len(cols),
-    ]
-    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in summary]
-    (out / "ga_solves.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+        "Curves: `ga_solves.png`."
+    )
+    print(write_markdown(out / "ga_solves.md", header, list(summary[0]), summary), end="")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 import solver  # noqa: E402
 from solver.numerics import linsolve  # noqa: E402
 from solver import morph
+from report import conditions, write_text  # noqa: E402
 from scenes import size_scenes  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -91,13 +92,10 @@ def main() -> None:
         linsolve.Factor._block = block
     text = (
         "# Block factorization: one thread against two, inside `final` solves\n\n"
-        f"`python benchmarks/ldl_threads.py --pairs {args.pairs}` on {time.strftime('%Y-%m-%d')}, 2 cores, load "
-        f"average {load0:.1f} at the start, {time.perf_counter() - t_start:.0f} s in all. Per factorization: the "
+        f"`python benchmarks/ldl_threads.py --pairs {args.pairs}` on {conditions(load0, t_start)}. Per factorization: the "
         "time in `Factor._block` (scatter and numeric factorization) over the solve's factorizations.\n\n" + "\n".join(lines) + "\n"
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "ldl_threads.md").write_text(text)
-    print(text)
+    print(write_text(args.out / "ldl_threads.md", text))
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ import argparse
 import csv
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -35,15 +34,16 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(1, str(ROOT / "tests"))  # the known-pattern targets the tests use too
+sys.path.insert(2, str(ROOT / "benchmarks"))
 
 import solver  # noqa: E402
 from solver.design.fitness import SnagFitness  # noqa: E402
-from solver.geometry.registration import rotation_matrix  # noqa: E402
 from solver.design.search import cell_neighbours, run_search  # noqa: E402
-from solver.geometry.smooth import filled_surface  # noqa: E402
+from known_targets import known_target  # noqa: E402
+from report import commit, write_csv  # noqa: E402
 
 SUCCESS_MARGIN = 0.05  # mm²: success is L <= L_known + this
-NOISE = 0.05  # mm
 BUDGETS = {"7x7": 1500, "9x9": 3000, "13x13": 4000, "cone5": 3000}
 QUICK_BUDGETS = {"7x7": 800, "9x9": 1000, "13x13": 1500, "cone5": 800}
 #: targets per family: (family, how many, layouts cycled)
@@ -123,14 +123,6 @@ def make_pattern(weave, layout: str, rng) -> np.ndarray:
     return theta if ok else None
 
 
-def make_target(weave, theta, rng):
-    """(vertices (m, 3) float mm, faces (f, 3) int): filled rest shape of theta, noisy, rigidly moved."""
-    surf = filled_surface(solver.solve(theta, weave=weave, preset="final"))
-    R = rotation_matrix(rng.normal(size=3))
-    V = surf.nodes @ R.T + rng.normal(scale=20.0, size=3) + rng.normal(scale=NOISE, size=surf.nodes.shape)
-    return V, np.asarray(surf.triangles)
-
-
 def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
     """The known-pattern targets (written to out_dir as PLY + pattern), generated from one seed."""
     import trimesh
@@ -147,7 +139,7 @@ def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
             if theta is None:
                 continue
             try:
-                V, F = make_target(weave, theta, rng)
+                V, F = known_target(theta, weave=weave, rng=rng)
             except (solver.SolverError, solver.NoTrivialShape) as exc:  # not a target; draw the next one
                 print(f"  skipped a {layout} pattern on {fam}: {exc}", flush=True)
                 continue
@@ -280,22 +272,9 @@ def _fmt(v, nd=2):
     return "—" if v is None else f"{v:.{nd}f}"
 
 
-def _commit() -> str:
-    try:
-        return (
-            subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip() or "?"
-        )
-    except OSError:
-        return "?"
-
-
 def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
     out.mkdir(parents=True, exist_ok=True)
-    keys = list(rows[0])
-    with open(out / "recovery.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "recovery.csv", rows)
     with open(out / "recovery_curves.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["target", "method", "seed", "solves", "best_L"])
@@ -306,7 +285,7 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
                 w.writerow([tname, method, seed, int(i) + 1, f"{c[i]:.6g}"])
     methods = list(dict.fromkeys(r["method"] for r in rows))
     fams = list(dict.fromkeys(r["family"] for r in rows))
-    commit = getattr(args, "_commit", None) or _commit()
+    at_commit = getattr(args, "_commit", None) or commit()
     # one line per invocation; --merge keeps the earlier ones
     log_path = out / "recovery_runs.log"
     runs = log_path.read_text().splitlines() if (args.merge and log_path.is_file()) else []
@@ -314,7 +293,7 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
         if getattr(args, "_logged", False):
             runs = runs[:-1]  # this invocation's line, rewritten after each target
         runs.append(
-            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, {os.cpu_count()} cores, "
+            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {at_commit}, {os.cpu_count()} cores, "
             f"{args.workers} workers, load average {load0:.1f} at the start, {t_total / 60:.1f} min: "
             f"`python benchmarks/recovery.py {' '.join(sys.argv[1:])}`"
         )
@@ -425,7 +404,7 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--targets-dir", default=None, help="where the target meshes go (default OUT/recovery_targets)")
     args = ap.parse_args(argv)
-    args._commit = _commit()  # the code the runs use, not what HEAD is when the results are written
+    args._commit = commit()  # the code the runs use, not what HEAD is when the results are written
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     methods = [m for m in args.methods.split(",") if m]
     fams = QUICK_FAMILIES if args.quick else FAMILIES

@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import solver  # noqa: E402
+from report import conditions, write_text  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -67,16 +68,13 @@ def main() -> None:
     text = (
         "# Settled solve after a preview: `solver.refine` against a fresh `final` solve\n\n"
         f"`python benchmarks/refine.py --repeat {args.repeat}{' --quick' if args.quick else ''}` on "
-        f"{time.strftime('%Y-%m-%d')}, 2 cores, load average {load0:.1f} at the start, "
-        f"{time.perf_counter() - t_start:.0f} s in all. Medians (3 repeats for the 41 x 41 and 60 x 60 sheets); "
+        f"{conditions(load0, t_start)}. Medians (3 repeats for the 41 x 41 and 60 x 60 sheets); "
         "setup cached for both (the app has just solved the preview). *carried on*: `refine` continued the "
         "preview's last iterate (else it solved afresh, where that would not be the same computation; its "
         "factorizations are then the fresh solve's). Distance: largest node difference between `refine`'s "
         "and the fresh solve's final shapes (same support, no alignment).\n\n" + "\n".join(lines) + "\n"
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "refine.md").write_text(text)
-    print(text)
+    print(write_text(args.out / "refine.md", text))
 
 
 if __name__ == "__main__":

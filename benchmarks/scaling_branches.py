@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import platform
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from snagstudio.provenance import commit  # noqa: E402
 from snagstudio.scaling import PANELS, fit_slope, read_csv, x_value  # noqa: E402
 
 CLAIMS = {"M/N": "-1/3", "t": "+1/3", "E/E0": "0"}
@@ -85,10 +85,9 @@ def main() -> None:
                     CLAIMS[xq],
                 )
             )
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").exists() else "?"
     lines.append(
-        f"Measured {datetime.date.today()} at commit {commit} on {platform.machine()}, Python "
+        f"Measured {datetime.date.today()} at commit {commit()} on {platform.machine()}, Python "
         f"{platform.python_version()}, load {load}; from `{args.stable_csv}` (stable rest shapes) and "
         f"`{args.path_end_csv}` (`--path-end`), `python benchmarks/scaling_branches.py` (its docstring has "
         "the commands). κ: the `circle` measure on all substrate nodes, |κ| in 1/mm. major / minor: the larger "

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 import solver  # noqa: E402
 from solver.numerics import linsolve  # noqa: E402
 from solver import morph
-from report import commit, machine, write_csv, write_markdown  # noqa: E402
+from report import measured, write_csv, write_markdown  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 
@@ -117,10 +117,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "solve.csv", rows)
     cols = list(rows[0])
-    load1 = os.getloadavg()[0]
     header = (
-        f"Measured {time.strftime('%Y-%m-%d')} at commit {commit()} on {machine()}, load average {load0:.1f} at the start and "
-        f"{load1:.1f} at the end; `python benchmarks/solve.py {' '.join(sys.argv[1:])}`: medians of {args.repeat} "
+        f"{measured(load0)}: medians of {args.repeat} "
         "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
         "ms_per_factorization: warm time over factorizations, i.e. one Newton iteration's full cost; "
         "size_based_ms_cold: cold, without the node-block factorization (QDLDL below "

@@ -12,7 +12,6 @@ Writes ``time_vs_error.csv``, ``time_vs_error.png`` (time against error, Pareto 
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import statistics
 import sys
@@ -26,6 +25,7 @@ import solver  # noqa: E402
 from solver import morph  # noqa: E402
 from solver.geometry.align import aligned_distance  # noqa: E402
 from solver.model.ribbons import mean_ribbon_length  # noqa: E402
+from report import commit, write_csv, write_text  # noqa: E402
 from scenes import several_blocks, shipped_patterns  # noqa: E402
 
 SETTINGS = {
@@ -133,10 +133,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "time_vs_error.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "time_vs_error.csv", rows)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -179,23 +176,15 @@ def main() -> None:
         for r in rows
     ]
     import platform
-    import subprocess
 
-    commit = (
-        subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).resolve().parent
-        ).stdout.strip()
-        or "?"
-    )
     load = os.getloadavg()[0]
     text = (
-        f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit} on {platform.machine()} "
+        f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit()} on {platform.machine()} "
         f"({os.cpu_count()} cores, load average {load_start:.1f} at the start and {load:.1f} at the end), "
         f"medians of {args.repeat} cold solves; error = max node distance "
         "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n" + "\n".join(detail) + "\n"
     )
-    (out / "time_vs_error.md").write_text(text)
-    print(text)
+    print(write_text(out / "time_vs_error.md", text))
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree  # noqa: E402
 import solver  # noqa: E402
 from solver import morph  # noqa: E402
 from solver.geometry.align import aligned_distance, rigid_align  # noqa: E402
+from report import write_text  # noqa: E402
 from scenes import several_blocks  # noqa: E402
 
 
@@ -104,10 +105,7 @@ def main() -> None:
         "|---|---:|---:|---|---:|---:|---:|",
     ]
     lines += [f"| {r[0]} | {r[1]} | {r[2]:.0f} | {r[3]} | {r[4]} | {r[5]:.0f} | {r[6]:.2g} |" for r in rows]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "warm_start.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print(write_text(Path(args.out) / "warm_start.md", "\n".join(lines) + "\n"), end="")
 
 
 if __name__ == "__main__":

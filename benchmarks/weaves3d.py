@@ -19,6 +19,7 @@ import numpy as np
 
 import solver
 from solver.model import weaves3d
+from report import write_text
 
 
 def three_snags(weave) -> np.ndarray:
@@ -77,10 +78,7 @@ def main() -> None:
             f"| {st['factorizations']} | {st['relative_residual']:.1e} | {dev:.2e} |"
         )
         print(lines[-1], flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "weaves3d.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print(write_text(Path(args.out) / "weaves3d.md", "\n".join(lines) + "\n"), end="")
 
 
 if __name__ == "__main__":
