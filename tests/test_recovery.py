@@ -75,26 +75,16 @@ def target3(tmp_path_factory):
     return path
 
 
+def design_args(target, out, *options) -> list[str]:
+    """``snagstudio design`` on the 3 x 3 sheet against ``target``, into ``out``, one worker, quiet, then ``options``."""
+    return ["design", "--target", str(target), "--size", "3x3", "--out", str(out), "--workers", "1", "--quiet", *options]
+
+
 def test_cli_design_with_a_solve_budget_and_resume(target3, tmp_path, capsys):
     from snagstudio.cli import main
 
     out = tmp_path / "run"
-    base = [
-        "design",
-        "--target",
-        str(target3),
-        "--size",
-        "3x3",
-        "--out",
-        str(out),
-        "--seed",
-        "1",
-        "--workers",
-        "1",
-        "--top",
-        "1",
-        "--quiet",
-    ]
+    base = design_args(target3, out, "--seed", "1", "--top", "1")
     assert main(base + ["--max-solves", "6"]) == 0
     assert "solve budget reached" in capsys.readouterr().out
     s = json.loads((out / "summary.json").read_text())
@@ -112,7 +102,7 @@ def test_cli_design_with_a_solve_budget_and_resume(target3, tmp_path, capsys):
     assert main(base + ["--method", "paper-ga", "--resume"]) == 2
     assert "of method 'descent', not 'paper-ga'" in capsys.readouterr().err
     ga = tmp_path / "ga"
-    args = base[:6] + [str(ga)] + base[7:] + ["--method", "paper-ga", "--population", "6", "--max-solves", "12"]
+    args = design_args(target3, ga, "--seed", "1", "--top", "1", "--method", "paper-ga", "--population", "6", "--max-solves", "12")
     assert main(args) == 0
     s = json.loads((ga / "summary.json").read_text())
     assert s["method"] == "paper-ga" and s["solves"] <= 12
@@ -122,7 +112,7 @@ def test_cli_design_refuses_bad_budgets_and_other_solver_versions(target3, tmp_p
     from snagstudio.cli import main
 
     out = tmp_path / "run"
-    base = ["design", "--target", str(target3), "--size", "3x3", "--out", str(out), "--workers", "1", "--quiet"]
+    base = design_args(target3, out)
     assert main(base + ["--max-solves", "0"]) == 2
     assert "--max-solves must be a positive integer, got 0" in capsys.readouterr().err
     assert main(base + ["--time-limit", "-3"]) == 2
@@ -150,27 +140,7 @@ def test_cli_time_limit_ends_cleanly(target3, tmp_path):
     from snagstudio.cli import main
 
     out = tmp_path / "run"
-    assert (
-        main(
-            [
-                "design",
-                "--target",
-                str(target3),
-                "--size",
-                "3x3",
-                "--out",
-                str(out),
-                "--workers",
-                "1",
-                "--quiet",
-                "--time-limit",
-                "0.5",
-                "--top",
-                "1",
-            ]
-        )
-        == 0
-    )
+    assert main(design_args(target3, out, "--time-limit", "0.5", "--top", "1")) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["reason"] in ("time limit reached", "no unseen patterns left near the best")
     assert (out / "best.txt").is_file()
