@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import solver
-from report import measured, write_csv, write_markdown
+from report import measured, write_tables
 
 
 def cases() -> dict[str, np.ndarray]:
@@ -90,10 +90,6 @@ def main() -> None:
                 }
             )
             print(rows[-1], flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "branches.csv", rows)
-    cols = list(rows[0])
     header = (
         f"{measured(load0)}: medians of {args.repeat} warm solves per variant, round-robin. "
         "stable: the default rest shape (a stable equilibrium reached along the path); path_end: "
@@ -101,7 +97,7 @@ def main() -> None:
         "is positive definite; max_node_distance_mm: largest distance of a node between the two shapes "
         "(both carry the same 3-2-1 support)."
     )
-    print(write_markdown(out / "branches.md", header, cols, rows))
+    print(write_tables(args.out, "branches", header, rows))
 
 
 if __name__ == "__main__":

@@ -16,8 +16,6 @@ from snagstudio import provenance
 
 commit = provenance.commit
 
-__all__ = ["commit", "machine", "command", "measured", "conditions", "markdown_table", "write_text", "write_markdown", "write_csv"]
-
 
 def machine() -> str:
     """'AMD EPYC 7B13, x86_64, 2 cores, Python 3.11.7, numpy 2.4.6': :func:`snagstudio.provenance.machine`
@@ -76,3 +74,12 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+def write_tables(out_dir: Path, name: str, header: str, rows: list[dict]) -> str:
+    """``rows`` as ``out_dir/name.csv`` and, after ``header``, as the table of ``out_dir/name.md`` (one column per
+    key of the first row); returns the markdown."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / f"{name}.csv", rows)
+    return write_markdown(out / f"{name}.md", header, list(rows[0]), rows)

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 import solver  # noqa: E402
 from solver.numerics import linsolve  # noqa: E402
 from solver import morph
-from report import measured, write_csv, write_markdown  # noqa: E402
+from report import measured, write_tables  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 
@@ -113,10 +113,6 @@ def main() -> None:
             }
             rows.append(row)
             print(rows[-1], flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    write_csv(out / "solve.csv", rows)
-    cols = list(rows[0])
     header = (
         f"{measured(load0)}: medians of {args.repeat} "
         "runs (1 run for sheets over 500 cells; cold: setup included; warm: same design re-solved; "
@@ -126,7 +122,7 @@ def main() -> None:
         "numpy_kernels_ms_warm: the same solve with the numpy reference kernels; all variants of a row "
         "run round-robin)."
     )
-    print(write_markdown(out / "solve.md", header, cols, rows))
+    print(write_tables(args.out, "solve", header, rows))
 
 
 if __name__ == "__main__":
