@@ -297,26 +297,8 @@ def test_cli_design_on_a_cone_round_trips_through_solve(tmp_path, capsys):
 
     target = ROOT / "assets" / "targets" / "analytic_elbow_cone5.ply"
     out = tmp_path / "run"
-    args = [
-        "design",
-        "--target",
-        str(target),
-        "--weave",
-        "cone:3",
-        "--out",
-        str(out),
-        "--population",
-        "4",
-        "--generations",
-        "1",
-        "--workers",
-        "1",
-        "--top",
-        "1",
-        "--seed",
-        "1",
-        "--quiet",
-    ]
+    args = ["design", "--target", str(target), "--weave", "cone:3", "--out", str(out)]
+    args += "--population 4 --generations 1 --workers 1 --top 1 --seed 1 --quiet".split()
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "best fitness" in printed and "[weave cone:3]" in printed

@@ -459,24 +459,8 @@ def test_cli_design_with_target_file(tmp_path, fitness3, capsys):
     target = tmp_path / "target.ply"
     trimesh.Trimesh(fitness3.target.vertices, fitness3.target.faces, process=False).export(target)
     out = tmp_path / "run"
-    args = [
-        "design",
-        "--target",
-        str(target),
-        "--size",
-        "3x3",
-        "--out",
-        str(out),
-        "--population",
-        "6",
-        "--generations",
-        "1",
-        "--workers",
-        "1",
-        "--top",
-        "1",
-        "--quiet",
-    ]
+    args = ["design", "--target", str(target), "--size", "3x3", "--out", str(out)]
+    args += "--population 6 --generations 1 --workers 1 --top 1 --quiet".split()
     assert main(args) == 0
     assert "best fitness" in capsys.readouterr().out
     assert (out / "best.txt").is_file() and (out / "checkpoint.npz").is_file()
