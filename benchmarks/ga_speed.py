@@ -23,7 +23,6 @@ Timings depend on the machine's load (2 shared cores); the load averages are wri
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import shlex
 import sys
@@ -196,6 +195,7 @@ def main() -> None:
     from snagstudio.design_run import history_csv as _history_csv, npz_bytes as _npz_bytes, run_design as design
     from solver.design.fitness import SnagFitness
     from solver.design.state import GAState
+    from report import markdown_table, write_csv
 
     command = "python benchmarks/ga_speed.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     load_start = os.getloadavg()
@@ -261,10 +261,7 @@ def main() -> None:
         )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "ga_speed.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "ga_speed.csv", rows)
 
     search = float(h["time"][-1])
     solves, requests = int(h["evaluations"][-1]), int(h["requests"][-1])
@@ -283,10 +280,8 @@ def main() -> None:
         f"{100 * res.ga.cache_hit_rate:.1f} %; best L {res.ga.best_score:.6g} (final preset: {res.fitness:.6g}); "
         f"stop: {res.ga.reason}.**",
         "",
-        "| " + " | ".join(rows[0]) + " |",
-        "|" + "---|" * len(rows[0]),
+        *markdown_table(list(rows[0]), rows),
     ]
-    lines += ["| " + " | ".join(str(r[c]) for c in rows[0]) + " |" for r in rows]
 
     if not args.no_split:
         fit = SnagFitness(*_target_arrays(args.target), res.weave)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import solver  # noqa: E402
+from report import command, write_markdown  # noqa: E402
 from scenes import shipped_patterns, size_scenes  # noqa: E402
 
 # (file suffix, function name) -> part
@@ -81,20 +82,12 @@ def main() -> None:
         row["ms per factorization (profiled)"] = round(1e3 * parts.get("factorization", 0.0) / stats["factorizations"], 3)
         rows.append(row)
         print(row, flush=True)
-    cols = list(rows[0])
-    lines = [
+    header = (
         f"Measured {time.strftime('%Y-%m-%d')}, load average {load0:.1f}; "
-        f"`python benchmarks/profile_solve.py {' '.join(sys.argv[1:])}`; preset final, setup cached. "
-        "Shares of the profiled time (cProfile inflates Python-call-heavy parts).",
-        "",
-        "| " + " | ".join(cols) + " |",
-        "|" + "---|" * len(cols),
-    ]
-    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "profile_solve.md").write_text("\n".join(lines) + "\n")
-    print((out / "profile_solve.md").read_text())
+        f"{command()}; preset final, setup cached. "
+        "Shares of the profiled time (cProfile inflates Python-call-heavy parts)."
+    )
+    print(write_markdown(Path(args.out) / "profile_solve.md", header, list(rows[0]), rows))
 
 
 if __name__ == "__main__":

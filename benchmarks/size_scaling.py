@@ -13,13 +13,14 @@ the exponents: time ∝ cells^α, memory ∝ cells^β (1 = linear). Writes ``siz
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from report import markdown_table, write_csv, write_text
 
 HERE = Path(__file__).resolve().parent
 
@@ -99,10 +100,7 @@ def main() -> None:
         "traced_mib",
         "traced_kib_per_cell",
     ]
-    with open(out_dir / "size_scaling.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols)
-        w.writeheader()
-        w.writerows({c: r[c] for c in cols} for r in rows)
+    write_csv(out_dir / "size_scaling.csv", [{c: r[c] for c in cols} for r in rows])
 
     def fmt(v):
         return f"{v:.3g}" if isinstance(v, float) else str(v)
@@ -119,12 +117,9 @@ def main() -> None:
         f"Fitted exponents (log-log least squares): time ∝ cells^{alpha:.2f} over all sizes; "
         f"rss ∝ cells^{beta_rss:.2f} over the sheets of 400 cells and more; traced ∝ cells^{beta_tr:.2f}.",
         "",
-        "| " + " | ".join(cols) + " |",
-        "|" + "---|" * len(cols),
+        *markdown_table(cols, [{c: fmt(r[c]) for c in cols} for r in rows]),
     ]
-    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
-    (out_dir / "size_scaling.md").write_text("\n".join(lines) + "\n")
-    print((out_dir / "size_scaling.md").read_text())
+    print(write_text(out_dir / "size_scaling.md", "\n".join(lines) + "\n"))
 
 
 if __name__ == "__main__":

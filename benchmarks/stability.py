@@ -18,7 +18,6 @@ Every solve must end converged (residual below the preset's tolerance, finite no
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import statistics
 import sys
@@ -32,6 +31,7 @@ import solver
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from stability_cases import random_weave  # noqa: E402  (the generator the tests draw from)
+from report import write_csv, write_text  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
 
@@ -113,10 +113,7 @@ def main() -> None:
     for i, limit in enumerate(args.thin_max):
         rows += run_set(f"thin (t/a <= {limit:g})", args.thin_cases, args.thin_seed + i, limit)
     args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "stability.csv", "w", newline="") as fh:
-        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        wr.writeheader()
-        wr.writerows(rows)
+    write_csv(args.out / "stability.csv", rows)
     fails = [r for r in rows if r["outcome"] != "converged"]
     detail = [
         "| set | case | sheet | snags | t (mm) | pitch (mm) | t/a | outcome | bar strain at the last equilibrium | message |",
@@ -140,8 +137,7 @@ def main() -> None:
         + ("\n".join(detail) if fails else "none")
         + "\n"
     )
-    (args.out / "stability.md").write_text(text)
-    print(text)
+    print(write_text(args.out / "stability.md", text))
 
 
 if __name__ == "__main__":
