@@ -59,18 +59,6 @@ def worker(root: str) -> None:
         print(json.dumps({"t": t, "cpu": cpu, "iterations": st["iterations"], "factorizations": st["factorizations"]}), flush=True)
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown CPU"
-
-
 class Worker:
     def __init__(self, root: Path, env: dict):
         e = {**os.environ, **env, "PYTHONPATH": str(root)}
@@ -162,12 +150,14 @@ def main() -> None:
     base_commit = subprocess.run(["git", "-C", args.base, "log", "-1", "--format=%h"], capture_output=True, text=True).stdout.strip()
     import platform
 
+    from snagstudio.provenance import cpu_model
+
     ratios = [r[4] for r in rows]
     cpu_ratios = [r[6] for r in rows]
     lines = [
         "# Solve speed and rest shapes, side by side",
         "",
-        f"Measured {time.strftime('%Y-%m-%d %H:%M')} UTC on {cpu_model()} ({platform.machine()}), {os.cpu_count()} cores "
+        f"Measured {time.strftime('%Y-%m-%d %H:%M')} UTC on {cpu_model() or 'unknown CPU'} ({platform.machine()}), {os.cpu_count()} cores "
         f"(shared), Python "
         f"{platform.python_version()}, numpy {np.__version__}; load average {load0[0]:.2f} at the start, "
         f"{load1[0]:.2f} at the end, {time.perf_counter() - t_start:.0f} s in all. "

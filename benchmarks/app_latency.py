@@ -35,7 +35,6 @@ import csv
 import importlib
 import logging
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -49,6 +48,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from report import machine  # noqa: E402
 
 logging.getLogger("snagstudio.app").setLevel(logging.WARNING)
 
@@ -428,8 +428,7 @@ def main(argv=None) -> int:
         "",
         f"`python benchmarks/app_latency.py --repeat {args.repeat}" + (f" --baseline {args.baseline}" if args.baseline else "") + "`",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python "
-        f"{platform.python_version()}; load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f}, "
+        f"Machine: {machine()}; load average at start {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f}, "
         f"at end {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f} (1/5/15 min); run took {wall:.0f} s.",
         "",
         "How it was measured: the real `SnagStudioApp` in-process (viser on a free 127.0.0.1 port, "

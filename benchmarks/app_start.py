@@ -74,12 +74,11 @@ def main() -> None:
         )
     tree = args.cwd or str(Path(runs[0]["solver"]).parent.parent)
     commit = subprocess.run(["git", "-C", tree, "log", "-1", "--format=%h"], capture_output=True, text=True).stdout.strip()
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from ab_solve import cpu_model
+    from snagstudio.provenance import cpu_model
 
     lines = [
         f"`python benchmarks/app_start.py --python {args.python} --repeat {args.repeat}` on "
-        f"{time.strftime('%Y-%m-%d %H:%M')} UTC, tree {tree} at {commit or '?'}, {cpu_model()}, "
+        f"{time.strftime('%Y-%m-%d %H:%M')} UTC, tree {tree} at {commit or '?'}, {cpu_model() or 'unknown CPU'}, "
         f"{os.cpu_count()} cores (shared); seconds from the launch:",
         "",
         "| run | imports done | first shape | ready | load (1 min) |",

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import platform
 import shutil
 import statistics
 import subprocess
@@ -38,7 +37,7 @@ import solver  # noqa: E402
 from solver.geometry import targets as st  # noqa: E402
 from solver.measure.deviation import shape_deviation  # noqa: E402
 from snagstudio.targets import load_target  # noqa: E402
-from report import write_markdown  # noqa: E402
+from report import machine, write_markdown  # noqa: E402
 
 
 def rest_shape(M: int):
@@ -175,8 +174,7 @@ def main(argv=None) -> int:
         f"`python benchmarks/deviation.py --repeat {args.repeat} --sizes {args.sizes}"
         + (f" --baseline {args.baseline}" if args.baseline else "")
         + f"`; median of {args.repeat} runs after a warm-up (wall clock, and CPU time of the thread). "
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared with other jobs), "
-        f"Python {platform.python_version()}, numpy {np.__version__}, geometry kernels {geometry_kernels()}; load average at the start "
+        f"Machine: {machine()} (shared with other jobs), geometry kernels {geometry_kernels()}; load average at the start "
         f"{load0[0]:.1f} (1 min), at the end {os.getloadavg()[0]:.1f} (1 min), {os.getloadavg()[1]:.1f} (5 min).\n\n"
         "Rest shapes: " + "; ".join(f"{M}x{M}: {src}" for M, (_, src) in shapes.items()) + ". "
         "'full' = global registration (principal-axes candidates with flips) + exact refinement + per-node "

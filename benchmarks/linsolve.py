@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.linalg as spla  # noqa: E402
 
+from report import machine  # noqa: E402
 from scenes import several_blocks  # noqa: E402
 from solver.numerics import linsolve  # noqa: E402
 from solver.numerics.blockpattern import BlockPattern  # noqa: E402
@@ -298,7 +298,7 @@ def main(argv=None):
         "",
         f"`python benchmarks/linsolve.py {' '.join(sys.argv[1:])}`".replace("  ", " "),
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Machine: {machine()}, "
         f"load average before: {os.getloadavg()[0]:.2f}. Median (and min) of {a.repeat} runs in one process, "
         "backends interleaved. Times in ms. *analysis*: ordering + symbolic, once per topology; "
         "*refactor*: numeric factorization with it reused; *solve*: one right-hand side. "

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import platform
 import sys
 from pathlib import Path
 
@@ -23,7 +22,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from snagstudio.provenance import commit  # noqa: E402
+from snagstudio.provenance import commit, machine  # noqa: E402
 from snagstudio.scaling import PANELS, fit_slope, read_csv, x_value  # noqa: E402
 
 CLAIMS = {"M/N": "-1/3", "t": "+1/3", "E/E0": "0"}
@@ -87,8 +86,8 @@ def main() -> None:
             )
     load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").exists() else "?"
     lines.append(
-        f"Measured {datetime.date.today()} at commit {commit()} on {platform.machine()}, Python "
-        f"{platform.python_version()}, load {load}; from `{args.stable_csv}` (stable rest shapes) and "
+        f"Measured {datetime.date.today()} at commit {commit()} on {machine()}, load {load}; "
+        f"from `{args.stable_csv}` (stable rest shapes) and "
         f"`{args.path_end_csv}` (`--path-end`), `python benchmarks/scaling_branches.py` (its docstring has "
         "the commands). κ: the `circle` measure on all substrate nodes, |κ| in 1/mm. major / minor: the larger "
         "and smaller of |κ_x|, |κ_y| of the rest shape; path end: the path's end point (a square's symmetric state has "

@@ -25,7 +25,7 @@ import solver  # noqa: E402
 from solver import morph  # noqa: E402
 from solver.geometry.align import aligned_distance  # noqa: E402
 from solver.model.ribbons import mean_ribbon_length  # noqa: E402
-from report import commit, write_csv, write_text  # noqa: E402
+from report import commit, machine, write_csv, write_text  # noqa: E402
 from scenes import several_blocks, shipped_patterns  # noqa: E402
 
 SETTINGS = {
@@ -175,12 +175,11 @@ def main() -> None:
         f"{r['iterations']} | {r['outcome']} |"
         for r in rows
     ]
-    import platform
 
     load = os.getloadavg()[0]
     text = (
-        f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit()} on {platform.machine()} "
-        f"({os.cpu_count()} cores, load average {load_start:.1f} at the start and {load:.1f} at the end), "
+        f"Measured {time.strftime('%Y-%m-%d %H:%M')} at commit {commit()} on {machine()} "
+        f"(load average {load_start:.1f} at the start and {load:.1f} at the end), "
         f"medians of {args.repeat} cold solves; error = max node distance "
         "to the `reference` solve (a stable rest shape) after rigid alignment.\n\n" + "\n".join(lines) + "\n\n" + "\n".join(detail) + "\n"
     )

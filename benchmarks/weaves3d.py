@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
@@ -19,7 +18,7 @@ import numpy as np
 
 import solver
 from solver.model import weaves3d
-from report import write_text
+from report import machine, write_text
 
 
 def three_snags(weave) -> np.ndarray:
@@ -55,8 +54,7 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     solver.solve(np.eye(3, dtype=bool))  # kernels loaded outside the timings
     lines = [
-        f"Measured {time.strftime('%Y-%m-%d')} on {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, Python {platform.python_version()}, load average {load0:.1f}; "
+        f"Measured {time.strftime('%Y-%m-%d')} on {machine()}, load average {load0:.1f}; "
         f"`python benchmarks/weaves3d.py {' '.join(sys.argv[1:])}`: median of {args.repeats} solves "
         "(preset final, setup cached after the first), distance to the fine-ramp reference solve.",
         "",

@@ -27,17 +27,21 @@ def commit() -> str:
     return head.stdout.strip() + (" + local changes" if dirty.stdout.strip() else "")
 
 
-def machine() -> str:
-    """CPU model (from /proc/cpuinfo where there is one), architecture, core count, Python version."""
-    model = ""
+def cpu_model() -> str:
+    """The CPU's model name, the first "model name" of /proc/cpuinfo; "" where there is none."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip() + ", "
-                break
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return f"{model}{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    return ""
+
+
+def machine() -> str:
+    """CPU model (from /proc/cpuinfo where there is one), architecture, core count, Python version."""
+    model = cpu_model()
+    return f"{model + ', ' if model else ''}{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def provenance_line(now: datetime.datetime | None = None) -> str:
