@@ -481,11 +481,17 @@ class Target:
         """(n,) float: exact distance of every point to the target surface, mm."""
         return self.closest(points)[0]
 
-    def _grid_answers(self, grid, points, backend):
-        """The C grid search's answers (:func:`grid_query`), or None on the numpy backend."""
-        if self._backend(backend) == "numpy":
-            return None
-        return grid_query(grid, points, self.vertices, self.vertex_normals)
+    def _nearest(self, grid, tree, ids, points, backend):
+        """(distance, vertex, position, normal) of the nearest of the vertices ``ids`` (indices into
+        ``vertices``): from the C grid search over them (:func:`grid_query`) where it answers, else from
+        their k-d ``tree``."""
+        if self._backend(backend) != "numpy":
+            got = grid_query(grid, points, self.vertices, self.vertex_normals)
+            if got is not None:
+                return got
+        d, i = tree.query(points)
+        v = ids[i]
+        return d, v, self.vertices[v], self.vertex_normals[v]
 
     def nearest_vertex(self, points, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest target vertex and its normal: the cheap correspondence of coarse registration.
@@ -500,30 +506,18 @@ class Target:
         position : (n, 3) float
         normal : (n, 3) float
         """
-        got = self._grid_answers(self._vertex_grid, points, backend)
-        if got is not None:
-            return got[0], got[2], got[3]
-        d, i = self._vertex_tree.query(points)
-        v = self._used[i]
-        return d, self.vertices[v], self.vertex_normals[v]
+        d, _, x, nrm = self._nearest(self._vertex_grid, self._vertex_tree, self._used, points, backend)
+        return d, x, nrm
 
     def nearest_vertex_face(self, points, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`nearest_vertex` plus a face of that vertex, (n,) int (a hint for :meth:`closest_fast`)."""
-        got = self._grid_answers(self._vertex_grid, points, backend)
-        if got is not None:
-            return got[0], got[2], got[3], self._vertex_face[got[1]]
-        d, i = self._vertex_tree.query(points)
-        v = self._used[i]
-        return d, self.vertices[v], self.vertex_normals[v], self._vertex_face[v]
+        d, v, x, nrm = self._nearest(self._vertex_grid, self._vertex_tree, self._used, points, backend)
+        return d, x, nrm, self._vertex_face[v]
 
     def nearest_coarse_vertex(self, points, backend: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Like :meth:`nearest_vertex` on a thinned set of about 2000 vertices (coarse registration)."""
-        got = self._grid_answers(self._coarse_grid, points, backend)
-        if got is not None:
-            return got[0], got[2], got[3]
-        d, i = self._coarse_tree.query(points)
-        v = self._coarse[i]
-        return d, self.vertices[v], self.vertex_normals[v]
+        d, _, x, nrm = self._nearest(self._coarse_grid, self._coarse_tree, self._coarse, points, backend)
+        return d, x, nrm
 
     @classmethod
     def from_trimesh(cls, mesh, name: str | None = None, **kw) -> "Target":
