@@ -3,26 +3,20 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from benchmark_modules import load_benchmark
 from snagstudio import provenance
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def report():
-    spec = importlib.util.spec_from_file_location("report", ROOT / "benchmarks" / "report.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("report")
 
 
 ROWS = [{"scene": "9x9 centre cell", "ms": 12.5, "ok": True}, {"scene": "21x21", "ms": 80, "ok": False}]

@@ -495,12 +495,9 @@ def test_real_fitness_matches_shape_deviation_reference(fitness3):
 def test_ga_speed_benchmark_split_matches_fitness(fitness3):
     """benchmarks/ga_speed.py times the steps of SnagFitness.evaluate one by one; its values must be the
     fitness's own (same steps, same order), including the penalty of a pattern without substrate."""
-    import importlib.util
+    from benchmark_modules import load_benchmark
 
-    path = Path(__file__).resolve().parent.parent / "benchmarks" / "ga_speed.py"
-    spec = importlib.util.spec_from_file_location("ga_speed", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("ga_speed")
     rng = np.random.default_rng(5)
     pats = np.concatenate([KNOWN3.reshape(1, 9), np.ones((1, 9), bool), rng.random((3, 9)) < 0.4])
     s = mod.time_split(fitness3, pats)

@@ -3,25 +3,19 @@ a time limit and a resume, on a small sheet."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import solver
+from benchmark_modules import load_benchmark
 from known_targets import NOISE, known_target
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
 def recovery():
-    spec = importlib.util.spec_from_file_location("recovery", ROOT / "benchmarks" / "recovery.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("recovery")
 
 
 def test_patterns_have_their_layout(recovery):
