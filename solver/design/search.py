@@ -66,8 +66,8 @@ from .searchstate import (
     METHODS,
     SearchOptions,
     SearchState,
-    _Budget,
-    _Stop,
+    BudgetedFitness,
+    SearchStopped,
     fitness_version_of,
     load_state,
     method_of,
@@ -179,7 +179,9 @@ def _better(a: float, b: float) -> bool:
 class _Descent:
     """First-improvement descent over flips and moves with learned move ordering (see module docstring)."""
 
-    def __init__(self, ev: _Budget, neighbours, chunk: int | None, lines, groups, scan: int | None = None, residual=None, lam: float = 0.0):
+    def __init__(
+        self, ev: BudgetedFitness, neighbours, chunk: int | None, lines, groups, scan: int | None = None, residual=None, lam: float = 0.0
+    ):
         P = len(neighbours)
         self.ev, self.chunk = ev, chunk or DEFAULT_CHUNK
         self.residual, self.lam = residual, float(lam)  # the linearised step's model (None: no such step)
@@ -340,7 +342,7 @@ class _Descent:
             x, fx = cands[j], fj
 
 
-def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, lines, groups, model) -> None:
+def _run_descent(ev: BudgetedFitness, opts: SearchOptions, P: int, neighbours, rng, lines, groups, model) -> None:
     st = ev.state
     bare = np.zeros(P, dtype=bool)
     f0 = float(ev.score(bare[None])[0])
@@ -400,7 +402,7 @@ def _run_descent(ev: _Budget, opts: SearchOptions, P: int, neighbours, rng, line
         fx = float(ev.score(x[None])[0])
         idle = idle + 1 if len(ev.seen) == before else 0
         if len(ev.seen) >= 2**P or idle > 200:
-            raise _Stop("no unseen patterns left near the best")
+            raise SearchStopped("no unseen patterns left near the best")
 
 
 def run_search(
@@ -511,10 +513,10 @@ def run_search(
     residual = getattr(fitness, "signed_residual", None) if options.linearised else None
     model = (residual, float(getattr(fitness, "lam", 0.0))) if callable(residual) else (None, 0.0)
     with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
-        ev = _Budget(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved, symmetries)
+        ev = BudgetedFitness(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved, symmetries)
         try:
             _run_descent(ev, options, n_genes, neighbours, rng, lines, groups, model)
-        except _Stop as stop:
+        except SearchStopped as stop:
             state.done = str(stop)
     if state.population is None and state.best_theta is not None:
         state.population, state.scores = state.best_theta[None].copy(), np.array([state.best_score])

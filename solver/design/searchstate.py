@@ -3,7 +3,7 @@
 What the searches of :mod:`solver.design.search` are given and keep: :class:`SearchOptions` (settings of
 ``descent``), :class:`SearchState` (the checkpoint: method, seed, the cache of evaluated
 patterns with their values, history; :func:`load_state` reads it back) and the
-budgeted, cached evaluation every method goes through (``_Budget``: solve count, ``max_solves``,
+budgeted, cached evaluation every method goes through (``BudgetedFitness``: solve count, ``max_solves``,
 ``time_limit``, ``stop_below``, the callback, and one solve per orbit of the fitness's symmetries).
 """
 
@@ -223,11 +223,11 @@ def method_of(state) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
-class _Stop(Exception):
+class SearchStopped(Exception):
     """Unwinds a method when its budget ends (the reason is the message)."""
 
 
-class _Budget:
+class BudgetedFitness:
     """Cache, solve count, budget and history of a replayed run.
 
     ``seen`` are the patterns this run has requested so far, in order: the solves of the run (on a
@@ -288,7 +288,7 @@ class _Budget:
     def score(self, thetas: np.ndarray) -> np.ndarray:
         """Fitness of each row of ``thetas`` ((B, P) bool) through the cache; (B,) float.
 
-        Raises _Stop when the budget ends; the patterns that fit in it are evaluated first.
+        Raises SearchStopped when the budget ends; the patterns that fit in it are evaluated first.
         """
         st = self.state
         thetas = np.asarray(thetas, dtype=bool).reshape(-1, st.n_genes)
@@ -297,9 +297,9 @@ class _Budget:
         must_solve = any(k not in st.cache for k in unseen)
         if must_solve:  # replayed steps (everything cached) never stop on time or on request
             if self.time_limit is not None and self.elapsed() >= self.time_limit:
-                raise _Stop("time limit reached")
+                raise SearchStopped("time limit reached")
             if self.should_stop is not None and self.should_stop():
-                raise _Stop("stopped")
+                raise SearchStopped("stopped")
         over = False
         if self.max_solves is not None and len(self.seen) + len(unseen) > self.max_solves:
             unseen = unseen[: max(self.max_solves - len(self.seen), 0)]
@@ -317,11 +317,11 @@ class _Budget:
                 st.best_theta = unpack(k, st.n_genes)
         if over:
             self._record(keys, bool(new))
-            raise _Stop("solve budget reached")
+            raise SearchStopped("solve budget reached")
         self.requests += len(keys)
         self._record(keys, bool(new))
         if self.stop_below is not None and st.best_score <= self.stop_below:
-            raise _Stop("fitness reached stop_below")
+            raise SearchStopped("fitness reached stop_below")
         return np.array([st.cache[k] for k in keys], dtype=np.float64)
 
     def _record(self, keys, solved: bool) -> None:
@@ -340,4 +340,4 @@ class _Budget:
         if solved and self.callback is not None and time.perf_counter() - self.last_callback >= 0.5:
             self.last_callback = time.perf_counter()
             if self.callback(st) is True:
-                raise _Stop("stopped by callback")
+                raise SearchStopped("stopped by callback")
