@@ -357,3 +357,16 @@ def test_fitness_points_are_the_registered_lattice_points():
     other = fit(np.eye(w.n_cells, dtype=bool)[12])
     d2, _, _ = closest_point_naive(other.points[np.all(np.isfinite(other.points), axis=1)], V, surf.triangles)
     assert d2.max() > 0.1  # another pattern's points do not: the check can fail
+
+
+@pytest.mark.parametrize("budget", [1, 7, 16, 23, 40])
+def test_cache_hit_rate_is_a_fraction_when_the_budget_ends_inside_a_step(budget):
+    # the first sweep asks for all 16 single snags and then every group at once: a budget ending inside
+    # such a step must still count the look-ups it answered (a hit rate below 0 once read "-143.9 %")
+    w = solver.sheet(4, 4)
+    res = run_search(Linear(), 16, "descent", weave=w, max_solves=budget, executor="serial")
+    assert res.n_evaluations == budget
+    assert res.n_requests >= res.n_evaluations
+    assert 0.0 <= res.cache_hit_rate < 1.0
+    h = res.state.history
+    assert all(r >= e for r, e in zip(h["requests"], h["evaluations"]))

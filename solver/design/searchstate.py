@@ -315,11 +315,11 @@ class BudgetedFitness:
             if v < st.best_score:
                 st.best_score, self.best_key = v, k
                 st.best_theta = unpack(k, st.n_genes)
-        if over:
-            self._record(keys, bool(new))
-            raise SearchStopped("solve budget reached")
-        self.requests += len(keys)
+        # look-ups answered (at the budget's end only those that fit in it): requests >= solves, always
+        self.requests += sum(k in self.seen for k in keys) if over else len(keys)
         self._record(keys, bool(new))
+        if over:
+            raise SearchStopped("solve budget reached")
         if self.stop_below is not None and st.best_score <= self.stop_below:
             raise SearchStopped("fitness reached stop_below")
         return np.array([st.cache[k] for k in keys], dtype=np.float64)
