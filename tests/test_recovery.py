@@ -138,3 +138,32 @@ def test_cli_time_limit_ends_cleanly(target3, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["reason"] in ("time limit reached", "no unseen patterns left near the best")
     assert (out / "best.txt").is_file()
+
+
+def test_landscape_descents_end_at_local_optima_of_single_flips():
+    # benchmarks/landscape.py on a fitness whose every pattern is known: each descent must end where no single
+    # flip improves (checked by brute force over the 16 flips), and the solves are the distinct orbits asked for
+    land = load_benchmark("landscape")
+    rng = np.random.default_rng(3)
+    table = rng.normal(size=2**16)
+
+    class Rugged:
+        asked: set = set()
+
+        def __call__(self, theta):
+            k = land.orbit_key(theta, 4, 4)
+            self.asked.add(k)
+            # a value per orbit: every quarter turn of a pattern scores alike, as on a square sheet
+            v = table[int(np.packbits(np.frombuffer(k, dtype=bool)).view(">u2")[0])]
+            return type("R", (), {"value": float(v)})()
+
+    fit = Rugged()
+    ends, solves = land.descents(fit, 4, 4, 12, np.random.default_rng(0))
+    assert len(ends) == 12 and solves == len(fit.asked)
+    for fx, x in ends:
+        assert fx == fit(x).value
+        for i in range(16):
+            c = x.copy()
+            c[i] = ~c[i]
+            assert fit(c).value >= fx - 1e-9
+    assert land.orbit_key(np.rot90(ends[0][1].reshape(4, 4)).ravel(), 4, 4) == land.orbit_key(ends[0][1], 4, 4)

@@ -1,0 +1,120 @@
+"""How rugged is a recovery target's fitness landscape? Descents of single flips from random patterns.
+
+    python benchmarks/landscape.py [--targets 7x7-3-scattered,7x7-7-scattered] [--starts 30] [--seed 0]
+
+For each target of ``results/recovery_targets/`` (``benchmarks/recovery.py`` wrote them, with their known
+patterns): ``--starts`` descents, each from a random pattern of 4-9 snags, taking the first improving single
+flip (cells in random order) until none improves. Solves are cached over the whole target, one per orbit of
+the sheet's quarter turns (a turned pattern fits the same target as well). Writes ``results/landscape.md``:
+per target the known pattern's L, how many distinct local optima the descents ended at, their L above L_known
+(min, median, max), whether one of them was the known pattern, and the solves.
+
+A landscape with many local optima a few mm² above L_known is one where a local search needs many restarts
+(``docs/inverse.md``, "Recovery benchmark").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+
+from recovery import weave_of  # noqa: E402
+from report import measured, write_markdown  # noqa: E402
+from solver.design.fitness import SnagFitness  # noqa: E402
+
+OUT = Path(__file__).resolve().parent / "results"
+
+
+def orbit_key(theta: np.ndarray, m: int, n: int) -> bytes:
+    """One key per orbit of the quarter turns of a square sheet (the identity only on an m x n one)."""
+    g = theta.reshape(m, n)
+    turns = [np.rot90(g, r) for r in range(4)] if m == n else [g]
+    return min(t.tobytes() for t in turns)
+
+
+def descents(fit: SnagFitness, m: int, n: int, starts: int, rng: np.random.Generator):
+    """``starts`` first-improvement descents of single flips: (list of (L, theta (P,) bool), solves)."""
+    P = m * n
+    cache: dict[bytes, float] = {}
+
+    def L(theta):
+        k = orbit_key(theta, m, n)
+        if k not in cache:
+            cache[k] = fit(theta).value
+        return cache[k]
+
+    ends = []
+    for _ in range(starts):
+        x = np.zeros(P, dtype=bool)
+        x[rng.choice(P, int(rng.integers(4, 10)), replace=False)] = True
+        fx = L(x)
+        improved = True
+        while improved:
+            improved = False
+            for i in rng.permutation(P):
+                c = x.copy()
+                c[i] = ~c[i]
+                fc = L(c)
+                if fc < fx - 1e-9:
+                    x, fx, improved = c, fc, True
+                    break
+        ends.append((fx, x))
+    return ends, len(cache)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--targets", default="7x7-3-scattered,7x7-7-scattered", help="names in results/recovery_targets")
+    ap.add_argument("--starts", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args()
+    load0 = os.getloadavg()[0]
+    rows = []
+    for name in args.targets.split(","):
+        base = OUT / "recovery_targets" / name
+        info = json.loads(base.with_suffix(".json").read_text())
+        if "x" not in info["family"]:
+            sys.exit(f"landscape.py: {name} is a {info['family']} target; only sheet targets (MxN) are supported")
+        weave = weave_of(info["family"])
+        m, n = (int(v) for v in info["family"].split("x"))
+        mesh = trimesh.load(base.with_suffix(".ply"), process=False)
+        fit = SnagFitness(np.asarray(mesh.vertices), np.asarray(mesh.faces), weave, name=name)
+        known = np.zeros(weave.n_cells, dtype=bool)
+        known[info["cells"]] = True
+        Lk = fit(known).value
+        t0 = time.perf_counter()
+        ends, solves = descents(fit, m, n, args.starts, np.random.default_rng(args.seed))
+        gaps = np.array([v for v, _ in ends]) - Lk
+        keys = {orbit_key(x, m, n) for _, x in ends}
+        rows.append(
+            {
+                "target": name,
+                "snags": int(known.sum()),
+                "L_known": f"{Lk:.3f}",
+                "descents": len(ends),
+                "distinct local optima": len(keys),
+                "L - L_known min / median / max": f"{gaps.min():.2f} / {np.median(gaps):.2f} / {gaps.max():.2f}",
+                "known found": orbit_key(known, m, n) in keys,
+                "solves": solves,
+                "wall s": f"{time.perf_counter() - t0:.0f}",
+            }
+        )
+        print(rows[-1], flush=True)
+    header = (
+        f"{measured(load0)}. Descents of single flips (first improvement, cells in random order) from random "
+        f"patterns of 4-9 snags, seed {args.seed}; one solve per orbit of the quarter turns."
+    )
+    print(write_markdown(Path(args.out) / "landscape.md", header, list(rows[0]), rows))
+
+
+if __name__ == "__main__":
+    main()
