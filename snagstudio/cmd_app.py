@@ -5,27 +5,65 @@ from __future__ import annotations
 import argparse
 
 
+def _port(text: str) -> int:
+    """argparse ``type`` of ``--port``: a TCP port number, 0..65535."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535, got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535, got {v}")
+    return v
+
+
 def register(subparsers) -> None:
+    from snagstudio.errors import path_arg
+
     p = subparsers.add_parser("app", help="start the web app (viser) on http://127.0.0.1:8080")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1, this machine only)")
-    p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 picks a free one)")
-    p.add_argument("--design", default=None, help="design JSON file to open (any weave: sheet, cone, saddle, column)")
-    p.add_argument("--autosave", default=None, help="autosave file (default $XDG_STATE_HOME/snagstudio/autosave.json)")
-    p.add_argument("--no-autosave", action="store_true", help="do not autosave")
-    p.add_argument("--resume", action="store_true", help="open the autosaved design")
+    p.add_argument("--port", type=_port, default=8080, help="TCP port, 0..65535 (default 8080; 0 picks a free one)")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument(
+        "--design", type=path_arg, default=None, metavar="FILE", help="design JSON file to open (any weave: sheet, cone, saddle, column)"
+    )
+    start.add_argument("--resume", action="store_true", help="open the autosaved design")
+    save = p.add_mutually_exclusive_group()
+    save.add_argument(
+        "--autosave", type=path_arg, default=None, metavar="FILE", help="autosave file (default $XDG_STATE_HOME/snagstudio/autosave.json)"
+    )
+    save.add_argument("--no-autosave", action="store_true", help="do not autosave")
     p.add_argument("--no-shadows", action="store_true", help="no shadows (software GL, tests)")
-    p.add_argument("--target", default=None, help="target surface (STL/PLY/OBJ, mm) to compare with (default: the shipped 9x9 calf patch)")
-    p.add_argument("--no-target", action="store_true", help="open without a target (no deviation work)")
+    shown = p.add_mutually_exclusive_group()
+    shown.add_argument(
+        "--target",
+        type=path_arg,
+        default=None,
+        metavar="FILE",
+        help="target surface (STL/PLY/OBJ, mm) to compare with (default: the shipped 9x9 calf patch)",
+    )
+    shown.add_argument("--no-target", action="store_true", help="open without a target (no deviation work)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from snagstudio.errors import InputError, OutputError, UsageError
+
+    if args.resume and args.no_autosave:
+        raise UsageError("--resume opens the autosaved design; it contradicts --no-autosave")
+    if args.design is not None:
+        from snagstudio.patterns import read_design_json
+
+        read_design_json(args.design)  # a missing, folder or non-JSON file: its one line, before the app starts
+    if args.autosave is not None and Path(args.autosave).is_dir():
+        raise OutputError(f"--autosave {args.autosave} is a folder; give a file name such as {Path(args.autosave) / 'autosave.json'}")
+    if args.target is not None and not Path(args.target).is_file():
+        what = "is a folder, not a mesh file" if Path(args.target).is_dir() else "does not exist"
+        raise InputError(f"--target {args.target} {what}")
+
     from snagstudio.app.server import main
 
-    if not 0 <= args.port <= 65535:
-        raise ValueError(f"--port must be in 0..65535, got {args.port}")
-    if args.target is not None and args.no_target:
-        raise ValueError("--target and --no-target contradict each other")
     return main(
         host=args.host,
         port=args.port,

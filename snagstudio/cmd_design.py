@@ -43,7 +43,7 @@ design = run_design
 
 def register(subparsers) -> None:
     from snagstudio.cmd_solve import add_material_arguments, add_max_cells_argument, add_preset_argument
-    from snagstudio.errors import finite_float, int_at_least
+    from snagstudio.errors import finite_float, int_at_least, path_arg
     from snagstudio.design import WEAVE_SPEC_HELP
     from solver.design.search import DEFAULT_METHOD, METHODS
 
@@ -56,11 +56,23 @@ def register(subparsers) -> None:
         "paper's elbow example starts from a cone), saddle:7, column:3x3x5. best.txt is written "
         "in the format 'snagstudio solve' reads.",
     )
-    p.add_argument("--target", default=None, help="target surface mesh (STL/PLY/OBJ, mm); required unless --resume (the run's own target)")
+    p.add_argument(
+        "--target",
+        type=path_arg,
+        default=None,
+        metavar="FILE",
+        help="target surface mesh (STL/PLY/OBJ, mm); required unless --resume (the run's own target)",
+    )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--size", default=None, help="sheet size in cells, e.g. 9x9 (default 9x9)")
+    g.add_argument("--size", type=_size, default=None, metavar="MxN", help="sheet size in cells, e.g. 9x9 (default 9x9)")
     g.add_argument("--weave", default=None, metavar="SPEC", help=f"the weave to design instead of a sheet: {WEAVE_SPEC_HELP}")
-    p.add_argument("--out", required=True, help="output folder (checkpoint, best.txt, history.csv, ...)")
+    p.add_argument(
+        "--out",
+        type=path_arg,
+        required=True,
+        metavar="DIR",
+        help="output folder (created if missing): checkpoint, best.txt, history.csv, ...",
+    )
     p.add_argument(
         "--method",
         default=None,
@@ -69,37 +81,62 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--max-solves",
-        type=int,
+        type=int_at_least(1),
         default=None,
         metavar="N",
-        help="end after N solves (cache hits free), counted over the whole run including --resume",
+        help="end after N solves (cache hits free), counted over the whole run including --resume (default: no limit)",
     )
     p.add_argument(
         "--time-limit",
-        type=float,
+        type=finite_float(0.0, strict=True),
         default=None,
         metavar="S",
-        help="end after S seconds of search, counted over the whole run including --resume",
+        help="end after S seconds of search, counted over the whole run including --resume (default: no limit)",
     )
-    p.add_argument("--population", type=int_at_least(2), default=None, help="paper-ga: population size (paper: 200)")
     p.add_argument(
-        "--generations", type=int_at_least(0), default=None, help="paper-ga: maximum generations after the initial one (paper: 100)"
+        "--population", type=int_at_least(2), default=None, metavar="P", help="paper-ga: population size (default and paper: 200)"
     )
-    p.add_argument("--lam", type=finite_float(0.0), default=None, help="sparsity weight λ, mm² per snag (paper: 0.3)")
-    p.add_argument("--seed", type=int_at_least(0), default=None, help="random seed (default 0; runs are reproducible)")
-    p.add_argument("--dask", metavar="ADDRESS", default=None, help="evaluate on an existing Dask cluster")
     p.add_argument(
-        "--resume", action="store_true", help="continue from OUT/checkpoint.npz (target, weave, λ, presets and material from OUT/run.json)"
+        "--generations",
+        type=int_at_least(0),
+        default=None,
+        metavar="G",
+        help="paper-ga: maximum generations after the initial one (default and paper: 100)",
     )
-    p.add_argument("--overwrite", action="store_true", help="start a new run in an OUT that holds a checkpoint")
-    p.add_argument("--workers", type=int_at_least(1), default=None, help="local worker processes (default: all cores)")
+    p.add_argument(
+        "--lam", type=finite_float(0.0), default=None, metavar="L", help="sparsity weight λ, mm² per snag (default and paper: 0.3)"
+    )
+    p.add_argument("--seed", type=int_at_least(0), default=None, metavar="S", help="random seed (default 0; runs are reproducible)")
+    p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        default=None,
+        help="evaluate on an existing Dask cluster, e.g. tcp://host:8786 (default: local processes)",
+    )
+    again = p.add_mutually_exclusive_group()
+    again.add_argument(
+        "--resume", action="store_true", help="continue from DIR/checkpoint.npz (target, weave, λ, presets and material from DIR/run.json)"
+    )
+    again.add_argument(
+        "--overwrite", action="store_true", help="start a new run in a DIR that holds a checkpoint (its files are removed first)"
+    )
+    p.add_argument("--workers", type=int_at_least(1), default=None, metavar="N", help="local worker processes (default: all cores)")
     add_preset_argument(p, help_text="solver preset during the search")
     add_preset_argument(p, help_text="solver preset of the final re-solve", flag="--final-preset")
-    p.add_argument("--top", type=int_at_least(1), default=None, help="best patterns re-solved at the final preset (default 5)")
+    p.add_argument("--top", type=int_at_least(1), default=None, metavar="K", help="best patterns re-solved at the final preset (default 5)")
     p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     add_max_cells_argument(p)
     add_material_arguments(p, base="the --weave design file's material, else Mylar")
     p.set_defaults(func=run)
+
+
+def _size(text: str) -> str:
+    """argparse ``type`` of ``--size``: checked at once (parse_size), kept as its text."""
+    try:
+        parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--size ")) from None
+    return text
 
 
 def _stop_once(signum, frame):
@@ -151,11 +188,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> DesignResult:
     from snagstudio.cmd_solve import check_cells, material_from_args
+    from snagstudio.design_run import END_FILES, HISTORY
     from snagstudio.errors import InputError, OutputError, UsageError
+    from snagstudio.export import check_not_inputs, check_output_folder
 
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"--out {out} exists and is not a folder")
+    check_output_folder(out)
     run_file = out / RUN
     old = {}
     if args.resume:
@@ -174,6 +212,8 @@ def _run(args: argparse.Namespace) -> DesignResult:
     if target is None:
         raise UsageError("--target is required (unless --resume continues a run that names its target)")
     weave, size = args.weave, args.size
+    weave_file = weave if weave is not None and str(weave).lower().endswith(".json") else None
+    check_not_inputs([out / name for name in (CHECKPOINT, RUN, HISTORY, *END_FILES)], [target, weave_file], out)
     if weave is None and size is None and old:
         # the run's own weave: a sheet by its size, any other weave by its spec
         if old.get("size") is not None and str(old.get("weave", "")).startswith("sheet"):

@@ -31,16 +31,22 @@ DEFAULT_SHAPE_FORMATS = "vtu,ply,obj,stl,glb,npz"
 
 def register(subparsers) -> None:
     from snagstudio.cmd_solve import add_max_cells_argument, add_preset_argument
-    from snagstudio.errors import finite_float
+    from snagstudio.errors import finite_float, path_arg
 
     p = subparsers.add_parser(
         "export",
         help="write the fabrication sheet (SVG, PDF), cut list, pattern files and rest shape",
-        description=__doc__.split("\n", 3)[-1],
+        description=__doc__.split("\n", 3)[-1].replace("``", ""),  # the module docstring, as plain text
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("design", help="design file (.json) or sheet pattern (.txt grid or .csv)")
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("design", type=path_arg, metavar="DESIGN", help="design file (.json) or sheet pattern (.txt grid or .csv)")
+    p.add_argument(
+        "--out",
+        type=path_arg,
+        required=True,
+        metavar="DIR",
+        help="output folder (created if missing; an earlier export's files in it are replaced); not the design's own folder",
+    )
     p.add_argument(
         "--end-allowance",
         type=finite_float(0.0),
@@ -53,6 +59,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--shape-formats",
         default=DEFAULT_SHAPE_FORMATS,
+        metavar="FMT,FMT,..",
         help=f"comma-separated rest shape formats (default {DEFAULT_SHAPE_FORMATS}); empty for none",
     )
     p.add_argument("--no-solve", action="store_true", help="skip the solve: no rest shape picture or files")
@@ -79,7 +86,7 @@ def _load_design_target(design):
         raise ValueError(f"design {design.name!r}: {exc}") from None
 
 
-def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print, target=None) -> list[Path]:
+def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print, target=None, inputs=()) -> list[Path]:
     """Write all export files of ``design`` to ``out_dir`` (see the module docstring).
 
     Parameters
@@ -98,31 +105,45 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     target : solver.geometry.target.Target, optional
         Target to measure the deviation to; by default the design's target file (if it names one),
         loaded before anything is written.
+    inputs : sequence of path
+        Files the design was read from; an export that would replace or remove one of them (an export
+        into the design file's own folder) is refused. The design's target file is always among them.
 
     Returns
     -------
     list of Path
         Every file written.
-    """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        from snagstudio.errors import OutputError
 
-        raise OutputError(f"--out {out} exists and is not a folder")
+    Raises
+    ------
+    OutputError
+        ``out_dir`` cannot be written, or the export would replace or remove one of ``inputs``; this is
+        checked before the solve and nothing is written.
+    """
+    from snagstudio.export import StagedFolder, check_not_inputs, check_output_folder
+
+    out = Path(out_dir)
+    check_output_folder(out)
+    if out.is_dir():
+        # every export-named file in the folder is either replaced or removed as stale
+        targets = [design.target.path] if design.target is not None else []
+        check_not_inputs([p for p in out.iterdir() if STALE.fullmatch(p.name)], [*inputs, *targets], out)
     if target is None and shape_formats and (shape is not None or solve):
         target = _load_design_target(design)  # a missing or broken target file fails before any writing
-    if shape is None and solve:
-        import solver
+    with StagedFolder(out, stale=STALE, log=log) as staged:  # made before the solve: a folder that takes no files fails first
+        if shape is None and solve:
+            import solver
 
-        log(f"solving {design.name} (preset {design.preset}) ...")
-        try:
-            shape = solver.solve(design.theta, weave=design.weave, material=design.material, preset=design.preset)
-        except solver.SolverError as exc:
-            raise solver.SolverError(
-                f"{design.name}: no rest shape ({exc}); nothing written (--no-solve writes the fabrication files without it)",
-                getattr(exc, "diagnostics", {}),
-            ) from None
-    return _publish(out, lambda stage: _write_all(design, stage, shape, shape_formats, target, log), log)
+            log(f"solving {design.name} (preset {design.preset}) ...")
+            try:
+                shape = solver.solve(design.theta, weave=design.weave, material=design.material, preset=design.preset)
+            except solver.SolverError as exc:
+                raise solver.SolverError(
+                    f"{design.name}: no rest shape ({exc}); nothing written (--no-solve writes the fabrication files without it)",
+                    getattr(exc, "diagnostics", {}),
+                ) from None
+        written = _write_all(design, staged.dir, shape, shape_formats, target, log)
+    return [out / p.name for p in written]
 
 
 STALE = re.compile(
@@ -132,44 +153,6 @@ STALE = re.compile(
 """Names of the files an export writes: one of these left in the folder by an earlier export that this
 one does not write (another design's deviation.csv, rest-shape.glb, fabrication-3.svg) is removed, so
 the folder never mixes two designs."""
-
-
-def _publish(out: Path, write, log) -> list[Path]:
-    """Run ``write(stage)`` in a hidden folder inside ``out``, then move its files into ``out`` and
-    remove the earlier export's files it did not replace. On any failure nothing in ``out`` changes
-    (a folder this call made is removed again). Returns the files in ``out``."""
-    import os
-    import shutil
-    import tempfile
-
-    from snagstudio.errors import OutputError
-
-    made = None  # the outermost folder this call creates
-    for p in [out, *out.parents]:
-        if p.exists():
-            break
-        made = p
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        stage = Path(tempfile.mkdtemp(prefix=".export-", dir=out))
-    except OSError as exc:
-        raise OutputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
-    try:
-        staged = write(stage)
-        names = {p.name for p in staged}
-        for p in staged:
-            os.replace(p, out / p.name)
-        for old in sorted(out.iterdir()):
-            if old.is_file() and old.name not in names and STALE.fullmatch(old.name):
-                old.unlink()
-                log(f"removed {old} (an earlier export's file that this design does not have)")
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        if made is not None:
-            shutil.rmtree(made, ignore_errors=True)
-        raise
-    shutil.rmtree(stage, ignore_errors=True)
-    return [out / p.name for p in staged]
 
 
 def _write_all(design, out: Path, shape, shape_formats, target, log) -> list[Path]:
@@ -281,7 +264,9 @@ def run(args) -> int:
             data["solver"]["preset"] = args.preset
         # re-validate through the schema so CLI overrides get the same checks as the file
         design = replace(parse_design(data, source="command line", check_target=False), target=design.target)
-    files = export_design(design, args.out, shape_formats=formats, solve=not args.no_solve, log=lambda m: print(m, file=sys.stderr))
+    files = export_design(
+        design, args.out, shape_formats=formats, solve=not args.no_solve, log=lambda m: print(m, file=sys.stderr), inputs=[args.design]
+    )
     for f in files:
         print(f)
     return 0

@@ -136,8 +136,16 @@ def register(subparsers) -> None:
         "'[face 0]', ... as written by 'snagstudio design' and 'export'), "
         "or a design .json.",
     )
-    p.add_argument("pattern", help="pattern file: text grid ('#' snag, '.' substrate), per-face text, .csv or design .json")
-    p.add_argument("--out", required=True, help="output file: .npz, .ply, .obj, .stl, .vtu or .glb")
+    from snagstudio.errors import path_arg
+
+    p.add_argument("pattern", type=path_arg, help="pattern file: text grid ('#' snag, '.' substrate), per-face text, .csv or design .json")
+    p.add_argument(
+        "--out",
+        type=path_arg,
+        required=True,
+        metavar="FILE",
+        help="output file: .npz, .ply, .obj, .stl, .vtu or .glb (replaced if it exists)",
+    )
     from snagstudio.patterns3d import WEAVE_SPEC_HELP
 
     p.add_argument(
@@ -195,35 +203,19 @@ def read_solve_input(path, weave_spec=None):
     return None, grid, None
 
 
-def check_output_file(out) -> None:
-    """OutputError, before any work, when ``out`` cannot become a file: a folder, or a missing or
-    unwritable parent folder."""
-    import os
-    from pathlib import Path
-
-    from snagstudio.errors import OutputError
-
-    out = Path(out)
-    if out.is_dir():
-        raise OutputError(f"--out {out} is a folder; give a file name such as {out / 'shape.ply'}")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise OutputError(f"--out {out}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError(f"--out {out}: folder {parent} is not writable")
-
-
 def run(args) -> int:
     import solver
-    from snagstudio.export import SHAPE_SUFFIXES, write_shape
     from pathlib import Path
 
     from snagstudio.errors import InputError, UsageError
+    from snagstudio.export import SHAPE_SUFFIXES, check_not_inputs, check_output_file, write_shape
 
     out = Path(args.out)
-    if out.suffix.lower() not in SHAPE_SUFFIXES:  # fail before the solve, not after
-        raise UsageError(f"--out {out}: unknown suffix {out.suffix!r}; use one of {', '.join(SHAPE_SUFFIXES)}")
+    if out.suffix.lower() not in SHAPE_SUFFIXES and not out.is_dir():  # fail before the solve, not after
+        raise UsageError(f"--out {args.out!r}: unknown suffix {out.suffix!r}; use one of {', '.join(SHAPE_SUFFIXES)}")
     check_output_file(out)
+    weave_file = args.weave if args.weave is not None and str(args.weave).lower().endswith(".json") else None
+    check_not_inputs([out], [args.pattern, weave_file], out)
     try:
         weave, pattern, design = read_solve_input(args.pattern, getattr(args, "weave", None))
     except (InputError, UsageError):

@@ -93,3 +93,14 @@ def finite_float(low: float | None = None, *, strict: bool = False):
 
     parse.__name__ = "number"
     return parse
+
+
+def path_arg(text: str) -> str:
+    """An argparse ``type`` for a file or folder name: an empty one (``--out ""``) is refused rather than
+    taken as the current folder."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must be a file or folder name, got an empty one")
+    return text
+
+
+path_arg.__name__ = "path"

@@ -418,3 +418,144 @@ def write_smoothed(shape, path, *, filled: bool = False, target=None, deviation=
     if clash:
         raise ValueError(f"extra field name(s) {sorted(clash)} clash with the built-in fields")
     return write_mesh(surf.nodes, surf.triangles, path, point_data={**point_data, **extra}, cell_data=cell_data)
+
+
+# ------------------------------------------------------------------- output paths of the command line
+
+
+def _existing_ancestor(path: Path) -> Path:
+    """``path`` itself or its nearest ancestor that exists (``.`` for a relative path of new folders)."""
+    for p in [path, *path.parents]:
+        if p.exists() or p.is_symlink():
+            return p
+    return Path(".")
+
+
+def _probe_writable(folder: Path, shown: Path, option: str) -> None:
+    """OutputError naming ``shown`` unless a file can be made (and removed) in ``folder``: the permission
+    bits do not tell (root, read-only mounts, /proc)."""
+    import tempfile
+
+    from snagstudio.errors import OutputError
+
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".probe-", dir=folder)
+    except OSError as exc:
+        raise OutputError(f"{option} {shown}: cannot write in folder {folder} ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def check_output_file(out, option: str = "--out") -> None:
+    """OutputError, before any work, when ``out`` cannot become a file: a folder, a parent that is a file
+    or missing, or a folder where no file can be made."""
+    from snagstudio.errors import OutputError
+
+    out = Path(out)
+    if out.is_dir():
+        raise OutputError(f"{option} {out} is a folder; give a file name such as {out / 'shape.ply'}")
+    parent = out.parent
+    if not parent.exists():
+        found = _existing_ancestor(parent)
+        if found.exists() and not found.is_dir():
+            raise OutputError(f"{option} {out}: {found} is a file, not a folder")
+        raise OutputError(f"{option} {out}: folder {parent} does not exist")
+    if not parent.is_dir():
+        raise OutputError(f"{option} {out}: {parent} is a file, not a folder")
+    _probe_writable(parent, out, option)
+
+
+def check_output_folder(out, option: str = "--out") -> None:
+    """OutputError, before any work, when ``out`` cannot become a folder of files: it is a file, one of
+    its ancestors is a file, or the folder (or the nearest existing ancestor it would be made in) takes
+    no new files. Makes nothing."""
+    from snagstudio.errors import OutputError
+
+    out = Path(out)
+    found = _existing_ancestor(out)
+    if found == out and not out.is_dir():
+        raise OutputError(f"{option} {out} is a file, not a folder")
+    if not found.is_dir():
+        raise OutputError(f"{option} {out}: {found} is a file, not a folder")
+    _probe_writable(found, out, option)
+
+
+def check_not_inputs(outputs, inputs, out, option: str = "--out") -> None:
+    """OutputError naming ``option out`` when one of ``outputs`` (files a command is about to replace or
+    remove) is one of ``inputs`` (files it reads): the same file by path, symlink or hard link."""
+    from snagstudio.errors import OutputError
+
+    ins = [Path(i) for i in inputs if i is not None and Path(i).is_file()]
+    for o in outputs:
+        o = Path(o)
+        if not o.is_file():
+            continue
+        for i in ins:
+            if os.path.samefile(o, i):
+                same = "" if o.resolve() == i.resolve() else f" (the same file as {o.name})"
+                raise OutputError(f"{option} {out} would replace the input {i}{same}; choose another {option}")
+
+
+class StagedFolder:
+    """Write a set of files into ``out`` all at once: ``with StagedFolder(out) as st:`` gives an empty
+    hidden folder ``st.dir`` inside ``out`` to write into; on leaving the block its files are moved into
+    ``out`` (replacing files of the same names) and the files of ``out`` whose names match ``stale`` but
+    were not written this time are removed. On any exception, Ctrl-C included, nothing in ``out``
+    changes: the hidden folder, and any folder this made, are removed. After the block ``st.files``
+    lists the files in ``out``."""
+
+    def __init__(self, out, stale=None, log=None, option: str = "--out"):
+        self.out, self.stale, self.log, self.option = Path(out), stale, log, option
+        self.dir: Path | None = None
+        self.files: list[Path] = []
+        self._made: Path | None = None
+
+    def __enter__(self) -> "StagedFolder":
+        import tempfile
+
+        from snagstudio.errors import OutputError
+
+        check_output_folder(self.out, self.option)
+        for p in [self.out, *self.out.parents]:  # the outermost folder this makes, removed on failure
+            if p.exists():
+                break
+            self._made = p
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.dir = Path(tempfile.mkdtemp(prefix=".staged-", dir=self.out))
+        except OSError as exc:
+            self._remove_made()
+            raise OutputError(f"{self.option} {self.out}: cannot write there ({exc.strerror or exc})") from None
+        return self
+
+    def _remove_made(self) -> None:
+        import shutil
+
+        if self.dir is not None:
+            shutil.rmtree(self.dir, ignore_errors=True)
+        if self._made is not None:
+            shutil.rmtree(self._made, ignore_errors=True)
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        import shutil
+
+        if exc_type is not None:
+            self._remove_made()
+            return False
+        try:
+            staged = sorted(p for p in self.dir.iterdir() if p.is_file())
+            names = {p.name for p in staged}
+            for p in staged:
+                os.replace(p, self.out / p.name)
+            if self.stale is not None:
+                for old in sorted(self.out.iterdir()):
+                    if old.is_file() and old.name not in names and self.stale.fullmatch(old.name):
+                        old.unlink()
+                        if self.log is not None:
+                            self.log(f"removed {old} (an earlier export's file that this one does not write)")
+        except BaseException:
+            self._remove_made()
+            raise
+        shutil.rmtree(self.dir, ignore_errors=True)
+        self.files = [self.out / n for n in sorted(names)]
+        return False

@@ -1,0 +1,262 @@
+"""Where the ``snagstudio`` commands write, run as real subprocesses from a fresh folder: an output that
+would replace an input is refused, an output path that cannot be written is refused before any solve,
+an interrupted command leaves no file, and every option is checked with the documented exit code
+(docs/cli.md) before anything happens."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from test_cli_errors import INPUT, OUTPUT, USAGE, REPO, check_error, cli, snapshot
+
+DESIGN = {
+    "format": "snagstudio-design",
+    "version": 1,
+    "name": "soft",
+    "weave": {"kind": "sheet", "M": 5, "N": 5},
+    "pattern": {"rows": [".....", ".....", "..#..", ".....", "....."]},
+    "solver": {"preset": "preview"},
+    "notes": "the user's own notes",
+}
+PATTERN = ".....\n.....\n..#..\n.....\n.....\n"
+
+
+@pytest.fixture
+def folder(tmp_path):
+    """A fresh folder with a design file, a text pattern and a file that is not a folder."""
+    (tmp_path / "design.json").write_text(json.dumps(DESIGN))
+    (tmp_path / "p.txt").write_text(PATTERN)
+    (tmp_path / "a-file").write_text("x")
+    return tmp_path
+
+
+@pytest.mark.parametrize("name", ["design.json", "pattern.txt"])
+def test_export_into_the_inputs_own_folder_is_refused(folder, name):
+    """``export design.json --out .`` would replace design.json (and ``export pattern.txt --out .``
+    pattern.txt) with the export's copy: refused, the input untouched."""
+    if name != "design.json":
+        (folder / "design.json").unlink()
+        (folder / name).write_text(PATTERN)
+    before = snapshot(folder)
+    check_error(cli("export", name, "--out", ".", "--no-solve", cwd=folder), OUTPUT, "--out .", name)
+    assert snapshot(folder) == before
+    # through a symlinked folder too
+    (folder / "link").symlink_to(folder, target_is_directory=True)
+    check_error(cli("export", name, "--out", "link", "--no-solve", cwd=folder), OUTPUT, name)
+    (folder / "link").unlink()
+    assert snapshot(folder) == before
+    # another folder is fine
+    res = cli("export", name, "--out", "ex", "--no-solve", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (folder / "ex" / "design.json").is_file() and (folder / "ex" / "pattern.txt").is_file()
+    assert {k: v for k, v in snapshot(folder).items() if not k.startswith("ex")} == before
+
+
+def test_export_that_would_remove_or_replace_the_designs_target_is_refused(folder):
+    """A design whose target is ``smoothed.ply`` beside it: an export there would overwrite the target
+    with its own smoothed surface."""
+    import numpy as np
+    import solver
+
+    from snagstudio.export import write_shape
+
+    write_shape(solver.solve(np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0]], bool), preset="preview"), folder / "smoothed.ply")
+    (folder / "mine.json").write_text(json.dumps({**DESIGN, "target": {"path": "smoothed.ply"}}))
+    (folder / "design.json").unlink()
+    before = snapshot(folder)
+    check_error(cli("export", "mine.json", "--out", ".", "--no-solve", cwd=folder), OUTPUT, "smoothed.ply")
+    assert snapshot(folder) == before
+
+
+def test_export_checks_its_output_folder_before_the_solve(folder):
+    """An --out inside a file, or in a folder that takes no files: refused at once (no 'solving' line)."""
+    before = snapshot(folder)
+    for out, words in (("a-file/sub", ["a-file/sub", "a-file is a file"]), ("/proc/self/ex", ["/proc/self/ex"]), ("a-file", ["a-file"])):
+        res = cli("export", "design.json", "--out", out, cwd=folder)
+        check_error(res, OUTPUT, *words)
+        assert "solving" not in res.stderr, res.stderr
+    check_error(cli("export", "design.json", "--out", "", cwd=folder), USAGE, "--out", "empty")
+    assert snapshot(folder) == before
+
+
+def test_solve_output_paths(folder):
+    before = snapshot(folder)
+    # a parent that is a file is named as such (not "does not exist")
+    check_error(cli("solve", "p.txt", "--out", "a-file/x.ply", cwd=folder), OUTPUT, "a-file is a file")
+    # a folder is named as a folder, not as a file without a suffix
+    (folder / "shapes").mkdir()
+    before = snapshot(folder)
+    check_error(cli("solve", "p.txt", "--out", "shapes", cwd=folder), OUTPUT, "shapes is a folder")
+    check_error(cli("solve", "p.txt", "--out", "", cwd=folder), USAGE, "--out", "empty")
+    # a text pattern that happens to be called .ply is not replaced by its own rest shape
+    (folder / "p.ply").write_text(PATTERN)
+    before = snapshot(folder)
+    check_error(cli("solve", "p.ply", "--out", "p.ply", "--quiet", cwd=folder), OUTPUT, "p.ply")
+    assert snapshot(folder) == before
+
+
+APP_ERRORS = [
+    (["--port", "99999"], USAGE, ["--port", "99999"]),
+    (["--port", "-1"], USAGE, ["--port", "-1"]),
+    (["--target", "t.ply", "--no-target"], USAGE, ["--no-target", "--target"]),
+    (["--design", "design.json", "--resume"], USAGE, ["--resume", "--design"]),
+    (["--resume", "--no-autosave"], USAGE, ["--resume", "--no-autosave"]),
+    (["--autosave", "a.json", "--no-autosave"], USAGE, ["--no-autosave", "--autosave"]),
+    (["--design", "missing.json"], INPUT, ["missing.json", "does not exist"]),
+    (["--design", "p.txt"], INPUT, ["p.txt", "not valid JSON"]),
+    (["--target", "missing.ply"], INPUT, ["--target missing.ply", "does not exist"]),
+    (["--autosave", "."], OUTPUT, ["--autosave", "is a folder"]),
+]
+
+
+@pytest.mark.parametrize("args, code, words", APP_ERRORS, ids=[" ".join(a) for a, _, _ in APP_ERRORS])
+def test_app_options_are_checked_before_it_starts(folder, args, code, words):
+    before = snapshot(folder)
+    # a check that let one through would start the server: the timeout fails the test then
+    check_error(cli("app", *args, cwd=folder, timeout=60), code, *words)
+    assert snapshot(folder) == before
+
+
+@pytest.fixture(scope="module")
+def target(tmp_path_factory):
+    import numpy as np
+    import solver
+
+    from snagstudio.export import write_shape
+
+    d = tmp_path_factory.mktemp("target")
+    write_shape(solver.solve(np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0]], bool), preset="preview"), d / "t3.ply")
+    return d / "t3.ply"
+
+
+DESIGN_ERRORS = [
+    (["--size", ""], USAGE, ["--size", "''"]),
+    (["--size", "3x3", "--resume", "--overwrite"], USAGE, ["--overwrite", "--resume"]),
+    (["--size", "3x3", "--max-solves", "0"], USAGE, ["--max-solves", "0"]),
+    (["--size", "3x3", "--time-limit", "nan"], USAGE, ["--time-limit", "nan"]),
+    (["--size", "3x3", "--time-limit", "0"], USAGE, ["--time-limit", "0"]),
+]
+
+
+@pytest.mark.parametrize("args, code, words", DESIGN_ERRORS, ids=[" ".join(a) for a, _, _ in DESIGN_ERRORS])
+def test_design_options(folder, target, args, code, words):
+    before = snapshot(folder)
+    check_error(cli("design", "--target", target, *args, "--out", "run", "--quiet", cwd=folder), code, *words)
+    assert snapshot(folder) == before
+
+
+def test_design_does_not_replace_its_target(folder, target):
+    """``--target run/best_shape.ply --out run`` (designing toward an earlier run's result, in its own
+    folder): the run would delete and rewrite its own target; refused."""
+    run = folder / "run"
+    run.mkdir()
+    (run / "best_shape.ply").write_bytes(target.read_bytes())
+    before = snapshot(folder)
+    res = cli(
+        "design",
+        "--target",
+        "run/best_shape.ply",
+        "--size",
+        "3x3",
+        "--out",
+        "run",
+        "--quiet",
+        "--workers",
+        "1",
+        "--max-solves",
+        "2",
+        "--preset",
+        "preview",
+        "--final-preset",
+        "preview",
+        "--top",
+        "1",
+        cwd=folder,
+    )
+    check_error(res, OUTPUT, "--out run", "best_shape.ply")
+    assert snapshot(folder) == before
+
+
+SCALING = ["scaling", "--panels", "a", "--N", "3", "--m-values", "5", "--workers", "1", "--quiet", "--preset", "preview"]
+"""A one-run study (a 5 x 5 sheet), a second or so."""
+
+
+@pytest.mark.parametrize(
+    "args, code, words",
+    [
+        (["--panels", ""], USAGE, ["--panels"]),
+        (["--fit-min-ratio", "nan"], USAGE, ["--fit-min-ratio", "nan"]),
+        (["--fit-min-ratio", "-1"], USAGE, ["--fit-min-ratio", "-1"]),
+        (["--m-max", "-3"], USAGE, ["--m-max", "-3"]),
+        (["--m-fixed", "0"], USAGE, ["--m-fixed", "0"]),
+        (["--t-factors", "1,x"], USAGE, ["--t-factors", "1,x"]),
+        (["--preset", "bogus"], USAGE, ["--preset", "bogus"]),
+        (["--out", "/proc/self/sc"], OUTPUT, ["/proc/self/sc"]),
+        (["--out", "a-file/sc"], OUTPUT, ["a-file is a file"]),
+        (["--from-csv", "binary.csv"], INPUT, ["binary.csv", "UTF-8"]),
+    ],
+    ids=lambda v: " ".join(v) if isinstance(v, list) else "",
+)
+def test_scaling_options(folder, args, code, words):
+    (folder / "binary.csv").write_bytes(b"M,N\n\xff\xfe\n")
+    before = snapshot(folder)
+    out = [] if "--out" in args else ["--out", "sc"]
+    check_error(cli(*SCALING, *args, *out, cwd=folder), code, *words)
+    assert snapshot(folder) == before
+
+
+def _interrupt_when(proc, text: str, sig, timeout: float = 120) -> str:
+    """Read the command's stderr until ``text`` shows, then send ``sig`` to its process group."""
+    seen = b""
+    t0 = time.monotonic()
+    while text.encode() not in seen:
+        assert time.monotonic() - t0 < timeout, seen
+        r, _, _ = select.select([proc.stderr], [], [], 1.0)
+        if r:
+            chunk = os.read(proc.stderr.fileno(), 4096)
+            assert chunk, (proc.wait(), seen)
+            seen += chunk
+    os.killpg(proc.pid, sig)
+    return seen.decode(errors="replace")
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupted_scaling_leaves_the_folder_as_it_was(folder, sig, code):
+    """Ctrl-C (or SIGTERM) while the runs go: no new folder, an earlier study's files untouched, no
+    hidden leftovers; the files of a study appear only when all of it is done."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    old = folder / "old"
+    old.mkdir()
+    (old / "slopes.md").write_text("an earlier study\n")
+    for out in ("new", "old"):
+        before = snapshot(folder)
+        # the progress bar on stderr says when the runs have started
+        args = [
+            *SCALING[:5],
+            "--m-values",
+            ",".join(str(m) for m in range(5, 41, 2)),
+            "--workers",
+            "1",
+            "--preset",
+            "preview",
+            "--out",
+            out,
+        ]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "snagstudio", *args],
+            cwd=folder,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
+        _interrupt_when(proc, "scaling runs", sig)
+        assert proc.wait(timeout=120) == code
+        assert snapshot(folder) == before
