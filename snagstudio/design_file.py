@@ -30,7 +30,15 @@ from snagstudio.design import (  # noqa: F401  (Design, TargetRef, sheet_design:
     check_weave_spec,
     sheet_design,
 )
-from snagstudio.patterns import format_pattern_text, parse_pattern_text, read_design_json, read_pattern, read_text_file, write_atomic
+from snagstudio.patterns import (
+    format_pattern_text,
+    grid_from_rows,
+    parse_pattern_text,
+    read_design_json,
+    read_pattern,
+    read_text_file,
+    write_atomic,
+)
 
 FORMAT_NAME = "snagstudio-design"
 SCHEMA_VERSION = 1
@@ -261,22 +269,17 @@ def parse_pattern_csv(text: str, source: str = "<csv>") -> np.ndarray:
     import csv
     import io
 
-    rows: list[list[bool]] = []
-    for lineno, rec in enumerate(csv.reader(io.StringIO(text)), start=1):
-        vals = [v.strip() for v in rec]
-        if not any(vals):
-            continue
-        row = []
-        for col, v in enumerate(vals, start=1):
-            if v not in ("0", "1"):
-                raise ValueError(f"{source}: line {lineno}, column {col}: {v!r} is not 0 (substrate) or 1 (snag)")
-            row.append(v == "1")
-        if rows and len(row) != len(rows[0]):
-            raise ValueError(f"{source}: line {lineno} has {len(row)} values, earlier rows have {len(rows[0])}")
-        rows.append(row)
-    if not rows:
-        raise ValueError(f"{source}: no pattern rows found (empty CSV)")
-    return np.array(rows, dtype=bool)
+    def rows():
+        for lineno, rec in enumerate(csv.reader(io.StringIO(text)), start=1):
+            vals = [v.strip() for v in rec]
+            if not any(vals):
+                continue
+            for col, v in enumerate(vals, start=1):
+                if v not in ("0", "1"):
+                    raise ValueError(f"{source}: line {lineno}, column {col}: {v!r} is not 0 (substrate) or 1 (snag)")
+            yield lineno, [v == "1" for v in vals]
+
+    return grid_from_rows(rows(), source, unit="values", empty="empty CSV")
 
 
 def format_pattern_csv(pattern) -> str:

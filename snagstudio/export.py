@@ -201,12 +201,17 @@ def shape_fields(shape, fields=None) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {"node_kind": node_kind}
     if trivial is not None:
         out["displacement"] = nodes - trivial
-    extra = _check_fields(fields, len(nodes), "per-node")
-    clash = set(extra) & set(out)
+    return _with_extra_fields(out, fields, len(nodes))
+
+
+def _with_extra_fields(point_data: dict, fields, n: int) -> dict[str, np.ndarray]:
+    """``point_data`` (the built-in per-node fields of n nodes) and the caller's ``fields``, checked
+    (:func:`_check_fields`) and not reusing a built-in name."""
+    extra = _check_fields(fields, n, "per-node")
+    clash = set(extra) & set(point_data)
     if clash:
         raise ValueError(f"extra field name(s) {sorted(clash)} clash with the built-in fields")
-    out.update(extra)
-    return out
+    return {**point_data, **extra}
 
 
 def write_shape(shape, path, fields=None) -> Path:
@@ -413,11 +418,8 @@ def write_smoothed(shape, path, *, filled: bool = False, target=None, deviation=
     path = Path(path)
     _suffix(path)
     surf, point_data, cell_data, _ = smoothed_export(shape, filled=filled, target=target, deviation=deviation, frame=frame)
-    extra = _check_fields(fields, len(surf.nodes), "per-node")
-    clash = set(extra) & set(point_data)
-    if clash:
-        raise ValueError(f"extra field name(s) {sorted(clash)} clash with the built-in fields")
-    return write_mesh(surf.nodes, surf.triangles, path, point_data={**point_data, **extra}, cell_data=cell_data)
+    point_data = _with_extra_fields(point_data, fields, len(surf.nodes))
+    return write_mesh(surf.nodes, surf.triangles, path, point_data=point_data, cell_data=cell_data)
 
 
 # ------------------------------------------------------------------- output paths of the command line

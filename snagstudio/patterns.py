@@ -14,30 +14,51 @@ import numpy as np
 SNAG, SUBSTRATE = "#", "."
 
 
+def grid_from_rows(rows, source: str, unit: str = "cells", empty: str = "empty pattern") -> np.ndarray:
+    """The (M, N) bool grid of a pattern file's rows, shared by the text and CSV readers.
+
+    Parameters
+    ----------
+    rows : iterable of (int, list of bool)
+        The file's line number and cells of each non-blank row.
+    source, unit, empty : str
+        The file, what a row is made of and what an empty file is, for the error messages.
+
+    Raises ValueError naming the first row whose length differs from the first row's, or no rows.
+    """
+    grid: list[list[bool]] = []
+    for lineno, row in rows:
+        if grid and len(row) != len(grid[0]):
+            raise ValueError(f"{source}: line {lineno} has {len(row)} {unit}, earlier rows have {len(grid[0])}")
+        grid.append(row)
+    if not grid:
+        raise ValueError(f"{source}: no pattern rows found ({empty})")
+    return np.array(grid, dtype=bool)
+
+
 def parse_pattern_text(text: str, source: str = "<text>") -> np.ndarray:
     """Parse a text grid into an (M, N) bool pattern.
 
     Raises ValueError naming the file, line and column of the first bad character.
     """
-    rows: list[list[bool]] = []
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        line = raw.split(";", 1)[0].strip()
-        if not line:
-            continue
-        row = []
-        for col, ch in enumerate(line.replace(" ", "")):
-            if ch == SNAG:
-                row.append(True)
-            elif ch == SUBSTRATE:
-                row.append(False)
-            else:
-                raise ValueError(f"{source}: line {lineno}, column {col + 1}: {ch!r} is not '#' (snag) or '.' (substrate)")
-        if rows and len(row) != len(rows[0]):
-            raise ValueError(f"{source}: line {lineno} has {len(row)} cells, earlier rows have {len(rows[0])}")
-        rows.append(row)
-    if not rows:
-        raise ValueError(f"{source}: no pattern rows found (empty pattern)")
-    return np.array(rows, dtype=bool)
+
+    def rows():
+        for lineno, raw in enumerate(text.splitlines(), start=1):
+            line = raw.split(";", 1)[0].strip().replace(" ", "")
+            if not line:
+                continue
+            bad = line.strip(SNAG + SUBSTRATE)
+            if bad:
+                col = line.index(bad[0])
+                raise ValueError(f"{source}: line {lineno}, column {col + 1}: {bad[0]!r} is not '#' (snag) or '.' (substrate)")
+            yield lineno, [ch == SNAG for ch in line]
+
+    return grid_from_rows(rows(), source)
+
+
+#: the largest text file a pattern or design is read from: a design holds at most 1,000,000 cells
+#: (snagstudio.design.MAX_DESIGN_CELLS), a few MB as text; a larger file is not read into memory
+MAX_TEXT_BYTES = 64 * 2**20
 
 
 def read_text_file(path: str | os.PathLike, what: str = "pattern file") -> tuple[str, Path]:
@@ -51,6 +72,11 @@ def read_text_file(path: str | os.PathLike, what: str = "pattern file") -> tuple
     if not p.exists():
         raise InputError(f"cannot read {what} {p}: no such file")
     try:
+        size = p.stat().st_size
+        if size > MAX_TEXT_BYTES:
+            raise InputError(
+                f"cannot read {what} {p}: it is {size / 2**20:.0f} MB, more than a {what} can be ({MAX_TEXT_BYTES // 2**20} MB)"
+            )
         return p.read_text(encoding="utf-8-sig"), p
     except UnicodeDecodeError as exc:
         raise InputError(f"cannot read {what} {p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc

@@ -260,3 +260,16 @@ def test_interrupted_scaling_leaves_the_folder_as_it_was(folder, sig, code):
         _interrupt_when(proc, "scaling runs", sig)
         assert proc.wait(timeout=120) == code
         assert snapshot(folder) == before
+
+
+@pytest.mark.parametrize("name", ["huge.txt", "huge.json", "huge.csv"])
+def test_a_file_too_big_to_be_a_pattern_is_not_read(folder, name):
+    """A 65 MB file (a sparse one: no disk used) is refused by its size, before it is read into memory."""
+    from snagstudio.patterns import MAX_TEXT_BYTES
+
+    with open(folder / name, "wb") as fh:
+        fh.truncate(MAX_TEXT_BYTES + 2**20)
+    before = snapshot(folder)
+    check_error(cli("solve", name, "--out", "x.ply", cwd=folder), INPUT, name, "65 MB, more than")
+    check_error(cli("export", name, "--out", "ex", cwd=folder), INPUT, name, "65 MB, more than")
+    assert snapshot(folder) == before
