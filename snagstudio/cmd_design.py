@@ -214,6 +214,13 @@ def _run(args: argparse.Namespace) -> DesignResult:
     weave, size = args.weave, args.size
     weave_file = weave if weave is not None and str(weave).lower().endswith(".json") else None
     check_not_inputs([out / name for name in (CHECKPOINT, RUN, HISTORY, *END_FILES)], [target, weave_file], out)
+    kept = [name for name in (HISTORY, *END_FILES) if (out / name).exists()]
+    if kept and not args.resume and not args.overwrite:
+        # a new run removes these before it starts; without a checkpoint they are not known to be a run's
+        raise UsageError(
+            f"--out {out} holds {', '.join(kept)}, which a new run would replace: choose another --out folder, "
+            "or --overwrite to replace them"
+        )
     if weave is None and size is None and old:
         # the run's own weave: a sheet by its size, any other weave by its spec
         if old.get("size") is not None and str(old.get("weave", "")).startswith("sheet"):

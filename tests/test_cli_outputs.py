@@ -273,3 +273,29 @@ def test_a_file_too_big_to_be_a_pattern_is_not_read(folder, name):
     check_error(cli("solve", name, "--out", "x.ply", cwd=folder), INPUT, name, "65 MB, more than")
     check_error(cli("export", name, "--out", "ex", cwd=folder), INPUT, name, "65 MB, more than")
     assert snapshot(folder) == before
+
+
+def test_a_new_design_run_does_not_remove_files_it_cannot_know_are_a_runs(folder, target):
+    """A folder with a best.txt and history.csv but no checkpoint (the user's own files, or a run whose
+    checkpoint was deleted): a new run there would remove them first; it is refused unless --overwrite."""
+    (folder / "best.txt").write_text("my notes\n")
+    (folder / "history.csv").write_text("mine\n")
+    before = snapshot(folder)
+    small = [
+        "--size",
+        "3x3",
+        "--quiet",
+        "--workers",
+        "1",
+        "--max-solves",
+        "2",
+        "--preset",
+        "preview",
+        "--final-preset",
+        "preview",
+        "--top",
+        "1",
+    ]
+    res = cli("design", "--target", target, "--out", ".", *small, cwd=folder)
+    check_error(res, USAGE, "--out .", "best.txt", "history.csv", "--overwrite")
+    assert snapshot(folder) == before
