@@ -30,7 +30,7 @@ DEFAULT_SHAPE_FORMATS = "vtu,ply,obj,stl,glb,npz"
 
 
 def register(subparsers) -> None:
-    from snagstudio.cmd_solve import add_max_cells_argument, add_preset_argument
+    from snagstudio.cmd_solve import add_material_arguments, add_max_cells_argument, add_preset_argument
     from snagstudio.errors import finite_float, path_arg
 
     p = subparsers.add_parser(
@@ -63,6 +63,7 @@ def register(subparsers) -> None:
         help=f"comma-separated rest shape formats (default {DEFAULT_SHAPE_FORMATS}); empty for none",
     )
     p.add_argument("--no-solve", action="store_true", help="skip the solve: no rest shape picture or files")
+    add_material_arguments(p, base="the design's material, else Mylar")
     p.set_defaults(func=run)
 
 
@@ -239,7 +240,9 @@ def _write_shapes(shape, out: Path, shape_formats, target, log) -> list[Path]:
 
 
 def run(args) -> int:
-    from snagstudio.cmd_solve import check_cells
+    from dataclasses import replace
+
+    from snagstudio.cmd_solve import check_cells, material_from_args
     from snagstudio.design_file import load_design_or_pattern
     from snagstudio.errors import InputError, UsageError
 
@@ -252,9 +255,8 @@ def run(args) -> int:
     except FileNotFoundError as exc:
         raise InputError(str(exc)) from None
     check_cells(design.weave.n_cells, args.max_cells, what=f"{args.design}")
+    design = replace(design, material=material_from_args(args, base=design.material))  # --E, --t, ... as in solve
     if args.end_allowance is not None or args.preset is not None:
-        from dataclasses import replace
-
         from snagstudio.design_file import parse_design, design_to_dict
 
         data = design_to_dict(design)

@@ -299,3 +299,15 @@ def test_a_new_design_run_does_not_remove_files_it_cannot_know_are_a_runs(folder
     res = cli("design", "--target", target, "--out", ".", *small, cwd=folder)
     check_error(res, USAGE, "--out .", "best.txt", "history.csv", "--overwrite")
     assert snapshot(folder) == before
+
+
+def test_export_takes_the_material_options_of_solve(folder):
+    """--E, --t, ... replace one field of the design's material, as in solve and design; a bad value is
+    refused naming its option, before anything is written."""
+    res = cli("export", "design.json", "--out", "ex", "--no-solve", "--t", "0.25", "--E", "2000", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    material = json.loads((folder / "ex" / "design.json").read_text())["material"]
+    assert material["t"] == 0.25 and material["E"] == 2000.0 and material["nu"] == 0.38
+    before = snapshot(folder)
+    check_error(cli("export", "design.json", "--out", "ex2", "--nu", "0.7", cwd=folder), USAGE, "--nu", "0.7")
+    assert snapshot(folder) == before
