@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 
 
+DEFAULT_PORT = 8080
+
+
 def _port(text: str) -> int:
     """argparse ``type`` of ``--port``: a TCP port number, 0..65535."""
     try:
@@ -16,12 +19,44 @@ def _port(text: str) -> int:
     return v
 
 
+def check_listen(host: str, port: int) -> None:
+    """UsageError naming the option when the app could not listen on ``host``:``port``: a host that is
+    not an address of this machine, or a port another program holds (the server would otherwise move
+    to another port, or fail in its own thread and leave the command waiting)."""
+    import errno
+    import socket
+
+    from snagstudio.errors import UsageError
+
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    except (socket.gaierror, UnicodeError) as exc:
+        raise UsageError(f"--host {host}: not a host name or address of this machine ({getattr(exc, 'strerror', None) or exc})") from None
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as servers do: a closing connection does not count
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise UsageError(
+                    f"--port {port} is in use on {host} (another Snag Studio?); choose another, or --port 0 for a free one"
+                ) from None
+            if exc.errno == errno.EACCES:
+                raise UsageError(f"--port {port}: not allowed to listen there (ports below 1024 need root)") from None
+            raise UsageError(f"--host {host}: cannot listen there ({exc.strerror or exc})") from None
+
+
 def register(subparsers) -> None:
     from snagstudio.errors import path_arg
 
     p = subparsers.add_parser("app", help="start the web app (viser) on http://127.0.0.1:8080")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1, this machine only)")
-    p.add_argument("--port", type=_port, default=8080, help="TCP port, 0..65535 (default 8080; 0 picks a free one)")
+    p.add_argument(
+        "--port",
+        type=_port,
+        default=None,
+        help="TCP port, 0..65535; one given must be free (default 8080, or the next free one when 8080 is taken; 0 picks a free one)",
+    )
     start = p.add_mutually_exclusive_group()
     start.add_argument(
         "--design", type=path_arg, default=None, metavar="FILE", help="design JSON file to open (any weave: sheet, cone, saddle, column)"
@@ -62,11 +97,13 @@ def run(args: argparse.Namespace) -> int:
         what = "is a folder, not a mesh file" if Path(args.target).is_dir() else "does not exist"
         raise InputError(f"--target {args.target} {what}")
 
+    # a port asked for must be free; the default moves on to the next free one (the server logs its address)
+    check_listen(args.host, args.port if args.port is not None else 0)
     from snagstudio.app.server import main
 
     return main(
         host=args.host,
-        port=args.port,
+        port=args.port if args.port is not None else DEFAULT_PORT,
         design=args.design,
         autosave=args.autosave,
         no_autosave=args.no_autosave,

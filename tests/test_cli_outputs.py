@@ -311,3 +311,18 @@ def test_export_takes_the_material_options_of_solve(folder):
     before = snapshot(folder)
     check_error(cli("export", "design.json", "--out", "ex2", "--nu", "0.7", cwd=folder), USAGE, "--nu", "0.7")
     assert snapshot(folder) == before
+
+
+def test_app_refuses_a_taken_port_and_a_host_it_cannot_listen_on(folder):
+    """A --port another program listens on (the server used to move to the next port unasked) and a
+    --host that is not this machine's (the server failed in its thread and the command waited for
+    ever): one line, exit 2, before the server starts."""
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        check_error(cli("app", "--port", port, "--no-autosave", cwd=folder, timeout=60), USAGE, f"--port {port}", "in use")
+    check_error(cli("app", "--host", "999.1.1.1", "--no-autosave", cwd=folder, timeout=60), USAGE, "--host 999.1.1.1")
+    check_error(cli("app", "--host", "192.0.2.1", "--no-autosave", cwd=folder, timeout=60), USAGE, "--host 192.0.2.1")
