@@ -255,7 +255,8 @@ def _run(args: argparse.Namespace) -> DesignResult:
 
     check_cells(n_cells(spec), args.max_cells)  # before anything of that size is built
     return run_design(
-        target,
+        # run.json records it: absolute, so that --resume works from any folder
+        str(Path(target).absolute()) if args.target is not None else target,
         parse_size(size or "9x9"),
         out,
         weave=weave,

@@ -326,3 +326,16 @@ def test_app_refuses_a_taken_port_and_a_host_it_cannot_listen_on(folder):
         check_error(cli("app", "--port", port, "--no-autosave", cwd=folder, timeout=60), USAGE, f"--port {port}", "in use")
     check_error(cli("app", "--host", "999.1.1.1", "--no-autosave", cwd=folder, timeout=60), USAGE, "--host 999.1.1.1")
     check_error(cli("app", "--host", "192.0.2.1", "--no-autosave", cwd=folder, timeout=60), USAGE, "--host 192.0.2.1")
+
+
+def test_design_resumes_from_another_folder(folder, target):
+    """The run started with a relative --target; `design --resume --out DIR` (the hint printed on
+    Ctrl-C) continues it from any folder: run.json records where the target is."""
+    (folder / "t3.ply").write_bytes(target.read_bytes())
+    ga = ["--method", "paper-ga", "--population", "4", "--workers", "1", "--quiet", "--preset", "preview", "--final-preset", "preview"]
+    res = cli("design", "--target", "t3.ply", "--size", "3x3", "--out", "run", "--generations", "1", "--top", "1", *ga, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    (folder / "elsewhere").mkdir()
+    res = cli("design", "--resume", "--out", "../run", "--generations", "2", "--workers", "1", "--quiet", cwd=folder / "elsewhere")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((folder / "run" / "summary.json").read_text())["generations"] == 2
