@@ -250,7 +250,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
     except (InputError, OutputError):
         raise
     except ValueError as exc:
-        raise UsageError(str(exc)) from None
+        raise UsageError(str(exc) if weave is None else f"--weave: {exc}") from None
     from snagstudio.design import n_cells
 
     check_cells(n_cells(spec), args.max_cells)  # before anything of that size is built

@@ -182,8 +182,15 @@ def read_solve_input(path, weave_spec=None):
     from snagstudio.design_file import load_design, read_any_pattern
     from snagstudio.patterns import read_text_file
 
+    from snagstudio.errors import InputError, UsageError
+
     p = Path(path)
-    given = patterns3d.build_weave(weave_spec) if weave_spec is not None else None
+    try:
+        given = patterns3d.build_weave(weave_spec) if weave_spec is not None else None
+    except InputError:  # a --weave design file that cannot be read
+        raise
+    except ValueError as exc:  # a bad spec is a bad option, as in `snagstudio design`
+        raise UsageError(f"--weave: {exc}") from None
     if p.suffix.lower() == ".json":
         d = load_design(p, check_target=False)
         if given is not None and not patterns3d._same_weave(given, d.weave):

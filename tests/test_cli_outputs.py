@@ -339,3 +339,11 @@ def test_design_resumes_from_another_folder(folder, target):
     res = cli("design", "--resume", "--out", "../run", "--generations", "2", "--workers", "1", "--quiet", cwd=folder / "elsewhere")
     assert res.returncode == 0, res.stderr
     assert json.loads((folder / "run" / "summary.json").read_text())["generations"] == 2
+
+
+def test_a_bad_weave_spec_is_a_usage_error_in_solve_as_in_design(folder, target):
+    """The same bad --weave value gives the same exit code (2) and names --weave in both commands."""
+    for args in (["solve", "p.txt", "--out", "x.ply"], ["design", "--target", target, "--out", "run"]):
+        for spec in ("cone:0", "bogus:3"):
+            check_error(cli(*args, "--weave", spec, "--quiet", cwd=folder), USAGE, "--weave", spec)
+    assert not (folder / "x.ply").exists() and not (folder / "run").exists()
