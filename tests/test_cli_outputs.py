@@ -347,3 +347,30 @@ def test_a_bad_weave_spec_is_a_usage_error_in_solve_as_in_design(folder, target)
         for spec in ("cone:0", "bogus:3"):
             check_error(cli(*args, "--weave", spec, "--quiet", cwd=folder), USAGE, "--weave", spec)
     assert not (folder / "x.ply").exists() and not (folder / "run").exists()
+
+
+def test_scaling_stopped_by_sigterm_ends_its_workers_at_once(folder):
+    """`kill PID` of a study running in 2 worker processes: the command ends its workers and exits
+    143 at once, rather than waiting for their runs (seconds to minutes each) to finish."""
+    from test_cli_signals import group, wait_for
+
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    args = [*SCALING[:5], "--m-values", "51,53,55,57", "--workers", "2", "--preset", "preview", "--quiet", "--out", "sc"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "snagstudio", *args],
+        cwd=folder,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
+    wait_for(lambda: len(group(proc.pid)) >= 4, 120, "the command, the resource tracker and two workers")
+    time.sleep(1.0)  # the workers are inside their first runs
+    t0 = time.monotonic()
+    os.kill(proc.pid, signal.SIGTERM)  # the command only, as `kill PID` does
+    _, err = proc.communicate(timeout=120)
+    stopped = time.monotonic() - t0
+    assert proc.returncode == 143, err
+    assert stopped < 5, stopped
+    wait_for(lambda: not group(proc.pid), 5, "no worker of the study left")
+    assert not (folder / "sc").exists()

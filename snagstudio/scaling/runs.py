@@ -161,9 +161,16 @@ def run_study(jobs: list[dict], workers: int = 2, preset: str = "final", progres
         try:
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
                 futures = {pool.submit(run_job, job, preset, stable): k for k, job in enumerate(jobs)}
-                for fut in as_completed(futures):
-                    rows[futures[fut]] = fut.result()
-                    bar.update()
+                try:
+                    for fut in as_completed(futures):
+                        rows[futures[fut]] = fut.result()
+                        bar.update()
+                except BaseException:
+                    # Ctrl-C, SIGTERM or a failed run: end the workers now; leaving the block would wait for their runs
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        proc.terminate()
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
         finally:
             for k, v in saved.items():
                 if v is None:
