@@ -136,6 +136,23 @@ def target(tmp_path_factory):
     return d / "t3.ply"
 
 
+SMALL_DESIGN = [
+    "--size",
+    "3x3",
+    "--quiet",
+    "--workers",
+    "1",
+    "--max-solves",
+    "2",
+    "--preset",
+    "preview",
+    "--final-preset",
+    "preview",
+    "--top",
+    "1",
+]
+"""A design run of two solves of a 3 x 3 sheet, a few seconds."""
+
 DESIGN_ERRORS = [
     (["--size", ""], USAGE, ["--size", "''"]),
     (["--size", "3x3", "--resume", "--overwrite"], USAGE, ["--overwrite", "--resume"]),
@@ -159,27 +176,7 @@ def test_design_does_not_replace_its_target(folder, target):
     run.mkdir()
     (run / "best_shape.ply").write_bytes(target.read_bytes())
     before = snapshot(folder)
-    res = cli(
-        "design",
-        "--target",
-        "run/best_shape.ply",
-        "--size",
-        "3x3",
-        "--out",
-        "run",
-        "--quiet",
-        "--workers",
-        "1",
-        "--max-solves",
-        "2",
-        "--preset",
-        "preview",
-        "--final-preset",
-        "preview",
-        "--top",
-        "1",
-        cwd=folder,
-    )
+    res = cli("design", "--target", "run/best_shape.ply", "--out", "run", *SMALL_DESIGN, cwd=folder)
     check_error(res, OUTPUT, "--out run", "best_shape.ply")
     assert snapshot(folder) == before
 
@@ -212,6 +209,19 @@ def test_scaling_options(folder, args, code, words):
     assert snapshot(folder) == before
 
 
+def start(args, folder) -> subprocess.Popen:
+    """``snagstudio ARGS`` in ``folder`` as its own process group, stdout and stderr piped."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.Popen(
+        [sys.executable, "-m", "snagstudio", *map(str, args)],
+        cwd=folder,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
+
+
 def _interrupt_when(proc, text: str, sig, timeout: float = 120) -> str:
     """Read the command's stderr until ``text`` shows, then send ``sig`` to its process group."""
     seen = b""
@@ -231,7 +241,6 @@ def _interrupt_when(proc, text: str, sig, timeout: float = 120) -> str:
 def test_interrupted_scaling_leaves_the_folder_as_it_was(folder, sig, code):
     """Ctrl-C (or SIGTERM) while the runs go: no new folder, an earlier study's files untouched, no
     hidden leftovers; the files of a study appear only when all of it is done."""
-    env = dict(os.environ, PYTHONPATH=str(REPO))
     old = folder / "old"
     old.mkdir()
     (old / "slopes.md").write_text("an earlier study\n")
@@ -249,14 +258,7 @@ def test_interrupted_scaling_leaves_the_folder_as_it_was(folder, sig, code):
             "--out",
             out,
         ]
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "snagstudio", *args],
-            cwd=folder,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            start_new_session=True,
-        )
+        proc = start(args, folder)
         _interrupt_when(proc, "scaling runs", sig)
         assert proc.wait(timeout=120) == code
         assert snapshot(folder) == before
@@ -281,22 +283,7 @@ def test_a_new_design_run_does_not_remove_files_it_cannot_know_are_a_runs(folder
     (folder / "best.txt").write_text("my notes\n")
     (folder / "history.csv").write_text("mine\n")
     before = snapshot(folder)
-    small = [
-        "--size",
-        "3x3",
-        "--quiet",
-        "--workers",
-        "1",
-        "--max-solves",
-        "2",
-        "--preset",
-        "preview",
-        "--final-preset",
-        "preview",
-        "--top",
-        "1",
-    ]
-    res = cli("design", "--target", target, "--out", ".", *small, cwd=folder)
+    res = cli("design", "--target", target, "--out", ".", *SMALL_DESIGN, cwd=folder)
     check_error(res, USAGE, "--out .", "best.txt", "history.csv", "--overwrite")
     assert snapshot(folder) == before
 
@@ -354,16 +341,8 @@ def test_scaling_stopped_by_sigterm_ends_its_workers_at_once(folder):
     143 at once, rather than waiting for their runs (seconds to minutes each) to finish."""
     from test_cli_signals import group, wait_for
 
-    env = dict(os.environ, PYTHONPATH=str(REPO))
     args = [*SCALING[:5], "--m-values", "51,53,55,57", "--workers", "2", "--preset", "preview", "--quiet", "--out", "sc"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "snagstudio", *args],
-        cwd=folder,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        start_new_session=True,
-    )
+    proc = start(args, folder)
     wait_for(lambda: len(group(proc.pid)) >= 4, 120, "the command, the resource tracker and two workers")
     time.sleep(1.0)  # the workers are inside their first runs
     t0 = time.monotonic()
