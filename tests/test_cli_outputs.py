@@ -353,3 +353,25 @@ def test_scaling_stopped_by_sigterm_ends_its_workers_at_once(folder):
     assert stopped < 5, stopped
     wait_for(lambda: not group(proc.pid), 5, "no worker of the study left")
     assert not (folder / "sc").exists()
+
+
+def test_every_option_with_a_default_says_it():
+    """Each option's --help text names its default (argparse does not show it), and no help text
+    carries reStructuredText markup from a docstring."""
+    import argparse
+
+    from snagstudio.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    missing, markup = [], []
+    for name, p in sub.choices.items():
+        for a in p._actions:
+            if "``" in (a.help or ""):
+                markup.append(f"{name} {a.dest}")
+            flag = isinstance(a, (argparse._StoreTrueAction, argparse._HelpAction))
+            if not flag and a.default is not None and "default" not in (a.help or ""):
+                missing.append(f"{name} {'/'.join(a.option_strings)}")
+        if "``" in (p.description or ""):
+            markup.append(name)
+    assert not missing, missing
+    assert not markup, markup
