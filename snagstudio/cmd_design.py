@@ -64,7 +64,7 @@ def register(subparsers) -> None:
         help="target surface mesh (STL/PLY/OBJ, mm); required unless --resume (the run's own target)",
     )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--size", type=_size, default=None, metavar="MxN", help="sheet size in cells, e.g. 9x9 (default 9x9)")
+    g.add_argument("--size", default=None, metavar="MxN", help="sheet size in cells, e.g. 9x9 (default 9x9)")
     g.add_argument("--weave", default=None, metavar="SPEC", help=f"the weave to design instead of a sheet: {WEAVE_SPEC_HELP}")
     p.add_argument(
         "--out",
@@ -128,15 +128,6 @@ def register(subparsers) -> None:
     add_max_cells_argument(p)
     add_material_arguments(p, base="the --weave design file's material, else Mylar")
     p.set_defaults(func=run)
-
-
-def _size(text: str) -> str:
-    """argparse ``type`` of ``--size``: checked at once (parse_size), kept as its text."""
-    try:
-        parse_size(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("--size ")) from None
-    return text
 
 
 def _stop_once(signum, frame):
@@ -241,7 +232,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
     preset = args.preset or old.get("preset", "final")
     try:
         if weave is None:
-            M, N = parse_size(size or "9x9")
+            M, N = parse_size("9x9" if size is None else size)  # --size "" is refused, not taken as 9x9
             spec = {"kind": "sheet", "M": M, "N": N}
         else:
             from snagstudio.design import parse_weave_spec
@@ -257,7 +248,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
     return run_design(
         # run.json records it: absolute, so that --resume works from any folder
         str(Path(target).absolute()) if args.target is not None else target,
-        parse_size(size or "9x9"),
+        parse_size("9x9" if size is None else size),
         out,
         weave=weave,
         population=args.population,
