@@ -81,14 +81,14 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--max-solves",
-        type=int_at_least(1),
+        type=int,  # its range is checked by run_design (exit 2 naming it), for main() and the API alike
         default=None,
         metavar="N",
         help="end after N solves (cache hits free), counted over the whole run including --resume (default: no limit)",
     )
     p.add_argument(
         "--time-limit",
-        type=finite_float(0.0, strict=True),
+        type=float,
         default=None,
         metavar="S",
         help="end after S seconds of search, counted over the whole run including --resume (default: no limit)",
