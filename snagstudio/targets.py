@@ -37,6 +37,23 @@ def _scale(units: str, scale: float | None) -> float:
     return s
 
 
+def _meshio_read(path: Path):
+    """``meshio.read(path)``, with what meshio prints kept out of the console: on a file it cannot read, meshio
+    prints its complaint and calls ``sys.exit(1)`` (it would end the command, or silently a server thread);
+    that becomes a ValueError carrying the complaint."""
+    import contextlib
+    import io
+
+    import meshio
+
+    said = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            return meshio.read(str(path))
+    except SystemExit:
+        raise ValueError(" ".join(said.getvalue().split()) or "meshio could not read the file") from None
+
+
 def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: bool = False, check_size: bool = True):
     """Read a triangle mesh file into a :class:`trimesh.Trimesh` in mm.
 
@@ -71,7 +88,7 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
     s = _scale(units, scale)
     if path.stat().st_size == 0:
         raise ValueError(f"target file {str(path)!r} is empty")
-    mesh, err = None, None
+    mesh, err, unreadable = None, None, 0  # unreadable: how many of the two readers raised
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
         if isinstance(loaded, trimesh.Trimesh):
@@ -79,25 +96,28 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
         else:
             err = f"trimesh read a {type(loaded).__name__}, not a triangle mesh"
     except Exception as exc:  # a broken or unknown file; meshio gets a chance next
-        err = f"{type(exc).__name__}: {exc}"
+        unreadable += 1
+        err = f"{exc}"
         if "unexpected length" in str(exc) or isinstance(exc, (EOFError, IndexError)):
             err = f"the file is cut short or damaged ({exc})"
     if mesh is None or len(mesh.faces) == 0:
         try:
-            import meshio
-
-            m = meshio.read(str(path))
+            m = _meshio_read(path)
             tri = [c.data for c in m.cells if c.type == "triangle"]
             quad = [c.data for c in m.cells if c.type == "quad"]
             faces = [np.asarray(t) for t in tri] + [np.asarray(q)[:, [0, 1, 2]] for q in quad] + [np.asarray(q)[:, [0, 2, 3]] for q in quad]
             if faces:
                 mesh = trimesh.Trimesh(np.asarray(m.points)[:, :3], np.concatenate(faces), process=False)
         except Exception as exc:
-            err = (err + "; " if err else "") + f"meshio: {type(exc).__name__}: {exc}"
+            unreadable += 1
+            err = (err + "; " if err else "") + f"meshio: {exc}"
     if mesh is None or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         why = f" ({err})" if err else ""
         if err and "cut short" in err:
             raise InputError(f"target file {str(path)!r} cannot be read: {err}")
+        if unreadable == 2:
+            kind = path.suffix.lstrip(".").upper() or "mesh"
+            raise InputError(f"target file {str(path)!r} cannot be read as a {kind} file ({err})")
         raise InputError(f"target file {str(path)!r} holds no triangles: not a surface mesh{why}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces)

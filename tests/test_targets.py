@@ -73,15 +73,17 @@ BAD_FILES = [
     ),
     ("nan.obj", "v 0 0 0\nv 10 0 0\nv nan 10 0\nf 1 2 3\n", "non-finite"),
     ("huge.obj", "v 0 0 0\nv 1e9 0 0\nv 0 1e9 0\nf 1 2 3\n", "mm across"),
+    ("garbage.ply", "garbage\n", "cannot be read as a PLY file"),  # meshio prints and calls sys.exit on it
 ]
 
 
 @pytest.mark.parametrize("name, text, message", BAD_FILES, ids=[b[0] for b in BAD_FILES])
-def test_bad_files(tmp_path, name, text, message):
+def test_bad_files(tmp_path, capfd, name, text, message):
     path = tmp_path / name
     path.write_text(text)
     with pytest.raises(ValueError, match=message):
         load_target(path)
+    assert capfd.readouterr() == ("", "")  # the one line is the caller's to print, nothing else reaches the console
 
 
 def test_missing_file_and_unknown_units(tmp_path):
