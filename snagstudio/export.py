@@ -268,9 +268,9 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
         with np.load(path) as data:
             return data["nodes"], data["triangles"]
     if suffix == ".vtu":
-        import meshio
+        from snagstudio.targets import meshio_read
 
-        m = meshio.read(path)
+        m = meshio_read(path)
         return np.asarray(m.points, dtype=np.float64), m.get_cells_type("triangle").astype(np.int64)
     import trimesh
 

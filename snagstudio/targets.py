@@ -37,7 +37,7 @@ def _scale(units: str, scale: float | None) -> float:
     return s
 
 
-def _meshio_read(path: Path):
+def meshio_read(path: Path):
     """``meshio.read(path)``, with what meshio prints kept out of the console: on a file it cannot read, meshio
     prints its complaint and calls ``sys.exit(1)`` (it would end the command, or silently a server thread);
     that becomes a ValueError carrying the complaint."""
@@ -102,7 +102,7 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
             err = f"the file is cut short or damaged ({exc})"
     if mesh is None or len(mesh.faces) == 0:
         try:
-            m = _meshio_read(path)
+            m = meshio_read(path)
             tri = [c.data for c in m.cells if c.type == "triangle"]
             quad = [c.data for c in m.cells if c.type == "quad"]
             faces = [np.asarray(t) for t in tri] + [np.asarray(q)[:, [0, 1, 2]] for q in quad] + [np.asarray(q)[:, [0, 2, 3]] for q in quad]
