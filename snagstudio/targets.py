@@ -117,7 +117,8 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
             raise InputError(f"target file {str(path)!r} cannot be read: {err}")
         if unreadable == 2:
             kind = path.suffix.lstrip(".").upper() or "mesh"
-            raise InputError(f"target file {str(path)!r} cannot be read as a {kind} file ({err})")
+            first = err.split("; meshio: ")[0]  # trimesh's reason; meshio's repeats the path
+            raise InputError(f"target file {str(path)!r} is not a {kind} mesh that trimesh or meshio can read ({first})")
         raise InputError(f"target file {str(path)!r} holds no triangles: not a surface mesh{why}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces)

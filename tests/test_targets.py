@@ -73,7 +73,7 @@ BAD_FILES = [
     ),
     ("nan.obj", "v 0 0 0\nv 10 0 0\nv nan 10 0\nf 1 2 3\n", "non-finite"),
     ("huge.obj", "v 0 0 0\nv 1e9 0 0\nv 0 1e9 0\nf 1 2 3\n", "mm across"),
-    ("garbage.ply", "garbage\n", "cannot be read as a PLY file"),  # meshio prints and calls sys.exit on it
+    ("garbage.ply", "garbage\n", "not a PLY mesh that trimesh or meshio can read"),  # meshio prints, sys.exit
 ]
 
 

@@ -114,10 +114,6 @@ def load_target_ref(ref):
         return load_target(path, scale=ref.scale)
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from exc
-    except SystemExit:  # meshio's readers call sys.exit(1) on a file they cannot parse
-        raise ValueError(
-            f"target file '{path}' is not a {path.suffix[1:].upper() or 'mesh'} mesh that trimesh or meshio can read"
-        ) from None
 
 
 def check_target_upload(name: str, content: bytes, limit: int = TARGET_UPLOAD_LIMIT) -> str:
