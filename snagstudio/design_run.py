@@ -17,6 +17,9 @@ and at the end:
 
 * ``best.txt``: the best pattern, in the format ``snagstudio solve`` reads: the ``#``/``.`` grid
   for a sheet, the per-face form with its ``[weave SPEC]`` line for other weaves;
+* ``design.json``: the best pattern as a design file (weave, material, the target, the final preset), which
+  ``snagstudio export`` turns into the fabrication sheet with the deviation from the target (not written for
+  a weave given as a ``Weave`` object, which has no spec);
 * ``best_shape.ply``: its rest shape at the ``final`` preset;
 * ``convergence.png``: best and mean fitness per generation (the paper's Fig. S2), or against solves;
 * ``summary.json``: best fitness and its parts, stop reason, solves, cache hit rate, time, unsolved patterns.
@@ -45,7 +48,7 @@ from snagstudio.patterns import format_pattern_text, write_atomic
 log = logging.getLogger(__name__)
 
 CHECKPOINT, RUN, HISTORY = "checkpoint.npz", "run.json", "history.csv"
-END_FILES = ("best.txt", "best_shape.ply", "convergence.png", "summary.json")  # written when a run ends
+END_FILES = ("best.txt", "design.json", "best_shape.ply", "convergence.png", "summary.json")  # written when a run ends
 HISTORY_COLUMNS = ("generation", "best", "mean", "evaluations", "requests", "time")
 
 
@@ -478,6 +481,23 @@ def run_design(
 
     comment = f"snagstudio design: fitness {best.value:.6g} ({final_preset}); target {label}"
     write_atomic(out / "best.txt", format_best(weave, thetas[order], spec, comment))
+    if spec is not None:  # a Weave object given without its spec cannot be written as a design
+        from solver.model.material import Material
+        from snagstudio.design import Design, parse_weave_spec
+        from snagstudio.design_file import save_design
+
+        save_design(
+            Design(
+                parse_weave_spec(spec),
+                thetas[order],
+                material=material if material is not None else Material(),
+                target=str(Path(target).resolve()) if isinstance(target, (str, Path)) else None,
+                preset=final_preset,
+                name=f"best of {out.name}",
+                notes=comment,
+            ),
+            out / "design.json",
+        )
     if best.shape is not None:
         from snagstudio.export import write_shape
 

@@ -464,6 +464,16 @@ def test_cli_design_with_target_file(tmp_path, fitness3, capsys):
     assert main(args) == 0
     assert "best fitness" in capsys.readouterr().out
     assert (out / "best.txt").is_file() and (out / "checkpoint.npz").is_file()
+    # the run's design file: the best pattern with its weave and target, ready for export (with the deviation)
+    from snagstudio.design_file import load_design
+    from snagstudio.patterns import read_pattern
+
+    d = load_design(out / "design.json")
+    np.testing.assert_array_equal(d.theta, np.asarray(read_pattern(out / "best.txt"), bool).ravel())
+    assert d.weave_spec == {"kind": "sheet", "M": 3, "N": 3} and d.target.path.resolve() == target.resolve()
+    assert main(["export", str(out / "design.json"), "--out", str(tmp_path / "fab"), "--shape-formats", "npz"]) == 0
+    assert (tmp_path / "fab" / "deviation.csv").is_file()
+    capsys.readouterr()
     assert main(["design", "--target", str(tmp_path / "missing.ply"), "--out", str(out), "--overwrite"]) == 3
     assert "missing.ply" in capsys.readouterr().err
     assert main(args[:4] + ["3by3"] + args[5:]) == 2
