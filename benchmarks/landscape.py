@@ -5,7 +5,8 @@
 For each target of ``results/recovery_targets/`` (``benchmarks/recovery.py`` wrote them, with their known
 patterns): ``--starts`` descents, each from a random pattern of 4-9 snags, taking the first improving single
 flip (cells in random order) until none improves. Solves are cached over the whole target, one per orbit of
-the sheet's quarter turns (a turned pattern fits the same target as well). Writes ``results/landscape.md``:
+the weave's symmetries as the search has them (``SnagFitness.symmetries()``: a square sheet's quarter turns).
+Writes ``results/landscape.md``:
 per target the known pattern's L, how many distinct local optima the descents ended at, their L above L_known
 (min, median, max), whether one of them was the known pattern, and the solves.
 
@@ -33,20 +34,13 @@ from solver.design.fitness import SnagFitness  # noqa: E402
 OUT = Path(__file__).resolve().parent / "results"
 
 
-def orbit_key(theta: np.ndarray, m: int, n: int) -> bytes:
-    """One key per orbit of the quarter turns of a square sheet (the identity only on an m x n one)."""
-    g = theta.reshape(m, n)
-    turns = [np.rot90(g, r) for r in range(4)] if m == n else [g]
-    return min(t.tobytes() for t in turns)
-
-
-def descents(fit: SnagFitness, m: int, n: int, starts: int, rng: np.random.Generator):
-    """``starts`` first-improvement descents of single flips: (list of (L, theta (P,) bool), solves)."""
-    P = m * n
+def descents(fit, P: int, starts: int, rng: np.random.Generator, key):
+    """``starts`` first-improvement descents of single flips over (P,) bool patterns, ``key(theta) -> bytes``
+    naming the orbit a pattern's cached value is shared over: (list of (L, theta (P,) bool), solves)."""
     cache: dict[bytes, float] = {}
 
     def L(theta):
-        k = orbit_key(theta, m, n)
+        k = key(theta)
         if k not in cache:
             cache[k] = fit(theta).value
         return cache[k]
@@ -82,19 +76,21 @@ def main() -> None:
     for name in args.targets.split(","):
         base = OUT / "recovery_targets" / name
         info = json.loads(base.with_suffix(".json").read_text())
-        if "x" not in info["family"]:
-            sys.exit(f"landscape.py: {name} is a {info['family']} target; only sheet targets (MxN) are supported")
         weave = weave_of(info["family"])
-        m, n = (int(v) for v in info["family"].split("x"))
         mesh = trimesh.load(base.with_suffix(".ply"), process=False)
         fit = SnagFitness(np.asarray(mesh.vertices), np.asarray(mesh.faces), weave, name=name)
         known = np.zeros(weave.n_cells, dtype=bool)
         known[info["cells"]] = True
         Lk = fit(known).value
         t0 = time.perf_counter()
-        ends, solves = descents(fit, m, n, args.starts, np.random.default_rng(args.seed))
+        sym = fit.symmetries()
+
+        def key(theta):
+            return sym.canonical(theta[None])[0][0]
+
+        ends, solves = descents(fit, weave.n_cells, args.starts, np.random.default_rng(args.seed), key)
         gaps = np.array([v for v, _ in ends]) - Lk
-        keys = {orbit_key(x, m, n) for _, x in ends}
+        keys = {key(x) for _, x in ends}
         rows.append(
             {
                 "target": name,
@@ -103,7 +99,7 @@ def main() -> None:
                 "descents": len(ends),
                 "distinct local optima": len(keys),
                 "L - L_known min / median / max": f"{gaps.min():.2f} / {np.median(gaps):.2f} / {gaps.max():.2f}",
-                "known found": orbit_key(known, m, n) in keys,
+                "known found": key(known) in keys,
                 "solves": solves,
                 "wall s": f"{time.perf_counter() - t0:.0f}",
             }
@@ -111,7 +107,7 @@ def main() -> None:
         print(rows[-1], flush=True)
     header = (
         f"{measured(load0)}. Descents of single flips (first improvement, cells in random order) from random "
-        f"patterns of 4-9 snags, seed {args.seed}; one solve per orbit of the quarter turns."
+        f"patterns of 4-9 snags, seed {args.seed}; one solve per orbit of the weave's symmetries."
     )
     print(write_markdown(Path(args.out) / "landscape.md", header, list(rows[0]), rows))
 

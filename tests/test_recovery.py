@@ -143,22 +143,38 @@ def test_cli_time_limit_ends_cleanly(target3, tmp_path):
 def test_landscape_descents_end_at_local_optima_of_single_flips():
     # benchmarks/landscape.py on a fitness whose every pattern is known: each descent must end where no single
     # flip improves (checked by brute force over the 16 flips), and the solves are the distinct orbits asked for
+    from solver.design.symmetry import Symmetries, plane_transforms
+
     land = load_benchmark("landscape")
     rng = np.random.default_rng(3)
     table = rng.normal(size=2**16)
+    probe = rng.random(16) < 0.4
+
+    def image(cmap, theta):
+        out = np.zeros_like(theta)
+        out[cmap] = theta
+        return out
+
+    transforms = plane_transforms(solver.sheet(4, 4))
+    turns = [t for t in transforms if any(np.array_equal(image(t[0], probe), np.rot90(probe.reshape(4, 4), r).ravel()) for r in (1, 2, 3))]
+    assert len(turns) == 3
+    sym = Symmetries(maps=turns, cell_maps=np.array([c for c, _ in transforms]))
+
+    def key(theta):
+        return sym.canonical(theta[None])[0][0]
 
     class Rugged:
         asked: set = set()
 
         def __call__(self, theta):
-            k = land.orbit_key(theta, 4, 4)
+            k = key(theta)
             self.asked.add(k)
             # a value per orbit: every quarter turn of a pattern scores alike, as on a square sheet
-            v = table[int(np.packbits(np.frombuffer(k, dtype=bool)).view(">u2")[0])]
+            v = table[int.from_bytes(k, "big") % 2**16]
             return type("R", (), {"value": float(v)})()
 
     fit = Rugged()
-    ends, solves = land.descents(fit, 4, 4, 12, np.random.default_rng(0))
+    ends, solves = land.descents(fit, 16, 12, np.random.default_rng(0), key)
     assert len(ends) == 12 and solves == len(fit.asked)
     for fx, x in ends:
         assert fx == fit(x).value
@@ -166,4 +182,6 @@ def test_landscape_descents_end_at_local_optima_of_single_flips():
             c = x.copy()
             c[i] = ~c[i]
             assert fit(c).value >= fx - 1e-9
-    assert land.orbit_key(np.rot90(ends[0][1].reshape(4, 4)).ravel(), 4, 4) == land.orbit_key(ends[0][1], 4, 4)
+    turned = [x for _, x in ends if not any(np.array_equal(image(c, x), x) for c, _ in transforms)]
+    x = turned[0]
+    assert key(np.rot90(x.reshape(4, 4)).ravel()) == key(x)
