@@ -88,18 +88,17 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
     s = _scale(units, scale)
     if path.stat().st_size == 0:
         raise ValueError(f"target file {str(path)!r} is empty")
-    mesh, err, unreadable = None, None, 0  # unreadable: how many of the two readers raised
+    mesh, note, trimesh_err, meshio_err = None, None, None, None  # the errors: what each reader raised
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
         if isinstance(loaded, trimesh.Trimesh):
             mesh = loaded
         else:
-            err = f"trimesh read a {type(loaded).__name__}, not a triangle mesh"
+            note = f"trimesh read a {type(loaded).__name__}, not a triangle mesh"
     except Exception as exc:  # a broken or unknown file; meshio gets a chance next
-        unreadable += 1
-        err = f"{exc}"
+        trimesh_err = f"{exc}"
         if "unexpected length" in str(exc) or isinstance(exc, (EOFError, IndexError)):
-            err = f"the file is cut short or damaged ({exc})"
+            trimesh_err = f"the file is cut short or damaged ({exc})"
     if mesh is None or len(mesh.faces) == 0:
         try:
             m = meshio_read(path)
@@ -109,16 +108,15 @@ def load_mesh(path, *, units: str = "mm", scale: float | None = None, largest: b
             if faces:
                 mesh = trimesh.Trimesh(np.asarray(m.points)[:, :3], np.concatenate(faces), process=False)
         except Exception as exc:
-            unreadable += 1
-            err = (err + "; " if err else "") + f"meshio: {exc}"
+            meshio_err = f"{exc}"
     if mesh is None or len(mesh.faces) == 0 or len(mesh.vertices) == 0:
-        why = f" ({err})" if err else ""
-        if err and "cut short" in err:
-            raise InputError(f"target file {str(path)!r} cannot be read: {err}")
-        if unreadable == 2:
+        if trimesh_err and "cut short" in trimesh_err:
+            raise InputError(f"target file {str(path)!r} cannot be read: {trimesh_err}")
+        if trimesh_err and meshio_err:  # trimesh's reason only: meshio's repeats the path
             kind = path.suffix.lstrip(".").upper() or "mesh"
-            first = err.split("; meshio: ")[0]  # trimesh's reason; meshio's repeats the path
-            raise InputError(f"target file {str(path)!r} is not a {kind} mesh that trimesh or meshio can read ({first})")
+            raise InputError(f"target file {str(path)!r} is not a {kind} mesh that trimesh or meshio can read ({trimesh_err})")
+        reasons = [r for r in (note or trimesh_err, meshio_err and f"meshio: {meshio_err}") if r]
+        why = f" ({'; '.join(reasons)})" if reasons else ""
         raise InputError(f"target file {str(path)!r} holds no triangles: not a surface mesh{why}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces)
