@@ -20,6 +20,7 @@ from solver.design.search import (
     cell_groups,
     cell_lines,
     cell_neighbours,
+    descend,
     load_state,
     run_search,
 )
@@ -262,6 +263,31 @@ def test_linearised_step_finds_flips_that_only_work_together():
         found[lin] = (bool(np.array_equal(res.best_theta, fit.known)), res.n_evaluations)
     assert found[True][0], found
     assert not found[False][0], found  # the two-cell steps, groups and restarts miss it on this budget
+
+
+def test_descend_ends_at_a_local_optimum_and_shares_its_cache():
+    # one descent alone: from the bare sheet every single flip makes L worse, the linearised step finds the pair;
+    # the end is checked by brute force over all single flips, and a second call with the state solves nothing
+    fit = Superposed()
+    P, w = fit.P, solver.sheet(5, 5)
+    bare = np.zeros(P, bool)
+    res = descend(fit, bare, weave=w)
+    assert np.array_equal(res.best_theta, fit.known)
+    assert np.array_equal(res.state.population[0], fit.known) and res.state.done == "local optimum"
+    end = res.best_score
+    assert end == pytest.approx(fit(fit.known).value)
+    assert all(fit(res.best_theta ^ np.eye(P, dtype=bool)[p]).value >= end for p in range(P))
+    assert res.n_evaluations == len(res.state.cache)
+    fit.calls = 0
+    again = descend(fit, bare, weave=w, state=res.state)
+    assert fit.calls == 0 and np.array_equal(again.best_theta, fit.known)
+    # without the linearised step the descent misses the pair (each half alone makes L worse) and still ends where
+    # no single flip improves
+    plain = descend(fit, bare, weave=w, options=SearchOptions(linearised=False))
+    assert not np.array_equal(plain.best_theta, fit.known)
+    assert all(fit(plain.best_theta ^ np.eye(P, dtype=bool)[p]).value >= plain.best_score for p in range(P))
+    with pytest.raises(ValueError, match="the state is for 25 cells, the pattern has 16"):
+        descend(fit, np.zeros(16, bool), state=res.state)
 
 
 def test_weave_symmetries_of_sheets_and_weaves():

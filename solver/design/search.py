@@ -81,6 +81,7 @@ __all__ = [
     "SearchState",
     "load_state",
     "run_search",
+    "descend",
     "cell_neighbours",
     "fitness_version_of",
 ]
@@ -405,6 +406,88 @@ def _run_descent(ev: BudgetedFitness, opts: SearchOptions, P: int, neighbours, r
             raise SearchStopped("no unseen patterns left near the best")
 
 
+def _structure(weave, n_genes: int):
+    """(neighbours, lines, groups) of the cells: :func:`cell_neighbours`, :func:`cell_lines`, :func:`cell_groups`;
+    without a weave the cells are a row of n_genes."""
+    if weave is not None:
+        if weave.n_cells != n_genes:
+            raise ValueError(f"the weave has {weave.n_cells} cells, the search has {n_genes}")
+        neighbours, lines = cell_neighbours(weave), cell_lines(weave)
+    else:
+        neighbours = [np.array([j for j in (i - 1, i + 1) if 0 <= j < n_genes]) for i in range(n_genes)]
+        lines = [np.arange(n_genes)] if n_genes >= 2 else []
+    return neighbours, lines, cell_groups(weave, lines)
+
+
+def _fitness_structure(fitness, options: SearchOptions):
+    """(symmetries or None, (residual or None, λ)): what the fitness offers the search."""
+    # fitnesses that know the symmetries they are invariant under give them (SnagFitness: its weave's)
+    sym_of = getattr(fitness, "symmetries", None)
+    symmetries = sym_of() if (options.symmetry and callable(sym_of)) else None
+    # the linearised step needs the fitness's residual model (SnagFitness has one)
+    residual = getattr(fitness, "signed_residual", None) if options.linearised else None
+    model = (residual, float(getattr(fitness, "lam", 0.0))) if callable(residual) else (None, 0.0)
+    return symmetries, model
+
+
+def descend(
+    fitness: Callable[[np.ndarray], Any],
+    theta,
+    *,
+    weave=None,
+    options: SearchOptions | None = None,
+    state: SearchState | None = None,
+    executor: Any = "serial",
+    n_workers: int | None = None,
+    mp_context: str | None = None,
+) -> GAResult:
+    """One descent of the ``descent`` method from ``theta`` to its local optimum (no starts, no restarts).
+
+    The local search of :func:`run_search` alone: improving single flips, the linearised step, two-cell
+    steps and groups (the module docstring), until none improves. Used to polish a pattern and to measure
+    the basin of a pattern (``benchmarks/basin.py``).
+
+    Parameters
+    ----------
+    fitness, weave, executor, n_workers, mp_context
+        As for :func:`run_search`.
+    theta : (P,) bool
+        The start pattern.
+    options : SearchOptions, optional
+        ``chunk``, ``scan``, ``linearised`` and ``symmetry`` apply.
+    state : SearchState, optional
+        The state of an earlier call or run with the same fitness: its cache is used and grows (patterns
+        solved before cost nothing).
+
+    Returns
+    -------
+    solver.design.state.GAResult
+        ``best_theta`` is the local optimum (a descent only takes improvements), ``state`` a
+        :class:`SearchState` whose cache holds every pattern solved so far; ``n_evaluations`` counts the
+        distinct patterns this descent asked for (cached ones included).
+    """
+    theta = np.asarray(theta, dtype=bool).ravel()
+    n_genes = len(theta)
+    options = options or SearchOptions()
+    neighbours, lines, groups = _structure(weave, n_genes)
+    version = fitness_version_of(fitness)
+    if state is None:
+        state = SearchState(options=options, n_genes=n_genes, fitness_version=version)
+    elif state.n_genes != n_genes:
+        raise ValueError(f"the state is for {state.n_genes} cells, the pattern has {n_genes}")
+    else:
+        check_version(state.fitness_version, version)
+        state.best_theta, state.best_score, state.done = None, np.inf, None
+        state.history = {k: [] for k in HISTORY_KEYS}
+    symmetries, model = _fitness_structure(fitness, options)
+    with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
+        ev = BudgetedFitness(evaluate, state, None, None, None, None, None, {k: [] for k in HISTORY_KEYS}, symmetries)
+        desc = _Descent(ev, neighbours, options.chunk, lines, groups, options.scan, *model)
+        x, fx = desc.run(theta, float(ev.score(theta[None])[0]))
+    state.population, state.scores, state.done = x[None].copy(), np.array([fx]), "local optimum"
+    return GAResult.of(state)
+
+
 def run_search(
     fitness: Callable[[np.ndarray], Any],
     n_genes: int,
@@ -484,14 +567,7 @@ def run_search(
         raise ValueError(f"options of method {method!r} must be SearchOptions, got {type(options).__name__}")
     if options.method != method:
         options = replace(options, method=method)
-    if weave is not None:
-        if weave.n_cells != n_genes:
-            raise ValueError(f"the weave has {weave.n_cells} cells, the search has {n_genes}")
-        neighbours, lines = cell_neighbours(weave), cell_lines(weave)
-    else:
-        neighbours = [np.array([j for j in (i - 1, i + 1) if 0 <= j < n_genes]) for i in range(n_genes)]
-        lines = [np.arange(n_genes)] if n_genes >= 2 else []
-    groups = cell_groups(weave, lines)
+    neighbours, lines, groups = _structure(weave, n_genes)
 
     if resume is not None:
         if not isinstance(resume, SearchState) or resume.method != method:
@@ -506,12 +582,7 @@ def run_search(
         saved = {k: [] for k in HISTORY_KEYS}
         state = SearchState(options=options, n_genes=n_genes, fitness_version=version)
     rng = np.random.default_rng(options.seed)
-    # fitnesses that know the symmetries they are invariant under give them (SnagFitness: its weave's)
-    sym_of = getattr(fitness, "symmetries", None)
-    symmetries = sym_of() if (options.symmetry and callable(sym_of)) else None
-    # the linearised step needs the fitness's residual model (SnagFitness has one)
-    residual = getattr(fitness, "signed_residual", None) if options.linearised else None
-    model = (residual, float(getattr(fitness, "lam", 0.0))) if callable(residual) else (None, 0.0)
+    symmetries, model = _fitness_structure(fitness, options)
     with _Evaluator(fitness, n_genes, executor, n_workers, mp_context) as evaluate:
         ev = BudgetedFitness(evaluate, state, max_solves, time_limit, stop_below, should_stop, callback, saved, symmetries)
         try:

@@ -131,6 +131,9 @@ class SearchState:
         The current pattern (S = 1).
     scores : (S,) float
     done : str or None
+    points : dict bytes -> (V, 3) float or None
+        Registered lattice points of the most recently solved patterns, for the linearised step; not in the
+        checkpoint (a resumed run evaluates them again on demand, which costs no solve of its budget).
     """
 
     options: SearchOptions
@@ -145,6 +148,7 @@ class SearchState:
     population: np.ndarray | None = None
     scores: np.ndarray | None = None
     done: str | None = None
+    points: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def method(self) -> str:
@@ -249,7 +253,7 @@ class BudgetedFitness:
         self.time_offset = float(saved_history["time"][-1]) if saved_history["time"] else 0.0
         self.last_callback = -math.inf
         self.best_key = None
-        self.points: dict[bytes, np.ndarray | None] = {}  # registered lattice points of recent patterns
+        self.points: dict[bytes, np.ndarray | None] = state.points  # registered lattice points of recent patterns
 
     def _keep_points(self, key: bytes, points) -> None:
         self.points[key] = None if points is None else np.asarray(points, dtype=np.float64)
