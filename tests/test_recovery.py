@@ -185,3 +185,32 @@ def test_landscape_descents_end_at_local_optima_of_single_flips():
     turned = [x for _, x in ends if not any(np.array_equal(image(c, x), x) for c, _ in transforms)]
     x = turned[0]
     assert key(np.rot90(x.reshape(4, 4)).ravel()) == key(x)
+
+
+def test_basin_counts_descents_that_return_to_the_known_pattern():
+    # benchmarks/basin.py on fitnesses whose descents are known without the search: L = Hamming distance d to the
+    # known pattern (every descent returns to it), and a deceptive L = 10 - min(d, 5) away from it, 0 at it (only a
+    # descent one flip away returns: from two flips away every single flip toward it makes L worse)
+    basin = load_benchmark("basin")
+    w = solver.sheet(4, 4)
+    known = np.zeros(16, bool)
+    known[[1, 6, 9, 14]] = True
+    rng = np.random.default_rng(0)
+    for k in (1, 2, 3):
+        for kind in ("removed", "added"):
+            x = basin.perturbed(known, k, kind, rng)
+            assert int((x ^ known).sum()) == k
+            assert (x <= known).all() if kind == "removed" else (x >= known).all()
+
+    def distance(theta):
+        return float(np.sum(np.asarray(theta, bool) ^ known))
+
+    def deceptive(theta):
+        d = distance(theta)
+        return 0.0 if d == 0 else 10.0 - min(d, 5.0)
+
+    for fit, expect in ((distance, {1: 3, 2: 3}), (deceptive, {1: 3, 2: 0})):
+        rows, solves = basin.basin(fit, w, known, (1, 2), 3, np.random.default_rng(1))
+        assert [(r["kind"], r["k"]) for r in rows] == [("removed", 1), ("removed", 2), ("added", 1), ("added", 2)]
+        assert all(r["found"] == expect[r["k"]] and r["descents"] == 3 and r["median solves"] > 1 for r in rows), rows
+        assert 0 < solves <= 2**16
