@@ -102,10 +102,11 @@ def test_methods_find_the_brute_forced_optimum(method):
         assert fit.calls == res.n_evaluations <= 400  # every solve counted once, cache hits free
 
 
-@pytest.mark.parametrize("method", ["descent"])
-def test_budget_then_resume_equals_one_longer_run(method):
+@pytest.mark.parametrize("start", [None, (2, 7, 13)])
+def test_budget_then_resume_equals_one_longer_run(start):
+    method = "descent"
     w = solver.sheet(4, 4)
-    opts = SearchOptions(method=method, seed=2)
+    opts = SearchOptions(method=method, seed=2, start=start)
     full_fit = Linear(known=(0, 3, 5, 10, 15))
     full = run_search(full_fit, 16, method, options=opts, weave=w, max_solves=90, executor="serial")
     assert full.reason == "solve budget reached" and full.n_evaluations == 90 == full_fit.calls
@@ -122,6 +123,33 @@ def test_budget_then_resume_equals_one_longer_run(method):
     assert resumed.best_score == full.best_score
     np.testing.assert_array_equal(resumed.best_theta, full.best_theta)
     assert list(resumed.state.cache) == list(full.state.cache)
+    assert resumed.state.options == opts  # the start pattern is part of the checkpoint's options
+
+
+def test_a_start_pattern_is_refined_first():
+    # from the known pattern with one snag removed the first descent finds it: the start, then its single flips
+    w = solver.sheet(4, 4)
+    fit = Linear(known=(0, 3, 5, 10, 15))
+    target = fit(fit.known) + 1e-9
+    start = (0, 3, 10, 15)
+    res = run_search(fit, 16, "descent", options=SearchOptions(start=start), weave=w, stop_below=target, max_solves=500, executor="serial")
+    np.testing.assert_array_equal(res.best_theta, fit.known)
+    assert res.n_evaluations <= 1 + 16
+    first = np.zeros(16, bool)
+    first[list(start)] = True
+    from solver.design.state import pack
+
+    assert next(iter(res.state.cache)) == pack(first)  # the first pattern solved is the start
+    # without it the sweep of single snags and groups comes first and costs more than that
+    plain = run_search(Linear(known=(0, 3, 5, 10, 15)), 16, "descent", weave=w, stop_below=target, max_solves=500, executor="serial")
+    assert plain.n_evaluations > res.n_evaluations
+    # the options keep one canonical form, and bad starts are refused naming the cell
+    assert SearchOptions(start=[15, 3, 3, np.int64(0)]).start == (0, 3, 15)
+    for bad, msg in (((-1,), "cell indices >= 0, got -1"), ((True,), "got True"), ((1.5,), "got 1.5")):
+        with pytest.raises(ValueError, match=msg):
+            SearchOptions(start=bad)
+    with pytest.raises(ValueError, match="start names cell 16, the search has 16 cells"):
+        run_search(fit, 16, "descent", options=SearchOptions(start=(1, 16)), max_solves=5, executor="serial")
 
 
 def test_checkpoint_of_another_solver_version_is_refused():

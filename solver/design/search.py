@@ -24,6 +24,8 @@ Methods (:data:`METHODS`):
     first descents the search restarts from the best pattern with 2 or 3 random flips near its snags, from
     the best with a row of 2-4 snags added, or from the bare sheet with one of the 8 best single snags or a
     row (a randomised greedy start), a third of the time each.
+    With ``SearchOptions(start=cells)`` the first descent is from that pattern (a designer's own), before all
+    of this.
 ``paper-ga`` is :func:`solver.design.ga.run_ga` with the paper's settings; :func:`run_search` runs it too.
 
 **Symmetry.** A fitness that knows the symmetries it is invariant under (``fitness.symmetries()``;
@@ -346,8 +348,12 @@ class _Descent:
 def _run_descent(ev: BudgetedFitness, opts: SearchOptions, P: int, neighbours, rng, lines, groups, model) -> None:
     st = ev.state
     bare = np.zeros(P, dtype=bool)
-    f0 = float(ev.score(bare[None])[0])
     desc = _Descent(ev, neighbours, opts.chunk, lines, groups, opts.scan, *model)
+    if opts.start is not None:  # the given pattern is refined first (its own sweep ranks the flips)
+        x = bare.copy()
+        x[list(opts.start)] = True
+        desc.run(x, float(ev.score(x[None])[0]))
+    f0 = float(ev.score(bare[None])[0])
     # the responses of the bare sheet to one snag and to one group (a 2 x 2 block, three in a row): they rank
     # every flip, and the best of them are the starts of the first descents (a group may be far better than
     # any of its cells alone)
@@ -567,6 +573,8 @@ def run_search(
         raise ValueError(f"options of method {method!r} must be SearchOptions, got {type(options).__name__}")
     if options.method != method:
         options = replace(options, method=method)
+    if options.start and max(options.start) >= n_genes:
+        raise ValueError(f"search option start names cell {max(options.start)}, the search has {n_genes} cells (0-{n_genes - 1})")
     neighbours, lines, groups = _structure(weave, n_genes)
 
     if resume is not None:

@@ -66,6 +66,9 @@ class SearchOptions:
         Solve one pattern of each orbit of the symmetries the fitness is invariant under (its
         ``symmetries()``, :func:`solver.design.symmetry.weave_symmetries` for :class:`solver.design.fitness.SnagFitness`):
         a pattern rotated onto a solved one takes its fitness from the cache.
+    start : tuple of int or None
+        Cells of a pattern (a designer's own, or an earlier result) the first descent starts from, before the
+        sweep of single snags and groups: the search refines it first. None: no such descent.
     """
 
     method: str = DEFAULT_METHOD
@@ -76,6 +79,7 @@ class SearchOptions:
     starts: int = 10
     linearised: bool = True
     symmetry: bool = True
+    start: tuple | None = None
 
     def __post_init__(self) -> None:
         if self.method != "descent":
@@ -93,6 +97,13 @@ class SearchOptions:
         v = self.scan
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise ValueError(f"search option scan must be an integer >= 1 or None, got {v!r}")
+        if self.start is not None:
+            cells = list(np.ravel(np.asarray(self.start, dtype=object)))
+            bad = [c for c in cells if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c < 0]
+            if bad:
+                raise ValueError(f"search option start must list cell indices >= 0, got {bad[0]!r}")
+            # one canonical form (sorted, distinct, plain ints): options compare, hash and save alike
+            object.__setattr__(self, "start", tuple(sorted({int(c) for c in cells})))
 
     def to_dict(self) -> dict:
         return asdict(self)
