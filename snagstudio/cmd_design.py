@@ -108,6 +108,14 @@ def register(subparsers) -> None:
     )
     p.add_argument("--seed", type=int_at_least(0), default=None, metavar="S", help="random seed (default 0; runs are reproducible)")
     p.add_argument(
+        "--start",
+        type=path_arg,
+        default=None,
+        metavar="FILE",
+        help="descent: refine this pattern first, e.g. your own design (any pattern file 'snagstudio solve' reads, "
+        "of the run's weave; default: none)",
+    )
+    p.add_argument(
         "--dask",
         metavar="ADDRESS",
         default=None,
@@ -204,7 +212,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
         raise UsageError("--target is required (unless --resume continues a run that names its target)")
     weave, size = args.weave, args.size
     weave_file = weave if weave is not None and str(weave).lower().endswith(".json") else None
-    check_not_inputs([out / name for name in (CHECKPOINT, RUN, HISTORY, *END_FILES)], [target, weave_file], out)
+    check_not_inputs([out / name for name in (CHECKPOINT, RUN, HISTORY, *END_FILES)], [target, weave_file, args.start], out)
     kept = [name for name in (HISTORY, *END_FILES) if (out / name).exists()]
     if kept and not args.resume and not args.overwrite:
         # a new run removes these before it starts; without a checkpoint they are not known to be a run's
@@ -245,6 +253,7 @@ def _run(args: argparse.Namespace) -> DesignResult:
     from snagstudio.design import n_cells
 
     check_cells(n_cells(spec), args.max_cells)  # before anything of that size is built
+    start = _start_pattern(args.start, weave, spec)
     return run_design(
         # run.json records it: absolute, so that --resume works from any folder
         str(Path(target).absolute()) if args.target is not None else target,
@@ -267,4 +276,24 @@ def _run(args: argparse.Namespace) -> DesignResult:
         method=args.method,
         max_solves=args.max_solves,
         time_limit=args.time_limit,
+        start=start,
     )
+
+
+def _start_pattern(path, weave_spec, spec: dict):
+    """The (P,) bool pattern of a --start file on the run's weave (``spec``), or None; errors name the file."""
+    if path is None:
+        return None
+    from snagstudio.cmd_solve import read_solve_input
+    from snagstudio.design import build_weave
+    from snagstudio.errors import InputError
+
+    face_spec = weave_spec if weave_spec is not None and not str(weave_spec).lower().endswith(".json") else None
+    try:
+        pattern = read_solve_input(path, face_spec)[1]
+        return build_weave(spec).pattern_to_theta(pattern)
+    except ValueError as exc:
+        if hasattr(exc, "exit_code"):  # already one line naming the file or option
+            raise
+        named = str(path) in str(exc)  # the reader's message may name the file already
+        raise InputError(f"--start: {exc}" if named else f"--start {path}: {exc}") from None

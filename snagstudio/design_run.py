@@ -212,6 +212,7 @@ def run_design(
     material=None,
     ga_options=None,
     search_options=None,
+    start=None,
     progress: bool = True,
     callback=None,
     should_stop=None,
@@ -258,6 +259,9 @@ def run_design(
     search_options : solver.design.search.SearchOptions, optional
         Settings of the ``descent`` method (default ``SearchOptions(method, seed)``); a
         resumed run keeps its checkpoint's.
+    start : array-like, optional
+        A pattern the ``descent`` method refines first (``SearchOptions(start=...)``): (M, N) for a sheet or
+        (P,) for any weave, 0/1 or bool. Not with ``paper-ga`` or ``resume`` (the checkpoint keeps its own).
     progress : bool
         Show a tqdm progress bar with the best fitness.
     callback : callable(GAState or SearchState) -> bool or None
@@ -369,6 +373,16 @@ def run_design(
             options = options.replace(max_generations=resume_state.options.max_generations)
     if method is None:
         method = "paper-ga" if ga_settings else DEFAULT_METHOD
+    start_cells = None
+    if start is not None:
+        if method == "paper-ga":
+            raise UsageError("--start is a setting of --method descent (the paper's GA starts from its own population)")
+        if resume:
+            raise UsageError("--start cannot change a resumed run: the checkpoint keeps the start it was made with")
+        try:
+            start_cells = tuple(int(c) for c in np.flatnonzero(weave.pattern_to_theta(start)))
+        except ValueError as exc:
+            raise UsageError(f"--start: {exc} (the {run_info['weave']} weave has {weave.n_cells} cells)") from None
     if method == "paper-ga" and resume_state is None and max_solves is not None and max_solves < options.population_size:
         raise UsageError(f"--max-solves {max_solves} is smaller than the GA's first generation ({options.population_size} patterns)")
     if method != "paper-ga":
@@ -380,6 +394,8 @@ def run_design(
             options = dataclasses.replace(search_options, method=method)
         else:
             options = SearchOptions(method=method, seed=0 if seed is None else seed)
+        if start_cells is not None:
+            options = dataclasses.replace(options, start=start_cells)
     client, own_client = _dask_client(dask)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -473,7 +489,9 @@ def run_design(
     # final re-solve of the best few at the final preset (the search may use the faster preset)
     final = SnagFitness(V, F, weave, material=material, lam=lam, preset=final_preset)
     final.prepare()
-    thetas, _ = res.top(top_k if preset != final_preset else 1)
+    thetas, vals = res.top(top_k if preset != final_preset else 1)
+    if len(thetas) and vals[0] == res.best_score:
+        thetas[0] = res.best_theta  # the best as the search asked for it (a start's frame), not its orbit's key
     evals = [final.evaluate(t) for t in thetas]
     order = int(np.argmin([e.value for e in evals]))
     best = evals[order]

@@ -130,6 +130,73 @@ def test_cli_design_refuses_bad_budgets_and_other_solver_versions(target3, tmp_p
     assert (out / "history.csv").read_text() == before  # nothing changed
 
 
+def test_cli_design_refines_a_start_pattern_first(target3, tmp_path, capsys):
+    # --start: the first pattern solved is the given one, it is kept in run.json's search options and the
+    # checkpoint, and a resumed run keeps it; bad starts are refused before any folder is made
+    from snagstudio.cli import main
+    from solver.design.state import pack
+    from solver.design.search import load_state
+
+    start = tmp_path / "mine.txt"
+    start.write_text("#..\n.#.\n...\n")
+    out = tmp_path / "run"
+    assert main(design_args(target3, out, "--start", str(start), "--max-solves", "3", "--top", "1")) == 0
+    capsys.readouterr()
+    with np.load(out / "checkpoint.npz") as z:
+        state = load_state(dict(z))
+    mine = np.zeros(9, bool)
+    mine[[0, 4]] = True
+    assert next(iter(state.cache)) == pack(mine)
+    assert state.options.start == (0, 4)
+    assert json.loads((out / "run.json").read_text())["search"]["start"] == [0, 4]
+    assert main(design_args(target3, out, "--max-solves", "6", "--top", "1", "--resume")) == 0
+    capsys.readouterr()
+    with np.load(out / "checkpoint.npz") as z:
+        assert load_state(dict(z)).options.start == (0, 4)
+
+    (tmp_path / "wide.txt").write_text("#...\n....\n....\n")
+    (tmp_path / "bad.txt").write_text("#x.\n...\n...\n")
+    cases = [
+        (["--start", str(tmp_path / "wide.txt")], 3, "wide.txt: snag pattern has shape (3, 4), the weave needs (3, 3)"),
+        (["--start", str(tmp_path / "missing.txt")], 3, "missing.txt"),
+        (["--start", str(tmp_path / "bad.txt")], 3, "bad.txt: line 1, column 2"),
+        (["--start", str(start), "--method", "paper-ga"], 2, "--start is a setting of --method descent"),
+    ]
+    for extra, code, msg in cases:
+        new = tmp_path / "new"
+        assert main(design_args(target3, new, "--max-solves", "3", *extra)) == code, extra
+        err = capsys.readouterr().err
+        assert msg in err and len(err.strip().splitlines()) == 1, err
+        assert not new.exists()
+    assert main(design_args(target3, out, "--max-solves", "9", "--resume", "--start", str(start))) == 2
+    assert "--start cannot change a resumed run" in capsys.readouterr().err
+
+
+def test_cli_design_keeps_the_start_patterns_frame(tmp_path, capsys):
+    # the target's own pattern given as --start, turned a quarter so that it is not its orbit's key: best.txt and
+    # design.json give it back as given, not the turned image the search keys its cache by
+    import trimesh
+
+    from snagstudio.cli import main
+    from snagstudio.patterns import format_pattern_text, read_pattern
+    from solver.design.symmetry import weave_symmetries
+    from solver.design.state import pack
+
+    w = solver.sheet(3)
+    theta = np.zeros(9, bool)
+    theta[[0, 1]] = True
+    V, F = known_target(theta, weave=w, rng=np.random.default_rng(2))
+    trimesh.Trimesh(V, F, process=False).export(tmp_path / "t.ply")
+    sym = weave_symmetries(w)
+    images = [np.rot90(theta.reshape(3, 3), r) for r in range(4)]
+    mine = next(g for g in images if pack(g.ravel()) != sym.canonical(g.ravel()[None])[0][0])
+    (tmp_path / "mine.txt").write_text(format_pattern_text(mine))
+    out = tmp_path / "run"
+    assert main(design_args(tmp_path / "t.ply", out, "--start", str(tmp_path / "mine.txt"), "--max-solves", "2", "--top", "1")) == 0
+    capsys.readouterr()
+    np.testing.assert_array_equal(read_pattern(out / "best.txt"), mine)
+
+
 def test_cli_time_limit_ends_cleanly(target3, tmp_path):
     from snagstudio.cli import main
 

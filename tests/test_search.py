@@ -364,7 +364,7 @@ def test_symmetric_rest_shapes_give_equal_fitness_and_reflections_do_not():
 
 def test_search_solves_one_pattern_per_orbit():
     from solver.design.fitness import SnagFitness
-    from solver.design.state import unpack
+    from solver.design.state import pack, unpack
     from solver.geometry.smooth import filled_surface
 
     w = solver.sheet(5, 5)
@@ -381,6 +381,12 @@ def test_search_solves_one_pattern_per_orbit():
     off = run_search(fit, w.n_cells, "descent", weave=w, max_solves=60, executor="serial", options=SearchOptions(symmetry=False))
     off_keys = [unpack(k, w.n_cells) for k in off.state.cache]
     assert len(set(sym.canonical(np.array(off_keys))[0])) < len(off_keys)  # without it, orbits are solved twice
+    # the best pattern is returned as the search asked for it: started from a quarter turn of the known pattern
+    # that is not its orbit's key, the run keeps that frame
+    turned = [t for t in (np.rot90(known.reshape(5, 5), r).ravel() for r in (1, 2, 3)) if pack(t) != sym.canonical(t[None])[0][0]]
+    start = tuple(np.flatnonzero(turned[0]))
+    mine = run_search(fit, w.n_cells, "descent", weave=w, max_solves=3, executor="serial", options=SearchOptions(start=start))
+    np.testing.assert_array_equal(mine.best_theta, turned[0])
 
 
 def test_fitness_points_are_the_registered_lattice_points():

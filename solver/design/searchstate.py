@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from .ga import store_scores
-from .state import GAState, pack, unpack
+from .state import GAState, pack
 
 
 #: search methods by name; ``paper-ga`` is solver.design.ga.run_ga with the paper's settings
@@ -324,12 +324,16 @@ class BudgetedFitness:
         store_scores(st, new, records)
         for k, rec in zip(new, records):
             self._keep_points(k, getattr(rec, "points", None))
+        row = {}
+        for i, k in enumerate(keys):
+            row.setdefault(k, i)
         for k in unseen:
             self.seen[k] = None
             v = st.cache[k]
             if v < st.best_score:
+                # the pattern as the method asked for it, not its orbit's key: a start's frame is kept
                 st.best_score, self.best_key = v, k
-                st.best_theta = unpack(k, st.n_genes)
+                st.best_theta = thetas[row[k]].copy()
         # look-ups answered (at the budget's end only those that fit in it): requests >= solves, always
         self.requests += sum(k in self.seen for k in keys) if over else len(keys)
         self._record(keys, bool(new))
