@@ -745,6 +745,55 @@ def test_server_descent_run_spends_its_solve_budget_and_resumes_with_a_larger_on
     assert again.history["best"][:n] == st.history["best"][:n]
 
 
+def test_a_descent_from_the_boards_pattern_solves_it_first_and_resumes_from_its_checkpoint(app, small_target, tmp_path):
+    from solver.design.search import SearchOptions
+    from solver.design.state import pack
+
+    _small_ga_app(app, small_target, tmp_path)
+    app.ga_method.value = "descent"
+    app.ga_inputs["max_solves"].value = 6
+    assert not app.ga_from_board.value and not app.ga_from_board.disabled
+    app.state.clear()
+    app.ga_from_board.value = True
+    with pytest.raises(ValueError, match="the board has no snags to start from"):  # refused, not a bare-sheet run
+        app.run_settings()
+    assert "no snags to start from" in app.ga_estimate_md.content
+    # an L of three snags: the transpose maps it onto itself, so it keeps its own cache key (no turned copy
+    # stands in for it)
+    painted = np.zeros((3, 3), dtype=bool)
+    painted[0, 0] = painted[0, 1] = painted[1, 0] = True
+    app.state.set_pattern(painted)
+    assert "the first descent refines the board's 3 snags" in app.ga_estimate_md.content  # follows the board
+    s = app.run_settings()
+    assert s["options"] == SearchOptions(method="descent", seed=2, start=(0, 1, 3))  # cells i * N + j
+    out = app.start_ga()
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.reason == "solve budget reached" and st.solves == 6 and st.start == (0, 1, 3)
+    first = app.ga.last_result.ga.state
+    assert next(iter(first.cache)) == pack(painted.ravel())  # the painted pattern is the first solved
+    assert first.options.start == (0, 1, 3) and json.loads((out / "run.json").read_text())["search"]["start"] == [0, 1, 3]
+    assert "descent: 6 solves of 6, from a pattern of 3 snags" in app.ga_md.content
+    # the resume takes the start from the checkpoint, not from the board (cleared, the box unticked)
+    app.state.clear()
+    app.ga_from_board.value = False
+    app.ga_inputs["max_solves"].value = 10
+    assert app.resume_ga() == out
+    assert app.ga.wait(120)
+    again = app.ga.status()
+    assert again.error is None and again.solves == 10 and again.start == (0, 1, 3)
+    resumed = app.ga.last_result.ga.state
+    assert resumed.options.start == (0, 1, 3) and list(resumed.cache)[:6] == list(first.cache)
+    assert "from a pattern of 3 snags" in app.ga_md.content
+    # the paper's GA starts from its own population: the box is disabled, says so, and is ignored
+    app.ga_from_board.value = True
+    app.ga_method.value = "paper-ga"
+    assert app.ga_from_board.disabled and "not from the board" in app.ga_estimate_md.content
+    assert app.run_settings()["method"] == "paper-ga"  # the empty board is no reason to refuse it
+    app.ga_method.value = "descent"
+    assert not app.ga_from_board.disabled
+
+
 def test_listeners_run_outside_the_state_lock():
     # a worker that reads the design while a listener waits for it must not deadlock (seen in a GA
     # test: the overlay thread held the scene lock and read the design while an edit held the state lock)

@@ -65,6 +65,8 @@ class GAStatus:
         Search method (:data:`solver.design.search.METHODS`).
     max_solves : int or None
         The run's solve budget (cache hits free); None: none (the paper's GA ends by its generations).
+    start : tuple of int or None
+        Cells of the pattern the descent started from (``SearchOptions.start``, e.g. the board's); None: none.
     """
 
     running: bool = False
@@ -82,6 +84,7 @@ class GAStatus:
     weave_spec: dict | None = None
     method: str = DEFAULT_METHOD
     max_solves: int | None = None
+    start: tuple | None = None
 
     @property
     def best_pattern(self) -> np.ndarray | None:
@@ -197,6 +200,7 @@ class GARun:
             weave_spec=spec,
             method=method,
             max_solves=app_info.get("max_solves"),
+            start=getattr(st.options, "start", None),  # the checkpoint's: a resume retraces it
         )
         best = out / "best.txt"
         if (out / "summary.json").is_file() and best.is_file():
@@ -307,6 +311,7 @@ class GARun:
                 weave_spec=spec,
                 method=method,
                 max_solves=max_solves,
+                start=getattr(options, "start", None),
             ),
         )
         return out

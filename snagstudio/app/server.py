@@ -320,6 +320,7 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
             self._sync_weave_tab(design, put)
             self._sync_design_tab(design, put)
             self._sync_target_tab(design, put)
+            self._sync_inverse_tab(design, put)
         finally:
             self._syncing = False
 

@@ -3,8 +3,9 @@
 The Inverse tab: an inverse-design run (:class:`snagstudio.app.ga.GARun`, which runs
 :func:`snagstudio.design_run.run_design`) on the current weave, material and target. The method is the
 library's default (:data:`solver.design.search.DEFAULT_METHOD`) unless another is chosen; the paper's GA is one option
-away with the paper's settings (:class:`solver.design.state.GAOptions`). A solve budget bounds the run (cache hits are
-free); progress shows best L and solves used, and a plot shows best L against solves. The run's best pattern
+away with the paper's settings (:class:`solver.design.state.GAOptions`). The descent can start from the pattern
+painted on the board (``SearchOptions(start=...)``: it refines that pattern first). A solve budget bounds the run
+(cache hits are free); progress shows best L and solves used, and a plot shows best L against solves. The run's best pattern
 so far is solved on its own worker and drawn behind the board.
 
 :class:`InverseTab` is one part of :class:`snagstudio.app.server.SnagStudioApp`.
@@ -60,6 +61,11 @@ METHOD_HINT = (
     "descent: single-cell flips ranked by each snag's effect, flip sets predicted from them, snag blocks "
     "and rows, restarts; paper-ga: the paper's genetic algorithm and settings"
 )
+FROM_BOARD_LABEL = "Start from the board's pattern"
+FROM_BOARD_HINT = (
+    "descent only: the first descent refines the snags painted on the board (on the current weave), then the search "
+    "goes on as usual; paper-ga starts from the paper's population and does not use the board"
+)
 PLOT_TITLE = "best L against solves"
 GA_BEST_OFFSET = np.array([-1.3, 1.2, 0.0])  # the run's best shape sits behind the board (target: behind the shape)
 
@@ -77,6 +83,7 @@ class InverseTab:
             "Inverse design (paper section 5): find the pattern whose rest shape fits the target, on the current weave and material."
         )
         self.ga_method = gui.add_dropdown("Method", options=METHODS, initial_value=DEFAULT_METHOD, hint=METHOD_HINT)
+        self.ga_from_board = gui.add_checkbox(FROM_BOARD_LABEL, False, hint=FROM_BOARD_HINT, disabled=DEFAULT_METHOD == "paper-ga")
         self.ga_inputs = {}
         for name, label, step, value in RUN_FIELDS:
             self.ga_inputs[name] = gui.add_number(label, value, step=step, min=0)
@@ -139,7 +146,7 @@ class InverseTab:
         def _(_) -> None:
             self._on_method_change()
 
-        for h in self.ga_inputs.values():
+        for h in (*self.ga_inputs.values(), self.ga_from_board):
             h.on_update(lambda _: self._show_ga_estimate())
 
         @self.ga_best_cb.on_update
@@ -155,12 +162,31 @@ class InverseTab:
                 budget.value = 0
         elif not budget.value:
             budget.value = DEFAULT_BUDGET
+        self.ga_from_board.disabled = self.ga_method.value == "paper-ga"
         self._show_ga_estimate()
 
-    def run_settings(self) -> dict:
+    def _from_board(self) -> bool:
+        """The box "Start from the board's pattern" is ticked (only the descent uses it)."""
+        h = getattr(self, "ga_from_board", None)
+        return h is not None and bool(h.value)
+
+    @staticmethod
+    def board_start(design: Design) -> tuple[int, ...]:
+        """The snag cells of ``design`` as the search's cell indices (a sheet's cell (i, j) is ``i * N + j``, a 3D
+        weave's its face cell), sorted; ValueError on a board with no snags (the descent would start from the bare
+        sheet, which it does anyway: the box would do nothing)."""
+        cells = tuple(int(c) for c in np.flatnonzero(design.theta))
+        if not cells:
+            raise ValueError(f"the board has no snags to start from: paint a pattern, or untick \"{FROM_BOARD_LABEL}\"")
+        return cells
+
+    def run_settings(self, design: Design | None = None) -> dict:
         """The Inverse tab's run: ``method``, ``options`` (the library's :class:`solver.design.state.GAOptions` or
         :class:`solver.design.search.SearchOptions`), ``lam``, ``workers`` and ``max_solves`` (None: no budget), as
-        :meth:`GARun.start` takes them. ValueError naming a bad setting."""
+        :meth:`GARun.start` takes them. ValueError naming a bad setting.
+
+        With "Start from the board's pattern" ticked the descent's options hold ``start``, the snag cells of
+        ``design`` (default: the editor's), the design whose weave the run is on (:meth:`board_start`)."""
         from solver.design.search import SearchOptions
 
         vals = {}
@@ -178,7 +204,8 @@ class InverseTab:
             # the seeded rows stay derived from the population by the library's rule (paper_proportions)
             options = GAOptions().replace(**{GA_OPTION_OF[k]: vals[k] for k, *_ in GA_FIELDS}, seed=vals["seed"])
         else:
-            options = SearchOptions(method=method, seed=vals["seed"])
+            start = self.board_start(design or self.state.design) if self._from_board() else None
+            options = SearchOptions(method=method, seed=vals["seed"], start=start)
         settings = dict(method=method, options=options, lam=vals["lam"], workers=vals["workers"], max_solves=vals["max_solves"] or None)
         from ..ga import check_run
 
@@ -213,6 +240,13 @@ class InverseTab:
         except ValueError as exc:
             text = f"**check the settings**: {exc}"
         else:
+            board = ""
+            if self._from_board():
+                start = getattr(s["options"], "start", None)
+                if start is None:
+                    board = "; paper-ga starts from the paper's population, not from the board"
+                else:
+                    board = f"; the first descent refines the board's {len(start)} snag{'s' if len(start) != 1 else ''}"
             workers = s["workers"] or default_workers()
             text = f"Estimate: at most {solves:,} solves".replace(",", " ")
             if secs is None:
@@ -222,14 +256,19 @@ class InverseTab:
                     f", about {duration_text(secs)} with {workers} worker{'s' if workers != 1 else ''} "
                     f"({self._final_seconds[1]:.2g} s per solve and fit on the current design)"
                 )
+            text += board
         _assign_changed(self.ga_estimate_md, "content", text)
 
     def start_ga(self, settings: dict | None = None):
         """Start a run for the current weave, material and target (ValueError: nothing started).
 
-        ``settings`` as :meth:`run_settings` returns them (default: the Inverse tab's)."""
-        settings = settings or self.run_settings()
+        ``settings`` as :meth:`run_settings` returns them (default: the Inverse tab's, read from the same design
+        as the run's weave, material and target, so a start pattern is on the run's weave)."""
         design = self.state.design
+        settings = settings or self.run_settings(design)
+        start = getattr(settings["options"], "start", None)
+        if start and max(start) >= design.n_cells:
+            raise ValueError(f"the start pattern names cell {max(start)}, the {design.describe()} has {design.n_cells} cells")
         if design.target is None:
             raise ValueError("choose or upload a target first: the search fits the pattern to it")
         target = self._get_target(design.target)
@@ -310,6 +349,8 @@ class InverseTab:
             state = "running" if running else (st.reason or "not finished")
             budget = f" of {st.max_solves}" if st.max_solves else ""
             head = f"**{state}**, {st.method}: {st.solves} solves{budget}"
+            if st.start:
+                head += f", from a pattern of {len(st.start)} snag{'s' if len(st.start) != 1 else ''}"
             if st.method == "paper-ga":
                 head += f", generation {max(st.generation, 0)} of {st.max_generations}"
             lines.append(head)
@@ -325,6 +366,11 @@ class InverseTab:
         else:
             lines.append(f"no run yet ({default_workers()} cores for workers)")
         self.ga_md.content = "\n\n".join(lines)
+
+    def _sync_inverse_tab(self, design: Design, put) -> None:
+        """After an edit: the estimate names the board's snags while the descent is to start from them."""
+        if self._from_board():
+            self._show_ga_estimate()
 
     def _show_ga_best(self) -> None:
         """The GA's best shape is shown while the box is ticked and the editor has the run's weave
