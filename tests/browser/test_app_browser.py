@@ -316,6 +316,41 @@ def test_a_budgeted_descent_shows_best_l_against_solves_and_its_best_shape(app, 
     shot(page, "app-descent.png")
 
 
+def test_a_descent_started_from_the_boards_pattern(app, page):
+    """Tick "Start from the board's pattern" in the page with three snags on a 3 x 3 board: the estimate names them,
+    the run solves that pattern first, spends its small budget and the page says where it started."""
+    from snagstudio.app.tabs.inverse import FROM_BOARD_LABEL
+    from solver.design.state import pack
+    from solver.geometry.targets import sphere_cap
+    from snagstudio.targets import save_mesh
+
+    cap = sphere_cap(60.0, size=31.5, resolution=9)
+    path = Path(app.work_dir) / "cap.ply"
+    save_mesh(path, cap.vertices, cap.faces)
+    app.state.set_size(3, 3)
+    app.state.set_target({"path": str(path), "scale": 1.0})
+    painted = np.zeros((3, 3), dtype=bool)
+    painted[0, 0] = painted[0, 1] = painted[1, 0] = True  # the transpose maps it onto itself: its own cache key
+    app.state.set_pattern(painted)
+    app.ga_inputs["workers"].value = 1
+    app.ga_inputs["max_solves"].value = 8
+    page.get_by_role("tab", name="Inverse").click()
+    page.get_by_label(FROM_BOARD_LABEL).check()
+    assert wait_until(lambda: app.ga_from_board.value, 30)
+    page.wait_for_function(
+        "() => document.body.innerText.includes(\"the first descent refines the board's 3 snags\")", timeout=FIRST_USE_MS, polling=100
+    )
+    page.get_by_role("button", name="Start search").click()
+    assert wait_until(lambda: app.ga.status().out is not None, 60)
+    assert app.ga.wait(120)
+    st = app.ga.status()
+    assert st.error is None and st.reason == "solve budget reached" and st.solves == 8 and st.start == (0, 1, 3)
+    assert next(iter(app.ga.last_result.ga.state.cache)) == pack(painted.ravel())
+    page.wait_for_function(
+        "() => document.body.innerText.includes('8 solves of 8, from a pattern of 3 snags')", timeout=FIRST_USE_MS, polling=100
+    )
+
+
 @pytest.mark.skipif(not os.environ.get("SNAGSTUDIO_SCREENSHOTS"), reason="README screenshot only (SNAGSTUDIO_SCREENSHOTS)")
 def test_readme_screenshot_of_an_inverse_run(app, page):
     """The Inverse tab after a short budgeted descent (the default method) on the default 9 x 9 sheet and calf
