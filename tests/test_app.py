@@ -746,6 +746,7 @@ def test_server_descent_run_spends_its_solve_budget_and_resumes_with_a_larger_on
 
 
 def test_a_descent_from_the_boards_pattern_solves_it_first_and_resumes_from_its_checkpoint(app, small_target, tmp_path):
+    from snagstudio.app.ga import GARun
     from solver.design.search import SearchOptions
     from solver.design.state import pack
 
@@ -758,6 +759,9 @@ def test_a_descent_from_the_boards_pattern_solves_it_first_and_resumes_from_its_
     with pytest.raises(ValueError, match="the board has no snags to start from"):  # refused, not a bare-sheet run
         app.run_settings()
     assert "no snags to start from" in app.ga_estimate_md.content
+    with pytest.raises(ValueError, match="no snags to start from"):  # what the Start button reports
+        app.start_ga()
+    assert app.ga.status().out is None and not app.ga.running
     # an L of three snags: the transpose maps it onto itself, so it keeps its own cache key (no turned copy
     # stands in for it)
     painted = np.zeros((3, 3), dtype=bool)
@@ -774,6 +778,7 @@ def test_a_descent_from_the_boards_pattern_solves_it_first_and_resumes_from_its_
     assert next(iter(first.cache)) == pack(painted.ravel())  # the painted pattern is the first solved
     assert first.options.start == (0, 1, 3) and json.loads((out / "run.json").read_text())["search"]["start"] == [0, 1, 3]
     assert "descent: 6 solves of 6, from a pattern of 3 snags" in app.ga_md.content
+    assert GARun(app.work_dir / "ga").status().start == (0, 1, 3)  # a server restarted reads it from the checkpoint
     # the resume takes the start from the checkpoint, not from the board (cleared, the box unticked)
     app.state.clear()
     app.ga_from_board.value = False
