@@ -338,7 +338,7 @@ def test_a_descent_started_from_the_boards_pattern(app, page):
     page.get_by_label(FROM_BOARD_LABEL).check()
     assert wait_until(lambda: app.ga_from_board.value, 30)
     page.wait_for_function(
-        "() => document.body.innerText.includes(\"the first descent refines the board's 3 snags\")", timeout=FIRST_USE_MS, polling=100
+        '() => document.body.innerText.includes("the first descent refines the board\'s 3 snags")', timeout=FIRST_USE_MS, polling=100
     )
     page.get_by_role("button", name="Start search").click()
     assert wait_until(lambda: app.ga.status().out is not None, 60)

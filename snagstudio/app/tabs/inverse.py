@@ -177,7 +177,7 @@ class InverseTab:
         sheet, which it does anyway: the box would do nothing)."""
         cells = tuple(int(c) for c in np.flatnonzero(design.theta))
         if not cells:
-            raise ValueError(f"the board has no snags to start from: paint a pattern, or untick \"{FROM_BOARD_LABEL}\"")
+            raise ValueError(f'the board has no snags to start from: paint a pattern, or untick "{FROM_BOARD_LABEL}"')
         return cells
 
     def run_settings(self, design: Design | None = None) -> dict:
