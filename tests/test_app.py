@@ -408,6 +408,39 @@ def test_server_callback_errors_become_notifications(app):
     assert calls and calls[0][0] == "Error"
 
 
+def test_error_notifications_stay_few_and_distinct(app):
+    # errors stay until closed and sit over the top-left of the view, where the board is: a client keeps the
+    # newest two open, and the same error again replaces its earlier copy instead of stacking
+    from snagstudio.app.server import STICKY_KEPT
+
+    class Handle:
+        def __init__(self, log, text):
+            self.log, self.text, self.open = log, text, True
+
+        def remove(self):
+            self.open = False
+
+    class Client:
+        client_id = 991
+
+        def __init__(self):
+            self.shown = []
+
+        def add_notification(self, title, body, auto_close_seconds=None, color=None):
+            h = Handle(self, (title, body, auto_close_seconds))
+            self.shown.append(h)
+            return h
+
+    c = Client()
+    for k in range(5):
+        app.notify("Not done", f"bad value {k}", client=c, color="red", seconds=None)
+    app.notify("Not done", "bad value 3", client=c, color="red", seconds=None)  # again
+    app.notify("Saved", "fine", client=c, seconds=3.0)  # closes by itself: not counted
+    still = [h.text[:2] for h in c.shown if h.open]
+    assert STICKY_KEPT == 2 and still == [("Not done", "bad value 4"), ("Not done", "bad value 3"), ("Saved", "fine")]
+    assert len(c.shown) == 7
+
+
 def test_server_exports(app):
     assert app.worker.wait_idle(10)
     stl = app.export_rest_shape("stl")

@@ -44,6 +44,9 @@ from .widgets import _assign, _assign_changed
 
 log = logging.getLogger("snagstudio.app")
 
+#: error notifications (which stay until closed) a client keeps open at once, the newest
+STICKY_KEPT = 2
+
 
 def default_autosave_path() -> Path:
     base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
@@ -95,6 +98,8 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
         self.autosaver = Autosaver(self.state, autosave_path) if autosave_path is not None else None
         self.worker = SolveWorker(self._on_solve_result, solve=solve or solve_design, idle_seconds=idle_seconds)
         self.server = None
+        self._sticky: dict = {}  # client id -> [((title, body), notification handle)] of the open sticky ones
+        self._sticky_lock = threading.Lock()  # notifications come from callbacks and worker threads
         self.shape = None  # last good rest shape
         self.shape_version = -1
         self._shape_preset = None
@@ -247,15 +252,31 @@ class SnagStudioApp(DesignTab, WeaveTab, TargetTab, InverseTab, FileTab, SceneVi
 
     def notify(self, title: str, body: str, client=None, color: str | None = None, seconds: float | None = 4.0) -> None:
         """Show a notification to one client, or to every client when ``client`` is None
-        (``seconds=None``: until the user closes it)."""
-        if self.server is None:
+        (``seconds=None``: until the user closes it; a client keeps at most :data:`STICKY_KEPT` of those, the
+        newest, and one of each text: they sit over the top-left of the view, where the board is)."""
+        if self.server is None and client is None:
             return
         clients = [client] if client is not None else list(self.server.get_clients().values())
         for c in clients:
             try:
-                c.add_notification(title=title, body=body, auto_close_seconds=seconds, color=color)
+                if seconds is None:
+                    self._add_sticky(c, title, body, color)
+                else:
+                    c.add_notification(title=title, body=body, auto_close_seconds=seconds, color=color)
             except Exception:  # a tab that just closed must not break the others
                 log.debug("notification to a client failed", exc_info=True)
+
+    def _add_sticky(self, client, title: str, body: str, color: str | None) -> None:
+        with self._sticky_lock:
+            kept = self._sticky.setdefault(getattr(client, "client_id", id(client)), [])
+            for i, (text, handle) in enumerate(kept):
+                if text == (title, body):  # the same error again (a repeated click): it moves to the newest place
+                    del kept[i]
+                    handle.remove()
+                    break
+            kept.append(((title, body), client.add_notification(title=title, body=body, auto_close_seconds=None, color=color)))
+            while len(kept) > STICKY_KEPT:
+                kept.pop(0)[1].remove()
 
     def _guard(self, fn):
         """Wrap a viser callback: exceptions become a log entry and a red notification."""
