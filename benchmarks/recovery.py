@@ -177,6 +177,16 @@ def shipped_targets(quick: bool) -> list[dict]:
     return out
 
 
+def _same_orbit(fit, a, b) -> bool:
+    """Patterns ``a`` and ``b`` ((P,) bool) are one, or images of each other under the symmetries the search
+    shares a value over (``fit.symmetries()``: a quarter turn of a square sheet scores alike)."""
+    sym = fit.symmetries() if callable(getattr(fit, "symmetries", None)) else None
+    if sym is None:
+        return bool(np.array_equal(a, b))
+    keys = sym.canonical(np.array([a, b], dtype=bool))[0]
+    return keys[0] == keys[1]
+
+
 def run_one(target, method, seed, budget, workers):
     fit = SnagFitness(target["V"], target["F"], target["weave"], name=target["name"])
     known = float(fit(target["theta"]).value) if target["theta"] is not None else None
@@ -209,7 +219,7 @@ def run_one(target, method, seed, budget, workers):
         hit = np.flatnonzero(curve <= stop)
         solves_to = int(hit[0]) + 1 if len(hit) else None
     best = res.best_theta
-    same = bool(target["theta"] is not None and np.array_equal(best, target["theta"]))
+    same = target["theta"] is not None and _same_orbit(fit, best, target["theta"])
     return {
         "target": target["name"],
         "family": target["family"],
@@ -304,7 +314,8 @@ def write_results(rows, curves, out: Path, args, t_total, load0, log=True):
     lines += [
         "",
         f"Success: best L ≤ L_known + {SUCCESS_MARGIN} within the budget (any pattern); 'known found': "
-        "the best pattern is the known one itself. Solves to success: median [quartiles] over the "
+        "the best pattern is the known one or an image of it under the weave's symmetries (a quarter turn of a "
+        "square sheet). Solves to success: median [quartiles] over the "
         "successful runs. Wall time: median per run.",
         "",
         "| family | budget | method | runs | success | known found | solves to success | best L − L_known (median) | wall s |",

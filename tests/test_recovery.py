@@ -281,3 +281,21 @@ def test_basin_counts_descents_that_return_to_the_known_pattern():
         assert [(r["kind"], r["k"]) for r in rows] == [("removed", 1), ("removed", 2), ("added", 1), ("added", 2)]
         assert all(r["found"] == expect[r["k"]] and r["descents"] == 3 and r["median solves"] > 1 for r in rows), rows
         assert 0 < solves <= 2**16
+
+
+def test_known_found_counts_a_quarter_turn_of_the_known_pattern(target3):
+    # the search returns the best pattern in whatever frame it asked for it; a quarter turn of the known
+    # pattern scores alike on a square sheet and counts as found; its mirror image and a shifted copy do not
+    import trimesh
+
+    from solver.design.fitness import SnagFitness
+
+    recovery = load_benchmark("recovery")
+    mesh = trimesh.load(target3, process=False)
+    fit = SnagFitness(np.asarray(mesh.vertices), np.asarray(mesh.faces), solver.sheet(3))
+    known = np.zeros((3, 3), bool)
+    known[0, [0, 1]] = True
+    assert recovery._same_orbit(fit, known.ravel(), known.ravel())
+    assert recovery._same_orbit(fit, known.ravel(), np.rot90(known).ravel())
+    assert not recovery._same_orbit(fit, known.ravel(), known[:, ::-1].ravel())  # a mirror image
+    assert not recovery._same_orbit(fit, known.ravel(), np.roll(known, 1, axis=0).ravel())
