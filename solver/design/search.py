@@ -57,7 +57,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .ga import check_version, run_ga
-from .state import GAOptions, GAResult, GAState
+from .state import GAOptions, GAResult, GAState, unpack
 from .executors import Evaluator as _Evaluator
 from .searchstate import (
     DEFAULT_CHUNK,
@@ -374,7 +374,8 @@ def _run_descent(ev: BudgetedFitness, opts: SearchOptions, P: int, neighbours, r
         if order:
             continue
         st.population, st.scores = x[None].copy(), np.array([fx])
-        best = st.best_theta.copy()
+        # its orbit's key: restarts do not depend on which image of the best pattern was asked for first
+        best = unpack(ev.best_key, P)
         # restart: a few flips of the best pattern, mostly near its snags
         region = np.zeros(P, dtype=bool)
         for i in np.flatnonzero(best):
