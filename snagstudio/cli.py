@@ -75,10 +75,20 @@ def _error(command: str | None, message: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``snagstudio ARGV`` (default ``sys.argv[1:]``) and return its exit code (docs/cli.md): a bad
+    option returns 2 after argparse's one-line message on stderr, ``--help`` and ``--version`` return 0
+    after printing, rather than raising SystemExit, so a caller gets the code the process would exit with."""
     from snagstudio import errors
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse exits after printing usage errors, --help and --version
+        code = exc.code
+        if code is None or isinstance(code, int):
+            return code or 0
+        print(code, file=sys.stderr)  # what Python prints for SystemExit("message")
+        return errors.EXIT_USAGE
     if args.command is None:
         # no command: the main job, the app on its default design
         try:

@@ -154,3 +154,39 @@ def testweaving_steps_say_reference_cell_pull_direction_joins_and_pins():
     n_open = int((~np.asarray(cuts.closed, bool)).sum())
     assert "Faces join at folds" in text and "Pin the weave" in text
     assert (f"{2 * n_open} split pins" in text) if n_open else ("no open ribbon ends" in text)
+
+
+def test_main_returns_the_exit_code_of_a_bad_option_and_of_help(capsys, tmp_path, monkeypatch):
+    """``main(argv)`` returns the code the process exits with for an argparse error as for an error found
+    while running (no SystemExit to catch), with argparse's one-line message on stderr; ``--help`` and
+    ``--version`` print and return 0."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["solve", "p.txt", "--out", "x.ply", "--no-such-option"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("snagstudio") and "error: unrecognized arguments: --no-such-option" in err
+    assert main(["no-such-command"]) == 2
+    assert "no-such-command" in capsys.readouterr().err
+    assert main(["solve"]) == 2  # a required argument missing
+    assert "required: pattern, --out" in capsys.readouterr().err
+    assert main(["--help"]) == 0
+    assert "usage: snagstudio" in capsys.readouterr().out
+    assert main(["export", "--help"]) == 0
+    assert "--out DIR" in capsys.readouterr().out
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.startswith("snagstudio ")
+
+
+def test_the_process_exit_codes_of_argparse_errors_and_help_are_unchanged(tmp_path):
+    """``python -m snagstudio`` still exits 2 on a bad option and 0 after --help."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    run = [sys.executable, "-m", "snagstudio"]
+    bad = [*run, "solve", "p.txt", "--out", "x.ply", "--no-such-option"]
+    res = subprocess.run(bad, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--no-such-option" in res.stderr and "Traceback" not in res.stderr
+    res = subprocess.run([*run, "solve", "--help"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "usage:" in res.stdout and not res.stderr

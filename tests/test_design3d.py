@@ -328,9 +328,8 @@ def test_cli_design_on_a_cone_round_trips_through_solve(tmp_path, capsys):
     bad[bad.index("cone:3")] = "cone:4"
     assert main(bad + ["--resume"]) == 2
     assert "different run" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(args + ["--size", "3x3"])
-    capsys.readouterr()
+    assert main(args + ["--size", "3x3"]) == 2
+    assert "--size" in capsys.readouterr().err
 
 
 def test_elbow_example_runs_small(tmp_path, capsys):
