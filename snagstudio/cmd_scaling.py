@@ -88,7 +88,9 @@ def register(subparsers) -> None:
         "stability check reports; on symmetric snags it can be an unstable equilibrium)",
     )
     p.add_argument("--workers", type=int_at_least(1), default=2, metavar="N", help="processes (default 2: both cores)")
-    p.add_argument("--out", type=path_arg, default="docs/scaling", metavar="DIR", help="output folder (default docs/scaling)")
+    p.add_argument(
+        "--out", type=path_arg, default="scaling", metavar="DIR", help="output folder (default: scaling, in the current folder)"
+    )
     p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--from-csv", type=path_arg, default=None, metavar="FILE", help="skip solving: rebuild plots and slopes.md from an earlier runs.csv"

@@ -209,6 +209,23 @@ def test_scaling_options(folder, args, code, words):
     assert snapshot(folder) == before
 
 
+def test_scaling_writes_into_scaling_in_the_current_folder_by_default(folder):
+    """Without --out the study goes to ./scaling (as --help says), not to a docs/ tree made in whatever
+    folder the command runs in."""
+    from snagstudio.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    out = next(a for a in sub.choices["scaling"]._actions if a.dest == "out")
+    assert out.default == "scaling" and "default: scaling, in the current folder" in out.help
+    before = snapshot(folder)
+    res = cli(*SCALING, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert "-> scaling:" in res.stdout
+    new = {k for k in snapshot(folder) if k not in before}
+    assert {"scaling", "scaling/runs.csv", "scaling/slopes.md"} <= new
+    assert all(k.startswith("scaling") for k in new), new
+
+
 def start(args, folder) -> subprocess.Popen:
     """``snagstudio ARGS`` in ``folder`` as its own process group, stdout and stderr piped."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
