@@ -15,6 +15,7 @@ The model is not tuned here: Mylar defaults, the solver preset given by ``--pres
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -130,7 +131,8 @@ def run(args) -> int:
         except UnicodeDecodeError as exc:  # (a missing file is a FileNotFoundError naming it: exit 3 too)
             raise InputError(f"--from-csv {args.from_csv}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
         wall = float("nan")
-    with StagedFolder(out) as staged:  # the files appear together when all runs are done; Ctrl-C leaves none
+    # the files appear together when all runs are done; Ctrl-C leaves none
+    with StagedFolder(out, log=lambda m: print(m, file=sys.stderr)) as staged:
         if not args.from_csv:
             t0 = time.perf_counter()
             rows = run_study(jobs, workers=args.workers, preset=preset, progress=not args.quiet, stable=not args.path_end)

@@ -15,8 +15,10 @@ never leaves half a file behind, and bad input raises ValueError before anything
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -498,13 +500,87 @@ def check_not_inputs(outputs, inputs, out, option: str = "--out") -> None:
                 raise OutputError(f"{option} {out} would replace the input {i}{same}; choose another {option}")
 
 
+#: hidden folder a :class:`StagedFolder` writes into: ``.staged-HOST-PID-START-XXXX`` names the host and the
+#: process that made it (START: the process's start time in clock ticks since boot, ``x`` where /proc is
+#: missing), so that a later command can tell one left by a killed process (``kill -9``) from one in use
+STAGED_NAME = re.compile(r"\.staged-(?P<host>[A-Za-z0-9._]+)-(?P<pid>\d+)-(?P<start>\d+|x)-[A-Za-z0-9_]+")
+
+
+def _host() -> str:
+    """This machine's name in the characters a staged folder's name allows (no ``-``)."""
+    import socket
+
+    return re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "_"
+
+
+def _start_time(pid: int) -> str | None:
+    """Start time of process ``pid`` (clock ticks since boot, field 22 of /proc/PID/stat), None without /proc."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.rindex(")") + 2 :].split()[19]
+
+
+def stale_staged_owner(name: str) -> int | None:
+    """The PID of the process that made the staged folder ``name`` when that process has provably ended
+    (it was made on this host and no process has that PID, or the one that has it started at another
+    time), else None: a folder of a live process, of another host (a shared disk) or not named by
+    :data:`STAGED_NAME` is never taken for stale."""
+    m = STAGED_NAME.fullmatch(name)
+    if m is None or m["host"] != _host():
+        return None
+    pid = int(m["pid"])
+    if pid <= 0:
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return pid
+    except OSError:  # PermissionError: a process of another user has that PID, alive
+        pass
+    start = _start_time(pid)
+    return pid if m["start"] != "x" and start is not None and start != m["start"] else None
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """SIGINT and SIGTERM that arrive in the block take effect when it ends (their handlers run then), so
+    that moving staged files into place, or removing them, is never cut short half-way. Outside the
+    main thread (where handlers cannot be set) the block runs as is."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    old = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda signum, frame: pending.append(signum))
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(pending):
+            handler = old[sig]
+            if callable(handler):
+                handler(sig, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), sig)
+
+
 class StagedFolder:
     """Write a set of files into ``out`` all at once: ``with StagedFolder(out) as st:`` gives an empty
     hidden folder ``st.dir`` inside ``out`` to write into; on leaving the block its files are moved into
     ``out`` (replacing files of the same names) and the files of ``out`` whose names match ``stale`` but
-    were not written this time are removed. On any exception, Ctrl-C included, nothing in ``out``
-    changes: the hidden folder, and any folder this made, are removed. After the block ``st.files``
-    lists the files in ``out``."""
+    were not written this time are removed. On any exception, Ctrl-C and SIGTERM included, nothing in
+    ``out`` changes: the hidden folder, and any folder this made, are removed (a signal that arrives
+    while files are moved in or removed takes effect when that is done). The hidden folder's name
+    (:data:`STAGED_NAME`) names the process that made it: one left by a process that was killed
+    (``kill -9``) is removed by the next StagedFolder into ``out`` that succeeds
+    (:func:`stale_staged_owner`). After the block ``st.files`` lists the files in ``out``."""
 
     def __init__(self, out, stale=None, log=None, option: str = "--out"):
         self.out, self.stale, self.log, self.option = Path(out), stale, log, option
@@ -522,12 +598,14 @@ class StagedFolder:
             if p.exists():
                 break
             self._made = p
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-            self.dir = Path(tempfile.mkdtemp(prefix=".staged-", dir=self.out))
-        except OSError as exc:
-            self._remove_made()
-            raise OutputError(f"{self.option} {self.out}: cannot write there ({exc.strerror or exc})") from None
+        with signals_deferred():  # a Ctrl-C between making the folder and returning it would leave it
+            try:
+                self.out.mkdir(parents=True, exist_ok=True)
+                prefix = f".staged-{_host()}-{os.getpid()}-{_start_time(os.getpid()) or 'x'}-"
+                self.dir = Path(tempfile.mkdtemp(prefix=prefix, dir=self.out))
+            except OSError as exc:
+                self._remove_made()
+                raise OutputError(f"{self.option} {self.out}: cannot write there ({exc.strerror or exc})") from None
         return self
 
     def _remove_made(self) -> None:
@@ -538,26 +616,41 @@ class StagedFolder:
         if self._made is not None:
             shutil.rmtree(self._made, ignore_errors=True)
 
+    def _remove_stale_staged(self) -> None:
+        """Remove the hidden folders that processes which have ended left in ``out``."""
+        import shutil
+
+        for p in sorted(self.out.iterdir()):
+            if p == self.dir or p.is_symlink() or not p.is_dir():
+                continue
+            pid = stale_staged_owner(p.name)
+            if pid is not None:
+                shutil.rmtree(p, ignore_errors=True)
+                if self.log is not None:
+                    self.log(f"removed {p} (left by process {pid}, which was stopped before it finished)")
+
     def __exit__(self, exc_type, exc, tb) -> bool:
         import shutil
 
-        if exc_type is not None:
-            self._remove_made()
-            return False
-        try:
-            staged = sorted(p for p in self.dir.iterdir() if p.is_file())
-            names = {p.name for p in staged}
-            for p in staged:
-                os.replace(p, self.out / p.name)
-            if self.stale is not None:
-                for old in sorted(self.out.iterdir()):
-                    if old.is_file() and old.name not in names and self.stale.fullmatch(old.name):
-                        old.unlink()
-                        if self.log is not None:
-                            self.log(f"removed {old} (an earlier export's file that this one does not write)")
-        except BaseException:
-            self._remove_made()
-            raise
-        shutil.rmtree(self.dir, ignore_errors=True)
+        with signals_deferred():
+            if exc_type is not None:
+                self._remove_made()
+                return False
+            try:
+                staged = sorted(p for p in self.dir.iterdir() if p.is_file())
+                names = {p.name for p in staged}
+                for p in staged:
+                    os.replace(p, self.out / p.name)
+                if self.stale is not None:
+                    for old in sorted(self.out.iterdir()):
+                        if old.is_file() and old.name not in names and self.stale.fullmatch(old.name):
+                            old.unlink()
+                            if self.log is not None:
+                                self.log(f"removed {old} (an earlier export's file that this one does not write)")
+            except BaseException:
+                self._remove_made()
+                raise
+            shutil.rmtree(self.dir, ignore_errors=True)
+            self._remove_stale_staged()
         self.files = [self.out / n for n in sorted(names)]
         return False

@@ -281,6 +281,104 @@ def test_interrupted_scaling_leaves_the_folder_as_it_was(folder, sig, code):
         assert snapshot(folder) == before
 
 
+def _big_design(folder):
+    """A 40 x 40 sheet design at the final preset: its solve takes seconds, long enough to be killed in."""
+    import numpy as np
+
+    rows = np.where(np.random.default_rng(0).random((40, 40)) < 0.1, "#", ".")
+    big = {**DESIGN, "weave": {"kind": "sheet", "M": 40, "N": 40}, "pattern": {"rows": ["".join(r) for r in rows]}}
+    (folder / "big.json").write_text(json.dumps({**big, "solver": {"preset": "final"}}))
+
+
+@pytest.mark.parametrize("command", ["export", "scaling"])
+def test_a_staged_folder_left_by_kill_9_is_removed_by_the_next_run(folder, command):
+    """``kill -9`` of the command (no cleanup can run) leaves its hidden staged folder in --out; the next
+    run into that folder removes it, and only it: a staged folder of a live process, one made on another
+    host and one whose name does not say who made it stay."""
+    out = folder / "out"
+    if command == "export":
+        _big_design(folder)
+        first, when = ["export", "big.json", "--out", "out"], "solving"
+        again = ["export", "design.json", "--out", "out", "--no-solve"]
+    else:
+        first, when = [*SCALING[:5], "--m-values", ",".join(str(m) for m in range(5, 41, 2)), "--out", "out"], "scaling runs"
+        again = [*SCALING, "--out", "out"]
+    proc = start(first, folder)
+    _interrupt_when(proc, when, signal.SIGKILL)
+    assert proc.wait(timeout=60) == -signal.SIGKILL
+    left = [p.name for p in out.iterdir()]
+    assert len(left) == 1 and left[0].startswith(".staged-"), left
+    assert (out / left[0]).is_dir()
+    res = cli(*again, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert not (out / left[0]).exists()
+    assert f"removed {out.relative_to(folder) / left[0]}" in res.stderr
+
+    from snagstudio.export import _host, _start_time
+
+    kept = [
+        f".staged-{_host()}-{os.getpid()}-{_start_time(os.getpid()) or 'x'}-live",  # this test's own process
+        f".staged-{_host()}x-{proc.pid}-1-elsewhere",  # the killed PID, on another machine
+        ".staged-oldstyle",
+    ]
+    for name in kept:
+        (out / name).mkdir()
+        (out / name / "part.csv").write_text("x")
+    res = cli(*again, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == sorted(kept)
+
+
+def _signal_on_call(monkeypatch, module, name, n):
+    """Make the ``n``-th call of ``module.name`` send this process SIGINT (Ctrl-C) first."""
+    real, calls = getattr(module, name), []
+
+    def wrapper(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == n:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, wrapper)
+
+
+def test_ctrl_c_while_staged_files_are_moved_in_takes_effect_after_all_are(tmp_path, monkeypatch):
+    """Ctrl-C between two of the renames that move the staged files into --out: every file arrives (not a
+    mix of old and new files), no hidden folder stays, then the interrupt is raised."""
+    from snagstudio.export import StagedFolder
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for n in "abc":
+        (out / f"{n}.csv").write_text("old")
+    with pytest.raises(KeyboardInterrupt):
+        with StagedFolder(out) as staged:
+            for n in "abc":
+                (staged.dir / f"{n}.csv").write_text("new")
+            _signal_on_call(monkeypatch, os, "replace", 2)
+    monkeypatch.undo()
+    assert {p.name: p.read_text() for p in out.iterdir()} == {f"{n}.csv": "new" for n in "abc"}
+
+
+def test_ctrl_c_while_a_failed_run_cleans_up_leaves_no_staged_folder(tmp_path, monkeypatch):
+    """A second Ctrl-C (or SIGTERM) while the staged folder of a failed or interrupted run is removed does
+    not cut the removal short."""
+    import shutil
+
+    from snagstudio.export import StagedFolder
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("kept")
+    with pytest.raises(KeyboardInterrupt):
+        with StagedFolder(out) as staged:
+            (staged.dir / "a.csv").write_text("new")
+            _signal_on_call(monkeypatch, shutil, "rmtree", 1)
+            raise RuntimeError("the run failed")
+    monkeypatch.undo()
+    assert [p.name for p in out.iterdir()] == ["mine.txt"]
+
+
 @pytest.mark.parametrize("name", ["huge.txt", "huge.json", "huge.csv"])
 def test_a_file_too_big_to_be_a_pattern_is_not_read(folder, name):
     """A 65 MB file (a sparse one: no disk used) is refused by its size, before it is read into memory."""
