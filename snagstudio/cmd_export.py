@@ -48,6 +48,12 @@ def register(subparsers) -> None:
         help="output folder (created if missing; an earlier export's files in it are replaced); not the design's own folder",
     )
     p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace or remove files in DIR with the export's names (design.json, deviation.csv, ...) that no earlier "
+        "export wrote there (without it they are refused, exit 4)",
+    )
+    p.add_argument(
         "--end-allowance",
         type=finite_float(0.0),
         default=None,
@@ -87,7 +93,9 @@ def _load_design_target(design):
         raise ValueError(f"design {design.name!r}: {exc}") from None
 
 
-def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print, target=None, inputs=()) -> list[Path]:
+def export_design(
+    design, out_dir, shape=None, shape_formats=(), solve: bool = True, log=print, target=None, inputs=(), overwrite: bool = False
+) -> list[Path]:
     """Write all export files of ``design`` to ``out_dir`` (see the module docstring).
 
     Parameters
@@ -109,6 +117,9 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     inputs : sequence of path
         Files the design was read from; an export that would replace or remove one of them (an export
         into the design file's own folder) is refused. The design's target file is always among them.
+    overwrite : bool
+        Replace (or remove) files in ``out_dir`` with export names that no earlier export wrote there
+        (not listed in its ``.snagstudio-files.json``); without it such a file is an OutputError.
 
     Returns
     -------
@@ -118,8 +129,9 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
     Raises
     ------
     OutputError
-        ``out_dir`` cannot be written, or the export would replace or remove one of ``inputs``; this is
-        checked before the solve and nothing is written.
+        ``out_dir`` cannot be written, the export would replace or remove one of ``inputs``, or (unless
+        ``overwrite``) a file with an export name that no earlier export wrote; this is checked before
+        the solve and nothing is written.
     """
     from snagstudio.export import StagedFolder, check_not_inputs, check_output_folder
 
@@ -131,7 +143,8 @@ def export_design(design, out_dir, shape=None, shape_formats=(), solve: bool = T
         check_not_inputs([p for p in out.iterdir() if STALE.fullmatch(p.name)], [*inputs, *targets], out)
     if target is None and shape_formats and (shape is not None or solve):
         target = _load_design_target(design)  # a missing or broken target file fails before any writing
-    with StagedFolder(out, stale=STALE, log=log) as staged:  # made before the solve: a folder that takes no files fails first
+    # made before the solve: a folder that takes no files, or holds the user's files, fails first
+    with StagedFolder(out, names=STALE, command="export", remove_unwritten=True, overwrite=overwrite, log=log) as staged:
         if shape is None and solve:
             import solver
 
@@ -153,7 +166,8 @@ STALE = re.compile(
 )
 """Names of the files an export writes: one of these left in the folder by an earlier export that this
 one does not write (another design's deviation.csv, rest-shape.glb, fabrication-3.svg) is removed, so
-the folder never mixes two designs."""
+the folder never mixes two designs; one that no earlier export wrote (the folder's manifest does not
+list it) is the user's and refused unless ``--overwrite``."""
 
 
 def _write_all(design, out: Path, shape, shape_formats, target, log) -> list[Path]:
@@ -267,7 +281,8 @@ def run(args) -> int:
         # re-validate through the schema so CLI overrides get the same checks as the file
         design = replace(parse_design(data, source="command line", check_target=False), target=design.target)
     files = export_design(
-        design, args.out, shape_formats=formats, solve=not args.no_solve, log=lambda m: print(m, file=sys.stderr), inputs=[args.design]
+        design, args.out, shape_formats=formats, solve=not args.no_solve, log=lambda m: print(m, file=sys.stderr), inputs=[args.design],
+        overwrite=args.overwrite,
     )
     for f in files:
         print(f)

@@ -92,6 +92,12 @@ def register(subparsers) -> None:
     p.add_argument(
         "--out", type=path_arg, default="scaling", metavar="DIR", help="output folder (default: scaling, in the current folder)"
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace files in --out named as the study's (runs.csv, slopes.md, fig4_*.png) that no earlier study "
+        "wrote there (without it they are refused, exit 4)",
+    )
     p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--from-csv", type=path_arg, default=None, metavar="FILE", help="skip solving: rebuild plots and slopes.md from an earlier runs.csv"
@@ -132,7 +138,10 @@ def run(args) -> int:
             raise InputError(f"--from-csv {args.from_csv}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
         wall = float("nan")
     # the files appear together when all runs are done; Ctrl-C leaves none
-    with StagedFolder(out, log=lambda m: print(m, file=sys.stderr)) as staged:
+    names = [*([] if args.from_csv else ["runs.csv"]), "slopes.md"]
+    names += [f"fig4_{m}{'' if nodes == 'substrate' else '_' + nodes}.png" for nodes in NODE_SETS for m in measures]
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    with StagedFolder(out, names=names, command="scaling", overwrite=args.overwrite, log=log) as staged:
         if not args.from_csv:
             t0 = time.perf_counter()
             rows = run_study(jobs, workers=args.workers, preset=preset, progress=not args.quiet, stable=not args.path_end)

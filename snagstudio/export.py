@@ -571,22 +571,94 @@ def signals_deferred():
                 os.kill(os.getpid(), sig)
 
 
+#: record, in an output folder, of the files the commands wrote there: ``{"written": {"export": [names], ...}}``.
+#: A later run of a command replaces or removes only files its own list names (docs/cli.md)
+MANIFEST = ".snagstudio-files.json"
+
+
+def read_manifest(out) -> dict[str, list[str]]:
+    """Command -> names of the files it wrote in ``out``, from ``out/MANIFEST``; empty when there is none
+    or it cannot be read (then no file in ``out`` is known to be a command's)."""
+    import json
+
+    try:
+        data = json.loads((Path(out) / MANIFEST).read_text(encoding="utf-8"))
+        written = data["written"]
+        return {str(c): [str(n) for n in names] for c, names in written.items() if isinstance(names, list)}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _write_manifest(out: Path, written: dict[str, list[str]]) -> None:
+    import json
+
+    data = {
+        "format": "snagstudio-files",
+        "version": 1,
+        "about": "files snagstudio commands wrote in this folder: a later run replaces or removes only these",
+        "written": {c: sorted(set(n)) for c, n in sorted(written.items()) if n},
+    }
+    write_atomic(out / MANIFEST, json.dumps(data, indent=1) + "\n")
+
+
 class StagedFolder:
     """Write a set of files into ``out`` all at once: ``with StagedFolder(out) as st:`` gives an empty
     hidden folder ``st.dir`` inside ``out`` to write into; on leaving the block its files are moved into
-    ``out`` (replacing files of the same names) and the files of ``out`` whose names match ``stale`` but
-    were not written this time are removed. On any exception, Ctrl-C and SIGTERM included, nothing in
-    ``out`` changes: the hidden folder, and any folder this made, are removed (a signal that arrives
-    while files are moved in or removed takes effect when that is done). The hidden folder's name
-    (:data:`STAGED_NAME`) names the process that made it: one left by a process that was killed
-    (``kill -9``) is removed by the next StagedFolder into ``out`` that succeeds
-    (:func:`stale_staged_owner`). After the block ``st.files`` lists the files in ``out``."""
+    ``out`` (replacing files of the same names) and, with ``remove_unwritten``, the files of ``out``
+    matching ``names`` that were not written this time are removed.
 
-    def __init__(self, out, stale=None, log=None, option: str = "--out"):
-        self.out, self.stale, self.log, self.option = Path(out), stale, log, option
+    ``names`` (a regular expression, or a collection of file names) and ``command`` say which files of
+    ``out`` the command writes: such a file that ``out``'s :data:`MANIFEST` does not list as written by
+    an earlier run of ``command`` (a file of the user's that happens to have that name) is not replaced
+    or removed: OutputError naming it on entering, before any work, unless ``overwrite``. On success the
+    manifest lists the command's files.
+
+    On any exception, Ctrl-C and SIGTERM included, nothing in ``out`` changes: the hidden folder, and
+    any folder this made, are removed (a signal that arrives while files are moved in or removed takes
+    effect when that is done). The hidden folder's name (:data:`STAGED_NAME`) names the process that
+    made it: one left by a process that was killed (``kill -9``) is removed by the next StagedFolder
+    into ``out`` that succeeds (:func:`stale_staged_owner`). After the block ``st.files`` lists the
+    files in ``out`` written this time."""
+
+    def __init__(
+        self, out, names=None, command: str = "", remove_unwritten: bool = False, overwrite: bool = False, log=None, option: str = "--out"
+    ):
+        self.out, self.command, self.log, self.option = Path(out), command, log, option
+        if names is None:
+            self._match = lambda name: False
+        elif hasattr(names, "fullmatch"):
+            self._match = lambda name: names.fullmatch(name) is not None
+        else:
+            self._match = frozenset(names).__contains__
+        self.remove_unwritten, self.overwrite = remove_unwritten, overwrite
         self.dir: Path | None = None
         self.files: list[Path] = []
         self._made: Path | None = None
+        self._allowed: set[str] = set()
+
+    def _check_names(self) -> None:
+        """OutputError naming the files of ``out`` this would replace or remove without knowing them to be
+        its own: not listed for ``command`` in the manifest (nor, with ``overwrite``, seen on entering)."""
+        from snagstudio.errors import OutputError
+
+        if not self.out.is_dir():
+            return
+        ours = set(read_manifest(self.out).get(self.command, [])) | self._allowed
+        found = [p for p in sorted(self.out.iterdir()) if self._match(p.name)]
+        folders = [p.name for p in found if p.is_dir() and not p.is_symlink()]
+        if folders:
+            raise OutputError(
+                f"{self.option} {self.out}: {', '.join(folders)} is a folder where {self.command} writes a file; "
+                f"move it or choose another {self.option}"
+            )
+        foreign = [p.name for p in found if p.name not in ours]
+        if foreign and not self.overwrite:
+            what = "replace or remove" if self.remove_unwritten else "replace"
+            raise OutputError(
+                f"{self.option} {self.out} holds {', '.join(foreign)}, which this {self.command} would {what} but no earlier "
+                f"{self.command} wrote there (the folder's {MANIFEST} does not list it): move it, choose another "
+                f"{self.option}, or give --overwrite to {what} it"
+            )
 
     def __enter__(self) -> "StagedFolder":
         import tempfile
@@ -594,6 +666,9 @@ class StagedFolder:
         from snagstudio.errors import OutputError
 
         check_output_folder(self.out, self.option)
+        self._check_names()
+        if self.overwrite and self.out.is_dir():  # what --overwrite was given for; a file made during the run is not
+            self._allowed = {p.name for p in self.out.iterdir() if self._match(p.name)}
         for p in [self.out, *self.out.parents]:  # the outermost folder this makes, removed on failure
             if p.exists():
                 break
@@ -637,16 +712,23 @@ class StagedFolder:
                 self._remove_made()
                 return False
             try:
+                self._check_names()  # a file of that name made while the command ran is the user's too
                 staged = sorted(p for p in self.dir.iterdir() if p.is_file())
                 names = {p.name for p in staged}
+                manifest = read_manifest(self.out)
+                if self.command:  # listed before they are moved in: a kill -9 half-way leaves them known
+                    _write_manifest(self.out, {**manifest, self.command: [*manifest.get(self.command, []), *names]})
                 for p in staged:
                     os.replace(p, self.out / p.name)
-                if self.stale is not None:
+                if self.remove_unwritten:
                     for old in sorted(self.out.iterdir()):
-                        if old.is_file() and old.name not in names and self.stale.fullmatch(old.name):
+                        if old.is_file() and old.name not in names and self._match(old.name):
                             old.unlink()
                             if self.log is not None:
-                                self.log(f"removed {old} (an earlier export's file that this one does not write)")
+                                self.log(f"removed {old} (an earlier {self.command}'s file that this one does not write)")
+                if self.command:
+                    kept = [n for n in [*manifest.get(self.command, []), *names] if (self.out / n).is_file()]
+                    _write_manifest(self.out, {**manifest, self.command: kept})
             except BaseException:
                 self._remove_made()
                 raise

@@ -298,18 +298,20 @@ def test_export_into_a_used_folder_leaves_no_stale_files(files, tmp_path):
     first = cli("export", "soft.json", "--out", "ex", "--shape-formats", "ply,glb", cwd=d)
     assert first.returncode == 0, first.stderr
     assert {"rest-shape.glb", "smoothed.ply", "fabrication.pdf"} <= {p.name for p in (d / "ex").iterdir()}
-    (d / "ex" / "deviation.csv").write_text("node\n")  # as an export of a design with a target leaves
+    (d / "ex" / "deviation.csv").write_text("node\n")  # an export name, but no export wrote it: refused
     (d / "ex" / "notes.md").write_text("mine")  # not an export file: kept
     small = d / "small.txt"
     small.write_text("...\n.#.\n...\n")
-    res = cli("export", small, "--out", "ex", "--shape-formats", "ply", cwd=d)
+    before = snapshot(d)
+    check_error(cli("export", small, "--out", "ex", "--shape-formats", "ply", cwd=d), OUTPUT, "deviation.csv", "--overwrite")
+    assert snapshot(d) == before
+    res = cli("export", small, "--out", "ex", "--shape-formats", "ply", "--overwrite", cwd=d)
     assert res.returncode == 0, res.stderr
     listed = {Path(line).name for line in res.stdout.split()}
     names = {p.name for p in (d / "ex").iterdir()}
-    assert names == listed | {"notes.md"}, names ^ (listed | {"notes.md"})
+    assert names == listed | {"notes.md", ".snagstudio-files.json"}, names ^ (listed | {"notes.md", ".snagstudio-files.json"})
     assert "rest-shape.glb" not in names and "deviation.csv" not in names and "rest-shape.ply" in names
-    assert "removed" in res.stderr and "deviation.csv" in res.stderr
-    assert not [n for n in names if n.startswith(".")]
+    assert "removed" in res.stderr and "deviation.csv" in res.stderr and "rest-shape.glb" in res.stderr
     assert "small" in (d / "ex" / "design.json").read_text()
     # an all-snag design fails before anything is written
     (d / "all.txt").write_text("###\n###\n###\n")

@@ -258,9 +258,8 @@ def _interrupt_when(proc, text: str, sig, timeout: float = 120) -> str:
 def test_interrupted_scaling_leaves_the_folder_as_it_was(folder, sig, code):
     """Ctrl-C (or SIGTERM) while the runs go: no new folder, an earlier study's files untouched, no
     hidden leftovers; the files of a study appear only when all of it is done."""
-    old = folder / "old"
-    old.mkdir()
-    (old / "slopes.md").write_text("an earlier study\n")
+    res = cli(*SCALING, "--out", "old", cwd=folder)  # an earlier study
+    assert res.returncode == 0, res.stderr
     for out in ("new", "old"):
         before = snapshot(folder)
         # the progress bar on stderr says when the runs have started
@@ -326,7 +325,7 @@ def test_a_staged_folder_left_by_kill_9_is_removed_by_the_next_run(folder, comma
         (out / name / "part.csv").write_text("x")
     res = cli(*again, cwd=folder)
     assert res.returncode == 0, res.stderr
-    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == sorted(kept)
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".") and p.is_dir()) == sorted(kept)
 
 
 def _signal_on_call(monkeypatch, module, name, n):
@@ -377,6 +376,83 @@ def test_ctrl_c_while_a_failed_run_cleans_up_leaves_no_staged_folder(tmp_path, m
             raise RuntimeError("the run failed")
     monkeypatch.undo()
     assert [p.name for p in out.iterdir()] == ["mine.txt"]
+
+
+@pytest.mark.parametrize("name, fate", [("cut-list.csv", "replaced"), ("deviation.csv", "removed")])
+def test_export_keeps_a_users_file_that_has_an_export_name(folder, name, fate):
+    """A hand-written file in --out that carries a name the export writes (cut-list.csv) or removes as an
+    earlier export's (deviation.csv, as this design has no target) is not an earlier export's: the export
+    refuses, exit 4, naming it, and changes nothing; --overwrite replaces (removes) it. Files without an
+    export name (README.txt) are never touched."""
+    ex = folder / "ex"
+    ex.mkdir()
+    (ex / name).write_text("my own notes\n")
+    (ex / "README.txt").write_text("mine too\n")
+    before = snapshot(folder)
+    res = cli("export", "design.json", "--out", "ex", "--no-solve", cwd=folder)
+    check_error(res, OUTPUT, "--out ex", name, "--overwrite")
+    assert snapshot(folder) == before
+    res = cli("export", "design.json", "--out", "ex", "--no-solve", "--overwrite", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (ex / "README.txt").read_text() == "mine too\n"
+    if fate == "replaced":
+        assert (ex / name).read_text().startswith("ribbon,family")
+    else:
+        assert not (ex / name).exists() and f"removed {ex.relative_to(folder) / name}" in res.stderr
+
+
+def test_export_replaces_its_own_earlier_files_but_not_one_made_since(folder):
+    """A re-export into its own folder replaces what the earlier export wrote (its manifest lists them)
+    without --overwrite; a file of an export name put there after it is the user's and refused; a folder
+    with an export name is refused even with --overwrite."""
+    from snagstudio.export import MANIFEST, read_manifest
+
+    ex = folder / "ex"
+    assert cli("export", "design.json", "--out", "ex", "--no-solve", cwd=folder).returncode == 0
+    assert set(read_manifest(ex)["export"]) == {p.name for p in ex.iterdir() if p.name != MANIFEST}
+    (folder / "other.txt").write_text("...\n.#.\n...\n")
+    res = cli("export", "other.txt", "--out", "ex", "--no-solve", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert json.loads((ex / "design.json").read_text())["name"] == "other"
+    (ex / "deviation.csv").write_text("mine\n")
+    before = snapshot(folder)
+    check_error(cli("export", "design.json", "--out", "ex", "--no-solve", cwd=folder), OUTPUT, "deviation.csv")
+    assert snapshot(folder) == before
+    (ex / "deviation.csv").unlink()
+    (ex / "rest-shape.ply").mkdir()
+    before = snapshot(folder)
+    res = cli("export", "design.json", "--out", "ex", "--no-solve", "--overwrite", cwd=folder)
+    check_error(res, OUTPUT, "rest-shape.ply", "is a folder")
+    assert snapshot(folder) == before
+
+
+def test_scaling_keeps_a_users_file_that_has_a_study_name(folder):
+    """The same rule for scaling: a slopes.md of the user's in --out is refused (exit 4) and kept; a second
+    study into its own folder replaces the first's files; --overwrite replaces the user's."""
+    sc = folder / "sc"
+    sc.mkdir()
+    (sc / "slopes.md").write_text("my own slopes\n")
+    before = snapshot(folder)
+    check_error(cli(*SCALING, "--out", "sc", cwd=folder), OUTPUT, "--out sc", "slopes.md", "--overwrite")
+    assert snapshot(folder) == before
+    res = cli(*SCALING, "--out", "sc", "--overwrite", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (sc / "slopes.md").read_text() != "my own slopes\n"
+    res = cli(*SCALING, "--out", "sc", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    res = cli(*SCALING[:-2], "--out", "sc", "--from-csv", "sc/runs.csv", cwd=folder)
+    assert res.returncode == 0, res.stderr
+
+
+def test_the_repositorys_scaling_study_can_be_rebuilt_in_its_folder(tmp_path):
+    """docs/scaling records its files as a study's: the documented rebuild from its runs.csv into that
+    folder (here a copy of it) needs no --overwrite."""
+    import shutil
+
+    copy = tmp_path / "scaling"
+    shutil.copytree(REPO / "docs" / "scaling", copy)
+    res = cli("scaling", "--from-csv", "scaling/runs.csv", "--out", "scaling", "--measure", "circle", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
 
 
 @pytest.mark.parametrize("name", ["huge.txt", "huge.json", "huge.csv"])
