@@ -215,8 +215,9 @@ def _run(args: argparse.Namespace) -> DesignResult:
     check_not_inputs([out / name for name in (CHECKPOINT, RUN, HISTORY, *END_FILES)], [target, weave_file, args.start], out)
     kept = [name for name in (HISTORY, *END_FILES) if (out / name).exists()]
     if kept and not args.resume and not args.overwrite:
-        # a new run removes these before it starts; without a checkpoint they are not known to be a run's
-        raise UsageError(
+        # a new run removes these before it starts; without a checkpoint they are not known to be a run's:
+        # an output problem (exit 4), as for a file of the user's with an export's or a study's name
+        raise OutputError(
             f"--out {out} holds {', '.join(kept)}, which a new run would replace: choose another --out folder, "
             "or --overwrite to replace them"
         )

@@ -470,12 +470,13 @@ def test_a_file_too_big_to_be_a_pattern_is_not_read(folder, name):
 
 def test_a_new_design_run_does_not_remove_files_it_cannot_know_are_a_runs(folder, target):
     """A folder with a best.txt and history.csv but no checkpoint (the user's own files, or a run whose
-    checkpoint was deleted): a new run there would remove them first; it is refused unless --overwrite."""
+    checkpoint was deleted): a new run there would remove them first; it is refused (exit 4, as export and
+    scaling refuse a file of the user's with one of their names) unless --overwrite."""
     (folder / "best.txt").write_text("my notes\n")
     (folder / "history.csv").write_text("mine\n")
     before = snapshot(folder)
     res = cli("design", "--target", target, "--out", ".", *SMALL_DESIGN, cwd=folder)
-    check_error(res, USAGE, "--out .", "best.txt", "history.csv", "--overwrite")
+    check_error(res, OUTPUT, "--out .", "best.txt", "history.csv", "--overwrite")
     assert snapshot(folder) == before
 
 
