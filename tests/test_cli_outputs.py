@@ -328,6 +328,21 @@ def test_a_staged_folder_left_by_kill_9_is_removed_by_the_next_run(folder, comma
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".") and p.is_dir()) == sorted(kept)
 
 
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupted_export_leaves_the_folder_as_it_was(folder, sig, code):
+    """Ctrl-C (or SIGTERM) during an export's solve: no new folder, an earlier export untouched, no hidden
+    staged folder left."""
+    _big_design(folder)
+    res = cli("export", "design.json", "--out", "old", "--no-solve", cwd=folder)  # an earlier export
+    assert res.returncode == 0, res.stderr
+    for out in ("new", "old"):
+        before = snapshot(folder)
+        proc = start(["export", "big.json", "--out", out], folder)
+        _interrupt_when(proc, "solving", sig)
+        assert proc.wait(timeout=120) == code
+        assert snapshot(folder) == before
+
+
 def _signal_on_call(monkeypatch, module, name, n):
     """Make the ``n``-th call of ``module.name`` send this process SIGINT (Ctrl-C) first."""
     real, calls = getattr(module, name), []
