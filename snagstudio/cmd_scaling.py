@@ -41,6 +41,11 @@ def _ints(text: str, option: str) -> list[int]:
     return [int(v) for v in vals]
 
 
+def _figure_name(measure: str, nodes: str) -> str:
+    """File of the panels of one curvature measure on one node set."""
+    return f"fig4_{measure}{'' if nodes == 'substrate' else '_' + nodes}.png"
+
+
 def register(subparsers) -> None:
     from snagstudio.cmd_solve import add_preset_argument
     from snagstudio.errors import finite_float, int_at_least, path_arg
@@ -139,8 +144,11 @@ def run(args) -> int:
         wall = float("nan")
     # the files appear together when all runs are done; Ctrl-C leaves none
     names = [*([] if args.from_csv else ["runs.csv"]), "slopes.md"]
-    names += [f"fig4_{m}{'' if nodes == 'substrate' else '_' + nodes}.png" for nodes in NODE_SETS for m in measures]
-    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    names += [_figure_name(m, nodes) for nodes in NODE_SETS for m in measures]
+
+    def log(message):
+        print(message, file=sys.stderr)
+
     with StagedFolder(out, names=names, command="scaling", overwrite=args.overwrite, log=log) as staged:
         if not args.from_csv:
             t0 = time.perf_counter()
@@ -164,7 +172,7 @@ def run(args) -> int:
         (staged.dir / "slopes.md").write_text(md, encoding="utf-8")
         for nodes in NODE_SETS:
             for m in measures:
-                plot_panels(rows, panels, m, nodes, staged.dir / f"fig4_{m}{'' if nodes == 'substrate' else '_' + nodes}.png")
+                plot_panels(rows, panels, m, nodes, staged.dir / _figure_name(m, nodes))
     n_failed = sum(r["status"] != "ok" for r in rows)
     done = f"from {args.from_csv}" if args.from_csv else f"in {wall:.1f} s"
     print(f"scaling: {len(rows)} runs ({n_failed} failed) {done} -> {out}: runs.csv, slopes.md, fig4_*.png")
