@@ -281,7 +281,12 @@ def run(args) -> int:
         # re-validate through the schema so CLI overrides get the same checks as the file
         design = replace(parse_design(data, source="command line", check_target=False), target=design.target)
     files = export_design(
-        design, args.out, shape_formats=formats, solve=not args.no_solve, log=lambda m: print(m, file=sys.stderr), inputs=[args.design],
+        design,
+        args.out,
+        shape_formats=formats,
+        solve=not args.no_solve,
+        log=lambda m: print(m, file=sys.stderr),
+        inputs=[args.design],
         overwrite=args.overwrite,
     )
     for f in files:

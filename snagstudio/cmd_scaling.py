@@ -94,9 +94,7 @@ def register(subparsers) -> None:
         "stability check reports; on symmetric snags it can be an unstable equilibrium)",
     )
     p.add_argument("--workers", type=int_at_least(1), default=2, metavar="N", help="processes (default 2: both cores)")
-    p.add_argument(
-        "--out", type=path_arg, default="scaling", metavar="DIR", help="output folder (default: scaling, in the current folder)"
-    )
+    p.add_argument("--out", type=path_arg, default="scaling", metavar="DIR", help="output folder (default: scaling, in the current folder)")
     p.add_argument(
         "--overwrite",
         action="store_true",
