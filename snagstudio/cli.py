@@ -66,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
         module.register(sub)
     for p in sub.choices.values():
         p.epilog = p.epilog or EXIT_CODES_EPILOG
+    parser.commands = sub.choices  # name -> its parser: an unknown option is reported by its command's
     return parser
 
 
@@ -82,7 +83,10 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # named by the command it was given to, whose --help lists what it takes
+            by = parser.commands.get(args.command, parser) if args.command else parser
+            by.error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:  # argparse exits after printing usage errors, --help and --version
         code = exc.code
         if code is None or isinstance(code, int):

@@ -163,7 +163,10 @@ def test_main_returns_the_exit_code_of_a_bad_option_and_of_help(capsys, tmp_path
     monkeypatch.chdir(tmp_path)
     assert main(["solve", "p.txt", "--out", "x.ply", "--no-such-option"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("snagstudio") and "error: unrecognized arguments: --no-such-option" in err
+    # named by the command it was given to, whose --help lists what it takes
+    assert err == "snagstudio solve: error: unrecognized arguments: --no-such-option (see snagstudio solve --help)\n"
+    assert main(["--no-such-option"]) == 2
+    assert capsys.readouterr().err.startswith("snagstudio: error: unrecognized arguments: --no-such-option")
     assert main(["no-such-command"]) == 2
     assert "no-such-command" in capsys.readouterr().err
     assert main(["solve"]) == 2  # a required argument missing
