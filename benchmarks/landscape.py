@@ -17,7 +17,6 @@ A landscape with many local optima a few mm² above L_known is one where a local
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -25,11 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
-import trimesh  # noqa: E402
 
-from recovery import weave_of  # noqa: E402
+from recovery import saved_target  # noqa: E402
 from report import measured, write_markdown  # noqa: E402
-from solver.design.fitness import SnagFitness  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
 
@@ -74,13 +71,7 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     rows = []
     for name in args.targets.split(","):
-        base = OUT / "recovery_targets" / name
-        info = json.loads(base.with_suffix(".json").read_text())
-        weave = weave_of(info["family"])
-        mesh = trimesh.load(base.with_suffix(".ply"), process=False)
-        fit = SnagFitness(np.asarray(mesh.vertices), np.asarray(mesh.faces), weave, name=name)
-        known = np.zeros(weave.n_cells, dtype=bool)
-        known[info["cells"]] = True
+        fit, weave, known = saved_target(name, OUT / "recovery_targets")
         Lk = fit(known).value
         t0 = time.perf_counter()
         sym = fit.symmetries()

@@ -154,6 +154,21 @@ def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
     return targets
 
 
+def saved_target(name: str, folder: Path | None = None):
+    """A target :func:`build_targets` wrote (``folder``, default ``results/recovery_targets``), read back:
+    (SnagFitness on it, its weave, its known pattern (P,) bool)."""
+    import trimesh
+
+    base = (folder or ROOT / "benchmarks" / "results" / "recovery_targets") / name
+    info = json.loads(base.with_suffix(".json").read_text())
+    weave = weave_of(info["family"])
+    mesh = trimesh.load(base.with_suffix(".ply"), process=False)
+    fit = SnagFitness(np.asarray(mesh.vertices), np.asarray(mesh.faces), weave, name=name)
+    known = np.zeros(weave.n_cells, dtype=bool)
+    known[info["cells"]] = True
+    return fit, weave, known
+
+
 def shipped_targets(quick: bool) -> list[dict]:
     from snagstudio.targets import load_target
 

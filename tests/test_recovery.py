@@ -299,3 +299,13 @@ def test_known_found_counts_a_quarter_turn_of_the_known_pattern(target3):
     assert recovery._same_orbit(fit, known.ravel(), np.rot90(known).ravel())
     assert not recovery._same_orbit(fit, known.ravel(), known[:, ::-1].ravel())  # a mirror image
     assert not recovery._same_orbit(fit, known.ravel(), np.roll(known, 1, axis=0).ravel())
+
+
+def test_a_saved_target_reads_back_as_it_was_built(tmp_path):
+    # benchmarks/basin.py and landscape.py read the targets recovery.py wrote: the same pattern, and a fitness
+    # on which that pattern fits to about the target noise
+    recovery = load_benchmark("recovery")
+    (built,) = recovery.build_targets([("7x7", 1)], tmp_path)
+    fit, weave, known = recovery.saved_target(built["name"], tmp_path)
+    assert weave.n_cells == 49 and np.array_equal(known, built["theta"])
+    assert fit(known).value - fit.lam * known.sum() < 4 * NOISE**2
