@@ -13,7 +13,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
-CODE = ["solver", "snagstudio", "tests", "benchmarks", "docs/examples", "setup.py"]
+CODE = ["solver", "snagstudio", "tests", "benchmarks", "docs/examples", "assets", "setup.py"]
 
 
 def _ruff(*args):

@@ -79,9 +79,15 @@ def main(argv=None) -> int:
         meshes[name] = Target(np.asarray(mesh.vertices), np.asarray(mesh.faces), name=name)
         out = HERE / f"{name}.ply"
         save_mesh(out, mesh.vertices, mesh.faces)
-        info["scans"][name] = {"source_file": fname, "source_sha256": sha256(raw / fname), "licence": licence,
-                               "largest_piece_only": largest, "vertices": len(mesh.vertices),
-                               "faces": len(mesh.faces), "file": out.name}
+        info["scans"][name] = {
+            "source_file": fname,
+            "source_sha256": sha256(raw / fname),
+            "licence": licence,
+            "largest_piece_only": largest,
+            "vertices": len(mesh.vertices),
+            "faces": len(mesh.faces),
+            "file": out.name,
+        }
         print(f"{out.name}: {len(mesh.faces)} faces")
     for pname, scan, sheet, where in PATCHES:
         target = meshes[scan]
@@ -91,19 +97,32 @@ def main(argv=None) -> int:
         out = HERE / f"{pname}_{sheet}.ply"
         save_mesh(out, patch.vertices, patch.faces)
         d = patch.describe()
-        d.update({"scan": scan, "licence": SCANS[scan][1], "sheet": sheet,
-                  "axial_fraction": None if isinstance(where, np.ndarray) else where,
-                  "area_mm2": round(patch.target().area, 1), "area_over_size2": round(patch.target().area / size ** 2, 3),
-                  "file": out.name})
+        d.update(
+            {
+                "scan": scan,
+                "licence": SCANS[scan][1],
+                "sheet": sheet,
+                "axial_fraction": None if isinstance(where, np.ndarray) else where,
+                "area_mm2": round(patch.target().area, 1),
+                "area_over_size2": round(patch.target().area / size**2, 3),
+                "file": out.name,
+            }
+        )
         info["patches"][out.stem] = d
         print(f"{out.name}: {d['faces']} faces, area {d['area_mm2']} mm^2 ({d['area_over_size2']} of size^2)")
-    for name, t in {"sphere_cap_R100": analytic.sphere_cap(100.0, resolution=41),
-                    "cylinder_R50": analytic.cylinder(50.0, resolution=41),
-                    "saddle_R80_R120": analytic.saddle(80.0, 120.0, resolution=41)}.items():
+    for name, t in {
+        "sphere_cap_R100": analytic.sphere_cap(100.0, resolution=41),
+        "cylinder_R50": analytic.cylinder(50.0, resolution=41),
+        "saddle_R80_R120": analytic.saddle(80.0, 120.0, resolution=41),
+    }.items():
         out = HERE / f"analytic_{name}.ply"
         save_mesh(out, t.vertices, t.faces)
-        info["analytic"][out.stem] = {"generator": f"solver.geometry.targets ({t.name}, resolution 41)", "faces": t.n_faces,
-                                      "licence": "MIT (project)", "file": out.name}
+        info["analytic"][out.stem] = {
+            "generator": f"solver.geometry.targets ({t.name}, resolution 41)",
+            "faces": t.n_faces,
+            "licence": "MIT (project)",
+            "file": out.name,
+        }
     (HERE / "patches.json").write_text(json.dumps(info, indent=1) + "\n")
     return 0
 
