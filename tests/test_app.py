@@ -1216,6 +1216,38 @@ def test_server_ga_run_on_a_cone_and_apply(tmp_path):
         app.stop()
 
 
+def test_a_descent_on_a_cone_starts_from_the_boards_pattern(tmp_path):
+    import solver
+    from snagstudio.targets import save_mesh
+    from solver.geometry.smooth import smoothed_surface
+
+    app = _cone_app(tmp_path, n=2)
+    try:
+        w = app.state.design.weave
+        theta = np.zeros(w.n_cells, bool)
+        theta[[1, 7]] = True  # snags on two faces: the target's own pattern
+        sub = smoothed_surface(solver.solve(theta, weave=w, preset="final"))
+        path = tmp_path / "cone-target.ply"
+        save_mesh(path, sub.nodes, sub.triangles)
+        app.state.set_target(ov.target_ref(path))
+        app.ga_method.value = "descent"
+        for k, v in dict(workers=1, seed=2, max_solves=4).items():
+            app.ga_inputs[k].value = v
+        app.state.set_pattern(theta)
+        app.ga_from_board.value = True
+        assert _wait_all(app)
+        assert "the first descent refines the board's 2 snags" in app.ga_estimate_md.content
+        app.start_ga()
+        assert app.ga.wait(120)
+        st = app.ga.status()
+        assert st.error is None and st.solves == 4 and st.start == (1, 7)
+        assert st.weave_spec == {"kind": "cone", "n": 2}
+        # four solves from the bare sheet reach no two-snag pattern: the start was solved, and is the best
+        np.testing.assert_array_equal(st.pattern, theta)
+    finally:
+        app.stop()
+
+
 # ------------------------------------------------------------------ latency work: lean updates, warm pose, warm-up
 def _gui_snapshot(app) -> dict:
     """Every value and prop the GUI sync writes, read back from the handles."""
