@@ -15,6 +15,7 @@ The model is not tuned here: Mylar defaults, the solver preset given by ``--pres
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -98,8 +99,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--overwrite",
         action="store_true",
-        help="replace files in --out named as the study's (runs.csv, slopes.md, fig4_*.png) that no earlier study "
-        "wrote there (without it they are refused, exit 4)",
+        help="replace or remove files in --out named as the study's (runs.csv, slopes.md, fig4_*.png) that no earlier "
+        "study wrote there (without it they are refused, exit 4)",
     )
     p.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
@@ -141,13 +142,15 @@ def run(args) -> int:
             raise InputError(f"--from-csv {args.from_csv}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
         wall = float("nan")
     # the files appear together when all runs are done; Ctrl-C leaves none
-    names = [*([] if args.from_csv else ["runs.csv"]), "slopes.md"]
-    names += [_figure_name(m, nodes) for nodes in NODE_SETS for m in measures]
+    # the study's files: its runs (unless rebuilt from a CSV, which may be the folder's own), its table and the
+    # figures of every measure, so that figures an earlier study drew of measures not asked for now are removed
+    # with the runs they were drawn from
+    names = re.compile(("" if args.from_csv else r"runs\.csv|") + r"slopes\.md|fig4_[A-Za-z0-9_-]+\.png")
 
     def log(message):
         print(message, file=sys.stderr)
 
-    with StagedFolder(out, names=names, command="scaling", overwrite=args.overwrite, log=log) as staged:
+    with StagedFolder(out, names=names, command="scaling", remove_unwritten=True, overwrite=args.overwrite, log=log) as staged:
         if not args.from_csv:
             t0 = time.perf_counter()
             rows = run_study(jobs, workers=args.workers, preset=preset, progress=not args.quiet, stable=not args.path_end)

@@ -459,6 +459,29 @@ def test_scaling_keeps_a_users_file_that_has_a_study_name(folder):
     assert res.returncode == 0, res.stderr
 
 
+def test_scaling_removes_its_earlier_figures_of_measures_not_drawn_now(folder):
+    """The figures in --out are those of the study in it: a second study drawing fewer measures removes the
+    first's figure of the other one (and says so); a figure of the user's with a study's name is refused
+    (exit 4) and kept."""
+    sc = folder / "sc"
+    res = cli(*SCALING, "--measure", "circle,parabola", "--out", "sc", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (sc / "fig4_circle.png").is_file() and (sc / "fig4_parabola.png").is_file()
+    res = cli(*SCALING, "--measure", "circle", "--out", "sc", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (sc / "fig4_circle.png").is_file() and not (sc / "fig4_parabola.png").exists()
+    assert "fig4_parabola.png" in res.stderr and "removed" in res.stderr
+    # rebuilt from the folder's own runs: the CSV is read, neither replaced nor removed
+    csv = (sc / "runs.csv").read_bytes()
+    res = cli(*SCALING[:-2], "--measure", "parabola", "--out", "sc", "--from-csv", "sc/runs.csv", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (sc / "runs.csv").read_bytes() == csv and (sc / "fig4_parabola.png").is_file() and not (sc / "fig4_circle.png").exists()
+    (sc / "fig4_mine.png").write_bytes(b"my own figure")
+    before = snapshot(folder)
+    check_error(cli(*SCALING, "--out", "sc", cwd=folder), OUTPUT, "fig4_mine.png", "--overwrite")
+    assert snapshot(folder) == before
+
+
 def test_the_repositorys_scaling_study_can_be_rebuilt_in_its_folder(tmp_path):
     """docs/scaling records its files as a study's: the documented rebuild from its runs.csv into that
     folder (here a copy of it) needs no --overwrite."""
