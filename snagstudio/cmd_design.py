@@ -187,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> DesignResult:
     from snagstudio.cmd_solve import check_cells, material_from_args
-    from snagstudio.design_run import END_FILES, HISTORY
+    from snagstudio.design_run import END_FILES, HISTORY, is_run_file
     from snagstudio.errors import InputError, OutputError, UsageError
     from snagstudio.export import check_not_inputs, check_output_folder
 
@@ -214,6 +214,8 @@ def _run(args: argparse.Namespace) -> DesignResult:
     weave_file = weave if weave is not None and str(weave).lower().endswith(".json") else None
     check_not_inputs([out / name for name in (CHECKPOINT, RUN, HISTORY, *END_FILES)], [target, weave_file, args.start], out)
     kept = [name for name in (HISTORY, *END_FILES) if (out / name).exists()]
+    if run_file.exists() and not (out / CHECKPOINT).exists() and not is_run_file(run_file):
+        kept.insert(0, RUN)  # a run stopped before its first checkpoint leaves a run.json: that one is replaced
     if kept and not args.resume and not args.overwrite:
         # a new run removes these before it starts; without a checkpoint they are not known to be a run's:
         # an output problem (exit 4), as for a file of the user's with an export's or a study's name

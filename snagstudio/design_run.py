@@ -50,6 +50,18 @@ log = logging.getLogger(__name__)
 CHECKPOINT, RUN, HISTORY = "checkpoint.npz", "run.json", "history.csv"
 END_FILES = ("best.txt", "design.json", "best_shape.ply", "convergence.png", "summary.json")  # written when a run ends
 HISTORY_COLUMNS = ("generation", "best", "mean", "evaluations", "requests", "time")
+#: keys every run.json of a design run has (:func:`run_design` writes them before the first solve)
+RUN_KEYS = ("target", "target_sha256", "weave", "n_cells", "lam", "preset", "material")
+
+
+def is_run_file(path) -> bool:
+    """Whether ``path`` is a design run's ``run.json``: a JSON object with :data:`RUN_KEYS`. A run stopped
+    before its first checkpoint leaves one; a file of the user's with that name is not one."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and all(k in data for k in RUN_KEYS)
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -518,6 +518,30 @@ def test_a_new_design_run_does_not_remove_files_it_cannot_know_are_a_runs(folder
     assert snapshot(folder) == before
 
 
+def test_a_new_design_run_replaces_a_runs_own_run_json_but_not_the_users(folder, target):
+    """Without a checkpoint, a run.json is a run's only if it reads as one (a run stopped before its first
+    checkpoint leaves it, and a new run there replaces it); a run.json of the user's is refused (exit 4)
+    and kept, unless --overwrite."""
+    mine = folder / "mine"
+    mine.mkdir()
+    (mine / "run.json").write_text('{"my": "own settings"}\n')
+    before = snapshot(folder)
+    check_error(
+        cli("design", "--target", target, "--out", "mine", *SMALL_DESIGN, cwd=folder), OUTPUT, "--out mine holds run.json", "--overwrite"
+    )
+    assert snapshot(folder) == before
+    res = cli("design", "--target", target, "--out", "r", *SMALL_DESIGN, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    (folder / "r2").mkdir()
+    (folder / "r2" / "run.json").write_bytes((folder / "r" / "run.json").read_bytes())  # stopped before a checkpoint
+    res = cli("design", "--target", target, "--out", "r2", *SMALL_DESIGN, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert (folder / "r2" / "checkpoint.npz").is_file()
+    res = cli("design", "--target", target, "--out", "mine", "--overwrite", *SMALL_DESIGN, cwd=folder)
+    assert res.returncode == 0, res.stderr
+    assert "target_sha256" in (mine / "run.json").read_text()
+
+
 def test_export_takes_the_material_options_of_solve(folder):
     """--E, --t, ... replace one field of the design's material, as in solve and design; a bad value is
     refused naming its option, before anything is written."""
