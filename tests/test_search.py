@@ -17,10 +17,12 @@ from solver.design.search import (
     METHODS,
     SearchOptions,
     SearchState,
+    best_flip_sets,
     cell_groups,
     cell_lines,
     cell_neighbours,
     descend,
+    first_starts,
     load_state,
     run_search,
 )
@@ -430,3 +432,54 @@ def test_cache_hit_rate_is_a_fraction_when_the_budget_ends_inside_a_step(budget)
     assert 0.0 <= res.cache_hit_rate < 1.0
     h = res.state.history
     assert all(r >= e for r, e in zip(h["requests"], h["evaluations"]))
+
+
+def _naive_flip_sets(Q, lin, sizes, flips):
+    """Every set, its E(S) summed term by term from the model's definition: the oracle of best_flip_sets."""
+    from itertools import combinations
+
+    out = []
+    for r in sizes:
+        for S in combinations(sorted(flips), r):
+            if all(np.isfinite(lin[p]) for p in S):
+                out.append((sum(lin[p] for p in S) + sum(Q[p, q] for p in S for q in S), S))
+    return sorted(out, key=lambda e: e[0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_best_flip_sets_are_the_brute_forced_best(seed):
+    rng = np.random.default_rng(seed)
+    P = 11
+    A = rng.normal(size=(P, 6))
+    Q = A @ A.T
+    lin = rng.normal(size=P) * 3
+    lin[rng.integers(P)] = np.inf  # a flip that may not be taken
+    flips = rng.choice(P, size=9, replace=False)
+    sets, vals = best_flip_sets(Q, lin, 7, (2, 3), flips)
+    want = _naive_flip_sets(Q, lin, (2, 3), flips)[:7]
+    np.testing.assert_allclose(vals, [v for v, _ in want], rtol=1e-12, atol=1e-12)
+    assert [tuple(int(c) for c in S) for S in sets] == [S for _, S in want]
+    sets, vals = best_flip_sets(Q, lin, 5, (2,), flips[:1])  # one cell: no pair
+    assert sets == [] and len(vals) == 0
+
+
+def test_first_starts_alternate_singles_and_groups_one_per_orbit():
+    from solver.design.symmetry import weave_symmetries
+
+    w = solver.sheet(3, 3)
+    sym = weave_symmetries(w)
+    P = 9
+    eye = np.eye(P, dtype=bool)
+    groups = [[0, 1, 2], [3, 4, 5], [0, 3, 6], [0, 1, 3, 4]]  # [0, 3, 6] is [0, 1, 2] turned a quarter
+    patterns = np.concatenate([eye, np.array([eye[g].any(axis=0) for g in groups])])
+    # corner 0 best, corner 2 (its quarter turn) second, then the edge cell 1, the centre 4, ...
+    single = np.array([1.0, 3.0, 2.0, 6.0, 4.0, 8.0, 7.0, 9.0, 5.0])
+    group = np.array([0.5, 0.7, 0.6, 0.9])
+    values = np.concatenate([single, group])
+    order = first_starts(patterns, values, P, 10, sym)
+    # single 0, group [0,1,2], single 1 (corner 2 is an image of 0), group [3,4,5] ([0,3,6] is an image of
+    # [0,1,2]), the centre 4, the block; the corners 8, 6 and the edges 3, 5, 7 are images of earlier starts
+    assert order == [0, P + 0, 1, P + 1, 4, P + 3]
+    assert first_starts(patterns, values, P, 3, sym) == [0, P + 0, 1]
+    assert first_starts(patterns, values, P, 10, None)[:4] == [0, P + 0, 2, P + 2]  # no symmetries: all kept
+    assert first_starts(eye, single, P, 4, sym) == [0, 1, 4]  # no groups: the singles alone

@@ -11,19 +11,23 @@ Methods (:data:`METHODS`):
     Iterated local search (Lourenço, Martin & Stützle, "Iterated local search", Handbook of Metaheuristics,
     2003). First the bare sheet's responses: every single-snag pattern and every snag block and row (runs of
     3-5 cells, blocks of 2 x 2 to 3 x 3: the paper's cylinders and domes, :func:`cell_groups`) is evaluated
-    once; the single-snag responses rank every later flip and the ``starts`` best of all these patterns
-    start the first descents (snags act together: a group can score far better than any of its cells
-    alone). A descent takes improving single-cell flips; at a local optimum of those, the *linearised
-    step*: the responses of all single flips, measured on the registered lattice points, predict which sets
-    of 2-6 flips improve together (a quadratic model minimised without solves, :meth:`_Descent._linearised`),
-    and the best-predicted sets are solved; then two-cell steps (move a snag up to two cells away, or add two
-    orthogonally adjacent snags); then groups with at least two new snags. Each neighbourhood is tried in
-    chunks of ``chunk`` patterns, ordered by the change in L each flip made the last time it was evaluated
-    (the two-cell and group neighbourhoods for at most ``scan`` candidates), and the best improving pattern
-    of the first chunk that has one is taken (first-improvement with learned move ordering). After the
-    first descents the search restarts from the best pattern with 2 or 3 random flips near its snags, from
-    the best with a row of 2-4 snags added, or from the bare sheet with one of the 8 best single snags or a
-    row (a randomised greedy start), a third of the time each.
+    once; the single-snag responses rank later flips, and the first ``starts`` descents start from the best
+    single snag, the best group, the next best single snag, and so on (:func:`first_starts`, one pattern per
+    orbit: a scattered pattern grows from one snag, a block or a strip from a group).
+    A descent takes *model steps* while they improve: every single flip of the pattern is solved, and their
+    responses, measured on the registered lattice points, give a quadratic model of L (a Gauss-Newton model,
+    :meth:`_Descent._model`) whose ``MODEL_SETS`` best-predicted sets of 2 or 3 flips (enumerated,
+    :func:`best_flip_sets`) are solved too; the best of all these is taken. Several flips that each make L worse
+    can together make it better: the model finds such sets without solving them all. Where no model step
+    improves, first-improvement neighbourhoods follow (:meth:`_Descent._local_search`): single flips, the
+    *linearised step* (the same model minimised over sets of 2-6 flips, :meth:`_Descent._linearised`), two-cell
+    steps (move a snag up to two cells away, or add two orthogonally adjacent snags) and groups with at least
+    two new snags, each tried in chunks of ``chunk`` patterns ordered by the change in L each flip made the last
+    time it was evaluated (the two-cell and group neighbourhoods for at most ``scan`` candidates); the best
+    improving pattern of the first chunk that has one is taken. After them the model steps again, until
+    neither improves. After the first descents the search restarts from the best pattern with 2 or 3 random
+    flips near its snags, from the best with a row of 2-4 snags added, or from the bare sheet with one of the 8
+    best single snags or a row (a randomised greedy start), a third of the time each.
     With ``SearchOptions(start=cells)`` the first descent is from that pattern (a designer's own), before all
     of this.
 ``paper-ga`` is :func:`solver.design.ga.run_ga` with the paper's settings; :func:`run_search` runs it too.
@@ -52,12 +56,13 @@ The options, the checkpoint state and the budgeted, cached evaluation are in :mo
 from __future__ import annotations
 
 from dataclasses import replace
+from itertools import combinations
 from typing import Any, Callable
 
 import numpy as np
 
 from .ga import check_version, run_ga
-from .state import GAOptions, GAResult, GAState, unpack
+from .state import GAOptions, GAResult, GAState, pack, unpack
 from .executors import Evaluator as _Evaluator
 from .searchstate import (
     DEFAULT_CHUNK,
@@ -66,6 +71,9 @@ from .searchstate import (
     LINEAR_BEAM,
     LINEAR_DEPTH,
     METHODS,
+    MODEL_FLIPS,
+    MODEL_SETS,
+    MODEL_SET_SIZES,
     SearchOptions,
     SearchState,
     BudgetedFitness,
@@ -85,6 +93,8 @@ __all__ = [
     "run_search",
     "descend",
     "cell_neighbours",
+    "best_flip_sets",
+    "first_starts",
     "fitness_version_of",
 ]
 
@@ -168,6 +178,112 @@ def cell_groups(weave, lines, runs=(3, 4, 5), blocks=((2, 2), (2, 3), (3, 2), (3
     return [np.array(g, dtype=np.int64) for g in sorted(out, key=lambda g: (len(g), g))]
 
 
+def first_starts(patterns: np.ndarray, values: np.ndarray, n_single: int, n: int, symmetries=None) -> list[int]:
+    """Rows of ``patterns`` the first descents start from: the best single snag, the best group, the next best
+    single snag, the next group, ... (each kind in order of L), one pattern per orbit, at most ``n``.
+
+    Alternating keeps both kinds of answer in reach of the first descents: a scattered pattern grows from
+    one snag, a block or a strip from a group (a group alone often scores better than any single snag, so an
+    order by L alone would spend the first descents on groups).
+
+    Parameters
+    ----------
+    patterns : (S, P) bool
+        The ``n_single`` single-snag patterns first, then the groups.
+    values : (S,) float
+        L of each.
+    n_single, n : int
+    symmetries : solver.design.symmetry.Symmetries, optional
+        A pattern that one of its ``maps`` takes onto an earlier start is left out (images of one start
+        would retrace one descent).
+
+    Returns
+    -------
+    list of int (rows of ``patterns``)
+    """
+    patterns = np.asarray(patterns, dtype=bool)
+    values = np.asarray(values, dtype=np.float64)
+    cell_maps = [] if symmetries is None else [cmap for cmap, _ in symmetries.maps]
+    seen: set[bytes] = set()
+
+    def distinct(rows):
+        out = []
+        for i in rows:
+            t = patterns[i]
+            images = {pack(t)}
+            for cmap in cell_maps:
+                img = np.zeros_like(t)
+                img[cmap] = t
+                images.add(pack(img))
+            if not images & seen:
+                seen.update(images)
+                out.append(int(i))
+        return out
+
+    single = distinct(np.argsort(values[:n_single], kind="stable"))
+    groups = distinct(n_single + np.argsort(values[n_single:], kind="stable"))
+    order = [i for pair in zip(single, groups) for i in pair]
+    longer = single if len(single) > len(groups) else groups
+    order += longer[min(len(single), len(groups)) :]
+    return order[:n]
+
+
+_COMBOS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _combos(k: int, r: int) -> np.ndarray:
+    """(C(k, r), r) int: every r-subset of range(k), in lexicographic order (cached)."""
+    if (k, r) not in _COMBOS:
+        _COMBOS[(k, r)] = np.array(list(combinations(range(k), r)), dtype=np.int64).reshape(-1, r)
+    return _COMBOS[(k, r)]
+
+
+def best_flip_sets(Q: np.ndarray, lin: np.ndarray, n: int, sizes=(2, 3), flips: np.ndarray | None = None):
+    """The ``n`` flip sets with the lowest predicted change of L under the quadratic model
+
+        E(S) = Σ_{p∈S} (lin_p + Q_pp) + 2 Σ_{p<q∈S} Q_pq,
+
+    found by enumerating every set of each size (:meth:`_Descent._model` gives Q and lin).
+
+    Parameters
+    ----------
+    Q : (P, P) float, symmetric
+    lin : (P,) float
+        inf for a flip that may not be taken.
+    n : int
+    sizes : tuple of int
+        Set sizes (each at least 2).
+    flips : (K,) int, optional
+        The cells sets are drawn from (default all); sets with a flip of infinite ``lin`` are left out.
+
+    Returns
+    -------
+    sets : list of (r,) int arrays, sorted cells, best first (ties in enumeration order)
+    changes : (len(sets),) float, the predicted E(S)
+    """
+    Q = np.asarray(Q, dtype=np.float64)
+    lin = np.asarray(lin, dtype=np.float64)
+    cells = np.arange(len(lin)) if flips is None else np.sort(np.asarray(flips, dtype=np.int64))
+    cells = cells[np.isfinite(lin[cells])]
+    one = lin + np.diag(Q)
+    sets, vals = [], []
+    for r in sizes:
+        if len(cells) < r:
+            continue
+        C = cells[_combos(len(cells), r)]
+        v = one[C].sum(axis=1)
+        for a, b in combinations(range(r), 2):
+            v += 2.0 * Q[C[:, a], C[:, b]]
+        top = np.argsort(v, kind="stable")[:n]
+        sets += list(C[top])
+        vals += list(v[top])
+    if not sets:
+        return [], np.zeros(0)
+    vals = np.array(vals)
+    order = np.argsort(vals, kind="stable")[:n]
+    return [sets[i] for i in order], vals[order]
+
+
 # ----------------------------------------------------------------------------------------------
 # the methods
 # ----------------------------------------------------------------------------------------------
@@ -180,7 +296,8 @@ def _better(a: float, b: float) -> bool:
 
 
 class _Descent:
-    """First-improvement descent over flips and moves with learned move ordering (see module docstring)."""
+    """Model steps, then first-improvement descent over flips and moves with learned move ordering (see the
+    module docstring)."""
 
     def __init__(
         self, ev: BudgetedFitness, neighbours, chunk: int | None, lines, groups, scan: int | None = None, residual=None, lam: float = 0.0
@@ -232,26 +349,11 @@ class _Descent:
         Returns (candidates (B, P) bool, predicted L (B,)) or None when the fitness gives no points.
         """
         P = len(x)
-        eye = np.eye(P, dtype=bool)
-        pts = self.ev.points_of(np.concatenate([x[None, :], x[None, :] ^ eye]))
-        if pts[0] is None:
+        model = self._model(x, fx)
+        if model is None:
             return None
-        s, n = self.residual(pts[0])
-        ok = np.isfinite(s)
-        ss = float(s[ok] @ s[ok]) if ok.any() else 0.0
-        if ss <= 0:
-            return None
-        s, n, y0 = s[ok], n[ok], pts[0][ok]
-        G = np.zeros((P, len(s)))
-        valid = np.zeros(P, dtype=bool)
-        for p, yp in enumerate(pts[1:]):
-            if yp is not None:
-                G[p] = np.nan_to_num(np.einsum("ij,ij->i", yp[ok] - y0, n))  # a point the flip removed: no change
-                valid[p] = True
-        c = max(fx - self.lam * x.sum(), 0.0) / ss  # κ/V
-        Q = c * (G @ G.T)  # (P, P)
-        lin = c * 2.0 * (G @ s) + self.lam * np.where(x, -1.0, 1.0)  # (P,)
-        lin[~valid] = np.inf
+        Q, lin = model
+        valid = np.isfinite(lin)
         # every pair: E({p, q}) - E(∅) = lin_p + lin_q + Q_pp + Q_qq + 2 Q_pq
         single = lin + np.diag(Q)
         pair = single[:, None] + single[None, :] + 2.0 * Q
@@ -286,7 +388,72 @@ class _Descent:
             cands[r, list(S2)] ^= True
         return cands, np.array([fx + found[S2] for S2 in sets])
 
+    def _model(self, x, fx):
+        """The quadratic model of L around x from the responses of its single flips (every one solved):
+        (Q (P, P), lin (P,)) with L(x ⊕ S) - L(x) ≈ Σ_S lin_p + Σ_{p,q∈S} Q_pq (:meth:`_linearised` derives
+        it); lin is inf for a flip without points (unsolved). None when the fitness gives no points."""
+        P = len(x)
+        eye = np.eye(P, dtype=bool)
+        pts = self.ev.points_of(np.concatenate([x[None, :], x[None, :] ^ eye]))
+        if pts[0] is None:
+            return None
+        s, n = self.residual(pts[0])
+        ok = np.isfinite(s)
+        ss = float(s[ok] @ s[ok]) if ok.any() else 0.0
+        if ss <= 0:
+            return None
+        s, n, y0 = s[ok], n[ok], pts[0][ok]
+        G = np.zeros((P, len(s)))
+        valid = np.zeros(P, dtype=bool)
+        for p, yp in enumerate(pts[1:]):
+            if yp is not None:
+                G[p] = np.nan_to_num(np.einsum("ij,ij->i", yp[ok] - y0, n))  # a point the flip removed: no change
+                valid[p] = True
+        c = max(fx - self.lam * x.sum(), 0.0) / ss  # κ/V
+        Q = c * (G @ G.T)  # (P, P)
+        lin = c * 2.0 * (G @ s) + self.lam * np.where(x, -1.0, 1.0)  # (P,)
+        lin[~valid] = np.inf
+        return Q, lin
+
+    def _model_step(self, x, fx):
+        """Every single flip of x and the model's MODEL_SETS best-predicted sets of 2-3 flips
+        (:func:`best_flip_sets`), all solved: (the best of them, its L)."""
+        P = len(x)
+        cands = x[None, :] ^ np.eye(P, dtype=bool)
+        v = self.ev.score(cands)
+        self.delta = v - fx
+        j = int(np.argmin(v))
+        best, fbest = cands[j], float(v[j])
+        model = self._model(x, fx) if self.residual is not None else None
+        if model is not None:
+            Q, lin = model
+            flips = np.argsort(lin + np.diag(Q), kind="stable")[:MODEL_FLIPS]
+            sets, _ = best_flip_sets(Q, lin, MODEL_SETS, MODEL_SET_SIZES, flips)
+            if sets:
+                cands = np.repeat(x[None, :], len(sets), axis=0)
+                for r, S in enumerate(sets):
+                    cands[r, S] ^= True
+                v = self.ev.score(cands)
+                k = int(np.argmin(v))
+                if v[k] < fbest:
+                    best, fbest = cands[k], float(v[k])
+        return best, fbest
+
     def run(self, x: np.ndarray, fx: float) -> tuple[np.ndarray, float]:
+        """Descend from x to a local optimum: model steps while they improve, then the first-improvement
+        neighbourhoods (:meth:`_local_search`); again from where those end, until neither improves."""
+        while True:
+            y, fy = self._model_step(x, fx)
+            if _better(fy, fx):
+                x, fx = y, fy
+                continue
+            y, fy = self._local_search(x, fx)
+            if not _better(fy, fx):
+                return x, fx
+            x, fx = y, fy
+
+    def _local_search(self, x: np.ndarray, fx: float) -> tuple[np.ndarray, float]:
+        """First-improvement descent over single flips, the linearised step, two-cell steps and groups."""
         P = len(x)
         eye = np.eye(P, dtype=bool)
         while True:
@@ -355,14 +522,13 @@ def _run_descent(ev: BudgetedFitness, opts: SearchOptions, P: int, neighbours, r
         desc.run(x, float(ev.score(x[None])[0]))
     f0 = float(ev.score(bare[None])[0])
     # the responses of the bare sheet to one snag and to one group (a 2 x 2 block, three in a row): they rank
-    # every flip, and the best of them are the starts of the first descents (a group may be far better than
-    # any of its cells alone)
+    # every flip, and the best of each kind, in turn, are the starts of the first descents
     eye = np.eye(P, dtype=bool)
     desc.delta = ev.score(eye) - f0
     desc.single = desc.delta.copy()
     starts = np.concatenate([eye, np.array([bare | eye[g].any(axis=0) for g in groups], dtype=bool).reshape(-1, P)])
     start_vals = np.concatenate([desc.single + f0, ev.score(starts[P:]) if len(starts) > P else np.zeros(0)])
-    order = list(np.argsort(start_vals, kind="stable")[: opts.starts])
+    order = first_starts(starts, start_vals, P, opts.starts, ev.sym)
     x, fx = bare, f0
     idle = 0  # restarts in a row that met no unseen pattern
     while True:
@@ -450,8 +616,8 @@ def descend(
 ) -> GAResult:
     """One descent of the ``descent`` method from ``theta`` to its local optimum (no starts, no restarts).
 
-    The local search of :func:`run_search` alone: improving single flips, the linearised step, two-cell
-    steps and groups (the module docstring), until none improves. Used to polish a pattern and to measure
+    The local search of :func:`run_search` alone: model steps, improving single flips, the linearised
+    step, two-cell steps and groups (the module docstring), until none improves. Used to polish a pattern and to measure
     the basin of a pattern (``benchmarks/basin.py``).
 
     Parameters

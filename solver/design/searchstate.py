@@ -35,6 +35,11 @@ POINTS_KEPT = 2048
 #: linearised step: flip sets of at most this many cells; descents of the model from this many best pairs
 LINEAR_DEPTH = 6
 LINEAR_BEAM = 16
+#: model step: the MODEL_SETS best-predicted sets of MODEL_SET_SIZES flips are solved at every step, chosen
+#: among the MODEL_FLIPS flips the model ranks best alone (every flip on weaves of up to that many cells)
+MODEL_SETS = 16
+MODEL_SET_SIZES = (2, 3)
+MODEL_FLIPS = 120
 
 
 @dataclass(frozen=True)
@@ -58,10 +63,12 @@ class SearchOptions:
         every single flip is always tried: a flip that was bad alone may be the one that completes a group). Keeps
         a local optimum cheap to reach, so the budget pays for more restarts.
     starts : int
-        Descent: the first descents start from this many of the best patterns of one snag or one group.
+        Descent: the first descents start from this many of the best patterns of one snag and of one group,
+        the two kinds in turn, one pattern per orbit (:func:`solver.design.search.first_starts`).
     linearised : bool
-        Take the linearised step at local optima of single flips (:meth:`_Descent._linearised`), when the
-        fitness gives registered points and a residual (:class:`solver.design.fitness.SnagFitness` does).
+        Use the quadratic model of L built from the single flips' responses: the model steps' flip sets and
+        the linearised step (:meth:`_Descent._model`), when the fitness gives registered points and a residual
+        (:class:`solver.design.fitness.SnagFitness` does). False: model steps solve the single flips alone.
     symmetry : bool
         Solve one pattern of each orbit of the symmetries the fitness is invariant under (its
         ``symmetries()``, :func:`solver.design.symmetry.weave_symmetries` for :class:`solver.design.fitness.SnagFitness`):
