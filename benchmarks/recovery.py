@@ -123,8 +123,9 @@ def make_pattern(weave, layout: str, rng) -> np.ndarray:
     return theta if ok else None
 
 
-def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
-    """The known-pattern targets (written to out_dir as PLY + pattern), generated from one seed."""
+def build_targets(families, out_dir: Path, seed: int = 2024, layouts=LAYOUTS, min_snags: int = 1) -> list[dict]:
+    """The known-pattern targets (written to out_dir as PLY + pattern), generated from one seed: per family
+    (name, count), ``count`` patterns cycling through ``layouts``, redrawn until they have ``min_snags``."""
     import trimesh
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -134,9 +135,9 @@ def build_targets(families, out_dir: Path, seed: int = 2024) -> list[dict]:
         rng = np.random.default_rng([seed, len(fam), sum(map(ord, fam))])
         made = 0
         while made < count:
-            layout = LAYOUTS[made % len(LAYOUTS)]
+            layout = layouts[made % len(layouts)]
             theta = make_pattern(weave, layout, rng)
-            if theta is None:
+            if theta is None or theta.sum() < min_snags:
                 continue
             try:
                 V, F = known_target(theta, weave=weave, rng=rng)
@@ -419,7 +420,10 @@ def main(argv=None) -> None:
     ap.add_argument("--families", default=None, help="e.g. 7x7,9x9 (default all)")
     ap.add_argument("--no-scans", action="store_true", help="leave out the calf and forearm patches")
     ap.add_argument("--scans-only", action="store_true", help="only the calf and forearm patches")
-    ap.add_argument("--per-family", type=int, default=None, help="only the first N targets of each family")
+    ap.add_argument("--per-family", type=int, default=None, help="N targets of each family (the first N of the default set)")
+    ap.add_argument("--layouts", default=",".join(LAYOUTS), help="layouts the targets cycle through (default all)")
+    ap.add_argument("--min-snags", type=int, default=1, help="targets have at least this many snags")
+    ap.add_argument("--target-seed", type=int, default=2024, help="seed of the targets (another seed: another set)")
     ap.add_argument(
         "--combine", default=None, metavar="DIR[,DIR...]", help="run nothing: join the results of these output folders (and OUT's) into OUT"
     )
@@ -454,11 +458,14 @@ def main(argv=None) -> None:
         write_results(list(done.values()), curves, out, args, 0.0, os.getloadavg()[0], log=False)
         return
     if args.per_family is not None:
-        fams = [(f, min(n, args.per_family)) for f, n in fams]
+        fams = [(f, args.per_family) for f, n in fams]
+    layouts = tuple(v for v in args.layouts.split(",") if v)
+    if not layouts or any(v not in LAYOUTS for v in layouts):
+        ap.error(f"--layouts {args.layouts}: choose from {','.join(LAYOUTS)}")
     tdir = Path(args.targets_dir) if args.targets_dir else out / "recovery_targets"
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
-    targets = [] if args.scans_only else build_targets(fams, tdir)
+    targets = [] if args.scans_only else build_targets(fams, tdir, args.target_seed, layouts, args.min_snags)
     if not args.no_scans:
         targets += [t for t in shipped_targets(args.quick) if t["family"] in dict(fams)]
     print(f"{len(targets)} targets built in {time.perf_counter() - t0:.0f} s", flush=True)
