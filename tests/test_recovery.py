@@ -309,3 +309,21 @@ def test_a_saved_target_reads_back_as_it_was_built(tmp_path):
     fit, weave, known = recovery.saved_target(built["name"], tmp_path)
     assert weave.n_cells == 49 and np.array_equal(known, built["theta"])
     assert fit(known).value - fit.lam * known.sum() < 4 * NOISE**2
+
+
+def test_other_target_sets_keep_to_their_layouts_and_snag_counts(tmp_path):
+    # --layouts scattered --min-snags 4 --target-seed S: a set of scattered targets only, none with fewer
+    # snags, and another seed another set; the default set's first targets are unchanged by a longer set
+    recovery = load_benchmark("recovery")
+    nb = recovery.cell_neighbours(solver.sheet(7, 7))
+    made = recovery.build_targets([("7x7", 5)], tmp_path / "a", seed=7, layouts=("scattered",), min_snags=4)
+    assert [t["layout"] for t in made] == ["scattered"] * 5 and all(t["theta"].sum() >= 4 for t in made)
+    for t in made:  # no two snags share a corner
+        cells = np.flatnonzero(t["theta"])
+        assert not any(set(nb[c]) & set(cells) for c in cells)
+    other = recovery.build_targets([("7x7", 2)], tmp_path / "b", seed=8, layouts=("scattered",), min_snags=4)
+    assert not np.array_equal(other[0]["theta"], made[0]["theta"])
+    first = recovery.build_targets([("7x7", 2)], tmp_path / "c")
+    longer = recovery.build_targets([("7x7", 5)], tmp_path / "d")
+    assert all(np.array_equal(a["theta"], b["theta"]) for a, b in zip(first, longer))
+    assert [t["layout"] for t in longer] == ["single", "block", "strip", "scattered", "single"]
