@@ -106,7 +106,14 @@ def register(subparsers) -> None:
     p.add_argument(
         "--lam", type=finite_float(0.0), default=None, metavar="L", help="sparsity weight λ, mm² per snag (default and paper: 0.3)"
     )
-    p.add_argument("--seed", type=int_at_least(0), default=None, metavar="S", help="random seed (default 0; runs are reproducible)")
+    p.add_argument(
+        "--seed",
+        type=int_at_least(0),
+        default=None,
+        metavar="S",
+        help="random seed (default 0; runs are reproducible). The descent's first descents are the same for every seed; "
+        "the seed picks its restarts",
+    )
     p.add_argument(
         "--start",
         type=path_arg,
