@@ -141,7 +141,6 @@ def run(args) -> int:
         except UnicodeDecodeError as exc:  # (a missing file is a FileNotFoundError naming it: exit 3 too)
             raise InputError(f"--from-csv {args.from_csv}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
         wall = float("nan")
-    # the files appear together when all runs are done; Ctrl-C leaves none
     # the study's files: its runs (unless rebuilt from a CSV, which may be the folder's own), its table and the
     # figures of every measure, so that figures an earlier study drew of measures not asked for now are removed
     # with the runs they were drawn from
@@ -150,6 +149,7 @@ def run(args) -> int:
     def log(message):
         print(message, file=sys.stderr)
 
+    # the files appear together when all runs are done; Ctrl-C leaves none
     with StagedFolder(out, names=names, command="scaling", remove_unwritten=True, overwrite=args.overwrite, log=log) as staged:
         if not args.from_csv:
             t0 = time.perf_counter()

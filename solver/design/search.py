@@ -341,7 +341,7 @@ class _Descent:
 
         with V lattice points (κ rescales their mean to the fitness's nodes). Expanded, this is a quadratic
         in the indicator of S, κ/V (|s|² + 2 Σ_S g_p.s + Σ_{p,q∈S} g_p.g_q), minimised here without any
-        solve: every pair exactly, then a steepest descent over sets of at most LINEAR_DEPTH flips from each
+        solve: every pair exactly (:func:`best_flip_sets`), then a steepest descent over sets of at most LINEAR_DEPTH flips from each
         single flip and each of the LINEAR_BEAM best pairs. Several flips that each make L worse can together
         make it better: that is the local optimum this leaves. The sets of two or more flips are returned
         best-predicted first.
@@ -354,14 +354,11 @@ class _Descent:
             return None
         Q, lin = model
         valid = np.isfinite(lin)
-        # every pair: E({p, q}) - E(∅) = lin_p + lin_q + Q_pp + Q_qq + 2 Q_pq
-        single = lin + np.diag(Q)
-        pair = single[:, None] + single[None, :] + 2.0 * Q
-        iu = np.triu_indices(P, 1)
-        pv = pair[iu]
-        top = np.argsort(pv, kind="stable")[:LINEAR_BEAM]
+        # every pair: E({p, q}) - E(∅) = lin_p + lin_q + Q_pp + Q_qq + 2 Q_pq; the best ones start descents too
+        pairs, pair_e = best_flip_sets(Q, lin, LINEAR_BEAM, (2,))
+        pairs = [tuple(int(c) for c in S2) for S2 in pairs]
         found: dict[tuple, float] = {}
-        starts = [[p] for p in range(P) if valid[p]] + [[int(iu[0][t]), int(iu[1][t])] for t in top if np.isfinite(pv[t])]
+        starts = [[p] for p in range(P) if valid[p]] + [list(S2) for S2 in pairs]
         for S in starts:
             m = np.zeros(P, dtype=bool)
             m[S] = True
@@ -379,9 +376,8 @@ class _Descent:
                 e += float(d[j])
             if m.sum() >= 2:
                 found[tuple(np.flatnonzero(m).tolist())] = e
-        for t in top:
-            if np.isfinite(pv[t]):
-                found.setdefault((int(iu[0][t]), int(iu[1][t])), float(pv[t]))
+        for S2, e in zip(pairs, pair_e):
+            found.setdefault(S2, float(e))
         sets = sorted(found, key=lambda S2: (found[S2], S2))
         cands = np.repeat(x[None, :], len(sets), axis=0)
         for r, S2 in enumerate(sets):
