@@ -320,6 +320,42 @@ def test_descend_ends_at_a_local_optimum_and_shares_its_cache():
         descend(fit, np.zeros(16, bool), state=res.state)
 
 
+class Additive(Superposed):
+    """Superposed with the target made by six cells that each help alone: every flip's response is the same
+    at every pattern, so responses measured at one pattern predict the flips at the next exactly."""
+
+    def __init__(self, known=(1, 7, 8, 12, 17, 23), seed=2, lam=0.01):
+        rng = np.random.default_rng(seed)
+        self.P, V = 25, 60
+        self.D = rng.normal(size=(self.P, V))
+        self.known = np.zeros(self.P, bool)
+        self.known[list(known)] = True
+        self.zt = self.known @ self.D
+        self.xy = rng.normal(size=(V, 2))
+        self.lam, self.version, self.calls = lam, "test 1", 0
+
+
+def test_model_steps_reuse_the_responses_of_the_last_full_step():
+    # oracle: which solved patterns had every single flip solved too. A full model step measures a pattern's
+    # responses that way; a step on reused responses solves only its best-predicted flips and sets. The descent
+    # goes bare -> three known cells -> the known six: the second step must reuse the first one's responses
+    # (exact here), so of the patterns on the path only the start and the end (where no step improves) are swept.
+    from solver.design.state import pack, unpack
+
+    fit = Additive()
+    P, w = fit.P, solver.sheet(5, 5)
+    res = descend(fit, np.zeros(P, bool), weave=w)
+    assert np.array_equal(res.best_theta, fit.known)
+    keys = set(res.state.cache)
+    solved = [unpack(k, P) for k in keys]
+    eye = np.eye(P, dtype=bool)
+    swept = [x for x in solved if all(pack(x ^ e) in keys for e in eye)]
+    assert sorted(int(x.sum()) for x in swept) == [0, 6]
+    assert any(np.array_equal(x, fit.known) for x in swept)
+    halfway = [x for x in solved if x.sum() == 3 and not (x & ~fit.known).any()]
+    assert halfway and not any(all(pack(x ^ e) in keys for e in eye) for x in halfway)
+
+
 def test_weave_symmetries_of_sheets_and_weaves():
     from solver.design.symmetry import weave_symmetries
     from solver.model.weaves3d import cone

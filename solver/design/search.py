@@ -18,7 +18,9 @@ Methods (:data:`METHODS`):
     responses, measured on the registered lattice points, give a quadratic model of L (a Gauss-Newton model,
     :meth:`_Descent._model`) whose ``MODEL_SETS`` best-predicted sets of 2 or 3 flips (enumerated,
     :func:`best_flip_sets`) are solved too; the best of all these is taken. Several flips that each make L worse
-    can together make it better: the model finds such sets without solving them all. Where no model step
+    can together make it better: the model finds such sets without solving them all. The next model steps of
+    the descent reuse these responses (a chord method): only their ``MODEL_SINGLES`` best-predicted flips and
+    the best sets are solved, and all flips again only when that finds no improvement. Where no model step
     improves, first-improvement neighbourhoods follow (:meth:`_Descent._local_search`): single flips, the
     *linearised step* (the same model minimised over sets of 2-6 flips, :meth:`_Descent._linearised`), two-cell
     steps (move a snag up to two cells away, or add two orthogonally adjacent snags) and groups with at least
@@ -74,6 +76,7 @@ from .searchstate import (
     MODEL_FLIPS,
     MODEL_SETS,
     MODEL_SET_SIZES,
+    MODEL_SINGLES,
     SearchOptions,
     SearchState,
     BudgetedFitness,
@@ -314,6 +317,7 @@ class _Descent:
         pairs = {(int(a), int(b)) for line in lines for a, b in zip(line[:-1], line[1:])}
         self.pairs = np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
         self.groups = groups
+        self._chord = None  # (pattern, G, valid): the flip responses of the last full model step
 
     def _first_improving(self, x, fx, cands, prio, limit=None):
         """Evaluate candidate patterns in priority order, chunk by chunk; (index, value) of the best improving
@@ -384,10 +388,10 @@ class _Descent:
             cands[r, list(S2)] ^= True
         return cands, np.array([fx + found[S2] for S2 in sets])
 
-    def _model(self, x, fx):
-        """The quadratic model of L around x from the responses of its single flips (every one solved):
-        (Q (P, P), lin (P,)) with L(x ⊕ S) - L(x) ≈ Σ_S lin_p + Σ_{p,q∈S} Q_pq (:meth:`_linearised` derives
-        it); lin is inf for a flip without points (unsolved). None when the fitness gives no points."""
+    def _responses(self, x):
+        """The measured responses of every single flip of x (all solved): (G (P, V) float, valid (P,) bool),
+        G_p = n . (y_p - y) on the V registered lattice points of x (0 where x's residual is undefined or the
+        flip removed the point), valid False for a flip without points. None when the fitness gives no points."""
         P = len(x)
         eye = np.eye(P, dtype=bool)
         pts = self.ev.points_of(np.concatenate([x[None, :], x[None, :] ^ eye]))
@@ -395,40 +399,86 @@ class _Descent:
             return None
         s, n = self.residual(pts[0])
         ok = np.isfinite(s)
-        ss = float(s[ok] @ s[ok]) if ok.any() else 0.0
-        if ss <= 0:
-            return None
-        s, n, y0 = s[ok], n[ok], pts[0][ok]
         G = np.zeros((P, len(s)))
         valid = np.zeros(P, dtype=bool)
         for p, yp in enumerate(pts[1:]):
             if yp is not None:
-                G[p] = np.nan_to_num(np.einsum("ij,ij->i", yp[ok] - y0, n))  # a point the flip removed: no change
+                G[p, ok] = np.nan_to_num(np.einsum("ij,ij->i", yp[ok] - pts[0][ok], n[ok]))
                 valid[p] = True
+        return G, valid
+
+    def _quadratic(self, x, fx, G, valid):
+        """The quadratic model of L around x (solved) from flip responses G (P, V), valid (P,)
+        (:meth:`_responses`, of x or of an earlier pattern): (Q (P, P), lin (P,)) with
+        L(x ⊕ S) - L(x) ≈ Σ_S lin_p + Σ_{p,q∈S} Q_pq (:meth:`_linearised` derives it); lin is inf for an
+        invalid flip. None when x has no points or no residual."""
+        pts = self.ev.points_of(x[None])[0]
+        if pts is None:
+            return None
+        s, _ = self.residual(pts)
+        ok = np.isfinite(s)
+        ss = float(s[ok] @ s[ok]) if ok.any() else 0.0
+        if ss <= 0:
+            return None
+        Gk = G[:, ok]
         c = max(fx - self.lam * x.sum(), 0.0) / ss  # κ/V
-        Q = c * (G @ G.T)  # (P, P)
-        lin = c * 2.0 * (G @ s) + self.lam * np.where(x, -1.0, 1.0)  # (P,)
+        Q = c * (Gk @ Gk.T)  # (P, P)
+        lin = c * 2.0 * (Gk @ s[ok]) + self.lam * np.where(x, -1.0, 1.0)  # (P,)
         lin[~valid] = np.inf
         return Q, lin
 
-    def _model_step(self, x, fx):
-        """Every single flip of x and the model's MODEL_SETS best-predicted sets of 2-3 flips
-        (:func:`best_flip_sets`), all solved: (the best of them, its L)."""
+    def _model(self, x, fx):
+        """The quadratic model of L around x from the responses of its own single flips (every one solved):
+        :meth:`_quadratic` of :meth:`_responses`, or None when the fitness gives no points."""
+        r = self._responses(x)
+        return None if r is None else self._quadratic(x, fx, *r)
+
+    def _set_candidates(self, x, Q, lin, singles: int = 0):
+        """x with each of the model's MODEL_SETS best-predicted sets of 2-3 flips (among the MODEL_FLIPS flips
+        it ranks best alone) and, first, its ``singles`` best-predicted single flips: (B, P) bool."""
         P = len(x)
+        one = lin + np.diag(Q)
+        out = [x[None, :] ^ np.eye(P, dtype=bool)[np.argsort(one, kind="stable")[:singles]]]
+        sets, _ = best_flip_sets(Q, lin, MODEL_SETS, MODEL_SET_SIZES, np.argsort(one, kind="stable")[:MODEL_FLIPS])
+        if sets:
+            cands = np.repeat(x[None, :], len(sets), axis=0)
+            for r, S in enumerate(sets):
+                cands[r, S] ^= True
+            out.append(cands)
+        return np.concatenate(out)
+
+    def _model_step(self, x, fx):
+        """One model step from x: (the best pattern it solved, its L).
+
+        First with the responses measured at the descent's last full step, if there is one (the chord
+        method's reuse of an old Jacobian: Kelley, "Iterative Methods for Linear and Nonlinear Equations",
+        SIAM 1995, sec. 5.4): a flip of a cell flipped since is taken to undo its old response. Its
+        MODEL_SINGLES best-predicted single flips and MODEL_SETS best sets are solved; an improvement is
+        taken. Else a full step: every single flip of x is solved (fresh responses, kept for the next steps)
+        and so are the best-predicted sets of the model they give; the best of all is taken."""
+        P = len(x)
+        if self._chord is not None:
+            x0, G0, valid = self._chord
+            G = G0.copy()
+            G[x ^ x0] *= -1.0
+            model = self._quadratic(x, fx, G, valid)
+            if model is not None:
+                cands = self._set_candidates(x, *model, singles=MODEL_SINGLES)
+                v = self.ev.score(cands)
+                k = int(np.argmin(v))
+                if _better(float(v[k]), fx):
+                    return cands[k], float(v[k])
         cands = x[None, :] ^ np.eye(P, dtype=bool)
         v = self.ev.score(cands)
         self.delta = v - fx
         j = int(np.argmin(v))
         best, fbest = cands[j], float(v[j])
-        model = self._model(x, fx) if self.residual is not None else None
+        r = self._responses(x) if self.residual is not None else None
+        self._chord = None if r is None else (x.copy(), *r)
+        model = None if r is None else self._quadratic(x, fx, *r)
         if model is not None:
-            Q, lin = model
-            flips = np.argsort(lin + np.diag(Q), kind="stable")[:MODEL_FLIPS]
-            sets, _ = best_flip_sets(Q, lin, MODEL_SETS, MODEL_SET_SIZES, flips)
-            if sets:
-                cands = np.repeat(x[None, :], len(sets), axis=0)
-                for r, S in enumerate(sets):
-                    cands[r, S] ^= True
+            cands = self._set_candidates(x, *model)
+            if len(cands):
                 v = self.ev.score(cands)
                 k = int(np.argmin(v))
                 if v[k] < fbest:
@@ -438,11 +488,13 @@ class _Descent:
     def run(self, x: np.ndarray, fx: float) -> tuple[np.ndarray, float]:
         """Descend from x to a local optimum: model steps while they improve, then the first-improvement
         neighbourhoods (:meth:`_local_search`); again from where those end, until neither improves."""
+        self._chord = None  # responses are reused within a run of model steps only
         while True:
             y, fy = self._model_step(x, fx)
             if _better(fy, fx):
                 x, fx = y, fy
                 continue
+            self._chord = None
             y, fy = self._local_search(x, fx)
             if not _better(fy, fx):
                 return x, fx

@@ -40,6 +40,8 @@ LINEAR_BEAM = 16
 MODEL_SETS = 16
 MODEL_SET_SIZES = (2, 3)
 MODEL_FLIPS = 120
+#: a model step on responses measured at an earlier pattern solves this many best-predicted single flips too
+MODEL_SINGLES = 8
 
 
 @dataclass(frozen=True)
