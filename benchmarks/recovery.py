@@ -195,12 +195,11 @@ def shipped_targets(quick: bool) -> list[dict]:
 
 def _same_orbit(fit, a, b) -> bool:
     """Patterns ``a`` and ``b`` ((P,) bool) are one, or images of each other under the symmetries the search
-    shares a value over (``fit.symmetries()``: a quarter turn of a square sheet scores alike)."""
+    shares a value over (``fit.symmetries()``: a quarter turn of a square sheet scores alike), a
+    mirror-symmetric pattern's turned copy included."""
     sym = fit.symmetries() if callable(getattr(fit, "symmetries", None)) else None
-    if sym is None:
-        return bool(np.array_equal(a, b))
-    keys = sym.canonical(np.array([a, b], dtype=bool))[0]
-    return keys[0] == keys[1]
+    images = np.asarray(a, dtype=bool)[None] if sym is None else sym.images(a)
+    return bool((images == np.asarray(b, dtype=bool)).all(axis=1).any())
 
 
 def run_one(target, method, seed, budget, workers):

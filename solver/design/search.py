@@ -206,18 +206,13 @@ def first_starts(patterns: np.ndarray, values: np.ndarray, n_single: int, n: int
     """
     patterns = np.asarray(patterns, dtype=bool)
     values = np.asarray(values, dtype=np.float64)
-    cell_maps = [] if symmetries is None else [cmap for cmap, _ in symmetries.maps]
     seen: set[bytes] = set()
 
     def distinct(rows):
         out = []
         for i in rows:
             t = patterns[i]
-            images = {pack(t)}
-            for cmap in cell_maps:
-                img = np.zeros_like(t)
-                img[cmap] = t
-                images.add(pack(img))
+            images = {pack(t)} if symmetries is None else {pack(img) for img in symmetries.images(t)}
             if not images & seen:
                 seen.update(images)
                 out.append(int(i))

@@ -41,6 +41,18 @@ class Symmetries:
     maps: list
     cell_maps: np.ndarray
 
+    def images(self, theta: np.ndarray) -> np.ndarray:
+        """The pattern and its images under :attr:`maps`: (1 + len(maps), P) bool, the pattern first.
+
+        Every image scores alike (the symmetries are physical), a mirror-symmetric pattern's too, whose cache
+        key :meth:`canonical` keeps as its own."""
+        theta = np.asarray(theta, dtype=bool)
+        out = np.zeros((1 + len(self.maps), len(theta)), dtype=bool)
+        out[0] = theta
+        for g, (cmap, _) in enumerate(self.maps, start=1):
+            out[g, cmap] = theta
+        return out
+
     def canonical(self, thetas: np.ndarray) -> tuple[list[bytes], np.ndarray]:
         """One key per orbit.
 
