@@ -447,9 +447,9 @@ class _Descent:
 
         First with the responses measured at the descent's last full step, if there is one (the chord
         method's reuse of an old Jacobian: Kelley, "Iterative Methods for Linear and Nonlinear Equations",
-        SIAM 1995, sec. 5.4): a flip of a cell flipped since is taken to undo its old response. Its
-        MODEL_SINGLES best-predicted single flips and MODEL_SETS best sets are solved; an improvement is
-        taken. Else a full step: every single flip of x is solved (fresh responses, kept for the next steps)
+        SIAM 1995): a flip of a cell flipped since is taken to undo its old response. Its MODEL_SINGLES
+        best-predicted single flips and MODEL_SETS best sets are solved, and the best of them is taken if it
+        improves. Else a full step: every single flip of x is solved (fresh responses, kept for the next steps)
         and so are the best-predicted sets of the model they give; the best of all is taken."""
         P = len(x)
         if self._chord is not None:
