@@ -194,9 +194,9 @@ def shipped_targets(quick: bool) -> list[dict]:
 
 
 def _same_orbit(fit, a, b) -> bool:
-    """Patterns ``a`` and ``b`` ((P,) bool) are one, or images of each other under the symmetries the search
-    shares a value over (``fit.symmetries()``: a quarter turn of a square sheet scores alike), a
-    mirror-symmetric pattern's turned copy included."""
+    """Patterns ``a`` and ``b`` ((P,) bool) are one design: equal, or images of each other under the weave's
+    physical symmetries (``fit.symmetries()``: the quarter turns of a square sheet), a turned copy of a
+    mirror-symmetric pattern included."""
     sym = fit.symmetries() if callable(getattr(fit, "symmetries", None)) else None
     images = np.asarray(a, dtype=bool)[None] if sym is None else sym.images(a)
     return bool((images == np.asarray(b, dtype=bool)).all(axis=1).any())

@@ -300,11 +300,10 @@ def test_known_found_counts_a_quarter_turn_of_the_known_pattern(target3):
     assert not recovery._same_orbit(fit, known.ravel(), known[:, ::-1].ravel())  # a mirror image
     assert not recovery._same_orbit(fit, known.ravel(), np.roll(known, 1, axis=0).ravel())
     # a mirror-symmetric pattern keeps its own cache key (Symmetries.canonical), but its quarter turn is still
-    # an image of it that scores alike
+    # the same design turned
     diagonal = np.eye(3, dtype=bool)
     diagonal[2, 2] = False
     assert recovery._same_orbit(fit, diagonal.ravel(), np.rot90(diagonal).ravel())
-    assert fit(diagonal.ravel()).value == pytest.approx(fit(np.rot90(diagonal).ravel()).value, rel=1e-6)
 
 
 def test_a_saved_target_reads_back_as_it_was_built(tmp_path):

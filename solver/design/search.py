@@ -398,6 +398,7 @@ class _Descent:
         valid = np.zeros(P, dtype=bool)
         for p, yp in enumerate(pts[1:]):
             if yp is not None:
+                # a point the flip removed (NaN): no change
                 G[p, ok] = np.nan_to_num(np.einsum("ij,ij->i", yp[ok] - pts[0][ok], n[ok]))
                 valid[p] = True
         return G, valid

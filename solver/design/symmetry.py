@@ -44,8 +44,9 @@ class Symmetries:
     def images(self, theta: np.ndarray) -> np.ndarray:
         """The pattern and its images under :attr:`maps`: (1 + len(maps), P) bool, the pattern first.
 
-        Every image scores alike (the symmetries are physical), a mirror-symmetric pattern's too, whose cache
-        key :meth:`canonical` keeps as its own."""
+        Each image is the same design turned. Images of a mirror-symmetric pattern can score differently (the
+        branch convention picks a branch for its symmetric state), which is why :meth:`canonical` keeps such a
+        pattern's own key."""
         theta = np.asarray(theta, dtype=bool)
         out = np.zeros((1 + len(self.maps), len(theta)), dtype=bool)
         out[0] = theta
