@@ -357,13 +357,24 @@ def test_model_steps_reuse_the_responses_of_the_last_full_step():
 
 
 def test_weave_symmetries_of_sheets_and_weaves():
+    from solver.design.state import pack
     from solver.design.symmetry import weave_symmetries
     from solver.model.weaves3d import cone
 
     s = weave_symmetries(solver.sheet(7, 7))
     assert len(s.maps) == 3 and len(s.cell_maps) == 7  # rotations by 90, 180, 270 degrees pass, reflections fail
+    # images: the pattern and its three quarter turns (as index grids, turned with numpy), the pattern first
+    L = np.zeros((7, 7), bool)
+    L[1, 1:4] = L[2, 1] = True
+    imgs = s.images(L.ravel())
+    assert imgs.shape == (4, 49) and np.array_equal(imgs[0], L.ravel())
+    assert {pack(i) for i in imgs} == {pack(np.rot90(L, k).ravel()) for k in range(4)}
     s = weave_symmetries(solver.sheet(7, 5))
     assert len(s.maps) == 1 and len(s.cell_maps) == 3  # the half turn
+    assert {pack(i) for i in s.images(np.eye(7, 5, dtype=bool).ravel())} == {
+        pack(np.eye(7, 5, dtype=bool).ravel()),
+        pack(np.rot90(np.eye(7, 5, dtype=bool), 2).ravel()),
+    }
     s = weave_symmetries(cone(5))
     assert s.maps == [] and len(s.cell_maps) == 0
 
