@@ -433,9 +433,9 @@ class _Descent:
         """x with each of the model's MODEL_SETS best-predicted sets of 2-3 flips (among the MODEL_FLIPS flips
         it ranks best alone) and, first, its ``singles`` best-predicted single flips: (B, P) bool."""
         P = len(x)
-        one = lin + np.diag(Q)
-        out = [x[None, :] ^ np.eye(P, dtype=bool)[np.argsort(one, kind="stable")[:singles]]]
-        sets, _ = best_flip_sets(Q, lin, MODEL_SETS, MODEL_SET_SIZES, np.argsort(one, kind="stable")[:MODEL_FLIPS])
+        order = np.argsort(lin + np.diag(Q), kind="stable")  # the flips, best-predicted alone first
+        out = [x[None, :] ^ np.eye(P, dtype=bool)[order[:singles]]]
+        sets, _ = best_flip_sets(Q, lin, MODEL_SETS, MODEL_SET_SIZES, order[:MODEL_FLIPS])
         if sets:
             cands = np.repeat(x[None, :], len(sets), axis=0)
             for r, S in enumerate(sets):
